@@ -1,0 +1,212 @@
+"""The inquiry interface: what agents ask the knowledge base, answered from compiled tables.
+
+Every function here is batched over many grids at once and never calls the reasoner;
+`kbs.verify` asks HermiT the same questions about concrete states, and the tests prove the
+answers agree.
+
+State arrays (all numpy, batch first):
+- ``predators``: (B, P, 2) int, each predator's (row, col)
+- ``prey``: (B, Q, 2) int, each prey's (row, col)
+- ``prey_alive``: (B, Q) bool, False once captured (a captured prey no longer occupies a cell)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Sequence
+
+import numpy as np
+
+from .rules import (
+    CELL_CONFLICT,
+    CELL_OCCUPIED,
+    CELL_OFF_GRID,
+    CELL_PREY,
+    Rules,
+)
+
+
+def _as_state(predators, prey=None, prey_alive=None):
+    predators = np.asarray(predators, dtype=np.int64)
+    if predators.ndim == 2:  # one grid
+        predators = predators[None]
+    B = predators.shape[0]
+    if prey is None:
+        prey = np.zeros((B, 0, 2), dtype=np.int64)
+    prey = np.asarray(prey, dtype=np.int64)
+    if prey.ndim == 2:
+        prey = prey[None]
+    if prey_alive is None:
+        prey_alive = np.ones(prey.shape[:2], dtype=bool)
+    prey_alive = np.asarray(prey_alive, dtype=bool)
+    if prey_alive.ndim == 1:
+        prey_alive = prey_alive[None]
+    return predators, prey, prey_alive
+
+
+def occupancy(shape: tuple[int, int], predators, prey=None, prey_alive=None):
+    """Counts of predators and of live prey per cell: two (B, H, W) int8 arrays."""
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    H, W = shape
+    B, P, _ = predators.shape
+    pred_count = np.zeros((B, H * W), dtype=np.int8)
+    flat = predators[..., 0] * W + predators[..., 1]
+    np.add.at(pred_count, (np.repeat(np.arange(B), P), flat.ravel()), 1)
+    prey_count = np.zeros((B, H * W), dtype=np.int8)
+    if prey.shape[1]:
+        Q = prey.shape[1]
+        flatq = prey[..., 0] * W + prey[..., 1]
+        np.add.at(prey_count, (np.repeat(np.arange(B), Q), flatq.ravel()), prey_alive.ravel().astype(np.int8))
+    return pred_count.reshape(B, H, W), prey_count.reshape(B, H, W)
+
+
+def cell_predicates(shape: tuple[int, int], pred_count: np.ndarray, prey_count: np.ndarray, rows, cols):
+    """Evaluate every cell predicate at cells (rows, cols) (any shape, batch-first, may be off grid).
+
+    Returns a dict predicate-name -> bool array of the shape of `rows`.
+    """
+    H, W = shape
+    off = (rows < 0) | (rows >= H) | (cols < 0) | (cols >= W)
+    r = np.clip(rows, 0, H - 1)
+    c = np.clip(cols, 0, W - 1)
+    B = pred_count.shape[0]
+    b = np.arange(B).reshape((B,) + (1,) * (rows.ndim - 1))
+    preds = pred_count[b, r, c] > 0
+    preys = prey_count[b, r, c] > 0
+    return {
+        CELL_OFF_GRID: off,
+        CELL_CONFLICT: ~off & preds,
+        CELL_OCCUPIED: ~off & (preds | preys),
+        CELL_PREY: ~off & preys,
+    }
+
+
+def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None, prey_alive=None,
+                      *, occupancy_counts=None) -> np.ndarray:
+    """Legal actions of every predator in every grid: (B, P, A) bool.
+
+    An action is illegal when any illegality rule of the ontology applies to it and its target
+    cell belongs to that rule's blocking class (off the grid; a ConflictCell, i.e. occupied by
+    a predator). `occupancy_counts` may pass precomputed `occupancy(...)` to save work.
+    """
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    if occupancy_counts is None:
+        occupancy_counts = occupancy(shape, predators, prey, prey_alive)
+    pred_count, prey_count = occupancy_counts
+    target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]  # (B, P, A, 2)
+    preds = cell_predicates(shape, pred_count, prey_count, target[..., 0], target[..., 1])
+    legal = np.ones(target.shape[:3], dtype=bool)
+    for rule in rules.illegality_rules:
+        legal &= ~(preds[rule.cell] & rule.applies_to)
+    return legal
+
+
+def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
+    """(B, P, A, R) bool: which illegality rule (in `rules.illegality_rules` order) blocks each action."""
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
+    target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]
+    preds = cell_predicates(shape, pred_count, prey_count, target[..., 0], target[..., 1])
+    return np.stack([preds[r.cell] & r.applies_to for r in rules.illegality_rules], axis=-1) \
+        if rules.illegality_rules else np.zeros(target.shape[:3] + (0,), dtype=bool)
+
+
+def conflict_free_cells(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
+    """Cells each predator may stand on without conflict: (B, P, H, W) bool.
+
+    A cell is conflict-free for predator p when no *other* predator occupies it (a ConflictCell
+    is one a predator occupies; p's own cell is free for p). A live prey there does not conflict
+    when the ontology lets one prey share a cell with one single predator.
+    """
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    H, W = shape
+    pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
+    B, P, _ = predators.shape
+    others = pred_count[:, None, :, :].repeat(P, axis=1).astype(np.int16)  # (B, P, H, W)
+    bi = np.arange(B)[:, None]
+    pi = np.arange(P)[None, :]
+    others[bi, pi, predators[..., 0], predators[..., 1]] -= 1
+    free = others < rules.max_predators_per_cell
+    if not rules.prey_may_share_with_predator:
+        free &= (prey_count == 0)[:, None]
+    return free
+
+
+def shortest_path(rules: Rules, shape, predators, prey, agent: int, target: tuple[int, int],
+                  prey_alive=None, blocked_extra: Sequence[tuple[int, int]] = ()) -> list[tuple[int, int]] | None:
+    """Shortest conflict-free path of one predator to `target` in one grid, by breadth-first search.
+
+    Uses the action ontology's displacements as the moves, and the cells that are conflict-free
+    for `agent` now (other predators are obstacles). Returns the list of cells from the agent's
+    cell to `target` (both included), or None if the target cannot be reached.
+    """
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    if predators.shape[0] != 1:
+        raise ValueError("shortest_path answers for one grid; pass (P, 2) predators")
+    H, W = shape
+    free = conflict_free_cells(rules, shape, predators, prey, prey_alive)[0, agent].copy()
+    for r, c in blocked_extra:
+        free[r, c] = False
+    start = tuple(int(x) for x in predators[0, agent])
+    target = (int(target[0]), int(target[1]))
+    if not (0 <= target[0] < H and 0 <= target[1] < W) or not free[target]:
+        return None
+    moves = [tuple(int(x) for x in d) for d, s in zip(rules.action_delta, rules.is_stay) if not s]
+    parent = {start: None}
+    queue = deque([start])
+    while queue:
+        cell = queue.popleft()
+        if cell == target:
+            path = []
+            while cell is not None:
+                path.append(cell)
+                cell = parent[cell]
+            return path[::-1]
+        for dr, dc in moves:
+            nxt = (cell[0] + dr, cell[1] + dc)
+            if 0 <= nxt[0] < H and 0 <= nxt[1] < W and nxt not in parent and free[nxt]:
+                parent[nxt] = cell
+                queue.append(nxt)
+    return None
+
+
+def distance_map(rules: Rules, shape, free: np.ndarray, target: tuple[int, int]) -> np.ndarray:
+    """Breadth-first move distances from every cell to `target` over `free` cells (H, W) int; -1 = unreachable."""
+    H, W = shape
+    dist = np.full((H, W), -1, dtype=np.int64)
+    if not free[target]:
+        return dist
+    moves = [tuple(int(x) for x in d) for d, s in zip(rules.action_delta, rules.is_stay) if not s]
+    dist[target] = 0
+    queue = deque([target])
+    while queue:
+        r, c = queue.popleft()
+        for dr, dc in moves:
+            # reverse move: which cells reach (r, c) with this move
+            pr, pc = r - dr, c - dc
+            if 0 <= pr < H and 0 <= pc < W and dist[pr, pc] < 0 and free[pr, pc]:
+                dist[pr, pc] = dist[r, c] + 1
+                queue.append((pr, pc))
+    return dist
+
+
+def class_path(rules: Rules, term: str) -> list[str]:
+    """The class path of a term up to its root: ``right ⊑ HorizontalMove ⊑ Move ⊑ Action``.
+
+    `term` is an action label (``right``), a local name of an individual or of a class.
+    Follows the first named superclass at each level (the ontologies keep single inheritance
+    for these hierarchies).
+    """
+    if term in rules.action_names:
+        return [term, *rules.action_classes[rules.action_names.index(term)]]
+    if term not in rules.class_parents:
+        raise KeyError(f"{term!r} is not an action, individual or class of the ontologies")
+    path = [term]
+    seen = {term}
+    while rules.class_parents.get(path[-1]):
+        parent = rules.class_parents[path[-1]][0]
+        if parent in seen:
+            break
+        seen.add(parent)
+        path.append(parent)
+    return path
