@@ -210,3 +210,22 @@ def class_path(rules: Rules, term: str) -> list[str]:
         seen.add(parent)
         path.append(parent)
     return path
+
+
+def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None, *, occupancy_counts=None) -> np.ndarray:
+    """(B, Q) bool: live prey with no empty neighbouring cell (pu:CapturedPrey).
+
+    Every neighbour under the ontology's neighbourhood must be a capture-blocking cell
+    (by default: off the grid, or occupied by a predator). A predator on the prey's own cell
+    does not matter.
+    """
+    predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
+    if occupancy_counts is None:
+        occupancy_counts = occupancy(shape, predators, prey, prey_alive)
+    pred_count, prey_count = occupancy_counts
+    nb = prey[:, :, None, :] + rules.neighbour_offsets[None, None, :, :]  # (B, Q, K, 2)
+    preds = cell_predicates(shape, pred_count, prey_count, nb[..., 0], nb[..., 1])
+    blocked = np.zeros(nb.shape[:3], dtype=bool)
+    for name in rules.capture_blocking:
+        blocked |= preds[name]
+    return blocked.all(axis=-1) & prey_alive

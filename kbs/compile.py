@@ -1,0 +1,357 @@
+"""Compile the reasoned ontologies into `Rules`: the tables everything per-step reads.
+
+The compiler reads the ontologies' own structure: the action individuals and their inferred
+classes, the game individual's properties, the cardinality restrictions on grid cells, and the
+class definitions of the legality and capture rules (`pu:IllegalOption` is the union of the
+rule classes; each rule is ``Option ⊓ [∃ofAction.C] ⊓ ∃targetCell.D``). Anything it cannot
+read raises an error naming the file, the line and the term.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import MissingTermError, WrongValueError
+from .ontology import ACT, PU, ST, file_of, line_of
+from .rules import (
+    CELL_PREDICATES,
+    CONFLICT_ALL_STAY,
+    CONFLICT_RANDOM_WINNER,
+    IllegalityRule,
+    PreyMode,
+    RewardComponent,
+    Rules,
+)
+
+#: Bump when the compiled form changes, so stale caches are not reused.
+COMPILER_VERSION = "1"
+
+REWARD_EVENTS = {"StepEvent": "step", "CaptureEvent": "capture", "ConflictEvent": "conflict"}
+CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
+
+
+class _Ctx:
+    def __init__(self, world):
+        self.world = world
+
+    def term(self, iri: str, what: str, where: str, hint: str | None = None):
+        e = self.world[iri]
+        if e is None:
+            local = iri.split("#")[-1]
+            raise MissingTermError(
+                f"the ontologies do not define {what} <{iri}>", term=local,
+                file=self._file_for_ns(iri), hint=hint or f"{where} must define {local}; restore it in Protégé")
+        return e
+
+    def _file_for_ns(self, iri: str) -> str | None:
+        files = getattr(self.world, "_kbs_files", {})
+        for onto_iri, path in files.items():
+            if iri.startswith(onto_iri + "#"):
+                return str(path)
+        return None
+
+    def where(self, entity):
+        path = file_of(self.world, entity)
+        return (str(path) if path else None), (line_of(path, entity.iri) if path else None)
+
+    def values(self, entity, prop_iri: str) -> list:
+        prop = self.world[prop_iri]
+        if prop is None:
+            return []
+        return list(prop[entity])
+
+    def one(self, entity, prop_iri: str, kind: type | tuple, what: str, example: str):
+        vals = self.values(entity, prop_iri)
+        local = prop_iri.split("#")[-1]
+        file, line = self.where(entity)
+        if not vals:
+            raise MissingTermError(f"{entity.name} has no {local} ({what})", file=file, line=line,
+                                   term=f"{entity.name}.{local}",
+                                   hint=f"give {entity.name} a {local} value, e.g. {example}")
+        if len(vals) > 1:
+            raise WrongValueError(f"{entity.name} has {len(vals)} values of {local} ({vals}); it needs exactly one",
+                                  file=file, line=line, term=f"{entity.name}.{local}")
+        v = vals[0]
+        if isinstance(v, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
+            ok = False
+        else:
+            ok = isinstance(v, kind)
+        if not ok:
+            raise WrongValueError(
+                f"{entity.name}.{local} is {v!r} ({type(v).__name__}); expected {what}", file=file, line=line,
+                term=f"{entity.name}.{local}", hint=f"set it to a typed literal, e.g. {example}")
+        return v
+
+
+def label_of(e) -> str:
+    labels = list(e.label)
+    en = [str(x) for x in labels if getattr(x, "lang", None) in (None, "", "en")]
+    return (en or [str(x) for x in labels] or [e.name])[0]
+
+
+def comment_of(e) -> str:
+    cs = list(e.comment)
+    en = [str(x) for x in cs if getattr(x, "lang", None) in (None, "", "en")]
+    return (en or [str(x) for x in cs] or [""])[0]
+
+
+def _named_parents(cls) -> list:
+    import owlready2
+
+    return [p for p in cls.is_a if isinstance(p, owlready2.ThingClass) and p is not owlready2.Thing]
+
+
+def _class_chain(cls, root) -> tuple[str, ...]:
+    """cls, parent, ..., root (first named parent that leads to root at each level)."""
+    chain = [cls]
+    seen = {cls}
+    while chain[-1] is not root:
+        parents = [p for p in _named_parents(chain[-1]) if root in p.ancestors() and p not in seen]
+        if not parents:
+            break
+        chain.append(parents[0])
+        seen.add(parents[0])
+    return tuple(c.name for c in chain)
+
+
+def _most_specific(types, root):
+    cands = [t for t in types if hasattr(t, "ancestors") and root in t.ancestors()]
+    if not cands:
+        return None
+    # the one no other candidate is a strict subclass of
+    best = [c for c in cands if not any(o is not c and c in o.ancestors() for o in cands)]
+    return sorted(best, key=lambda c: c.name)[0]
+
+
+def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()) -> Rules:
+    """Compile a reasoned owlready2 world into `Rules`."""
+    import owlready2
+
+    ctx = _Ctx(world)
+    Action = ctx.term(ACT + "Action", "the class", "action.owl")
+    Stay = ctx.term(ACT + "Stay", "the class", "action.owl")
+    Move = ctx.term(ACT + "Move", "the class", "action.owl")
+
+    # ---- actions
+    actions = list(Action.instances(world=world))
+    if not actions:
+        raise MissingTermError("the action ontology defines no actions (no individual of act:Action)",
+                               file=ctx._file_for_ns(ACT), term="Action",
+                               hint="add individuals of act:Move / act:Stay with rowDelta, colDelta and actionIndex")
+    rows = []
+    for a in actions:
+        idx = ctx.one(a, ACT + "actionIndex", int, "an xsd:integer", '"0"^^xsd:integer')
+        dr = ctx.one(a, ACT + "rowDelta", int, "an xsd:integer", '"-1"^^xsd:integer')
+        dc = ctx.one(a, ACT + "colDelta", int, "an xsd:integer", '"0"^^xsd:integer')
+        types = set(a.is_a) | set(getattr(a, "INDIRECT_is_a", []))
+        is_stay = Stay in a.INDIRECT_is_a
+        is_move = Move in a.INDIRECT_is_a
+        file, line = ctx.where(a)
+        if is_stay and (dr, dc) != (0, 0):
+            raise WrongValueError(f"action {a.name} is a Stay but has displacement ({dr}, {dc})", file=file, line=line,
+                                  term=a.name, hint="a Stay has rowDelta 0 and colDelta 0; make it a Move otherwise")
+        if is_move and (dr, dc) == (0, 0):
+            raise WrongValueError(f"action {a.name} is a Move but has displacement (0, 0)", file=file, line=line,
+                                  term=a.name, hint="give the move a non-zero rowDelta or colDelta, or make it a Stay")
+        if not (is_stay or is_move):
+            raise WrongValueError(f"action {a.name} is neither a Move nor a Stay", file=file, line=line, term=a.name,
+                                  hint="assert it as an individual of act:Move (or a subclass) or act:Stay")
+        spec = _most_specific(types, Action)
+        rows.append((idx, a, dr, dc, is_stay, _class_chain(spec, Action) if spec is not None else ("Action",)))
+    rows.sort(key=lambda r: r[0])
+    idxs = [r[0] for r in rows]
+    if len(set(idxs)) != len(idxs):
+        dup = sorted({i for i in idxs if idxs.count(i) > 1})
+        names = [r[1].name for r in rows if r[0] in dup]
+        file, line = ctx.where(rows[0][1])
+        raise WrongValueError(f"actions {names} share actionIndex {dup}; indices must be distinct",
+                              file=file, term=names[0], hint="give every action its own actionIndex 0, 1, 2, ...")
+    action_names = tuple(label_of(r[1]) for r in rows)
+    if len(set(action_names)) != len(action_names):
+        raise WrongValueError(f"two actions share a label: {action_names}", file=ctx._file_for_ns(ACT),
+                              hint="labels name the actions in the action space; keep them distinct")
+    action_iris = tuple(r[1].iri for r in rows)
+    action_delta = np.array([[r[2], r[3]] for r in rows], dtype=np.int64)
+    is_stay = np.array([r[4] for r in rows], dtype=bool)
+    action_classes = tuple(r[5] for r in rows)
+    action_individuals = [r[1] for r in rows]
+
+    # ---- the game individual
+    Game = ctx.term(PU + "Game", "the class", "pursuit.owl")
+    games = list(Game.instances(world=world))
+    if len(games) != 1:
+        raise MissingTermError(
+            f"the ontologies must hold exactly one individual of pu:Game, found {len(games)}"
+            + (f" ({', '.join(g.name for g in games)})" if games else ""),
+            file=ctx._file_for_ns(PU), term="Game",
+            hint="keep one game individual (pu:paperGame) that names the rules of the game")
+    game = games[0]
+    gfile, gline = ctx.where(game)
+
+    # ---- neighbourhood
+    nbh = ctx.values(game, PU + "usesNeighbourhood")
+    if len(nbh) != 1:
+        raise MissingTermError(f"{game.name} must name one neighbourhood (pu:usesNeighbourhood), found {len(nbh)}",
+                               file=gfile, line=gline, term="usesNeighbourhood",
+                               hint="point pu:usesNeighbourhood at st:vonNeumann4 or st:moore8")
+    nbh = nbh[0]
+    offsets = []
+    for o in ctx.values(nbh, ST + "hasOffset"):
+        offsets.append((ctx.one(o, ST + "rowOffset", int, "an xsd:integer", '"-1"^^xsd:integer'),
+                        ctx.one(o, ST + "colOffset", int, "an xsd:integer", '"0"^^xsd:integer')))
+    if not offsets:
+        f, l = ctx.where(nbh)
+        raise MissingTermError(f"neighbourhood {nbh.name} has no offsets (st:hasOffset)", file=f, line=l, term=nbh.name)
+    offsets = sorted(set(offsets))
+    if (0, 0) in offsets:
+        f, l = ctx.where(nbh)
+        raise WrongValueError(f"neighbourhood {nbh.name} lists the offset (0, 0): a cell is not its own neighbour",
+                              file=f, line=l, term=nbh.name)
+
+    # ---- who may share a cell: max-cardinality restrictions on st:GridCell
+    GridCell = ctx.term(ST + "GridCell", "the class", "state.owl")
+    Predator = ctx.term(ST + "Predator", "the class", "state.owl")
+    Prey = ctx.term(ST + "Prey", "the class", "state.owl")
+    Agent = ctx.term(ST + "Agent", "the class", "state.owl")
+    occupiedBy = ctx.term(ST + "occupiedBy", "the property", "state.owl")
+    caps: dict[object, int] = {}
+    for r in GridCell.is_a:
+        if isinstance(r, owlready2.Restriction) and r.property is occupiedBy and r.type == owlready2.MAX:
+            caps[r.value] = min(r.cardinality, caps.get(r.value, 10 ** 9))
+    if Predator not in caps:
+        f, l = ctx.where(GridCell)
+        raise MissingTermError("st:GridCell states no maximum number of predators per cell "
+                               "(a superclass 'occupiedBy max 1 Predator')", file=f, line=l, term="GridCell",
+                               hint="add the superclass `occupiedBy max 1 Predator` to GridCell in Protégé")
+    max_pred = caps[Predator]
+    max_prey = caps.get(Prey, caps.get(Agent, 10 ** 9))
+    prey_share = caps.get(Agent, 2) >= 2
+    if max_pred < 1:
+        raise WrongValueError("st:GridCell allows no predator at all (occupiedBy max 0 Predator)", term="GridCell")
+
+    # ---- legality rules: IllegalOption ≡ R1 ⊔ R2 ⊔ ...
+    Option = ctx.term(PU + "Option", "the class", "pursuit.owl")
+    IllegalOption = ctx.term(PU + "IllegalOption", "the class", "pursuit.owl")
+    ofAction = ctx.term(PU + "ofAction", "the property", "pursuit.owl")
+    targetCell = ctx.term(PU + "targetCell", "the property", "pursuit.owl")
+    rule_classes = []
+    for eq in IllegalOption.equivalent_to:
+        if isinstance(eq, owlready2.Or):
+            rule_classes.extend(eq.Classes)
+        elif isinstance(eq, owlready2.ThingClass):
+            rule_classes.append(eq)
+    if not rule_classes:
+        f, l = ctx.where(IllegalOption)
+        raise MissingTermError("pu:IllegalOption is not defined as the union of the legality rules",
+                               file=f, line=l, term="IllegalOption",
+                               hint="make IllegalOption equivalent to BoundaryBlockedOption or ConflictBlockedOption (or your rules)")
+    rules = []
+    for rc in rule_classes:
+        f, l = ctx.where(rc) if isinstance(rc, owlready2.ThingClass) else (None, None)
+        if not isinstance(rc, owlready2.ThingClass):
+            raise WrongValueError(f"the union defining IllegalOption holds an anonymous class {rc}; name each rule",
+                                  term="IllegalOption")
+        parts = []
+        for eq in rc.equivalent_to:
+            parts.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
+        applies_cls, cell_cls = Action, None
+        for p in parts:
+            if isinstance(p, owlready2.Restriction) and p.type == owlready2.SOME:
+                if p.property is ofAction:
+                    applies_cls = p.value
+                elif p.property is targetCell:
+                    cell_cls = p.value
+        if Option not in parts or cell_cls is None:
+            raise WrongValueError(
+                f"legality rule {rc.name} is not of the form Option and [ofAction some C] and targetCell some D",
+                file=f, line=l, term=rc.name, hint="define the rule as an equivalent class of that shape in Protégé")
+        cell_name = getattr(cell_cls, "name", str(cell_cls))
+        if cell_name not in CELL_PREDICATES:
+            raise WrongValueError(
+                f"legality rule {rc.name} blocks target cells of class {cell_name}, which the compiler cannot "
+                f"evaluate on a grid; it knows {', '.join(CELL_PREDICATES)}", file=f, line=l, term=rc.name,
+                hint="use one of those state-ontology classes as the target cell's class")
+        applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
+        rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
+
+    # ---- conflicts
+    res = ctx.values(game, PU + "resolvesConflictsBy")
+    if len(res) != 1 or res[0].name not in CONFLICT_RESOLUTIONS:
+        raise MissingTermError(
+            f"{game.name} must name one conflict resolution (pu:resolvesConflictsBy), one of "
+            f"{sorted(CONFLICT_RESOLUTIONS)}; found {[r.name for r in res]}", file=gfile, line=gline,
+            term="resolvesConflictsBy")
+    conflict = res[0].name
+
+    # ---- capture: CaptureBlockingCell ≡ D1 ⊔ D2 ...
+    CBC = ctx.term(PU + "CaptureBlockingCell", "the class", "pursuit.owl")
+    ctx.term(PU + "CapturedPrey", "the class", "pursuit.owl")
+    blocking = []
+    for eq in CBC.equivalent_to:
+        blocking.extend(eq.Classes if isinstance(eq, owlready2.Or) else [eq])
+    blocking_names = tuple(getattr(b, "name", str(b)) for b in blocking)
+    f, l = ctx.where(CBC)
+    if not blocking_names:
+        raise MissingTermError("pu:CaptureBlockingCell has no definition", file=f, line=l, term="CaptureBlockingCell",
+                               hint="define it as OffGridCell or ConflictCell (the paper's capture rule)")
+    for b in blocking_names:
+        if b not in CELL_PREDICATES:
+            raise WrongValueError(f"CaptureBlockingCell includes {b}, which the compiler cannot evaluate; it knows "
+                                  f"{', '.join(CELL_PREDICATES)}", file=f, line=l, term=b)
+
+    # ---- episode
+    step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')
+    if step_limit <= 0:
+        raise WrongValueError(f"{game.name}.stepLimit is {step_limit}; it must be positive", file=gfile, line=gline,
+                              term="stepLimit")
+    modes = {}
+    for m in ctx.values(game, PU + "supportsPreyMode"):
+        code = ctx.one(m, PU + "modeCode", str, "an xsd:string", '"F"')
+        modes[code] = PreyMode(code=code, iri=m.iri, label=label_of(m),
+                               escapes=ctx.one(m, PU + "escapes", bool, "an xsd:boolean", '"true"^^xsd:boolean'),
+                               may_stay=ctx.one(m, PU + "mayStay", bool, "an xsd:boolean", '"true"^^xsd:boolean'))
+    if not modes:
+        raise MissingTermError(f"{game.name} supports no prey mode (pu:supportsPreyMode)", file=gfile, line=gline,
+                               term="supportsPreyMode")
+    rewards = []
+    import decimal
+
+    for rc in ctx.values(game, PU + "hasRewardComponent"):
+        v = ctx.one(rc, PU + "rewardValue", (int, float, decimal.Decimal), "a number (xsd:decimal)",
+                    '"-1.0"^^xsd:decimal')
+        ev = ctx.values(rc, PU + "paidOn")
+        f, l = ctx.where(rc)
+        if len(ev) != 1 or ev[0].name not in REWARD_EVENTS:
+            raise MissingTermError(f"reward component {rc.name} must be paid on one event (pu:paidOn), one of "
+                                   f"{sorted(REWARD_EVENTS)}", file=f, line=l, term=rc.name)
+        rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v),
+                                       event=REWARD_EVENTS[ev[0].name]))
+    rewards.sort(key=lambda r: r.name)
+
+    # ---- vocabulary tables for explanations
+    class_parents, labels, comments, iris = {}, {}, {}, {}
+    ours = (ACT, ST, PU)
+    for c in world.classes():
+        if c.iri.startswith(ours):
+            class_parents[c.name] = tuple(p.name for p in _named_parents(c))
+            labels[c.name], comments[c.name], iris[c.name] = label_of(c), comment_of(c), c.iri
+    for i in world.individuals():
+        if i.iri.startswith(ours):
+            spec = [t for t in i.is_a if isinstance(t, owlready2.ThingClass)]
+            class_parents[i.name] = tuple(t.name for t in spec)
+            labels[i.name], comments[i.name], iris[i.name] = label_of(i), comment_of(i), i.iri
+    for p in world.properties():
+        if p.iri.startswith(ours):
+            labels[p.name], comments[p.name], iris[p.name] = label_of(p), comment_of(p), p.iri
+
+    return Rules(
+        action_names=action_names, action_iris=action_iris, action_delta=action_delta,
+        action_classes=action_classes, is_stay=is_stay,
+        neighbourhood=nbh.name, neighbour_offsets=np.array(offsets, dtype=np.int64),
+        max_predators_per_cell=int(max_pred), max_prey_per_cell=int(min(max_prey, 10 ** 6)),
+        prey_may_share_with_predator=bool(prey_share),
+        illegality_rules=tuple(rules), conflict_resolution=conflict,
+        capture_blocking=blocking_names, step_limit=int(step_limit), prey_modes=modes,
+        rewards=tuple(rewards), ontology_hash=ontology_hash, ontology_files=files,
+        class_parents=class_parents, labels=labels, comments=comments, iris=iris,
+    )

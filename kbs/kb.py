@@ -1,0 +1,116 @@
+"""`kbs.load()`: the knowledge base an agent talks to.
+
+A cold load parses the ontology files with owlready2, runs HermiT once and compiles the
+result into `Rules`; the compiled result is cached by the files' content hash, so a warm load
+reads one pickle and never starts Java or imports owlready2.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from . import inquiry
+from .ontology import content_hash, find_files
+from .rules import Rules
+
+
+def cache_dir() -> Path:
+    """$KBS_CACHE_DIR, else $XDG_CACHE_HOME/kbs, else ~/.cache/kbs."""
+    env = os.environ.get("KBS_CACHE_DIR")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "kbs"
+
+
+class KnowledgeBase:
+    """The compiled rules of the game plus the inquiry interface over them."""
+
+    def __init__(self, rules: Rules, files: list[Path], *, from_cache: bool):
+        self.rules = rules
+        self.files = files
+        self.from_cache = from_cache
+        self._world = None
+
+    def __repr__(self) -> str:
+        r = self.rules
+        return (f"KnowledgeBase(actions={list(r.action_names)}, neighbourhood={r.neighbourhood}, "
+                f"step_limit={r.step_limit}, hash={r.ontology_hash[:12]}, from_cache={self.from_cache})")
+
+    # ---- the inquiry interface (batched; no reasoner)
+    def legal_actions(self, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
+        """(B, P, A) bool legal-action mask of every predator in every grid."""
+        return inquiry.legal_action_mask(self.rules, shape, predators, prey, prey_alive)
+
+    def conflict_free_cells(self, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
+        """(B, P, H, W) bool: cells each predator may stand on without conflict."""
+        return inquiry.conflict_free_cells(self.rules, shape, predators, prey, prey_alive)
+
+    def shortest_path(self, shape, predators, prey, agent: int, target, prey_alive=None):
+        """Shortest conflict-free path (list of cells) of one predator to a target cell, or None."""
+        return inquiry.shortest_path(self.rules, shape, predators, prey, agent, target, prey_alive)
+
+    def class_path(self, term: str) -> list[str]:
+        """``['right', 'HorizontalMove', 'Move', 'Action']``"""
+        return inquiry.class_path(self.rules, term)
+
+    # ---- the reasoner, on demand
+    def world(self):
+        """The reasoned owlready2 world (loaded on first use; costs a HermiT run)."""
+        if self._world is None:
+            from .ontology import load_world, reason
+
+            self._world = load_world(self.files)
+            reason(self._world)
+        return self._world
+
+    def verify(self, states, shape=None):
+        """Ask HermiT about concrete states; see `kbs.verify.verify_states`."""
+        from .verify import verify_states
+
+        return verify_states(self, states)
+
+
+def compile_files(files: list[Path], digest: str) -> Rules:
+    from .compile import compile_world
+    from .ontology import load_world, reason
+
+    world = load_world(files)
+    reason(world)
+    return compile_world(world, ontology_hash=digest, files=tuple(str(f) for f in files))
+
+
+def load(path: str | os.PathLike | None = None, *, cache: bool = True) -> KnowledgeBase:
+    """Load the ontologies at `path` (default: ./ontologies or the shipped ones), reason, compile.
+
+    Raises `kbs.OntologyError` (with file, line and term) on a bad ontology and
+    `kbs.ReasonerUnavailableError` when HermiT cannot run.
+    """
+    from .compile import COMPILER_VERSION
+
+    files = find_files(path)
+    digest = content_hash(files, salt=COMPILER_VERSION)
+    target = cache_dir() / f"compiled-{digest}.pkl"
+    if cache and target.exists():
+        try:
+            with open(target, "rb") as f:
+                rules = pickle.load(f)
+            if isinstance(rules, Rules) and rules.ontology_hash == digest:
+                return KnowledgeBase(rules, files, from_cache=True)
+        except Exception:  # a corrupt or foreign cache entry is recompiled, not trusted
+            pass
+    rules = compile_files(files, digest)
+    if cache:
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump(rules, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, target)  # atomic: a concurrent reader never sees half a file
+        except OSError:
+            pass  # a read-only cache directory only costs a recompile next time
+    return KnowledgeBase(rules, files, from_cache=False)

@@ -1,0 +1,229 @@
+"""Load the ontology files into an owlready2 world and run HermiT on them, with clear errors.
+
+Nothing is fetched from the internet: every owl:imports must name an ontology whose file is
+in the same directory. Files are checked as XML first, so a malformed file is reported with
+its line and column rather than as a parser stack trace.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import (
+    InconsistentOntologyError,
+    OntologyError,
+    OntologyImportError,
+    OntologySyntaxError,
+    ReasonerUnavailableError,
+)
+
+RDF_NS = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
+OWL_NS = "http://www.w3.org/2002/07/owl#"
+
+ACT = "https://w3id.org/kbs/action#"
+ST = "https://w3id.org/kbs/state#"
+PU = "https://w3id.org/kbs/pursuit#"
+
+
+def default_ontology_dir() -> Path:
+    """$KBS_ONTOLOGIES, else ./ontologies if it exists, else the ontologies shipped beside the package."""
+    env = os.environ.get("KBS_ONTOLOGIES")
+    if env:
+        return Path(env)
+    here = Path("ontologies")
+    if here.is_dir() and any(here.glob("*.owl")):
+        return here
+    return Path(__file__).resolve().parent.parent / "ontologies"
+
+
+@dataclass
+class OntologyFile:
+    path: Path
+    iri: str                      #: the owl:Ontology IRI (no trailing '#')
+    imports: list[str] = field(default_factory=list)
+    data: bytes = b""
+
+
+def find_files(path: str | os.PathLike | None = None) -> list[Path]:
+    """The .owl files of a directory (or one file), sorted by name."""
+    p = Path(path) if path is not None else default_ontology_dir()
+    if p.is_file():
+        return [p]
+    if not p.is_dir():
+        raise OntologyError(f"no ontology directory or file at {p}",
+                            hint="pass the directory holding action.owl, state.owl and pursuit.owl (default: ./ontologies)")
+    files = sorted(p.glob("*.owl"))
+    if not files:
+        raise OntologyError(f"no .owl files in {p}", file=str(p),
+                            hint="the directory must hold the ontologies saved as RDF/XML (.owl)")
+    return files
+
+
+def content_hash(files: list[Path], salt: str = "") -> str:
+    h = hashlib.sha256(salt.encode())
+    for f in sorted(files, key=lambda x: x.name):
+        h.update(f.name.encode() + b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def read_header(path: Path) -> OntologyFile:
+    """Parse the file as XML (reporting line and column on error) and read its ontology IRI and imports."""
+    data = path.read_bytes()
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as e:
+        line, col = e.position
+        raise OntologySyntaxError(f"malformed XML: {e.msg if hasattr(e, 'msg') else e}", file=str(path), line=line,
+                                  column=col + 1,
+                                  hint="fix the XML at that line (an unclosed tag, a stray character), "
+                                       "or re-save the file from Protégé as RDF/XML") from None
+    if root.tag != f"{{{RDF_NS}}}RDF":
+        raise OntologySyntaxError(f"not an RDF/XML document: the root element is {root.tag}, expected rdf:RDF",
+                                  file=str(path), line=1,
+                                  hint="save the ontology from Protégé in the RDF/XML format")
+    onto = root.find(f"{{{OWL_NS}}}Ontology")
+    if onto is None:
+        raise OntologyError("no owl:Ontology header in the file", file=str(path),
+                            hint="every file must declare its ontology IRI (Protégé does this on save)")
+    iri = onto.get(f"{{{RDF_NS}}}about", "").rstrip("#")
+    imports = [e.get(f"{{{RDF_NS}}}resource", "").rstrip("#") for e in onto.findall(f"{{{OWL_NS}}}imports")]
+    return OntologyFile(path=path, iri=iri, imports=imports, data=data)
+
+
+def load_order(headers: list[OntologyFile]) -> list[OntologyFile]:
+    """Imported ontologies before those importing them; every import must be one of the files."""
+    by_iri = {h.iri: h for h in headers}
+    for h in headers:
+        for imp in h.imports:
+            if imp not in by_iri:
+                raise OntologyImportError(
+                    f"owl:imports <{imp}> is not one of the ontology files here "
+                    f"({', '.join(sorted(by_iri)) or 'none'})",
+                    file=str(h.path), line=line_of(h.path, imp), term=imp,
+                    hint="kbs never fetches ontologies from the internet: put the imported ontology's .owl "
+                         "file in the same directory, or remove the import")
+    order: list[OntologyFile] = []
+    seen: set[str] = set()
+
+    def visit(h: OntologyFile, stack: tuple[str, ...] = ()):
+        if h.iri in seen:
+            return
+        if h.iri in stack:
+            return  # cyclic imports are legal in OWL; load in any order
+        for imp in h.imports:
+            visit(by_iri[imp], stack + (h.iri,))
+        seen.add(h.iri)
+        order.append(h)
+
+    for h in headers:
+        visit(h)
+    return order
+
+
+def line_of(path: Path, term_or_iri: str) -> int | None:
+    """The first line of `path` that defines (rdf:about) or mentions the term, for error messages."""
+    local = re.split(r"[#/]", term_or_iri)[-1]
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    about = [f'rdf:about="{term_or_iri}"', f'rdf:about="#{local}"', f'#{local}"']
+    for pat in about:
+        for i, line in enumerate(lines, 1):
+            if "rdf:about" in line and pat in line:
+                return i
+    for i, line in enumerate(lines, 1):
+        if local and local in line:
+            return i
+    return None
+
+
+def java_executable() -> str:
+    """The java binary owlready2 will run HermiT with, or a clear error if there is none."""
+    import owlready2
+
+    java = os.environ.get("KBS_JAVA") or owlready2.JAVA_EXE
+    found = shutil.which(java) if not os.path.isabs(java) else (java if os.path.exists(java) else None)
+    if not found:
+        raise ReasonerUnavailableError(
+            "the HermiT reasoner needs Java, and no 'java' executable was found "
+            f"(looked for {java!r}). Reasoning runs when the ontologies change (a cold compile), for "
+            "`kbs ontology check` and for verification; a warm start from the cache does not need Java. "
+            "Install a Java runtime (Debian: apt-get install openjdk-17-jre-headless) or set KBS_JAVA "
+            "to the java binary.")
+    try:
+        subprocess.run([found, "-version"], capture_output=True, timeout=30, check=True)
+    except (OSError, subprocess.SubprocessError) as e:
+        raise ReasonerUnavailableError(f"Java at {found} does not run ({e}); HermiT needs a working Java runtime") from None
+    owlready2.JAVA_EXE = found
+    return found
+
+
+def load_world(files: list[Path]):
+    """A fresh owlready2 World holding the files' ontologies (not yet reasoned)."""
+    import owlready2
+
+    headers = [read_header(f) for f in files]
+    world = owlready2.World()
+    for h in load_order(headers):
+        onto = world.get_ontology(h.iri + "#")
+        try:
+            import io
+
+            onto.load(fileobj=io.BytesIO(h.data), reload=True)
+        except OntologyError:
+            raise
+        except Exception as e:  # owlready2's parser errors carry no position; name the file at least
+            raise OntologySyntaxError(f"owlready2 could not parse the file: {e}", file=str(h.path),
+                                      hint="open it in Protégé, which shows where the RDF/XML is wrong, and re-save it") from None
+    world._kbs_files = {h.iri: h.path for h in headers}  # type: ignore[attr-defined]
+    return world
+
+
+def file_of(world, entity) -> Path | None:
+    """The file that defines an owlready2 entity (by its namespace's ontology)."""
+    files = getattr(world, "_kbs_files", {})
+    iri = entity.iri if hasattr(entity, "iri") else str(entity)
+    for onto_iri, path in files.items():
+        if iri.startswith(onto_iri + "#") or iri.startswith(onto_iri + "/"):
+            return path
+    return None
+
+
+def reason(world) -> None:
+    """Run HermiT once over the world (class hierarchy and individuals' types); raise on inconsistency."""
+    import owlready2
+
+    java_executable()
+    try:
+        with world.get_ontology("http://kbs.invalid/inferences#"):
+            owlready2.sync_reasoner_hermit(world, infer_property_values=False, debug=0)
+    except owlready2.OwlReadyInconsistentOntologyError:
+        raise InconsistentOntologyError(
+            "HermiT found the ontologies inconsistent: no interpretation satisfies all axioms "
+            "(typically an individual asserted to be in two disjoint classes, a functional property "
+            "given two different values, or a cardinality restriction violated)",
+            hint="open the ontologies in Protégé, start HermiT (Reasoner > HermiT, then Start reasoner) and "
+                 "use 'Explain inconsistency' to see the axioms in the clash") from None
+    except owlready2.OwlReadyJavaError as e:
+        raise ReasonerUnavailableError(f"HermiT failed to run under Java: {str(e).strip()[:2000]}") from None
+    bad = [c for c in world.inconsistent_classes() if c is not owlready2.Nothing]
+    if bad:
+        names = sorted(c.name for c in bad)
+        first = bad[0]
+        path = file_of(world, first)
+        raise InconsistentOntologyError(
+            f"HermiT found unsatisfiable classes (no individual can belong to them): {', '.join(names)}",
+            unsatisfiable=names, file=str(path) if path else None,
+            line=line_of(path, first.iri) if path else None, term=first.name,
+            hint="a class equivalent to owl:Nothing usually sits below two disjoint classes; "
+                 "check its superclasses and definitions in Protégé")
