@@ -1,0 +1,574 @@
+"""The pursuit game as a batched numpy core: B independent grids stepped at once.
+
+Every rule comes from a compiled :class:`kbs.rules.Rules` (actions and their displacements,
+the neighbourhood, cell sharing, the illegality rules, conflict resolution, the capture rule,
+prey modes, rewards, the step limit); nothing about the game is hard-coded here.
+
+State (batch first; read them through the properties, change them through ``reset`` or
+``set_state``):
+
+- ``predators``: (B, P, 2) int64, each predator's (row, col); row 0 is the top row
+- ``prey``: (B, Q, 2) int64, each prey's (row, col) (a captured prey keeps its last cell)
+- ``prey_alive``: (B, Q) bool, False once captured (a captured prey no longer occupies a cell)
+- ``t``: (B,) int64, steps taken in the current episode
+
+Step order (as in the rules): (1) predators move — an action that is illegal at decision time
+(``kbs.inquiry.legal_action_mask``) is carried out as stay and flagged in ``info["illegal"]``;
+(2) conflicts resolve — two or more predators targeting one cell (more than
+``rules.max_predators_per_cell``) either all stay (``AllContendersStay``) or one seeded
+random contender moves (``RandomWinner``); predators whose move was cancelled get the
+"conflict" reward event; (3) capture — a live prey is captured when every neighbour cell
+(``rules.neighbour_offsets``) satisfies one of ``rules.capture_blocking`` (off the grid, holds a
+predator, ...); a predator on the prey's own cell does not prevent it; (4) live prey move — mode F
+stays, mode R picks uniformly among its empty in-grid neighbour cells (no agent at all) and, if
+the mode allows it, staying; prey move one after another so two never pick one cell.
+
+An episode terminates when all prey are captured and is truncated at ``max_steps``
+(``rules.step_limit`` by default; ``None`` or ``0`` means no limit).
+
+Rewards, per predator per step, are the sum of ``rules.rewards`` by event: "step" (every predator
+every step), "capture" (every predator, once per prey captured this step) and "conflict"
+(the predators whose move a conflict cancelled); ``info["reward_parts"]`` holds each component.
+
+Observation (float32, one vector per predator, ``obs_dim = 2 + 3*Q + 2*(P-1)``)::
+
+    [ own_row/(H-1), own_col/(W-1),
+      for each prey q in index order:           (prey_row - own_row)/(H-1),
+                                                (prey_col - own_col)/(W-1), alive
+      for each other predator j != p in index order:  (row_j - own_row)/(H-1),
+                                                       (col_j - own_col)/(W-1) ]
+
+A captured prey's entries are (0, 0, 0). A grid one cell high or wide divides by 1 instead of 0.
+``PursuitCore.obs_layout`` lists the fields as ``(label, index)`` pairs.
+
+Auto-reset (``auto_reset=True``, for training) follows Gymnasium's vector-env "same-step"
+convention: a grid whose episode ended in this step is reset at once, the returned observation
+and action mask are those of the new episode, and the last observation of the ended episode
+is in ``info["final_obs"]`` (B, P, D), valid where the mask ``info["_final_obs"]`` (B,) is True;
+``info["final_info"]`` holds ``t`` and ``prey_alive`` of the ended episodes. Rewards,
+terminated/truncated, captured, illegal, conflict and reward_parts belong to the step that
+ended the episode. Auto-resets reuse the placement ``options`` of the last ``reset``.
+
+Without auto-reset a grid whose episode ended is frozen: further steps leave it unchanged,
+give it zero reward and keep reporting it terminated/truncated.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from kbs.rules import (
+    CELL_CONFLICT,
+    CELL_OCCUPIED,
+    CELL_OFF_GRID,
+    CELL_PREY,
+    CONFLICT_ALL_STAY,
+    CONFLICT_RANDOM_WINNER,
+    Rules,
+)
+
+from ._rules import grid_shape, resolve_rules
+
+_DEFAULT = object()
+_EVENTS = ("step", "capture", "conflict")
+_OPTION_KEYS = ("predators", "prey")
+
+
+class PursuitCore:
+    """B independent pursuit grids stepped together (see the module docstring).
+
+    Parameters
+    ----------
+    rules: compiled rules; defaults to ``kbs.load().rules``.
+    grid_size: N (an N x N grid) or (H, W).
+    n_predators, n_prey: P and Q.
+    prey_mode: a code of ``rules.prey_modes`` ("F" fixed, "R" random escape).
+    batch_size: B, the number of grids.
+    max_steps: step limit; defaults to ``rules.step_limit``; ``None`` or 0 = no limit.
+    auto_reset: reset grids whose episode ended in the same step (see module docstring).
+    seed: seed of the numpy Generator (``reset(seed=...)`` reseeds).
+    """
+
+    def __init__(self, rules: Rules | None = None, grid_size=10, n_predators: int = 3, n_prey: int = 1,
+                 prey_mode: str = "R", batch_size: int = 1, max_steps=_DEFAULT, auto_reset: bool = False,
+                 seed: int | None = None):
+        self.rules = rules = resolve_rules(rules)
+        self.shape = (H, W) = grid_shape(grid_size)
+        self.H, self.W = H, W
+        self.P = P = int(n_predators)
+        self.Q = Q = int(n_prey)
+        self.B = B = int(batch_size)
+        if P < 1:
+            raise ValueError(f"n_predators must be at least 1, got {n_predators}")
+        if Q < 0:
+            raise ValueError(f"n_prey must be non-negative, got {n_prey}")
+        if B < 1:
+            raise ValueError(f"batch_size must be at least 1, got {batch_size}")
+        if P + Q > H * W:
+            raise ValueError(f"{P} predators and {Q} prey do not fit on distinct cells of a {H}x{W} grid")
+        if prey_mode not in rules.prey_modes:
+            raise ValueError(f"unknown prey mode {prey_mode!r}; the ontology defines {sorted(rules.prey_modes)}")
+        self.prey_mode = rules.prey_modes[prey_mode]
+        if max_steps is _DEFAULT:
+            max_steps = rules.step_limit
+        self.max_steps = int(max_steps) if max_steps else None
+        self.auto_reset = bool(auto_reset)
+        self.A = A = rules.n_actions
+        self.action_names = tuple(rules.action_names)
+        if rules.conflict_resolution not in (CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER):
+            raise ValueError(f"unknown conflict resolution {rules.conflict_resolution!r}")
+        for comp in rules.rewards:
+            if comp.event not in _EVENTS:
+                raise ValueError(f"reward component {comp.name!r} has unknown event {comp.event!r}; "
+                                 f"known events: {_EVENTS}")
+        self._build_tables()
+        self.obs_dim = 2 + 3 * Q + 2 * (P - 1)
+        self.obs_layout = self._make_obs_layout()
+        self.rng = np.random.default_rng(seed)
+        self._options = None
+        # state (flat cell indices r * W + c)
+        self._pred = np.zeros((B, P), dtype=np.int64)
+        self._prey = np.zeros((B, Q), dtype=np.int64)
+        self.prey_alive = np.zeros((B, Q), dtype=bool)
+        self.t = np.zeros(B, dtype=np.int64)
+        self.done = np.ones(B, dtype=bool)
+        self._mask = np.zeros((B, P, A), dtype=bool)
+        self._ok = np.zeros((B, P, A), dtype=bool)
+        self._tgt = np.zeros((B, P, A), dtype=np.int64)
+
+    # ------------------------------------------------------------------ tables
+    def _build_tables(self):
+        H, W, P, Q, B = self.H, self.W, self.P, self.Q, self.B
+        rules = self.rules
+        HW = H * W
+        self.OFF = HW            # flat index of "off the grid"; its occupancy slot is always 0
+        self._DUMP = HW + 1      # occupancy slot where captured prey are written (never read)
+        self._ow = HW + 2        # occupancy row width
+        rows, cols = np.divmod(np.arange(HW), W)
+
+        def targets(deltas):
+            r = rows[:, None] + deltas[None, :, 0]
+            c = cols[:, None] + deltas[None, :, 1]
+            off = (r < 0) | (r >= H) | (c < 0) | (c >= W)
+            return np.where(off, HW, r * W + c).astype(np.int64)
+
+        delta = np.asarray(rules.action_delta, dtype=np.int64).reshape(-1, 2)
+        self._act_target = targets(delta)                          # (HW, A)
+        self._is_stay = np.asarray(rules.is_stay, dtype=bool)
+        offs = np.asarray(rules.neighbour_offsets, dtype=np.int64).reshape(-1, 2)
+        self.K = offs.shape[0]
+        self._nb = targets(offs)                                   # (HW, K)
+        sr, sc = max(H - 1, 1), max(W - 1, 1)
+        self._scale = np.array([sr, sc], dtype=np.float32)
+        self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
+        # illegality rules grouped by the cell predicate they test: predicate -> (A,) bool
+        illegal = {}
+        for rule in rules.illegality_rules:
+            applies = np.asarray(rule.applies_to, dtype=bool)
+            illegal[rule.cell] = illegal.get(rule.cell, np.zeros(self.A, dtype=bool)) | applies
+        for cell in illegal:
+            if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
+                raise ValueError(f"illegality rule on unknown cell predicate {cell!r}")
+        self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
+        # does legality alone already keep every move on the grid?
+        self._legal_in_grid = any(c == CELL_OFF_GRID and every for c, _, every in self._illegal_rules)
+        for cell in rules.capture_blocking:
+            if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
+                raise ValueError(f"capture rule on unknown cell predicate {cell!r}")
+        self._cap_block = tuple(rules.capture_blocking)
+        # batch offsets into flattened occupancy arrays
+        self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]        # (B, 1)
+        self._boff2 = self._boff1[:, :, None]                                    # (B, 1, 1)
+        self._pa_base = (np.arange(B * P, dtype=np.int64) * self.A).reshape(B, P)
+        self._occ_pred = np.zeros((B, self._ow), dtype=bool)
+        self._occ_prey = np.zeros((B, self._ow), dtype=bool)
+        if P > 1:
+            self._others = np.array([[j for j in range(P) if j != p] for p in range(P)], dtype=np.int64)
+        else:
+            self._others = np.zeros((1, 0), dtype=np.int64)
+        self._eye = np.eye(P, dtype=bool)
+        self._barange = np.arange(B)
+        ev = {e: [c for c in rules.rewards if c.event == e] for e in _EVENTS}
+        self._reward_by_event = ev
+
+    def _make_obs_layout(self):
+        layout = [("self.row", 0), ("self.col", 1)]
+        i = 2
+        for q in range(self.Q):
+            layout += [(f"prey[{q}].drow", i), (f"prey[{q}].dcol", i + 1), (f"prey[{q}].alive", i + 2)]
+            i += 3
+        for k in range(self.P - 1):
+            layout += [(f"other[{k}].drow", i), (f"other[{k}].dcol", i + 1)]
+            i += 2
+        return tuple(layout)
+
+    # ------------------------------------------------------------------ state views
+    @property
+    def predators(self) -> np.ndarray:
+        """(B, P, 2) int64 (row, col) of every predator (a fresh array)."""
+        return np.stack(np.divmod(self._pred, self.W), axis=-1)
+
+    @property
+    def prey(self) -> np.ndarray:
+        """(B, Q, 2) int64 (row, col) of every prey (captured prey: last cell)."""
+        return np.stack(np.divmod(self._prey, self.W), axis=-1)
+
+    @property
+    def action_mask(self) -> np.ndarray:
+        """(B, P, A) bool: the legal actions of the next decision."""
+        return self._mask.copy()
+
+    def positions(self) -> dict:
+        """Copies of the state: {"predators": (B,P,2), "prey": (B,Q,2), "prey_alive": (B,Q), "t": (B,)}."""
+        return {"predators": self.predators, "prey": self.prey, "prey_alive": self.prey_alive.copy(),
+                "t": self.t.copy()}
+
+    # ------------------------------------------------------------------ occupancy and predicates
+    def _rebuild_occupancy(self):
+        self._occ_pred.fill(False)
+        self._occ_pred.reshape(-1)[self._boff1 + self._pred] = True
+        self._occ_prey.fill(False)
+        if self.Q:
+            cells = np.where(self.prey_alive, self._prey, self._DUMP)
+            self._occ_prey.reshape(-1)[self._boff1 + cells] = True
+
+    def _predicates(self, cells, boff, needed):
+        """Cell predicates at flat `cells` (batch-first, OFF = off grid) for the names in `needed`."""
+        out = {}
+        idx = None
+        for name in needed:
+            if name in out:
+                continue
+            if name == CELL_OFF_GRID:
+                out[name] = cells == self.OFF
+                continue
+            if idx is None:
+                idx = boff + cells
+            if name == CELL_CONFLICT:
+                out[name] = self._occ_pred.reshape(-1)[idx]
+            elif name == CELL_PREY:
+                out[name] = self._occ_prey.reshape(-1)[idx]
+            elif name == CELL_OCCUPIED:
+                out[name] = self._occ_pred.reshape(-1)[idx] | self._occ_prey.reshape(-1)[idx]
+        return out
+
+    def _compute_mask(self):
+        """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
+        tgt = self._act_target[self._pred]                       # (B, P, A) flat targets
+        preds = self._predicates(tgt, self._boff2, [c for c, _, _ in self._illegal_rules])
+        legal = None
+        for cell, applies, all_actions in self._illegal_rules:
+            blocked = preds[cell] if all_actions else preds[cell] & applies
+            legal = ~blocked if legal is None else legal & ~blocked
+        if legal is None:
+            legal = np.ones(tgt.shape, dtype=bool)
+        self._mask = legal
+        # boundaries cannot be crossed, whatever the illegality rules say
+        self._ok = legal if self._legal_in_grid else legal & (tgt != self.OFF)
+        self._tgt = tgt
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self, pred, prey, alive):
+        n = pred.shape[0]
+        P, Q = self.P, self.Q
+        own = self._rc_norm[pred]                                 # (n, P, 2)
+        parts = [own]
+        if Q:
+            preyn = self._rc_norm[prey]                           # (n, Q, 2)
+            a = alive.astype(np.float32)[:, None, :, None]        # (n, 1, Q, 1)
+            d = (preyn[:, None, :, :] - own[:, :, None, :]) * a   # (n, P, Q, 2)
+            parts.append(np.concatenate([d, np.broadcast_to(a, (n, P, Q, 1))], axis=-1).reshape(n, P, 3 * Q))
+        if P > 1:
+            dp = own[:, None, :, :] - own[:, :, None, :]          # (n, P, P, 2): [b, p, j] = own_j - own_p
+            parts.append(dp[:, np.arange(P)[:, None], self._others].reshape(n, P, 2 * (P - 1)))
+        return np.concatenate(parts, axis=-1)
+
+    def observe(self) -> np.ndarray:
+        """(B, P, obs_dim) float32 observations of the current state."""
+        return self._observe(self._pred, self._prey, self.prey_alive)
+
+    # ------------------------------------------------------------------ reset / placement
+    def _cells_from_option(self, value, n, what):
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "iu":
+            if arr.size and not np.all(np.equal(np.mod(arr, 1), 0)):
+                raise ValueError(f"{what} cells must be integer (row, col) pairs, got {value!r}")
+            arr = arr.astype(np.int64)
+        if arr.ndim == 2:
+            arr = np.broadcast_to(arr, (self.B,) + arr.shape)
+        if arr.ndim != 3 or arr.shape[1:] != (n, 2) or arr.shape[0] != self.B:
+            raise ValueError(f"expected {n} {what} cells as a ({n}, 2) or ({self.B}, {n}, 2) array of "
+                             f"(row, col), got shape {np.shape(value)}")
+        r, c = arr[..., 0], arr[..., 1]
+        bad = (r < 0) | (r >= self.H) | (c < 0) | (c >= self.W)
+        if bad.any():
+            b, i = np.argwhere(bad)[0]
+            raise ValueError(f"{what} {i} at {tuple(int(x) for x in arr[b, i])} is outside the "
+                             f"{self.H}x{self.W} grid")
+        return (r * self.W + c).astype(np.int64)
+
+    def _validate_cells(self, pred, prey):
+        rules = self.rules
+
+        def check_dupes(flat, cap, what):
+            if flat.shape[1] < 2:
+                return
+            same = (flat[:, :, None] == flat[:, None, :]).sum(-1)
+            if (same > cap).any():
+                b, i = np.argwhere(same > cap)[0]
+                cell = divmod(int(flat[b, i]), self.W)
+                raise ValueError(f"more than {cap} {what} on cell {cell} (at most {cap} per cell)")
+
+        check_dupes(pred, rules.max_predators_per_cell, "predators")
+        check_dupes(prey, rules.max_prey_per_cell, "prey")
+        if self.Q:
+            share = (prey[:, :, None] == pred[:, None, :])
+            if share.any():
+                b, q, p = np.argwhere(share)[0]
+                cell = divmod(int(prey[b, q]), self.W)
+                if not rules.prey_may_share_with_predator:
+                    raise ValueError(f"prey {q} and predator {p} share cell {cell}, which the rules forbid")
+                if share.sum(-1).max() > 1:
+                    raise ValueError(f"prey {q} shares cell {cell} with more than one predator")
+
+    def _random_cells(self, n_rows, k, taken):
+        """k distinct random cells per row avoiding `taken` (n_rows, m) flat cells."""
+        HW = self.H * self.W
+        keys = self.rng.random((n_rows, HW))
+        if taken is not None and taken.shape[1]:
+            np.put_along_axis(keys, taken, 2.0, axis=1)
+        if k == 0:
+            return np.zeros((n_rows, 0), dtype=np.int64)
+        if k < HW:
+            part = np.argpartition(keys, k - 1, axis=1)[:, :k]
+            # order within the chosen set by key, so the assignment to agents is a random permutation
+            sub = np.take_along_axis(keys, part, axis=1)
+            part = np.take_along_axis(part, np.argsort(sub, axis=1), axis=1)
+        else:
+            part = np.argsort(keys, axis=1)[:, :k]
+        return part.astype(np.int64)
+
+    def _place(self, rows, options):
+        """Place agents of grids `rows` (index array) per `options`; reset their episode."""
+        n = len(rows)
+        P, Q = self.P, self.Q
+        fixed_pred = options.get("predators") if options else None
+        fixed_prey = options.get("prey") if options else None
+        if fixed_pred is not None:
+            pred = self._fixed_pred[rows]
+        if fixed_prey is not None:
+            prey = self._fixed_prey[rows]
+        if fixed_pred is None and fixed_prey is None:
+            cells = self._random_cells(n, P + Q, None)
+            pred, prey = cells[:, :P], cells[:, P:]
+        elif fixed_pred is None:
+            pred = self._random_cells(n, P, prey)
+        elif fixed_prey is None:
+            prey = self._random_cells(n, Q, pred)
+        self._pred[rows] = pred
+        self._prey[rows] = prey
+        self.prey_alive[rows] = True
+        self.t[rows] = 0
+        self.done[rows] = False
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start a new episode in every grid: returns (obs (B,P,D), info).
+
+        ``options={"predators": [(r, c), ...], "prey": [(r, c), ...]}`` places agents exactly
+        (either key alone places that group, the other at random on distinct free cells); cells
+        are a (P, 2) list for all grids or a (B, P, 2) array, one per grid.
+        """
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        options = dict(options) if options else {}
+        unknown = sorted(set(options) - set(_OPTION_KEYS))
+        if unknown:
+            warnings.warn(f"PursuitCore.reset ignores unknown options {unknown}; known: {list(_OPTION_KEYS)}",
+                          stacklevel=2)
+        self._fixed_pred = self._fixed_prey = None
+        if options.get("predators") is not None:
+            self._fixed_pred = self._cells_from_option(options["predators"], self.P, "predator")
+        if options.get("prey") is not None:
+            self._fixed_prey = self._cells_from_option(options["prey"], self.Q, "prey")
+        if self._fixed_pred is not None and self._fixed_prey is not None:
+            self._validate_cells(self._fixed_pred, self._fixed_prey)
+        elif self._fixed_pred is not None:
+            self._validate_cells(self._fixed_pred, np.zeros((self.B, 0), dtype=np.int64))
+        elif self._fixed_prey is not None:
+            self._validate_cells(np.zeros((self.B, 0), dtype=np.int64), self._fixed_prey)
+        self._options = {k: options[k] for k in _OPTION_KEYS if options.get(k) is not None}
+        self._place(self._barange, self._options)
+        self._rebuild_occupancy()
+        self._compute_mask()
+        return self.observe(), {"action_mask": self._mask.copy()}
+
+    def set_state(self, predators, prey, prey_alive=None, t=None):
+        """Put every grid in a given state (validated like reset options): returns (obs, info)."""
+        pred = self._cells_from_option(predators, self.P, "predator")
+        pry = self._cells_from_option(prey, self.Q, "prey")
+        alive = np.ones((self.B, self.Q), dtype=bool) if prey_alive is None else \
+            np.broadcast_to(np.asarray(prey_alive, dtype=bool), (self.B, self.Q)).copy()
+        self._validate_cells(pred, np.where(alive, pry, -1 - np.arange(self.Q)))
+        self._pred[:] = pred
+        self._prey[:] = pry
+        self.prey_alive[:] = alive
+        self.t[:] = 0 if t is None else np.broadcast_to(np.asarray(t, dtype=np.int64), (self.B,))
+        self.done[:] = False
+        self._rebuild_occupancy()
+        self._compute_mask()
+        return self.observe(), {"action_mask": self._mask.copy()}
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions):
+        """Advance every grid one step with `actions` (B, P) int (a (P,) array when B == 1).
+
+        Returns (obs (B,P,D) float32, rewards (B,P) float32, terminated (B,), truncated (B,), info)
+        with info: action_mask (B,P,A) bool for the next decision, reward_parts {name: (B,P)},
+        captured (B,Q) prey captured this step, illegal (B,P), conflict (B,P); with auto-reset
+        also final_obs, _final_obs and final_info (module docstring).
+        """
+        B, P, Q = self.B, self.P, self.Q
+        actions = np.asarray(actions)
+        if actions.shape != (B, P):
+            if B == 1 and actions.shape == (P,):
+                actions = actions[None]
+            else:
+                raise ValueError(f"actions must have shape ({B}, {P}), got {actions.shape}")
+        if actions.dtype.kind not in "iu":
+            actions = actions.astype(np.int64)
+        if actions.size and (actions.min() < 0 or actions.max() >= self.A):
+            raise ValueError(f"actions must be in [0, {self.A}), got values in "
+                             f"[{actions.min()}, {actions.max()}]")
+        any_done = bool(self.done.any())
+        active = ~self.done
+
+        # (1) predators move: illegal (or off-grid) actions are carried out as stay
+        flat_idx = self._pa_base + actions
+        legal = self._mask.reshape(-1)[flat_idx]
+        ok = self._ok.reshape(-1)[flat_idx]
+        if any_done:
+            ok &= active[:, None]
+        cur = self._pred
+        new = np.where(ok, self._tgt.reshape(-1)[flat_idx], cur)
+        moving = new != cur
+        # (2) conflicts: more than max_predators_per_cell predators end in one cell
+        conflict = np.zeros((B, P), dtype=bool)
+        cap = self.rules.max_predators_per_cell
+        for _ in range(P):
+            same = new[:, :, None] == new[:, None, :]
+            over = same.sum(-1) > cap
+            over &= moving
+            if not over.any():
+                break
+            if self.rules.conflict_resolution == CONFLICT_ALL_STAY:
+                cancel = over
+            else:  # RandomWinner: stayers keep their cells; movers win in a seeded random order
+                prio = np.where(moving, self.rng.random((B, P)), -1.0)
+                ahead = same & (prio[:, None, :] < prio[:, :, None])
+                cancel = over & (ahead.sum(-1) >= cap)
+                if not cancel.any():
+                    break
+            conflict |= cancel
+            moving &= ~cancel
+            new = np.where(cancel, cur, new)
+        self._pred = new
+        self._occ_pred.fill(False)
+        self._occ_pred.reshape(-1)[self._boff1 + new] = True
+
+        # (3) capture
+        captured = None
+        if Q:
+            nb = self._nb[self._prey]                                         # (B, Q, K)
+            preds = self._predicates(nb, self._boff2, self._cap_block)
+            blocked = None
+            for name in self._cap_block:
+                blocked = preds[name] if blocked is None else blocked | preds[name]
+            if blocked is None:
+                blocked = np.zeros(nb.shape, dtype=bool)
+            captured = self.prey_alive & blocked.all(-1)
+            if any_done:
+                captured &= active[:, None]
+            if captured.any():
+                self.prey_alive &= ~captured
+                self._occ_prey.reshape(-1)[self._boff1 + np.where(captured, self._prey, self._DUMP)] = False
+            # (4) live prey move
+            if self.prey_mode.escapes:
+                self._move_prey(active if any_done else None)
+        else:
+            captured = np.zeros((B, 0), dtype=bool)
+
+        # rewards
+        parts = {}
+        rewards = np.zeros((B, P), dtype=np.float32)
+        ev = self._reward_by_event
+        if ev["step"]:
+            base = np.broadcast_to(active[:, None], (B, P)).astype(np.float32) if any_done else \
+                np.ones((B, P), dtype=np.float32)
+            for comp in ev["step"]:
+                parts[comp.name] = base * np.float32(comp.value)
+        if ev["capture"]:
+            n_cap = captured.sum(1).astype(np.float32)
+            base = np.broadcast_to(n_cap[:, None], (B, P))
+            for comp in ev["capture"]:
+                parts[comp.name] = base * np.float32(comp.value)
+        if ev["conflict"]:
+            base = conflict.astype(np.float32)
+            for comp in ev["conflict"]:
+                parts[comp.name] = base * np.float32(comp.value)
+        for v in parts.values():
+            rewards += v
+
+        # episode ends
+        self.t += active
+        terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
+        if self.max_steps:
+            truncated = (self.t >= self.max_steps) & ~terminated
+        else:
+            truncated = np.zeros(B, dtype=bool)
+        ended = terminated | truncated
+        info = {"reward_parts": parts, "captured": captured, "illegal": ~legal, "conflict": conflict}
+        if self.auto_reset and ended.any():
+            rows = np.flatnonzero(ended)
+            final = np.zeros((B, P, self.obs_dim), dtype=np.float32)
+            final[rows] = self._observe(self._pred[rows], self._prey[rows], self.prey_alive[rows])
+            info["final_obs"] = final
+            info["_final_obs"] = ended
+            info["final_info"] = {"t": np.where(ended, self.t, 0), "prey_alive": self.prey_alive & ended[:, None]}
+            self._place(rows, self._options)
+            self._rebuild_occupancy()
+        else:
+            self.done = ended
+        self._compute_mask()
+        info["action_mask"] = self._mask
+        return self.observe(), rewards, terminated, truncated, info
+
+    def _move_prey(self, active):
+        """Each live prey in turn moves to a uniformly chosen empty neighbour cell (or stays)."""
+        B, K = self.B, self.K
+        occ_pred = self._occ_pred.reshape(-1)
+        occ_prey = self._occ_prey.reshape(-1)
+        boff = self._boff1
+        may_stay = bool(self.prey_mode.may_stay)
+        for q in range(self.Q):
+            cur = self._prey[:, q]
+            movers = self.prey_alive[:, q]
+            if active is not None:
+                movers = movers & active
+            nb = self._nb[cur]                                                 # (B, K)
+            idx = boff + nb
+            empty = (nb != self.OFF) & ~occ_pred[idx] & ~occ_prey[idx]
+            keys = self.rng.random((B, K + 1))
+            keys[:, :K][~empty] = -1.0
+            if not may_stay:
+                keys[:, K] = -1.0
+            k = keys.argmax(1)
+            pick = (k < K) & (keys[self._barange, k] >= 0) & movers
+            if not pick.any():
+                continue
+            new = np.where(pick, nb[self._barange, np.minimum(k, K - 1)], cur)
+            rows = np.flatnonzero(pick)
+            occ_prey[rows * self._ow + cur[rows]] = False
+            occ_prey[rows * self._ow + new[rows]] = True
+            self._prey[:, q] = new
