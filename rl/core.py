@@ -126,6 +126,7 @@ class PursuitCore:
         self._build_tables()
         self.obs_dim = 2 + 3 * Q + 2 * (P - 1)
         self.obs_layout = self._make_obs_layout()
+        self._build_obs_map()
         self.rng = np.random.default_rng(seed)
         self._options = None
         # state (flat cell indices r * W + c)
@@ -134,6 +135,7 @@ class PursuitCore:
         self.prey_alive = np.zeros((B, Q), dtype=bool)
         self.t = np.zeros(B, dtype=np.int64)
         self.done = np.ones(B, dtype=bool)
+        self._any_done = True
         self._mask = np.zeros((B, P, A), dtype=bool)
         self._ok = np.zeros((B, P, A), dtype=bool)
         self._tgt = np.zeros((B, P, A), dtype=np.int64)
@@ -160,6 +162,7 @@ class PursuitCore:
         offs = np.asarray(rules.neighbour_offsets, dtype=np.int64).reshape(-1, 2)
         self.K = offs.shape[0]
         self._nb = targets(offs)                                   # (HW, K)
+        self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._scale = np.array([sr, sc], dtype=np.float32)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
@@ -178,6 +181,11 @@ class PursuitCore:
             if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
                 raise ValueError(f"capture rule on unknown cell predicate {cell!r}")
         self._cap_block = tuple(rules.capture_blocking)
+        # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
+        # prey to avoid when prey move
+        prey_preds = {CELL_OCCUPIED, CELL_PREY}
+        self._need_prey_occ = Q > 1 or bool(prey_preds & (set(self._cap_block) | {c for c, _, _ in
+                                                                                self._illegal_rules}))
         # batch offsets into flattened occupancy arrays
         self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]        # (B, 1)
         self._boff2 = self._boff1[:, :, None]                                    # (B, 1, 1)
@@ -189,9 +197,12 @@ class PursuitCore:
         else:
             self._others = np.zeros((1, 0), dtype=np.int64)
         self._eye = np.eye(P, dtype=bool)
+        # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
+        self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
-        ev = {e: [c for c in rules.rewards if c.event == e] for e in _EVENTS}
-        self._reward_by_event = ev
+        #: event -> [(component, (1, P) float32 row of its value)]
+        self._reward_by_event = {e: [(c, np.full((1, P), c.value, dtype=np.float32))
+                                     for c in rules.rewards if c.event == e] for e in _EVENTS}
 
     def _make_obs_layout(self):
         layout = [("self.row", 0), ("self.col", 1)]
@@ -230,7 +241,7 @@ class PursuitCore:
         self._occ_pred.fill(False)
         self._occ_pred.reshape(-1)[self._boff1 + self._pred] = True
         self._occ_prey.fill(False)
-        if self.Q:
+        if self.Q and self._need_prey_occ:
             cells = np.where(self.prey_alive, self._prey, self._DUMP)
             self._occ_prey.reshape(-1)[self._boff1 + cells] = True
 
@@ -270,20 +281,42 @@ class PursuitCore:
         self._tgt = tgt
 
     # ------------------------------------------------------------------ observation
+    def _build_obs_map(self):
+        """The observation is linear in the normalized positions: obs = X @ M (see _observe)."""
+        P, Q, D = self.P, self.Q, self.obs_dim
+        F = 2 * P + 3 * Q          # X = [pred (r, c) x P, prey (r, c) x Q, alive x Q]
+        M = np.zeros((F, P, D), dtype=np.float32)
+        for p in range(P):
+            for a in range(2):
+                M[2 * p + a, p, a] = 1.0
+                for q in range(Q):
+                    M[2 * P + 2 * q + a, p, 2 + 3 * q + a] = 1.0
+                    M[2 * p + a, p, 2 + 3 * q + a] = -1.0
+                for k, j in enumerate(self._others[p] if P > 1 else []):
+                    M[2 * j + a, p, 2 + 3 * Q + 2 * k + a] = 1.0
+                    M[2 * p + a, p, 2 + 3 * Q + 2 * k + a] = -1.0
+            for q in range(Q):
+                M[2 * P + 2 * Q + q, p, 2 + 3 * q + 2] = 1.0
+        self._obs_map = M.reshape(F, P * D)
+        # which observation entries are a prey's offsets, per prey (zeroed once the prey is captured)
+        self._prey_delta_mask = []
+        for q in range(Q):
+            m = np.zeros((1, P, D), dtype=bool)
+            m[..., 2 + 3 * q: 4 + 3 * q] = True
+            self._prey_delta_mask.append(m)
+
     def _observe(self, pred, prey, alive):
         n = pred.shape[0]
-        P, Q = self.P, self.Q
-        own = self._rc_norm[pred]                                 # (n, P, 2)
-        parts = [own]
-        if Q:
-            preyn = self._rc_norm[prey]                           # (n, Q, 2)
-            a = alive.astype(np.float32)[:, None, :, None]        # (n, 1, Q, 1)
-            d = (preyn[:, None, :, :] - own[:, :, None, :]) * a   # (n, P, Q, 2)
-            parts.append(np.concatenate([d, np.broadcast_to(a, (n, P, Q, 1))], axis=-1).reshape(n, P, 3 * Q))
-        if P > 1:
-            dp = own[:, None, :, :] - own[:, :, None, :]          # (n, P, P, 2): [b, p, j] = own_j - own_p
-            parts.append(dp[:, np.arange(P)[:, None], self._others].reshape(n, P, 2 * (P - 1)))
-        return np.concatenate(parts, axis=-1)
+        x = np.concatenate([self._rc_norm[pred].reshape(n, -1), self._rc_norm[prey].reshape(n, -1),
+                            alive.astype(np.float32)], axis=1)
+        # float32 products with 0 and +-1 and sums of at most two nonzero terms: exact differences
+        out = (x @ self._obs_map).reshape(n, self.P, self.obs_dim)
+        if self.Q and not alive.all():
+            for q in range(self.Q):
+                dead = ~alive[:, q]
+                if dead.any():
+                    out[dead[:, None, None] & self._prey_delta_mask[q]] = 0.0
+        return out
 
     def observe(self) -> np.ndarray:
         """(B, P, obs_dim) float32 observations of the current state."""
@@ -372,6 +405,7 @@ class PursuitCore:
         self.prey_alive[rows] = True
         self.t[rows] = 0
         self.done[rows] = False
+        self._any_done = bool(self.done.any())
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         """Start a new episode in every grid: returns (obs (B,P,D), info).
@@ -416,6 +450,7 @@ class PursuitCore:
         self.prey_alive[:] = alive
         self.t[:] = 0 if t is None else np.broadcast_to(np.asarray(t, dtype=np.int64), (self.B,))
         self.done[:] = False
+        self._any_done = False
         self._rebuild_occupancy()
         self._compute_mask()
         return self.observe(), {"action_mask": self._mask.copy()}
@@ -437,27 +472,33 @@ class PursuitCore:
             else:
                 raise ValueError(f"actions must have shape ({B}, {P}), got {actions.shape}")
         if actions.dtype.kind not in "iu":
+            if actions.dtype.kind != "f" or not np.array_equal(actions, np.round(actions)):
+                raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
             actions = actions.astype(np.int64)
-        if actions.size and (actions.min() < 0 or actions.max() >= self.A):
+        # one check for both ends: a negative action wraps to a huge unsigned value
+        if actions.astype(np.uint64).max() >= self.A:
             raise ValueError(f"actions must be in [0, {self.A}), got values in "
                              f"[{actions.min()}, {actions.max()}]")
-        any_done = bool(self.done.any())
-        active = ~self.done
+        any_done = self._any_done
+        active = ~self.done if any_done else None
 
         # (1) predators move: illegal (or off-grid) actions are carried out as stay
         flat_idx = self._pa_base + actions
         legal = self._mask.reshape(-1)[flat_idx]
-        ok = self._ok.reshape(-1)[flat_idx]
+        ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
         if any_done:
-            ok &= active[:, None]
+            ok = ok & active[:, None]
         cur = self._pred
         new = np.where(ok, self._tgt.reshape(-1)[flat_idx], cur)
         moving = new != cur
         # (2) conflicts: more than max_predators_per_cell predators end in one cell
         conflict = np.zeros((B, P), dtype=bool)
         cap = self.rules.max_predators_per_cell
-        for _ in range(P):
-            same = new[:, :, None] == new[:, None, :]
+        same = new[:, :, None] == new[:, None, :]
+        n_loops = P if P > 1 and same.sum() > B * P else 0      # no two predators aim at one cell: done
+        for i in range(n_loops):
+            if i:
+                same = new[:, :, None] == new[:, None, :]
             over = same.sum(-1) > cap
             over &= moving
             if not over.any():
@@ -487,41 +528,44 @@ class PursuitCore:
                 blocked = preds[name] if blocked is None else blocked | preds[name]
             if blocked is None:
                 blocked = np.zeros(nb.shape, dtype=bool)
-            captured = self.prey_alive & blocked.all(-1)
+            captured = blocked.all(-1)
+            captured &= self.prey_alive
             if any_done:
                 captured &= active[:, None]
             if captured.any():
                 self.prey_alive &= ~captured
-                self._occ_prey.reshape(-1)[self._boff1 + np.where(captured, self._prey, self._DUMP)] = False
+                if self._need_prey_occ:
+                    self._occ_prey.reshape(-1)[self._boff1 + np.where(captured, self._prey, self._DUMP)] = False
             # (4) live prey move
             if self.prey_mode.escapes:
                 self._move_prey(active if any_done else None)
         else:
             captured = np.zeros((B, 0), dtype=bool)
 
-        # rewards
+        # rewards: every component is its value times the count of its event
         parts = {}
-        rewards = np.zeros((B, P), dtype=np.float32)
-        ev = self._reward_by_event
-        if ev["step"]:
-            base = np.broadcast_to(active[:, None], (B, P)).astype(np.float32) if any_done else \
-                np.ones((B, P), dtype=np.float32)
-            for comp in ev["step"]:
-                parts[comp.name] = base * np.float32(comp.value)
-        if ev["capture"]:
-            n_cap = captured.sum(1).astype(np.float32)
-            base = np.broadcast_to(n_cap[:, None], (B, P))
-            for comp in ev["capture"]:
-                parts[comp.name] = base * np.float32(comp.value)
-        if ev["conflict"]:
-            base = conflict.astype(np.float32)
-            for comp in ev["conflict"]:
-                parts[comp.name] = base * np.float32(comp.value)
+        for event, comps in self._reward_by_event.items():
+            if not comps:
+                continue
+            if event == "step":
+                cnt = active[:, None] if any_done else None     # None: every grid
+            elif event == "capture":
+                cnt = captured.sum(1, dtype=np.float32)[:, None]
+            else:  # conflict
+                cnt = conflict
+            for comp, row in comps:
+                parts[comp.name] = row.repeat(B, 0) if cnt is None else np.multiply(cnt, row, dtype=np.float32)
+        rewards = None
         for v in parts.values():
-            rewards += v
+            rewards = v.copy() if rewards is None else np.add(rewards, v, out=rewards)
+        if rewards is None:
+            rewards = np.zeros((B, P), dtype=np.float32)
 
         # episode ends
-        self.t += active
+        if any_done:
+            self.t += active
+        else:
+            self.t += 1
         terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
         if self.max_steps:
             truncated = (self.t >= self.max_steps) & ~terminated
@@ -529,7 +573,8 @@ class PursuitCore:
             truncated = np.zeros(B, dtype=bool)
         ended = terminated | truncated
         info = {"reward_parts": parts, "captured": captured, "illegal": ~legal, "conflict": conflict}
-        if self.auto_reset and ended.any():
+        any_ended = bool(ended.any())
+        if self.auto_reset and any_ended:
             rows = np.flatnonzero(ended)
             final = np.zeros((B, P, self.obs_dim), dtype=np.float32)
             final[rows] = self._observe(self._pred[rows], self._prey[rows], self.prey_alive[rows])
@@ -538,37 +583,40 @@ class PursuitCore:
             info["final_info"] = {"t": np.where(ended, self.t, 0), "prey_alive": self.prey_alive & ended[:, None]}
             self._place(rows, self._options)
             self._rebuild_occupancy()
-        else:
+        elif not self.auto_reset:
             self.done = ended
+            self._any_done = any_ended
         self._compute_mask()
-        info["action_mask"] = self._mask
+        info["action_mask"] = self._mask.copy()
         return self.observe(), rewards, terminated, truncated, info
 
     def _move_prey(self, active):
         """Each live prey in turn moves to a uniformly chosen empty neighbour cell (or stays)."""
         B, K = self.B, self.K
         occ_pred = self._occ_pred.reshape(-1)
-        occ_prey = self._occ_prey.reshape(-1)
+        occ_prey = self._occ_prey.reshape(-1) if self._need_prey_occ else None
         boff = self._boff1
         may_stay = bool(self.prey_mode.may_stay)
+        b = self._barange
         for q in range(self.Q):
             cur = self._prey[:, q]
-            movers = self.prey_alive[:, q]
-            if active is not None:
-                movers = movers & active
-            nb = self._nb[cur]                                                 # (B, K)
-            idx = boff + nb
-            empty = (nb != self.OFF) & ~occ_pred[idx] & ~occ_prey[idx]
+            nbx = self._nbx[cur]                                               # (B, K+1); last: own cell
+            idx = boff + nbx
+            blocked = occ_pred[idx]                                            # a predator there
+            if occ_prey is not None:
+                blocked |= occ_prey[idx]                                       # another live prey there
+            blocked |= self._nbx_off[cur]                                      # off the grid
+            blocked[:, K] = not may_stay                                       # staying
             keys = self.rng.random((B, K + 1))
-            keys[:, :K][~empty] = -1.0
-            if not may_stay:
-                keys[:, K] = -1.0
+            keys[blocked] = -1.0                                               # argmax: uniform over the rest
             k = keys.argmax(1)
-            pick = (k < K) & (keys[self._barange, k] >= 0) & movers
-            if not pick.any():
-                continue
-            new = np.where(pick, nb[self._barange, np.minimum(k, K - 1)], cur)
-            rows = np.flatnonzero(pick)
-            occ_prey[rows * self._ow + cur[rows]] = False
-            occ_prey[rows * self._ow + new[rows]] = True
+            pick = keys[b, k] >= 0                                             # False: no choice at all
+            pick &= self.prey_alive[:, q]
+            if active is not None:
+                pick &= active
+            new = np.where(pick, nbx[b, k], cur)
+            if occ_prey is not None:
+                alive = self.prey_alive[:, q]
+                occ_prey[boff[:, 0] + np.where(alive, cur, self._DUMP)] = False
+                occ_prey[boff[:, 0] + np.where(alive, new, self._DUMP)] = True
             self._prey[:, q] = new
