@@ -200,9 +200,8 @@ class PursuitCore:
         # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
         self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
-        #: event -> [(component, (1, P) float32 row of its value)]
-        self._reward_by_event = {e: [(c, np.full((1, P), c.value, dtype=np.float32))
-                                     for c in rules.rewards if c.event == e] for e in _EVENTS}
+        #: [(component, (1, P) float32 row of its value)] in the rules' order
+        self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
 
     def _make_obs_layout(self):
         layout = [("self.row", 0), ("self.col", 1)]
@@ -235,6 +234,13 @@ class PursuitCore:
         """Copies of the state: {"predators": (B,P,2), "prey": (B,Q,2), "prey_alive": (B,Q), "t": (B,)}."""
         return {"predators": self.predators, "prey": self.prey, "prey_alive": self.prey_alive.copy(),
                 "t": self.t.copy()}
+
+    def named_positions(self, b: int = 0) -> dict:
+        """Grid b's cells by agent name: {"predator_0": (r, c), ..., "prey_0": (r, c)}."""
+        pred, prey = self.predators[b].tolist(), self.prey[b].tolist()
+        out = {f"predator_{i}": tuple(rc) for i, rc in enumerate(pred)}
+        out.update({f"prey_{q}": tuple(rc) for q, rc in enumerate(prey)})
+        return out
 
     # ------------------------------------------------------------------ occupancy and predicates
     def _rebuild_occupancy(self):
@@ -542,19 +548,25 @@ class PursuitCore:
         else:
             captured = np.zeros((B, 0), dtype=bool)
 
-        # rewards: every component is its value times the count of its event
+        # rewards: every component (in the rules' order) is its value times the count of its event
         parts = {}
-        for event, comps in self._reward_by_event.items():
-            if not comps:
-                continue
-            if event == "step":
-                cnt = active[:, None] if any_done else None     # None: every grid
-            elif event == "capture":
-                cnt = captured.sum(1, dtype=np.float32)[:, None]
-            else:  # conflict
-                cnt = conflict
-            for comp, row in comps:
-                parts[comp.name] = row.repeat(B, 0) if cnt is None else np.multiply(cnt, row, dtype=np.float32)
+        counts = {}
+        for comp, row in self._reward_rows:
+            event = comp.event
+            if event not in counts:
+                if event == "step":
+                    counts[event] = active[:, None] if any_done else None     # None: every grid
+                elif event == "capture":
+                    counts[event] = captured.sum(1, dtype=np.float32)[:, None]
+                else:  # conflict
+                    counts[event] = conflict
+            cnt = counts[event]
+            if cnt is None:
+                parts[comp.name] = row.repeat(B, 0)
+            else:
+                v = np.multiply(cnt, row, dtype=np.float32)
+                v += 0.0                     # no -0.0 where the event did not happen
+                parts[comp.name] = v
         rewards = None
         for v in parts.values():
             rewards = v.copy() if rewards is None else np.add(rewards, v, out=rewards)

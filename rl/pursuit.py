@@ -176,10 +176,7 @@ class PursuitParallelEnv(ParallelEnv):
     def positions(self) -> dict:
         """{"predator_0": (r, c), ..., "prey_0": (r, c)}; a captured prey keeps its last cell
         (``prey_alive`` says which are live)."""
-        pred, prey = self.core.predators[0], self.core.prey[0]
-        out = {a: (int(pred[i, 0]), int(pred[i, 1])) for i, a in enumerate(self.possible_agents)}
-        out.update({n: (int(prey[q, 0]), int(prey[q, 1])) for q, n in enumerate(self.prey_names)})
-        return out
+        return self.core.named_positions(0)
 
     @property
     def prey_alive(self) -> dict:
