@@ -46,7 +46,7 @@ def test_factories_and_attributes(make, rules):
     assert env.observation_space("predator_1").shape == (9,)
     assert isinstance(pursuit.raw_env(rules=rules), pursuit.PursuitParallelEnv)
     aec = pursuit.env(rules=rules)
-    assert isinstance(aec.unwrapped, pursuit.PursuitParallelEnv) or hasattr(aec, "agent_iter")
+    assert isinstance(aec.unwrapped, pursuit.PursuitParallelEnv) and hasattr(aec, "agent_iter")
     obs, infos = env.reset(seed=3)
     assert set(obs) == set(infos) == set(env.agents)
     for agent in env.agents:

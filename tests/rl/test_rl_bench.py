@@ -1,0 +1,22 @@
+"""The environment benchmark script runs and prints only what it measures."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_env.py"
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_bench_env_smoke(capsys, monkeypatch):
+    spec = importlib.util.spec_from_file_location("bench_env", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "_pin_one_core", lambda: None)   # leave the test process's affinity alone
+    comparisons, timings = mod.main(["--seconds", "0.05"])
+    out = capsys.readouterr().out
+    assert len(comparisons) == 2 and len(timings) == 1
+    assert all(c.ours > 0 and c.baseline > 0 for c in comparisons) and timings[0].value > 0
+    assert "pursuit_v5" in out and "legal_action_mask" in out
+    assert "TBD" not in out and "n/a" not in out.lower()
