@@ -1,6 +1,7 @@
 """The environment benchmark script runs and prints only what it measures."""
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,7 @@ BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_env.py"
 def test_bench_env_smoke(capsys, monkeypatch):
     spec = importlib.util.spec_from_file_location("bench_env", BENCH)
     mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_env", mod)
     spec.loader.exec_module(mod)
     monkeypatch.setattr(mod, "_pin_one_core", lambda: None)   # leave the test process's affinity alone
     comparisons, timings = mod.main(["--seconds", "0.05"])
