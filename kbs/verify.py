@@ -5,7 +5,8 @@ them (st:OffGridCell), the agents and the cells they occupy, each cell's neighbo
 game's neighbourhood, and one pu:Option per predator and action (its target cell is where the
 action's displacement leads). OWL reasons under the open world, so the ABox also states what
 is *not* there (closure axioms): each grid cell is occupied by exactly the agents listed
-(``occupiedBy only {..}``, or ``max 0``), each cell's neighbours are exactly those listed.
+(``max 0`` for an empty cell, ``occupiedBy only Prey`` where only prey stand), and a prey's
+cell has exactly the neighbours listed (``hasNeighbour max K`` over K distinct cells).
 Then HermiT classifies every option (pu:LegalOption, or the rule classes of pu:IllegalOption),
 every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Several states share one
 reasoner call as disjoint grids (their individuals are prefixed per state).
@@ -54,8 +55,19 @@ def _cell_name(k: int, r: int, c: int) -> str:
     return f"s{k}_r{r}_c{c}".replace("-", "m")
 
 
-def verify_states(kb, states: list[State]) -> list[Verdict]:
-    """One HermiT call over all `states` (as disjoint grids); a Verdict per state."""
+def verify_states(kb, states: list[State], *, per_call: int = 8) -> list[Verdict]:
+    """A Verdict per state; `per_call` states share one HermiT call as disjoint grids.
+
+    HermiT's realization grows faster than linearly with the ABox, so a few states per call
+    (8 by default) is quicker overall than one call for all of them.
+    """
+    out: list[Verdict] = []
+    for i in range(0, len(states), max(1, per_call)):
+        out.extend(_verify_chunk(kb, states[i:i + per_call]))
+    return out
+
+
+def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
     import owlready2
 
     rules = kb.rules
@@ -121,16 +133,19 @@ def verify_states(kb, states: list[State]) -> list[Verdict]:
                 home = cell(r, c)
                 nbs = [cell(r + dr, c + dc) for dr, dc in offsets]
                 p_nb[home] = nbs
-                home.is_a.append(p_nb.only(owlready2.OneOf(nbs)))
+                # closed: these K distinct cells and no others (cheaper for HermiT than a nominal)
+                home.is_a.append(p_nb.max(len(nbs)))
+                owlready2.AllDifferent(nbs)
             # closure: every grid cell is occupied by exactly the agents listed
             for (r, c), ind in cells.items():
                 if not (0 <= r < H and 0 <= c < Wd):
                     continue
                 occ = occupants.get((r, c), [])
-                if occ:
-                    ind.is_a.append(p_occupiedBy.only(owlready2.OneOf(occ)))
-                else:
+                if not occ:
                     ind.is_a.append(p_occupiedBy.max(0))
+                elif not any(o in preds for o in occ):
+                    # only prey here: no predator can be (nominals would say more, at a high price)
+                    ind.is_a.append(p_occupiedBy.only(c_Prey))
             handles.append((s, cells, options, prey_inds))
     reason(world)
 
