@@ -9,10 +9,7 @@ def default_rules() -> Rules:
     """The compiled rules of the default ontologies: ``kbs.load().rules``."""
     import kbs
 
-    load = getattr(kbs, "load", None)
-    if load is None:
-        raise RuntimeError("kbs.load() is not available; pass `rules=` (a kbs.rules.Rules) explicitly")
-    return load().rules
+    return kbs.load().rules
 
 
 def resolve_rules(rules: Rules | None) -> Rules:

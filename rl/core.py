@@ -164,7 +164,6 @@ class PursuitCore:
         self._nb = targets(offs)                                   # (HW, K)
         self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
-        self._scale = np.array([sr, sc], dtype=np.float32)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
         # illegality rules grouped by the cell predicate they test: predicate -> (A,) bool
         illegal = {}
@@ -175,6 +174,7 @@ class PursuitCore:
             if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
                 raise ValueError(f"illegality rule on unknown cell predicate {cell!r}")
         self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
+        self._illegal_cells = [c for c, _, _ in self._illegal_rules]
         # does legality alone already keep every move on the grid?
         self._legal_in_grid = any(c == CELL_OFF_GRID and every for c, _, every in self._illegal_rules)
         for cell in rules.capture_blocking:
@@ -196,7 +196,6 @@ class PursuitCore:
             self._others = np.array([[j for j in range(P) if j != p] for p in range(P)], dtype=np.int64)
         else:
             self._others = np.zeros((1, 0), dtype=np.int64)
-        self._eye = np.eye(P, dtype=bool)
         # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
         self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
@@ -274,7 +273,7 @@ class PursuitCore:
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
         tgt = self._act_target[self._pred]                       # (B, P, A) flat targets
-        preds = self._predicates(tgt, self._boff2, [c for c, _, _ in self._illegal_rules])
+        preds = self._predicates(tgt, self._boff2, self._illegal_cells)
         legal = None
         for cell, applies, all_actions in self._illegal_rules:
             blocked = preds[cell] if all_actions else preds[cell] & applies
@@ -457,6 +456,8 @@ class PursuitCore:
         self.t[:] = 0 if t is None else np.broadcast_to(np.asarray(t, dtype=np.int64), (self.B,))
         self.done[:] = False
         self._any_done = False
+        if self._options is None:
+            self._options = {}
         self._rebuild_occupancy()
         self._compute_mask()
         return self.observe(), {"action_mask": self._mask.copy()}
@@ -471,6 +472,8 @@ class PursuitCore:
         also final_obs, _final_obs and final_info (module docstring).
         """
         B, P, Q = self.B, self.P, self.Q
+        if self._options is None:
+            raise RuntimeError("call reset() (or set_state()) before step()")
         actions = np.asarray(actions)
         if actions.shape != (B, P):
             if B == 1 and actions.shape == (P,):

@@ -393,3 +393,9 @@ def test_bad_construction_arguments(rules):
         c.step([[0, 1, 99]])
     with pytest.raises(ValueError, match="shape"):
         c.step([[0, 1]])
+
+
+def test_step_before_reset_is_an_error(rules):
+    c = core(rules)
+    with pytest.raises(RuntimeError, match="reset"):
+        c.step(stay_all(c))
