@@ -77,9 +77,10 @@ class KnowledgeBase:
 
 def compile_files(files: list[Path], digest: str) -> Rules:
     from .compile import compile_world
-    from .ontology import load_world, reason
+    from .ontology import check_datatypes, load_world, reason
 
     world = load_world(files)
+    check_datatypes(world)
     reason(world)
     return compile_world(world, ontology_hash=digest, files=tuple(str(f) for f in files))
 

@@ -227,3 +227,40 @@ def reason(world) -> None:
             line=line_of(path, first.iri) if path else None, term=first.name,
             hint="a class equivalent to owl:Nothing usually sits below two disjoint classes; "
                  "check its superclasses and definitions in Protégé")
+
+
+def check_datatypes(world) -> None:
+    """Every data value has its property's declared range type, checked before the reasoner runs.
+
+    HermiT would only say "inconsistent" about a string where an integer belongs; this names
+    the individual, the property, the value and the line instead.
+    """
+    import decimal
+
+    from .errors import WrongValueError
+
+    numeric = (int, float, decimal.Decimal)
+    for prop in world.data_properties():
+        kinds = [r for r in prop.range if isinstance(r, type)]
+        if not kinds:
+            continue
+        for subj, value in prop.get_relations():
+            ok = False
+            for k in kinds:
+                if k is bool:
+                    ok |= isinstance(value, bool)
+                elif k in (float, decimal.Decimal):
+                    ok |= isinstance(value, numeric) and not isinstance(value, bool)
+                else:
+                    ok |= isinstance(value, k) and not (k is int and isinstance(value, bool))
+            if not ok:
+                path = file_of(world, subj)
+                want = " or ".join(f"xsd:{_XSD_NAME.get(k, k.__name__)}" for k in kinds)
+                raise WrongValueError(
+                    f"{subj.name}.{prop.name} is {value!r} ({type(value).__name__}); its range is {want}",
+                    file=str(path) if path else None, line=line_of(path, subj.iri) if path else None,
+                    term=f"{subj.name}.{prop.name}",
+                    hint=f"give {prop.name} a literal of type {want} (in Protégé: the datatype of the value)")
+
+
+_XSD_NAME = {int: "integer", float: "decimal", str: "string", bool: "boolean"}

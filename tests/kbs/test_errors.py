@@ -1,0 +1,114 @@
+"""Bad ontologies get a clear error naming the file, the line or term, and what to do."""
+
+import re
+
+import pytest
+
+import kbs
+from kbs.errors import (
+    InconsistentOntologyError,
+    MissingTermError,
+    OntologyImportError,
+    OntologySyntaxError,
+    ReasonerUnavailableError,
+    WrongValueError,
+)
+from tests.kbs.conftest import protege_edit
+
+
+def _replace(path, old, new, count=1):
+    text = path.read_text()
+    assert old in text, f"{old!r} not in {path}"
+    path.write_text(text.replace(old, new, count))
+
+
+def test_malformed_xml_names_file_and_line(onto_copy):
+    p = onto_copy / "action.owl"
+    lines = p.read_text().splitlines()
+    bad_line = next(i for i, l in enumerate(lines) if "<rdfs:label" in l)
+    lines[bad_line] = lines[bad_line].replace("</rdfs:label>", "</rdfs:labl>")
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(OntologySyntaxError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert e.value.file.endswith("action.owl") and e.value.line == bad_line + 1
+    assert f"action.owl:{bad_line + 1}:" in str(e.value) and "what to do" in str(e.value)
+
+
+def test_inconsistent_ontology(onto_copy):
+    # 'up' asserted to be a Stay as well: Move and Stay are disjoint
+    def edit(world, ns):
+        up = world[ns["act"].base_iri + "up"]
+        up.is_a.append(world[ns["act"].base_iri + "Stay"])
+    protege_edit(onto_copy, edit)
+    with pytest.raises(InconsistentOntologyError, match="inconsistent") as e:
+        kbs.load(onto_copy, cache=False)
+    assert "Explain inconsistency" in str(e.value)
+
+
+def test_unsatisfiable_class_is_named(onto_copy):
+    import owlready2
+
+    def edit(world, ns):
+        act = ns["act"]
+        with act:
+            weird = owlready2.types.new_class("HoverMove", (world[act.base_iri + "Move"],))
+            weird.is_a.append(world[act.base_iri + "Stay"])
+            weird.label = ["hover move"]
+            weird.comment = ["a move that stays: unsatisfiable"]
+    protege_edit(onto_copy, edit)
+    with pytest.raises(InconsistentOntologyError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert e.value.unsatisfiable == ["HoverMove"]
+    assert e.value.file.endswith("action.owl") and e.value.line is not None and "HoverMove" in str(e.value)
+
+
+def test_missing_required_term(onto_copy):
+    p = onto_copy / "pursuit.owl"
+    text = p.read_text()
+    text2 = re.sub(r"\s*<stepLimit[^>]*>100</stepLimit>", "", text)
+    assert text2 != text
+    p.write_text(text2)
+    with pytest.raises(MissingTermError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert "paperGame has no stepLimit" in str(e.value)
+    assert e.value.file.endswith("pursuit.owl") and e.value.line and "what to do" in str(e.value)
+
+
+def test_no_actions(onto_copy):
+    def edit(world, ns):
+        import owlready2
+        for a in list(world[ns["act"].base_iri + "Action"].instances(world=world)):
+            owlready2.destroy_entity(a)
+    protege_edit(onto_copy, edit)
+    with pytest.raises(MissingTermError, match="no actions"):
+        kbs.load(onto_copy, cache=False)
+
+
+def test_value_of_wrong_type(onto_copy):
+    _replace(onto_copy / "pursuit.owl", 'datatype="http://www.w3.org/2001/XMLSchema#positiveInteger">100<',
+             'datatype="http://www.w3.org/2001/XMLSchema#string">a hundred<')
+    with pytest.raises(WrongValueError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert "paperGame.stepLimit" in str(e.value) and "'a hundred'" in str(e.value) and e.value.line and e.value.file.endswith("pursuit.owl")
+
+
+def test_missing_import(onto_copy):
+    (onto_copy / "state.owl").unlink()
+    with pytest.raises(OntologyImportError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert "https://w3id.org/kbs/state" in str(e.value) and e.value.file.endswith("pursuit.owl")
+
+
+def test_java_missing_is_a_clear_message(onto_copy, monkeypatch):
+    monkeypatch.setenv("KBS_JAVA", "/nonexistent/java")
+    with pytest.raises(ReasonerUnavailableError) as e:
+        kbs.load(onto_copy, cache=False)
+    msg = str(e.value)
+    assert "needs Java" in msg and "openjdk" in msg and "Traceback" not in msg
+
+
+def test_warm_cache_does_not_need_java(onto_copy, monkeypatch, tmp_path):
+    monkeypatch.setenv("KBS_CACHE_DIR", str(tmp_path / "c"))
+    kbs.load(onto_copy)
+    monkeypatch.setenv("KBS_JAVA", "/nonexistent/java")
+    assert kbs.load(onto_copy).from_cache
