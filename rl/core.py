@@ -202,6 +202,14 @@ class PursuitCore:
         #: [(component, (1, P) float32 row of its value)] in the rules' order
         self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
 
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) float32 of one predator's observation: own cell and alive in [0, 1], offsets in [-1, 1]."""
+        low = np.full(self.obs_dim, -1.0, dtype=np.float32)
+        for name, i in self.obs_layout:
+            if name.startswith("self.") or name.endswith(".alive"):
+                low[i] = 0.0
+        return low, np.ones(self.obs_dim, dtype=np.float32)
+
     def _make_obs_layout(self):
         layout = [("self.row", 0), ("self.col", 1)]
         i = 2

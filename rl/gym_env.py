@@ -31,13 +31,12 @@ from .core import _DEFAULT, PursuitCore
 class PursuitGymEnv(gym.Env):
     """predator_0's view of the pursuit game (see the module docstring)."""
 
-    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 5}
+    metadata = {"render_modes": list(_render.RENDER_MODES), "render_fps": 5}
 
     def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
                  max_steps=_DEFAULT, teammates="greedy", render_mode: str | None = None, rules=None,
                  cell_size: int = 24):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        _render.check_render_mode(render_mode)
         self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
                                 prey_mode=prey_mode, batch_size=1, max_steps=max_steps)
         self.rules = self.core.rules
@@ -53,11 +52,7 @@ class PursuitGymEnv(gym.Env):
             self._teammates, self._greedy = teammates, False
         else:
             raise ValueError(f"teammates must be 'greedy', 'random' or a policy(core, rng), got {teammates!r}")
-        low = np.full(self.core.obs_dim, -1.0, dtype=np.float32)
-        for name, i in self.obs_layout:
-            if name.startswith("self.") or name.endswith(".alive"):
-                low[i] = 0.0
-        self.observation_space = spaces.Box(low, np.ones(self.core.obs_dim, dtype=np.float32), dtype=np.float32)
+        self.observation_space = spaces.Box(*self.core.observation_bounds(), dtype=np.float32)
         self.action_space = spaces.Discrete(self.core.A)
         self._given = np.full((1, self.core.P), -1, dtype=np.int64)
 
@@ -98,9 +93,4 @@ class PursuitGymEnv(gym.Env):
         return self.core.named_positions(0)
 
     def render(self):
-        if self.render_mode is None:
-            return None
-        c = self.core
-        if self.render_mode == "ansi":
-            return _render.ansi(c.shape, c.predators[0], c.prey[0], c.prey_alive[0])
-        return _render.rgb_array(c.shape, c.predators[0], c.prey[0], c.prey_alive[0], cell=self.cell_size)
+        return _render.render_grid(self.core, 0, self.render_mode, cell=self.cell_size)

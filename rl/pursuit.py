@@ -87,13 +87,12 @@ __all__ = ["env", "parallel_env", "raw_env", "PursuitParallelEnv"]
 class PursuitParallelEnv(ParallelEnv):
     """The PettingZoo ParallelEnv of the pursuit game (see the module docstring)."""
 
-    metadata = {"render_modes": ["ansi", "rgb_array"], "name": "kbs_pursuit_v0", "is_parallelizable": True,
+    metadata = {"render_modes": list(_render.RENDER_MODES), "name": "kbs_pursuit_v0", "is_parallelizable": True,
                 "render_fps": 5}
 
     def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
                  max_steps=_DEFAULT, render_mode: str | None = None, rules=None, cell_size: int = 24):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        _render.check_render_mode(render_mode)
         self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
                                 prey_mode=prey_mode, batch_size=1, max_steps=max_steps)
         self.rules = self.core.rules
@@ -106,11 +105,7 @@ class PursuitParallelEnv(ParallelEnv):
         self.possible_agents = [f"predator_{i}" for i in range(self.core.P)]
         self.prey_names = [f"prey_{q}" for q in range(self.core.Q)]
         self.agents = []
-        low = np.full(self.core.obs_dim, -1.0, dtype=np.float32)
-        high = np.ones(self.core.obs_dim, dtype=np.float32)
-        for name, i in self.obs_layout:
-            if name.startswith("self.") or name.endswith(".alive"):
-                low[i] = 0.0
+        low, high = self.core.observation_bounds()
         self._observation_spaces = {a: spaces.Box(low, high, dtype=np.float32) for a in self.possible_agents}
         self._action_spaces = {a: spaces.Discrete(self.core.A) for a in self.possible_agents}
         self.state_space = spaces.Box(0.0, 1.0, (2 * self.core.P + 3 * self.core.Q,), dtype=np.float32)
@@ -191,12 +186,7 @@ class PursuitParallelEnv(ParallelEnv):
         return np.concatenate([pred, prey.ravel()]).astype(np.float32)
 
     def render(self):
-        if self.render_mode is None:
-            return None
-        c = self.core
-        if self.render_mode == "ansi":
-            return _render.ansi(self.shape, c.predators[0], c.prey[0], c.prey_alive[0])
-        return _render.rgb_array(self.shape, c.predators[0], c.prey[0], c.prey_alive[0], cell=self.cell_size)
+        return _render.render_grid(self.core, 0, self.render_mode, cell=self.cell_size)
 
     def close(self):
         pass

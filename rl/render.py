@@ -67,6 +67,22 @@ def rgb_array(shape, predators, prey, prey_alive=None, cell: int = 24) -> np.nda
     return img
 
 
+RENDER_MODES = ("ansi", "rgb_array")
+
+
+def check_render_mode(render_mode):
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
+
+
+def render_grid(core, b: int, render_mode, cell: int = 24):
+    """Grid `b` of a PursuitCore as text (``"ansi"``), an image (``"rgb_array"``) or None."""
+    if render_mode is None:
+        return None
+    args = (core.shape, core.predators[b], core.prey[b], core.prey_alive[b])
+    return ansi(*args) if render_mode == "ansi" else rgb_array(*args, cell=cell)
+
+
 def write_gif(frames: Iterable[np.ndarray] | Sequence[np.ndarray], path, fps: float = 5) -> str:
     """Write RGB frames (H, W, 3) uint8 as an animated GIF (loops forever); returns the path.
 
