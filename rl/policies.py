@@ -224,7 +224,7 @@ def capture_upper_bound(rules: Rules, shape, n_predators: int, prey_cells=None, 
 
     A prey standing still at a cell is capturable only if every cell that must be blocked
     (:func:`blocking_cells`) is in the grid and they number at most `n_predators`. Reachability
-    within the step limit (`max_steps`, default ``rules.step_limit``; None or 0 = no limit) binds
+    within the step limit (`max_steps`; default ``rules.step_limit``; 0 = no limit) binds
     only through the first step: capture is checked after the predators' first move, and random
     starts may put predators on the blocking cells already, so any limit of at least one step
     leaves every such cell reachable. Other prey are not counted as blockers.
