@@ -1,0 +1,159 @@
+"""The `kbs` command line.
+
+    kbs ontology check [DIR] [--verify N] [--owlapi]   load, reason, compile; print what was loaded
+    kbs ontology path TERM [DIR]                       the class path of a term
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .errors import KbsError
+
+
+def _table(rows: list[tuple], header: tuple) -> str:
+    rows = [tuple(str(x) for x in r) for r in rows]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = lambda r: "  " + "  ".join(x.ljust(w) for x, w in zip(r, widths))  # noqa: E731
+    return "\n".join([line(header), line(tuple("-" * w for w in widths))] + [line(r) for r in rows])
+
+
+def ontology_check(args) -> int:
+    from . import kb as kbmod
+    from .ontology import default_ontology_dir, find_files
+
+    path = Path(args.dir) if args.dir else default_ontology_dir()
+    problems: list[str] = []
+    try:
+        files = find_files(path)
+        print(f"ontologies in {path}:")
+        for f in files:
+            print(f"  {f.name}  ({f.stat().st_size} bytes)")
+        t0 = time.perf_counter()
+        kb = kbmod.load(path, cache=False)   # always reason: this is the check
+        dt = time.perf_counter() - t0
+    except KbsError as e:
+        print(f"\nPROBLEM: {e}", file=sys.stderr)
+        return 1
+    r = kb.rules
+    print(f"\nreasoner: HermiT found the ontologies consistent, no unsatisfiable class "
+          f"(load + reason + compile {dt:.2f} s); content hash {r.ontology_hash[:16]}")
+    print("\nactions (index order = the action space):")
+    print(_table([(i, n, tuple(int(x) for x in r.action_delta[i]), " ⊑ ".join((n,) + r.action_classes[i]))
+                  for i, n in enumerate(r.action_names)], ("index", "label", "(drow, dcol)", "class path")))
+    print(f"\nneighbourhood: {r.neighbourhood}, offsets {[tuple(int(v) for v in o) for o in r.neighbour_offsets]}")
+    print(f"cell sharing: at most {r.max_predators_per_cell} predator(s) and {r.max_prey_per_cell} prey per cell; "
+          f"a prey may share with one predator: {'yes' if r.prey_may_share_with_predator else 'no'}")
+    print("\nlegality rules (pu:IllegalOption is their union):")
+    print(_table([(x.name, f"targetCell some {x.cell}",
+                   ", ".join(n for n, a in zip(r.action_names, x.applies_to) if a)) for x in r.illegality_rules],
+                 ("rule", "blocks", "applies to")))
+    print(f"\nconflicts (two predators choose one cell): {r.conflict_resolution}")
+    print(f"capture: a prey is captured when every neighbour is one of {', '.join(r.capture_blocking)}")
+    print(f"step limit: {r.step_limit}")
+    print("prey modes: " + "; ".join(f"{m.code} = {m.label} (escapes: {m.escapes}, may stay: {m.may_stay})"
+                                     for m in r.prey_modes.values()))
+    print("\nrewards (per predator):")
+    print(_table([(x.name, x.event, f"{x.value:+g}") for x in r.rewards], ("component", "paid on", "value")))
+    if args.verify:
+        problems += _verify(kb, args.verify)
+    if args.owlapi:
+        problems += _owlapi(files)
+    if problems:
+        print("\nPROBLEMS:", file=sys.stderr)
+        for p in problems:
+            print(f"  - {p}", file=sys.stderr)
+        return 1
+    print("\nok")
+    return 0
+
+
+def _verify(kb, n: int) -> list[str]:
+    import numpy as np
+
+    from . import inquiry
+    from .verify import State, verify_states
+
+    rng = np.random.default_rng(0)
+    states = []
+    for i in range(n):
+        H, W = int(rng.integers(2, 7)), int(rng.integers(2, 7))
+        cells = rng.permutation(H * W)[: min(H * W, 4)]
+        k = max(1, len(cells) - 1)
+        states.append(State((H, W), [divmod(int(c), W) for c in cells[:k]], [divmod(int(cells[-1]), W)]))
+    t0 = time.perf_counter()
+    verdicts = verify_states(kb, states)
+    dt = time.perf_counter() - t0
+    bad = []
+    for s, v in zip(states, verdicts):
+        m = inquiry.legal_action_mask(kb.rules, s.shape, s.predators, s.prey)[0]
+        if not (m == v.legal).all() or not (~m == v.illegal).all():
+            bad.append(f"compiled legal actions differ from HermiT's in state {s}")
+    print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: "
+          f"{n - len(bad)} agree with the compiled tables")
+    return bad
+
+
+def _owlapi(files) -> list[str]:
+    try:
+        from .owlapi_check import OwlApiUnavailable, check_files
+    except ImportError as e:  # pragma: no cover
+        return [f"OWL API checker unavailable: {e}"]
+    try:
+        reports = check_files(files)
+    except OwlApiUnavailable as e:
+        return [str(e)]
+    print("\nOWL API (Protégé's parser):")
+    out = []
+    for rep in reports:
+        print(f"  {Path(rep.file).name}: " + ("ok (OWL 2 DL, no unparsed triples)" if rep.ok else "PROBLEM"))
+        if not rep.ok:
+            out.append(rep.summary() if hasattr(rep, "summary") else str(rep))
+    return out
+
+
+def ontology_path(args) -> int:
+    from . import load
+
+    try:
+        kb = load(args.dir)
+        print(" ⊑ ".join(kb.class_path(args.term)))
+    except KeyError as e:
+        print(f"error: {e.args[0]}", file=sys.stderr)
+        return 1
+    except KbsError as e:
+        print(f"PROBLEM: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kbs", description="ontology-first knowledge-base system with a multi-agent "
+                                "deep-RL plugin")
+    sub = p.add_subparsers(dest="command", required=True)
+    onto = sub.add_parser("ontology", help="check and inspect the ontologies").add_subparsers(dest="sub", required=True)
+    chk = onto.add_parser("check", help="load, reason with HermiT, compile; print what was loaded; "
+                          "exit non-zero on a problem")
+    chk.add_argument("dir", nargs="?", help="directory of .owl files (default: ./ontologies)")
+    chk.add_argument("--verify", type=int, default=0, metavar="N",
+                     help="also ask HermiT about N random states and compare with the compiled tables")
+    chk.add_argument("--owlapi", action="store_true",
+                     help="also parse the files with the OWL API (as Protégé does): needs libowlapi-java")
+    chk.set_defaults(func=ontology_check)
+    pth = onto.add_parser("path", help="the class path of a term, e.g. right ⊑ HorizontalMove ⊑ Move ⊑ Action")
+    pth.add_argument("term")
+    pth.add_argument("dir", nargs="?")
+    pth.set_defaults(func=ontology_path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

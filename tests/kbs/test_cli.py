@@ -1,0 +1,35 @@
+import subprocess
+import sys
+
+from tests.conftest import ONTOLOGIES
+
+
+def kbs_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "kbs", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_ontology_check_prints_what_was_loaded():
+    out = kbs_cli("ontology", "check", str(ONTOLOGIES), "--verify", "3")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert "HermiT found the ontologies consistent" in text
+    assert "right ⊑ HorizontalMove ⊑ Move ⊑ Action" in text
+    assert "vonNeumann4" in text and "ConflictBlockedOption" in text and "step limit: 100" in text
+    assert "step_cost" in text and "3 agree with the compiled tables" in text
+    assert text.rstrip().endswith("ok")
+
+
+def test_ontology_check_fails_on_a_broken_file(onto_copy):
+    p = onto_copy / "state.owl"
+    p.write_text(p.read_text().replace("</owl:Class>", "</owl:Clas>", 1))
+    out = kbs_cli("ontology", "check", str(onto_copy))
+    assert out.returncode == 1
+    assert "PROBLEM" in out.stderr and "state.owl:" in out.stderr and "malformed XML" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_ontology_path():
+    out = kbs_cli("ontology", "path", "left", str(ONTOLOGIES))
+    assert out.returncode == 0 and out.stdout.strip() == "left ⊑ HorizontalMove ⊑ Move ⊑ Action"
+    bad = kbs_cli("ontology", "path", "jump", str(ONTOLOGIES))
+    assert bad.returncode == 1 and "not an action" in bad.stderr
