@@ -142,12 +142,33 @@ def bench_legality(rules, seconds, cache, n_grids=1024, repeats=200):
         inquiry.legal_action_mask(rules, shape, pred, prey, alive)
         times.append(time.perf_counter() - t0)
     cache["legality_states"] = (shape, pred, prey, alive)
+    cache["legality_ms"] = statistics.median(times) * 1e3
     return Timing(f"compiled legality kbs.inquiry.legal_action_mask, {n_grids} grids x 3 predators "
                   f"(median of {repeats})", statistics.median(times) * 1e3, "ms")
 
 
+def bench_reasoner_verify(rules, seconds, cache, repeats=3):
+    """One HermiT call deciding the same question for one of those grids (the slow path we compile away)."""
+    from kbs.verify import State, verify_states
+
+    kb = kbs.load()
+    shape, pred, prey, alive = cache["legality_states"]
+    state = State(shape, pred[0], prey[0], alive[0])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        verdict = verify_states(kb, [state])[0]
+        times.append(time.perf_counter() - t0)
+    compiled = inquiry.legal_action_mask(rules, shape, pred[:1], prey[:1], alive[:1])[0]
+    assert (verdict.legal == compiled).all(), "HermiT and the compiled tables disagree"
+    per_grid_compiled = cache["legality_ms"] / pred.shape[0]
+    ms = statistics.median(times) * 1e3
+    return Timing(f"one HermiT verify call, 1 grid x 3 predators (median of {repeats}; "
+                  f"{ms / per_grid_compiled:,.0f}x the compiled time per grid)", ms, "ms")
+
+
 COMPARISONS = [bench_core_vs_pursuit_v5, bench_facade_vs_pursuit_v5]
-TIMINGS = [bench_legality]
+TIMINGS = [bench_legality, bench_reasoner_verify]
 
 
 def _fmt(x):

@@ -81,23 +81,70 @@ def cell_predicates(shape: tuple[int, int], pred_count: np.ndarray, prey_count: 
     }
 
 
-def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None, prey_alive=None,
-                      *, occupancy_counts=None) -> np.ndarray:
+class _PaddedGrid:
+    """Occupancy of B grids on one flat array, padded so any displacement lands on a real index.
+
+    Off-grid cells are the padding; looking a cell predicate up is one gather, so asking about
+    1024 grids costs a few numpy calls, not a loop.
+    """
+
+    def __init__(self, shape, pad: int, predators, prey, prey_alive, need_prey: bool):
+        H, W = shape
+        self.pad, self.Hp, self.Wp = pad, H + 2 * pad, W + 2 * pad
+        B, P, _ = predators.shape
+        self.size = self.Hp * self.Wp
+        self.base = (np.arange(B) * self.size)[:, None]
+        self.local_pred = (predators[..., 0] + pad) * self.Wp + predators[..., 1] + pad  # (B, P)
+        self.off = np.ones((self.Hp, self.Wp), dtype=bool)
+        self.off[pad:pad + H, pad:pad + W] = False
+        self.off = self.off.ravel()
+        self.pred = np.zeros(B * self.size, dtype=bool)
+        self.pred[(self.base + self.local_pred).ravel()] = True
+        self.prey = None
+        if need_prey:
+            self.prey = np.zeros(B * self.size, dtype=bool)
+            if prey.shape[1]:
+                local = (prey[..., 0] + pad) * self.Wp + prey[..., 1] + pad
+                self.prey[(self.base + local)[prey_alive]] = True
+
+    def local(self, cells):
+        return (cells[..., 0] + self.pad) * self.Wp + cells[..., 1] + self.pad
+
+    def predicate(self, name: str, local, base):
+        """Cell predicate `name` at padded-local flat cells `local` of the grids at offsets `base`."""
+        if name == CELL_OFF_GRID:
+            return self.off[local]
+        if name == CELL_CONFLICT:
+            return self.pred[base + local]
+        if name == CELL_PREY:
+            return self.prey[base + local]
+        if name == CELL_OCCUPIED:
+            g = base + local
+            return self.pred[g] | self.prey[g]
+        raise KeyError(name)
+
+
+def _pad_for(deltas) -> int:
+    return max(1, int(np.abs(deltas).max())) if len(deltas) else 1
+
+
+def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None, prey_alive=None) -> np.ndarray:
     """Legal actions of every predator in every grid: (B, P, A) bool.
 
     An action is illegal when any illegality rule of the ontology applies to it and its target
     cell belongs to that rule's blocking class (off the grid; a ConflictCell, i.e. occupied by
-    a predator). `occupancy_counts` may pass precomputed `occupancy(...)` to save work.
+    a predator).
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    if occupancy_counts is None:
-        occupancy_counts = occupancy(shape, predators, prey, prey_alive)
-    pred_count, prey_count = occupancy_counts
-    target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]  # (B, P, A, 2)
-    preds = cell_predicates(shape, pred_count, prey_count, target[..., 0], target[..., 1])
-    legal = np.ones(target.shape[:3], dtype=bool)
+    need = {r.cell for r in rules.illegality_rules}
+    grid = _PaddedGrid(shape, _pad_for(rules.action_delta), predators, prey, prey_alive,
+                       need_prey=bool(need & {CELL_OCCUPIED, CELL_PREY}))
+    dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]        # (A,)
+    target = grid.local_pred[:, :, None] + dflat                                  # (B, P, A)
+    base = grid.base[:, :, None]
+    legal = np.ones(target.shape, dtype=bool)
     for rule in rules.illegality_rules:
-        legal &= ~(preds[rule.cell] & rule.applies_to)
+        legal &= ~(grid.predicate(rule.cell, target, base) & rule.applies_to)
     return legal
 
 
@@ -212,7 +259,7 @@ def class_path(rules: Rules, term: str) -> list[str]:
     return path
 
 
-def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None, *, occupancy_counts=None) -> np.ndarray:
+def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.ndarray:
     """(B, Q) bool: live prey with no empty neighbouring cell (pu:CapturedPrey).
 
     Every neighbour under the ontology's neighbourhood must be a capture-blocking cell
@@ -220,12 +267,12 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None, *, occup
     does not matter.
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    if occupancy_counts is None:
-        occupancy_counts = occupancy(shape, predators, prey, prey_alive)
-    pred_count, prey_count = occupancy_counts
-    nb = prey[:, :, None, :] + rules.neighbour_offsets[None, None, :, :]  # (B, Q, K, 2)
-    preds = cell_predicates(shape, pred_count, prey_count, nb[..., 0], nb[..., 1])
-    blocked = np.zeros(nb.shape[:3], dtype=bool)
+    grid = _PaddedGrid(shape, _pad_for(rules.neighbour_offsets), predators, prey, prey_alive,
+                       need_prey=bool(set(rules.capture_blocking) & {CELL_OCCUPIED, CELL_PREY}))
+    off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]   # (K,)
+    nb = grid.local(prey)[:, :, None] + off                                         # (B, Q, K)
+    base = grid.base[:, :, None]
+    blocked = np.zeros(nb.shape, dtype=bool)
     for name in rules.capture_blocking:
-        blocked |= preds[name]
+        blocked |= grid.predicate(name, nb, base)
     return blocked.all(axis=-1) & prey_alive
