@@ -18,7 +18,7 @@ def test_bench_env_smoke(capsys, monkeypatch):
     monkeypatch.setattr(mod, "_pin_one_core", lambda: None)   # leave the test process's affinity alone
     comparisons, timings = mod.main(["--seconds", "0.05"])
     out = capsys.readouterr().out
-    assert len(comparisons) == 2 and len(timings) == 1
+    assert len(comparisons) == 2 and len(timings) == 2
     assert all(c.ours > 0 and c.baseline > 0 for c in comparisons) and timings[0].value > 0
-    assert "pursuit_v5" in out and "legal_action_mask" in out
+    assert "pursuit_v5" in out and "legal_action_mask" in out and "HermiT verify call" in out
     assert "TBD" not in out and "n/a" not in out.lower()
