@@ -2,6 +2,8 @@
 
     kbs ontology check [DIR] [--verify N] [--owlapi]   load, reason, compile; print what was loaded
     kbs ontology path TERM [DIR]                       the class path of a term
+    kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one training run
+    kbs train --resume NAME                            continue a killed run where it stopped
 """
 
 from __future__ import annotations
@@ -130,6 +132,52 @@ def ontology_path(args) -> int:
     return 0
 
 
+TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--KEY VALUE ...]
+
+  --config FILE|PRESET  a TOML file of config keys (examples/paper.toml, examples/strong.toml) or a
+                        preset's name (paper, strong); the command line overrides it
+  --resume NAME         continue the run runs/NAME from its last checkpoint (its own config)
+"""
+
+
+def train_command(argv: list[str]) -> int:
+    # The run's config is a typed dataclass: tyro makes its flags and --help from the docstrings.
+    # Importing rl here keeps `kbs ontology ...` free of torch; kbs itself never imports rl at load.
+    import tyro
+
+    from rl.config import ConfigError, TrainConfig, load_toml
+    from rl.train import format_summary, resume_config, train
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    pre.add_argument("--resume")
+    pre.add_argument("--runs-dir", dest="runs_dir")
+    known, rest = pre.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        print(TRAIN_USAGE)
+        tyro.cli(TrainConfig, args=["--help"], prog="kbs train")
+        return 0
+    try:
+        if known.resume:
+            cfg = resume_config(known.resume, known.runs_dir or "runs")
+            extra = [a for a in rest if a not in ("--no-progress", "--progress")]
+            if extra:
+                raise ConfigError(f"--resume continues a run with its own config; drop {' '.join(extra)}")
+            if "--no-progress" in rest:
+                cfg.progress = False
+        else:
+            base = load_toml(known.config) if known.config else TrainConfig()
+            if known.runs_dir:
+                base.runs_dir = known.runs_dir
+            cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
+        run = train(cfg, resume=bool(known.resume))
+    except (ConfigError, KbsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_summary(run))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kbs", description="ontology-first knowledge-base system with a multi-agent "
                                 "deep-RL plugin")
@@ -147,10 +195,14 @@ def build_parser() -> argparse.ArgumentParser:
     pth.add_argument("term")
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
+    sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["train"]:
+        return train_command(argv[1:])
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

@@ -1,0 +1,245 @@
+"""The one typed configuration of a training run (`kbs train --help` is generated from it).
+
+Values come, in order of precedence, from the command line, a TOML file (`--config
+examples/paper.toml`), and the defaults below, which are the paper's (Table I and II).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from kbs.errors import KbsError
+
+
+class ConfigError(KbsError):
+    """A bad configuration: unknown key, wrong type, impossible setting."""
+
+
+@dataclass
+class TrainConfig:
+    """Train independent DQN predators on the pursuit game under the paper's protocol."""
+
+    # --- run
+    name: str = ""
+    """Run name: its directory is runs_dir/name. Empty: derived from preset, mode and seed."""
+    seed: int = 0
+    """Seed of everything random (placement, prey, exploration, network initialisation)."""
+    runs_dir: str = "runs"
+    """Directory that holds one sub-directory per run."""
+    ontologies: str = ""
+    """Directory of the .owl files (empty: ./ontologies)."""
+    preset: str = "paper"
+    """Name of the preset this configuration started from (recorded with the run)."""
+
+    # --- task
+    grid_size: int = 10
+    """Grid height (rows)."""
+    grid_width: int = 0
+    """Grid width (columns); 0 means square (grid_size)."""
+    n_predators: int = 3
+    """Number of learning predators."""
+    n_prey: int = 1
+    """Number of prey."""
+    prey_mode: str = "R"
+    """Prey mode, a code of the ontology's prey modes: F (fixed) or R (random escape)."""
+    max_steps: int = 0
+    """Step limit of an episode; 0 takes the ontology's pu:stepLimit (100)."""
+    fixed_start: bool = False
+    """Start every episode from one fixed placement (the paper's convergence test) instead of random."""
+
+    # --- protocol (Table I)
+    epochs: int = 10
+    """Number of epochs."""
+    episodes_per_epoch: int = 50
+    """Episodes per epoch."""
+    train_episodes: int = 10
+    """The first this-many episodes of each epoch train; the rest test greedily without learning."""
+    parallel_envs: int = 1
+    """Grids stepped together during a training episode (1 = the paper's single grid)."""
+
+    # --- agent (Table II)
+    agent: Literal["independent", "joint"] = "independent"
+    """independent: one DQN per predator (the paper's); joint: one DQN over all joint actions (baseline)."""
+    network: Literal["mlp", "attention"] = "mlp"
+    """Q-network: a plain MLP, or the knowledge attention network over state-ontology entities."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the MLP (and the attention network's head)."""
+    optimizer: Literal["adam", "rmsprop"] = "adam"
+    """Optimizer: Adam (lr 6.25e-5) or RMSProp (lr 5e-5)."""
+    lr: float = 6.25e-5
+    """Learning rate."""
+    eps_start: float = 1.0
+    """Initial exploration epsilon."""
+    eps_end: float = 0.01
+    """Final exploration epsilon."""
+    eps_steps: int = 100
+    """Number of exploration steps over which epsilon decays linearly."""
+    target_update: int = 1000
+    """Gradient steps between target network updates."""
+    replay: Literal["uniform", "per", "aper"] = "per"
+    """Experience replay: uniform (UER), prioritized (PER) or augmented PER (aPER, guided)."""
+    replay_size: int = 1_000_000
+    """Replay memory capacity per predator."""
+    batch_size: int = 64
+    """Minibatch size."""
+    gamma: float = 0.95
+    """Discount factor."""
+    omega: float = 0.5
+    """Prioritization exponent."""
+    beta_start: float = 0.4
+    """Importance-sampling exponent at the start; annealed linearly to beta_end over the run."""
+    beta_end: float = 1.0
+    """Importance-sampling exponent at the end of training."""
+    learning_starts: int = 64
+    """Transitions stored before the first gradient step."""
+    train_freq: int = 1
+    """Environment steps between gradient steps."""
+    gradient_steps: int = 1
+    """Gradient steps each time training happens."""
+    double: bool = False
+    """Double DQN targets."""
+    n_step: int = 1
+    """n-step returns."""
+    share_experience: bool = False
+    """Predators share experience (every predator learns from every predator's transitions)."""
+    init_from: str = ""
+    """Start from the final model of this run (name under runs_dir, or a path): transfer to a new task."""
+
+    # --- output
+    tensorboard: bool = True
+    """Write TensorBoard scalars (charts/, losses/, predator_k/) under the run directory."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.grid_size, self.grid_width or self.grid_size)
+
+    @property
+    def test_episodes(self) -> int:
+        return self.episodes_per_epoch - self.train_episodes
+
+    def run_name(self) -> str:
+        return self.name or f"{self.preset}-{self.prey_mode}-{self.network}-s{self.seed}"
+
+    def validate(self) -> "TrainConfig":
+        """Raise ConfigError on an impossible setting (before any work starts)."""
+        H, W = self.shape
+        problems = []
+        if H < 1 or W < 1:
+            problems.append(f"the grid must have at least one row and column, got {H}x{W}")
+        if self.n_predators < 1:
+            problems.append(f"n_predators must be at least 1, got {self.n_predators}")
+        if self.n_prey < 1:
+            problems.append(f"n_prey must be at least 1, got {self.n_prey}")
+        if self.n_predators + self.n_prey > H * W:
+            problems.append(f"{self.n_predators} predators and {self.n_prey} prey do not fit on the "
+                            f"{H * W} cells of a {H}x{W} grid (one agent a cell at the start)")
+        if not (0 < self.train_episodes <= self.episodes_per_epoch):
+            problems.append(f"train_episodes must be in 1..episodes_per_epoch ({self.episodes_per_epoch}), "
+                            f"got {self.train_episodes}")
+        for key in ("epochs", "batch_size", "replay_size", "target_update", "train_freq", "parallel_envs",
+                    "n_step", "gradient_steps"):
+            if getattr(self, key) < 1:
+                problems.append(f"{key} must be at least 1, got {getattr(self, key)}")
+        if self.max_steps < 0 or self.eps_steps < 0 or self.learning_starts < 0:
+            problems.append("max_steps, eps_steps and learning_starts must not be negative")
+        if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0):
+            problems.append("eps_start and eps_end must be in [0, 1]")
+        if not (0.0 < self.gamma <= 1.0):
+            problems.append(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.lr <= 0:
+            problems.append(f"lr must be positive, got {self.lr}")
+        if self.batch_size > self.replay_size:
+            problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
+        if self.agent == "joint" and self.network != "mlp":
+            problems.append("the joint-policy baseline uses the MLP network (network = \"mlp\")")
+        if problems:
+            raise ConfigError("bad configuration:\n  - " + "\n  - ".join(problems))
+        return self
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+_HINTS = typing.get_type_hints(TrainConfig)
+
+
+def _coerce(key: str, value, source: str):
+    """Check a TOML value against the field's type; return it in the field's type."""
+    hint = _HINTS[key]
+    origin = typing.get_origin(hint)
+    ok = True
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif hint is str:
+        ok = isinstance(value, str)
+    elif origin is Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise ConfigError(f"{source}: {key} = {value!r} is not one of {list(allowed)}")
+    elif origin is tuple:
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        value = tuple(value) if ok else value
+    if not ok:
+        name = getattr(hint, "__name__", str(hint))
+        raise ConfigError(f"{source}: {key} = {value!r} has the wrong type: expected {name}")
+    return value
+
+
+def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> TrainConfig:
+    """A config from a flat mapping (a TOML file's tables are flattened), unknown keys refused."""
+    flat = {}
+    for k, v in data.items():
+        if isinstance(v, dict):  # [task], [agent] ... tables only group keys
+            flat.update(v)
+        else:
+            flat[k] = v
+    values = dataclasses.asdict(base) if base else {}
+    for k, v in flat.items():
+        if k not in FIELDS:
+            close = difflib.get_close_matches(k, FIELDS, n=1)
+            raise ConfigError(f"{source}: unknown key {k!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                              + "; `kbs train --help` lists the keys")
+        values[k] = _coerce(k, v, source)
+    return TrainConfig(**values)
+
+
+def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    p = Path(path)
+    if not p.exists():
+        presets = Path(__file__).resolve().parent.parent / "examples" / f"{path}.toml"
+        if presets.exists():
+            p = presets
+        else:
+            raise ConfigError(f"no config file {path} (and no preset of that name in examples/)")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return from_mapping(data, str(p), base)
+
+
+def to_toml(cfg: TrainConfig) -> str:
+    lines = []
+    for k, v in dataclasses.asdict(cfg).items():
+        if isinstance(v, bool):
+            s = "true" if v else "false"
+        elif isinstance(v, str):
+            s = '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        elif isinstance(v, (tuple, list)):
+            s = "[" + ", ".join(str(x) for x in v) + "]"
+        else:
+            s = repr(v)
+        lines.append(f"{k} = {s}")
+    return "\n".join(lines) + "\n"
+

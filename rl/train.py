@@ -1,0 +1,465 @@
+"""Training under the paper's protocol: `kbs train` runs `train(config)`.
+
+Reads top to bottom: the knowledge base compiles the rules, the environments, the agent and the
+replay are built, then for every epoch the first `train_episodes` episodes train (epsilon-greedy
+over the KBS's legal actions, one gradient step per environment step) and the rest test greedily
+without learning, as one batch of grids. Every epoch ends with its metrics and a checkpoint, so
+`kbs train --resume NAME` after a kill continues where the last epoch ended and finishes with the
+same numbers as a run that was never interrupted.
+
+Metrics (paper, section V), over the test episodes of an epoch:
+- ASR: the fraction of test episodes in which every prey was captured;
+- ASST: the mean score of the successful test episodes;
+- ASE: the mean score of all test episodes;
+where an episode's score is the team's return (the rewards of all predators, summed), plus the
+steps to capture and the mean of each named reward component.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import kbs
+
+from .config import ConfigError, TrainConfig, load_toml, to_toml
+from .core import PursuitCore
+
+PAPER_TABLE_III = {"MADRL (baseline)": {"ASR": 0.179, "ASST": -321.77, "ASE": -1043.84},
+                   "Adaptable MADRL": {"ASR": 0.3035, "ASST": -353.732, "ASE": -840.10}}
+
+
+@dataclass
+class Run:
+    """Where a run lives and what it produced."""
+
+    dir: Path
+    config: TrainConfig
+    epochs: list[dict]          #: one metrics row per finished epoch
+    summary: dict               #: the overall metrics
+
+
+def run_dir(cfg: TrainConfig) -> Path:
+    return Path(cfg.runs_dir) / cfg.run_name()
+
+
+def _rng_states(rngs: dict[str, np.random.Generator]) -> dict:
+    return {k: g.bit_generator.state for k, g in rngs.items()}
+
+
+def _set_rng_states(rngs: dict[str, np.random.Generator], states: dict) -> None:
+    for k, g in rngs.items():
+        g.bit_generator.state = states[k]
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)  # a kill during the save leaves the previous checkpoint intact
+
+
+class _Writer:
+    """Metrics files (CSV + JSONL per epoch, JSONL per episode) and TensorBoard scalars."""
+
+    def __init__(self, d: Path, tensorboard: bool):
+        self.d = d
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(d / "tb"))
+            except ImportError:  # tensorboard is optional; the CSV/JSONL metrics are always written
+                self.tb = None
+
+    def rewrite(self, epochs: list[dict], episodes: list[dict]) -> None:
+        """Files hold exactly what the checkpoint holds (a resumed run drops a half-written epoch)."""
+        with open(self.d / "metrics.jsonl", "w") as f:
+            for row in epochs:
+                f.write(json.dumps(row) + "\n")
+        self._csv(epochs)
+        with open(self.d / "episodes.jsonl", "w") as f:
+            for row in episodes:
+                f.write(json.dumps(row) + "\n")
+
+    def _csv(self, epochs):
+        if not epochs:
+            return
+        keys = list(epochs[0].keys())
+        with open(self.d / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            for row in epochs:
+                w.writerow(row)
+
+    def epoch(self, row: dict, epochs: list[dict]) -> None:
+        with open(self.d / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        self._csv(epochs)
+        if self.tb:
+            e = row["epoch"]
+            for k in ("ASR", "ASST", "ASE", "steps_to_capture", "train_score", "epsilon", "steps_per_s"):
+                v = row.get(k)
+                if v is not None and not (isinstance(v, float) and math.isnan(v)):
+                    self.tb.add_scalar(f"charts/{k}", v, e)
+            for k, v in row.items():
+                if k.startswith("part_"):
+                    self.tb.add_scalar(f"charts/{k}", v, e)
+            if row.get("loss") is not None and not math.isnan(row["loss"]):
+                self.tb.add_scalar("losses/td_loss", row["loss"], e)
+                self.tb.add_scalar("losses/q_mean", row["q_mean"], e)
+            for i, s in enumerate(row.get("predator_train_return", [])):
+                self.tb.add_scalar(f"predator_{i}/train_return", s, e)
+            self.tb.flush()
+
+    def episodes(self, rows: list[dict]) -> None:
+        with open(self.d / "episodes.jsonl", "a") as f:
+            for row in rows:
+                f.write(json.dumps(row) + "\n")
+
+    def close(self):
+        if self.tb:
+            self.tb.close()
+
+
+def build_agent(cfg: TrainConfig, core: PursuitCore):
+    from .agents import IndependentDQN, JointDQN
+    from .tokens import TokenLayout
+
+    common = dict(lr=cfg.lr, optimizer=cfg.optimizer, target_update=cfg.target_update, double=cfg.double,
+                  seed=cfg.seed)
+    if cfg.agent == "joint":
+        return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)
+    layout = TokenLayout.from_obs_layout(core.obs_layout) if cfg.network == "attention" else None
+    return IndependentDQN(core.P, core.obs_dim, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden,
+                          **common)
+
+
+def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
+    from .replay import MultiAgentReplay
+
+    per_episode = cfg.max_steps or core.max_steps or 100
+    total_updates = max(1, cfg.epochs * cfg.train_episodes * per_episode * cfg.gradient_steps // cfg.train_freq)
+    joint = cfg.agent == "joint"
+    return MultiAgentReplay(1 if joint else core.P, cfg.replay_size, core.obs_dim,
+                            core.A ** core.P if joint else core.A,
+                            kind=cfg.replay, omega=cfg.omega, beta_start=cfg.beta_start, beta_end=cfg.beta_end,
+                            beta_steps=total_updates, n_step=cfg.n_step, gamma=cfg.gamma,
+                            shared=cfg.share_experience, seed=seed)
+
+
+def _epsilon(cfg: TrainConfig, step: int) -> float:
+    if cfg.eps_steps <= 0:
+        return cfg.eps_end
+    frac = min(1.0, step / cfg.eps_steps)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+class Trainer:
+    """One run: build everything, then `run()` the epochs; resumable from its checkpoint."""
+
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False, log=print):
+        self.cfg = cfg.validate()
+        self.log = log
+        self.dir = run_dir(cfg)
+        self.kb = kbs.load(cfg.ontologies or None)
+        rules = self.kb.rules
+        if cfg.prey_mode not in rules.prey_modes:
+            raise ConfigError(f"prey_mode {cfg.prey_mode!r} is not a prey mode of the ontologies "
+                              f"({sorted(rules.prey_modes)})")
+        if rules.n_actions < 1:
+            raise ConfigError("the ontologies define no actions: a predator could not act")
+        if cfg.agent == "joint" and rules.n_actions ** cfg.n_predators > 4096:
+            raise ConfigError(f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
+                              "it is meant for small n (at most 4096 joint actions)")
+        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
+        self.rngs = {"train_env": np.random.default_rng(seeds[0]), "test_env": np.random.default_rng(seeds[1]),
+                     "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4])}
+        max_steps = cfg.max_steps or None
+        kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode)
+        if max_steps is not None:
+            kw["max_steps"] = max_steps
+        self.train_env = PursuitCore(rules, batch_size=cfg.parallel_envs, seed=self.rngs["train_env"], **kw)
+        self.test_env = PursuitCore(rules, batch_size=max(1, cfg.test_episodes), seed=self.rngs["test_env"], **kw)
+        self.options = self._fixed_start() if cfg.fixed_start else None
+        torch.manual_seed(cfg.seed)
+        self.agent = build_agent(cfg, self.train_env)
+        self.replay = build_replay(cfg, self.train_env, seeds[3])
+        self.joint = cfg.agent == "joint"
+        self.epochs: list[dict] = []
+        self.episode_rows: list[dict] = []
+        self.global_step = 0
+        self.start_epoch = 0
+        if resume:
+            self._resume()
+        else:
+            self._create()
+
+    # ------------------------------------------------------------------ run directory
+    def _create(self):
+        if (self.dir / "checkpoint.pt").exists() or (self.dir / "metrics.jsonl").exists():
+            raise ConfigError(f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
+                              f"continue it with `kbs train --resume {self.cfg.run_name()}` or choose another --name")
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "config.toml").write_text(to_toml(self.cfg))
+        (self.dir / "ontology.json").write_text(json.dumps(
+            {"hash": self.kb.rules.ontology_hash, "files": [str(f) for f in self.kb.files]}, indent=1))
+        if self.options:
+            (self.dir / "fixed_start.json").write_text(json.dumps(self.options))
+        if self.cfg.init_from:
+            self._transfer(self.cfg.init_from)
+        self.writer = _Writer(self.dir, self.cfg.tensorboard)
+        self.writer.rewrite([], [])
+
+    def _resume(self):
+        ck = self.dir / "checkpoint.pt"
+        self.writer = _Writer(self.dir, self.cfg.tensorboard)
+        if not ck.exists():
+            if not (self.dir / "config.toml").exists():
+                raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
+            self.log(f"run {self.cfg.run_name()} has no checkpoint yet: starting it from the beginning")
+            if self.cfg.init_from:
+                self._transfer(self.cfg.init_from)
+            self.writer.rewrite([], [])
+            return
+        state = torch.load(ck, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        self.replay.load_state_dict(state["replay"])
+        _set_rng_states(self.rngs, state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self.epochs = state["epochs"]
+        self.episode_rows = state["episodes"]
+        self.global_step = state["global_step"]
+        self.start_epoch = state["epoch"] + 1
+        self.writer.rewrite(self.epochs, self.episode_rows)
+        self.log(f"resuming {self.cfg.run_name()} after epoch {self.start_epoch} of {self.cfg.epochs}")
+
+    def _transfer(self, source: str):
+        p = Path(source)
+        cand = [p / "model.pt", p, Path(self.cfg.runs_dir) / source / "model.pt"]
+        path = next((c for c in cand if c.is_file()), None)
+        if path is None:
+            raise ConfigError(f"--init-from {source}: no trained model found (looked for "
+                              f"{', '.join(str(c) for c in cand)})")
+        src = torch.load(path, weights_only=False)
+        self.agent.load_transfer(src["agent"], src["n_predators"])
+        self.log(f"initialised from {path} ({src['n_predators']} predators, grid {src['shape']})")
+
+    def _checkpoint(self, epoch: int):
+        _atomic_save({"epoch": epoch, "global_step": self.global_step, "agent": self.agent.state_dict(),
+                      "replay": self.replay.state_dict(), "rng": _rng_states(self.rngs),
+                      "torch_rng": torch.get_rng_state(), "epochs": self.epochs,
+                      "episodes": self.episode_rows}, self.dir / "checkpoint.pt")
+
+    def _fixed_start(self):
+        H, W = self.cfg.shape
+        n = self.cfg.n_predators + self.cfg.n_prey
+        cells = self.rngs["start"].choice(H * W, size=n, replace=False)
+        cells = [(int(c) // W, int(c) % W) for c in cells]
+        return {"predators": cells[: self.cfg.n_predators], "prey": cells[self.cfg.n_predators:]}
+
+    # ------------------------------------------------------------------ the loop
+    def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active):
+        if self.joint:
+            A = self.train_env.A
+            joint = np.zeros(actions.shape[0], dtype=np.int64)
+            for i in range(actions.shape[1]):
+                joint = joint * A + actions[:, i]
+            jm = self.agent.joint_mask(next_mask)
+            self.replay.add(obs[active, :1], joint[active, None], rew[active].sum(1, keepdims=True),
+                            next_obs[active, :1], term[active], jm[active, None], episode_end=(term | trunc)[active])
+        else:
+            self.replay.add(obs[active], actions[active], rew[active], next_obs[active], term[active],
+                            next_mask[active], episode_end=(term | trunc)[active])
+
+    def _learn(self) -> dict | None:
+        cfg = self.cfg
+        if len(self.replay) < max(cfg.learning_starts, cfg.batch_size) or self.global_step % cfg.train_freq:
+            return None
+        out = None
+        for _ in range(cfg.gradient_steps):
+            batch = self.replay.sample(cfg.batch_size)
+            out = self.agent.update(batch)
+            if cfg.replay != "uniform":
+                self.replay.update_priorities(batch["index"], out["td_abs"])
+        return out
+
+    def train_episode(self) -> list[dict]:
+        env, cfg = self.train_env, self.cfg
+        obs, info = env.reset(options=self.options)
+        mask = info["action_mask"]
+        B, P = env.B, env.P
+        ret = np.zeros((B, P))
+        losses, qs = [], []
+        while not env.done.all():
+            active = ~env.done
+            eps = _epsilon(cfg, self.global_step)
+            actions, _, _ = self.agent.act(obs, mask, eps, self.rngs["act"])
+            next_obs, rew, term, trunc, info = env.step(actions)
+            next_mask = info["action_mask"]
+            self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active)
+            ret += rew
+            self.global_step += 1
+            out = self._learn()
+            if out is not None:
+                losses.append(out["loss"])
+                qs.append(out["q_mean"])
+            obs, mask = next_obs, next_mask
+        rows = []
+        for b in range(B):
+            rows.append({"kind": "train", "score": float(ret[b].sum()), "steps": int(env.t[b]),
+                         "success": bool(not env.prey_alive[b].any()),
+                         "predator_return": [float(x) for x in ret[b]]})
+        self._losses = getattr(self, "_losses", []) + losses
+        self._qs = getattr(self, "_qs", []) + qs
+        return rows
+
+    def test_episodes(self) -> list[dict]:
+        env = self.test_env
+        obs, info = env.reset(options=self.options)
+        mask = info["action_mask"]
+        B = env.B
+        score = np.zeros(B)
+        parts = {r.name: np.zeros(B) for r in self.kb.rules.rewards}
+        while not env.done.all():
+            actions, _, _ = self.agent.act(obs, mask, 0.0, self.rngs["act"])
+            obs, rew, term, trunc, info = env.step(actions)
+            mask = info["action_mask"]
+            score += rew.sum(1)
+            for k, v in info["reward_parts"].items():
+                parts[k] += v.sum(1)
+        success = ~env.prey_alive.any(1)
+        return [{"kind": "test", "score": float(score[b]), "steps": int(env.t[b]), "success": bool(success[b]),
+                 "parts": {k: float(v[b]) for k, v in parts.items()}} for b in range(B)]
+
+    def run(self) -> Run:
+        cfg = self.cfg
+        bar = None
+        done_eps = self.start_epoch * cfg.episodes_per_epoch
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.epochs * cfg.episodes_per_epoch, initial=done_eps, unit="ep",
+                       desc=cfg.run_name(), dynamic_ncols=True)
+        try:
+            for epoch in range(self.start_epoch, cfg.epochs):
+                t0 = time.perf_counter()
+                step0 = self.global_step
+                self._losses, self._qs = [], []
+                train_rows = []
+                for _ in range(cfg.train_episodes):
+                    train_rows += self.train_episode()
+                    if bar:
+                        bar.update(1)
+                        sps = (self.global_step - step0) / max(1e-9, time.perf_counter() - t0)
+                        bar.set_postfix(epoch=epoch + 1, ASR=self._last_asr(), steps_s=f"{sps:,.0f}")
+                train_time = time.perf_counter() - t0
+                test_rows = self.test_episodes()
+                if bar:
+                    bar.update(cfg.test_episodes)
+                row = self._epoch_row(epoch, train_rows, test_rows, self.global_step - step0, train_time)
+                for r in train_rows + test_rows:
+                    r["epoch"] = epoch + 1
+                self.epochs.append(row)
+                self.episode_rows += train_rows + test_rows
+                self.writer.episodes(train_rows + test_rows)
+                self.writer.epoch(row, self.epochs)
+                self._checkpoint(epoch)
+                if bar:
+                    bar.set_postfix(epoch=epoch + 1, ASR=f"{row['ASR']:.0%}", steps_s=f"{row['steps_per_s']:,.0f}")
+        finally:
+            if bar:
+                bar.close()
+            self.writer.close()
+        summary = self._summary()
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=1))
+        _atomic_save({"agent": self.agent.state_dict(), "n_predators": cfg.n_predators, "shape": cfg.shape,
+                      "network": cfg.network, "config": dataclasses.asdict(cfg)}, self.dir / "model.pt")
+        return Run(self.dir, cfg, self.epochs, summary)
+
+    def _last_asr(self) -> str:
+        return f"{self.epochs[-1]['ASR']:.0%}" if self.epochs else "-"
+
+    def _epoch_row(self, epoch, train_rows, test_rows, steps, train_time) -> dict:
+        succ = [r for r in test_rows if r["success"]]
+        row = {
+            "epoch": epoch + 1,
+            "ASR": len(succ) / max(1, len(test_rows)),
+            "ASST": float(np.mean([r["score"] for r in succ])) if succ else float("nan"),
+            "ASE": float(np.mean([r["score"] for r in test_rows])) if test_rows else float("nan"),
+            "steps_to_capture": float(np.mean([r["steps"] for r in succ])) if succ else float("nan"),
+            "test_steps": float(np.mean([r["steps"] for r in test_rows])) if test_rows else float("nan"),
+            "train_score": float(np.mean([r["score"] for r in train_rows])),
+            "train_success": float(np.mean([r["success"] for r in train_rows])),
+            "loss": float(np.mean(self._losses)) if self._losses else float("nan"),
+            "q_mean": float(np.mean(self._qs)) if self._qs else float("nan"),
+            "epsilon": _epsilon(self.cfg, self.global_step),
+            "train_steps": int(steps),
+            "steps_per_s": steps / max(1e-9, train_time),
+            "predator_train_return": [float(np.mean([r["predator_return"][i] for r in train_rows]))
+                                      for i in range(self.cfg.n_predators)],
+        }
+        for k in self.kb.rules.rewards:
+            row[f"part_{k.name}"] = float(np.mean([r["parts"][k.name] for r in test_rows])) if test_rows else 0.0
+        return row
+
+    def _summary(self) -> dict:
+        tests = [r for r in self.episode_rows if r["kind"] == "test"]
+        succ = [r for r in tests if r["success"]]
+        return {
+            "run": self.cfg.run_name(), "epochs": len(self.epochs), "test_episodes": len(tests),
+            "ASR": len(succ) / max(1, len(tests)),
+            "ASST": float(np.mean([r["score"] for r in succ])) if succ else None,
+            "ASE": float(np.mean([r["score"] for r in tests])) if tests else None,
+            "steps_to_capture": float(np.mean([r["steps"] for r in succ])) if succ else None,
+            "train_steps": self.global_step,
+            "ontology_hash": self.kb.rules.ontology_hash,
+        }
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, log=print) -> Run:
+    return Trainer(cfg, resume=resume, log=log).run()
+
+
+def resume_config(name: str, runs_dir: str = "runs") -> TrainConfig:
+    p = Path(runs_dir) / name / "config.toml"
+    if not p.exists():
+        there = sorted(d.name for d in Path(runs_dir).glob("*") if (d / "config.toml").exists()) \
+            if Path(runs_dir).is_dir() else []
+        raise ConfigError(f"no run {name!r} in {runs_dir}/ to resume" +
+                          (f"; the runs there are: {', '.join(there)}" if there else ""))
+    return load_toml(p)
+
+
+def format_summary(run: Run) -> str:
+    def f(x, pct=False):
+        if x is None or (isinstance(x, float) and math.isnan(x)):
+            return "-"
+        return f"{x:.1%}" if pct else f"{x:.2f}"
+
+    lines = [f"run {run.config.run_name()} ({run.dir})", "",
+             f"{'epoch':>5} {'ASR':>7} {'ASST':>9} {'ASE':>9} {'steps':>7} {'train':>9} {'loss':>8}"]
+    for r in run.epochs:
+        lines.append(f"{r['epoch']:>5} {f(r['ASR'], True):>7} {f(r['ASST']):>9} {f(r['ASE']):>9} "
+                     f"{f(r['steps_to_capture']):>7} {f(r['train_score']):>9} {f(r['loss']):>8}")
+    s = run.summary
+    lines.append(f"{'all':>5} {f(s['ASR'], True):>7} {f(s['ASST']):>9} {f(s['ASE']):>9} {f(s['steps_to_capture']):>7}")
+    lines.append("")
+    lines.append("paper (Table III, its own reward scale): " + "; ".join(
+        f"{k}: ASR {v['ASR']:.1%}, ASST {v['ASST']}, ASE {v['ASE']}" for k, v in PAPER_TABLE_III.items()))
+    return "\n".join(lines)
+
+
+def clean_run(cfg: TrainConfig) -> None:
+    """Remove a run's directory (tests and benchmarks)."""
+    shutil.rmtree(run_dir(cfg), ignore_errors=True)
