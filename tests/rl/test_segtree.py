@@ -1,0 +1,173 @@
+"""rl.segtree.SumTree on its own: sums, vectorized search, boundaries, zero leaves, drift, stacking."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rl.segtree import SumTree
+
+
+def _ref_find(leaves, prefix):
+    """Reference search: smallest i with cumsum[i] > prefix."""
+    cs = np.cumsum(leaves)
+    return np.searchsorted(cs, prefix, side="right")
+
+
+@pytest.mark.parametrize("capacity", [1, 2, 3, 5, 8, 13, 1000, 1025])
+def test_total_and_leaves_any_capacity(capacity):
+    rng = np.random.default_rng(capacity)
+    t = SumTree(capacity)
+    v = rng.random(capacity)
+    t.update(np.arange(capacity), v)
+    assert t.total == pytest.approx(math.fsum(v), rel=1e-12)
+    np.testing.assert_array_equal(t[:], v)
+    np.testing.assert_array_equal(t[np.array([0, capacity - 1])], v[[0, capacity - 1]])
+    assert t.max == v.max() and t.leaf_max() == v.max() and len(t) == capacity
+
+
+def test_bad_arguments():
+    for cap in (0, -3, 2.5, True):
+        with pytest.raises(ValueError):
+            SumTree(cap)
+    t = SumTree(4)
+    with pytest.raises(IndexError):
+        t.update(np.array([4]), np.array([1.0]))
+    with pytest.raises(IndexError):
+        t.update(np.array([-1]), np.array([1.0]))
+    for bad in (-1.0, np.nan, np.inf):
+        with pytest.raises(ValueError):
+            t.update(np.array([0]), np.array([bad]))
+    with pytest.raises(ValueError, match="empty"):
+        t.find_prefixsum_idx(np.array([0.0]))
+    with pytest.raises(TypeError):
+        t.update(np.array([0.5]), np.array([1.0]))
+
+
+def test_find_matches_reference_search():
+    rng = np.random.default_rng(1)
+    cap = 777
+    t = SumTree(cap)
+    v = rng.random(cap) * (rng.random(cap) < 0.7)          # ~30% zeros
+    t.update(np.arange(cap), v)
+    u = rng.random(20_000) * t.total
+    got = t.find_prefixsum_idx(u)
+    ref = _ref_find(v, u)
+    # Both are exact searches up to round-off at bucket borders.
+    assert (got == ref).mean() > 0.999
+    assert (v[got] > 0).all()
+
+
+def test_duplicate_indices_last_write_wins():
+    t = SumTree(6)
+    t.update(np.array([2, 3, 2, 2]), np.array([5.0, 1.0, 7.0, 0.25]))
+    assert t[2] == 0.25 and t[3] == 1.0 and t.total == 1.25
+    s = SumTree(6, n_trees=2)
+    s.update(np.array([[1, 1], [4, 4]]), np.array([[3.0, 2.0], [0.0, 9.0]]))
+    np.testing.assert_array_equal(s.total, [2.0, 9.0])
+
+
+def test_boundary_prefixes_never_hit_zero_or_unfilled():
+    # Filled prefix [0, 5) of a capacity-10 tree (16 padded leaves) with zeros inside.
+    t = SumTree(10)
+    t.update(np.arange(5), np.array([0.0, 0.3, 0.0, 0.1, 0.0]))
+    total = t.total
+    prefixes = np.array([0.0, -1.0, total, np.nextafter(total, 0), total * 1.5, 1e300, 0.3, 0.29999999,
+                         0.4, np.nextafter(0.4, 1), np.nan])
+    idx = t.find_prefixsum_idx(prefixes)
+    assert ((idx == 1) | (idx == 3)).all(), idx
+    assert idx[2] == 3 and idx[4] == 3 and idx[1] == 1 and idx[0] == 1
+
+
+def test_many_zeros_and_tiny_values_round_off():
+    """Leaves spanning 40 orders of magnitude and mostly zeros: every draw lands on a non-zero leaf."""
+    rng = np.random.default_rng(2)
+    cap = 1 << 16
+    t = SumTree(cap)
+    v = np.zeros(cap)
+    nz = rng.choice(cap - 100, size=300, replace=False)
+    v[nz] = 10.0 ** rng.uniform(-20, 20, size=nz.size)
+    t.update(np.arange(cap), v)
+    u = np.concatenate([rng.random(100_000) * t.total, np.full(10, t.total),
+                        t.total * (1 - rng.random(1000) * 1e-15)])
+    idx, vals = t.find_prefixsum_idx(u, return_values=True)
+    assert (vals > 0).all() and (v[idx] > 0).all() and idx.max() < cap - 100
+    np.testing.assert_array_equal(vals, v[idx])
+
+
+def test_sampling_proportional_chi_square():
+    rng = np.random.default_rng(3)
+    cap = 50
+    t = SumTree(cap)
+    v = rng.random(cap) ** 2
+    v[::7] = 0.0
+    t.update(np.arange(cap), v)
+    n = 200_000
+    idx = t.sample(n, rng)
+    counts = np.bincount(idx, minlength=cap)
+    assert counts[v == 0].sum() == 0
+    nz = v > 0
+    expected = n * v[nz] / v.sum()
+    chi2 = ((counts[nz] - expected) ** 2 / expected).sum()
+    dof = nz.sum() - 1
+    # chi-square upper tail: mean dof, sd sqrt(2 dof); 5 sd is p < 1e-6 for honest sampling
+    assert chi2 < dof + 5 * math.sqrt(2 * dof), chi2
+
+
+def test_no_drift_after_millions_of_updates():
+    rng = np.random.default_rng(4)
+    cap = 100_000
+    t = SumTree(cap)
+    n_calls, k = 2_000, 1_000                              # 2,000,000 random updates
+    for _ in range(n_calls):
+        idx = rng.integers(0, cap, k)
+        scale = 10.0 ** rng.integers(-6, 6)                 # wild dynamic range stresses round-off
+        t.update(idx, rng.random(k) * scale)
+    leaves = t[:].copy()
+    exact = math.fsum(leaves)
+    assert abs(t.total - exact) <= 1e-9 * exact
+    before = t._flat.copy()
+    t.rebuild()
+    np.testing.assert_array_equal(t._flat, before)          # maintained tree == rebuilt, bit for bit
+
+
+def test_stacked_trees_independent_and_vectorized():
+    rng = np.random.default_rng(5)
+    P, cap = 3, 37
+    s = SumTree(cap, n_trees=P)
+    singles = [SumTree(cap) for _ in range(P)]
+    for _ in range(50):
+        idx = rng.integers(0, cap, (P, 8))
+        val = rng.random((P, 8)) * (rng.random((P, 8)) < 0.8)
+        s.update(idx, val)
+        for p in range(P):
+            singles[p].update(idx[p], val[p])
+    np.testing.assert_array_equal(s.total, [x.total for x in singles])
+    np.testing.assert_array_equal(s.max, [x.max for x in singles])
+    np.testing.assert_array_equal(s.leaves, np.stack([x[:] for x in singles]))
+    u = rng.random((P, 500)) * s.total[:, None]
+    got = s.find_prefixsum_idx(u)
+    for p in range(P):
+        np.testing.assert_array_equal(got[p], singles[p].find_prefixsum_idx(u[p]))
+    np.testing.assert_array_equal(s[got], np.stack([singles[p][got[p]] for p in range(P)]))
+    # broadcast (1, k): same slots of every tree
+    s.update(np.array([[0, 1]]), 2.5)
+    assert (s.leaves[:, :2] == 2.5).all()
+    # ragged writes
+    s.update_flat(np.array([0, 2, 2]), np.array([5, 6, 7]), np.array([1.0, 2.0, 3.0]))
+    assert s.leaves[0, 5] == 1.0 and s.leaves[2, 6] == 2.0 and s.leaves[2, 7] == 3.0
+    with pytest.raises(ValueError):
+        s.update(np.arange(4), np.ones(4))
+    with pytest.raises(ValueError):
+        s.find_prefixsum_idx(np.zeros(4))
+
+
+def test_running_max_only_increases_and_set_leaves():
+    t = SumTree(4)
+    t.update(np.array([0]), np.array([3.0]))
+    t.update(np.array([0]), np.array([1.0]))
+    assert t.max == 3.0 and t.leaf_max() == 1.0
+    t.set_leaves(np.array([0.5, 0.25]))
+    assert t.total == 0.75 and t.max == 0.5 and t[3] == 0.0
+    t.set_leaves(np.array([0.5, 0.25]), max_value=9.0)
+    assert t.max == 9.0
