@@ -1,0 +1,524 @@
+"""DQN agents for the pursuit game: independent DQN per predator, and the joint-policy baseline.
+
+:class:`IndependentDQN` is the paper's *independent policy*: every predator has its own
+Q-network, target network and optimizer state. They are stored stacked (every parameter has a
+leading predator dimension, :mod:`rl.networks`) so that all predators' forward and backward passes
+run as one batched computation, and one torch optimizer steps them all. That is exactly the same
+as P separate optimizers because Adam and RMSProp are elementwise: each parameter entry's update
+depends only on that entry's gradient history (the shared step counter is the same for all
+predators, who are updated together). Gradient clipping is per predator (each predator's own
+gradient norm), the loss is the sum of the predators' own mean losses (so predator i's gradient
+is the gradient of its own loss alone), and nothing couples slice i to slice j:
+``tests/rl/test_agents.py`` trains stacked and separately and gets the same parameters.
+
+:class:`JointDQN` is the contrasting baseline: one network over the joint action space ``A**P``.
+
+Batches are the replay's dict of numpy arrays with leading axes (P, b) (``rl.replay``):
+``obs`` (P,b,D) float32, ``action`` (P,b) int64, ``reward`` (P,b) float32, ``next_obs`` (P,b,D),
+``discount`` (P,b) float32 (gamma**n, or 0 if the episode terminated; the target is
+``reward + discount * max_legal Q_target(next_obs)``), ``next_mask`` (P,b,A) bool, ``weight``
+(P,b) float32 (importance-sampling weights; 1 for uniform replay), ``index`` (P,b).
+
+Deterministic on CPU: networks initialise from ``torch.Generator(seed)``, updates use no random
+numbers, exploration draws from the numpy Generator the caller passes to ``act``. The ops used are
+deterministic on CPU, so ``torch.use_deterministic_algorithms(True)`` is not needed (the test
+suite checks bit-for-bit reproducibility with and without it).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .networks import KnowledgeAttentionNet, StackedMLP, tile_agents
+from .tokens import TokenLayout
+
+__all__ = ["IndependentDQN", "JointDQN", "default_lr", "DEFAULT_LR", "MAX_JOINT_ACTIONS"]
+
+DEFAULT_LR = {"adam": 6.25e-5, "rmsprop": 5e-5}
+"""Table II of the paper: Adam 0.0000625, RMSProp 0.00005."""
+ADAM_EPS = 1.5e-4
+"""Adam's epsilon: lr 6.25e-5 is Rainbow's Adam setting, which pairs it with eps 1.5e-4."""
+RMSPROP = dict(alpha=0.95, eps=1e-6)
+"""RMSProp's decay and epsilon (the DQN-family defaults, e.g. Dopamine's)."""
+MAX_JOINT_ACTIONS = 4096
+_KINDS = ("mlp", "attention")
+
+
+def default_lr(optimizer: str) -> float:
+    """The paper's learning rate for ``optimizer`` ("adam" 6.25e-5, "rmsprop" 5e-5)."""
+    try:
+        return DEFAULT_LR[optimizer]
+    except KeyError:
+        raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {sorted(DEFAULT_LR)}") from None
+
+
+def _as(x, dtype, name, shape=None):
+    if x is None:
+        raise KeyError(f"the batch has no {name!r}")
+    a = np.asarray(x)
+    if a.dtype != dtype:
+        a = a.astype(dtype)
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"batch[{name!r}] has shape {a.shape}, expected {shape}")
+    return torch.from_numpy(np.ascontiguousarray(a))
+
+
+def _masked_argmax(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return np.where(mask, values, -np.inf).argmax(axis=-1)
+
+
+class IndependentDQN:
+    """One DQN per predator (Q-network, target network, optimizer state), stacked and batched.
+
+    Parameters
+    ----------
+    n_agents, obs_dim, n_actions: P, D, A.
+    network: "mlp" (:class:`rl.networks.StackedMLP`) or "attention"
+        (:class:`rl.networks.KnowledgeAttentionNet`).
+    layout: the :class:`rl.tokens.TokenLayout` of the observation (attention only; if omitted it
+        is the pursuit core's layout for P predators, inferred from ``obs_dim``).
+    hidden: MLP hidden sizes; for the attention network, ``hidden[0]`` is its head's width.
+    d_model, n_heads, n_layers: the attention network's width, heads and attention rounds.
+    lr: learning rate; ``None`` = :func:`default_lr` of the optimizer (Table II).
+    optimizer: "adam" (eps :data:`ADAM_EPS`) or "rmsprop" (:data:`RMSPROP`).
+    target_update: gradient steps between copies of the online networks to the targets.
+    double: Double DQN targets (online argmax among legal next actions, target evaluates).
+    grad_clip: max gradient norm, per predator (``None`` or 0: no clipping).
+    loss: "huber" (smooth L1, delta 1) or "mse".
+    seed: torch seed of the network initialisation.
+    """
+
+    kind = "IndependentDQN"
+
+    def __init__(self, n_agents: int, obs_dim: int, n_actions: int, *, network: str = "mlp",
+                 layout: TokenLayout | None = None, hidden=(64, 64), d_model: int = 32, n_heads: int = 2,
+                 n_layers: int = 1, lr: float | None = None, optimizer: str = "adam", target_update: int = 1000,
+                 double: bool = False, grad_clip: float | None = 10.0, loss: str = "huber", seed: int = 0):
+        self.n_agents, self.obs_dim, self.n_actions = int(n_agents), int(obs_dim), int(n_actions)
+        if self.n_agents < 1 or self.obs_dim < 1 or self.n_actions < 1:
+            raise ValueError(f"n_agents, obs_dim and n_actions must be positive, got "
+                             f"{n_agents}, {obs_dim}, {n_actions}")
+        if network not in _KINDS:
+            raise ValueError(f"unknown network {network!r}; choose one of {_KINDS}")
+        if loss not in ("huber", "mse"):
+            raise ValueError(f"unknown loss {loss!r}; choose 'huber' or 'mse'")
+        lr = default_lr(optimizer) if lr is None else float(lr)
+        if not lr > 0:
+            raise ValueError(f"lr must be positive, got {lr}")
+        if int(target_update) < 1:
+            raise ValueError(f"target_update must be at least 1, got {target_update}")
+        self.network_kind = network
+        self.hidden = tuple(int(h) for h in hidden)
+        self.lr, self.optimizer_name = lr, optimizer
+        self.target_update = int(target_update)
+        self.double = bool(double)
+        self.grad_clip = float(grad_clip) if grad_clip else None
+        self.loss_name = loss
+        self.seed = int(seed)
+        self.d_model, self.n_heads, self.n_layers = int(d_model), int(n_heads), int(n_layers)
+        if network == "attention":
+            if layout is None:
+                layout = self._infer_layout()
+            if layout.obs_dim != self.obs_dim:
+                raise ValueError(f"the token layout expects observations of width {layout.obs_dim}, "
+                                 f"but obs_dim is {self.obs_dim}")
+        self.layout = layout
+        self.online = self._make_network(self.n_agents)
+        self.target = copy.deepcopy(self.online)
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self._params = list(self.online.parameters())
+        self._target_params = list(self.target.parameters())
+        self.optimizer = self._make_optimizer()
+        self.updates = 0
+        self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
+
+    # ------------------------------------------------------------------ construction
+    def _infer_layout(self) -> TokenLayout:
+        return _infer_layout(self.n_agents, self.obs_dim)
+
+    def _make_network(self, n_agents):
+        g = torch.Generator()
+        g.manual_seed(self.seed)
+        if self.network_kind == "mlp":
+            return StackedMLP(n_agents, self.obs_dim, self.n_actions, self.hidden, generator=g)
+        return KnowledgeAttentionNet(n_agents, self.layout, self.n_actions, self.d_model, self.n_heads,
+                                     n_layers=self.n_layers, hidden=self.hidden[0] if self.hidden else 64,
+                                     generator=g)
+
+    def _make_optimizer(self):
+        if self.optimizer_name == "adam":
+            return torch.optim.Adam(self._params, lr=self.lr, eps=ADAM_EPS, foreach=True)
+        if self.optimizer_name == "rmsprop":
+            return torch.optim.RMSprop(self._params, lr=self.lr, foreach=True, **RMSPROP)
+        raise ValueError(f"unknown optimizer {self.optimizer_name!r}; choose one of {sorted(DEFAULT_LR)}")
+
+    @property
+    def config(self) -> dict:
+        """The constructor arguments (without ``layout``), as stored in ``state_dict``."""
+        return dict(n_agents=self.n_agents, obs_dim=self.obs_dim, n_actions=self.n_actions,
+                    network=self.network_kind, hidden=self.hidden, d_model=self.d_model, n_heads=self.n_heads,
+                    n_layers=self.n_layers, lr=self.lr, optimizer=self.optimizer_name,
+                    target_update=self.target_update, double=self.double, grad_clip=self.grad_clip,
+                    loss=self.loss_name, seed=self.seed)
+
+    @property
+    def n_entities(self) -> int | None:
+        return self.layout.n_entities if self.layout is not None else None
+
+    # ------------------------------------------------------------------ acting
+    def q_values(self, obs: np.ndarray):
+        """Q-values and attention of observations (B, P, D): (B, P, A) float32, (B, P, E) or None."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 3 or obs.shape[1:] != (self.n_agents, self.obs_dim):
+            raise ValueError(f"obs must have shape (B, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        x = torch.from_numpy(np.ascontiguousarray(obs.transpose(1, 0, 2)))
+        with torch.no_grad():
+            q, attn = self.online.q_and_attention(x)
+        q = q.numpy().transpose(1, 0, 2)
+        return q, (attn.numpy().transpose(1, 0, 2) if attn is not None else None)
+
+    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+        """Epsilon-greedy over legal actions.
+
+        obs (B, P, D) float32, mask (B, P, A) bool (legal actions). With probability ``epsilon``
+        (per predator and grid) a uniformly random legal action, else the argmax of Q over legal
+        actions (illegal ones count as -inf; ties go to the lowest index). Returns
+        ``(actions (B, P) int64, q (B, P, A) float32, attention (B, P, E) float32 or None)``;
+        ``q`` is the raw Q of every action. Raises ``ValueError`` if a row has no legal action.
+        """
+        q, attn = self.q_values(obs)
+        return _epsilon_greedy(q, mask, epsilon, rng), q, attn
+
+    # ------------------------------------------------------------------ learning
+    def _forward(self, net, x):
+        q, _ = net.q_and_attention(x)
+        return q
+
+    def update(self, batch: dict) -> dict:
+        """One gradient step of every predator on its rows of ``batch`` (module docstring).
+
+        Target ``y = reward + discount * V(next)``, with ``V(next)`` the target network's max over
+        legal next actions (``next_mask``), or with ``double`` the target network's value of the
+        online network's legal argmax; a next state without any legal action has ``V = 0``. Loss
+        per predator: mean over its rows of ``weight * huber(Q(obs, action) - y)``. Returns
+        ``{"loss": float (mean over predators), "td_abs": (P, b) float32 |y - Q|, "q_mean": float}``.
+        The target networks are synced every ``target_update`` calls.
+        """
+        P, D, A = self.n_agents, self.obs_dim, self.n_actions
+        obs = _as(batch.get("obs"), np.float32, "obs")
+        if obs.dim() != 3 or obs.shape[0] != P or obs.shape[2] != D:
+            raise ValueError(f"batch['obs'] has shape {tuple(obs.shape)}, expected ({P}, b, {D})")
+        b = obs.shape[1]
+        action = _as(batch.get("action"), np.int64, "action", (P, b))
+        reward = _as(batch.get("reward"), np.float32, "reward", (P, b))
+        next_obs = _as(batch.get("next_obs"), np.float32, "next_obs", (P, b, D))
+        discount = _as(batch.get("discount"), np.float32, "discount", (P, b))
+        next_mask = _as(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A))
+        weight = batch.get("weight")
+        weight = _as(weight, np.float32, "weight", (P, b)) if weight is not None else None
+        if int(action.min()) < 0 or int(action.max()) >= A:
+            raise ValueError(f"batch['action'] must be in [0, {A}), got [{int(action.min())}, {int(action.max())}]")
+
+        with torch.no_grad():
+            next_q = self._forward(self.target, next_obs)
+            neg_inf = torch.tensor(float("-inf"))
+            if self.double:
+                online_next = self._forward(self.online, next_obs).masked_fill(~next_mask, float("-inf"))
+                best = online_next.argmax(dim=-1, keepdim=True)
+                next_v = next_q.gather(-1, best).squeeze(-1)
+            else:
+                next_v = torch.where(next_mask, next_q, neg_inf).amax(dim=-1)
+            next_v = torch.where(next_mask.any(dim=-1), next_v, torch.zeros(()))
+            target = reward + discount * next_v
+
+        q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)   # (P, b)
+        per_sample = self._loss_fn(q, target, reduction="none")
+        if weight is not None:
+            per_sample = per_sample * weight
+        per_agent = per_sample.mean(dim=1)            # (P,): each predator's own loss
+        self.optimizer.zero_grad(set_to_none=False)
+        per_agent.sum().backward()                     # grad of slice i = grad of predator i's loss
+        if self.grad_clip:
+            self._clip_per_agent(self.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.target_update == 0:
+            self.sync_target()
+        td = (target - q.detach()).abs()
+        return {"loss": float(per_agent.detach().mean()), "td_abs": td.numpy(), "q_mean": float(q.detach().mean())}
+
+    def _clip_per_agent(self, max_norm: float):
+        """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter)."""
+        P = self.n_agents
+        grads = [p.grad for p in self._params]
+        sq = torch.stack([g.reshape(P, -1).square().sum(dim=1) for g in grads]).sum(dim=0)
+        coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+        for g in grads:
+            g.mul_(coef.view((P,) + (1,) * (g.dim() - 1)))
+
+    def sync_target(self):
+        """Copy the online networks' parameters to the target networks."""
+        with torch.no_grad():
+            torch._foreach_copy_(self._target_params, self._params)
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        """Everything needed to resume: config, online/target networks, optimizer state, update count."""
+        return {"kind": self.kind, "config": self.config, "online": _clone(self.online.state_dict()),
+                "target": _clone(self.target.state_dict()), "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+                "updates": self.updates}
+
+    def load_state_dict(self, state: dict):
+        """Restore a :meth:`state_dict` of an agent with the same shapes (predators, obs, actions, network)."""
+        if state.get("kind") != self.kind:
+            raise ValueError(f"this is a {self.kind} state dict? got kind {state.get('kind')!r}")
+        cfg = state["config"]
+        for key in ("n_agents", "obs_dim", "n_actions", "network", "hidden", "d_model", "n_heads", "n_layers",
+                    "optimizer"):
+            mine = self.config[key]
+            theirs = tuple(cfg[key]) if isinstance(mine, tuple) else cfg[key]
+            if theirs != mine:
+                raise ValueError(f"cannot load: the saved agent has {key}={cfg[key]!r}, this one {mine!r}"
+                                 + ("; use load_transfer() for another task" if key in ("n_agents", "obs_dim") else ""))
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])
+
+    def load_transfer(self, state_dict: dict, n_agents_src: int | None = None):
+        """Start this task from a model trained on another (grid size, number of predators or prey).
+
+        ``state_dict`` is an agent :meth:`state_dict` (or a bare stacked network state dict) of
+        ``n_agents_src`` predators; predator i takes the weights of source predator
+        ``i % n_agents_src``. Online and target networks both get them; the optimizer state and the
+        update counter start fresh. The attention network transfers between any tasks; the MLP only
+        between tasks with the same observation width (its input layer depends on the number of
+        predators and prey) — otherwise a ``ValueError`` says to use ``network="attention"``.
+        """
+        if "online" in state_dict:
+            cfg = state_dict.get("config", {})
+            if cfg.get("network", self.network_kind) != self.network_kind:
+                raise ValueError(f"cannot transfer a {cfg['network']!r} network into a {self.network_kind!r} one")
+            if self.network_kind == "mlp" and cfg.get("obs_dim", self.obs_dim) != self.obs_dim:
+                raise ValueError(self._mlp_transfer_error(cfg["obs_dim"]))
+            if n_agents_src is None:
+                n_agents_src = cfg.get("n_agents")
+            src = state_dict["online"]
+        else:
+            src = state_dict
+        if n_agents_src is None:
+            n_agents_src = next(iter(src.values())).shape[0]
+        n_src = int(n_agents_src)
+        mine = self.online.state_dict()
+        if set(src) != set(mine):
+            raise ValueError(f"cannot transfer: parameter names differ ({sorted(set(src) ^ set(mine))}); "
+                             f"is the source a {self.network_kind!r} network?")
+        for name, t in src.items():
+            if t.shape[1:] != mine[name].shape[1:]:
+                if self.network_kind == "mlp" and name == "weight0":
+                    raise ValueError(self._mlp_transfer_error(t.shape[1]))
+                raise ValueError(f"cannot transfer: parameter {name!r} has per-agent shape {tuple(t.shape[1:])} in "
+                                 f"the source, {tuple(mine[name].shape[1:])} here (different hidden sizes, "
+                                 f"d_model, heads or actions)")
+        tiled = tile_agents(src, n_src, self.n_agents)
+        self.online.load_state_dict(tiled)
+        self.target.load_state_dict(tiled)
+        self.optimizer = self._make_optimizer()
+        self.updates = 0
+
+    def _mlp_transfer_error(self, src_dim):
+        return (f"cannot transfer an MLP trained on observations of width {src_dim} to width {self.obs_dim}: "
+                f"the MLP's input layer depends on the number of predators and prey; "
+                f"use network='attention', whose weights fit any task")
+
+
+def _epsilon_greedy(q, mask, epsilon, rng):
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != q.shape:
+        raise ValueError(f"mask must have shape {q.shape}, got {mask.shape}")
+    legal_any = mask.any(axis=-1)
+    if not legal_any.all():
+        where = np.argwhere(~legal_any)[0]
+        raise ValueError(f"no legal action for grid {where[0]}, agent {where[1]}")
+    actions = _masked_argmax(q, mask)
+    if epsilon > 0:
+        explore = rng.random(actions.shape) < epsilon
+        if explore.any():
+            u = np.where(mask, rng.random(q.shape), -1.0)
+            actions = np.where(explore, u.argmax(axis=-1), actions)
+    return actions.astype(np.int64)
+
+
+def _clone(sd):
+    return {k: v.detach().clone() for k, v in sd.items()}
+
+
+class JointDQN:
+    """The joint-policy baseline: one DQN over the joint action space ``A**P`` (paper IV.B).
+
+    The network sees predator 0's observation (which locates everyone) and outputs one Q-value per
+    joint action; joint index ``j = sum_p a_p * A**(P-1-p)`` (predator 0 most significant, the
+    order of ``itertools.product``; :meth:`encode` / :meth:`decode`). A joint action is legal when
+    every predator's part is (the product of the per-agent masks, :meth:`joint_mask`). Raises
+    ``ValueError`` when ``A**P`` exceeds :data:`MAX_JOINT_ACTIONS` (4096).
+
+    ``update`` takes either batch form:
+
+    - the per-agent replay batch (leading axes (P, b), the same transitions in every row, as with
+      uniform shared sampling; if ``index`` differs between rows it raises): it uses predator 0's
+      ``obs``/``next_obs``, the agents' actions encoded, the *team reward* (sum of the agents'
+      rewards), predator 0's ``discount`` and ``weight``, and the joint ``next_mask``; ``td_abs``
+      comes back (P, b), the joint TD error repeated for every predator;
+    - a joint batch (leading axis 1: ``action`` joint indices (1, b), ``reward`` the team reward,
+      ``next_mask`` (1, b, A**P)), as a single-agent replay of joint transitions stores it;
+      ``td_abs`` comes back (1, b).
+
+    Other arguments as :class:`IndependentDQN`; ``act`` returns per-predator actions (decoded) and,
+    as ``q``, the max-marginals ``q[b, p, a] = max over joint actions with a_p = a of Q``.
+    """
+
+    kind = "JointDQN"
+
+    def __init__(self, n_agents: int, obs_dim: int, n_actions: int, *, network: str = "mlp",
+                 layout: TokenLayout | None = None, hidden=(64, 64), lr: float | None = None, optimizer: str = "adam",
+                 target_update: int = 1000, double: bool = False, grad_clip: float | None = 10.0,
+                 loss: str = "huber", seed: int = 0, **network_kwargs):
+        self.n_agents, self.obs_dim, self.n_actions = int(n_agents), int(obs_dim), int(n_actions)
+        if self.n_agents < 1 or self.n_actions < 1:
+            raise ValueError(f"n_agents and n_actions must be positive, got {n_agents}, {n_actions}")
+        J = self.n_actions ** self.n_agents
+        if J > MAX_JOINT_ACTIONS:
+            raise ValueError(f"the joint action space of {self.n_agents} predators with {self.n_actions} actions has "
+                             f"{self.n_actions}**{self.n_agents} = {J} actions, more than {MAX_JOINT_ACTIONS}: "
+                             f"use IndependentDQN (the independent policy) for this many predators")
+        self.n_joint = J
+        if network == "attention" and layout is None:
+            layout = _infer_layout(self.n_agents, self.obs_dim)
+        self.core = IndependentDQN(1, obs_dim, J, network=network, layout=layout, hidden=hidden, lr=lr,
+                                   optimizer=optimizer, target_update=target_update, double=double,
+                                   grad_clip=grad_clip, loss=loss, seed=seed, **network_kwargs)
+        self.table = np.stack(np.unravel_index(np.arange(J), (self.n_actions,) * self.n_agents), axis=-1)  # (J, P)
+        self.radix = self.n_actions ** np.arange(self.n_agents - 1, -1, -1, dtype=np.int64)             # (P,)
+
+    # ------------------------------------------------------------------ joint actions
+    def encode(self, actions) -> np.ndarray:
+        """Per-agent actions (..., P) -> joint indices (...)."""
+        actions = np.asarray(actions, dtype=np.int64)
+        if actions.shape[-1:] != (self.n_agents,):
+            raise ValueError(f"actions must end in an axis of {self.n_agents} predators, got {actions.shape}")
+        return actions @ self.radix
+
+    def decode(self, joint) -> np.ndarray:
+        """Joint indices (...) -> per-agent actions (..., P)."""
+        return self.table[np.asarray(joint, dtype=np.int64)]
+
+    def joint_mask(self, mask) -> np.ndarray:
+        """Per-agent legal masks (..., P, A) -> joint legal mask (..., A**P) (all parts legal)."""
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape[-2:] != (self.n_agents, self.n_actions):
+            raise ValueError(f"mask must end in ({self.n_agents}, {self.n_actions}), got {mask.shape}")
+        parts = mask[..., np.arange(self.n_agents), self.table]          # (..., J, P)
+        return parts.all(axis=-1)
+
+    # ------------------------------------------------------------------ acting
+    @property
+    def lr(self):
+        return self.core.lr
+
+    @property
+    def updates(self):
+        return self.core.updates
+
+    @property
+    def online(self):
+        return self.core.online
+
+    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+        """Epsilon-greedy over legal joint actions; obs (B, P, D), mask (B, P, A).
+
+        Returns ``(actions (B, P) int64, q (B, P, A) max-marginals, attention (B, P, E) or None)``
+        (the attention, of the one network, is repeated for every predator).
+        """
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 3 or obs.shape[1:] != (self.n_agents, self.obs_dim):
+            raise ValueError(f"obs must have shape (B, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        B = obs.shape[0]
+        jm = self.joint_mask(mask)[:, None]                  # (B, 1, J)
+        qj, attn = self.core.q_values(obs[:, :1])            # (B, 1, J)
+        joint = _epsilon_greedy(qj, jm, epsilon, rng)[:, 0]  # uniform over legal joint actions when exploring
+        grid = qj[:, 0].reshape((B,) + (self.n_actions,) * self.n_agents)
+        marg = np.stack([grid.max(axis=tuple(ax for ax in range(1, self.n_agents + 1) if ax != p + 1))
+                         for p in range(self.n_agents)], axis=1)
+        if attn is not None:
+            attn = np.repeat(attn, self.n_agents, axis=1)
+        return self.decode(joint), marg.astype(np.float32), attn
+
+    # ------------------------------------------------------------------ learning
+    def joint_batch(self, batch: dict) -> dict:
+        """The single-network batch (leading axis 1) of a per-agent (P, b) or joint (1, b) batch."""
+        P, J = self.n_agents, self.n_joint
+        next_mask = np.asarray(batch["next_mask"])
+        if next_mask.shape[0] == 1 and next_mask.shape[-1] == J:
+            return batch                                          # already joint
+        if next_mask.ndim != 3 or next_mask.shape[0] != P or next_mask.shape[-1] != self.n_actions:
+            raise ValueError(f"batch['next_mask'] has shape {next_mask.shape}: expected a per-agent batch "
+                             f"({P}, b, {self.n_actions}) or a joint batch (1, b, {J})")
+        if "index" in batch:
+            index = np.asarray(batch["index"])
+            if index.ndim == 2 and not (index == index[:1]).all():
+                raise ValueError("JointDQN needs the same transitions in every predator's rows (batch['index'] "
+                                 "differs between predators): sample the replay with shared indices")
+        out = {"obs": np.asarray(batch["obs"])[:1],
+               "action": self.encode(np.asarray(batch["action"]).T)[None],
+               "reward": np.asarray(batch["reward"], dtype=np.float32).sum(axis=0, keepdims=True),
+               "next_obs": np.asarray(batch["next_obs"])[:1],
+               "discount": np.asarray(batch["discount"])[:1],
+               "next_mask": self.joint_mask(next_mask.transpose(1, 0, 2))[None]}
+        if batch.get("weight") is not None:
+            out["weight"] = np.asarray(batch["weight"])[:1]
+        return out
+
+    def update(self, batch: dict) -> dict:
+        """One gradient step on the team transition (see the class docstring for the batch forms)."""
+        jb = self.joint_batch(batch)
+        out = self.core.update(jb)
+        if jb is not batch:
+            out["td_abs"] = np.repeat(out["td_abs"], self.n_agents, axis=0)
+        return out
+
+    def sync_target(self):
+        self.core.sync_target()
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        return {"kind": self.kind, "n_agents": self.n_agents, "n_actions": self.n_actions,
+                "core": self.core.state_dict()}
+
+    def load_state_dict(self, state: dict):
+        if state.get("kind") != self.kind:
+            raise ValueError(f"this is a {self.kind} state dict? got kind {state.get('kind')!r}")
+        if (state["n_agents"], state["n_actions"]) != (self.n_agents, self.n_actions):
+            raise ValueError(f"cannot load: the saved joint agent has {state['n_agents']} predators x "
+                             f"{state['n_actions']} actions, this one {self.n_agents} x {self.n_actions}")
+        self.core.load_state_dict(state["core"])
+
+    def load_transfer(self, state_dict: dict, n_agents_src: int | None = None):
+        """Transfer needs the same joint action space (same predators and actions): a plain load."""
+        n_src = state_dict.get("n_agents", n_agents_src)
+        if n_src != self.n_agents:
+            raise ValueError(f"a joint-policy network cannot move from {n_src} to {self.n_agents} predators (its "
+                             f"output is the joint action space); use IndependentDQN with network='attention'")
+        self.core.load_transfer(state_dict["core"], 1)
+
+
+def _infer_layout(n_agents, obs_dim):
+    rest = obs_dim - 2 - 2 * (n_agents - 1)
+    if rest < 0 or rest % 3:
+        raise ValueError(f"cannot infer the token layout of obs_dim={obs_dim} for {n_agents} predators; "
+                         f"pass layout=TokenLayout.from_obs_layout(core.obs_layout)")
+    return TokenLayout.for_task(n_agents, rest // 3)
