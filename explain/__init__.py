@@ -1,0 +1,1 @@
+"""explain: decisions read from recorded runs, rendered as paths through the ontologies."""
