@@ -1,0 +1,445 @@
+"""Replay for all predators at once: uniform (UER), prioritized (PER) and augmented PER (aPER).
+
+:class:`MultiAgentReplay` keeps every predator's ring buffer in ONE stacked structure, so one
+call adds B parallel grids' transitions for all predators, one call samples every predator's
+batch and one call updates every predator's priorities. Prioritization is a thin layer over the
+plain stacked buffer (the model is Tianshou's ``data/buffer/prio.py``): a stacked
+:class:`rl.segtree.SumTree` holds one tree per predator, searched and updated for all predators in
+one vectorized descent.
+
+Storage
+-------
+numpy arrays of shape ``(S, C, ...)`` (obs and next_obs float32, action int64, reward and
+discount float32, next_mask and guided bool). Without sharing ``S = n_agents`` and ``C =
+capacity``: predator ``p``'s ring is row ``p``; all rings advance together (every stored row
+holds one transition of every predator). The arrays are allocated once with ``np.zeros``, whose
+pages the OS commits only when written, so a large, mostly empty buffer costs little memory; and
+:meth:`MultiAgentReplay.state_dict` saves only the filled part.
+
+Knowledge sharing (``shared=True``): ONE pooled ring of ``n_agents * capacity`` rows (``S = 1``,
+the same memory and the same time span as the separate buffers) receives every predator's
+transitions, and every predator samples its batch from the whole pool. The pooled observations
+are agent-centric (each is the observation of the predator that lived it), so they are valid
+inputs for any predator's network. Each predator still has its own priorities over the pool
+(its own tree: the TD error depends on whose network evaluates the transition); a new pooled
+transition enters every predator's tree at that predator's current maximum priority.
+
+Prioritization (Schaul et al. 2016, proportional variant)
+-------------------------------------------------------
+``P(i) = p_i**omega / sum_k p_k**omega`` with ``p_i = |delta_i| + eps``; the trees store
+``p_i**omega``. Importance-sampling weights ``w_i = (N * P(i))**(-beta)`` are normalised by the
+**maximum weight within the sampled batch** of that predator (as in most implementations:
+OpenAI baselines, cpprb), so ``max(w) == 1`` in every predator's batch; ``N`` is the filled size.
+``beta`` goes linearly from ``beta_start`` to ``beta_end`` over ``beta_steps`` calls of
+:meth:`~MultiAgentReplay.sample` (the first call uses ``beta_start``), unless fixed with
+``sample(..., beta=)`` or driven by :meth:`~MultiAgentReplay.set_progress`. Draws are i.i.d.
+with replacement (no stratification). New transitions enter at the current maximum priority,
+a running maximum (starting at 1) of the unboosted ``p**omega`` values seen so far, per predator.
+
+aPER (``kind="aper"``): the person's guidance raises the priority of guided transitions. A
+transition stored with ``guided=True`` enters at ``max priority * guidance_boost`` and each
+priority update stores ``(|delta| + eps)**omega * guidance_boost`` for it (the running maximum
+stays unboosted, so boosts never compound). :meth:`~MultiAgentReplay.boost` multiplies the
+priorities of given stored transitions directly (with ``mark_guided=True`` it also flags them
+guided, so later priority updates keep the boost).
+
+n-step returns (``n_step > 1``)
+-------------------------------
+Each grid keeps a window of its last ``n`` steps. A stored transition is ``(obs_t, action_t,
+R = sum_k gamma**k r_{t+k}, next_obs/next_mask after n steps, discount = gamma**n)``. When a
+grid's episode ends (any ``done`` for that grid, or ``episode_end``, which also covers
+truncation at the step limit) its window is flushed: every pending start yields a shorter
+transition with ``discount = gamma**n_actual``, or ``0.0`` for predators whose ``done``
+(terminated) is set. A truncated transition still bootstraps: pass the true final observation
+as ``next_obs`` (not the reset observation). With ``n_step == 1``: ``discount =
+gamma * (1 - done)``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from .segtree import SumTree
+
+__all__ = ["MultiAgentReplay"]
+
+KINDS = ("uniform", "per", "aper")
+
+_FIELDS = ("obs", "action", "reward", "next_obs", "discount", "next_mask", "guided")
+
+
+class MultiAgentReplay:
+    """Stacked replay of ``n_agents`` predators; see the module docstring for the semantics.
+
+    Sampled batches are dicts of numpy arrays with leading axes ``(n_agents, batch)``: ``obs``
+    (P,B,D) float32, ``action`` (P,B) int64, ``reward`` (P,B) float32, ``next_obs`` (P,B,D)
+    float32, ``discount`` (P,B) float32, ``next_mask`` (P,B,A) bool, ``guided`` (P,B) bool,
+    ``index`` (P,B) int64 (slot in that predator's ring, or in the pool when shared; pass it back
+    to :meth:`update_priorities`) and ``weight`` (P,B) float32 importance-sampling weights (1 for
+    uniform replay).
+    """
+
+    def __init__(self, n_agents: int, capacity: int, obs_dim: int, n_actions: int, *,
+                 kind: str = "per", omega: float = 0.5, beta_start: float = 0.4, beta_end: float = 1.0,
+                 beta_steps: int = 100_000, eps: float = 1e-6, guidance_boost: float = 2.0,
+                 n_step: int = 1, gamma: float = 0.95, shared: bool = False, seed=None):
+        for name, v in (("n_agents", n_agents), ("capacity", capacity), ("obs_dim", obs_dim),
+                        ("n_actions", n_actions), ("beta_steps", beta_steps), ("n_step", n_step)):
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if not omega >= 0:
+            raise ValueError(f"omega must be >= 0, got {omega!r}")
+        if not eps > 0:
+            raise ValueError(f"eps must be > 0, got {eps!r}")
+        if not guidance_boost > 0:
+            raise ValueError(f"guidance_boost must be > 0, got {guidance_boost!r}")
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        self.n_agents = P = int(n_agents)
+        self.capacity = int(capacity)
+        self.obs_dim = D = int(obs_dim)
+        self.n_actions = A = int(n_actions)
+        self.kind = kind
+        self.omega = float(omega)
+        self.beta_start = float(beta_start)
+        self.beta_end = float(beta_end)
+        self.beta_steps = int(beta_steps)
+        self.eps = float(eps)
+        self.guidance_boost = float(guidance_boost)
+        self.n_step = int(n_step)
+        self.gamma = float(gamma)
+        self.shared = bool(shared)
+
+        S = 1 if self.shared else P
+        C = self.capacity * P if self.shared else self.capacity
+        self._S, self._C = S, C
+        self._obs = np.zeros((S, C, D), np.float32)
+        self._next_obs = np.zeros((S, C, D), np.float32)
+        self._action = np.zeros((S, C), np.int64)
+        self._reward = np.zeros((S, C), np.float32)
+        self._discount = np.zeros((S, C), np.float32)
+        self._next_mask = np.zeros((S, C, A), bool)
+        self._guided = np.zeros((S, C), bool)
+        # flat row of predator p's slot i is _row0[p] + i (its own ring, or the pool)
+        self._row0 = (np.zeros(P, np.int64) if self.shared else np.arange(P, dtype=np.int64) * C)[:, None]
+        self._ptr = 0
+        self._size = 0
+        self._tree = None if kind == "uniform" else SumTree(C, n_trees=P)
+        self._max_prio = np.ones(P, np.float64)        # running max of unboosted p**omega, per predator
+        self._rng = np.random.default_rng(seed)
+        self._sample_calls = 0
+        self._progress = None
+        self._gpow = self.gamma ** np.arange(self.n_step + 1)
+        self._win = None                                # n-step windows, allocated at the first add
+        self._wlen = None
+        self._t = 0
+
+    # ------------------------------------------------------------------ info
+    def __len__(self) -> int:
+        """Filled size of each predator's ring (of the pool when shared)."""
+        return self._size
+
+    @property
+    def slots(self) -> int:
+        """Ring length: ``capacity``, or ``n_agents * capacity`` for the shared pool."""
+        return self._C
+
+    @property
+    def beta(self) -> float:
+        """The importance-sampling exponent the next :meth:`sample` will use."""
+        frac = self._progress if self._progress is not None else min(1.0, self._sample_calls / self.beta_steps)
+        return self.beta_start + (self.beta_end - self.beta_start) * frac
+
+    def set_progress(self, fraction: float | None) -> None:
+        """Anneal beta by training progress in [0, 1] instead of by sample calls (None: by calls)."""
+        self._progress = None if fraction is None else min(1.0, max(0.0, float(fraction)))
+
+    @property
+    def priorities(self) -> np.ndarray | None:
+        """Stored priorities ``(n_agents, slots)`` (``p**omega``, boosts included), read-only."""
+        return None if self._tree is None else self._tree.leaves
+
+    @property
+    def max_priority(self) -> np.ndarray:
+        return self._max_prio.copy()
+
+    # ------------------------------------------------------------------ add
+    def add(self, obs, action, reward, next_obs, done, next_mask, guided=None, episode_end=None) -> None:
+        """Store one step of ``B`` parallel grids for every predator.
+
+        obs, next_obs (B,P,D); action, reward (B,P); done (B,) or (B,P) bool = terminated (not
+        truncated); next_mask (B,P,A) bool (legal actions at next_obs); guided (B,P) bool or
+        None; episode_end (B,) bool or None (the grid's episode ends here for any reason, e.g.
+        the step limit; only matters for n-step windows).
+        """
+        P, D, A = self.n_agents, self.obs_dim, self.n_actions
+        obs = np.asarray(obs, np.float32)
+        if obs.ndim != 3 or obs.shape[1:] != (P, D):
+            raise ValueError(f"obs must have shape (B, {P}, {D}), got {obs.shape}")
+        B = obs.shape[0]
+        action = np.asarray(action)
+        if action.dtype.kind not in "iu":
+            if action.size and not np.array_equal(action, np.round(action)):
+                raise ValueError("action must hold integers")
+        action = action.astype(np.int64, copy=False)
+        reward = np.asarray(reward, np.float64)
+        next_obs = np.asarray(next_obs, np.float32)
+        done = np.asarray(done, bool)
+        if done.shape == (B,):
+            done = np.broadcast_to(done[:, None], (B, P))
+        next_mask = np.asarray(next_mask, bool)
+        guided = np.zeros((B, P), bool) if guided is None else np.asarray(guided, bool)
+        episode_end = np.zeros(B, bool) if episode_end is None else np.asarray(episode_end, bool)
+        for name, arr, shape in (("action", action, (B, P)), ("reward", reward, (B, P)),
+                                 ("next_obs", next_obs, (B, P, D)), ("done", done, (B, P)),
+                                 ("next_mask", next_mask, (B, P, A)), ("guided", guided, (B, P)),
+                                 ("episode_end", episode_end, (B,))):
+            if arr.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+        if action.size and (action.min() < 0 or action.max() >= A):
+            raise ValueError(f"action out of range [0, {A})")
+        if not np.isfinite(reward).all():
+            raise ValueError("reward must be finite")
+        if self.n_step == 1:
+            discount = self.gamma * (1.0 - done)
+            self._store(obs, action, reward, next_obs, discount, next_mask, guided)
+        else:
+            self._add_nstep(obs, action, reward, next_obs, done, next_mask, guided, episode_end)
+
+    def _add_nstep(self, obs, action, reward, next_obs, done, next_mask, guided, episode_end):
+        n, B = self.n_step, obs.shape[0]
+        if self._win is None or self._win["obs"].shape[1] != B:
+            if self._wlen is not None and self._wlen.any():
+                raise ValueError(f"the number of grids changed from {self._win['obs'].shape[1]} to {B} "
+                                 "while n-step windows hold unfinished episodes")
+            P, D, A = self.n_agents, self.obs_dim, self.n_actions
+            self._win = {"obs": np.zeros((n, B, P, D), np.float32), "action": np.zeros((n, B, P), np.int64),
+                         "reward": np.zeros((n, B, P), np.float64), "guided": np.zeros((n, B, P), bool)}
+            self._wlen = np.zeros(B, np.int64)
+        w, t = self._win, self._t
+        slot = t % n
+        w["obs"][slot], w["action"][slot], w["reward"][slot], w["guided"][slot] = obs, action, reward, guided
+        wlen = np.minimum(self._wlen + 1, n)
+        end = done.any(axis=1) | episode_end
+        fb = np.flatnonzero((wlen == n) & ~end)           # full window: emit its oldest start
+        eb = np.flatnonzero(end)                           # episode over: emit every pending start
+        ecount = wlen[eb]
+        eb_rep = np.repeat(eb, ecount)
+        ej = np.arange(eb_rep.size) - np.repeat(np.cumsum(ecount) - ecount, ecount)
+        b = np.concatenate([fb, eb_rep])
+        j = np.concatenate([np.zeros(fb.size, np.int64), ej])
+        length = wlen[b] - j
+        start = (t - wlen[b] + 1 + j) % n
+        ret = np.zeros((b.size, self.n_agents), np.float64)
+        for k in range(n):
+            ret += (self._gpow[k] * (k < length))[:, None] * w["reward"][(start + k) % n, b]
+        discount = self._gpow[length][:, None] * (1.0 - done[b])
+        wlen[eb] = 0
+        self._wlen = wlen
+        self._t = t + 1
+        self._store(w["obs"][start, b], w["action"][start, b], ret, next_obs[b], discount, next_mask[b],
+                    w["guided"][start, b])
+
+    def _store(self, obs, action, reward, next_obs, discount, next_mask, guided):
+        """Write m rows (arrays with leading axes (m, P)) into the ring(s) and the trees."""
+        m = obs.shape[0]
+        if m == 0:
+            return
+        C = self._C
+        if self.shared:                                 # (m, P, ...) -> pooled rows (m*P, ...)
+            data = [x.reshape((m * self.n_agents,) + x.shape[2:]) for x in
+                    (obs, action, reward, next_obs, discount, next_mask, guided)]
+            rows = m * self.n_agents
+        else:                                           # (m, P, ...) -> (P, m, ...)
+            data = [np.swapaxes(x, 0, 1) for x in (obs, action, reward, next_obs, discount, next_mask, guided)]
+            rows = m
+        if rows > C:                                    # more rows than the ring holds: keep the newest
+            data = [x[-C:] if self.shared else x[:, -C:] for x in data]
+            self._ptr = (self._ptr + rows - C) % C
+            rows = C
+        pos = (self._ptr + np.arange(rows)) % C
+        stores = (self._obs, self._action, self._reward, self._next_obs, self._discount,
+                  self._next_mask, self._guided)
+        for arr, x in zip(stores, data):
+            if self.shared:
+                arr[0, pos] = x
+            else:
+                arr[:, pos] = x
+        self._ptr = (self._ptr + rows) % C
+        self._size = min(self._size + rows, C)
+        if self._tree is not None:
+            g = data[-1]                                # (rows,) pooled or (P, rows)
+            prio = np.broadcast_to(self._max_prio[:, None], (self.n_agents, rows))
+            if self.kind == "aper":
+                prio = prio * np.where(g, self.guidance_boost, 1.0)
+            self._tree.update(pos[None, :], prio)
+
+    # ------------------------------------------------------------------ sample
+    def sample(self, batch_size: int, beta: float | None = None) -> dict:
+        """Sample ``batch_size`` transitions for every predator (i.i.d., with replacement)."""
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        batch_size = int(batch_size)
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        P = self.n_agents
+        if self._tree is None:
+            index = self._rng.integers(0, self._size, (P, batch_size))
+            weight = np.ones((P, batch_size), np.float32)
+        else:
+            b = self.beta if beta is None else float(beta)
+            tree = self._tree
+            total = tree._flat[tree._roots][:, None]
+            index, prio = tree.find_prefixsum_idx(self._rng.random((P, batch_size)) * total, return_values=True)
+            # w_i / max_j w_j = (N P(i))^-b / (N min_j P(j))^-b = (min_j p_j / p_i)^b
+            weight = (prio.min(axis=1, keepdims=True) / prio) ** b
+            weight = weight.astype(np.float32)
+        self._sample_calls += 1
+        out = self._gather(index)
+        out["index"] = index
+        out["weight"] = weight
+        return out
+
+    def _gather(self, index: np.ndarray) -> dict:
+        row = self._row0 + index
+        S, C, D, A = self._S, self._C, self.obs_dim, self.n_actions
+        return {
+            "obs": self._obs.reshape(S * C, D).take(row, axis=0),
+            "action": self._action.reshape(S * C).take(row),
+            "reward": self._reward.reshape(S * C).take(row),
+            "next_obs": self._next_obs.reshape(S * C, D).take(row, axis=0),
+            "discount": self._discount.reshape(S * C).take(row),
+            "next_mask": self._next_mask.reshape(S * C, A).take(row, axis=0),
+            "guided": self._guided.reshape(S * C).take(row),
+        }
+
+    def get(self, index) -> dict:
+        """The stored transitions at ``index`` (P, k) (no priorities, no RNG use)."""
+        index = self._check_index(np.asarray(index))
+        return self._gather(index)
+
+    # ------------------------------------------------------------------ priorities
+    def _check_index(self, index: np.ndarray) -> np.ndarray:
+        if index.ndim != 2 or index.shape[0] != self.n_agents:
+            raise ValueError(f"index must have shape ({self.n_agents}, k), got {index.shape}")
+        if index.dtype.kind not in "iu":
+            raise TypeError(f"index must be integers, got dtype {index.dtype}")
+        if index.size and (index.min() < 0 or index.max() >= self._size):
+            raise IndexError(f"index out of the filled range [0, {self._size})")
+        return index
+
+    def update_priorities(self, index, td_abs) -> None:
+        """Set priorities from absolute TD errors: ``(|td| + eps)**omega`` (x guidance_boost for
+        guided transitions in aPER). ``index`` and ``td_abs`` are (P, k). No-op for uniform replay
+        (shapes are still checked)."""
+        index = self._check_index(np.asarray(index))
+        td = np.asarray(td_abs, np.float64)
+        if td.shape != index.shape:
+            raise ValueError(f"td_abs must have shape {index.shape}, got {td.shape}")
+        if self._tree is None:
+            return
+        prio = (np.abs(td) + self.eps) ** self.omega
+        if index.shape[1]:
+            np.maximum(self._max_prio, prio.max(axis=1), out=self._max_prio)
+        if self.kind == "aper":
+            g = self._guided.reshape(-1).take(self._row0 + index)
+            prio = np.where(g, prio * self.guidance_boost, prio)
+        self._tree.update(index, prio)
+
+    def boost(self, index, factor: float, mark_guided: bool = False) -> None:
+        """Multiply the priorities of stored transitions by ``factor`` (> 0).
+
+        ``index``: (P, k) array (row p = slots of predator p's tree) or a length-P sequence of 1-D
+        arrays (ragged). Repeated slots are boosted once. The multiplier holds until that
+        transition's next :meth:`update_priorities`, which recomputes it from |delta|; with
+        ``mark_guided=True`` the transitions are also flagged guided, so in aPER later updates keep
+        the ``guidance_boost`` (in shared mode the flag is on the pooled row, for every predator).
+        """
+        if self._tree is None:
+            raise ValueError("boost needs prioritized replay (kind 'per' or 'aper')")
+        factor = float(factor)
+        if not (0 < factor < np.inf):
+            raise ValueError(f"factor must be finite and > 0, got {factor!r}")
+        P = self.n_agents
+        if isinstance(index, np.ndarray) and index.ndim == 2:
+            parts = list(index)
+        else:
+            parts = [np.asarray(x).reshape(-1) for x in index]
+        if len(parts) != P:
+            raise ValueError(f"index must address {P} predators, got {len(parts)}")
+        tree_id = np.concatenate([np.full(len(x), p, np.int64) for p, x in enumerate(parts)])
+        slot = np.concatenate([np.asarray(x, np.int64) for x in parts]) if tree_id.size else tree_id
+        if not slot.size:
+            return
+        if slot.min() < 0 or slot.max() >= self._size:
+            raise IndexError(f"index out of the filled range [0, {self._size})")
+        leaves = self._tree._flat[self._tree._base:].reshape(-1, self._tree._L)
+        self._tree.update_flat(tree_id, slot, leaves[tree_id, slot] * factor)
+        if mark_guided:
+            self._guided.reshape(-1)[self._row0[tree_id, 0] + slot] = True
+
+    # ------------------------------------------------------------------ checkpoint
+    def _config(self) -> dict:
+        return dict(n_agents=self.n_agents, capacity=self.capacity, obs_dim=self.obs_dim,
+                    n_actions=self.n_actions, kind=self.kind, omega=self.omega, beta_start=self.beta_start,
+                    beta_end=self.beta_end, beta_steps=self.beta_steps, eps=self.eps,
+                    guidance_boost=self.guidance_boost, n_step=self.n_step, gamma=self.gamma,
+                    shared=self.shared)
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume bit-exactly, holding only the filled part of the rings.
+
+        Plain Python scalars, dicts and numpy arrays (picklable; ``torch.save`` works too).
+        """
+        n = self._size
+        state = {
+            "config": self._config(),
+            "ptr": self._ptr, "size": n, "sample_calls": self._sample_calls, "progress": self._progress,
+            "max_prio": self._max_prio.copy(),
+            "rng": copy.deepcopy(self._rng.bit_generator.state),
+            "data": {f: arr[:, :n].copy() for f, arr in zip(_FIELDS, self._arrays())},
+            "priorities": None if self._tree is None else self._tree.leaves[:, :n].copy(),
+            "tree_max": None if self._tree is None else self._tree._max.copy(),
+            "window": None if self._win is None else {k: v.copy() for k, v in self._win.items()},
+            "wlen": None if self._wlen is None else self._wlen.copy(),
+            "t": self._t,
+        }
+        return state
+
+    def _arrays(self):
+        return (self._obs, self._action, self._reward, self._next_obs, self._discount,
+                self._next_mask, self._guided)
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` into a buffer constructed with the same arguments."""
+        cfg = self._config()
+        if state.get("config") != cfg:
+            diff = {k: (state.get("config", {}).get(k), v) for k, v in cfg.items()
+                    if state.get("config", {}).get(k) != v}
+            raise ValueError(f"replay state was saved with other arguments (saved, here): {diff}")
+        n, old = int(state["size"]), self._size
+        for f, arr in zip(_FIELDS, self._arrays()):
+            src = state["data"][f]
+            if src.shape != (self._S, n) + arr.shape[2:]:
+                raise ValueError(f"replay state field {f!r} has shape {src.shape}")
+            arr[:, :n] = src
+            if old > n:                                   # only touch pages that were written
+                arr[:, n:old] = 0
+        self._ptr, self._size = int(state["ptr"]), n
+        self._sample_calls = int(state["sample_calls"])
+        self._progress = state["progress"]
+        self._max_prio = np.array(state["max_prio"], np.float64)
+        self._rng.bit_generator.state = copy.deepcopy(state["rng"])
+        if self._tree is not None:
+            self._tree.set_leaves(state["priorities"], max_value=state["tree_max"])
+        self._win = None if state["window"] is None else {k: v.copy() for k, v in state["window"].items()}
+        self._wlen = None if state["wlen"] is None else np.array(state["wlen"], np.int64)
+        self._t = int(state["t"])
+
+    def __repr__(self) -> str:
+        return (f"MultiAgentReplay(kind={self.kind!r}, n_agents={self.n_agents}, size={self._size}/{self._C}, "
+                f"n_step={self.n_step}, shared={self.shared})")
