@@ -342,13 +342,17 @@ class MultiAgentReplay:
             raise ValueError(f"td_abs must have shape {index.shape}, got {td.shape}")
         if self._tree is None:
             return
+        if not index.shape[1]:
+            return
         prio = (np.abs(td) + self.eps) ** self.omega
-        if index.shape[1]:
-            np.maximum(self._max_prio, prio.max(axis=1), out=self._max_prio)
+        row_max = prio.max(axis=1)
+        if not (row_max < np.inf).all():                  # NaN or inf TD errors
+            raise ValueError("td_abs must be finite")
+        np.maximum(self._max_prio, row_max, out=self._max_prio)
         if self.kind == "aper":
             g = self._guided.reshape(-1).take(self._row0 + index)
             prio = np.where(g, prio * self.guidance_boost, prio)
-        self._tree.update(index, prio)
+        self._tree.update(index, prio, validate=False)    # index and values checked above
 
     def boost(self, index, factor: float, mark_guided: bool = False) -> None:
         """Multiply the priorities of stored transitions by ``factor`` (> 0).

@@ -120,19 +120,30 @@ class SumTree:
             raise IndexError(f"leaf index out of range [0, {self.capacity})")
         return idx.astype(np.int64, copy=False)
 
-    def update(self, idx, values) -> None:
+    def update(self, idx, values, *, validate: bool = True) -> None:
         """Set leaves ``idx`` to ``values`` (broadcast) and refresh their ancestors.
 
         One tree: ``idx`` 1-D (or scalar). Stacked: ``idx`` of shape ``(n_trees, k)`` (or
         broadcastable to it, e.g. ``(1, k)`` to write the same slots of every tree). Duplicate
         indices in one call: the last write wins (numpy assignment order). Values must be finite
-        and >= 0.
+        and >= 0. ``validate=False`` (hot loops whose caller guarantees it) skips the index range
+        and value checks; stacked calls then need ``idx`` and ``values`` both ``(n_trees, k)``,
+        one tree needs the same shape for ``idx`` and ``values``.
         """
+        if not validate:
+            vals = np.asarray(values, dtype=np.float64)
+            if self.n_trees is None:
+                nodes = self._base + np.asarray(idx, dtype=np.int64).reshape(-1)
+                self._write(nodes, np.broadcast_to(vals, nodes.shape).reshape(-1), None, check=False)
+            else:
+                nodes = (self._leaf_off + idx).reshape(-1)
+                self._write(nodes, vals.reshape(-1), vals.max(axis=1) if vals.shape[1] else None, check=False)
+            return
         idx = self._check_idx(np.asarray(idx))
         if self.n_trees is None:
             nodes = self._base + idx.reshape(-1)
             vals = np.broadcast_to(np.asarray(values, dtype=np.float64), idx.shape).reshape(-1)
-            self._write(nodes, vals, None)
+            self._write(nodes, vals, None, check=validate)
         else:
             if idx.ndim != 2:
                 raise ValueError(f"stacked update needs 2-D indices (n_trees, k), got shape {idx.shape}")
@@ -154,18 +165,21 @@ class SumTree:
         vals = values.reshape(-1)
         self._write(self._base + self._L * tree + idx, vals, None, tree)
 
-    def _write(self, nodes: np.ndarray, vals: np.ndarray, row_max, tree=None) -> None:
+    def _write(self, nodes: np.ndarray, vals: np.ndarray, row_max, tree=None, check: bool = True) -> None:
         if not nodes.size:
             return
-        lo, hi = vals.min(), vals.max()
-        if not (lo >= 0.0 and hi < np.inf):          # also false for NaN
-            raise ValueError("sum-tree values must be finite and >= 0")
+        if check:
+            lo, hi = vals.min(), vals.max()
+            if not (lo >= 0.0 and hi < np.inf):      # also false for NaN
+                raise ValueError("sum-tree values must be finite and >= 0")
+        else:
+            hi = None
         flat, pairs = self._flat, self._pairs
         flat[nodes] = vals                            # repeated index: the last value stays
         if row_max is not None:
             np.maximum(self._max, row_max, out=self._max)
         elif self._T == 1:
-            self._max[0] = max(self._max[0], hi)
+            self._max[0] = max(self._max[0], vals.max() if hi is None else hi)
         else:
             if tree is None:
                 tree = (nodes - self._base) // self._L

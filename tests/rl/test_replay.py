@@ -443,3 +443,32 @@ def test_state_dict_of_small_buffer_is_small_and_checks_config():
     np.testing.assert_array_equal(a["obs"], b["obs"])
     with pytest.raises(ValueError, match="other arguments"):
         MultiAgentReplay(P, 1000, D, A, kind="per").load_state_dict(rb.state_dict())
+
+
+# ---------------------------------------------------------------- benchmark script
+def _load_bench(monkeypatch):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_replay.py"
+    spec = importlib.util.spec_from_file_location("bench_replay", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_replay", mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("without_cpprb", [False, True])
+def test_bench_replay_smoke(capsys, monkeypatch, without_cpprb):
+    mod = _load_bench(monkeypatch)
+    if without_cpprb:
+        monkeypatch.setattr(mod, "_load_cpprb", lambda: (None, "ImportError: simulated"))
+    elif mod._load_cpprb()[0] is None:
+        pytest.skip("cpprb is not installed")
+    res = mod.main(["--seconds", "0.05", "--capacity", "5000", "--fill", "2000", "--no-pin"])
+    out = capsys.readouterr().out
+    assert res.ours_us > 0 and res.baseline_us > 0
+    assert ("could not be imported" in out) == without_cpprb
+    assert ("cpprb.PrioritizedReplayBuffer" in out) != without_cpprb
+    assert "| PER sample 64" in out

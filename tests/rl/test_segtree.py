@@ -171,3 +171,20 @@ def test_running_max_only_increases_and_set_leaves():
     assert t.total == 0.75 and t.max == 0.5 and t[3] == 0.0
     t.set_leaves(np.array([0.5, 0.25]), max_value=9.0)
     assert t.max == 9.0
+
+
+def test_unvalidated_fast_path_matches_validated():
+    rng = np.random.default_rng(6)
+    a, b = SumTree(300, n_trees=3), SumTree(300, n_trees=3)
+    c, d = SumTree(300), SumTree(300)
+    for _ in range(20):
+        idx = rng.integers(0, 300, (3, 16))
+        val = rng.random((3, 16))
+        a.update(idx, val)
+        b.update(idx, val, validate=False)
+        c.update(idx[0], val[0])
+        d.update(idx[0], val[0], validate=False)
+    np.testing.assert_array_equal(a._flat, b._flat)
+    np.testing.assert_array_equal(a.max, b.max)
+    np.testing.assert_array_equal(c._flat, d._flat)
+    assert c.max == d.max
