@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .networks import KnowledgeAttentionNet, StackedMLP, tile_agents
+from .networks import KnowledgeAttentionNet, StackedMLP, flatten_parameters, tile_agents
 from .tokens import TokenLayout
 
 __all__ = ["IndependentDQN", "JointDQN", "default_lr", "DEFAULT_LR", "MAX_JOINT_ACTIONS"]
@@ -131,8 +131,11 @@ class IndependentDQN:
         self.target = copy.deepcopy(self.online)
         for p in self.target.parameters():
             p.requires_grad_(False)
-        self._params = list(self.online.parameters())
-        self._target_params = list(self.target.parameters())
+        # one flat buffer per network: the optimizer step, per-agent clipping and the target sync are
+        # then one op each (rl.networks.flatten_parameters); the named parameters are views into it
+        self._flat, self._agent_of, self._link_grads = flatten_parameters(self.online, self.n_agents)
+        self._target_flat, _, _ = flatten_parameters(self.target, self.n_agents)
+        self._agent_rows = F.one_hot(self._agent_of, self.n_agents).T.to(self._flat.dtype).contiguous()  # (P, K)
         self.optimizer = self._make_optimizer()
         self.updates = 0
         self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
@@ -152,9 +155,9 @@ class IndependentDQN:
 
     def _make_optimizer(self):
         if self.optimizer_name == "adam":
-            return torch.optim.Adam(self._params, lr=self.lr, eps=ADAM_EPS, foreach=True)
+            return torch.optim.Adam([self._flat], lr=self.lr, eps=ADAM_EPS, fused=True)
         if self.optimizer_name == "rmsprop":
-            return torch.optim.RMSprop(self._params, lr=self.lr, foreach=True, **RMSPROP)
+            return torch.optim.RMSprop([self._flat], lr=self.lr, **RMSPROP)
         raise ValueError(f"unknown optimizer {self.optimizer_name!r}; choose one of {sorted(DEFAULT_LR)}")
 
     @property
@@ -241,7 +244,7 @@ class IndependentDQN:
         if weight is not None:
             per_sample = per_sample * weight
         per_agent = per_sample.mean(dim=1)            # (P,): each predator's own loss
-        self.optimizer.zero_grad(set_to_none=False)
+        self._link_grads()                             # zero the flat gradient buffer
         per_agent.sum().backward()                     # grad of slice i = grad of predator i's loss
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
@@ -254,17 +257,15 @@ class IndependentDQN:
 
     def _clip_per_agent(self, max_norm: float):
         """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter)."""
-        P = self.n_agents
-        grads = [p.grad for p in self._params]
-        sq = torch.stack([g.reshape(P, -1).square().sum(dim=1) for g in grads]).sum(dim=0)
-        coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
-        for g in grads:
-            g.mul_(coef.view((P,) + (1,) * (g.dim() - 1)))
+        g = self._flat.grad
+        sq = torch.mv(self._agent_rows, g.square())                 # (P,) each predator's squared norm
+        coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)       # as torch.nn.utils.clip_grad_norm_
+        g.mul_(coef.index_select(0, self._agent_of))
 
     def sync_target(self):
         """Copy the online networks' parameters to the target networks."""
         with torch.no_grad():
-            torch._foreach_copy_(self._target_params, self._params)
+            self._target_flat.copy_(self._flat)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:

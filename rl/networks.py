@@ -151,14 +151,76 @@ class KnowledgeAttentionNet(nn.Module):
         if layout.types[0] != 0:
             raise ValueError("the first token of the layout must be the SelfLocation token")
         self.layout = layout
+        E, D, TF = layout.n_entities, layout.obs_dim, N_TYPES * FEATURE_DIM
         self.register_buffer("_types", torch.tensor(layout.types), persistent=False)
+        # constant selection matrices of the fast path (forward): the token embedding of all E tokens
+        # is one matmul of the observation with M = select @ token_weight, M[i, e*d:(e+1)*d] the
+        # weight row of token e's feature that reads observation entry i
+        select = torch.zeros(D, E, TF)
+        presence = torch.zeros(D, E)
+        always = torch.zeros(E)
+        for e in range(E):
+            for f in range(FEATURE_DIM):
+                i = int(layout.gather[e, f])
+                if i < D:
+                    select[i, e, int(layout.types[e]) * FEATURE_DIM + f] = 1.0
+            if layout.presence[e] >= 0:
+                presence[int(layout.presence[e]), e] = 1.0
+            else:
+                always[e] = 1.0
+        self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
+        self.register_buffer("_presence", presence, persistent=False)
+        self.register_buffer("_always", always, persistent=False)
 
     @property
     def in_dim(self) -> int:
         return self.layout.obs_dim
 
     def forward(self, x: torch.Tensor):
-        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E))."""
+        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)).
+
+        Computes :meth:`reference_forward` with fewer, larger ops: the token split and per-class
+        embedding are one matmul with a weight matrix assembled from ``token_weight``; the
+        presence mask is a matmul with a 0/1 selection matrix; per head, ``Wq_h Wk_h^T`` and
+        ``Wv_h Wo_h`` are folded so that scores and context are two broadcast products over tokens.
+        """
+        if x.dim() != 3 or x.shape[0] != self.n_agents:
+            raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
+        P, N, D = x.shape
+        if D != self.layout.obs_dim:
+            raise ValueError(f"observation width {D} does not match the token layout's {self.layout.obs_dim}")
+        E, H, dh, d = self.layout.n_entities, self.n_heads, self.d_head, self.d_model
+        # token embeddings (P, N, E, d): tokens @ W[type] + type_embedding[type], as one matmul
+        W = torch.matmul(self._select, self.token_weight.reshape(P, N_TYPES * FEATURE_DIM, d))   # (P, D*E, d)
+        bias = self.type_embedding.index_select(1, self._types).reshape(P, 1, E * d)
+        emb = torch.baddbmm(bias, x, W.reshape(P, D, E * d)).reshape(P, N, E, d)
+        absent = (torch.matmul(x, self._presence) + self._always <= 0.5).unsqueeze(-1)          # (P, N, E, 1)
+        h = emb[:, :, 0]                                                # the self token (P, N, d)
+        scale = 1.0 / math.sqrt(dh)
+        attn = None
+        for l in range(self.n_layers):
+            wq, wk, wv, wo, bo = self.attn[5 * l: 5 * l + 5]
+            # scores[p,n,e,h] = (h Wq_h) . (emb_e Wk_h) = h (Wq_h Wk_h^T) . emb_e
+            qk = torch.matmul(wq.reshape(P, d, H, dh).permute(0, 2, 1, 3),
+                              wk.reshape(P, d, H, dh).permute(0, 2, 3, 1))          # (P, H, d, d)
+            u = torch.bmm(h, qk.permute(0, 2, 1, 3).reshape(P, d, H * d)).reshape(P, N, H, d)
+            scores = (emb.unsqueeze(-2) * u.unsqueeze(-3)).sum(-1) * scale   # (P, N, E, H)
+            attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=-2)
+            # context_h = sum_e a_e emb_e Wv_h, projected by Wo_h: fold Wv_h Wo_h
+            vo = torch.matmul(wv.reshape(P, d, H, dh).permute(0, 2, 1, 3),
+                              wo.reshape(P, H, dh, d))                                # (P, H, d, d)
+            pooled = (attn.unsqueeze(-1) * emb.unsqueeze(-2)).sum(-3)        # (P, N, H, d)
+            out = torch.baddbmm(bo, pooled.reshape(P, N, H * d), vo.reshape(P, H * d, d))
+            h = F.layer_norm(h + out, (d,))
+        z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
+        q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
+        return q_values, attn.mean(dim=-1)
+
+    def reference_forward(self, x: torch.Tensor):
+        """The same function as :meth:`forward`, written plainly (token split, per-head q/k/v).
+
+        Slower; kept as the readable definition the fast path is tested against.
+        """
         if x.dim() != 3 or x.shape[0] != self.n_agents:
             raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
         P, N = x.shape[0], x.shape[1]
@@ -203,3 +265,45 @@ def tile_agents(state_dict: dict, n_src: int, n_dst: int) -> dict:
             raise ValueError(f"parameter {name!r} of shape {tuple(t.shape)} is not stacked over {n_src} agents")
         out[name] = t.index_select(0, idx).clone()
     return out
+
+
+def flatten_parameters(module: nn.Module, n_agents: int):
+    """Store all of ``module``'s stacked parameters in one flat buffer (and their grads in another).
+
+    Every parameter (leading dim P) becomes a contiguous view into the buffer and its ``.grad`` a
+    view into a matching gradient buffer, so whole-model operations — an optimizer step,
+    per-agent gradient norms, a target-network copy — are one op each instead of one per tensor.
+    The module keeps its named parameters (``state_dict``/``load_state_dict`` work as before and
+    write through). Returns ``(flat, agent_of, link_grads)``: ``flat`` is a leaf
+    ``nn.Parameter`` (K,) whose ``.grad`` (K,) receives the gradients of backward passes;
+    ``agent_of`` (K,) int64 is the agent each entry belongs to; call ``link_grads()`` before a
+    backward pass (it zeroes ``flat.grad`` and re-attaches any gradient view something reset).
+    """
+    params = list(module.parameters())
+    P = int(n_agents)
+    for p in params:
+        if p.dim() == 0 or p.shape[0] != P:
+            raise ValueError(f"parameter of shape {tuple(p.shape)} is not stacked over {P} agents")
+    K = sum(p.numel() for p in params)
+    flat = nn.Parameter(torch.empty(K, dtype=params[0].dtype))
+    flat.grad = torch.zeros_like(flat)
+    agent_of = torch.empty(K, dtype=torch.int64)
+    grad_views = []
+    o = 0
+    with torch.no_grad():
+        for p in params:
+            n = p.numel()
+            v = flat.data[o:o + n].view(p.shape)
+            v.copy_(p.data)
+            p.data = v
+            grad_views.append(flat.grad[o:o + n].view(p.shape))
+            agent_of[o:o + n] = torch.arange(P).repeat_interleave(n // P)
+            o += n
+
+    def link_grads():
+        flat.grad.zero_()
+        for p, g in zip(params, grad_views):
+            if p.grad is not g:
+                p.grad = g
+
+    return flat, agent_of, link_grads
