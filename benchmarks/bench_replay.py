@@ -8,9 +8,9 @@ The operation timed is one learner step of every predator: sample a batch of 64 
 the three stacked sum trees); the baseline does `sample` + `update_priorities` on each of three
 `cpprb.PrioritizedReplayBuffer`s. Both hold the same fields (obs and next_obs of 9 float32,
 action, reward, discount, next-state legal-action mask of 5, guided flag), the same capacity, the
-same pre-filled transitions, omega 0.5 and beta 0.4. If cpprb is not installed (or fails to
-import), the baseline is a plain loop of three single-predator MultiAgentReplay buffers of our
-own, and the output says so.
+same pre-filled transitions, omega 0.5 and beta 0.4. A second row compares against a plain loop
+over three single-predator MultiAgentReplay buffers of our own (what stacking buys). If cpprb is
+not installed (or fails to import), the output says so and only that second row is printed.
 
 Everything runs on one core (BLAS threads 1, CPU affinity pinned where the OS allows), each
 measurement in the same process, alternating rounds of ours and the baseline; the median round
@@ -78,7 +78,7 @@ def _ours(capacity, data, chunk=10_000):
 class _OursPerAgentLoop:
     """Fallback baseline: three independent single-predator buffers of ours, looped over."""
 
-    name = "3 x MultiAgentReplay(n_agents=1) loop (cpprb unavailable)"
+    name = "3 x MultiAgentReplay(n_agents=1), looped (ours unstacked)"
 
     def __init__(self, capacity, data, chunk=10_000):
         self.bufs = []
@@ -170,7 +170,8 @@ def main(argv=None):
     data = _transitions(args.fill)
     ours = _ours(args.capacity, data)
     cpprb, err = _load_cpprb()
-    base = _Cpprb(cpprb, args.capacity, data) if cpprb is not None else _OursPerAgentLoop(args.capacity, data)
+    bases = [_Cpprb(cpprb, args.capacity, data)] if cpprb is not None else []
+    bases.append(_OursPerAgentLoop(args.capacity, data))   # stacking vs looping, always shown
     rng = np.random.default_rng(1)
     tds = rng.exponential(size=(64, P, BATCH))
 
@@ -179,23 +180,29 @@ def main(argv=None):
             s = ours.sample(BATCH)
             ours.update_priorities(s["index"], tds[i & 63])
 
-    def loop_base(n):
-        for i in range(n):
-            base.step(tds[i & 63])
+    def make_loop(base):
+        def loop(n):
+            for i in range(n):
+                base.step(tds[i & 63])
+        return loop
 
-    t = _rounds({"ours": loop_ours, "base": loop_base}, 2 * args.seconds)
-    res = Result(f"PER sample {BATCH} + priority update, {P} predators, capacity {args.capacity:,}, "
-                 f"{args.fill:,} stored, obs_dim {D}, {A} actions", t["ours"], base.name, t["base"])
+    loops = {"ours": loop_ours}
+    loops.update({b.name: make_loop(b) for b in bases})
+    t = _rounds(loops, len(loops) * args.seconds)
+    what = (f"PER sample {BATCH} + priority update, {P} predators, capacity {args.capacity:,}, "
+            f"{args.fill:,} stored, obs_dim {D}, {A} actions")
+    results = [Result(what, t["ours"], b.name, t[b.name]) for b in bases]
     print(f"# bench_replay (one core{'' if cpu is None else f': cpu {cpu}'}; numpy {np.__version__}; "
           f"python {sys.version.split()[0]})\n")
     if err is not None:
-        print(f"cpprb could not be imported ({err}); baseline is our own per-predator loop.\n")
+        print(f"cpprb could not be imported ({err}); the baseline is our own per-predator loop.\n")
     print("| measurement | ours (MultiAgentReplay, one call each) | baseline | baseline value | "
           "speed-up (baseline / ours) |")
     print("|---|---:|---|---:|---:|")
-    print(f"| {res.what} | {res.ours_us:,.1f} µs | {res.baseline_name} | {res.baseline_us:,.1f} µs "
-          f"| {res.baseline_us / res.ours_us:.2f}x |")
-    return res
+    for r in results:
+        print(f"| {r.what} | {r.ours_us:,.1f} µs | {r.baseline_name} | {r.baseline_us:,.1f} µs "
+              f"| {r.baseline_us / r.ours_us:.2f}x |")
+    return results
 
 
 if __name__ == "__main__":

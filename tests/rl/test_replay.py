@@ -468,7 +468,8 @@ def test_bench_replay_smoke(capsys, monkeypatch, without_cpprb):
         pytest.skip("cpprb is not installed")
     res = mod.main(["--seconds", "0.05", "--capacity", "5000", "--fill", "2000", "--no-pin"])
     out = capsys.readouterr().out
-    assert res.ours_us > 0 and res.baseline_us > 0
+    assert len(res) == (1 if without_cpprb else 2)
+    assert all(r.ours_us > 0 and r.baseline_us > 0 for r in res)
     assert ("could not be imported" in out) == without_cpprb
     assert ("cpprb.PrioritizedReplayBuffer" in out) != without_cpprb
-    assert "| PER sample 64" in out
+    assert out.count("| PER sample 64") == len(res) and "looped" in out
