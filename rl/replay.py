@@ -28,8 +28,9 @@ Prioritization (Schaul et al. 2016, proportional variant)
 -------------------------------------------------------
 ``P(i) = p_i**omega / sum_k p_k**omega`` with ``p_i = |delta_i| + eps``; the trees store
 ``p_i**omega``. Importance-sampling weights ``w_i = (N * P(i))**(-beta)`` are normalised by the
-**maximum weight within the sampled batch** of that predator (as in most implementations:
-OpenAI baselines, cpprb), so ``max(w) == 1`` in every predator's batch; ``N`` is the filled size.
+**maximum weight within the sampled batch** of that predator (as Dopamine does; OpenAI baselines
+and cpprb divide by the buffer-wide maximum weight instead, i.e. by the smallest stored
+priority), so ``max(w) == 1`` in every predator's batch; ``N`` is the filled size.
 ``beta`` goes linearly from ``beta_start`` to ``beta_end`` over ``beta_steps`` calls of
 :meth:`~MultiAgentReplay.sample` (the first call uses ``beta_start``), unless fixed with
 ``sample(..., beta=)`` or driven by :meth:`~MultiAgentReplay.set_progress`. Draws are i.i.d.
@@ -280,7 +281,11 @@ class MultiAgentReplay:
 
     # ------------------------------------------------------------------ sample
     def sample(self, batch_size: int, beta: float | None = None) -> dict:
-        """Sample ``batch_size`` transitions for every predator (i.i.d., with replacement)."""
+        """Sample ``batch_size`` transitions for every predator (i.i.d., with replacement).
+
+        PER/aPER: ``weight = (N P(i))**-beta / max over this predator's batch``, with ``beta`` the
+        annealed value (:attr:`beta`) unless given; counts one call for the annealing.
+        """
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         batch_size = int(batch_size)
