@@ -53,7 +53,8 @@ truncation at the step limit) its window is flushed: every pending start yields 
 transition with ``discount = gamma**n_actual``, or ``0.0`` for predators whose ``done``
 (terminated) is set. A truncated transition still bootstraps: pass the true final observation
 as ``next_obs`` (not the reset observation). With ``n_step == 1``: ``discount =
-gamma * (1 - done)``.
+gamma * (1 - done)``. Rows of ``add`` are grids ``0..B-1`` unless ``grids=`` names the windows
+they continue (to add only the still-running grids of a batch).
 """
 
 from __future__ import annotations
@@ -135,9 +136,9 @@ class MultiAgentReplay:
         self._sample_calls = 0
         self._progress = None
         self._gpow = self.gamma ** np.arange(self.n_step + 1)
-        self._win = None                                # n-step windows, allocated at the first add
-        self._wlen = None
-        self._t = 0
+        self._win = None                                # n-step windows (n, G, P, ...), at the first add
+        self._wlen = None                               # (G,) pending steps in each window
+        self._wt = None                                 # (G,) steps each window has seen (ring slot)
 
     # ------------------------------------------------------------------ info
     def __len__(self) -> int:
@@ -169,13 +170,19 @@ class MultiAgentReplay:
         return self._max_prio.copy()
 
     # ------------------------------------------------------------------ add
-    def add(self, obs, action, reward, next_obs, done, next_mask, guided=None, episode_end=None) -> None:
+    def add(self, obs, action, reward, next_obs, done, next_mask, guided=None, episode_end=None,
+            grids=None) -> None:
         """Store one step of ``B`` parallel grids for every predator.
 
         obs, next_obs (B,P,D); action, reward (B,P); done (B,) or (B,P) bool = terminated (not
         truncated); next_mask (B,P,A) bool (legal actions at next_obs); guided (B,P) bool or
         None; episode_end (B,) bool or None (the grid's episode ends here for any reason, e.g.
         the step limit; only matters for n-step windows).
+
+        grids (B,) distinct ints or None, n-step only: which grid's window each row continues.
+        None means rows are grids ``0..B-1`` every call (B may then change only when no window
+        holds an unfinished episode); pass ids to add a changing subset of grids, e.g.
+        ``grids=np.flatnonzero(active)`` when finished grids are left out.
         """
         P, D, A = self.n_agents, self.obs_dim, self.n_actions
         obs = np.asarray(obs, np.float32)
@@ -209,41 +216,68 @@ class MultiAgentReplay:
             discount = self.gamma * (1.0 - done)
             self._store(obs, action, reward, next_obs, discount, next_mask, guided)
         else:
-            self._add_nstep(obs, action, reward, next_obs, done, next_mask, guided, episode_end)
+            self._add_nstep(obs, action, reward, next_obs, done, next_mask, guided, episode_end, grids)
 
-    def _add_nstep(self, obs, action, reward, next_obs, done, next_mask, guided, episode_end):
+    def _windows(self, B: int, grids):
+        """Window ids of the B rows; allocates or grows the n-step windows as needed."""
+        if grids is None:
+            g = np.arange(B, dtype=np.int64)
+            if self._win is not None and self._wlen.shape[0] != B:
+                if self._wlen.any():
+                    raise ValueError(f"the number of grids changed from {self._wlen.shape[0]} to {B} while "
+                                     "n-step windows hold unfinished episodes (pass grids= to add a subset)")
+                self._win = None
+            need = B
+        else:
+            g = np.asarray(grids)
+            if g.shape != (B,) or g.dtype.kind not in "iu":
+                raise ValueError(f"grids must be {B} integer window ids, got shape {g.shape} dtype {g.dtype}")
+            g = g.astype(np.int64, copy=False)
+            if B and (g.min() < 0 or np.unique(g).size != B):
+                raise ValueError("grids must be distinct non-negative ids")
+            need = int(g.max()) + 1 if B else 0
+        have = 0 if self._win is None else self._wlen.shape[0]
+        if need > have:                                    # allocate, or grow keeping open windows
+            n, P, D = self.n_step, self.n_agents, self.obs_dim
+            win = {"obs": np.zeros((n, need, P, D), np.float32), "action": np.zeros((n, need, P), np.int64),
+                   "reward": np.zeros((n, need, P), np.float64), "guided": np.zeros((n, need, P), bool)}
+            wlen, wt = np.zeros(need, np.int64), np.zeros(need, np.int64)
+            if have:
+                for k in win:
+                    win[k][:, :have] = self._win[k]
+                wlen[:have], wt[:have] = self._wlen, self._wt
+            self._win, self._wlen, self._wt = win, wlen, wt
+        return g
+
+    def _add_nstep(self, obs, action, reward, next_obs, done, next_mask, guided, episode_end, grids):
         n, B = self.n_step, obs.shape[0]
-        if self._win is None or self._win["obs"].shape[1] != B:
-            if self._wlen is not None and self._wlen.any():
-                raise ValueError(f"the number of grids changed from {self._win['obs'].shape[1]} to {B} "
-                                 "while n-step windows hold unfinished episodes")
-            P, D, A = self.n_agents, self.obs_dim, self.n_actions
-            self._win = {"obs": np.zeros((n, B, P, D), np.float32), "action": np.zeros((n, B, P), np.int64),
-                         "reward": np.zeros((n, B, P), np.float64), "guided": np.zeros((n, B, P), bool)}
-            self._wlen = np.zeros(B, np.int64)
-        w, t = self._win, self._t
-        slot = t % n
-        w["obs"][slot], w["action"][slot], w["reward"][slot], w["guided"][slot] = obs, action, reward, guided
-        wlen = np.minimum(self._wlen + 1, n)
+        g = self._windows(B, grids)
+        w = self._win
+        wt = self._wt[g]                                   # steps seen by each window so far
+        slot = wt % n
+        w["obs"][slot, g], w["action"][slot, g], w["reward"][slot, g], w["guided"][slot, g] = \
+            obs, action, reward, guided
+        wlen = np.minimum(self._wlen[g] + 1, n)
         end = done.any(axis=1) | episode_end
         fb = np.flatnonzero((wlen == n) & ~end)           # full window: emit its oldest start
         eb = np.flatnonzero(end)                           # episode over: emit every pending start
         ecount = wlen[eb]
         eb_rep = np.repeat(eb, ecount)
         ej = np.arange(eb_rep.size) - np.repeat(np.cumsum(ecount) - ecount, ecount)
-        b = np.concatenate([fb, eb_rep])
+        b = np.concatenate([fb, eb_rep])                   # rows of this call
         j = np.concatenate([np.zeros(fb.size, np.int64), ej])
         length = wlen[b] - j
-        start = (t - wlen[b] + 1 + j) % n
+        start = (wt[b] - wlen[b] + 1 + j) % n
+        gb = g[b]
         ret = np.zeros((b.size, self.n_agents), np.float64)
         for k in range(n):
-            ret += (self._gpow[k] * (k < length))[:, None] * w["reward"][(start + k) % n, b]
+            ret += (self._gpow[k] * (k < length))[:, None] * w["reward"][(start + k) % n, gb]
         discount = self._gpow[length][:, None] * (1.0 - done[b])
         wlen[eb] = 0
-        self._wlen = wlen
-        self._t = t + 1
-        self._store(w["obs"][start, b], w["action"][start, b], ret, next_obs[b], discount, next_mask[b],
-                    w["guided"][start, b])
+        self._wlen[g] = wlen
+        self._wt[g] = wt + 1
+        self._store(w["obs"][start, gb], w["action"][start, gb], ret, next_obs[b], discount, next_mask[b],
+                    w["guided"][start, gb])
 
     def _store(self, obs, action, reward, next_obs, discount, next_mask, guided):
         """Write m rows (arrays with leading axes (m, P)) into the ring(s) and the trees."""
@@ -415,7 +449,7 @@ class MultiAgentReplay:
             "tree_max": None if self._tree is None else self._tree._max.copy(),
             "window": None if self._win is None else {k: v.copy() for k, v in self._win.items()},
             "wlen": None if self._wlen is None else self._wlen.copy(),
-            "t": self._t,
+            "wt": None if self._wt is None else self._wt.copy(),
         }
         return state
 
@@ -447,7 +481,7 @@ class MultiAgentReplay:
             self._tree.set_leaves(state["priorities"], max_value=state["tree_max"])
         self._win = None if state["window"] is None else {k: v.copy() for k, v in state["window"].items()}
         self._wlen = None if state["wlen"] is None else np.array(state["wlen"], np.int64)
-        self._t = int(state["t"])
+        self._wt = None if state["wt"] is None else np.array(state["wt"], np.int64)
 
     def __repr__(self) -> str:
         return (f"MultiAgentReplay(kind={self.kind!r}, n_agents={self.n_agents}, size={self._size}/{self._C}, "

@@ -345,6 +345,33 @@ def test_nstep_one_discount_and_truncation_bootstraps():
     np.testing.assert_allclose(out["discount"], np.tile([0.9, 0.0, 0.9], (P, 1)), rtol=1e-6)
 
 
+def test_nstep_grids_subset_matches_full_batch():
+    """Adding grids one at a time (grids=) stores the same n-step transitions as all at once."""
+    rng = np.random.default_rng(3)
+    T, B = 9, 3
+    steps = []
+    for t in range(T):
+        st = _step(rng, B, t=t, done=np.array([t == 3, False, t == 6]), episode_end=np.array([False, t == 4, False]))
+        st["obs"][..., 0] = t * 10 + np.arange(B)[:, None]              # tag t*10 + grid
+        steps.append(st)
+    full = MultiAgentReplay(P, 200, D, A, kind="uniform", n_step=3, gamma=0.8, seed=0)
+    part = MultiAgentReplay(P, 200, D, A, kind="uniform", n_step=3, gamma=0.8, seed=0)
+    for st in steps:
+        full.add(**st)
+        for gid in (2, 0, 1):                                             # any order, one grid a call
+            part.add(**{k: (None if v is None else v[gid:gid + 1]) for k, v in st.items()}, grids=[gid])
+    a, b = _all_stored(full), _all_stored(part)
+    assert set(a) == set(b) and len(a) == len(full) == len(part)
+    for tag in a:
+        for k in ("reward", "discount", "next_obs", "action"):
+            np.testing.assert_array_equal(a[tag][k], b[tag][k], err_msg=f"{tag} {k}")
+    # without grids=, a changing B with open windows is refused
+    with pytest.raises(ValueError, match="grids="):
+        full.add(**{k: (None if v is None else v[:2]) for k, v in steps[0].items()})
+    with pytest.raises(ValueError, match="distinct"):
+        part.add(**{k: (None if v is None else v[:2]) for k, v in steps[0].items()}, grids=[1, 1])
+
+
 def test_nstep_windows_survive_checkpoint():
     rb = MultiAgentReplay(P, 40, D, A, kind="per", n_step=3, seed=1)
     rng = np.random.default_rng(2)
