@@ -274,6 +274,16 @@ class IndependentDQN:
                 "target": _clone(self.target.state_dict()), "optimizer": copy.deepcopy(self.optimizer.state_dict()),
                 "updates": self.updates}
 
+    def __getstate__(self):
+        # pickling / copy.deepcopy rebuild the agent, so the parameters stay views of the flat buffers
+        return {"config": self.config, "layout": self.layout, "state": self.state_dict()}
+
+    def __setstate__(self, st):
+        cfg = dict(st["config"])
+        args = cfg.pop("n_agents"), cfg.pop("obs_dim"), cfg.pop("n_actions")
+        self.__init__(*args, layout=st["layout"], **cfg)
+        self.load_state_dict(st["state"])
+
     def load_state_dict(self, state: dict):
         """Restore a :meth:`state_dict` of an agent with the same shapes (predators, obs, actions, network)."""
         if state.get("kind") != self.kind:

@@ -432,3 +432,28 @@ def test_bench_agents_smoke(capsys):
     out = capsys.readouterr().out
     assert set(ms) == {"ours", "plain", "attention"} and all(v > 0 for v in ms.values())
     assert "| IndependentDQN (stacked MLP) |" in out and "plain / ours" in out
+
+
+@pytest.mark.parametrize("network", ["mlp", "attention"])
+def test_deepcopy_and_pickle_keep_training_identically(network):
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(0)
+    a = IndependentDQN(3, 9, A, network=network, lr=1e-3)
+    a.update(make_batch(rng, 3, 8, 9))
+    copies = [copy.deepcopy(a), pickle.loads(pickle.dumps(a))]
+    batch = make_batch(rng, 3, 8, 9)
+    loss = a.update(batch)["loss"]
+    for b in copies:
+        assert b.update(batch)["loss"] == loss and torch.equal(a._flat, b._flat) and b.updates == 2
+        assert b.online.weight0.data_ptr() == b._flat.data_ptr() if network == "mlp" else True
+
+
+def test_joint_dqn_with_the_attention_network():
+    rng = np.random.default_rng(1)
+    agent = JointDQN(3, 9, A, network="attention", lr=1e-3)
+    out = agent.update(make_batch(rng, 3, 8, 9, same_index=True))
+    assert out["td_abs"].shape == (3, 8)
+    actions, q, attn = agent.act(rng.random((2, 3, 9), dtype=np.float32), np.ones((2, 3, A), bool), 0.1, rng)
+    assert actions.shape == (2, 3) and q.shape == (2, 3, A) and attn.shape == (2, 3, 4)
