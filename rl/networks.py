@@ -224,7 +224,7 @@ class KnowledgeAttentionNet(nn.Module):
         if x.dim() != 3 or x.shape[0] != self.n_agents:
             raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
         P, N = x.shape[0], x.shape[1]
-        tokens, mask = self.layout.split(x)                     # (P,N,E,F), (P,N,E)
+        tokens, _, mask = self.layout.split(x)                  # (P,N,E,F), (P,N,E)
         E = tokens.shape[2]
         H, dh, d = self.n_heads, self.d_head, self.d_model
         types = self._types

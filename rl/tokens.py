@@ -23,8 +23,8 @@ salient cells has the same parameter shapes as one with them). Splitting is vect
 gather — and works for numpy arrays and torch tensors of any leading shape::
 
     layout = TokenLayout.from_obs_layout(core.obs_layout)
-    tokens, mask = layout.split(obs)       # (..., D) -> (..., E, F), (..., E)
-    layout.types                           # (E,) int64 ids into ENTITY_CLASSES
+    tokens, types, mask = layout.split(obs)   # (..., D) -> (..., E, F), (E,), (..., E)
+    ENTITY_CLASSES[types[e]]                  # the ontology class of token e, e.g. "PreyLocation"
 """
 
 from __future__ import annotations
@@ -180,10 +180,12 @@ class TokenLayout:
 
     # ------------------------------------------------------------------ split
     def split(self, obs):
-        """Split observations (..., D) into tokens (..., E, F) and a presence mask (..., E) bool.
+        """Split observations (..., D) into ``(tokens (..., E, F), types (E,), mask (..., E))``.
 
-        Works for numpy arrays and torch tensors (the result has the input's kind, dtype and
-        device). Padding features are 0; ``mask`` is False for a token whose presence field is 0.
+        ``types`` are int64 ids into :data:`ENTITY_CLASSES` (the same for every observation);
+        ``mask`` is False for a token whose presence field is 0 (a captured prey, an absent
+        salient cell). Works for numpy arrays and torch tensors (the results have the input's
+        kind, dtype and device). Padding features are 0.
         """
         D = obs.shape[-1]
         if D != self.obs_dim:
@@ -197,21 +199,22 @@ class TokenLayout:
             if key not in cache:
                 cache[key] = (torch.tensor(self.gather.reshape(-1), device=obs.device),
                               torch.tensor(np.where(self.presence < 0, self.obs_dim, self.presence),
-                                              device=obs.device))
-            gather, presence = cache[key]
+                                              device=obs.device),
+                              torch.tensor(self.types, device=obs.device))
+            gather, presence, types = cache[key]
             # obs_dim indexes a padding column: 0 for features, 1 for "always present"
             padded = torch.cat([obs, obs.new_zeros(obs.shape[:-1] + (1,))], dim=-1)
             tokens = padded.index_select(-1, gather).reshape(obs.shape[:-1] + self.gather.shape)
             padded_p = torch.cat([obs, obs.new_ones(obs.shape[:-1] + (1,))], dim=-1)
             mask = padded_p.index_select(-1, presence) > 0.5
-            return tokens, mask
+            return tokens, types, mask
         obs = np.asarray(obs)
         padded = np.concatenate([obs, np.zeros(obs.shape[:-1] + (1,), obs.dtype)], axis=-1)
         tokens = padded[..., self.gather]
         mask = np.ones(obs.shape[:-1] + (self.n_entities,), dtype=bool)
         has = self.presence >= 0
         mask[..., has] = obs[..., self.presence[has]] > 0.5
-        return tokens, mask
+        return tokens, self.types, mask
 
 
 def _is_torch(x) -> bool:

@@ -32,7 +32,8 @@ def test_layout_from_core_odd_prey_and_predators(rules):
     assert np.array_equal(TokenLayout.for_task(5, 3).gather, layout.gather)
 
     obs, _ = core.reset(seed=3)
-    tokens, mask = layout.split(obs)                       # (B, P, D) -> (B, P, E, F)
+    tokens, types, mask = layout.split(obs)                # (B, P, D) -> (B, P, E, F)
+    assert np.array_equal(types, [0, 1, 1, 1, 2, 2, 2, 2])
     assert tokens.shape == (1, 5, 8, 3) and mask.shape == (1, 5, 8) and mask.all()
     o = obs[0, 2]
     assert np.array_equal(tokens[0, 2, 0], [o[0], o[1], 0])          # self: row, col, pad
@@ -49,7 +50,8 @@ def test_layout_masks_captured_prey_and_absent_salient_cells():
     obs[:, 7] = 0.0      # prey[1] captured
     obs[:, 14] = 1.0     # salient[0] present
     obs[:, 17] = 0.0     # salient[1] absent
-    tokens, mask = layout.split(obs)
+    tokens, types, mask = layout.split(obs)
+    assert [ENTITY_CLASSES[t] for t in types][-2:] == ["SalientCellLocation"] * 2
     assert mask.tolist() == [[True, True, False, True, True, True, False]] * 4
     assert np.array_equal(tokens[:, 5], obs[:, 12:15])
 
@@ -67,8 +69,9 @@ def test_split_numpy_and_torch_agree():
     obs = np.random.default_rng(1).random((2, 3, layout.obs_dim), dtype=np.float32)
     obs[..., layout.presence[layout.presence >= 0]] = 1.0
     obs[0, 1, 4] = 0.0
-    t_np, m_np = layout.split(obs)
-    t_t, m_t = layout.split(torch.from_numpy(obs))
+    t_np, ty_np, m_np = layout.split(obs)
+    t_t, ty_t, m_t = layout.split(torch.from_numpy(obs))
+    assert np.array_equal(ty_np, ty_t.numpy())
     assert isinstance(t_t, torch.Tensor) and t_t.dtype == torch.float32
     assert np.array_equal(t_np, t_t.numpy()) and np.array_equal(m_np, m_t.numpy())
     assert not m_np[0, 1, 1] and m_np.sum() == m_np.size - 1
@@ -124,7 +127,7 @@ def test_init_is_deterministic_from_the_seed():
 def _obs_with_absent(layout, P, N, seed=0):
     rng = np.random.default_rng(seed)
     x = rng.random((P, N, layout.obs_dim), dtype=np.float32) * 2 - 1
-    _, mask = layout.split(x)
+    _, _, mask = layout.split(x)
     for e in range(layout.n_entities):
         i = layout.presence[e]
         if i >= 0:
@@ -139,7 +142,7 @@ def test_attention_shapes_and_weights(P, Q, S, n_layers):
     x = _obs_with_absent(layout, P, 9)
     q, attn = net(x)
     assert q.shape == (P, 9, 5) and attn.shape == (P, 9, layout.n_entities)
-    _, mask = layout.split(x)
+    _, _, mask = layout.split(x)
     assert torch.all(attn[~mask] == 0)                       # exactly 0 on masked entities
     torch.testing.assert_close(attn.sum(-1), torch.ones(P, 9))
     assert torch.all(attn[mask] > 0)
