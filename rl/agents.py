@@ -192,7 +192,8 @@ class IndependentDQN:
         (per predator and grid) a uniformly random legal action, else the argmax of Q over legal
         actions (illegal ones count as -inf; ties go to the lowest index). Returns
         ``(actions (B, P) int64, q (B, P, A) float32, attention (B, P, E) float32 or None)``;
-        ``q`` is the raw Q of every action. Raises ``ValueError`` if a row has no legal action.
+        ``q`` is the raw Q of every action. A row with no legal action (a predator boxed in by an
+        ontology without a stay) picks by Q among all actions; the environment carries it out as a stay.
         """
         q, attn = self.q_values(obs)
         return _epsilon_greedy(q, mask, epsilon, rng), q, attn
@@ -354,8 +355,9 @@ def _epsilon_greedy(q, mask, epsilon, rng):
         raise ValueError(f"mask must have shape {q.shape}, got {mask.shape}")
     legal_any = mask.any(axis=-1)
     if not legal_any.all():
-        where = np.argwhere(~legal_any)[0]
-        raise ValueError(f"no legal action for grid {where[0]}, agent {where[1]}")
+        # Boxed in with no legal action (possible when the ontology defines no stay): any choice is
+        # carried out as a stay by the environment, so choose by Q among all actions.
+        mask = mask | ~legal_any[..., None]
     actions = _masked_argmax(q, mask)
     if epsilon > 0:
         explore = rng.random(actions.shape) < epsilon

@@ -96,12 +96,15 @@ def test_exploration_is_uniform_over_legal_actions():
     assert counts[[1, 4]].sum() == 0 and np.allclose(counts[[0, 2, 3]], 1 / 3, atol=0.02)
 
 
-def test_act_rejects_a_row_without_legal_actions_and_bad_shapes():
+def test_act_boxed_in_row_and_bad_shapes():
     agent = IndependentDQN(2, 4, A)
     mask = np.ones((3, 2, A), bool)
-    mask[1, 1] = False
-    with pytest.raises(ValueError, match="no legal action for grid 1, agent 1"):
-        agent.act(np.zeros((3, 2, 4), np.float32), mask, 0.0, np.random.default_rng())
+    mask[1, 1] = False       # boxed in (an ontology without stay): still acts, the env makes it a stay
+    obs = np.random.default_rng(0).normal(size=(3, 2, 4)).astype(np.float32)
+    actions, q, _ = agent.act(obs, mask, 0.0, np.random.default_rng())
+    assert actions[1, 1] == int(np.argmax(q[1, 1]))
+    actions, _, _ = agent.act(obs, mask, 1.0, np.random.default_rng(1))
+    assert 0 <= actions[1, 1] < A
     with pytest.raises(ValueError, match="obs must have shape"):
         agent.act(np.zeros((3, 3, 4), np.float32), np.ones((3, 3, A), bool), 0.0, np.random.default_rng())
 
