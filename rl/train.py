@@ -270,6 +270,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active):
+        grids = np.flatnonzero(active)  # which grid each row is: n-step windows are per grid
         if self.joint:
             A = self.train_env.A
             joint = np.zeros(actions.shape[0], dtype=np.int64)
@@ -277,10 +278,11 @@ class Trainer:
                 joint = joint * A + actions[:, i]
             jm = self.agent.joint_mask(next_mask)
             self.replay.add(obs[active, :1], joint[active, None], rew[active].sum(1, keepdims=True),
-                            next_obs[active, :1], term[active], jm[active, None], episode_end=(term | trunc)[active])
+                            next_obs[active, :1], term[active], jm[active, None], episode_end=(term | trunc)[active],
+                            grids=grids)
         else:
             self.replay.add(obs[active], actions[active], rew[active], next_obs[active], term[active],
-                            next_mask[active], episode_end=(term | trunc)[active])
+                            next_mask[active], episode_end=(term | trunc)[active], grids=grids)
 
     def _learn(self) -> dict | None:
         cfg = self.cfg
