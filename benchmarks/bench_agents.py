@@ -11,7 +11,9 @@ MLPs, three target networks and three ``torch.optim.Adam`` — the same sizes (D
 the same optimizer settings and the same work, looped over agents (:class:`PlainLoopDQN`; a
 test checks that it computes the same parameters as ours). The knowledge attention network's
 round is timed beside them. One thread (``torch.set_num_threads(1)``), everything measured in
-the same run; each figure is the median over ``--repeats`` timed blocks of ``--seconds`` each.
+the same run; each figure is the median over ``--repeats`` timed blocks of ``--seconds`` each,
+the blocks of all agents interleaved. The plain loop is also timed with ``Adam(fused=True)``, the
+fastest stock optimizer setting, so the comparison does not rest on a slow default.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ class PlainLoopDQN:
     """
 
     def __init__(self, n_agents, obs_dim, n_actions, hidden=HIDDEN, lr=6.25e-5, grad_clip=10.0,
-                 target_update=1000, seed=0):
+                 target_update=1000, seed=0, fused=None):
         torch.manual_seed(seed)
         self.n_agents, self.grad_clip, self.target_update = n_agents, grad_clip, target_update
         sizes = (obs_dim, *hidden, n_actions)
@@ -67,7 +69,7 @@ class PlainLoopDQN:
             target.load_state_dict(net.state_dict())
             self.nets.append(net)
             self.targets.append(target)
-            self.opts.append(torch.optim.Adam(net.parameters(), lr=lr, eps=ADAM_EPS))
+            self.opts.append(torch.optim.Adam(net.parameters(), lr=lr, eps=ADAM_EPS, fused=fused))
         self.updates = 0
 
     @classmethod
@@ -148,23 +150,30 @@ def _round_timer(agent, batches, obs, masks, rng):
     return run
 
 
-def _ms_per_round(run, seconds, repeats):
-    run(20)  # warm up
+def _calibrate(run, seconds):
+    """Warm up, then the number of rounds that lasts about `seconds`."""
+    run(20)
     n = 20
-    while True:                     # calibrate n to last `seconds`
+    while True:
         t0 = time.perf_counter()
         run(n)
         dt = time.perf_counter() - t0
         if dt >= seconds / 4:
-            break
+            return max(1, int(n * seconds / dt))
         n *= 2
-    n = max(1, int(n * seconds / dt))
-    times = []
+
+
+def _ms_per_round(runs: dict, seconds, repeats) -> dict:
+    """Median ms per round of each runner; the timed blocks of all runners are interleaved, so a
+    change in machine load during the run affects all of them alike."""
+    ns = {name: _calibrate(run, seconds) for name, run in runs.items()}
+    times = {name: [] for name in runs}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        run(n)
-        times.append((time.perf_counter() - t0) / n * 1e3)
-    return statistics.median(times)
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            run(ns[name])
+            times[name].append((time.perf_counter() - t0) / ns[name] * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def main(argv=None):
@@ -182,20 +191,23 @@ def main(argv=None):
     agents = {
         "ours": IndependentDQN(P, D, A, hidden=HIDDEN, seed=0),
         "plain": PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0),
+        "plain_fused": PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0, fused=True),
         "attention": IndependentDQN(P, D, A, network="attention", layout=layout, hidden=HIDDEN, seed=0),
     }
-    ms = {}
-    for name, agent in agents.items():
-        ms[name] = _ms_per_round(_round_timer(agent, batches, obs, masks, np.random.default_rng(2)),
-                                 args.seconds, args.repeats)
+    ms = _ms_per_round({name: _round_timer(agent, batches, obs, masks, np.random.default_rng(2))
+                        for name, agent in agents.items()}, args.seconds, args.repeats)
     ratio = ms["plain"] / ms["ours"]
     print(f"One training round, {P} predators (act on (1,{P},{D}) + one update each on a batch of {BATCH}, "
           f"MLP {D}-{HIDDEN[0]}-{HIDDEN[1]}-{A}), 1 thread, torch {torch.__version__}\n")
-    print("| agent | ms / round | plain loop ms / round | plain / ours |")
-    print("|---|---:|---:|---:|")
-    print(f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | {ms['plain']:.3f} | {ratio:.2f}x |")
+    print("| ours | ms / round | plain loop | plain ms / round | plain / ours |")
+    print("|---|---:|---|---:|---:|")
+    print(f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam | {ms['plain']:.3f} "
+          f"| {ratio:.2f}x |")
+    print(f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam(fused=True) "
+          f"| {ms['plain_fused']:.3f} | {ms['plain_fused'] / ms['ours']:.2f}x |")
     print(f"| IndependentDQN (knowledge attention, d_model 32, 2 heads, {layout.n_entities} entities) "
-          f"| {ms['attention']:.3f} | {ms['plain']:.3f} | {ms['plain'] / ms['attention']:.2f}x |")
+          f"| {ms['attention']:.3f} | 3 x nn.Sequential + Adam (MLP) | {ms['plain']:.3f} "
+          f"| {ms['plain'] / ms['attention']:.2f}x |")
     return ms
 
 

@@ -230,15 +230,14 @@ class IndependentDQN:
 
         with torch.no_grad():
             next_q = self._forward(self.target, next_obs)
-            neg_inf = torch.tensor(float("-inf"))
             if self.double:
                 online_next = self._forward(self.online, next_obs).masked_fill(~next_mask, float("-inf"))
                 best = online_next.argmax(dim=-1, keepdim=True)
                 next_v = next_q.gather(-1, best).squeeze(-1)
             else:
-                next_v = torch.where(next_mask, next_q, neg_inf).amax(dim=-1)
+                next_v = next_q.masked_fill(~next_mask, float("-inf")).amax(dim=-1)
             next_v = torch.where(next_mask.any(dim=-1), next_v, torch.zeros(()))
-            target = reward + discount * next_v
+            target = torch.addcmul(reward, discount, next_v)
 
         q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)   # (P, b)
         per_sample = self._loss_fn(q, target, reduction="none")
@@ -259,9 +258,10 @@ class IndependentDQN:
     def _clip_per_agent(self, max_norm: float):
         """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter)."""
         g = self._flat.grad
-        sq = torch.mv(self._agent_rows, g.square())                 # (P,) each predator's squared norm
-        coef = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)       # as torch.nn.utils.clip_grad_norm_
-        g.mul_(coef.index_select(0, self._agent_of))
+        norm = torch.mv(self._agent_rows, g.square()).sqrt_()       # (P,) each predator's gradient norm
+        coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)           # as torch.nn.utils.clip_grad_norm_
+        if bool((coef < 1.0).any()):                                # (scaling by 1.0 would change nothing)
+            g.mul_(coef.index_select(0, self._agent_of))
 
     def sync_target(self):
         """Copy the online networks' parameters to the target networks."""

@@ -433,7 +433,7 @@ def test_bench_agents_smoke(capsys):
     bench = _bench_module()
     ms = bench.main(["--seconds", "0.02", "--repeats", "1"])
     out = capsys.readouterr().out
-    assert set(ms) == {"ours", "plain", "attention"} and all(v > 0 for v in ms.values())
+    assert set(ms) == {"ours", "plain", "plain_fused", "attention"} and all(v > 0 for v in ms.values())
     assert "| IndependentDQN (stacked MLP) |" in out and "plain / ours" in out
 
 
