@@ -9,7 +9,12 @@ depends only on that entry's gradient history (the shared step counter is the sa
 predators, who are updated together). Gradient clipping is per predator (each predator's own
 gradient norm), the loss is the sum of the predators' own mean losses (so predator i's gradient
 is the gradient of its own loss alone), and nothing couples slice i to slice j:
-``tests/rl/test_agents.py`` trains stacked and separately and gets the same parameters.
+``tests/rl/test_agents.py`` trains stacked, as P one-predator agents, and as P plain
+``nn.Sequential`` networks with P ``torch.optim.Adam`` and gets the same parameters.
+
+Each network's parameters live in one flat buffer (:func:`rl.networks.flatten_parameters`; the
+named parameters are views into it), so the optimizer step (``Adam(fused=True)`` on one tensor),
+the per-predator gradient norms (one matrix-vector product) and the target sync are one op each.
 
 :class:`JointDQN` is the contrasting baseline: one network over the joint action space ``A**P``.
 

@@ -397,8 +397,8 @@ def test_joint_update_team_reward_and_both_batch_forms():
     o1 = per_agent.update(batch)
     jb = dict(obs=batch["obs"][:1], action=per_agent.encode(batch["action"].T)[None],
               reward=batch["reward"].sum(0, keepdims=True), next_obs=batch["next_obs"][:1],
-              discount=batch["discount"][:1], next_mask=per_agent.joint_mask(batch["next_mask"].transpose(1, 0, 2))[None],
-              weight=batch["weight"][:1])
+              discount=batch["discount"][:1], weight=batch["weight"][:1],
+              next_mask=per_agent.joint_mask(batch["next_mask"].transpose(1, 0, 2))[None])
     o2 = joint.update(jb)
     assert o1["td_abs"].shape == (P, b) and o2["td_abs"].shape == (1, b)
     assert o1["loss"] == o2["loss"] and np.array_equal(o1["td_abs"][1], o2["td_abs"][0])
