@@ -1,0 +1,832 @@
+"""The run store: recorded runs as RDF, queried with SPARQL 1.1.
+
+Two kinds of store, one API (`RunStore`):
+
+- embedded (the default, no server): each run has its own on-disk Oxigraph store (pyoxigraph,
+  RocksDB) at ``runs/NAME/store/``, holding the run as the named graph
+  ``https://w3id.org/kbs/run/NAME`` (the run's IRI). `RunsDirectory` is the union of the runs
+  of a ``runs/`` directory, each run a named graph.
+- external: ``open_store("http://host:port")`` talks to a SPARQL 1.1 endpoint — queries with
+  the SPARQL 1.1 Protocol (``URL/query``), changes with SPARQL 1.1 Update (``URL/update``), each
+  episode posted to the run's graph with the Graph Store Protocol (``URL/store?graph=G``):
+  Oxigraph's ``oxigraph serve`` layout. Other servers: pass the three URLs to
+  `SparqlEndpointStore`.
+
+    from kbs.store import open_store, open_runs, export
+    st = open_store("runs/demo")                        # one run, read-write
+    st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").rows
+    runs = open_runs("runs")                            # every run under runs/, read-only
+    runs.query(q, runs=["a", "b"], timeout=10)
+    export("runs/demo", "demo.nq", "nquads")            # or "trig": for Fuseki, GraphDB, ...
+
+Queries see our prefixes predeclared (act:, st:, pu:, run:, prov:, rdf:, rdfs:, xsd:, owl:),
+and the union of the selected runs as their default graph (``GRAPH ?g {...}`` names the run).
+
+Querying several embedded runs: each run's store is opened read-only. A query whose solutions
+are per run — no aggregate, GROUP BY, HAVING, ORDER BY, LIMIT/OFFSET, DISTINCT or REDUCED, none
+of which can be computed run by run — is evaluated on each store and the solutions are
+concatenated in run order; this is exactly what the union of the runs as one dataset would
+give, because every resource a run describes (cells, predators, decisions, ...) has an IRI of
+its own run (``https://w3id.org/kbs/run/NAME/...``), so no solution joins triples of two runs.
+(The one shared subject is an ontology file's content-hash IRI, described identically by every
+run that used it.) Any other query is evaluated once over an in-memory dataset holding the
+selected runs (exact, at the cost of copying them: about 1 s per million quads). Pass
+``merge=True`` to always do that.
+
+Durability of the embedded store: see `kbs.record`. Each episode is one transaction; the
+journal in ``runs/NAME/store-pending/`` holds episodes handed to the recorder but not yet
+committed, and opening the store read-write replays it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import threading
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from .errors import KbsError
+from .record import RUN, RUN_DATA, check_run_name, run_iri
+
+PREFIXES = {
+    "act": "https://w3id.org/kbs/action#",
+    "st": "https://w3id.org/kbs/state#",
+    "pu": "https://w3id.org/kbs/pursuit#",
+    "run": RUN,
+    "prov": "http://www.w3.org/ns/prov#",
+    "rdf": "http://www.w3.org/1999/02/22-rdf-syntax-ns#",
+    "rdfs": "http://www.w3.org/2000/01/rdf-schema#",
+    "xsd": "http://www.w3.org/2001/XMLSchema#",
+    "owl": "http://www.w3.org/2002/07/owl#",
+}
+STORE_DIR = "store"
+PENDING_DIR = "store-pending"
+
+
+# ---------------------------------------------------------------------------------------- errors
+class StoreError(KbsError):
+    """A store that cannot be opened or written."""
+
+
+class QuerySyntaxError(StoreError):
+    """A SPARQL text that does not parse; ``line`` and ``column`` are 1-based."""
+
+    def __init__(self, message: str, query: str = "", line: int | None = None, column: int | None = None):
+        self.detail, self.query, self.line, self.column = message, query, line, column
+        super().__init__(self.render())
+
+    def render(self) -> str:
+        if self.line is None:
+            return f"bad SPARQL: {self.detail}"
+        out = f"bad SPARQL at line {self.line}, column {self.column}: {self.detail}"
+        lines = self.query.splitlines()
+        if 1 <= self.line <= len(lines):
+            src = lines[self.line - 1]
+            out += f"\n  {self.line:>4} | {src}\n       | {' ' * max(0, (self.column or 1) - 1)}^"
+        return out
+
+
+class UnknownRunError(StoreError):
+    def __init__(self, name: str, known: Sequence[str], where: str = ""):
+        self.name, self.known = name, list(known)
+        there = ", ".join(self.known) if self.known else "none"
+        super().__init__(f"no run named {name!r}{' in ' + where if where else ''}; the runs there are: {there}")
+
+
+class QueryTimeout(StoreError):
+    pass
+
+
+class ReadOnlyError(StoreError):
+    pass
+
+
+_POS = re.compile(r"error at (\d+):(\d+):\s*(.*)", re.S)
+_POS2 = re.compile(r"line (\d+) column (\d+):?\s*(.*)", re.S)
+
+
+def syntax_error(e: Exception, text: str) -> QuerySyntaxError:
+    msg = str(e.args[0] if e.args else e)
+    for rx in (_POS, _POS2):
+        m = rx.search(msg)
+        if m:
+            return QuerySyntaxError(m.group(3).strip(), text, int(m.group(1)), int(m.group(2)))
+    return QuerySyntaxError(msg, text)
+
+
+# ---------------------------------------------------------------------------------------- results
+@dataclass
+class Result:
+    """A query's answer: ``kind`` is "select" (variables, rows of pyoxigraph terms or None),
+    "ask" (boolean) or "graph" (triples)."""
+
+    kind: str
+    variables: list[str] = field(default_factory=list)
+    rows: list[tuple] = field(default_factory=list)
+    boolean: bool | None = None
+    triples: list = field(default_factory=list)
+    note: str = ""
+
+    def __len__(self):
+        return len(self.rows) if self.kind == "select" else len(self.triples)
+
+    def values(self) -> list[tuple]:
+        """Rows as plain Python values (ints, floats, bools, strings; IRIs as strings)."""
+        return [tuple(python_value(t) for t in r) for r in self.rows]
+
+    def column(self, name: str) -> list:
+        i = self.variables.index(name)
+        return [python_value(r[i]) for r in self.rows]
+
+    # --- SPARQL 1.1 results formats
+    def to_json(self) -> dict:
+        if self.kind == "ask":
+            return {"head": {}, "boolean": bool(self.boolean)}
+        bindings = []
+        for r in self.rows:
+            b = {}
+            for v, t in zip(self.variables, r):
+                if t is not None:
+                    b[v] = term_json(t)
+            bindings.append(b)
+        return {"head": {"vars": list(self.variables)}, "results": {"bindings": bindings}}
+
+    def serialize(self, fmt: str = "table") -> str:
+        import pyoxigraph as ox
+
+        if self.kind == "graph":
+            return ox.serialize(self.triples, format=ox.RdfFormat.N_TRIPLES).decode() if self.triples else ""
+        if fmt == "table":
+            if self.kind == "ask":
+                return "true" if self.boolean else "false"
+            return format_table(self.variables, self.rows)
+        if fmt not in ("json", "csv", "tsv"):
+            raise ValueError(f"unknown results format {fmt!r} (table, csv, tsv, json)")
+        data = json.dumps(self.to_json()).encode()
+        if fmt == "json" or self.kind == "ask" and fmt != "json":
+            if self.kind == "ask" and fmt != "json":
+                return "true" if self.boolean else "false"
+            return ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(
+                format=ox.QueryResultsFormat.JSON).decode()
+        f = ox.QueryResultsFormat.CSV if fmt == "csv" else ox.QueryResultsFormat.TSV
+        return ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(format=f).decode()
+
+
+def term_json(t) -> dict:
+    import pyoxigraph as ox
+
+    if isinstance(t, ox.NamedNode):
+        return {"type": "uri", "value": t.value}
+    if isinstance(t, ox.BlankNode):
+        return {"type": "bnode", "value": t.value}
+    if isinstance(t, ox.Literal):
+        d = {"type": "literal", "value": t.value}
+        if t.language:
+            d["xml:lang"] = t.language
+        elif t.datatype.value != "http://www.w3.org/2001/XMLSchema#string":
+            d["datatype"] = t.datatype.value
+        return d
+    return {"type": "literal", "value": str(t)}
+
+
+_XSD = "http://www.w3.org/2001/XMLSchema#"
+_INTS = {_XSD + x for x in ("integer", "int", "long", "short", "byte", "nonNegativeInteger", "positiveInteger",
+                           "negativeInteger", "nonPositiveInteger", "unsignedInt", "unsignedLong")}
+
+
+def python_value(t):
+    import pyoxigraph as ox
+
+    if t is None:
+        return None
+    if isinstance(t, ox.Literal):
+        dt = t.datatype.value
+        try:
+            if dt in _INTS:
+                return int(t.value)
+            if dt in (_XSD + "double", _XSD + "float", _XSD + "decimal"):
+                v = t.value
+                return float({"INF": "inf", "-INF": "-inf", "NaN": "nan"}.get(v, v))
+            if dt == _XSD + "boolean":
+                return t.value in ("true", "1")
+        except ValueError:
+            pass
+        return t.value
+    return t.value
+
+
+def short(t) -> str:
+    import pyoxigraph as ox
+
+    if t is None:
+        return ""
+    if isinstance(t, ox.NamedNode):
+        v = t.value
+        for p, ns in PREFIXES.items():
+            if v.startswith(ns) and re.fullmatch(r"[A-Za-z_][\w.-]*", v[len(ns):] or "-"):
+                return f"{p}:{v[len(ns):]}"
+        if v.startswith(RUN_DATA):
+            return "<…/" + v[len(RUN_DATA):] + ">"
+        return f"<{v}>"
+    if isinstance(t, ox.BlankNode):
+        return f"_:{t.value}"
+    if isinstance(t, ox.Literal):
+        if t.language:
+            return f"{t.value}@{t.language}"
+        return t.value
+    return str(t)
+
+
+def format_table(variables: Sequence[str], rows: Sequence[tuple]) -> str:
+    cells = [[short(x) for x in r] for r in rows]
+    head = [f"?{v}" for v in variables]
+    widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(head)]
+    line = lambda r: "  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip()  # noqa: E731
+    out = [line(head), "  ".join("-" * w for w in widths)] + [line(c) for c in cells]
+    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------- query text
+_STRIP = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\'|<[^<>"\s{}|^`\\]*>|#[^\n]*')
+_GLOBAL = re.compile(r"\b(GROUP\s+BY|ORDER\s+BY|LIMIT|OFFSET|DISTINCT|REDUCED|HAVING|COUNT|SUM|AVG|MIN|MAX|SAMPLE|"
+                     r"GROUP_CONCAT)\b", re.I)
+
+
+def is_per_run(sparql: str) -> bool:
+    """True if the query's solutions can be computed run by run and concatenated (see module doc)."""
+    body = _STRIP.sub(" ", sparql)
+    return not _GLOBAL.search(body)
+
+
+def _query_form(sparql: str) -> str:
+    """select | ask | graph | update, by parsing the text (raises QuerySyntaxError)."""
+    import pyoxigraph as ox
+
+    empty = ox.Store()
+    try:
+        r = empty.query(sparql, prefixes=PREFIXES)
+    except SyntaxError as qe:
+        try:
+            empty.update(sparql, prefixes=PREFIXES)
+        except SyntaxError:
+            raise syntax_error(qe, sparql) from None
+        except Exception:
+            return "update"
+        return "update"
+    if isinstance(r, ox.QuerySolutions):
+        return "select"
+    if isinstance(r, ox.QueryBoolean):
+        return "ask"
+    return "graph"
+
+
+def _materialize(r) -> Result:
+    import pyoxigraph as ox
+
+    if isinstance(r, ox.QuerySolutions):
+        vs = [v.value for v in r.variables]
+        rows = [tuple(s[i] for i in range(len(vs))) for s in r]
+        return Result("select", vs, rows)
+    if isinstance(r, ox.QueryBoolean):
+        return Result("ask", boolean=bool(r))
+    return Result("graph", triples=list(r))
+
+
+def _with_deadline(fn, timeout: float | None, what: str):
+    """Run fn() (which releases the GIL in pyoxigraph) with a wall-clock limit."""
+    if timeout is None:
+        return fn()
+    box: dict = {}
+
+    def work():
+        try:
+            box["v"] = fn()
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
+            box["e"] = e
+
+    th = threading.Thread(target=work, name="kbs-query", daemon=True)
+    th.start()
+    th.join(timeout)
+    if th.is_alive():
+        raise QueryTimeout(f"{what} did not finish within {timeout:g} s (--timeout)")
+    if "e" in box:
+        raise box["e"]
+    return box["v"]
+
+
+# ---------------------------------------------------------------------------------------- the API
+class RunStore:
+    """What every store offers (see `LocalRunStore`, `RunsDirectory`, `SparqlEndpointStore`)."""
+
+    journal_dir: Path | None = None
+
+    def runs(self) -> list[str]:
+        raise NotImplementedError
+
+    def query(self, sparql: str, runs: Sequence[str] | None = None, timeout: float | None = None,
+              merge: bool = False) -> Result:
+        raise NotImplementedError
+
+    def update(self, sparql: str, timeout: float | None = None) -> None:
+        raise NotImplementedError
+
+    def add_run_quads(self, run: str, ntriples: bytes) -> None:
+        """Add triples to the run's named graph (one transaction)."""
+        raise NotImplementedError
+
+    def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
+        """Add one episode's N-Triples to the run's named graph in one transaction; with `replace`
+        first remove what an earlier recording of that episode number left."""
+        raise NotImplementedError
+
+    def has_run(self, run: str) -> bool:
+        g = run_iri(run)
+        return bool(self.query(f"ASK {{ GRAPH <{g}> {{ <{g}> a run:Run }} }}", runs=None).boolean)
+
+    def episode_numbers(self, run: str) -> list[int]:
+        g = run_iri(run)
+        r = self.query(f"SELECT ?n {{ GRAPH <{g}> {{ ?e run:inRun <{g}> ; run:episodeNumber ?n }} }}", runs=None)
+        return sorted(int(v[0]) for v in r.values())
+
+    def set_run_end(self, run: str, ntriples: bytes) -> None:
+        g = run_iri(run)
+        self.update(f"DELETE WHERE {{ GRAPH <{g}> {{ <{g}> prov:endedAtTime ?t }} }}")
+        self.add_run_quads(run, ntriples)
+
+    def export(self, run: str, path: str | os.PathLike, format: str = "nquads") -> Path:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _delete_episode_update(run: str, episode: int) -> str:
+    g = run_iri(run)
+    e = f"{g}/e{int(episode)}"
+    return (f"DELETE {{ GRAPH <{g}> {{ ?s ?p ?o }} }} WHERE {{ GRAPH <{g}> {{ "
+            f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
+            f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
+            f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:option|run:observes ?s . ?s ?p ?o }} }} }}")
+
+
+def _fmt(format: str):
+    import pyoxigraph as ox
+
+    f = format.lower().replace("-", "")
+    if f in ("nquads", "nq"):
+        return ox.RdfFormat.N_QUADS
+    if f in ("trig",):
+        return ox.RdfFormat.TRIG
+    raise ValueError(f"unknown export format {format!r}: nquads or trig")
+
+
+class LocalRunStore(RunStore):
+    """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/store-pending/``."""
+
+    def __init__(self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None):
+        import pyoxigraph as ox
+
+        self.run_dir = Path(run_dir)
+        self.name = check_run_name(name or self.run_dir.resolve().name)
+        self.path = self.run_dir / STORE_DIR
+        self.journal_dir = self.run_dir / PENDING_DIR
+        self.read_only = read_only
+        self.graph = ox.NamedNode(run_iri(self.name))
+        self._lock = threading.Lock()
+        try:
+            if read_only:
+                if not self.path.is_dir():
+                    raise StoreError(f"no run store at {self.path}")
+                self._st = ox.Store.read_only(str(self.path))
+            else:
+                self.path.mkdir(parents=True, exist_ok=True)
+                self._st = ox.Store(str(self.path))
+        except OSError as e:
+            if "lock" in str(e).lower():
+                raise StoreError(f"the run store {self.path} is open for writing by another process "
+                                 f"(a run still recording?): {e}") from None
+            raise StoreError(f"cannot open the run store {self.path}: {e}") from None
+        if not read_only:
+            self.recover()
+
+    # --- journal
+    def pending(self) -> list[Path]:
+        if not self.journal_dir.is_dir():
+            return []
+        return sorted(p for p in self.journal_dir.glob("*.nt"))
+
+    def recover(self, run: str | None = None) -> int:
+        """Commit the journal's episodes (left by a killed run); returns how many."""
+        if self.read_only:
+            return 0
+        n = 0
+        for p in self.pending():
+            m = re.match(r"\d+-e(\d+)\.nt$", p.name)
+            if not m:
+                continue
+            self.add_episode_quads(self.name, int(m.group(1)), p.read_bytes(), replace=True)
+            p.unlink()
+            n += 1
+        return n
+
+    @property
+    def store(self):
+        """The underlying `pyoxigraph.Store`."""
+        return self._st
+
+    def _check(self, run: str):
+        if run != self.name:
+            raise UnknownRunError(run, [self.name], str(self.run_dir))
+
+    def runs(self) -> list[str]:
+        return [self.name]
+
+    def add_run_quads(self, run: str, ntriples: bytes) -> None:
+        import pyoxigraph as ox
+
+        self._check(run)
+        if self.read_only:
+            raise ReadOnlyError(f"{self.path} is open read-only")
+        self._st.load(ntriples, format=ox.RdfFormat.N_TRIPLES, to_graph=self.graph, lenient=True)
+
+    def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
+        self._check(run)
+        if replace:
+            self.update(_delete_episode_update(run, episode))
+        self.add_run_quads(run, ntriples)
+
+    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+        for r in runs or ():
+            self._check(r)
+        form = _query_form(sparql)
+        if form == "update":
+            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (use update(), "
+                                "or `kbs query --allow-update`)")
+
+        def run():
+            return _materialize(self._st.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
+
+        return _with_deadline(run, timeout, "the query")
+
+    def update(self, sparql: str, timeout: float | None = None) -> None:
+        if self.read_only:
+            raise ReadOnlyError(f"{self.path} is open read-only")
+        try:
+            _with_deadline(lambda: self._st.update(sparql, prefixes=PREFIXES), timeout, "the update")
+        except SyntaxError as e:
+            raise syntax_error(e, sparql) from None
+
+    def count(self) -> int:
+        return len(self._st)
+
+    def export(self, run: str | None, path, format: str = "nquads") -> Path:
+        self._check(run or self.name)
+        path = Path(path)
+        self._st.dump(str(path), format=_fmt(format), prefixes=PREFIXES) if _fmt(format).name == "TriG" \
+            else self._st.dump(str(path), format=_fmt(format))
+        return path
+
+    def dump_bytes(self) -> bytes:
+        import pyoxigraph as ox
+
+        return self._st.dump(format=ox.RdfFormat.N_QUADS)
+
+    def flush(self):
+        if not self.read_only:
+            self._st.flush()
+
+    def close(self) -> None:
+        self._st = None
+
+
+class RunsDirectory(RunStore):
+    """Every run under a ``runs/`` directory, each a named graph; stores opened read-only, lazily."""
+
+    def __init__(self, runs_dir: str | os.PathLike = "runs", *, recover: bool = True):
+        self.runs_dir = Path(runs_dir)
+        self._open: dict[str, LocalRunStore] = {}
+        self._recover = recover
+
+    def runs(self) -> list[str]:
+        if not self.runs_dir.is_dir():
+            return []
+        return sorted(p.name for p in self.runs_dir.iterdir()
+                      if p.is_dir() and ((p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir()))
+
+    def store_of(self, name: str) -> LocalRunStore:
+        if name not in self._open:
+            known = self.runs()
+            if name not in known:
+                raise UnknownRunError(name, known, str(self.runs_dir))
+            d = self.runs_dir / name
+            st = None
+            if self._recover and any((d / PENDING_DIR).glob("*.nt")):
+                try:  # a killed run left episodes in its journal: commit them first
+                    st = LocalRunStore(d)
+                except StoreError:
+                    st = None  # still being recorded: the live recorder commits them
+            self._open[name] = st or LocalRunStore(d, read_only=True)
+        return self._open[name]
+
+    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+        names = list(runs) if runs else self.runs()
+        known = self.runs()
+        for n in names:
+            if n not in known:
+                raise UnknownRunError(n, known, str(self.runs_dir))
+        form = _query_form(sparql)
+        if form == "update":
+            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (`kbs query --allow-update`)")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        left = lambda: None if deadline is None else max(0.0, deadline - time.monotonic())  # noqa: E731
+        if not names:
+            import pyoxigraph as ox
+
+            return _materialize(ox.Store().query(sparql, prefixes=PREFIXES))
+        if len(names) == 1:
+            return self.store_of(names[0]).query(sparql, timeout=left())
+        if merge or not is_per_run(sparql):
+            import pyoxigraph as ox
+
+            def merged():
+                mem = ox.Store()
+                for n in names:
+                    mem.load(self.store_of(n).dump_bytes(), format=ox.RdfFormat.N_QUADS)
+                return _materialize(mem.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
+
+            res = _with_deadline(merged, left(), "the query")
+            res.note = f"evaluated over an in-memory union of {len(names)} runs"
+            return res
+        parts = [self.store_of(n).query(sparql, timeout=left()) for n in names]
+        out = parts[0]
+        if out.kind == "ask":
+            return Result("ask", boolean=any(p.boolean for p in parts))
+        for p in parts[1:]:
+            if out.kind == "select":
+                if p.variables != out.variables:  # SELECT * may order variables differently
+                    idx = [p.variables.index(v) if v in p.variables else None for v in out.variables]
+                    out.rows.extend(tuple(r[i] if i is not None else None for i in idx) for r in p.rows)
+                else:
+                    out.rows.extend(p.rows)
+            else:
+                out.triples.extend(p.triples)
+        out.note = f"evaluated run by run over {len(names)} runs"
+        return out
+
+    def update(self, sparql: str, timeout: float | None = None, runs: Sequence[str] | None = None) -> None:
+        names = list(runs) if runs else self.runs()
+        for n in names:
+            st = self.store_of(n)
+            if st.read_only:
+                st.close()
+                self._open[n] = st = LocalRunStore(self.runs_dir / n)
+            st.update(sparql, timeout=timeout)
+
+    def export(self, run, path, format="nquads") -> Path:
+        return self.store_of(run).export(run, path, format)
+
+    def close(self):
+        for s in self._open.values():
+            s.close()
+        self._open.clear()
+
+
+class SparqlEndpointStore(RunStore):
+    """An external SPARQL 1.1 endpoint (Protocol, Update, Graph Store Protocol).
+
+    ``SparqlEndpointStore("http://127.0.0.1:7878")`` uses Oxigraph's layout (``/query``,
+    ``/update``, ``/store``); for another server pass ``query_url``, ``update_url``, ``gsp_url``.
+    """
+
+    def __init__(self, url: str, *, query_url: str | None = None, update_url: str | None = None,
+                 gsp_url: str | None = None, timeout: float = 60.0):
+        base = url.rstrip("/")
+        for suffix in ("/query", "/sparql"):
+            if base.endswith(suffix) and query_url is None:
+                query_url, base = base, base[: -len(suffix)]
+        self.url = base
+        self.query_url = query_url or base + "/query"
+        self.update_url = update_url or base + "/update"
+        self.gsp_url = gsp_url or base + "/store"
+        self.http_timeout = timeout
+
+    def _request(self, url, data: bytes | None, content_type: str | None, accept: str | None,
+                 timeout: float | None, method: str = "POST") -> bytes:
+        req = urllib.request.Request(url, data=data, method=method)
+        if content_type:
+            req.add_header("Content-Type", content_type)
+        if accept:
+            req.add_header("Accept", accept)
+        try:
+            with urllib.request.urlopen(req, timeout=timeout or self.http_timeout) as resp:
+                return resp.read()
+        except urllib.error.HTTPError as e:
+            body = e.read().decode(errors="replace")[:2000]
+            raise StoreError(f"the endpoint {url} answered HTTP {e.code}: {body.strip()}") from None
+        except (urllib.error.URLError, TimeoutError, OSError) as e:
+            reason = getattr(e, "reason", e)
+            if isinstance(reason, TimeoutError) or "timed out" in str(reason):
+                raise QueryTimeout(f"the endpoint {url} did not answer within {timeout or self.http_timeout:g} s") from None
+            raise StoreError(f"cannot reach the SPARQL endpoint {url}: {reason}") from None
+
+    @staticmethod
+    def _with_prefixes(sparql: str) -> str:
+        return "".join(f"PREFIX {p}: <{ns}>\n" for p, ns in PREFIXES.items()) + sparql
+
+    def runs(self) -> list[str]:
+        r = self.query("SELECT DISTINCT ?g ?n WHERE { GRAPH ?g { ?g a run:Run ; run:runName ?n } }", runs=[])
+        return sorted({str(v[1]) for v in r.values()})
+
+    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+        import pyoxigraph as ox
+
+        form = _query_form(sparql)  # the syntax check, with line and column, happens here
+        if form == "update":
+            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (`kbs query --allow-update`)")
+        params = []
+        if runs:
+            known = self.runs()
+            for n in runs:
+                if n not in known:
+                    raise UnknownRunError(n, known, self.url)
+            for n in runs:
+                params += [("default-graph-uri", run_iri(n)), ("named-graph-uri", run_iri(n))]
+        else:
+            params.append(("union-default-graph", ""))  # Oxigraph: the default graph is the union
+        url = self.query_url + ("?" + urllib.parse.urlencode(params) if params else "")
+        accept = "application/n-triples" if form == "graph" else "application/sparql-results+json"
+        body = self._request(url, self._with_prefixes(sparql).encode(), "application/sparql-query", accept, timeout)
+        if form == "graph":
+            return Result("graph", triples=[q.triple for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)]
+                          if body.strip() else [])
+        return _materialize(ox.parse_query_results(body, format=ox.QueryResultsFormat.JSON))
+
+    def update(self, sparql: str, timeout: float | None = None) -> None:
+        import pyoxigraph as ox
+
+        try:
+            ox.Store().update(sparql, prefixes=PREFIXES)
+        except SyntaxError as e:
+            raise syntax_error(e, sparql) from None
+        except Exception:
+            pass
+        self._request(self.update_url, self._with_prefixes(sparql).encode(), "application/sparql-update", None, timeout)
+
+    def add_run_quads(self, run: str, ntriples: bytes) -> None:
+        url = self.gsp_url + "?" + urllib.parse.urlencode({"graph": run_iri(run)})
+        self._request(url, ntriples, "application/n-triples", None, None)  # GSP POST: merge into the graph
+
+    def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
+        if replace:
+            self.update(_delete_episode_update(run, episode))
+        self.add_run_quads(run, ntriples)
+
+    def has_run(self, run: str) -> bool:
+        g = run_iri(run)
+        return bool(self.query(f"ASK {{ GRAPH <{g}> {{ <{g}> a run:Run }} }}").boolean)
+
+    def export(self, run: str, path, format: str = "nquads") -> Path:
+        import pyoxigraph as ox
+
+        g = run_iri(run)
+        url = self.gsp_url + "?" + urllib.parse.urlencode({"graph": g})
+        body = self._request(url, None, None, "application/n-triples", None, method="GET")
+        graph = ox.NamedNode(g)
+        quads = [ox.Quad(q.subject, q.predicate, q.object, graph) for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)]
+        path = Path(path)
+        fmt = _fmt(format)
+        path.write_bytes(ox.serialize(quads, format=fmt, prefixes=PREFIXES) if fmt == ox.RdfFormat.TRIG
+                         else ox.serialize(quads, format=fmt))
+        return path
+
+
+# ---------------------------------------------------------------------------------------- opening
+def is_url(target) -> bool:
+    return isinstance(target, str) and re.match(r"https?://", target) is not None
+
+
+def open_store(target: str | os.PathLike, *, read_only: bool = False) -> RunStore:
+    """A run directory (``runs/NAME``: its embedded store, created if absent), a runs directory
+    (every run in it), or an ``http(s)://`` SPARQL endpoint."""
+    if is_url(target):
+        return SparqlEndpointStore(str(target))
+    p = Path(target)
+    if (p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir() or not p.exists() or not read_only and not _has_runs(p):
+        return LocalRunStore(p, read_only=read_only)
+    return RunsDirectory(p)
+
+
+def _has_runs(p: Path) -> bool:
+    return p.is_dir() and any((c / STORE_DIR).is_dir() for c in p.iterdir() if c.is_dir())
+
+
+def open_runs(runs_dir: str | os.PathLike = "runs") -> RunsDirectory:
+    return RunsDirectory(runs_dir)
+
+
+def export(run: str | os.PathLike | RunStore, path: str | os.PathLike, format: str = "nquads", *,
+           runs_dir: str | os.PathLike = "runs", name: str | None = None) -> Path:
+    """Write one run as N-Quads or TriG: ``export("runs/demo", "demo.nq")``, ``export("demo", "d.trig",
+    "trig")`` (a name under `runs_dir`), or ``export(store, path, fmt, name=NAME)``."""
+    if isinstance(run, RunStore):
+        return run.export(name or run.runs()[0], path, format)
+    p = Path(run)
+    if not (p / STORE_DIR).is_dir():
+        p = Path(runs_dir) / str(run)
+    if not (p / STORE_DIR).is_dir():
+        raise UnknownRunError(str(run), RunsDirectory(runs_dir).runs(), str(runs_dir))
+    st = LocalRunStore(p, read_only=not any((p / PENDING_DIR).glob("*.nt")))
+    try:
+        return st.export(st.name, path, format)
+    finally:
+        st.close()
+
+
+def rdflib_dataset(run_dir: str | os.PathLike):
+    """The run's store through rdflib's API (oxrdflib): an ``rdflib.Dataset`` on the same files.
+    Close the pyoxigraph handle first: RocksDB allows one writer."""
+    import rdflib
+
+    ds = rdflib.Dataset(store="Oxigraph")
+    ds.open(str(Path(run_dir) / STORE_DIR))
+    return ds
+
+
+# ---------------------------------------------------------------------------------------- writer
+class BackgroundWriter:
+    """Commits episodes in a background thread; each is first written to the store's journal.
+
+    `submit` returns once the episode's N-Triples are in the journal (a file renamed into
+    place: a killed process leaves either the whole file or none); the thread commits it (one
+    transaction) and deletes the file. pyoxigraph releases the GIL while it writes, so the
+    training loop keeps running.
+    """
+
+    def __init__(self, store: RunStore, run: str, max_pending: int = 64):
+        self.store, self.run = store, run
+        self.dir = Path(store.journal_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        existing = [int(p.name.split("-")[0]) for p in self.dir.glob("*.nt") if p.name.split("-")[0].isdigit()]
+        self._seq = max(existing, default=0)
+        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self.commit_seconds = 0.0
+        self._th = threading.Thread(target=self._loop, name=f"kbs-recorder-{run}", daemon=True)
+        self._th.start()
+
+    def _loop(self):
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                n, path, data, replace = item
+                if self._error is None:
+                    t0 = time.perf_counter()
+                    self.store.add_episode_quads(self.run, n, data, replace=replace)
+                    self.commit_seconds += time.perf_counter() - t0
+                    path.unlink(missing_ok=True)
+            except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush
+                self._error = e
+            finally:
+                self._q.task_done()
+
+    def _raise(self):
+        if self._error is not None:
+            raise StoreError(f"recording to {self.dir.parent} failed: {self._error} "
+                             f"(the episodes are kept in {self.dir})") from self._error
+
+    def submit(self, episode: int, data: bytes, replace: bool) -> None:
+        self._raise()
+        self._seq += 1
+        path = self.dir / f"{self._seq:08d}-e{int(episode)}.nt"
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+        self._q.put((episode, path, data, replace))
+
+    def flush(self) -> None:
+        self._q.join()
+        self._raise()
+
+    def close(self) -> None:
+        self._q.join()
+        self._q.put(None)
+        self._th.join()
+        self._raise()
