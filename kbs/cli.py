@@ -4,6 +4,7 @@
     kbs ontology path TERM [DIR]                       the class path of a term
     kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one training run
     kbs train --resume NAME                            continue a killed run where it stopped
+    kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
 """
 
 from __future__ import annotations
@@ -178,6 +179,67 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+QUERY_EPILOG = """prefixes predeclared: act: st: pu: run: prov: rdf: rdfs: xsd: owl:
+each run is a named graph (https://w3id.org/kbs/run/NAME) and the default graph is the union of
+the selected runs. Several embedded runs: a query without aggregates or solution modifiers runs
+on each run's store and the rows are concatenated; any other is evaluated over an in-memory
+union of the selected runs (exact; costs a copy of them).
+exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 1 other errors.
+examples: kbs query -f examples/queries/asr_per_epoch.rq
+          kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
+
+
+def query_command(args) -> int:
+    from .store import (QuerySyntaxError, QueryTimeout, ReadOnlyError, StoreError, UnknownRunError,
+                        open_runs, open_store)
+
+    if (args.sparql is None) == (args.file is None):
+        print("error: give a query, or -f FILE (not both)", file=sys.stderr)
+        return 2
+    try:
+        text = Path(args.file).read_text(encoding="utf-8") if args.file else args.sparql
+    except OSError as e:
+        print(f"error: cannot read {args.file}: {e.strerror}", file=sys.stderr)
+        return 2
+    try:
+        store = open_store(args.store) if args.store else open_runs(args.runs_dir)
+        try:
+            if args.allow_update:
+                from .store import _query_form
+
+                if _query_form(text) == "update":
+                    if args.store:
+                        store.update(text, timeout=args.timeout)
+                    else:
+                        store.update(text, timeout=args.timeout, runs=args.run or None)
+                    print("update applied")
+                    return 0
+            res = store.query(text, runs=args.run or None, timeout=args.timeout)
+        finally:
+            store.close()
+    except QuerySyntaxError as e:
+        where = f" in {args.file}" if args.file else ""
+        print(f"error{where}: {e}", file=sys.stderr)
+        return 2
+    except UnknownRunError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ReadOnlyError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except QueryTimeout as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    out = res.serialize(args.format)
+    sys.stdout.write(out if out.endswith("\n") or not out else out + "\n")
+    if res.note and args.format == "table":
+        print(f"({res.note})", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kbs", description="ontology-first knowledge-base system with a multi-agent "
                                 "deep-RL plugin")
@@ -196,6 +258,19 @@ def build_parser() -> argparse.ArgumentParser:
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
     sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
+    qry = sub.add_parser("query", help="SPARQL over the recorded runs", epilog=QUERY_EPILOG,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    qry.add_argument("sparql", nargs="?", help="the query text (or -f FILE)")
+    qry.add_argument("-f", "--file", help="read the query from a file (e.g. examples/queries/*.rq)")
+    qry.add_argument("--run", action="append", metavar="NAME", help="a run to query (repeat for several; "
+                     "default: every run)")
+    qry.add_argument("--runs-dir", default="runs", help="directory of the recorded runs (default: runs)")
+    qry.add_argument("--store", metavar="URL", help="an external SPARQL 1.1 endpoint instead of the runs directory")
+    qry.add_argument("--format", choices=("table", "csv", "tsv", "json"), default="table",
+                     help="table, or a SPARQL 1.1 results format (csv, tsv, json)")
+    qry.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds (exit 3)")
+    qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
+    qry.set_defaults(func=query_command)
     return p
 
 

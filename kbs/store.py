@@ -113,13 +113,48 @@ _POS = re.compile(r"error at (\d+):(\d+):\s*(.*)", re.S)
 _POS2 = re.compile(r"line (\d+) column (\d+):?\s*(.*)", re.S)
 
 
-def syntax_error(e: Exception, text: str) -> QuerySyntaxError:
+def syntax_error(e: Exception, text: str, update: bool = False) -> QuerySyntaxError:
+    """A QuerySyntaxError for pyoxigraph's SyntaxError on `text`, with the best position we have.
+
+    Oxigraph's parser reports the furthest point it reached (often the end of the text);
+    rdflib's parser (pyparsing) points at the start of the construct that fails, which is
+    closer to the mistake, so its position is used when it also rejects the text.
+    """
     msg = str(e.args[0] if e.args else e)
+    line = col = None
+    detail = msg
     for rx in (_POS, _POS2):
         m = rx.search(msg)
         if m:
-            return QuerySyntaxError(m.group(3).strip(), text, int(m.group(1)), int(m.group(2)))
-    return QuerySyntaxError(msg, text)
+            line, col, detail = int(m.group(1)), int(m.group(2)), m.group(3).strip()
+            break
+    if "Prefix not found" in detail:
+        declared = set(PREFIXES) | {m.group(1) for m in re.finditer(r"PREFIX\s+([\w.-]*):", text, re.I)}
+        body = _STRIP.sub(lambda m: " " * len(m.group(0)), text)
+        for m in re.finditer(r"(?<![\w?$:])([A-Za-z][\w.-]*)?:[\w-]*", body):
+            if (m.group(1) or "") not in declared:
+                before = text[: m.start()]
+                line, col = before.count("\n") + 1, m.start() - (before.rfind("\n") + 1) + 1
+                return QuerySyntaxError(f"unknown prefix {(m.group(1) or '')}: (predeclared: "
+                                        f"{', '.join(p + ':' for p in PREFIXES)})", text, line, col)
+        detail = "unknown prefix"
+    detail = detail.splitlines()[0] if detail else detail
+    if len(detail) > 160:
+        detail = detail[:160].rsplit(",", 1)[0] + ", ..."
+    try:
+        from rdflib.plugins.sparql.parser import parseQuery, parseUpdate
+
+        (parseUpdate if update else parseQuery)(text)
+    except Exception as pe:  # noqa: BLE001 - pyparsing's ParseException and friends
+        ln, cl = getattr(pe, "lineno", None), getattr(pe, "col", None)
+        if isinstance(ln, int) and isinstance(cl, int):
+            near = ""
+            src = text.splitlines()[ln - 1] if 0 < ln <= len(text.splitlines()) else ""
+            tok = re.match(r"\S+", src[cl - 1:]) if src else None
+            if tok:
+                near = f"near {tok.group(0)[:30]!r}: "
+            line, col, detail = ln, cl, near + detail
+    return QuerySyntaxError(detail, text, line, col)
 
 
 # ---------------------------------------------------------------------------------------- results
@@ -267,6 +302,16 @@ def is_per_run(sparql: str) -> bool:
     return not _GLOBAL.search(body)
 
 
+_UPDATE_WORDS = re.compile(r"\b(INSERT|DELETE|LOAD|CLEAR|CREATE|DROP|COPY|MOVE|ADD|WITH)\b", re.I)
+_QUERY_WORDS = re.compile(r"\b(SELECT|CONSTRUCT|DESCRIBE|ASK)\b", re.I)
+
+
+def _looks_like_update(sparql: str) -> bool:
+    body = _STRIP.sub(" ", sparql)
+    u, q = _UPDATE_WORDS.search(body), _QUERY_WORDS.search(body)
+    return bool(u) and (not q or u.start() < q.start())
+
+
 def _query_form(sparql: str) -> str:
     """select | ask | graph | update, by parsing the text (raises QuerySyntaxError)."""
     import pyoxigraph as ox
@@ -275,10 +320,12 @@ def _query_form(sparql: str) -> str:
     try:
         r = empty.query(sparql, prefixes=PREFIXES)
     except SyntaxError as qe:
+        if not _looks_like_update(sparql):
+            raise syntax_error(qe, sparql) from None
         try:
             empty.update(sparql, prefixes=PREFIXES)
-        except SyntaxError:
-            raise syntax_error(qe, sparql) from None
+        except SyntaxError as ue:
+            raise syntax_error(ue, sparql, update=True) from None
         except Exception:
             return "update"
         return "update"
