@@ -591,6 +591,12 @@ class RunsDirectory(RunStore):
         return self._open[name]
 
     def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+        try:
+            return self._query(sparql, runs, timeout, merge)
+        except QueryTimeout:
+            raise QueryTimeout(f"the query did not finish within {timeout:g} s (--timeout)") from None
+
+    def _query(self, sparql, runs, timeout, merge) -> Result:
         names = list(runs) if runs else self.runs()
         known = self.runs()
         for n in names:

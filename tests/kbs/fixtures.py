@@ -126,3 +126,17 @@ def record_fixture(kb, run_dir: Path, name: str | None = None, **kw):
     rec.close()
     store.close()
     return episodes
+
+
+# ---------------------------------------------------------------------------- pytest fixtures
+import pytest  # noqa: E402
+
+FIXTURE_RUN = "fixture"
+
+
+@pytest.fixture(scope="session")
+def fixture_run(kb, tmp_path_factory):
+    """(runs_dir, episodes): the fixture run recorded once into ``runs_dir/fixture``."""
+    runs_dir = tmp_path_factory.mktemp("runs")
+    episodes = record_fixture(kb, runs_dir / FIXTURE_RUN)
+    return runs_dir, episodes
