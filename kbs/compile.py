@@ -26,7 +26,8 @@ from .rules import (
 #: Bump when the compiled form changes, so stale caches are not reused.
 COMPILER_VERSION = "1"
 
-REWARD_EVENTS = {"StepEvent": "step", "CaptureEvent": "capture", "ConflictEvent": "conflict"}
+REWARD_EVENTS = {"StepEvent": "step", "CaptureEvent": "capture", "ConflictEvent": "conflict",
+                 "DistanceEvent": "distance"}
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
 

@@ -59,7 +59,8 @@ class RewardComponent:
     label: str
     value: float     #: reward per occurrence
     event: str       #: "step" (each predator each step), "capture" (each predator per prey
-                     #: captured), "conflict" (a predator whose move a conflict cancelled)
+                     #: captured), "conflict" (a predator whose move a conflict cancelled),
+                     #: "distance" (each predator each step, per move to the nearest live prey, >= 1)
 
 
 @dataclass(frozen=True)

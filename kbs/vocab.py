@@ -71,7 +71,7 @@ ST = ClosedNamespace(
     ],
 )
 
-# pursuit.owl: 37 terms
+# pursuit.owl: 39 terms
 PU = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/pursuit#"),
     terms=[
@@ -83,6 +83,7 @@ PU = ClosedNamespace(
         "ConflictBlockedOption",
         "ConflictEvent",
         "ConflictResolution",
+        "DistanceEvent",
         "Game",
         "IllegalOption",
         "LegalOption",
@@ -94,6 +95,7 @@ PU = ClosedNamespace(
         "StepEvent",
         "capture_reward",
         "conflict_penalty",
+        "distance_cost",
         "escapes",
         "fixedPrey",
         "fromCell",

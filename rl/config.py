@@ -72,8 +72,8 @@ class TrainConfig:
     """Hidden layer sizes of the MLP (and the attention network's head)."""
     optimizer: Literal["adam", "rmsprop"] = "adam"
     """Optimizer: Adam (lr 6.25e-5) or RMSProp (lr 5e-5)."""
-    lr: float = 6.25e-5
-    """Learning rate."""
+    lr: float = 0.0
+    """Learning rate; 0 takes the optimizer's value of Table II (Adam 6.25e-5, RMSProp 5e-5)."""
     eps_start: float = 1.0
     """Initial exploration epsilon."""
     eps_end: float = 0.01
@@ -154,8 +154,8 @@ class TrainConfig:
             problems.append("eps_start and eps_end must be in [0, 1]")
         if not (0.0 < self.gamma <= 1.0):
             problems.append(f"gamma must be in (0, 1], got {self.gamma}")
-        if self.lr <= 0:
-            problems.append(f"lr must be positive, got {self.lr}")
+        if self.lr < 0:
+            problems.append(f"lr must be positive (or 0 for the optimizer's default), got {self.lr}")
         if self.batch_size > self.replay_size:
             problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
         if self.agent == "joint" and self.network != "mlp":

@@ -72,7 +72,7 @@ from kbs.rules import (
 from ._rules import grid_shape, resolve_rules
 
 _DEFAULT = object()
-_EVENTS = ("step", "capture", "conflict")
+_EVENTS = ("step", "capture", "conflict", "distance")
 _OPTION_KEYS = ("predators", "prey")
 
 
@@ -124,6 +124,7 @@ class PursuitCore:
                 raise ValueError(f"reward component {comp.name!r} has unknown event {comp.event!r}; "
                                  f"known events: {_EVENTS}")
         self._build_tables()
+        self._dist_table = _move_distances(rules, H, W) if any(c.event == "distance" for c in rules.rewards) else None
         self.obs_dim = 2 + 3 * Q + 2 * (P - 1)
         self.obs_layout = self._make_obs_layout()
         self._build_obs_map()
@@ -569,6 +570,8 @@ class PursuitCore:
                     counts[event] = active[:, None] if any_done else None     # None: every grid
                 elif event == "capture":
                     counts[event] = captured.sum(1, dtype=np.float32)[:, None]
+                elif event == "distance":
+                    counts[event] = self._distance_counts(active if any_done else None)
                 else:  # conflict
                     counts[event] = conflict
             cnt = counts[event]
@@ -613,6 +616,18 @@ class PursuitCore:
         info["action_mask"] = self._mask.copy()
         return self.observe(), rewards, terminated, truncated, info
 
+    def _distance_counts(self, active):
+        """(B, P) float32: moves from each predator to the nearest live prey (at least 1; 0 when none is left)."""
+        H, W = self.H, self.W
+        pr, pc = np.divmod(self._pred, W)                                   # (B, P)
+        qr, qc = np.divmod(self._prey, W)                                   # (B, Q)
+        d = self._dist_table[qr[:, None, :] - pr[:, :, None] + H - 1, qc[:, None, :] - pc[:, :, None] + W - 1]
+        d = np.where(self.prey_alive[:, None, :], d, np.inf).min(-1) if self.Q else np.full(self._pred.shape, np.inf)
+        cnt = np.where(np.isfinite(d), np.maximum(d, 1.0), 0.0).astype(np.float32)
+        if active is not None:
+            cnt *= active[:, None]
+        return cnt
+
     def _move_prey(self, active):
         """Each live prey in turn moves to a uniformly chosen empty neighbour cell (or stays)."""
         B, K = self.B, self.K
@@ -643,3 +658,24 @@ class PursuitCore:
                 occ_prey[boff[:, 0] + np.where(alive, cur, self._DUMP)] = False
                 occ_prey[boff[:, 0] + np.where(alive, new, self._DUMP)] = True
             self._prey[:, q] = new
+
+
+def _move_distances(rules: Rules, H: int, W: int) -> np.ndarray:
+    """(2H-1, 2W-1) float: fewest moves (the action ontology's displacements) for each (drow, dcol) on an
+    empty H x W grid, by breadth-first search from the centre; H + W where a displacement is unreachable."""
+    moves = [tuple(int(x) for x in d) for d, st in zip(rules.action_delta, rules.is_stay) if not st]
+    dist = np.full((2 * H - 1, 2 * W - 1), -1, dtype=np.int64)
+    dist[H - 1, W - 1] = 0
+    frontier = [(H - 1, W - 1)]
+    while frontier:
+        nxt = []
+        for r, c in frontier:
+            for dr, dc in moves:
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < 2 * H - 1 and 0 <= cc < 2 * W - 1 and dist[rr, cc] < 0:
+                    dist[rr, cc] = dist[r, c] + 1
+                    nxt.append((rr, cc))
+        frontier = nxt
+    out = dist.astype(np.float64)
+    out[dist < 0] = H + W
+    return out

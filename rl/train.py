@@ -136,7 +136,7 @@ def build_agent(cfg: TrainConfig, core: PursuitCore):
     from .agents import IndependentDQN, JointDQN
     from .tokens import TokenLayout
 
-    common = dict(lr=cfg.lr, optimizer=cfg.optimizer, target_update=cfg.target_update, double=cfg.double,
+    common = dict(lr=cfg.lr or None, optimizer=cfg.optimizer, target_update=cfg.target_update, double=cfg.double,
                   seed=cfg.seed)
     if cfg.agent == "joint":
         return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)

@@ -25,7 +25,8 @@ def test_paper_defaults_compiled_from_ontologies(rules):
     assert conflict.cell == "ConflictCell" and conflict.applies_to.tolist() == [True, True, True, True, False]
     assert set(rules.capture_blocking) == {"OffGridCell", "ConflictCell"}
     assert {r.name: (r.event, r.value) for r in rules.rewards} == {
-        "step_cost": ("step", -1.0), "capture_reward": ("capture", 10.0), "conflict_penalty": ("conflict", -1.0)}
+        "step_cost": ("step", -1.0), "capture_reward": ("capture", 10.0), "conflict_penalty": ("conflict", -1.0),
+        "distance_cost": ("distance", -0.1)}
 
 
 def test_class_paths(kb):

@@ -239,7 +239,9 @@ def test_two_predators_into_one_cell_both_stay(rules):
         assert info["reward_parts"][name].tolist() == [[value, value, 0.0]]
     step = rules.reward_value("step")
     conf = rules.reward_value("conflict")
-    assert rew.tolist() == [[step + conf, step + conf, step]]
+    dist = rules.reward_value("distance")     # per move to the prey at (4, 7): 7, 5 and 11 moves
+    np.testing.assert_allclose(rew, [[step + conf + 7 * dist, step + conf + 5 * dist, step + 11 * dist]], rtol=1e-6)
+    np.testing.assert_allclose(rew, sum(info["reward_parts"].values()), rtol=1e-6)
 
 
 def test_random_winner_moves_exactly_one(rules):

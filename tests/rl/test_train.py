@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 TINY = ["--grid-size", "5", "--epochs", "3", "--episodes-per-epoch", "6", "--train-episodes", "2",
-        "--max-steps", "25", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
+        "--max-steps", "25", "--no-progress", "--replay-size", "5000",
         "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
+FAST = TINY + ["--no-tensorboard"]
 TIMING_KEYS = {"steps_per_s"}
 
 
@@ -27,8 +28,7 @@ def metrics(run_dir: Path) -> list[dict]:
 
 
 def test_train_smoke_writes_the_run(tmp_path):
-    out = kbs_train("--name", "smoke", "--runs-dir", str(tmp_path), "--tensorboard", *TINY[:-3],
-                    "--target-update", "50", cwd=tmp_path)
+    out = kbs_train("--name", "smoke", "--runs-dir", str(tmp_path), *TINY, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     d = tmp_path / "smoke"
     for f in ("config.toml", "metrics.csv", "metrics.jsonl", "episodes.jsonl", "checkpoint.pt", "model.pt",
@@ -43,16 +43,16 @@ def test_train_smoke_writes_the_run(tmp_path):
     assert len(eps) == 3 * 6 and sum(e["kind"] == "test" for e in eps) == 3 * 4
     assert "ASR" in out.stdout and "paper (Table III" in out.stdout
     # an existing run is not overwritten
-    again = kbs_train("--name", "smoke", "--runs-dir", str(tmp_path), *TINY, cwd=tmp_path)
+    again = kbs_train("--name", "smoke", "--runs-dir", str(tmp_path), *FAST, cwd=tmp_path)
     assert again.returncode == 2 and "already exists" in again.stderr and "--resume smoke" in again.stderr
 
 
 def test_same_seed_same_metrics_bit_for_bit(tmp_path):
     for name in ("a", "b"):
-        out = kbs_train("--name", name, "--runs-dir", str(tmp_path), "--seed", "7", *TINY, cwd=tmp_path)
+        out = kbs_train("--name", name, "--runs-dir", str(tmp_path), "--seed", "7", *FAST, cwd=tmp_path)
         assert out.returncode == 0, out.stderr
     assert metrics(tmp_path / "a") == metrics(tmp_path / "b")
-    other = kbs_train("--name", "c", "--runs-dir", str(tmp_path), "--seed", "8", *TINY, cwd=tmp_path)
+    other = kbs_train("--name", "c", "--runs-dir", str(tmp_path), "--seed", "8", *FAST, cwd=tmp_path)
     assert other.returncode == 0
     assert metrics(tmp_path / "c") != metrics(tmp_path / "a")
 
@@ -99,16 +99,14 @@ def test_bad_config_is_refused_before_any_work(tmp_path):
 
 
 def test_ontology_without_actions_is_refused(tmp_path):
-    import shutil
+    import owlready2
 
-    from tests.conftest import ONTOLOGIES
+    from tests.kbs.conftest import protege_edit
 
-    d = tmp_path / "o"
-    shutil.copytree(ONTOLOGIES, d)
-    p = d / "action.owl"
-    text = p.read_text()
-    import re
-    text = re.sub(r'<owl:NamedIndividual rdf:about="#(up|down|left|right|stay)">.*?</owl:NamedIndividual>', "", text, flags=re.S)
-    p.write_text(text)
+    def edit(world, ns):
+        for a in list(world[ns["act"].base_iri + "Action"].instances(world=world)):
+            owlready2.destroy_entity(a)
+    d = protege_edit(tmp_path / "o", edit)
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
-    assert out.returncode == 2 and "no actions" in out.stderr
+    assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "runs").exists()

@@ -1,0 +1,234 @@
+"""RunRecorder: the RDF it writes matches the episode records; provenance; replace on resume;
+a run killed with SIGKILL leaves a store that opens and holds every episode recorded before."""
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kbs.record import RecordError, RunRecorder, file_iri, run_iri
+from kbs.store import LocalRunStore, open_store
+from tests.conftest import REPO
+from tests.kbs.fixtures import FIXTURE_CONFIG, FIXTURE_RUN, fixture_run, generate_episodes  # noqa: F401
+
+G = run_iri(FIXTURE_RUN)
+
+
+@pytest.fixture(scope="module")
+def store(fixture_run):  # noqa: F811
+    runs_dir, eps = fixture_run
+    st = LocalRunStore(runs_dir / FIXTURE_RUN, read_only=True)
+    yield st
+    st.close()
+
+
+def one(store, q):
+    rows = store.query(q).values()
+    assert len(rows) == 1, rows
+    return rows[0]
+
+
+def test_provenance_is_prov_o(store, kb):
+    name, h, cfg = one(store, f"SELECT ?n ?h ?json {{ <{G}> a run:Run ; run:runName ?n ; run:ontologyHash ?h ; "
+                              f"run:configuration ?c . ?c a run:Configuration ; run:configJson ?json }}")
+    assert name == FIXTURE_RUN and h == kb.rules.ontology_hash
+    import json
+
+    assert json.loads(cfg) == FIXTURE_CONFIG
+    files = store.query(f"SELECT ?f ?name ?sha {{ <{G}> run:ontologyFile ?f . ?f a run:OntologyFile ; "
+                        f"run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name").values()
+    want = sorted((f.name, hashlib.sha256(f.read_bytes()).hexdigest()) for f in kb.files)
+    assert [(n, s) for _, n, s in files] == want
+    assert all(f == file_iri(s) and f.startswith("ni:///sha-256;") for f, _, s in files)
+    settings = dict(store.query("SELECT ?k ?v { ?c run:setting ?s . ?s run:settingKey ?k ; run:settingValue ?v }").values())
+    assert settings["lr"] == "6.25e-05" and settings["preset"] == '"fixture"'
+    assert one(store, f"SELECT (COUNT(?t) AS ?n) {{ <{G}> prov:startedAtTime ?t }}") == (1,)
+    assert one(store, f"SELECT (COUNT(?t) AS ?n) {{ <{G}> prov:endedAtTime ?t }}") == (1,)
+
+
+def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
+    _, eps = fixture_run
+    decisions = sum(len(e["steps"]) * 3 for e in eps)
+    A = rules.n_actions
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?e a run:Episode }") == (len(eps),)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s a run:Step }") == (sum(len(e["steps"]) for e in eps),)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == (decisions,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o }") == (decisions * A,)
+    legal = sum(int(np.sum(st["legal"])) for e in eps for st in e["steps"])
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o a pu:LegalOption }") == (legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o a pu:IllegalOption }") == (decisions * A - legal,)
+    blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o run:blockedBy ?r }") == (blocked,)
+    captures = sum(int(np.sum(st["captured"])) for e in eps for st in e["steps"])
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?c a run:Capture }") == (captures,) and captures > 0
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }") == (
+        sum(len(st["guidance"]) for e in eps for st in e["steps"]),)
+
+
+def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
+    _, eps = fixture_run
+    ep = eps[0]
+    t = next(i for i, st in enumerate(ep["steps"]) if st["guidance"] and not st["legal"].all())
+    st = ep["steps"][t]
+    p = int(np.flatnonzero(~st["legal"].all(axis=1))[0])
+    D = f"{G}/e{ep['episode']}/t{t}/p{p}"
+    row = one(store, f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:chosenAction ?a ; "
+                     f"run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ; "
+                     f"run:explored ?x ; run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} }}")
+    assert row[0] == rules.action_iris[st["action"][p]]
+    assert row[1:5] == (*map(int, st["predators"][p]), *map(int, st["next_predators"][p]))
+    assert row[5] == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
+    assert row[7] == f"{G}/predator_{p}"
+    opts = store.query(f"SELECT ?a ?legal ?q {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:qValue ?q ; a ?legal }}").values()
+    assert len(opts) == rules.n_actions
+    for a, legal, q in opts:
+        k = rules.action_iris.index(a)
+        assert legal.endswith("#LegalOption" if st["legal"][p, k] else "#IllegalOption")
+        assert np.float32(q) == st["q"][p, k]       # 9 significant digits: the float32 round-trips
+    rules_of = store.query(f"SELECT ?a ?r {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:blockedBy ?r }}").values()
+    want = {(rules.action_iris[a], rules.illegality_rules[r].iri) for a, r in zip(*np.nonzero(st["blocked_by"][p]))}
+    assert set(rules_of) == want and want
+    ents = store.query(f"SELECT ?cls ?r ?c ?w ?agent {{ <{D}> run:observes ?n . ?n a ?cls ; run:attentionWeight ?w ; "
+                       f"run:atCell [ st:row ?r ; st:col ?c ] OPTIONAL {{ ?n run:observedAgent ?agent }} }}").values()
+    by = {(cls.split("#")[1], r, c): (np.float32(w), agent) for cls, r, c, w, agent in ents}
+    types = ep["entity_types"]
+    sr, sc = map(int, st["predators"][p])
+    assert by[("SelfLocation", sr, sc)] == (st["attention"][p, 0], None)
+    pr, pc = map(int, st["prey"][0])
+    assert by[("PreyLocation", pr, pc)] == (st["attention"][p, 1], f"{G}/prey_0")
+    others = [j for j in range(3) if j != p]
+    for k, j in enumerate(others):
+        r, c = map(int, st["predators"][j])
+        assert by[("OtherPredatorLocation", r, c)] == (st["attention"][p, 2 + k], f"{G}/predator_{j}")
+    gr, gc = st["guidance"][0]
+    assert by[("SalientCellLocation", gr, gc)][0] == st["attention"][p, types.index("SalientCellLocation")]
+    parts = dict(store.query(f"SELECT ?comp ?v {{ <{D}> run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}").values())
+    want_parts = {next(r.iri for r in rules.rewards if r.name == n): float(v[p])
+                  for n, v in st["reward_parts"].items() if v[p] != 0}
+    assert parts == want_parts and sum(parts.values()) == pytest.approx(float(st["reward"][p]))
+
+
+def test_start_is_idempotent_and_episodes_are_replaced_on_resume(kb, tmp_path):
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=5)
+    st = open_store(tmp_path / "r")
+    rec = RunRecorder(st, "r", kb.rules, {"seed": 5}, kb.files, kb.rules.ontology_hash, background=False)
+    rec.start()
+    for e in eps:
+        rec.record_episode(e)
+    rec.close()
+    n_quads = st.count()
+    # resume: a new recorder replays episode 3 from a checkpoint, with different decisions
+    again = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=99)[2]
+    rec2 = RunRecorder(st, "r", kb.rules, {"seed": 5}, kb.files, kb.rules.ontology_hash)
+    rec2.start()
+    rec2.record_episode(again)
+    rec2.close()
+    q = lambda s: st.query(s).values()  # noqa: E731
+    assert q(f"SELECT (COUNT(?t) AS ?n) {{ <{run_iri('r')}> prov:startedAtTime ?t }}") == [(1,)]
+    assert q("SELECT (COUNT(*) AS ?n) { ?e a run:Episode }") == [(3,)]
+    assert q("SELECT (COUNT(*) AS ?n) { ?s run:inEpisode ?e . ?e run:episodeNumber 3 }") == [(len(again["steps"]),)]
+    assert q("SELECT ?score { ?e run:episodeNumber 3 ; run:score ?score }") == [(again["score"],)]
+    assert q("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == [(3 * sum(len(e["steps"]) for e in eps[:2] + [again]),)]
+    assert n_quads > 0
+    st.close()
+
+
+def test_bad_records_are_refused(kb):
+    rec = RunRecorder(None, "x", kb.rules, {}, [], "")
+    ep = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=1)[0]
+    with pytest.raises(RecordError, match="kind"):
+        rec.format_episode({**ep, "kind": "practice"})
+    with pytest.raises(RecordError, match="bad episode record"):
+        rec.format_episode({k: v for k, v in ep.items() if k != "steps"})
+    bad = {**ep, "steps": [{**ep["steps"][0], "reward_parts": {"bonus": np.ones(3)}}]}
+    with pytest.raises(RecordError, match="bonus.*reward component"):
+        rec.format_episode(bad)
+    with pytest.raises(RecordError, match="state ontology"):
+        rec.format_episode({**ep, "entity_types": ["SelfLocation", "Banana"] + ep["entity_types"][2:]})
+    with pytest.raises(ValueError, match="run name"):
+        RunRecorder(None, "a/b", kb.rules, {}, [], "")
+
+
+def test_background_and_synchronous_recording_write_the_same_graph(kb, tmp_path):
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=2, seed=3)
+    dumps = []
+    for bg in (True, False):
+        st = open_store(tmp_path / f"bg{bg}" / "same")
+        rec = RunRecorder(st, "same", kb.rules, {}, [], "h", background=bg)
+        for e in eps:
+            rec.record_episode(e)
+        rec.close()
+        q = "CONSTRUCT { ?s ?p ?o } WHERE { ?s ?p ?o FILTER(?p NOT IN (prov:startedAtTime, prov:endedAtTime)) }"
+        dumps.append(sorted(str(t) for t in st.query(q).triples))
+        assert not list((tmp_path / f"bg{bg}" / "same" / "store-pending").glob("*.nt"))
+        st.close()
+    assert dumps[0] == dumps[1] and len(dumps[0]) > 1000
+
+
+KILL_SCRIPT = r"""
+import sys, time
+import kbs
+from kbs.record import RunRecorder
+from kbs.store import open_store
+from tests.kbs.fixtures import generate_episodes
+kb = kbs.load(sys.argv[2])
+eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=400, max_steps=40, shape=(8, 8), fixed_steps=True)
+store = open_store(sys.argv[1])
+rec = RunRecorder(store, "killed", kb.rules, {"n": 400}, kb.files, kb.rules.ontology_hash)
+rec.start()
+print("started", flush=True)
+for e in eps:
+    rec.record_episode(e)
+    print("recorded", e["episode"], flush=True)
+print("finished", flush=True)
+"""
+
+
+def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
+    from tests.conftest import ONTOLOGIES
+
+    run_dir = tmp_path / "runs" / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(run_dir), str(ONTOLOGIES)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    recorded = 0
+    t0 = time.monotonic()
+    try:
+        for line in proc.stdout:
+            if line.startswith("recorded"):
+                recorded = int(line.split()[1])
+                if recorded >= 12:
+                    break
+            assert time.monotonic() - t0 < 120, "the recording subprocess is too slow"
+        else:
+            pytest.fail(f"the subprocess ended early: {proc.stderr.read()}")
+        os.kill(proc.pid, signal.SIGKILL)         # mid-run: it is recording the next episodes
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    # the store opens as it was left (read-only: before any replay), with whole episodes only
+    ro = LocalRunStore(run_dir, read_only=True)
+    committed = ro.episode_numbers("killed")
+    steps = dict(ro.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n").values())
+    decisions = dict(ro.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
+                              "?d run:inStep ?s } GROUP BY ?n").values())
+    ro.close()
+    assert committed == list(range(1, len(committed) + 1))
+    assert all(steps[n] == 40 and decisions[n] == 120 for n in committed), (steps, decisions)
+    # opening it read-write commits what the journal still held: every episode recorded before the kill
+    st = open_store(run_dir)
+    after = st.episode_numbers("killed")
+    assert after[: recorded] == list(range(1, recorded + 1)), (recorded, after)
+    counts = dict(st.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
+                           "?d run:inStep ?s } GROUP BY ?n").values())
+    assert all(counts[n] == 120 for n in after), (counts, after, recorded)
+    assert not list((run_dir / "store-pending").glob("*.nt"))
+    assert st.query("ASK { ?r a run:Run ; run:runName \"killed\" }").boolean
+    st.close()
