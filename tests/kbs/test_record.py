@@ -218,7 +218,7 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
     committed = ro.episode_numbers("killed")
     steps = dict(ro.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n").values())
     decisions = dict(ro.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
-                              "?d run:inStep ?s } GROUP BY ?n").values())
+                              "?d run:inStep ?s ; a run:Decision } GROUP BY ?n").values())
     ro.close()
     assert committed == list(range(1, len(committed) + 1))
     assert all(steps[n] == 40 and decisions[n] == 120 for n in committed), (steps, decisions)
@@ -227,7 +227,7 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
     after = st.episode_numbers("killed")
     assert after[: recorded] == list(range(1, recorded + 1)), (recorded, after)
     counts = dict(st.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
-                           "?d run:inStep ?s } GROUP BY ?n").values())
+                           "?d run:inStep ?s ; a run:Decision } GROUP BY ?n").values())
     assert all(counts[n] == 120 for n in after), (counts, after, recorded)
     assert not list((run_dir / "store-pending").glob("*.nt"))
     assert st.query("ASK { ?r a run:Run ; run:runName \"killed\" }").boolean
