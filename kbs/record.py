@@ -453,6 +453,8 @@ class RunRecorder:
                 self._writer = None
             r = f"<{self.run}>"
             self.store.set_run_end(self.name, f"{r} <{PROV}endedAtTime> {_dt_lit(_now())} .\n".encode())
+            if hasattr(self.store, "flush"):
+                self.store.flush()  # readers then open the SST files, not a replay of the log
         self._closed = True
 
     def __enter__(self):

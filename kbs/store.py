@@ -558,6 +558,12 @@ class LocalRunStore(RunStore):
             self._st.flush()
 
     def close(self) -> None:
+        """Flush memtables to disk (so a later open does not replay the write-ahead log) and let go."""
+        if self._st is not None and not self.read_only:
+            try:
+                self._st.flush()
+            except OSError:
+                pass
         self._st = None
 
 

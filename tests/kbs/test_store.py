@@ -1,0 +1,217 @@
+"""The run store: the rdflib view (oxrdflib), export, several runs as named graphs, and a real
+`oxigraph serve` SPARQL 1.1 endpoint (Protocol, Update, Graph Store Protocol) on 127.0.0.1."""
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyoxigraph as ox
+import pytest
+
+from kbs.record import RunRecorder, run_iri
+from kbs.store import (LocalRunStore, ReadOnlyError, SparqlEndpointStore, UnknownRunError, export, is_per_run,
+                       open_runs, open_store, rdflib_dataset)
+from tests.kbs.fixtures import FIXTURE_RUN, fixture_run, generate_episodes, record_fixture  # noqa: F401
+
+COUNT_DECISIONS = "SELECT (COUNT(*) AS ?n) WHERE { GRAPH ?g { ?d a run:Decision } }"
+
+
+def n_decisions(eps):
+    return sum(3 * len(e["steps"]) for e in eps)
+
+
+def test_rdflib_reads_the_embedded_store(fixture_run, tmp_path):  # noqa: F811
+    runs_dir, eps = fixture_run
+    copy = tmp_path / "copy"
+    shutil.copytree(runs_dir / FIXTURE_RUN, copy)   # its own RocksDB: the session's handles stay open
+    ds = rdflib_dataset(copy)
+    try:
+        rows = list(ds.query("PREFIX run: <https://w3id.org/kbs/run#> " + COUNT_DECISIONS))
+        assert int(rows[0][0]) == n_decisions(eps)
+        assert {str(c.identifier) for c in ds.graphs()} >= {run_iri(FIXTURE_RUN)}
+    finally:
+        ds.close()
+    import rdflib
+
+    g = rdflib.Graph(store="Oxigraph", identifier=run_iri(FIXTURE_RUN))   # the run's named graph, as a Graph
+    g.open(str(copy / "store"))
+    try:
+        q = "PREFIX run: <https://w3id.org/kbs/run#> SELECT ?n WHERE { ?e run:episodeNumber ?n } ORDER BY ?n"
+        assert [int(r[0]) for r in g.query(q)] == [e["episode"] for e in eps]
+    finally:
+        g.close()
+
+
+@pytest.mark.parametrize("fmt", ["nquads", "trig"])
+def test_export(fixture_run, tmp_path, fmt):  # noqa: F811
+    runs_dir, eps = fixture_run
+    path = export(FIXTURE_RUN, tmp_path / f"run.{fmt}", fmt, runs_dir=runs_dir)
+    st = ox.Store()
+    st.load(path=str(path), format=ox.RdfFormat.N_QUADS if fmt == "nquads" else ox.RdfFormat.TRIG)
+    ro = LocalRunStore(runs_dir / FIXTURE_RUN, read_only=True)
+    try:
+        assert len(st) == ro.count() > 0
+    finally:
+        ro.close()
+    assert [g.value for g in st.named_graphs()] == [run_iri(FIXTURE_RUN)]
+    assert int(next(iter(st.query("PREFIX run: <https://w3id.org/kbs/run#> " + COUNT_DECISIONS)))[0].value) \
+        == n_decisions(eps)
+
+
+@pytest.fixture(scope="module")
+def two_runs(kb, fixture_run, tmp_path_factory):  # noqa: F811
+    runs_dir = tmp_path_factory.mktemp("tworuns")
+    a = record_fixture(kb, runs_dir / "a", n_epochs=1, episodes_per_epoch=3, seed=1)
+    b = record_fixture(kb, runs_dir / "b", n_epochs=1, episodes_per_epoch=4, seed=2)
+    return runs_dir, a, b
+
+
+def test_runs_are_named_graphs_and_their_union(two_runs):
+    runs_dir, a, b = two_runs
+    st = open_runs(runs_dir)
+    try:
+        assert st.runs() == ["a", "b"]
+        per = st.query("SELECT ?g ?d WHERE { GRAPH ?g { ?d a run:Decision } }")
+        assert "run by run" in per.note and len(per) == n_decisions(a) + n_decisions(b)
+        assert {r[0] for r in per.values()} == {run_iri("a"), run_iri("b")}
+        # an aggregate is evaluated over the union, and matches the per-run rows
+        agg = st.query("SELECT ?g (COUNT(?d) AS ?n) WHERE { GRAPH ?g { ?d a run:Decision } } GROUP BY ?g ORDER BY ?g")
+        assert "union" in agg.note
+        assert agg.values() == [(run_iri("a"), n_decisions(a)), (run_iri("b"), n_decisions(b))]
+        total = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }")
+        assert total.values() == [(n_decisions(a) + n_decisions(b),)]
+        # the same non-aggregate query, run by run and merged, gives the same rows
+        q = "SELECT ?e ?score { ?e a run:Episode ; run:score ?score }"
+        assert sorted(st.query(q).values()) == sorted(st.query(q, merge=True).values())
+        assert st.query(q, runs=["b"]).values() and all("/run/b/" in e for e, _ in st.query(q, runs=["b"]).values())
+        assert st.query("ASK { ?e run:episodeNumber 4 }").boolean is True
+        assert st.query("ASK { ?e run:episodeNumber 4 }", runs=["a"]).boolean is False
+        with pytest.raises(UnknownRunError, match="the runs there are: a, b"):
+            st.query("ASK {}", runs=["c"])
+    finally:
+        st.close()
+
+
+def test_per_run_detection():
+    assert is_per_run("SELECT ?d { ?d a run:Decision }")
+    assert is_per_run('SELECT ?d { ?d rdfs:label "ORDER BY" } # LIMIT 3')
+    for q in ("SELECT (COUNT(*) AS ?n) {}", "SELECT ?d {} ORDER BY ?d", "SELECT DISTINCT ?d {}", "SELECT ?d {} LIMIT 1"):
+        assert not is_per_run(q), q
+
+
+def test_read_only_store_refuses_writes(fixture_run):  # noqa: F811
+    runs_dir, _ = fixture_run
+    ro = LocalRunStore(runs_dir / FIXTURE_RUN, read_only=True)
+    try:
+        with pytest.raises(ReadOnlyError):
+            ro.update("INSERT DATA { <urn:a> <urn:b> <urn:c> }")
+        with pytest.raises(ReadOnlyError, match="SPARQL Update"):
+            ro.query("INSERT DATA { <urn:a> <urn:b> <urn:c> }")
+    finally:
+        ro.close()
+
+
+# ---------------------------------------------------------------------- a real SPARQL 1.1 endpoint
+def oxigraph_binary() -> str:
+    """The `oxigraph` server binary of the PyPI package `oxigraph` (beside this Python, or on PATH)."""
+    here = Path(sys.executable).parent / "oxigraph"
+    if here.is_file():
+        return str(here)
+    found = shutil.which("oxigraph")
+    if not found:
+        pytest.fail("the `oxigraph` server binary is missing: pip install oxigraph (the PyPI package ships "
+                    "the CLI server as a wheel)", pytrace=False)
+    return found
+
+
+@pytest.fixture(scope="module")
+def endpoint(tmp_path_factory):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    data = tmp_path_factory.mktemp("oxigraph-serve")
+    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(data), "--bind", f"127.0.0.1:{port}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                pytest.fail(f"oxigraph serve did not start: {proc.stderr.read().decode()[:2000]}")
+            time.sleep(0.05)
+    yield url
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def test_external_endpoint_records_and_queries(endpoint, kb, fixture_run, tmp_path):  # noqa: F811
+    _, local_eps = fixture_run
+    st = open_store(endpoint)
+    assert isinstance(st, SparqlEndpointStore)
+    eps = generate_episodes(kb.rules, n_epochs=2, episodes_per_epoch=3, seed=4)
+    rec = RunRecorder(st, "remote", kb.rules, {"seed": 4}, kb.files, kb.rules.ontology_hash)
+    rec.start()
+    for e in eps:
+        rec.record_episode(e)                 # one Graph Store Protocol POST per episode
+    rec.close()
+    rec2 = RunRecorder(st, "other", kb.rules, {}, [], "")
+    rec2.record_episode(eps[0])
+    rec2.close()
+    assert st.runs() == ["other", "remote"]
+    assert st.episode_numbers("remote") == [1, 2, 3, 4, 5, 6]
+    r = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }", runs=["remote"])
+    assert r.values() == [(n_decisions(eps),)]
+    both = st.query("SELECT ?g (COUNT(*) AS ?n) { GRAPH ?g { ?d a run:Decision } } GROUP BY ?g ORDER BY ?g")
+    assert both.values() == [(run_iri("other"), n_decisions(eps[:1])), (run_iri("remote"), n_decisions(eps))]
+    # the same answers as the embedded store for the same episodes
+    local = open_store(tmp_path / "remote")
+    lrec = RunRecorder(local, "remote", kb.rules, {"seed": 4}, kb.files, kb.rules.ontology_hash)
+    for e in eps:
+        lrec.record_episode(e)
+    lrec.close()
+    from tests.kbs.test_query import QUERIES
+
+    for name in ("asr_per_epoch.rq", "illegal_actions_by_rule.rq", "episode_steps.rq", "guidance_followed.rq"):
+        q = (QUERIES / name).read_text().replace("run:episodeNumber 12", "run:episodeNumber 5")
+        same = lambda r: [tuple(map(repr, row)) for row in r.values()]  # noqa: E731 - NaN == NaN here
+        assert same(st.query(q, runs=["remote"])) == same(local.query(q)), name
+    # SPARQL Update through the endpoint; resume replaces an episode
+    st.update(f"INSERT DATA {{ GRAPH <{run_iri('remote')}> {{ <urn:note> rdfs:label \"checked\" }} }}")
+    assert st.query('ASK { <urn:note> rdfs:label "checked" }', runs=["remote"]).boolean
+    rec3 = RunRecorder(st, "remote", kb.rules, {"seed": 4}, kb.files, kb.rules.ontology_hash)
+    rec3.start()
+    rec3.record_episode(eps[0] | {"episode": 2})
+    rec3.close()
+    assert st.query("SELECT (COUNT(*) AS ?n) { ?e run:episodeNumber 2 . ?s run:inEpisode ?e }",
+                    runs=["remote"]).values() == [(len(eps[0]["steps"]),)]
+    # export from the endpoint
+    path = export(st, tmp_path / "remote.nq", "nquads", name="other")
+    mem = ox.Store()
+    mem.load(path=str(path), format=ox.RdfFormat.N_QUADS)
+    assert [g.value for g in mem.named_graphs()] == [run_iri("other")] and len(mem) > 1000
+    with pytest.raises(UnknownRunError, match="other, remote"):
+        st.query("ASK {}", runs=["missing"])
+    local.close()
+
+
+def test_cli_against_the_endpoint(endpoint, capsys):
+    from kbs.cli import main
+
+    rc = main(["query", "--store", endpoint, "--format", "csv",
+               "SELECT ?n { GRAPH ?g { ?r a run:Run ; run:runName ?n } } ORDER BY ?n"])
+    out = capsys.readouterr().out
+    assert rc == 0 and out.splitlines()[0] == "n"
+    rc = main(["query", "--store", endpoint, "SELECT * {\n ?x ?y }"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "line 2" in err
