@@ -112,6 +112,10 @@ class TrainConfig:
     """Start from the final model of this run (name under runs_dir, or a path): transfer to a new task."""
 
     # --- output
+    record: bool = True
+    """Record every episode (each step's state, legal actions, Q-values, choice, reward) as RDF."""
+    store: str = ""
+    """Where to record: empty = an embedded Oxigraph store in the run directory; a URL = a SPARQL 1.1 endpoint."""
     tensorboard: bool = True
     """Write TensorBoard scalars (charts/, losses/, predator_k/) under the run directory."""
     progress: bool = True

@@ -200,10 +200,13 @@ class Trainer:
         self.episode_rows: list[dict] = []
         self.global_step = 0
         self.start_epoch = 0
+        self._pending_traces = []
+        self.recorder = None
         if resume:
             self._resume()
         else:
             self._create()
+        self._episode_counter = len(self.episode_rows)   # episodes are numbered 1.. across the run
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
@@ -220,6 +223,21 @@ class Trainer:
             self._transfer(self.cfg.init_from)
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         self.writer.rewrite([], [])
+        self._open_recorder()
+
+    def _open_recorder(self):
+        """Every episode goes to the run's RDF store as it ends (append-only: a kill loses no finished episode)."""
+        self.recorder = None
+        if not self.cfg.record:
+            return
+        from kbs.record import RunRecorder
+        from kbs.store import open_store
+
+        target = self.cfg.store or self.dir
+        self.store = open_store(target)
+        self.recorder = RunRecorder(self.store, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
+                                    [str(f) for f in self.kb.files], self.kb.rules.ontology_hash)
+        self.recorder.start()
 
     def _resume(self):
         ck = self.dir / "checkpoint.pt"
@@ -231,7 +249,9 @@ class Trainer:
             if self.cfg.init_from:
                 self._transfer(self.cfg.init_from)
             self.writer.rewrite([], [])
+            self._open_recorder()
             return
+        self._open_recorder()
         state = torch.load(ck, weights_only=False)
         self.agent.load_state_dict(state["agent"])
         self.replay.load_state_dict(state["replay"])
@@ -303,12 +323,16 @@ class Trainer:
         B, P = env.B, env.P
         ret = np.zeros((B, P))
         losses, qs = [], []
+        trace = []
         while not env.done.all():
             active = ~env.done
             eps = _epsilon(cfg, self.global_step)
-            actions, _, _ = self.agent.act(obs, mask, eps, self.rngs["act"])
+            before = self._before(env, mask) if self.recorder else None
+            actions, q, att = self.agent.act(obs, mask, eps, self.rngs["act"])
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
+            if before is not None:
+                trace.append(self._after(before, env, actions, q, att, rew, info, active))
             self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active)
             ret += rew
             self.global_step += 1
@@ -324,6 +348,7 @@ class Trainer:
                          "predator_return": [float(x) for x in ret[b]]})
         self._losses = getattr(self, "_losses", []) + losses
         self._qs = getattr(self, "_qs", []) + qs
+        self._pending_traces.append((rows, trace))
         return rows
 
     def test_episodes(self) -> list[dict]:
@@ -333,16 +358,68 @@ class Trainer:
         B = env.B
         score = np.zeros(B)
         parts = {r.name: np.zeros(B) for r in self.kb.rules.rewards}
+        trace = []
         while not env.done.all():
-            actions, _, _ = self.agent.act(obs, mask, 0.0, self.rngs["act"])
+            active = ~env.done
+            before = self._before(env, mask) if self.recorder else None
+            actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])
             obs, rew, term, trunc, info = env.step(actions)
+            if before is not None:
+                trace.append(self._after(before, env, actions, q, att, rew, info, active))
             mask = info["action_mask"]
             score += rew.sum(1)
             for k, v in info["reward_parts"].items():
                 parts[k] += v.sum(1)
         success = ~env.prey_alive.any(1)
-        return [{"kind": "test", "score": float(score[b]), "steps": int(env.t[b]), "success": bool(success[b]),
+        rows = [{"kind": "test", "score": float(score[b]), "steps": int(env.t[b]), "success": bool(success[b]),
                  "parts": {k: float(v[b]) for k, v in parts.items()}} for b in range(B)]
+        self._pending_traces.append((rows, trace))
+        return rows
+
+    # ------------------------------------------------------------------ recording
+    def _before(self, env, mask):
+        from kbs import inquiry
+
+        pred, prey, alive = env.predators, env.prey, env.prey_alive.copy()
+        return {"predators": pred, "prey": prey, "prey_alive": alive, "legal": mask.copy(), "t": env.t.copy(),
+                "blocked_by": inquiry.illegality_reasons(self.kb.rules, env.shape, pred, prey, alive)}
+
+    def _after(self, before, env, actions, q, att, rew, info, active):
+        greedy = np.where(before["legal"], q, -np.inf).argmax(-1)
+        before.update(action=actions.copy(), explored=actions != greedy, q=q, attention=att, reward=rew.copy(),
+                      reward_parts={k: v.copy() for k, v in info["reward_parts"].items()},
+                      captured=info["captured"].copy(), next_predators=env.predators, active=active)
+        return before
+
+    def _flush_records(self, epoch: int):
+        """Hand this epoch's finished episodes to the recorder, one episode per grid."""
+        pending, self._pending_traces = self._pending_traces, []
+        if not self.recorder:
+            return
+        entity_types = None
+        layout = getattr(self.agent, "layout", None)
+        if layout is not None and getattr(layout, "type_names", None) is not None:
+            entity_types = list(layout.type_names)
+        n = self._episode_counter
+        for rows, trace in pending:
+            for b, row in enumerate(rows):
+                n += 1
+                steps = []
+                for st in trace:
+                    if not st["active"][b]:
+                        continue
+                    steps.append({
+                        "t": int(st["t"][b]), "predators": st["predators"][b], "prey": st["prey"][b],
+                        "prey_alive": st["prey_alive"][b], "legal": st["legal"][b], "blocked_by": st["blocked_by"][b],
+                        "action": st["action"][b], "explored": st["explored"][b], "q": st["q"][b],
+                        "attention": None if st["attention"] is None else st["attention"][b], "guidance": [],
+                        "reward": st["reward"][b], "reward_parts": {k: v[b] for k, v in st["reward_parts"].items()},
+                        "captured": st["captured"][b], "next_predators": st["next_predators"][b]})
+                self.recorder.record_episode({
+                    "epoch": epoch + 1, "episode": n, "kind": row["kind"], "shape": self.cfg.shape,
+                    "success": row["success"], "score": row["score"], "steps_taken": row["steps"],
+                    "entity_types": entity_types, "steps": steps})
+        self._episode_counter = n
 
     def run(self) -> Run:
         cfg = self.cfg
@@ -361,12 +438,14 @@ class Trainer:
                 train_rows = []
                 for _ in range(cfg.train_episodes):
                     train_rows += self.train_episode()
+                    self._flush_records(epoch)
                     if bar:
                         bar.update(1)
                         sps = (self.global_step - step0) / max(1e-9, time.perf_counter() - t0)
                         bar.set_postfix(epoch=epoch + 1, ASR=self._last_asr(), steps_s=f"{sps:,.0f}")
                 train_time = time.perf_counter() - t0
                 test_rows = self.test_episodes()
+                self._flush_records(epoch)
                 if bar:
                     bar.update(cfg.test_episodes)
                 row = self._epoch_row(epoch, train_rows, test_rows, self.global_step - step0, train_time)
@@ -383,6 +462,8 @@ class Trainer:
             if bar:
                 bar.close()
             self.writer.close()
+            if self.recorder:
+                self.recorder.close()
         summary = self._summary()
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=1))
         _atomic_save({"agent": self.agent.state_dict(), "n_predators": cfg.n_predators, "shape": cfg.shape,
