@@ -833,10 +833,13 @@ class BackgroundWriter:
     `submit` returns once the episode's N-Triples are in the journal (a file renamed into
     place: a killed process leaves either the whole file or none); the thread commits it (one
     transaction) and deletes the file. pyoxigraph releases the GIL while it writes, so the
-    training loop keeps running.
+    training loop keeps running. The queue holds journal paths, not data, so it is unbounded
+    by default (`max_pending` > 0 makes `submit` wait when that many are pending); when the
+    store commits slower than episodes arrive, the backlog waits in the journal and `close`
+    (and `flush`) wait for it.
     """
 
-    def __init__(self, store: RunStore, run: str, max_pending: int = 64):
+    def __init__(self, store: RunStore, run: str, max_pending: int = 0):
         self.store, self.run = store, run
         self.dir = Path(store.journal_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -854,10 +857,10 @@ class BackgroundWriter:
             try:
                 if item is None:
                     return
-                n, path, data, replace = item
+                n, path, replace = item
                 if self._error is None:
                     t0 = time.perf_counter()
-                    self.store.add_episode_quads(self.run, n, data, replace=replace)
+                    self.store.add_episode_quads(self.run, n, path.read_bytes(), replace=replace)
                     self.commit_seconds += time.perf_counter() - t0
                     path.unlink(missing_ok=True)
             except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush
@@ -878,7 +881,7 @@ class BackgroundWriter:
         with open(tmp, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
-        self._q.put((episode, path, data, replace))
+        self._q.put((episode, path, replace))   # the bytes stay in the journal (page cache), not in memory
 
     def flush(self) -> None:
         self._q.join()

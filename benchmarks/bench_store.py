@@ -1,0 +1,228 @@
+"""Recording cost and query speed of the run store (kbs.record, kbs.store).
+
+    python benchmarks/bench_store.py              # 500 episodes x 50 steps x 3 predators (a few minutes)
+    python benchmarks/bench_store.py --quick      # 100 episodes, no simulated training loop
+
+(a) Recording: 500 synthetic episodes of 50 steps with 3 predators on a 10x10 grid (the
+    fixture generator of tests/kbs/fixtures.py: real rules and legality, a seeded policy) are
+    recorded with `RunRecorder` into an on-disk Oxigraph store. Printed beside the budget (10% of
+    a ~60 s run = 6 s):
+    - what the training loop waits for: formatting the N-Triples and writing the journal
+      (the background thread commits);
+    - the commit itself (Oxigraph transactions, in the writer thread), and what a synchronous
+      commit would cost the loop;
+    - end to end: a stand-in training loop (fixed numpy work of --train-ms per episode, single
+      threaded) run with and without recording, wall time of both, including the final drain.
+(b) Query: "all steps of episode 12" (examples/queries/episode_steps.rq) on that 500-episode run,
+    median of repeated runs, against the 50 ms budget; beside it the same query on rdflib's
+    in-memory store (a Dataset loaded with the same quads).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import shutil  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def du(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def busy(iters: int) -> float:
+    """Fixed CPU work standing in for one episode of training (numpy, one thread)."""
+    a = np.random.default_rng(0).normal(size=(64, 64)).astype(np.float32)
+    x = a
+    for _ in range(iters):
+        x = np.tanh(x @ a) * 0.5
+    return float(x[0, 0])
+
+
+def calibrate(ms: float) -> int:
+    n = 200
+    while True:
+        t = time.perf_counter()
+        busy(n)
+        dt = time.perf_counter() - t
+        if dt > 0.05:
+            return max(1, int(n * ms / 1000 / dt))
+        n *= 2
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--train-ms", type=float, default=120.0,
+                    help="stand-in training work per episode (a 60 s, 500-episode run: 120 ms); 0 = skip")
+    ap.add_argument("--repeat", type=int, default=20, help="query repetitions")
+    ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
+    ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
+    ap.add_argument("--keep", metavar="DIR", help="record into DIR/bench (kept) instead of a temp dir")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.episodes, args.train_ms = min(args.episodes, 100), 0
+
+    import kbs
+    from kbs.record import RunRecorder
+    from kbs.store import open_store
+    from tests.kbs.fixtures import generate_episodes
+
+    kb = kbs.load()
+    rules = kb.rules
+    budget = 0.10 * 60.0
+    print(f"generating {args.episodes} episodes x {args.steps} steps x 3 predators (10x10 grid) ...", file=sys.stderr)
+    eps = generate_episodes(rules, n_epochs=10, episodes_per_epoch=args.episodes // 10, train_per_epoch=10,
+                            shape=(10, 10), max_steps=args.steps, fixed_steps=True, seed=0)
+    n = len(eps)
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kbs-bench-store-"))
+    rows_a = []
+    try:
+        # --- format only
+        fmt = RunRecorder(None, "bench", rules, {}, [], "")
+        t = time.perf_counter()
+        sizes = [len(fmt.format_episode(e)) for e in eps]
+        t_fmt = time.perf_counter() - t
+        triples = sum(fmt.format_episode(eps[0]).count(b"\n") for _ in [0])
+
+        # --- the recorder (background commits), the training loop's view
+        run_dir = root / "bench"
+        shutil.rmtree(run_dir, ignore_errors=True)
+        iters = calibrate(args.train_ms) if args.train_ms > 0 else 0
+
+        def run(record: bool):
+            store = open_store(run_dir) if record else None
+            rec = RunRecorder(store, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash) if record else None
+            t_rec = 0.0
+            t0 = time.perf_counter()
+            if rec:
+                rec.start()
+            for e in eps:
+                if iters:
+                    busy(iters)
+                if rec:
+                    t1 = time.perf_counter()
+                    rec.record_episode(e)
+                    t_rec += time.perf_counter() - t1
+            t_loop = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            commit = 0.0
+            if rec:
+                writer = rec._writer
+                rec.close()
+                commit = writer.commit_seconds if writer is not None else 0.0
+            t_drain = time.perf_counter() - t1
+            wall = time.perf_counter() - t0
+            if store:
+                store.close()
+            return wall, t_loop, t_rec, t_drain, commit
+
+        base = None
+        if iters:
+            print("stand-in training loop without recording ...", file=sys.stderr)
+            base = run(False)[0]
+        print("recording ...", file=sys.stderr)
+        wall, t_loop, t_rec, t_drain, commit = run(True)
+        quads = open_store(run_dir, read_only=True)
+        n_quads = quads.count()
+        quads.close()
+
+        per = lambda s: f"{s / n * 1000:.1f} ms"  # noqa: E731
+        rows_a.append(("format N-Triples (no store)", f"{t_fmt:.2f} s", per(t_fmt), f"{budget:.1f} s",
+                       "ok" if t_fmt <= budget else "OVER"))
+        rows_a.append(("record_episode in the loop (format + journal; commit in background)", f"{t_rec:.2f} s",
+                       per(t_rec), f"{budget:.1f} s", "ok" if t_rec <= budget else "OVER"))
+        rows_a.append(("Oxigraph commits (writer thread), i.e. a synchronous recorder", f"{commit:.2f} s",
+                       per(commit), f"{budget:.1f} s", "ok" if commit <= budget else "OVER"))
+        rows_a.append(("close(): waiting for the last commits", f"{t_drain:.2f} s", "", "", ""))
+        if base is not None:
+            extra = wall - base
+            rows_a.append((f"stand-in run ({args.train_ms:g} ms/episode): without recording", f"{base:.2f} s",
+                           per(base), "", ""))
+            rows_a.append(("stand-in run: with recording (wall, incl. drain)", f"{wall:.2f} s", per(wall),
+                           f"+{0.1 * base:.1f} s", f"+{extra:.2f} s = {100 * extra / base:+.0f}% "
+                           + ("ok" if extra <= 0.1 * base else "OVER")))
+
+        # --- (b) the query
+        from kbs.store import LocalRunStore
+
+        q = (REPO / "examples" / "queries" / "episode_steps.rq").read_text()
+        st = LocalRunStore(run_dir, read_only=True)
+        res = st.query(q)
+        times = []
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            r = st.query(q)
+            times.append(time.perf_counter() - t)
+        assert len(r) == 3 * args.steps, len(r)
+        t_ox = statistics.median(times)
+        t0 = time.perf_counter()
+        st2 = LocalRunStore(run_dir, read_only=True)
+        st2.query(q)
+        t_cold = time.perf_counter() - t0
+        st2.close()
+        dump = st.dump_bytes()
+        st.close()
+        rows_b = [("Oxigraph on disk (pyoxigraph, read-only store)", f"{t_ox * 1000:.1f} ms", "50 ms",
+                   "ok" if t_ox < 0.05 else "OVER", "1x"),
+                  ("  same, opening the store first", f"{t_cold * 1000:.1f} ms", "", "", "")]
+        if not args.no_rdflib:
+            import rdflib
+
+            from kbs.store import PREFIXES
+
+            print(f"loading {n_quads} quads into rdflib's in-memory Dataset ...", file=sys.stderr)
+            t = time.perf_counter()
+            ds = rdflib.Dataset(default_union=True)
+            ds.parse(data=dump, format="nquads")
+            t_load = time.perf_counter() - t
+            pre = "".join(f"PREFIX {p}: <{ns}>\n" for p, ns in PREFIXES.items())
+            from rdflib.plugins.sparql import prepareQuery
+
+            rq = prepareQuery(pre + q)
+            rt = []
+            for _ in range(max(1, min(3, args.repeat))):
+                t = time.perf_counter()
+                rr = list(ds.query(rq))
+                rt.append(time.perf_counter() - t)
+            assert len(rr) == len(res), (len(rr), len(res))
+            t_rdf = statistics.median(rt)
+            rows_b.append((f"rdflib in-memory Dataset, same quads (load {t_load:.0f} s)", f"{t_rdf * 1000:.0f} ms",
+                           "", "", f"{t_rdf / t_ox:.0f}x slower"))
+
+        print(f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
+              f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
+              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n")
+        print("### (a) recording cost (budget: 10% of a ~60 s run = 6 s)\n")
+        print("| what | total | per episode | budget | verdict |")
+        print("| --- | ---: | ---: | ---: | --- |")
+        for r in rows_a:
+            print("| " + " | ".join(r) + " |")
+        print("\n### (b) all steps of episode 12 (examples/queries/episode_steps.rq), median of "
+              f"{args.repeat}\n")
+        print("| store | time | budget | verdict | ratio |")
+        print("| --- | ---: | ---: | --- | ---: |")
+        for r in rows_b:
+            print("| " + " | ".join(r) + " |")
+    finally:
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
