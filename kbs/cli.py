@@ -5,6 +5,7 @@
     kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one training run
     kbs train --resume NAME                            continue a killed run where it stopped
     kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
+    kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
 """
 
 from __future__ import annotations
@@ -240,6 +241,13 @@ def query_command(args) -> int:
     return 0
 
 
+def explain_command(argv: list[str]) -> int:
+    # explain reads the recorded runs through kbs.store and the ontologies through kbs (never rl or torch)
+    from explain.cli import main as explain_main
+
+    return explain_main(argv, prog="kbs explain")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kbs", description="ontology-first knowledge-base system with a multi-agent "
                                 "deep-RL plugin")
@@ -258,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
     sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
+    sub.add_parser("explain", help="explain a recorded episode's decisions as ontology paths (kbs explain --help)",
+                   add_help=False)
     qry = sub.add_parser("query", help="SPARQL over the recorded runs", epilog=QUERY_EPILOG,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     qry.add_argument("sparql", nargs="?", help="the query text (or -f FILE)")
@@ -278,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["train"]:
         return train_command(argv[1:])
+    if argv[:1] == ["explain"]:
+        return explain_command(argv[1:])
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

@@ -1,0 +1,54 @@
+"""Errors `kbs explain` reports on bad input (exit 2), each saying what there is instead."""
+
+from __future__ import annotations
+
+from kbs.errors import KbsError
+
+
+class ExplainError(KbsError):
+    """Bad input to an explanation: an unknown run, an episode, step or agent that is not recorded."""
+
+
+class NoRunsError(ExplainError):
+    pass
+
+
+class UnknownRunError(ExplainError):
+    def __init__(self, name: str, known: list[str], where: str = ""):
+        self.name, self.known = name, list(known)
+        there = ", ".join(self.known) if self.known else "none"
+        super().__init__(f"no run named {name!r}{' in ' + where if where else ''}; the runs there are: {there}")
+
+
+class EpisodeOutOfRange(ExplainError):
+    def __init__(self, episode: int, run: str, numbers: list[int]):
+        self.episode, self.run, self.numbers = episode, run, list(numbers)
+        if not numbers:
+            msg = f"run {run!r} has no recorded episodes (was it trained with --no-record?)"
+        else:
+            lo, hi = min(numbers), max(numbers)
+            span = f"{lo}-{hi}" if len(numbers) == hi - lo + 1 else ", ".join(map(str, numbers[:20]))
+            msg = (f"episode {episode} is not recorded in run {run!r}: it has {len(numbers)} "
+                   f"episode{'s' if len(numbers) != 1 else ''} ({span})")
+        super().__init__(msg)
+
+
+class StepOutOfRange(ExplainError):
+    def __init__(self, steps: list[int], episode: int, known: list[int]):
+        self.steps, self.known = list(steps), list(known)
+        bad = ", ".join(str(s) for s in steps)
+        span = f"{min(known)}-{max(known)}" if known else "none"
+        super().__init__(f"step {bad} is not in episode {episode}: it has {len(known)} "
+                         f"step{'s' if len(known) != 1 else ''} (t = {span})")
+
+
+class UnknownAgentError(ExplainError):
+    def __init__(self, agent: str, known: list[str]):
+        self.agent, self.known = agent, list(known)
+        super().__init__(f"no predator named {agent!r} in this episode; the predators are: {', '.join(known)}")
+
+
+class UnknownFormatError(ExplainError):
+    def __init__(self, name: str, known: list[str]):
+        self.name, self.known = name, list(known)
+        super().__init__(f"unknown explanation format {name!r}; the formats are: {', '.join(known)}")

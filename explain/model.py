@@ -1,0 +1,236 @@
+"""The explanation data model: plain dataclasses, built by `explain.load_episode`, read by the renderers.
+
+An `Explanation` is one episode of one recorded run (or the part of it asked for: some steps,
+one predator). Each `StepExplanation` holds the state before the step (where every predator and
+every live prey stood, the guide's salient cells), one `DecisionExplanation` per predator and
+the captures the step brought. A decision is written as paths through the ontologies:
+
+- where the predator stood (`cell`) and what it observed (`observations`: entities typed by the
+  state ontology's classes, each with its compass direction, distance and attention weight);
+- every option (`options`: one per action of the action ontology), legal or not, with its Q-value;
+  an illegal one carries its `reasons`: the rule of pursuit.owl that blocked it (as recorded in
+  run:blockedBy) and the fact behind it (the target cell and the state-ontology class it belongs
+  to, and who occupies it);
+- the chosen action with its class path, Q-value, margin over the next best legal action, whether
+  it was exploratory, the attention over entities, the salient cell it moved toward, the reward
+  and its named parts.
+
+Everything is JSON-able through `to_dict()` (the json renderer's output).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+Cell = tuple  # (row, col)
+
+SCHEMA = "kbs-explanation/1"
+
+
+def _plain(x: Any) -> Any:
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, float) and x != x:
+        return None
+    return x
+
+
+@dataclass
+class Term:
+    """An ontology term: its local name, prefixed name, label and class path to its root."""
+
+    name: str                       #: local name, e.g. "ConflictCell", "right"
+    qname: str                      #: prefixed name, e.g. "st:ConflictCell", "act:right"
+    label: str = ""                 #: rdfs:label
+    path: list[str] = field(default_factory=list)   #: class path, most specific first: [right, HorizontalMove, Move, Action]
+    comment: str = ""               #: rdfs:comment
+
+    def path_text(self, sep: str = " ⊑ ") -> str:
+        return sep.join(self.path or [self.name])
+
+
+@dataclass
+class Observation:
+    """One entity the predator observed: a st:ObservedEntity typed by its state-ontology class."""
+
+    name: str                       #: "self", "prey_0", "predator_2", "salient_0"
+    entity_class: Term              #: st:PreyLocation, st:OtherPredatorLocation, ...
+    cell: Optional[Cell]            #: (row, col)
+    agent: Optional[str] = None     #: the observed agent's name (rdfs:label), if any
+    direction: str = ""             #: compass direction from the observer, a st:NeighbourOffset name ("north_east"); "" = same cell
+    direction_label: str = ""       #: its label ("north-east"), or "same cell"
+    d_rows: int = 0                 #: rows away (+ = south)
+    d_cols: int = 0                 #: columns away (+ = east)
+    distance: int = 0               #: moves away (|d_rows| + |d_cols|)
+    attention: Optional[float] = None   #: the knowledge attention network's weight
+
+
+@dataclass
+class Reason:
+    """Why an option is illegal: one rule (run:blockedBy) and the fact about the target cell behind it."""
+
+    rule: Term                      #: the rule class of pursuit.owl, e.g. pu:ConflictBlockedOption
+    cell_class: Optional[Term]      #: the class of the target cell that blocks, e.g. st:ConflictCell
+    target: Cell                    #: the cell the action leads to
+    where: str                      #: "the cell above", "the cell to the left", ...
+    off_grid: bool                  #: the target is beyond the grid's boundary
+    occupants: list[str] = field(default_factory=list)   #: who occupies the target cell (names)
+    fact: str = ""                  #: one sentence: "the cell above (0, 3) is a ConflictCell because predator_2 occupies it"
+    holds: Optional[bool] = None    #: the fact holds on the recorded positions (None: the rule's cell class is unknown)
+
+
+@dataclass
+class Option:
+    """One action of the action ontology in this decision (a pu:Option)."""
+
+    action: Term                    #: act:up ... with its class path
+    legal: bool
+    q: Optional[float] = None
+    target: Optional[Cell] = None
+    reasons: list[Reason] = field(default_factory=list)   #: empty when legal
+
+
+@dataclass
+class RewardPart:
+    component: Term                 #: the pu: reward component
+    value: float
+
+
+@dataclass
+class Guidance:
+    """A salient cell of the step and what the decision did about it."""
+
+    cell: Cell
+    distance_before: int
+    distance_after: int
+    toward: bool                    #: the predator's move brought it closer
+
+
+@dataclass
+class Capture:
+    prey: str
+    cell: Optional[Cell]
+
+
+@dataclass
+class DecisionExplanation:
+    """What one predator did in one step, and why, as paths through the ontologies."""
+
+    agent: str                      #: "predator_1"
+    index: int
+    cell: Cell                      #: where it stood (its st:SelfLocation)
+    to_cell: Cell                   #: where it ended
+    edges: list[str] = field(default_factory=list)    #: the grid boundaries it stands on ("top", "left", ...)
+    observations: list[Observation] = field(default_factory=list)
+    options: list[Option] = field(default_factory=list)
+    chosen: Optional[Term] = None   #: the chosen action (act:right ⊑ HorizontalMove ⊑ Move ⊑ Action)
+    chosen_legal: bool = True
+    q: Optional[float] = None       #: Q of the chosen action
+    runner_up: Optional[str] = None  #: the next best legal action
+    runner_up_q: Optional[float] = None
+    margin: Optional[float] = None   #: q[chosen] - q[runner_up] (None: no other legal action or no Q-values)
+    greedy: Optional[str] = None     #: the legal action of highest Q
+    explored: bool = False          #: an exploratory (epsilon-random) choice
+    attention: list[Observation] = field(default_factory=list)   #: observations by attention, highest first
+    guidance: list[Guidance] = field(default_factory=list)
+    toward: Optional[Cell] = None    #: the salient cell it moved toward, if any
+    moved: str = ""                  #: "moved right to (0, 2)", "stayed on (0, 1)", ...
+    reward: float = 0.0
+    reward_parts: list[RewardPart] = field(default_factory=list)
+    captures: list[Capture] = field(default_factory=list)   #: the captures of the step (shared by its decisions)
+    importance: Optional[float] = None   #: max Q - min Q over the legal actions (HIGHLIGHTS)
+
+    def option(self, action: str) -> Option:
+        for o in self.options:
+            if o.action.name == action:
+                return o
+        raise KeyError(action)
+
+    @property
+    def illegal(self) -> list[Option]:
+        return [o for o in self.options if not o.legal]
+
+
+@dataclass
+class Verification:
+    """HermiT's legal actions for one recorded step against the recorded ones."""
+
+    step: int
+    agrees: bool
+    per_agent: list[dict] = field(default_factory=list)   #: {agent, recorded, hermit, recorded_rules, hermit_rules, agrees}
+    seconds: float = 0.0
+    note: str = ""
+
+
+@dataclass
+class StepExplanation:
+    t: int
+    predators: dict[str, Cell] = field(default_factory=dict)   #: every predator's cell before the step
+    prey: dict[str, Cell] = field(default_factory=dict)        #: every live prey's cell before the step
+    salient: list[Cell] = field(default_factory=list)
+    decisions: list[DecisionExplanation] = field(default_factory=list)
+    captures: list[Capture] = field(default_factory=list)
+    importance: Optional[float] = None   #: the largest importance of its decisions
+    rank: Optional[int] = None           #: 1-based rank among the highlights (when summarised)
+
+    def decision(self, agent: str) -> DecisionExplanation:
+        for d in self.decisions:
+            if d.agent == agent:
+                return d
+        raise KeyError(agent)
+
+
+@dataclass
+class EpisodeInfo:
+    number: int
+    kind: str                        #: "train" or "test"
+    epoch: Optional[int]
+    shape: tuple                     #: (rows, cols)
+    success: bool
+    score: float
+    steps_taken: int
+    n_episodes: int = 0              #: episodes recorded in the run
+    predators: list[str] = field(default_factory=list)
+    prey: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunInfo:
+    name: str
+    iri: str
+    source: str = ""                 #: where it was read from (a directory or an endpoint)
+    chosen_as: str = ""              #: why this run, e.g. "the most recent run in runs/"
+    ontology_hash: str = ""
+    ontology_files: list[dict] = field(default_factory=list)   #: {file, sha256, path, matches}
+    ontology_note: str = ""          #: whether the ontologies explanations use are the run's
+    network: str = ""
+
+
+@dataclass
+class Explanation:
+    """One episode of a recorded run, step by step and predator by predator."""
+
+    run: RunInfo
+    episode: EpisodeInfo
+    steps: list[StepExplanation] = field(default_factory=list)
+    summary: str = ""                #: "" (every selected step) or "highlights"
+    k: Optional[int] = None
+    agent: Optional[str] = None      #: the --agent filter
+    verification: Optional[Verification] = None
+    notes: list[str] = field(default_factory=list)
+    schema: str = SCHEMA
+
+    def step(self, t: int) -> StepExplanation:
+        for s in self.steps:
+            if s.t == t:
+                return s
+        raise KeyError(t)
+
+    def to_dict(self) -> dict:
+        return _plain(self)

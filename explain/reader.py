@@ -1,0 +1,527 @@
+"""Read one episode of a recorded run (SPARQL on its store) and build its `Explanation`.
+
+    import explain
+    ex = explain.load_episode("runs/demo", 12)                    # a run directory
+    ex = explain.load_episode("runs", 12)                          # the most recent run in runs/
+    ex = explain.load_episode("runs", 12, run="demo", steps=[3], agent="predator_1")
+    ex = explain.load_episode(store, 12, run="demo")               # any kbs.store RunStore (or an endpoint URL)
+
+Everything comes from the record (the shapes `kbs.record` writes; see `ontologies/run.owl`):
+positions, options with legality, the rules that blocked them (run:blockedBy), Q-values,
+observed entities with attention, salient cells, reward parts and captures. The ontologies add
+labels and class paths (`explain.ontology.OntologyView`, from the compiled rules of the run's
+ontology files). Nothing here imports rl or torch, and owlready2 only for `--verify`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+from .errors import EpisodeOutOfRange, NoRunsError, StepOutOfRange, UnknownAgentError, UnknownRunError
+from .model import (
+    Capture,
+    DecisionExplanation,
+    EpisodeInfo,
+    Explanation,
+    Guidance,
+    Observation,
+    Option,
+    Reason,
+    RewardPart,
+    RunInfo,
+    StepExplanation,
+)
+from .ontology import OntologyView, local_name, where
+
+RUN_DATA = "https://w3id.org/kbs/run/"
+ST = "https://w3id.org/kbs/state#"
+PU = "https://w3id.org/kbs/pursuit#"
+
+ENTITY_ORDER = {"SelfLocation": 0, "PreyLocation": 1, "OtherPredatorLocation": 2, "SalientCellLocation": 3}
+
+
+# ---------------------------------------------------------------------------------------- runs
+def _is_run_dir(p: Path) -> bool:
+    return (p / "store").is_dir() or (p / "store-pending").is_dir()
+
+
+def _recency(p: Path) -> float:
+    """When a run directory was last written to (its store, its metrics, the directory itself)."""
+    best = 0.0
+    for q in (p, p / "store", p / "metrics.jsonl", p / "episodes.jsonl", p / "config.toml"):
+        try:
+            best = max(best, q.stat().st_mtime)
+        except OSError:
+            pass
+    return best
+
+
+def list_runs(runs_dir: str | os.PathLike) -> list[str]:
+    d = Path(runs_dir)
+    if not d.is_dir():
+        return []
+    return sorted(p.name for p in d.iterdir() if p.is_dir() and _is_run_dir(p))
+
+
+def resolve_run(runs_dir: str | os.PathLike = "runs", name: Optional[str] = None) -> tuple[Path, str]:
+    """The directory of run `name` under `runs_dir`, or of the most recent run there; and why it was chosen."""
+    d = Path(runs_dir)
+    known = list_runs(d)
+    if name is not None:
+        if name not in known:
+            raise UnknownRunError(name, known, str(d))
+        return d / name, ""
+    if not known:
+        raise NoRunsError(f"no recorded runs in {d}/ (train one with `kbs train --runs-dir {d}`)")
+    latest = max(known, key=lambda n: (_recency(d / n), n))
+    why = f"the most recent run in {d}/" + (f" (of {len(known)}: --run NAME picks another)" if len(known) > 1 else "")
+    return d / latest, why
+
+
+def _open(source, run: Optional[str]):
+    """(store, run name, run dir or None, source text, owned, why chosen) for a run dir, a runs dir, a URL
+    or a RunStore."""
+    from kbs.store import RunStore, is_url, open_runs, open_store
+
+    if isinstance(source, RunStore):
+        names = source.runs()
+        if run is None:
+            if len(names) != 1:
+                raise UnknownRunError("(none given)", names, "the store")
+            run = names[0]
+        elif run not in names:
+            raise UnknownRunError(run, names, "the store")
+        return source, run, getattr(source, "run_dir", None), "a store", False, ""
+    if is_url(source):
+        st = open_store(str(source))
+        names = st.runs()
+        if run is None:
+            if len(names) != 1:
+                raise UnknownRunError("(none given)", names, str(source))
+            run = names[0]
+        elif run not in names:
+            raise UnknownRunError(run, names, str(source))
+        return st, run, None, str(source), True, ""
+    p = Path(source)
+    if not p.exists():
+        raise NoRunsError(f"no run or runs directory at {p}")
+    why = ""
+    if _is_run_dir(p):
+        if run is not None and run != p.name:
+            raise UnknownRunError(run, [p.name], str(p))
+        run_dir = p
+    else:
+        run_dir, why = resolve_run(p, run)
+    runs = open_runs(run_dir.parent)  # recovers a killed run's journal, else opens read-only
+    return runs, run_dir.name, run_dir, str(run_dir), True, why
+
+
+# ---------------------------------------------------------------------------------------- queries
+def _q(store, run: str, text: str):
+    return store.query(text, runs=[run]).values()
+
+
+def _values_clause(var: str, items: Optional[Iterable[int]]) -> str:
+    if items is None:
+        return ""
+    return f"VALUES ?{var} {{ {' '.join(str(int(x)) for x in items)} }}\n"
+
+
+def _run_info(store, run: str, run_iri: str) -> tuple[dict, list[dict]]:
+    rows = _q(store, run, f"""SELECT ?hash ?cfg WHERE {{ <{run_iri}> a run:Run .
+        OPTIONAL {{ <{run_iri}> run:ontologyHash ?hash }}
+        OPTIONAL {{ <{run_iri}> run:configuration ?c . ?c run:configJson ?cfg }} }}""")
+    if not rows:
+        raise UnknownRunError(run, [], "the store (no run:Run of that name)")
+    h, cfg = rows[0]
+    files = _q(store, run, f"""SELECT ?name ?sha WHERE {{ <{run_iri}> run:ontologyFile ?f .
+        ?f run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name""")
+    try:
+        config = json.loads(cfg) if cfg else {}
+    except ValueError:
+        config = {}
+    config["_ontology_hash"] = h or ""
+    return config, [{"file": n, "sha256": s} for n, s in files]
+
+
+def _sha256(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _ontology_dir(run_dir: Optional[Path], config: dict, ontologies) -> Optional[Path]:
+    if ontologies:
+        return Path(ontologies)
+    if run_dir is not None:
+        f = run_dir / "ontology.json"
+        try:
+            files = [Path(x) for x in json.loads(f.read_text()).get("files", [])]
+        except (OSError, ValueError):
+            files = []
+        dirs = {x.parent for x in files if x.exists()}
+        if len(dirs) == 1:
+            return dirs.pop()
+    if config.get("ontologies"):
+        return Path(config["ontologies"])
+    return None
+
+
+def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[dict], ontologies=None, kb=None):
+    """(kb or None, OntologyView, file rows with `matches`, note) for the run's ontology files.
+
+    The run records each ontology file's SHA-256; the files themselves are wherever the run
+    loaded them from (``runs/NAME/ontology.json``). If they have changed since, the explanation
+    uses them anyway and says so.
+    """
+    import kbs
+    from kbs.errors import KbsError
+    from kbs.ontology import default_ontology_dir
+
+    d = _ontology_dir(run_dir, config, ontologies)
+    where_from = d if d is not None else default_ontology_dir()
+    rows = []
+    for r in recorded_files:
+        p = Path(where_from) / r["file"]
+        rows.append({**r, "path": str(p), "matches": p.is_file() and _sha256(p) == r["sha256"]})
+    if kb is None:
+        try:
+            kb = kbs.load(where_from)
+        except KbsError as e:
+            return None, OntologyView(None), rows, (f"the ontologies at {where_from} could not be loaded ({e}); "
+                                                    "explaining with the names in the record only")
+    changed = [r["file"] for r in rows if not r["matches"]]
+    recorded_hash = config.get("_ontology_hash", "")
+    if not rows and not recorded_hash:
+        note = f"ontologies: {where_from} (the run recorded no ontology files)"
+    elif not changed and (not recorded_hash or recorded_hash == kb.rules.ontology_hash or rows):
+        note = f"ontologies: the run's own ({', '.join(r['file'] for r in rows)} in {where_from}, SHA-256 as recorded)"
+    else:
+        note = (f"ontologies: {where_from} differ from the run's ({', '.join(changed) or 'the content hash'} "
+                f"changed since it was recorded); labels and paths come from the current files")
+    return kb, OntologyView(kb.rules), rows, note
+
+
+def episode_numbers(store, run: str) -> list[int]:
+    iri = _run_iri(run)
+    return sorted(int(v[0]) for v in _q(store, run, f"SELECT ?n WHERE {{ ?e run:inRun <{iri}> ; run:episodeNumber ?n }}"))
+
+
+def _run_iri(name: str) -> str:
+    from urllib.parse import quote
+
+    return RUN_DATA + quote(str(name), safe="-._~")
+
+
+def _cell_key(r, c):
+    return (int(r), int(c))
+
+
+# ---------------------------------------------------------------------------------------- load
+def load_episode(source, episode: int, *, run: Optional[str] = None, steps: Optional[Sequence[int]] = None,
+                 agent: Optional[str] = None, ontologies=None, kb=None, chosen_as: str = "") -> Explanation:
+    """The `Explanation` of one recorded episode (of the steps asked for, of one predator if `agent`).
+
+    `source`: a run directory (``runs/NAME``), a runs directory (``run`` names the run, default
+    the most recent one), an ``http(s)://`` SPARQL endpoint, or a `kbs.store` RunStore.
+    `ontologies`: the ontology directory to label with (default: where the run loaded its own).
+    """
+    store, run, run_dir, src_text, owned, why = _open(source, run)
+    chosen_as = chosen_as or why
+    try:
+        return _load(store, run, run_dir, src_text, int(episode), steps, agent, ontologies, kb, chosen_as)
+    finally:
+        if owned:
+            store.close()
+
+
+def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, chosen_as) -> Explanation:
+    run_iri = _run_iri(run)
+    config, files = _run_info(store, run, run_iri)
+    ep_rows = _q(store, run, f"""SELECT ?e ?kind ?epoch ?success ?score ?taken ?H ?W WHERE {{
+        ?e run:inRun <{run_iri}> ; run:episodeNumber {n_ep} ; a ?kind .
+        FILTER(?kind IN (run:TrainingEpisode, run:TestEpisode))
+        OPTIONAL {{ ?e run:inEpoch ?ep . ?ep run:epochNumber ?epoch }}
+        OPTIONAL {{ ?e run:success ?success }} OPTIONAL {{ ?e run:score ?score }}
+        OPTIONAL {{ ?e run:stepsTaken ?taken }} OPTIONAL {{ ?e run:gridRows ?H }} OPTIONAL {{ ?e run:gridCols ?W }} }}""")
+    numbers = episode_numbers(store, run)
+    if not ep_rows:
+        raise EpisodeOutOfRange(n_ep, run, numbers)
+    e_iri, kind, epoch, success, score, taken, H, W = ep_rows[0]
+    if H is None or W is None:
+        g = config.get("grid_size") or 0
+        H = H or g
+        W = W or config.get("grid_width") or g
+    shape = (int(H), int(W))
+    kb, view, file_rows, onto_note = load_ontologies(run_dir, config, files, ontologies, kb)
+    info = RunInfo(name=run, iri=run_iri, source=src_text, chosen_as=chosen_as,
+                   ontology_hash=config.get("_ontology_hash", ""), ontology_files=file_rows,
+                   ontology_note=onto_note, network=str(config.get("network", "")))
+    epi = EpisodeInfo(number=n_ep, kind="train" if kind.endswith("TrainingEpisode") else "test",
+                      epoch=epoch, shape=shape, success=bool(success), score=float(score or 0.0),
+                      steps_taken=int(taken or 0), n_episodes=len(numbers))
+
+    # which steps
+    all_steps = sorted(int(v[0]) for v in _q(store, run, f"SELECT ?t WHERE {{ ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t }}"))
+    if steps is not None:
+        want = sorted({int(s) for s in steps})
+        bad = [s for s in want if s not in set(all_steps)]
+        if bad:
+            raise StepOutOfRange(bad, n_ep, all_steps)
+        sel = want
+    else:
+        sel = None
+    V = _values_clause("t", sel)
+    head = f"{V}?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .\n"
+
+    dec_rows = _q(store, run, f"""SELECT ?t ?i ?name ?fr ?fc ?tr ?tc ?act ?x ?rw WHERE {{ {head}
+        ?d run:inStep ?s ; run:decidedBy ?p ; run:fromCell ?f ; run:toCell ?to ; run:chosenAction ?act .
+        ?p run:agentIndex ?i . OPTIONAL {{ ?p rdfs:label ?name }}
+        ?f st:row ?fr ; st:col ?fc . ?to st:row ?tr ; st:col ?tc .
+        OPTIONAL {{ ?d run:explored ?x }} OPTIONAL {{ ?d run:reward ?rw }} }}""")
+    opt_rows = _q(store, run, f"""SELECT ?t ?i ?act ?ill ?q ?rule WHERE {{ {head}
+        ?d run:inStep ?s ; run:decidedBy ?p ; run:option ?o . ?p run:agentIndex ?i . ?o pu:ofAction ?act .
+        OPTIONAL {{ ?o a pu:IllegalOption . BIND(true AS ?ill) }}
+        OPTIONAL {{ ?o run:qValue ?q }} OPTIONAL {{ ?o run:blockedBy ?rule }} }}""")
+    obs_rows = _q(store, run, f"""SELECT ?t ?i ?n ?cls ?r ?c ?agent ?ai ?w WHERE {{ {head}
+        ?d run:inStep ?s ; run:decidedBy ?p ; run:observes ?n . ?p run:agentIndex ?i . ?n a ?cls .
+        OPTIONAL {{ ?n run:atCell ?cell . ?cell st:row ?r ; st:col ?c }}
+        OPTIONAL {{ ?n run:observedAgent ?a . OPTIONAL {{ ?a rdfs:label ?agent }} OPTIONAL {{ ?a run:agentIndex ?ai }} }}
+        OPTIONAL {{ ?n run:attentionWeight ?w }} }}""")
+    part_rows = _q(store, run, f"""SELECT ?t ?i ?comp ?v WHERE {{ {head}
+        ?d run:inStep ?s ; run:decidedBy ?p ; run:rewardPart ?rp . ?p run:agentIndex ?i .
+        ?rp run:component ?comp ; run:partValue ?v }}""")
+    step_rows = _q(store, run, f"""SELECT ?t ?what ?r ?c ?prey WHERE {{ {head}
+        {{ ?s run:salientCell ?cell BIND("salient" AS ?what) }} UNION
+        {{ ?cap run:inStep ?s ; a run:Capture ; run:capturedPrey ?pa . OPTIONAL {{ ?pa rdfs:label ?prey }}
+           OPTIONAL {{ ?cap run:atCell ?cell }} BIND("capture" AS ?what) }}
+        OPTIONAL {{ ?cell st:row ?r ; st:col ?c }} }}""")
+
+    # ---- assemble per step
+    decs: dict[int, dict[int, dict]] = defaultdict(dict)
+    for t, i, name, fr, fc, tr, tc, act, x, rw in dec_rows:
+        decs[t][int(i)] = {"name": name or f"predator_{i}", "from": _cell_key(fr, fc), "to": _cell_key(tr, tc),
+                           "act": local_name(act), "act_iri": act, "explored": bool(x), "reward": float(rw or 0.0),
+                           "options": {}, "obs": [], "parts": []}
+    for t, i, act, ill, q, rule in opt_rows:
+        d = decs.get(t, {}).get(int(i))
+        if d is None:
+            continue
+        o = d["options"].setdefault(act, {"legal": not ill, "q": q, "rules": []})
+        if rule is not None and rule not in o["rules"]:
+            o["rules"].append(rule)
+    for t, i, n, cls, r, c, aname, ai, w in obs_rows:
+        d = decs.get(t, {}).get(int(i))
+        if d is None or not cls.startswith(ST) or local_name(cls) == "ObservedEntity":
+            continue
+        d["obs"].append({"iri": n, "cls": cls, "cell": None if r is None else _cell_key(r, c),
+                         "agent": aname, "agent_index": ai, "w": w})
+    for t, i, comp, v in part_rows:
+        d = decs.get(t, {}).get(int(i))
+        if d is not None:
+            d["parts"].append((comp, float(v)))
+    salient: dict[int, list] = defaultdict(list)
+    captures: dict[int, list] = defaultdict(list)
+    for t, what, r, c, prey in step_rows:
+        cell = None if r is None else _cell_key(r, c)
+        if what == "salient" and cell is not None and cell not in salient[t]:
+            salient[t].append(cell)
+        elif what == "capture":
+            captures[t].append(Capture(prey=prey or "prey", cell=cell))
+
+    pred_names = sorted({d["name"]: i for s in decs.values() for i, d in s.items()}.items(), key=lambda kv: kv[1])
+    epi.predators = [n for n, _ in pred_names]
+    if agent is not None and agent not in epi.predators:
+        raise UnknownAgentError(agent, epi.predators)
+    prey_names = set()
+    out_steps = []
+    for t in sorted(decs):
+        sd = decs[t]
+        preds = {sd[i]["name"]: sd[i]["from"] for i in sorted(sd)}
+        prey: dict[str, tuple] = {}
+        for d in sd.values():
+            for o in d["obs"]:
+                if local_name(o["cls"]) == "PreyLocation" and o["cell"] is not None:
+                    prey[o["agent"] or f"prey_{o['agent_index']}"] = o["cell"]
+        prey_names |= set(prey)
+        for cap in captures.get(t, []):
+            prey_names.add(cap.prey)
+        step = StepExplanation(t=t, predators=preds, prey=dict(sorted(prey.items())),
+                               salient=salient.get(t, []), captures=sorted(captures.get(t, []), key=lambda c: c.prey))
+        for i in sorted(sd):
+            d = sd[i]
+            if agent is not None and d["name"] != agent:
+                continue
+            step.decisions.append(_decision(view, shape, step, i, d))
+        imps = [d.importance for d in step.decisions if d.importance is not None]
+        step.importance = max(imps) if imps else None
+        out_steps.append(step)
+    epi.prey = sorted(prey_names)
+    ex = Explanation(run=info, episode=epi, steps=out_steps, agent=agent)
+    if view.rules is None:
+        ex.notes.append(onto_note)
+    ex._kb = kb  # for --verify (not part of the data model)
+    return ex
+
+
+# ---------------------------------------------------------------------------------------- one decision
+def _edges(cell, shape) -> list[str]:
+    r, c = cell
+    H, W = shape
+    out = []
+    if r == 0:
+        out.append("top")
+    if r == H - 1:
+        out.append("bottom")
+    if c == 0:
+        out.append("left")
+    if c == W - 1:
+        out.append("right")
+    return out
+
+
+def _manhattan(a, b) -> int:
+    return abs(a[0] - b[0]) + abs(a[1] - b[1])
+
+
+def _boundary_text(target, shape) -> str:
+    r, c = target
+    H, W = shape
+    bits = []
+    if r < 0:
+        bits.append(f"row {r} is past the grid's top boundary (rows 0-{H - 1})")
+    elif r >= H:
+        bits.append(f"row {r} is past the grid's bottom boundary (rows 0-{H - 1})")
+    if c < 0:
+        bits.append(f"column {c} is past the grid's left boundary (columns 0-{W - 1})")
+    elif c >= W:
+        bits.append(f"column {c} is past the grid's right boundary (columns 0-{W - 1})")
+    return " and ".join(bits)
+
+
+def _article(word: str) -> str:
+    return "an" if word[:1].lower() in "aeiou" else "a"
+
+
+def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepExplanation, me: str) -> Reason:
+    H, W = shape
+    off = not (0 <= target[0] < H and 0 <= target[1] < W)
+    preds_there = [n for n, cell in step.predators.items() if tuple(cell) == tuple(target)]
+    prey_there = [n for n, cell in step.prey.items() if tuple(cell) == tuple(target)]
+    cls = view.rule_cell(rule_iri)
+    if cls is None:  # rules unknown: infer the class from what is there
+        cls = "OffGridCell" if off else ("ConflictCell" if preds_there else ("PreyCell" if prey_there else None))
+    occupants = [("itself" if n == me else n) for n in preds_there] + prey_there
+    if cls == "OffGridCell":
+        holds = off
+    elif cls == "ConflictCell":
+        holds = not off and bool(preds_there)
+        occupants = [("itself" if n == me else n) for n in preds_there]
+    elif cls == "OccupiedCell":
+        holds = not off and bool(preds_there or prey_there)
+    elif cls == "PreyCell":
+        holds = not off and bool(prey_there)
+        occupants = prey_there
+    else:
+        holds = None
+    wh = where(delta) if delta is not None else "the target cell"
+    cell_term = view.term(ST + cls) if cls else None
+    tgt = f"({target[0]}, {target[1]})"
+    if cls is None:
+        fact = f"{wh} {tgt} is blocked (the rule's cell class is not known)"
+    elif not holds:
+        fact = (f"{wh} {tgt} would have to be {_article(cls)} {cls}, but the recorded positions do not show it "
+                "(were the ontologies edited since the run?)")
+    elif cls == "OffGridCell":
+        fact = f"{wh} {tgt} is an OffGridCell: {_boundary_text(target, shape)}"
+    else:
+        who = " and ".join(occupants)
+        verb = "occupy" if len(occupants) > 1 else "occupies"
+        fact = f"{wh} {tgt} is {_article(cls)} {cls} because {who} {verb} it"
+    return Reason(rule=view.term(rule_iri), cell_class=cell_term, target=tuple(target), where=wh, off_grid=off,
+                  occupants=occupants, fact=fact, holds=holds)
+
+
+def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict) -> DecisionExplanation:
+    me = d["name"]
+    cell = d["from"]
+    de = DecisionExplanation(agent=me, index=i, cell=cell, to_cell=d["to"], edges=_edges(cell, shape),
+                             explored=d["explored"], reward=d["reward"])
+    # observations, in the order self, prey, other predators, salient cells
+    for o in sorted(d["obs"], key=lambda o: (ENTITY_ORDER.get(local_name(o["cls"]), 9),
+                                              o["agent_index"] if o["agent_index"] is not None else 0, o["iri"])):
+        cname = local_name(o["cls"])
+        if cname == "SelfLocation":
+            name = "self"
+        elif o["agent"]:
+            name = o["agent"]
+        elif cname == "SalientCellLocation":
+            name = "salient_" + o["iri"].rsplit("salient", 1)[-1] if "salient" in o["iri"] else "salient"
+        else:
+            name = local_name(o["iri"])
+        ob = Observation(name=name, entity_class=view.term(o["cls"]), cell=o["cell"], agent=o["agent"],
+                         attention=o["w"])
+        if o["cell"] is not None:
+            ob.d_rows, ob.d_cols = o["cell"][0] - cell[0], o["cell"][1] - cell[1]
+            ob.distance = abs(ob.d_rows) + abs(ob.d_cols)
+            ob.direction, ob.direction_label = view.direction(ob.d_rows, ob.d_cols)
+        de.observations.append(ob)
+    # options in the action ontology's index order
+    order = view.action_names()
+    names = sorted(d["options"], key=lambda iri: (order.index(local_name(iri)) if local_name(iri) in order
+                                                  else len(order), iri))
+    for iri in names:
+        od = d["options"][iri]
+        aname = local_name(iri)
+        delta = view.action_delta(aname)
+        target = (cell[0] + delta[0], cell[1] + delta[1]) if delta is not None else None
+        op = Option(action=view.term(iri), legal=od["legal"], q=od["q"], target=target)
+        if not od["legal"]:
+            for rule in od["rules"]:
+                op.reasons.append(_reason(view, rule, target if target is not None else cell, delta, shape, step, me))
+        de.options.append(op)
+    # the choice
+    de.chosen = view.term(d["act_iri"])
+    chosen = next((o for o in de.options if o.action.name == de.chosen.name), None)
+    de.chosen_legal = chosen.legal if chosen is not None else True
+    de.q = chosen.q if chosen is not None else None
+    legal_q = [(o.q, o.action.name) for o in de.options if o.legal and o.q is not None]
+    if legal_q:
+        de.greedy = max(legal_q)[1]
+        qs = [q for q, _ in legal_q]
+        de.importance = max(qs) - min(qs)
+        others = [(q, n) for q, n in legal_q if n != de.chosen.name]
+        if others:
+            best = max(others)
+            de.runner_up, de.runner_up_q = best[1], best[0]
+            if de.q is not None:
+                de.margin = de.q - best[0]
+    de.attention = sorted([o for o in de.observations if o.attention is not None], key=lambda o: -o.attention)
+    # guidance: the salient cells of the step
+    for g in step.salient:
+        before, after = _manhattan(cell, g), _manhattan(d["to"], g)
+        de.guidance.append(Guidance(cell=tuple(g), distance_before=before, distance_after=after, toward=after < before))
+    toward = [g for g in de.guidance if g.toward]
+    if toward:
+        de.toward = min(toward, key=lambda g: (g.distance_after, g.cell)).cell
+    # the move
+    delta = view.action_delta(de.chosen.name)
+    to = d["to"]
+    if tuple(to) != tuple(cell):
+        de.moved = f"moved {de.chosen.name} from ({cell[0]}, {cell[1]}) to ({to[0]}, {to[1]})"
+    elif delta == (0, 0):
+        de.moved = f"stayed on ({cell[0]}, {cell[1]})"
+    elif not de.chosen_legal:
+        de.moved = (f"stayed on ({cell[0]}, {cell[1]}): {de.chosen.name} was illegal (no legal action was left), "
+                    "so the game carried it out as a stay")
+    else:
+        tgt = f" to ({cell[0] + delta[0]}, {cell[1] + delta[1]})" if delta is not None else ""
+        de.moved = (f"did not move: its move {de.chosen.name}{tgt} was cancelled by a conflict "
+                    "(another predator chose the same cell)")
+    de.reward_parts = [RewardPart(component=view.term(c), value=v)
+                       for c, v in sorted(d["parts"], key=lambda cv: (local_name(cv[0]) != "step_cost", cv[0]))]
+    de.captures = list(step.captures)
+    return de

@@ -1,0 +1,1 @@
+"""The built-in renderers (registered in `explain.plugin`): text, markdown, json, html."""
