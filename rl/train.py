@@ -213,14 +213,14 @@ class Trainer:
         if (self.dir / "checkpoint.pt").exists() or (self.dir / "metrics.jsonl").exists():
             raise ConfigError(f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
                               f"continue it with `kbs train --resume {self.cfg.run_name()}` or choose another --name")
+        if self.cfg.init_from:  # before anything is written: a bad source leaves no half-made run
+            self._transfer(self.cfg.init_from)
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "config.toml").write_text(to_toml(self.cfg))
         (self.dir / "ontology.json").write_text(json.dumps(
             {"hash": self.kb.rules.ontology_hash, "files": [str(f) for f in self.kb.files]}, indent=1))
         if self.options:
             (self.dir / "fixed_start.json").write_text(json.dumps(self.options))
-        if self.cfg.init_from:
-            self._transfer(self.cfg.init_from)
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         self.writer.rewrite([], [])
         self._open_recorder()
@@ -266,13 +266,18 @@ class Trainer:
 
     def _transfer(self, source: str):
         p = Path(source)
-        cand = [p / "model.pt", p, Path(self.cfg.runs_dir) / source / "model.pt"]
+        cand = [Path(self.cfg.runs_dir) / source / "model.pt", p / "model.pt", p]
         path = next((c for c in cand if c.is_file()), None)
         if path is None:
             raise ConfigError(f"--init-from {source}: no trained model found (looked for "
                               f"{', '.join(str(c) for c in cand)})")
         src = torch.load(path, weights_only=False)
-        self.agent.load_transfer(src["agent"], src["n_predators"])
+        try:
+            self.agent.load_transfer(src["agent"], src["n_predators"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise ConfigError(f"--init-from {source}: cannot start this task from {path} "
+                              f"(trained with network={src.get('network')!r}, {src['n_predators']} predators, "
+                              f"grid {src['shape']}): {e}") from None
         self.log(f"initialised from {path} ({src['n_predators']} predators, grid {src['shape']})")
 
     def _checkpoint(self, epoch: int):
