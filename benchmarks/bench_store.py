@@ -72,6 +72,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=20, help="query repetitions")
     ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
     ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
+    ap.add_argument("--commit", choices=("transaction", "bulk"), default="transaction",
+                    help="how the recorder's background thread commits (see kbs.record.RunRecorder)")
     ap.add_argument("--keep", metavar="DIR", help="record into DIR/bench (kept) instead of a temp dir")
     args = ap.parse_args(argv)
     if args.quick:
@@ -106,7 +108,8 @@ def main(argv=None) -> int:
 
         def run(record: bool):
             store = open_store(run_dir) if record else None
-            rec = RunRecorder(store, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash) if record else None
+            rec = RunRecorder(store, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash,
+                              commit=args.commit) if record else None
             t_rec = 0.0
             t0 = time.perf_counter()
             if rec:
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
                        "ok" if t_fmt <= budget else "OVER"))
         rows_a.append(("record_episode in the loop (format + journal; commit in background)", f"{t_rec:.2f} s",
                        per(t_rec), f"{budget:.1f} s", "ok" if t_rec <= budget else "OVER"))
-        rows_a.append(("Oxigraph commits (writer thread), i.e. a synchronous recorder", f"{commit:.2f} s",
+        rows_a.append((f"Oxigraph commits ({args.commit}, writer thread)", f"{commit:.2f} s",
                        per(commit), f"{budget:.1f} s", "ok" if commit <= budget else "OVER"))
         rows_a.append(("close(): waiting for the last commits", f"{t_drain:.2f} s", "", "", ""))
         if base is not None:
@@ -206,7 +209,7 @@ def main(argv=None) -> int:
 
         print(f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
               f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
-              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n")
+              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs; commit mode {args.commit}\n")
         print("### (a) recording cost (budget: 10% of a ~60 s run = 6 s)\n")
         print("| what | total | per episode | budget | verdict |")
         print("| --- | ---: | ---: | ---: | --- |")

@@ -204,6 +204,10 @@ def query_command(args) -> int:
         return 2
     try:
         store = open_store(args.store) if args.store else open_runs(args.runs_dir)
+        if not args.store and not store.runs():
+            print(f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)",
+                  file=sys.stderr)
+            return 2
         try:
             if args.allow_update:
                 from .store import _query_form

@@ -119,9 +119,8 @@ def lit_double(x: float) -> str:
 def _dbl_strings(a: np.ndarray) -> list:
     """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
     a = np.asarray(a, dtype=np.float64)
-    fmt = "%.9g" if True else "%r"
     if np.isfinite(a).all():
-        return [f'"{fmt % v}"{_DBL}' for v in a.ravel().tolist()]
+        return [f'"{"%.9g" % v}"{_DBL}' for v in a.ravel().tolist()]
     return [lit_double(v) for v in a.ravel().tolist()]
 
 
@@ -144,11 +143,14 @@ class RunRecorder:
     rule, reward component and state class IRIs come from it), the run's config (a JSON-able
     dict), the ontology files the run used and the ontology set's content hash.
     `background=None` commits in a background thread when the store has a journal (local
-    stores), else synchronously.
+    stores), else synchronously. `commit="transaction"` commits each episode in one Oxigraph
+    transaction; `commit="bulk"` lets the background thread commit its backlog with Oxigraph's
+    bulk loader (cheaper on a large store; crash safety from the journal, see
+    `kbs.store.LocalRunStore.add_episodes_bulk`).
     """
 
     def __init__(self, store, run_name: str, rules, config: dict, ontology_files: Sequence[str | os.PathLike],
-                 ontology_hash: str, *, background: bool | None = None):
+                 ontology_hash: str, *, background: bool | None = None, commit: str = "transaction"):
         self.store = store
         self.name = check_run_name(run_name)
         self.rules = rules
@@ -159,6 +161,7 @@ class RunRecorder:
         self.base = self.run + "/"
         self._writer = None
         self._background = background
+        self._commit = commit
         self._recorded: set[int] = set()
         self._cells: set[tuple[int, int]] = set()
         self._agents: set[tuple[str, int]] = set()
@@ -177,7 +180,7 @@ class RunRecorder:
     def _cell(self, r: int, c: int) -> str:
         return f"<{self.base}cell/{r}/{c}>"
 
-    def _cell_lines(self, r: int, c: int, out: list, p) -> None:
+    def _cell_lines(self, r: int, c: int, out: list) -> None:
         key = (r, c)
         if key in self._cells:
             return
@@ -242,7 +245,7 @@ class RunRecorder:
         if background:
             from .store import BackgroundWriter
 
-            self._writer = BackgroundWriter(self.store, self.name)
+            self._writer = BackgroundWriter(self.store, self.name, mode=self._commit)
         self._started = True
 
     # ------------------------------------------------------------------ episodes
@@ -308,13 +311,13 @@ class RunRecorder:
                 prey_iris.append(self._agent_lines("prey", len(prey_iris), out))
             pl, nl, ql = preds.tolist(), nxt.tolist(), prey.tolist()
             for r, c in pl + nl + [q for q, a in zip(ql, alive.tolist()) if a]:
-                self._cell_lines(r, c, out, None)
+                self._cell_lines(r, c, out)
             pcell = [cell(r, c) for r, c in pl]
             ncell = [cell(r, c) for r, c in nl]
             qcell = [cell(r, c) for r, c in ql]
             guidance = [(int(r), int(c)) for r, c in (st.get("guidance") or ())]
             for r, c in guidance:
-                self._cell_lines(r, c, out, None)
+                self._cell_lines(r, c, out)
             gcell = [cell(r, c) for r, c in guidance]
             out.append(f"{S} {RDF_TYPE} <{RUN}Step> .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> \"{t}\"{_INT} .\n")
             for g in gcell:
@@ -322,7 +325,7 @@ class RunRecorder:
             captured = np.asarray(st.get("captured", np.zeros(Q, bool)), dtype=bool).reshape(Q)
             for q in np.flatnonzero(captured).tolist():
                 C = f"<{base}e{n_ep}/t{t}/capture{q}>"
-                self._cell_lines(*ql[q], out, None)
+                self._cell_lines(*ql[q], out)
                 out.append(f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} <{RUN}inStep> {S} .\n"
                            f"{C} <{RUN}capturedPrey> {prey_iris[q]} .\n{C} {p_at} {qcell[q]} .\n")
             legal = np.asarray(st["legal"], dtype=bool).reshape(P, A).tolist()

@@ -33,6 +33,16 @@ run that used it.) Any other query is evaluated once over an in-memory dataset h
 selected runs (exact, at the cost of copying them: about 1 s per million quads). Pass
 ``merge=True`` to always do that.
 
+Cost (benchmarks/bench_store.py, this project's 2-core machine): a 50-step, 3-predator episode
+is ~7,300 quads (~48 per decision); formatting it costs ~5-10 ms, but committing it to the
+on-disk Oxigraph store costs ~0.2 s per episode on a fresh store, growing to ~0.8 s as the
+store reaches millions of quads (RocksDB writes six indexes per quad; ~35k quads/s here), and
+the store takes ~300 B per quad on disk (plus the write-ahead log until the next read-write
+open). The recorder therefore commits in a background thread, and the training loop only pays
+for formatting and the journal; a run that records every step still waits for the backlog at
+the end. ``commit="bulk"`` (Oxigraph's bulk loader for the backlog) is ~3x cheaper and ~3x
+smaller on disk, but leaves many small files, which makes queries slower until compaction.
+
 Durability of the embedded store: see `kbs.record`. Each episode is one transaction; the
 journal in ``runs/NAME/store-pending/`` holds episodes handed to the recorder but not yet
 committed, and opening the store read-write replays it.
@@ -517,6 +527,26 @@ class LocalRunStore(RunStore):
             self.update(_delete_episode_update(run, episode))
         self.add_run_quads(run, ntriples)
 
+    def add_episodes_bulk(self, run: str, episodes: Sequence[tuple[int, bytes, bool]]) -> None:
+        """Commit several journaled episodes with Oxigraph's bulk loader (SST files written
+        directly: no write-ahead log, several times cheaper than transactions on a large store).
+
+        Not one transaction: a process killed inside it may leave part of the batch. The
+        episodes' journal files are deleted only after it returns, so the next read-write open
+        replays them (each replay first deletes what the episode left): nothing is lost, and a
+        reader of a store whose writer died may see a partial episode until then.
+        """
+        import pyoxigraph as ox
+
+        self._check(run)
+        if self.read_only:
+            raise ReadOnlyError(f"{self.path} is open read-only")
+        for n, _, replace in episodes:
+            if replace:
+                self.update(_delete_episode_update(run, n))
+        self._st.bulk_load(b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES,
+                           to_graph=self.graph, lenient=True)
+
     def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
         for r in runs or ():
             self._check(r)
@@ -543,9 +573,14 @@ class LocalRunStore(RunStore):
 
     def export(self, run: str | None, path, format: str = "nquads") -> Path:
         self._check(run or self.name)
+        import pyoxigraph as ox
+
         path = Path(path)
-        self._st.dump(str(path), format=_fmt(format), prefixes=PREFIXES) if _fmt(format).name == "TriG" \
-            else self._st.dump(str(path), format=_fmt(format))
+        fmt = _fmt(format)
+        if fmt == ox.RdfFormat.TRIG:
+            self._st.dump(str(path), format=fmt, prefixes=PREFIXES)
+        else:
+            self._st.dump(str(path), format=fmt)
         return path
 
     def dump_bytes(self) -> bytes:
@@ -839,8 +874,12 @@ class BackgroundWriter:
     (and `flush`) wait for it.
     """
 
-    def __init__(self, store: RunStore, run: str, max_pending: int = 0):
-        self.store, self.run = store, run
+    def __init__(self, store: RunStore, run: str, max_pending: int = 0, mode: str = "transaction",
+                 batch: int = 64):
+        if mode not in ("transaction", "bulk"):
+            raise ValueError(f"commit mode must be 'transaction' or 'bulk', not {mode!r}")
+        self.store, self.run, self.mode, self.batch = store, run, mode, max(1, int(batch))
+        self.commits = 0
         self.dir = Path(store.journal_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         existing = [int(p.name.split("-")[0]) for p in self.dir.glob("*.nt") if p.name.split("-")[0].isdigit()]
@@ -853,20 +892,31 @@ class BackgroundWriter:
 
     def _loop(self):
         while True:
-            item = self._q.get()
+            items = [self._q.get()]
+            while len(items) < self.batch and not self._q.empty():   # catch up: one bulk load for the backlog
+                items.append(self._q.get_nowait())
             try:
-                if item is None:
-                    return
-                n, path, replace = item
-                if self._error is None:
+                stop = items[-1] is None
+                work = [i for i in items if i is not None]
+                if work and self._error is None:
                     t0 = time.perf_counter()
-                    self.store.add_episode_quads(self.run, n, path.read_bytes(), replace=replace)
+                    bulk = getattr(self.store, "add_episodes_bulk", None)
+                    if self.mode == "bulk" and bulk is not None:
+                        bulk(self.run, [(n, path.read_bytes(), replace) for n, path, replace in work])
+                    else:
+                        for n, path, replace in work:
+                            self.store.add_episode_quads(self.run, n, path.read_bytes(), replace=replace)
                     self.commit_seconds += time.perf_counter() - t0
-                    path.unlink(missing_ok=True)
+                    self.commits += 1
+                    for _, path, _ in work:
+                        path.unlink(missing_ok=True)
+                if stop:
+                    return
             except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush
                 self._error = e
             finally:
-                self._q.task_done()
+                for _ in items:
+                    self._q.task_done()
 
     def _raise(self):
         if self._error is not None:

@@ -158,17 +158,17 @@ def test_bad_records_are_refused(kb):
 def test_background_and_synchronous_recording_write_the_same_graph(kb, tmp_path):
     eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=2, seed=3)
     dumps = []
-    for bg in (True, False):
-        st = open_store(tmp_path / f"bg{bg}" / "same")
-        rec = RunRecorder(st, "same", kb.rules, {}, [], "h", background=bg)
+    for bg, mode in ((True, "transaction"), (True, "bulk"), (False, "transaction")):
+        st = open_store(tmp_path / f"bg{bg}{mode}" / "same")
+        rec = RunRecorder(st, "same", kb.rules, {}, [], "h", background=bg, commit=mode)
         for e in eps:
             rec.record_episode(e)
         rec.close()
         q = "CONSTRUCT { ?s ?p ?o } WHERE { ?s ?p ?o FILTER(?p NOT IN (prov:startedAtTime, prov:endedAtTime)) }"
         dumps.append(sorted(str(t) for t in st.query(q).triples))
-        assert not list((tmp_path / f"bg{bg}" / "same" / "store-pending").glob("*.nt"))
+        assert not list((tmp_path / f"bg{bg}{mode}" / "same" / "store-pending").glob("*.nt"))
         st.close()
-    assert dumps[0] == dumps[1] and len(dumps[0]) > 1000
+    assert dumps[0] == dumps[1] == dumps[2] and len(dumps[0]) > 1000
 
 
 KILL_SCRIPT = r"""
