@@ -466,3 +466,85 @@ class RunRecorder:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# --------------------------------------------------------------------------- a recorder in its own process
+def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash):
+    """The child: owns the store and a RunRecorder; formats and commits what the parent sends."""
+    from .store import open_store
+
+    store = open_store(target)
+    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=False)
+    parent = os.getppid()
+    try:
+        while True:
+            if not conn.poll(1.0):
+                if os.getppid() != parent:      # the trainer was killed: keep what arrived, then stop
+                    break
+                continue
+            try:
+                msg = conn.recv()
+            except EOFError:                    # the trainer died: what was sent is recorded
+                break
+            kind = msg[0]
+            if kind == "start":
+                rec.start()
+            elif kind == "episode":
+                rec.record_episode(msg[1])
+            elif kind == "close":
+                rec.close()
+                conn.send(("closed", rec.episodes_recorded))
+                return
+    finally:
+        if not rec._closed:
+            if hasattr(store, "flush"):
+                store.flush()
+
+
+class RecorderProcess:
+    """A `RunRecorder` in a child process, so formatting and committing overlap the training.
+
+    The training loop pays only for sending an episode's arrays down a pipe; the child turns
+    them into RDF and commits one transaction per episode, on the machine's other core. `close()`
+    waits until every episode sent is committed. If the trainer is killed, the child records what
+    it has received and exits.
+    """
+
+    def __init__(self, target, run_name: str, rules, config: dict, ontology_files, ontology_hash: str):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")   # the child imports only kbs, never torch or the trainer's threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_recorder_main, name=f"kbs-recorder-{run_name}",
+                                 args=(child, str(target), run_name, rules, dict(config),
+                                       [str(f) for f in ontology_files], ontology_hash))
+        self._proc.start()
+        child.close()
+        self.episodes_sent = 0
+
+    def start(self) -> None:
+        self._conn.send(("start",))
+
+    def record_episode(self, ep: dict[str, Any]) -> None:
+        if not self._proc.is_alive():
+            raise RecordError(f"the recorder process stopped (exit code {self._proc.exitcode})")
+        self._conn.send(("episode", ep))
+        self.episodes_sent += 1
+
+    def close(self) -> int:
+        """Wait until everything sent is committed; returns the number of episodes recorded."""
+        if self._proc is None:
+            return self.episodes_sent
+        n = self.episodes_sent
+        try:
+            self._conn.send(("close",))
+            if self._conn.poll(3600):
+                _, n = self._conn.recv()
+        except (BrokenPipeError, EOFError):
+            pass
+        self._proc.join(timeout=60)
+        code = self._proc.exitcode
+        self._proc = None
+        if code not in (0, None):
+            raise RecordError(f"the recorder process failed (exit code {code}); the run's metrics are intact")
+        return n

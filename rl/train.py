@@ -230,13 +230,11 @@ class Trainer:
         self.recorder = None
         if not self.cfg.record:
             return
-        from kbs.record import RunRecorder
-        from kbs.store import open_store
+        from kbs.record import RecorderProcess
 
         target = self.cfg.store or self.dir
-        self.store = open_store(target)
-        self.recorder = RunRecorder(self.store, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
-                                    [str(f) for f in self.kb.files], self.kb.rules.ontology_hash)
+        self.recorder = RecorderProcess(target, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
+                                        [str(f) for f in self.kb.files], self.kb.rules.ontology_hash)
         self.recorder.start()
 
     def _resume(self):
