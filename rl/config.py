@@ -62,6 +62,9 @@ class TrainConfig:
     """The first this-many episodes of each epoch train; the rest test greedily without learning."""
     parallel_envs: int = 1
     """Grids stepped together during a training episode (1 = the paper's single grid)."""
+    test_epsilon: float = 0.0
+    """Exploration epsilon in test episodes: 0 is greedy (the paper's protocol); 0.05 is DQN's (Mnih et al. 2015)
+    evaluation setting, which keeps a deterministic policy from freezing in a fixed point."""
 
     # --- agent (Table II)
     agent: Literal["independent", "joint"] = "independent"
@@ -154,8 +157,8 @@ class TrainConfig:
                 problems.append(f"{key} must be at least 1, got {getattr(self, key)}")
         if self.max_steps < 0 or self.eps_steps < 0 or self.learning_starts < 0:
             problems.append("max_steps, eps_steps and learning_starts must not be negative")
-        if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0):
-            problems.append("eps_start and eps_end must be in [0, 1]")
+        if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0 and 0.0 <= self.test_epsilon <= 1.0):
+            problems.append("eps_start, eps_end and test_epsilon must be in [0, 1]")
         if not (0.0 < self.gamma <= 1.0):
             problems.append(f"gamma must be in (0, 1], got {self.gamma}")
         if self.lr < 0:

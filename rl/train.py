@@ -182,9 +182,10 @@ class Trainer:
         if cfg.agent == "joint" and rules.n_actions ** cfg.n_predators > 4096:
             raise ConfigError(f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
                               "it is meant for small n (at most 4096 joint actions)")
-        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(6)
         self.rngs = {"train_env": np.random.default_rng(seeds[0]), "test_env": np.random.default_rng(seeds[1]),
-                     "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4])}
+                     "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4]),
+                     "test_act": np.random.default_rng(seeds[5])}
         max_steps = cfg.max_steps or None
         kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode)
         if max_steps is not None:
@@ -365,7 +366,7 @@ class Trainer:
         while not env.done.all():
             active = ~env.done
             before = self._before(env, mask) if self.recorder else None
-            actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])
+            actions, q, att = self.agent.act(obs, mask, self.cfg.test_epsilon, self.rngs["test_act"])
             obs, rew, term, trunc, info = env.step(actions)
             if before is not None:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active))
