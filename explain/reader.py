@@ -271,72 +271,13 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         bad = [s for s in want if s not in set(all_steps)]
         if bad:
             raise StepOutOfRange(bad, n_ep, all_steps)
-        sel = want
-    else:
-        sel = None
-    V = _values_clause("t", sel)
-    head = f"{V}?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .\n"
-
-    dec_rows = _q(store, run, f"""SELECT ?t ?i ?name ?fr ?fc ?tr ?tc ?act ?x ?rw WHERE {{ {head}
-        ?d run:inStep ?s ; run:decidedBy ?p ; run:fromCell ?f ; run:toCell ?to ; run:chosenAction ?act .
-        ?p run:agentIndex ?i . OPTIONAL {{ ?p rdfs:label ?name }}
-        ?f st:row ?fr ; st:col ?fc . ?to st:row ?tr ; st:col ?tc .
-        OPTIONAL {{ ?d run:explored ?x }} OPTIONAL {{ ?d run:reward ?rw }} }}""")
-    opt_rows = _q(store, run, f"""SELECT ?t ?i ?act ?ill ?q ?rule WHERE {{ {head}
-        ?d run:inStep ?s ; run:decidedBy ?p ; run:option ?o . ?p run:agentIndex ?i . ?o pu:ofAction ?act .
-        OPTIONAL {{ ?o a pu:IllegalOption . BIND(true AS ?ill) }}
-        OPTIONAL {{ ?o run:qValue ?q }} OPTIONAL {{ ?o run:blockedBy ?rule }} }}""")
-    obs_rows = _q(store, run, f"""SELECT ?t ?i ?n ?cls ?r ?c ?agent ?ai ?w WHERE {{ {head}
-        ?d run:inStep ?s ; run:decidedBy ?p ; run:observes ?n . ?p run:agentIndex ?i . ?n a ?cls .
-        OPTIONAL {{ ?n run:atCell ?cell . ?cell st:row ?r ; st:col ?c }}
-        OPTIONAL {{ ?n run:observedAgent ?a . OPTIONAL {{ ?a rdfs:label ?agent }} OPTIONAL {{ ?a run:agentIndex ?ai }} }}
-        OPTIONAL {{ ?n run:attentionWeight ?w }} }}""")
-    part_rows = _q(store, run, f"""SELECT ?t ?i ?comp ?v WHERE {{ {head}
-        ?d run:inStep ?s ; run:decidedBy ?p ; run:rewardPart ?rp . ?p run:agentIndex ?i .
-        ?rp run:component ?comp ; run:partValue ?v }}""")
-    step_rows = _q(store, run, f"""SELECT ?t ?what ?r ?c ?prey WHERE {{ {head}
-        {{ ?s run:salientCell ?cell BIND("salient" AS ?what) }} UNION
-        {{ ?cap run:inStep ?s ; a run:Capture ; run:capturedPrey ?pa . OPTIONAL {{ ?pa rdfs:label ?prey }}
-           OPTIONAL {{ ?cap run:atCell ?cell }} BIND("capture" AS ?what) }}
-        OPTIONAL {{ ?cell st:row ?r ; st:col ?c }} }}""")
-
-    # ---- assemble per step
-    decs: dict[int, dict[int, dict]] = defaultdict(dict)
-    for t, i, name, fr, fc, tr, tc, act, x, rw in dec_rows:
-        decs[t][int(i)] = {"name": name or f"predator_{i}", "from": _cell_key(fr, fc), "to": _cell_key(tr, tc),
-                           "act": local_name(act), "act_iri": act, "explored": bool(x), "reward": float(rw or 0.0),
-                           "options": {}, "obs": [], "parts": []}
-    for t, i, act, ill, q, rule in opt_rows:
-        d = decs.get(t, {}).get(int(i))
-        if d is None:
-            continue
-        o = d["options"].setdefault(act, {"legal": not ill, "q": q, "rules": []})
-        if rule is not None and rule not in o["rules"]:
-            o["rules"].append(rule)
-    for t, i, n, cls, r, c, aname, ai, w in obs_rows:
-        d = decs.get(t, {}).get(int(i))
-        if d is None or not cls.startswith(ST) or local_name(cls) == "ObservedEntity":
-            continue
-        d["obs"].append({"iri": n, "cls": cls, "cell": None if r is None else _cell_key(r, c),
-                         "agent": aname, "agent_index": ai, "w": w})
-    for t, i, comp, v in part_rows:
-        d = decs.get(t, {}).get(int(i))
-        if d is not None:
-            d["parts"].append((comp, float(v)))
-    salient: dict[int, list] = defaultdict(list)
-    captures: dict[int, list] = defaultdict(list)
-    for t, what, r, c, prey in step_rows:
-        cell = None if r is None else _cell_key(r, c)
-        if what == "salient" and cell is not None and cell not in salient[t]:
-            salient[t].append(cell)
-        elif what == "capture":
-            captures[t].append(Capture(prey=prey or "prey", cell=cell))
+    decs, salient, captures, agents = _episode_records(store, run, e_iri, None if steps is None else want)
 
     pred_names = sorted({d["name"]: i for s in decs.values() for i, d in s.items()}.items(), key=lambda kv: kv[1])
     epi.predators = [n for n, _ in pred_names]
     if agent is not None and agent not in epi.predators:
         raise UnknownAgentError(agent, epi.predators)
-    prey_names = set()
+    prey_names = set(agents["prey"])
     out_steps = []
     for t in sorted(decs):
         sd = decs[t]
@@ -359,12 +300,128 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         imps = [d.importance for d in step.decisions if d.importance is not None]
         step.importance = max(imps) if imps else None
         out_steps.append(step)
-    epi.prey = sorted(prey_names)
+    epi.prey = sorted(prey_names, key=lambda n: (agents["prey"].index(n) if n in agents["prey"] else 1 << 30, n))
     ex = Explanation(run=info, episode=epi, steps=out_steps, agent=agent)
     if view.rules is None:
         ex.notes.append(onto_note)
     ex._kb = kb  # for --verify (not part of the data model)
     return ex
+
+
+# ---------------------------------------------------------------------------------------- the records
+RDF_TYPE = "http://www.w3.org/1999/02/22-rdf-syntax-ns#type"
+RDFS_LABEL = "http://www.w3.org/2000/01/rdf-schema#label"
+R = "https://w3id.org/kbs/run#"
+
+
+def _episode_triples(store, run: str, e_iri: str, steps: Optional[list[int]]):
+    """Every triple of the episode's steps, decisions, captures, options and observed entities.
+
+    One query, a property path walked from the episode's IRI: Oxigraph follows it through the
+    indexes (a few ms per step), where a join of many triple patterns over the whole run can be
+    planned as a scan of it. The run's cells, agents and reward parts come in a second, small query.
+    """
+    if steps is None:
+        q = f"""SELECT ?x ?p ?v WHERE {{
+            <{e_iri}> ^run:inEpisode/(^run:inStep/((run:option|run:observes)?))? ?x . ?x ?p ?v }}"""
+    else:
+        q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
+            ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
+            ?s (^run:inStep/((run:option|run:observes)?))? ?x . ?x ?p ?v }}"""
+    aux = """SELECT ?x ?p ?v WHERE {
+        { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart } ?x ?p ?v }"""
+    by: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for query in (q, aux):
+        for x, p, v in _q(store, run, query):
+            by[x][p].append(v)
+    return by
+
+
+def _one(props: dict, key: str, default=None):
+    v = props.get(key)
+    return v[0] if v else default
+
+
+def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
+    """(decisions {t: {agent index: dict}}, salient cells {t: [cell]}, captures {t: [Capture]},
+    the run's agents {"predator": [names by index], "prey": [...]})."""
+    by = _episode_triples(store, run, e_iri, steps)
+
+    def cell_of(iri):
+        c = by.get(iri) if iri is not None else None
+        if not c or ST + "row" not in c:
+            return None
+        return _cell_key(c[ST + "row"][0], c[ST + "col"][0])
+
+    def label_of(iri, fallback):
+        a = by.get(iri)
+        return (_one(a, RDFS_LABEL) if a else None) or fallback
+
+    step_t = {x: int(_one(p, R + "stepIndex")) for x, p in by.items() if R + "stepIndex" in p and
+              R + "Step" in p.get(RDF_TYPE, ())}
+    decs: dict[int, dict[int, dict]] = defaultdict(dict)
+    salient: dict[int, list] = defaultdict(list)
+    captures: dict[int, list] = defaultdict(list)
+    for s_iri, t in step_t.items():
+        for c in by[s_iri].get(R + "salientCell", ()):
+            cell = cell_of(c)
+            if cell is not None and cell not in salient[t]:
+                salient[t].append(cell)
+    for x, p in by.items():
+        types = p.get(RDF_TYPE, ())
+        t = step_t.get(_one(p, R + "inStep"))
+        if t is None:
+            continue
+        if R + "Capture" in types:
+            prey = _one(p, R + "capturedPrey")
+            captures[t].append(Capture(prey=label_of(prey, local_name(prey or "prey")), cell=cell_of(_one(p, R + "atCell"))))
+            continue
+        if R + "Decision" not in types:
+            continue
+        agent = _one(p, R + "decidedBy")
+        i = _one(by.get(agent, {}), R + "agentIndex")
+        if i is None:
+            continue
+        i = int(i)
+        d = {"name": label_of(agent, f"predator_{i}"), "from": cell_of(_one(p, R + "fromCell")),
+             "to": cell_of(_one(p, R + "toCell")), "act_iri": _one(p, R + "chosenAction", ""),
+             "explored": bool(_one(p, R + "explored", False)), "reward": float(_one(p, R + "reward", 0.0)),
+             "options": {}, "obs": [], "parts": []}
+        d["act"] = local_name(d["act_iri"])
+        if d["to"] is None:
+            d["to"] = d["from"]
+        for o in p.get(R + "option", ()):
+            op = by.get(o, {})
+            act = _one(op, PU + "ofAction")
+            if act is None:
+                continue
+            d["options"][act] = {"legal": PU + "IllegalOption" not in op.get(RDF_TYPE, ()),
+                                 "q": _one(op, R + "qValue"), "rules": sorted(set(op.get(R + "blockedBy", ())))}
+        for n in p.get(R + "observes", ()):
+            ob = by.get(n, {})
+            cls = next((c for c in ob.get(RDF_TYPE, ()) if c.startswith(ST) and c != ST + "ObservedEntity"), None)
+            if cls is None:
+                continue
+            a = _one(ob, R + "observedAgent")
+            ai = _one(by.get(a, {}), R + "agentIndex") if a else None
+            d["obs"].append({"iri": n, "cls": cls, "cell": cell_of(_one(ob, R + "atCell")),
+                             "agent": label_of(a, local_name(a)) if a else None, "agent_index": ai,
+                             "w": _one(ob, R + "attentionWeight")})
+        for rp in p.get(R + "rewardPart", ()):
+            part = by.get(rp, {})
+            comp, v = _one(part, R + "component"), _one(part, R + "partValue")
+            if comp is not None and v is not None:
+                d["parts"].append((comp, float(v)))
+        if d["from"] is not None:
+            decs[t][i] = d
+    agents = {"predator": [], "prey": []}
+    for x, p in by.items():
+        types = p.get(RDF_TYPE, ())
+        kind = "predator" if ST + "Predator" in types else ("prey" if ST + "Prey" in types else None)
+        if kind and R + "agentIndex" in p:
+            agents[kind].append((int(p[R + "agentIndex"][0]), label_of(x, f"{kind}_{p[R + 'agentIndex'][0]}")))
+    agents = {k: [n for _, n in sorted(v)] for k, v in agents.items()}
+    return decs, salient, captures, agents
 
 
 # ---------------------------------------------------------------------------------------- one decision
