@@ -114,7 +114,8 @@ def choice(d: DecisionExplanation) -> str:
            else "greedy: the highest Q of the legal actions")
     s = f"chose {path(d.chosen)} ({how})"
     if not d.chosen_legal:
-        s += " — it had no legal action left"
+        s += (" — an illegal action, carried out as a stay" if any(o.legal for o in d.options)
+              else " — it had no legal action left")
     if d.q is not None:
         s += f"; Q {num(d.q)}"
     if d.margin is not None:

@@ -74,6 +74,9 @@ def resolve_run(runs_dir: str | os.PathLike = "runs", name: Optional[str] = None
     known = list_runs(d)
     if name is not None:
         if name not in known:
+            if (d / name / "config.toml").is_file():
+                raise NoRunsError(f"run {name!r} in {d}/ has no recorded store (was it trained with --no-record?); "
+                                  f"the recorded runs there are: {', '.join(known) or 'none'}")
             raise UnknownRunError(name, known, str(d))
         return d / name, ""
     if not known:
@@ -118,7 +121,25 @@ def _open(source, run: Optional[str]):
     else:
         run_dir, why = resolve_run(p, run)
     runs = open_runs(run_dir.parent)  # recovers a killed run's journal, else opens read-only
+    _open_with_retry(runs, run_dir.name)
     return runs, run_dir.name, run_dir, str(run_dir), True, why
+
+
+def _open_with_retry(runs, name: str, attempts: int = 4) -> None:
+    """Open a run's store; a run still recording can rotate a RocksDB log file just as a read-only
+    reader opens it (``No such file or directory ... .log``), so try again briefly."""
+    import time
+
+    from kbs.store import StoreError
+
+    for i in range(attempts):
+        try:
+            runs.store_of(name)
+            return
+        except StoreError as e:
+            if "No such file" not in str(e) or i == attempts - 1:
+                raise
+            time.sleep(0.2 * (i + 1))
 
 
 # ---------------------------------------------------------------------------------------- queries
@@ -572,7 +593,8 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
     elif delta == (0, 0):
         de.moved = f"stayed on ({cell[0]}, {cell[1]})"
     elif not de.chosen_legal:
-        de.moved = (f"stayed on ({cell[0]}, {cell[1]}): {de.chosen.name} was illegal (no legal action was left), "
+        boxed = " (no legal action was left)" if not any(o.legal for o in de.options) else ""
+        de.moved = (f"stayed on ({cell[0]}, {cell[1]}): {de.chosen.name} was illegal{boxed}, "
                     "so the game carried it out as a stay")
     else:
         tgt = f" to ({cell[0] + delta[0]}, {cell[1] + delta[1]})" if delta is not None else ""

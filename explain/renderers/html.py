@@ -25,7 +25,7 @@ border-radius:6px;padding:1em;margin:0 0 1.2em}
 table{border-collapse:collapse;margin:.4em 0} td,th{padding:.15em .5em;border-bottom:1px solid #eee;text-align:left;
 vertical-align:top} th{font-weight:600;color:#444} td.q{text-align:right;font-variant-numeric:tabular-nums}
 tr.illegal td{color:#999} tr.illegal td.why{color:#a33} tr.chosen td{font-weight:600;background:#f1f7ff}
-ul{margin:.2em 0 .4em 1.1em;padding:0} .path{font-family:ui-monospace,monospace;font-size:.92em}
+ul{margin:.2em 0 .4em 1.1em;padding:0} .path{font-family:ui-monospace,monospace;font-size:.85em;white-space:nowrap}
 .capture{color:#b00;font-weight:600} .verify{background:#fff;border:1px solid #ddd;border-radius:6px;padding:1em}
 .ok{color:#080} .bad{color:#b00;font-weight:600}
 """

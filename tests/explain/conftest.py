@@ -39,5 +39,5 @@ def synthetic_run(kb, tmp_path_factory):
 
     runs_dir = tmp_path_factory.mktemp("explain-synthetic")
     episodes = record_fixture(kb, runs_dir / "synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2,
-                              max_steps=20, seed=3)
+                              max_steps=20, seed=5)
     return runs_dir, runs_dir / "synthetic", episodes

@@ -133,7 +133,7 @@ def test_the_record_is_explained_as_it_was_played(synthetic_run, kb):
     attention per entity, guidance and captures."""
     runs_dir, run_dir, episodes = synthetic_run
     rules = kb.rules
-    captures_seen = guidance_seen = 0
+    captures_seen = guidance_seen = conflicts_seen = 0
     for ep in episodes:
         ex = explain.load_episode(run_dir, ep["episode"])
         assert ex.episode.kind == ep["kind"] and ex.episode.success == ep["success"]
@@ -171,8 +171,10 @@ def test_the_record_is_explained_as_it_was_played(synthetic_run, kb):
                 # the chosen action's own illegality: the game carried it out as a stay
                 if not st["legal"][p, st["action"][p]]:
                     assert not d.chosen_legal and "carried it out as a stay" in d.moved
-    assert guidance_seen > 0
-    assert captures_seen > 0 or not any(e["success"] for e in episodes)
+                elif st["reward_parts"]["conflict_penalty"][p] != 0:
+                    assert "was cancelled by a conflict" in d.moved
+                    conflicts_seen += 1
+    assert guidance_seen > 0 and captures_seen > 0 and conflicts_seen > 0
 
 
 # ---------------------------------------------------------------------------------------- highlights
@@ -427,3 +429,74 @@ def test_no_nan_in_json(real_ex):
             for v in x:
                 walk(v)
     walk(data)
+
+
+# ---------------------------------------------------------------------------------------- ontologies
+def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path):
+    import shutil
+
+    from tests.conftest import ONTOLOGIES
+
+    runs_dir, run_dir, _ = synthetic_run
+    ex = explain.load_episode(run_dir, 1, steps=[0])
+    assert ex.run.ontology_note.startswith("ontologies: the run's own")
+    assert all(f["matches"] for f in ex.run.ontology_files) and len(ex.run.ontology_files) == 4
+    # the knowledge engineer edited a label since the run: explanations use the edit and say so
+    edited = tmp_path / "onto"
+    shutil.copytree(ONTOLOGIES, edited)
+    pursuit = edited / "pursuit.owl"
+    pursuit.write_text(pursuit.read_text().replace(">Boundary-blocked option<", ">Edge-blocked option<"))
+    ex2 = explain.load_episode(run_dir, 1, ontologies=edited)
+    assert "differ from the run's (pursuit.owl changed since it was recorded)" in ex2.run.ontology_note
+    labels = {r.rule.label for s in ex2.steps for d in s.decisions for o in d.options for r in o.reasons}
+    assert "Edge-blocked option" in labels and "Boundary-blocked option" not in labels
+    # no ontologies at all: still an explanation, from the names in the record
+    ex3 = explain.load_episode(run_dir, 1, steps=[0], ontologies=tmp_path / "nowhere")
+    d = ex3.steps[0].decisions[0]
+    assert d.chosen.path == [d.chosen.name] and "could not be loaded" in ex3.run.ontology_note
+    assert all(r.rule.name.endswith("BlockedOption") and r.holds for o in d.options for r in o.reasons)
+    assert "step 0" in explain.render(ex3, "text")
+
+
+# ---------------------------------------------------------------------------------------- an endpoint
+def test_a_run_on_a_sparql_endpoint_explains_the_same(kb, synthetic_run, tmp_path):
+    import socket
+    import subprocess
+    import time
+
+    from tests.kbs.fixtures import record_fixture
+    from tests.kbs.test_store import oxigraph_binary
+
+    runs_dir, run_dir, _ = synthetic_run
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(tmp_path / "ox"), "--bind",
+                             f"127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                    break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline, "oxigraph serve did not start"
+                time.sleep(0.05)
+        url = f"http://127.0.0.1:{port}"
+        record_fixture(kb, url, name="synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2,
+                       max_steps=20, seed=5)
+        remote = explain.load_episode(url, 1, ontologies=kb.files[0].parent).to_dict()
+        local = explain.load_episode(run_dir, 1).to_dict()
+        assert remote["run"]["source"] == url
+        for k in ("name", "iri", "ontology_hash", "network"):
+            assert remote["run"][k] == local["run"][k]
+        assert [f["sha256"] for f in remote["run"]["ontology_files"]] == \
+            [f["sha256"] for f in local["run"]["ontology_files"]]
+        remote.pop("run"), local.pop("run")
+        assert remote == local and len(remote["steps"]) == 10
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
