@@ -29,7 +29,8 @@ def header(ex: Explanation) -> list[str]:
     how = f" ({r.chosen_as})" if r.chosen_as else ""
     outcome = "every prey captured" if e.success else "no capture within the step limit"
     lines = [f"run {r.name}{how}",
-             f"episode {e.number} of {e.n_episodes} ({e.kind} episode, epoch {e.epoch}); grid {e.shape[0]}x{e.shape[1]}; "
+             f"episode {e.number} of {e.n_episodes} ({e.kind} episode, epoch {e.epoch}); "
+             f"grid {e.shape[0]}x{e.shape[1]}; "
              f"{e.steps_taken} steps; {outcome}; score {e.score:.2f}",
              f"predators {', '.join(e.predators)}; prey {', '.join(e.prey) or 'none'}"
              + (f"; network {r.network}" if r.network else "")]
@@ -37,7 +38,8 @@ def header(ex: Explanation) -> list[str]:
         lines.append(r.ontology_note)
     if ex.summary == "highlights":
         lines.append(f"highlights: the {len(ex.steps)} most important step{'s' if len(ex.steps) != 1 else ''} "
-                     f"(importance = max Q - min Q over a predator's legal actions; the step's is its predators' largest)")
+                     "(importance = max Q - min Q over a predator's legal actions; "
+                     "the step's is its predators' largest)")
     if ex.agent:
         lines.append(f"showing {ex.agent} only")
     lines += ex.notes
@@ -47,7 +49,9 @@ def header(ex: Explanation) -> list[str]:
 def step_title(s: StepExplanation) -> str:
     t = f"step {s.t}"
     if s.rank is not None:
-        t = f"#{s.rank}: {t} (importance {num(s.importance, signed=False)})"
+        scored = [d for d in s.decisions if d.importance is not None]
+        who = f", {max(scored, key=lambda d: d.importance).agent}'s" if len(scored) > 1 else ""
+        t = f"#{s.rank}: {t} (importance {num(s.importance, signed=False)}{who})"
     return t
 
 

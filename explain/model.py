@@ -48,7 +48,8 @@ class Term:
     name: str                       #: local name, e.g. "ConflictCell", "right"
     qname: str                      #: prefixed name, e.g. "st:ConflictCell", "act:right"
     label: str = ""                 #: rdfs:label
-    path: list[str] = field(default_factory=list)   #: class path, most specific first: [right, HorizontalMove, Move, Action]
+    #: class path, most specific first: [right, HorizontalMove, Move, Action]
+    path: list[str] = field(default_factory=list)
     comment: str = ""               #: rdfs:comment
 
     def path_text(self, sep: str = " ⊑ ") -> str:
@@ -63,7 +64,8 @@ class Observation:
     entity_class: Term              #: st:PreyLocation, st:OtherPredatorLocation, ...
     cell: Optional[Cell]            #: (row, col)
     agent: Optional[str] = None     #: the observed agent's name (rdfs:label), if any
-    direction: str = ""             #: compass direction from the observer, a st:NeighbourOffset name ("north_east"); "" = same cell
+    #: compass direction from the observer, a st:NeighbourOffset name ("north_east"); "" = the same cell
+    direction: str = ""
     direction_label: str = ""       #: its label ("north-east"), or "same cell"
     d_rows: int = 0                 #: rows away (+ = south)
     d_cols: int = 0                 #: columns away (+ = east)
@@ -81,7 +83,8 @@ class Reason:
     where: str                      #: "the cell above", "the cell to the left", ...
     off_grid: bool                  #: the target is beyond the grid's boundary
     occupants: list[str] = field(default_factory=list)   #: who occupies the target cell (names)
-    fact: str = ""                  #: one sentence: "the cell above (0, 3) is a ConflictCell because predator_2 occupies it"
+    #: one sentence: "the cell above (0, 3) is a ConflictCell because predator_2 occupies it"
+    fact: str = ""
     holds: Optional[bool] = None    #: the fact holds on the recorded positions (None: the rule's cell class is unknown)
 
 
@@ -163,7 +166,8 @@ class Verification:
 
     step: int
     agrees: bool
-    per_agent: list[dict] = field(default_factory=list)   #: {agent, recorded, hermit, recorded_rules, hermit_rules, agrees}
+    #: per predator: {agent, recorded, hermit, recorded_rules, hermit_rules, agrees}
+    per_agent: list[dict] = field(default_factory=list)
     seconds: float = 0.0
     note: str = ""
 

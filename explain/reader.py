@@ -228,7 +228,8 @@ def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[
 
 def episode_numbers(store, run: str) -> list[int]:
     iri = _run_iri(run)
-    return sorted(int(v[0]) for v in _q(store, run, f"SELECT ?n WHERE {{ ?e run:inRun <{iri}> ; run:episodeNumber ?n }}"))
+    rows = _q(store, run, f"SELECT ?n WHERE {{ ?e run:inRun <{iri}> ; run:episodeNumber ?n }}")
+    return sorted(int(v[0]) for v in rows)
 
 
 def _run_iri(name: str) -> str:
@@ -267,7 +268,8 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         FILTER(?kind IN (run:TrainingEpisode, run:TestEpisode))
         OPTIONAL {{ ?e run:inEpoch ?ep . ?ep run:epochNumber ?epoch }}
         OPTIONAL {{ ?e run:success ?success }} OPTIONAL {{ ?e run:score ?score }}
-        OPTIONAL {{ ?e run:stepsTaken ?taken }} OPTIONAL {{ ?e run:gridRows ?H }} OPTIONAL {{ ?e run:gridCols ?W }} }}""")
+        OPTIONAL {{ ?e run:stepsTaken ?taken }} OPTIONAL {{ ?e run:gridRows ?H }}
+        OPTIONAL {{ ?e run:gridCols ?W }} }}""")
     numbers = episode_numbers(store, run)
     if not ep_rows:
         raise EpisodeOutOfRange(n_ep, run, numbers)
@@ -286,7 +288,8 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
                       steps_taken=int(taken or 0), n_episodes=len(numbers))
 
     # which steps
-    all_steps = sorted(int(v[0]) for v in _q(store, run, f"SELECT ?t WHERE {{ ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t }}"))
+    rows = _q(store, run, f"SELECT ?t WHERE {{ ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t }}")
+    all_steps = sorted(int(v[0]) for v in rows)
     if steps is not None:
         want = sorted({int(s) for s in steps})
         bad = [s for s in want if s not in set(all_steps)]
@@ -395,7 +398,8 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
             continue
         if R + "Capture" in types:
             prey = _one(p, R + "capturedPrey")
-            captures[t].append(Capture(prey=label_of(prey, local_name(prey or "prey")), cell=cell_of(_one(p, R + "atCell"))))
+            captures[t].append(Capture(prey=label_of(prey, local_name(prey or "prey")),
+                                       cell=cell_of(_one(p, R + "atCell"))))
             continue
         if R + "Decision" not in types:
             continue

@@ -25,7 +25,8 @@ def verify_step(ex, t: int | None = None, kb=None) -> Verification:
     step = ex.steps[0] if t is None else ex.step(t)
     kb = kb if kb is not None else getattr(ex, "_kb", None)
     if kb is None:
-        return Verification(step=step.t, agrees=False, note="the run's ontologies could not be loaded: nothing to ask HermiT")
+        return Verification(step=step.t, agrees=False,
+                            note="the run's ontologies could not be loaded: nothing to ask HermiT")
     rules = kb.rules
     preds = [step.predators[n] for n in ex.episode.predators]
     prey_names = sorted(set(ex.episode.prey) | set(step.prey))
@@ -47,8 +48,9 @@ def verify_step(ex, t: int | None = None, kb=None) -> Verification:
         recorded = [o.action.name for o in d.options if o.legal]
         recorded_rules = {o.action.name: [r.rule.name for r in o.reasons] for o in d.options if not o.legal}
         illegal_entailed = all(verdict.illegal[i, a] for a in range(len(names)) if not verdict.legal[i, a])
-        agrees = (sorted(hermit) == sorted(recorded) and illegal_entailed
-                  and {a: sorted(r) for a, r in hermit_rules.items()} == {a: sorted(r) for a, r in recorded_rules.items()})
+        same_rules = ({a: sorted(r) for a, r in hermit_rules.items()}
+                      == {a: sorted(r) for a, r in recorded_rules.items()})
+        agrees = sorted(hermit) == sorted(recorded) and illegal_entailed and same_rules
         per_agent.append({"agent": d.agent, "recorded": recorded, "hermit": hermit, "recorded_rules": recorded_rules,
                           "hermit_rules": hermit_rules, "agrees": bool(agrees)})
     note = ""

@@ -100,7 +100,8 @@ def test_illegal_actions_have_the_recorded_rule_and_the_right_fact(real_run, kb,
 def test_wording_of_a_blocked_move(real_ex):
     facts = [r.fact for s in real_ex.steps for d in s.decisions for o in d.options for r in o.reasons]
     for f in facts:
-        assert f.startswith(("the cell above (", "the cell below (", "the cell to the left (", "the cell to the right ("))
+        assert f.startswith(("the cell above (", "the cell below (", "the cell to the left (",
+                             "the cell to the right ("))
 
 
 # ---------------------------------------------------------------------------------------- the choice
