@@ -178,6 +178,9 @@ def _ontology_dir(run_dir: Optional[Path], config: dict, ontologies) -> Optional
     if ontologies:
         return Path(ontologies)
     if run_dir is not None:
+        own = run_dir / "ontologies"          # the copy `kbs train` keeps with the run
+        if own.is_dir() and any(own.glob("*.owl")):
+            return own
         f = run_dir / "ontology.json"
         try:
             files = [Path(x) for x in json.loads(f.read_text()).get("files", [])]
@@ -194,9 +197,9 @@ def _ontology_dir(run_dir: Optional[Path], config: dict, ontologies) -> Optional
 def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[dict], ontologies=None, kb=None):
     """(kb or None, OntologyView, file rows with `matches`, note) for the run's ontology files.
 
-    The run records each ontology file's SHA-256; the files themselves are wherever the run
-    loaded them from (``runs/NAME/ontology.json``). If they have changed since, the explanation
-    uses them anyway and says so.
+    The run records each ontology file's SHA-256 and keeps a copy of the files in
+    ``runs/NAME/ontologies/`` (older runs: wherever they were loaded from, ``runs/NAME/ontology.json``).
+    If they have changed since, the explanation uses them anyway and says so.
     """
     import kbs
     from kbs.errors import KbsError

@@ -218,13 +218,22 @@ class Trainer:
             self._transfer(self.cfg.init_from)
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "config.toml").write_text(to_toml(self.cfg))
+        # the run keeps its own copy of the ontologies: explanations of it stay right after later edits
+        (self.dir / "ontologies").mkdir(exist_ok=True)
+        for f in self.kb.files:
+            shutil.copy2(f, self.dir / "ontologies" / Path(f).name)
         (self.dir / "ontology.json").write_text(json.dumps(
-            {"hash": self.kb.rules.ontology_hash, "files": [str(f) for f in self.kb.files]}, indent=1))
+            {"hash": self.kb.rules.ontology_hash, "files": [str(f) for f in self.kb.files],
+             "copies": [str(f) for f in self._ontology_files()]}, indent=1))
         if self.options:
             (self.dir / "fixed_start.json").write_text(json.dumps(self.options))
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         self.writer.rewrite([], [])
         self._open_recorder()
+
+    def _ontology_files(self) -> list[Path]:
+        copies = sorted((self.dir / "ontologies").glob("*.owl"))
+        return copies or [Path(f) for f in self.kb.files]
 
     def _open_recorder(self):
         """Every episode goes to the run's RDF store as it ends (append-only: a kill loses no finished episode)."""
@@ -235,7 +244,7 @@ class Trainer:
 
         target = self.cfg.store or self.dir
         self.recorder = RecorderProcess(target, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
-                                        [str(f) for f in self.kb.files], self.kb.rules.ontology_hash)
+                                        [str(f) for f in self._ontology_files()], self.kb.rules.ontology_hash)
         self.recorder.start()
 
     def _resume(self):

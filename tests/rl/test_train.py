@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import ONTOLOGIES
+
 TINY = ["--grid-size", "5", "--epochs", "3", "--episodes-per-epoch", "6", "--train-episodes", "2",
         "--max-steps", "25", "--no-progress", "--replay-size", "5000",
         "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
@@ -35,6 +37,8 @@ def test_train_smoke_writes_the_run(tmp_path):
               "summary.json", "ontology.json"):
         assert (d / f).exists(), f
     assert list((d / "tb").glob("events.out.tfevents.*"))
+    # the run keeps its own copy of the ontologies it was trained on
+    assert (d / "ontologies" / "pursuit.owl").read_bytes() == (ONTOLOGIES / "pursuit.owl").read_bytes()
     rows = metrics(d)
     assert [r["epoch"] for r in rows] == [1, 2, 3]
     assert all(0.0 <= r["ASR"] <= 1.0 for r in rows)
