@@ -81,6 +81,10 @@ def main(argv=None):
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
         results = list(ex.map(_one_run, jobs))
     wall = time.perf_counter() - t0
+    if not args.runs_dir:
+        import shutil
+
+        shutil.rmtree(runs_dir, ignore_errors=True)
     _, bound = capture_upper_bound(rules, (10, 10), 3)
     print(f"# bench_learning: 10x10, 3 predators, 1 prey; {args.seeds} seeds; {len(jobs)} runs in {wall:.0f} s "
           f"({args.workers} workers)\n")

@@ -67,6 +67,9 @@ def main(argv=None):
         sb3 = _sb3_cartpole(args.sb3_steps)
     except ImportError:
         sb3 = None
+    import shutil
+
+    shutil.rmtree(runs, ignore_errors=True)   # a full recorded run's store takes gigabytes
     overhead = (wall1 - wall0) / wall0
     print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
     print("| measurement | value | budget / peer |")
