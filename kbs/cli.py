@@ -222,22 +222,13 @@ def query_command(args) -> int:
             res = store.query(text, runs=args.run or None, timeout=args.timeout)
         finally:
             store.close()
-    except QuerySyntaxError as e:
-        where = f" in {args.file}" if args.file else ""
-        print(f"error{where}: {e}", file=sys.stderr)
-        return 2
-    except UnknownRunError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except ReadOnlyError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except QueryTimeout as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
     except StoreError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        # exit codes: 2 bad query / unknown run / update refused, 3 timeout, 1 anything else
+        code = 2 if isinstance(e, (QuerySyntaxError, UnknownRunError, ReadOnlyError)) else \
+            3 if isinstance(e, QueryTimeout) else 1
+        where = f" in {args.file}" if isinstance(e, QuerySyntaxError) and args.file else ""
+        print(f"error{where}: {e}", file=sys.stderr)
+        return code
     out = res.serialize(args.format)
     sys.stdout.write(out if out.endswith("\n") or not out else out + "\n")
     if res.note and args.format == "table":
