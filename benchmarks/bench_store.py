@@ -9,7 +9,7 @@
     a ~60 s run = 6 s):
     - what the training loop waits for: formatting the N-Triples and writing the journal
       (the background thread commits);
-    - the commit itself (Oxigraph transactions, in the writer thread), and what a synchronous
+    - the commit itself (Oxigraph's bulk loader by default, in the writer thread), and what a synchronous
       commit would cost the loop;
     - end to end: a stand-in training loop (fixed numpy work of --train-ms per episode, single
       threaded) run with and without recording, wall time of both, including the final drain.
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=20, help="query repetitions")
     ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
     ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
-    ap.add_argument("--commit", choices=("transaction", "bulk"), default="transaction",
+    ap.add_argument("--commit", choices=("transaction", "bulk"), default="bulk",
                     help="how the recorder's background thread commits (see kbs.record.RunRecorder)")
     ap.add_argument("--keep", metavar="DIR", help="record into DIR/bench (kept) instead of a temp dir")
     args = ap.parse_args(argv)
@@ -125,9 +125,8 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             commit = 0.0
             if rec:
-                writer = rec._writer
                 rec.close()
-                commit = writer.commit_seconds if writer is not None else 0.0
+                commit = rec.stats["commit_s"]
             t_drain = time.perf_counter() - t1
             wall = time.perf_counter() - t0
             if store:

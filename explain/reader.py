@@ -47,7 +47,7 @@ ENTITY_ORDER = {"SelfLocation": 0, "PreyLocation": 1, "OtherPredatorLocation": 2
 
 # ---------------------------------------------------------------------------------------- runs
 def _is_run_dir(p: Path) -> bool:
-    return (p / "store").is_dir() or (p / "store-pending").is_dir()
+    return (p / "store").is_dir() or (p / "journal").is_dir()
 
 
 def _recency(p: Path) -> float:
@@ -350,13 +350,14 @@ def _episode_triples(store, run: str, e_iri: str, steps: Optional[list[int]]):
     """
     if steps is None:
         q = f"""SELECT ?x ?p ?v WHERE {{
-            <{e_iri}> ^run:inEpisode/(^run:inStep/((run:option|run:observes)?))? ?x . ?x ?p ?v }}"""
+            <{e_iri}> ^run:inEpisode/((^run:inStep/((run:option|run:observes)?))|run:position)? ?x . ?x ?p ?v }}"""
     else:
         q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
             ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
-            ?s (^run:inStep/((run:option|run:observes)?))? ?x . ?x ?p ?v }}"""
+            ?s ((^run:inStep/((run:option|run:observes)?))|run:position)? ?x . ?x ?p ?v }}"""
     aux = """SELECT ?x ?p ?v WHERE {
-        { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart } ?x ?p ?v }"""
+        { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart }
+        UNION { ?x a run:Run . ?x run:actionOrder ?o } ?x ?p ?v }"""
     by: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for query in (q, aux):
         for x, p, v in _q(store, run, query):
@@ -386,10 +387,17 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
 
     step_t = {x: int(_one(p, R + "stepIndex")) for x, p in by.items() if R + "stepIndex" in p and
               R + "Step" in p.get(RDF_TYPE, ())}
+    order = next((_one(p, R + "actionOrder").split() for p in by.values() if R + "actionOrder" in p), [])
+    prey_at: dict[int, dict[str, tuple]] = defaultdict(dict)     # t -> prey IRI -> cell
     decs: dict[int, dict[int, dict]] = defaultdict(dict)
     salient: dict[int, list] = defaultdict(list)
     captures: dict[int, list] = defaultdict(list)
     for s_iri, t in step_t.items():
+        for pos in by[s_iri].get(R + "position", ()):
+            pp = by.get(pos, {})
+            a, cell = _one(pp, R + "ofAgent"), cell_of(_one(pp, R + "atCell"))
+            if a is not None and cell is not None:
+                prey_at[t][a] = cell
         for c in by[s_iri].get(R + "salientCell", ()):
             cell = cell_of(c)
             if cell is not None and cell not in salient[t]:
@@ -418,28 +426,31 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
         d["act"] = local_name(d["act_iri"])
         if d["to"] is None:
             d["to"] = d["from"]
+        qs = _one(p, R + "qValues")
+        q_of = dict(zip(order, (float(x) for x in qs.split()))) if qs and order else {}
+        for act in p.get(R + "legalAction", ()):
+            d["options"][act] = {"legal": True, "q": q_of.get(act), "rules": []}
         for o in p.get(R + "option", ()):
             op = by.get(o, {})
             act = _one(op, PU + "ofAction")
             if act is None:
                 continue
-            d["options"][act] = {"legal": PU + "IllegalOption" not in op.get(RDF_TYPE, ()),
-                                 "q": _one(op, R + "qValue"), "rules": sorted(set(op.get(R + "blockedBy", ())))}
+            d["options"][act] = {"legal": False, "q": q_of.get(act),
+                                 "rules": sorted(set(op.get(R + "blockedBy", ())))}
+        # attended entities (attention networks only): their weights, by class and agent or cell
         for n in p.get(R + "observes", ()):
             ob = by.get(n, {})
             cls = next((c for c in ob.get(RDF_TYPE, ()) if c.startswith(ST) and c != ST + "ObservedEntity"), None)
             if cls is None:
                 continue
-            a = _one(ob, R + "observedAgent")
-            ai = _one(by.get(a, {}), R + "agentIndex") if a else None
-            d["obs"].append({"iri": n, "cls": cls, "cell": cell_of(_one(ob, R + "atCell")),
-                             "agent": label_of(a, local_name(a)) if a else None, "agent_index": ai,
-                             "w": _one(ob, R + "attentionWeight")})
+            d["obs"].append({"iri": n, "cls": cls, "agent_iri": _one(ob, R + "observedAgent"),
+                             "cell": cell_of(_one(ob, R + "atCell")), "w": _one(ob, R + "attentionWeight")})
         for rp in p.get(R + "rewardPart", ()):
             part = by.get(rp, {})
             comp, v = _one(part, R + "component"), _one(part, R + "partValue")
             if comp is not None and v is not None:
                 d["parts"].append((comp, float(v)))
+        d["iri"], d["agent_iri"] = x, agent
         if d["from"] is not None:
             decs[t][i] = d
     agents = {"predator": [], "prey": []}
@@ -449,6 +460,30 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
         if kind and R + "agentIndex" in p:
             agents[kind].append((int(p[R + "agentIndex"][0]), label_of(x, f"{kind}_{p[R + 'agentIndex'][0]}")))
     agents = {k: [n for _, n in sorted(v)] for k, v in agents.items()}
+    # what each predator observed: its step's state (self, prey, the other predators, salient cells)
+    idx_of = {x: int(p[R + "agentIndex"][0]) for x, p in by.items() if R + "agentIndex" in p}
+    for t, sd in decs.items():
+        pred_iri = {i: d["agent_iri"] for i, d in sd.items()}
+        for i, d in sd.items():
+            w = {}
+            for o in d["obs"]:
+                w[(local_name(o["cls"]), o["agent_iri"] or (o["cell"] if o["cls"].endswith("SalientCellLocation") else None))] = o["w"]
+            obs = [{"iri": f"{d['iri']}/self", "cls": ST + "SelfLocation", "cell": d["from"], "agent": None,
+                    "agent_index": None, "w": w.get(("SelfLocation", None))}]
+            for a, cell in sorted(prey_at.get(t, {}).items(), key=lambda kv: (idx_of.get(kv[0], 0), kv[0])):
+                obs.append({"iri": f"{d['iri']}/{local_name(a)}", "cls": ST + "PreyLocation", "cell": cell,
+                            "agent": label_of(a, local_name(a)), "agent_index": idx_of.get(a),
+                            "w": w.get(("PreyLocation", a))})
+            for j, other in sorted(sd.items()):
+                if j == i:
+                    continue
+                obs.append({"iri": f"{d['iri']}/{local_name(pred_iri[j])}", "cls": ST + "OtherPredatorLocation",
+                            "cell": other["from"], "agent": other["name"], "agent_index": j,
+                            "w": w.get(("OtherPredatorLocation", pred_iri[j]))})
+            for k, g in enumerate(salient.get(t, [])):
+                obs.append({"iri": f"{d['iri']}/salient{k}", "cls": ST + "SalientCellLocation", "cell": g,
+                            "agent": None, "agent_index": None, "w": w.get(("SalientCellLocation", g))})
+            d["obs"] = obs
     return decs, salient, captures, agents
 
 

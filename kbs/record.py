@@ -1,4 +1,4 @@
-"""Record a run as RDF in the run vocabulary (``ontologies/run.owl``), one transaction per episode.
+"""Record a run as RDF in the run vocabulary (``ontologies/run.owl``), append-only, episode by episode.
 
 The training loop hands the recorder plain episode records (dicts of numpy arrays, below); the
 recorder turns each into N-Triples text in one pass — f-strings over the arrays, no rdflib or
@@ -24,34 +24,49 @@ The episode record::
                 "attention": (P, E) or None, "guidance": [(row, col), ...], "reward": (P,),
                 "reward_parts": {component: (P,)}, "captured": (Q,), "next_predators": (P, 2)}, ...]}
 
+``steps`` may instead be one dict of the same keys with every array stacked along a first axis
+of length T (``guidance`` a list of T lists of cells): `stack_steps`. That is what `kbs train`
+sends, because a dict of a dozen arrays crosses a process boundary far cheaper than T dicts.
+
 What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see run.owl)::
 
     e12                a run:Episode, run:TrainingEpisode ; run:inRun <run> ; run:inEpoch <epoch1> ;
                        run:episodeNumber 12 ; run:success ; run:score ; run:stepsTaken ; run:gridRows/Cols
-    e12/t3             a run:Step ; run:inEpisode e12 ; run:stepIndex 3 ; run:salientCell cell/2/5
+    e12/t3             a run:Step ; run:inEpisode e12 ; run:stepIndex 3 ; run:salientCell cell/2/5 ;
+                       run:position e12/t3/prey0
+    e12/t3/prey0       run:ofAgent prey_0 ; run:atCell cell/4/4             (each live prey)
     e12/t3/capture0    a run:Capture ; run:inStep e12/t3 ; run:capturedPrey prey_0 ; run:atCell cell/0/0
     e12/t3/p1          a run:Decision ; run:inStep ; run:decidedBy predator_1 ; run:fromCell ; run:toCell ;
-                       run:chosenAction act:right ; run:explored false ; run:reward -1 ; run:rewardPart reward/step_cost/-1
-    e12/t3/p1/up       run:option of e12/t3/p1: pu:ofAction act:up ; a pu:IllegalOption ;
-                       run:blockedBy pu:BoundaryBlockedOption ; run:qValue 0.12      (or a pu:LegalOption)
-    e12/t3/p1/prey0    run:observes of e12/t3/p1: a st:PreyLocation ; run:atCell cell/4/4 ;
-                       run:observedAgent prey_0 ; run:attentionWeight 0.61
+                       run:chosenAction act:right ; run:reward -1.1 ; run:rewardPart reward/step_cost/-1 ;
+                       run:legalAction act:down, act:right, act:stay ; run:option e12/t3/p1/up ;
+                       run:qValues "0.12 -0.3 0.5 0.41 0.2" ; run:importance 0.8 ;
+                       run:explored true                                    (only if it was)
+    e12/t3/p1/up       a pu:IllegalOption ; pu:ofAction act:up ; run:blockedBy pu:BoundaryBlockedOption
+    e12/t3/p1/prey0    (attention networks only) a st:PreyLocation ; run:observedAgent prey_0 ;
+                       run:attentionWeight 0.61
     cell/4/4           a st:GridCell ; st:row 4 ; st:col 4
 
-Observed entities follow the attention slots (``entity_types``; without it, the canonical order
+About 20 triples a decision: a legal option is one ``run:legalAction`` triple, the Q-values are
+one literal in the run's ``run:actionOrder``, and what a predator observed is its step's state
+(its own ``run:fromCell``, the other decisions' cells, the prey's ``run:position``), not a copy
+per decision.
+
+Attended entities follow the attention slots (``entity_types``; without it, the canonical order
 self, prey in index order, the other predators in index order, one per guidance cell): the k-th
 ``PreyLocation`` slot is prey k, the k-th ``OtherPredatorLocation`` slot is the k-th other
 predator (indices other than the decider's, ascending), the k-th ``SalientCellLocation`` slot is
-guidance cell k. A captured prey or an absent salient cell is not observed (its slot is masked
-out of attention) and is not recorded. Reward parts equal to 0 are not recorded.
+guidance cell k. A captured prey or an absent salient cell is not attended to (its slot is
+masked out of attention) and is not recorded. Reward parts equal to 0 are not recorded.
 
-Durability: with a local store the recorder writes each episode's N-Triples to the store's
-journal (``runs/NAME/store-pending/``, one file, renamed into place) before `record_episode`
-returns, and a background thread commits it to Oxigraph (one transaction) and then deletes the
-file. A run killed at any moment (kill -9) therefore loses no episode whose `record_episode`
-returned: the store holds every committed one, and opening it replays the journal
-(`kbs.store.open_store`). Recording an episode number that is already in the store (a resumed
-run replaying the episodes after its last checkpoint) replaces it.
+Durability: with a local store the episode's record is in the run's journal
+(``runs/NAME/journal/``, `kbs.journal`: one file of raw arrays, renamed into place) before
+`record_episode` returns; a background thread commits the backlog to Oxigraph and then deletes
+the files. `kbs train` goes further: its training loop only writes the journal file, and a
+`RecorderProcess` on the other core formats and commits. A run killed at any moment (kill -9,
+trainer and recorder alike) therefore loses no episode whose `record_episode` returned: the
+store holds every committed one, and opening it for writing commits the journal
+(`kbs.store.LocalRunStore.recover`). Recording an episode number that is already in the store
+(a resumed run replaying the episodes after its last checkpoint) replaces it.
 """
 
 from __future__ import annotations
@@ -60,6 +75,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import time
 from base64 import urlsafe_b64encode
 from pathlib import Path
 from typing import Any, Sequence
@@ -132,34 +148,107 @@ def _dt_lit(s: str) -> str:
     return f'"{s}"^^<{XSD}dateTime>'
 
 
+_STEP_ARRAYS = {"t": np.int64, "predators": np.int64, "next_predators": np.int64, "prey": np.int64,
+                "prey_alive": bool, "legal": bool, "blocked_by": bool, "action": np.int64, "explored": bool,
+                "reward": np.float64, "captured": bool}
+
+
+def stack_steps(steps) -> dict[str, Any]:
+    """An episode's steps as stacked arrays (T first): from the list of per-step dicts of the
+    module docstring, or a dict already holding the stacked arrays (what `kbs train` sends).
+
+    Keys: the per-step keys, each stacked along a new first axis; ``q`` and ``attention`` are
+    None when absent; ``guidance`` is a list of T lists of (row, col); ``reward_parts`` maps each
+    component to a (T, P) array."""
+    if isinstance(steps, dict):
+        out = {k: np.asarray(steps[k], dtype=dt) for k, dt in _STEP_ARRAYS.items() if k in steps}
+        T = len(out["t"])
+        P = out["predators"].shape[1] if T else 0
+        Q = out["prey"].shape[1] if T else 0
+        out.setdefault("prey_alive", np.ones((T, Q), bool))
+        out.setdefault("captured", np.zeros((T, Q), bool))
+        out.setdefault("explored", np.zeros((T, P), bool))
+        out["q"] = None if steps.get("q") is None else np.asarray(steps["q"], dtype=np.float64)
+        out["attention"] = None if steps.get("attention") is None else np.asarray(steps["attention"], dtype=np.float64)
+        g = steps.get("guidance")
+        out["guidance"] = [[(int(r), int(c)) for r, c in cells] for cells in g] if g is not None else [[] for _ in range(T)]
+        out["reward_parts"] = {k: np.asarray(v, dtype=np.float64) for k, v in (steps.get("reward_parts") or {}).items()}
+        missing = [k for k in ("predators", "next_predators", "prey", "legal", "blocked_by", "action", "reward")
+                   if k not in out]
+        if missing:
+            raise KeyError(", ".join(missing))
+        return out
+    steps = list(steps)
+    if not steps:
+        return {"t": np.zeros(0, np.int64)}
+    out = {}
+    first = steps[0]
+    for k, dt in _STEP_ARRAYS.items():
+        if k in first:
+            out[k] = np.stack([np.asarray(st[k], dtype=dt) for st in steps])
+        elif k not in ("prey_alive", "captured", "explored"):
+            raise KeyError(k)
+    P = out["predators"].reshape(len(steps), -1, 2).shape[1]
+    out["predators"] = out["predators"].reshape(len(steps), P, 2)
+    out["next_predators"] = out["next_predators"].reshape(len(steps), P, 2)
+    out["prey"] = out["prey"].reshape(len(steps), -1, 2)
+    Q = out["prey"].shape[1]
+    T = len(steps)
+    out.setdefault("prey_alive", np.ones((T, Q), bool))
+    out.setdefault("captured", np.zeros((T, Q), bool))
+    out.setdefault("explored", np.zeros((T, P), bool))
+    out["q"] = None if first.get("q") is None else np.stack([np.asarray(st["q"], np.float64) for st in steps])
+    out["attention"] = (None if first.get("attention") is None else
+                        np.stack([np.asarray(st["attention"], np.float64) for st in steps]))
+    out["guidance"] = [[(int(r), int(c)) for r, c in (st.get("guidance") or ())] for st in steps]
+    names = first.get("reward_parts") or {}
+    out["reward_parts"] = {k: np.stack([np.asarray(st["reward_parts"][k], np.float64) for st in steps]) for k in names}
+    return out
+
+
 class RecordError(ValueError):
     """An episode record that does not have the documented shape."""
 
 
+def vocabulary(rules) -> dict:
+    """What the recorder needs of the compiled rules, as JSON-able data (saved with the journal)."""
+    if isinstance(rules, dict):
+        return rules
+    return {"action_iris": list(rules.action_iris), "action_names": list(rules.action_names),
+            "rule_iris": [r.iri for r in rules.illegality_rules],
+            "components": {r.name: r.iri for r in rules.rewards}, "iris": dict(rules.iris)}
+
+
 class RunRecorder:
-    """Turns episode records into RDF and appends them to a store, one transaction per episode.
+    """Turns episode records into RDF and appends them to a store.
 
     Parameters: the store (`kbs.store.open_store`), the run's name, the compiled `Rules` (action,
-    rule, reward component and state class IRIs come from it), the run's config (a JSON-able
-    dict), the ontology files the run used and the ontology set's content hash.
-    `background=None` commits in a background thread when the store has a journal (local
-    stores), else synchronously. `commit="transaction"` commits each episode in one Oxigraph
-    transaction; `commit="bulk"` lets the background thread commit its backlog with Oxigraph's
-    bulk loader (cheaper on a large store; crash safety from the journal, see
-    `kbs.store.LocalRunStore.add_episodes_bulk`).
+    rule, reward component and state class IRIs come from it; or the `vocabulary` dict of them),
+    the run's config (a JSON-able dict), the ontology files the run used and the ontology set's
+    content hash.
+
+    `background=None` commits in a background thread when the store has a run directory (local
+    stores), else synchronously: `record_episode` then formats the episode, writes its record to
+    the run's journal (`kbs.journal`) and returns; the thread commits the backlog and deletes the
+    journal files. `commit="bulk"` commits with Oxigraph's bulk loader (several times cheaper than
+    a transaction; not atomic, which the journal makes up for: see
+    `kbs.store.LocalRunStore.add_episodes_bulk`), `commit="transaction"` one transaction an episode.
     """
 
     def __init__(self, store, run_name: str, rules, config: dict, ontology_files: Sequence[str | os.PathLike],
-                 ontology_hash: str, *, background: bool | None = None, commit: str = "transaction"):
+                 ontology_hash: str, *, background: bool | None = None, commit: str = "bulk"):
+        if commit not in ("transaction", "bulk"):
+            raise ValueError(f"commit must be 'transaction' or 'bulk', not {commit!r}")
         self.store = store
         self.name = check_run_name(run_name)
-        self.rules = rules
+        self.vocabulary = vocabulary(rules)
         self.config = dict(config or {})
         self.ontology_files = [Path(f) for f in ontology_files]
         self.ontology_hash = str(ontology_hash or "")
         self.run = run_iri(self.name)
         self.base = self.run + "/"
         self._writer = None
+        self._journal = None
         self._background = background
         self._commit = commit
         self._recorded: set[int] = set()
@@ -169,12 +258,14 @@ class RunRecorder:
         self._parts: set[tuple[str, str]] = set()
         self._started = False
         self._closed = False
-        # vocabulary from the rules
-        self._actions = [f"<{a}>" for a in rules.action_iris]
-        self._action_slug = [quote(str(n), safe="-._~") for n in rules.action_names]
-        self._rules_iri = [f"<{r.iri}>" for r in rules.illegality_rules]
-        self._components = {r.name: r.iri for r in rules.rewards}
+        v = self.vocabulary
+        self._iris = v["iris"]
+        self._actions = [f"<{a}>" for a in v["action_iris"]]
+        self._action_slug = [quote(str(n), safe="-._~") for n in v["action_names"]]
+        self._rules_iri = [f"<{r}>" for r in v["rule_iris"]]
+        self._components = dict(v["components"])
         self.episodes_recorded = 0
+        self.stats = {"format_s": 0.0, "commit_s": 0.0, "bytes": 0}   # where recording time goes
 
     # ------------------------------------------------------------------ IRIs
     def _cell(self, r: int, c: int) -> str:
@@ -200,7 +291,7 @@ class RunRecorder:
         return iri
 
     def _entity_class(self, name: str) -> str:
-        iri = self.rules.iris.get(name)
+        iri = self._iris.get(name)
         if iri is None:
             if name in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT):
                 iri = ST + name
@@ -214,8 +305,6 @@ class RunRecorder:
         """Write the run's provenance (idempotent: a resumed run keeps its first start time)."""
         if self._started:
             return
-        if hasattr(self.store, "recover"):
-            self.store.recover(self.name)
         known = self.store.has_run(self.name)
         self._recorded = set(self.store.episode_numbers(self.name)) if known else set()
         r = f"<{self.run}>"
@@ -223,7 +312,8 @@ class RunRecorder:
         lines = [f"{r} {RDF_TYPE} <{RUN}Run> .\n", f"{r} <{RUN}runName> {lit_str(self.name)} .\n",
                  f"{r} {RDFS_LABEL} {lit_str('run ' + self.name)} .\n",
                  f"{r} <{RUN}configuration> {cfg} .\n", f"{cfg} {RDF_TYPE} <{RUN}Configuration> .\n",
-                 f"{cfg} <{RUN}configJson> {lit_str(json.dumps(self.config, sort_keys=True, default=str))} .\n"]
+                 f"{cfg} <{RUN}configJson> {lit_str(json.dumps(self.config, sort_keys=True, default=str))} .\n",
+                 f"{r} <{RUN}actionOrder> {lit_str(' '.join(a[1:-1] for a in self._actions))} .\n"]
         if self.ontology_hash:
             lines.append(f"{r} <{RUN}ontologyHash> {lit_str(self.ontology_hash)} .\n")
         for key, value in sorted(self.config.items()):
@@ -240,12 +330,17 @@ class RunRecorder:
             lines.append(f"{r} <{PROV}startedAtTime> {_dt_lit(_now())} .\n")
         self.store.add_run_quads(self.name, "".join(lines).encode())
         background = self._background
+        run_dir = getattr(self.store, "run_dir", None)
         if background is None:
-            background = bool(getattr(self.store, "journal_dir", None))
+            background = run_dir is not None
         if background:
-            from .store import BackgroundWriter
+            if run_dir is None:
+                raise ValueError("background recording needs a store with a run directory (its journal)")
+            from .journal import EpisodeJournal
 
-            self._writer = BackgroundWriter(self.store, self.name, mode=self._commit)
+            self._journal = EpisodeJournal(run_dir)
+            self._journal.save_vocabulary(self.vocabulary)
+            self._writer = _Committer(self.store, self.name, self._commit, self.stats)
         self._started = True
 
     # ------------------------------------------------------------------ episodes
@@ -264,6 +359,7 @@ class RunRecorder:
         if kind not in ("train", "test"):
             raise RecordError(f"episode {n_ep}: kind must be 'train' or 'test', not {kind!r}")
         H, W = (int(x) for x in ep["shape"])
+        st = stack_steps(ep["steps"])
         out: list[str] = []
         E = f"<{base}e{n_ep}>"
         run = f"<{self.run}>"
@@ -282,163 +378,182 @@ class RunRecorder:
             f"{E} <{RUN}stepsTaken> \"{int(ep['steps_taken'])}\"{_INT} .\n"
             f"{E} <{RUN}gridRows> \"{H}\"{_INT} .\n{E} <{RUN}gridCols> \"{W}\"{_INT} .\n"
             f"{E} <{PROV}endedAtTime> {_dt_lit(_now())} .\n")
+        T = len(st["t"])
+        if T == 0:
+            return "".join(out).encode()
+        A, R = len(self._actions), len(self._rules_iri)
+        preds, nxt, prey = st["predators"], st["next_predators"], st["prey"]
+        P, Q = preds.shape[1], prey.shape[1]
+        alive, captured = st["prey_alive"], st["captured"]
+        legal = st["legal"].reshape(T, P, A)
+        blocked = st["blocked_by"].reshape(T, P, A, R)
         entity_types = ep.get("entity_types")
         ent_cls = [self._entity_class(n) for n in entity_types] if entity_types is not None else None
-        A = len(self._actions)
+        pred_iris = [self._agent_lines("predator", i, out) for i in range(P)]
+        prey_iris = [self._agent_lines("prey", i, out) for i in range(Q)]
+        # cells: the IRIs of every cell the episode touches, declared once per run
+        for r, c in set(map(tuple, np.concatenate([preds.reshape(-1, 2), nxt.reshape(-1, 2),
+                                                   prey.reshape(-1, 2)]).tolist())):
+            self._cell_lines(r, c, out)
+        guidance = st["guidance"]
+        for cells in guidance:
+            for r, c in cells:
+                self._cell_lines(r, c, out)
+        cell = self._cell
         actions, slugs, rule_iris = self._actions, self._action_slug, self._rules_iri
-        p_option, p_ofaction, p_q = f"<{RUN}option>", "<https://w3id.org/kbs/pursuit#ofAction>", f"<{RUN}qValue>"
-        legal_t = f"{RDF_TYPE} <https://w3id.org/kbs/pursuit#LegalOption>"
+        # per-decision strings, built array-wise
+        reward = np.asarray(_dbl_strings(st["reward"]), dtype=object).reshape(T, P)
+        q = st["q"]
+        if q is not None:
+            q = np.asarray(q, dtype=np.float64).reshape(T, P, A)
+            q_text = [" ".join("%.9g" % v for v in row) for row in q.reshape(-1, A).tolist()]
+            big = np.where(legal, q, -np.inf).max(-1)
+            small = np.where(legal, q, np.inf).min(-1)
+            has_legal = legal.any(-1)
+            importance = np.asarray(_dbl_strings(np.where(has_legal, big - small, 0.0)), dtype=object).reshape(T, P)
+        att = st["attention"]
+        if att is not None:
+            att = np.asarray(att, dtype=np.float64).reshape(T, P, -1)
+            att_text = np.asarray(_dbl_strings(att), dtype=object).reshape(att.shape)
+        parts = []
+        for name, vals in st["reward_parts"].items():
+            comp = self._components.get(name) or self._iris.get(name)
+            if comp is None:
+                raise RecordError(f"reward part {name!r} is not a reward component of the ontology "
+                                  f"({', '.join(sorted(self._components))})")
+            vals = np.asarray(vals, dtype=np.float64).reshape(T, P)
+            lits = np.asarray(_dbl_strings(vals), dtype=object).reshape(T, P)
+            parts.append((name, comp, vals != 0.0, lits))
+        action = st["action"].reshape(T, P).tolist()
+        explored = st["explored"].reshape(T, P).tolist()
+        legal_l, blocked_any = legal.tolist(), blocked.any(-1)
+        p_type, p_in, p_by, p_from, p_to = RDF_TYPE, f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
+        p_act, p_rew, p_exp, p_part = f"<{RUN}chosenAction>", f"<{RUN}reward>", f"<{RUN}explored>", f"<{RUN}rewardPart>"
+        p_legal, p_option, p_blocked = f"<{RUN}legalAction>", f"<{RUN}option>", f"<{RUN}blockedBy>"
+        p_ofaction = "<https://w3id.org/kbs/pursuit#ofAction>"
         illegal_t = f"{RDF_TYPE} <https://w3id.org/kbs/pursuit#IllegalOption>"
-        p_blocked = f"<{RUN}blockedBy>"
+        p_qs, p_imp = f"<{RUN}qValues>", f"<{RUN}importance>"
         p_obs, p_at, p_agent, p_w = f"<{RUN}observes>", f"<{RUN}atCell>", f"<{RUN}observedAgent>", f"<{RUN}attentionWeight>"
-        t_dec = f"{RDF_TYPE} <{RUN}Decision>"
+        p_pos, p_of = f"<{RUN}position>", f"<{RUN}ofAgent>"
+        t_dec, t_step = f"{RDF_TYPE} <{RUN}Decision>", f"{RDF_TYPE} <{RUN}Step>"
         cls_self, cls_prey, cls_other, cls_sal = (self._entity_class(n) for n in
                                                   (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT))
-        pred_iris: list[str] = []
-        prey_iris: list[str] = []
-        cell = self._cell
-        for st in ep["steps"]:
-            t = int(st["t"])
+        ts = st["t"].tolist()
+        pl_all, nl_all, ql_all = preds.tolist(), nxt.tolist(), prey.tolist()
+        alive_l, captured_l = alive.tolist(), captured.tolist()
+        for i in range(T):
+            t = ts[i]
             S = f"<{base}e{n_ep}/t{t}>"
-            preds = np.asarray(st["predators"], dtype=np.int64).reshape(-1, 2)
-            nxt = np.asarray(st["next_predators"], dtype=np.int64).reshape(-1, 2)
-            prey = np.asarray(st["prey"], dtype=np.int64).reshape(-1, 2)
-            P, Q = len(preds), len(prey)
-            alive = np.asarray(st.get("prey_alive", np.ones(Q, bool)), dtype=bool).reshape(Q)
-            while len(pred_iris) < P:
-                pred_iris.append(self._agent_lines("predator", len(pred_iris), out))
-            while len(prey_iris) < Q:
-                prey_iris.append(self._agent_lines("prey", len(prey_iris), out))
-            pl, nl, ql = preds.tolist(), nxt.tolist(), prey.tolist()
-            for r, c in pl + nl + [q for q, a in zip(ql, alive.tolist()) if a]:
-                self._cell_lines(r, c, out)
-            pcell = [cell(r, c) for r, c in pl]
-            ncell = [cell(r, c) for r, c in nl]
-            qcell = [cell(r, c) for r, c in ql]
-            guidance = [(int(r), int(c)) for r, c in (st.get("guidance") or ())]
-            for r, c in guidance:
-                self._cell_lines(r, c, out)
-            gcell = [cell(r, c) for r, c in guidance]
-            out.append(f"{S} {RDF_TYPE} <{RUN}Step> .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> \"{t}\"{_INT} .\n")
+            Sn = S[:-1]
+            pcell = [cell(r, c) for r, c in pl_all[i]]
+            ncell = [cell(r, c) for r, c in nl_all[i]]
+            qcell = [cell(r, c) for r, c in ql_all[i]]
+            gcell = [cell(r, c) for r, c in guidance[i]]
+            out.append(f"{S} {t_step} .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> \"{t}\"{_INT} .\n")
             for g in gcell:
                 out.append(f"{S} <{RUN}salientCell> {g} .\n")
-            captured = np.asarray(st.get("captured", np.zeros(Q, bool)), dtype=bool).reshape(Q)
-            for q in np.flatnonzero(captured).tolist():
-                C = f"<{base}e{n_ep}/t{t}/capture{q}>"
-                self._cell_lines(*ql[q], out)
-                out.append(f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} <{RUN}inStep> {S} .\n"
-                           f"{C} <{RUN}capturedPrey> {prey_iris[q]} .\n{C} {p_at} {qcell[q]} .\n")
-            legal = np.asarray(st["legal"], dtype=bool).reshape(P, A).tolist()
-            blocked = np.asarray(st["blocked_by"], dtype=bool).reshape(P, A, len(rule_iris)).tolist()
-            action = np.asarray(st["action"], dtype=np.int64).reshape(P).tolist()
-            explored = np.asarray(st["explored"], dtype=bool).reshape(P).tolist()
-            reward = _dbl_strings(np.asarray(st["reward"]).reshape(P))
-            qv = st.get("q")
-            qs = _dbl_strings(np.asarray(qv).reshape(P, A)) if qv is not None else None
-            att = st.get("attention")
-            atts = None
-            if att is not None:
-                att = np.asarray(att).reshape(P, -1)
-                atts = _dbl_strings(att)
-                n_slots = att.shape[1]
-            parts = []
-            for name, vals in (st.get("reward_parts") or {}).items():
-                comp = self._components.get(name) or self.rules.iris.get(name)
-                if comp is None:
-                    raise RecordError(f"reward part {name!r} is not a reward component of the ontology "
-                                      f"({', '.join(sorted(self._components))})")
-                vals = np.asarray(vals, dtype=np.float64).reshape(P)
-                parts.append((name, comp, vals.tolist(), _dbl_strings(vals)))
+            for k in range(Q):
+                if alive_l[i][k]:
+                    N = f"{Sn}/prey{k}>"
+                    out.append(f"{S} {p_pos} {N} .\n{N} {p_of} {prey_iris[k]} .\n{N} {p_at} {qcell[k]} .\n")
+                if captured_l[i][k]:
+                    C = f"{Sn}/capture{k}>"
+                    out.append(f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
+                               f"{C} <{RUN}capturedPrey> {prey_iris[k]} .\n{C} {p_at} {qcell[k]} .\n")
             for p in range(P):
-                D = f"<{base}e{n_ep}/t{t}/p{p}>"
+                D = f"{Sn}/p{p}>"
                 Dn = D[:-1]
-                a = action[p]
-                out.append(f"{D} {t_dec} .\n{D} <{RUN}inStep> {S} .\n{D} <{RUN}decidedBy> {pred_iris[p]} .\n"
-                           f"{D} <{RUN}fromCell> {pcell[p]} .\n{D} <{RUN}toCell> {ncell[p]} .\n"
-                           f"{D} <{RUN}chosenAction> {actions[a]} .\n"
-                           f"{D} <{RUN}explored> {_TRUE if explored[p] else _FALSE} .\n"
-                           f"{D} <{RUN}reward> {reward[p]} .\n")
-                for name, comp, vals, lits in parts:
-                    v = vals[p]
-                    if v == 0.0:
-                        continue
-                    RP = f"<{base}reward/{name}/{lits[p].split(chr(34))[1]}>"
-                    if (name, RP) not in self._parts:
-                        self._parts.add((name, RP))
-                        out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> <{comp}> .\n"
-                                   f"{RP} <{RUN}partValue> {lits[p]} .\n")
-                    out.append(f"{D} <{RUN}rewardPart> {RP} .\n")
-                lg, bl = legal[p], blocked[p]
+                out.append(f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_by} {pred_iris[p]} .\n"
+                           f"{D} {p_from} {pcell[p]} .\n{D} {p_to} {ncell[p]} .\n"
+                           f"{D} {p_act} {actions[action[i][p]]} .\n{D} {p_rew} {reward[i, p]} .\n")
+                if explored[i][p]:
+                    out.append(f"{D} {p_exp} {_TRUE} .\n")
+                for name, comp, nonzero, lits in parts:
+                    if nonzero[i, p]:
+                        lit = lits[i, p]
+                        RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
+                        if (name, RP) not in self._parts:
+                            self._parts.add((name, RP))
+                            out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> <{comp}> .\n"
+                                       f"{RP} <{RUN}partValue> {lit} .\n")
+                        out.append(f"{D} {p_part} {RP} .\n")
+                lg = legal_l[i][p]
                 for k in range(A):
-                    O = f"{Dn}/{slugs[k]}>"
                     if lg[k]:
-                        out.append(f"{D} {p_option} {O} .\n{O} {p_ofaction} {actions[k]} .\n{O} {legal_t} .\n")
+                        out.append(f"{D} {p_legal} {actions[k]} .\n")
                     else:
-                        out.append(f"{D} {p_option} {O} .\n{O} {p_ofaction} {actions[k]} .\n{O} {illegal_t} .\n")
-                        for ri, b in zip(rule_iris, bl[k]):
-                            if b:
-                                out.append(f"{O} {p_blocked} {ri} .\n")
-                    if qs is not None:
-                        out.append(f"{O} {p_q} {qs[p * A + k]} .\n")
-                # observed entities, one per attention slot
-                if ent_cls is None:
-                    slots = ([cls_self] + [cls_prey] * Q + [cls_other] * (P - 1) + [cls_sal] * len(gcell))
-                else:
-                    slots = ent_cls
-                if atts is not None and len(slots) != n_slots:
-                    raise RecordError(f"episode {n_ep} step {t}: attention has {n_slots} slots but "
+                        O = f"{Dn}/{slugs[k]}>"
+                        out.append(f"{D} {p_option} {O} .\n{O} {illegal_t} .\n{O} {p_ofaction} {actions[k]} .\n")
+                        if blocked_any[i, p, k]:
+                            for ri, b in zip(rule_iris, blocked[i, p, k].tolist()):
+                                if b:
+                                    out.append(f"{O} {p_blocked} {ri} .\n")
+                if q is not None:
+                    out.append(f"{D} {p_qs} \"{q_text[i * P + p]}\" .\n")
+                    if has_legal[i, p]:
+                        out.append(f"{D} {p_imp} {importance[i, p]} .\n")
+                if att is None:
+                    continue
+                # attended entities, one per attention slot (see the module docstring)
+                slots = ent_cls if ent_cls is not None else (
+                    [cls_self] + [cls_prey] * Q + [cls_other] * (P - 1) + [cls_sal] * len(gcell))
+                if len(slots) != att.shape[2]:
+                    raise RecordError(f"episode {n_ep} step {t}: attention has {att.shape[2]} slots but "
                                       f"entity_types names {len(slots)}")
                 i_prey = i_other = i_sal = 0
                 others = [j for j in range(P) if j != p]
                 for e, ec in enumerate(slots):
-                    agent = None
+                    extra = ""
                     if ec == cls_self:
-                        at, slug = pcell[p], "self"
+                        slug = "self"
                     elif ec == cls_prey:
-                        q = i_prey
+                        k = i_prey
                         i_prey += 1
-                        if q >= Q or not alive[q]:
+                        if k >= Q or not alive_l[i][k]:
                             continue
-                        at, slug, agent = qcell[q], f"prey{q}", prey_iris[q]
+                        slug, extra = f"prey{k}", f" .\n{{N}} {p_agent} {prey_iris[k]}"
                     elif ec == cls_other:
                         k = i_other
                         i_other += 1
                         if k >= len(others):
                             continue
                         j = others[k]
-                        at, slug, agent = pcell[j], f"pred{j}", pred_iris[j]
+                        slug, extra = f"pred{j}", f" .\n{{N}} {p_agent} {pred_iris[j]}"
                     elif ec == cls_sal:
                         k = i_sal
                         i_sal += 1
                         if k >= len(gcell):
                             continue
-                        at, slug = gcell[k], f"salient{k}"
+                        slug, extra = f"salient{k}", f" .\n{{N}} {p_at} {gcell[k]}"
                     else:
-                        at, slug = None, f"entity{e}"
+                        slug = f"entity{e}"
                     N = f"{Dn}/{slug}>"
-                    out.append(f"{D} {p_obs} {N} .\n{N} {RDF_TYPE} {ec} .\n")
-                    if at is not None:
-                        out.append(f"{N} {p_at} {at} .\n")
-                    if agent is not None:
-                        out.append(f"{N} {p_agent} {agent} .\n")
-                    if atts is not None:
-                        out.append(f"{N} {p_w} {atts[p * n_slots + e]} .\n")
+                    out.append(f"{D} {p_obs} {N} .\n{N} {RDF_TYPE} {ec} .\n{N} {p_w} {att_text[i, p, e]}"
+                               + extra.replace("{N}", N) + " .\n")
         return "".join(out).encode()
 
-    def record_episode(self, ep: dict[str, Any]) -> None:
-        """Format one finished episode and append it (one transaction; see the module doc)."""
+    def record_episode(self, ep: dict[str, Any], journal_file: str | os.PathLike | None = None) -> None:
+        """Format one finished episode and append it. In the background mode it is in the journal
+        when this returns (`journal_file`: already written there by the caller) and committed
+        later; otherwise it is committed when this returns."""
         if not self._started:
             self.start()
         if self._closed:
             raise RuntimeError("the recorder is closed")
+        t0 = time.perf_counter()
         data = self.format_episode(ep)
+        self.stats["format_s"] += time.perf_counter() - t0
+        self.stats["bytes"] += len(data)
         n = int(ep["episode"])
         replace = n in self._recorded
         self._recorded.add(n)
         if self._writer is not None:
-            self._writer.submit(n, data, replace)
+            path = Path(journal_file) if journal_file is not None else self._journal.write(ep)
+            self._writer.submit(n, data, replace, path)
         else:
-            self.store.add_episode_quads(self.name, n, data, replace=replace)
+            t0 = time.perf_counter()
+            self.store.add_episodes(self.name, [(n, data, replace)], bulk=self._commit == "bulk")
+            self.stats["commit_s"] += time.perf_counter() - t0
         self.episodes_recorded += 1
 
     def flush(self) -> None:
@@ -468,35 +583,131 @@ class RunRecorder:
         self.close()
 
 
+# --------------------------------------------------------------------------- committing in the background
+class _Committer:
+    """Commits formatted episodes in a thread, several at a time, then deletes their journal files.
+
+    pyoxigraph releases the GIL while it loads, so the thread that formats keeps running. The
+    queue is bounded (`max_pending` episodes, their N-Triples in memory): when the store commits
+    slower than episodes arrive, `submit` waits, which is what lets a recorder fall behind by at
+    most that much. An error is raised by the next `submit`, `flush` or `close`; the episodes stay
+    in the journal, and the next read-write open of the store commits them.
+    """
+
+    def __init__(self, store, run: str, mode: str, stats: dict, max_pending: int = 64, batch_bytes: int = 64 << 20):
+        import queue
+        import threading
+
+        self.store, self.run, self.bulk = store, run, mode == "bulk"
+        self.stats, self.batch_bytes = stats, batch_bytes
+        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self._th = threading.Thread(target=self._loop, name=f"kbs-commit-{run}", daemon=True)
+        self._th.start()
+
+    def _loop(self):
+        while True:
+            items = [self._q.get()]
+            size = len(items[0][1]) if items[0] is not None else 0
+            while items[-1] is not None and size < self.batch_bytes and not self._q.empty():
+                items.append(self._q.get_nowait())       # catch up: one load for the backlog
+                size += len(items[-1][1]) if items[-1] is not None else 0
+            stop = items[-1] is None
+            work = [i for i in items if i is not None]
+            try:
+                if work and self._error is None:
+                    t0 = time.perf_counter()
+                    self.store.add_episodes(self.run, [(n, data, replace) for n, data, replace, _ in work],
+                                            bulk=self.bulk)
+                    self.stats["commit_s"] += time.perf_counter() - t0
+                    self.stats["commits"] = self.stats.get("commits", 0) + 1
+                    for *_, path in work:
+                        Path(path).unlink(missing_ok=True)
+            except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush/close
+                self._error = e
+            finally:
+                for _ in items:
+                    self._q.task_done()
+            if stop:
+                return
+
+    def _raise(self):
+        if self._error is not None:
+            from .store import StoreError
+
+            raise StoreError(f"recording run {self.run} failed: {self._error} (the episodes not yet committed "
+                             "are kept in the run's journal/ and are committed when the store is next opened "
+                             "for writing)") from self._error
+
+    def submit(self, episode: int, data: bytes, replace: bool, path: Path) -> None:
+        self._raise()
+        self._q.put((episode, data, replace, path))
+
+    def flush(self) -> None:
+        self._q.join()
+        self._raise()
+
+    def close(self) -> None:
+        self._q.join()
+        self._q.put(None)
+        self._th.join()
+        self._raise()
+
+
 # --------------------------------------------------------------------------- a recorder in its own process
 def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash):
-    """The child: owns the store and a RunRecorder; formats and commits what the parent sends."""
+    """The child: owns the store and a RunRecorder; formats and commits what the parent journals.
+
+    A thread drains the pipe into a queue at once (the parent never waits on a full pipe, even
+    when this process is descheduled); the main thread reads each journal file and formats it;
+    the recorder's committer thread bulk-loads the backlog. If the parent dies, what it had
+    journaled is still committed here (or, if this process dies too, on the next open)."""
+    import queue
+    import threading
+
+    from .journal import read
     from .store import open_store
 
-    store = open_store(target)
-    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=False)
+    store = open_store(target, recover=False)   # the parent sends the journal's leftovers first
+    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk")
+    inbox: queue.Queue = queue.Queue()
     parent = os.getppid()
+
+    def receive():
+        while True:
+            try:
+                if not conn.poll(1.0):
+                    if os.getppid() != parent:       # the trainer was killed: keep what arrived, then stop
+                        inbox.put(("gone",))
+                        return
+                    continue
+                msg = conn.recv()
+            except (EOFError, OSError):              # the trainer died: what it journaled is recorded
+                inbox.put(("gone",))
+                return
+            inbox.put(msg)
+            if msg[0] == "close":
+                return
+
+    threading.Thread(target=receive, name="kbs-recorder-pipe", daemon=True).start()
     try:
         while True:
-            if not conn.poll(1.0):
-                if os.getppid() != parent:      # the trainer was killed: keep what arrived, then stop
-                    break
-                continue
-            try:
-                msg = conn.recv()
-            except EOFError:                    # the trainer died: what was sent is recorded
-                break
+            msg = inbox.get()
             kind = msg[0]
             if kind == "start":
                 rec.start()
             elif kind == "episode":
-                rec.record_episode(msg[1])
+                rec.record_episode(read(msg[1]), journal_file=msg[1])
+            elif kind == "gone":
+                break
             elif kind == "close":
                 rec.close()
-                conn.send(("closed", rec.episodes_recorded))
+                conn.send(("closed", rec.episodes_recorded, rec.stats))
                 return
     finally:
         if not rec._closed:
+            if rec._writer is not None:
+                rec._writer.close()
             if hasattr(store, "flush"):
                 store.flush()
 
@@ -504,31 +715,48 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
 class RecorderProcess:
     """A `RunRecorder` in a child process, so formatting and committing overlap the training.
 
-    The training loop pays only for sending an episode's arrays down a pipe; the child turns
-    them into RDF and commits one transaction per episode, on the machine's other core. `close()`
-    waits until every episode sent is committed. If the trainer is killed, the child records what
-    it has received and exits.
+    The training loop pays only for writing each finished episode's arrays to the run's journal
+    (`kbs.journal`, ~0.5 ms an episode) and sending the file's name down a pipe; the child turns
+    it into RDF and commits it, on the machine's other core. `close()` waits until every episode
+    is committed. If the trainer is killed, the child records what was journaled and exits; if
+    both are, the next read-write open of the store commits the journal.
     """
 
-    def __init__(self, target, run_name: str, rules, config: dict, ontology_files, ontology_hash: str):
+    def __init__(self, target, run_name: str, rules, config: dict, ontology_files, ontology_hash: str,
+                 run_dir: str | os.PathLike | None = None):
         import multiprocessing as mp
 
+        from .journal import EpisodeJournal
+
+        self.journal = EpisodeJournal(run_dir if run_dir is not None else target)
+        self.journal.save_vocabulary(vocabulary(rules))
+        from .journal import pending
+
+        leftovers = pending(self.journal.dir.parent)     # a killed run's: recorded first, in order
         ctx = mp.get_context("spawn")   # the child imports only kbs, never torch or the trainer's threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_recorder_main, name=f"kbs-recorder-{run_name}",
-                                 args=(child, str(target), run_name, rules, dict(config),
+                                 args=(child, str(target), run_name, vocabulary(rules), dict(config),
                                        [str(f) for f in ontology_files], ontology_hash))
         self._proc.start()
         child.close()
+        for path in leftovers:
+            self._conn.send(("episode", str(path)))
         self.episodes_sent = 0
+        self.send_seconds = 0.0     # what recording costs the training loop (journal file + pipe)
+        self.stats: dict = {}       # the child's: format_s, commit_s, bytes (after close)
 
     def start(self) -> None:
         self._conn.send(("start",))
 
     def record_episode(self, ep: dict[str, Any]) -> None:
         if not self._proc.is_alive():
-            raise RecordError(f"the recorder process stopped (exit code {self._proc.exitcode})")
-        self._conn.send(("episode", ep))
+            raise RecordError(f"the recorder process stopped (exit code {self._proc.exitcode}); "
+                              f"the episodes not recorded are in {self.journal.dir}")
+        t0 = time.perf_counter()
+        path = self.journal.write(ep)
+        self._conn.send(("episode", str(path)))
+        self.send_seconds += time.perf_counter() - t0
         self.episodes_sent += 1
 
     def close(self) -> int:
@@ -539,12 +767,13 @@ class RecorderProcess:
         try:
             self._conn.send(("close",))
             if self._conn.poll(3600):
-                _, n = self._conn.recv()
+                _, n, self.stats = self._conn.recv()
         except (BrokenPipeError, EOFError):
             pass
         self._proc.join(timeout=60)
         code = self._proc.exitcode
         self._proc = None
         if code not in (0, None):
-            raise RecordError(f"the recorder process failed (exit code {code}); the run's metrics are intact")
+            raise RecordError(f"the recorder process failed (exit code {code}); the run's metrics are intact "
+                              f"and the episodes not recorded are in {self.journal.dir}")
         return n

@@ -33,19 +33,17 @@ run that used it.) Any other query is evaluated once over an in-memory dataset h
 selected runs (exact, at the cost of copying them: about 1 s per million quads). Pass
 ``merge=True`` to always do that.
 
-Cost (benchmarks/bench_store.py, this project's 2-core machine): a 50-step, 3-predator episode
-is ~7,300 quads (~48 per decision); formatting it costs ~5-10 ms, but committing it to the
-on-disk Oxigraph store costs ~0.2 s per episode on a fresh store, growing to ~0.8 s as the
-store reaches millions of quads (RocksDB writes six indexes per quad; ~35k quads/s here), and
-the store takes ~300 B per quad on disk (plus the write-ahead log until the next read-write
-open). The recorder therefore commits in a background thread, and the training loop only pays
-for formatting and the journal; a run that records every step still waits for the backlog at
-the end. ``commit="bulk"`` (Oxigraph's bulk loader for the backlog) is ~3x cheaper and ~3x
-smaller on disk, but leaves many small files, which makes queries slower until compaction.
+Cost (benchmarks/bench_store.py, bench_train.py; this project's 2-core machine): a decision is
+~20 quads (see `kbs.record`), so a full paper-preset run (500 episodes, ~150k decisions) is ~3M
+quads. Formatting costs ~2 us a quad; Oxigraph's bulk loader commits ~130-240k quads/s (RocksDB
+writes six indexes per quad; a transaction is ~3x slower) and the store takes ~260 B a quad on
+disk. `kbs train` therefore never formats or commits in its training loop: it writes each
+episode to the run's journal and a recorder process on the other core does the rest
+(`kbs.record.RecorderProcess`); a run waits at its end only for the last episodes.
 
-Durability of the embedded store: see `kbs.record`. Each episode is one transaction; the
-journal in ``runs/NAME/store-pending/`` holds episodes handed to the recorder but not yet
-committed, and opening the store read-write replays it.
+Durability of the embedded store: see `kbs.record`. The journal in ``runs/NAME/journal/``
+holds episodes handed to the recorder but not yet committed (`kbs.journal`), and opening the
+store for writing commits it.
 """
 
 from __future__ import annotations
@@ -78,7 +76,7 @@ PREFIXES = {
     "owl": "http://www.w3.org/2002/07/owl#",
 }
 STORE_DIR = "store"
-PENDING_DIR = "store-pending"
+from .journal import JOURNAL_DIR as PENDING_DIR  # noqa: E402  (runs/NAME/journal/)
 
 
 # ---------------------------------------------------------------------------------------- errors
@@ -384,7 +382,7 @@ def _with_deadline(fn, timeout: float | None, what: str):
 class RunStore:
     """What every store offers (see `LocalRunStore`, `RunsDirectory`, `SparqlEndpointStore`)."""
 
-    journal_dir: Path | None = None
+    run_dir: Path | None = None
 
     def runs(self) -> list[str]:
         raise NotImplementedError
@@ -399,6 +397,12 @@ class RunStore:
     def add_run_quads(self, run: str, ntriples: bytes) -> None:
         """Add triples to the run's named graph (one transaction)."""
         raise NotImplementedError
+
+    def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
+        """Add several episodes' N-Triples ``(number, data, replace)``; `bulk` lets a local store
+        use its bulk loader (see `LocalRunStore.add_episodes_bulk`)."""
+        for n, data, replace in episodes:
+            self.add_episode_quads(run, n, data, replace=replace)
 
     def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
         """Add one episode's N-Triples to the run's named graph in one transaction; with `replace`
@@ -453,15 +457,15 @@ def _fmt(format: str):
 
 
 class LocalRunStore(RunStore):
-    """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/store-pending/``."""
+    """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/journal/``."""
 
-    def __init__(self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None):
+    def __init__(self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None,
+                 recover: bool = True):
         import pyoxigraph as ox
 
         self.run_dir = Path(run_dir)
         self.name = check_run_name(name or self.run_dir.resolve().name)
         self.path = self.run_dir / STORE_DIR
-        self.journal_dir = self.run_dir / PENDING_DIR
         self.read_only = read_only
         self.graph = ox.NamedNode(run_iri(self.name))
         self._lock = threading.Lock()
@@ -478,28 +482,37 @@ class LocalRunStore(RunStore):
                 raise StoreError(f"the run store {self.path} is open for writing by another process "
                                  f"(a run still recording?): {e}") from None
             raise StoreError(f"cannot open the run store {self.path}: {e}") from None
-        if not read_only:
+        if not read_only and recover:
             self.recover()
 
     # --- journal
     def pending(self) -> list[Path]:
-        if not self.journal_dir.is_dir():
-            return []
-        return sorted(p for p in self.journal_dir.glob("*.nt"))
+        """The journal's episodes (`kbs.journal`): handed to a recorder, not yet committed."""
+        from .journal import pending
+
+        return pending(self.run_dir)
 
     def recover(self, run: str | None = None) -> int:
         """Commit the journal's episodes (left by a killed run); returns how many."""
         if self.read_only:
             return 0
-        n = 0
-        for p in self.pending():
-            m = re.match(r"\d+-e(\d+)\.nt$", p.name)
-            if not m:
-                continue
-            self.add_episode_quads(self.name, int(m.group(1)), p.read_bytes(), replace=True)
+        files = self.pending()
+        if not files:
+            return 0
+        from .journal import load_vocabulary, read
+        from .record import RunRecorder
+
+        vocab = load_vocabulary(self.run_dir)
+        if vocab is None:
+            raise StoreError(f"the journal {files[0].parent} has episodes but no recorder.json to format them "
+                             "with; move its .ep files away to open the store")
+        rec = RunRecorder(self, self.name, vocab, {}, [], "", background=False)
+        for p in files:
+            ep = read(p)
+            data = rec.format_episode(ep)
+            self.add_episode_quads(self.name, int(ep["episode"]), data, replace=True)
             p.unlink()
-            n += 1
-        return n
+        return len(files)
 
     @property
     def store(self):
@@ -526,6 +539,13 @@ class LocalRunStore(RunStore):
         if replace:
             self.update(_delete_episode_update(run, episode))
         self.add_run_quads(run, ntriples)
+
+    def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
+        if bulk:
+            self.add_episodes_bulk(run, episodes)
+        else:
+            for n, data, replace in episodes:
+                self.add_episode_quads(run, n, data, replace=replace)
 
     def add_episodes_bulk(self, run: str, episodes: Sequence[tuple[int, bytes, bool]]) -> None:
         """Commit several journaled episodes with Oxigraph's bulk loader (SST files written
@@ -623,7 +643,7 @@ class RunsDirectory(RunStore):
                 raise UnknownRunError(name, known, str(self.runs_dir))
             d = self.runs_dir / name
             st = None
-            if self._recover and any((d / PENDING_DIR).glob("*.nt")):
+            if self._recover and bool(_pending(d)):
                 try:  # a killed run left episodes in its journal: commit them first
                     st = LocalRunStore(d)
                 except StoreError:
@@ -814,14 +834,14 @@ def is_url(target) -> bool:
     return isinstance(target, str) and re.match(r"https?://", target) is not None
 
 
-def open_store(target: str | os.PathLike, *, read_only: bool = False) -> RunStore:
+def open_store(target: str | os.PathLike, *, read_only: bool = False, recover: bool = True) -> RunStore:
     """A run directory (``runs/NAME``: its embedded store, created if absent), a runs directory
     (every run in it), or an ``http(s)://`` SPARQL endpoint."""
     if is_url(target):
         return SparqlEndpointStore(str(target))
     p = Path(target)
     if (p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir() or not p.exists() or not read_only and not _has_runs(p):
-        return LocalRunStore(p, read_only=read_only)
+        return LocalRunStore(p, read_only=read_only, recover=recover)
     return RunsDirectory(p)
 
 
@@ -844,7 +864,7 @@ def export(run: str | os.PathLike | RunStore, path: str | os.PathLike, format: s
         p = Path(runs_dir) / str(run)
     if not (p / STORE_DIR).is_dir():
         raise UnknownRunError(str(run), RunsDirectory(runs_dir).runs(), str(runs_dir))
-    st = LocalRunStore(p, read_only=not any((p / PENDING_DIR).glob("*.nt")))
+    st = LocalRunStore(p, read_only=not _pending(p))
     try:
         return st.export(st.name, path, format)
     finally:
@@ -861,84 +881,7 @@ def rdflib_dataset(run_dir: str | os.PathLike):
     return ds
 
 
-# ---------------------------------------------------------------------------------------- writer
-class BackgroundWriter:
-    """Commits episodes in a background thread; each is first written to the store's journal.
+def _pending(run_dir: Path) -> list[Path]:
+    from .journal import pending
 
-    `submit` returns once the episode's N-Triples are in the journal (a file renamed into
-    place: a killed process leaves either the whole file or none); the thread commits it (one
-    transaction) and deletes the file. pyoxigraph releases the GIL while it writes, so the
-    training loop keeps running. The queue holds journal paths, not data, so it is unbounded
-    by default (`max_pending` > 0 makes `submit` wait when that many are pending); when the
-    store commits slower than episodes arrive, the backlog waits in the journal and `close`
-    (and `flush`) wait for it.
-    """
-
-    def __init__(self, store: RunStore, run: str, max_pending: int = 0, mode: str = "transaction",
-                 batch: int = 64):
-        if mode not in ("transaction", "bulk"):
-            raise ValueError(f"commit mode must be 'transaction' or 'bulk', not {mode!r}")
-        self.store, self.run, self.mode, self.batch = store, run, mode, max(1, int(batch))
-        self.commits = 0
-        self.dir = Path(store.journal_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        existing = [int(p.name.split("-")[0]) for p in self.dir.glob("*.nt") if p.name.split("-")[0].isdigit()]
-        self._seq = max(existing, default=0)
-        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
-        self._error: BaseException | None = None
-        self.commit_seconds = 0.0
-        self._th = threading.Thread(target=self._loop, name=f"kbs-recorder-{run}", daemon=True)
-        self._th.start()
-
-    def _loop(self):
-        while True:
-            items = [self._q.get()]
-            while len(items) < self.batch and not self._q.empty():   # catch up: one bulk load for the backlog
-                items.append(self._q.get_nowait())
-            try:
-                stop = items[-1] is None
-                work = [i for i in items if i is not None]
-                if work and self._error is None:
-                    t0 = time.perf_counter()
-                    bulk = getattr(self.store, "add_episodes_bulk", None)
-                    if self.mode == "bulk" and bulk is not None:
-                        bulk(self.run, [(n, path.read_bytes(), replace) for n, path, replace in work])
-                    else:
-                        for n, path, replace in work:
-                            self.store.add_episode_quads(self.run, n, path.read_bytes(), replace=replace)
-                    self.commit_seconds += time.perf_counter() - t0
-                    self.commits += 1
-                    for _, path, _ in work:
-                        path.unlink(missing_ok=True)
-                if stop:
-                    return
-            except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush
-                self._error = e
-            finally:
-                for _ in items:
-                    self._q.task_done()
-
-    def _raise(self):
-        if self._error is not None:
-            raise StoreError(f"recording to {self.dir.parent} failed: {self._error} "
-                             f"(the episodes are kept in {self.dir})") from self._error
-
-    def submit(self, episode: int, data: bytes, replace: bool) -> None:
-        self._raise()
-        self._seq += 1
-        path = self.dir / f"{self._seq:08d}-e{int(episode)}.nt"
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-        self._q.put((episode, path, replace))   # the bytes stay in the journal (page cache), not in memory
-
-    def flush(self) -> None:
-        self._q.join()
-        self._raise()
-
-    def close(self) -> None:
-        self._q.join()
-        self._q.put(None)
-        self._th.join()
-        self._raise()
+    return pending(run_dir)

@@ -117,7 +117,7 @@ PU = ClosedNamespace(
     ],
 )
 
-# run.owl: 53 terms
+# run.owl: 59 terms
 RUN = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/run#"),
     terms=[
@@ -127,12 +127,14 @@ RUN = ClosedNamespace(
         "Episode",
         "Epoch",
         "OntologyFile",
+        "Position",
         "RewardPart",
         "Run",
         "Setting",
         "Step",
         "TestEpisode",
         "TrainingEpisode",
+        "actionOrder",
         "agentIndex",
         "atCell",
         "attentionWeight",
@@ -150,17 +152,21 @@ RUN = ClosedNamespace(
         "fromCell",
         "gridCols",
         "gridRows",
+        "importance",
         "inEpisode",
         "inEpoch",
         "inRun",
         "inStep",
+        "legalAction",
         "observedAgent",
         "observes",
+        "ofAgent",
         "ontologyFile",
         "ontologyHash",
         "option",
         "partValue",
-        "qValue",
+        "position",
+        "qValues",
         "reward",
         "rewardPart",
         "runName",

@@ -203,6 +203,7 @@ class Trainer:
         self.start_epoch = 0
         self._pending_traces = []
         self.recorder = None
+        self.recording: dict = {}    # what recording cost (seconds in the loop, in the recorder, at close)
         if resume:
             self._resume()
         else:
@@ -244,7 +245,8 @@ class Trainer:
 
         target = self.cfg.store or self.dir
         self.recorder = RecorderProcess(target, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
-                                        [str(f) for f in self._ontology_files()], self.kb.rules.ontology_hash)
+                                        [str(f) for f in self._ontology_files()], self.kb.rules.ontology_hash,
+                                        run_dir=self.dir)
         self.recorder.start()
 
     def _resume(self):
@@ -414,20 +416,24 @@ class Trainer:
         if layout is not None and getattr(layout, "type_names", None) is not None:
             entity_types = list(layout.type_names)
         n = self._episode_counter
+        keys = ("t", "predators", "prey", "prey_alive", "legal", "blocked_by", "action", "explored", "reward",
+                "captured", "next_predators")
         for rows, trace in pending:
+            if not trace:
+                n += len(rows)
+                continue
+            # one stacked (T, B, ...) array per field, then each grid's active steps by one fancy index
+            stacked = {k: np.stack([st[k] for st in trace]) for k in keys}
+            active = np.stack([st["active"] for st in trace])
+            q = np.stack([st["q"] for st in trace])
+            att = None if trace[0]["attention"] is None else np.stack([st["attention"] for st in trace])
+            parts = {k: np.stack([st["reward_parts"][k] for st in trace]) for k in trace[0]["reward_parts"]}
             for b, row in enumerate(rows):
                 n += 1
-                steps = []
-                for st in trace:
-                    if not st["active"][b]:
-                        continue
-                    steps.append({
-                        "t": int(st["t"][b]), "predators": st["predators"][b], "prey": st["prey"][b],
-                        "prey_alive": st["prey_alive"][b], "legal": st["legal"][b], "blocked_by": st["blocked_by"][b],
-                        "action": st["action"][b], "explored": st["explored"][b], "q": st["q"][b],
-                        "attention": None if st["attention"] is None else st["attention"][b], "guidance": [],
-                        "reward": st["reward"][b], "reward_parts": {k: v[b] for k, v in st["reward_parts"].items()},
-                        "captured": st["captured"][b], "next_predators": st["next_predators"][b]})
+                on = active[:, b]
+                steps = {k: v[on, b] for k, v in stacked.items()}
+                steps.update(q=q[on, b], attention=None if att is None else att[on, b], guidance=None,
+                             reward_parts={k: v[on, b] for k, v in parts.items()})
                 self.recorder.record_episode({
                     "epoch": epoch + 1, "episode": n, "kind": row["kind"], "shape": self.cfg.shape,
                     "success": row["success"], "score": row["score"], "steps_taken": row["steps"],
@@ -476,8 +482,13 @@ class Trainer:
                 bar.close()
             self.writer.close()
             if self.recorder:
+                t0 = time.perf_counter()
                 self.recorder.close()
+                self.recording = {"send_s": self.recorder.send_seconds, "wait_at_close_s": time.perf_counter() - t0,
+                                  **self.recorder.stats}
         summary = self._summary()
+        if self.recording:
+            summary["recording"] = self.recording
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=1))
         _atomic_save({"agent": self.agent.state_dict(), "n_predators": cfg.n_predators, "shape": cfg.shape,
                       "network": cfg.network, "config": dataclasses.asdict(cfg)}, self.dir / "model.pt")

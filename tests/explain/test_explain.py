@@ -22,22 +22,25 @@ def recorded_options(run_dir, run, episode):
 
     runs = open_runs(run_dir.parent)
     try:
+        (order,), = runs.query("SELECT ?o { ?r a run:Run ; run:actionOrder ?o }", runs=[run]).values()
+        acts = [a.rsplit("#", 1)[1] for a in order.split()]
         rows = runs.query(f"""
-            SELECT ?t ?agent ?act ?kind ?q ?rule WHERE {{
+            SELECT ?t ?agent ?qs ?legal ?illegal ?rule WHERE {{
               ?e run:episodeNumber {episode} . ?s run:inEpisode ?e ; run:stepIndex ?t .
-              ?d run:inStep ?s ; run:decidedBy/rdfs:label ?agent ; run:option ?o .
-              ?o pu:ofAction ?a ; a ?kind ; run:qValue ?q .
-              BIND(STRAFTER(STR(?a), "#") AS ?act)
-              FILTER(?kind IN (pu:LegalOption, pu:IllegalOption))
-              OPTIONAL {{ ?o run:blockedBy ?rule }} }}""", runs=[run]).values()
+              ?d run:inStep ?s ; run:decidedBy/rdfs:label ?agent ; run:qValues ?qs .
+              {{ ?d run:legalAction ?legal }} UNION
+              {{ ?d run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?illegal OPTIONAL {{ ?o run:blockedBy ?rule }} }}
+            }}""", runs=[run]).values()
     finally:
         runs.close()
     out = {}
-    for t, agent, act, kind, q, rule in rows:
-        legal, q0, rules = out.get((t, agent, act), (kind.endswith("#LegalOption"), q, set()))
+    for t, agent, qs, legal, illegal, rule in rows:
+        a = (legal or illegal).rsplit("#", 1)[1]
+        q = dict(zip(acts, map(float, qs.split())))[a]
+        was_legal, q0, rules = out.get((t, agent, a), (legal is not None, q, set()))
         if rule:
             rules.add(rule.rsplit("#", 1)[1])
-        out[(t, agent, act)] = (legal, q0, rules)
+        out[(t, agent, a)] = (was_legal, q0, rules)
     return out
 
 

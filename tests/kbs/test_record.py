@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kbs.journal import pending
 from kbs.record import RecordError, RunRecorder, file_iri, run_iri
 from kbs.store import LocalRunStore, open_store
 from tests.conftest import REPO
@@ -59,10 +60,14 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?e a run:Episode }") == (len(eps),)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s a run:Step }") == (sum(len(e["steps"]) for e in eps),)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == (decisions,)
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o }") == (decisions * A,)
     legal = sum(int(np.sum(st["legal"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o a pu:LegalOption }") == (legal,)
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o a pu:IllegalOption }") == (decisions * A - legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:legalAction ?a }") == (legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (decisions * A - legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:qValues ?q }") == (decisions,)
+    alive = sum(int(np.sum(st["prey_alive"])) for e in eps for st in e["steps"])
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:position [ run:ofAgent ?a ; run:atCell ?c ] }") == (alive,)
+    explored = sum(int(np.sum(st["explored"])) for e in eps for st in e["steps"])
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:explored true }") == (explored,) and explored > 0
     blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?o run:blockedBy ?r }") == (blocked,)
     captures = sum(int(np.sum(st["captured"])) for e in eps for st in e["steps"])
@@ -80,34 +85,41 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     D = f"{G}/e{ep['episode']}/t{t}/p{p}"
     row = one(store, f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:chosenAction ?a ; "
                      f"run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ; "
-                     f"run:explored ?x ; run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} }}")
+                     f"run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} "
+                     f"OPTIONAL {{ <{D}> run:explored ?x }} }}")
     assert row[0] == rules.action_iris[st["action"][p]]
     assert row[1:5] == (*map(int, st["predators"][p]), *map(int, st["next_predators"][p]))
-    assert row[5] == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
+    assert bool(row[5]) == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
     assert row[7] == f"{G}/predator_{p}"
-    opts = store.query(f"SELECT ?a ?legal ?q {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:qValue ?q ; a ?legal }}").values()
-    assert len(opts) == rules.n_actions
-    for a, legal, q in opts:
-        k = rules.action_iris.index(a)
-        assert legal.endswith("#LegalOption" if st["legal"][p, k] else "#IllegalOption")
-        assert np.float32(q) == st["q"][p, k]       # 9 significant digits: the float32 round-trips
+    legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:legalAction ?a }}").values()}
+    illegal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}").values()}
+    assert legal == {rules.action_iris[k] for k in np.flatnonzero(st["legal"][p])}
+    assert illegal == {rules.action_iris[k] for k in np.flatnonzero(~st["legal"][p])} and illegal
+    (order,) = one(store, f"SELECT ?o {{ <{G}> run:actionOrder ?o }}")
+    assert order.split() == list(rules.action_iris)
+    qs, imp = one(store, f"SELECT ?q ?i {{ <{D}> run:qValues ?q ; run:importance ?i }}")
+    q = np.array([float(x) for x in qs.split()])
+    assert (q.astype(np.float32) == st["q"][p]).all()    # 9 significant digits: the float32 round-trips
+    lq = st["q"][p][st["legal"][p]].astype(np.float64)
+    assert imp == pytest.approx(lq.max() - lq.min())
     rules_of = store.query(f"SELECT ?a ?r {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:blockedBy ?r }}").values()
     want = {(rules.action_iris[a], rules.illegality_rules[r].iri) for a, r in zip(*np.nonzero(st["blocked_by"][p]))}
     assert set(rules_of) == want and want
-    ents = store.query(f"SELECT ?cls ?r ?c ?w ?agent {{ <{D}> run:observes ?n . ?n a ?cls ; run:attentionWeight ?w ; "
-                       f"run:atCell [ st:row ?r ; st:col ?c ] OPTIONAL {{ ?n run:observedAgent ?agent }} }}").values()
-    by = {(cls.split("#")[1], r, c): (np.float32(w), agent) for cls, r, c, w, agent in ents}
+    (pr, pc, who), = store.query(f"SELECT ?r ?c ?a {{ <{G}/e{ep['episode']}/t{t}> run:position "
+                                 f"[ run:ofAgent ?a ; run:atCell [ st:row ?r ; st:col ?c ] ] }}").values()
+    assert (pr, pc) == tuple(map(int, st["prey"][0])) and who == f"{G}/prey_0"
+    ents = store.query(f"SELECT ?cls ?w ?agent ?r ?c {{ <{D}> run:observes ?n . ?n a ?cls ; run:attentionWeight ?w "
+                       f"OPTIONAL {{ ?n run:observedAgent ?agent }} "
+                       f"OPTIONAL {{ ?n run:atCell [ st:row ?r ; st:col ?c ] }} }}").values()
+    by = {(cls.split("#")[1], agent, r, c): np.float32(w) for cls, w, agent, r, c in ents}
     types = ep["entity_types"]
-    sr, sc = map(int, st["predators"][p])
-    assert by[("SelfLocation", sr, sc)] == (st["attention"][p, 0], None)
-    pr, pc = map(int, st["prey"][0])
-    assert by[("PreyLocation", pr, pc)] == (st["attention"][p, 1], f"{G}/prey_0")
+    assert by[("SelfLocation", None, None, None)] == st["attention"][p, 0]
+    assert by[("PreyLocation", f"{G}/prey_0", None, None)] == st["attention"][p, 1]
     others = [j for j in range(3) if j != p]
     for k, j in enumerate(others):
-        r, c = map(int, st["predators"][j])
-        assert by[("OtherPredatorLocation", r, c)] == (st["attention"][p, 2 + k], f"{G}/predator_{j}")
+        assert by[("OtherPredatorLocation", f"{G}/predator_{j}", None, None)] == st["attention"][p, 2 + k]
     gr, gc = st["guidance"][0]
-    assert by[("SalientCellLocation", gr, gc)][0] == st["attention"][p, types.index("SalientCellLocation")]
+    assert by[("SalientCellLocation", None, gr, gc)] == st["attention"][p, types.index("SalientCellLocation")]
     parts = dict(store.query(f"SELECT ?comp ?v {{ <{D}> run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}").values())
     want_parts = {next(r.iri for r in rules.rewards if r.name == n): float(v[p])
                   for n, v in st["reward_parts"].items() if v[p] != 0}
@@ -166,7 +178,8 @@ def test_background_and_synchronous_recording_write_the_same_graph(kb, tmp_path)
         rec.close()
         q = "CONSTRUCT { ?s ?p ?o } WHERE { ?s ?p ?o FILTER(?p NOT IN (prov:startedAtTime, prov:endedAtTime)) }"
         dumps.append(sorted(str(t) for t in st.query(q).triples))
-        assert not list((tmp_path / f"bg{bg}{mode}" / "same" / "store-pending").glob("*.nt"))
+        assert (tmp_path / f"bg{bg}{mode}" / "same" / "journal").is_dir() == bg
+        assert not pending(tmp_path / f"bg{bg}{mode}" / "same")
         st.close()
     assert dumps[0] == dumps[1] == dumps[2] and len(dumps[0]) > 1000
 
@@ -229,6 +242,31 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
     counts = dict(st.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
                            "?d run:inStep ?s ; a run:Decision } GROUP BY ?n").values())
     assert all(counts[n] == 120 for n in after), (counts, after, recorded)
-    assert not list((run_dir / "store-pending").glob("*.nt"))
+    assert not pending(run_dir)
     assert st.query("ASK { ?r a run:Run ; run:runName \"killed\" }").boolean
+    st.close()
+
+
+def test_journal_round_trip_and_replay_on_open(kb, tmp_path):
+    """An episode read back from the journal formats to the same triples, and a store opened for
+    writing commits what a killed recorder left in the journal (no ontologies needed)."""
+    from kbs.journal import EpisodeJournal, read
+    from kbs.record import vocabulary
+
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=11)
+    journal = EpisodeJournal(tmp_path / "j")
+    journal.save_vocabulary(vocabulary(kb.rules))
+
+    def lines(rules, ep):   # a fresh recorder each time: a recorder declares cells and agents once
+        data = RunRecorder(None, "j", rules, {}, [], "").format_episode(ep)
+        return sorted(x for x in data.splitlines() if b"endedAtTime" not in x)
+
+    for e in eps:
+        back = read(journal.write(e))
+        assert lines(vocabulary(kb.rules), back) == lines(kb.rules, e) and len(lines(kb.rules, e)) > 100
+    assert len(pending(tmp_path / "j")) == 3
+    st = open_store(tmp_path / "j")                      # read-write: replays the journal
+    assert st.episode_numbers("j") == [1, 2, 3] and not pending(tmp_path / "j")
+    n = sum(3 * len(e["steps"]) for e in eps)
+    assert st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values() == [(n,)]
     st.close()

@@ -85,6 +85,46 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     assert metrics(tmp_path / "killed") == metrics(tmp_path / "full")
 
 
+def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_path):
+    """kill -9 of the whole process group (the trainer and its recorder process): the store then
+    opens with every episode the trainer had finished (each is in the journal before the metrics
+    name it), and `--resume` ends with each episode recorded once."""
+    from kbs.store import open_store
+
+    args = ["--seed", "4", "--grid-size", "5", "--epochs", "6", "--episodes-per-epoch", "6", "--train-episodes",
+            "2", "--max-steps", "40", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
+            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
+    proc = subprocess.Popen([sys.executable, "-m", "kbs", "train", "--name", "both", "--runs-dir", str(tmp_path),
+                             *args], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    m = tmp_path / "both" / "episodes.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if m.exists() and len(m.read_text().splitlines()) >= 12:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run finished before it could be killed; give it more epochs"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(0.5)   # the recorder process is gone too (same group)
+    finished = [json.loads(x) for x in m.read_text().splitlines()]
+    st = open_store(tmp_path / "both")          # read-write: commits what the journal still holds
+    got = st.episode_numbers("both")
+    steps = dict(st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } "
+                          "GROUP BY ?n").values())
+    st.close()
+    assert got[:len(finished)] == list(range(1, len(finished) + 1))
+    assert all(steps[i + 1] == e["steps"] for i, e in enumerate(finished))
+    res = kbs_train("--resume", "both", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    st = open_store(tmp_path / "both")
+    assert st.episode_numbers("both") == list(range(1, 6 * 6 + 1))
+    per = st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n")
+    final = [json.loads(x) for x in m.read_text().splitlines()]
+    assert dict(per.values()) == {i + 1: e["steps"] for i, e in enumerate(final)}
+    st.close()
+
+
 def test_bad_config_is_refused_before_any_work(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[agent]\nlearning_rate = 0.1\n')
