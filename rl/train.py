@@ -393,11 +393,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ recording
     def _before(self, env, mask):
-        from kbs import inquiry
-
-        pred, prey, alive = env.predators, env.prey, env.prey_alive.copy()
-        return {"predators": pred, "prey": prey, "prey_alive": alive, "legal": mask.copy(), "t": env.t.copy(),
-                "blocked_by": inquiry.illegality_reasons(self.kb.rules, env.shape, pred, prey, alive)}
+        # positions only: which rule blocks each action is derived for a whole batch at flush time
+        return {"predators": env.predators, "prey": env.prey, "prey_alive": env.prey_alive.copy(),
+                "legal": mask.copy(), "t": env.t.copy()}
 
     def _after(self, before, env, actions, q, att, rew, info, active):
         greedy = np.where(before["legal"], q, -np.inf).argmax(-1)
@@ -416,7 +414,9 @@ class Trainer:
         if layout is not None and getattr(layout, "type_names", None) is not None:
             entity_types = list(layout.type_names)
         n = self._episode_counter
-        keys = ("t", "predators", "prey", "prey_alive", "legal", "blocked_by", "action", "explored", "reward",
+        from kbs import inquiry
+
+        keys = ("t", "predators", "prey", "prey_alive", "legal", "action", "explored", "reward",
                 "captured", "next_predators")
         for rows, trace in pending:
             if not trace:
@@ -424,6 +424,11 @@ class Trainer:
                 continue
             # one stacked (T, B, ...) array per field, then each grid's active steps by one fancy index
             stacked = {k: np.stack([st[k] for st in trace]) for k in keys}
+            T, B, P = stacked["predators"].shape[:3]   # every step of every grid in one batched call
+            stacked["blocked_by"] = inquiry.illegality_reasons(
+                self.kb.rules, self.cfg.shape, stacked["predators"].reshape(T * B, P, 2),
+                stacked["prey"].reshape(T * B, -1, 2), stacked["prey_alive"].reshape(T * B, -1)
+            ).reshape(T, B, P, *stacked["legal"].shape[3:], -1)
             active = np.stack([st["active"] for st in trace])
             q = np.stack([st["q"] for st in trace])
             att = None if trace[0]["attention"] is None else np.stack([st["attention"] for st in trace])
