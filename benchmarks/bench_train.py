@@ -36,7 +36,17 @@ def _paper_run(mode: str, record: bool, runs_dir: str):
     wall = time.perf_counter() - t0
     steps = run.summary["train_steps"]
     train_time = sum(r["train_steps"] / r["steps_per_s"] for r in run.epochs)
-    return wall, steps, steps / train_time, run.summary["ASR"]
+    rec = dict(run.summary.get("recording") or {})
+    if record:
+        from kbs.store import LocalRunStore
+
+        st = LocalRunStore(Path(runs_dir) / cfg.name, read_only=True)
+        rec["quads"] = st.count()
+        rec["decisions"] = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values()[0][0]
+        st.close()
+        rec["disk_mb"] = sum(f.stat().st_size for f in (Path(runs_dir) / cfg.name / "store").rglob("*")
+                             if f.is_file()) / 1e6
+    return wall, steps, steps / train_time, run.summary["ASR"], rec
 
 
 def _sb3_cartpole(steps: int):
@@ -61,15 +71,15 @@ def main(argv=None):
 
     torch.set_num_threads(1)
     runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
-    wall0, steps0, sps0, asr0 = _paper_run(args.mode, False, runs)
-    wall1, steps1, sps1, asr1 = _paper_run(args.mode, True, runs)
+    wall0, steps0, sps0, asr0, _ = _paper_run(args.mode, False, runs)
+    wall1, steps1, sps1, asr1, rec = _paper_run(args.mode, True, runs)
     try:
         sb3 = _sb3_cartpole(args.sb3_steps)
     except ImportError:
         sb3 = None
     import shutil
 
-    shutil.rmtree(runs, ignore_errors=True)   # a full recorded run's store takes gigabytes
+    shutil.rmtree(runs, ignore_errors=True)   # a full recorded run's store takes ~800 MB
     overhead = (wall1 - wall0) / wall0
     print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
     print("| measurement | value | budget / peer |")
@@ -77,6 +87,13 @@ def main(argv=None):
     print(f"| full run wall time, no recording | {wall0:.1f} s | under 120 s |")
     print(f"| full run wall time, recording every step as RDF | {wall1:.1f} s | |")
     print(f"| recording overhead | {overhead:+.1%} | at most +10% |")
+    print(f"| - in the training loop: journal files + pipe | {rec.get('send_s', 0):.2f} s | |")
+    print(f"| - at the end: waiting for the recorder's last commits | {rec.get('wait_at_close_s', 0):.2f} s | |")
+    print(f"| - in the recorder process (other core): formatting / Oxigraph bulk loads | "
+          f"{rec.get('format_s', 0):.1f} s / {rec.get('commit_s', 0):.1f} s | |")
+    print(f"| recorded: decisions, quads, quads per decision, store on disk | {rec.get('decisions', 0):,}, "
+          f"{rec.get('quads', 0):,}, {rec.get('quads', 0) / max(1, rec.get('decisions', 1)):.1f}, "
+          f"{rec.get('disk_mb', 0):,.0f} MB | |")
     print(f"| training steps/s (act + store + 3 predators' gradient steps) | {sps0:,.0f} | "
           + (f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1: {sb3:,.0f} steps/s |" if sb3 else
              "SB3 not installed (pip install -e .[bench]) |"))

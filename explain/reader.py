@@ -346,18 +346,20 @@ def _episode_triples(store, run: str, e_iri: str, steps: Optional[list[int]]):
 
     One query, a property path walked from the episode's IRI: Oxigraph follows it through the
     indexes (a few ms per step), where a join of many triple patterns over the whole run can be
-    planned as a scan of it. The run's cells, agents and reward parts come in a second, small query.
+    planned as a scan of it. The run's cells, agents, reward parts, action sets and illegal options (shared by its decisions)
+    come in a second, small query.
     """
     if steps is None:
         q = f"""SELECT ?x ?p ?v WHERE {{
-            <{e_iri}> ^run:inEpisode/((^run:inStep/((run:option|run:observes)?))|run:position)? ?x . ?x ?p ?v }}"""
+            <{e_iri}> ^run:inEpisode/((^run:inStep/(run:observes?))|run:position)? ?x . ?x ?p ?v }}"""
     else:
         q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
             ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
-            ?s ((^run:inStep/((run:option|run:observes)?))|run:position)? ?x . ?x ?p ?v }}"""
+            ?s ((^run:inStep/(run:observes?))|run:position)? ?x . ?x ?p ?v }}"""
     aux = """SELECT ?x ?p ?v WHERE {
         { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart }
-        UNION { ?x a run:Run . ?x run:actionOrder ?o } ?x ?p ?v }"""
+        UNION { ?x a run:Run . ?x run:actionOrder ?o } UNION { ?x a run:ActionSet } UNION { ?x a pu:IllegalOption }
+        ?x ?p ?v }"""
     by: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for query in (q, aux):
         for x, p, v in _q(store, run, query):
@@ -428,7 +430,7 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
             d["to"] = d["from"]
         qs = _one(p, R + "qValues")
         q_of = dict(zip(order, (float(x) for x in qs.split()))) if qs and order else {}
-        for act in p.get(R + "legalAction", ()):
+        for act in by.get(_one(p, R + "legalActions"), {}).get(R + "member", ()):
             d["options"][act] = {"legal": True, "q": q_of.get(act), "rules": []}
         for o in p.get(R + "option", ()):
             op = by.get(o, {})

@@ -38,16 +38,19 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
     e12/t3/capture0    a run:Capture ; run:inStep e12/t3 ; run:capturedPrey prey_0 ; run:atCell cell/0/0
     e12/t3/p1          a run:Decision ; run:inStep ; run:decidedBy predator_1 ; run:fromCell ; run:toCell ;
                        run:chosenAction act:right ; run:reward -1.1 ; run:rewardPart reward/step_cost/-1 ;
-                       run:legalAction act:down, act:right, act:stay ; run:option e12/t3/p1/up ;
+                       run:legalActions actions/down+right+stay ; run:option option/up/BoundaryBlockedOption ;
                        run:qValues "0.12 -0.3 0.5 0.41 0.2" ; run:importance 0.8 ;
                        run:explored true                                    (only if it was)
-    e12/t3/p1/up       a pu:IllegalOption ; pu:ofAction act:up ; run:blockedBy pu:BoundaryBlockedOption
+    actions/down+right+stay   a run:ActionSet ; run:member act:down, act:right, act:stay    (once per run)
+    option/up/BoundaryBlockedOption   a pu:IllegalOption ; pu:ofAction act:up ;
+                       run:blockedBy pu:BoundaryBlockedOption                (once per run)
     e12/t3/p1/prey0    (attention networks only) a st:PreyLocation ; run:observedAgent prey_0 ;
                        run:attentionWeight 0.61
     cell/4/4           a st:GridCell ; st:row 4 ; st:col 4
 
-About 20 triples a decision: a legal option is one ``run:legalAction`` triple, the Q-values are
-one literal in the run's ``run:actionOrder``, and what a predator observed is its step's state
+About 15 triples a decision: the legal actions are one shared ``run:ActionSet``, an illegal option
+is one shared individual per action and set of blocking rules (as reward parts are), the Q-values
+are one literal in the run's ``run:actionOrder``, and what a predator observed is its step's state
 (its own ``run:fromCell``, the other decisions' cells, the prey's ``run:position``), not a copy
 per decision.
 
@@ -256,6 +259,8 @@ class RunRecorder:
         self._agents: set[tuple[str, int]] = set()
         self._epochs: set[int] = set()
         self._parts: set[tuple[str, str]] = set()
+        self._legal_sets: dict[tuple, str] = {}
+        self._options: dict[tuple, str] = {}
         self._started = False
         self._closed = False
         v = self.vocabulary
@@ -263,6 +268,7 @@ class RunRecorder:
         self._actions = [f"<{a}>" for a in v["action_iris"]]
         self._action_slug = [quote(str(n), safe="-._~") for n in v["action_names"]]
         self._rules_iri = [f"<{r}>" for r in v["rule_iris"]]
+        self._rule_slug = [quote(r.rsplit("#", 1)[-1].rsplit("/", 1)[-1], safe="-._~") for r in v["rule_iris"]]
         self._components = dict(v["components"])
         self.episodes_recorded = 0
         self.stats = {"format_s": 0.0, "commit_s": 0.0, "bytes": 0}   # where recording time goes
@@ -426,10 +432,11 @@ class RunRecorder:
             parts.append((name, comp, vals != 0.0, lits))
         action = st["action"].reshape(T, P).tolist()
         explored = st["explored"].reshape(T, P).tolist()
-        legal_l, blocked_any = legal.tolist(), blocked.any(-1)
+        legal_l = legal.tolist()
         p_type, p_in, p_by, p_from, p_to = RDF_TYPE, f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
         p_act, p_rew, p_exp, p_part = f"<{RUN}chosenAction>", f"<{RUN}reward>", f"<{RUN}explored>", f"<{RUN}rewardPart>"
-        p_legal, p_option, p_blocked = f"<{RUN}legalAction>", f"<{RUN}option>", f"<{RUN}blockedBy>"
+        p_legal, p_member = f"<{RUN}legalActions>", f"<{RUN}member>"
+        p_option, p_blocked = f"<{RUN}option>", f"<{RUN}blockedBy>"
         p_ofaction = "<https://w3id.org/kbs/pursuit#ofAction>"
         illegal_t = f"{RDF_TYPE} <https://w3id.org/kbs/pursuit#IllegalOption>"
         p_qs, p_imp = f"<{RUN}qValues>", f"<{RUN}importance>"
@@ -477,17 +484,26 @@ class RunRecorder:
                             out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> <{comp}> .\n"
                                        f"{RP} <{RUN}partValue> {lit} .\n")
                         out.append(f"{D} {p_part} {RP} .\n")
-                lg = legal_l[i][p]
+                lg = tuple(legal_l[i][p])
+                LS = self._legal_sets.get(lg)
+                if LS is None:   # one ActionSet individual per distinct set, declared once per run
+                    LS = f"<{base}actions/{'+'.join(slugs[k] for k in range(A) if lg[k]) or 'none'}>"
+                    self._legal_sets[lg] = LS
+                    out.append(f"{LS} {RDF_TYPE} <{RUN}ActionSet> .\n")
+                    out.extend(f"{LS} {p_member} {actions[k]} .\n" for k in range(A) if lg[k])
+                out.append(f"{D} {p_legal} {LS} .\n")
                 for k in range(A):
                     if lg[k]:
-                        out.append(f"{D} {p_legal} {actions[k]} .\n")
-                    else:
-                        O = f"{Dn}/{slugs[k]}>"
-                        out.append(f"{D} {p_option} {O} .\n{O} {illegal_t} .\n{O} {p_ofaction} {actions[k]} .\n")
-                        if blocked_any[i, p, k]:
-                            for ri, b in zip(rule_iris, blocked[i, p, k].tolist()):
-                                if b:
-                                    out.append(f"{O} {p_blocked} {ri} .\n")
+                        continue
+                    why = tuple(blocked[i, p, k].tolist())
+                    O = self._options.get((k, why))
+                    if O is None:  # one IllegalOption individual per action and set of rules, per run
+                        O = f"<{base}option/{slugs[k]}" + "".join(
+                            "/" + self._rule_slug[r] for r, b in enumerate(why) if b) + ">"
+                        self._options[(k, why)] = O
+                        out.append(f"{O} {illegal_t} .\n{O} {p_ofaction} {actions[k]} .\n")
+                        out.extend(f"{O} {p_blocked} {rule_iris[r]} .\n" for r, b in enumerate(why) if b)
+                    out.append(f"{D} {p_option} {O} .\n")
                 if q is not None:
                     out.append(f"{D} {p_qs} \"{q_text[i * P + p]}\" .\n")
                     if has_legal[i, p]:

@@ -117,10 +117,11 @@ PU = ClosedNamespace(
     ],
 )
 
-# run.owl: 59 terms
+# run.owl: 61 terms
 RUN = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/run#"),
     terms=[
+        "ActionSet",
         "Capture",
         "Configuration",
         "Decision",
@@ -157,7 +158,8 @@ RUN = ClosedNamespace(
         "inEpoch",
         "inRun",
         "inStep",
-        "legalAction",
+        "legalActions",
+        "member",
         "observedAgent",
         "observes",
         "ofAgent",

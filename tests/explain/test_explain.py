@@ -28,7 +28,7 @@ def recorded_options(run_dir, run, episode):
             SELECT ?t ?agent ?qs ?legal ?illegal ?rule WHERE {{
               ?e run:episodeNumber {episode} . ?s run:inEpisode ?e ; run:stepIndex ?t .
               ?d run:inStep ?s ; run:decidedBy/rdfs:label ?agent ; run:qValues ?qs .
-              {{ ?d run:legalAction ?legal }} UNION
+              {{ ?d run:legalActions/run:member ?legal }} UNION
               {{ ?d run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?illegal OPTIONAL {{ ?o run:blockedBy ?rule }} }}
             }}""", runs=[run]).values()
     finally:

@@ -61,7 +61,7 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s a run:Step }") == (sum(len(e["steps"]) for e in eps),)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == (decisions,)
     legal = sum(int(np.sum(st["legal"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:legalAction ?a }") == (legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:legalActions/run:member ?a }") == (legal,)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (decisions * A - legal,)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:qValues ?q }") == (decisions,)
     alive = sum(int(np.sum(st["prey_alive"])) for e in eps for st in e["steps"])
@@ -69,7 +69,7 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     explored = sum(int(np.sum(st["explored"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:explored true }") == (explored,) and explored > 0
     blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?o run:blockedBy ?r }") == (blocked,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option/run:blockedBy ?r }") == (blocked,)
     captures = sum(int(np.sum(st["captured"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?c a run:Capture }") == (captures,) and captures > 0
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }") == (
@@ -91,7 +91,7 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     assert row[1:5] == (*map(int, st["predators"][p]), *map(int, st["next_predators"][p]))
     assert bool(row[5]) == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
     assert row[7] == f"{G}/predator_{p}"
-    legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:legalAction ?a }}").values()}
+    legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:legalActions/run:member ?a }}").values()}
     illegal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}").values()}
     assert legal == {rules.action_iris[k] for k in np.flatnonzero(st["legal"][p])}
     assert illegal == {rules.action_iris[k] for k in np.flatnonzero(~st["legal"][p])} and illegal
