@@ -810,6 +810,14 @@ class SparqlEndpointStore(RunStore):
             self.update(_delete_episode_update(run, episode))
         self.add_run_quads(run, ntriples)
 
+    def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
+        """One Graph Store Protocol POST for the batch (after deleting the episodes it replaces)."""
+        for n, _, replace in episodes:
+            if replace:
+                self.update(_delete_episode_update(run, n))
+        if episodes:
+            self.add_run_quads(run, b"".join(d for _, d, _ in episodes))
+
     def has_run(self, run: str) -> bool:
         g = run_iri(run)
         return bool(self.query(f"ASK {{ GRAPH <{g}> {{ <{g}> a run:Run }} }}").boolean)
