@@ -684,6 +684,10 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
     from .journal import read
     from .store import open_store
 
+    try:   # recording must never slow the training: this process (and the store's threads, which
+        os.nice(10)   # inherit it) gets the CPU the trainer leaves idle
+    except OSError:
+        pass
     store = open_store(target, recover=False)   # the parent sends the journal's leftovers first
     rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk")
     inbox: queue.Queue = queue.Queue()
