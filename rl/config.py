@@ -109,6 +109,13 @@ class TrainConfig:
     """Double DQN targets."""
     n_step: int = 1
     """n-step returns."""
+    guidance: str = "none"
+    """Who marks salient cells in training episodes: none, oracle (a scripted guide) or replay:PATH (a guidance
+    log); exploration is steered toward them and aPER boosts guided transitions (rl/guidance.py)."""
+    guidance_rate: float = 1.0
+    """The oracle's probability of marking cells at a step (a person does not click every step)."""
+    guidance_boost: float = 2.0
+    """aPER: the factor on a guided transition's priority."""
     share_experience: bool = False
     """Predators share experience (every predator learns from every predator's transitions)."""
     init_from: str = ""
@@ -167,6 +174,15 @@ class TrainConfig:
             problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
         if self.agent == "joint" and self.network != "mlp":
             problems.append("the joint-policy baseline uses the MLP network (network = \"mlp\")")
+        g = self.guidance.partition(":")
+        if g[0] not in ("none", "oracle", "replay") or (g[0] == "replay" and not g[2]) or (g[0] != "replay" and g[2]):
+            problems.append(f"guidance must be none, oracle or replay:PATH, got {self.guidance!r}")
+        if not 0.0 <= self.guidance_rate <= 1.0:
+            problems.append(f"guidance_rate must be in [0, 1], got {self.guidance_rate}")
+        if not self.guidance_boost > 0:
+            problems.append(f"guidance_boost must be positive, got {self.guidance_boost}")
+        if self.guidance != "none" and self.agent == "joint":
+            problems.append("guidance steers each predator's exploration: use the independent agents")
         if problems:
             raise ConfigError("bad configuration:\n  - " + "\n  - ".join(problems))
         return self

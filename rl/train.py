@@ -155,7 +155,7 @@ def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
                             core.A ** core.P if joint else core.A,
                             kind=cfg.replay, omega=cfg.omega, beta_start=cfg.beta_start, beta_end=cfg.beta_end,
                             beta_steps=total_updates, n_step=cfg.n_step, gamma=cfg.gamma,
-                            shared=cfg.share_experience, seed=seed)
+                            shared=cfg.share_experience, seed=seed, guidance_boost=cfg.guidance_boost)
 
 
 def _epsilon(cfg: TrainConfig, step: int) -> float:
@@ -185,7 +185,9 @@ class Trainer:
         seeds = np.random.SeedSequence(cfg.seed).spawn(6)
         self.rngs = {"train_env": np.random.default_rng(seeds[0]), "test_env": np.random.default_rng(seeds[1]),
                      "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4]),
-                     "test_act": np.random.default_rng(seeds[5])}
+                     "test_act": np.random.default_rng(seeds[5]),
+                     "guide": np.random.default_rng([cfg.seed, 0x6775]),      # the guidance source's own
+                     "steer": np.random.default_rng([cfg.seed, 0x7374])}      # guided exploration
         max_steps = cfg.max_steps or None
         kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode)
         if max_steps is not None:
@@ -193,6 +195,14 @@ class Trainer:
         self.train_env = PursuitCore(rules, batch_size=cfg.parallel_envs, seed=self.rngs["train_env"], **kw)
         self.test_env = PursuitCore(rules, batch_size=max(1, cfg.test_episodes), seed=self.rngs["test_env"], **kw)
         self.options = self._fixed_start() if cfg.fixed_start else None
+        from .guidance import make_source
+
+        try:
+            self.guidance = make_source(cfg.guidance, rules, cfg.shape, seed=cfg.seed, rate=cfg.guidance_rate,
+                                        rng=self.rngs["guide"])
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError(f"guidance: {e}") from None
+        self.guided = cfg.guidance != "none"
         torch.manual_seed(cfg.seed)
         self.agent = build_agent(cfg, self.train_env)
         self.replay = build_replay(cfg, self.train_env, seeds[3])
@@ -209,6 +219,7 @@ class Trainer:
         else:
             self._create()
         self._episode_counter = len(self.episode_rows)   # episodes are numbered 1.. across the run
+        self._episodes_begun = len(self.episode_rows)
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
@@ -270,6 +281,10 @@ class Trainer:
         self.epochs = state["epochs"]
         self.episode_rows = state["episodes"]
         self.global_step = state["global_step"]
+        g = self.dir / "guidance.jsonl"
+        if g.exists():   # the steps after the checkpoint are played again: drop what they logged
+            with open(g, "r+b") as f:
+                f.truncate(state.get("guidance_log_bytes", 0))
         self.start_epoch = state["epoch"] + 1
         self.writer.rewrite(self.epochs, self.episode_rows)
         self.log(f"resuming {self.cfg.run_name()} after epoch {self.start_epoch} of {self.cfg.epochs}")
@@ -294,7 +309,20 @@ class Trainer:
         _atomic_save({"epoch": epoch, "global_step": self.global_step, "agent": self.agent.state_dict(),
                       "replay": self.replay.state_dict(), "rng": _rng_states(self.rngs),
                       "torch_rng": torch.get_rng_state(), "epochs": self.epochs,
-                      "episodes": self.episode_rows}, self.dir / "checkpoint.pt")
+                      "episodes": self.episode_rows, "guidance_log_bytes": self._guidance_log_size()},
+                     self.dir / "checkpoint.pt")
+
+    def _guidance_log_size(self) -> int:
+        p = self.dir / "guidance.jsonl"
+        return p.stat().st_size if p.exists() else 0
+
+    def _log_guidance(self, episode: int, t: np.ndarray, cells: list, active: np.ndarray) -> None:
+        """Append the step's salient cells (guided runs): runs/NAME/guidance.jsonl, replayable."""
+        rows = [json.dumps({"episode": episode + b, "t": int(t[b]), "grid": b, "cells": [list(c) for c in cells[b]]})
+                for b in range(len(cells)) if active[b] and cells[b]]
+        if rows:
+            with open(self.dir / "guidance.jsonl", "a") as f:
+                f.write("\n".join(rows) + "\n")
 
     def _fixed_start(self):
         H, W = self.cfg.shape
@@ -304,7 +332,23 @@ class Trainer:
         return {"predators": cells[: self.cfg.n_predators], "prey": cells[self.cfg.n_predators:]}
 
     # ------------------------------------------------------------------ the loop
-    def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active):
+    def _steer(self, greedy, mask, eps, predators, cells):
+        """Guided epsilon-greedy: with probability eps a predator explores, and an exploring predator
+        takes a random legal action toward its nearest salient cell when one gets closer, else any
+        random legal action; the others keep their greedy action."""
+        from .guidance import toward
+
+        rng = self.rngs["steer"]
+        explore = rng.random(greedy.shape) < eps
+        if not explore.any():
+            return greedy
+        ok = toward(self.kb.rules, predators, cells, mask)
+        legal = mask | ~mask.any(-1, keepdims=True)          # boxed in: any action (carried out as a stay)
+        choose = np.where(ok.any(-1, keepdims=True), ok, legal)
+        pick = np.where(choose, rng.random(choose.shape), -1.0).argmax(-1)
+        return np.where(explore, pick, greedy)
+
+    def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active, guided=None):
         grids = np.flatnonzero(active)  # which grid each row is: n-step windows are per grid
         if self.joint:
             A = self.train_env.A
@@ -317,7 +361,8 @@ class Trainer:
                             grids=grids)
         else:
             self.replay.add(obs[active], actions[active], rew[active], next_obs[active], term[active],
-                            next_mask[active], episode_end=(term | trunc)[active], grids=grids)
+                            next_mask[active], guided=None if guided is None else guided[active],
+                            episode_end=(term | trunc)[active], grids=grids)
 
     def _learn(self) -> dict | None:
         cfg = self.cfg
@@ -339,16 +384,30 @@ class Trainer:
         ret = np.zeros((B, P))
         losses, qs = [], []
         trace = []
+        episode = self._episodes_begun + 1       # grid b plays episode number episode + b
+        self._episodes_begun += B
         while not env.done.all():
             active = ~env.done
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
-            actions, q, att = self.agent.act(obs, mask, eps, self.rngs["act"])
+            cells, guided = None, None
+            if not self.guided:
+                actions, q, att = self.agent.act(obs, mask, eps, self.rngs["act"])
+            else:
+                actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])    # greedy; exploration below
+                pred = env.predators
+                cells = self.guidance.salient(episode, int(env.t[active][0]), pred, env.prey, env.prey_alive)
+                actions = self._steer(actions, mask, eps, pred, cells)
+                self._log_guidance(episode, env.t, cells, active)
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
+            if self.guided:
+                from .guidance import closer
+
+                guided = closer(pred, env.predators, cells)
             if before is not None:
-                trace.append(self._after(before, env, actions, q, att, rew, info, active))
-            self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active)
+                trace.append(self._after(before, env, actions, q, att, rew, info, active, cells))
+            self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
             ret += rew
             self.global_step += 1
             out = self._learn()
@@ -371,6 +430,7 @@ class Trainer:
         obs, info = env.reset(options=self.options)
         mask = info["action_mask"]
         B = env.B
+        self._episodes_begun += B
         score = np.zeros(B)
         parts = {r.name: np.zeros(B) for r in self.kb.rules.rewards}
         trace = []
@@ -397,9 +457,10 @@ class Trainer:
         return {"predators": env.predators, "prey": env.prey, "prey_alive": env.prey_alive.copy(),
                 "legal": mask.copy(), "t": env.t.copy()}
 
-    def _after(self, before, env, actions, q, att, rew, info, active):
+    def _after(self, before, env, actions, q, att, rew, info, active, cells=None):
         greedy = np.where(before["legal"], q, -np.inf).argmax(-1)
         before.update(action=actions.copy(), explored=actions != greedy, q=q, attention=att, reward=rew.copy(),
+                      guidance=cells,
                       reward_parts={k: v.copy() for k, v in info["reward_parts"].items()},
                       captured=info["captured"].copy(), next_predators=env.predators, active=active)
         return before
@@ -437,7 +498,9 @@ class Trainer:
                 n += 1
                 on = active[:, b]
                 steps = {k: v[on, b] for k, v in stacked.items()}
-                steps.update(q=q[on, b], attention=None if att is None else att[on, b], guidance=None,
+                steps.update(q=q[on, b], attention=None if att is None else att[on, b],
+                         guidance=[st["guidance"][b] if st["guidance"] is not None else [] for st, a in
+                                   zip(trace, on) if a],
                              reward_parts={k: v[on, b] for k, v in parts.items()})
                 self.recorder.record_episode({
                     "epoch": epoch + 1, "episode": n, "kind": row["kind"], "shape": self.cfg.shape,

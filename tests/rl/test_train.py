@@ -93,7 +93,8 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
 
     args = ["--seed", "4", "--grid-size", "5", "--epochs", "6", "--episodes-per-epoch", "6", "--train-episodes",
             "2", "--max-steps", "40", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
-            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
+            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50",
+            "--replay", "aper", "--guidance", "oracle"]
     proc = subprocess.Popen([sys.executable, "-m", "kbs", "train", "--name", "both", "--runs-dir", str(tmp_path),
                              *args], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -122,6 +123,13 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
     per = st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n")
     final = [json.loads(x) for x in m.read_text().splitlines()]
     assert dict(per.values()) == {i + 1: e["steps"] for i, e in enumerate(final)}
+    # the guidance log holds each guided step once (the replayed steps' lines were dropped), and the
+    # store has the same salient cells
+    log = [json.loads(x) for x in (tmp_path / "both" / "guidance.jsonl").read_text().splitlines()]
+    keys = [(r["episode"], r["t"]) for r in log]
+    assert len(keys) == len(set(keys)) and {e for e, _ in keys} == {n for n, e in enumerate(final, 1) if e["kind"] == "train"}
+    (n_cells,), = st.query("SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }").values()
+    assert n_cells == sum(len(r["cells"]) for r in log)
     st.close()
 
 
