@@ -180,6 +180,60 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
+                      [--methods baseline adaptable] [--workers N] [--runs-dir DIR] [TRAIN OVERRIDES ...]
+
+The paper's protocol with both methods side by side: baseline (MADRL: PER, no guidance) and
+adaptable (Adaptable MADRL: aPER, guided training episodes; the scripted oracle unless
+--guidance names another source), for every prey mode and seed. Each run is a recorded
+`kbs train` run under RUNS_DIR/NAME/; running the same command again continues a killed
+experiment. Prints the table (mean ± sd over seeds, the paper's figures beside) and writes
+RUNS_DIR/NAME/results.md, results.json and asr.png. Any `kbs train` key overrides every run
+(`kbs train --help` lists them)."""
+
+
+def experiment_command(argv: list[str]) -> int:
+    import tyro
+
+    from rl.config import ConfigError, TrainConfig, load_toml
+    from rl.experiment import METHODS, run_experiment
+
+    pre = argparse.ArgumentParser(prog="kbs experiment", add_help=False)
+    pre.add_argument("--config")
+    pre.add_argument("--name", default="experiment")
+    pre.add_argument("--seeds", type=int, nargs="+", default=[0])
+    pre.add_argument("--modes", nargs="+", default=None)
+    pre.add_argument("--methods", nargs="+", default=list(METHODS))
+    pre.add_argument("--workers", type=int, default=1)
+    pre.add_argument("--runs-dir", dest="runs_dir")
+    pre.add_argument("-h", "--help", action="store_true")
+    try:
+        known, rest = pre.parse_known_args(argv)
+    except SystemExit:
+        print(EXPERIMENT_USAGE, file=sys.stderr)
+        return 2
+    if known.help:
+        print(EXPERIMENT_USAGE)
+        return 0
+    try:
+        base = load_toml(known.config) if known.config else TrainConfig()
+        if known.runs_dir:
+            base.runs_dir = known.runs_dir
+        if rest:
+            base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
+        if known.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {known.workers}")
+        out = run_experiment(base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods,
+                             workers=known.workers)
+    except (ConfigError, KbsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print()
+    print(out["text"])
+    print(f"written: {out['dir'] / 'results.md'}, results.json" + (f", {out['plot'].name}" if out["plot"] else ""))
+    return 0
+
+
 QUERY_EPILOG = """prefixes predeclared: act: st: pu: run: prov: rdf: rdfs: xsd: owl:
 each run is a named graph (https://w3id.org/kbs/run/NAME) and the default graph is the union of
 the selected runs. Several embedded runs: a query without aggregates or solution modifiers runs
@@ -261,6 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
     sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
+    sub.add_parser("experiment", help="both methods side by side over seeds and modes (kbs experiment --help)",
+                   add_help=False)
     sub.add_parser("explain", help="explain a recorded episode's decisions as ontology paths (kbs explain --help)",
                    add_help=False)
     qry = sub.add_parser("query", help="SPARQL over the recorded runs", epilog=QUERY_EPILOG,
@@ -285,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         return train_command(argv[1:])
     if argv[:1] == ["explain"]:
         return explain_command(argv[1:])
+    if argv[:1] == ["experiment"]:
+        return experiment_command(argv[1:])
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 
