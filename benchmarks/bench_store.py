@@ -7,10 +7,9 @@
     fixture generator of tests/kbs/fixtures.py: real rules and legality, a seeded policy) are
     recorded with `RunRecorder` into an on-disk Oxigraph store. Printed beside the budget (10% of
     a ~60 s run = 6 s):
-    - what the training loop waits for: formatting the N-Triples and writing the journal
-      (the background thread commits);
-    - the commit itself (Oxigraph's bulk loader by default, in the writer thread), and what a synchronous
-      commit would cost the loop;
+    - what the training loop waits for: writing each episode to the journal and a pipe (a
+      `RecorderProcess`, as in `kbs train`: it formats and bulk-loads on the other core);
+    - formatting alone, and the recorder's Oxigraph bulk loads;
     - end to end: a stand-in training loop (fixed numpy work of --train-ms per episode, single
       threaded) run with and without recording, wall time of both, including the final drain.
 (b) Query: "all steps of episode 12" (examples/queries/episode_steps.rq) on that 500-episode run,
@@ -72,15 +71,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=20, help="query repetitions")
     ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
     ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
-    ap.add_argument("--commit", choices=("transaction", "bulk"), default="bulk",
-                    help="how the recorder's background thread commits (see kbs.record.RunRecorder)")
     ap.add_argument("--keep", metavar="DIR", help="record into DIR/bench (kept) instead of a temp dir")
     args = ap.parse_args(argv)
     if args.quick:
         args.episodes, args.train_ms = min(args.episodes, 100), 0
 
     import kbs
-    from kbs.record import RunRecorder
+    from kbs.record import RecorderProcess, RunRecorder
     from kbs.store import open_store
     from tests.kbs.fixtures import generate_episodes
 
@@ -107,9 +104,10 @@ def main(argv=None) -> int:
         iters = calibrate(args.train_ms) if args.train_ms > 0 else 0
 
         def run(record: bool):
-            store = open_store(run_dir) if record else None
-            rec = RunRecorder(store, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash,
-                              commit=args.commit) if record else None
+            # what `kbs train` does: the loop journals each episode, a recorder process commits it
+            store = None
+            rec = RecorderProcess(run_dir, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash,
+                                  run_dir=run_dir) if record else None
             t_rec = 0.0
             t0 = time.perf_counter()
             if rec:
@@ -126,7 +124,7 @@ def main(argv=None) -> int:
             commit = 0.0
             if rec:
                 rec.close()
-                commit = rec.stats["commit_s"]
+                commit = rec.stats.get("commit_s", 0.0)
             t_drain = time.perf_counter() - t1
             wall = time.perf_counter() - t0
             if store:
@@ -146,9 +144,9 @@ def main(argv=None) -> int:
         per = lambda s: f"{s / n * 1000:.1f} ms"  # noqa: E731
         rows_a.append(("format N-Triples (no store)", f"{t_fmt:.2f} s", per(t_fmt), f"{budget:.1f} s",
                        "ok" if t_fmt <= budget else "OVER"))
-        rows_a.append(("record_episode in the loop (format + journal; commit in background)", f"{t_rec:.2f} s",
+        rows_a.append(("record_episode in the loop (journal file + pipe; the recorder process does the rest)", f"{t_rec:.2f} s",
                        per(t_rec), f"{budget:.1f} s", "ok" if t_rec <= budget else "OVER"))
-        rows_a.append((f"Oxigraph commits ({args.commit}, writer thread)", f"{commit:.2f} s",
+        rows_a.append(("Oxigraph bulk loads (in the recorder process, other core)", f"{commit:.2f} s",
                        per(commit), f"{budget:.1f} s", "ok" if commit <= budget else "OVER"))
         rows_a.append(("close(): waiting for the last commits", f"{t_drain:.2f} s", "", "", ""))
         if base is not None:
@@ -208,7 +206,7 @@ def main(argv=None) -> int:
 
         print(f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
               f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
-              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs; commit mode {args.commit}\n")
+              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n")
         print("### (a) recording cost (budget: 10% of a ~60 s run = 6 s)\n")
         print("| what | total | per episode | budget | verdict |")
         print("| --- | ---: | ---: | ---: | --- |")
