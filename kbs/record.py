@@ -230,8 +230,8 @@ class RunRecorder:
     the run's config (a JSON-able dict), the ontology files the run used and the ontology set's
     content hash.
 
-    `background=None` commits in a background thread when the store has a run directory (local
-    stores), else synchronously: `record_episode` then formats the episode, writes its record to
+    `background=None` commits in a background thread when there is a run directory (`run_dir`,
+    default the local store's), else synchronously: `record_episode` then formats the episode, writes its record to
     the run's journal (`kbs.journal`) and returns; the thread commits the backlog and deletes the
     journal files. `commit="bulk"` commits with Oxigraph's bulk loader (several times cheaper than
     a transaction; not atomic, which the journal makes up for: see
@@ -239,7 +239,8 @@ class RunRecorder:
     """
 
     def __init__(self, store, run_name: str, rules, config: dict, ontology_files: Sequence[str | os.PathLike],
-                 ontology_hash: str, *, background: bool | None = None, commit: str = "bulk"):
+                 ontology_hash: str, *, background: bool | None = None, commit: str = "bulk",
+                 run_dir: str | os.PathLike | None = None):
         if commit not in ("transaction", "bulk"):
             raise ValueError(f"commit must be 'transaction' or 'bulk', not {commit!r}")
         self.store = store
@@ -254,6 +255,7 @@ class RunRecorder:
         self._journal = None
         self._background = background
         self._commit = commit
+        self._run_dir = Path(run_dir) if run_dir is not None else getattr(store, "run_dir", None)
         self._recorded: set[int] = set()
         self._cells: set[tuple[int, int]] = set()
         self._agents: set[tuple[str, int]] = set()
@@ -336,12 +338,12 @@ class RunRecorder:
             lines.append(f"{r} <{PROV}startedAtTime> {_dt_lit(_now())} .\n")
         self.store.add_run_quads(self.name, "".join(lines).encode())
         background = self._background
-        run_dir = getattr(self.store, "run_dir", None)
+        run_dir = self._run_dir
         if background is None:
             background = run_dir is not None
         if background:
             if run_dir is None:
-                raise ValueError("background recording needs a store with a run directory (its journal)")
+                raise ValueError("background recording needs a run directory for its journal (run_dir=)")
             from .journal import EpisodeJournal
 
             self._journal = EpisodeJournal(run_dir)
@@ -671,7 +673,7 @@ class _Committer:
 
 
 # --------------------------------------------------------------------------- a recorder in its own process
-def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash):
+def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash, run_dir):
     """The child: owns the store and a RunRecorder; formats and commits what the parent journals.
 
     A thread drains the pipe into a queue at once (the parent never waits on a full pipe, even
@@ -689,7 +691,8 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
     except OSError:
         pass
     store = open_store(target, recover=False)   # the parent sends the journal's leftovers first
-    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk")
+    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk",
+                      run_dir=run_dir)
     inbox: queue.Queue = queue.Queue()
     parent = os.getppid()
 
@@ -757,7 +760,8 @@ class RecorderProcess:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_recorder_main, name=f"kbs-recorder-{run_name}",
                                  args=(child, str(target), run_name, vocabulary(rules), dict(config),
-                                       [str(f) for f in ontology_files], ontology_hash))
+                                       [str(f) for f in ontology_files], ontology_hash,
+                                       str(self.journal.dir.parent)))
         self._proc.start()
         child.close()
         for path in leftovers:

@@ -215,3 +215,26 @@ def test_cli_against_the_endpoint(endpoint, capsys):
     rc = main(["query", "--store", endpoint, "SELECT * {\n ?x ?y }"])
     err = capsys.readouterr().err
     assert rc == 2 and "line 2" in err
+
+
+def test_kbs_train_records_into_the_endpoint(endpoint, tmp_path):
+    """`kbs train --store URL`: the recorder process posts every episode to the endpoint (the
+    journal stays in the run directory until each is in)."""
+    import json
+    import sys
+
+    from kbs.journal import pending
+
+    out = subprocess.run([sys.executable, "-m", "kbs", "train", "--name", "to-endpoint", "--runs-dir", str(tmp_path),
+                          "--store", endpoint, "--grid-size", "5", "--epochs", "2", "--episodes-per-epoch", "4",
+                          "--train-episodes", "2", "--max-steps", "20", "--no-progress", "--no-tensorboard",
+                          "--batch-size", "16", "--learning-starts", "16", "--replay-size", "2000"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    finished = [json.loads(x) for x in (tmp_path / "to-endpoint" / "episodes.jsonl").read_text().splitlines()]
+    st = open_store(endpoint)
+    assert st.episode_numbers("to-endpoint") == list(range(1, len(finished) + 1))
+    steps = dict(st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n",
+                          runs=["to-endpoint"]).values())
+    assert steps == {i: e["steps"] for i, e in enumerate(finished, 1)}
+    assert not pending(tmp_path / "to-endpoint") and not (tmp_path / "to-endpoint" / "store").exists()
