@@ -89,8 +89,9 @@ def main(argv=None):
     print(f"| recording overhead | {overhead:+.1%} | at most +10% |")
     print(f"| - in the training loop: journal files + pipe | {rec.get('send_s', 0):.2f} s | |")
     print(f"| - at the end: waiting for the recorder's last commits | {rec.get('wait_at_close_s', 0):.2f} s | |")
-    print(f"| - in the recorder process (other core): formatting / Oxigraph bulk loads | "
-          f"{rec.get('format_s', 0):.1f} s / {rec.get('commit_s', 0):.1f} s | |")
+    print(f"| - in the recorder process (other core, nice 10): formatting / Oxigraph bulk loads (wall) / CPU "
+          f"of all its threads | {rec.get('format_s', 0):.1f} s / {rec.get('commit_s', 0):.1f} s / "
+          f"{rec.get('cpu_s', 0):.1f} s | |")
     print(f"| recorded: decisions, quads, quads per decision, store on disk | {rec.get('decisions', 0):,}, "
           f"{rec.get('quads', 0):,}, {rec.get('quads', 0) / max(1, rec.get('decisions', 1)):.1f}, "
           f"{rec.get('disk_mb', 0):,.0f} MB | |")

@@ -351,14 +351,15 @@ def _episode_triples(store, run: str, e_iri: str, steps: Optional[list[int]]):
     """
     if steps is None:
         q = f"""SELECT ?x ?p ?v WHERE {{
-            <{e_iri}> ^run:inEpisode/((^run:inStep/(run:observes?))|run:position)? ?x . ?x ?p ?v }}"""
+            <{e_iri}> ^run:inEpisode/(^run:inStep/(run:observes?))? ?x . ?x ?p ?v }}"""
     else:
         q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
             ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
-            ?s ((^run:inStep/(run:observes?))|run:position)? ?x . ?x ?p ?v }}"""
+            ?s (^run:inStep/(run:observes?))? ?x . ?x ?p ?v }}"""
     aux = """SELECT ?x ?p ?v WHERE {
         { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart }
         UNION { ?x a run:Run . ?x run:actionOrder ?o } UNION { ?x a run:ActionSet } UNION { ?x a pu:IllegalOption }
+        UNION { ?x a run:RewardBreakdown } UNION { ?x a run:Position }
         ?x ?p ?v }"""
     by: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for query in (q, aux):
@@ -447,7 +448,7 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
                 continue
             d["obs"].append({"iri": n, "cls": cls, "agent_iri": _one(ob, R + "observedAgent"),
                              "cell": cell_of(_one(ob, R + "atCell")), "w": _one(ob, R + "attentionWeight")})
-        for rp in p.get(R + "rewardPart", ()):
+        for rp in by.get(_one(p, R + "rewardBreakdown"), {}).get(R + "rewardPart", ()):
             part = by.get(rp, {})
             comp, v = _one(part, R + "component"), _one(part, R + "partValue")
             if comp is not None and v is not None:

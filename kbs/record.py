@@ -33,11 +33,11 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
     e12                a run:Episode, run:TrainingEpisode ; run:inRun <run> ; run:inEpoch <epoch1> ;
                        run:episodeNumber 12 ; run:success ; run:score ; run:stepsTaken ; run:gridRows/Cols
     e12/t3             a run:Step ; run:inEpisode e12 ; run:stepIndex 3 ; run:salientCell cell/2/5 ;
-                       run:position e12/t3/prey0
-    e12/t3/prey0       run:ofAgent prey_0 ; run:atCell cell/4/4             (each live prey)
+                       run:position position/prey_0/4/4                     (each live prey)
     e12/t3/capture0    a run:Capture ; run:inStep e12/t3 ; run:capturedPrey prey_0 ; run:atCell cell/0/0
     e12/t3/p1          a run:Decision ; run:inStep ; run:decidedBy predator_1 ; run:fromCell ; run:toCell ;
-                       run:chosenAction act:right ; run:reward -1.1 ; run:rewardPart reward/step_cost/-1 ;
+                       run:chosenAction act:right ; run:reward -1.1 ;
+                       run:rewardBreakdown reward/step_cost=-1+distance_cost=-0.1 ;
                        run:legalActions actions/down+right+stay ; run:option option/up/BoundaryBlockedOption ;
                        run:qValues "0.12 -0.3 0.5 0.41 0.2" ; run:importance 0.8 ;
                        run:explored true                                    (only if it was)
@@ -46,10 +46,15 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
                        run:blockedBy pu:BoundaryBlockedOption                (once per run)
     e12/t3/p1/prey0    (attention networks only) a st:PreyLocation ; run:observedAgent prey_0 ;
                        run:attentionWeight 0.61
-    cell/4/4           a st:GridCell ; st:row 4 ; st:col 4
+    cell/4/4           a st:GridCell ; st:row 4 ; st:col 4                  (once per run, as are:)
+    position/prey_0/4/4   a run:Position ; run:ofAgent prey_0 ; run:atCell cell/4/4
+    reward/step_cost=-1+distance_cost=-0.1   a run:RewardBreakdown ;
+                       run:rewardPart reward/step_cost/-1, reward/distance_cost/-0.1
+    reward/step_cost/-1   a run:RewardPart ; run:component pu:step_cost ; run:partValue -1
 
-About 15 triples a decision: the legal actions are one shared ``run:ActionSet``, an illegal option
-is one shared individual per action and set of blocking rules (as reward parts are), the Q-values
+About 13 triples a decision: the legal actions are one shared ``run:ActionSet``, an illegal option
+is one shared individual per action and set of blocking rules, the reward's parts one shared
+``run:RewardBreakdown`` and a prey's position one shared ``run:Position``, the Q-values
 are one literal in the run's ``run:actionOrder``, and what a predator observed is its step's state
 (its own ``run:fromCell``, the other decisions' cells, the prey's ``run:position``), not a copy
 per decision.
@@ -262,6 +267,8 @@ class RunRecorder:
         self._epochs: set[int] = set()
         self._parts: set[tuple[str, str]] = set()
         self._legal_sets: dict[tuple, str] = {}
+        self._breakdowns: dict[tuple, str] = {}
+        self._positions: dict[tuple, str] = {}
         self._options: dict[tuple, str] = {}
         self._started = False
         self._closed = False
@@ -432,11 +439,13 @@ class RunRecorder:
             vals = np.asarray(vals, dtype=np.float64).reshape(T, P)
             lits = np.asarray(_dbl_strings(vals), dtype=object).reshape(T, P)
             parts.append((name, comp, vals != 0.0, lits))
+        comp_iri = {name: comp for name, comp, _, _ in parts}
         action = st["action"].reshape(T, P).tolist()
         explored = st["explored"].reshape(T, P).tolist()
         legal_l = legal.tolist()
         p_type, p_in, p_by, p_from, p_to = RDF_TYPE, f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
         p_act, p_rew, p_exp, p_part = f"<{RUN}chosenAction>", f"<{RUN}reward>", f"<{RUN}explored>", f"<{RUN}rewardPart>"
+        p_breakdown = f"<{RUN}rewardBreakdown>"
         p_legal, p_member = f"<{RUN}legalActions>", f"<{RUN}member>"
         p_option, p_blocked = f"<{RUN}option>", f"<{RUN}blockedBy>"
         p_ofaction = "<https://w3id.org/kbs/pursuit#ofAction>"
@@ -463,8 +472,14 @@ class RunRecorder:
                 out.append(f"{S} <{RUN}salientCell> {g} .\n")
             for k in range(Q):
                 if alive_l[i][k]:
-                    N = f"{Sn}/prey{k}>"
-                    out.append(f"{S} {p_pos} {N} .\n{N} {p_of} {prey_iris[k]} .\n{N} {p_at} {qcell[k]} .\n")
+                    key = (k, *ql_all[i][k])
+                    N = self._positions.get(key)
+                    if N is None:   # one Position individual per prey and cell, declared once per run
+                        N = f"<{base}position/prey_{k}/{ql_all[i][k][0]}/{ql_all[i][k][1]}>"
+                        self._positions[key] = N
+                        out.append(f"{N} {RDF_TYPE} <{RUN}Position> .\n{N} {p_of} {prey_iris[k]} .\n"
+                                   f"{N} {p_at} {qcell[k]} .\n")
+                    out.append(f"{S} {p_pos} {N} .\n")
                 if captured_l[i][k]:
                     C = f"{Sn}/capture{k}>"
                     out.append(f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
@@ -477,15 +492,21 @@ class RunRecorder:
                            f"{D} {p_act} {actions[action[i][p]]} .\n{D} {p_rew} {reward[i, p]} .\n")
                 if explored[i][p]:
                     out.append(f"{D} {p_exp} {_TRUE} .\n")
-                for name, comp, nonzero, lits in parts:
-                    if nonzero[i, p]:
-                        lit = lits[i, p]
-                        RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
-                        if (name, RP) not in self._parts:
-                            self._parts.add((name, RP))
-                            out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> <{comp}> .\n"
-                                       f"{RP} <{RUN}partValue> {lit} .\n")
-                        out.append(f"{D} {p_part} {RP} .\n")
+                combo = tuple((name, lits[i, p]) for name, comp, nonzero, lits in parts if nonzero[i, p])
+                if combo:
+                    RB = self._breakdowns.get(combo)
+                    if RB is None:   # one RewardBreakdown per distinct combination of parts, once per run
+                        RB = f"<{base}reward/" + "+".join(f"{n}={lit.split(chr(34))[1]}" for n, lit in combo) + ">"
+                        self._breakdowns[combo] = RB
+                        out.append(f"{RB} {RDF_TYPE} <{RUN}RewardBreakdown> .\n")
+                        for name, lit in combo:
+                            RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
+                            if (name, RP) not in self._parts:
+                                self._parts.add((name, RP))
+                                out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> "
+                                           f"<{comp_iri[name]}> .\n{RP} <{RUN}partValue> {lit} .\n")
+                            out.append(f"{RB} {p_part} {RP} .\n")
+                    out.append(f"{D} {p_breakdown} {RB} .\n")
                 lg = tuple(legal_l[i][p])
                 LS = self._legal_sets.get(lg)
                 if LS is None:   # one ActionSet individual per distinct set, declared once per run
@@ -725,7 +746,10 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
                 break
             elif kind == "close":
                 rec.close()
-                conn.send(("closed", rec.episodes_recorded, rec.stats))
+                import resource
+
+                use = resource.getrusage(resource.RUSAGE_SELF)       # every thread of this process
+                conn.send(("closed", rec.episodes_recorded, {**rec.stats, "cpu_s": use.ru_utime + use.ru_stime}))
                 return
     finally:
         if not rec._closed:

@@ -117,7 +117,7 @@ PU = ClosedNamespace(
     ],
 )
 
-# run.owl: 61 terms
+# run.owl: 63 terms
 RUN = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/run#"),
     terms=[
@@ -129,6 +129,7 @@ RUN = ClosedNamespace(
         "Epoch",
         "OntologyFile",
         "Position",
+        "RewardBreakdown",
         "RewardPart",
         "Run",
         "Setting",
@@ -170,6 +171,7 @@ RUN = ClosedNamespace(
         "position",
         "qValues",
         "reward",
+        "rewardBreakdown",
         "rewardPart",
         "runName",
         "salientCell",

@@ -65,7 +65,7 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (decisions * A - legal,)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:qValues ?q }") == (decisions,)
     alive = sum(int(np.sum(st["prey_alive"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:position [ run:ofAgent ?a ; run:atCell ?c ] }") == (alive,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:position [ a run:Position ; run:ofAgent ?a ; run:atCell ?c ] }") == (alive,)
     explored = sum(int(np.sum(st["explored"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:explored true }") == (explored,) and explored > 0
     blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
@@ -120,7 +120,7 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
         assert by[("OtherPredatorLocation", f"{G}/predator_{j}", None, None)] == st["attention"][p, 2 + k]
     gr, gc = st["guidance"][0]
     assert by[("SalientCellLocation", None, gr, gc)] == st["attention"][p, types.index("SalientCellLocation")]
-    parts = dict(store.query(f"SELECT ?comp ?v {{ <{D}> run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}").values())
+    parts = dict(store.query(f"SELECT ?comp ?v {{ <{D}> run:rewardBreakdown/run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}").values())
     want_parts = {next(r.iri for r in rules.rewards if r.name == n): float(v[p])
                   for n, v in st["reward_parts"].items() if v[p] != 0}
     assert parts == want_parts and sum(parts.values()) == pytest.approx(float(st["reward"][p]))
