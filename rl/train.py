@@ -211,15 +211,14 @@ class Trainer:
         self.episode_rows: list[dict] = []
         self.global_step = 0
         self.start_epoch = 0
-        self._pending_traces = []
         self.recorder = None
         self.recording: dict = {}    # what recording cost (seconds in the loop, in the recorder, at close)
         if resume:
             self._resume()
         else:
             self._create()
-        self._episode_counter = len(self.episode_rows)   # episodes are numbered 1.. across the run
-        self._episodes_begun = len(self.episode_rows)
+        self._episodes_begun = len(self.episode_rows)    # episodes are numbered 1.. across the run
+        self._epoch = self.start_epoch
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
@@ -409,6 +408,8 @@ class Trainer:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active, cells))
             self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
             ret += rew
+            if before is not None:
+                self._record_ended(trace, active & env.done, episode, "train", ret.sum(1), env)
             self.global_step += 1
             out = self._learn()
             if out is not None:
@@ -422,7 +423,6 @@ class Trainer:
                          "predator_return": [float(x) for x in ret[b]]})
         self._losses = getattr(self, "_losses", []) + losses
         self._qs = getattr(self, "_qs", []) + qs
-        self._pending_traces.append((rows, trace))
         return rows
 
     def test_episodes(self) -> list[dict]:
@@ -430,6 +430,7 @@ class Trainer:
         obs, info = env.reset(options=self.options)
         mask = info["action_mask"]
         B = env.B
+        first = self._episodes_begun + 1         # grid b plays episode number first + b
         self._episodes_begun += B
         score = np.zeros(B)
         parts = {r.name: np.zeros(B) for r in self.kb.rules.rewards}
@@ -445,10 +446,11 @@ class Trainer:
             score += rew.sum(1)
             for k, v in info["reward_parts"].items():
                 parts[k] += v.sum(1)
+            if before is not None:
+                self._record_ended(trace, active & env.done, first, "test", score, env)
         success = ~env.prey_alive.any(1)
         rows = [{"kind": "test", "score": float(score[b]), "steps": int(env.t[b]), "success": bool(success[b]),
                  "parts": {k: float(v[b]) for k, v in parts.items()}} for b in range(B)]
-        self._pending_traces.append((rows, trace))
         return rows
 
     # ------------------------------------------------------------------ recording
@@ -465,48 +467,32 @@ class Trainer:
                       captured=info["captured"].copy(), next_predators=env.predators, active=active)
         return before
 
-    def _flush_records(self, epoch: int):
-        """Hand this epoch's finished episodes to the recorder, one episode per grid."""
-        pending, self._pending_traces = self._pending_traces, []
-        if not self.recorder:
+    def _record_ended(self, trace, ended, first: int, kind: str, score, env) -> None:
+        """Hand each grid whose episode ended at this step to the recorder, at once: a run killed
+        later loses none of its finished episodes. Grid b's episode is number ``first + b``."""
+        if not ended.any():
             return
-        entity_types = None
-        layout = getattr(self.agent, "layout", None)
-        if layout is not None and getattr(layout, "type_names", None) is not None:
-            entity_types = list(layout.type_names)
-        n = self._episode_counter
         from kbs import inquiry
 
+        if not hasattr(self, "_entity_types"):
+            layout = getattr(self.agent, "layout", None)
+            names = getattr(layout, "type_names", None) if layout is not None else None
+            self._entity_types = list(names) if names is not None else None
         keys = ("t", "predators", "prey", "prey_alive", "legal", "action", "explored", "reward",
-                "captured", "next_predators")
-        for rows, trace in pending:
-            if not trace:
-                n += len(rows)
-                continue
-            # one stacked (T, B, ...) array per field, then each grid's active steps by one fancy index
-            stacked = {k: np.stack([st[k] for st in trace]) for k in keys}
-            T, B, P = stacked["predators"].shape[:3]   # every step of every grid in one batched call
-            stacked["blocked_by"] = inquiry.illegality_reasons(
-                self.kb.rules, self.cfg.shape, stacked["predators"].reshape(T * B, P, 2),
-                stacked["prey"].reshape(T * B, -1, 2), stacked["prey_alive"].reshape(T * B, -1)
-            ).reshape(T, B, P, *stacked["legal"].shape[3:], -1)
-            active = np.stack([st["active"] for st in trace])
-            q = np.stack([st["q"] for st in trace])
-            att = None if trace[0]["attention"] is None else np.stack([st["attention"] for st in trace])
-            parts = {k: np.stack([st["reward_parts"][k] for st in trace]) for k in trace[0]["reward_parts"]}
-            for b, row in enumerate(rows):
-                n += 1
-                on = active[:, b]
-                steps = {k: v[on, b] for k, v in stacked.items()}
-                steps.update(q=q[on, b], attention=None if att is None else att[on, b],
-                         guidance=[st["guidance"][b] if st["guidance"] is not None else [] for st, a in
-                                   zip(trace, on) if a],
-                             reward_parts={k: v[on, b] for k, v in parts.items()})
-                self.recorder.record_episode({
-                    "epoch": epoch + 1, "episode": n, "kind": row["kind"], "shape": self.cfg.shape,
-                    "success": row["success"], "score": row["score"], "steps_taken": row["steps"],
-                    "entity_types": entity_types, "steps": steps})
-        self._episode_counter = n
+                "captured", "next_predators", "q")
+        for b in np.flatnonzero(ended).tolist():
+            mine = [st for st in trace if st["active"][b]]
+            steps = {k: np.stack([st[k][b] for st in mine]) for k in keys}
+            steps["blocked_by"] = inquiry.illegality_reasons(self.kb.rules, self.cfg.shape, steps["predators"],
+                                                             steps["prey"], steps["prey_alive"])
+            steps["attention"] = None if mine[0]["attention"] is None else np.stack([st["attention"][b] for st in mine])
+            steps["guidance"] = [st["guidance"][b] if st["guidance"] is not None else [] for st in mine]
+            steps["reward_parts"] = {k: np.stack([st["reward_parts"][k][b] for st in mine])
+                                     for k in mine[0]["reward_parts"]}
+            self.recorder.record_episode({
+                "epoch": self._epoch + 1, "episode": first + b, "kind": kind, "shape": self.cfg.shape,
+                "success": bool(not env.prey_alive[b].any()), "score": float(score[b]),
+                "steps_taken": int(env.t[b]), "entity_types": self._entity_types, "steps": steps})
 
     def run(self) -> Run:
         cfg = self.cfg
@@ -519,20 +505,19 @@ class Trainer:
                        desc=cfg.run_name(), dynamic_ncols=True)
         try:
             for epoch in range(self.start_epoch, cfg.epochs):
+                self._epoch = epoch
                 t0 = time.perf_counter()
                 step0 = self.global_step
                 self._losses, self._qs = [], []
                 train_rows = []
                 for _ in range(cfg.train_episodes):
                     train_rows += self.train_episode()
-                    self._flush_records(epoch)
                     if bar:
                         bar.update(1)
                         sps = (self.global_step - step0) / max(1e-9, time.perf_counter() - t0)
                         bar.set_postfix(epoch=epoch + 1, ASR=self._last_asr(), steps_s=f"{sps:,.0f}")
                 train_time = time.perf_counter() - t0
                 test_rows = self.test_episodes()
-                self._flush_records(epoch)
                 if bar:
                     bar.update(cfg.test_episodes)
                 row = self._epoch_row(epoch, train_rows, test_rows, self.global_step - step0, train_time)

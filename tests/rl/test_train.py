@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.conftest import ONTOLOGIES
@@ -162,3 +163,36 @@ def test_ontology_without_actions_is_refused(tmp_path):
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
     assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_each_episode_is_handed_to_the_recorder_the_step_it_ends(tmp_path):
+    """Test grids end at different steps; each is recorded at once, not when the batch ends
+    (a kill in between would lose it), with the episode number of its grid."""
+    from rl.config import TrainConfig
+    from rl.train import Trainer
+
+    cfg = TrainConfig(name="order", runs_dir=str(tmp_path), grid_size=5, epochs=1, episodes_per_epoch=12,
+                      train_episodes=2, max_steps=40, prey_mode="F", record=False, progress=False,
+                      tensorboard=False, replay_size=2000, batch_size=16, learning_starts=16, test_epsilon=0.3)
+    tr = Trainer(cfg, log=lambda *a: None)
+
+    class Collect:            # the recorder's interface; what it writes is tested in tests/kbs
+        def __init__(self):
+            self.calls = []
+
+        def record_episode(self, ep):
+            self.calls.append((int(tr.test_env.t.max()), ep))
+
+    from rl.policies import greedy_chase
+
+    # the scripted chase captures at varied steps (an untrained network rarely captures at all)
+    tr.agent.act = lambda obs, mask, eps, rng: (greedy_chase(tr.test_env, rng), np.zeros(mask.shape, np.float32), None)
+    tr.recorder = rec = Collect()
+    rows = tr.test_episodes()
+    got = {ep["episode"]: (t, ep) for t, ep in rec.calls}
+    assert sorted(got) == list(range(1, 11))
+    for b, row in enumerate(rows):
+        t, ep = got[b + 1]
+        assert ep["steps_taken"] == row["steps"] == len(ep["steps"]["t"]) and ep["success"] == row["success"]
+        assert t == row["steps"]          # handed over in the step it ended, not at the batch's end
+    assert len({r["steps"] for r in rows}) > 1
