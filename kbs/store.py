@@ -34,12 +34,13 @@ selected runs (exact, at the cost of copying them: about 1 s per million quads).
 ``merge=True`` to always do that.
 
 Cost (benchmarks/bench_store.py, bench_train.py; this project's 2-core machine): a decision is
-~20 quads (see `kbs.record`), so a full paper-preset run (500 episodes, ~150k decisions) is ~3M
-quads. Formatting costs ~2 us a quad; Oxigraph's bulk loader commits ~130-240k quads/s (RocksDB
-writes six indexes per quad; a transaction is ~3x slower) and the store takes ~260 B a quad on
-disk. `kbs train` therefore never formats or commits in its training loop: it writes each
-episode to the run's journal and a recorder process on the other core does the rest
-(`kbs.record.RecorderProcess`); a run waits at its end only for the last episodes.
+~13 quads (see `kbs.record`), so a full paper-preset run (500 episodes, ~150k decisions) is ~2M
+quads. Formatting costs under 1 us a quad; Oxigraph's bulk loader commits ~170k quads per CPU
+second into a named graph (RocksDB writes six indexes per quad; a transaction is ~3x slower),
+and the store takes ~280 B a quad on disk. `kbs train` therefore never formats or commits in
+its training loop: it writes each finished episode to the run's journal and a recorder process
+at low priority on the other core does the rest (`kbs.record.RecorderProcess`); a run waits at
+its end only for the episodes of its last moments.
 
 Durability of the embedded store: see `kbs.record`. The journal in ``runs/NAME/journal/``
 holds episodes handed to the recorder but not yet committed (`kbs.journal`), and opening the
