@@ -3,9 +3,10 @@
 Two kinds of store, one API (`RunStore`):
 
 - embedded (the default, no server): each run has its own on-disk Oxigraph store (pyoxigraph,
-  RocksDB) at ``runs/NAME/store/``, holding the run as the named graph
-  ``https://w3id.org/kbs/run/NAME`` (the run's IRI). `RunsDirectory` is the union of the runs
-  of a ``runs/`` directory, each run a named graph.
+  RocksDB) at ``runs/NAME/store/``; to SPARQL the run is the named graph
+  ``https://w3id.org/kbs/run/NAME`` (the run's IRI), though the store keeps it as its default
+  graph, which halves the indexes written (`LocalRunStore`). `RunsDirectory` is the union of the
+  runs of a ``runs/`` directory, each run a named graph.
 - external: ``open_store("http://host:port")`` talks to a SPARQL 1.1 endpoint — queries with
   the SPARQL 1.1 Protocol (``URL/query``), changes with SPARQL 1.1 Update (``URL/update``), each
   episode posted to the run's graph with the Graph Store Protocol (``URL/store?graph=G``):
@@ -437,13 +438,28 @@ class RunStore:
         self.close()
 
 
-def _delete_episode_update(run: str, episode: int) -> str:
+def _delete_episode_update(run: str, episode: int, in_graph: bool = True) -> str:
+    """Delete what a recording of this episode left: the episode, its steps, their decisions and
+    captures, and the decisions' attended entities (shared individuals stay: other episodes use them).
+    `in_graph=False`: the run is the store's default graph (an embedded run store)."""
     g = run_iri(run)
     e = f"{g}/e{int(episode)}"
-    return (f"DELETE {{ GRAPH <{g}> {{ ?s ?p ?o }} }} WHERE {{ GRAPH <{g}> {{ "
-            f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
+    body = (f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
             f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
-            f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:option|run:observes ?s . ?s ?p ?o }} }} }}")
+            f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }}")
+    if not in_graph:
+        return f"DELETE {{ ?s ?p ?o }} WHERE {{ {body} }}"
+    return f"DELETE {{ GRAPH <{g}> {{ ?s ?p ?o }} }} WHERE {{ GRAPH <{g}> {{ {body} }} }}"
+
+
+_NOT_KEYWORDS = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\''
+                           r'|<[^<>"{}|^`\\\s]*>|#[^\n]*')
+_GRAPH_WORDS = re.compile(r"\b(GRAPH|FROM|USING|WITH)\b", re.I)
+
+
+def mentions_graphs(sparql: str) -> bool:
+    """Whether a query or update names graphs (GRAPH, FROM, USING, WITH), outside strings, IRIs and comments."""
+    return bool(_GRAPH_WORDS.search(_NOT_KEYWORDS.sub(" ", sparql)))
 
 
 def _fmt(format: str):
@@ -458,7 +474,17 @@ def _fmt(format: str):
 
 
 class LocalRunStore(RunStore):
-    """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/journal/``."""
+    """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/journal/``.
+
+    The store holds one run, as its default graph: Oxigraph keeps three indexes for default-graph
+    triples and six for named-graph quads, so this halves what recording writes (bulk loads take
+    ~37% less CPU). To SPARQL the run is still the named graph ``<https://w3id.org/kbs/run/NAME>``:
+    a query or update that names graphs (GRAPH, FROM, USING, WITH) is evaluated over an in-memory
+    view holding the run in that named graph (exact; it costs a copy of the run, ~1 s per million
+    triples, and an update through it rewrites the store); any other reads the store directly.
+    Exports carry the named graph. Stores written before this layout (the run in its named graph)
+    are read as they are.
+    """
 
     def __init__(self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None,
                  recover: bool = True):
@@ -470,6 +496,7 @@ class LocalRunStore(RunStore):
         self.read_only = read_only
         self.graph = ox.NamedNode(run_iri(self.name))
         self._lock = threading.Lock()
+        self._view_store = None
         try:
             if read_only:
                 if not self.path.is_dir():
@@ -483,6 +510,13 @@ class LocalRunStore(RunStore):
                 raise StoreError(f"the run store {self.path} is open for writing by another process "
                                  f"(a run still recording?): {e}") from None
             raise StoreError(f"cannot open the run store {self.path}: {e}") from None
+        # the layout: the run in the default graph, or (stores of older kbs versions) in its named graph
+        self.legacy = self._st.contains_named_graph(self.graph)
+        self._target = self.graph if self.legacy else ox.DefaultGraph()
+        if not self.legacy and name is None:   # the run's own name, even in a renamed or copied directory
+            for sol in self._st.query(f"SELECT ?n {{ ?r a <{RUN}Run> ; <{RUN}runName> ?n }} LIMIT 1"):
+                self.name = check_run_name(sol[0].value)
+                self.graph = ox.NamedNode(run_iri(self.name))
         if not read_only and recover:
             self.recover()
 
@@ -533,13 +567,64 @@ class LocalRunStore(RunStore):
         self._check(run)
         if self.read_only:
             raise ReadOnlyError(f"{self.path} is open read-only")
-        self._st.load(ntriples, format=ox.RdfFormat.N_TRIPLES, to_graph=self.graph, lenient=True)
+        self._view_store = None
+        self._st.load(ntriples, format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True)
 
     def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
         self._check(run)
         if replace:
-            self.update(_delete_episode_update(run, episode))
+            self.update(_delete_episode_update(run, episode, in_graph=self.legacy))
         self.add_run_quads(run, ntriples)
+
+    def has_run(self, run: str) -> bool:
+        self._check(run)
+        return bool(self.query(f"ASK {{ <{run_iri(run)}> a run:Run }}").boolean)
+
+    def episode_numbers(self, run: str) -> list[int]:
+        self._check(run)
+        r = self.query(f"SELECT ?n {{ ?e run:inRun <{run_iri(run)}> ; run:episodeNumber ?n }}")
+        return sorted(int(v[0]) for v in r.values())
+
+    def set_run_end(self, run: str, ntriples: bytes) -> None:
+        self._check(run)
+        self.update(f"DELETE WHERE {{ <{run_iri(run)}> prov:endedAtTime ?t }}")
+        self.add_run_quads(run, ntriples)
+
+    # --- the named-graph view (queries and updates that name graphs)
+    def load_into(self, mem) -> None:
+        """Add this run to another pyoxigraph store, as its named graph (and any other named graphs)."""
+        import pyoxigraph as ox
+
+        if self.legacy:
+            mem.load(self._st.dump(format=ox.RdfFormat.N_QUADS), format=ox.RdfFormat.N_QUADS)
+            return
+        mem.load(self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=ox.DefaultGraph()),
+                 format=ox.RdfFormat.N_TRIPLES, to_graph=self.graph)
+        for g in self._st.named_graphs():
+            mem.load(self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g), format=ox.RdfFormat.N_TRIPLES,
+                     to_graph=g)
+
+    def _view(self):
+        import pyoxigraph as ox
+
+        if self._view_store is None:
+            mem = ox.Store()
+            self.load_into(mem)
+            self._view_store = mem
+        return self._view_store
+
+    def _write_back(self, view) -> None:
+        """Make the store hold what the view holds (after an update through the view)."""
+        import pyoxigraph as ox
+
+        self._st.clear()
+        self._st.bulk_load(view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=self.graph),
+                           format=ox.RdfFormat.N_TRIPLES, to_graph=ox.DefaultGraph())
+        for g in view.named_graphs():
+            if g != self.graph:
+                self._st.bulk_load(view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g),
+                                   format=ox.RdfFormat.N_TRIPLES, to_graph=g)
+        self._st.flush()
 
     def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
         if bulk:
@@ -564,9 +649,10 @@ class LocalRunStore(RunStore):
             raise ReadOnlyError(f"{self.path} is open read-only")
         for n, _, replace in episodes:
             if replace:
-                self.update(_delete_episode_update(run, n))
+                self.update(_delete_episode_update(run, n, in_graph=self.legacy))
+        self._view_store = None
         self._st.bulk_load(b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES,
-                           to_graph=self.graph, lenient=True)
+                           to_graph=self._target, lenient=True)
 
     def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
         for r in runs or ():
@@ -577,15 +663,28 @@ class LocalRunStore(RunStore):
                                 "or `kbs query --allow-update`)")
 
         def run():
-            return _materialize(self._st.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
+            if self.legacy:
+                return _materialize(self._st.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
+            if mentions_graphs(sparql):
+                return _materialize(self._view().query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
+            return _materialize(self._st.query(sparql, prefixes=PREFIXES))
 
         return _with_deadline(run, timeout, "the query")
 
     def update(self, sparql: str, timeout: float | None = None) -> None:
         if self.read_only:
             raise ReadOnlyError(f"{self.path} is open read-only")
+        def run():
+            if not self.legacy and mentions_graphs(sparql):
+                view = self._view()
+                view.update(sparql, prefixes=PREFIXES)
+                self._write_back(view)
+            else:
+                self._view_store = None
+                self._st.update(sparql, prefixes=PREFIXES)
+
         try:
-            _with_deadline(lambda: self._st.update(sparql, prefixes=PREFIXES), timeout, "the update")
+            _with_deadline(run, timeout, "the update")
         except SyntaxError as e:
             raise syntax_error(e, sparql) from None
 
@@ -598,16 +697,18 @@ class LocalRunStore(RunStore):
 
         path = Path(path)
         fmt = _fmt(format)
+        src = self._st if self.legacy else self._view()     # quads in the run's named graph
         if fmt == ox.RdfFormat.TRIG:
-            self._st.dump(str(path), format=fmt, prefixes=PREFIXES)
+            src.dump(str(path), format=fmt, prefixes=PREFIXES)
         else:
-            self._st.dump(str(path), format=fmt)
+            src.dump(str(path), format=fmt)
         return path
 
     def dump_bytes(self) -> bytes:
+        """The run as N-Quads, in its named graph."""
         import pyoxigraph as ox
 
-        return self._st.dump(format=ox.RdfFormat.N_QUADS)
+        return (self._st if self.legacy else self._view()).dump(format=ox.RdfFormat.N_QUADS)
 
     def flush(self):
         if not self.read_only:
@@ -681,7 +782,7 @@ class RunsDirectory(RunStore):
             def merged():
                 mem = ox.Store()
                 for n in names:
-                    mem.load(self.store_of(n).dump_bytes(), format=ox.RdfFormat.N_QUADS)
+                    self.store_of(n).load_into(mem)
                 return _materialize(mem.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
 
             res = _with_deadline(merged, left(), "the query")
@@ -881,8 +982,9 @@ def export(run: str | os.PathLike | RunStore, path: str | os.PathLike, format: s
 
 
 def rdflib_dataset(run_dir: str | os.PathLike):
-    """The run's store through rdflib's API (oxrdflib): an ``rdflib.Dataset`` on the same files.
-    Close the pyoxigraph handle first: RocksDB allows one writer."""
+    """The run's store through rdflib's API (oxrdflib): an ``rdflib.Dataset`` on the same files,
+    the run being its default graph (see `LocalRunStore`). Close the pyoxigraph handle first:
+    RocksDB allows one writer."""
     import rdflib
 
     ds = rdflib.Dataset(store="Oxigraph")

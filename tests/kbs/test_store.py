@@ -25,25 +25,24 @@ def n_decisions(eps):
 
 
 def test_rdflib_reads_the_embedded_store(fixture_run, tmp_path):  # noqa: F811
+    """Through rdflib (oxrdflib) the run is the store's default graph; through kbs.store it is the
+    run's named graph as well (GRAPH queries, exports)."""
     runs_dir, eps = fixture_run
     copy = tmp_path / "copy"
     shutil.copytree(runs_dir / FIXTURE_RUN, copy)   # its own RocksDB: the session's handles stay open
     ds = rdflib_dataset(copy)
     try:
-        rows = list(ds.query("PREFIX run: <https://w3id.org/kbs/run#> " + COUNT_DECISIONS))
+        rows = list(ds.query("PREFIX run: <https://w3id.org/kbs/run#> SELECT (COUNT(*) AS ?n) { ?d a run:Decision }"))
         assert int(rows[0][0]) == n_decisions(eps)
-        assert {str(c.identifier) for c in ds.graphs()} >= {run_iri(FIXTURE_RUN)}
+        q = "PREFIX run: <https://w3id.org/kbs/run#> SELECT ?n WHERE { ?e run:episodeNumber ?n } ORDER BY ?n"
+        assert [int(r[0]) for r in ds.query(q)] == [e["episode"] for e in eps]
     finally:
         ds.close()
-    import rdflib
-
-    g = rdflib.Graph(store="Oxigraph", identifier=run_iri(FIXTURE_RUN))   # the run's named graph, as a Graph
-    g.open(str(copy / "store"))
-    try:
-        q = "PREFIX run: <https://w3id.org/kbs/run#> SELECT ?n WHERE { ?e run:episodeNumber ?n } ORDER BY ?n"
-        assert [int(r[0]) for r in g.query(q)] == [e["episode"] for e in eps]
-    finally:
-        g.close()
+    st = LocalRunStore(copy, read_only=True)
+    assert st.query(COUNT_DECISIONS).values() == [(n_decisions(eps),)]
+    (g,), = st.query("SELECT DISTINCT ?g { GRAPH ?g { ?d a run:Decision } }").values()
+    assert g == run_iri(FIXTURE_RUN) and not st.legacy
+    st.close()
 
 
 @pytest.mark.parametrize("fmt", ["nquads", "trig"])
@@ -238,3 +237,50 @@ def test_kbs_train_records_into_the_endpoint(endpoint, tmp_path):
                           runs=["to-endpoint"]).values())
     assert steps == {i: e["steps"] for i, e in enumerate(finished, 1)}
     assert not pending(tmp_path / "to-endpoint") and not (tmp_path / "to-endpoint" / "store").exists()
+
+
+def test_one_run_store_layout_graph_queries_updates_and_legacy_stores(kb, tmp_path):
+    """The run is the store's default graph, and its named graph to SPARQL: GRAPH queries and
+    updates go through the named-graph view, and an update through it lands in the store. A store
+    of the older layout (the run in its named graph) reads the same."""
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=2, seed=8)
+    st = open_store(tmp_path / "lay")
+    rec = RunRecorder(st, "lay", kb.rules, {}, [], "", background=False)
+    for e in eps:
+        rec.record_episode(e)
+    rec.close()
+    g = run_iri("lay")
+    raw = st.store
+    assert not st.legacy and len(raw) > 0 and not list(raw.named_graphs())      # everything in the default graph
+    del raw                                                                       # (it holds the store's lock)
+    plain = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values()
+    assert st.query(COUNT_DECISIONS).values() == plain == [(n_decisions(eps),)]
+    assert st.query(f"ASK {{ GRAPH <{g}> {{ <{g}> a run:Run }} }}").boolean
+    assert not st.query("ASK { GRAPH <urn:other> { ?s ?p ?o } }").boolean
+    st.update(f'INSERT DATA {{ GRAPH <{g}> {{ <urn:x> rdfs:label "in the run" }} }} ;'
+              f'INSERT DATA {{ GRAPH <urn:notes> {{ <urn:y> rdfs:label "elsewhere" }} }}')
+    st.update(f"DELETE WHERE {{ GRAPH <{g}> {{ <{g}/e1> run:score ?s }} }}")
+    st.close()
+    st = open_store(tmp_path / "lay")
+    assert st.query('ASK { <urn:x> rdfs:label "in the run" }').boolean                  # in the default graph
+    assert st.query(f'ASK {{ GRAPH <urn:notes> {{ <urn:y> rdfs:label "elsewhere" }} }}').boolean
+    assert not st.query(f"ASK {{ <{g}/e1> run:score ?s }}").boolean
+    assert st.query(f"ASK {{ <{g}/e2> run:score ?s }}").boolean
+    assert st.query(COUNT_DECISIONS).values() == plain
+    path = export(st, tmp_path / "lay.nq", "nquads", name="lay")
+    mem = ox.Store()
+    mem.load(path=str(path), format=ox.RdfFormat.N_QUADS)
+    assert {q.graph_name.value for q in mem} == {g, "urn:notes"}
+    st.close()
+    # the older layout: the same triples in the run's named graph
+    old = tmp_path / "old" / "store"
+    old.mkdir(parents=True)
+    legacy = ox.Store(str(old))
+    legacy.load(path=str(path), format=ox.RdfFormat.N_QUADS)
+    legacy.flush()
+    del legacy
+    st = LocalRunStore(tmp_path / "old", read_only=True, name="lay")
+    assert st.legacy
+    assert st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values() == plain
+    assert st.query(COUNT_DECISIONS).values() == plain and st.episode_numbers("lay") == [1, 2]
+    st.close()
