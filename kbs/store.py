@@ -453,12 +453,14 @@ def _delete_episode_update(run: str, episode: int, in_graph: bool = True) -> str
 
 
 _NOT_KEYWORDS = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\''
-                           r'|<[^<>"{}|^`\\\s]*>|#[^\n]*')
+                           r'|<[^<>"{}|^`\\\s]*>|#[^\n]*'
+                           r'|[?$]\w+|[A-Za-z_][\w.-]*:[\w.:%-]*|:[\w.:%-]+')   # and variables, prefixed names
 _GRAPH_WORDS = re.compile(r"\b(GRAPH|FROM|USING|WITH)\b", re.I)
 
 
 def mentions_graphs(sparql: str) -> bool:
-    """Whether a query or update names graphs (GRAPH, FROM, USING, WITH), outside strings, IRIs and comments."""
+    """Whether a query or update names graphs (the keywords GRAPH, FROM, USING or WITH; not inside
+    strings, IRIs, comments, variable names such as ?from, or prefixed names such as ex:graph)."""
     return bool(_GRAPH_WORDS.search(_NOT_KEYWORDS.sub(" ", sparql)))
 
 

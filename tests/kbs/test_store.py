@@ -284,3 +284,17 @@ def test_one_run_store_layout_graph_queries_updates_and_legacy_stores(kb, tmp_pa
     assert st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values() == plain
     assert st.query(COUNT_DECISIONS).values() == plain and st.episode_numbers("lay") == [1, 2]
     st.close()
+
+
+def test_which_queries_name_graphs():
+    """Only queries that name graphs take the (slower) named-graph view; every example query reads the store directly."""
+    from kbs.store import mentions_graphs
+    from tests.kbs.test_query import QUERIES
+
+    assert not any(mentions_graphs(f.read_text()) for f in QUERIES.glob("*.rq"))
+    for q in ("SELECT * FROM <a> { ?s ?p ?o }", "SELECT * { GRAPH ?g { ?s ?p ?o } }", "select * { graph <x> {?s ?p ?o}}",
+              "WITH <g> DELETE { ?s ?p ?o } WHERE { ?s ?p ?o }", "DELETE { ?s ?p ?o } USING <g> WHERE { ?s ?p ?o }"):
+        assert mentions_graphs(q), q
+    for q in ("SELECT ?from { ?s ex:graph ?from }", 'SELECT * { ?s rdfs:label "GRAPH" } # GRAPH',
+              "DELETE WHERE { ?s :from ?o }", "SELECT * { <urn:graph> ?p $with }"):
+        assert not mentions_graphs(q), q
