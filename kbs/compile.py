@@ -27,7 +27,7 @@ from .rules import (
 COMPILER_VERSION = "1"
 
 REWARD_EVENTS = {"StepEvent": "step", "CaptureEvent": "capture", "ConflictEvent": "conflict",
-                 "DistanceEvent": "distance"}
+                 "DistanceEvent": "distance", "BlockingCellDistanceEvent": "blocking_distance"}
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
 

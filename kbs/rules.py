@@ -60,7 +60,9 @@ class RewardComponent:
     value: float     #: reward per occurrence
     event: str       #: "step" (each predator each step), "capture" (each predator per prey
                      #: captured), "conflict" (a predator whose move a conflict cancelled),
-                     #: "distance" (each predator each step, per move to the nearest live prey, >= 1)
+                     #: "distance" (each predator each step, per move to the nearest live prey, >= 1),
+                     #: "blocking_distance" (each predator each step, per move to the nearest on-grid neighbour
+                     #: cell of a live prey that no other predator holds; 0 on one)
 
 
 @dataclass(frozen=True)

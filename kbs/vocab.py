@@ -71,11 +71,12 @@ ST = ClosedNamespace(
     ],
 )
 
-# pursuit.owl: 39 terms
+# pursuit.owl: 40 terms
 PU = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/pursuit#"),
     terms=[
         "AllContendersStay",
+        "BlockingCellDistanceEvent",
         "BoundaryBlockedOption",
         "CaptureBlockingCell",
         "CaptureEvent",

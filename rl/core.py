@@ -39,6 +39,22 @@ Observation (float32, one vector per predator, ``obs_dim = 2 + 3*Q + 2*(P-1)``):
                                                        (col_j - own_col)/(W-1) ]
 
 A captured prey's entries are (0, 0, 0). A grid one cell high or wide divides by 1 instead of 0.
+
+With ``prey_neighbours=True`` each predator also sees, appended after those fields, for each prey q
+(``obs_dim = 2 + 3*Q + 2*(P-1) + (K+2)*Q``, K = ``len(rules.neighbour_offsets)``)::
+
+      for each neighbour k of prey q (rules.neighbour_offsets order):  1 if the cell already blocks
+                                                       the capture (rules.capture_blocking: off the grid,
+                                                       holds a predator, ...) else 0
+      (row - own_row)/(H-1), (col - own_col)/(W-1) of the nearest neighbour cell of prey q that this
+                                                       predator could still fill (on the grid, held by no
+                                                       other predator; move distance on the empty grid,
+                                                       first in neighbour order on ties; (0, 0) when it is
+                                                       on one; the prey's own offset when none is left)
+
+so a predator sees which of the cells a capture needs are still free and where the nearest one is
+(the reward ``blocking_distance`` event measures the distance to that same cell). A captured prey's
+entries are all 0.
 ``PursuitCore.obs_layout`` lists the fields as ``(label, index)`` pairs.
 
 Auto-reset (``auto_reset=True``, for training) follows Gymnasium's vector-env "same-step"
@@ -72,7 +88,7 @@ from kbs.rules import (
 from ._rules import grid_shape, resolve_rules
 
 _DEFAULT = object()
-_EVENTS = ("step", "capture", "conflict", "distance")
+_EVENTS = ("step", "capture", "conflict", "distance", "blocking_distance")
 _OPTION_KEYS = ("predators", "prey")
 
 
@@ -93,7 +109,7 @@ class PursuitCore:
 
     def __init__(self, rules: Rules | None = None, grid_size=10, n_predators: int = 3, n_prey: int = 1,
                  prey_mode: str = "R", batch_size: int = 1, max_steps=_DEFAULT, auto_reset: bool = False,
-                 seed: int | None = None):
+                 seed: int | None = None, prey_neighbours: bool = False):
         self.rules = rules = resolve_rules(rules)
         self.shape = (H, W) = grid_shape(grid_size)
         self.H, self.W = H, W
@@ -124,8 +140,10 @@ class PursuitCore:
                 raise ValueError(f"reward component {comp.name!r} has unknown event {comp.event!r}; "
                                  f"known events: {_EVENTS}")
         self._build_tables()
-        self._dist_table = _move_distances(rules, H, W) if any(c.event == "distance" for c in rules.rewards) else None
-        self.obs_dim = 2 + 3 * Q + 2 * (P - 1)
+        self.prey_neighbours = bool(prey_neighbours)
+        self._dist_table = _move_distances(rules, H, W) if self.prey_neighbours or any(
+            c.event in ("distance", "blocking_distance") for c in rules.rewards) else None
+        self.obs_dim = 2 + 3 * Q + 2 * (P - 1) + ((self.K + 2) * Q if self.prey_neighbours else 0)
         self.obs_layout = self._make_obs_layout()
         self._build_obs_map()
         self.rng = np.random.default_rng(seed)
@@ -207,7 +225,7 @@ class PursuitCore:
         """(low, high) float32 of one predator's observation: own cell and alive in [0, 1], offsets in [-1, 1]."""
         low = np.full(self.obs_dim, -1.0, dtype=np.float32)
         for name, i in self.obs_layout:
-            if name.startswith("self.") or name.endswith(".alive"):
+            if name.startswith("self.") or name.endswith(".alive") or ".nb" in name:
                 low[i] = 0.0
         return low, np.ones(self.obs_dim, dtype=np.float32)
 
@@ -220,6 +238,11 @@ class PursuitCore:
         for k in range(self.P - 1):
             layout += [(f"other[{k}].drow", i), (f"other[{k}].dcol", i + 1)]
             i += 2
+        if self.prey_neighbours:
+            for q in range(self.Q):
+                layout += [(f"prey[{q}].nb{k}", i + k) for k in range(self.K)]
+                layout += [(f"prey[{q}].free_drow", i + self.K), (f"prey[{q}].free_dcol", i + self.K + 1)]
+                i += self.K + 2
         return tuple(layout)
 
     # ------------------------------------------------------------------ state views
@@ -299,7 +322,7 @@ class PursuitCore:
         """The observation is linear in the normalized positions: obs = X @ M (see _observe)."""
         P, Q, D = self.P, self.Q, self.obs_dim
         F = 2 * P + 3 * Q          # X = [pred (r, c) x P, prey (r, c) x Q, alive x Q]
-        M = np.zeros((F, P, D), dtype=np.float32)
+        M = np.zeros((F, P, D), dtype=np.float32)      # the prey-neighbour columns (if any) stay 0 here
         for p in range(P):
             for a in range(2):
                 M[2 * p + a, p, a] = 1.0
@@ -312,6 +335,7 @@ class PursuitCore:
             for q in range(Q):
                 M[2 * P + 2 * Q + q, p, 2 + 3 * q + 2] = 1.0
         self._obs_map = M.reshape(F, P * D)
+        self._nb_col0 = 2 + 3 * Q + 2 * (P - 1)
         # which observation entries are a prey's offsets, per prey (zeroed once the prey is captured)
         self._prey_delta_mask = []
         for q in range(Q):
@@ -330,7 +354,55 @@ class PursuitCore:
                 dead = ~alive[:, q]
                 if dead.any():
                     out[dead[:, None, None] & self._prey_delta_mask[q]] = 0.0
+        if self.prey_neighbours and self.Q:
+            out[:, :, self._nb_col0:] = self._prey_neighbour_fields(pred, prey, alive)
         return out
+
+    def _prey_blocked(self, pred, prey, alive):
+        """(n, Q, K) float32: neighbour k of prey q already blocks its capture (``rules.capture_blocking``:
+        off the grid, holds a predator, ...); 0 for a captured prey."""
+        nb = self._nb[prey]                                                    # (n, Q, K)
+        blocked = np.zeros(nb.shape, dtype=bool)
+        holds_pred = holds_prey = None
+        for name in self._cap_block:
+            if name == CELL_OFF_GRID:
+                blocked |= nb == self.OFF
+                continue
+            if holds_pred is None:
+                holds_pred = (nb[..., None] == pred[:, None, None, :]).any(-1)
+                live = np.where(alive, prey, -1)
+                holds_prey = (nb[..., None] == live[:, None, None, :]).any(-1)
+            if name == CELL_CONFLICT:
+                blocked |= holds_pred
+            elif name == CELL_PREY:
+                blocked |= holds_prey
+            elif name == CELL_OCCUPIED:
+                blocked |= holds_pred | holds_prey
+        blocked &= alive[:, :, None]
+        return blocked.astype(np.float32)
+
+    def _prey_neighbour_fields(self, pred, prey, alive):
+        """(n, P, Q * (K + 2)) float32: per prey, its K neighbour cells' blocked flags, then the (row, col) offset
+        from the predator to the nearest of them it could still fill (on the grid, held by no other predator;
+        (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
+        n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
+        blocked = self._prey_blocked(pred, prey, alive)                      # (n, Q, K)
+        d, nr, nc = self._free_cells(pred, prey, alive)                      # (n, P, Q, K)
+        k = d.argmin(-1)                                                     # (n, P, Q)
+        has = np.isfinite(np.take_along_axis(d, k[..., None], -1)[..., 0])
+        qr, qc = np.divmod(prey, self.W)
+        tr = np.where(has, np.take_along_axis(np.broadcast_to(nr[:, None], d.shape), k[..., None], -1)[..., 0],
+                      qr[:, None, :])
+        tc = np.where(has, np.take_along_axis(np.broadcast_to(nc[:, None], d.shape), k[..., None], -1)[..., 0],
+                      qc[:, None, :])
+        pr, pc = np.divmod(pred, self.W)
+        sr, sc = max(self.H - 1, 1), max(self.W - 1, 1)
+        out = np.empty((n, P, Q, K + 2), dtype=np.float32)
+        out[..., :K] = blocked[:, None]
+        out[..., K] = (tr - pr[:, :, None]) / sr
+        out[..., K + 1] = (tc - pc[:, :, None]) / sc
+        out[..., K:] *= alive[:, None, :, None]
+        return out.reshape(n, P, Q * (K + 2))
 
     def observe(self) -> np.ndarray:
         """(B, P, obs_dim) float32 observations of the current state."""
@@ -572,6 +644,8 @@ class PursuitCore:
                     counts[event] = captured.sum(1, dtype=np.float32)[:, None]
                 elif event == "distance":
                     counts[event] = self._distance_counts(active if any_done else None)
+                elif event == "blocking_distance":
+                    counts[event] = self._blocking_distance_counts(active if any_done else None)
                 else:  # conflict
                     counts[event] = conflict
             cnt = counts[event]
@@ -624,6 +698,41 @@ class PursuitCore:
         d = self._dist_table[qr[:, None, :] - pr[:, :, None] + H - 1, qc[:, None, :] - pc[:, :, None] + W - 1]
         d = np.where(self.prey_alive[:, None, :], d, np.inf).min(-1) if self.Q else np.full(self._pred.shape, np.inf)
         cnt = np.where(np.isfinite(d), np.maximum(d, 1.0), 0.0).astype(np.float32)
+        if active is not None:
+            cnt *= active[:, None]
+        return cnt
+
+    def _free_cells(self, pred, prey, alive):
+        """Moves from each predator to each neighbour cell of each prey that it could still fill.
+
+        Returns (d, nr, nc): d (n, P, Q, K) float, the move distance on the empty grid from predator p to
+        neighbour k of prey q, inf where that cell is off the grid or held by another predator, or the prey is
+        captured; nr, nc (n, Q, K) the neighbour cells' rows and columns (the prey's own where off the grid).
+        """
+        H, W, P = self.H, self.W, self.P
+        pr, pc = np.divmod(pred, W)                                          # (n, P)
+        nb = self._nb[prey]                                                  # (n, Q, K)
+        off = nb == self.OFF
+        nr, nc = np.divmod(np.where(off, prey[:, :, None], nb), W)
+        d = self._dist_table[nr[:, None] - pr[:, :, None, None] + H - 1,
+                             nc[:, None] - pc[:, :, None, None] + W - 1]    # (n, P, Q, K)
+        held = nb[:, None, :, :, None] == pred[:, None, None, None, :]      # (n, 1, Q, K, P): predator j there
+        held = held & ~np.eye(P, dtype=bool)[None, :, None, None, :]          # (n, P, Q, K, P): j != p
+        ok = ~off[:, None] & ~held.any(-1) & alive[:, None, :, None]
+        return np.where(ok, d, np.inf), nr, nc
+
+    def _blocking_distance_counts(self, active):
+        """(B, P) float32: moves from each predator to the nearest in-grid neighbour cell of a live prey that no
+        other predator holds (0 on such a cell; the distance to the prey, at least 1, if every such cell of every
+        live prey is held by others; 0 when no prey is left)."""
+        if self.Q:
+            d = self._free_cells(self._pred, self._prey, self.prey_alive)[0].min((-1, -2))
+        else:
+            d = np.full(self._pred.shape, np.inf)
+        fallback = ~np.isfinite(d)
+        if fallback.any():
+            d = np.where(fallback, self._distance_counts(None), d)
+        cnt = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
         if active is not None:
             cnt *= active[:, None]
         return cnt

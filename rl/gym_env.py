@@ -35,10 +35,11 @@ class PursuitGymEnv(gym.Env):
 
     def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
                  max_steps=_DEFAULT, teammates="greedy", render_mode: str | None = None, rules=None,
-                 cell_size: int = 24):
+                 cell_size: int = 24, prey_neighbours: bool = False):
         _render.check_render_mode(render_mode)
         self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
-                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps)
+                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps,
+                                prey_neighbours=prey_neighbours)
         self.rules = self.core.rules
         self.render_mode = render_mode
         self.cell_size = int(cell_size)

@@ -35,7 +35,11 @@ a random empty neighbouring cell or stays). The episode ends when every prey is 
 
 One float32 vector per predator: its own (row, col) divided by (H-1, W-1); for each prey the
 (row, col) offset from the predator, divided the same way, and 1 if alive (0, 0, 0 once
-captured); for each other predator in index order its (row, col) offset.
+captured); for each other predator in index order its (row, col) offset. With
+``prey_neighbours=True``, then for each prey: one 0/1 flag per neighbour cell (in the order of the
+neighbourhood's offsets) saying whether it already blocks the capture (off the grid, or holds a
+predator), and the (row, col) offset to the nearest of its neighbour cells this predator could still
+fill (on the grid, held by no other predator; (0, 0) on one); (K + 2) more entries per prey.
 ``env.obs_layout`` names every entry.
 
 ### Infos
@@ -49,7 +53,7 @@ illegal and carried out as stay), ``conflict`` (a conflict cancelled the last mo
 
 ```python
 pursuit.parallel_env(grid_size=10, n_predators=3, n_prey=1, prey_mode="R", max_steps=100,
-                     render_mode=None, rules=None, cell_size=24)
+                     render_mode=None, rules=None, cell_size=24, prey_neighbours=False)
 ```
 
 `grid_size`: N for an N x N grid, or (H, W)
@@ -65,6 +69,8 @@ pursuit.parallel_env(grid_size=10, n_predators=3, n_prey=1, prey_mode="R", max_s
 `rules`: compiled rules (`kbs.rules.Rules`); default `kbs.load().rules`
 
 `cell_size`: pixels per cell in `"rgb_array"` images
+
+`prey_neighbours`: add each prey's neighbour-cell fields to the observation (see Observation)
 
 ``reset(seed=..., options={"predators": [(r, c), ...], "prey": [(r, c), ...]})`` places the
 agents exactly (the fixed start of the paper's convergence test).
@@ -91,10 +97,12 @@ class PursuitParallelEnv(ParallelEnv):
                 "render_fps": 5}
 
     def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
-                 max_steps=_DEFAULT, render_mode: str | None = None, rules=None, cell_size: int = 24):
+                 max_steps=_DEFAULT, render_mode: str | None = None, rules=None, cell_size: int = 24,
+                 prey_neighbours: bool = False):
         _render.check_render_mode(render_mode)
         self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
-                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps)
+                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps,
+                                prey_neighbours=prey_neighbours)
         self.rules = self.core.rules
         self.render_mode = render_mode
         self.cell_size = int(cell_size)

@@ -88,8 +88,9 @@ def test_changed_reward_value_changes_the_score(tmp_path, rules):
             _, rew, _, _, infos = env.step({a: stay for a in env.agents})
             total += sum(rew.values())
             assert infos["predator_0"]["reward_parts"]["step_cost"] == r.reward_value("step")
-            # predators 3, 5 and 7 moves from the prey: distance_cost -0.1 per move
-            assert np.isclose(infos["predator_2"]["reward_parts"]["distance_cost"], -0.7)
+            # predators 2, 4 and 6 moves from the nearest free neighbour cell of the prey at (0, 3) ((1, 3),
+            # (0, 4), (0, 2)): distance_cost -0.1 per move
+            assert np.isclose(infos["predator_2"]["reward_parts"]["distance_cost"], -0.6)
         scores.append(total)
-    # 4 steps x 3 predators x step cost, plus 4 x (3 + 5 + 7) x -0.1 distance cost
-    assert np.allclose(scores, [4 * 3 * -1.0 - 6.0, 4 * 3 * -2.5 - 6.0])
+    # 4 steps x 3 predators x step cost, plus 4 x (2 + 4 + 6) x -0.1 distance cost
+    assert np.allclose(scores, [4 * 3 * -1.0 - 4.8, 4 * 3 * -2.5 - 4.8])

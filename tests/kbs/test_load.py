@@ -26,7 +26,7 @@ def test_paper_defaults_compiled_from_ontologies(rules):
     assert set(rules.capture_blocking) == {"OffGridCell", "ConflictCell"}
     assert {r.name: (r.event, r.value) for r in rules.rewards} == {
         "step_cost": ("step", -1.0), "capture_reward": ("capture", 10.0), "conflict_penalty": ("conflict", -1.0),
-        "distance_cost": ("distance", -0.1)}
+        "distance_cost": ("blocking_distance", -0.1)}
 
 
 def test_class_paths(kb):

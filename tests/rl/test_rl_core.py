@@ -239,8 +239,9 @@ def test_two_predators_into_one_cell_both_stay(rules):
         assert info["reward_parts"][name].tolist() == [[value, value, 0.0]]
     step = rules.reward_value("step")
     conf = rules.reward_value("conflict")
-    dist = rules.reward_value("distance")     # per move to the prey at (4, 7): 7, 5 and 11 moves
-    np.testing.assert_allclose(rew, [[step + conf + 7 * dist, step + conf + 5 * dist, step + 11 * dist]], rtol=1e-6)
+    # per move to the nearest free neighbour cell, (3, 7) or (4, 6), of the prey at (4, 7): 6, 4 and 10 moves
+    dist = rules.reward_value("blocking_distance")
+    np.testing.assert_allclose(rew, [[step + conf + 6 * dist, step + conf + 4 * dist, step + 10 * dist]], rtol=1e-6)
     np.testing.assert_allclose(rew, sum(info["reward_parts"].values()), rtol=1e-6)
 
 
@@ -319,6 +320,69 @@ def test_observation_layout_non_square(rules):
     np.testing.assert_allclose(o, [1 / 4, 2 / 7, 1 / 4, 3 / 7, 1, 0, 0, 0, 3 / 4, 5 / 7, -1 / 4, -2 / 7], rtol=1e-6)
     o = obs[0, 2]   # predator_2: others are predator_0 then predator_1
     np.testing.assert_allclose(o, [0, 0, 2 / 4, 5 / 7, 1, 0, 0, 0, 1 / 4, 2 / 7, 1, 1], rtol=1e-6)
+
+
+def test_prey_neighbour_fields_non_square(rules):
+    c = core(rules, (5, 8), P=3, Q=2, prey_neighbours=True)
+    K = len(rules.neighbour_offsets)
+    assert c.obs_dim == 2 + 3 * 2 + 2 * 2 + (K + 2) * 2
+    names = [name for name, _ in c.obs_layout]
+    assert names[12:12 + K + 2] == [f"prey[0].nb{k}" for k in range(K)] + ["prey[0].free_drow", "prey[0].free_dcol"]
+    # prey 0 at (4, 7) (bottom-right corner); its neighbours by offset: (3, 7) holds predator_1, (4, 6) free,
+    # (4, 8) and (5, 7) off the grid; prey 1 is captured
+    obs, _ = c.set_state(predators=[(1, 2), (3, 7), (4, 5)], prey=[(4, 7), (3, 1)], prey_alive=[True, False])
+    offs = [tuple(o) for o in np.asarray(rules.neighbour_offsets).tolist()]
+    expect_blocked = [1.0 if (4 + dr, 7 + dc) == (3, 7) or not (0 <= 4 + dr < 5 and 0 <= 7 + dc < 8) else 0.0
+                      for dr, dc in offs]
+    assert sum(expect_blocked) == K - 1
+    for p in range(3):
+        np.testing.assert_array_equal(obs[0, p, 12:12 + K], expect_blocked)
+        np.testing.assert_array_equal(obs[0, p, 12 + K + 2:], 0.0)            # captured prey 1: all 0
+    # nearest cell each predator could still fill: (4, 6) for predators 0 and 2, its own cell for predator_1
+    np.testing.assert_allclose(obs[0, 0, 12 + K:12 + K + 2], [3 / 4, 4 / 7], rtol=1e-6)
+    np.testing.assert_allclose(obs[0, 1, 12 + K:12 + K + 2], [0, 0])
+    np.testing.assert_allclose(obs[0, 2, 12 + K:12 + K + 2], [0, 1 / 7], rtol=1e-6)
+    low, high = c.observation_bounds()
+    assert ((obs[0] >= low) & (obs[0] <= high)).all()
+    # the fields are those of the state after a step, and the same in a batch with auto-reset's final_obs
+    c2 = core(rules, (5, 8), P=3, Q=1, B=64, prey_neighbours=True, auto_reset=True, seed=1)
+    obs, _ = c2.reset()
+    low2, high2 = c2.observation_bounds()
+    rng = np.random.default_rng(0)
+    captures = 0
+    for _ in range(40):
+        obs, _, term, trunc, info = c2.step(rng.integers(0, c2.A, (64, 3)))
+        fresh = PursuitCore(rules, grid_size=(5, 8), n_prey=1, batch_size=64, prey_neighbours=True)
+        expect, _ = fresh.set_state(c2.predators, c2.prey)
+        np.testing.assert_array_equal(obs, expect)
+        assert ((obs >= low2) & (obs <= high2)).all()
+        if term.any():     # the last observation of a capture: the captured prey's fields are all 0
+            captures += 1
+            np.testing.assert_array_equal(info["final_obs"][term][..., 2 + 3 + 4:], 0.0)
+    assert captures
+    # without the option the observation is the plain one
+    assert core(rules, (5, 8), P=3, Q=2).obs_dim == 2 + 3 * 2 + 2 * 2
+
+
+def test_blocking_distance_reward_counts_moves_to_a_free_neighbour_cell(rules):
+    comp = [r for r in rules.rewards if r.event == "blocking_distance"]
+    assert comp, "the game's distance cost is paid on pu:BlockingCellDistanceEvent"
+    per_move = rules.reward_value("blocking_distance")
+    c = core(rules, (5, 8), P=3, Q=1)
+    # prey at (2, 7) on the right edge: cells to block (1, 7), (3, 7), (2, 6). predator_0 stands on the prey's
+    # cell (one move from any), predator_1 holds (1, 7), predator_2 at (0, 0) is 8 moves from (2, 6)
+    c.set_state(predators=[(2, 7), (1, 7), (0, 0)], prey=[(2, 7)])
+    _, _, term, _, info = c.step(stay_all(c))
+    np.testing.assert_allclose(info["reward_parts"][comp[0].name], [[per_move, 0.0, 8 * per_move]], rtol=1e-6)
+    # predator_2 cannot count the cell predator_1 holds: from (1, 6) it is 1 move to (2, 6), not 0 to (1, 7)
+    c.set_state(predators=[(3, 7), (1, 7), (1, 6)], prey=[(2, 7)])
+    _, _, term, _, info = c.step(stay_all(c))
+    assert not term.any()
+    np.testing.assert_allclose(info["reward_parts"][comp[0].name], [[0.0, 0.0, per_move]], rtol=1e-6)
+    # the capturing step pays nothing: no live prey is left
+    c.set_state(predators=[(3, 7), (1, 7), (2, 5)], prey=[(2, 7)])
+    _, _, term, _, info = c.step([[act(rules, "stay"), act(rules, "stay"), act(rules, "right")]])
+    assert term.all() and (info["reward_parts"][comp[0].name] == 0).all()
 
 
 # ---------------------------------------------------------------- episodes
