@@ -50,6 +50,10 @@ class TrainConfig:
     """Prey mode, a code of the ontology's prey modes: F (fixed) or R (random escape)."""
     max_steps: int = 0
     """Step limit of an episode; 0 takes the ontology's pu:stepLimit (100)."""
+    prey_neighbours: bool = False
+    """Observe, for each prey, which of its neighbour cells already block its capture (off the grid or
+    holding a predator; one 0/1 field per neighbour) and the offset to the nearest one this predator could
+    still fill, so predators see which cells a capture still needs (rl/core.py's observation table)."""
     fixed_start: bool = False
     """Start every episode from one fixed placement (the paper's convergence test) instead of random."""
 
@@ -107,6 +111,8 @@ class TrainConfig:
     """Gradient steps each time training happens."""
     double: bool = False
     """Double DQN targets."""
+    loss: Literal["huber", "mse"] = "huber"
+    """TD loss: Huber (smooth L1, delta 1; DQN's) or squared error (learns large TD errors, e.g. a capture's, faster)."""
     n_step: int = 1
     """n-step returns."""
     share_experience: bool = False
@@ -165,6 +171,9 @@ class TrainConfig:
             problems.append(f"lr must be positive (or 0 for the optimizer's default), got {self.lr}")
         if self.batch_size > self.replay_size:
             problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
+        if self.prey_neighbours and self.network == "attention":
+            problems.append("prey_neighbours is not an entity token of the attention network yet: "
+                            "use network = \"mlp\" with it")
         if self.agent == "joint" and self.network != "mlp":
             problems.append("the joint-policy baseline uses the MLP network (network = \"mlp\")")
         if problems:

@@ -137,7 +137,7 @@ def build_agent(cfg: TrainConfig, core: PursuitCore):
     from .tokens import TokenLayout
 
     common = dict(lr=cfg.lr or None, optimizer=cfg.optimizer, target_update=cfg.target_update, double=cfg.double,
-                  seed=cfg.seed)
+                  loss=cfg.loss, seed=cfg.seed)
     if cfg.agent == "joint":
         return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)
     layout = TokenLayout.from_obs_layout(core.obs_layout) if cfg.network == "attention" else None
@@ -187,7 +187,8 @@ class Trainer:
                      "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4]),
                      "test_act": np.random.default_rng(seeds[5])}
         max_steps = cfg.max_steps or None
-        kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode)
+        kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode,
+                  prey_neighbours=cfg.prey_neighbours)
         if max_steps is not None:
             kw["max_steps"] = max_steps
         self.train_env = PursuitCore(rules, batch_size=cfg.parallel_envs, seed=self.rngs["train_env"], **kw)

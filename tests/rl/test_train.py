@@ -64,7 +64,8 @@ def test_same_seed_same_metrics_bit_for_bit(tmp_path):
 def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     args = ["--seed", "3", "--grid-size", "5", "--epochs", "5", "--episodes-per-epoch", "6", "--train-episodes",
             "3", "--max-steps", "40", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
-            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
+            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50", "--prey-neighbours",
+            "--loss", "mse"]
     full = kbs_train("--name", "full", "--runs-dir", str(tmp_path), *args, cwd=tmp_path)
     assert full.returncode == 0, full.stderr
     proc = subprocess.Popen([sys.executable, "-m", "kbs", "train", "--name", "killed", "--runs-dir", str(tmp_path),
@@ -99,6 +100,10 @@ def test_bad_config_is_refused_before_any_work(tmp_path):
     assert out.returncode == 2 and "prey_mode 'Z'" in out.stderr
     out = kbs_train("--resume", "nothing", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 2 and "no run 'nothing'" in out.stderr
+    out = kbs_train("--prey-neighbours", "--network", "attention", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert out.returncode == 2 and "prey_neighbours" in out.stderr
+    out = kbs_train("--loss", "l1", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert out.returncode == 2 and "loss" in out.stderr
     assert not any(p.is_dir() for p in tmp_path.iterdir())   # no run directory was created
 
 
@@ -114,3 +119,15 @@ def test_ontology_without_actions_is_refused(tmp_path):
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
     assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_strong_preset_observes_prey_neighbours_and_uses_its_loss():
+    from rl.config import load_toml
+    from rl.core import PursuitCore
+    from rl.train import build_agent
+
+    cfg = load_toml("strong")
+    core = PursuitCore(grid_size=cfg.shape, n_predators=cfg.n_predators, prey_neighbours=cfg.prey_neighbours)
+    agent = build_agent(cfg, core)
+    assert cfg.prey_neighbours and agent.obs_dim == core.obs_dim > 2 + 3 + 2 * 2
+    assert agent.loss_name == cfg.loss
