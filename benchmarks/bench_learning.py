@@ -3,8 +3,9 @@
     python benchmarks/bench_learning.py [--seeds 5] [--modes F R] [--presets paper strong] [--workers 2]
 
 Each (preset, mode, seed) is one full `kbs train` run under the paper's protocol (10 epochs x 50
-episodes, episodes 1-10 of each epoch train, 11-50 test greedily); its ASR and steps to capture
-are over all its test episodes. The scripted policies are played on the same task for the same
+episodes, episodes 1-10 of each epoch train, 11-50 test without learning, at the preset's
+test_epsilon: paper greedily, strong at 0.05); its ASR and steps to capture are over all its 400 test
+episodes. The scripted policies are played on the same task for the same
 number of test episodes per seed. Prints mean ± standard deviation over seeds.
 """
 
