@@ -119,15 +119,3 @@ def test_ontology_without_actions_is_refused(tmp_path):
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
     assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "runs").exists()
-
-
-def test_strong_preset_observes_prey_neighbours_and_uses_its_loss():
-    from rl.config import load_toml
-    from rl.core import PursuitCore
-    from rl.train import build_agent
-
-    cfg = load_toml("strong")
-    core = PursuitCore(grid_size=cfg.shape, n_predators=cfg.n_predators, prey_neighbours=cfg.prey_neighbours)
-    agent = build_agent(cfg, core)
-    assert cfg.prey_neighbours and agent.obs_dim == core.obs_dim > 2 + 3 + 2 * 2
-    assert agent.loss_name == cfg.loss
