@@ -5,8 +5,8 @@
 Measured in one process, one thread, in this order:
 1. `kbs train --config examples/paper.toml` (10 x 50 episodes, 3 predators) without recording;
 2. the same run recording every episode to its RDF store (the default);
-3. Stable-Baselines3 DQN on CartPole-v1 with the same MLP (64, 64) and train_freq=1, the peer for
-   training steps/s (one gradient step per environment step, batch 64, like ours).
+3. Stable-Baselines3 DQN on CartPole-v1 with the same MLP (64, 64), train_freq=1 and the preset's
+   gradient steps per environment step (4), batch 64: the peer for training steps/s.
 Prints a markdown table; the budget is 2 minutes for the run and 10% for recording.
 """
 
@@ -49,12 +49,12 @@ def _paper_run(mode: str, record: bool, runs_dir: str):
     return wall, steps, steps / train_time, run.summary["ASR"], rec
 
 
-def _sb3_cartpole(steps: int):
+def _sb3_cartpole(steps: int, gradient_steps: int = 1):
     import gymnasium as gym
     from stable_baselines3 import DQN
 
     env = gym.make("CartPole-v1")
-    model = DQN("MlpPolicy", env, policy_kwargs={"net_arch": [64, 64]}, train_freq=1, gradient_steps=1,
+    model = DQN("MlpPolicy", env, policy_kwargs={"net_arch": [64, 64]}, train_freq=1, gradient_steps=gradient_steps,
                 batch_size=64, learning_starts=64, buffer_size=100_000, learning_rate=6.25e-5, gamma=0.95,
                 target_update_interval=1000, exploration_fraction=0.01, seed=0, device="cpu", verbose=0)
     t0 = time.perf_counter()
@@ -73,8 +73,11 @@ def main(argv=None):
     runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
     wall0, steps0, sps0, asr0, _ = _paper_run(args.mode, False, runs)
     wall1, steps1, sps1, asr1, rec = _paper_run(args.mode, True, runs)
+    from rl.config import load_toml
+
+    gsteps = load_toml("paper").gradient_steps
     try:
-        sb3 = _sb3_cartpole(args.sb3_steps)
+        sb3 = _sb3_cartpole(args.sb3_steps, gsteps)
     except ImportError:
         sb3 = None
     import shutil
@@ -96,8 +99,9 @@ def main(argv=None):
           f"{rec.get('quads', 0):,}, {rec.get('quads', 0) / max(1, rec.get('decisions', 1)):.1f}, "
           f"{rec.get('disk_mb', 0):,.0f} MB | |")
     print(f"| training steps/s (act + store + 3 predators' gradient steps) | {sps0:,.0f} | "
-          + (f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1: {sb3:,.0f} steps/s |" if sb3 else
+          + (f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1, gradient_steps={gsteps}: {sb3:,.0f} steps/s |" if sb3 else
              "SB3 not installed (pip install -e .[bench]) |"))
+    print(f"| gradient steps per environment step (both) | {gsteps} | |")
     print(f"| training steps in the run | {steps0:,} | |")
     print(f"| test ASR of the run (no recording / recording; same seed) | {asr0:.1%} / {asr1:.1%} | |")
 

@@ -21,5 +21,7 @@ def test_paper_preset_keeps_table_ii_and_the_papers_protocol():
     assert (cfg.lr or default_lr(cfg.optimizer)) == 6.25e-5 and cfg.optimizer == "adam"
     assert (cfg.eps_start, cfg.eps_end, cfg.eps_steps, cfg.target_update) == (1.0, 0.01, 100, 1000)
     assert (cfg.gamma, cfg.batch_size, cfg.replay_size, cfg.replay) == (0.95, 64, 1_000_000, "per")
-    assert (cfg.parallel_envs, cfg.gradient_steps, cfg.test_epsilon, cfg.n_step, cfg.double) == (1, 1, 0.0, 1, False)
+    assert (cfg.parallel_envs, cfg.n_step, cfg.double) == (1, 1, False)
+    # what the paper leaves open (examples/paper.toml): its replay ratio and its test policy
+    assert (cfg.gradient_steps, cfg.test_epsilon) == (4, 0.05)
     assert (cfg.epochs, cfg.episodes_per_epoch, cfg.train_episodes) == (10, 50, 10)
