@@ -146,8 +146,8 @@ def main(argv=None) -> int:
                        "ok" if t_fmt <= budget else "OVER"))
         rows_a.append(("record_episode in the loop (journal file + pipe; the recorder process does the rest)", f"{t_rec:.2f} s",
                        per(t_rec), f"{budget:.1f} s", "ok" if t_rec <= budget else "OVER"))
-        rows_a.append(("Oxigraph bulk loads (in the recorder process, other core)", f"{commit:.2f} s",
-                       per(commit), f"{budget:.1f} s", "ok" if commit <= budget else "OVER"))
+        rows_a.append(("Oxigraph bulk loads (in the recorder process, on the other core: not the loop's time)",
+                       f"{commit:.2f} s", per(commit), "", ""))
         rows_a.append(("close(): waiting for the last commits", f"{t_drain:.2f} s", "", "", ""))
         if base is not None:
             extra = wall - base
@@ -207,7 +207,8 @@ def main(argv=None) -> int:
         print(f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
               f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
               f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n")
-        print("### (a) recording cost (budget: 10% of a ~60 s run = 6 s)\n")
+        print("### (a) recording cost (synthetic episodes with attention weights and guidance, ~2x the triples of a "
+              "paper-preset decision; the budget on a real run is bench_train.py's)\n")
         print("| what | total | per episode | budget | verdict |")
         print("| --- | ---: | ---: | ---: | --- |")
         for r in rows_a:
