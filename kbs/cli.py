@@ -183,7 +183,8 @@ def train_command(argv: list[str]) -> int:
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
                       [--methods baseline adaptable] [--workers N] [--runs-dir DIR] [TRAIN OVERRIDES ...]
 
-The paper's protocol with both methods side by side: baseline (MADRL: PER, no guidance) and
+The paper's protocol (default config: the paper preset, examples/paper.toml) with both
+methods side by side: baseline (MADRL: PER, no guidance) and
 adaptable (Adaptable MADRL: aPER, guided training episodes; the scripted oracle unless
 --guidance names another source), for every prey mode and seed. Each run is a recorded
 `kbs train` run under RUNS_DIR/NAME/; running the same command again continues a killed
@@ -216,7 +217,7 @@ def experiment_command(argv: list[str]) -> int:
         print(EXPERIMENT_USAGE)
         return 0
     try:
-        base = load_toml(known.config) if known.config else TrainConfig()
+        base = load_toml(known.config or "paper")     # the paper preset unless --config names another
         if known.runs_dir:
             base.runs_dir = known.runs_dir
         if rest:

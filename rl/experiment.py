@@ -1,6 +1,6 @@
 """`kbs experiment`: the paper's protocol with both methods side by side, over seeds and prey modes.
 
-    kbs experiment                                   # paper preset; baseline and adaptable; mode R; seed 0
+    kbs experiment                                   # paper preset (examples/paper.toml); both methods; mode R; seed 0
     kbs experiment --name exp1 --seeds 0 1 2 --modes F R --workers 2
     kbs experiment --config examples/strong.toml --guidance-rate 0.5   # any TrainConfig key applies to every run
 

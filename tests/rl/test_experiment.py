@@ -60,4 +60,4 @@ def test_experiment_refuses_bad_input(tmp_path):
     out = kbs_experiment("--runs-dir", str(tmp_path), "--workers", "0", cwd=tmp_path)
     assert out.returncode == 2 and "--workers" in out.stderr
     out = kbs_experiment("--help", cwd=tmp_path)
-    assert out.returncode == 0 and "both methods side by side" in out.stdout
+    assert out.returncode == 0 and "methods side by side" in out.stdout and "paper preset" in out.stdout
