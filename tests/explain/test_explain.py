@@ -464,29 +464,11 @@ def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path):
 
 # ---------------------------------------------------------------------------------------- an endpoint
 def test_a_run_on_a_sparql_endpoint_explains_the_same(kb, synthetic_run, tmp_path):
-    import socket
-    import subprocess
-    import time
-
     from tests.kbs.fixtures import record_fixture
-    from tests.kbs.test_store import oxigraph_binary
+    from tests.kbs.test_store import oxigraph_serve
 
     runs_dir, run_dir, _ = synthetic_run
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(tmp_path / "ox"), "--bind",
-                             f"127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                    break
-            except OSError:
-                assert proc.poll() is None and time.monotonic() < deadline, "oxigraph serve did not start"
-                time.sleep(0.05)
-        url = f"http://127.0.0.1:{port}"
+    with oxigraph_serve(tmp_path / "ox") as url:
         record_fixture(kb, url, name="synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2,
                        max_steps=20, seed=5)
         remote = explain.load_episode(url, 1, ontologies=kb.files[0].parent).to_dict()
@@ -498,9 +480,3 @@ def test_a_run_on_a_sparql_endpoint_explains_the_same(kb, synthetic_run, tmp_pat
             [f["sha256"] for f in local["run"]["ontology_files"]]
         remote.pop("run"), local.pop("run")
         assert remote == local and len(remote["steps"]) == 10
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()

@@ -1,6 +1,7 @@
 """The run store: the rdflib view (oxrdflib), export, several runs as named graphs, and a real
 `oxigraph serve` SPARQL 1.1 endpoint (Protocol, Update, Graph Store Protocol) on 127.0.0.1."""
 
+import contextlib
 import os
 import shutil
 import socket
@@ -127,31 +128,38 @@ def oxigraph_binary() -> str:
     return found
 
 
-@pytest.fixture(scope="module")
-def endpoint(tmp_path_factory):
+@contextlib.contextmanager
+def oxigraph_serve(location):
+    """A real `oxigraph serve` on a free 127.0.0.1 port, data in `location`: yields its URL, stops it after."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    data = tmp_path_factory.mktemp("oxigraph-serve")
-    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(data), "--bind", f"127.0.0.1:{port}"],
+    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(location), "--bind", f"127.0.0.1:{port}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                break
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                pytest.fail(f"oxigraph serve did not start: {proc.stderr.read().decode()[:2000]}")
-            time.sleep(0.05)
-    yield url
-    proc.terminate()
     try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                    break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    proc.kill()
+                    pytest.fail(f"oxigraph serve did not start: {proc.stderr.read().decode()[:2000]}")
+                time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def endpoint(tmp_path_factory):
+    with oxigraph_serve(tmp_path_factory.mktemp("oxigraph-serve")) as url:
+        yield url
 
 
 def test_external_endpoint_records_and_queries(endpoint, kb, fixture_run, tmp_path):  # noqa: F811
