@@ -1,4 +1,8 @@
-"""Environment speed: our batched core and PettingZoo facade against PettingZoo's pursuit_v5.
+"""Environment speed: our batched core and PettingZoo facade against PettingZoo's own pursuit.
+
+The peer is the newest ``pettingzoo.sisl.pursuit_vN`` the installed PettingZoo ships (pursuit_v6
+in PettingZoo 1.28, the locked version); the table names the module and PettingZoo's version.
+Without ``pettingzoo[sisl]`` (pygame, pymunk) the comparisons are skipped with the reason.
 
     python benchmarks/bench_env.py [--seconds 3]
 
@@ -18,6 +22,9 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUME
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import importlib  # noqa: E402
+import pkgutil  # noqa: E402
+import re  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -95,16 +102,39 @@ def _parallel_steps_per_s(env, seconds, seed=0):
     return n / dt
 
 
-def _pursuit_v5(seconds):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from pettingzoo.sisl import pursuit_v5
-
-        env = pursuit_v5.parallel_env(x_size=10, y_size=10, n_pursuers=3, n_evaders=1, max_cycles=100)
-        return _parallel_steps_per_s(env, seconds)
+class PeerMissing(Exception):
+    """The optional peer (PettingZoo's sisl pursuit) is not installed: its comparisons are skipped."""
 
 
-def bench_core_vs_pursuit_v5(rules, seconds, cache):
+def pursuit_peer():
+    """(module name, module) of the newest pursuit_vN in the installed pettingzoo.sisl."""
+    try:
+        import pettingzoo
+        import pettingzoo.sisl as sisl
+    except ImportError as e:  # pettingzoo[sisl] needs pygame and pymunk
+        raise PeerMissing(f"pettingzoo[sisl] is not installed ({e}); pip install -e '.[bench]'") from e
+    found = [m.name for m in pkgutil.iter_modules(sisl.__path__)]  # sisl's modules load lazily
+    names = sorted((n for n in found if re.fullmatch(r"pursuit_v\d+", n)), key=lambda n: int(n.rsplit("v", 1)[1]))
+    if not names:
+        raise PeerMissing(f"PettingZoo {pettingzoo.__version__} ships no pettingzoo.sisl.pursuit_vN")
+    try:
+        module = importlib.import_module(f"pettingzoo.sisl.{names[-1]}")
+    except ImportError as e:
+        raise PeerMissing(f"pettingzoo.sisl.{names[-1]} does not import ({e}); pip install -e '.[bench]'") from e
+    return f"{names[-1]} (PettingZoo {pettingzoo.__version__})", module
+
+
+def _pursuit_peer(seconds, cache):
+    if "pz" not in cache:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            name, mod = pursuit_peer()
+            env = mod.parallel_env(x_size=10, y_size=10, n_pursuers=3, n_evaders=1, max_cycles=100)
+            cache["pz"] = (f"{name} parallel env", _parallel_steps_per_s(env, seconds))
+    return cache["pz"]
+
+
+def bench_core_vs_pursuit(rules, seconds, cache):
     B = 256
     core = PursuitCore(rules, batch_size=B, auto_reset=True, seed=0, **TASK)
     core.reset(seed=0)
@@ -112,22 +142,24 @@ def bench_core_vs_pursuit_v5(rules, seconds, cache):
 
     def loop(n):
         for i in range(n):
-            core.step(acts[i & 63])     # masks and observations are computed every step
+            core.step(acts[i & 63])  # masks and observations are computed every step
 
     n, dt = _timed(loop, seconds)
-    if "pz" not in cache:
-        cache["pz"] = _pursuit_v5(seconds)
-    return Comparison(f"batched core, B={B}, 10x10, 3 predators, 1 prey R (masks + obs)", n * B / dt,
-                      "pursuit_v5 parallel env", cache["pz"], "env-steps/s")
+    peer, peer_rate = _pursuit_peer(seconds, cache)
+    return Comparison(
+        f"batched core, B={B}, 10x10, 3 predators, 1 prey R (masks + obs)",
+        n * B / dt,
+        peer,
+        peer_rate,
+        "env-steps/s",
+    )
 
 
-def bench_facade_vs_pursuit_v5(rules, seconds, cache):
+def bench_facade_vs_pursuit(rules, seconds, cache):
     env = pursuit.parallel_env(rules=rules, max_steps=100, **TASK)
     ours = _parallel_steps_per_s(env, seconds)
-    if "pz" not in cache:
-        cache["pz"] = _pursuit_v5(seconds)
-    return Comparison("PettingZoo facade rl.pursuit, one grid", ours, "pursuit_v5 parallel env", cache["pz"],
-                      "steps/s")
+    peer, peer_rate = _pursuit_peer(seconds, cache)
+    return Comparison("PettingZoo facade rl.pursuit, one grid", ours, peer, peer_rate, "steps/s")
 
 
 def bench_legality(rules, seconds, cache, n_grids=1024, repeats=200):
@@ -143,8 +175,11 @@ def bench_legality(rules, seconds, cache, n_grids=1024, repeats=200):
         times.append(time.perf_counter() - t0)
     cache["legality_states"] = (shape, pred, prey, alive)
     cache["legality_ms"] = statistics.median(times) * 1e3
-    return Timing(f"compiled legality kbs.inquiry.legal_action_mask, {n_grids} grids x 3 predators "
-                  f"(median of {repeats})", statistics.median(times) * 1e3, "ms")
+    return Timing(
+        f"compiled legality kbs.inquiry.legal_action_mask, {n_grids} grids x 3 predators (median of {repeats})",
+        statistics.median(times) * 1e3,
+        "ms",
+    )
 
 
 def bench_reasoner_verify(rules, seconds, cache, repeats=3):
@@ -163,11 +198,15 @@ def bench_reasoner_verify(rules, seconds, cache, repeats=3):
     assert (verdict.legal == compiled).all(), "HermiT and the compiled tables disagree"
     per_grid_compiled = cache["legality_ms"] / pred.shape[0]
     ms = statistics.median(times) * 1e3
-    return Timing(f"one HermiT verify call, 1 grid x 3 predators (median of {repeats}; "
-                  f"{ms / per_grid_compiled:,.0f}x the compiled time per grid)", ms, "ms")
+    return Timing(
+        f"one HermiT verify call, 1 grid x 3 predators (median of {repeats}; "
+        f"{ms / per_grid_compiled:,.0f}x the compiled time per grid)",
+        ms,
+        "ms",
+    )
 
 
-COMPARISONS = [bench_core_vs_pursuit_v5, bench_facade_vs_pursuit_v5]
+COMPARISONS = [bench_core_vs_pursuit, bench_facade_vs_pursuit]
 TIMINGS = [bench_legality, bench_reasoner_verify]
 
 
@@ -182,15 +221,23 @@ def main(argv=None):
     cpu = _pin_one_core()
     rules = kbs.load().rules
     cache = {}
-    comparisons = [f(rules, args.seconds, cache) for f in COMPARISONS]
+    try:
+        comparisons = [f(rules, args.seconds, cache) for f in COMPARISONS]
+    except PeerMissing as e:
+        print(f"comparisons skipped: {e}")
+        comparisons = []
     timings = [f(rules, args.seconds, cache) for f in TIMINGS]
-    print(f"# bench_env (one core{'' if cpu is None else f': cpu {cpu}'}; numpy {np.__version__}; "
-          f"python {sys.version.split()[0]})\n")
+    print(
+        f"# bench_env (one core{'' if cpu is None else f': cpu {cpu}'}; numpy {np.__version__}; "
+        f"python {sys.version.split()[0]})\n"
+    )
     print("| measurement | ours | baseline | baseline value | ratio |")
     print("|---|---:|---|---:|---:|")
     for c in comparisons:
-        print(f"| {c.what} | {_fmt(c.ours)} {c.unit} | {c.baseline_name} | {_fmt(c.baseline)} {c.unit} "
-              f"| {c.ours / c.baseline:.1f}x |")
+        print(
+            f"| {c.what} | {_fmt(c.ours)} {c.unit} | {c.baseline_name} | {_fmt(c.baseline)} {c.unit} "
+            f"| {c.ours / c.baseline:.1f}x |"
+        )
     print()
     print("| timing | value |")
     print("|---|---:|")
