@@ -51,8 +51,18 @@ class PlainLoopDQN:
     ``from_stacked`` copies the initial weights of a stacked agent, for equivalence tests.
     """
 
-    def __init__(self, n_agents, obs_dim, n_actions, hidden=HIDDEN, lr=6.25e-5, grad_clip=10.0,
-                 target_update=1000, seed=0, fused=None):
+    def __init__(
+        self,
+        n_agents,
+        obs_dim,
+        n_actions,
+        hidden=HIDDEN,
+        lr=6.25e-5,
+        grad_clip=10.0,
+        target_update=1000,
+        seed=0,
+        fused=None,
+    ):
         torch.manual_seed(seed)
         self.n_agents, self.grad_clip, self.target_update = n_agents, grad_clip, target_update
         sizes = (obs_dim, *hidden, n_actions)
@@ -64,8 +74,9 @@ class PlainLoopDQN:
                 if i < len(sizes) - 2:
                     layers.append(nn.ReLU())
             net = nn.Sequential(*layers)
-            target = nn.Sequential(*[type(m)(m.in_features, m.out_features) if isinstance(m, nn.Linear) else nn.ReLU()
-                                     for m in layers])
+            target = nn.Sequential(
+                *[type(m)(m.in_features, m.out_features) if isinstance(m, nn.Linear) else nn.ReLU() for m in layers]
+            )
             target.load_state_dict(net.state_dict())
             self.nets.append(net)
             self.targets.append(target)
@@ -74,8 +85,16 @@ class PlainLoopDQN:
 
     @classmethod
     def from_stacked(cls, agent: IndependentDQN, **kw):
-        plain = cls(agent.n_agents, agent.obs_dim, agent.n_actions, hidden=agent.hidden, lr=agent.lr,
-                    grad_clip=agent.grad_clip, target_update=agent.target_update, **kw)
+        plain = cls(
+            agent.n_agents,
+            agent.obs_dim,
+            agent.n_actions,
+            hidden=agent.hidden,
+            lr=agent.lr,
+            grad_clip=agent.grad_clip,
+            target_update=agent.target_update,
+            **kw,
+        )
         sd = agent.online.state_dict()
         with torch.no_grad():
             for i, (net, target) in enumerate(zip(plain.nets, plain.targets)):
@@ -132,12 +151,19 @@ def make_batches(n, seed=0, p=P, d=D, a=A, b=BATCH):
     out = []
     for _ in range(n):
         next_mask = rng.random((p, b, a)) < 0.7
-        next_mask[..., a - 1] = True     # "stay" is always legal
-        out.append(dict(obs=rng.random((p, b, d), dtype=np.float32), action=rng.integers(0, a, (p, b)),
-                        reward=-rng.random((p, b), dtype=np.float32), next_obs=rng.random((p, b, d), dtype=np.float32),
-                        discount=np.where(rng.random((p, b)) < 0.05, 0.0, 0.95).astype(np.float32),
-                        next_mask=next_mask, weight=np.ones((p, b), np.float32),
-                        index=np.tile(np.arange(b), (p, 1))))
+        next_mask[..., a - 1] = True  # "stay" is always legal
+        out.append(
+            dict(
+                obs=rng.random((p, b, d), dtype=np.float32),
+                action=rng.integers(0, a, (p, b)),
+                reward=-rng.random((p, b), dtype=np.float32),
+                next_obs=rng.random((p, b, d), dtype=np.float32),
+                discount=np.where(rng.random((p, b)) < 0.05, 0.0, 0.95).astype(np.float32),
+                next_mask=next_mask,
+                weight=np.ones((p, b), np.float32),
+                index=np.tile(np.arange(b), (p, 1)),
+            )
+        )
     return out
 
 
@@ -147,6 +173,7 @@ def _round_timer(agent, batches, obs, masks, rng):
         for r in range(n):
             agent.act(obs[r % k], masks[r % k], 0.1, rng)
             agent.update(batches[r % k])
+
     return run
 
 
@@ -194,20 +221,31 @@ def main(argv=None):
         "plain_fused": PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0, fused=True),
         "attention": IndependentDQN(P, D, A, network="attention", layout=layout, hidden=HIDDEN, seed=0),
     }
-    ms = _ms_per_round({name: _round_timer(agent, batches, obs, masks, np.random.default_rng(2))
-                        for name, agent in agents.items()}, args.seconds, args.repeats)
+    ms = _ms_per_round(
+        {name: _round_timer(agent, batches, obs, masks, np.random.default_rng(2)) for name, agent in agents.items()},
+        args.seconds,
+        args.repeats,
+    )
     ratio = ms["plain"] / ms["ours"]
-    print(f"One training round, {P} predators (act on (1,{P},{D}) + one update each on a batch of {BATCH}, "
-          f"MLP {D}-{HIDDEN[0]}-{HIDDEN[1]}-{A}), 1 thread, torch {torch.__version__}\n")
+    print(
+        f"One training round, {P} predators (act on (1,{P},{D}) + one update each on a batch of {BATCH}, "
+        f"MLP {D}-{HIDDEN[0]}-{HIDDEN[1]}-{A}), 1 thread, torch {torch.__version__}\n"
+    )
     print("| ours | ms / round | plain loop | plain ms / round | plain / ours |")
     print("|---|---:|---|---:|---:|")
-    print(f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam | {ms['plain']:.3f} "
-          f"| {ratio:.2f}x |")
-    print(f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam(fused=True) "
-          f"| {ms['plain_fused']:.3f} | {ms['plain_fused'] / ms['ours']:.2f}x |")
-    print(f"| IndependentDQN (knowledge attention, d_model 32, 2 heads, {layout.n_entities} entities) "
-          f"| {ms['attention']:.3f} | 3 x nn.Sequential + Adam (MLP) | {ms['plain']:.3f} "
-          f"| {ms['plain'] / ms['attention']:.2f}x |")
+    print(
+        f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam | {ms['plain']:.3f} "
+        f"| {ratio:.2f}x |"
+    )
+    print(
+        f"| IndependentDQN (stacked MLP) | {ms['ours']:.3f} | 3 x nn.Sequential + Adam(fused=True) "
+        f"| {ms['plain_fused']:.3f} | {ms['plain_fused'] / ms['ours']:.2f}x |"
+    )
+    print(
+        f"| IndependentDQN (knowledge attention, d_model 32, 2 heads, {layout.n_entities} entities) "
+        f"| {ms['attention']:.3f} | 3 x nn.Sequential + Adam (MLP) | {ms['plain']:.3f} "
+        f"| {ms['plain'] / ms['attention']:.2f}x |"
+    )
     return ms
 
 

@@ -59,8 +59,19 @@ def main(argv=None) -> int:
         tmp = Path(tempfile.mkdtemp(prefix="bench-explain-"))
         runs_dir = tmp / "runs"
         print(f"training a full paper-preset run in {runs_dir} ...", file=sys.stderr, flush=True)
-        train_s, p = run([*kbs, "train", "--config", "examples/paper.toml", "--runs-dir", str(runs_dir),
-                          "--name", args.run, "--no-progress"])
+        train_s, p = run(
+            [
+                *kbs,
+                "train",
+                "--config",
+                "examples/paper.toml",
+                "--runs-dir",
+                str(runs_dir),
+                "--name",
+                args.run,
+                "--no-progress",
+            ]
+        )
         if p.returncode != 0:
             print(p.stdout[-2000:], p.stderr[-4000:], file=sys.stderr)
             return 1
@@ -70,18 +81,31 @@ def main(argv=None) -> int:
             print(f"no recorded run {args.run!r} in {runs_dir}", file=sys.stderr)
             return 2
         # how big the run is
-        _, p = run([*kbs, "query", "--runs-dir", str(runs_dir), "--run", args.run, "--format", "csv",
-                    "SELECT (COUNT(DISTINCT ?e) AS ?episodes) (COUNT(?s) AS ?steps) "
-                    "{ ?e a run:Episode . ?s run:inEpisode ?e }"])
+        _, p = run(
+            [
+                *kbs,
+                "query",
+                "--runs-dir",
+                str(runs_dir),
+                "--run",
+                args.run,
+                "--format",
+                "csv",
+                "SELECT (COUNT(DISTINCT ?e) AS ?episodes) (COUNT(?s) AS ?steps) "
+                "{ ?e a run:Episode . ?s run:inEpisode ?e }",
+            ]
+        )
         lines = p.stdout.strip().splitlines()
-        episodes, steps = (lines[1].split(",") if len(lines) > 1 else ("?", "?"))
+        episodes, steps = lines[1].split(",") if len(lines) > 1 else ("?", "?")
         cases = [
             ("kbs explain --episode N (text, every step)", ["--episode", str(args.episode)]),
             ("... --format html", ["--episode", str(args.episode), "--format", "html"]),
             ("... --format json", ["--episode", str(args.episode), "--format", "json"]),
             ("... --summary highlights --k 5", ["--episode", str(args.episode), "--summary", "highlights", "--k", "5"]),
-            ("... --step 50 --agent predator_1", ["--episode", str(args.episode), "--step", "50",
-                                                  "--agent", "predator_1"]),
+            (
+                "... --step 50 --agent predator_1",
+                ["--episode", str(args.episode), "--step", "50", "--agent", "predator_1"],
+            ),
         ]
         rows = []
         for what, extra in cases:
@@ -96,19 +120,25 @@ def main(argv=None) -> int:
                 times.append(dt)
                 out_len = len(p.stdout)
             rows.append((what, times[0], statistics.median(times), max(times), out_len))
-        print(f"# bench_explain: run {args.run} ({episodes} episodes, {steps} steps recorded; store "
-              f"{dir_size(run_dir / 'store') / 1e9:.2f} GB on disk), episode {args.episode}; "
-              f"{os.cpu_count()} CPUs; median of {args.repeats}, wall clock from the shell"
-              + (f"; training took {train_s:.0f} s" if train_s is not None else ""))
+        print(
+            f"# bench_explain: run {args.run} ({episodes} episodes, {steps} steps recorded; store "
+            f"{dir_size(run_dir / 'store') / 1e9:.2f} GB on disk), episode {args.episode}; "
+            f"{os.cpu_count()} CPUs; median of {args.repeats}, wall clock from the shell"
+            + (f"; training took {train_s:.0f} s" if train_s is not None else "")
+        )
         print()
         print("| command | first | median | slowest | budget | median within budget | output |")
         print("|---|---:|---:|---:|---:|---|---:|")
         for what, first, med, worst, n in rows:
-            print(f"| {what} | {first:.2f} s | {med:.2f} s | {worst:.2f} s | {BUDGET_S:.0f} s | "
-                  f"{'yes' if med < BUDGET_S else 'NO'} | {n / 1024:.0f} KiB |")
+            print(
+                f"| {what} | {first:.2f} s | {med:.2f} s | {worst:.2f} s | {BUDGET_S:.0f} s | "
+                f"{'yes' if med < BUDGET_S else 'NO'} | {n / 1024:.0f} KiB |"
+            )
         print()
-        print("first: the first of the runs (the episode's triples may not be in the OS page cache yet); "
-              "the budget applies to the median.")
+        print(
+            "first: the first of the runs (the episode's triples may not be in the OS page cache yet); "
+            "the budget applies to the median."
+        )
         return 0 if all(med < BUDGET_S for _, _, med, _, _ in rows) else 3
     finally:
         if tmp is not None and not args.keep:

@@ -36,7 +36,7 @@ def _one_run(args):
     cfg = load_toml(preset)
     cfg.prey_mode, cfg.seed, cfg.runs_dir = mode, seed, runs_dir
     cfg.name = f"{preset}-{mode}-s{seed}"
-    cfg.progress, cfg.tensorboard, cfg.record = False, False, False   # learning only: bench_train times recording
+    cfg.progress, cfg.tensorboard, cfg.record = False, False, False  # learning only: bench_train times recording
     t0 = time.perf_counter()
     run = train(cfg, log=lambda *a: None)
     s = run.summary
@@ -50,8 +50,9 @@ def _scripted(mode, seeds, episodes, rules):
 
     out = {}
     for name, pol in (("random", random_policy), ("greedy chase", greedy_chase)):
-        rows = [run_policy(pol, episodes, seed=s, rules=rules, grid_size=10, n_predators=3, prey_mode=mode)
-                for s in seeds]
+        rows = [
+            run_policy(pol, episodes, seed=s, rules=rules, grid_size=10, n_predators=3, prey_mode=mode) for s in seeds
+        ]
         out[name] = [(r["success_rate"], r["mean_steps_to_capture"]) for r in rows]
     return out
 
@@ -87,18 +88,24 @@ def main(argv=None):
 
         shutil.rmtree(runs_dir, ignore_errors=True)
     _, bound = capture_upper_bound(rules, (10, 10), 3)
-    print(f"# bench_learning: 10x10, 3 predators, 1 prey; {args.seeds} seeds; {len(jobs)} runs in {wall:.0f} s "
-          f"({args.workers} workers)\n")
-    print("| policy | mode | ASR, all 400 test episodes (mean ± sd over seeds) | ASR, epochs 8-10 | steps to capture "
-          "| run time / training steps |")
+    print(
+        f"# bench_learning: 10x10, 3 predators, 1 prey; {args.seeds} seeds; {len(jobs)} runs in {wall:.0f} s "
+        f"({args.workers} workers)\n"
+    )
+    print(
+        "| policy | mode | ASR, all 400 test episodes (mean ± sd over seeds) | ASR, epochs 8-10 | steps to capture "
+        "| run time / training steps |"
+    )
     print("|---|---|---:|---:|---:|---:|")
     test_eps = 400
     for mode in args.modes:
         for preset in args.presets:
             rs = [r for r in results if r[0] == preset and r[1] == mode]
-            print(f"| IDQN {preset} preset | {mode} | {_fmt([r[3] for r in rs], True)} | "
-                  f"{_fmt([r[7] for r in rs], True)} | {_fmt([r[4] for r in rs], False)} | "
-                  f"{np.mean([r[5] for r in rs]):.0f} s / {np.mean([r[6] for r in rs]):,.0f} |")
+            print(
+                f"| IDQN {preset} preset | {mode} | {_fmt([r[3] for r in rs], True)} | "
+                f"{_fmt([r[7] for r in rs], True)} | {_fmt([r[4] for r in rs], False)} | "
+                f"{np.mean([r[5] for r in rs]):.0f} s / {np.mean([r[6] for r in rs]):,.0f} |"
+            )
         for name, rows in _scripted(mode, range(args.seeds), test_eps, rules).items():
             print(f"| {name} | {mode} | {_fmt([r[0] for r in rows], True)} | | {_fmt([r[1] for r in rows], False)} | |")
         if mode == "F":

@@ -61,17 +61,22 @@ def _pin_one_core():
 
 def _transitions(n, seed=0):
     rng = np.random.default_rng(seed)
-    return dict(obs=rng.random((n, P, D), dtype=np.float32), action=rng.integers(0, A, (n, P)),
-                reward=rng.normal(size=(n, P)).astype(np.float32),
-                next_obs=rng.random((n, P, D), dtype=np.float32), done=rng.random(n) < 0.02,
-                next_mask=rng.random((n, P, A)) < 0.8, guided=rng.random((n, P)) < 0.1)
+    return dict(
+        obs=rng.random((n, P, D), dtype=np.float32),
+        action=rng.integers(0, A, (n, P)),
+        reward=rng.normal(size=(n, P)).astype(np.float32),
+        next_obs=rng.random((n, P, D), dtype=np.float32),
+        done=rng.random(n) < 0.02,
+        next_mask=rng.random((n, P, A)) < 0.8,
+        guided=rng.random((n, P)) < 0.1,
+    )
 
 
 def _ours(capacity, data, chunk=10_000):
     rb = MultiAgentReplay(P, capacity, D, A, kind="per", omega=0.5, beta_start=0.4, beta_end=0.4, seed=0)
     n = len(data["obs"])
     for i in range(0, n, chunk):
-        rb.add(**{k: v[i:i + chunk] for k, v in data.items()})
+        rb.add(**{k: v[i : i + chunk] for k, v in data.items()})
     return rb
 
 
@@ -83,32 +88,43 @@ class _OursPerAgentLoop:
     def __init__(self, capacity, data, chunk=10_000):
         self.bufs = []
         for p in range(P):
-            one = {k: (v[:, p:p + 1] if v.ndim >= 2 else v) for k, v in data.items()}
+            one = {k: (v[:, p : p + 1] if v.ndim >= 2 else v) for k, v in data.items()}
             rb = MultiAgentReplay(1, capacity, D, A, kind="per", omega=0.5, beta_start=0.4, beta_end=0.4, seed=p)
             for i in range(0, len(one["obs"]), chunk):
-                rb.add(**{k: v[i:i + chunk] for k, v in one.items()})
+                rb.add(**{k: v[i : i + chunk] for k, v in one.items()})
             self.bufs.append(rb)
 
     def step(self, td):
         for p, rb in enumerate(self.bufs):
             s = rb.sample(BATCH)
-            rb.update_priorities(s["index"], td[p:p + 1])
+            rb.update_priorities(s["index"], td[p : p + 1])
 
 
 class _Cpprb:
     def __init__(self, cpprb, capacity, data):
         self.name = f"3 x cpprb.PrioritizedReplayBuffer (cpprb {_cpprb_version()})"
-        env = {"obs": {"shape": D, "dtype": np.float32}, "act": {"dtype": np.int64},
-               "rew": {"dtype": np.float32}, "next_obs": {"shape": D, "dtype": np.float32},
-               "discount": {"dtype": np.float32}, "next_mask": {"shape": A, "dtype": np.bool_},
-               "guided": {"dtype": np.bool_}}
+        env = {
+            "obs": {"shape": D, "dtype": np.float32},
+            "act": {"dtype": np.int64},
+            "rew": {"dtype": np.float32},
+            "next_obs": {"shape": D, "dtype": np.float32},
+            "discount": {"dtype": np.float32},
+            "next_mask": {"shape": A, "dtype": np.bool_},
+            "guided": {"dtype": np.bool_},
+        }
         disc = (0.95 * (1.0 - data["done"])).astype(np.float32)
         self.bufs = []
         for p in range(P):
             rb = cpprb.PrioritizedReplayBuffer(capacity, env, alpha=0.5, eps=1e-6)
-            rb.add(obs=data["obs"][:, p], act=data["action"][:, p], rew=data["reward"][:, p],
-                   next_obs=data["next_obs"][:, p], discount=disc, next_mask=data["next_mask"][:, p],
-                   guided=data["guided"][:, p])
+            rb.add(
+                obs=data["obs"][:, p],
+                act=data["action"][:, p],
+                rew=data["reward"][:, p],
+                next_obs=data["next_obs"][:, p],
+                discount=disc,
+                next_mask=data["next_mask"][:, p],
+                guided=data["guided"][:, p],
+            )
             self.bufs.append(rb)
 
     def step(self, td):
@@ -140,9 +156,9 @@ def _rounds(fns, seconds, n_rounds=7):
     per_round = seconds / n_rounds
     n = {}
     for name, loop in fns.items():
-        loop(20)                                           # warm-up
+        loop(20)  # warm-up
         k = 20
-        while True:                                        # calibrate the count per round
+        while True:  # calibrate the count per round
             t0 = time.perf_counter()
             loop(k)
             dt = time.perf_counter() - t0
@@ -171,7 +187,7 @@ def main(argv=None):
     ours = _ours(args.capacity, data)
     cpprb, err = _load_cpprb()
     bases = [_Cpprb(cpprb, args.capacity, data)] if cpprb is not None else []
-    bases.append(_OursPerAgentLoop(args.capacity, data))   # stacking vs looping, always shown
+    bases.append(_OursPerAgentLoop(args.capacity, data))  # stacking vs looping, always shown
     rng = np.random.default_rng(1)
     tds = rng.exponential(size=(64, P, BATCH))
 
@@ -184,24 +200,33 @@ def main(argv=None):
         def loop(n):
             for i in range(n):
                 base.step(tds[i & 63])
+
         return loop
 
     loops = {"ours": loop_ours}
     loops.update({b.name: make_loop(b) for b in bases})
     t = _rounds(loops, len(loops) * args.seconds)
-    what = (f"PER sample {BATCH} + priority update, {P} predators, capacity {args.capacity:,}, "
-            f"{args.fill:,} stored, obs_dim {D}, {A} actions")
+    what = (
+        f"PER sample {BATCH} + priority update, {P} predators, capacity {args.capacity:,}, "
+        f"{args.fill:,} stored, obs_dim {D}, {A} actions"
+    )
     results = [Result(what, t["ours"], b.name, t[b.name]) for b in bases]
-    print(f"# bench_replay (one core{'' if cpu is None else f': cpu {cpu}'}; numpy {np.__version__}; "
-          f"python {sys.version.split()[0]})\n")
+    print(
+        f"# bench_replay (one core{'' if cpu is None else f': cpu {cpu}'}; numpy {np.__version__}; "
+        f"python {sys.version.split()[0]})\n"
+    )
     if err is not None:
         print(f"cpprb could not be imported ({err}); the baseline is our own per-predator loop.\n")
-    print("| measurement | ours (MultiAgentReplay, one call each) | baseline | baseline value | "
-          "speed-up (baseline / ours) |")
+    print(
+        "| measurement | ours (MultiAgentReplay, one call each) | baseline | baseline value | "
+        "speed-up (baseline / ours) |"
+    )
     print("|---|---:|---|---:|---:|")
     for r in results:
-        print(f"| {r.what} | {r.ours_us:,.1f} µs | {r.baseline_name} | {r.baseline_us:,.1f} µs "
-              f"| {r.baseline_us / r.ours_us:.2f}x |")
+        print(
+            f"| {r.what} | {r.ours_us:,.1f} µs | {r.baseline_name} | {r.baseline_us:,.1f} µs "
+            f"| {r.baseline_us / r.ours_us:.2f}x |"
+        )
     return results
 
 

@@ -66,8 +66,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument("--train-ms", type=float, default=120.0,
-                    help="stand-in training work per episode (a 60 s, 500-episode run: 120 ms); 0 = skip")
+    ap.add_argument(
+        "--train-ms",
+        type=float,
+        default=120.0,
+        help="stand-in training work per episode (a 60 s, 500-episode run: 120 ms); 0 = skip",
+    )
     ap.add_argument("--repeat", type=int, default=20, help="query repetitions")
     ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
     ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
@@ -85,8 +89,16 @@ def main(argv=None) -> int:
     rules = kb.rules
     budget = 0.10 * 60.0
     print(f"generating {args.episodes} episodes x {args.steps} steps x 3 predators (10x10 grid) ...", file=sys.stderr)
-    eps = generate_episodes(rules, n_epochs=10, episodes_per_epoch=args.episodes // 10, train_per_epoch=10,
-                            shape=(10, 10), max_steps=args.steps, fixed_steps=True, seed=0)
+    eps = generate_episodes(
+        rules,
+        n_epochs=10,
+        episodes_per_epoch=args.episodes // 10,
+        train_per_epoch=10,
+        shape=(10, 10),
+        max_steps=args.steps,
+        fixed_steps=True,
+        seed=0,
+    )
     n = len(eps)
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kbs-bench-store-"))
     rows_a = []
@@ -106,8 +118,13 @@ def main(argv=None) -> int:
         def run(record: bool):
             # what `kbs train` does: the loop journals each episode, a recorder process commits it
             store = None
-            rec = RecorderProcess(run_dir, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash,
-                                  run_dir=run_dir) if record else None
+            rec = (
+                RecorderProcess(
+                    run_dir, "bench", rules, {"episodes": n}, kb.files, rules.ontology_hash, run_dir=run_dir
+                )
+                if record
+                else None
+            )
             t_rec = 0.0
             t0 = time.perf_counter()
             if rec:
@@ -142,20 +159,48 @@ def main(argv=None) -> int:
         quads.close()
 
         per = lambda s: f"{s / n * 1000:.1f} ms"  # noqa: E731
-        rows_a.append(("format N-Triples (no store)", f"{t_fmt:.2f} s", per(t_fmt), f"{budget:.1f} s",
-                       "ok" if t_fmt <= budget else "OVER"))
-        rows_a.append(("record_episode in the loop (journal file + pipe; the recorder process does the rest)", f"{t_rec:.2f} s",
-                       per(t_rec), f"{budget:.1f} s", "ok" if t_rec <= budget else "OVER"))
-        rows_a.append(("Oxigraph bulk loads (in the recorder process, on the other core: not the loop's time)",
-                       f"{commit:.2f} s", per(commit), "", ""))
+        rows_a.append(
+            (
+                "format N-Triples (no store)",
+                f"{t_fmt:.2f} s",
+                per(t_fmt),
+                f"{budget:.1f} s",
+                "ok" if t_fmt <= budget else "OVER",
+            )
+        )
+        rows_a.append(
+            (
+                "record_episode in the loop (journal file + pipe; the recorder process does the rest)",
+                f"{t_rec:.2f} s",
+                per(t_rec),
+                f"{budget:.1f} s",
+                "ok" if t_rec <= budget else "OVER",
+            )
+        )
+        rows_a.append(
+            (
+                "Oxigraph bulk loads (in the recorder process, on the other core: not the loop's time)",
+                f"{commit:.2f} s",
+                per(commit),
+                "",
+                "",
+            )
+        )
         rows_a.append(("close(): waiting for the last commits", f"{t_drain:.2f} s", "", "", ""))
         if base is not None:
             extra = wall - base
-            rows_a.append((f"stand-in run ({args.train_ms:g} ms/episode): without recording", f"{base:.2f} s",
-                           per(base), "", ""))
-            rows_a.append(("stand-in run: with recording (wall, incl. drain)", f"{wall:.2f} s", per(wall),
-                           f"+{0.1 * base:.1f} s", f"+{extra:.2f} s = {100 * extra / base:+.0f}% "
-                           + ("ok" if extra <= 0.1 * base else "OVER")))
+            rows_a.append(
+                (f"stand-in run ({args.train_ms:g} ms/episode): without recording", f"{base:.2f} s", per(base), "", "")
+            )
+            rows_a.append(
+                (
+                    "stand-in run: with recording (wall, incl. drain)",
+                    f"{wall:.2f} s",
+                    per(wall),
+                    f"+{0.1 * base:.1f} s",
+                    f"+{extra:.2f} s = {100 * extra / base:+.0f}% " + ("ok" if extra <= 0.1 * base else "OVER"),
+                )
+            )
 
         # --- (b) the query
         from kbs.store import LocalRunStore
@@ -177,9 +222,16 @@ def main(argv=None) -> int:
         st2.close()
         dump = st.dump_bytes()
         st.close()
-        rows_b = [("Oxigraph on disk (pyoxigraph, read-only store)", f"{t_ox * 1000:.1f} ms", "50 ms",
-                   "ok" if t_ox < 0.05 else "OVER", "1x"),
-                  ("  same, opening the store first", f"{t_cold * 1000:.1f} ms", "", "", "")]
+        rows_b = [
+            (
+                "Oxigraph on disk (pyoxigraph, read-only store)",
+                f"{t_ox * 1000:.1f} ms",
+                "50 ms",
+                "ok" if t_ox < 0.05 else "OVER",
+                "1x",
+            ),
+            ("  same, opening the store first", f"{t_cold * 1000:.1f} ms", "", "", ""),
+        ]
         if not args.no_rdflib:
             import rdflib
 
@@ -201,20 +253,30 @@ def main(argv=None) -> int:
                 rt.append(time.perf_counter() - t)
             assert len(rr) == len(res), (len(rr), len(res))
             t_rdf = statistics.median(rt)
-            rows_b.append((f"rdflib in-memory Dataset, same quads (load {t_load:.0f} s)", f"{t_rdf * 1000:.0f} ms",
-                           "", "", f"{t_rdf / t_ox:.0f}x slower"))
+            rows_b.append(
+                (
+                    f"rdflib in-memory Dataset, same quads (load {t_load:.0f} s)",
+                    f"{t_rdf * 1000:.0f} ms",
+                    "",
+                    "",
+                    f"{t_rdf / t_ox:.0f}x slower",
+                )
+            )
 
-        print(f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
-              f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
-              f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n")
-        print("### (a) recording cost (synthetic episodes with attention weights and guidance, ~2x the triples of a "
-              "paper-preset decision; the budget on a real run is bench_train.py's)\n")
+        print(
+            f"\n## bench_store: {n} episodes x {args.steps} steps x 3 predators, {n_quads:,} quads "
+            f"({triples} per episode, {statistics.mean(sizes) / 1e6:.2f} MB of N-Triples per episode), "
+            f"store {du(run_dir / 'store') / 1e6:.0f} MB on disk; {os.cpu_count()} CPUs\n"
+        )
+        print(
+            "### (a) recording cost (synthetic episodes with attention weights and guidance, ~2x the triples of a "
+            "paper-preset decision; the budget on a real run is bench_train.py's)\n"
+        )
         print("| what | total | per episode | budget | verdict |")
         print("| --- | ---: | ---: | ---: | --- |")
         for r in rows_a:
             print("| " + " | ".join(r) + " |")
-        print("\n### (b) all steps of episode 12 (examples/queries/episode_steps.rq), median of "
-              f"{args.repeat}\n")
+        print(f"\n### (b) all steps of episode 12 (examples/queries/episode_steps.rq), median of {args.repeat}\n")
         print("| store | time | budget | verdict | ratio |")
         print("| --- | ---: | ---: | --- | ---: |")
         for r in rows_b:

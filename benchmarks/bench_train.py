@@ -44,8 +44,9 @@ def _paper_run(mode: str, record: bool, runs_dir: str):
         rec["quads"] = st.count()
         rec["decisions"] = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values()[0][0]
         st.close()
-        rec["disk_mb"] = sum(f.stat().st_size for f in (Path(runs_dir) / cfg.name / "store").rglob("*")
-                             if f.is_file()) / 1e6
+        rec["disk_mb"] = (
+            sum(f.stat().st_size for f in (Path(runs_dir) / cfg.name / "store").rglob("*") if f.is_file()) / 1e6
+        )
     return wall, steps, steps / train_time, run.summary["ASR"], rec
 
 
@@ -54,9 +55,23 @@ def _sb3_cartpole(steps: int, gradient_steps: int = 1):
     from stable_baselines3 import DQN
 
     env = gym.make("CartPole-v1")
-    model = DQN("MlpPolicy", env, policy_kwargs={"net_arch": [64, 64]}, train_freq=1, gradient_steps=gradient_steps,
-                batch_size=64, learning_starts=64, buffer_size=100_000, learning_rate=6.25e-5, gamma=0.95,
-                target_update_interval=1000, exploration_fraction=0.01, seed=0, device="cpu", verbose=0)
+    model = DQN(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": [64, 64]},
+        train_freq=1,
+        gradient_steps=gradient_steps,
+        batch_size=64,
+        learning_starts=64,
+        buffer_size=100_000,
+        learning_rate=6.25e-5,
+        gamma=0.95,
+        target_update_interval=1000,
+        exploration_fraction=0.01,
+        seed=0,
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     return steps / (time.perf_counter() - t0)
@@ -82,7 +97,7 @@ def main(argv=None):
         sb3 = None
     import shutil
 
-    shutil.rmtree(runs, ignore_errors=True)   # a full recorded run's store takes ~800 MB
+    shutil.rmtree(runs, ignore_errors=True)  # a full recorded run's store takes ~800 MB
     overhead = (wall1 - wall0) / wall0
     print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
     print("| measurement | value | budget / peer |")
@@ -92,15 +107,24 @@ def main(argv=None):
     print(f"| recording overhead | {overhead:+.1%} | at most +10% |")
     print(f"| - in the training loop: journal files + pipe | {rec.get('send_s', 0):.2f} s | |")
     print(f"| - at the end: waiting for the recorder's last commits | {rec.get('wait_at_close_s', 0):.2f} s | |")
-    print(f"| - in the recorder process (other core, nice 10): formatting / Oxigraph bulk loads (wall) / CPU "
-          f"of all its threads | {rec.get('format_s', 0):.1f} s / {rec.get('commit_s', 0):.1f} s / "
-          f"{rec.get('cpu_s', 0):.1f} s | |")
-    print(f"| recorded: decisions, quads, quads per decision, store on disk | {rec.get('decisions', 0):,}, "
-          f"{rec.get('quads', 0):,}, {rec.get('quads', 0) / max(1, rec.get('decisions', 1)):.1f}, "
-          f"{rec.get('disk_mb', 0):,.0f} MB | |")
-    print(f"| training steps/s (act + store + 3 predators' gradient steps) | {sps0:,.0f} | "
-          + (f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1, gradient_steps={gsteps}: {sb3:,.0f} steps/s |" if sb3 else
-             "SB3 not installed (pip install -e .[bench]) |"))
+    print(
+        f"| - in the recorder process (other core, nice 10): formatting / Oxigraph bulk loads (wall) / CPU "
+        f"of all its threads | {rec.get('format_s', 0):.1f} s / {rec.get('commit_s', 0):.1f} s / "
+        f"{rec.get('cpu_s', 0):.1f} s | |"
+    )
+    print(
+        f"| recorded: decisions, quads, quads per decision, store on disk | {rec.get('decisions', 0):,}, "
+        f"{rec.get('quads', 0):,}, {rec.get('quads', 0) / max(1, rec.get('decisions', 1)):.1f}, "
+        f"{rec.get('disk_mb', 0):,.0f} MB | |"
+    )
+    print(
+        f"| training steps/s (act + store + 3 predators' gradient steps) | {sps0:,.0f} | "
+        + (
+            f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1, gradient_steps={gsteps}: {sb3:,.0f} steps/s |"
+            if sb3
+            else "SB3 not installed (pip install -e .[bench]) |"
+        )
+    )
     print(f"| gradient steps per environment step (both) | {gsteps} | |")
     print(f"| training steps in the run | {steps0:,} | |")
     print(f"| test ASR of the run (no recording / recording; same seed) | {asr0:.1%} / {asr1:.1%} | |")

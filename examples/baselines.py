@@ -23,15 +23,26 @@ def main():
     rules = kbs.load().rules
     shape = (args.grid, args.grid)
     _, bound = capture_upper_bound(rules, shape, args.predators)
-    print(f"{args.grid}x{args.grid}, {args.predators} predators, 1 prey, {args.episodes} episodes, "
-          f"step limit {rules.step_limit}, actions {list(rules.action_names)}\n")
+    print(
+        f"{args.grid}x{args.grid}, {args.predators} predators, 1 prey, {args.episodes} episodes, "
+        f"step limit {rules.step_limit}, actions {list(rules.action_names)}\n"
+    )
     print(f"{'policy':<14}{'mode':<6}{'ASR':>8}{'steps to capture':>18}{'ASE (score)':>13}")
     for mode in ("F", "R"):
         for name, pol in (("random", random_policy), ("greedy chase", greedy_chase)):
-            m = run_policy(pol, args.episodes, seed=args.seed, rules=rules, grid_size=shape,
-                           n_predators=args.predators, prey_mode=mode)
-            print(f"{name:<14}{mode:<6}{m['success_rate']:>8.1%}{m['mean_steps_to_capture']:>18.1f}"
-                  f"{m['mean_score']:>13.1f}")
+            m = run_policy(
+                pol,
+                args.episodes,
+                seed=args.seed,
+                rules=rules,
+                grid_size=shape,
+                n_predators=args.predators,
+                prey_mode=mode,
+            )
+            print(
+                f"{name:<14}{mode:<6}{m['success_rate']:>8.1%}{m['mean_steps_to_capture']:>18.1f}"
+                f"{m['mean_score']:>13.1f}"
+            )
         if mode == "F":
             print(f"{'upper bound':<14}{'F':<6}{bound:>8.1%}{'':>18}{'':>13}")
 

@@ -22,23 +22,43 @@ exit codes: 0 ok, 2 bad input, 1 unreadable store, 3 HermiT disagrees with the r
 
 
 def build_parser(prog: str = "kbs explain") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="Explain a recorded episode's decisions as paths through "
-                                "the ontologies.", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Explain a recorded episode's decisions as paths through the ontologies.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--episode", "-e", type=int, required=True, help="the episode number (1-based, over the whole run)")
     p.add_argument("--run", metavar="NAME", help="the run (default: the most recent run in --runs-dir)")
     p.add_argument("--runs-dir", default="runs", help="directory of the recorded runs (default: runs)")
-    p.add_argument("--store", metavar="URL", help="read the run from a SPARQL 1.1 endpoint instead (needs --run "
-                   "unless it holds one run)")
-    p.add_argument("--step", "-s", type=int, action="append", metavar="S",
-                   help="only step S (0-based; repeat for several)")
+    p.add_argument(
+        "--store",
+        metavar="URL",
+        help="read the run from a SPARQL 1.1 endpoint instead (needs --run unless it holds one run)",
+    )
+    p.add_argument(
+        "--step", "-s", type=int, action="append", metavar="S", help="only step S (0-based; repeat for several)"
+    )
     p.add_argument("--agent", "-a", metavar="NAME", help="only this predator's decisions (e.g. predator_1)")
-    p.add_argument("--format", "-f", default="text", metavar="FORMAT",
-                   help="text (default), markdown, json or html (or a registered renderer)")
-    p.add_argument("--summary", choices=("highlights",), help="highlights: the k most important steps "
-                   "(importance = max Q - min Q over the legal actions)")
+    p.add_argument(
+        "--format",
+        "-f",
+        default="text",
+        metavar="FORMAT",
+        help="text (default), markdown, json or html (or a registered renderer)",
+    )
+    p.add_argument(
+        "--summary",
+        choices=("highlights",),
+        help="highlights: the k most important steps (importance = max Q - min Q over the legal actions)",
+    )
     p.add_argument("--k", type=int, default=5, help="how many highlights (default 5)")
-    p.add_argument("--verify", action="store_true", help="ask HermiT for the legal actions of one step's recorded "
-                   "state (the first shown) and say whether they match the record")
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="ask HermiT for the legal actions of one step's recorded "
+        "state (the first shown) and say whether they match the record",
+    )
     p.add_argument("--ontologies", metavar="DIR", help="label with these ontologies (default: the run's own files)")
     p.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of standard output")
     return p
@@ -83,8 +103,7 @@ def _run(args) -> int:
     if args.episode < 0:
         raise ExplainError("--episode must be a positive episode number")
     source = args.store or args.runs_dir
-    ex = load_episode(source, args.episode, run=args.run, steps=args.step, agent=args.agent,
-                      ontologies=args.ontologies)
+    ex = load_episode(source, args.episode, run=args.run, steps=args.step, agent=args.agent, ontologies=args.ontologies)
     if args.summary:
         from .summary import summarize
 
@@ -101,8 +120,11 @@ def _run(args) -> int:
     if args.output:
         with open(args.output, "w", encoding="utf-8") as f:
             f.write(text)
-        print(f"wrote {args.output} ({args.format}; run {ex.run.name}, episode {ex.episode.number}, "
-              f"{len(ex.steps)} step{'s' if len(ex.steps) != 1 else ''})", file=sys.stderr)
+        print(
+            f"wrote {args.output} ({args.format}; run {ex.run.name}, episode {ex.episode.number}, "
+            f"{len(ex.steps)} step{'s' if len(ex.steps) != 1 else ''})",
+            file=sys.stderr,
+        )
     else:
         sys.stdout.write(text)
     return code

@@ -28,18 +28,22 @@ def header(ex: Explanation) -> list[str]:
     r, e = ex.run, ex.episode
     how = f" ({r.chosen_as})" if r.chosen_as else ""
     outcome = "every prey captured" if e.success else "no capture within the step limit"
-    lines = [f"run {r.name}{how}",
-             f"episode {e.number} of {e.n_episodes} ({e.kind} episode, epoch {e.epoch}); "
-             f"grid {e.shape[0]}x{e.shape[1]}; "
-             f"{e.steps_taken} steps; {outcome}; score {e.score:.2f}",
-             f"predators {', '.join(e.predators)}; prey {', '.join(e.prey) or 'none'}"
-             + (f"; network {r.network}" if r.network else "")]
+    lines = [
+        f"run {r.name}{how}",
+        f"episode {e.number} of {e.n_episodes} ({e.kind} episode, epoch {e.epoch}); "
+        f"grid {e.shape[0]}x{e.shape[1]}; "
+        f"{e.steps_taken} steps; {outcome}; score {e.score:.2f}",
+        f"predators {', '.join(e.predators)}; prey {', '.join(e.prey) or 'none'}"
+        + (f"; network {r.network}" if r.network else ""),
+    ]
     if r.ontology_note:
         lines.append(r.ontology_note)
     if ex.summary == "highlights":
-        lines.append(f"highlights: the {len(ex.steps)} most important step{'s' if len(ex.steps) != 1 else ''} "
-                     "(importance = max Q - min Q over a predator's legal actions; "
-                     "the step's is its predators' largest)")
+        lines.append(
+            f"highlights: the {len(ex.steps)} most important step{'s' if len(ex.steps) != 1 else ''} "
+            "(importance = max Q - min Q over a predator's legal actions; "
+            "the step's is its predators' largest)"
+        )
     if ex.agent:
         lines.append(f"showing {ex.agent} only")
     lines += ex.notes
@@ -65,8 +69,9 @@ def step_state(s: StepExplanation) -> str:
 def captures(s: StepExplanation) -> str:
     if not s.captures:
         return ""
-    return "; ".join(f"{c.prey} captured at {cell(c.cell)} (pu:CapturedPrey: no empty neighbouring cell)"
-                     for c in s.captures)
+    return "; ".join(
+        f"{c.prey} captured at {cell(c.cell)} (pu:CapturedPrey: no empty neighbouring cell)" for c in s.captures
+    )
 
 
 def position(d: DecisionExplanation) -> str:
@@ -114,12 +119,14 @@ def option_line(o: Option, chosen: bool) -> str:
 
 
 def choice(d: DecisionExplanation) -> str:
-    how = ("an exploratory (epsilon-random) choice" if d.explored
-           else "greedy: the highest Q of the legal actions")
+    how = "an exploratory (epsilon-random) choice" if d.explored else "greedy: the highest Q of the legal actions"
     s = f"chose {path(d.chosen)} ({how})"
     if not d.chosen_legal:
-        s += (" — an illegal action, carried out as a stay" if any(o.legal for o in d.options)
-              else " — it had no legal action left")
+        s += (
+            " — an illegal action, carried out as a stay"
+            if any(o.legal for o in d.options)
+            else " — it had no legal action left"
+        )
     if d.q is not None:
         s += f"; Q {num(d.q)}"
     if d.margin is not None:
@@ -142,10 +149,16 @@ def guidance(d: DecisionExplanation) -> str:
         return "no salient cell at this step"
     if d.toward is not None:
         g = next(g for g in d.guidance if g.cell == d.toward)
-        return (f"moved toward the salient cell {cell(g.cell)} (st:SalientCell): "
-                f"{g.distance_before} -> {g.distance_after} cells")
-    return "salient cell" + ("s " if len(d.guidance) > 1 else " ") + ", ".join(
-        f"{cell(g.cell)} ({g.distance_before} -> {g.distance_after} cells)" for g in d.guidance) + ": not approached"
+        return (
+            f"moved toward the salient cell {cell(g.cell)} (st:SalientCell): "
+            f"{g.distance_before} -> {g.distance_after} cells"
+        )
+    return (
+        "salient cell"
+        + ("s " if len(d.guidance) > 1 else " ")
+        + ", ".join(f"{cell(g.cell)} ({g.distance_before} -> {g.distance_after} cells)" for g in d.guidance)
+        + ": not approached"
+    )
 
 
 def reward(d: DecisionExplanation) -> str:

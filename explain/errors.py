@@ -28,8 +28,10 @@ class EpisodeOutOfRange(ExplainError):
         else:
             lo, hi = min(numbers), max(numbers)
             span = f"{lo}-{hi}" if len(numbers) == hi - lo + 1 else ", ".join(map(str, numbers[:20]))
-            msg = (f"episode {episode} is not recorded in run {run!r}: it has {len(numbers)} "
-                   f"episode{'s' if len(numbers) != 1 else ''} ({span})")
+            msg = (
+                f"episode {episode} is not recorded in run {run!r}: it has {len(numbers)} "
+                f"episode{'s' if len(numbers) != 1 else ''} ({span})"
+            )
         super().__init__(msg)
 
 
@@ -38,8 +40,10 @@ class StepOutOfRange(ExplainError):
         self.steps, self.known = list(steps), list(known)
         bad = ", ".join(str(s) for s in steps)
         span = f"{min(known)}-{max(known)}" if known else "none"
-        super().__init__(f"step {bad} is not in episode {episode}: it has {len(known)} "
-                         f"step{'s' if len(known) != 1 else ''} (t = {span})")
+        super().__init__(
+            f"step {bad} is not in episode {episode}: it has {len(known)} "
+            f"step{'s' if len(known) != 1 else ''} (t = {span})"
+        )
 
 
 class UnknownAgentError(ExplainError):

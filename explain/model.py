@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 Cell = tuple  # (row, col)
 
@@ -45,12 +45,12 @@ def _plain(x: Any) -> Any:
 class Term:
     """An ontology term: its local name, prefixed name, label and class path to its root."""
 
-    name: str                       #: local name, e.g. "ConflictCell", "right"
-    qname: str                      #: prefixed name, e.g. "st:ConflictCell", "act:right"
-    label: str = ""                 #: rdfs:label
+    name: str  #: local name, e.g. "ConflictCell", "right"
+    qname: str  #: prefixed name, e.g. "st:ConflictCell", "act:right"
+    label: str = ""  #: rdfs:label
     #: class path, most specific first: [right, HorizontalMove, Move, Action]
     path: list[str] = field(default_factory=list)
-    comment: str = ""               #: rdfs:comment
+    comment: str = ""  #: rdfs:comment
 
     def path_text(self, sep: str = " ⊑ ") -> str:
         return sep.join(self.path or [self.name])
@@ -60,48 +60,48 @@ class Term:
 class Observation:
     """One entity the predator observed: a st:ObservedEntity typed by its state-ontology class."""
 
-    name: str                       #: "self", "prey_0", "predator_2", "salient_0"
-    entity_class: Term              #: st:PreyLocation, st:OtherPredatorLocation, ...
-    cell: Optional[Cell]            #: (row, col)
-    agent: Optional[str] = None     #: the observed agent's name (rdfs:label), if any
+    name: str  #: "self", "prey_0", "predator_2", "salient_0"
+    entity_class: Term  #: st:PreyLocation, st:OtherPredatorLocation, ...
+    cell: Cell | None  #: (row, col)
+    agent: str | None = None  #: the observed agent's name (rdfs:label), if any
     #: compass direction from the observer, a st:NeighbourOffset name ("north_east"); "" = the same cell
     direction: str = ""
-    direction_label: str = ""       #: its label ("north-east"), or "same cell"
-    d_rows: int = 0                 #: rows away (+ = south)
-    d_cols: int = 0                 #: columns away (+ = east)
-    distance: int = 0               #: moves away (|d_rows| + |d_cols|)
-    attention: Optional[float] = None   #: the knowledge attention network's weight
+    direction_label: str = ""  #: its label ("north-east"), or "same cell"
+    d_rows: int = 0  #: rows away (+ = south)
+    d_cols: int = 0  #: columns away (+ = east)
+    distance: int = 0  #: moves away (|d_rows| + |d_cols|)
+    attention: float | None = None  #: the knowledge attention network's weight
 
 
 @dataclass
 class Reason:
     """Why an option is illegal: one rule (run:blockedBy) and the fact about the target cell behind it."""
 
-    rule: Term                      #: the rule class of pursuit.owl, e.g. pu:ConflictBlockedOption
-    cell_class: Optional[Term]      #: the class of the target cell that blocks, e.g. st:ConflictCell
-    target: Cell                    #: the cell the action leads to
-    where: str                      #: "the cell above", "the cell to the left", ...
-    off_grid: bool                  #: the target is beyond the grid's boundary
-    occupants: list[str] = field(default_factory=list)   #: who occupies the target cell (names)
+    rule: Term  #: the rule class of pursuit.owl, e.g. pu:ConflictBlockedOption
+    cell_class: Term | None  #: the class of the target cell that blocks, e.g. st:ConflictCell
+    target: Cell  #: the cell the action leads to
+    where: str  #: "the cell above", "the cell to the left", ...
+    off_grid: bool  #: the target is beyond the grid's boundary
+    occupants: list[str] = field(default_factory=list)  #: who occupies the target cell (names)
     #: one sentence: "the cell above (0, 3) is a ConflictCell because predator_2 occupies it"
     fact: str = ""
-    holds: Optional[bool] = None    #: the fact holds on the recorded positions (None: the rule's cell class is unknown)
+    holds: bool | None = None  #: the fact holds on the recorded positions (None: the rule's cell class is unknown)
 
 
 @dataclass
 class Option:
     """One action of the action ontology in this decision (a pu:Option)."""
 
-    action: Term                    #: act:up ... with its class path
+    action: Term  #: act:up ... with its class path
     legal: bool
-    q: Optional[float] = None
-    target: Optional[Cell] = None
-    reasons: list[Reason] = field(default_factory=list)   #: empty when legal
+    q: float | None = None
+    target: Cell | None = None
+    reasons: list[Reason] = field(default_factory=list)  #: empty when legal
 
 
 @dataclass
 class RewardPart:
-    component: Term                 #: the pu: reward component
+    component: Term  #: the pu: reward component
     value: float
 
 
@@ -112,42 +112,42 @@ class Guidance:
     cell: Cell
     distance_before: int
     distance_after: int
-    toward: bool                    #: the predator's move brought it closer
+    toward: bool  #: the predator's move brought it closer
 
 
 @dataclass
 class Capture:
     prey: str
-    cell: Optional[Cell]
+    cell: Cell | None
 
 
 @dataclass
 class DecisionExplanation:
     """What one predator did in one step, and why, as paths through the ontologies."""
 
-    agent: str                      #: "predator_1"
+    agent: str  #: "predator_1"
     index: int
-    cell: Cell                      #: where it stood (its st:SelfLocation)
-    to_cell: Cell                   #: where it ended
-    edges: list[str] = field(default_factory=list)    #: the grid boundaries it stands on ("top", "left", ...)
+    cell: Cell  #: where it stood (its st:SelfLocation)
+    to_cell: Cell  #: where it ended
+    edges: list[str] = field(default_factory=list)  #: the grid boundaries it stands on ("top", "left", ...)
     observations: list[Observation] = field(default_factory=list)
     options: list[Option] = field(default_factory=list)
-    chosen: Optional[Term] = None   #: the chosen action (act:right ⊑ HorizontalMove ⊑ Move ⊑ Action)
+    chosen: Term | None = None  #: the chosen action (act:right ⊑ HorizontalMove ⊑ Move ⊑ Action)
     chosen_legal: bool = True
-    q: Optional[float] = None       #: Q of the chosen action
-    runner_up: Optional[str] = None  #: the next best legal action
-    runner_up_q: Optional[float] = None
-    margin: Optional[float] = None   #: q[chosen] - q[runner_up] (None: no other legal action or no Q-values)
-    greedy: Optional[str] = None     #: the legal action of highest Q
-    explored: bool = False          #: an exploratory (epsilon-random) choice
-    attention: list[Observation] = field(default_factory=list)   #: observations by attention, highest first
+    q: float | None = None  #: Q of the chosen action
+    runner_up: str | None = None  #: the next best legal action
+    runner_up_q: float | None = None
+    margin: float | None = None  #: q[chosen] - q[runner_up] (None: no other legal action or no Q-values)
+    greedy: str | None = None  #: the legal action of highest Q
+    explored: bool = False  #: an exploratory (epsilon-random) choice
+    attention: list[Observation] = field(default_factory=list)  #: observations by attention, highest first
     guidance: list[Guidance] = field(default_factory=list)
-    toward: Optional[Cell] = None    #: the salient cell it moved toward, if any
-    moved: str = ""                  #: "moved right to (0, 2)", "stayed on (0, 1)", ...
+    toward: Cell | None = None  #: the salient cell it moved toward, if any
+    moved: str = ""  #: "moved right to (0, 2)", "stayed on (0, 1)", ...
     reward: float = 0.0
     reward_parts: list[RewardPart] = field(default_factory=list)
-    captures: list[Capture] = field(default_factory=list)   #: the captures of the step (shared by its decisions)
-    importance: Optional[float] = None   #: max Q - min Q over the legal actions (HIGHLIGHTS)
+    captures: list[Capture] = field(default_factory=list)  #: the captures of the step (shared by its decisions)
+    importance: float | None = None  #: max Q - min Q over the legal actions (HIGHLIGHTS)
 
     def option(self, action: str) -> Option:
         for o in self.options:
@@ -175,13 +175,13 @@ class Verification:
 @dataclass
 class StepExplanation:
     t: int
-    predators: dict[str, Cell] = field(default_factory=dict)   #: every predator's cell before the step
-    prey: dict[str, Cell] = field(default_factory=dict)        #: every live prey's cell before the step
+    predators: dict[str, Cell] = field(default_factory=dict)  #: every predator's cell before the step
+    prey: dict[str, Cell] = field(default_factory=dict)  #: every live prey's cell before the step
     salient: list[Cell] = field(default_factory=list)
     decisions: list[DecisionExplanation] = field(default_factory=list)
     captures: list[Capture] = field(default_factory=list)
-    importance: Optional[float] = None   #: the largest importance of its decisions
-    rank: Optional[int] = None           #: 1-based rank among the highlights (when summarised)
+    importance: float | None = None  #: the largest importance of its decisions
+    rank: int | None = None  #: 1-based rank among the highlights (when summarised)
 
     def decision(self, agent: str) -> DecisionExplanation:
         for d in self.decisions:
@@ -193,13 +193,13 @@ class StepExplanation:
 @dataclass
 class EpisodeInfo:
     number: int
-    kind: str                        #: "train" or "test"
-    epoch: Optional[int]
-    shape: tuple                     #: (rows, cols)
+    kind: str  #: "train" or "test"
+    epoch: int | None
+    shape: tuple  #: (rows, cols)
     success: bool
     score: float
     steps_taken: int
-    n_episodes: int = 0              #: episodes recorded in the run
+    n_episodes: int = 0  #: episodes recorded in the run
     predators: list[str] = field(default_factory=list)
     prey: list[str] = field(default_factory=list)
 
@@ -208,11 +208,11 @@ class EpisodeInfo:
 class RunInfo:
     name: str
     iri: str
-    source: str = ""                 #: where it was read from (a directory or an endpoint)
-    chosen_as: str = ""              #: why this run, e.g. "the most recent run in runs/"
+    source: str = ""  #: where it was read from (a directory or an endpoint)
+    chosen_as: str = ""  #: why this run, e.g. "the most recent run in runs/"
     ontology_hash: str = ""
-    ontology_files: list[dict] = field(default_factory=list)   #: {file, sha256, path, matches}
-    ontology_note: str = ""          #: whether the ontologies explanations use are the run's
+    ontology_files: list[dict] = field(default_factory=list)  #: {file, sha256, path, matches}
+    ontology_note: str = ""  #: whether the ontologies explanations use are the run's
     network: str = ""
 
 
@@ -223,10 +223,10 @@ class Explanation:
     run: RunInfo
     episode: EpisodeInfo
     steps: list[StepExplanation] = field(default_factory=list)
-    summary: str = ""                #: "" (every selected step) or "highlights"
-    k: Optional[int] = None
-    agent: Optional[str] = None      #: the --agent filter
-    verification: Optional[Verification] = None
+    summary: str = ""  #: "" (every selected step) or "highlights"
+    k: int | None = None
+    agent: str | None = None  #: the --agent filter
+    verification: Verification | None = None
     notes: list[str] = field(default_factory=list)
     schema: str = SCHEMA
 

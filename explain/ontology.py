@@ -8,8 +8,6 @@ explanation never fails for want of labels: it just has shorter paths.
 
 from __future__ import annotations
 
-from typing import Optional
-
 from .model import Term
 
 NAMESPACES = {
@@ -21,13 +19,28 @@ NAMESPACES = {
 
 #: The compass directions of the state ontology (st:NeighbourOffset individuals) by the sign of
 #: their (rowOffset, colOffset); row 0 is the top row, so north is -1.
-DIRECTIONS = {(-1, 0): "north", (1, 0): "south", (0, 1): "east", (0, -1): "west",
-              (-1, 1): "north_east", (-1, -1): "north_west", (1, 1): "south_east", (1, -1): "south_west"}
+DIRECTIONS = {
+    (-1, 0): "north",
+    (1, 0): "south",
+    (0, 1): "east",
+    (0, -1): "west",
+    (-1, 1): "north_east",
+    (-1, -1): "north_west",
+    (1, 1): "south_east",
+    (1, -1): "south_west",
+}
 
-_WHERE = {(-1, 0): "the cell above", (1, 0): "the cell below", (0, -1): "the cell to the left",
-          (0, 1): "the cell to the right", (0, 0): "its own cell", (-1, 1): "the cell above and to the right",
-          (-1, -1): "the cell above and to the left", (1, 1): "the cell below and to the right",
-          (1, -1): "the cell below and to the left"}
+_WHERE = {
+    (-1, 0): "the cell above",
+    (1, 0): "the cell below",
+    (0, -1): "the cell to the left",
+    (0, 1): "the cell to the right",
+    (0, 0): "its own cell",
+    (-1, 1): "the cell above and to the right",
+    (-1, -1): "the cell above and to the left",
+    (1, 1): "the cell below and to the right",
+    (1, -1): "the cell below and to the left",
+}
 
 #: Cell classes of the state ontology a legality rule may name (kbs.rules.CELL_PREDICATES).
 CELL_CLASSES = ("OffGridCell", "ConflictCell", "OccupiedCell", "PreyCell")
@@ -43,7 +56,7 @@ def local_name(iri: str) -> str:
 def qname(iri: str) -> str:
     for p, ns in NAMESPACES.items():
         if iri.startswith(ns):
-            return f"{p}:{iri[len(ns):]}"
+            return f"{p}:{iri[len(ns) :]}"
     return f"<{iri}>"
 
 
@@ -94,14 +107,14 @@ class OntologyView:
                 path = class_path(r, name)
         return Term(name=name, qname=qname(iri) if iri else name, label=label or name, path=path, comment=comment)
 
-    def action_delta(self, name: str) -> Optional[tuple]:
+    def action_delta(self, name: str) -> tuple | None:
         r = self.rules
         if r is None or name not in r.action_names:
             return None
         d = r.action_delta[r.action_names.index(name)]
         return int(d[0]), int(d[1])
 
-    def rule_cell(self, rule_iri: str) -> Optional[str]:
+    def rule_cell(self, rule_iri: str) -> str | None:
         """The st: cell class whose membership of the target cell makes the rule fire."""
         rule = self._rule_by_iri.get(rule_iri)
         if rule is not None:

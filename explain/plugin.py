@@ -12,9 +12,9 @@ those are looked up only when a name is not registered here, so start-up stays f
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import import_module
-from typing import Callable
 
 from .errors import UnknownFormatError
 

@@ -19,8 +19,8 @@ import hashlib
 import json
 import os
 from collections import defaultdict
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
 
 from .errors import EpisodeOutOfRange, NoRunsError, StepOutOfRange, UnknownAgentError, UnknownRunError
 from .model import (
@@ -68,15 +68,17 @@ def list_runs(runs_dir: str | os.PathLike) -> list[str]:
     return sorted(p.name for p in d.iterdir() if p.is_dir() and _is_run_dir(p))
 
 
-def resolve_run(runs_dir: str | os.PathLike = "runs", name: Optional[str] = None) -> tuple[Path, str]:
+def resolve_run(runs_dir: str | os.PathLike = "runs", name: str | None = None) -> tuple[Path, str]:
     """The directory of run `name` under `runs_dir`, or of the most recent run there; and why it was chosen."""
     d = Path(runs_dir)
     known = list_runs(d)
     if name is not None:
         if name not in known:
             if (d / name / "config.toml").is_file():
-                raise NoRunsError(f"run {name!r} in {d}/ has no recorded store (was it trained with --no-record?); "
-                                  f"the recorded runs there are: {', '.join(known) or 'none'}")
+                raise NoRunsError(
+                    f"run {name!r} in {d}/ has no recorded store (was it trained with --no-record?); "
+                    f"the recorded runs there are: {', '.join(known) or 'none'}"
+                )
             raise UnknownRunError(name, known, str(d))
         return d / name, ""
     if not known:
@@ -86,7 +88,7 @@ def resolve_run(runs_dir: str | os.PathLike = "runs", name: Optional[str] = None
     return d / latest, why
 
 
-def _open(source, run: Optional[str]):
+def _open(source, run: str | None):
     """(store, run name, run dir or None, source text, owned, why chosen) for a run dir, a runs dir, a URL
     or a RunStore."""
     from kbs.store import RunStore, is_url, open_runs, open_store
@@ -147,21 +149,29 @@ def _q(store, run: str, text: str):
     return store.query(text, runs=[run]).values()
 
 
-def _values_clause(var: str, items: Optional[Iterable[int]]) -> str:
+def _values_clause(var: str, items: Iterable[int] | None) -> str:
     if items is None:
         return ""
     return f"VALUES ?{var} {{ {' '.join(str(int(x)) for x in items)} }}\n"
 
 
 def _run_info(store, run: str, run_iri: str) -> tuple[dict, list[dict]]:
-    rows = _q(store, run, f"""SELECT ?hash ?cfg WHERE {{ <{run_iri}> a run:Run .
+    rows = _q(
+        store,
+        run,
+        f"""SELECT ?hash ?cfg WHERE {{ <{run_iri}> a run:Run .
         OPTIONAL {{ <{run_iri}> run:ontologyHash ?hash }}
-        OPTIONAL {{ <{run_iri}> run:configuration ?c . ?c run:configJson ?cfg }} }}""")
+        OPTIONAL {{ <{run_iri}> run:configuration ?c . ?c run:configJson ?cfg }} }}""",
+    )
     if not rows:
         raise UnknownRunError(run, [], "the store (no run:Run of that name)")
     h, cfg = rows[0]
-    files = _q(store, run, f"""SELECT ?name ?sha WHERE {{ <{run_iri}> run:ontologyFile ?f .
-        ?f run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name""")
+    files = _q(
+        store,
+        run,
+        f"""SELECT ?name ?sha WHERE {{ <{run_iri}> run:ontologyFile ?f .
+        ?f run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name""",
+    )
     try:
         config = json.loads(cfg) if cfg else {}
     except ValueError:
@@ -174,11 +184,11 @@ def _sha256(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def _ontology_dir(run_dir: Optional[Path], config: dict, ontologies) -> Optional[Path]:
+def _ontology_dir(run_dir: Path | None, config: dict, ontologies) -> Path | None:
     if ontologies:
         return Path(ontologies)
     if run_dir is not None:
-        own = run_dir / "ontologies"          # the copy `kbs train` keeps with the run
+        own = run_dir / "ontologies"  # the copy `kbs train` keeps with the run
         if own.is_dir() and any(own.glob("*.owl")):
             return own
         f = run_dir / "ontology.json"
@@ -194,7 +204,7 @@ def _ontology_dir(run_dir: Optional[Path], config: dict, ontologies) -> Optional
     return None
 
 
-def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[dict], ontologies=None, kb=None):
+def load_ontologies(run_dir: Path | None, config: dict, recorded_files: list[dict], ontologies=None, kb=None):
     """(kb or None, OntologyView, file rows with `matches`, note) for the run's ontology files.
 
     The run records each ontology file's SHA-256 and keeps a copy of the files in
@@ -215,8 +225,15 @@ def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[
         try:
             kb = kbs.load(where_from)
         except KbsError as e:
-            return None, OntologyView(None), rows, (f"the ontologies at {where_from} could not be loaded ({e}); "
-                                                    "explaining with the names in the record only")
+            return (
+                None,
+                OntologyView(None),
+                rows,
+                (
+                    f"the ontologies at {where_from} could not be loaded ({e}); "
+                    "explaining with the names in the record only"
+                ),
+            )
     changed = [r["file"] for r in rows if not r["matches"]]
     recorded_hash = config.get("_ontology_hash", "")
     if not rows and not recorded_hash:
@@ -224,8 +241,10 @@ def load_ontologies(run_dir: Optional[Path], config: dict, recorded_files: list[
     elif not changed and (not recorded_hash or recorded_hash == kb.rules.ontology_hash or rows):
         note = f"ontologies: the run's own ({', '.join(r['file'] for r in rows)} in {where_from}, SHA-256 as recorded)"
     else:
-        note = (f"ontologies: {where_from} differ from the run's ({', '.join(changed) or 'the content hash'} "
-                f"changed since it was recorded); labels and paths come from the current files")
+        note = (
+            f"ontologies: {where_from} differ from the run's ({', '.join(changed) or 'the content hash'} "
+            f"changed since it was recorded); labels and paths come from the current files"
+        )
     return kb, OntologyView(kb.rules), rows, note
 
 
@@ -246,8 +265,17 @@ def _cell_key(r, c):
 
 
 # ---------------------------------------------------------------------------------------- load
-def load_episode(source, episode: int, *, run: Optional[str] = None, steps: Optional[Sequence[int]] = None,
-                 agent: Optional[str] = None, ontologies=None, kb=None, chosen_as: str = "") -> Explanation:
+def load_episode(
+    source,
+    episode: int,
+    *,
+    run: str | None = None,
+    steps: Sequence[int] | None = None,
+    agent: str | None = None,
+    ontologies=None,
+    kb=None,
+    chosen_as: str = "",
+) -> Explanation:
     """The `Explanation` of one recorded episode (of the steps asked for, of one predator if `agent`).
 
     `source`: a run directory (``runs/NAME``), a runs directory (``run`` names the run, default
@@ -266,13 +294,17 @@ def load_episode(source, episode: int, *, run: Optional[str] = None, steps: Opti
 def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, chosen_as) -> Explanation:
     run_iri = _run_iri(run)
     config, files = _run_info(store, run, run_iri)
-    ep_rows = _q(store, run, f"""SELECT ?e ?kind ?epoch ?success ?score ?taken ?H ?W WHERE {{
+    ep_rows = _q(
+        store,
+        run,
+        f"""SELECT ?e ?kind ?epoch ?success ?score ?taken ?H ?W WHERE {{
         ?e run:inRun <{run_iri}> ; run:episodeNumber {n_ep} ; a ?kind .
         FILTER(?kind IN (run:TrainingEpisode, run:TestEpisode))
         OPTIONAL {{ ?e run:inEpoch ?ep . ?ep run:epochNumber ?epoch }}
         OPTIONAL {{ ?e run:success ?success }} OPTIONAL {{ ?e run:score ?score }}
         OPTIONAL {{ ?e run:stepsTaken ?taken }} OPTIONAL {{ ?e run:gridRows ?H }}
-        OPTIONAL {{ ?e run:gridCols ?W }} }}""")
+        OPTIONAL {{ ?e run:gridCols ?W }} }}""",
+    )
     numbers = episode_numbers(store, run)
     if not ep_rows:
         raise EpisodeOutOfRange(n_ep, run, numbers)
@@ -283,12 +315,26 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         W = W or config.get("grid_width") or g
     shape = (int(H), int(W))
     kb, view, file_rows, onto_note = load_ontologies(run_dir, config, files, ontologies, kb)
-    info = RunInfo(name=run, iri=run_iri, source=src_text, chosen_as=chosen_as,
-                   ontology_hash=config.get("_ontology_hash", ""), ontology_files=file_rows,
-                   ontology_note=onto_note, network=str(config.get("network", "")))
-    epi = EpisodeInfo(number=n_ep, kind="train" if kind.endswith("TrainingEpisode") else "test",
-                      epoch=epoch, shape=shape, success=bool(success), score=float(score or 0.0),
-                      steps_taken=int(taken or 0), n_episodes=len(numbers))
+    info = RunInfo(
+        name=run,
+        iri=run_iri,
+        source=src_text,
+        chosen_as=chosen_as,
+        ontology_hash=config.get("_ontology_hash", ""),
+        ontology_files=file_rows,
+        ontology_note=onto_note,
+        network=str(config.get("network", "")),
+    )
+    epi = EpisodeInfo(
+        number=n_ep,
+        kind="train" if kind.endswith("TrainingEpisode") else "test",
+        epoch=epoch,
+        shape=shape,
+        success=bool(success),
+        score=float(score or 0.0),
+        steps_taken=int(taken or 0),
+        n_episodes=len(numbers),
+    )
 
     # which steps
     rows = _q(store, run, f"SELECT ?t WHERE {{ ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t }}")
@@ -317,8 +363,13 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         prey_names |= set(prey)
         for cap in captures.get(t, []):
             prey_names.add(cap.prey)
-        step = StepExplanation(t=t, predators=preds, prey=dict(sorted(prey.items())),
-                               salient=salient.get(t, []), captures=sorted(captures.get(t, []), key=lambda c: c.prey))
+        step = StepExplanation(
+            t=t,
+            predators=preds,
+            prey=dict(sorted(prey.items())),
+            salient=salient.get(t, []),
+            captures=sorted(captures.get(t, []), key=lambda c: c.prey),
+        )
         for i in sorted(sd):
             d = sd[i]
             if agent is not None and d["name"] != agent:
@@ -341,7 +392,7 @@ RDFS_LABEL = "http://www.w3.org/2000/01/rdf-schema#label"
 R = "https://w3id.org/kbs/run#"
 
 
-def _episode_triples(store, run: str, e_iri: str, steps: Optional[list[int]]):
+def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):
     """Every triple of the episode's steps, decisions, captures, options and observed entities.
 
     One query, a property path walked from the episode's IRI: Oxigraph follows it through the
@@ -373,7 +424,7 @@ def _one(props: dict, key: str, default=None):
     return v[0] if v else default
 
 
-def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
+def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
     """(decisions {t: {agent index: dict}}, salient cells {t: [cell]}, captures {t: [Capture]},
     the run's agents {"predator": [names by index], "prey": [...]})."""
     by = _episode_triples(store, run, e_iri, steps)
@@ -388,10 +439,13 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
         a = by.get(iri)
         return (_one(a, RDFS_LABEL) if a else None) or fallback
 
-    step_t = {x: int(_one(p, R + "stepIndex")) for x, p in by.items() if R + "stepIndex" in p and
-              R + "Step" in p.get(RDF_TYPE, ())}
+    step_t = {
+        x: int(_one(p, R + "stepIndex"))
+        for x, p in by.items()
+        if R + "stepIndex" in p and R + "Step" in p.get(RDF_TYPE, ())
+    }
     order = next((_one(p, R + "actionOrder").split() for p in by.values() if R + "actionOrder" in p), [])
-    prey_at: dict[int, dict[str, tuple]] = defaultdict(dict)     # t -> prey IRI -> cell
+    prey_at: dict[int, dict[str, tuple]] = defaultdict(dict)  # t -> prey IRI -> cell
     decs: dict[int, dict[int, dict]] = defaultdict(dict)
     salient: dict[int, list] = defaultdict(list)
     captures: dict[int, list] = defaultdict(list)
@@ -412,8 +466,9 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
             continue
         if R + "Capture" in types:
             prey = _one(p, R + "capturedPrey")
-            captures[t].append(Capture(prey=label_of(prey, local_name(prey or "prey")),
-                                       cell=cell_of(_one(p, R + "atCell"))))
+            captures[t].append(
+                Capture(prey=label_of(prey, local_name(prey or "prey")), cell=cell_of(_one(p, R + "atCell")))
+            )
             continue
         if R + "Decision" not in types:
             continue
@@ -422,10 +477,17 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
         if i is None:
             continue
         i = int(i)
-        d = {"name": label_of(agent, f"predator_{i}"), "from": cell_of(_one(p, R + "fromCell")),
-             "to": cell_of(_one(p, R + "toCell")), "act_iri": _one(p, R + "chosenAction", ""),
-             "explored": bool(_one(p, R + "explored", False)), "reward": float(_one(p, R + "reward", 0.0)),
-             "options": {}, "obs": [], "parts": []}
+        d = {
+            "name": label_of(agent, f"predator_{i}"),
+            "from": cell_of(_one(p, R + "fromCell")),
+            "to": cell_of(_one(p, R + "toCell")),
+            "act_iri": _one(p, R + "chosenAction", ""),
+            "explored": bool(_one(p, R + "explored", False)),
+            "reward": float(_one(p, R + "reward", 0.0)),
+            "options": {},
+            "obs": [],
+            "parts": [],
+        }
         d["act"] = local_name(d["act_iri"])
         if d["to"] is None:
             d["to"] = d["from"]
@@ -438,16 +500,22 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
             act = _one(op, PU + "ofAction")
             if act is None:
                 continue
-            d["options"][act] = {"legal": False, "q": q_of.get(act),
-                                 "rules": sorted(set(op.get(R + "blockedBy", ())))}
+            d["options"][act] = {"legal": False, "q": q_of.get(act), "rules": sorted(set(op.get(R + "blockedBy", ())))}
         # attended entities (attention networks only): their weights, by class and agent or cell
         for n in p.get(R + "observes", ()):
             ob = by.get(n, {})
             cls = next((c for c in ob.get(RDF_TYPE, ()) if c.startswith(ST) and c != ST + "ObservedEntity"), None)
             if cls is None:
                 continue
-            d["obs"].append({"iri": n, "cls": cls, "agent_iri": _one(ob, R + "observedAgent"),
-                             "cell": cell_of(_one(ob, R + "atCell")), "w": _one(ob, R + "attentionWeight")})
+            d["obs"].append(
+                {
+                    "iri": n,
+                    "cls": cls,
+                    "agent_iri": _one(ob, R + "observedAgent"),
+                    "cell": cell_of(_one(ob, R + "atCell")),
+                    "w": _one(ob, R + "attentionWeight"),
+                }
+            )
         for rp in by.get(_one(p, R + "rewardBreakdown"), {}).get(R + "rewardPart", ()):
             part = by.get(rp, {})
             comp, v = _one(part, R + "component"), _one(part, R + "partValue")
@@ -470,22 +538,57 @@ def _episode_records(store, run: str, e_iri: str, steps: Optional[list[int]]):
         for i, d in sd.items():
             w = {}
             for o in d["obs"]:
-                w[(local_name(o["cls"]), o["agent_iri"] or (o["cell"] if o["cls"].endswith("SalientCellLocation") else None))] = o["w"]
-            obs = [{"iri": f"{d['iri']}/self", "cls": ST + "SelfLocation", "cell": d["from"], "agent": None,
-                    "agent_index": None, "w": w.get(("SelfLocation", None))}]
+                w[
+                    (
+                        local_name(o["cls"]),
+                        o["agent_iri"] or (o["cell"] if o["cls"].endswith("SalientCellLocation") else None),
+                    )
+                ] = o["w"]
+            obs = [
+                {
+                    "iri": f"{d['iri']}/self",
+                    "cls": ST + "SelfLocation",
+                    "cell": d["from"],
+                    "agent": None,
+                    "agent_index": None,
+                    "w": w.get(("SelfLocation", None)),
+                }
+            ]
             for a, cell in sorted(prey_at.get(t, {}).items(), key=lambda kv: (idx_of.get(kv[0], 0), kv[0])):
-                obs.append({"iri": f"{d['iri']}/{local_name(a)}", "cls": ST + "PreyLocation", "cell": cell,
-                            "agent": label_of(a, local_name(a)), "agent_index": idx_of.get(a),
-                            "w": w.get(("PreyLocation", a))})
+                obs.append(
+                    {
+                        "iri": f"{d['iri']}/{local_name(a)}",
+                        "cls": ST + "PreyLocation",
+                        "cell": cell,
+                        "agent": label_of(a, local_name(a)),
+                        "agent_index": idx_of.get(a),
+                        "w": w.get(("PreyLocation", a)),
+                    }
+                )
             for j, other in sorted(sd.items()):
                 if j == i:
                     continue
-                obs.append({"iri": f"{d['iri']}/{local_name(pred_iri[j])}", "cls": ST + "OtherPredatorLocation",
-                            "cell": other["from"], "agent": other["name"], "agent_index": j,
-                            "w": w.get(("OtherPredatorLocation", pred_iri[j]))})
+                obs.append(
+                    {
+                        "iri": f"{d['iri']}/{local_name(pred_iri[j])}",
+                        "cls": ST + "OtherPredatorLocation",
+                        "cell": other["from"],
+                        "agent": other["name"],
+                        "agent_index": j,
+                        "w": w.get(("OtherPredatorLocation", pred_iri[j])),
+                    }
+                )
             for k, g in enumerate(salient.get(t, [])):
-                obs.append({"iri": f"{d['iri']}/salient{k}", "cls": ST + "SalientCellLocation", "cell": g,
-                            "agent": None, "agent_index": None, "w": w.get(("SalientCellLocation", g))})
+                obs.append(
+                    {
+                        "iri": f"{d['iri']}/salient{k}",
+                        "cls": ST + "SalientCellLocation",
+                        "cell": g,
+                        "agent": None,
+                        "agent_index": None,
+                        "w": w.get(("SalientCellLocation", g)),
+                    }
+                )
             d["obs"] = obs
     return decs, salient, captures, agents
 
@@ -556,26 +659,49 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
     if cls is None:
         fact = f"{wh} {tgt} is blocked (the rule's cell class is not known)"
     elif not holds:
-        fact = (f"{wh} {tgt} would have to be {_article(cls)} {cls}, but the recorded positions do not show it "
-                "(were the ontologies edited since the run?)")
+        fact = (
+            f"{wh} {tgt} would have to be {_article(cls)} {cls}, but the recorded positions do not show it "
+            "(were the ontologies edited since the run?)"
+        )
     elif cls == "OffGridCell":
         fact = f"{wh} {tgt} is an OffGridCell: {_boundary_text(target, shape)}"
     else:
         who = " and ".join(occupants)
         verb = "occupy" if len(occupants) > 1 else "occupies"
         fact = f"{wh} {tgt} is {_article(cls)} {cls} because {who} {verb} it"
-    return Reason(rule=view.term(rule_iri), cell_class=cell_term, target=tuple(target), where=wh, off_grid=off,
-                  occupants=occupants, fact=fact, holds=holds)
+    return Reason(
+        rule=view.term(rule_iri),
+        cell_class=cell_term,
+        target=tuple(target),
+        where=wh,
+        off_grid=off,
+        occupants=occupants,
+        fact=fact,
+        holds=holds,
+    )
 
 
 def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict) -> DecisionExplanation:
     me = d["name"]
     cell = d["from"]
-    de = DecisionExplanation(agent=me, index=i, cell=cell, to_cell=d["to"], edges=_edges(cell, shape),
-                             explored=d["explored"], reward=d["reward"])
+    de = DecisionExplanation(
+        agent=me,
+        index=i,
+        cell=cell,
+        to_cell=d["to"],
+        edges=_edges(cell, shape),
+        explored=d["explored"],
+        reward=d["reward"],
+    )
     # observations, in the order self, prey, other predators, salient cells
-    for o in sorted(d["obs"], key=lambda o: (ENTITY_ORDER.get(local_name(o["cls"]), 9),
-                                              o["agent_index"] if o["agent_index"] is not None else 0, o["iri"])):
+    for o in sorted(
+        d["obs"],
+        key=lambda o: (
+            ENTITY_ORDER.get(local_name(o["cls"]), 9),
+            o["agent_index"] if o["agent_index"] is not None else 0,
+            o["iri"],
+        ),
+    ):
         cname = local_name(o["cls"])
         if cname == "SelfLocation":
             name = "self"
@@ -585,8 +711,9 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
             name = "salient_" + o["iri"].rsplit("salient", 1)[-1] if "salient" in o["iri"] else "salient"
         else:
             name = local_name(o["iri"])
-        ob = Observation(name=name, entity_class=view.term(o["cls"]), cell=o["cell"], agent=o["agent"],
-                         attention=o["w"])
+        ob = Observation(
+            name=name, entity_class=view.term(o["cls"]), cell=o["cell"], agent=o["agent"], attention=o["w"]
+        )
         if o["cell"] is not None:
             ob.d_rows, ob.d_cols = o["cell"][0] - cell[0], o["cell"][1] - cell[1]
             ob.distance = abs(ob.d_rows) + abs(ob.d_cols)
@@ -594,8 +721,9 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
         de.observations.append(ob)
     # options in the action ontology's index order
     order = view.action_names()
-    names = sorted(d["options"], key=lambda iri: (order.index(local_name(iri)) if local_name(iri) in order
-                                                  else len(order), iri))
+    names = sorted(
+        d["options"], key=lambda iri: (order.index(local_name(iri)) if local_name(iri) in order else len(order), iri)
+    )
     for iri in names:
         od = d["options"][iri]
         aname = local_name(iri)
@@ -639,13 +767,19 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
         de.moved = f"stayed on ({cell[0]}, {cell[1]})"
     elif not de.chosen_legal:
         boxed = " (no legal action was left)" if not any(o.legal for o in de.options) else ""
-        de.moved = (f"stayed on ({cell[0]}, {cell[1]}): {de.chosen.name} was illegal{boxed}, "
-                    "so the game carried it out as a stay")
+        de.moved = (
+            f"stayed on ({cell[0]}, {cell[1]}): {de.chosen.name} was illegal{boxed}, "
+            "so the game carried it out as a stay"
+        )
     else:
         tgt = f" to ({cell[0] + delta[0]}, {cell[1] + delta[1]})" if delta is not None else ""
-        de.moved = (f"did not move: its move {de.chosen.name}{tgt} was cancelled by a conflict "
-                    "(another predator chose the same cell)")
-    de.reward_parts = [RewardPart(component=view.term(c), value=v)
-                       for c, v in sorted(d["parts"], key=lambda cv: (local_name(cv[0]) != "step_cost", cv[0]))]
+        de.moved = (
+            f"did not move: its move {de.chosen.name}{tgt} was cancelled by a conflict "
+            "(another predator chose the same cell)"
+        )
+    de.reward_parts = [
+        RewardPart(component=view.term(c), value=v)
+        for c, v in sorted(d["parts"], key=lambda cv: (local_name(cv[0]) != "step_cost", cv[0]))
+    ]
     de.captures = list(step.captures)
     return de

@@ -25,15 +25,20 @@ def verify_step(ex, t: int | None = None, kb=None) -> Verification:
     step = ex.steps[0] if t is None else ex.step(t)
     kb = kb if kb is not None else getattr(ex, "_kb", None)
     if kb is None:
-        return Verification(step=step.t, agrees=False,
-                            note="the run's ontologies could not be loaded: nothing to ask HermiT")
+        return Verification(
+            step=step.t, agrees=False, note="the run's ontologies could not be loaded: nothing to ask HermiT"
+        )
     rules = kb.rules
     preds = [step.predators[n] for n in ex.episode.predators]
     prey_names = sorted(set(ex.episode.prey) | set(step.prey))
     prey = [step.prey.get(n, (0, 0)) for n in prey_names]
     alive = [n in step.prey for n in prey_names]
-    state = State(ex.episode.shape, np.array(preds, dtype=np.int64).reshape(-1, 2),
-                  np.array(prey, dtype=np.int64).reshape(-1, 2), np.array(alive, dtype=bool))
+    state = State(
+        ex.episode.shape,
+        np.array(preds, dtype=np.int64).reshape(-1, 2),
+        np.array(prey, dtype=np.int64).reshape(-1, 2),
+        np.array(alive, dtype=bool),
+    )
     t0 = time.perf_counter()
     verdict = verify_states(kb, [state])[0]
     dt = time.perf_counter() - t0
@@ -43,18 +48,31 @@ def verify_step(ex, t: int | None = None, kb=None) -> Verification:
     for d in step.decisions:
         i = ex.episode.predators.index(d.agent)
         hermit = [names[a] for a in range(len(names)) if verdict.legal[i, a]]
-        hermit_rules = {names[a]: [rule_names[r] for r in range(len(rule_names)) if verdict.rule_hits[i, a, r]]
-                        for a in range(len(names)) if not verdict.legal[i, a]}
+        hermit_rules = {
+            names[a]: [rule_names[r] for r in range(len(rule_names)) if verdict.rule_hits[i, a, r]]
+            for a in range(len(names))
+            if not verdict.legal[i, a]
+        }
         recorded = [o.action.name for o in d.options if o.legal]
         recorded_rules = {o.action.name: [r.rule.name for r in o.reasons] for o in d.options if not o.legal}
         illegal_entailed = all(verdict.illegal[i, a] for a in range(len(names)) if not verdict.legal[i, a])
-        same_rules = ({a: sorted(r) for a, r in hermit_rules.items()}
-                      == {a: sorted(r) for a, r in recorded_rules.items()})
+        same_rules = {a: sorted(r) for a, r in hermit_rules.items()} == {
+            a: sorted(r) for a, r in recorded_rules.items()
+        }
         agrees = sorted(hermit) == sorted(recorded) and illegal_entailed and same_rules
-        per_agent.append({"agent": d.agent, "recorded": recorded, "hermit": hermit, "recorded_rules": recorded_rules,
-                          "hermit_rules": hermit_rules, "agrees": bool(agrees)})
+        per_agent.append(
+            {
+                "agent": d.agent,
+                "recorded": recorded,
+                "hermit": hermit,
+                "recorded_rules": recorded_rules,
+                "hermit_rules": hermit_rules,
+                "agrees": bool(agrees),
+            }
+        )
     note = ""
     if not all(f.get("matches", True) for f in ex.run.ontology_files):
         note = "the ontology files changed since the run: HermiT reasoned over the current ones"
-    return Verification(step=step.t, agrees=all(a["agrees"] for a in per_agent), per_agent=per_agent,
-                        seconds=dt, note=note)
+    return Verification(
+        step=step.t, agrees=all(a["agrees"] for a in per_agent), per_agent=per_agent, seconds=dt, note=note
+    )

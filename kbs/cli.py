@@ -1,11 +1,11 @@
 """The `kbs` command line.
 
-    kbs ontology check [DIR] [--verify N] [--owlapi]   load, reason, compile; print what was loaded
-    kbs ontology path TERM [DIR]                       the class path of a term
-    kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one training run
-    kbs train --resume NAME                            continue a killed run where it stopped
-    kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
-    kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
+kbs ontology check [DIR] [--verify N] [--owlapi]   load, reason, compile; print what was loaded
+kbs ontology path TERM [DIR]                       the class path of a term
+kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one training run
+kbs train --resume NAME                            continue a killed run where it stopped
+kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
+kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
 """
 
 from __future__ import annotations
@@ -37,29 +37,50 @@ def ontology_check(args) -> int:
         for f in files:
             print(f"  {f.name}  ({f.stat().st_size} bytes)")
         t0 = time.perf_counter()
-        kb = kbmod.load(path, cache=False)   # always reason: this is the check
+        kb = kbmod.load(path, cache=False)  # always reason: this is the check
         dt = time.perf_counter() - t0
     except KbsError as e:
         print(f"\nPROBLEM: {e}", file=sys.stderr)
         return 1
     r = kb.rules
-    print(f"\nreasoner: HermiT found the ontologies consistent, no unsatisfiable class "
-          f"(load + reason + compile {dt:.2f} s); content hash {r.ontology_hash[:16]}")
+    print(
+        f"\nreasoner: HermiT found the ontologies consistent, no unsatisfiable class "
+        f"(load + reason + compile {dt:.2f} s); content hash {r.ontology_hash[:16]}"
+    )
     print("\nactions (index order = the action space):")
-    print(_table([(i, n, tuple(int(x) for x in r.action_delta[i]), " ⊑ ".join((n,) + r.action_classes[i]))
-                  for i, n in enumerate(r.action_names)], ("index", "label", "(drow, dcol)", "class path")))
+    print(
+        _table(
+            [
+                (i, n, tuple(int(x) for x in r.action_delta[i]), " ⊑ ".join((n,) + r.action_classes[i]))
+                for i, n in enumerate(r.action_names)
+            ],
+            ("index", "label", "(drow, dcol)", "class path"),
+        )
+    )
     print(f"\nneighbourhood: {r.neighbourhood}, offsets {[tuple(int(v) for v in o) for o in r.neighbour_offsets]}")
-    print(f"cell sharing: at most {r.max_predators_per_cell} predator(s) and {r.max_prey_per_cell} prey per cell; "
-          f"a prey may share with one predator: {'yes' if r.prey_may_share_with_predator else 'no'}")
+    print(
+        f"cell sharing: at most {r.max_predators_per_cell} predator(s) and {r.max_prey_per_cell} prey per cell; "
+        f"a prey may share with one predator: {'yes' if r.prey_may_share_with_predator else 'no'}"
+    )
     print("\nlegality rules (pu:IllegalOption is their union):")
-    print(_table([(x.name, f"targetCell some {x.cell}",
-                   ", ".join(n for n, a in zip(r.action_names, x.applies_to) if a)) for x in r.illegality_rules],
-                 ("rule", "blocks", "applies to")))
+    print(
+        _table(
+            [
+                (x.name, f"targetCell some {x.cell}", ", ".join(n for n, a in zip(r.action_names, x.applies_to) if a))
+                for x in r.illegality_rules
+            ],
+            ("rule", "blocks", "applies to"),
+        )
+    )
     print(f"\nconflicts (two predators choose one cell): {r.conflict_resolution}")
     print(f"capture: a prey is captured when every neighbour is one of {', '.join(r.capture_blocking)}")
     print(f"step limit: {r.step_limit}")
-    print("prey modes: " + "; ".join(f"{m.code} = {m.label} (escapes: {m.escapes}, may stay: {m.may_stay})"
-                                     for m in r.prey_modes.values()))
+    print(
+        "prey modes: "
+        + "; ".join(
+            f"{m.code} = {m.label} (escapes: {m.escapes}, may stay: {m.may_stay})" for m in r.prey_modes.values()
+        )
+    )
     print("\nrewards (per predator):")
     print(_table([(x.name, x.event, f"{x.value:+g}") for x in r.rewards], ("component", "paid on", "value")))
     if args.verify:
@@ -83,7 +104,7 @@ def _verify(kb, n: int) -> list[str]:
 
     rng = np.random.default_rng(0)
     states = []
-    for i in range(n):
+    for _i in range(n):
         H, W = int(rng.integers(2, 7)), int(rng.integers(2, 7))
         cells = rng.permutation(H * W)[: min(H * W, 4)]
         k = max(1, len(cells) - 1)
@@ -96,8 +117,7 @@ def _verify(kb, n: int) -> list[str]:
         m = inquiry.legal_action_mask(kb.rules, s.shape, s.predators, s.prey)[0]
         if not (m == v.legal).all() or not (~m == v.illegal).all():
             bad.append(f"compiled legal actions differ from HermiT's in state {s}")
-    print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: "
-          f"{n - len(bad)} agree with the compiled tables")
+    print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: {n - len(bad)} agree with the compiled tables")
     return bad
 
 
@@ -217,15 +237,16 @@ def experiment_command(argv: list[str]) -> int:
         print(EXPERIMENT_USAGE)
         return 0
     try:
-        base = load_toml(known.config or "paper")     # the paper preset unless --config names another
+        base = load_toml(known.config or "paper")  # the paper preset unless --config names another
         if known.runs_dir:
             base.runs_dir = known.runs_dir
         if rest:
             base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
         if known.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {known.workers}")
-        out = run_experiment(base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods,
-                             workers=known.workers)
+        out = run_experiment(
+            base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods, workers=known.workers
+        )
     except (ConfigError, KbsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -246,8 +267,7 @@ examples: kbs query -f examples/queries/asr_per_epoch.rq
 
 
 def query_command(args) -> int:
-    from .store import (QuerySyntaxError, QueryTimeout, ReadOnlyError, StoreError, UnknownRunError,
-                        open_runs, open_store)
+    from .store import QuerySyntaxError, QueryTimeout, ReadOnlyError, StoreError, UnknownRunError, open_runs, open_store
 
     if (args.sparql is None) == (args.file is None):
         print("error: give a query, or -f FILE (not both)", file=sys.stderr)
@@ -260,8 +280,9 @@ def query_command(args) -> int:
     try:
         store = open_store(args.store) if args.store else open_runs(args.runs_dir)
         if not args.store and not store.runs():
-            print(f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)",
-                  file=sys.stderr)
+            print(
+                f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)", file=sys.stderr
+            )
             return 2
         try:
             if args.allow_update:
@@ -279,8 +300,13 @@ def query_command(args) -> int:
             store.close()
     except StoreError as e:
         # exit codes: 2 bad query / unknown run / update refused, 3 timeout, 1 anything else
-        code = 2 if isinstance(e, (QuerySyntaxError, UnknownRunError, ReadOnlyError)) else \
-            3 if isinstance(e, QueryTimeout) else 1
+        code = (
+            2
+            if isinstance(e, (QuerySyntaxError, UnknownRunError, ReadOnlyError))
+            else 3
+            if isinstance(e, QueryTimeout)
+            else 1
+        )
         where = f" in {args.file}" if isinstance(e, QuerySyntaxError) and args.file else ""
         print(f"error{where}: {e}", file=sys.stderr)
         return code
@@ -299,37 +325,58 @@ def explain_command(argv: list[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kbs", description="ontology-first knowledge-base system with a multi-agent "
-                                "deep-RL plugin")
+    p = argparse.ArgumentParser(
+        prog="kbs", description="ontology-first knowledge-base system with a multi-agent deep-RL plugin"
+    )
     sub = p.add_subparsers(dest="command", required=True)
     onto = sub.add_parser("ontology", help="check and inspect the ontologies").add_subparsers(dest="sub", required=True)
-    chk = onto.add_parser("check", help="load, reason with HermiT, compile; print what was loaded; "
-                          "exit non-zero on a problem")
+    chk = onto.add_parser(
+        "check", help="load, reason with HermiT, compile; print what was loaded; exit non-zero on a problem"
+    )
     chk.add_argument("dir", nargs="?", help="directory of .owl files (default: ./ontologies)")
-    chk.add_argument("--verify", type=int, default=0, metavar="N",
-                     help="also ask HermiT about N random states and compare with the compiled tables")
-    chk.add_argument("--owlapi", action="store_true",
-                     help="also parse the files with the OWL API (as Protégé does): needs libowlapi-java")
+    chk.add_argument(
+        "--verify",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also ask HermiT about N random states and compare with the compiled tables",
+    )
+    chk.add_argument(
+        "--owlapi",
+        action="store_true",
+        help="also parse the files with the OWL API (as Protégé does): needs libowlapi-java",
+    )
     chk.set_defaults(func=ontology_check)
     pth = onto.add_parser("path", help="the class path of a term, e.g. right ⊑ HorizontalMove ⊑ Move ⊑ Action")
     pth.add_argument("term")
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
     sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
-    sub.add_parser("experiment", help="both methods side by side over seeds and modes (kbs experiment --help)",
-                   add_help=False)
-    sub.add_parser("explain", help="explain a recorded episode's decisions as ontology paths (kbs explain --help)",
-                   add_help=False)
-    qry = sub.add_parser("query", help="SPARQL over the recorded runs", epilog=QUERY_EPILOG,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub.add_parser(
+        "experiment", help="both methods side by side over seeds and modes (kbs experiment --help)", add_help=False
+    )
+    sub.add_parser(
+        "explain", help="explain a recorded episode's decisions as ontology paths (kbs explain --help)", add_help=False
+    )
+    qry = sub.add_parser(
+        "query",
+        help="SPARQL over the recorded runs",
+        epilog=QUERY_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     qry.add_argument("sparql", nargs="?", help="the query text (or -f FILE)")
     qry.add_argument("-f", "--file", help="read the query from a file (e.g. examples/queries/*.rq)")
-    qry.add_argument("--run", action="append", metavar="NAME", help="a run to query (repeat for several; "
-                     "default: every run)")
+    qry.add_argument(
+        "--run", action="append", metavar="NAME", help="a run to query (repeat for several; default: every run)"
+    )
     qry.add_argument("--runs-dir", default="runs", help="directory of the recorded runs (default: runs)")
     qry.add_argument("--store", metavar="URL", help="an external SPARQL 1.1 endpoint instead of the runs directory")
-    qry.add_argument("--format", choices=("table", "csv", "tsv", "json"), default="table",
-                     help="table, or a SPARQL 1.1 results format (csv, tsv, json)")
+    qry.add_argument(
+        "--format",
+        choices=("table", "csv", "tsv", "json"),
+        default="table",
+        help="table, or a SPARQL 1.1 results format (csv, tsv, json)",
+    )
     qry.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds (exit 3)")
     qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
     qry.set_defaults(func=query_command)

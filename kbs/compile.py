@@ -26,8 +26,13 @@ from .rules import (
 #: Bump when the compiled form changes, so stale caches are not reused.
 COMPILER_VERSION = "1"
 
-REWARD_EVENTS = {"StepEvent": "step", "CaptureEvent": "capture", "ConflictEvent": "conflict",
-                 "DistanceEvent": "distance", "BlockingCellDistanceEvent": "blocking_distance"}
+REWARD_EVENTS = {
+    "StepEvent": "step",
+    "CaptureEvent": "capture",
+    "ConflictEvent": "conflict",
+    "DistanceEvent": "distance",
+    "BlockingCellDistanceEvent": "blocking_distance",
+}
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
 
@@ -40,8 +45,11 @@ class _Ctx:
         if e is None:
             local = iri.split("#")[-1]
             raise MissingTermError(
-                f"the ontologies do not define {what} <{iri}>", term=local,
-                file=self._file_for_ns(iri), hint=hint or f"{where} must define {local}; restore it in Protégé")
+                f"the ontologies do not define {what} <{iri}>",
+                term=local,
+                file=self._file_for_ns(iri),
+                hint=hint or f"{where} must define {local}; restore it in Protégé",
+            )
         return e
 
     def _file_for_ns(self, iri: str) -> str | None:
@@ -66,12 +74,20 @@ class _Ctx:
         local = prop_iri.split("#")[-1]
         file, line = self.where(entity)
         if not vals:
-            raise MissingTermError(f"{entity.name} has no {local} ({what})", file=file, line=line,
-                                   term=f"{entity.name}.{local}",
-                                   hint=f"give {entity.name} a {local} value, e.g. {example}")
+            raise MissingTermError(
+                f"{entity.name} has no {local} ({what})",
+                file=file,
+                line=line,
+                term=f"{entity.name}.{local}",
+                hint=f"give {entity.name} a {local} value, e.g. {example}",
+            )
         if len(vals) > 1:
-            raise WrongValueError(f"{entity.name} has {len(vals)} values of {local} ({vals}); it needs exactly one",
-                                  file=file, line=line, term=f"{entity.name}.{local}")
+            raise WrongValueError(
+                f"{entity.name} has {len(vals)} values of {local} ({vals}); it needs exactly one",
+                file=file,
+                line=line,
+                term=f"{entity.name}.{local}",
+            )
         v = vals[0]
         if isinstance(v, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
             ok = False
@@ -79,8 +95,12 @@ class _Ctx:
             ok = isinstance(v, kind)
         if not ok:
             raise WrongValueError(
-                f"{entity.name}.{local} is {v!r} ({type(v).__name__}); expected {what}", file=file, line=line,
-                term=f"{entity.name}.{local}", hint=f"set it to a typed literal, e.g. {example}")
+                f"{entity.name}.{local} is {v!r} ({type(v).__name__}); expected {what}",
+                file=file,
+                line=line,
+                term=f"{entity.name}.{local}",
+                hint=f"set it to a typed literal, e.g. {example}",
+            )
         return v
 
 
@@ -136,9 +156,12 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     # ---- actions
     actions = list(Action.instances(world=world))
     if not actions:
-        raise MissingTermError("the action ontology defines no actions (no individual of act:Action)",
-                               file=ctx._file_for_ns(ACT), term="Action",
-                               hint="add individuals of act:Move / act:Stay with rowDelta, colDelta and actionIndex")
+        raise MissingTermError(
+            "the action ontology defines no actions (no individual of act:Action)",
+            file=ctx._file_for_ns(ACT),
+            term="Action",
+            hint="add individuals of act:Move / act:Stay with rowDelta, colDelta and actionIndex",
+        )
     rows = []
     for a in actions:
         idx = ctx.one(a, ACT + "actionIndex", int, "an xsd:integer", '"0"^^xsd:integer')
@@ -149,14 +172,29 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         is_move = Move in a.INDIRECT_is_a
         file, line = ctx.where(a)
         if is_stay and (dr, dc) != (0, 0):
-            raise WrongValueError(f"action {a.name} is a Stay but has displacement ({dr}, {dc})", file=file, line=line,
-                                  term=a.name, hint="a Stay has rowDelta 0 and colDelta 0; make it a Move otherwise")
+            raise WrongValueError(
+                f"action {a.name} is a Stay but has displacement ({dr}, {dc})",
+                file=file,
+                line=line,
+                term=a.name,
+                hint="a Stay has rowDelta 0 and colDelta 0; make it a Move otherwise",
+            )
         if is_move and (dr, dc) == (0, 0):
-            raise WrongValueError(f"action {a.name} is a Move but has displacement (0, 0)", file=file, line=line,
-                                  term=a.name, hint="give the move a non-zero rowDelta or colDelta, or make it a Stay")
+            raise WrongValueError(
+                f"action {a.name} is a Move but has displacement (0, 0)",
+                file=file,
+                line=line,
+                term=a.name,
+                hint="give the move a non-zero rowDelta or colDelta, or make it a Stay",
+            )
         if not (is_stay or is_move):
-            raise WrongValueError(f"action {a.name} is neither a Move nor a Stay", file=file, line=line, term=a.name,
-                                  hint="assert it as an individual of act:Move (or a subclass) or act:Stay")
+            raise WrongValueError(
+                f"action {a.name} is neither a Move nor a Stay",
+                file=file,
+                line=line,
+                term=a.name,
+                hint="assert it as an individual of act:Move (or a subclass) or act:Stay",
+            )
         spec = _most_specific(types, Action)
         rows.append((idx, a, dr, dc, is_stay, _class_chain(spec, Action) if spec is not None else ("Action",)))
     rows.sort(key=lambda r: r[0])
@@ -165,12 +203,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         dup = sorted({i for i in idxs if idxs.count(i) > 1})
         names = [r[1].name for r in rows if r[0] in dup]
         file, line = ctx.where(rows[0][1])
-        raise WrongValueError(f"actions {names} share actionIndex {dup}; indices must be distinct",
-                              file=file, term=names[0], hint="give every action its own actionIndex 0, 1, 2, ...")
+        raise WrongValueError(
+            f"actions {names} share actionIndex {dup}; indices must be distinct",
+            file=file,
+            term=names[0],
+            hint="give every action its own actionIndex 0, 1, 2, ...",
+        )
     action_names = tuple(label_of(r[1]) for r in rows)
     if len(set(action_names)) != len(action_names):
-        raise WrongValueError(f"two actions share a label: {action_names}", file=ctx._file_for_ns(ACT),
-                              hint="labels name the actions in the action space; keep them distinct")
+        raise WrongValueError(
+            f"two actions share a label: {action_names}",
+            file=ctx._file_for_ns(ACT),
+            hint="labels name the actions in the action space; keep them distinct",
+        )
     action_iris = tuple(r[1].iri for r in rows)
     action_delta = np.array([[r[2], r[3]] for r in rows], dtype=np.int64)
     is_stay = np.array([r[4] for r in rows], dtype=bool)
@@ -184,30 +229,44 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         raise MissingTermError(
             f"the ontologies must hold exactly one individual of pu:Game, found {len(games)}"
             + (f" ({', '.join(g.name for g in games)})" if games else ""),
-            file=ctx._file_for_ns(PU), term="Game",
-            hint="keep one game individual (pu:paperGame) that names the rules of the game")
+            file=ctx._file_for_ns(PU),
+            term="Game",
+            hint="keep one game individual (pu:paperGame) that names the rules of the game",
+        )
     game = games[0]
     gfile, gline = ctx.where(game)
 
     # ---- neighbourhood
     nbh = ctx.values(game, PU + "usesNeighbourhood")
     if len(nbh) != 1:
-        raise MissingTermError(f"{game.name} must name one neighbourhood (pu:usesNeighbourhood), found {len(nbh)}",
-                               file=gfile, line=gline, term="usesNeighbourhood",
-                               hint="point pu:usesNeighbourhood at st:vonNeumann4 or st:moore8")
+        raise MissingTermError(
+            f"{game.name} must name one neighbourhood (pu:usesNeighbourhood), found {len(nbh)}",
+            file=gfile,
+            line=gline,
+            term="usesNeighbourhood",
+            hint="point pu:usesNeighbourhood at st:vonNeumann4 or st:moore8",
+        )
     nbh = nbh[0]
     offsets = []
     for o in ctx.values(nbh, ST + "hasOffset"):
-        offsets.append((ctx.one(o, ST + "rowOffset", int, "an xsd:integer", '"-1"^^xsd:integer'),
-                        ctx.one(o, ST + "colOffset", int, "an xsd:integer", '"0"^^xsd:integer')))
+        offsets.append(
+            (
+                ctx.one(o, ST + "rowOffset", int, "an xsd:integer", '"-1"^^xsd:integer'),
+                ctx.one(o, ST + "colOffset", int, "an xsd:integer", '"0"^^xsd:integer'),
+            )
+        )
     if not offsets:
         f, l = ctx.where(nbh)
         raise MissingTermError(f"neighbourhood {nbh.name} has no offsets (st:hasOffset)", file=f, line=l, term=nbh.name)
     offsets = sorted(set(offsets))
     if (0, 0) in offsets:
         f, l = ctx.where(nbh)
-        raise WrongValueError(f"neighbourhood {nbh.name} lists the offset (0, 0): a cell is not its own neighbour",
-                              file=f, line=l, term=nbh.name)
+        raise WrongValueError(
+            f"neighbourhood {nbh.name} lists the offset (0, 0): a cell is not its own neighbour",
+            file=f,
+            line=l,
+            term=nbh.name,
+        )
 
     # ---- who may share a cell: max-cardinality restrictions on st:GridCell
     GridCell = ctx.term(ST + "GridCell", "the class", "state.owl")
@@ -218,14 +277,18 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     caps: dict[object, int] = {}
     for r in GridCell.is_a:
         if isinstance(r, owlready2.Restriction) and r.property is occupiedBy and r.type == owlready2.MAX:
-            caps[r.value] = min(r.cardinality, caps.get(r.value, 10 ** 9))
+            caps[r.value] = min(r.cardinality, caps.get(r.value, 10**9))
     if Predator not in caps:
         f, l = ctx.where(GridCell)
-        raise MissingTermError("st:GridCell states no maximum number of predators per cell "
-                               "(a superclass 'occupiedBy max 1 Predator')", file=f, line=l, term="GridCell",
-                               hint="add the superclass `occupiedBy max 1 Predator` to GridCell in Protégé")
+        raise MissingTermError(
+            "st:GridCell states no maximum number of predators per cell (a superclass 'occupiedBy max 1 Predator')",
+            file=f,
+            line=l,
+            term="GridCell",
+            hint="add the superclass `occupiedBy max 1 Predator` to GridCell in Protégé",
+        )
     max_pred = caps[Predator]
-    max_prey = caps.get(Prey, caps.get(Agent, 10 ** 9))
+    max_prey = caps.get(Prey, caps.get(Agent, 10**9))
     prey_share = caps.get(Agent, 2) >= 2
     if max_pred < 1:
         raise WrongValueError("st:GridCell allows no predator at all (occupiedBy max 0 Predator)", term="GridCell")
@@ -243,15 +306,20 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             rule_classes.append(eq)
     if not rule_classes:
         f, l = ctx.where(IllegalOption)
-        raise MissingTermError("pu:IllegalOption is not defined as the union of the legality rules",
-                               file=f, line=l, term="IllegalOption",
-                               hint="make IllegalOption equivalent to BoundaryBlockedOption or ConflictBlockedOption (or your rules)")
+        raise MissingTermError(
+            "pu:IllegalOption is not defined as the union of the legality rules",
+            file=f,
+            line=l,
+            term="IllegalOption",
+            hint="make IllegalOption equivalent to BoundaryBlockedOption or ConflictBlockedOption (or your rules)",
+        )
     rules = []
     for rc in rule_classes:
         f, l = ctx.where(rc) if isinstance(rc, owlready2.ThingClass) else (None, None)
         if not isinstance(rc, owlready2.ThingClass):
-            raise WrongValueError(f"the union defining IllegalOption holds an anonymous class {rc}; name each rule",
-                                  term="IllegalOption")
+            raise WrongValueError(
+                f"the union defining IllegalOption holds an anonymous class {rc}; name each rule", term="IllegalOption"
+            )
         parts = []
         for eq in rc.equivalent_to:
             parts.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
@@ -265,13 +333,21 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         if Option not in parts or cell_cls is None:
             raise WrongValueError(
                 f"legality rule {rc.name} is not of the form Option and [ofAction some C] and targetCell some D",
-                file=f, line=l, term=rc.name, hint="define the rule as an equivalent class of that shape in Protégé")
+                file=f,
+                line=l,
+                term=rc.name,
+                hint="define the rule as an equivalent class of that shape in Protégé",
+            )
         cell_name = getattr(cell_cls, "name", str(cell_cls))
         if cell_name not in CELL_PREDICATES:
             raise WrongValueError(
                 f"legality rule {rc.name} blocks target cells of class {cell_name}, which the compiler cannot "
-                f"evaluate on a grid; it knows {', '.join(CELL_PREDICATES)}", file=f, line=l, term=rc.name,
-                hint="use one of those state-ontology classes as the target cell's class")
+                f"evaluate on a grid; it knows {', '.join(CELL_PREDICATES)}",
+                file=f,
+                line=l,
+                term=rc.name,
+                hint="use one of those state-ontology classes as the target cell's class",
+            )
         applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
@@ -280,8 +356,11 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     if len(res) != 1 or res[0].name not in CONFLICT_RESOLUTIONS:
         raise MissingTermError(
             f"{game.name} must name one conflict resolution (pu:resolvesConflictsBy), one of "
-            f"{sorted(CONFLICT_RESOLUTIONS)}; found {[r.name for r in res]}", file=gfile, line=gline,
-            term="resolvesConflictsBy")
+            f"{sorted(CONFLICT_RESOLUTIONS)}; found {[r.name for r in res]}",
+            file=gfile,
+            line=gline,
+            term="resolvesConflictsBy",
+        )
     conflict = res[0].name
 
     # ---- capture: CaptureBlockingCell ≡ D1 ⊔ D2 ...
@@ -293,40 +372,64 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     blocking_names = tuple(getattr(b, "name", str(b)) for b in blocking)
     f, l = ctx.where(CBC)
     if not blocking_names:
-        raise MissingTermError("pu:CaptureBlockingCell has no definition", file=f, line=l, term="CaptureBlockingCell",
-                               hint="define it as OffGridCell or ConflictCell (the paper's capture rule)")
+        raise MissingTermError(
+            "pu:CaptureBlockingCell has no definition",
+            file=f,
+            line=l,
+            term="CaptureBlockingCell",
+            hint="define it as OffGridCell or ConflictCell (the paper's capture rule)",
+        )
     for b in blocking_names:
         if b not in CELL_PREDICATES:
-            raise WrongValueError(f"CaptureBlockingCell includes {b}, which the compiler cannot evaluate; it knows "
-                                  f"{', '.join(CELL_PREDICATES)}", file=f, line=l, term=b)
+            raise WrongValueError(
+                f"CaptureBlockingCell includes {b}, which the compiler cannot evaluate; it knows "
+                f"{', '.join(CELL_PREDICATES)}",
+                file=f,
+                line=l,
+                term=b,
+            )
 
     # ---- episode
     step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')
     if step_limit <= 0:
-        raise WrongValueError(f"{game.name}.stepLimit is {step_limit}; it must be positive", file=gfile, line=gline,
-                              term="stepLimit")
+        raise WrongValueError(
+            f"{game.name}.stepLimit is {step_limit}; it must be positive", file=gfile, line=gline, term="stepLimit"
+        )
     modes = {}
     for m in ctx.values(game, PU + "supportsPreyMode"):
         code = ctx.one(m, PU + "modeCode", str, "an xsd:string", '"F"')
-        modes[code] = PreyMode(code=code, iri=m.iri, label=label_of(m),
-                               escapes=ctx.one(m, PU + "escapes", bool, "an xsd:boolean", '"true"^^xsd:boolean'),
-                               may_stay=ctx.one(m, PU + "mayStay", bool, "an xsd:boolean", '"true"^^xsd:boolean'))
+        modes[code] = PreyMode(
+            code=code,
+            iri=m.iri,
+            label=label_of(m),
+            escapes=ctx.one(m, PU + "escapes", bool, "an xsd:boolean", '"true"^^xsd:boolean'),
+            may_stay=ctx.one(m, PU + "mayStay", bool, "an xsd:boolean", '"true"^^xsd:boolean'),
+        )
     if not modes:
-        raise MissingTermError(f"{game.name} supports no prey mode (pu:supportsPreyMode)", file=gfile, line=gline,
-                               term="supportsPreyMode")
+        raise MissingTermError(
+            f"{game.name} supports no prey mode (pu:supportsPreyMode)", file=gfile, line=gline, term="supportsPreyMode"
+        )
     rewards = []
     import decimal
 
     for rc in ctx.values(game, PU + "hasRewardComponent"):
-        v = ctx.one(rc, PU + "rewardValue", (int, float, decimal.Decimal), "a number (xsd:decimal)",
-                    '"-1.0"^^xsd:decimal')
+        v = ctx.one(
+            rc, PU + "rewardValue", (int, float, decimal.Decimal), "a number (xsd:decimal)", '"-1.0"^^xsd:decimal'
+        )
         ev = ctx.values(rc, PU + "paidOn")
         f, l = ctx.where(rc)
         if len(ev) != 1 or ev[0].name not in REWARD_EVENTS:
-            raise MissingTermError(f"reward component {rc.name} must be paid on one event (pu:paidOn), one of "
-                                   f"{sorted(REWARD_EVENTS)}", file=f, line=l, term=rc.name)
-        rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v),
-                                       event=REWARD_EVENTS[ev[0].name]))
+            raise MissingTermError(
+                f"reward component {rc.name} must be paid on one event (pu:paidOn), one of {sorted(REWARD_EVENTS)}",
+                file=f,
+                line=l,
+                term=rc.name,
+            )
+        rewards.append(
+            RewardComponent(
+                name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=REWARD_EVENTS[ev[0].name]
+            )
+        )
     rewards.sort(key=lambda r: r.name)
 
     # ---- vocabulary tables for explanations
@@ -346,13 +449,26 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             labels[p.name], comments[p.name], iris[p.name] = label_of(p), comment_of(p), p.iri
 
     return Rules(
-        action_names=action_names, action_iris=action_iris, action_delta=action_delta,
-        action_classes=action_classes, is_stay=is_stay,
-        neighbourhood=nbh.name, neighbour_offsets=np.array(offsets, dtype=np.int64),
-        max_predators_per_cell=int(max_pred), max_prey_per_cell=int(min(max_prey, 10 ** 6)),
+        action_names=action_names,
+        action_iris=action_iris,
+        action_delta=action_delta,
+        action_classes=action_classes,
+        is_stay=is_stay,
+        neighbourhood=nbh.name,
+        neighbour_offsets=np.array(offsets, dtype=np.int64),
+        max_predators_per_cell=int(max_pred),
+        max_prey_per_cell=int(min(max_prey, 10**6)),
         prey_may_share_with_predator=bool(prey_share),
-        illegality_rules=tuple(rules), conflict_resolution=conflict,
-        capture_blocking=blocking_names, step_limit=int(step_limit), prey_modes=modes,
-        rewards=tuple(rewards), ontology_hash=ontology_hash, ontology_files=files,
-        class_parents=class_parents, labels=labels, comments=comments, iris=iris,
+        illegality_rules=tuple(rules),
+        conflict_resolution=conflict,
+        capture_blocking=blocking_names,
+        step_limit=int(step_limit),
+        prey_modes=modes,
+        rewards=tuple(rewards),
+        ontology_hash=ontology_hash,
+        ontology_files=files,
+        class_parents=class_parents,
+        labels=labels,
+        comments=comments,
+        iris=iris,
     )

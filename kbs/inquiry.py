@@ -13,7 +13,7 @@ State arrays (all numpy, batch first):
 from __future__ import annotations
 
 from collections import deque
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -96,7 +96,7 @@ class _PaddedGrid:
         self.base = (np.arange(B) * self.size)[:, None]
         self.local_pred = (predators[..., 0] + pad) * self.Wp + predators[..., 1] + pad  # (B, P)
         self.off = np.ones((self.Hp, self.Wp), dtype=bool)
-        self.off[pad:pad + H, pad:pad + W] = False
+        self.off[pad : pad + H, pad : pad + W] = False
         self.off = self.off.ravel()
         self.pred = np.zeros(B * self.size, dtype=bool)
         self.pred[(self.base + self.local_pred).ravel()] = True
@@ -137,10 +137,16 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
     need = {r.cell for r in rules.illegality_rules}
-    grid = _PaddedGrid(shape, _pad_for(rules.action_delta), predators, prey, prey_alive,
-                       need_prey=bool(need & {CELL_OCCUPIED, CELL_PREY}))
-    dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]        # (A,)
-    target = grid.local_pred[:, :, None] + dflat                                  # (B, P, A)
+    grid = _PaddedGrid(
+        shape,
+        _pad_for(rules.action_delta),
+        predators,
+        prey,
+        prey_alive,
+        need_prey=bool(need & {CELL_OCCUPIED, CELL_PREY}),
+    )
+    dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]  # (A,)
+    target = grid.local_pred[:, :, None] + dflat  # (B, P, A)
     base = grid.base[:, :, None]
     legal = np.ones(target.shape, dtype=bool)
     for rule in rules.illegality_rules:
@@ -154,8 +160,11 @@ def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=Non
     pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
     target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]
     preds = cell_predicates(shape, pred_count, prey_count, target[..., 0], target[..., 1])
-    return np.stack([preds[r.cell] & r.applies_to for r in rules.illegality_rules], axis=-1) \
-        if rules.illegality_rules else np.zeros(target.shape[:3] + (0,), dtype=bool)
+    return (
+        np.stack([preds[r.cell] & r.applies_to for r in rules.illegality_rules], axis=-1)
+        if rules.illegality_rules
+        else np.zeros(target.shape[:3] + (0,), dtype=bool)
+    )
 
 
 def conflict_free_cells(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
@@ -179,8 +188,16 @@ def conflict_free_cells(rules: Rules, shape, predators, prey=None, prey_alive=No
     return free
 
 
-def shortest_path(rules: Rules, shape, predators, prey, agent: int, target: tuple[int, int],
-                  prey_alive=None, blocked_extra: Sequence[tuple[int, int]] = ()) -> list[tuple[int, int]] | None:
+def shortest_path(
+    rules: Rules,
+    shape,
+    predators,
+    prey,
+    agent: int,
+    target: tuple[int, int],
+    prey_alive=None,
+    blocked_extra: Sequence[tuple[int, int]] = (),
+) -> list[tuple[int, int]] | None:
     """Shortest conflict-free path of one predator to `target` in one grid, by breadth-first search.
 
     Uses the action ontology's displacements as the moves, and the cells that are conflict-free
@@ -267,10 +284,16 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.nd
     does not matter.
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    grid = _PaddedGrid(shape, _pad_for(rules.neighbour_offsets), predators, prey, prey_alive,
-                       need_prey=bool(set(rules.capture_blocking) & {CELL_OCCUPIED, CELL_PREY}))
-    off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]   # (K,)
-    nb = grid.local(prey)[:, :, None] + off                                         # (B, Q, K)
+    grid = _PaddedGrid(
+        shape,
+        _pad_for(rules.neighbour_offsets),
+        predators,
+        prey,
+        prey_alive,
+        need_prey=bool(set(rules.capture_blocking) & {CELL_OCCUPIED, CELL_PREY}),
+    )
+    off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]  # (K,)
+    nb = grid.local(prey)[:, :, None] + off  # (B, Q, K)
     base = grid.base[:, :, None]
     blocked = np.zeros(nb.shape, dtype=bool)
     for name in rules.capture_blocking:

@@ -97,8 +97,11 @@ def encode(ep: dict[str, Any]) -> dict[str, np.ndarray]:
     meta = {k: ep.get(k) for k in _META}
     meta["shape"] = [int(x) for x in meta["shape"]]
     meta["success"], meta["score"] = bool(meta["success"]), float(meta["score"])
-    meta["steps_taken"], meta["episode"], meta["epoch"] = (int(meta["steps_taken"]), int(meta["episode"]),
-                                                           int(meta["epoch"]))
+    meta["steps_taken"], meta["episode"], meta["epoch"] = (
+        int(meta["steps_taken"]),
+        int(meta["episode"]),
+        int(meta["epoch"]),
+    )
     out = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
     for k, v in st.items():
         if k in ("reward_parts", "guidance") or v is None:
@@ -124,7 +127,7 @@ def decode(arrays) -> dict[str, Any]:
     counts, cells = arrays["g/count"], arrays["g/cells"].tolist()
     guidance, i = [], 0
     for n in counts.tolist():
-        guidance.append([tuple(c) for c in cells[i:i + n]])
+        guidance.append([tuple(c) for c in cells[i : i + n]])
         i += n
     steps["guidance"] = guidance
     return {**meta, "steps": steps}
@@ -147,13 +150,13 @@ def pack(arrays: dict[str, np.ndarray]) -> bytes:
 
 def unpack(data: bytes) -> dict[str, np.ndarray]:
     n = int.from_bytes(data[:8], "little")
-    header = json.loads(data[8:8 + n])
-    body = memoryview(data)[8 + n:]
+    header = json.loads(data[8 : 8 + n])
+    body = memoryview(data)[8 + n :]
     out = {}
     for k, (dt, shape, off) in header.items():
         dtype = np.dtype(dt)
         size = int(np.prod(shape)) * dtype.itemsize
-        out[k] = np.frombuffer(body[off:off + size], dtype=dtype).reshape(shape)
+        out[k] = np.frombuffer(body[off : off + size], dtype=dtype).reshape(shape)
     return out
 
 

@@ -38,8 +38,10 @@ class KnowledgeBase:
 
     def __repr__(self) -> str:
         r = self.rules
-        return (f"KnowledgeBase(actions={list(r.action_names)}, neighbourhood={r.neighbourhood}, "
-                f"step_limit={r.step_limit}, hash={r.ontology_hash[:12]}, from_cache={self.from_cache})")
+        return (
+            f"KnowledgeBase(actions={list(r.action_names)}, neighbourhood={r.neighbourhood}, "
+            f"step_limit={r.step_limit}, hash={r.ontology_hash[:12]}, from_cache={self.from_cache})"
+        )
 
     # ---- the inquiry interface (batched; no reasoner)
     def legal_actions(self, shape, predators, prey=None, prey_alive=None) -> np.ndarray:

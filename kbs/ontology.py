@@ -46,7 +46,7 @@ def default_ontology_dir() -> Path:
 @dataclass
 class OntologyFile:
     path: Path
-    iri: str                      #: the owl:Ontology IRI (no trailing '#')
+    iri: str  #: the owl:Ontology IRI (no trailing '#')
     imports: list[str] = field(default_factory=list)
     data: bytes = b""
 
@@ -57,12 +57,15 @@ def find_files(path: str | os.PathLike | None = None) -> list[Path]:
     if p.is_file():
         return [p]
     if not p.is_dir():
-        raise OntologyError(f"no ontology directory or file at {p}",
-                            hint="pass the directory holding action.owl, state.owl and pursuit.owl (default: ./ontologies)")
+        raise OntologyError(
+            f"no ontology directory or file at {p}",
+            hint="pass the directory holding action.owl, state.owl and pursuit.owl (default: ./ontologies)",
+        )
     files = sorted(p.glob("*.owl"))
     if not files:
-        raise OntologyError(f"no .owl files in {p}", file=str(p),
-                            hint="the directory must hold the ontologies saved as RDF/XML (.owl)")
+        raise OntologyError(
+            f"no .owl files in {p}", file=str(p), hint="the directory must hold the ontologies saved as RDF/XML (.owl)"
+        )
     return files
 
 
@@ -82,18 +85,28 @@ def read_header(path: Path) -> OntologyFile:
         root = ET.fromstring(data)
     except ET.ParseError as e:
         line, col = e.position
-        raise OntologySyntaxError(f"malformed XML: {e.msg if hasattr(e, 'msg') else e}", file=str(path), line=line,
-                                  column=col + 1,
-                                  hint="fix the XML at that line (an unclosed tag, a stray character), "
-                                       "or re-save the file from Protégé as RDF/XML") from None
+        raise OntologySyntaxError(
+            f"malformed XML: {e.msg if hasattr(e, 'msg') else e}",
+            file=str(path),
+            line=line,
+            column=col + 1,
+            hint="fix the XML at that line (an unclosed tag, a stray character), "
+            "or re-save the file from Protégé as RDF/XML",
+        ) from None
     if root.tag != f"{{{RDF_NS}}}RDF":
-        raise OntologySyntaxError(f"not an RDF/XML document: the root element is {root.tag}, expected rdf:RDF",
-                                  file=str(path), line=1,
-                                  hint="save the ontology from Protégé in the RDF/XML format")
+        raise OntologySyntaxError(
+            f"not an RDF/XML document: the root element is {root.tag}, expected rdf:RDF",
+            file=str(path),
+            line=1,
+            hint="save the ontology from Protégé in the RDF/XML format",
+        )
     onto = root.find(f"{{{OWL_NS}}}Ontology")
     if onto is None:
-        raise OntologyError("no owl:Ontology header in the file", file=str(path),
-                            hint="every file must declare its ontology IRI (Protégé does this on save)")
+        raise OntologyError(
+            "no owl:Ontology header in the file",
+            file=str(path),
+            hint="every file must declare its ontology IRI (Protégé does this on save)",
+        )
     iri = onto.get(f"{{{RDF_NS}}}about", "").rstrip("#")
     imports = [e.get(f"{{{RDF_NS}}}resource", "").rstrip("#") for e in onto.findall(f"{{{OWL_NS}}}imports")]
     return OntologyFile(path=path, iri=iri, imports=imports, data=data)
@@ -108,9 +121,12 @@ def load_order(headers: list[OntologyFile]) -> list[OntologyFile]:
                 raise OntologyImportError(
                     f"owl:imports <{imp}> is not one of the ontology files here "
                     f"({', '.join(sorted(by_iri)) or 'none'})",
-                    file=str(h.path), line=line_of(h.path, imp), term=imp,
+                    file=str(h.path),
+                    line=line_of(h.path, imp),
+                    term=imp,
                     hint="kbs never fetches ontologies from the internet: put the imported ontology's .owl "
-                         "file in the same directory, or remove the import")
+                    "file in the same directory, or remove the import",
+                )
     order: list[OntologyFile] = []
     seen: set[str] = set()
 
@@ -159,11 +175,14 @@ def java_executable() -> str:
             f"(looked for {java!r}). Reasoning runs when the ontologies change (a cold compile), for "
             "`kbs ontology check` and for verification; a warm start from the cache does not need Java. "
             "Install a Java runtime (Debian: apt-get install openjdk-17-jre-headless) or set KBS_JAVA "
-            "to the java binary.")
+            "to the java binary."
+        )
     try:
         subprocess.run([found, "-version"], capture_output=True, timeout=30, check=True)
     except (OSError, subprocess.SubprocessError) as e:
-        raise ReasonerUnavailableError(f"Java at {found} does not run ({e}); HermiT needs a working Java runtime") from None
+        raise ReasonerUnavailableError(
+            f"Java at {found} does not run ({e}); HermiT needs a working Java runtime"
+        ) from None
     owlready2.JAVA_EXE = found
     return found
 
@@ -183,8 +202,11 @@ def load_world(files: list[Path]):
         except OntologyError:
             raise
         except Exception as e:  # owlready2's parser errors carry no position; name the file at least
-            raise OntologySyntaxError(f"owlready2 could not parse the file: {e}", file=str(h.path),
-                                      hint="open it in Protégé, which shows where the RDF/XML is wrong, and re-save it") from None
+            raise OntologySyntaxError(
+                f"owlready2 could not parse the file: {e}",
+                file=str(h.path),
+                hint="open it in Protégé, which shows where the RDF/XML is wrong, and re-save it",
+            ) from None
     world._kbs_files = {h.iri: h.path for h in headers}  # type: ignore[attr-defined]
     return world
 
@@ -213,7 +235,8 @@ def reason(world) -> None:
             "(typically an individual asserted to be in two disjoint classes, a functional property "
             "given two different values, or a cardinality restriction violated)",
             hint="open the ontologies in Protégé, start HermiT (Reasoner > HermiT, then Start reasoner) and "
-                 "use 'Explain inconsistency' to see the axioms in the clash") from None
+            "use 'Explain inconsistency' to see the axioms in the clash",
+        ) from None
     except owlready2.OwlReadyJavaError as e:
         raise ReasonerUnavailableError(f"HermiT failed to run under Java: {str(e).strip()[:2000]}") from None
     bad = [c for c in world.inconsistent_classes() if c is not owlready2.Nothing]
@@ -223,10 +246,13 @@ def reason(world) -> None:
         path = file_of(world, first)
         raise InconsistentOntologyError(
             f"HermiT found unsatisfiable classes (no individual can belong to them): {', '.join(names)}",
-            unsatisfiable=names, file=str(path) if path else None,
-            line=line_of(path, first.iri) if path else None, term=first.name,
+            unsatisfiable=names,
+            file=str(path) if path else None,
+            line=line_of(path, first.iri) if path else None,
+            term=first.name,
             hint="a class equivalent to owl:Nothing usually sits below two disjoint classes; "
-                 "check its superclasses and definitions in Protégé")
+            "check its superclasses and definitions in Protégé",
+        )
 
 
 def check_datatypes(world) -> None:
@@ -258,9 +284,11 @@ def check_datatypes(world) -> None:
                 want = " or ".join(f"xsd:{_XSD_NAME.get(k, k.__name__)}" for k in kinds)
                 raise WrongValueError(
                     f"{subj.name}.{prop.name} is {value!r} ({type(value).__name__}); its range is {want}",
-                    file=str(path) if path else None, line=line_of(path, subj.iri) if path else None,
+                    file=str(path) if path else None,
+                    line=line_of(path, subj.iri) if path else None,
                     term=f"{subj.name}.{prop.name}",
-                    hint=f"give {prop.name} a literal of type {want} (in Protégé: the datatype of the value)")
+                    hint=f"give {prop.name} a literal of type {want} (in Protégé: the datatype of the value)",
+                )
 
 
 _XSD_NAME = {int: "integer", float: "decimal", str: "string", bool: "boolean"}

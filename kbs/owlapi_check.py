@@ -31,9 +31,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 __all__ = [
     "FileReport",
@@ -115,12 +115,7 @@ class FileReport:
 
     @property
     def ok(self) -> bool:
-        return (
-            self.error is None
-            and not self.unparsed_triples
-            and not self.dl_violations
-            and not self.missing_imports
-        )
+        return self.error is None and not self.unparsed_triples and not self.dl_violations and not self.missing_imports
 
     def summary(self) -> str:
         if self.ok:
@@ -164,9 +159,7 @@ def _dpkg_jars(package: str) -> list[Path] | None:
     """Top-level /usr/share/java/*.jar files of an installed package, or None
     if dpkg cannot tell."""
     try:
-        out = subprocess.run(
-            ["dpkg-query", "-L", package], capture_output=True, text=True, check=False
-        )
+        out = subprocess.run(["dpkg-query", "-L", package], capture_output=True, text=True, check=False)
     except OSError:
         return None
     if out.returncode != 0:
@@ -235,9 +228,7 @@ def owlapi_classpath() -> str:
     if not owlapi.is_file():
         candidates = sorted(JAVA_DIR.glob("owlapi-distribution*.jar"))
         if not candidates:
-            raise OwlApiUnavailable(
-                f"the OWL API is not installed ({owlapi} is missing); {INSTALL_HINT}"
-            )
+            raise OwlApiUnavailable(f"the OWL API is not installed ({owlapi} is missing); {INSTALL_HINT}")
         owlapi = candidates[0]
 
     jars: list[Path] = []
@@ -255,7 +246,8 @@ def owlapi_classpath() -> str:
 
     stems = {_jar_stem(j) for j in jars} | {_jar_stem(j.resolve()) for j in jars}
     missing = [
-        r for r in _REQUIRED_JARS
+        r
+        for r in _REQUIRED_JARS
         if not any(s == r or (s.startswith(r + "-") and s[len(r) + 1 : len(r) + 2].isdigit()) for s in stems)
     ]
     if missing:

@@ -85,8 +85,9 @@ import json
 import os
 import time
 from base64 import urlsafe_b64encode
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 from urllib.parse import quote
 
 import numpy as np
@@ -104,7 +105,11 @@ _BOOL = f"^^<{XSD}boolean>"
 _TRUE, _FALSE = f'"true"{_BOOL}', f'"false"{_BOOL}'
 
 ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT = (
-    "SelfLocation", "PreyLocation", "OtherPredatorLocation", "SalientCellLocation")
+    "SelfLocation",
+    "PreyLocation",
+    "OtherPredatorLocation",
+    "SalientCellLocation",
+)
 
 
 def run_iri(name: str) -> str:
@@ -115,8 +120,10 @@ def run_iri(name: str) -> str:
 def check_run_name(name: str) -> str:
     name = str(name)
     if not name or name in (".", "..") or "/" in name or "\\" in name or name.strip() != name:
-        raise ValueError(f"bad run name {name!r}: a run name is a directory name under runs/ "
-                         "(no slashes, no leading or trailing spaces)")
+        raise ValueError(
+            f"bad run name {name!r}: a run name is a directory name under runs/ "
+            "(no slashes, no leading or trailing spaces)"
+        )
     return name
 
 
@@ -144,21 +151,31 @@ def _dbl_strings(a: np.ndarray) -> list:
     """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
     a = np.asarray(a, dtype=np.float64)
     if np.isfinite(a).all():
-        return [f'"{"%.9g" % v}"{_DBL}' for v in a.ravel().tolist()]
+        return [f'"{f"{v:.9g}"}"{_DBL}' for v in a.ravel().tolist()]
     return [lit_double(v) for v in a.ravel().tolist()]
 
 
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def _dt_lit(s: str) -> str:
     return f'"{s}"^^<{XSD}dateTime>'
 
 
-_STEP_ARRAYS = {"t": np.int64, "predators": np.int64, "next_predators": np.int64, "prey": np.int64,
-                "prey_alive": bool, "legal": bool, "blocked_by": bool, "action": np.int64, "explored": bool,
-                "reward": np.float64, "captured": bool}
+_STEP_ARRAYS = {
+    "t": np.int64,
+    "predators": np.int64,
+    "next_predators": np.int64,
+    "prey": np.int64,
+    "prey_alive": bool,
+    "legal": bool,
+    "blocked_by": bool,
+    "action": np.int64,
+    "explored": bool,
+    "reward": np.float64,
+    "captured": bool,
+}
 
 
 def stack_steps(steps) -> dict[str, Any]:
@@ -179,10 +196,15 @@ def stack_steps(steps) -> dict[str, Any]:
         out["q"] = None if steps.get("q") is None else np.asarray(steps["q"], dtype=np.float64)
         out["attention"] = None if steps.get("attention") is None else np.asarray(steps["attention"], dtype=np.float64)
         g = steps.get("guidance")
-        out["guidance"] = [[(int(r), int(c)) for r, c in cells] for cells in g] if g is not None else [[] for _ in range(T)]
+        out["guidance"] = (
+            [[(int(r), int(c)) for r, c in cells] for cells in g] if g is not None else [[] for _ in range(T)]
+        )
         out["reward_parts"] = {k: np.asarray(v, dtype=np.float64) for k, v in (steps.get("reward_parts") or {}).items()}
-        missing = [k for k in ("predators", "next_predators", "prey", "legal", "blocked_by", "action", "reward")
-                   if k not in out]
+        missing = [
+            k
+            for k in ("predators", "next_predators", "prey", "legal", "blocked_by", "action", "reward")
+            if k not in out
+        ]
         if missing:
             raise KeyError(", ".join(missing))
         return out
@@ -206,8 +228,9 @@ def stack_steps(steps) -> dict[str, Any]:
     out.setdefault("captured", np.zeros((T, Q), bool))
     out.setdefault("explored", np.zeros((T, P), bool))
     out["q"] = None if first.get("q") is None else np.stack([np.asarray(st["q"], np.float64) for st in steps])
-    out["attention"] = (None if first.get("attention") is None else
-                        np.stack([np.asarray(st["attention"], np.float64) for st in steps]))
+    out["attention"] = (
+        None if first.get("attention") is None else np.stack([np.asarray(st["attention"], np.float64) for st in steps])
+    )
     out["guidance"] = [[(int(r), int(c)) for r, c in (st.get("guidance") or ())] for st in steps]
     names = first.get("reward_parts") or {}
     out["reward_parts"] = {k: np.stack([np.asarray(st["reward_parts"][k], np.float64) for st in steps]) for k in names}
@@ -222,9 +245,13 @@ def vocabulary(rules) -> dict:
     """What the recorder needs of the compiled rules, as JSON-able data (saved with the journal)."""
     if isinstance(rules, dict):
         return rules
-    return {"action_iris": list(rules.action_iris), "action_names": list(rules.action_names),
-            "rule_iris": [r.iri for r in rules.illegality_rules],
-            "components": {r.name: r.iri for r in rules.rewards}, "iris": dict(rules.iris)}
+    return {
+        "action_iris": list(rules.action_iris),
+        "action_names": list(rules.action_names),
+        "rule_iris": [r.iri for r in rules.illegality_rules],
+        "components": {r.name: r.iri for r in rules.rewards},
+        "iris": dict(rules.iris),
+    }
 
 
 class RunRecorder:
@@ -243,9 +270,19 @@ class RunRecorder:
     `kbs.store.LocalRunStore.add_episodes_bulk`), `commit="transaction"` one transaction an episode.
     """
 
-    def __init__(self, store, run_name: str, rules, config: dict, ontology_files: Sequence[str | os.PathLike],
-                 ontology_hash: str, *, background: bool | None = None, commit: str = "bulk",
-                 run_dir: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        store,
+        run_name: str,
+        rules,
+        config: dict,
+        ontology_files: Sequence[str | os.PathLike],
+        ontology_hash: str,
+        *,
+        background: bool | None = None,
+        commit: str = "bulk",
+        run_dir: str | os.PathLike | None = None,
+    ):
         if commit not in ("transaction", "bulk"):
             raise ValueError(f"commit must be 'transaction' or 'bulk', not {commit!r}")
         self.store = store
@@ -280,7 +317,7 @@ class RunRecorder:
         self._rule_slug = [quote(r.rsplit("#", 1)[-1].rsplit("/", 1)[-1], safe="-._~") for r in v["rule_iris"]]
         self._components = dict(v["components"])
         self.episodes_recorded = 0
-        self.stats = {"format_s": 0.0, "commit_s": 0.0, "bytes": 0}   # where recording time goes
+        self.stats = {"format_s": 0.0, "commit_s": 0.0, "bytes": 0}  # where recording time goes
 
     # ------------------------------------------------------------------ IRIs
     def _cell(self, r: int, c: int) -> str:
@@ -292,8 +329,7 @@ class RunRecorder:
             return
         self._cells.add(key)
         iri = self._cell(r, c)
-        out.append(f"{iri} {RDF_TYPE} <{ST}GridCell> .\n{iri} <{ST}row> \"{r}\"{_INT} .\n"
-                   f"{iri} <{ST}col> \"{c}\"{_INT} .\n")
+        out.append(f'{iri} {RDF_TYPE} <{ST}GridCell> .\n{iri} <{ST}row> "{r}"{_INT} .\n{iri} <{ST}col> "{c}"{_INT} .\n')
 
     def _agent_lines(self, kind: str, i: int, out: list) -> str:
         name = f"{kind}_{i}"
@@ -301,8 +337,10 @@ class RunRecorder:
         if (kind, i) not in self._agents:
             self._agents.add((kind, i))
             cls = "Predator" if kind == "predator" else "Prey"
-            out.append(f"{iri} {RDF_TYPE} <{ST}{cls}> .\n{iri} {RDFS_LABEL} \"{name}\" .\n"
-                       f"{iri} <{RUN}agentIndex> \"{i}\"{_INT} .\n")
+            out.append(
+                f'{iri} {RDF_TYPE} <{ST}{cls}> .\n{iri} {RDFS_LABEL} "{name}" .\n'
+                f'{iri} <{RUN}agentIndex> "{i}"{_INT} .\n'
+            )
         return iri
 
     def _entity_class(self, name: str) -> str:
@@ -311,8 +349,10 @@ class RunRecorder:
             if name in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT):
                 iri = ST + name
             else:
-                raise RecordError(f"entity type {name!r} is not a class of the state ontology "
-                                  f"(expected {ENTITY_SELF}, {ENTITY_PREY}, {ENTITY_OTHER} or {ENTITY_SALIENT})")
+                raise RecordError(
+                    f"entity type {name!r} is not a class of the state ontology "
+                    f"(expected {ENTITY_SELF}, {ENTITY_PREY}, {ENTITY_OTHER} or {ENTITY_SALIENT})"
+                )
         return f"<{iri}>"
 
     # ------------------------------------------------------------------ provenance
@@ -324,23 +364,34 @@ class RunRecorder:
         self._recorded = set(self.store.episode_numbers(self.name)) if known else set()
         r = f"<{self.run}>"
         cfg = f"<{self.base}config>"
-        lines = [f"{r} {RDF_TYPE} <{RUN}Run> .\n", f"{r} <{RUN}runName> {lit_str(self.name)} .\n",
-                 f"{r} {RDFS_LABEL} {lit_str('run ' + self.name)} .\n",
-                 f"{r} <{RUN}configuration> {cfg} .\n", f"{cfg} {RDF_TYPE} <{RUN}Configuration> .\n",
-                 f"{cfg} <{RUN}configJson> {lit_str(json.dumps(self.config, sort_keys=True, default=str))} .\n",
-                 f"{r} <{RUN}actionOrder> {lit_str(' '.join(a[1:-1] for a in self._actions))} .\n"]
+        lines = [
+            f"{r} {RDF_TYPE} <{RUN}Run> .\n",
+            f"{r} <{RUN}runName> {lit_str(self.name)} .\n",
+            f"{r} {RDFS_LABEL} {lit_str('run ' + self.name)} .\n",
+            f"{r} <{RUN}configuration> {cfg} .\n",
+            f"{cfg} {RDF_TYPE} <{RUN}Configuration> .\n",
+            f"{cfg} <{RUN}configJson> {lit_str(json.dumps(self.config, sort_keys=True, default=str))} .\n",
+            f"{r} <{RUN}actionOrder> {lit_str(' '.join(a[1:-1] for a in self._actions))} .\n",
+        ]
         if self.ontology_hash:
             lines.append(f"{r} <{RUN}ontologyHash> {lit_str(self.ontology_hash)} .\n")
         for key, value in sorted(self.config.items()):
             s = f"<{self.base}config/{quote(str(key), safe='-._~')}>"
-            lines += [f"{cfg} <{RUN}setting> {s} .\n", f"{s} {RDF_TYPE} <{RUN}Setting> .\n",
-                      f"{s} <{RUN}settingKey> {lit_str(key)} .\n",
-                      f"{s} <{RUN}settingValue> {lit_str(json.dumps(value, sort_keys=True, default=str))} .\n"]
+            lines += [
+                f"{cfg} <{RUN}setting> {s} .\n",
+                f"{s} {RDF_TYPE} <{RUN}Setting> .\n",
+                f"{s} <{RUN}settingKey> {lit_str(key)} .\n",
+                f"{s} <{RUN}settingValue> {lit_str(json.dumps(value, sort_keys=True, default=str))} .\n",
+            ]
         for f in self.ontology_files:
             digest = hashlib.sha256(f.read_bytes()).hexdigest()
             fi = f"<{file_iri(digest)}>"
-            lines += [f"{r} <{RUN}ontologyFile> {fi} .\n", f"{fi} {RDF_TYPE} <{RUN}OntologyFile> .\n",
-                      f"{fi} <{RUN}fileName> {lit_str(f.name)} .\n", f"{fi} <{RUN}sha256> {lit_str(digest)} .\n"]
+            lines += [
+                f"{r} <{RUN}ontologyFile> {fi} .\n",
+                f"{fi} {RDF_TYPE} <{RUN}OntologyFile> .\n",
+                f"{fi} <{RUN}fileName> {lit_str(f.name)} .\n",
+                f"{fi} <{RUN}sha256> {lit_str(digest)} .\n",
+            ]
         if not known:
             lines.append(f"{r} <{PROV}startedAtTime> {_dt_lit(_now())} .\n")
         self.store.add_run_quads(self.name, "".join(lines).encode())
@@ -381,18 +432,21 @@ class RunRecorder:
         if n_epoch not in self._epochs:
             self._epochs.add(n_epoch)
             ei = f"<{base}epoch{n_epoch}>"
-            out.append(f"{ei} {RDF_TYPE} <{RUN}Epoch> .\n{ei} <{RUN}inRun> {run} .\n"
-                       f"{ei} <{RUN}epochNumber> \"{n_epoch}\"{_INT} .\n")
+            out.append(
+                f"{ei} {RDF_TYPE} <{RUN}Epoch> .\n{ei} <{RUN}inRun> {run} .\n"
+                f'{ei} <{RUN}epochNumber> "{n_epoch}"{_INT} .\n'
+            )
         out.append(
             f"{E} {RDF_TYPE} <{RUN}Episode> .\n"
             f"{E} {RDF_TYPE} <{RUN}{'TrainingEpisode' if kind == 'train' else 'TestEpisode'}> .\n"
             f"{E} <{RUN}inRun> {run} .\n{E} <{RUN}inEpoch> <{base}epoch{n_epoch}> .\n"
-            f"{E} <{RUN}episodeNumber> \"{n_ep}\"{_INT} .\n"
+            f'{E} <{RUN}episodeNumber> "{n_ep}"{_INT} .\n'
             f"{E} <{RUN}success> {_TRUE if ep['success'] else _FALSE} .\n"
             f"{E} <{RUN}score> {lit_double(ep['score'])} .\n"
-            f"{E} <{RUN}stepsTaken> \"{int(ep['steps_taken'])}\"{_INT} .\n"
-            f"{E} <{RUN}gridRows> \"{H}\"{_INT} .\n{E} <{RUN}gridCols> \"{W}\"{_INT} .\n"
-            f"{E} <{PROV}endedAtTime> {_dt_lit(_now())} .\n")
+            f'{E} <{RUN}stepsTaken> "{int(ep["steps_taken"])}"{_INT} .\n'
+            f'{E} <{RUN}gridRows> "{H}"{_INT} .\n{E} <{RUN}gridCols> "{W}"{_INT} .\n'
+            f"{E} <{PROV}endedAtTime> {_dt_lit(_now())} .\n"
+        )
         T = len(st["t"])
         if T == 0:
             return "".join(out).encode()
@@ -407,8 +461,9 @@ class RunRecorder:
         pred_iris = [self._agent_lines("predator", i, out) for i in range(P)]
         prey_iris = [self._agent_lines("prey", i, out) for i in range(Q)]
         # cells: the IRIs of every cell the episode touches, declared once per run
-        for r, c in set(map(tuple, np.concatenate([preds.reshape(-1, 2), nxt.reshape(-1, 2),
-                                                   prey.reshape(-1, 2)]).tolist())):
+        for r, c in set(
+            map(tuple, np.concatenate([preds.reshape(-1, 2), nxt.reshape(-1, 2), prey.reshape(-1, 2)]).tolist())
+        ):
             self._cell_lines(r, c, out)
         guidance = st["guidance"]
         for cells in guidance:
@@ -421,7 +476,7 @@ class RunRecorder:
         q = st["q"]
         if q is not None:
             q = np.asarray(q, dtype=np.float64).reshape(T, P, A)
-            q_text = [" ".join("%.9g" % v for v in row) for row in q.reshape(-1, A).tolist()]
+            q_text = [" ".join(f"{v:.9g}" for v in row) for row in q.reshape(-1, A).tolist()]
             big = np.where(legal, q, -np.inf).max(-1)
             small = np.where(legal, q, np.inf).min(-1)
             has_legal = legal.any(-1)
@@ -434,8 +489,10 @@ class RunRecorder:
         for name, vals in st["reward_parts"].items():
             comp = self._components.get(name) or self._iris.get(name)
             if comp is None:
-                raise RecordError(f"reward part {name!r} is not a reward component of the ontology "
-                                  f"({', '.join(sorted(self._components))})")
+                raise RecordError(
+                    f"reward part {name!r} is not a reward component of the ontology "
+                    f"({', '.join(sorted(self._components))})"
+                )
             vals = np.asarray(vals, dtype=np.float64).reshape(T, P)
             lits = np.asarray(_dbl_strings(vals), dtype=object).reshape(T, P)
             parts.append((name, comp, vals != 0.0, lits))
@@ -443,7 +500,7 @@ class RunRecorder:
         action = st["action"].reshape(T, P).tolist()
         explored = st["explored"].reshape(T, P).tolist()
         legal_l = legal.tolist()
-        p_type, p_in, p_by, p_from, p_to = RDF_TYPE, f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
+        p_in, p_by, p_from, p_to = f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
         p_act, p_rew, p_exp, p_part = f"<{RUN}chosenAction>", f"<{RUN}reward>", f"<{RUN}explored>", f"<{RUN}rewardPart>"
         p_breakdown = f"<{RUN}rewardBreakdown>"
         p_legal, p_member = f"<{RUN}legalActions>", f"<{RUN}member>"
@@ -451,11 +508,17 @@ class RunRecorder:
         p_ofaction = "<https://w3id.org/kbs/pursuit#ofAction>"
         illegal_t = f"{RDF_TYPE} <https://w3id.org/kbs/pursuit#IllegalOption>"
         p_qs, p_imp = f"<{RUN}qValues>", f"<{RUN}importance>"
-        p_obs, p_at, p_agent, p_w = f"<{RUN}observes>", f"<{RUN}atCell>", f"<{RUN}observedAgent>", f"<{RUN}attentionWeight>"
+        p_obs, p_at, p_agent, p_w = (
+            f"<{RUN}observes>",
+            f"<{RUN}atCell>",
+            f"<{RUN}observedAgent>",
+            f"<{RUN}attentionWeight>",
+        )
         p_pos, p_of = f"<{RUN}position>", f"<{RUN}ofAgent>"
         t_dec, t_step = f"{RDF_TYPE} <{RUN}Decision>", f"{RDF_TYPE} <{RUN}Step>"
-        cls_self, cls_prey, cls_other, cls_sal = (self._entity_class(n) for n in
-                                                  (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT))
+        cls_self, cls_prey, cls_other, cls_sal = (
+            self._entity_class(n) for n in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT)
+        )
         ts = st["t"].tolist()
         pl_all, nl_all, ql_all = preds.tolist(), nxt.tolist(), prey.tolist()
         alive_l, captured_l = alive.tolist(), captured.tolist()
@@ -467,35 +530,40 @@ class RunRecorder:
             ncell = [cell(r, c) for r, c in nl_all[i]]
             qcell = [cell(r, c) for r, c in ql_all[i]]
             gcell = [cell(r, c) for r, c in guidance[i]]
-            out.append(f"{S} {t_step} .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> \"{t}\"{_INT} .\n")
+            out.append(f'{S} {t_step} .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> "{t}"{_INT} .\n')
             for g in gcell:
                 out.append(f"{S} <{RUN}salientCell> {g} .\n")
             for k in range(Q):
                 if alive_l[i][k]:
                     key = (k, *ql_all[i][k])
                     N = self._positions.get(key)
-                    if N is None:   # one Position individual per prey and cell, declared once per run
+                    if N is None:  # one Position individual per prey and cell, declared once per run
                         N = f"<{base}position/prey_{k}/{ql_all[i][k][0]}/{ql_all[i][k][1]}>"
                         self._positions[key] = N
-                        out.append(f"{N} {RDF_TYPE} <{RUN}Position> .\n{N} {p_of} {prey_iris[k]} .\n"
-                                   f"{N} {p_at} {qcell[k]} .\n")
+                        out.append(
+                            f"{N} {RDF_TYPE} <{RUN}Position> .\n{N} {p_of} {prey_iris[k]} .\n{N} {p_at} {qcell[k]} .\n"
+                        )
                     out.append(f"{S} {p_pos} {N} .\n")
                 if captured_l[i][k]:
                     C = f"{Sn}/capture{k}>"
-                    out.append(f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
-                               f"{C} <{RUN}capturedPrey> {prey_iris[k]} .\n{C} {p_at} {qcell[k]} .\n")
+                    out.append(
+                        f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
+                        f"{C} <{RUN}capturedPrey> {prey_iris[k]} .\n{C} {p_at} {qcell[k]} .\n"
+                    )
             for p in range(P):
                 D = f"{Sn}/p{p}>"
                 Dn = D[:-1]
-                out.append(f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_by} {pred_iris[p]} .\n"
-                           f"{D} {p_from} {pcell[p]} .\n{D} {p_to} {ncell[p]} .\n"
-                           f"{D} {p_act} {actions[action[i][p]]} .\n{D} {p_rew} {reward[i, p]} .\n")
+                out.append(
+                    f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_by} {pred_iris[p]} .\n"
+                    f"{D} {p_from} {pcell[p]} .\n{D} {p_to} {ncell[p]} .\n"
+                    f"{D} {p_act} {actions[action[i][p]]} .\n{D} {p_rew} {reward[i, p]} .\n"
+                )
                 if explored[i][p]:
                     out.append(f"{D} {p_exp} {_TRUE} .\n")
                 combo = tuple((name, lits[i, p]) for name, comp, nonzero, lits in parts if nonzero[i, p])
                 if combo:
                     RB = self._breakdowns.get(combo)
-                    if RB is None:   # one RewardBreakdown per distinct combination of parts, once per run
+                    if RB is None:  # one RewardBreakdown per distinct combination of parts, once per run
                         RB = f"<{base}reward/" + "+".join(f"{n}={lit.split(chr(34))[1]}" for n, lit in combo) + ">"
                         self._breakdowns[combo] = RB
                         out.append(f"{RB} {RDF_TYPE} <{RUN}RewardBreakdown> .\n")
@@ -503,13 +571,15 @@ class RunRecorder:
                             RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
                             if (name, RP) not in self._parts:
                                 self._parts.add((name, RP))
-                                out.append(f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> "
-                                           f"<{comp_iri[name]}> .\n{RP} <{RUN}partValue> {lit} .\n")
+                                out.append(
+                                    f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> "
+                                    f"<{comp_iri[name]}> .\n{RP} <{RUN}partValue> {lit} .\n"
+                                )
                             out.append(f"{RB} {p_part} {RP} .\n")
                     out.append(f"{D} {p_breakdown} {RB} .\n")
                 lg = tuple(legal_l[i][p])
                 LS = self._legal_sets.get(lg)
-                if LS is None:   # one ActionSet individual per distinct set, declared once per run
+                if LS is None:  # one ActionSet individual per distinct set, declared once per run
                     LS = f"<{base}actions/{'+'.join(slugs[k] for k in range(A) if lg[k]) or 'none'}>"
                     self._legal_sets[lg] = LS
                     out.append(f"{LS} {RDF_TYPE} <{RUN}ActionSet> .\n")
@@ -521,24 +591,32 @@ class RunRecorder:
                     why = tuple(blocked[i, p, k].tolist())
                     O = self._options.get((k, why))
                     if O is None:  # one IllegalOption individual per action and set of rules, per run
-                        O = f"<{base}option/{slugs[k]}" + "".join(
-                            "/" + self._rule_slug[r] for r, b in enumerate(why) if b) + ">"
+                        O = (
+                            f"<{base}option/{slugs[k]}"
+                            + "".join("/" + self._rule_slug[r] for r, b in enumerate(why) if b)
+                            + ">"
+                        )
                         self._options[(k, why)] = O
                         out.append(f"{O} {illegal_t} .\n{O} {p_ofaction} {actions[k]} .\n")
                         out.extend(f"{O} {p_blocked} {rule_iris[r]} .\n" for r, b in enumerate(why) if b)
                     out.append(f"{D} {p_option} {O} .\n")
                 if q is not None:
-                    out.append(f"{D} {p_qs} \"{q_text[i * P + p]}\" .\n")
+                    out.append(f'{D} {p_qs} "{q_text[i * P + p]}" .\n')
                     if has_legal[i, p]:
                         out.append(f"{D} {p_imp} {importance[i, p]} .\n")
                 if att is None:
                     continue
                 # attended entities, one per attention slot (see the module docstring)
-                slots = ent_cls if ent_cls is not None else (
-                    [cls_self] + [cls_prey] * Q + [cls_other] * (P - 1) + [cls_sal] * len(gcell))
+                slots = (
+                    ent_cls
+                    if ent_cls is not None
+                    else ([cls_self] + [cls_prey] * Q + [cls_other] * (P - 1) + [cls_sal] * len(gcell))
+                )
                 if len(slots) != att.shape[2]:
-                    raise RecordError(f"episode {n_ep} step {t}: attention has {att.shape[2]} slots but "
-                                      f"entity_types names {len(slots)}")
+                    raise RecordError(
+                        f"episode {n_ep} step {t}: attention has {att.shape[2]} slots but "
+                        f"entity_types names {len(slots)}"
+                    )
                 i_prey = i_other = i_sal = 0
                 others = [j for j in range(P) if j != p]
                 for e, ec in enumerate(slots):
@@ -567,8 +645,11 @@ class RunRecorder:
                     else:
                         slug = f"entity{e}"
                     N = f"{Dn}/{slug}>"
-                    out.append(f"{D} {p_obs} {N} .\n{N} {RDF_TYPE} {ec} .\n{N} {p_w} {att_text[i, p, e]}"
-                               + extra.replace("{N}", N) + " .\n")
+                    out.append(
+                        f"{D} {p_obs} {N} .\n{N} {RDF_TYPE} {ec} .\n{N} {p_w} {att_text[i, p, e]}"
+                        + extra.replace("{N}", N)
+                        + " .\n"
+                    )
         return "".join(out).encode()
 
     def record_episode(self, ep: dict[str, Any], journal_file: str | os.PathLike | None = None) -> None:
@@ -649,15 +730,16 @@ class _Committer:
             items = [self._q.get()]
             size = len(items[0][1]) if items[0] is not None else 0
             while items[-1] is not None and size < self.batch_bytes and not self._q.empty():
-                items.append(self._q.get_nowait())       # catch up: one load for the backlog
+                items.append(self._q.get_nowait())  # catch up: one load for the backlog
                 size += len(items[-1][1]) if items[-1] is not None else 0
             stop = items[-1] is None
             work = [i for i in items if i is not None]
             try:
                 if work and self._error is None:
                     t0 = time.perf_counter()
-                    self.store.add_episodes(self.run, [(n, data, replace) for n, data, replace, _ in work],
-                                            bulk=self.bulk)
+                    self.store.add_episodes(
+                        self.run, [(n, data, replace) for n, data, replace, _ in work], bulk=self.bulk
+                    )
                     self.stats["commit_s"] += time.perf_counter() - t0
                     self.stats["commits"] = self.stats.get("commits", 0) + 1
                     for *_, path in work:
@@ -674,9 +756,11 @@ class _Committer:
         if self._error is not None:
             from .store import StoreError
 
-            raise StoreError(f"recording run {self.run} failed: {self._error} (the episodes not yet committed "
-                             "are kept in the run's journal/ and are committed when the store is next opened "
-                             "for writing)") from self._error
+            raise StoreError(
+                f"recording run {self.run} failed: {self._error} (the episodes not yet committed "
+                "are kept in the run's journal/ and are committed when the store is next opened "
+                "for writing)"
+            ) from self._error
 
     def submit(self, episode: int, data: bytes, replace: bool, path: Path) -> None:
         self._raise()
@@ -707,13 +791,14 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
     from .journal import read
     from .store import open_store
 
-    try:   # recording must never slow the training: this process (and the store's threads, which
-        os.nice(10)   # inherit it) gets the CPU the trainer leaves idle
+    try:  # recording must never slow the training: this process (and the store's threads, which
+        os.nice(10)  # inherit it) gets the CPU the trainer leaves idle
     except OSError:
         pass
-    store = open_store(target, recover=False)   # the parent sends the journal's leftovers first
-    rec = RunRecorder(store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk",
-                      run_dir=run_dir)
+    store = open_store(target, recover=False)  # the parent sends the journal's leftovers first
+    rec = RunRecorder(
+        store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk", run_dir=run_dir
+    )
     inbox: queue.Queue = queue.Queue()
     parent = os.getppid()
 
@@ -721,12 +806,12 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
         while True:
             try:
                 if not conn.poll(1.0):
-                    if os.getppid() != parent:       # the trainer was killed: keep what arrived, then stop
+                    if os.getppid() != parent:  # the trainer was killed: keep what arrived, then stop
                         inbox.put(("gone",))
                         return
                     continue
                 msg = conn.recv()
-            except (EOFError, OSError):              # the trainer died: what it journaled is recorded
+            except (EOFError, OSError):  # the trainer died: what it journaled is recorded
                 inbox.put(("gone",))
                 return
             inbox.put(msg)
@@ -748,7 +833,7 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
                 rec.close()
                 import resource
 
-                use = resource.getrusage(resource.RUSAGE_SELF)       # every thread of this process
+                use = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
                 conn.send(("closed", rec.episodes_recorded, {**rec.stats, "cpu_s": use.ru_utime + use.ru_stime}))
                 return
     finally:
@@ -769,8 +854,16 @@ class RecorderProcess:
     both are, the next read-write open of the store commits the journal.
     """
 
-    def __init__(self, target, run_name: str, rules, config: dict, ontology_files, ontology_hash: str,
-                 run_dir: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        target,
+        run_name: str,
+        rules,
+        config: dict,
+        ontology_files,
+        ontology_hash: str,
+        run_dir: str | os.PathLike | None = None,
+    ):
         import multiprocessing as mp
 
         from .journal import EpisodeJournal
@@ -779,28 +872,40 @@ class RecorderProcess:
         self.journal.save_vocabulary(vocabulary(rules))
         from .journal import pending
 
-        leftovers = pending(self.journal.dir.parent)     # a killed run's: recorded first, in order
-        ctx = mp.get_context("spawn")   # the child imports only kbs, never torch or the trainer's threads
+        leftovers = pending(self.journal.dir.parent)  # a killed run's: recorded first, in order
+        ctx = mp.get_context("spawn")  # the child imports only kbs, never torch or the trainer's threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_recorder_main, name=f"kbs-recorder-{run_name}",
-                                 args=(child, str(target), run_name, vocabulary(rules), dict(config),
-                                       [str(f) for f in ontology_files], ontology_hash,
-                                       str(self.journal.dir.parent)))
+        self._proc = ctx.Process(
+            target=_recorder_main,
+            name=f"kbs-recorder-{run_name}",
+            args=(
+                child,
+                str(target),
+                run_name,
+                vocabulary(rules),
+                dict(config),
+                [str(f) for f in ontology_files],
+                ontology_hash,
+                str(self.journal.dir.parent),
+            ),
+        )
         self._proc.start()
         child.close()
         for path in leftovers:
             self._conn.send(("episode", str(path)))
         self.episodes_sent = 0
-        self.send_seconds = 0.0     # what recording costs the training loop (journal file + pipe)
-        self.stats: dict = {}       # the child's: format_s, commit_s, bytes (after close)
+        self.send_seconds = 0.0  # what recording costs the training loop (journal file + pipe)
+        self.stats: dict = {}  # the child's: format_s, commit_s, bytes (after close)
 
     def start(self) -> None:
         self._conn.send(("start",))
 
     def record_episode(self, ep: dict[str, Any]) -> None:
         if not self._proc.is_alive():
-            raise RecordError(f"the recorder process stopped (exit code {self._proc.exitcode}); "
-                              f"the episodes not recorded are in {self.journal.dir}")
+            raise RecordError(
+                f"the recorder process stopped (exit code {self._proc.exitcode}); "
+                f"the episodes not recorded are in {self.journal.dir}"
+            )
         t0 = time.perf_counter()
         path = self.journal.write(ep)
         self._conn.send(("episode", str(path)))
@@ -822,6 +927,8 @@ class RecorderProcess:
         code = self._proc.exitcode
         self._proc = None
         if code not in (0, None):
-            raise RecordError(f"the recorder process failed (exit code {code}); the run's metrics are intact "
-                              f"and the episodes not recorded are in {self.journal.dir}")
+            raise RecordError(
+                f"the recorder process failed (exit code {code}); the run's metrics are intact "
+                f"and the episodes not recorded are in {self.journal.dir}"
+            )
         return n

@@ -52,16 +52,15 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import re
 import threading
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 from .errors import KbsError
 from .record import RUN, RUN_DATA, check_run_name, run_iri
@@ -145,8 +144,12 @@ def syntax_error(e: Exception, text: str, update: bool = False) -> QuerySyntaxEr
             if (m.group(1) or "") not in declared:
                 before = text[: m.start()]
                 line, col = before.count("\n") + 1, m.start() - (before.rfind("\n") + 1) + 1
-                return QuerySyntaxError(f"unknown prefix {(m.group(1) or '')}: (predeclared: "
-                                        f"{', '.join(p + ':' for p in PREFIXES)})", text, line, col)
+                return QuerySyntaxError(
+                    f"unknown prefix {(m.group(1) or '')}: (predeclared: {', '.join(p + ':' for p in PREFIXES)})",
+                    text,
+                    line,
+                    col,
+                )
         detail = "unknown prefix"
     detail = detail.splitlines()[0] if detail else detail
     if len(detail) > 160:
@@ -160,7 +163,7 @@ def syntax_error(e: Exception, text: str, update: bool = False) -> QuerySyntaxEr
         if isinstance(ln, int) and isinstance(cl, int):
             near = ""
             src = text.splitlines()[ln - 1] if 0 < ln <= len(text.splitlines()) else ""
-            tok = re.match(r"\S+", src[cl - 1:]) if src else None
+            tok = re.match(r"\S+", src[cl - 1 :]) if src else None
             if tok:
                 near = f"near {tok.group(0)[:30]!r}: "
             line, col, detail = ln, cl, near + detail
@@ -219,8 +222,11 @@ class Result:
         if fmt == "json" or self.kind == "ask" and fmt != "json":
             if self.kind == "ask" and fmt != "json":
                 return "true" if self.boolean else "false"
-            return ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(
-                format=ox.QueryResultsFormat.JSON).decode()
+            return (
+                ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON)
+                .serialize(format=ox.QueryResultsFormat.JSON)
+                .decode()
+            )
         f = ox.QueryResultsFormat.CSV if fmt == "csv" else ox.QueryResultsFormat.TSV
         return ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(format=f).decode()
 
@@ -243,8 +249,22 @@ def term_json(t) -> dict:
 
 
 _XSD = "http://www.w3.org/2001/XMLSchema#"
-_INTS = {_XSD + x for x in ("integer", "int", "long", "short", "byte", "nonNegativeInteger", "positiveInteger",
-                           "negativeInteger", "nonPositiveInteger", "unsignedInt", "unsignedLong")}
+_INTS = {
+    _XSD + x
+    for x in (
+        "integer",
+        "int",
+        "long",
+        "short",
+        "byte",
+        "nonNegativeInteger",
+        "positiveInteger",
+        "negativeInteger",
+        "nonPositiveInteger",
+        "unsignedInt",
+        "unsignedLong",
+    )
+}
 
 
 def python_value(t):
@@ -276,10 +296,10 @@ def short(t) -> str:
     if isinstance(t, ox.NamedNode):
         v = t.value
         for p, ns in PREFIXES.items():
-            if v.startswith(ns) and re.fullmatch(r"[A-Za-z_][\w.-]*", v[len(ns):] or "-"):
-                return f"{p}:{v[len(ns):]}"
+            if v.startswith(ns) and re.fullmatch(r"[A-Za-z_][\w.-]*", v[len(ns) :] or "-"):
+                return f"{p}:{v[len(ns) :]}"
         if v.startswith(RUN_DATA):
-            return "<…/" + v[len(RUN_DATA):] + ">"
+            return "<…/" + v[len(RUN_DATA) :] + ">"
         return f"<{v}>"
     if isinstance(t, ox.BlankNode):
         return f"_:{t.value}"
@@ -301,9 +321,14 @@ def format_table(variables: Sequence[str], rows: Sequence[tuple]) -> str:
 
 
 # ---------------------------------------------------------------------------------------- query text
-_STRIP = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\'|<[^<>"\s{}|^`\\]*>|#[^\n]*')
-_GLOBAL = re.compile(r"\b(GROUP\s+BY|ORDER\s+BY|LIMIT|OFFSET|DISTINCT|REDUCED|HAVING|COUNT|SUM|AVG|MIN|MAX|SAMPLE|"
-                     r"GROUP_CONCAT)\b", re.I)
+_STRIP = re.compile(
+    r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\'|<[^<>"\s{}|^`\\]*>|#[^\n]*'
+)
+_GLOBAL = re.compile(
+    r"\b(GROUP\s+BY|ORDER\s+BY|LIMIT|OFFSET|DISTINCT|REDUCED|HAVING|COUNT|SUM|AVG|MIN|MAX|SAMPLE|"
+    r"GROUP_CONCAT)\b",
+    re.I,
+)
 
 
 def is_per_run(sparql: str) -> bool:
@@ -389,8 +414,9 @@ class RunStore:
     def runs(self) -> list[str]:
         raise NotImplementedError
 
-    def query(self, sparql: str, runs: Sequence[str] | None = None, timeout: float | None = None,
-              merge: bool = False) -> Result:
+    def query(
+        self, sparql: str, runs: Sequence[str] | None = None, timeout: float | None = None, merge: bool = False
+    ) -> Result:
         raise NotImplementedError
 
     def update(self, sparql: str, timeout: float | None = None) -> None:
@@ -444,17 +470,21 @@ def _delete_episode_update(run: str, episode: int, in_graph: bool = True) -> str
     `in_graph=False`: the run is the store's default graph (an embedded run store)."""
     g = run_iri(run)
     e = f"{g}/e{int(episode)}"
-    body = (f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
-            f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
-            f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }}")
+    body = (
+        f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
+        f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
+        f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }}"
+    )
     if not in_graph:
         return f"DELETE {{ ?s ?p ?o }} WHERE {{ {body} }}"
     return f"DELETE {{ GRAPH <{g}> {{ ?s ?p ?o }} }} WHERE {{ GRAPH <{g}> {{ {body} }} }}"
 
 
-_NOT_KEYWORDS = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\''
-                           r'|<[^<>"{}|^`\\\s]*>|#[^\n]*'
-                           r'|[?$]\w+|[A-Za-z_][\w.-]*:[\w.:%-]*|:[\w.:%-]+')   # and variables, prefixed names
+_NOT_KEYWORDS = re.compile(
+    r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\''
+    r'|<[^<>"{}|^`\\\s]*>|#[^\n]*'
+    r"|[?$]\w+|[A-Za-z_][\w.-]*:[\w.:%-]*|:[\w.:%-]+"
+)  # and variables, prefixed names
 _GRAPH_WORDS = re.compile(r"\b(GRAPH|FROM|USING|WITH)\b", re.I)
 
 
@@ -488,8 +518,9 @@ class LocalRunStore(RunStore):
     are read as they are.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None,
-                 recover: bool = True):
+    def __init__(
+        self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None, recover: bool = True
+    ):
         import pyoxigraph as ox
 
         self.run_dir = Path(run_dir)
@@ -509,13 +540,14 @@ class LocalRunStore(RunStore):
                 self._st = ox.Store(str(self.path))
         except OSError as e:
             if "lock" in str(e).lower():
-                raise StoreError(f"the run store {self.path} is open for writing by another process "
-                                 f"(a run still recording?): {e}") from None
+                raise StoreError(
+                    f"the run store {self.path} is open for writing by another process (a run still recording?): {e}"
+                ) from None
             raise StoreError(f"cannot open the run store {self.path}: {e}") from None
         # the layout: the run in the default graph, or (stores of older kbs versions) in its named graph
         self.legacy = self._st.contains_named_graph(self.graph)
         self._target = self.graph if self.legacy else ox.DefaultGraph()
-        if not self.legacy and name is None:   # the run's own name, even in a renamed or copied directory
+        if not self.legacy and name is None:  # the run's own name, even in a renamed or copied directory
             for sol in self._st.query(f"SELECT ?n {{ ?r a <{RUN}Run> ; <{RUN}runName> ?n }} LIMIT 1"):
                 self.name = check_run_name(sol[0].value)
                 self.graph = ox.NamedNode(run_iri(self.name))
@@ -541,8 +573,10 @@ class LocalRunStore(RunStore):
 
         vocab = load_vocabulary(self.run_dir)
         if vocab is None:
-            raise StoreError(f"the journal {files[0].parent} has episodes but no recorder.json to format them "
-                             "with; move its .ep files away to open the store")
+            raise StoreError(
+                f"the journal {files[0].parent} has episodes but no recorder.json to format them "
+                "with; move its .ep files away to open the store"
+            )
         rec = RunRecorder(self, self.name, vocab, {}, [], "", background=False)
         for p in files:
             ep = read(p)
@@ -600,11 +634,15 @@ class LocalRunStore(RunStore):
         if self.legacy:
             mem.load(self._st.dump(format=ox.RdfFormat.N_QUADS), format=ox.RdfFormat.N_QUADS)
             return
-        mem.load(self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=ox.DefaultGraph()),
-                 format=ox.RdfFormat.N_TRIPLES, to_graph=self.graph)
+        mem.load(
+            self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=ox.DefaultGraph()),
+            format=ox.RdfFormat.N_TRIPLES,
+            to_graph=self.graph,
+        )
         for g in self._st.named_graphs():
-            mem.load(self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g), format=ox.RdfFormat.N_TRIPLES,
-                     to_graph=g)
+            mem.load(
+                self._st.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g), format=ox.RdfFormat.N_TRIPLES, to_graph=g
+            )
 
     def _view(self):
         import pyoxigraph as ox
@@ -620,12 +658,16 @@ class LocalRunStore(RunStore):
         import pyoxigraph as ox
 
         self._st.clear()
-        self._st.bulk_load(view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=self.graph),
-                           format=ox.RdfFormat.N_TRIPLES, to_graph=ox.DefaultGraph())
+        self._st.bulk_load(
+            view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=self.graph),
+            format=ox.RdfFormat.N_TRIPLES,
+            to_graph=ox.DefaultGraph(),
+        )
         for g in view.named_graphs():
             if g != self.graph:
-                self._st.bulk_load(view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g),
-                                   format=ox.RdfFormat.N_TRIPLES, to_graph=g)
+                self._st.bulk_load(
+                    view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g), format=ox.RdfFormat.N_TRIPLES, to_graph=g
+                )
         self._st.flush()
 
     def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
@@ -653,16 +695,18 @@ class LocalRunStore(RunStore):
             if replace:
                 self.update(_delete_episode_update(run, n, in_graph=self.legacy))
         self._view_store = None
-        self._st.bulk_load(b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES,
-                           to_graph=self._target, lenient=True)
+        self._st.bulk_load(
+            b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True
+        )
 
     def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
         for r in runs or ():
             self._check(r)
         form = _query_form(sparql)
         if form == "update":
-            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (use update(), "
-                                "or `kbs query --allow-update`)")
+            raise ReadOnlyError(
+                "this is a SPARQL Update, and queries are read-only (use update(), or `kbs query --allow-update`)"
+            )
 
         def run():
             if self.legacy:
@@ -676,6 +720,7 @@ class LocalRunStore(RunStore):
     def update(self, sparql: str, timeout: float | None = None) -> None:
         if self.read_only:
             raise ReadOnlyError(f"{self.path} is open read-only")
+
         def run():
             if not self.legacy and mentions_graphs(sparql):
                 view = self._view()
@@ -699,7 +744,7 @@ class LocalRunStore(RunStore):
 
         path = Path(path)
         fmt = _fmt(format)
-        src = self._st if self.legacy else self._view()     # quads in the run's named graph
+        src = self._st if self.legacy else self._view()  # quads in the run's named graph
         if fmt == ox.RdfFormat.TRIG:
             src.dump(str(path), format=fmt, prefixes=PREFIXES)
         else:
@@ -737,8 +782,11 @@ class RunsDirectory(RunStore):
     def runs(self) -> list[str]:
         if not self.runs_dir.is_dir():
             return []
-        return sorted(p.name for p in self.runs_dir.iterdir()
-                      if p.is_dir() and ((p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir()))
+        return sorted(
+            p.name
+            for p in self.runs_dir.iterdir()
+            if p.is_dir() and ((p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir())
+        )
 
     def store_of(self, name: str) -> LocalRunStore:
         if name not in self._open:
@@ -831,8 +879,15 @@ class SparqlEndpointStore(RunStore):
     ``/update``, ``/store``); for another server pass ``query_url``, ``update_url``, ``gsp_url``.
     """
 
-    def __init__(self, url: str, *, query_url: str | None = None, update_url: str | None = None,
-                 gsp_url: str | None = None, timeout: float = 60.0):
+    def __init__(
+        self,
+        url: str,
+        *,
+        query_url: str | None = None,
+        update_url: str | None = None,
+        gsp_url: str | None = None,
+        timeout: float = 60.0,
+    ):
         base = url.rstrip("/")
         for suffix in ("/query", "/sparql"):
             if base.endswith(suffix) and query_url is None:
@@ -843,8 +898,15 @@ class SparqlEndpointStore(RunStore):
         self.gsp_url = gsp_url or base + "/store"
         self.http_timeout = timeout
 
-    def _request(self, url, data: bytes | None, content_type: str | None, accept: str | None,
-                 timeout: float | None, method: str = "POST") -> bytes:
+    def _request(
+        self,
+        url,
+        data: bytes | None,
+        content_type: str | None,
+        accept: str | None,
+        timeout: float | None,
+        method: str = "POST",
+    ) -> bytes:
         req = urllib.request.Request(url, data=data, method=method)
         if content_type:
             req.add_header("Content-Type", content_type)
@@ -859,7 +921,9 @@ class SparqlEndpointStore(RunStore):
         except (urllib.error.URLError, TimeoutError, OSError) as e:
             reason = getattr(e, "reason", e)
             if isinstance(reason, TimeoutError) or "timed out" in str(reason):
-                raise QueryTimeout(f"the endpoint {url} did not answer within {timeout or self.http_timeout:g} s") from None
+                raise QueryTimeout(
+                    f"the endpoint {url} did not answer within {timeout or self.http_timeout:g} s"
+                ) from None
             raise StoreError(f"cannot reach the SPARQL endpoint {url}: {reason}") from None
 
     @staticmethod
@@ -890,8 +954,10 @@ class SparqlEndpointStore(RunStore):
         accept = "application/n-triples" if form == "graph" else "application/sparql-results+json"
         body = self._request(url, self._with_prefixes(sparql).encode(), "application/sparql-query", accept, timeout)
         if form == "graph":
-            return Result("graph", triples=[q.triple for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)]
-                          if body.strip() else [])
+            return Result(
+                "graph",
+                triples=[q.triple for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)] if body.strip() else [],
+            )
         return _materialize(ox.parse_query_results(body, format=ox.QueryResultsFormat.JSON))
 
     def update(self, sparql: str, timeout: float | None = None) -> None:
@@ -933,11 +999,16 @@ class SparqlEndpointStore(RunStore):
         url = self.gsp_url + "?" + urllib.parse.urlencode({"graph": g})
         body = self._request(url, None, None, "application/n-triples", None, method="GET")
         graph = ox.NamedNode(g)
-        quads = [ox.Quad(q.subject, q.predicate, q.object, graph) for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)]
+        quads = [
+            ox.Quad(q.subject, q.predicate, q.object, graph) for q in ox.parse(body, format=ox.RdfFormat.N_TRIPLES)
+        ]
         path = Path(path)
         fmt = _fmt(format)
-        path.write_bytes(ox.serialize(quads, format=fmt, prefixes=PREFIXES) if fmt == ox.RdfFormat.TRIG
-                         else ox.serialize(quads, format=fmt))
+        path.write_bytes(
+            ox.serialize(quads, format=fmt, prefixes=PREFIXES)
+            if fmt == ox.RdfFormat.TRIG
+            else ox.serialize(quads, format=fmt)
+        )
         return path
 
 
@@ -965,8 +1036,14 @@ def open_runs(runs_dir: str | os.PathLike = "runs") -> RunsDirectory:
     return RunsDirectory(runs_dir)
 
 
-def export(run: str | os.PathLike | RunStore, path: str | os.PathLike, format: str = "nquads", *,
-           runs_dir: str | os.PathLike = "runs", name: str | None = None) -> Path:
+def export(
+    run: str | os.PathLike | RunStore,
+    path: str | os.PathLike,
+    format: str = "nquads",
+    *,
+    runs_dir: str | os.PathLike = "runs",
+    name: str | None = None,
+) -> Path:
     """Write one run as N-Quads or TriG: ``export("runs/demo", "demo.nq")``, ``export("demo", "d.trig",
     "trig")`` (a name under `runs_dir`), or ``export(store, path, fmt, name=NAME)``."""
     if isinstance(run, RunStore):

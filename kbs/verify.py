@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ontology import ACT, PU, ST, load_world, reason
+from .ontology import PU, ST, load_world, reason
 
 
 @dataclass
@@ -43,12 +43,12 @@ class State:
 class Verdict:
     """What HermiT concluded about one state."""
 
-    legal: np.ndarray            #: (P, A) bool: option entailed to be a pu:LegalOption
-    illegal: np.ndarray          #: (P, A) bool: option entailed to be a pu:IllegalOption
-    rule_hits: np.ndarray        #: (P, A, R) bool: option entailed to be in rule class r
-    conflict_free: np.ndarray    #: (H, W) bool: cell entailed to be a st:ConflictFreeCell
-    conflict: np.ndarray         #: (H, W) bool: cell entailed to be a st:ConflictCell
-    captured: np.ndarray         #: (Q,) bool: live prey entailed to be a pu:CapturedPrey
+    legal: np.ndarray  #: (P, A) bool: option entailed to be a pu:LegalOption
+    illegal: np.ndarray  #: (P, A) bool: option entailed to be a pu:IllegalOption
+    rule_hits: np.ndarray  #: (P, A, R) bool: option entailed to be in rule class r
+    conflict_free: np.ndarray  #: (H, W) bool: cell entailed to be a st:ConflictFreeCell
+    conflict: np.ndarray  #: (H, W) bool: cell entailed to be a st:ConflictCell
+    captured: np.ndarray  #: (Q,) bool: live prey entailed to be a pu:CapturedPrey
 
 
 def _cell_name(k: int, r: int, c: int) -> str:
@@ -63,7 +63,7 @@ def verify_states(kb, states: list[State], *, per_call: int = 8) -> list[Verdict
     """
     out: list[Verdict] = []
     for i in range(0, len(states), max(1, per_call)):
-        out.extend(_verify_chunk(kb, states[i:i + per_call]))
+        out.extend(_verify_chunk(kb, states[i : i + per_call]))
     return out
 
 
@@ -174,6 +174,7 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
                 cfc[r, c] = c_CFC in types
                 cc[r, c] = c_CC in types
         captured = np.array([a is not None and c_Captured in set(a.INDIRECT_is_a) for a in prey_inds], dtype=bool)
-        out.append(Verdict(legal=legal, illegal=illegal, rule_hits=hits, conflict_free=cfc, conflict=cc,
-                           captured=captured))
+        out.append(
+            Verdict(legal=legal, illegal=illegal, rule_hits=hits, conflict_free=cfc, conflict=cc, captured=captured)
+        )
     return out

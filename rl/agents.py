@@ -99,14 +99,31 @@ class IndependentDQN:
 
     kind = "IndependentDQN"
 
-    def __init__(self, n_agents: int, obs_dim: int, n_actions: int, *, network: str = "mlp",
-                 layout: TokenLayout | None = None, hidden=(64, 64), d_model: int = 32, n_heads: int = 2,
-                 n_layers: int = 1, lr: float | None = None, optimizer: str = "adam", target_update: int = 1000,
-                 double: bool = False, grad_clip: float | None = 10.0, loss: str = "huber", seed: int = 0):
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        network: str = "mlp",
+        layout: TokenLayout | None = None,
+        hidden=(64, 64),
+        d_model: int = 32,
+        n_heads: int = 2,
+        n_layers: int = 1,
+        lr: float | None = None,
+        optimizer: str = "adam",
+        target_update: int = 1000,
+        double: bool = False,
+        grad_clip: float | None = 10.0,
+        loss: str = "huber",
+        seed: int = 0,
+    ):
         self.n_agents, self.obs_dim, self.n_actions = int(n_agents), int(obs_dim), int(n_actions)
         if self.n_agents < 1 or self.obs_dim < 1 or self.n_actions < 1:
-            raise ValueError(f"n_agents, obs_dim and n_actions must be positive, got "
-                             f"{n_agents}, {obs_dim}, {n_actions}")
+            raise ValueError(
+                f"n_agents, obs_dim and n_actions must be positive, got {n_agents}, {obs_dim}, {n_actions}"
+            )
         if network not in _KINDS:
             raise ValueError(f"unknown network {network!r}; choose one of {_KINDS}")
         if loss not in ("huber", "mse"):
@@ -129,8 +146,9 @@ class IndependentDQN:
             if layout is None:
                 layout = self._infer_layout()
             if layout.obs_dim != self.obs_dim:
-                raise ValueError(f"the token layout expects observations of width {layout.obs_dim}, "
-                                 f"but obs_dim is {self.obs_dim}")
+                raise ValueError(
+                    f"the token layout expects observations of width {layout.obs_dim}, but obs_dim is {self.obs_dim}"
+                )
         self.layout = layout
         self.online = self._make_network(self.n_agents)
         self.target = copy.deepcopy(self.online)
@@ -154,9 +172,16 @@ class IndependentDQN:
         g.manual_seed(self.seed)
         if self.network_kind == "mlp":
             return StackedMLP(n_agents, self.obs_dim, self.n_actions, self.hidden, generator=g)
-        return KnowledgeAttentionNet(n_agents, self.layout, self.n_actions, self.d_model, self.n_heads,
-                                     n_layers=self.n_layers, hidden=self.hidden[0] if self.hidden else 64,
-                                     generator=g)
+        return KnowledgeAttentionNet(
+            n_agents,
+            self.layout,
+            self.n_actions,
+            self.d_model,
+            self.n_heads,
+            n_layers=self.n_layers,
+            hidden=self.hidden[0] if self.hidden else 64,
+            generator=g,
+        )
 
     def _make_optimizer(self):
         if self.optimizer_name == "adam":
@@ -168,11 +193,23 @@ class IndependentDQN:
     @property
     def config(self) -> dict:
         """The constructor arguments (without ``layout``), as stored in ``state_dict``."""
-        return dict(n_agents=self.n_agents, obs_dim=self.obs_dim, n_actions=self.n_actions,
-                    network=self.network_kind, hidden=self.hidden, d_model=self.d_model, n_heads=self.n_heads,
-                    n_layers=self.n_layers, lr=self.lr, optimizer=self.optimizer_name,
-                    target_update=self.target_update, double=self.double, grad_clip=self.grad_clip,
-                    loss=self.loss_name, seed=self.seed)
+        return dict(
+            n_agents=self.n_agents,
+            obs_dim=self.obs_dim,
+            n_actions=self.n_actions,
+            network=self.network_kind,
+            hidden=self.hidden,
+            d_model=self.d_model,
+            n_heads=self.n_heads,
+            n_layers=self.n_layers,
+            lr=self.lr,
+            optimizer=self.optimizer_name,
+            target_update=self.target_update,
+            double=self.double,
+            grad_clip=self.grad_clip,
+            loss=self.loss_name,
+            seed=self.seed,
+        )
 
     @property
     def n_entities(self) -> int | None:
@@ -244,13 +281,13 @@ class IndependentDQN:
             next_v = torch.where(next_mask.any(dim=-1), next_v, torch.zeros(()))
             target = torch.addcmul(reward, discount, next_v)
 
-        q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)   # (P, b)
+        q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # (P, b)
         per_sample = self._loss_fn(q, target, reduction="none")
         if weight is not None:
             per_sample = per_sample * weight
-        per_agent = per_sample.mean(dim=1)            # (P,): each predator's own loss
-        self._link_grads()                             # zero the flat gradient buffer
-        per_agent.sum().backward()                     # grad of slice i = grad of predator i's loss
+        per_agent = per_sample.mean(dim=1)  # (P,): each predator's own loss
+        self._link_grads()  # zero the flat gradient buffer
+        per_agent.sum().backward()  # grad of slice i = grad of predator i's loss
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
         self.optimizer.step()
@@ -263,9 +300,9 @@ class IndependentDQN:
     def _clip_per_agent(self, max_norm: float):
         """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter)."""
         g = self._flat.grad
-        norm = torch.mv(self._agent_rows, g.square()).sqrt_()       # (P,) each predator's gradient norm
-        coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)           # as torch.nn.utils.clip_grad_norm_
-        if bool((coef < 1.0).any()):                                # (scaling by 1.0 would change nothing)
+        norm = torch.mv(self._agent_rows, g.square()).sqrt_()  # (P,) each predator's gradient norm
+        coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)  # as torch.nn.utils.clip_grad_norm_
+        if bool((coef < 1.0).any()):  # (scaling by 1.0 would change nothing)
             g.mul_(coef.index_select(0, self._agent_of))
 
     def sync_target(self):
@@ -276,9 +313,14 @@ class IndependentDQN:
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
         """Everything needed to resume: config, online/target networks, optimizer state, update count."""
-        return {"kind": self.kind, "config": self.config, "online": _clone(self.online.state_dict()),
-                "target": _clone(self.target.state_dict()), "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-                "updates": self.updates}
+        return {
+            "kind": self.kind,
+            "config": self.config,
+            "online": _clone(self.online.state_dict()),
+            "target": _clone(self.target.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "updates": self.updates,
+        }
 
     def __getstate__(self):
         # pickling / copy.deepcopy rebuild the agent, so the parameters stay views of the flat buffers
@@ -295,13 +337,24 @@ class IndependentDQN:
         if state.get("kind") != self.kind:
             raise ValueError(f"this is a {self.kind} state dict? got kind {state.get('kind')!r}")
         cfg = state["config"]
-        for key in ("n_agents", "obs_dim", "n_actions", "network", "hidden", "d_model", "n_heads", "n_layers",
-                    "optimizer"):
+        for key in (
+            "n_agents",
+            "obs_dim",
+            "n_actions",
+            "network",
+            "hidden",
+            "d_model",
+            "n_heads",
+            "n_layers",
+            "optimizer",
+        ):
             mine = self.config[key]
             theirs = tuple(cfg[key]) if isinstance(mine, tuple) else cfg[key]
             if theirs != mine:
-                raise ValueError(f"cannot load: the saved agent has {key}={cfg[key]!r}, this one {mine!r}"
-                                 + ("; use load_transfer() for another task" if key in ("n_agents", "obs_dim") else ""))
+                raise ValueError(
+                    f"cannot load: the saved agent has {key}={cfg[key]!r}, this one {mine!r}"
+                    + ("; use load_transfer() for another task" if key in ("n_agents", "obs_dim") else "")
+                )
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -333,15 +386,19 @@ class IndependentDQN:
         n_src = int(n_agents_src)
         mine = self.online.state_dict()
         if set(src) != set(mine):
-            raise ValueError(f"cannot transfer: parameter names differ ({sorted(set(src) ^ set(mine))}); "
-                             f"is the source a {self.network_kind!r} network?")
+            raise ValueError(
+                f"cannot transfer: parameter names differ ({sorted(set(src) ^ set(mine))}); "
+                f"is the source a {self.network_kind!r} network?"
+            )
         for name, t in src.items():
             if t.shape[1:] != mine[name].shape[1:]:
                 if self.network_kind == "mlp" and name == "weight0":
                     raise ValueError(self._mlp_transfer_error(t.shape[1]))
-                raise ValueError(f"cannot transfer: parameter {name!r} has per-agent shape {tuple(t.shape[1:])} in "
-                                 f"the source, {tuple(mine[name].shape[1:])} here (different hidden sizes, "
-                                 f"d_model, heads or actions)")
+                raise ValueError(
+                    f"cannot transfer: parameter {name!r} has per-agent shape {tuple(t.shape[1:])} in "
+                    f"the source, {tuple(mine[name].shape[1:])} here (different hidden sizes, "
+                    f"d_model, heads or actions)"
+                )
         tiled = tile_agents(src, n_src, self.n_agents)
         self.online.load_state_dict(tiled)
         self.target.load_state_dict(tiled)
@@ -349,9 +406,11 @@ class IndependentDQN:
         self.updates = 0
 
     def _mlp_transfer_error(self, src_dim):
-        return (f"cannot transfer an MLP trained on observations of width {src_dim} to width {self.obs_dim}: "
-                f"the MLP's input layer depends on the number of predators and prey; "
-                f"use network='attention', whose weights fit any task")
+        return (
+            f"cannot transfer an MLP trained on observations of width {src_dim} to width {self.obs_dim}: "
+            f"the MLP's input layer depends on the number of predators and prey; "
+            f"use network='attention', whose weights fit any task"
+        )
 
 
 def _epsilon_greedy(q, mask, epsilon, rng):
@@ -402,26 +461,55 @@ class JointDQN:
 
     kind = "JointDQN"
 
-    def __init__(self, n_agents: int, obs_dim: int, n_actions: int, *, network: str = "mlp",
-                 layout: TokenLayout | None = None, hidden=(64, 64), lr: float | None = None, optimizer: str = "adam",
-                 target_update: int = 1000, double: bool = False, grad_clip: float | None = 10.0,
-                 loss: str = "huber", seed: int = 0, **network_kwargs):
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        network: str = "mlp",
+        layout: TokenLayout | None = None,
+        hidden=(64, 64),
+        lr: float | None = None,
+        optimizer: str = "adam",
+        target_update: int = 1000,
+        double: bool = False,
+        grad_clip: float | None = 10.0,
+        loss: str = "huber",
+        seed: int = 0,
+        **network_kwargs,
+    ):
         self.n_agents, self.obs_dim, self.n_actions = int(n_agents), int(obs_dim), int(n_actions)
         if self.n_agents < 1 or self.n_actions < 1:
             raise ValueError(f"n_agents and n_actions must be positive, got {n_agents}, {n_actions}")
-        J = self.n_actions ** self.n_agents
+        J = self.n_actions**self.n_agents
         if J > MAX_JOINT_ACTIONS:
-            raise ValueError(f"the joint action space of {self.n_agents} predators with {self.n_actions} actions has "
-                             f"{self.n_actions}**{self.n_agents} = {J} actions, more than {MAX_JOINT_ACTIONS}: "
-                             f"use IndependentDQN (the independent policy) for this many predators")
+            raise ValueError(
+                f"the joint action space of {self.n_agents} predators with {self.n_actions} actions has "
+                f"{self.n_actions}**{self.n_agents} = {J} actions, more than {MAX_JOINT_ACTIONS}: "
+                f"use IndependentDQN (the independent policy) for this many predators"
+            )
         self.n_joint = J
         if network == "attention" and layout is None:
             layout = _infer_layout(self.n_agents, self.obs_dim)
-        self.core = IndependentDQN(1, obs_dim, J, network=network, layout=layout, hidden=hidden, lr=lr,
-                                   optimizer=optimizer, target_update=target_update, double=double,
-                                   grad_clip=grad_clip, loss=loss, seed=seed, **network_kwargs)
+        self.core = IndependentDQN(
+            1,
+            obs_dim,
+            J,
+            network=network,
+            layout=layout,
+            hidden=hidden,
+            lr=lr,
+            optimizer=optimizer,
+            target_update=target_update,
+            double=double,
+            grad_clip=grad_clip,
+            loss=loss,
+            seed=seed,
+            **network_kwargs,
+        )
         self.table = np.stack(np.unravel_index(np.arange(J), (self.n_actions,) * self.n_agents), axis=-1)  # (J, P)
-        self.radix = self.n_actions ** np.arange(self.n_agents - 1, -1, -1, dtype=np.int64)             # (P,)
+        self.radix = self.n_actions ** np.arange(self.n_agents - 1, -1, -1, dtype=np.int64)  # (P,)
 
     # ------------------------------------------------------------------ joint actions
     def encode(self, actions) -> np.ndarray:
@@ -440,7 +528,7 @@ class JointDQN:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape[-2:] != (self.n_agents, self.n_actions):
             raise ValueError(f"mask must end in ({self.n_agents}, {self.n_actions}), got {mask.shape}")
-        parts = mask[..., np.arange(self.n_agents), self.table]          # (..., J, P)
+        parts = mask[..., np.arange(self.n_agents), self.table]  # (..., J, P)
         return parts.all(axis=-1)
 
     # ------------------------------------------------------------------ acting
@@ -466,12 +554,17 @@ class JointDQN:
         if obs.ndim != 3 or obs.shape[1:] != (self.n_agents, self.obs_dim):
             raise ValueError(f"obs must have shape (B, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
         B = obs.shape[0]
-        jm = self.joint_mask(mask)[:, None]                  # (B, 1, J)
-        qj, attn = self.core.q_values(obs[:, :1])            # (B, 1, J)
+        jm = self.joint_mask(mask)[:, None]  # (B, 1, J)
+        qj, attn = self.core.q_values(obs[:, :1])  # (B, 1, J)
         joint = _epsilon_greedy(qj, jm, epsilon, rng)[:, 0]  # uniform over legal joint actions when exploring
         grid = qj[:, 0].reshape((B,) + (self.n_actions,) * self.n_agents)
-        marg = np.stack([grid.max(axis=tuple(ax for ax in range(1, self.n_agents + 1) if ax != p + 1))
-                         for p in range(self.n_agents)], axis=1)
+        marg = np.stack(
+            [
+                grid.max(axis=tuple(ax for ax in range(1, self.n_agents + 1) if ax != p + 1))
+                for p in range(self.n_agents)
+            ],
+            axis=1,
+        )
         if attn is not None:
             attn = np.repeat(attn, self.n_agents, axis=1)
         return self.decode(joint), marg.astype(np.float32), attn
@@ -482,21 +575,27 @@ class JointDQN:
         P, J = self.n_agents, self.n_joint
         next_mask = np.asarray(batch["next_mask"])
         if next_mask.shape[0] == 1 and next_mask.shape[-1] == J:
-            return batch                                          # already joint
+            return batch  # already joint
         if next_mask.ndim != 3 or next_mask.shape[0] != P or next_mask.shape[-1] != self.n_actions:
-            raise ValueError(f"batch['next_mask'] has shape {next_mask.shape}: expected a per-agent batch "
-                             f"({P}, b, {self.n_actions}) or a joint batch (1, b, {J})")
+            raise ValueError(
+                f"batch['next_mask'] has shape {next_mask.shape}: expected a per-agent batch "
+                f"({P}, b, {self.n_actions}) or a joint batch (1, b, {J})"
+            )
         if "index" in batch:
             index = np.asarray(batch["index"])
             if index.ndim == 2 and not (index == index[:1]).all():
-                raise ValueError("JointDQN needs the same transitions in every predator's rows (batch['index'] "
-                                 "differs between predators): sample the replay with shared indices")
-        out = {"obs": np.asarray(batch["obs"])[:1],
-               "action": self.encode(np.asarray(batch["action"]).T)[None],
-               "reward": np.asarray(batch["reward"], dtype=np.float32).sum(axis=0, keepdims=True),
-               "next_obs": np.asarray(batch["next_obs"])[:1],
-               "discount": np.asarray(batch["discount"])[:1],
-               "next_mask": self.joint_mask(next_mask.transpose(1, 0, 2))[None]}
+                raise ValueError(
+                    "JointDQN needs the same transitions in every predator's rows (batch['index'] "
+                    "differs between predators): sample the replay with shared indices"
+                )
+        out = {
+            "obs": np.asarray(batch["obs"])[:1],
+            "action": self.encode(np.asarray(batch["action"]).T)[None],
+            "reward": np.asarray(batch["reward"], dtype=np.float32).sum(axis=0, keepdims=True),
+            "next_obs": np.asarray(batch["next_obs"])[:1],
+            "discount": np.asarray(batch["discount"])[:1],
+            "next_mask": self.joint_mask(next_mask.transpose(1, 0, 2))[None],
+        }
         if batch.get("weight") is not None:
             out["weight"] = np.asarray(batch["weight"])[:1]
         return out
@@ -514,29 +613,39 @@ class JointDQN:
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
-        return {"kind": self.kind, "n_agents": self.n_agents, "n_actions": self.n_actions,
-                "core": self.core.state_dict()}
+        return {
+            "kind": self.kind,
+            "n_agents": self.n_agents,
+            "n_actions": self.n_actions,
+            "core": self.core.state_dict(),
+        }
 
     def load_state_dict(self, state: dict):
         if state.get("kind") != self.kind:
             raise ValueError(f"this is a {self.kind} state dict? got kind {state.get('kind')!r}")
         if (state["n_agents"], state["n_actions"]) != (self.n_agents, self.n_actions):
-            raise ValueError(f"cannot load: the saved joint agent has {state['n_agents']} predators x "
-                             f"{state['n_actions']} actions, this one {self.n_agents} x {self.n_actions}")
+            raise ValueError(
+                f"cannot load: the saved joint agent has {state['n_agents']} predators x "
+                f"{state['n_actions']} actions, this one {self.n_agents} x {self.n_actions}"
+            )
         self.core.load_state_dict(state["core"])
 
     def load_transfer(self, state_dict: dict, n_agents_src: int | None = None):
         """Transfer needs the same joint action space (same predators and actions): a plain load."""
         n_src = state_dict.get("n_agents", n_agents_src)
         if n_src != self.n_agents:
-            raise ValueError(f"a joint-policy network cannot move from {n_src} to {self.n_agents} predators (its "
-                             f"output is the joint action space); use IndependentDQN with network='attention'")
+            raise ValueError(
+                f"a joint-policy network cannot move from {n_src} to {self.n_agents} predators (its "
+                f"output is the joint action space); use IndependentDQN with network='attention'"
+            )
         self.core.load_transfer(state_dict["core"], 1)
 
 
 def _infer_layout(n_agents, obs_dim):
     rest = obs_dim - 2 - 2 * (n_agents - 1)
     if rest < 0 or rest % 3:
-        raise ValueError(f"cannot infer the token layout of obs_dim={obs_dim} for {n_agents} predators; "
-                         f"pass layout=TokenLayout.from_obs_layout(core.obs_layout)")
+        raise ValueError(
+            f"cannot infer the token layout of obs_dim={obs_dim} for {n_agents} predators; "
+            f"pass layout=TokenLayout.from_obs_layout(core.obs_layout)"
+        )
     return TokenLayout.for_task(n_agents, rest // 3)

@@ -148,7 +148,7 @@ class TrainConfig:
     def run_name(self) -> str:
         return self.name or f"{self.preset}-{self.prey_mode}-{self.network}-s{self.seed}"
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         """Raise ConfigError on an impossible setting (before any work starts)."""
         H, W = self.shape
         problems = []
@@ -159,13 +159,25 @@ class TrainConfig:
         if self.n_prey < 1:
             problems.append(f"n_prey must be at least 1, got {self.n_prey}")
         if self.n_predators + self.n_prey > H * W:
-            problems.append(f"{self.n_predators} predators and {self.n_prey} prey do not fit on the "
-                            f"{H * W} cells of a {H}x{W} grid (one agent a cell at the start)")
+            problems.append(
+                f"{self.n_predators} predators and {self.n_prey} prey do not fit on the "
+                f"{H * W} cells of a {H}x{W} grid (one agent a cell at the start)"
+            )
         if not (0 < self.train_episodes <= self.episodes_per_epoch):
-            problems.append(f"train_episodes must be in 1..episodes_per_epoch ({self.episodes_per_epoch}), "
-                            f"got {self.train_episodes}")
-        for key in ("epochs", "batch_size", "replay_size", "target_update", "train_freq", "parallel_envs",
-                    "n_step", "gradient_steps"):
+            problems.append(
+                f"train_episodes must be in 1..episodes_per_epoch ({self.episodes_per_epoch}), "
+                f"got {self.train_episodes}"
+            )
+        for key in (
+            "epochs",
+            "batch_size",
+            "replay_size",
+            "target_update",
+            "train_freq",
+            "parallel_envs",
+            "n_step",
+            "gradient_steps",
+        ):
             if getattr(self, key) < 1:
                 problems.append(f"{key} must be at least 1, got {getattr(self, key)}")
         if self.max_steps < 0 or self.eps_steps < 0 or self.learning_starts < 0:
@@ -179,10 +191,11 @@ class TrainConfig:
         if self.batch_size > self.replay_size:
             problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
         if self.prey_neighbours and self.network == "attention":
-            problems.append("prey_neighbours is not an entity token of the attention network yet: "
-                            "use network = \"mlp\" with it")
+            problems.append(
+                'prey_neighbours is not an entity token of the attention network yet: use network = "mlp" with it'
+            )
         if self.agent == "joint" and self.network != "mlp":
-            problems.append("the joint-policy baseline uses the MLP network (network = \"mlp\")")
+            problems.append('the joint-policy baseline uses the MLP network (network = "mlp")')
         g = self.guidance.partition(":")
         if g[0] not in ("none", "oracle", "replay") or (g[0] == "replay" and not g[2]) or (g[0] != "replay" and g[2]):
             problems.append(f"guidance must be none, oracle or replay:PATH, got {self.guidance!r}")
@@ -240,8 +253,11 @@ def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> Tr
     for k, v in flat.items():
         if k not in FIELDS:
             close = difflib.get_close_matches(k, FIELDS, n=1)
-            raise ConfigError(f"{source}: unknown key {k!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
-                              + "; `kbs train --help` lists the keys")
+            raise ConfigError(
+                f"{source}: unknown key {k!r}"
+                + (f" (did you mean {close[0]!r}?)" if close else "")
+                + "; `kbs train --help` lists the keys"
+            )
         values[k] = _coerce(k, v, source)
     return TrainConfig(**values)
 
@@ -274,4 +290,3 @@ def to_toml(cfg: TrainConfig) -> str:
             s = repr(v)
         lines.append(f"{k} = {s}")
     return "\n".join(lines) + "\n"
-

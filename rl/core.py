@@ -107,9 +107,19 @@ class PursuitCore:
     seed: seed of the numpy Generator (``reset(seed=...)`` reseeds).
     """
 
-    def __init__(self, rules: Rules | None = None, grid_size=10, n_predators: int = 3, n_prey: int = 1,
-                 prey_mode: str = "R", batch_size: int = 1, max_steps=_DEFAULT, auto_reset: bool = False,
-                 seed: int | None = None, prey_neighbours: bool = False):
+    def __init__(
+        self,
+        rules: Rules | None = None,
+        grid_size=10,
+        n_predators: int = 3,
+        n_prey: int = 1,
+        prey_mode: str = "R",
+        batch_size: int = 1,
+        max_steps=_DEFAULT,
+        auto_reset: bool = False,
+        seed: int | None = None,
+        prey_neighbours: bool = False,
+    ):
         self.rules = rules = resolve_rules(rules)
         self.shape = (H, W) = grid_shape(grid_size)
         self.H, self.W = H, W
@@ -137,12 +147,16 @@ class PursuitCore:
             raise ValueError(f"unknown conflict resolution {rules.conflict_resolution!r}")
         for comp in rules.rewards:
             if comp.event not in _EVENTS:
-                raise ValueError(f"reward component {comp.name!r} has unknown event {comp.event!r}; "
-                                 f"known events: {_EVENTS}")
+                raise ValueError(
+                    f"reward component {comp.name!r} has unknown event {comp.event!r}; known events: {_EVENTS}"
+                )
         self._build_tables()
         self.prey_neighbours = bool(prey_neighbours)
-        self._dist_table = _move_distances(rules, H, W) if self.prey_neighbours or any(
-            c.event in ("distance", "blocking_distance") for c in rules.rewards) else None
+        self._dist_table = (
+            _move_distances(rules, H, W)
+            if self.prey_neighbours or any(c.event in ("distance", "blocking_distance") for c in rules.rewards)
+            else None
+        )
         self.obs_dim = 2 + 3 * Q + 2 * (P - 1) + ((self.K + 2) * Q if self.prey_neighbours else 0)
         self.obs_layout = self._make_obs_layout()
         self._build_obs_map()
@@ -164,9 +178,9 @@ class PursuitCore:
         H, W, P, Q, B = self.H, self.W, self.P, self.Q, self.B
         rules = self.rules
         HW = H * W
-        self.OFF = HW            # flat index of "off the grid"; its occupancy slot is always 0
-        self._DUMP = HW + 1      # occupancy slot where captured prey are written (never read)
-        self._ow = HW + 2        # occupancy row width
+        self.OFF = HW  # flat index of "off the grid"; its occupancy slot is always 0
+        self._DUMP = HW + 1  # occupancy slot where captured prey are written (never read)
+        self._ow = HW + 2  # occupancy row width
         rows, cols = np.divmod(np.arange(HW), W)
 
         def targets(deltas):
@@ -176,11 +190,11 @@ class PursuitCore:
             return np.where(off, HW, r * W + c).astype(np.int64)
 
         delta = np.asarray(rules.action_delta, dtype=np.int64).reshape(-1, 2)
-        self._act_target = targets(delta)                          # (HW, A)
+        self._act_target = targets(delta)  # (HW, A)
         self._is_stay = np.asarray(rules.is_stay, dtype=bool)
         offs = np.asarray(rules.neighbour_offsets, dtype=np.int64).reshape(-1, 2)
         self.K = offs.shape[0]
-        self._nb = targets(offs)                                   # (HW, K)
+        self._nb = targets(offs)  # (HW, K)
         self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
@@ -203,11 +217,12 @@ class PursuitCore:
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
         prey_preds = {CELL_OCCUPIED, CELL_PREY}
-        self._need_prey_occ = Q > 1 or bool(prey_preds & (set(self._cap_block) | {c for c, _, _ in
-                                                                                self._illegal_rules}))
+        self._need_prey_occ = Q > 1 or bool(
+            prey_preds & (set(self._cap_block) | {c for c, _, _ in self._illegal_rules})
+        )
         # batch offsets into flattened occupancy arrays
-        self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]        # (B, 1)
-        self._boff2 = self._boff1[:, :, None]                                    # (B, 1, 1)
+        self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]  # (B, 1)
+        self._boff2 = self._boff1[:, :, None]  # (B, 1, 1)
         self._pa_base = (np.arange(B * P, dtype=np.int64) * self.A).reshape(B, P)
         self._occ_pred = np.zeros((B, self._ow), dtype=bool)
         self._occ_prey = np.zeros((B, self._ow), dtype=bool)
@@ -263,8 +278,12 @@ class PursuitCore:
 
     def positions(self) -> dict:
         """Copies of the state: {"predators": (B,P,2), "prey": (B,Q,2), "prey_alive": (B,Q), "t": (B,)}."""
-        return {"predators": self.predators, "prey": self.prey, "prey_alive": self.prey_alive.copy(),
-                "t": self.t.copy()}
+        return {
+            "predators": self.predators,
+            "prey": self.prey,
+            "prey_alive": self.prey_alive.copy(),
+            "t": self.t.copy(),
+        }
 
     def named_positions(self, b: int = 0) -> dict:
         """Grid b's cells by agent name: {"predator_0": (r, c), ..., "prey_0": (r, c)}."""
@@ -304,7 +323,7 @@ class PursuitCore:
 
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
-        tgt = self._act_target[self._pred]                       # (B, P, A) flat targets
+        tgt = self._act_target[self._pred]  # (B, P, A) flat targets
         preds = self._predicates(tgt, self._boff2, self._illegal_cells)
         legal = None
         for cell, applies, all_actions in self._illegal_rules:
@@ -321,8 +340,8 @@ class PursuitCore:
     def _build_obs_map(self):
         """The observation is linear in the normalized positions: obs = X @ M (see _observe)."""
         P, Q, D = self.P, self.Q, self.obs_dim
-        F = 2 * P + 3 * Q          # X = [pred (r, c) x P, prey (r, c) x Q, alive x Q]
-        M = np.zeros((F, P, D), dtype=np.float32)      # the prey-neighbour columns (if any) stay 0 here
+        F = 2 * P + 3 * Q  # X = [pred (r, c) x P, prey (r, c) x Q, alive x Q]
+        M = np.zeros((F, P, D), dtype=np.float32)  # the prey-neighbour columns (if any) stay 0 here
         for p in range(P):
             for a in range(2):
                 M[2 * p + a, p, a] = 1.0
@@ -340,13 +359,14 @@ class PursuitCore:
         self._prey_delta_mask = []
         for q in range(Q):
             m = np.zeros((1, P, D), dtype=bool)
-            m[..., 2 + 3 * q: 4 + 3 * q] = True
+            m[..., 2 + 3 * q : 4 + 3 * q] = True
             self._prey_delta_mask.append(m)
 
     def _observe(self, pred, prey, alive):
         n = pred.shape[0]
-        x = np.concatenate([self._rc_norm[pred].reshape(n, -1), self._rc_norm[prey].reshape(n, -1),
-                            alive.astype(np.float32)], axis=1)
+        x = np.concatenate(
+            [self._rc_norm[pred].reshape(n, -1), self._rc_norm[prey].reshape(n, -1), alive.astype(np.float32)], axis=1
+        )
         # float32 products with 0 and +-1 and sums of at most two nonzero terms: exact differences
         out = (x @ self._obs_map).reshape(n, self.P, self.obs_dim)
         if self.Q and not alive.all():
@@ -355,13 +375,13 @@ class PursuitCore:
                 if dead.any():
                     out[dead[:, None, None] & self._prey_delta_mask[q]] = 0.0
         if self.prey_neighbours and self.Q:
-            out[:, :, self._nb_col0:] = self._prey_neighbour_fields(pred, prey, alive)
+            out[:, :, self._nb_col0 :] = self._prey_neighbour_fields(pred, prey, alive)
         return out
 
     def _prey_blocked(self, pred, prey, alive):
         """(n, Q, K) float32: neighbour k of prey q already blocks its capture (``rules.capture_blocking``:
         off the grid, holds a predator, ...); 0 for a captured prey."""
-        nb = self._nb[prey]                                                    # (n, Q, K)
+        nb = self._nb[prey]  # (n, Q, K)
         blocked = np.zeros(nb.shape, dtype=bool)
         holds_pred = holds_prey = None
         for name in self._cap_block:
@@ -386,15 +406,17 @@ class PursuitCore:
         from the predator to the nearest of them it could still fill (on the grid, held by no other predator;
         (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
         n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
-        blocked = self._prey_blocked(pred, prey, alive)                      # (n, Q, K)
-        d, nr, nc = self._free_cells(pred, prey, alive)                      # (n, P, Q, K)
-        k = d.argmin(-1)                                                     # (n, P, Q)
+        blocked = self._prey_blocked(pred, prey, alive)  # (n, Q, K)
+        d, nr, nc = self._free_cells(pred, prey, alive)  # (n, P, Q, K)
+        k = d.argmin(-1)  # (n, P, Q)
         has = np.isfinite(np.take_along_axis(d, k[..., None], -1)[..., 0])
         qr, qc = np.divmod(prey, self.W)
-        tr = np.where(has, np.take_along_axis(np.broadcast_to(nr[:, None], d.shape), k[..., None], -1)[..., 0],
-                      qr[:, None, :])
-        tc = np.where(has, np.take_along_axis(np.broadcast_to(nc[:, None], d.shape), k[..., None], -1)[..., 0],
-                      qc[:, None, :])
+        tr = np.where(
+            has, np.take_along_axis(np.broadcast_to(nr[:, None], d.shape), k[..., None], -1)[..., 0], qr[:, None, :]
+        )
+        tc = np.where(
+            has, np.take_along_axis(np.broadcast_to(nc[:, None], d.shape), k[..., None], -1)[..., 0], qc[:, None, :]
+        )
         pr, pc = np.divmod(pred, self.W)
         sr, sc = max(self.H - 1, 1), max(self.W - 1, 1)
         out = np.empty((n, P, Q, K + 2), dtype=np.float32)
@@ -418,14 +440,15 @@ class PursuitCore:
         if arr.ndim == 2:
             arr = np.broadcast_to(arr, (self.B,) + arr.shape)
         if arr.ndim != 3 or arr.shape[1:] != (n, 2) or arr.shape[0] != self.B:
-            raise ValueError(f"expected {n} {what} cells as a ({n}, 2) or ({self.B}, {n}, 2) array of "
-                             f"(row, col), got shape {np.shape(value)}")
+            raise ValueError(
+                f"expected {n} {what} cells as a ({n}, 2) or ({self.B}, {n}, 2) array of "
+                f"(row, col), got shape {np.shape(value)}"
+            )
         r, c = arr[..., 0], arr[..., 1]
         bad = (r < 0) | (r >= self.H) | (c < 0) | (c >= self.W)
         if bad.any():
             b, i = np.argwhere(bad)[0]
-            raise ValueError(f"{what} {i} at {tuple(int(x) for x in arr[b, i])} is outside the "
-                             f"{self.H}x{self.W} grid")
+            raise ValueError(f"{what} {i} at {tuple(int(x) for x in arr[b, i])} is outside the {self.H}x{self.W} grid")
         return (r * self.W + c).astype(np.int64)
 
     def _validate_cells(self, pred, prey):
@@ -443,7 +466,7 @@ class PursuitCore:
         check_dupes(pred, rules.max_predators_per_cell, "predators")
         check_dupes(prey, rules.max_prey_per_cell, "prey")
         if self.Q:
-            share = (prey[:, :, None] == pred[:, None, :])
+            share = prey[:, :, None] == pred[:, None, :]
             if share.any():
                 b, q, p = np.argwhere(share)[0]
                 cell = divmod(int(prey[b, q]), self.W)
@@ -505,8 +528,9 @@ class PursuitCore:
         options = dict(options) if options else {}
         unknown = sorted(set(options) - set(_OPTION_KEYS))
         if unknown:
-            warnings.warn(f"PursuitCore.reset ignores unknown options {unknown}; known: {list(_OPTION_KEYS)}",
-                          stacklevel=2)
+            warnings.warn(
+                f"PursuitCore.reset ignores unknown options {unknown}; known: {list(_OPTION_KEYS)}", stacklevel=2
+            )
         self._fixed_pred = self._fixed_prey = None
         if options.get("predators") is not None:
             self._fixed_pred = self._cells_from_option(options["predators"], self.P, "predator")
@@ -528,8 +552,11 @@ class PursuitCore:
         """Put every grid in a given state (validated like reset options): returns (obs, info)."""
         pred = self._cells_from_option(predators, self.P, "predator")
         pry = self._cells_from_option(prey, self.Q, "prey")
-        alive = np.ones((self.B, self.Q), dtype=bool) if prey_alive is None else \
-            np.broadcast_to(np.asarray(prey_alive, dtype=bool), (self.B, self.Q)).copy()
+        alive = (
+            np.ones((self.B, self.Q), dtype=bool)
+            if prey_alive is None
+            else np.broadcast_to(np.asarray(prey_alive, dtype=bool), (self.B, self.Q)).copy()
+        )
         self._validate_cells(pred, np.where(alive, pry, -1 - np.arange(self.Q)))
         self._pred[:] = pred
         self._prey[:] = pry
@@ -567,8 +594,7 @@ class PursuitCore:
             actions = actions.astype(np.int64)
         # one check for both ends: a negative action wraps to a huge unsigned value
         if actions.astype(np.uint64).max() >= self.A:
-            raise ValueError(f"actions must be in [0, {self.A}), got values in "
-                             f"[{actions.min()}, {actions.max()}]")
+            raise ValueError(f"actions must be in [0, {self.A}), got values in [{actions.min()}, {actions.max()}]")
         any_done = self._any_done
         active = ~self.done if any_done else None
 
@@ -585,7 +611,7 @@ class PursuitCore:
         conflict = np.zeros((B, P), dtype=bool)
         cap = self.rules.max_predators_per_cell
         same = new[:, :, None] == new[:, None, :]
-        n_loops = P if P > 1 and same.sum() > B * P else 0      # no two predators aim at one cell: done
+        n_loops = P if P > 1 and same.sum() > B * P else 0  # no two predators aim at one cell: done
         for i in range(n_loops):
             if i:
                 same = new[:, :, None] == new[:, None, :]
@@ -611,7 +637,7 @@ class PursuitCore:
         # (3) capture
         captured = None
         if Q:
-            nb = self._nb[self._prey]                                         # (B, Q, K)
+            nb = self._nb[self._prey]  # (B, Q, K)
             preds = self._predicates(nb, self._boff2, self._cap_block)
             blocked = None
             for name in self._cap_block:
@@ -639,7 +665,7 @@ class PursuitCore:
             event = comp.event
             if event not in counts:
                 if event == "step":
-                    counts[event] = active[:, None] if any_done else None     # None: every grid
+                    counts[event] = active[:, None] if any_done else None  # None: every grid
                 elif event == "capture":
                     counts[event] = captured.sum(1, dtype=np.float32)[:, None]
                 elif event == "distance":
@@ -653,7 +679,7 @@ class PursuitCore:
                 parts[comp.name] = row.repeat(B, 0)
             else:
                 v = np.multiply(cnt, row, dtype=np.float32)
-                v += 0.0                     # no -0.0 where the event did not happen
+                v += 0.0  # no -0.0 where the event did not happen
                 parts[comp.name] = v
         rewards = None
         for v in parts.values():
@@ -693,8 +719,8 @@ class PursuitCore:
     def _distance_counts(self, active):
         """(B, P) float32: moves from each predator to the nearest live prey (at least 1; 0 when none is left)."""
         H, W = self.H, self.W
-        pr, pc = np.divmod(self._pred, W)                                   # (B, P)
-        qr, qc = np.divmod(self._prey, W)                                   # (B, Q)
+        pr, pc = np.divmod(self._pred, W)  # (B, P)
+        qr, qc = np.divmod(self._prey, W)  # (B, Q)
         d = self._dist_table[qr[:, None, :] - pr[:, :, None] + H - 1, qc[:, None, :] - pc[:, :, None] + W - 1]
         d = np.where(self.prey_alive[:, None, :], d, np.inf).min(-1) if self.Q else np.full(self._pred.shape, np.inf)
         cnt = np.where(np.isfinite(d), np.maximum(d, 1.0), 0.0).astype(np.float32)
@@ -710,14 +736,15 @@ class PursuitCore:
         captured; nr, nc (n, Q, K) the neighbour cells' rows and columns (the prey's own where off the grid).
         """
         H, W, P = self.H, self.W, self.P
-        pr, pc = np.divmod(pred, W)                                          # (n, P)
-        nb = self._nb[prey]                                                  # (n, Q, K)
+        pr, pc = np.divmod(pred, W)  # (n, P)
+        nb = self._nb[prey]  # (n, Q, K)
         off = nb == self.OFF
         nr, nc = np.divmod(np.where(off, prey[:, :, None], nb), W)
-        d = self._dist_table[nr[:, None] - pr[:, :, None, None] + H - 1,
-                             nc[:, None] - pc[:, :, None, None] + W - 1]    # (n, P, Q, K)
-        held = nb[:, None, :, :, None] == pred[:, None, None, None, :]      # (n, 1, Q, K, P): predator j there
-        held = held & ~np.eye(P, dtype=bool)[None, :, None, None, :]          # (n, P, Q, K, P): j != p
+        d = self._dist_table[
+            nr[:, None] - pr[:, :, None, None] + H - 1, nc[:, None] - pc[:, :, None, None] + W - 1
+        ]  # (n, P, Q, K)
+        held = nb[:, None, :, :, None] == pred[:, None, None, None, :]  # (n, 1, Q, K, P): predator j there
+        held = held & ~np.eye(P, dtype=bool)[None, :, None, None, :]  # (n, P, Q, K, P): j != p
         ok = ~off[:, None] & ~held.any(-1) & alive[:, None, :, None]
         return np.where(ok, d, np.inf), nr, nc
 
@@ -747,17 +774,17 @@ class PursuitCore:
         b = self._barange
         for q in range(self.Q):
             cur = self._prey[:, q]
-            nbx = self._nbx[cur]                                               # (B, K+1); last: own cell
+            nbx = self._nbx[cur]  # (B, K+1); last: own cell
             idx = boff + nbx
-            blocked = occ_pred[idx]                                            # a predator there
+            blocked = occ_pred[idx]  # a predator there
             if occ_prey is not None:
-                blocked |= occ_prey[idx]                                       # another live prey there
-            blocked |= self._nbx_off[cur]                                      # off the grid
-            blocked[:, K] = not may_stay                                       # staying
+                blocked |= occ_prey[idx]  # another live prey there
+            blocked |= self._nbx_off[cur]  # off the grid
+            blocked[:, K] = not may_stay  # staying
             keys = self.rng.random((B, K + 1))
-            keys[blocked] = -1.0                                               # argmax: uniform over the rest
+            keys[blocked] = -1.0  # argmax: uniform over the rest
             k = keys.argmax(1)
-            pick = keys[b, k] >= 0                                             # False: no choice at all
+            pick = keys[b, k] >= 0  # False: no choice at all
             pick &= self.prey_alive[:, q]
             if active is not None:
                 pick &= active

@@ -13,9 +13,20 @@ import numpy as np
 from .core import _DEFAULT, PursuitCore
 
 
-def run_policy(policy, n_episodes: int, seed: int = 0, *, rules=None, grid_size=10, n_predators: int = 3,
-               n_prey: int = 1, prey_mode: str = "F", max_steps=_DEFAULT, batch_size: int = 256,
-               options: dict | None = None) -> dict:
+def run_policy(
+    policy,
+    n_episodes: int,
+    seed: int = 0,
+    *,
+    rules=None,
+    grid_size=10,
+    n_predators: int = 3,
+    n_prey: int = 1,
+    prey_mode: str = "F",
+    max_steps=_DEFAULT,
+    batch_size: int = 256,
+    options: dict | None = None,
+) -> dict:
     """Play `n_episodes` episodes of `policy(core, rng) -> (B, P) actions`, `batch_size` at a time.
 
     Seeded: the core and the policy's Generator derive from `seed`. `options` places agents as in
@@ -29,16 +40,23 @@ def run_policy(policy, n_episodes: int, seed: int = 0, *, rules=None, grid_size=
         raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     seeds = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(seeds[1])
-    core_rng = np.random.default_rng(seeds[0])     # shared by every batch's core: one stream
+    core_rng = np.random.default_rng(seeds[0])  # shared by every batch's core: one stream
     steps, success, score = [], [], []
     remaining = n_episodes
     core = None
     while remaining > 0:
         B = min(batch_size, remaining)
         if core is None or core.B != B:
-            core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
-                               prey_mode=prey_mode, batch_size=B, max_steps=max_steps,
-                               seed=core_rng)
+            core = PursuitCore(
+                rules,
+                grid_size=grid_size,
+                n_predators=n_predators,
+                n_prey=n_prey,
+                prey_mode=prey_mode,
+                batch_size=B,
+                max_steps=max_steps,
+                seed=core_rng,
+            )
         core.reset(options=options)
         ret = np.zeros(B, dtype=np.float64)
         terminated = np.zeros(B, dtype=bool)

@@ -24,9 +24,9 @@ import dataclasses
 import json
 import math
 import os
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -39,8 +39,9 @@ METHODS = {
 }
 
 
-def run_configs(base: TrainConfig, name: str, seeds: Sequence[int], modes: Sequence[str],
-                methods: Sequence[str]) -> list[TrainConfig]:
+def run_configs(
+    base: TrainConfig, name: str, seeds: Sequence[int], modes: Sequence[str], methods: Sequence[str]
+) -> list[TrainConfig]:
     """One TrainConfig per (method, mode, seed), under runs_dir/name/."""
     for m in methods:
         if m not in METHODS:
@@ -53,10 +54,15 @@ def run_configs(base: TrainConfig, name: str, seeds: Sequence[int], modes: Seque
         spec = METHODS[method]
         for mode in modes:
             for seed in seeds:
-                cfg = dataclasses.replace(base, runs_dir=str(Path(base.runs_dir) / name), seed=int(seed),
-                                          prey_mode=mode, replay=spec["replay"],
-                                          guidance=guidance if spec["guided"] else "none",
-                                          name=f"{method}-{mode}-s{seed}")
+                cfg = dataclasses.replace(
+                    base,
+                    runs_dir=str(Path(base.runs_dir) / name),
+                    seed=int(seed),
+                    prey_mode=mode,
+                    replay=spec["replay"],
+                    guidance=guidance if spec["guided"] else "none",
+                    name=f"{method}-{mode}-s{seed}",
+                )
                 out.append(cfg.validate())
     return out
 
@@ -89,8 +95,7 @@ def _same_config(cfg: TrainConfig, d: Path) -> None:
     diff = sorted(k for k in mine if k not in ("progress", "tensorboard") and mine[k] != theirs.get(k))
     if diff:
         what = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} now" for k in diff[:4])
-        raise ConfigError(f"{d} was started with another configuration ({what}); "
-                          "give the experiment another --name")
+        raise ConfigError(f"{d} was started with another configuration ({what}); give the experiment another --name")
 
 
 def _mean_sd(xs) -> tuple[float | None, float | None]:
@@ -121,15 +126,24 @@ def format_results(rows: list[dict], title: str) -> str:
             return "-"
         return f"{m:.1%} ± {s:.1%}" if pct else f"{m:.1f} ± {s:.1f}"
 
-    out = [f"# {title}", "", "| method | mode | seeds | ASR | ASST | ASE | steps to capture | paper: ASR / ASST / ASE |",
-           "|---|---|---:|---:|---:|---:|---:|---|"]
+    out = [
+        f"# {title}",
+        "",
+        "| method | mode | seeds | ASR | ASST | ASE | steps to capture | paper: ASR / ASST / ASE |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
+    ]
     for r in rows:
         p = PAPER_TABLE_III[r["paper_name"]]
-        out.append(f"| {r['method']} ({METHODS[r['method']]['label']}) | {r['mode']} | {r['seeds']} | {f(r['ASR'], True)} | "
-                   f"{f(r['ASST'])} | {f(r['ASE'])} | {f(r['steps_to_capture'])} | "
-                   f"{p['ASR']:.1%} / {p['ASST']} / {p['ASE']} |")
-    out += ["", "Mean ± standard deviation over seeds; ASR over all test episodes of a run. The paper's figures "
-            "are on its own reward scale (Table III)."]
+        out.append(
+            f"| {r['method']} ({METHODS[r['method']]['label']}) | {r['mode']} | {r['seeds']} | {f(r['ASR'], True)} | "
+            f"{f(r['ASST'])} | {f(r['ASE'])} | {f(r['steps_to_capture'])} | "
+            f"{p['ASR']:.1%} / {p['ASST']} / {p['ASE']} |"
+        )
+    out += [
+        "",
+        "Mean ± standard deviation over seeds; ASR over all test episodes of a run. The paper's figures "
+        "are on its own reward scale (Table III).",
+    ]
     return "\n".join(out) + "\n"
 
 
@@ -150,8 +164,12 @@ def plot(rows: list[dict], path: Path) -> Path | None:
     for ax, mode in zip(axes[0], modes):
         for r in rows:
             if r["mode"] == mode and r["asr_per_epoch"]:
-                ax.plot(range(1, len(r["asr_per_epoch"]) + 1), [100 * x for x in r["asr_per_epoch"]], marker="o",
-                        label=f"{r['method']} ({METHODS[r['method']]['label']})")
+                ax.plot(
+                    range(1, len(r["asr_per_epoch"]) + 1),
+                    [100 * x for x in r["asr_per_epoch"]],
+                    marker="o",
+                    label=f"{r['method']} ({METHODS[r['method']]['label']})",
+                )
         ax.set_title(f"prey mode {mode}")
         ax.set_xlabel("epoch")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -168,15 +186,17 @@ def plot(rows: list[dict], path: Path) -> Path | None:
 def run_experiment(base: TrainConfig, name: str, seeds, modes, methods, workers: int = 1, log=print) -> dict:
     cfgs = run_configs(base, name, seeds, modes, methods)
     root = Path(base.runs_dir) / name
-    for c in cfgs:            # refuse a changed configuration before any run starts
+    for c in cfgs:  # refuse a changed configuration before any run starts
         from .train import run_dir
 
         _same_config(c, run_dir(c))
     root.mkdir(parents=True, exist_ok=True)
     for c in cfgs:
         c.progress = c.progress and workers == 1
-    log(f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/")
+    log(
+        f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
+        f"{' '.join(map(str, seeds))}) in {root}/"
+    )
     results = []
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:

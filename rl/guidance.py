@@ -27,8 +27,9 @@ closer to a salient cell of that step, and aPER raises guided transitions' prior
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -40,8 +41,9 @@ Cells = list[tuple[int, int]]
 class GuidanceSource(Protocol):
     name: str
 
-    def salient(self, episode: int, t: int, predators: np.ndarray, prey: np.ndarray,
-                prey_alive: np.ndarray) -> list[Cells]:
+    def salient(
+        self, episode: int, t: int, predators: np.ndarray, prey: np.ndarray, prey_alive: np.ndarray
+    ) -> list[Cells]:
         """The salient cells of each grid (B lists) at step t; grid b plays the run's episode number
         ``episode + b``. predators (B, P, 2), prey (B, Q, 2), prey_alive (B, Q)."""
         ...
@@ -67,8 +69,11 @@ class ScriptedOracle:
         self.rules, self.shape, self.rate = rules, tuple(shape), float(rate)
         self.rng = rng if rng is not None else np.random.default_rng([int(seed), 0x6775])
         H, W = self.shape
-        self._needed = {(r, c): [x for x in blocking_cells(rules, self.shape, (r, c)) if 0 <= x[0] < H and 0 <= x[1] < W]
-                        for r in range(H) for c in range(W)}
+        self._needed = {
+            (r, c): [x for x in blocking_cells(rules, self.shape, (r, c)) if 0 <= x[0] < H and 0 <= x[1] < W]
+            for r in range(H)
+            for c in range(W)
+        }
 
     def salient(self, episode, t, predators, prey, prey_alive) -> list[Cells]:
         predators, prey, alive = np.asarray(predators), np.asarray(prey), np.asarray(prey_alive, bool)
@@ -104,15 +109,18 @@ class ReplayedGuidance:
                 key = (int(row["episode"]), int(row["t"]))
                 self._cells[key] = [(int(r), int(c)) for r, c in row["cells"]]
             except (ValueError, KeyError, TypeError) as e:
-                raise ValueError(f"{self.path}, line {i}: not a guidance record ({e}); expected "
-                                 '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}') from None
+                raise ValueError(
+                    f"{self.path}, line {i}: not a guidance record ({e}); expected "
+                    '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
+                ) from None
 
     def salient(self, episode, t, predators, prey, prey_alive) -> list[Cells]:
         return [list(self._cells.get((int(episode) + b, int(t)), [])) for b in range(len(predators))]
 
 
-def make_source(spec: str, rules: Rules, shape, seed: int = 0, rate: float = 1.0,
-                rng: np.random.Generator | None = None) -> GuidanceSource:
+def make_source(
+    spec: str, rules: Rules, shape, seed: int = 0, rate: float = 1.0, rng: np.random.Generator | None = None
+) -> GuidanceSource:
     """A guidance source by name: ``none``, ``oracle``, ``replay:PATH`` (see the module docstring)."""
     name, _, arg = str(spec).partition(":")
     if name == "none":
@@ -133,14 +141,14 @@ def toward(rules: Rules, predators: np.ndarray, cells: Sequence[Cells], mask: np
     predators = np.asarray(predators)
     B, P, _ = predators.shape
     out = np.zeros(mask.shape, dtype=bool)
-    delta = np.asarray(rules.action_delta)                           # (A, 2)
+    delta = np.asarray(rules.action_delta)  # (A, 2)
     for b in range(B):
         if not cells[b]:
             continue
-        g = np.asarray(cells[b])                                     # (G, 2)
-        here = np.abs(predators[b][:, None, :] - g[None]).sum(-1)    # (P, G)
-        nearest = g[here.argmin(1)]                                  # (P, 2)
-        now = here.min(1)                                            # (P,)
+        g = np.asarray(cells[b])  # (G, 2)
+        here = np.abs(predators[b][:, None, :] - g[None]).sum(-1)  # (P, G)
+        nearest = g[here.argmin(1)]  # (P, 2)
+        now = here.min(1)  # (P,)
         after = np.abs(predators[b][:, None, :] + delta[None] - nearest[:, None, :]).sum(-1)  # (P, A)
         out[b] = (after < now[:, None]) & mask[b]
     return out

@@ -33,13 +33,30 @@ class PursuitGymEnv(gym.Env):
 
     metadata = {"render_modes": list(_render.RENDER_MODES), "render_fps": 5}
 
-    def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
-                 max_steps=_DEFAULT, teammates="greedy", render_mode: str | None = None, rules=None,
-                 cell_size: int = 24, prey_neighbours: bool = False):
+    def __init__(
+        self,
+        grid_size=10,
+        n_predators: int = 3,
+        n_prey: int = 1,
+        prey_mode: str = "R",
+        max_steps=_DEFAULT,
+        teammates="greedy",
+        render_mode: str | None = None,
+        rules=None,
+        cell_size: int = 24,
+        prey_neighbours: bool = False,
+    ):
         _render.check_render_mode(render_mode)
-        self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
-                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps,
-                                prey_neighbours=prey_neighbours)
+        self.core = PursuitCore(
+            rules,
+            grid_size=grid_size,
+            n_predators=n_predators,
+            n_prey=n_prey,
+            prey_mode=prey_mode,
+            batch_size=1,
+            max_steps=max_steps,
+            prey_neighbours=prey_neighbours,
+        )
         self.rules = self.core.rules
         self.render_mode = render_mode
         self.cell_size = int(cell_size)
@@ -59,11 +76,16 @@ class PursuitGymEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self.core.rng = self.np_random          # one stream for placement, prey and teammates
+        self.core.rng = self.np_random  # one stream for placement, prey and teammates
         obs, info = self.core.reset(options=options)
         zero = {c.name: 0.0 for c in self.rules.rewards}
-        return obs[0, 0], {"action_mask": info["action_mask"][0, 0].astype(np.int8), "reward_parts": zero,
-                           "illegal": False, "conflict": False, "captured": []}
+        return obs[0, 0], {
+            "action_mask": info["action_mask"][0, 0].astype(np.int8),
+            "reward_parts": zero,
+            "illegal": False,
+            "conflict": False,
+            "captured": [],
+        }
 
     def step(self, action):
         if not self.action_space.contains(action):
@@ -82,11 +104,14 @@ class PursuitGymEnv(gym.Env):
             acts = np.asarray(self._teammates(core, self.np_random), dtype=np.int64).reshape(1, core.P).copy()
         acts[0, 0] = int(action)
         obs, rew, term, trunc, info = core.step(acts)
-        out = {"action_mask": info["action_mask"][0, 0].astype(np.int8),
-               "reward_parts": {n: float(v[0, 0]) for n, v in info["reward_parts"].items()},
-               "illegal": bool(info["illegal"][0, 0]), "conflict": bool(info["conflict"][0, 0]),
-               "captured": np.flatnonzero(info["captured"][0]).tolist(),
-               "teammate_actions": acts[0, 1:].tolist()}
+        out = {
+            "action_mask": info["action_mask"][0, 0].astype(np.int8),
+            "reward_parts": {n: float(v[0, 0]) for n, v in info["reward_parts"].items()},
+            "illegal": bool(info["illegal"][0, 0]),
+            "conflict": bool(info["conflict"][0, 0]),
+            "captured": np.flatnonzero(info["captured"][0]).tolist(),
+            "teammate_actions": acts[0, 1:].tolist(),
+        }
         return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
 
     def positions(self) -> dict:

@@ -54,14 +54,24 @@ class StackedMLP(nn.Module):
 
     returns_attention = False
 
-    def __init__(self, n_agents: int, in_dim: int, n_actions: int, hidden=(64, 64), *, seed: int = 0,
-                 generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        n_agents: int,
+        in_dim: int,
+        n_actions: int,
+        hidden=(64, 64),
+        *,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ):
         super().__init__()
         self.n_agents, self.in_dim, self.n_actions = int(n_agents), int(in_dim), int(n_actions)
         self.hidden = tuple(int(h) for h in hidden)
         if self.n_agents < 1 or self.in_dim < 1 or self.n_actions < 1 or any(h < 1 for h in self.hidden):
-            raise ValueError(f"StackedMLP needs positive sizes, got n_agents={n_agents}, in_dim={in_dim}, "
-                             f"n_actions={n_actions}, hidden={hidden}")
+            raise ValueError(
+                f"StackedMLP needs positive sizes, got n_agents={n_agents}, in_dim={in_dim}, "
+                f"n_actions={n_actions}, hidden={hidden}"
+            )
         g = _generator(seed, generator)
         sizes = (self.in_dim, *self.hidden, self.n_actions)
         self.n_layers = len(sizes) - 1
@@ -113,8 +123,19 @@ class KnowledgeAttentionNet(nn.Module):
 
     returns_attention = True
 
-    def __init__(self, n_agents: int, layout: TokenLayout, n_actions: int, d_model: int = 32, n_heads: int = 2, *,
-                 n_layers: int = 1, hidden: int = 64, seed: int = 0, generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        n_agents: int,
+        layout: TokenLayout,
+        n_actions: int,
+        d_model: int = 32,
+        n_heads: int = 2,
+        *,
+        n_layers: int = 1,
+        hidden: int = 64,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ):
         super().__init__()
         self.n_agents, self.n_actions = int(n_agents), int(n_actions)
         self.d_model, self.n_heads, self.n_layers, self.hidden = int(d_model), int(n_heads), int(n_layers), int(hidden)
@@ -130,15 +151,15 @@ class KnowledgeAttentionNet(nn.Module):
         def stack(shape, fan_in):
             return nn.Parameter(torch.stack([_uniform(shape, fan_in, g).data for _ in range(P)]))
 
-        self.token_weight = stack((T, Fd, d), Fd)          # per-class linear map of token features
-        self.type_embedding = stack((T, d), Fd)            # learned embedding of each ontology class
+        self.token_weight = stack((T, Fd, d), Fd)  # per-class linear map of token features
+        self.type_embedding = stack((T, d), Fd)  # learned embedding of each ontology class
         self.attn = nn.ParameterList()
         for _ in range(self.n_layers):
-            self.attn.append(stack((d, d), d))   # Wq
-            self.attn.append(stack((d, d), d))   # Wk
-            self.attn.append(stack((d, d), d))   # Wv
-            self.attn.append(stack((d, d), d))   # Wo
-            self.attn.append(stack((1, d), d))   # bo
+            self.attn.append(stack((d, d), d))  # Wq
+            self.attn.append(stack((d, d), d))  # Wk
+            self.attn.append(stack((d, d), d))  # Wv
+            self.attn.append(stack((d, d), d))  # Wo
+            self.attn.append(stack((1, d), d))  # bo
         self.head_w0 = stack((d, self.hidden), d)
         self.head_b0 = stack((1, self.hidden), d)
         self.head_w1 = stack((self.hidden, self.n_actions), self.hidden)
@@ -191,25 +212,25 @@ class KnowledgeAttentionNet(nn.Module):
             raise ValueError(f"observation width {D} does not match the token layout's {self.layout.obs_dim}")
         E, H, dh, d = self.layout.n_entities, self.n_heads, self.d_head, self.d_model
         # token embeddings (P, N, E, d): tokens @ W[type] + type_embedding[type], as one matmul
-        W = torch.matmul(self._select, self.token_weight.reshape(P, N_TYPES * FEATURE_DIM, d))   # (P, D*E, d)
+        W = torch.matmul(self._select, self.token_weight.reshape(P, N_TYPES * FEATURE_DIM, d))  # (P, D*E, d)
         bias = self.type_embedding.index_select(1, self._types).reshape(P, 1, E * d)
         emb = torch.baddbmm(bias, x, W.reshape(P, D, E * d)).reshape(P, N, E, d)
-        absent = (torch.matmul(x, self._presence) + self._always <= 0.5).unsqueeze(-1)          # (P, N, E, 1)
-        h = emb[:, :, 0]                                                # the self token (P, N, d)
+        absent = (torch.matmul(x, self._presence) + self._always <= 0.5).unsqueeze(-1)  # (P, N, E, 1)
+        h = emb[:, :, 0]  # the self token (P, N, d)
         scale = 1.0 / math.sqrt(dh)
         attn = None
         for l in range(self.n_layers):
-            wq, wk, wv, wo, bo = self.attn[5 * l: 5 * l + 5]
+            wq, wk, wv, wo, bo = self.attn[5 * l : 5 * l + 5]
             # scores[p,n,e,h] = (h Wq_h) . (emb_e Wk_h) = h (Wq_h Wk_h^T) . emb_e
-            qk = torch.matmul(wq.reshape(P, d, H, dh).permute(0, 2, 1, 3),
-                              wk.reshape(P, d, H, dh).permute(0, 2, 3, 1))          # (P, H, d, d)
+            qk = torch.matmul(
+                wq.reshape(P, d, H, dh).permute(0, 2, 1, 3), wk.reshape(P, d, H, dh).permute(0, 2, 3, 1)
+            )  # (P, H, d, d)
             u = torch.bmm(h, qk.permute(0, 2, 1, 3).reshape(P, d, H * d)).reshape(P, N, H, d)
-            scores = (emb.unsqueeze(-2) * u.unsqueeze(-3)).sum(-1) * scale   # (P, N, E, H)
+            scores = (emb.unsqueeze(-2) * u.unsqueeze(-3)).sum(-1) * scale  # (P, N, E, H)
             attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=-2)
             # context_h = sum_e a_e emb_e Wv_h, projected by Wo_h: fold Wv_h Wo_h
-            vo = torch.matmul(wv.reshape(P, d, H, dh).permute(0, 2, 1, 3),
-                              wo.reshape(P, H, dh, d))                                # (P, H, d, d)
-            pooled = (attn.unsqueeze(-1) * emb.unsqueeze(-2)).sum(-3)        # (P, N, H, d)
+            vo = torch.matmul(wv.reshape(P, d, H, dh).permute(0, 2, 1, 3), wo.reshape(P, H, dh, d))  # (P, H, d, d)
+            pooled = (attn.unsqueeze(-1) * emb.unsqueeze(-2)).sum(-3)  # (P, N, H, d)
             out = torch.baddbmm(bo, pooled.reshape(P, N, H * d), vo.reshape(P, H * d, d))
             h = F.layer_norm(h + out, (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
@@ -224,24 +245,24 @@ class KnowledgeAttentionNet(nn.Module):
         if x.dim() != 3 or x.shape[0] != self.n_agents:
             raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
         P, N = x.shape[0], x.shape[1]
-        tokens, _, mask = self.layout.split(x)                  # (P,N,E,F), (P,N,E)
+        tokens, _, mask = self.layout.split(x)  # (P,N,E,F), (P,N,E)
         E = tokens.shape[2]
         H, dh, d = self.n_heads, self.d_head, self.d_model
         types = self._types
-        w = self.token_weight[:, types]                         # (P,E,F,d)
+        w = self.token_weight[:, types]  # (P,E,F,d)
         emb = torch.einsum("pnef,pefd->pned", tokens, w) + self.type_embedding[:, types].unsqueeze(1)
         emb_flat = emb.reshape(P, N * E, d)
-        h = emb[:, :, 0]                                        # the self token, (P,N,d)
-        neg = (~mask).unsqueeze(2)                              # (P,N,1,E)
+        h = emb[:, :, 0]  # the self token, (P,N,d)
+        neg = (~mask).unsqueeze(2)  # (P,N,1,E)
         scale = 1.0 / math.sqrt(dh)
         attn = None
         for l in range(self.n_layers):
-            wq, wk, wv, wo, bo = self.attn[5 * l: 5 * l + 5]
+            wq, wk, wv, wo, bo = self.attn[5 * l : 5 * l + 5]
             q = torch.bmm(h, wq).reshape(P, N, H, dh)
             k = torch.bmm(emb_flat, wk).reshape(P, N, E, H, dh)
             v = torch.bmm(emb_flat, wv).reshape(P, N, E, H, dh)
             scores = torch.einsum("pnhk,pnehk->pnhe", q, k) * scale
-            attn = torch.softmax(scores.masked_fill(neg, float("-inf")), dim=-1)   # (P,N,H,E)
+            attn = torch.softmax(scores.masked_fill(neg, float("-inf")), dim=-1)  # (P,N,H,E)
             ctx = torch.einsum("pnhe,pnehk->pnhk", attn, v).reshape(P, N, d)
             h = F.layer_norm(h + torch.baddbmm(bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
@@ -252,8 +273,10 @@ class KnowledgeAttentionNet(nn.Module):
         return self.forward(x)
 
     def extra_repr(self):
-        return (f"n_agents={self.n_agents}, d_model={self.d_model}, n_heads={self.n_heads}, "
-                f"n_layers={self.n_layers}, hidden={self.hidden}, n_actions={self.n_actions}, layout={self.layout!r}")
+        return (
+            f"n_agents={self.n_agents}, d_model={self.d_model}, n_heads={self.n_heads}, "
+            f"n_layers={self.n_layers}, hidden={self.hidden}, n_actions={self.n_actions}, layout={self.layout!r}"
+        )
 
 
 def tile_agents(state_dict: dict, n_src: int, n_dst: int) -> dict:
@@ -293,11 +316,11 @@ def flatten_parameters(module: nn.Module, n_agents: int):
     with torch.no_grad():
         for p in params:
             n = p.numel()
-            v = flat.data[o:o + n].view(p.shape)
+            v = flat.data[o : o + n].view(p.shape)
             v.copy_(p.data)
             p.data = v
-            grad_views.append(flat.grad[o:o + n].view(p.shape))
-            agent_of[o:o + n] = torch.arange(P).repeat_interleave(n // P)
+            grad_views.append(flat.grad[o : o + n].view(p.shape))
+            agent_of[o : o + n] = torch.arange(P).repeat_interleave(n // P)
             o += n
 
     def link_grads():

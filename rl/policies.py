@@ -76,7 +76,7 @@ def blocking_cells(rules: Rules, shape, cell) -> list[tuple[int, int]]:
         if 0 <= r < H and 0 <= c < W:
             out.append((r, c))
         elif CELL_OFF_GRID not in rules.capture_blocking:
-            out.append((r, c))    # off grid and not blocking: this prey cannot be captured
+            out.append((r, c))  # off grid and not blocking: this prey cannot be captured
     return out
 
 
@@ -94,14 +94,14 @@ def _assign(costs: np.ndarray) -> list[int]:
     c = costs.tolist()
     if n <= 5 and m <= 8:
         best, best_key = None, None
-        if n <= m:      # every row gets a column
+        if n <= m:  # every row gets a column
             for cols in permutations(range(m), n):
                 vals = [c[r][cols[r]] for r in range(n)]
                 key = (sum(vals), max(vals))
                 if best_key is None or key < best_key:
                     best, best_key = list(cols), key
             return best
-        for rows in permutations(range(n), m):      # every column gets a row; the rest get none
+        for rows in permutations(range(n), m):  # every column gets a row; the rest get none
             vals = [c[rows[j]][j] for j in range(m)]
             key = (sum(vals), max(vals))
             if best_key is None or key < best_key:
@@ -146,7 +146,7 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
     actions = np.full((B, P), stay, dtype=np.int64)
     pred, prey, alive = core.predators, core.prey, core.prey_alive
     mask = core.action_mask
-    free_all = inquiry.conflict_free_cells(rules, shape, pred, prey, alive)       # (B, P, H, W)
+    free_all = inquiry.conflict_free_cells(rules, shape, pred, prey, alive)  # (B, P, H, W)
     delta = np.asarray(rules.action_delta)
     for b in range(B):
         if core.done[b] or not alive[b].any():
@@ -158,7 +158,7 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
 
         def d_of(dm, cell):
             v = dm[cell]
-            return v if v >= 0 else 10 ** 6
+            return v if v >= 0 else 10**6
 
         chosen = {}
         for p in range(P):
@@ -168,8 +168,9 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
         for q, group in chosen.items():
             qcell = tuple(int(x) for x in prey[b, q])
             cells = [c for c in blocking_cells(rules, shape, qcell) if 0 <= c[0] < H and 0 <= c[1] < W]
-            costs = np.array([[d_of(_empty_grid_distance(rules, shape, c), pcells[p]) for c in cells]
-                              for p in group], dtype=np.int64).reshape(len(group), len(cells))
+            costs = np.array(
+                [[d_of(_empty_grid_distance(rules, shape, c), pcells[p]) for c in cells] for p in group], dtype=np.int64
+            ).reshape(len(group), len(cells))
             for p, col in zip(group, _assign(costs)):
                 targets[p] = cells[col] if col >= 0 else qcell
         claimed = set()
@@ -202,13 +203,12 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
                         if 0 <= r < H and 0 <= c < W and dist[r, c] == d_here - 1 and (r, c) not in claimed:
                             best = int(a)
                             break
-            if best is None:   # goal unreachable now: get closer on the empty grid if a legal move does
+            if best is None:  # goal unreachable now: get closer on the empty grid if a legal move does
                 dm = _empty_grid_distance(rules, shape, goal)
                 d_here = d_of(dm, here)
                 for a in np.flatnonzero(mask[b, p]):
                     r, c = here[0] + delta[a, 0], here[1] + delta[a, 1]
-                    if 0 <= r < H and 0 <= c < W and free[r, c] and (r, c) not in claimed \
-                            and d_of(dm, (r, c)) < d_here:
+                    if 0 <= r < H and 0 <= c < W and free[r, c] and (r, c) not in claimed and d_of(dm, (r, c)) < d_here:
                         best = int(a)
                         break
             if best is None:
@@ -235,8 +235,11 @@ def capture_upper_bound(rules: Rules, shape, n_predators: int, prey_cells=None, 
     H, W = shape
     if max_steps is None:
         max_steps = rules.step_limit
-    cells = [(r, c) for r in range(H) for c in range(W)] if prey_cells is None else \
-        [(int(r), int(c)) for r, c in prey_cells]
+    cells = (
+        [(r, c) for r in range(H) for c in range(W)]
+        if prey_cells is None
+        else [(int(r), int(c)) for r, c in prey_cells]
+    )
     out = np.zeros((H, W), dtype=bool)
     if max_steps is not None and max_steps < 0:
         raise ValueError(f"max_steps must be None or non-negative, got {max_steps}")

@@ -78,7 +78,6 @@ agents exactly (the fixed start of the paper's convergence test).
 
 from __future__ import annotations
 
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -93,16 +92,36 @@ __all__ = ["env", "parallel_env", "raw_env", "PursuitParallelEnv"]
 class PursuitParallelEnv(ParallelEnv):
     """The PettingZoo ParallelEnv of the pursuit game (see the module docstring)."""
 
-    metadata = {"render_modes": list(_render.RENDER_MODES), "name": "kbs_pursuit_v0", "is_parallelizable": True,
-                "render_fps": 5}
+    metadata = {
+        "render_modes": list(_render.RENDER_MODES),
+        "name": "kbs_pursuit_v0",
+        "is_parallelizable": True,
+        "render_fps": 5,
+    }
 
-    def __init__(self, grid_size=10, n_predators: int = 3, n_prey: int = 1, prey_mode: str = "R",
-                 max_steps=_DEFAULT, render_mode: str | None = None, rules=None, cell_size: int = 24,
-                 prey_neighbours: bool = False):
+    def __init__(
+        self,
+        grid_size=10,
+        n_predators: int = 3,
+        n_prey: int = 1,
+        prey_mode: str = "R",
+        max_steps=_DEFAULT,
+        render_mode: str | None = None,
+        rules=None,
+        cell_size: int = 24,
+        prey_neighbours: bool = False,
+    ):
         _render.check_render_mode(render_mode)
-        self.core = PursuitCore(rules, grid_size=grid_size, n_predators=n_predators, n_prey=n_prey,
-                                prey_mode=prey_mode, batch_size=1, max_steps=max_steps,
-                                prey_neighbours=prey_neighbours)
+        self.core = PursuitCore(
+            rules,
+            grid_size=grid_size,
+            n_predators=n_predators,
+            n_prey=n_prey,
+            prey_mode=prey_mode,
+            batch_size=1,
+            max_steps=max_steps,
+            prey_neighbours=prey_neighbours,
+        )
         self.rules = self.core.rules
         self.render_mode = render_mode
         self.cell_size = int(cell_size)
@@ -136,8 +155,16 @@ class PursuitParallelEnv(ParallelEnv):
         masks = info["action_mask"][0].astype(np.int8)
         zero = {c.name: 0.0 for c in self.rules.rewards}
         observations = {a: obs[0, i] for i, a in enumerate(self.agents)}
-        infos = {a: {"action_mask": masks[i], "reward_parts": dict(zero), "illegal": False, "conflict": False,
-                     "captured": []} for i, a in enumerate(self.agents)}
+        infos = {
+            a: {
+                "action_mask": masks[i],
+                "reward_parts": dict(zero),
+                "illegal": False,
+                "conflict": False,
+                "captured": [],
+            }
+            for i, a in enumerate(self.agents)
+        }
         return observations, infos
 
     def step(self, actions):
@@ -145,7 +172,7 @@ class PursuitParallelEnv(ParallelEnv):
             raise RuntimeError("step() called on an ended episode; call reset() first")
         acts = np.empty(self.core.P, dtype=np.int64)
         if self._stay is not None:
-            acts.fill(self._stay)   # a live agent without an action stays
+            acts.fill(self._stay)  # a live agent without an action stays
         index = self._index
         for agent, a in actions.items():
             i = index.get(agent)
@@ -169,8 +196,13 @@ class PursuitParallelEnv(ParallelEnv):
             rewards_d[agent] = rewards[i]
             terms[agent] = term0
             truncs[agent] = trunc0
-            infos[agent] = {"action_mask": masks[i], "reward_parts": {n: v[i] for n, v in parts.items()},
-                            "illegal": illegal[i], "conflict": conflict[i], "captured": captured}
+            infos[agent] = {
+                "action_mask": masks[i],
+                "reward_parts": {n: v[i] for n, v in parts.items()},
+                "illegal": illegal[i],
+                "conflict": conflict[i],
+                "captured": captured,
+            }
         if term0 or trunc0:
             self.agents = []
         return observations, rewards_d, terms, truncs, infos

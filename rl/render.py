@@ -12,7 +12,7 @@ are blue squares, live prey red squares, a shared cell a blue square with a red 
 from __future__ import annotations
 
 import os
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -53,12 +53,12 @@ def rgb_array(shape, predators, prey, prey_alive=None, cell: int = 24) -> np.nda
     img[:] = BACKGROUND
     img[::cell, :] = GRID_LINE
     img[:, ::cell] = GRID_LINE
-    m = max(1, cell // 8)              # margin of an agent's square inside its cell
-    inner = max(1, cell // 4)          # margin of a prey's square inside a shared cell
+    m = max(1, cell // 8)  # margin of an agent's square inside its cell
+    inner = max(1, cell // 4)  # margin of a prey's square inside a shared cell
 
     def square(r, c, margin, colour):
         y, x = r * cell + 1, c * cell + 1
-        img[y + margin: y + cell - 1 - margin, x + margin: x + cell - 1 - margin] = colour
+        img[y + margin : y + cell - 1 - margin, x + margin : x + cell - 1 - margin] = colour
 
     for r, c in pred:
         square(r, c, m, PREDATOR)
@@ -104,6 +104,7 @@ def write_gif(frames: Iterable[np.ndarray] | Sequence[np.ndarray], path, fps: fl
     parent = os.path.dirname(path)
     if parent:
         os.makedirs(parent, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)),
-                   loop=0, optimize=False)
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0, optimize=False
+    )
     return path

@@ -83,12 +83,33 @@ class MultiAgentReplay:
     uniform replay).
     """
 
-    def __init__(self, n_agents: int, capacity: int, obs_dim: int, n_actions: int, *,
-                 kind: str = "per", omega: float = 0.5, beta_start: float = 0.4, beta_end: float = 1.0,
-                 beta_steps: int = 100_000, eps: float = 1e-6, guidance_boost: float = 2.0,
-                 n_step: int = 1, gamma: float = 0.95, shared: bool = False, seed=None):
-        for name, v in (("n_agents", n_agents), ("capacity", capacity), ("obs_dim", obs_dim),
-                        ("n_actions", n_actions), ("beta_steps", beta_steps), ("n_step", n_step)):
+    def __init__(
+        self,
+        n_agents: int,
+        capacity: int,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        kind: str = "per",
+        omega: float = 0.5,
+        beta_start: float = 0.4,
+        beta_end: float = 1.0,
+        beta_steps: int = 100_000,
+        eps: float = 1e-6,
+        guidance_boost: float = 2.0,
+        n_step: int = 1,
+        gamma: float = 0.95,
+        shared: bool = False,
+        seed=None,
+    ):
+        for name, v in (
+            ("n_agents", n_agents),
+            ("capacity", capacity),
+            ("obs_dim", obs_dim),
+            ("n_actions", n_actions),
+            ("beta_steps", beta_steps),
+            ("n_step", n_step),
+        ):
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         if kind not in KINDS:
@@ -131,14 +152,14 @@ class MultiAgentReplay:
         self._ptr = 0
         self._size = 0
         self._tree = None if kind == "uniform" else SumTree(C, n_trees=P)
-        self._max_prio = np.ones(P, np.float64)        # running max of unboosted p**omega, per predator
+        self._max_prio = np.ones(P, np.float64)  # running max of unboosted p**omega, per predator
         self._rng = np.random.default_rng(seed)
         self._sample_calls = 0
         self._progress = None
         self._gpow = self.gamma ** np.arange(self.n_step + 1)
-        self._win = None                                # n-step windows (n, G, P, ...), at the first add
-        self._wlen = None                               # (G,) pending steps in each window
-        self._wt = None                                 # (G,) steps each window has seen (ring slot)
+        self._win = None  # n-step windows (n, G, P, ...), at the first add
+        self._wlen = None  # (G,) pending steps in each window
+        self._wt = None  # (G,) steps each window has seen (ring slot)
 
     # ------------------------------------------------------------------ info
     def __len__(self) -> int:
@@ -170,8 +191,7 @@ class MultiAgentReplay:
         return self._max_prio.copy()
 
     # ------------------------------------------------------------------ add
-    def add(self, obs, action, reward, next_obs, done, next_mask, guided=None, episode_end=None,
-            grids=None) -> None:
+    def add(self, obs, action, reward, next_obs, done, next_mask, guided=None, episode_end=None, grids=None) -> None:
         """Store one step of ``B`` parallel grids for every predator.
 
         obs, next_obs (B,P,D); action, reward (B,P); done (B,) or (B,P) bool = terminated (not
@@ -202,10 +222,15 @@ class MultiAgentReplay:
         next_mask = np.asarray(next_mask, bool)
         guided = np.zeros((B, P), bool) if guided is None else np.asarray(guided, bool)
         episode_end = np.zeros(B, bool) if episode_end is None else np.asarray(episode_end, bool)
-        for name, arr, shape in (("action", action, (B, P)), ("reward", reward, (B, P)),
-                                 ("next_obs", next_obs, (B, P, D)), ("done", done, (B, P)),
-                                 ("next_mask", next_mask, (B, P, A)), ("guided", guided, (B, P)),
-                                 ("episode_end", episode_end, (B,))):
+        for name, arr, shape in (
+            ("action", action, (B, P)),
+            ("reward", reward, (B, P)),
+            ("next_obs", next_obs, (B, P, D)),
+            ("done", done, (B, P)),
+            ("next_mask", next_mask, (B, P, A)),
+            ("guided", guided, (B, P)),
+            ("episode_end", episode_end, (B,)),
+        ):
             if arr.shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
         if action.size and (action.min() < 0 or action.max() >= A):
@@ -224,8 +249,10 @@ class MultiAgentReplay:
             g = np.arange(B, dtype=np.int64)
             if self._win is not None and self._wlen.shape[0] != B:
                 if self._wlen.any():
-                    raise ValueError(f"the number of grids changed from {self._wlen.shape[0]} to {B} while "
-                                     "n-step windows hold unfinished episodes (pass grids= to add a subset)")
+                    raise ValueError(
+                        f"the number of grids changed from {self._wlen.shape[0]} to {B} while "
+                        "n-step windows hold unfinished episodes (pass grids= to add a subset)"
+                    )
                 self._win = None
             need = B
         else:
@@ -237,10 +264,14 @@ class MultiAgentReplay:
                 raise ValueError("grids must be distinct non-negative ids")
             need = int(g.max()) + 1 if B else 0
         have = 0 if self._win is None else self._wlen.shape[0]
-        if need > have:                                    # allocate, or grow keeping open windows
+        if need > have:  # allocate, or grow keeping open windows
             n, P, D = self.n_step, self.n_agents, self.obs_dim
-            win = {"obs": np.zeros((n, need, P, D), np.float32), "action": np.zeros((n, need, P), np.int64),
-                   "reward": np.zeros((n, need, P), np.float64), "guided": np.zeros((n, need, P), bool)}
+            win = {
+                "obs": np.zeros((n, need, P, D), np.float32),
+                "action": np.zeros((n, need, P), np.int64),
+                "reward": np.zeros((n, need, P), np.float64),
+                "guided": np.zeros((n, need, P), bool),
+            }
             wlen, wt = np.zeros(need, np.int64), np.zeros(need, np.int64)
             if have:
                 for k in win:
@@ -253,18 +284,22 @@ class MultiAgentReplay:
         n, B = self.n_step, obs.shape[0]
         g = self._windows(B, grids)
         w = self._win
-        wt = self._wt[g]                                   # steps seen by each window so far
+        wt = self._wt[g]  # steps seen by each window so far
         slot = wt % n
-        w["obs"][slot, g], w["action"][slot, g], w["reward"][slot, g], w["guided"][slot, g] = \
-            obs, action, reward, guided
+        w["obs"][slot, g], w["action"][slot, g], w["reward"][slot, g], w["guided"][slot, g] = (
+            obs,
+            action,
+            reward,
+            guided,
+        )
         wlen = np.minimum(self._wlen[g] + 1, n)
         end = done.any(axis=1) | episode_end
-        fb = np.flatnonzero((wlen == n) & ~end)           # full window: emit its oldest start
-        eb = np.flatnonzero(end)                           # episode over: emit every pending start
+        fb = np.flatnonzero((wlen == n) & ~end)  # full window: emit its oldest start
+        eb = np.flatnonzero(end)  # episode over: emit every pending start
         ecount = wlen[eb]
         eb_rep = np.repeat(eb, ecount)
         ej = np.arange(eb_rep.size) - np.repeat(np.cumsum(ecount) - ecount, ecount)
-        b = np.concatenate([fb, eb_rep])                   # rows of this call
+        b = np.concatenate([fb, eb_rep])  # rows of this call
         j = np.concatenate([np.zeros(fb.size, np.int64), ej])
         length = wlen[b] - j
         start = (wt[b] - wlen[b] + 1 + j) % n
@@ -276,8 +311,15 @@ class MultiAgentReplay:
         wlen[eb] = 0
         self._wlen[g] = wlen
         self._wt[g] = wt + 1
-        self._store(w["obs"][start, gb], w["action"][start, gb], ret, next_obs[b], discount, next_mask[b],
-                    w["guided"][start, gb])
+        self._store(
+            w["obs"][start, gb],
+            w["action"][start, gb],
+            ret,
+            next_obs[b],
+            discount,
+            next_mask[b],
+            w["guided"][start, gb],
+        )
 
     def _store(self, obs, action, reward, next_obs, discount, next_mask, guided):
         """Write m rows (arrays with leading axes (m, P)) into the ring(s) and the trees."""
@@ -285,20 +327,21 @@ class MultiAgentReplay:
         if m == 0:
             return
         C = self._C
-        if self.shared:                                 # (m, P, ...) -> pooled rows (m*P, ...)
-            data = [x.reshape((m * self.n_agents,) + x.shape[2:]) for x in
-                    (obs, action, reward, next_obs, discount, next_mask, guided)]
+        if self.shared:  # (m, P, ...) -> pooled rows (m*P, ...)
+            data = [
+                x.reshape((m * self.n_agents,) + x.shape[2:])
+                for x in (obs, action, reward, next_obs, discount, next_mask, guided)
+            ]
             rows = m * self.n_agents
-        else:                                           # (m, P, ...) -> (P, m, ...)
+        else:  # (m, P, ...) -> (P, m, ...)
             data = [np.swapaxes(x, 0, 1) for x in (obs, action, reward, next_obs, discount, next_mask, guided)]
             rows = m
-        if rows > C:                                    # more rows than the ring holds: keep the newest
+        if rows > C:  # more rows than the ring holds: keep the newest
             data = [x[-C:] if self.shared else x[:, -C:] for x in data]
             self._ptr = (self._ptr + rows - C) % C
             rows = C
         pos = (self._ptr + np.arange(rows)) % C
-        stores = (self._obs, self._action, self._reward, self._next_obs, self._discount,
-                  self._next_mask, self._guided)
+        stores = (self._obs, self._action, self._reward, self._next_obs, self._discount, self._next_mask, self._guided)
         for arr, x in zip(stores, data):
             if self.shared:
                 arr[0, pos] = x
@@ -307,7 +350,7 @@ class MultiAgentReplay:
         self._ptr = (self._ptr + rows) % C
         self._size = min(self._size + rows, C)
         if self._tree is not None:
-            g = data[-1]                                # (rows,) pooled or (P, rows)
+            g = data[-1]  # (rows,) pooled or (P, rows)
             prio = np.broadcast_to(self._max_prio[:, None], (self.n_agents, rows))
             if self.kind == "aper":
                 prio = prio * np.where(g, self.guidance_boost, 1.0)
@@ -385,13 +428,13 @@ class MultiAgentReplay:
             return
         prio = (np.abs(td) + self.eps) ** self.omega
         row_max = prio.max(axis=1)
-        if not (row_max < np.inf).all():                  # NaN or inf TD errors
+        if not (row_max < np.inf).all():  # NaN or inf TD errors
             raise ValueError("td_abs must be finite")
         np.maximum(self._max_prio, row_max, out=self._max_prio)
         if self.kind == "aper":
             g = self._guided.reshape(-1).take(self._row0 + index)
             prio = np.where(g, prio * self.guidance_boost, prio)
-        self._tree.update(index, prio, validate=False)    # index and values checked above
+        self._tree.update(index, prio, validate=False)  # index and values checked above
 
     def boost(self, index, factor: float, mark_guided: bool = False) -> None:
         """Multiply the priorities of stored transitions by ``factor`` (> 0).
@@ -420,18 +463,29 @@ class MultiAgentReplay:
             return
         if slot.min() < 0 or slot.max() >= self._size:
             raise IndexError(f"index out of the filled range [0, {self._size})")
-        leaves = self._tree._flat[self._tree._base:].reshape(-1, self._tree._L)
+        leaves = self._tree._flat[self._tree._base :].reshape(-1, self._tree._L)
         self._tree.update_flat(tree_id, slot, leaves[tree_id, slot] * factor)
         if mark_guided:
             self._guided.reshape(-1)[self._row0[tree_id, 0] + slot] = True
 
     # ------------------------------------------------------------------ checkpoint
     def _config(self) -> dict:
-        return dict(n_agents=self.n_agents, capacity=self.capacity, obs_dim=self.obs_dim,
-                    n_actions=self.n_actions, kind=self.kind, omega=self.omega, beta_start=self.beta_start,
-                    beta_end=self.beta_end, beta_steps=self.beta_steps, eps=self.eps,
-                    guidance_boost=self.guidance_boost, n_step=self.n_step, gamma=self.gamma,
-                    shared=self.shared)
+        return dict(
+            n_agents=self.n_agents,
+            capacity=self.capacity,
+            obs_dim=self.obs_dim,
+            n_actions=self.n_actions,
+            kind=self.kind,
+            omega=self.omega,
+            beta_start=self.beta_start,
+            beta_end=self.beta_end,
+            beta_steps=self.beta_steps,
+            eps=self.eps,
+            guidance_boost=self.guidance_boost,
+            n_step=self.n_step,
+            gamma=self.gamma,
+            shared=self.shared,
+        )
 
     def state_dict(self) -> dict:
         """Everything needed to resume bit-exactly, holding only the filled part of the rings.
@@ -441,7 +495,10 @@ class MultiAgentReplay:
         n = self._size
         state = {
             "config": self._config(),
-            "ptr": self._ptr, "size": n, "sample_calls": self._sample_calls, "progress": self._progress,
+            "ptr": self._ptr,
+            "size": n,
+            "sample_calls": self._sample_calls,
+            "progress": self._progress,
             "max_prio": self._max_prio.copy(),
             "rng": copy.deepcopy(self._rng.bit_generator.state),
             "data": {f: arr[:, :n].copy() for f, arr in zip(_FIELDS, self._arrays())},
@@ -454,15 +511,15 @@ class MultiAgentReplay:
         return state
 
     def _arrays(self):
-        return (self._obs, self._action, self._reward, self._next_obs, self._discount,
-                self._next_mask, self._guided)
+        return (self._obs, self._action, self._reward, self._next_obs, self._discount, self._next_mask, self._guided)
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict` into a buffer constructed with the same arguments."""
         cfg = self._config()
         if state.get("config") != cfg:
-            diff = {k: (state.get("config", {}).get(k), v) for k, v in cfg.items()
-                    if state.get("config", {}).get(k) != v}
+            diff = {
+                k: (state.get("config", {}).get(k), v) for k, v in cfg.items() if state.get("config", {}).get(k) != v
+            }
             raise ValueError(f"replay state was saved with other arguments (saved, here): {diff}")
         n, old = int(state["size"]), self._size
         for f, arr in zip(_FIELDS, self._arrays()):
@@ -470,7 +527,7 @@ class MultiAgentReplay:
             if src.shape != (self._S, n) + arr.shape[2:]:
                 raise ValueError(f"replay state field {f!r} has shape {src.shape}")
             arr[:, :n] = src
-            if old > n:                                   # only touch pages that were written
+            if old > n:  # only touch pages that were written
                 arr[:, n:old] = 0
         self._ptr, self._size = int(state["ptr"]), n
         self._sample_calls = int(state["sample_calls"])
@@ -484,5 +541,7 @@ class MultiAgentReplay:
         self._wt = None if state["wt"] is None else np.array(state["wt"], np.int64)
 
     def __repr__(self) -> str:
-        return (f"MultiAgentReplay(kind={self.kind!r}, n_agents={self.n_agents}, size={self._size}/{self._C}, "
-                f"n_step={self.n_step}, shared={self.shared})")
+        return (
+            f"MultiAgentReplay(kind={self.kind!r}, n_agents={self.n_agents}, size={self._size}/{self._C}, "
+            f"n_step={self.n_step}, shared={self.shared})"
+        )

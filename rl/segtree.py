@@ -64,10 +64,10 @@ class SumTree:
         self._T = 1 if n_trees is None else int(n_trees)
         self._L = _next_pow2(self.capacity)
         self._TP = _next_pow2(self._T)
-        self._depth = self._L.bit_length() - 1          # levels from a tree's root down to its leaves
-        self._base = self._TP * self._L                  # flat index of leaf 0 of tree 0
+        self._depth = self._L.bit_length() - 1  # levels from a tree's root down to its leaves
+        self._base = self._TP * self._L  # flat index of leaf 0 of tree 0
         self._flat = np.zeros(2 * self._base, dtype=np.float64)
-        self._pairs = self._flat.reshape(-1, 2)          # row i = children (2i, 2i+1) of node i
+        self._pairs = self._flat.reshape(-1, 2)  # row i = children (2i, 2i+1) of node i
         self._roots = np.arange(self._TP, self._TP + self._T, dtype=np.int64)
         self._leaf_off = (self._base + self._L * np.arange(self._T, dtype=np.int64))[:, None]
         self._max = np.zeros(self._T, dtype=np.float64)
@@ -76,7 +76,7 @@ class SumTree:
     @property
     def leaves(self) -> np.ndarray:
         """A read-only view of the leaves: ``(capacity,)`` or ``(n_trees, capacity)``."""
-        v = self._flat[self._base:self._base + self._T * self._L].reshape(self._T, self._L)[:, :self.capacity]
+        v = self._flat[self._base : self._base + self._T * self._L].reshape(self._T, self._L)[:, : self.capacity]
         v = v[0] if self.n_trees is None else v
         v = v.view()
         v.flags.writeable = False
@@ -85,7 +85,7 @@ class SumTree:
     @property
     def total(self):
         """Sum of the leaves: a float, or a ``(n_trees,)`` array."""
-        t = self._flat[self._TP:self._TP + self._T]
+        t = self._flat[self._TP : self._TP + self._T]
         return float(t[0]) if self.n_trees is None else t.copy()
 
     @property
@@ -156,8 +156,7 @@ class SumTree:
 
     def update_flat(self, tree, idx, values) -> None:
         """Set leaf ``idx[j]`` of tree ``tree[j]`` to ``values[j]`` (1-D arrays, broadcast)."""
-        tree, idx, values = np.broadcast_arrays(np.asarray(tree), np.asarray(idx),
-                                                np.asarray(values, dtype=np.float64))
+        tree, idx, values = np.broadcast_arrays(np.asarray(tree), np.asarray(idx), np.asarray(values, dtype=np.float64))
         idx = self._check_idx(idx.reshape(-1))
         tree = tree.reshape(-1).astype(np.int64, copy=False)
         if tree.size and (tree.min() < 0 or tree.max() >= self._T):
@@ -170,12 +169,12 @@ class SumTree:
             return
         if check:
             lo, hi = vals.min(), vals.max()
-            if not (lo >= 0.0 and hi < np.inf):      # also false for NaN
+            if not (lo >= 0.0 and hi < np.inf):  # also false for NaN
                 raise ValueError("sum-tree values must be finite and >= 0")
         else:
             hi = None
         flat, pairs = self._flat, self._pairs
-        flat[nodes] = vals                            # repeated index: the last value stays
+        flat[nodes] = vals  # repeated index: the last value stays
         if row_max is not None:
             np.maximum(self._max, row_max, out=self._max)
         elif self._T == 1:
@@ -185,7 +184,7 @@ class SumTree:
                 tree = (nodes - self._base) // self._L
             np.maximum.at(self._max, tree, vals)
         node = nodes >> 1
-        for _ in range(self._depth):                  # rewrite each path from the children
+        for _ in range(self._depth):  # rewrite each path from the children
             ch = pairs.take(node, axis=0)
             flat[node] = ch[:, 0] + ch[:, 1]
             node >>= 1
@@ -195,7 +194,7 @@ class SumTree:
         flat = self._flat
         lo = self._base >> 1
         while lo >= 1:
-            flat[lo:2 * lo] = flat[2 * lo:4 * lo:2] + flat[2 * lo + 1:4 * lo:2]
+            flat[lo : 2 * lo] = flat[2 * lo : 4 * lo : 2] + flat[2 * lo + 1 : 4 * lo : 2]
             lo >>= 1
 
     def clear(self) -> None:
@@ -212,8 +211,8 @@ class SumTree:
         if v.size and not (v.min() >= 0.0 and v.max() < np.inf):
             raise ValueError("sum-tree values must be finite and >= 0")
         self._flat[:] = 0.0
-        leaves = self._flat[self._base:self._base + self._T * self._L].reshape(self._T, self._L)
-        leaves[:, :v.shape[1]] = v
+        leaves = self._flat[self._base : self._base + self._T * self._L].reshape(self._T, self._L)
+        leaves[:, : v.shape[1]] = v
         self.rebuild()
         if max_value is None:
             self._max[:] = v.max(axis=1) if v.shape[1] else 0.0
@@ -230,7 +229,7 @@ class SumTree:
         with a non-zero value (the nearest one the descent can reach). Raises ``ValueError`` if a
         searched tree is all zeros. With ``return_values`` returns ``(idx, leaf_values)``.
         """
-        pre = np.array(prefix, dtype=np.float64)      # a copy: the descent works in place
+        pre = np.array(prefix, dtype=np.float64)  # a copy: the descent works in place
         shape = pre.shape
         if self.n_trees is None:
             if self._flat[self._TP] <= 0.0:
@@ -254,7 +253,7 @@ class SumTree:
             node += right
         vals = flat.take(node)
         bad = vals <= 0.0
-        if bad.any():                                  # round-off or boundary: redo those safely
+        if bad.any():  # round-off or boundary: redo those safely
             b = np.flatnonzero(bad)
             node[b] = self._safe_descent(start[b], np.array(prefix, dtype=np.float64).reshape(-1)[b])
             vals[b] = flat.take(node[b])

@@ -75,7 +75,7 @@ class TokenLayout:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_obs_layout(cls, obs_layout, n_salient: int = 0) -> "TokenLayout":
+    def from_obs_layout(cls, obs_layout, n_salient: int = 0) -> TokenLayout:
         """Build the layout from ``PursuitCore.obs_layout`` ((label, index) pairs).
 
         Labels are ``self.row``, ``self.col``, ``prey[q].drow|dcol|alive``,
@@ -93,8 +93,10 @@ class TokenLayout:
         for label, index in obs_layout:
             m = _LABEL.match(str(label))
             if m is None:
-                raise ValueError(f"unknown observation field {label!r}; expected self.row|col, "
-                                 f"prey[q].drow|dcol|alive, other[j].drow|dcol or salient[s].drow|dcol|present")
+                raise ValueError(
+                    f"unknown observation field {label!r}; expected self.row|col, "
+                    f"prey[q].drow|dcol|alive, other[j].drow|dcol or salient[s].drow|dcol|present"
+                )
             kind, number, field = m.group(1), m.group(2), m.group(3)
             if (kind == "self") != (number is None):
                 raise ValueError(f"observation field {label!r}: only 'self' has no [index]")
@@ -147,7 +149,7 @@ class TokenLayout:
         return cls(obs_dim=obs_dim, gather=gather, types=types, presence=presence, names=tuple(names))
 
     @classmethod
-    def for_task(cls, n_predators: int, n_prey: int, n_salient: int = 0) -> "TokenLayout":
+    def for_task(cls, n_predators: int, n_prey: int, n_salient: int = 0) -> TokenLayout:
         """The layout of ``PursuitCore``'s observation for P predators and Q prey (no core needed)."""
         layout = [("self.row", 0), ("self.col", 1)]
         i = 2
@@ -175,8 +177,7 @@ class TokenLayout:
         return int(np.sum(self.types == ENTITY_CLASSES.index(cls_name)))
 
     def __repr__(self):
-        return (f"TokenLayout(obs_dim={self.obs_dim}, entities={self.n_entities}: "
-                f"{', '.join(self.names)})")
+        return f"TokenLayout(obs_dim={self.obs_dim}, entities={self.n_entities}: {', '.join(self.names)})"
 
     # ------------------------------------------------------------------ split
     def split(self, obs):
@@ -189,18 +190,18 @@ class TokenLayout:
         """
         D = obs.shape[-1]
         if D != self.obs_dim:
-            raise ValueError(f"observation width {D} does not match the token layout's {self.obs_dim} "
-                             f"({self!r})")
+            raise ValueError(f"observation width {D} does not match the token layout's {self.obs_dim} ({self!r})")
         if _is_torch(obs):
             import torch
 
             cache = self.__dict__.setdefault("_torch_cache", {})
             key = obs.device
             if key not in cache:
-                cache[key] = (torch.tensor(self.gather.reshape(-1), device=obs.device),
-                              torch.tensor(np.where(self.presence < 0, self.obs_dim, self.presence),
-                                              device=obs.device),
-                              torch.tensor(self.types, device=obs.device))
+                cache[key] = (
+                    torch.tensor(self.gather.reshape(-1), device=obs.device),
+                    torch.tensor(np.where(self.presence < 0, self.obs_dim, self.presence), device=obs.device),
+                    torch.tensor(self.types, device=obs.device),
+                )
             gather, presence, types = cache[key]
             # obs_dim indexes a padding column: 0 for features, 1 for "always present"
             padded = torch.cat([obs, obs.new_zeros(obs.shape[:-1] + (1,))], dim=-1)

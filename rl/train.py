@@ -35,8 +35,10 @@ import kbs
 from .config import ConfigError, TrainConfig, load_toml, to_toml
 from .core import PursuitCore
 
-PAPER_TABLE_III = {"MADRL (baseline)": {"ASR": 0.179, "ASST": -321.77, "ASE": -1043.84},
-                   "Adaptable MADRL": {"ASR": 0.3035, "ASST": -353.732, "ASE": -840.10}}
+PAPER_TABLE_III = {
+    "MADRL (baseline)": {"ASR": 0.179, "ASST": -321.77, "ASE": -1043.84},
+    "Adaptable MADRL": {"ASR": 0.3035, "ASST": -353.732, "ASE": -840.10},
+}
 
 
 @dataclass
@@ -45,8 +47,8 @@ class Run:
 
     dir: Path
     config: TrainConfig
-    epochs: list[dict]          #: one metrics row per finished epoch
-    summary: dict               #: the overall metrics
+    epochs: list[dict]  #: one metrics row per finished epoch
+    summary: dict  #: the overall metrics
 
 
 def run_dir(cfg: TrainConfig) -> Path:
@@ -136,13 +138,18 @@ def build_agent(cfg: TrainConfig, core: PursuitCore):
     from .agents import IndependentDQN, JointDQN
     from .tokens import TokenLayout
 
-    common = dict(lr=cfg.lr or None, optimizer=cfg.optimizer, target_update=cfg.target_update, double=cfg.double,
-                  loss=cfg.loss, seed=cfg.seed)
+    common = dict(
+        lr=cfg.lr or None,
+        optimizer=cfg.optimizer,
+        target_update=cfg.target_update,
+        double=cfg.double,
+        loss=cfg.loss,
+        seed=cfg.seed,
+    )
     if cfg.agent == "joint":
         return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)
     layout = TokenLayout.from_obs_layout(core.obs_layout) if cfg.network == "attention" else None
-    return IndependentDQN(core.P, core.obs_dim, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden,
-                          **common)
+    return IndependentDQN(core.P, core.obs_dim, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden, **common)
 
 
 def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
@@ -151,11 +158,22 @@ def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
     per_episode = cfg.max_steps or core.max_steps or 100
     total_updates = max(1, cfg.epochs * cfg.train_episodes * per_episode * cfg.gradient_steps // cfg.train_freq)
     joint = cfg.agent == "joint"
-    return MultiAgentReplay(1 if joint else core.P, cfg.replay_size, core.obs_dim,
-                            core.A ** core.P if joint else core.A,
-                            kind=cfg.replay, omega=cfg.omega, beta_start=cfg.beta_start, beta_end=cfg.beta_end,
-                            beta_steps=total_updates, n_step=cfg.n_step, gamma=cfg.gamma,
-                            shared=cfg.share_experience, seed=seed, guidance_boost=cfg.guidance_boost)
+    return MultiAgentReplay(
+        1 if joint else core.P,
+        cfg.replay_size,
+        core.obs_dim,
+        core.A**core.P if joint else core.A,
+        kind=cfg.replay,
+        omega=cfg.omega,
+        beta_start=cfg.beta_start,
+        beta_end=cfg.beta_end,
+        beta_steps=total_updates,
+        n_step=cfg.n_step,
+        gamma=cfg.gamma,
+        shared=cfg.share_experience,
+        seed=seed,
+        guidance_boost=cfg.guidance_boost,
+    )
 
 
 def _epsilon(cfg: TrainConfig, step: int) -> float:
@@ -175,22 +193,34 @@ class Trainer:
         self.kb = kbs.load(cfg.ontologies or None)
         rules = self.kb.rules
         if cfg.prey_mode not in rules.prey_modes:
-            raise ConfigError(f"prey_mode {cfg.prey_mode!r} is not a prey mode of the ontologies "
-                              f"({sorted(rules.prey_modes)})")
+            raise ConfigError(
+                f"prey_mode {cfg.prey_mode!r} is not a prey mode of the ontologies ({sorted(rules.prey_modes)})"
+            )
         if rules.n_actions < 1:
             raise ConfigError("the ontologies define no actions: a predator could not act")
-        if cfg.agent == "joint" and rules.n_actions ** cfg.n_predators > 4096:
-            raise ConfigError(f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
-                              "it is meant for small n (at most 4096 joint actions)")
+        if cfg.agent == "joint" and rules.n_actions**cfg.n_predators > 4096:
+            raise ConfigError(
+                f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
+                "it is meant for small n (at most 4096 joint actions)"
+            )
         seeds = np.random.SeedSequence(cfg.seed).spawn(6)
-        self.rngs = {"train_env": np.random.default_rng(seeds[0]), "test_env": np.random.default_rng(seeds[1]),
-                     "act": np.random.default_rng(seeds[2]), "start": np.random.default_rng(seeds[4]),
-                     "test_act": np.random.default_rng(seeds[5]),
-                     "guide": np.random.default_rng([cfg.seed, 0x6775]),      # the guidance source's own
-                     "steer": np.random.default_rng([cfg.seed, 0x7374])}      # guided exploration
+        self.rngs = {
+            "train_env": np.random.default_rng(seeds[0]),
+            "test_env": np.random.default_rng(seeds[1]),
+            "act": np.random.default_rng(seeds[2]),
+            "start": np.random.default_rng(seeds[4]),
+            "test_act": np.random.default_rng(seeds[5]),
+            "guide": np.random.default_rng([cfg.seed, 0x6775]),  # the guidance source's own
+            "steer": np.random.default_rng([cfg.seed, 0x7374]),
+        }  # guided exploration
         max_steps = cfg.max_steps or None
-        kw = dict(grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey, prey_mode=cfg.prey_mode,
-                  prey_neighbours=cfg.prey_neighbours)
+        kw = dict(
+            grid_size=cfg.shape,
+            n_predators=cfg.n_predators,
+            n_prey=cfg.n_prey,
+            prey_mode=cfg.prey_mode,
+            prey_neighbours=cfg.prey_neighbours,
+        )
         if max_steps is not None:
             kw["max_steps"] = max_steps
         self.train_env = PursuitCore(rules, batch_size=cfg.parallel_envs, seed=self.rngs["train_env"], **kw)
@@ -199,8 +229,9 @@ class Trainer:
         from .guidance import make_source
 
         try:
-            self.guidance = make_source(cfg.guidance, rules, cfg.shape, seed=cfg.seed, rate=cfg.guidance_rate,
-                                        rng=self.rngs["guide"])
+            self.guidance = make_source(
+                cfg.guidance, rules, cfg.shape, seed=cfg.seed, rate=cfg.guidance_rate, rng=self.rngs["guide"]
+            )
         except (ValueError, FileNotFoundError) as e:
             raise ConfigError(f"guidance: {e}") from None
         self.guided = cfg.guidance != "none"
@@ -213,19 +244,21 @@ class Trainer:
         self.global_step = 0
         self.start_epoch = 0
         self.recorder = None
-        self.recording: dict = {}    # what recording cost (seconds in the loop, in the recorder, at close)
+        self.recording: dict = {}  # what recording cost (seconds in the loop, in the recorder, at close)
         if resume:
             self._resume()
         else:
             self._create()
-        self._episodes_begun = len(self.episode_rows)    # episodes are numbered 1.. across the run
+        self._episodes_begun = len(self.episode_rows)  # episodes are numbered 1.. across the run
         self._epoch = self.start_epoch
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
         if (self.dir / "checkpoint.pt").exists() or (self.dir / "metrics.jsonl").exists():
-            raise ConfigError(f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
-                              f"continue it with `kbs train --resume {self.cfg.run_name()}` or choose another --name")
+            raise ConfigError(
+                f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
+                f"continue it with `kbs train --resume {self.cfg.run_name()}` or choose another --name"
+            )
         if self.cfg.init_from:  # before anything is written: a bad source leaves no half-made run
             self._transfer(self.cfg.init_from)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -234,9 +267,16 @@ class Trainer:
         (self.dir / "ontologies").mkdir(exist_ok=True)
         for f in self.kb.files:
             shutil.copy2(f, self.dir / "ontologies" / Path(f).name)
-        (self.dir / "ontology.json").write_text(json.dumps(
-            {"hash": self.kb.rules.ontology_hash, "files": [str(f) for f in self.kb.files],
-             "copies": [str(f) for f in self._ontology_files()]}, indent=1))
+        (self.dir / "ontology.json").write_text(
+            json.dumps(
+                {
+                    "hash": self.kb.rules.ontology_hash,
+                    "files": [str(f) for f in self.kb.files],
+                    "copies": [str(f) for f in self._ontology_files()],
+                },
+                indent=1,
+            )
+        )
         if self.options:
             (self.dir / "fixed_start.json").write_text(json.dumps(self.options))
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
@@ -255,9 +295,15 @@ class Trainer:
         from kbs.record import RecorderProcess
 
         target = self.cfg.store or self.dir
-        self.recorder = RecorderProcess(target, self.cfg.run_name(), self.kb.rules, dataclasses.asdict(self.cfg),
-                                        [str(f) for f in self._ontology_files()], self.kb.rules.ontology_hash,
-                                        run_dir=self.dir)
+        self.recorder = RecorderProcess(
+            target,
+            self.cfg.run_name(),
+            self.kb.rules,
+            dataclasses.asdict(self.cfg),
+            [str(f) for f in self._ontology_files()],
+            self.kb.rules.ontology_hash,
+            run_dir=self.dir,
+        )
         self.recorder.start()
 
     def _resume(self):
@@ -282,7 +328,7 @@ class Trainer:
         self.episode_rows = state["episodes"]
         self.global_step = state["global_step"]
         g = self.dir / "guidance.jsonl"
-        if g.exists():   # the steps after the checkpoint are played again: drop what they logged
+        if g.exists():  # the steps after the checkpoint are played again: drop what they logged
             with open(g, "r+b") as f:
                 f.truncate(state.get("guidance_log_bytes", 0))
         self.start_epoch = state["epoch"] + 1
@@ -294,23 +340,35 @@ class Trainer:
         cand = [Path(self.cfg.runs_dir) / source / "model.pt", p / "model.pt", p]
         path = next((c for c in cand if c.is_file()), None)
         if path is None:
-            raise ConfigError(f"--init-from {source}: no trained model found (looked for "
-                              f"{', '.join(str(c) for c in cand)})")
+            raise ConfigError(
+                f"--init-from {source}: no trained model found (looked for {', '.join(str(c) for c in cand)})"
+            )
         src = torch.load(path, weights_only=False)
         try:
             self.agent.load_transfer(src["agent"], src["n_predators"])
         except (ValueError, KeyError, RuntimeError) as e:
-            raise ConfigError(f"--init-from {source}: cannot start this task from {path} "
-                              f"(trained with network={src.get('network')!r}, {src['n_predators']} predators, "
-                              f"grid {src['shape']}): {e}") from None
+            raise ConfigError(
+                f"--init-from {source}: cannot start this task from {path} "
+                f"(trained with network={src.get('network')!r}, {src['n_predators']} predators, "
+                f"grid {src['shape']}): {e}"
+            ) from None
         self.log(f"initialised from {path} ({src['n_predators']} predators, grid {src['shape']})")
 
     def _checkpoint(self, epoch: int):
-        _atomic_save({"epoch": epoch, "global_step": self.global_step, "agent": self.agent.state_dict(),
-                      "replay": self.replay.state_dict(), "rng": _rng_states(self.rngs),
-                      "torch_rng": torch.get_rng_state(), "epochs": self.epochs,
-                      "episodes": self.episode_rows, "guidance_log_bytes": self._guidance_log_size()},
-                     self.dir / "checkpoint.pt")
+        _atomic_save(
+            {
+                "epoch": epoch,
+                "global_step": self.global_step,
+                "agent": self.agent.state_dict(),
+                "replay": self.replay.state_dict(),
+                "rng": _rng_states(self.rngs),
+                "torch_rng": torch.get_rng_state(),
+                "epochs": self.epochs,
+                "episodes": self.episode_rows,
+                "guidance_log_bytes": self._guidance_log_size(),
+            },
+            self.dir / "checkpoint.pt",
+        )
 
     def _guidance_log_size(self) -> int:
         p = self.dir / "guidance.jsonl"
@@ -318,8 +376,11 @@ class Trainer:
 
     def _log_guidance(self, episode: int, t: np.ndarray, cells: list, active: np.ndarray) -> None:
         """Append the step's salient cells (guided runs): runs/NAME/guidance.jsonl, replayable."""
-        rows = [json.dumps({"episode": episode + b, "t": int(t[b]), "grid": b, "cells": [list(c) for c in cells[b]]})
-                for b in range(len(cells)) if active[b] and cells[b]]
+        rows = [
+            json.dumps({"episode": episode + b, "t": int(t[b]), "grid": b, "cells": [list(c) for c in cells[b]]})
+            for b in range(len(cells))
+            if active[b] and cells[b]
+        ]
         if rows:
             with open(self.dir / "guidance.jsonl", "a") as f:
                 f.write("\n".join(rows) + "\n")
@@ -329,7 +390,7 @@ class Trainer:
         n = self.cfg.n_predators + self.cfg.n_prey
         cells = self.rngs["start"].choice(H * W, size=n, replace=False)
         cells = [(int(c) // W, int(c) % W) for c in cells]
-        return {"predators": cells[: self.cfg.n_predators], "prey": cells[self.cfg.n_predators:]}
+        return {"predators": cells[: self.cfg.n_predators], "prey": cells[self.cfg.n_predators :]}
 
     # ------------------------------------------------------------------ the loop
     def _steer(self, greedy, mask, eps, predators, cells):
@@ -343,7 +404,7 @@ class Trainer:
         if not explore.any():
             return greedy
         ok = toward(self.kb.rules, predators, cells, mask)
-        legal = mask | ~mask.any(-1, keepdims=True)          # boxed in: any action (carried out as a stay)
+        legal = mask | ~mask.any(-1, keepdims=True)  # boxed in: any action (carried out as a stay)
         choose = np.where(ok.any(-1, keepdims=True), ok, legal)
         pick = np.where(choose, rng.random(choose.shape), -1.0).argmax(-1)
         return np.where(explore, pick, greedy)
@@ -356,13 +417,28 @@ class Trainer:
             for i in range(actions.shape[1]):
                 joint = joint * A + actions[:, i]
             jm = self.agent.joint_mask(next_mask)
-            self.replay.add(obs[active, :1], joint[active, None], rew[active].sum(1, keepdims=True),
-                            next_obs[active, :1], term[active], jm[active, None], episode_end=(term | trunc)[active],
-                            grids=grids)
+            self.replay.add(
+                obs[active, :1],
+                joint[active, None],
+                rew[active].sum(1, keepdims=True),
+                next_obs[active, :1],
+                term[active],
+                jm[active, None],
+                episode_end=(term | trunc)[active],
+                grids=grids,
+            )
         else:
-            self.replay.add(obs[active], actions[active], rew[active], next_obs[active], term[active],
-                            next_mask[active], guided=None if guided is None else guided[active],
-                            episode_end=(term | trunc)[active], grids=grids)
+            self.replay.add(
+                obs[active],
+                actions[active],
+                rew[active],
+                next_obs[active],
+                term[active],
+                next_mask[active],
+                guided=None if guided is None else guided[active],
+                episode_end=(term | trunc)[active],
+                grids=grids,
+            )
 
     def _learn(self) -> dict | None:
         cfg = self.cfg
@@ -384,7 +460,7 @@ class Trainer:
         ret = np.zeros((B, P))
         losses, qs = [], []
         trace = []
-        episode = self._episodes_begun + 1       # grid b plays episode number episode + b
+        episode = self._episodes_begun + 1  # grid b plays episode number episode + b
         self._episodes_begun += B
         while not env.done.all():
             active = ~env.done
@@ -394,7 +470,7 @@ class Trainer:
             if not self.guided:
                 actions, q, att = self.agent.act(obs, mask, eps, self.rngs["act"])
             else:
-                actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])    # greedy; exploration below
+                actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])  # greedy; exploration below
                 pred = env.predators
                 cells = self.guidance.salient(episode, int(env.t[active][0]), pred, env.prey, env.prey_alive)
                 actions = self._steer(actions, mask, eps, pred, cells)
@@ -419,9 +495,15 @@ class Trainer:
             obs, mask = next_obs, next_mask
         rows = []
         for b in range(B):
-            rows.append({"kind": "train", "score": float(ret[b].sum()), "steps": int(env.t[b]),
-                         "success": bool(not env.prey_alive[b].any()),
-                         "predator_return": [float(x) for x in ret[b]]})
+            rows.append(
+                {
+                    "kind": "train",
+                    "score": float(ret[b].sum()),
+                    "steps": int(env.t[b]),
+                    "success": bool(not env.prey_alive[b].any()),
+                    "predator_return": [float(x) for x in ret[b]],
+                }
+            )
         self._losses = getattr(self, "_losses", []) + losses
         self._qs = getattr(self, "_qs", []) + qs
         return rows
@@ -431,7 +513,7 @@ class Trainer:
         obs, info = env.reset(options=self.options)
         mask = info["action_mask"]
         B = env.B
-        first = self._episodes_begun + 1         # grid b plays episode number first + b
+        first = self._episodes_begun + 1  # grid b plays episode number first + b
         self._episodes_begun += B
         score = np.zeros(B)
         parts = {r.name: np.zeros(B) for r in self.kb.rules.rewards}
@@ -450,22 +532,43 @@ class Trainer:
             if before is not None:
                 self._record_ended(trace, active & env.done, first, "test", score, env)
         success = ~env.prey_alive.any(1)
-        rows = [{"kind": "test", "score": float(score[b]), "steps": int(env.t[b]), "success": bool(success[b]),
-                 "parts": {k: float(v[b]) for k, v in parts.items()}} for b in range(B)]
+        rows = [
+            {
+                "kind": "test",
+                "score": float(score[b]),
+                "steps": int(env.t[b]),
+                "success": bool(success[b]),
+                "parts": {k: float(v[b]) for k, v in parts.items()},
+            }
+            for b in range(B)
+        ]
         return rows
 
     # ------------------------------------------------------------------ recording
     def _before(self, env, mask):
         # positions only: which rule blocks each action is derived for a whole batch at flush time
-        return {"predators": env.predators, "prey": env.prey, "prey_alive": env.prey_alive.copy(),
-                "legal": mask.copy(), "t": env.t.copy()}
+        return {
+            "predators": env.predators,
+            "prey": env.prey,
+            "prey_alive": env.prey_alive.copy(),
+            "legal": mask.copy(),
+            "t": env.t.copy(),
+        }
 
     def _after(self, before, env, actions, q, att, rew, info, active, cells=None):
         greedy = np.where(before["legal"], q, -np.inf).argmax(-1)
-        before.update(action=actions.copy(), explored=actions != greedy, q=q, attention=att, reward=rew.copy(),
-                      guidance=cells,
-                      reward_parts={k: v.copy() for k, v in info["reward_parts"].items()},
-                      captured=info["captured"].copy(), next_predators=env.predators, active=active)
+        before.update(
+            action=actions.copy(),
+            explored=actions != greedy,
+            q=q,
+            attention=att,
+            reward=rew.copy(),
+            guidance=cells,
+            reward_parts={k: v.copy() for k, v in info["reward_parts"].items()},
+            captured=info["captured"].copy(),
+            next_predators=env.predators,
+            active=active,
+        )
         return before
 
     def _record_ended(self, trace, ended, first: int, kind: str, score, env) -> None:
@@ -479,21 +582,43 @@ class Trainer:
             layout = getattr(self.agent, "layout", None)
             names = getattr(layout, "type_names", None) if layout is not None else None
             self._entity_types = list(names) if names is not None else None
-        keys = ("t", "predators", "prey", "prey_alive", "legal", "action", "explored", "reward",
-                "captured", "next_predators", "q")
+        keys = (
+            "t",
+            "predators",
+            "prey",
+            "prey_alive",
+            "legal",
+            "action",
+            "explored",
+            "reward",
+            "captured",
+            "next_predators",
+            "q",
+        )
         for b in np.flatnonzero(ended).tolist():
             mine = [st for st in trace if st["active"][b]]
             steps = {k: np.stack([st[k][b] for st in mine]) for k in keys}
-            steps["blocked_by"] = inquiry.illegality_reasons(self.kb.rules, self.cfg.shape, steps["predators"],
-                                                             steps["prey"], steps["prey_alive"])
+            steps["blocked_by"] = inquiry.illegality_reasons(
+                self.kb.rules, self.cfg.shape, steps["predators"], steps["prey"], steps["prey_alive"]
+            )
             steps["attention"] = None if mine[0]["attention"] is None else np.stack([st["attention"][b] for st in mine])
             steps["guidance"] = [st["guidance"][b] if st["guidance"] is not None else [] for st in mine]
-            steps["reward_parts"] = {k: np.stack([st["reward_parts"][k][b] for st in mine])
-                                     for k in mine[0]["reward_parts"]}
-            self.recorder.record_episode({
-                "epoch": self._epoch + 1, "episode": first + b, "kind": kind, "shape": self.cfg.shape,
-                "success": bool(not env.prey_alive[b].any()), "score": float(score[b]),
-                "steps_taken": int(env.t[b]), "entity_types": self._entity_types, "steps": steps})
+            steps["reward_parts"] = {
+                k: np.stack([st["reward_parts"][k][b] for st in mine]) for k in mine[0]["reward_parts"]
+            }
+            self.recorder.record_episode(
+                {
+                    "epoch": self._epoch + 1,
+                    "episode": first + b,
+                    "kind": kind,
+                    "shape": self.cfg.shape,
+                    "success": bool(not env.prey_alive[b].any()),
+                    "score": float(score[b]),
+                    "steps_taken": int(env.t[b]),
+                    "entity_types": self._entity_types,
+                    "steps": steps,
+                }
+            )
 
     def run(self) -> Run:
         cfg = self.cfg
@@ -502,8 +627,13 @@ class Trainer:
         if cfg.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.epochs * cfg.episodes_per_epoch, initial=done_eps, unit="ep",
-                       desc=cfg.run_name(), dynamic_ncols=True)
+            bar = tqdm(
+                total=cfg.epochs * cfg.episodes_per_epoch,
+                initial=done_eps,
+                unit="ep",
+                desc=cfg.run_name(),
+                dynamic_ncols=True,
+            )
         try:
             for epoch in range(self.start_epoch, cfg.epochs):
                 self._epoch = epoch
@@ -538,14 +668,25 @@ class Trainer:
             if self.recorder:
                 t0 = time.perf_counter()
                 self.recorder.close()
-                self.recording = {"send_s": self.recorder.send_seconds, "wait_at_close_s": time.perf_counter() - t0,
-                                  **self.recorder.stats}
+                self.recording = {
+                    "send_s": self.recorder.send_seconds,
+                    "wait_at_close_s": time.perf_counter() - t0,
+                    **self.recorder.stats,
+                }
         summary = self._summary()
         if self.recording:
             summary["recording"] = self.recording
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=1))
-        _atomic_save({"agent": self.agent.state_dict(), "n_predators": cfg.n_predators, "shape": cfg.shape,
-                      "network": cfg.network, "config": dataclasses.asdict(cfg)}, self.dir / "model.pt")
+        _atomic_save(
+            {
+                "agent": self.agent.state_dict(),
+                "n_predators": cfg.n_predators,
+                "shape": cfg.shape,
+                "network": cfg.network,
+                "config": dataclasses.asdict(cfg),
+            },
+            self.dir / "model.pt",
+        )
         return Run(self.dir, cfg, self.epochs, summary)
 
     def _last_asr(self) -> str:
@@ -567,8 +708,9 @@ class Trainer:
             "epsilon": _epsilon(self.cfg, self.global_step),
             "train_steps": int(steps),
             "steps_per_s": steps / max(1e-9, train_time),
-            "predator_train_return": [float(np.mean([r["predator_return"][i] for r in train_rows]))
-                                      for i in range(self.cfg.n_predators)],
+            "predator_train_return": [
+                float(np.mean([r["predator_return"][i] for r in train_rows])) for i in range(self.cfg.n_predators)
+            ],
         }
         for k in self.kb.rules.rewards:
             row[f"part_{k.name}"] = float(np.mean([r["parts"][k.name] for r in test_rows])) if test_rows else 0.0
@@ -578,7 +720,9 @@ class Trainer:
         tests = [r for r in self.episode_rows if r["kind"] == "test"]
         succ = [r for r in tests if r["success"]]
         return {
-            "run": self.cfg.run_name(), "epochs": len(self.epochs), "test_episodes": len(tests),
+            "run": self.cfg.run_name(),
+            "epochs": len(self.epochs),
+            "test_episodes": len(tests),
             "ASR": len(succ) / max(1, len(tests)),
             "ASST": float(np.mean([r["score"] for r in succ])) if succ else None,
             "ASE": float(np.mean([r["score"] for r in tests])) if tests else None,
@@ -595,10 +739,14 @@ def train(cfg: TrainConfig, *, resume: bool = False, log=print) -> Run:
 def resume_config(name: str, runs_dir: str = "runs") -> TrainConfig:
     p = Path(runs_dir) / name / "config.toml"
     if not p.exists():
-        there = sorted(d.name for d in Path(runs_dir).glob("*") if (d / "config.toml").exists()) \
-            if Path(runs_dir).is_dir() else []
-        raise ConfigError(f"no run {name!r} in {runs_dir}/ to resume" +
-                          (f"; the runs there are: {', '.join(there)}" if there else ""))
+        there = (
+            sorted(d.name for d in Path(runs_dir).glob("*") if (d / "config.toml").exists())
+            if Path(runs_dir).is_dir()
+            else []
+        )
+        raise ConfigError(
+            f"no run {name!r} in {runs_dir}/ to resume" + (f"; the runs there are: {', '.join(there)}" if there else "")
+        )
     return load_toml(p)
 
 
@@ -608,16 +756,23 @@ def format_summary(run: Run) -> str:
             return "-"
         return f"{x:.1%}" if pct else f"{x:.2f}"
 
-    lines = [f"run {run.config.run_name()} ({run.dir})", "",
-             f"{'epoch':>5} {'ASR':>7} {'ASST':>9} {'ASE':>9} {'steps':>7} {'train':>9} {'loss':>8}"]
+    lines = [
+        f"run {run.config.run_name()} ({run.dir})",
+        "",
+        f"{'epoch':>5} {'ASR':>7} {'ASST':>9} {'ASE':>9} {'steps':>7} {'train':>9} {'loss':>8}",
+    ]
     for r in run.epochs:
-        lines.append(f"{r['epoch']:>5} {f(r['ASR'], True):>7} {f(r['ASST']):>9} {f(r['ASE']):>9} "
-                     f"{f(r['steps_to_capture']):>7} {f(r['train_score']):>9} {f(r['loss']):>8}")
+        lines.append(
+            f"{r['epoch']:>5} {f(r['ASR'], True):>7} {f(r['ASST']):>9} {f(r['ASE']):>9} "
+            f"{f(r['steps_to_capture']):>7} {f(r['train_score']):>9} {f(r['loss']):>8}"
+        )
     s = run.summary
     lines.append(f"{'all':>5} {f(s['ASR'], True):>7} {f(s['ASST']):>9} {f(s['ASE']):>9} {f(s['steps_to_capture']):>7}")
     lines.append("")
-    lines.append("paper (Table III, its own reward scale): " + "; ".join(
-        f"{k}: ASR {v['ASR']:.1%}, ASST {v['ASST']}, ASE {v['ASE']}" for k, v in PAPER_TABLE_III.items()))
+    lines.append(
+        "paper (Table III, its own reward scale): "
+        + "; ".join(f"{k}: ASR {v['ASR']:.1%}, ASST {v['ASST']}, ASE {v['ASE']}" for k, v in PAPER_TABLE_III.items())
+    )
     return "\n".join(lines)
 
 

@@ -34,8 +34,14 @@ def decision_md(d) -> list[str]:
         if not o.legal and not o.reasons:
             why = "no rule recorded"
         out.append(f"| {name} | {md(D.path(o.action))} | {'yes' if o.legal else 'no'} | {md(D.num(o.q))} | {why} |")
-    out += ["", f"- **Choice**: {md(D.choice(d))}", f"- **Attention**: {md(D.attention(d))}",
-            f"- **Guidance**: {md(D.guidance(d))}", f"- **Outcome**: {md(d.moved)}; {md(D.reward(d))}", ""]
+    out += [
+        "",
+        f"- **Choice**: {md(D.choice(d))}",
+        f"- **Attention**: {md(D.attention(d))}",
+        f"- **Guidance**: {md(D.guidance(d))}",
+        f"- **Outcome**: {md(d.moved)}; {md(D.reward(d))}",
+        "",
+    ]
     return out
 
 

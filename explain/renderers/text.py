@@ -38,12 +38,16 @@ def verification_lines(v) -> list[str]:
     if v is None:
         return []
     verdict = "agree" if v.agrees else "DISAGREE"
-    out = [f"verify (HermiT, {v.seconds:.1f} s): step {v.step}: the reasoner's legal actions and the recorded ones "
-           f"{verdict}"]
+    out = [
+        f"verify (HermiT, {v.seconds:.1f} s): step {v.step}: the reasoner's legal actions and the recorded ones "
+        f"{verdict}"
+    ]
     for a in v.per_agent:
         mark = "ok" if a["agrees"] else "MISMATCH"
-        out.append(f"  {a['agent']}: recorded legal {{{', '.join(a['recorded'])}}}, HermiT {{{', '.join(a['hermit'])}}}"
-                   f" — {mark}")
+        out.append(
+            f"  {a['agent']}: recorded legal {{{', '.join(a['recorded'])}}}, HermiT {{{', '.join(a['hermit'])}}}"
+            f" — {mark}"
+        )
         for act, rules in a.get("hermit_rules", {}).items():
             rec = a.get("recorded_rules", {}).get(act, [])
             same = "" if sorted(rec) == sorted(rules) else f" (recorded: {', '.join(rec) or 'none'})"

@@ -25,9 +25,29 @@ def kbs_cmd(*args, cwd=None, timeout=300):
 def real_run(kb, tmp_path_factory):
     """(runs_dir, run_dir): a real recorded run, trained once per session with a tiny budget."""
     runs_dir = tmp_path_factory.mktemp("explain-runs")
-    p = kbs_cmd("train", "--runs-dir", str(runs_dir), "--name", REAL, "--network", "attention", "--grid-size", "5",
-                "--epochs", "1", "--episodes-per-epoch", "3", "--train-episodes", "1", "--max-steps", "12",
-                "--eps-steps", "8", "--no-progress", "--no-tensorboard")
+    p = kbs_cmd(
+        "train",
+        "--runs-dir",
+        str(runs_dir),
+        "--name",
+        REAL,
+        "--network",
+        "attention",
+        "--grid-size",
+        "5",
+        "--epochs",
+        "1",
+        "--episodes-per-epoch",
+        "3",
+        "--train-episodes",
+        "1",
+        "--max-steps",
+        "12",
+        "--eps-steps",
+        "8",
+        "--no-progress",
+        "--no-tensorboard",
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     return runs_dir, runs_dir / REAL
 
@@ -38,6 +58,7 @@ def synthetic_run(kb, tmp_path_factory):
     from tests.kbs.fixtures import record_fixture
 
     runs_dir = tmp_path_factory.mktemp("explain-synthetic")
-    episodes = record_fixture(kb, runs_dir / "synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2,
-                              max_steps=20, seed=5)
+    episodes = record_fixture(
+        kb, runs_dir / "synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2, max_steps=20, seed=5
+    )
     return runs_dir, runs_dir / "synthetic", episodes

@@ -22,15 +22,18 @@ def recorded_options(run_dir, run, episode):
 
     runs = open_runs(run_dir.parent)
     try:
-        (order,), = runs.query("SELECT ?o { ?r a run:Run ; run:actionOrder ?o }", runs=[run]).values()
+        ((order,),) = runs.query("SELECT ?o { ?r a run:Run ; run:actionOrder ?o }", runs=[run]).values()
         acts = [a.rsplit("#", 1)[1] for a in order.split()]
-        rows = runs.query(f"""
+        rows = runs.query(
+            f"""
             SELECT ?t ?agent ?qs ?legal ?illegal ?rule WHERE {{
               ?e run:episodeNumber {episode} . ?s run:inEpisode ?e ; run:stepIndex ?t .
               ?d run:inStep ?s ; run:decidedBy/rdfs:label ?agent ; run:qValues ?qs .
               {{ ?d run:legalActions/run:member ?legal }} UNION
               {{ ?d run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?illegal OPTIONAL {{ ?o run:blockedBy ?rule }} }}
-            }}""", runs=[run]).values()
+            }}""",
+            runs=[run],
+        ).values()
     finally:
         runs.close()
     out = {}
@@ -70,7 +73,7 @@ def test_illegal_actions_have_the_recorded_rule_and_the_right_fact(real_run, kb,
     assert ex.steps and len(ex.steps) == ex.episode.steps_taken
     for s in ex.steps:
         preds, prey, alive = state_arrays(ex, s)
-        reasons = inquiry.illegality_reasons(rules, ex.episode.shape, preds, prey, alive)[0]   # (P, A, R)
+        reasons = inquiry.illegality_reasons(rules, ex.episode.shape, preds, prey, alive)[0]  # (P, A, R)
         mask = inquiry.legal_action_mask(rules, ex.episode.shape, preds, prey, alive)[0]
         for d in s.decisions:
             p = ex.episode.predators.index(d.agent)
@@ -103,8 +106,9 @@ def test_illegal_actions_have_the_recorded_rule_and_the_right_fact(real_run, kb,
 def test_wording_of_a_blocked_move(real_ex):
     facts = [r.fact for s in real_ex.steps for d in s.decisions for o in d.options for r in o.reasons]
     for f in facts:
-        assert f.startswith(("the cell above (", "the cell below (", "the cell to the left (",
-                             "the cell to the right ("))
+        assert f.startswith(
+            ("the cell above (", "the cell below (", "the cell to the left (", "the cell to the right (")
+        )
 
 
 # ---------------------------------------------------------------------------------------- the choice
@@ -307,12 +311,31 @@ def test_cli_filters_and_formats(real_run, capsys, tmp_path):
     assert "step 1\n" in out and "step 0\n" not in out and "step 2\n" not in out
     assert "predator_1 stood on" in out and "predator_0 stood on" not in out
     target = tmp_path / "e2.html"
-    assert main(["--episode", "2", "--runs-dir", str(runs_dir), "--format", "html", "-o", str(target),
-                 "--summary", "highlights", "--k", "2"]) == 0
+    assert (
+        main(
+            [
+                "--episode",
+                "2",
+                "--runs-dir",
+                str(runs_dir),
+                "--format",
+                "html",
+                "-o",
+                str(target),
+                "--summary",
+                "highlights",
+                "--k",
+                "2",
+            ]
+        )
+        == 0
+    )
     page = target.read_text()
     assert page.count("<svg") == 2 and "#1: step" in page
-    assert main(["--episode", "2", "--runs-dir", str(runs_dir), "--format", "json", "--summary", "highlights",
-                 "--k", "3"]) == 0
+    assert (
+        main(["--episode", "2", "--runs-dir", str(runs_dir), "--format", "json", "--summary", "highlights", "--k", "3"])
+        == 0
+    )
     data = json.loads(capsys.readouterr().out)
     assert data["summary"] == "highlights" and [s["rank"] for s in data["steps"]] == [1, 2, 3]
 
@@ -382,11 +405,13 @@ def test_verify_agrees_with_hermit(real_run, capsys):
         assert sorted(a["hermit"]) == sorted(a["recorded"]) == sorted(o.action.name for o in d.options if o.legal)
         assert a["hermit_rules"] == a["recorded_rules"]
         assert a["recorded_rules"] == {o.action.name: [r.rule.name for r in o.reasons] for o in d.illegal}
-    from explain.renderers.text import verification_lines
     from explain.model import Verification
+    from explain.renderers.text import verification_lines
 
-    assert f"step {t}: the reasoner's legal actions and the recorded ones agree" in verification_lines(
-        Verification(**v))[0]
+    assert (
+        f"step {t}: the reasoner's legal actions and the recorded ones agree"
+        in verification_lines(Verification(**v))[0]
+    )
 
 
 # ---------------------------------------------------------------------------------------- lean imports
@@ -397,10 +422,12 @@ def test_explain_never_imports_torch_rl_or_owlready2(real_run):
     from tests.explain.conftest import REPO
 
     runs_dir, _ = real_run
-    code = ("import sys; from explain.cli import main; "
-            f"rc = main(['--episode', '1', '--runs-dir', {str(runs_dir)!r}, '--format', 'json', '-o', '/dev/null']); "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'rl', 'owlready2', 'rdflib', 'tyro')]; "
-            "print(rc, bad)")
+    code = (
+        "import sys; from explain.cli import main; "
+        f"rc = main(['--episode', '1', '--runs-dir', {str(runs_dir)!r}, '--format', 'json', '-o', '/dev/null']); "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'rl', 'owlready2', 'rdflib', 'tyro')]; "
+        "print(rc, bad)"
+    )
     p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert p.stdout.strip() == "0 []", p.stdout + p.stderr
 
@@ -432,6 +459,7 @@ def test_no_nan_in_json(real_ex):
         elif isinstance(x, list):
             for v in x:
                 walk(v)
+
     walk(data)
 
 
@@ -469,14 +497,16 @@ def test_a_run_on_a_sparql_endpoint_explains_the_same(kb, synthetic_run, tmp_pat
 
     runs_dir, run_dir, _ = synthetic_run
     with oxigraph_serve(tmp_path / "ox") as url:
-        record_fixture(kb, url, name="synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2,
-                       max_steps=20, seed=5)
+        record_fixture(
+            kb, url, name="synthetic", n_epochs=1, episodes_per_epoch=4, train_per_epoch=2, max_steps=20, seed=5
+        )
         remote = explain.load_episode(url, 1, ontologies=kb.files[0].parent).to_dict()
         local = explain.load_episode(run_dir, 1).to_dict()
         assert remote["run"]["source"] == url
         for k in ("name", "iri", "ontology_hash", "network"):
             assert remote["run"][k] == local["run"][k]
-        assert [f["sha256"] for f in remote["run"]["ontology_files"]] == \
-            [f["sha256"] for f in local["run"]["ontology_files"]]
+        assert [f["sha256"] for f in remote["run"]["ontology_files"]] == [
+            f["sha256"] for f in local["run"]["ontology_files"]
+        ]
         remote.pop("run"), local.pop("run")
         assert remote == local and len(remote["steps"]) == 10

@@ -15,13 +15,30 @@ import numpy as np
 
 from kbs import inquiry
 
-ENTITY_TYPES_1PREY_3PRED = ["SelfLocation", "PreyLocation", "OtherPredatorLocation", "OtherPredatorLocation",
-                            "SalientCellLocation"]
+ENTITY_TYPES_1PREY_3PRED = [
+    "SelfLocation",
+    "PreyLocation",
+    "OtherPredatorLocation",
+    "OtherPredatorLocation",
+    "SalientCellLocation",
+]
 
 
-def generate_episodes(rules, *, n_epochs: int = 3, episodes_per_epoch: int = 6, train_per_epoch: int = 2,
-                      shape=(5, 5), n_predators: int = 3, n_prey: int = 1, max_steps: int = 25, seed: int = 0,
-                      with_q: bool = True, with_attention: bool = True, fixed_steps: bool = False):
+def generate_episodes(
+    rules,
+    *,
+    n_epochs: int = 3,
+    episodes_per_epoch: int = 6,
+    train_per_epoch: int = 2,
+    shape=(5, 5),
+    n_predators: int = 3,
+    n_prey: int = 1,
+    max_steps: int = 25,
+    seed: int = 0,
+    with_q: bool = True,
+    with_attention: bool = True,
+    fixed_steps: bool = False,
+):
     """Episode records (dicts, `kbs.record` format), numbered 1.. over all epochs.
 
     `fixed_steps`: every episode lasts exactly `max_steps` steps (a capture does not end it;
@@ -35,8 +52,11 @@ def generate_episodes(rules, *, n_epochs: int = 3, episodes_per_epoch: int = 6, 
     value = {r.name: r.value for r in rules.rewards}
     stay = int(np.flatnonzero(rules.is_stay)[0])
     P, Q = n_predators, n_prey
-    entity_types = (["SelfLocation"] + ["PreyLocation"] * Q + ["OtherPredatorLocation"] * (P - 1)
-                    + ["SalientCellLocation"]) if with_attention else None
+    entity_types = (
+        (["SelfLocation"] + ["PreyLocation"] * Q + ["OtherPredatorLocation"] * (P - 1) + ["SalientCellLocation"])
+        if with_attention
+        else None
+    )
     E = len(entity_types) if entity_types else 0
     episodes = []
     n = 0
@@ -60,8 +80,8 @@ def generate_episodes(rules, *, n_epochs: int = 3, episodes_per_epoch: int = 6, 
                 for p in range(P):
                     u = rng.random()
                     if explored[p]:
-                        action[p] = rng.integers(A)                    # may be illegal: counts as a stay
-                    elif u < 0.7:                                      # toward the prey, among legal moves
+                        action[p] = rng.integers(A)  # may be illegal: counts as a stay
+                    elif u < 0.7:  # toward the prey, among legal moves
                         d = np.abs(preds[p] + delta - target_prey).sum(axis=1).astype(float)
                         d[~legal[p]] = np.inf
                         best = np.flatnonzero(d == d.min())
@@ -69,7 +89,7 @@ def generate_episodes(rules, *, n_epochs: int = 3, episodes_per_epoch: int = 6, 
                     else:
                         action[p] = rng.choice(np.flatnonzero(legal[p]))
                     if q is not None and not explored[p]:
-                        q[p, action[p]] = q[p].max() + 0.5             # the greedy pick has the top Q-value
+                        q[p, action[p]] = q[p].max() + 0.5  # the greedy pick has the top Q-value
                 att = None
                 if with_attention:
                     z = rng.normal(size=(P, E))
@@ -89,22 +109,49 @@ def generate_episodes(rules, *, n_epochs: int = 3, episodes_per_epoch: int = 6, 
                         conflict[p] = bool(same)
                 nxt = np.where(conflict[:, None], preds, target)
                 captured = inquiry.capture_mask(rules, shape, nxt, prey, alive)[0]
-                parts = {names["step"]: np.full(P, value[names["step"]]),
-                         names["capture"]: np.full(P, value[names["capture"]] * int(captured.sum())),
-                         names["conflict"]: np.where(conflict, value[names["conflict"]], 0.0)}
+                parts = {
+                    names["step"]: np.full(P, value[names["step"]]),
+                    names["capture"]: np.full(P, value[names["capture"]] * int(captured.sum())),
+                    names["conflict"]: np.where(conflict, value[names["conflict"]], 0.0),
+                }
                 reward = sum(parts.values())
                 score += float(reward.sum())
-                steps.append({"t": t, "predators": preds.copy(), "prey": prey.copy(), "prey_alive": alive.copy(),
-                              "legal": legal, "blocked_by": blocked, "action": action, "explored": explored,
-                              "q": q, "attention": att, "guidance": guidance, "reward": reward,
-                              "reward_parts": parts, "captured": captured, "next_predators": nxt.copy()})
+                steps.append(
+                    {
+                        "t": t,
+                        "predators": preds.copy(),
+                        "prey": prey.copy(),
+                        "prey_alive": alive.copy(),
+                        "legal": legal,
+                        "blocked_by": blocked,
+                        "action": action,
+                        "explored": explored,
+                        "q": q,
+                        "attention": att,
+                        "guidance": guidance,
+                        "reward": reward,
+                        "reward_parts": parts,
+                        "captured": captured,
+                        "next_predators": nxt.copy(),
+                    }
+                )
                 alive = alive & ~captured
                 preds = nxt
                 if not alive.any() and not fixed_steps:
                     break
-            episodes.append({"epoch": epoch, "episode": n, "kind": kind, "shape": shape,
-                             "success": bool(not alive.any()), "score": score, "steps_taken": len(steps),
-                             "entity_types": entity_types, "steps": steps})
+            episodes.append(
+                {
+                    "epoch": epoch,
+                    "episode": n,
+                    "kind": kind,
+                    "shape": shape,
+                    "success": bool(not alive.any()),
+                    "score": score,
+                    "steps_taken": len(steps),
+                    "entity_types": entity_types,
+                    "steps": steps,
+                }
+            )
     return episodes
 
 
@@ -118,8 +165,9 @@ def record_fixture(kb, run_dir: Path, name: str | None = None, **kw):
 
     episodes = generate_episodes(kb.rules, **kw)
     store = open_store(run_dir)
-    rec = RunRecorder(store, name or Path(run_dir).name, kb.rules, FIXTURE_CONFIG,
-                      [str(f) for f in kb.files], kb.rules.ontology_hash)
+    rec = RunRecorder(
+        store, name or Path(run_dir).name, kb.rules, FIXTURE_CONFIG, [str(f) for f in kb.files], kb.rules.ontology_hash
+    )
     rec.start()
     for ep in episodes:
         rec.record_episode(ep)

@@ -24,8 +24,15 @@ def test_added_diagonal_move_appears_in_every_action_space(tmp_path):
     from kbs.ontology import ACT
 
     def edit(world, ns):
-        _individual(ns["act"], world[ACT + "DiagonalMove"], "up_right", "up-right", "Move one cell up and right.",
-                    **{ACT + "rowDelta": -1, ACT + "colDelta": 1, ACT + "actionIndex": 5})
+        _individual(
+            ns["act"],
+            world[ACT + "DiagonalMove"],
+            "up_right",
+            "up-right",
+            "Move one cell up and right.",
+            **{ACT + "rowDelta": -1, ACT + "colDelta": 1, ACT + "actionIndex": 5},
+        )
+
     kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
     assert kb.rules.action_names[-1] == "up-right"
     assert kb.class_path("up-right") == ["up-right", "DiagonalMove", "Move", "Action"]
@@ -45,6 +52,7 @@ def test_removing_stay_removes_it(tmp_path):
 
     def edit(world, ns):
         owlready2.destroy_entity(world[ACT + "stay"])
+
     kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
     assert kb.rules.action_names == ("up", "down", "left", "right")
     env = pursuit.parallel_env(grid_size=5, rules=kb.rules)
@@ -57,6 +65,7 @@ def test_eight_neighbourhood_changes_the_capture(tmp_path, rules):
 
     def edit(world, ns):
         world[PU + "usesNeighbourhood"][world[PU + "paperGame"]] = [world[ST + "moore8"]]
+
     kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
     assert kb.rules.neighbourhood == "moore8" and len(kb.rules.neighbour_offsets) == 8
     # corner prey with predators on its two edge neighbours: captured under 4-neighbours only
@@ -77,6 +86,7 @@ def test_changed_reward_value_changes_the_score(tmp_path, rules):
 
     def edit(world, ns):
         world[PU + "rewardValue"][world[PU + "step_cost"]] = [-2.5]
+
     kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
     scores = []
     for r in (rules, kb.rules):

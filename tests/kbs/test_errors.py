@@ -39,6 +39,7 @@ def test_inconsistent_ontology(onto_copy):
     def edit(world, ns):
         up = world[ns["act"].base_iri + "up"]
         up.is_a.append(world[ns["act"].base_iri + "Stay"])
+
     protege_edit(onto_copy, edit)
     with pytest.raises(InconsistentOntologyError, match="inconsistent") as e:
         kbs.load(onto_copy, cache=False)
@@ -55,6 +56,7 @@ def test_unsatisfiable_class_is_named(onto_copy):
             weird.is_a.append(world[act.base_iri + "Stay"])
             weird.label = ["hover move"]
             weird.comment = ["a move that stays: unsatisfiable"]
+
     protege_edit(onto_copy, edit)
     with pytest.raises(InconsistentOntologyError) as e:
         kbs.load(onto_copy, cache=False)
@@ -77,19 +79,29 @@ def test_missing_required_term(onto_copy):
 def test_no_actions(onto_copy):
     def edit(world, ns):
         import owlready2
+
         for a in list(world[ns["act"].base_iri + "Action"].instances(world=world)):
             owlready2.destroy_entity(a)
+
     protege_edit(onto_copy, edit)
     with pytest.raises(MissingTermError, match="no actions"):
         kbs.load(onto_copy, cache=False)
 
 
 def test_value_of_wrong_type(onto_copy):
-    _replace(onto_copy / "pursuit.owl", 'datatype="http://www.w3.org/2001/XMLSchema#positiveInteger">100<',
-             'datatype="http://www.w3.org/2001/XMLSchema#string">a hundred<')
+    _replace(
+        onto_copy / "pursuit.owl",
+        'datatype="http://www.w3.org/2001/XMLSchema#positiveInteger">100<',
+        'datatype="http://www.w3.org/2001/XMLSchema#string">a hundred<',
+    )
     with pytest.raises(WrongValueError) as e:
         kbs.load(onto_copy, cache=False)
-    assert "paperGame.stepLimit" in str(e.value) and "'a hundred'" in str(e.value) and e.value.line and e.value.file.endswith("pursuit.owl")
+    assert (
+        "paperGame.stepLimit" in str(e.value)
+        and "'a hundred'" in str(e.value)
+        and e.value.line
+        and e.value.file.endswith("pursuit.owl")
+    )
 
 
 def test_missing_import(onto_copy):

@@ -7,7 +7,7 @@ import pytest
 
 import kbs
 from kbs import inquiry
-from tests.conftest import ONTOLOGIES, REPO
+from tests.conftest import ONTOLOGIES
 
 
 def test_paper_defaults_compiled_from_ontologies(rules):
@@ -25,8 +25,11 @@ def test_paper_defaults_compiled_from_ontologies(rules):
     assert conflict.cell == "ConflictCell" and conflict.applies_to.tolist() == [True, True, True, True, False]
     assert set(rules.capture_blocking) == {"OffGridCell", "ConflictCell"}
     assert {r.name: (r.event, r.value) for r in rules.rewards} == {
-        "step_cost": ("step", -1.0), "capture_reward": ("capture", 10.0), "conflict_penalty": ("conflict", -1.0),
-        "distance_cost": ("blocking_distance", -0.1)}
+        "step_cost": ("step", -1.0),
+        "capture_reward": ("capture", 10.0),
+        "conflict_penalty": ("conflict", -1.0),
+        "distance_cost": ("blocking_distance", -0.1),
+    }
 
 
 def test_class_paths(kb):
@@ -46,13 +49,17 @@ def test_labels_and_comments_everywhere(rules):
 
 def test_warm_start_reads_the_cache_without_owlready2(tmp_path):
     env = {"KBS_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
-    code = ("import sys, time, kbs; t=time.perf_counter(); kb=kbs.load(%r); "
-            "print(__import__('json').dumps({'cache': kb.from_cache, 'owlready2': 'owlready2' in sys.modules, "
-            "'s': time.perf_counter()-t}))") % str(ONTOLOGIES)
-    cold = json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                     check=True).stdout)
-    warm = json.loads(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                     check=True).stdout)
+    code = (
+        f"import sys, time, kbs; t=time.perf_counter(); kb=kbs.load({str(ONTOLOGIES)!r}); "
+        "print(__import__('json').dumps({'cache': kb.from_cache, 'owlready2': 'owlready2' in sys.modules, "
+        "'s': time.perf_counter()-t}))"
+    )
+    cold = json.loads(
+        subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    )
+    warm = json.loads(
+        subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    )
     assert cold["cache"] is False and cold["owlready2"] is True
     assert warm["cache"] is True and warm["owlready2"] is False
     assert warm["s"] < cold["s"]
@@ -77,9 +84,9 @@ def test_legal_actions_batched(kb):
     mask = kb.legal_actions((3, 4), preds, prey)
     up, down, left, right, stay = (rules.action_index(a) for a in ("up", "down", "left", "right", "stay"))
     assert mask.shape == (1, 2, 5)
-    assert not mask[0, 0, up] and not mask[0, 0, left]        # boundary
-    assert not mask[0, 0, right]                              # predator 1 is there: a ConflictCell
-    assert mask[0, 0, down] and mask[0, 0, stay]              # the prey's cell may be shared
+    assert not mask[0, 0, up] and not mask[0, 0, left]  # boundary
+    assert not mask[0, 0, right]  # predator 1 is there: a ConflictCell
+    assert mask[0, 0, down] and mask[0, 0, stay]  # the prey's cell may be shared
     assert not mask[0, 1, left] and mask[0, 1, right] and mask[0, 1, down]
     reasons = inquiry.illegality_reasons(rules, (3, 4), preds, prey)
     assert reasons[0, 0, up].tolist() == [True, False] and reasons[0, 0, right].tolist() == [False, True]
@@ -88,7 +95,7 @@ def test_legal_actions_batched(kb):
 def test_conflict_free_cells_and_paths(kb):
     preds = np.array([[0, 0], [1, 1], [2, 0]])
     free = kb.conflict_free_cells((3, 3), preds, np.array([[0, 2]]))[0]
-    assert free[0, 0, 0] and not free[0, 1, 1] and not free[0, 2, 0]   # own cell free, others' not
+    assert free[0, 0, 0] and not free[0, 1, 1] and not free[0, 2, 0]  # own cell free, others' not
     assert free[1, 1, 1] and not free[1, 0, 0]
     path = kb.shortest_path((3, 3), preds, np.array([[0, 2]]), 0, (2, 2))
     assert path[0] == (0, 0) and path[-1] == (2, 2) and (1, 1) not in path and len(path) == 5

@@ -44,8 +44,18 @@ def exp_episode_steps(eps, rules):
     for st in ep["steps"]:
         for p in range(len(st["predators"])):
             a = int(st["action"][p])
-            rows.append((FIXTURE_RUN, st["t"], f"predator_{p}", *map(int, st["predators"][p]), rules.action_names[a],
-                         *map(int, st["next_predators"][p]), float(st["reward"][p]), bool(st["explored"][p])))
+            rows.append(
+                (
+                    FIXTURE_RUN,
+                    st["t"],
+                    f"predator_{p}",
+                    *map(int, st["predators"][p]),
+                    rules.action_names[a],
+                    *map(int, st["next_predators"][p]),
+                    float(st["reward"][p]),
+                    bool(st["explored"][p]),
+                )
+            )
     return sorted(rows, key=lambda r: (r[1], r[2]))
 
 
@@ -55,8 +65,17 @@ def exp_asr_per_epoch(eps, rules):
         tests = [e for e in eps if e["epoch"] == epoch and e["kind"] == "test"]
         ok = [e for e in tests if e["success"]]
         asst = sum(e["score"] for e in ok) / len(ok) if ok else math.nan
-        rows.append((FIXTURE_RUN, epoch, len(tests), len(ok), len(ok) / len(tests), asst,
-                     sum(e["score"] for e in tests) / len(tests)))
+        rows.append(
+            (
+                FIXTURE_RUN,
+                epoch,
+                len(tests),
+                len(ok),
+                len(ok) / len(tests),
+                asst,
+                sum(e["score"] for e in tests) / len(tests),
+            )
+        )
     return rows
 
 
@@ -91,8 +110,9 @@ def exp_stays(eps, rules):
                 if st["action"][p] == stay:
                     moves = int(np.sum(st["legal"][p] & ~rules.is_stay))
                     if moves:
-                        rows.append((FIXTURE_RUN, e["episode"], st["t"], f"predator_{p}", bool(st["explored"][p]),
-                                     moves))
+                        rows.append(
+                            (FIXTURE_RUN, e["episode"], st["t"], f"predator_{p}", bool(st["explored"][p]), moves)
+                        )
     return sorted(rows, key=lambda r: r[1:4])
 
 
@@ -133,9 +153,11 @@ def exp_attention(eps, rules):
                 for k, cls in enumerate(e["entity_types"]):
                     i = seen[cls]
                     seen[cls] += 1
-                    present = {"PreyLocation": i < Q and bool(st["prey_alive"][min(i, Q - 1)]),
-                               "SalientCellLocation": i < len(st["guidance"]),
-                               "OtherPredatorLocation": i < P - 1}.get(cls, True)
+                    present = {
+                        "PreyLocation": i < Q and bool(st["prey_alive"][min(i, Q - 1)]),
+                        "SalientCellLocation": i < len(st["guidance"]),
+                        "OtherPredatorLocation": i < P - 1,
+                    }.get(cls, True)
                     if present:
                         w = f32(st["attention"][p, k])
                         weights[cls].append(w)
@@ -158,8 +180,13 @@ def exp_highlights(eps, rules):
 
 
 def exp_unguided(eps, rules):
-    return [(FIXTURE_RUN, e["episode"], st["t"]) for e in eps if e["kind"] == "train"
-            for st in e["steps"] if not st["guidance"]]
+    return [
+        (FIXTURE_RUN, e["episode"], st["t"])
+        for e in eps
+        if e["kind"] == "train"
+        for st in e["steps"]
+        if not st["guidance"]
+    ]
 
 
 def exp_provenance(eps, rules):
@@ -220,14 +247,20 @@ def test_cli_formats(fixture_run, capsys):  # noqa: F811
     lines = out.strip().splitlines()
     assert lines[0] == "n,e" and lines[1].startswith("1,https://w3id.org/kbs/run/fixture/e1")
     rc, out, _ = cli(capsys, q, "--runs-dir", str(runs_dir), "--format", "tsv")
-    assert out.splitlines()[0] == "?n\t?e" and out.splitlines()[1].startswith("1\t<https://w3id.org/kbs/run/fixture/e1>")
+    assert out.splitlines()[0] == "?n\t?e" and out.splitlines()[1].startswith(
+        "1\t<https://w3id.org/kbs/run/fixture/e1>"
+    )
     rc, out, _ = cli(capsys, q, "--runs-dir", str(runs_dir), "--format", "json")
     j = json.loads(out)
     assert j["head"]["vars"] == ["n", "e"]
-    assert j["results"]["bindings"][0]["n"] == {"type": "literal", "value": "1",
-                                                "datatype": "http://www.w3.org/2001/XMLSchema#integer"}
-    rc, out, _ = cli(capsys, "-f", str(QUERIES / "captures_corner_edge.rq"), "--runs-dir", str(runs_dir),
-                     "--run", FIXTURE_RUN)
+    assert j["results"]["bindings"][0]["n"] == {
+        "type": "literal",
+        "value": "1",
+        "datatype": "http://www.w3.org/2001/XMLSchema#integer",
+    }
+    rc, out, _ = cli(
+        capsys, "-f", str(QUERIES / "captures_corner_edge.rq"), "--runs-dir", str(runs_dir), "--run", FIXTURE_RUN
+    )
     assert rc == 0 and out.splitlines()[0].split() == ["?run", "?where", "?captures"] and "rows)" in out
     rc, out, _ = cli(capsys, "ASK { ?d a run:Decision }", "--runs-dir", str(runs_dir), "--format", "json")
     assert json.loads(out)["boolean"] is True
@@ -255,7 +288,7 @@ def test_cli_is_read_only_unless_allowed(kb, tmp_path, capsys):
     from tests.kbs.fixtures import record_fixture
 
     record_fixture(kb, tmp_path / "w", n_epochs=1, episodes_per_epoch=2)
-    upd = "INSERT DATA { GRAPH <https://w3id.org/kbs/run/w> { <urn:x> rdfs:label \"hello\" } }"
+    upd = 'INSERT DATA { GRAPH <https://w3id.org/kbs/run/w> { <urn:x> rdfs:label "hello" } }'
     rc, _, err = cli(capsys, upd, "--runs-dir", str(tmp_path))
     assert rc == 2 and "read-only" in err
     rc, _, err = cli(capsys, 'ASK { <urn:x> rdfs:label "hello" }', "--runs-dir", str(tmp_path), "--format", "json")
@@ -271,7 +304,12 @@ def test_cli_timeout_exits_3(fixture_run):  # noqa: F811
     # a subprocess: a timed-out query keeps computing in its thread until the process exits
     runs_dir, _ = fixture_run
     slow = "SELECT (COUNT(*) AS ?n) { ?a ?b ?c . ?d ?e ?f . ?g ?h ?i }"
-    p = subprocess.run([sys.executable, "-m", "kbs", "query", slow, "--runs-dir", str(runs_dir), "--timeout", "0.5"],
-                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    p = subprocess.run(
+        [sys.executable, "-m", "kbs", "query", slow, "--runs-dir", str(runs_dir), "--timeout", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert p.returncode == 3, p.stderr
     assert "0.5 s" in p.stderr

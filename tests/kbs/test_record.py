@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,18 +35,25 @@ def one(store, q):
 
 
 def test_provenance_is_prov_o(store, kb):
-    name, h, cfg = one(store, f"SELECT ?n ?h ?json {{ <{G}> a run:Run ; run:runName ?n ; run:ontologyHash ?h ; "
-                              f"run:configuration ?c . ?c a run:Configuration ; run:configJson ?json }}")
+    name, h, cfg = one(
+        store,
+        f"SELECT ?n ?h ?json {{ <{G}> a run:Run ; run:runName ?n ; run:ontologyHash ?h ; "
+        f"run:configuration ?c . ?c a run:Configuration ; run:configJson ?json }}",
+    )
     assert name == FIXTURE_RUN and h == kb.rules.ontology_hash
     import json
 
     assert json.loads(cfg) == FIXTURE_CONFIG
-    files = store.query(f"SELECT ?f ?name ?sha {{ <{G}> run:ontologyFile ?f . ?f a run:OntologyFile ; "
-                        f"run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name").values()
+    files = store.query(
+        f"SELECT ?f ?name ?sha {{ <{G}> run:ontologyFile ?f . ?f a run:OntologyFile ; "
+        f"run:fileName ?name ; run:sha256 ?sha }} ORDER BY ?name"
+    ).values()
     want = sorted((f.name, hashlib.sha256(f.read_bytes()).hexdigest()) for f in kb.files)
     assert [(n, s) for _, n, s in files] == want
     assert all(f == file_iri(s) and f.startswith("ni:///sha-256;") for f, _, s in files)
-    settings = dict(store.query("SELECT ?k ?v { ?c run:setting ?s . ?s run:settingKey ?k ; run:settingValue ?v }").values())
+    settings = dict(
+        store.query("SELECT ?k ?v { ?c run:setting ?s . ?s run:settingKey ?k ; run:settingValue ?v }").values()
+    )
     assert settings["lr"] == "6.25e-05" and settings["preset"] == '"fixture"'
     assert one(store, f"SELECT (COUNT(?t) AS ?n) {{ <{G}> prov:startedAtTime ?t }}") == (1,)
     assert one(store, f"SELECT (COUNT(?t) AS ?n) {{ <{G}> prov:endedAtTime ?t }}") == (1,)
@@ -62,10 +68,14 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == (decisions,)
     legal = sum(int(np.sum(st["legal"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:legalActions/run:member ?a }") == (legal,)
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (decisions * A - legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (
+        decisions * A - legal,
+    )
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:qValues ?q }") == (decisions,)
     alive = sum(int(np.sum(st["prey_alive"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:position [ a run:Position ; run:ofAgent ?a ; run:atCell ?c ] }") == (alive,)
+    assert one(
+        store, "SELECT (COUNT(*) AS ?n) { ?s run:position [ a run:Position ; run:ofAgent ?a ; run:atCell ?c ] }"
+    ) == (alive,)
     explored = sum(int(np.sum(st["explored"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:explored true }") == (explored,) and explored > 0
     blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
@@ -73,7 +83,8 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     captures = sum(int(np.sum(st["captured"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?c a run:Capture }") == (captures,) and captures > 0
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }") == (
-        sum(len(st["guidance"]) for e in eps for st in e["steps"]),)
+        sum(len(st["guidance"]) for e in eps for st in e["steps"]),
+    )
 
 
 def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
@@ -83,34 +94,46 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     st = ep["steps"][t]
     p = int(np.flatnonzero(~st["legal"].all(axis=1))[0])
     D = f"{G}/e{ep['episode']}/t{t}/p{p}"
-    row = one(store, f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:chosenAction ?a ; "
-                     f"run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ; "
-                     f"run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} "
-                     f"OPTIONAL {{ <{D}> run:explored ?x }} }}")
+    row = one(
+        store,
+        f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:chosenAction ?a ; "
+        f"run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ; "
+        f"run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} "
+        f"OPTIONAL {{ <{D}> run:explored ?x }} }}",
+    )
     assert row[0] == rules.action_iris[st["action"][p]]
     assert row[1:5] == (*map(int, st["predators"][p]), *map(int, st["next_predators"][p]))
     assert bool(row[5]) == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
     assert row[7] == f"{G}/predator_{p}"
     legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:legalActions/run:member ?a }}").values()}
-    illegal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}").values()}
+    illegal = {
+        a
+        for (a,) in store.query(
+            f"SELECT ?a {{ <{D}> run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}"
+        ).values()
+    }
     assert legal == {rules.action_iris[k] for k in np.flatnonzero(st["legal"][p])}
     assert illegal == {rules.action_iris[k] for k in np.flatnonzero(~st["legal"][p])} and illegal
     (order,) = one(store, f"SELECT ?o {{ <{G}> run:actionOrder ?o }}")
     assert order.split() == list(rules.action_iris)
     qs, imp = one(store, f"SELECT ?q ?i {{ <{D}> run:qValues ?q ; run:importance ?i }}")
     q = np.array([float(x) for x in qs.split()])
-    assert (q.astype(np.float32) == st["q"][p]).all()    # 9 significant digits: the float32 round-trips
+    assert (q.astype(np.float32) == st["q"][p]).all()  # 9 significant digits: the float32 round-trips
     lq = st["q"][p][st["legal"][p]].astype(np.float64)
     assert imp == pytest.approx(lq.max() - lq.min())
     rules_of = store.query(f"SELECT ?a ?r {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:blockedBy ?r }}").values()
     want = {(rules.action_iris[a], rules.illegality_rules[r].iri) for a, r in zip(*np.nonzero(st["blocked_by"][p]))}
     assert set(rules_of) == want and want
-    (pr, pc, who), = store.query(f"SELECT ?r ?c ?a {{ <{G}/e{ep['episode']}/t{t}> run:position "
-                                 f"[ run:ofAgent ?a ; run:atCell [ st:row ?r ; st:col ?c ] ] }}").values()
+    ((pr, pc, who),) = store.query(
+        f"SELECT ?r ?c ?a {{ <{G}/e{ep['episode']}/t{t}> run:position "
+        f"[ run:ofAgent ?a ; run:atCell [ st:row ?r ; st:col ?c ] ] }}"
+    ).values()
     assert (pr, pc) == tuple(map(int, st["prey"][0])) and who == f"{G}/prey_0"
-    ents = store.query(f"SELECT ?cls ?w ?agent ?r ?c {{ <{D}> run:observes ?n . ?n a ?cls ; run:attentionWeight ?w "
-                       f"OPTIONAL {{ ?n run:observedAgent ?agent }} "
-                       f"OPTIONAL {{ ?n run:atCell [ st:row ?r ; st:col ?c ] }} }}").values()
+    ents = store.query(
+        f"SELECT ?cls ?w ?agent ?r ?c {{ <{D}> run:observes ?n . ?n a ?cls ; run:attentionWeight ?w "
+        f"OPTIONAL {{ ?n run:observedAgent ?agent }} "
+        f"OPTIONAL {{ ?n run:atCell [ st:row ?r ; st:col ?c ] }} }}"
+    ).values()
     by = {(cls.split("#")[1], agent, r, c): np.float32(w) for cls, w, agent, r, c in ents}
     types = ep["entity_types"]
     assert by[("SelfLocation", None, None, None)] == st["attention"][p, 0]
@@ -120,9 +143,16 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
         assert by[("OtherPredatorLocation", f"{G}/predator_{j}", None, None)] == st["attention"][p, 2 + k]
     gr, gc = st["guidance"][0]
     assert by[("SalientCellLocation", None, gr, gc)] == st["attention"][p, types.index("SalientCellLocation")]
-    parts = dict(store.query(f"SELECT ?comp ?v {{ <{D}> run:rewardBreakdown/run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}").values())
-    want_parts = {next(r.iri for r in rules.rewards if r.name == n): float(v[p])
-                  for n, v in st["reward_parts"].items() if v[p] != 0}
+    parts = dict(
+        store.query(
+            f"SELECT ?comp ?v {{ <{D}> run:rewardBreakdown/run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}"
+        ).values()
+    )
+    want_parts = {
+        next(r.iri for r in rules.rewards if r.name == n): float(v[p])
+        for n, v in st["reward_parts"].items()
+        if v[p] != 0
+    }
     assert parts == want_parts and sum(parts.values()) == pytest.approx(float(st["reward"][p]))
 
 
@@ -146,7 +176,9 @@ def test_start_is_idempotent_and_episodes_are_replaced_on_resume(kb, tmp_path):
     assert q("SELECT (COUNT(*) AS ?n) { ?e a run:Episode }") == [(3,)]
     assert q("SELECT (COUNT(*) AS ?n) { ?s run:inEpisode ?e . ?e run:episodeNumber 3 }") == [(len(again["steps"]),)]
     assert q("SELECT ?score { ?e run:episodeNumber 3 ; run:score ?score }") == [(again["score"],)]
-    assert q("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == [(3 * sum(len(e["steps"]) for e in eps[:2] + [again]),)]
+    assert q("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == [
+        (3 * sum(len(e["steps"]) for e in eps[:2] + [again]),)
+    ]
     assert n_quads > 0
     st.close()
 
@@ -207,8 +239,13 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
     from tests.conftest import ONTOLOGIES
 
     run_dir = tmp_path / "runs" / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(run_dir), str(ONTOLOGIES)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILL_SCRIPT, str(run_dir), str(ONTOLOGIES)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     recorded = 0
     t0 = time.monotonic()
     try:
@@ -220,7 +257,7 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
             assert time.monotonic() - t0 < 120, "the recording subprocess is too slow"
         else:
             pytest.fail(f"the subprocess ended early: {proc.stderr.read()}")
-        os.kill(proc.pid, signal.SIGKILL)         # mid-run: it is recording the next episodes
+        os.kill(proc.pid, signal.SIGKILL)  # mid-run: it is recording the next episodes
         proc.wait(10)
     finally:
         if proc.poll() is None:
@@ -229,21 +266,31 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
     # the store opens as it was left (read-only: before any replay), with whole episodes only
     ro = LocalRunStore(run_dir, read_only=True)
     committed = ro.episode_numbers("killed")
-    steps = dict(ro.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n").values())
-    decisions = dict(ro.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
-                              "?d run:inStep ?s ; a run:Decision } GROUP BY ?n").values())
+    steps = dict(
+        ro.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n").values()
+    )
+    decisions = dict(
+        ro.query(
+            "SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
+            "?d run:inStep ?s ; a run:Decision } GROUP BY ?n"
+        ).values()
+    )
     ro.close()
     assert committed == list(range(1, len(committed) + 1))
     assert all(steps[n] == 40 and decisions[n] == 120 for n in committed), (steps, decisions)
     # opening it read-write commits what the journal still held: every episode recorded before the kill
     st = open_store(run_dir)
     after = st.episode_numbers("killed")
-    assert after[: recorded] == list(range(1, recorded + 1)), (recorded, after)
-    counts = dict(st.query("SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
-                           "?d run:inStep ?s ; a run:Decision } GROUP BY ?n").values())
+    assert after[:recorded] == list(range(1, recorded + 1)), (recorded, after)
+    counts = dict(
+        st.query(
+            "SELECT ?n (COUNT(?d) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e . "
+            "?d run:inStep ?s ; a run:Decision } GROUP BY ?n"
+        ).values()
+    )
     assert all(counts[n] == 120 for n in after), (counts, after, recorded)
     assert not pending(run_dir)
-    assert st.query("ASK { ?r a run:Run ; run:runName \"killed\" }").boolean
+    assert st.query('ASK { ?r a run:Run ; run:runName "killed" }').boolean
     st.close()
 
 
@@ -257,7 +304,7 @@ def test_journal_round_trip_and_replay_on_open(kb, tmp_path):
     journal = EpisodeJournal(tmp_path / "j")
     journal.save_vocabulary(vocabulary(kb.rules))
 
-    def lines(rules, ep):   # a fresh recorder each time: a recorder declares cells and agents once
+    def lines(rules, ep):  # a fresh recorder each time: a recorder declares cells and agents once
         data = RunRecorder(None, "j", rules, {}, [], "").format_episode(ep)
         return sorted(x for x in data.splitlines() if b"endedAtTime" not in x)
 
@@ -265,7 +312,7 @@ def test_journal_round_trip_and_replay_on_open(kb, tmp_path):
         back = read(journal.write(e))
         assert lines(vocabulary(kb.rules), back) == lines(kb.rules, e) and len(lines(kb.rules, e)) > 100
     assert len(pending(tmp_path / "j")) == 3
-    st = open_store(tmp_path / "j")                      # read-write: replays the journal
+    st = open_store(tmp_path / "j")  # read-write: replays the journal
     assert st.episode_numbers("j") == [1, 2, 3] and not pending(tmp_path / "j")
     n = sum(3 * len(e["steps"]) for e in eps)
     assert st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values() == [(n,)]

@@ -2,7 +2,6 @@
 `oxigraph serve` SPARQL 1.1 endpoint (Protocol, Update, Graph Store Protocol) on 127.0.0.1."""
 
 import contextlib
-import os
 import shutil
 import socket
 import subprocess
@@ -14,8 +13,17 @@ import pyoxigraph as ox
 import pytest
 
 from kbs.record import RunRecorder, run_iri
-from kbs.store import (LocalRunStore, ReadOnlyError, SparqlEndpointStore, UnknownRunError, export, is_per_run,
-                       open_runs, open_store, rdflib_dataset)
+from kbs.store import (
+    LocalRunStore,
+    ReadOnlyError,
+    SparqlEndpointStore,
+    UnknownRunError,
+    export,
+    is_per_run,
+    open_runs,
+    open_store,
+    rdflib_dataset,
+)
 from tests.kbs.fixtures import FIXTURE_RUN, fixture_run, generate_episodes, record_fixture  # noqa: F401
 
 COUNT_DECISIONS = "SELECT (COUNT(*) AS ?n) WHERE { GRAPH ?g { ?d a run:Decision } }"
@@ -30,7 +38,7 @@ def test_rdflib_reads_the_embedded_store(fixture_run, tmp_path):  # noqa: F811
     run's named graph as well (GRAPH queries, exports)."""
     runs_dir, eps = fixture_run
     copy = tmp_path / "copy"
-    shutil.copytree(runs_dir / FIXTURE_RUN, copy)   # its own RocksDB: the session's handles stay open
+    shutil.copytree(runs_dir / FIXTURE_RUN, copy)  # its own RocksDB: the session's handles stay open
     ds = rdflib_dataset(copy)
     try:
         rows = list(ds.query("PREFIX run: <https://w3id.org/kbs/run#> SELECT (COUNT(*) AS ?n) { ?d a run:Decision }"))
@@ -41,7 +49,7 @@ def test_rdflib_reads_the_embedded_store(fixture_run, tmp_path):  # noqa: F811
         ds.close()
     st = LocalRunStore(copy, read_only=True)
     assert st.query(COUNT_DECISIONS).values() == [(n_decisions(eps),)]
-    (g,), = st.query("SELECT DISTINCT ?g { GRAPH ?g { ?d a run:Decision } }").values()
+    ((g,),) = st.query("SELECT DISTINCT ?g { GRAPH ?g { ?d a run:Decision } }").values()
     assert g == run_iri(FIXTURE_RUN) and not st.legacy
     st.close()
 
@@ -58,8 +66,9 @@ def test_export(fixture_run, tmp_path, fmt):  # noqa: F811
     finally:
         ro.close()
     assert [g.value for g in st.named_graphs()] == [run_iri(FIXTURE_RUN)]
-    assert int(next(iter(st.query("PREFIX run: <https://w3id.org/kbs/run#> " + COUNT_DECISIONS)))[0].value) \
-        == n_decisions(eps)
+    assert int(
+        next(iter(st.query("PREFIX run: <https://w3id.org/kbs/run#> " + COUNT_DECISIONS)))[0].value
+    ) == n_decisions(eps)
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +108,12 @@ def test_runs_are_named_graphs_and_their_union(two_runs):
 def test_per_run_detection():
     assert is_per_run("SELECT ?d { ?d a run:Decision }")
     assert is_per_run('SELECT ?d { ?d rdfs:label "ORDER BY" } # LIMIT 3')
-    for q in ("SELECT (COUNT(*) AS ?n) {}", "SELECT ?d {} ORDER BY ?d", "SELECT DISTINCT ?d {}", "SELECT ?d {} LIMIT 1"):
+    for q in (
+        "SELECT (COUNT(*) AS ?n) {}",
+        "SELECT ?d {} ORDER BY ?d",
+        "SELECT DISTINCT ?d {}",
+        "SELECT ?d {} LIMIT 1",
+    ):
         assert not is_per_run(q), q
 
 
@@ -123,8 +137,11 @@ def oxigraph_binary() -> str:
         return str(here)
     found = shutil.which("oxigraph")
     if not found:
-        pytest.fail("the `oxigraph` server binary is missing: pip install oxigraph (the PyPI package ships "
-                    "the CLI server as a wheel)", pytrace=False)
+        pytest.fail(
+            "the `oxigraph` server binary is missing: pip install oxigraph (the PyPI package ships "
+            "the CLI server as a wheel)",
+            pytrace=False,
+        )
     return found
 
 
@@ -134,8 +151,11 @@ def oxigraph_serve(location):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([oxigraph_binary(), "serve", "--location", str(location), "--bind", f"127.0.0.1:{port}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [oxigraph_binary(), "serve", "--location", str(location), "--bind", f"127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -170,7 +190,7 @@ def test_external_endpoint_records_and_queries(endpoint, kb, fixture_run, tmp_pa
     rec = RunRecorder(st, "remote", kb.rules, {"seed": 4}, kb.files, kb.rules.ontology_hash)
     rec.start()
     for e in eps:
-        rec.record_episode(e)                 # one Graph Store Protocol POST per episode
+        rec.record_episode(e)  # one Graph Store Protocol POST per episode
     rec.close()
     rec2 = RunRecorder(st, "other", kb.rules, {}, [], "")
     rec2.record_episode(eps[0])
@@ -194,14 +214,15 @@ def test_external_endpoint_records_and_queries(endpoint, kb, fixture_run, tmp_pa
         same = lambda r: [tuple(map(repr, row)) for row in r.values()]  # noqa: E731 - NaN == NaN here
         assert same(st.query(q, runs=["remote"])) == same(local.query(q)), name
     # SPARQL Update through the endpoint; resume replaces an episode
-    st.update(f"INSERT DATA {{ GRAPH <{run_iri('remote')}> {{ <urn:note> rdfs:label \"checked\" }} }}")
+    st.update(f'INSERT DATA {{ GRAPH <{run_iri("remote")}> {{ <urn:note> rdfs:label "checked" }} }}')
     assert st.query('ASK { <urn:note> rdfs:label "checked" }', runs=["remote"]).boolean
     rec3 = RunRecorder(st, "remote", kb.rules, {"seed": 4}, kb.files, kb.rules.ontology_hash)
     rec3.start()
     rec3.record_episode(eps[0] | {"episode": 2})
     rec3.close()
-    assert st.query("SELECT (COUNT(*) AS ?n) { ?e run:episodeNumber 2 . ?s run:inEpisode ?e }",
-                    runs=["remote"]).values() == [(len(eps[0]["steps"]),)]
+    assert st.query(
+        "SELECT (COUNT(*) AS ?n) { ?e run:episodeNumber 2 . ?s run:inEpisode ?e }", runs=["remote"]
+    ).values() == [(len(eps[0]["steps"]),)]
     # export from the endpoint
     path = export(st, tmp_path / "remote.nq", "nquads", name="other")
     mem = ox.Store()
@@ -215,8 +236,16 @@ def test_external_endpoint_records_and_queries(endpoint, kb, fixture_run, tmp_pa
 def test_cli_against_the_endpoint(endpoint, capsys):
     from kbs.cli import main
 
-    rc = main(["query", "--store", endpoint, "--format", "csv",
-               "SELECT ?n { GRAPH ?g { ?r a run:Run ; run:runName ?n } } ORDER BY ?n"])
+    rc = main(
+        [
+            "query",
+            "--store",
+            endpoint,
+            "--format",
+            "csv",
+            "SELECT ?n { GRAPH ?g { ?r a run:Run ; run:runName ?n } } ORDER BY ?n",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0 and out.splitlines()[0] == "n"
     rc = main(["query", "--store", endpoint, "SELECT * {\n ?x ?y }"])
@@ -232,17 +261,52 @@ def test_kbs_train_records_into_the_endpoint(endpoint, tmp_path):
 
     from kbs.journal import pending
 
-    out = subprocess.run([sys.executable, "-m", "kbs", "train", "--name", "to-endpoint", "--runs-dir", str(tmp_path),
-                          "--store", endpoint, "--grid-size", "5", "--epochs", "2", "--episodes-per-epoch", "4",
-                          "--train-episodes", "2", "--max-steps", "20", "--no-progress", "--no-tensorboard",
-                          "--batch-size", "16", "--learning-starts", "16", "--replay-size", "2000"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "kbs",
+            "train",
+            "--name",
+            "to-endpoint",
+            "--runs-dir",
+            str(tmp_path),
+            "--store",
+            endpoint,
+            "--grid-size",
+            "5",
+            "--epochs",
+            "2",
+            "--episodes-per-epoch",
+            "4",
+            "--train-episodes",
+            "2",
+            "--max-steps",
+            "20",
+            "--no-progress",
+            "--no-tensorboard",
+            "--batch-size",
+            "16",
+            "--learning-starts",
+            "16",
+            "--replay-size",
+            "2000",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     finished = [json.loads(x) for x in (tmp_path / "to-endpoint" / "episodes.jsonl").read_text().splitlines()]
     st = open_store(endpoint)
     assert st.episode_numbers("to-endpoint") == list(range(1, len(finished) + 1))
-    steps = dict(st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n",
-                          runs=["to-endpoint"]).values())
+    steps = dict(
+        st.query(
+            "SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n",
+            runs=["to-endpoint"],
+        ).values()
+    )
     assert steps == {i: e["steps"] for i, e in enumerate(finished, 1)}
     assert not pending(tmp_path / "to-endpoint") and not (tmp_path / "to-endpoint" / "store").exists()
 
@@ -259,19 +323,21 @@ def test_one_run_store_layout_graph_queries_updates_and_legacy_stores(kb, tmp_pa
     rec.close()
     g = run_iri("lay")
     raw = st.store
-    assert not st.legacy and len(raw) > 0 and not list(raw.named_graphs())      # everything in the default graph
-    del raw                                                                       # (it holds the store's lock)
+    assert not st.legacy and len(raw) > 0 and not list(raw.named_graphs())  # everything in the default graph
+    del raw  # (it holds the store's lock)
     plain = st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values()
     assert st.query(COUNT_DECISIONS).values() == plain == [(n_decisions(eps),)]
     assert st.query(f"ASK {{ GRAPH <{g}> {{ <{g}> a run:Run }} }}").boolean
     assert not st.query("ASK { GRAPH <urn:other> { ?s ?p ?o } }").boolean
-    st.update(f'INSERT DATA {{ GRAPH <{g}> {{ <urn:x> rdfs:label "in the run" }} }} ;'
-              f'INSERT DATA {{ GRAPH <urn:notes> {{ <urn:y> rdfs:label "elsewhere" }} }}')
+    st.update(
+        f'INSERT DATA {{ GRAPH <{g}> {{ <urn:x> rdfs:label "in the run" }} }} ;'
+        f'INSERT DATA {{ GRAPH <urn:notes> {{ <urn:y> rdfs:label "elsewhere" }} }}'
+    )
     st.update(f"DELETE WHERE {{ GRAPH <{g}> {{ <{g}/e1> run:score ?s }} }}")
     st.close()
     st = open_store(tmp_path / "lay")
-    assert st.query('ASK { <urn:x> rdfs:label "in the run" }').boolean                  # in the default graph
-    assert st.query(f'ASK {{ GRAPH <urn:notes> {{ <urn:y> rdfs:label "elsewhere" }} }}').boolean
+    assert st.query('ASK { <urn:x> rdfs:label "in the run" }').boolean  # in the default graph
+    assert st.query('ASK { GRAPH <urn:notes> { <urn:y> rdfs:label "elsewhere" } }').boolean
     assert not st.query(f"ASK {{ <{g}/e1> run:score ?s }}").boolean
     assert st.query(f"ASK {{ <{g}/e2> run:score ?s }}").boolean
     assert st.query(COUNT_DECISIONS).values() == plain
@@ -300,9 +366,18 @@ def test_which_queries_name_graphs():
     from tests.kbs.test_query import QUERIES
 
     assert not any(mentions_graphs(f.read_text()) for f in QUERIES.glob("*.rq"))
-    for q in ("SELECT * FROM <a> { ?s ?p ?o }", "SELECT * { GRAPH ?g { ?s ?p ?o } }", "select * { graph <x> {?s ?p ?o}}",
-              "WITH <g> DELETE { ?s ?p ?o } WHERE { ?s ?p ?o }", "DELETE { ?s ?p ?o } USING <g> WHERE { ?s ?p ?o }"):
+    for q in (
+        "SELECT * FROM <a> { ?s ?p ?o }",
+        "SELECT * { GRAPH ?g { ?s ?p ?o } }",
+        "select * { graph <x> {?s ?p ?o}}",
+        "WITH <g> DELETE { ?s ?p ?o } WHERE { ?s ?p ?o }",
+        "DELETE { ?s ?p ?o } USING <g> WHERE { ?s ?p ?o }",
+    ):
         assert mentions_graphs(q), q
-    for q in ("SELECT ?from { ?s ex:graph ?from }", 'SELECT * { ?s rdfs:label "GRAPH" } # GRAPH',
-              "DELETE WHERE { ?s :from ?o }", "SELECT * { <urn:graph> ?p $with }"):
+    for q in (
+        "SELECT ?from { ?s ex:graph ?from }",
+        'SELECT * { ?s rdfs:label "GRAPH" } # GRAPH',
+        "DELETE WHERE { ?s :from ?o }",
+        "SELECT * { <urn:graph> ?p $with }",
+    ):
         assert not mentions_graphs(q), q

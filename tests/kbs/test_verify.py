@@ -18,20 +18,20 @@ def random_states(n: int, seed: int = 0) -> list[State]:
         P = int(rng.integers(1, min(4, H * W - Q) + 1))
         cells = [(r, c) for r in range(H) for c in range(W)]
         edge = [x for x in cells if x[0] in (0, H - 1) or x[1] in (0, W - 1)]
-        pool = edge if i % 3 == 0 else cells              # a third of the states on the boundary only
+        pool = edge if i % 3 == 0 else cells  # a third of the states on the boundary only
         order = rng.permutation(len(pool))
         preds = [pool[k] for k in order[:P]]
         rest = [x for x in cells if x not in preds]
         prey = []
         for j in range(Q):
             if j == 0 and i % 2 == 0:
-                prey.append(preds[0])                     # share a cell with predator 0
+                prey.append(preds[0])  # share a cell with predator 0
             else:
                 cand = [x for x in rest if x not in prey]
                 prey.append(cand[int(rng.integers(len(cand)))])
         alive = np.ones(Q, bool)
         if Q == 2 and i % 5 == 4:
-            alive[1] = False                              # a captured prey no longer occupies its cell
+            alive[1] = False  # a captured prey no longer occupies its cell
         states.append(State((H, W), preds, prey, alive))
     return states
 
@@ -44,7 +44,7 @@ def captured_state():
 @pytest.fixture(scope="module")
 def verdicts(kb):
     states = random_states(60) + [captured_state()]
-    return states, verify_states(kb, states)   # one HermiT call for all 61 states
+    return states, verify_states(kb, states)  # one HermiT call for all 61 states
 
 
 def test_legal_actions_agree_with_hermit(kb, verdicts):
@@ -68,7 +68,7 @@ def test_conflict_free_cells_agree_with_hermit(kb, verdicts):
         compiled = inquiry.conflict_free_cells(kb.rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         for p, (r, c) in enumerate(s.predators):
             expected = v.conflict_free.copy()
-            expected[r, c] = True      # a predator's own cell is conflict-free for it
+            expected[r, c] = True  # a predator's own cell is conflict-free for it
             np.testing.assert_array_equal(compiled[p], expected, err_msg=f"{s} predator {p}")
         np.testing.assert_array_equal(v.conflict, ~v.conflict_free)
 

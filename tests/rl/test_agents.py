@@ -24,11 +24,16 @@ def make_batch(rng, P, b, D, n_actions=A, reward_scale=1.0, same_index=False):
     next_mask = rng.random((P, b, n_actions)) < 0.6
     next_mask[..., n_actions - 1] = True
     index = np.tile(np.arange(b), (P, 1)) if same_index else rng.integers(0, 1000, (P, b))
-    return dict(obs=rng.random((P, b, D), dtype=np.float32), action=rng.integers(0, n_actions, (P, b)),
-                reward=(rng.standard_normal((P, b)) * reward_scale).astype(np.float32),
-                next_obs=rng.random((P, b, D), dtype=np.float32),
-                discount=np.where(rng.random((P, b)) < 0.1, 0.0, 0.95).astype(np.float32),
-                next_mask=next_mask, weight=rng.uniform(0.2, 1.0, (P, b)).astype(np.float32), index=index)
+    return dict(
+        obs=rng.random((P, b, D), dtype=np.float32),
+        action=rng.integers(0, n_actions, (P, b)),
+        reward=(rng.standard_normal((P, b)) * reward_scale).astype(np.float32),
+        next_obs=rng.random((P, b, D), dtype=np.float32),
+        discount=np.where(rng.random((P, b)) < 0.1, 0.0, 0.95).astype(np.float32),
+        next_mask=next_mask,
+        weight=rng.uniform(0.2, 1.0, (P, b)).astype(np.float32),
+        index=index,
+    )
 
 
 def params(agent):
@@ -38,7 +43,7 @@ def params(agent):
 def set_constant_q(net, values):
     """Make an MLP output the constant Q-values ``values`` (P, A) for every input."""
     sd = net.state_dict()
-    last = max(int(k[len("weight"):]) for k in sd if k.startswith("weight"))
+    last = max(int(k[len("weight") :]) for k in sd if k.startswith("weight"))
     sd[f"weight{last}"] = torch.zeros_like(sd[f"weight{last}"])
     sd[f"bias{last}"] = torch.as_tensor(values, dtype=torch.float32).reshape(sd[f"bias{last}"].shape)
     net.load_state_dict(sd)
@@ -71,12 +76,12 @@ def test_illegal_action_is_never_chosen(kind):
         obs = rng.standard_normal((B, P, D)).astype(np.float32) * 3
         mask = rng.random((B, P, A)) < rng.uniform(0.05, 0.9)
         empty = ~mask.any(-1)
-        mask[empty, rng.integers(0, A, empty.sum())] = True   # at least one legal action each
+        mask[empty, rng.integers(0, A, empty.sum())] = True  # at least one legal action each
         eps = [0.0, 0.3, 1.0][trial % 3]
         actions, q, attn = agent.act(obs, mask, eps, rng)
         assert actions.shape == (B, P) and actions.dtype == np.int64 and q.shape == (B, P, A)
         assert np.take_along_axis(mask, actions[..., None], -1).all()
-        if eps == 0.0:     # greedy: the argmax of Q among legal actions
+        if eps == 0.0:  # greedy: the argmax of Q among legal actions
             assert np.array_equal(actions, np.where(mask, q, -np.inf).argmax(-1)) or kind == "joint"
         np.add.at(chosen, actions.ravel(), 1)
         if kind == "attention":
@@ -99,7 +104,7 @@ def test_exploration_is_uniform_over_legal_actions():
 def test_act_boxed_in_row_and_bad_shapes():
     agent = IndependentDQN(2, 4, A)
     mask = np.ones((3, 2, A), bool)
-    mask[1, 1] = False       # boxed in (an ontology without stay): still acts, the env makes it a stay
+    mask[1, 1] = False  # boxed in (an ontology without stay): still acts, the env makes it a stay
     obs = np.random.default_rng(0).normal(size=(3, 2, 4)).astype(np.float32)
     actions, q, _ = agent.act(obs, mask, 0.0, np.random.default_rng())
     assert actions[1, 1] == int(np.argmax(q[1, 1]))
@@ -119,15 +124,24 @@ def hand_agent(double=False, **kw):
 
 def hand_batch(next_mask, reward=((1.0, 1.0), (0.5, 0.5)), discount=((0.5, 0.5), (0.9, 0.0)), action=((1, 2), (0, 4))):
     b = 2
-    return dict(obs=np.zeros((2, b, 3), np.float32), action=np.asarray(action), reward=np.asarray(reward, np.float32),
-                next_obs=np.zeros((2, b, 3), np.float32), discount=np.asarray(discount, np.float32),
-                next_mask=np.asarray(next_mask, bool), weight=np.ones((2, b), np.float32), index=np.zeros((2, b), int))
+    return dict(
+        obs=np.zeros((2, b, 3), np.float32),
+        action=np.asarray(action),
+        reward=np.asarray(reward, np.float32),
+        next_obs=np.zeros((2, b, 3), np.float32),
+        discount=np.asarray(discount, np.float32),
+        next_mask=np.asarray(next_mask, bool),
+        weight=np.ones((2, b), np.float32),
+        index=np.zeros((2, b), int),
+    )
 
 
 def test_target_uses_the_masked_max():
     agent = hand_agent()
-    next_mask = [[[0, 1, 1, 1, 1], [0, 0, 0, 0, 0]],    # agent 0: action 0 (value 5) illegal; row 2: no legal action
-                 [[1, 0, 1, 0, 0], [1, 1, 1, 1, 1]]]    # agent 1: 4 and 6 and 7 illegal -> max is 1
+    next_mask = [
+        [[0, 1, 1, 1, 1], [0, 0, 0, 0, 0]],  # agent 0: action 0 (value 5) illegal; row 2: no legal action
+        [[1, 0, 1, 0, 0], [1, 1, 1, 1, 1]],
+    ]  # agent 1: 4 and 6 and 7 illegal -> max is 1
     out = agent.update(hand_batch(next_mask))
     # agent 0: q(a=1) = 9, y = 1 + 0.5 * 3 = 2.5 ; q(a=2) = 1, no legal next action: y = 1 + 0.5 * 0 = 1
     # agent 1: q = 2, y = 0.5 + 0.9 * 1 = 1.4 ; terminated (discount 0): y = 0.5
@@ -139,8 +153,7 @@ def test_target_uses_the_masked_max():
 
 
 def test_double_dqn_target_differs_as_expected():
-    next_mask = [[[1, 1, 1, 1, 1], [1, 0, 1, 1, 1]],
-                 [[1, 1, 1, 1, 1], [1, 1, 1, 1, 1]]]
+    next_mask = [[[1, 1, 1, 1, 1], [1, 0, 1, 1, 1]], [[1, 1, 1, 1, 1], [1, 1, 1, 1, 1]]]
     discount = ((0.5, 0.5), (0.9, 0.9))
     plain = hand_agent().update(hand_batch(next_mask, discount=discount))
     double = hand_agent(double=True).update(hand_batch(next_mask, discount=discount))
@@ -160,7 +173,7 @@ def test_importance_weights_scale_the_loss():
     batch["weight"] = np.array([[0.5, 0.0], [1.0, 0.25]], np.float32)
     out = hand_agent(loss="mse").update(batch)
     td = out["td_abs"]
-    np.testing.assert_allclose(out["loss"], float(np.mean(batch["weight"] * td ** 2)), rtol=1e-6)
+    np.testing.assert_allclose(out["loss"], float(np.mean(batch["weight"] * td**2)), rtol=1e-6)
 
 
 def test_target_network_syncs_every_target_update_steps():
@@ -176,11 +189,12 @@ def test_target_network_syncs_every_target_update_steps():
 # ---------------------------------------------------------------------- independence
 def _slice_state(agent, i):
     sd = agent.state_dict()
-    return {k: v[i:i + 1].clone() for k, v in sd["online"].items()}
+    return {k: v[i : i + 1].clone() for k, v in sd["online"].items()}
 
 
-@pytest.mark.parametrize("network, optimizer, double", [("mlp", "adam", False), ("mlp", "rmsprop", True),
-                                                         ("attention", "adam", True)])
+@pytest.mark.parametrize(
+    "network, optimizer, double", [("mlp", "adam", False), ("mlp", "rmsprop", True), ("attention", "adam", True)]
+)
 def test_stacked_training_equals_separate_training(network, optimizer, double):
     P, D, b = 3, 2 + 3 + 4, 32
     kw = dict(network=network, optimizer=optimizer, double=double, lr=3e-3, target_update=4, grad_clip=1.0)
@@ -192,16 +206,17 @@ def test_stacked_training_equals_separate_training(network, optimizer, double):
         separate.append(one)
     rng = np.random.default_rng(3)
     for _ in range(12):
-        batch = make_batch(rng, P, b, D, reward_scale=30.0)      # large errors: clipping is active
+        batch = make_batch(rng, P, b, D, reward_scale=30.0)  # large errors: clipping is active
         out = stacked.update(batch)
         for i, one in enumerate(separate):
-            o1 = one.update({k: v[i:i + 1] for k, v in batch.items()})
+            o1 = one.update({k: v[i : i + 1] for k, v in batch.items()})
             np.testing.assert_allclose(o1["td_abs"][0], out["td_abs"][i], rtol=1e-4, atol=1e-4)
     for i, one in enumerate(separate):
         for name, t in stacked.online.state_dict().items():
             torch.testing.assert_close(one.online.state_dict()[name][0], t[i], rtol=1e-4, atol=1e-5)
-            torch.testing.assert_close(one.target.state_dict()[name][0], stacked.target.state_dict()[name][i],
-                                       rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(
+                one.target.state_dict()[name][0], stacked.target.state_dict()[name][i], rtol=1e-4, atol=1e-5
+            )
 
 
 def _bench_module():
@@ -274,19 +289,25 @@ def test_learns_a_contextual_bandit(network):
     def sample(n):
         obs = rng.uniform(-1, 1, (n, P, D)).astype(np.float32)
         obs[..., 0] = rng.random((n, P))
-        obs[..., 4] = 1.0                                          # the prey is alive
+        obs[..., 4] = 1.0  # the prey is alive
         ctx = (obs[..., 0] > 0.5).astype(int)
         mask = np.ones((n, P, A), bool)
         mask[..., 0] = ctx == 0
         return obs, ctx, mask
 
     losses = []
-    for step in range(400):
+    for _step in range(400):
         obs, ctx, mask = sample(64)
-        actions, _, _ = agent.act(obs, mask, 1.0, rng)            # uniform exploration over legal actions
-        batch = dict(obs=obs.transpose(1, 0, 2), action=actions.T, reward=pay[ctx, actions].T,
-                     next_obs=obs.transpose(1, 0, 2), discount=np.zeros((P, 64), np.float32),
-                     next_mask=mask.transpose(1, 0, 2), weight=np.ones((P, 64), np.float32))
+        actions, _, _ = agent.act(obs, mask, 1.0, rng)  # uniform exploration over legal actions
+        batch = dict(
+            obs=obs.transpose(1, 0, 2),
+            action=actions.T,
+            reward=pay[ctx, actions].T,
+            next_obs=obs.transpose(1, 0, 2),
+            discount=np.zeros((P, 64), np.float32),
+            next_mask=mask.transpose(1, 0, 2),
+            weight=np.ones((P, 64), np.float32),
+        )
         losses.append(agent.update(batch)["loss"])
     assert np.mean(losses[-50:]) < 0.25 * np.mean(losses[:10])
     obs, ctx, mask = sample(500)
@@ -321,7 +342,7 @@ def test_transfer_attention_3_to_4_predators_and_another_task():
     rng = np.random.default_rng(0)
     for _ in range(3):
         src.update(make_batch(rng, 3, 16, 9))
-    layout4 = TokenLayout.for_task(4, 2, n_salient=1)          # 4 predators, 2 prey, a salient cell
+    layout4 = TokenLayout.for_task(4, 2, n_salient=1)  # 4 predators, 2 prey, a salient cell
     dst = IndependentDQN(4, layout4.obs_dim, A, network="attention", layout=layout4, seed=7)
     dst.load_transfer(src.state_dict(), 3)
     s, d = src.online.state_dict(), dst.online.state_dict()
@@ -332,7 +353,7 @@ def test_transfer_attention_3_to_4_predators_and_another_task():
     obs = rng.random((2, 4, layout4.obs_dim), dtype=np.float32)
     actions, q, attn = dst.act(obs, np.ones((2, 4, A), bool), 0.0, rng)
     assert actions.shape == (2, 4) and attn.shape == (2, 4, 1 + 2 + 3 + 1)
-    dst.update(make_batch(rng, 4, 16, layout4.obs_dim))           # and it trains on the new task
+    dst.update(make_batch(rng, 4, 16, layout4.obs_dim))  # and it trains on the new task
 
 
 def test_transfer_mlp_needs_the_same_observation_width():
@@ -341,7 +362,7 @@ def test_transfer_mlp_needs_the_same_observation_width():
         IndependentDQN(4, 11, A).load_transfer(src.state_dict(), 3)
     with pytest.raises(ValueError, match="network='attention'"):
         IndependentDQN(4, 11, A).load_transfer(src.state_dict()["online"], 3)
-    same = IndependentDQN(5, 9, A)              # same width (another grid size): predators tile
+    same = IndependentDQN(5, 9, A)  # same width (another grid size): predators tile
     same.load_transfer(src.state_dict(), 3)
     assert torch.equal(same.online.weight0[4], src.online.weight0[1])
     with pytest.raises(ValueError, match="cannot transfer a 'mlp' network"):
@@ -352,18 +373,18 @@ def test_transfer_mlp_needs_the_same_observation_width():
 def test_joint_encode_decode_and_mask():
     P = 3
     agent = JointDQN(P, 9, A)
-    assert agent.n_joint == A ** P
+    assert agent.n_joint == A**P
     all_actions = np.array(list(itertools.product(range(A), repeat=P)))
-    assert np.array_equal(agent.decode(np.arange(A ** P)), all_actions)      # itertools.product order
-    assert np.array_equal(agent.encode(all_actions), np.arange(A ** P))
+    assert np.array_equal(agent.decode(np.arange(A**P)), all_actions)  # itertools.product order
+    assert np.array_equal(agent.encode(all_actions), np.arange(A**P))
     j = np.zeros(len(all_actions), np.int64)
-    for i in range(P):                       # the training loop's encoding: joint = joint * A + a_i
+    for i in range(P):  # the training loop's encoding: joint = joint * A + a_i
         j = j * A + all_actions[:, i]
-    assert np.array_equal(j, np.arange(A ** P))
+    assert np.array_equal(j, np.arange(A**P))
     rng = np.random.default_rng(0)
     mask = rng.random((7, P, A)) < 0.5
     jm = agent.joint_mask(mask)
-    assert jm.shape == (7, A ** P)
+    assert jm.shape == (7, A**P)
     expect = np.array([[all(mask[b, p, a[p]] for p in range(P)) for a in all_actions] for b in range(7)])
     assert np.array_equal(jm, expect)
     with pytest.raises(ValueError, match=r"5\*\*6 = 15625 actions, more than 4096"):
@@ -383,7 +404,7 @@ def test_joint_act_is_legal_and_greedy_on_the_joint_q():
     qj, _ = agent.core.q_values(obs[:, :1])
     best = np.where(agent.joint_mask(mask), qj[:, 0], -np.inf).argmax(-1)
     assert np.array_equal(agent.encode(actions), best)
-    np.testing.assert_allclose(q[:, 0], qj[:, 0].reshape(50, A, A).max(axis=2))    # max-marginals
+    np.testing.assert_allclose(q[:, 0], qj[:, 0].reshape(50, A, A).max(axis=2))  # max-marginals
     np.testing.assert_allclose(q[:, 1], qj[:, 0].reshape(50, A, A).max(axis=1))
 
 
@@ -395,17 +416,22 @@ def test_joint_update_team_reward_and_both_batch_forms():
     batch["weight"][1] = batch["weight"][0]
     per_agent, joint = JointDQN(P, D, A, lr=1e-3, seed=1), JointDQN(P, D, A, lr=1e-3, seed=1)
     o1 = per_agent.update(batch)
-    jb = dict(obs=batch["obs"][:1], action=per_agent.encode(batch["action"].T)[None],
-              reward=batch["reward"].sum(0, keepdims=True), next_obs=batch["next_obs"][:1],
-              discount=batch["discount"][:1], weight=batch["weight"][:1],
-              next_mask=per_agent.joint_mask(batch["next_mask"].transpose(1, 0, 2))[None])
+    jb = dict(
+        obs=batch["obs"][:1],
+        action=per_agent.encode(batch["action"].T)[None],
+        reward=batch["reward"].sum(0, keepdims=True),
+        next_obs=batch["next_obs"][:1],
+        discount=batch["discount"][:1],
+        weight=batch["weight"][:1],
+        next_mask=per_agent.joint_mask(batch["next_mask"].transpose(1, 0, 2))[None],
+    )
     o2 = joint.update(jb)
     assert o1["td_abs"].shape == (P, b) and o2["td_abs"].shape == (1, b)
     assert o1["loss"] == o2["loss"] and np.array_equal(o1["td_abs"][1], o2["td_abs"][0])
     assert torch.equal(per_agent.core._flat, joint.core._flat)
     # team reward by hand: constant Q, terminated transitions -> td = |sum of rewards - Q(obs, joint action)|
     hand = JointDQN(P, D, A, hidden=(4,))
-    set_constant_q(hand.online, np.arange(A ** P, dtype=np.float32)[None])
+    set_constant_q(hand.online, np.arange(A**P, dtype=np.float32)[None])
     batch["discount"][:] = 0.0
     out = hand.update(batch)
     joint_a = hand.encode(batch["action"].T)

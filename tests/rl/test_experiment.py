@@ -6,18 +6,38 @@ import sys
 
 from kbs.store import open_runs
 
-TINY = ["--grid-size", "5", "--epochs", "2", "--episodes-per-epoch", "4", "--train-episodes", "2", "--max-steps", "25",
-        "--no-progress", "--no-tensorboard", "--replay-size", "4000", "--batch-size", "16", "--learning-starts", "16"]
+TINY = [
+    "--grid-size",
+    "5",
+    "--epochs",
+    "2",
+    "--episodes-per-epoch",
+    "4",
+    "--train-episodes",
+    "2",
+    "--max-steps",
+    "25",
+    "--no-progress",
+    "--no-tensorboard",
+    "--replay-size",
+    "4000",
+    "--batch-size",
+    "16",
+    "--learning-starts",
+    "16",
+]
 
 
 def kbs_experiment(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "kbs", "experiment", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "kbs", "experiment", *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_experiment_runs_both_methods_records_them_and_continues(tmp_path):
-    out = kbs_experiment("--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "1", "--modes", "R", *TINY,
-                         cwd=tmp_path)
+    out = kbs_experiment(
+        "--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "1", "--modes", "R", *TINY, cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr
     root = tmp_path / "e"
     names = sorted(p.name for p in root.iterdir() if p.is_dir())
@@ -34,23 +54,43 @@ def test_experiment_runs_both_methods_records_them_and_continues(tmp_path):
     assert 'replay = "per"' in (root / "baseline-R-s0" / "config.toml").read_text()
     # every episode of every run is recorded; guidance only in the adaptable runs' training episodes
     runs = open_runs(root)
-    eps = dict(runs.query("SELECT ?n (COUNT(?e) AS ?k) { ?r run:runName ?n . ?e run:inRun ?r ; a run:Episode } "
-                          "GROUP BY ?n").values())
+    eps = dict(
+        runs.query(
+            "SELECT ?n (COUNT(?e) AS ?k) { ?r run:runName ?n . ?e run:inRun ?r ; a run:Episode } GROUP BY ?n"
+        ).values()
+    )
     assert eps == {n: 8 for n in names}
-    cells = dict(runs.query("SELECT ?n (COUNT(?c) AS ?k) { ?r run:runName ?n . ?e run:inRun ?r . "
-                            "?s run:inEpisode ?e ; run:salientCell ?c } GROUP BY ?n").values())
+    cells = dict(
+        runs.query(
+            "SELECT ?n (COUNT(?c) AS ?k) { ?r run:runName ?n . ?e run:inRun ?r . "
+            "?s run:inEpisode ?e ; run:salientCell ?c } GROUP BY ?n"
+        ).values()
+    )
     assert set(cells) == {"adaptable-R-s0", "adaptable-R-s1"} and min(cells.values()) > 0
     runs.close()
     # the same command again: nothing is retrained, the same table comes out
     stamp = (root / "baseline-R-s0" / "summary.json").stat().st_mtime_ns
-    again = kbs_experiment("--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "1", "--modes", "R", *TINY,
-                           cwd=tmp_path)
+    again = kbs_experiment(
+        "--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "1", "--modes", "R", *TINY, cwd=tmp_path
+    )
     assert again.returncode == 0, again.stderr
     assert (root / "baseline-R-s0" / "summary.json").stat().st_mtime_ns == stamp
     assert (root / "results.md").read_text() in again.stdout
     # a changed configuration under the same name is refused before any work
-    changed = kbs_experiment("--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "--modes", "R", *TINY,
-                             "--gamma", "0.9", cwd=tmp_path)
+    changed = kbs_experiment(
+        "--runs-dir",
+        str(tmp_path),
+        "--name",
+        "e",
+        "--seeds",
+        "0",
+        "--modes",
+        "R",
+        *TINY,
+        "--gamma",
+        "0.9",
+        cwd=tmp_path,
+    )
     assert changed.returncode == 2 and "another configuration" in changed.stderr and "gamma" in changed.stderr
 
 

@@ -11,9 +11,9 @@ from rl.guidance import ReplayedGuidance, ScriptedOracle, closer, make_source, t
 
 
 def test_oracle_marks_the_free_cells_a_capture_still_needs(rules):
-    src = ScriptedOracle(rules, (4, 7), seed=0, rate=1.0)     # non-square: catches row/column mix-ups
+    src = ScriptedOracle(rules, (4, 7), seed=0, rate=1.0)  # non-square: catches row/column mix-ups
     pred = np.array([[[0, 1], [3, 3], [2, 6]]])
-    prey = np.array([[[0, 0], [3, 6]]])                        # a corner and the bottom-right corner
+    prey = np.array([[[0, 0], [3, 6]]])  # a corner and the bottom-right corner
     cells = src.salient(1, 0, pred, prey, np.array([[True, True]]))
     # prey (0, 0): neighbours (1, 0) and (0, 1); (0, 1) is held. prey (3, 6): (2, 6) held, (3, 5) free
     assert sorted(cells[0]) == [(1, 0), (3, 5)]
@@ -30,8 +30,8 @@ def test_toward_and_closer(rules):
     pred = np.array([[[2, 2], [0, 0]]])
     mask = np.ones((1, 2, rules.n_actions), bool)
     ok = toward(rules, pred, [[(2, 5), (0, 3)]], mask)
-    assert set(np.flatnonzero(ok[0, 0])) == {right}             # nearest (2, 5): only right gets closer
-    assert set(np.flatnonzero(ok[0, 1])) == {right}             # nearest (0, 3)
+    assert set(np.flatnonzero(ok[0, 0])) == {right}  # nearest (2, 5): only right gets closer
+    assert set(np.flatnonzero(ok[0, 1])) == {right}  # nearest (0, 3)
     mask[0, 0, right] = False
     assert not toward(rules, pred, [[(2, 5), (0, 3)]], mask)[0, 0].any()
     assert not toward(rules, pred, [[]], mask).any()
@@ -52,14 +52,43 @@ def test_make_source_and_bad_specs(rules, tmp_path):
         ReplayedGuidance(bad)
 
 
-TINY = ["--grid-size", "5", "--grid-width", "6", "--epochs", "2", "--episodes-per-epoch", "5", "--train-episodes",
-        "2", "--max-steps", "30", "--no-progress", "--no-tensorboard", "--replay-size", "5000", "--batch-size", "16",
-        "--learning-starts", "16", "--target-update", "50", "--seed", "5", "--no-record"]
+TINY = [
+    "--grid-size",
+    "5",
+    "--grid-width",
+    "6",
+    "--epochs",
+    "2",
+    "--episodes-per-epoch",
+    "5",
+    "--train-episodes",
+    "2",
+    "--max-steps",
+    "30",
+    "--no-progress",
+    "--no-tensorboard",
+    "--replay-size",
+    "5000",
+    "--batch-size",
+    "16",
+    "--learning-starts",
+    "16",
+    "--target-update",
+    "50",
+    "--seed",
+    "5",
+    "--no-record",
+]
 
 
 def _train(tmp_path, name, *extra):
-    out = subprocess.run([sys.executable, "-m", "kbs", "train", "--name", name, "--runs-dir", str(tmp_path),
-                          *TINY, *extra], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-m", "kbs", "train", "--name", name, "--runs-dir", str(tmp_path), *TINY, *extra],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     return [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
 
@@ -70,11 +99,14 @@ def test_a_guided_run_replays_exactly_from_its_guidance_log(tmp_path):
     log = (tmp_path / "oracle" / "guidance.jsonl").read_text().splitlines()
     rows = [json.loads(x) for x in log]
     assert rows and all(r["cells"] for r in rows)
-    assert {r["episode"] for r in rows} <= {1, 2, 6, 7}          # training episodes only (2 of 5 per epoch)
-    b = _train(tmp_path, "replayed", "--replay", "aper", "--guidance", f"replay:{tmp_path / 'oracle' / 'guidance.jsonl'}")
+    assert {r["episode"] for r in rows} <= {1, 2, 6, 7}  # training episodes only (2 of 5 per epoch)
+    b = _train(
+        tmp_path, "replayed", "--replay", "aper", "--guidance", f"replay:{tmp_path / 'oracle' / 'guidance.jsonl'}"
+    )
     drop = {"steps_per_s"}
-    assert [{k: v for k, v in r.items() if k not in drop} for r in a] == \
-           [{k: v for k, v in r.items() if k not in drop} for r in b]
+    assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [
+        {k: v for k, v in r.items() if k not in drop} for r in b
+    ]
     assert (tmp_path / "replayed" / "guidance.jsonl").read_text().splitlines() == log
     c = _train(tmp_path, "unguided", "--replay", "aper")
     assert [r["train_score"] for r in c] != [r["train_score"] for r in a]
@@ -86,10 +118,25 @@ def test_guided_training_steers_exploration_and_flags_guided_transitions(tmp_pat
     from rl.config import TrainConfig
     from rl.train import Trainer
 
-    cfg = TrainConfig(name="steer", runs_dir=str(tmp_path), grid_size=6, epochs=1, episodes_per_epoch=2,
-                      train_episodes=1, max_steps=20, eps_start=1.0, eps_end=1.0, replay="aper",
-                      guidance="oracle", record=False, progress=False, tensorboard=False, learning_starts=10_000,
-                      replay_size=1000, batch_size=16)
+    cfg = TrainConfig(
+        name="steer",
+        runs_dir=str(tmp_path),
+        grid_size=6,
+        epochs=1,
+        episodes_per_epoch=2,
+        train_episodes=1,
+        max_steps=20,
+        eps_start=1.0,
+        eps_end=1.0,
+        replay="aper",
+        guidance="oracle",
+        record=False,
+        progress=False,
+        tensorboard=False,
+        learning_starts=10_000,
+        replay_size=1000,
+        batch_size=16,
+    )
     tr = Trainer(cfg, log=lambda *a: None)
     seen = []
     orig = tr._steer
@@ -105,7 +152,7 @@ def test_guided_training_steers_exploration_and_flags_guided_transitions(tmp_pat
     assert seen
     can = np.concatenate([c.ravel() for c, _ in seen])
     did = np.concatenate([d.ravel() for _, d in seen])
-    assert can.any() and (did[can]).all()           # every predator that could get closer did
+    assert can.any() and (did[can]).all()  # every predator that could get closer did
     guided = tr.replay._guided[:, : len(tr.replay)]
     assert guided.any() and guided.mean() > 0.5
 

@@ -32,13 +32,13 @@ def test_layout_from_core_odd_prey_and_predators(rules):
     assert np.array_equal(TokenLayout.for_task(5, 3).gather, layout.gather)
 
     obs, _ = core.reset(seed=3)
-    tokens, types, mask = layout.split(obs)                # (B, P, D) -> (B, P, E, F)
+    tokens, types, mask = layout.split(obs)  # (B, P, D) -> (B, P, E, F)
     assert np.array_equal(types, [0, 1, 1, 1, 2, 2, 2, 2])
     assert tokens.shape == (1, 5, 8, 3) and mask.shape == (1, 5, 8) and mask.all()
     o = obs[0, 2]
-    assert np.array_equal(tokens[0, 2, 0], [o[0], o[1], 0])          # self: row, col, pad
-    assert np.array_equal(tokens[0, 2, 2], o[5:8])                    # prey[1]: drow, dcol, alive
-    assert np.array_equal(tokens[0, 2, 4], [o[11], o[12], 0])         # other[0]: drow, dcol, pad
+    assert np.array_equal(tokens[0, 2, 0], [o[0], o[1], 0])  # self: row, col, pad
+    assert np.array_equal(tokens[0, 2, 2], o[5:8])  # prey[1]: drow, dcol, alive
+    assert np.array_equal(tokens[0, 2, 4], [o[11], o[12], 0])  # other[0]: drow, dcol, pad
 
 
 def test_layout_masks_captured_prey_and_absent_salient_cells():
@@ -46,10 +46,10 @@ def test_layout_masks_captured_prey_and_absent_salient_cells():
     assert layout.obs_dim == 2 + 6 + 4 + 6
     assert layout.names[-2:] == ("salient[0]", "salient[1]")
     obs = np.random.default_rng(0).random((4, layout.obs_dim), dtype=np.float32)
-    obs[:, 4] = 1.0      # prey[0] alive
-    obs[:, 7] = 0.0      # prey[1] captured
-    obs[:, 14] = 1.0     # salient[0] present
-    obs[:, 17] = 0.0     # salient[1] absent
+    obs[:, 4] = 1.0  # prey[0] alive
+    obs[:, 7] = 0.0  # prey[1] captured
+    obs[:, 14] = 1.0  # salient[0] present
+    obs[:, 17] = 0.0  # salient[1] absent
     tokens, types, mask = layout.split(obs)
     assert [ENTITY_CLASSES[t] for t in types][-2:] == ["SalientCellLocation"] * 2
     assert mask.tolist() == [[True, True, False, True, True, True, False]] * 4
@@ -57,8 +57,13 @@ def test_layout_masks_captured_prey_and_absent_salient_cells():
 
 
 def test_layout_salient_fields_already_in_the_observation():
-    fields = [("self.row", 0), ("self.col", 1), ("salient[0].drow", 2), ("salient[0].dcol", 3),
-              ("salient[0].present", 4)]
+    fields = [
+        ("self.row", 0),
+        ("self.col", 1),
+        ("salient[0].drow", 2),
+        ("salient[0].dcol", 3),
+        ("salient[0].present", 4),
+    ]
     layout = TokenLayout.from_obs_layout(fields, n_salient=1)
     assert layout.names == ("self", "salient[0]", "salient[1]") and layout.obs_dim == 8
     assert layout.gather[2].tolist() == [5, 6, 7]
@@ -77,13 +82,16 @@ def test_split_numpy_and_torch_agree():
     assert not m_np[0, 1, 1] and m_np.sum() == m_np.size - 1
 
 
-@pytest.mark.parametrize("fields, message", [
-    ([("self.row", 0), ("self.col", 1), ("ghost[0].x", 2)], "unknown observation field"),
-    ([("self.row", 0), ("self.col", 1), ("prey[0].drow", 2), ("prey[0].dcol", 3)], "lacks observation field"),
-    ([("prey[0].drow", 0), ("prey[0].dcol", 1), ("prey[0].alive", 2)], "self token is required"),
-    ([("self.row", 0), ("self.col", 0)], "repeated index"),
-    ([("self.row", 0), ("self.col", 1), ("other[1].drow", 2), ("other[1].dcol", 3)], "not numbered"),
-])
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ([("self.row", 0), ("self.col", 1), ("ghost[0].x", 2)], "unknown observation field"),
+        ([("self.row", 0), ("self.col", 1), ("prey[0].drow", 2), ("prey[0].dcol", 3)], "lacks observation field"),
+        ([("prey[0].drow", 0), ("prey[0].dcol", 1), ("prey[0].alive", 2)], "self token is required"),
+        ([("self.row", 0), ("self.col", 0)], "repeated index"),
+        ([("self.row", 0), ("self.col", 1), ("other[1].drow", 2), ("other[1].dcol", 3)], "not numbered"),
+    ],
+)
 def test_layout_errors(fields, message):
     with pytest.raises(ValueError, match=message):
         TokenLayout.from_obs_layout(fields)
@@ -101,7 +109,7 @@ def test_stacked_mlp_shapes_and_per_agent_sequential():
     x = torch.rand(P, N, D)
     q = net(x)
     assert q.shape == (P, N, A)
-    for i in range(P):   # agent i is exactly an nn.Sequential with its slice of the weights
+    for i in range(P):  # agent i is exactly an nn.Sequential with its slice of the weights
         seq = nn.Sequential(nn.Linear(D, 13), nn.ReLU(), nn.Linear(13, 17), nn.ReLU(), nn.Linear(17, A))
         with torch.no_grad():
             for l, lin in enumerate([seq[0], seq[2], seq[4]]):
@@ -116,8 +124,8 @@ def test_init_is_deterministic_from_the_seed():
     a, b, c = StackedMLP(3, 9, 5, seed=7), StackedMLP(3, 9, 5, seed=7), StackedMLP(3, 9, 5, seed=8)
     assert all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in a.state_dict())
     assert not torch.equal(a.weight0, c.weight0)
-    assert not torch.equal(a.weight0[0], a.weight0[1])          # predators start different
-    assert torch.equal(StackedMLP(2, 9, 5, seed=7).weight0, a.weight0[:2])   # agent i's init independent of P
+    assert not torch.equal(a.weight0[0], a.weight0[1])  # predators start different
+    assert torch.equal(StackedMLP(2, 9, 5, seed=7).weight0, a.weight0[:2])  # agent i's init independent of P
     layout = TokenLayout.for_task(3, 1)
     k1, k2 = KnowledgeAttentionNet(3, layout, 5, seed=1), KnowledgeAttentionNet(3, layout, 5, seed=1)
     assert all(torch.equal(k1.state_dict()[k], k2.state_dict()[k]) for k in k1.state_dict())
@@ -143,10 +151,10 @@ def test_attention_shapes_and_weights(P, Q, S, n_layers):
     q, attn = net(x)
     assert q.shape == (P, 9, 5) and attn.shape == (P, 9, layout.n_entities)
     _, _, mask = layout.split(x)
-    assert torch.all(attn[~mask] == 0)                       # exactly 0 on masked entities
+    assert torch.all(attn[~mask] == 0)  # exactly 0 on masked entities
     torch.testing.assert_close(attn.sum(-1), torch.ones(P, 9))
     assert torch.all(attn[mask] > 0)
-    assert mask[..., 0].all()                                 # the self token is always present
+    assert mask[..., 0].all()  # the self token is always present
 
 
 def test_attention_fast_path_equals_reference():
@@ -204,6 +212,6 @@ def test_flatten_parameters_views_and_gradients():
     assert torch.equal(torch.cat([p.grad.reshape(-1) for p in net.parameters()]), flat.grad)
     with torch.no_grad():
         flat.zero_()
-    assert float(net.weight0.detach().abs().sum()) == 0.0                 # parameters are views of the buffer
-    net.load_state_dict(before)                                  # loading writes through
-    assert torch.equal(flat[: 60], before["weight0"].reshape(-1))
+    assert float(net.weight0.detach().abs().sum()) == 0.0  # parameters are views of the buffer
+    net.load_state_dict(before)  # loading writes through
+    assert torch.equal(flat[:60], before["weight0"].reshape(-1))

@@ -17,9 +17,16 @@ def _step(rng, B, *, t=0, done=None, guided=None, episode_end=None):
     obs[..., 0] = t * 10 + np.arange(P)
     nxt = rng.random((B, P, D)).astype(np.float32)
     nxt[..., 0] = (t + 1) * 10 + np.arange(P)
-    return dict(obs=obs, action=rng.integers(0, A, (B, P)), reward=rng.normal(size=(B, P)), next_obs=nxt,
-                done=np.zeros(B, bool) if done is None else done, next_mask=rng.random((B, P, A)) < 0.7,
-                guided=guided, episode_end=episode_end)
+    return dict(
+        obs=obs,
+        action=rng.integers(0, A, (B, P)),
+        reward=rng.normal(size=(B, P)),
+        next_obs=nxt,
+        done=np.zeros(B, bool) if done is None else done,
+        next_mask=rng.random((B, P, A)) < 0.7,
+        guided=guided,
+        episode_end=episode_end,
+    )
 
 
 def _filled(kind="per", capacity=100, n=None, seed=0, **kw):
@@ -45,10 +52,28 @@ def test_shapes_dtypes_and_len():
     rb = _filled("per", capacity=50, n=20)
     assert len(rb) == 20
     s = rb.sample(8)
-    shapes = dict(obs=(P, 8, D), action=(P, 8), reward=(P, 8), next_obs=(P, 8, D), discount=(P, 8),
-                  next_mask=(P, 8, A), guided=(P, 8), index=(P, 8), weight=(P, 8))
-    dtypes = dict(obs=np.float32, action=np.int64, reward=np.float32, next_obs=np.float32, discount=np.float32,
-                  next_mask=np.bool_, guided=np.bool_, index=np.int64, weight=np.float32)
+    shapes = dict(
+        obs=(P, 8, D),
+        action=(P, 8),
+        reward=(P, 8),
+        next_obs=(P, 8, D),
+        discount=(P, 8),
+        next_mask=(P, 8, A),
+        guided=(P, 8),
+        index=(P, 8),
+        weight=(P, 8),
+    )
+    dtypes = dict(
+        obs=np.float32,
+        action=np.int64,
+        reward=np.float32,
+        next_obs=np.float32,
+        discount=np.float32,
+        next_mask=np.bool_,
+        guided=np.bool_,
+        index=np.int64,
+        weight=np.float32,
+    )
     assert set(s) == set(shapes)
     for k in shapes:
         assert s[k].shape == shapes[k] and s[k].dtype == dtypes[k], k
@@ -74,7 +99,7 @@ def test_bad_input_errors():
         rb.add(**{**good, "action": np.full((2, P), A)})
     rb.add(**good)
     with pytest.raises(IndexError):
-        rb.update_priorities(np.full((P, 1), 2), np.ones((P, 1)))      # slot 2 is not filled
+        rb.update_priorities(np.full((P, 1), 2), np.ones((P, 1)))  # slot 2 is not filled
     with pytest.raises(ValueError):
         rb.update_priorities(np.zeros((P, 1), int), np.full((P, 1), np.nan))
     with pytest.raises(ValueError):
@@ -93,7 +118,7 @@ def test_uniform_samples_only_filled_part_and_evenly():
     for p in range(P):
         ok, chi2 = _chi2_ok(np.bincount(s["index"][p], minlength=37), np.full(37, 1 / 37))
         assert ok, chi2
-    rb.update_priorities(s["index"][:, :5], np.ones((P, 5)))            # accepted, no effect
+    rb.update_priorities(s["index"][:, :5], np.ones((P, 5)))  # accepted, no effect
 
 
 def test_ring_wraparound_all_agents_advance_together():
@@ -101,7 +126,7 @@ def test_ring_wraparound_all_agents_advance_together():
     rb = MultiAgentReplay(P, cap, D, A, kind="per", seed=0)
     rng = np.random.default_rng(1)
     t = 0
-    for B in (2, 3, 1, 2, 3):                                          # 11 rows in chunks of several grids
+    for B in (2, 3, 1, 2, 3):  # 11 rows in chunks of several grids
         step = _step(rng, B, t=t)
         step["obs"][..., 0] = (t + np.arange(B))[:, None] * 10 + np.arange(P)
         rb.add(**step)
@@ -139,7 +164,7 @@ def test_per_sampling_proportional_to_priority():
     n = 40
     rb = _filled("per", capacity=128, n=n, omega=0.5)
     rng = np.random.default_rng(7)
-    td = rng.exponential(size=(P, n)) * (rng.random((P, n)) < 0.8)    # some exact zeros: prio eps**omega
+    td = rng.exponential(size=(P, n)) * (rng.random((P, n)) < 0.8)  # some exact zeros: prio eps**omega
     rb.update_priorities(np.tile(np.arange(n), (P, 1)), td)
     s = rb.sample(200_000)
     assert s["index"].max() < n
@@ -150,12 +175,13 @@ def test_per_sampling_proportional_to_priority():
 
 
 def test_per_never_unfilled_after_wraparound_and_tiny_priorities():
-    rb = _filled("per", capacity=1025, n=300)                          # 2048 leaves, 1748 zero
-    rb.update_priorities(np.tile(np.arange(300), (P, 1)),
-                         np.tile(np.r_[np.zeros(299), 1e12], (P, 1)))  # one huge, the rest eps
+    rb = _filled("per", capacity=1025, n=300)  # 2048 leaves, 1748 zero
+    rb.update_priorities(
+        np.tile(np.arange(300), (P, 1)), np.tile(np.r_[np.zeros(299), 1e12], (P, 1))
+    )  # one huge, the rest eps
     s = rb.sample(100_000)
     assert s["index"].max() < 300 and (rb.priorities[np.arange(P)[:, None], s["index"]] > 0).all()
-    small = _filled("per", capacity=7, n=10)                           # wrapped
+    small = _filled("per", capacity=7, n=10)  # wrapped
     s = small.sample(20_000)
     assert set(np.unique(s["index"])) == set(range(7))
 
@@ -171,7 +197,7 @@ def test_per_weights_match_hand_computation():
         prob = pr / pr.sum()
         w = (4 * prob[s["index"][p]]) ** (-beta)
         np.testing.assert_allclose(s["weight"][p], w / w.max(), rtol=1e-6)
-    np.testing.assert_allclose(s["weight"][1], 1.0)                   # equal priorities: all 1
+    np.testing.assert_allclose(s["weight"][1], 1.0)  # equal priorities: all 1
     assert np.isclose(s["weight"].max(axis=1), 1.0).all()
 
 
@@ -182,7 +208,7 @@ def test_beta_annealing_endpoints_and_progress():
     pr = (td[0] + 1e-6) ** 0.5
     prob = pr / pr.sum()
 
-    def used_beta(s):                       # recover beta from one weight ratio
+    def used_beta(s):  # recover beta from one weight ratio
         i = s["index"][0]
         j, k = np.argmin(prob[i]), np.argmax(prob[i])
         return math.log(s["weight"][0][k] / s["weight"][0][j]) / math.log(prob[i][j] / prob[i][k])
@@ -196,7 +222,7 @@ def test_beta_annealing_endpoints_and_progress():
         rb.sample(4)
     assert rb.beta == pytest.approx(1.0)
     assert used_beta(rb.sample(256)) == pytest.approx(1.0, rel=1e-4)
-    assert rb.beta == pytest.approx(1.0)                              # stays at the end
+    assert rb.beta == pytest.approx(1.0)  # stays at the end
     rb.set_progress(0.25)
     assert rb.beta == pytest.approx(0.55)
     rb.set_progress(None)
@@ -205,7 +231,7 @@ def test_beta_annealing_endpoints_and_progress():
 
 def test_new_transitions_enter_at_max_priority():
     rb = _filled("per", capacity=32, n=4, omega=0.5)
-    np.testing.assert_array_equal(rb.priorities[:, :4], 1.0)          # initial max priority 1
+    np.testing.assert_array_equal(rb.priorities[:, :4], 1.0)  # initial max priority 1
     td = np.array([[3.0, 0.1, 0.1, 0.1], [0.1] * 4, [0.0, 8.0, 0.0, 0.0]])
     rb.update_priorities(np.tile(np.arange(4), (P, 1)), td)
     rb.add(**_step(np.random.default_rng(0), 2, t=4))
@@ -222,10 +248,10 @@ def _guided_buffer(kind, boost=3.0):
     rb = MultiAgentReplay(P, 64, D, A, kind=kind, guidance_boost=boost, seed=0)
     rng = np.random.default_rng(0)
     guided = np.zeros((20, P), bool)
-    guided[:5] = True                                                 # rows 0-4 guided
-    guided[5:, 1] = True                                              # predator 1: all guided
+    guided[:5] = True  # rows 0-4 guided
+    guided[5:, 1] = True  # predator 1: all guided
     for t in range(20):
-        rb.add(**_step(rng, 1, t=t, guided=guided[t:t + 1]))
+        rb.add(**_step(rng, 1, t=t, guided=guided[t : t + 1]))
     return rb, guided
 
 
@@ -236,12 +262,12 @@ def test_aper_guided_transitions_enter_and_update_boosted():
     rb.update_priorities(idx, np.full((P, 20), 0.25))
     base = (0.25 + 1e-6) ** 0.5
     np.testing.assert_allclose(rb.priorities[:, :20], np.where(guided.T, 3.0 * base, base))
-    np.testing.assert_allclose(rb.max_priority, 1.0)                  # running max stays unboosted
+    np.testing.assert_allclose(rb.max_priority, 1.0)  # running max stays unboosted
     s = rb.sample(200_000)
     assert (s["guided"] == guided.T[np.arange(P)[:, None], s["index"]]).all()
-    frac = (s["index"][0] < 5).mean()                                 # 5 guided of 20, weight 3
+    frac = (s["index"][0] < 5).mean()  # 5 guided of 20, weight 3
     assert frac == pytest.approx(15 / 30, abs=0.01)
-    frac1 = (s["index"][1] < 5).mean()                                # predator 1: all guided, even
+    frac1 = (s["index"][1] < 5).mean()  # predator 1: all guided, even
     assert frac1 == pytest.approx(5 / 20, abs=0.01)
     # plain PER stores the flag but ignores it for priorities
     per, _ = _guided_buffer("per", boost=3.0)
@@ -251,7 +277,7 @@ def test_aper_guided_transitions_enter_and_update_boosted():
 def test_boost_hook_changes_sampling_frequency():
     rb = _filled("per", capacity=64, n=20)
     rb.update_priorities(np.tile(np.arange(20), (P, 1)), np.ones((P, 20)))
-    rb.boost(np.array([[0, 1], [2, 3], [4, 4]]), 4.0)                 # (P, k); a repeat boosts once
+    rb.boost(np.array([[0, 1], [2, 3], [4, 4]]), 4.0)  # (P, k); a repeat boosts once
     s = rb.sample(200_000)
     # predator 0: slots 0,1 weight 4 of total 18 + 8 = 26
     assert (s["index"][0] < 2).mean() == pytest.approx(8 / 26, abs=0.01)
@@ -270,7 +296,7 @@ def test_boost_hook_changes_sampling_frequency():
     ap.update_priorities(np.array([[10], [10], [10]]), np.full((P, 1), 0.0))
     np.testing.assert_allclose(ap.priorities[:, 10], 2.0 * (1e-6) ** 0.5)
     with pytest.raises(IndexError):
-        rb.boost(np.array([[30], [0], [0]]), 2.0)                     # slot 30 not filled
+        rb.boost(np.array([[30], [0], [0]]), 2.0)  # slot 30 not filled
 
 
 # ---------------------------------------------------------------- n-step
@@ -287,7 +313,7 @@ def test_nstep_returns_termination_and_truncation_by_hand():
     # two grids; grid 0 terminates after its step 4 (t=4) and starts anew at t=5;
     # grid 1 is truncated (episode_end, not done) after t=2 and starts anew at t=3.
     r = np.zeros((T, 2, P))
-    r[:, 0] = (np.arange(T) + 1)[:, None] * np.array([1.0, 10.0, 100.0])   # grid 0: r_t = (t+1)*[1,10,100]
+    r[:, 0] = (np.arange(T) + 1)[:, None] * np.array([1.0, 10.0, 100.0])  # grid 0: r_t = (t+1)*[1,10,100]
     r[:, 1] = -(np.arange(T) + 1)[:, None] * np.array([1.0, 10.0, 100.0])
     done = np.zeros((T, 2), bool)
     done[4, 0] = True
@@ -295,22 +321,26 @@ def test_nstep_returns_termination_and_truncation_by_hand():
     end[2, 1] = True
     for t in range(T):
         obs = np.zeros((2, P, D), np.float32)
-        obs[:, :, 0] = np.array([[t * 10 + 0], [t * 10 + 5]])            # tag: t*10 + (0 grid0 | 5 grid1)
+        obs[:, :, 0] = np.array([[t * 10 + 0], [t * 10 + 5]])  # tag: t*10 + (0 grid0 | 5 grid1)
         nxt = obs + 1000
-        rb.add(obs, np.full((2, P), t % A), r[t], nxt, done[t], np.ones((2, P, A), bool),
-               episode_end=end[t])
+        rb.add(obs, np.full((2, P), t % A), r[t], nxt, done[t], np.ones((2, P, A), bool), episode_end=end[t])
     st = _all_stored(rb)
 
-    def ret(grid, t0, t1):          # sum_{k} g^k r_{t0+k}, t0..t1 inclusive
+    def ret(grid, t0, t1):  # sum_{k} g^k r_{t0+k}, t0..t1 inclusive
         return sum(g ** (k - t0) * r[k, grid] for k in range(t0, t1 + 1))
 
     expected = {
         # grid 0: episode t=0..4 (terminated at 4), new episode from t=5 (window still open)
-        0: (ret(0, 0, 2), 2, g ** 3), 10: (ret(0, 1, 3), 3, g ** 3), 20: (ret(0, 2, 4), 4, 0.0),
-        30: (ret(0, 3, 4), 4, 0.0), 40: (ret(0, 4, 4), 4, 0.0),
+        0: (ret(0, 0, 2), 2, g**3),
+        10: (ret(0, 1, 3), 3, g**3),
+        20: (ret(0, 2, 4), 4, 0.0),
+        30: (ret(0, 3, 4), 4, 0.0),
+        40: (ret(0, 4, 4), 4, 0.0),
         # grid 1: episode t=0..2 truncated (bootstraps with g^n_actual), new one t=3..5 (window full at 5)
-        5: (ret(1, 0, 2), 2, g ** 3), 15: (ret(1, 1, 2), 2, g ** 2), 25: (ret(1, 2, 2), 2, g ** 1),
-        35: (ret(1, 3, 5), 5, g ** 3),
+        5: (ret(1, 0, 2), 2, g**3),
+        15: (ret(1, 1, 2), 2, g**2),
+        25: (ret(1, 2, 2), 2, g**1),
+        35: (ret(1, 3, 5), 5, g**3),
     }
     assert set(st) == set(expected), sorted(st)
     for tag, (R, t_last, disc) in expected.items():
@@ -326,13 +356,13 @@ def test_nstep_per_agent_done_and_flush_order():
     rb = MultiAgentReplay(P, 50, D, A, kind="per", n_step=2, gamma=g, seed=0)
     rng = np.random.default_rng(0)
     rb.add(**_step(rng, 1, t=0))
-    assert len(rb) == 0                                               # window not full yet
-    d = np.array([[True, False, False]])                              # only predator 0 terminates
+    assert len(rb) == 0  # window not full yet
+    d = np.array([[True, False, False]])  # only predator 0 terminates
     step = _step(rng, 1, t=1, done=d)
     rb.add(**step)
-    assert len(rb) == 2                                               # flushed: starts t=0 and t=1
+    assert len(rb) == 2  # flushed: starts t=0 and t=1
     st = _all_stored(rb)
-    np.testing.assert_allclose(st[0]["discount"], [0.0, g ** 2, g ** 2], rtol=1e-6)
+    np.testing.assert_allclose(st[0]["discount"], [0.0, g**2, g**2], rtol=1e-6)
     np.testing.assert_allclose(st[10]["discount"], [0.0, g, g], rtol=1e-6)
     assert (rb.priorities[:, :2] == 1.0).all()
 
@@ -352,14 +382,14 @@ def test_nstep_grids_subset_matches_full_batch():
     steps = []
     for t in range(T):
         st = _step(rng, B, t=t, done=np.array([t == 3, False, t == 6]), episode_end=np.array([False, t == 4, False]))
-        st["obs"][..., 0] = t * 10 + np.arange(B)[:, None]              # tag t*10 + grid
+        st["obs"][..., 0] = t * 10 + np.arange(B)[:, None]  # tag t*10 + grid
         steps.append(st)
     full = MultiAgentReplay(P, 200, D, A, kind="uniform", n_step=3, gamma=0.8, seed=0)
     part = MultiAgentReplay(P, 200, D, A, kind="uniform", n_step=3, gamma=0.8, seed=0)
     for st in steps:
         full.add(**st)
-        for gid in (2, 0, 1):                                             # any order, one grid a call
-            part.add(**{k: (None if v is None else v[gid:gid + 1]) for k, v in st.items()}, grids=[gid])
+        for gid in (2, 0, 1):  # any order, one grid a call
+            part.add(**{k: (None if v is None else v[gid : gid + 1]) for k, v in st.items()}, grids=[gid])
     a, b = _all_stored(full), _all_stored(part)
     assert set(a) == set(b) and len(a) == len(full) == len(part)
     for tag in a:
@@ -375,8 +405,9 @@ def test_nstep_grids_subset_matches_full_batch():
 def test_nstep_windows_survive_checkpoint():
     rb = MultiAgentReplay(P, 40, D, A, kind="per", n_step=3, seed=1)
     rng = np.random.default_rng(2)
-    steps = [_step(rng, 2, t=t, done=np.array([t == 4, False]), episode_end=np.array([False, t == 6]))
-             for t in range(10)]
+    steps = [
+        _step(rng, 2, t=t, done=np.array([t == 4, False]), episode_end=np.array([False, t == 6])) for t in range(10)
+    ]
     for s in steps[:5]:
         rb.add(**s)
     clone = MultiAgentReplay(P, 40, D, A, kind="per", n_step=3, seed=99)
@@ -385,8 +416,9 @@ def test_nstep_windows_survive_checkpoint():
         rb.add(**s)
         clone.add(**s)
     for f in ("obs", "reward", "discount", "next_obs"):
-        np.testing.assert_array_equal(rb.get(np.tile(np.arange(len(rb)), (P, 1)))[f],
-                                      clone.get(np.tile(np.arange(len(clone)), (P, 1)))[f])
+        np.testing.assert_array_equal(
+            rb.get(np.tile(np.arange(len(rb)), (P, 1)))[f], clone.get(np.tile(np.arange(len(clone)), (P, 1)))[f]
+        )
 
 
 # ---------------------------------------------------------------- sharing
@@ -398,9 +430,9 @@ def test_shared_pool_every_agent_samples_everyones_experience():
         rb.add(**_step(rng, 2, t=t))
     assert len(rb) == 4 * 2 * P and rb.slots == P * cap
     s = rb.sample(20_000)
-    owners = s["obs"][..., 0].astype(int) % 10                        # which predator lived it
+    owners = s["obs"][..., 0].astype(int) % 10  # which predator lived it
     for p in range(P):
-        assert set(np.unique(owners[p])) == set(range(P))             # everyone's experience
+        assert set(np.unique(owners[p])) == set(range(P))  # everyone's experience
     # each predator has its own priorities over the pool
     idx = np.tile(np.arange(24), (P, 1))
     td = np.zeros((P, 24))
@@ -433,7 +465,7 @@ def test_shared_uniform_and_guided_pool():
 def test_state_dict_roundtrip_resumes_identically(kind, shared):
     rb = MultiAgentReplay(P, 30, D, A, kind=kind, shared=shared, beta_steps=7, seed=5)
     rng = np.random.default_rng(0)
-    for t in range(45 if not shared else 12):                         # wrapped
+    for t in range(45 if not shared else 12):  # wrapped
         rb.add(**_step(rng, 1, t=t, guided=rng.random((1, P)) < 0.3))
     for _ in range(3):
         s = rb.sample(8)

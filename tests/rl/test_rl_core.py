@@ -39,9 +39,10 @@ def random_run(c, steps, seed):
 def test_mask_equals_inquiry_on_random_states(rules, shape):
     c = core(rules, shape, P=3, Q=2, mode="R", B=32, seed=3, auto_reset=True)
     obs, info = c.reset(seed=5)
-    assert np.array_equal(info["action_mask"], inquiry.legal_action_mask(rules, shape, c.predators, c.prey,
-                                                                         c.prey_alive))
-    for _, _, (obs, rew, term, trunc, info) in random_run(c, 150, seed=1):
+    assert np.array_equal(
+        info["action_mask"], inquiry.legal_action_mask(rules, shape, c.predators, c.prey, c.prey_alive)
+    )
+    for _, _, (_obs, _rew, _term, _trunc, info) in random_run(c, 150, seed=1):
         expected = inquiry.legal_action_mask(rules, shape, c.predators, c.prey, c.prey_alive)
         assert info["action_mask"].shape == (32, 3, rules.n_actions)
         assert np.array_equal(info["action_mask"], expected)
@@ -50,20 +51,20 @@ def test_mask_equals_inquiry_on_random_states(rules, shape):
 def test_mask_equals_inquiry_with_an_extra_rule(rules):
     """An ontology that also forbids moving onto any occupied cell (prey included)."""
     moves = ~np.asarray(rules.is_stay)
-    extra = IllegalityRule("OccupiedBlockedOption", "urn:test#OccupiedBlockedOption", "occupied", CELL_OCCUPIED,
-                           moves)
+    extra = IllegalityRule("OccupiedBlockedOption", "urn:test#OccupiedBlockedOption", "occupied", CELL_OCCUPIED, moves)
     r2 = dataclasses.replace(rules, illegality_rules=rules.illegality_rules + (extra,))
     c = core(r2, (6, 4), P=4, Q=3, mode="R", B=32, seed=0, auto_reset=True)
     c.reset(seed=0)
     for _, _, (_, _, _, _, info) in random_run(c, 100, seed=2):
-        assert np.array_equal(info["action_mask"],
-                              inquiry.legal_action_mask(r2, c.shape, c.predators, c.prey, c.prey_alive))
+        assert np.array_equal(
+            info["action_mask"], inquiry.legal_action_mask(r2, c.shape, c.predators, c.prey, c.prey_alive)
+        )
 
 
 def test_illegal_action_is_stay_and_flagged(rules):
     c = core(rules, (5, 8), P=2, Q=1)
     c.set_state(predators=[(0, 0), (0, 1)], prey=[(4, 7)])
-    a = np.array([[act(rules, "up"), act(rules, "left")]])      # off grid; into predator_0's cell
+    a = np.array([[act(rules, "up"), act(rules, "left")]])  # off grid; into predator_0's cell
     obs, rew, term, trunc, info = c.step(a)
     assert np.array_equal(c.predators[0], [(0, 0), (0, 1)])
     assert info["illegal"].tolist() == [[True, True]]
@@ -113,8 +114,8 @@ def test_prey_in_mode_r_moves_only_to_empty_neighbours(rules, shape):
     c.reset(seed=7)
     offsets = {tuple(o) for o in np.asarray(rules.neighbour_offsets).tolist()}
     moved = 0
-    for before, a, (_, _, _, _, info) in random_run(c, 60, seed=9):
-        pred_after = c.predators           # prey move after the predators: these were in place
+    for before, _a, (_, _, _, _, _info) in random_run(c, 60, seed=9):
+        pred_after = c.predators  # prey move after the predators: these were in place
         prey_after = c.prey
         for b in range(c.B):
             for q in range(c.Q):
@@ -130,7 +131,7 @@ def test_prey_in_mode_r_moves_only_to_empty_neighbours(rules, shape):
                 for q2 in range(c.Q):
                     if q2 != q and c.prey_alive[b, q2]:
                         assert tuple(prey_after[b, q2]) != new
-                        if q2 > q:   # prey move in index order: a later prey had not left its cell yet
+                        if q2 > q:  # prey move in index order: a later prey had not left its cell yet
                             assert tuple(before["prey"][b, q2]) != new, "moved onto another prey"
         if c.done.all():
             break
@@ -167,7 +168,7 @@ def test_edge_prey_captured_by_three(rules):
     c, rew, term, info = captured_after_staying(rules, (5, 8), [(0, 2), (0, 4), (1, 3)], [(0, 3)])
     assert info["captured"].tolist() == [[True]] and term[0]
     c, rew, term, info = captured_after_staying(rules, (5, 8), [(2, 6), (4, 7), (1, 7)], [(2, 7)])
-    assert not info["captured"].any() and not term[0]          # (3, 7) is still free
+    assert not info["captured"].any() and not term[0]  # (3, 7) is still free
     c, rew, term, info = captured_after_staying(rules, (5, 8), [(2, 6), (3, 7), (1, 7)], [(2, 7)])
     assert info["captured"].tolist() == [[True]]
 
@@ -183,7 +184,7 @@ def test_three_predators_never_capture_in_the_interior(rules):
     c = core(rules, (6, 7), P=3, Q=1, mode="R", B=128, seed=2, auto_reset=True)
     c.reset(seed=2)
     n = 0
-    for before, _, (_, _, term, _, info) in random_run(c, 300, seed=3):
+    for before, _, (_, _, _term, _, info) in random_run(c, 300, seed=3):
         for b in np.flatnonzero(info["captured"][:, 0]):
             r, col = before["prey"][b, 0]
             assert r in (0, 5) or col in (0, 6), "captured away from the boundary with 3 predators"
@@ -219,7 +220,7 @@ def test_captured_prey_frees_its_cell(rules):
     down = act(rules, "down")
     up = act(rules, "up")
     left = act(rules, "left")
-    c.step([[left, down, up]])       # predator_0 may enter the freed corner
+    c.step([[left, down, up]])  # predator_0 may enter the freed corner
     assert c.predators[0, 0].tolist() == [0, 0]
 
 
@@ -254,7 +255,7 @@ def test_random_winner_moves_exactly_one(rules):
     at = (c.predators == np.array([2, 3])).all(-1)
     assert (at.sum(1) == 1).all()
     winners = at.argmax(1)
-    assert set(np.unique(winners)) == {0, 1, 2}     # seeded but not always the same one
+    assert set(np.unique(winners)) == {0, 1, 2}  # seeded but not always the same one
 
 
 # ---------------------------------------------------------------- placement, seeds, layout
@@ -262,22 +263,26 @@ def test_exact_placement_via_options(rules):
     c = core(rules, (5, 8), P=3, Q=2, mode="R", B=4)
     obs, info = c.reset(seed=0, options={"predators": [(0, 0), (4, 7), (2, 3)], "prey": [(1, 1), (2, 3)]})
     assert (c.predators == np.array([(0, 0), (4, 7), (2, 3)])).all()
-    assert (c.prey == np.array([(1, 1), (2, 3)])).all()     # one prey may share with one predator
-    assert np.array_equal(info["action_mask"],
-                          inquiry.legal_action_mask(rules, c.shape, c.predators, c.prey, c.prey_alive))
+    assert (c.prey == np.array([(1, 1), (2, 3)])).all()  # one prey may share with one predator
+    assert np.array_equal(
+        info["action_mask"], inquiry.legal_action_mask(rules, c.shape, c.predators, c.prey, c.prey_alive)
+    )
     c.reset(seed=1, options={"predators": [(0, 0), (4, 7), (2, 3)]})
     assert (c.predators == np.array([(0, 0), (4, 7), (2, 3)])).all()
     flat = c.prey[..., 0] * 8 + c.prey[..., 1]
     assert not np.isin(flat, [0, 39, 19]).any()
 
 
-@pytest.mark.parametrize("options, message", [
-    ({"predators": [(0, 0), (0, 0), (1, 1)]}, "more than 1 predators"),
-    ({"predators": [(0, 0), (5, 0), (1, 1)]}, "outside the 5x8 grid"),
-    ({"predators": [(0, 0), (0, -1), (1, 1)]}, "outside"),
-    ({"predators": [(0, 0), (1, 1)]}, "expected 3 predator"),
-    ({"prey": [(1, 1), (1, 1)]}, "more than 1 prey"),
-])
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"predators": [(0, 0), (0, 0), (1, 1)]}, "more than 1 predators"),
+        ({"predators": [(0, 0), (5, 0), (1, 1)]}, "outside the 5x8 grid"),
+        ({"predators": [(0, 0), (0, -1), (1, 1)]}, "outside"),
+        ({"predators": [(0, 0), (1, 1)]}, "expected 3 predator"),
+        ({"prey": [(1, 1), (1, 1)]}, "more than 1 prey"),
+    ],
+)
 def test_bad_placement_is_a_clear_error(rules, options, message):
     c = core(rules, (5, 8), P=3, Q=2)
     with pytest.raises(ValueError, match=message):
@@ -289,7 +294,7 @@ def test_random_placement_is_on_distinct_cells(rules):
     c.reset(seed=0)
     cells = np.concatenate([c.predators, c.prey], axis=1)
     flat = cells[..., 0] * 3 + cells[..., 1]
-    assert (np.sort(flat, axis=1) == np.arange(9)).all()      # 9 agents fill the 9 cells
+    assert (np.sort(flat, axis=1) == np.arange(9)).all()  # 9 agents fill the 9 cells
     # and the placement is random: predator_0 starts on every cell sometime
     assert len(np.unique(flat[:, 0])) == 9
 
@@ -318,7 +323,7 @@ def test_observation_layout_non_square(rules):
     assert names[:5] == ["self.row", "self.col", "prey[0].drow", "prey[0].dcol", "prey[0].alive"]
     o = obs[0, 0]
     np.testing.assert_allclose(o, [1 / 4, 2 / 7, 1 / 4, 3 / 7, 1, 0, 0, 0, 3 / 4, 5 / 7, -1 / 4, -2 / 7], rtol=1e-6)
-    o = obs[0, 2]   # predator_2: others are predator_0 then predator_1
+    o = obs[0, 2]  # predator_2: others are predator_0 then predator_1
     np.testing.assert_allclose(o, [0, 0, 2 / 4, 5 / 7, 1, 0, 0, 0, 1 / 4, 2 / 7, 1, 1], rtol=1e-6)
 
 
@@ -327,21 +332,22 @@ def test_prey_neighbour_fields_non_square(rules):
     K = len(rules.neighbour_offsets)
     assert c.obs_dim == 2 + 3 * 2 + 2 * 2 + (K + 2) * 2
     names = [name for name, _ in c.obs_layout]
-    assert names[12:12 + K + 2] == [f"prey[0].nb{k}" for k in range(K)] + ["prey[0].free_drow", "prey[0].free_dcol"]
+    assert names[12 : 12 + K + 2] == [f"prey[0].nb{k}" for k in range(K)] + ["prey[0].free_drow", "prey[0].free_dcol"]
     # prey 0 at (4, 7) (bottom-right corner); its neighbours by offset: (3, 7) holds predator_1, (4, 6) free,
     # (4, 8) and (5, 7) off the grid; prey 1 is captured
     obs, _ = c.set_state(predators=[(1, 2), (3, 7), (4, 5)], prey=[(4, 7), (3, 1)], prey_alive=[True, False])
     offs = [tuple(o) for o in np.asarray(rules.neighbour_offsets).tolist()]
-    expect_blocked = [1.0 if (4 + dr, 7 + dc) == (3, 7) or not (0 <= 4 + dr < 5 and 0 <= 7 + dc < 8) else 0.0
-                      for dr, dc in offs]
+    expect_blocked = [
+        1.0 if (4 + dr, 7 + dc) == (3, 7) or not (0 <= 4 + dr < 5 and 0 <= 7 + dc < 8) else 0.0 for dr, dc in offs
+    ]
     assert sum(expect_blocked) == K - 1
     for p in range(3):
-        np.testing.assert_array_equal(obs[0, p, 12:12 + K], expect_blocked)
-        np.testing.assert_array_equal(obs[0, p, 12 + K + 2:], 0.0)            # captured prey 1: all 0
+        np.testing.assert_array_equal(obs[0, p, 12 : 12 + K], expect_blocked)
+        np.testing.assert_array_equal(obs[0, p, 12 + K + 2 :], 0.0)  # captured prey 1: all 0
     # nearest cell each predator could still fill: (4, 6) for predators 0 and 2, its own cell for predator_1
-    np.testing.assert_allclose(obs[0, 0, 12 + K:12 + K + 2], [3 / 4, 4 / 7], rtol=1e-6)
-    np.testing.assert_allclose(obs[0, 1, 12 + K:12 + K + 2], [0, 0])
-    np.testing.assert_allclose(obs[0, 2, 12 + K:12 + K + 2], [0, 1 / 7], rtol=1e-6)
+    np.testing.assert_allclose(obs[0, 0, 12 + K : 12 + K + 2], [3 / 4, 4 / 7], rtol=1e-6)
+    np.testing.assert_allclose(obs[0, 1, 12 + K : 12 + K + 2], [0, 0])
+    np.testing.assert_allclose(obs[0, 2, 12 + K : 12 + K + 2], [0, 1 / 7], rtol=1e-6)
     low, high = c.observation_bounds()
     assert ((obs[0] >= low) & (obs[0] <= high)).all()
     # the fields are those of the state after a step, and the same in a batch with auto-reset's final_obs
@@ -356,9 +362,9 @@ def test_prey_neighbour_fields_non_square(rules):
         expect, _ = fresh.set_state(c2.predators, c2.prey)
         np.testing.assert_array_equal(obs, expect)
         assert ((obs >= low2) & (obs <= high2)).all()
-        if term.any():     # the last observation of a capture: the captured prey's fields are all 0
+        if term.any():  # the last observation of a capture: the captured prey's fields are all 0
             captures += 1
-            np.testing.assert_array_equal(info["final_obs"][term][..., 2 + 3 + 4:], 0.0)
+            np.testing.assert_array_equal(info["final_obs"][term][..., 2 + 3 + 4 :], 0.0)
     assert captures
     # without the option the observation is the plain one
     assert core(rules, (5, 8), P=3, Q=2).obs_dim == 2 + 3 * 2 + 2 * 2
@@ -392,7 +398,7 @@ def test_truncation_at_step_limit_and_no_limit(rules):
     for i in range(rules.step_limit):
         _, _, term, trunc, _ = c.step(stay_all(c))
         assert trunc.all() == (i == rules.step_limit - 1) and not term.any()
-    _, rew, _, trunc, _ = c.step(stay_all(c))            # frozen once ended
+    _, rew, _, trunc, _ = c.step(stay_all(c))  # frozen once ended
     assert trunc.all() and (rew == 0).all() and (c.t == rules.step_limit).all()
     for max_steps in (None, 0):
         c = core(rules, (5, 8), P=1, Q=1, mode="F", max_steps=max_steps)
@@ -408,22 +414,26 @@ def test_truncation_at_step_limit_and_no_limit(rules):
 def test_auto_reset_same_step_convention(rules):
     c = core(rules, (5, 8), P=3, Q=1, mode="F", B=3, auto_reset=True, max_steps=5)
     c.reset(seed=0)
-    c.set_state(predators=[[(0, 1), (1, 0), (3, 3)], [(0, 2), (1, 0), (3, 3)], [(0, 2), (1, 0), (3, 3)]],
-                prey=[(0, 0)], t=[0, 2, 4])
+    c.set_state(
+        predators=[[(0, 1), (1, 0), (3, 3)], [(0, 2), (1, 0), (3, 3)], [(0, 2), (1, 0), (3, 3)]],
+        prey=[(0, 0)],
+        t=[0, 2, 4],
+    )
     # grid 0 captures now, grid 2 reaches the step limit now, grid 1 goes on
     ended_obs = c.observe()
     obs, rew, term, trunc, info = c.step(stay_all(c))
     assert term.tolist() == [True, False, False] and trunc.tolist() == [False, False, True]
     assert info["_final_obs"].tolist() == [True, False, True]
     assert info["captured"][:, 0].tolist() == [True, False, False]
-    np.testing.assert_array_equal(info["final_obs"][2], ended_obs[2])       # nothing moved in grid 2
-    assert info["final_obs"][0][0, 4] == 0.0                                # grid 0's prey: captured
+    np.testing.assert_array_equal(info["final_obs"][2], ended_obs[2])  # nothing moved in grid 2
+    assert info["final_obs"][0][0, 4] == 0.0  # grid 0's prey: captured
     assert info["final_info"]["t"].tolist() == [1, 0, 5]
     assert c.t.tolist() == [0, 3, 0] and c.prey_alive.all()
     # the reset grids restarted from the last reset's (random) placement rule, the returned obs is theirs
     np.testing.assert_array_equal(obs, c.observe())
-    assert np.array_equal(info["action_mask"],
-                          inquiry.legal_action_mask(rules, c.shape, c.predators, c.prey, c.prey_alive))
+    assert np.array_equal(
+        info["action_mask"], inquiry.legal_action_mask(rules, c.shape, c.predators, c.prey, c.prey_alive)
+    )
     assert rew[0].tolist() == [rules.reward_value("step") + rules.reward_value("capture")] * 3
 
 

@@ -13,7 +13,7 @@ def test_bound_is_the_boundary_on_10x10_with_3(rules):
     assert frac == 36 / 100 and bound.sum() == 36
     assert bound[0].all() and bound[-1].all() and bound[:, 0].all() and bound[:, -1].all()
     assert not bound[1:-1, 1:-1].any()
-    assert capture_upper_bound(rules, (10, 10), 2)[1] == 4 / 100      # corners only
+    assert capture_upper_bound(rules, (10, 10), 2)[1] == 4 / 100  # corners only
     assert capture_upper_bound(rules, (10, 10), 4)[1] == 1.0
     assert capture_upper_bound(rules, (5, 8), 3)[1] == (4 + 2 * 6 + 2 * 3) / 40
     sub, f = capture_upper_bound(rules, (10, 10), 3, prey_cells=[(0, 0), (5, 5)])
@@ -34,7 +34,7 @@ def test_random_policy_is_legal_seeded_and_uniform(rules):
     counts = np.zeros(rules.n_actions)
     for s in range(20):
         a = random_policy(c, np.random.default_rng(s))
-        full = mask.all(-1)        # predators with every action legal
+        full = mask.all(-1)  # predators with every action legal
         counts += np.bincount(a[full], minlength=rules.n_actions)
     assert counts.min() > 0.8 * counts.mean()
 
@@ -74,7 +74,7 @@ def test_run_policy_metrics_and_determinism(rules):
     P = 3
     expected = P * (rules.reward_value("step") * r1["steps"] + rules.reward_value("capture") * s)
     conflicts = r1["score"] - expected
-    assert (conflicts <= 1e-6).all()          # conflicts can only cost
+    assert (conflicts <= 1e-6).all()  # conflicts can only cost
     assert r1["mean_score"] == pytest.approx(r1["score"].mean())
     # batches draw fresh starts: no two batches repeat each other
     assert not np.array_equal(r1["steps"][:16], r1["steps"][16:32])
@@ -96,4 +96,4 @@ def test_greedy_keeps_given_actions_and_avoids_their_cells(rules):
     given = np.array([[up, -1]])
     a = greedy_chase(c, given=given)
     assert a[0, 0] == up
-    assert a[0, 1] != rules.action_index("left")      # would collide with predator_0 in (0, 1)
+    assert a[0, 1] != rules.action_index("left")  # would collide with predator_0 in (0, 1)

@@ -15,11 +15,18 @@ def make(rules):
     def _make(**kw):
         kw.setdefault("rules", rules)
         return pursuit.parallel_env(**kw)
+
     return _make
 
 
-@pytest.mark.parametrize("kw", [dict(grid_size=10), dict(grid_size=(5, 8), n_prey=2, prey_mode="F"),
-                                dict(grid_size=(3, 4), n_predators=4, n_prey=1)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(grid_size=10),
+        dict(grid_size=(5, 8), n_prey=2, prey_mode="F"),
+        dict(grid_size=(3, 4), n_predators=4, n_prey=1),
+    ],
+)
 def test_parallel_api(make, kw):
     env = make(**kw)
     with warnings.catch_warnings():
@@ -62,10 +69,10 @@ def test_positions_infos_and_exact_placement(make, rules):
     obs, infos = env.reset(seed=0, options=opts)
     assert env.positions() == {"predator_0": (0, 1), "predator_1": (1, 0), "predator_2": (4, 7), "prey_0": (0, 0)}
     up, stay = rules.action_index("up"), rules.action_index("stay")
-    assert infos["predator_0"]["action_mask"][up] == 0          # off the grid
+    assert infos["predator_0"]["action_mask"][up] == 0  # off the grid
     obs, rew, term, trunc, infos = env.step({"predator_0": up, "predator_1": stay, "predator_2": stay})
     assert infos["predator_0"]["illegal"] and not infos["predator_1"]["illegal"]
-    assert infos["predator_0"]["captured"] == [0]               # corner prey: two predators suffice
+    assert infos["predator_0"]["captured"] == [0]  # corner prey: two predators suffice
     assert all(term.values()) and not any(trunc.values()) and env.agents == []
     parts = infos["predator_2"]["reward_parts"]
     assert set(parts) == {c.name for c in rules.rewards}

@@ -48,7 +48,7 @@ def test_find_matches_reference_search():
     rng = np.random.default_rng(1)
     cap = 777
     t = SumTree(cap)
-    v = rng.random(cap) * (rng.random(cap) < 0.7)          # ~30% zeros
+    v = rng.random(cap) * (rng.random(cap) < 0.7)  # ~30% zeros
     t.update(np.arange(cap), v)
     u = rng.random(20_000) * t.total
     got = t.find_prefixsum_idx(u)
@@ -72,8 +72,21 @@ def test_boundary_prefixes_never_hit_zero_or_unfilled():
     t = SumTree(10)
     t.update(np.arange(5), np.array([0.0, 0.3, 0.0, 0.1, 0.0]))
     total = t.total
-    prefixes = np.array([0.0, -1.0, total, np.nextafter(total, 0), total * 1.5, 1e300, 0.3, 0.29999999,
-                         0.4, np.nextafter(0.4, 1), np.nan])
+    prefixes = np.array(
+        [
+            0.0,
+            -1.0,
+            total,
+            np.nextafter(total, 0),
+            total * 1.5,
+            1e300,
+            0.3,
+            0.29999999,
+            0.4,
+            np.nextafter(0.4, 1),
+            np.nan,
+        ]
+    )
     idx = t.find_prefixsum_idx(prefixes)
     assert ((idx == 1) | (idx == 3)).all(), idx
     assert idx[2] == 3 and idx[4] == 3 and idx[1] == 1 and idx[0] == 1
@@ -88,8 +101,7 @@ def test_many_zeros_and_tiny_values_round_off():
     nz = rng.choice(cap - 100, size=300, replace=False)
     v[nz] = 10.0 ** rng.uniform(-20, 20, size=nz.size)
     t.update(np.arange(cap), v)
-    u = np.concatenate([rng.random(100_000) * t.total, np.full(10, t.total),
-                        t.total * (1 - rng.random(1000) * 1e-15)])
+    u = np.concatenate([rng.random(100_000) * t.total, np.full(10, t.total), t.total * (1 - rng.random(1000) * 1e-15)])
     idx, vals = t.find_prefixsum_idx(u, return_values=True)
     assert (vals > 0).all() and (v[idx] > 0).all() and idx.max() < cap - 100
     np.testing.assert_array_equal(vals, v[idx])
@@ -118,17 +130,17 @@ def test_no_drift_after_millions_of_updates():
     rng = np.random.default_rng(4)
     cap = 100_000
     t = SumTree(cap)
-    n_calls, k = 2_000, 1_000                              # 2,000,000 random updates
+    n_calls, k = 2_000, 1_000  # 2,000,000 random updates
     for _ in range(n_calls):
         idx = rng.integers(0, cap, k)
-        scale = 10.0 ** rng.integers(-6, 6)                 # wild dynamic range stresses round-off
+        scale = 10.0 ** rng.integers(-6, 6)  # wild dynamic range stresses round-off
         t.update(idx, rng.random(k) * scale)
     leaves = t[:].copy()
     exact = math.fsum(leaves)
     assert abs(t.total - exact) <= 1e-9 * exact
     before = t._flat.copy()
     t.rebuild()
-    np.testing.assert_array_equal(t._flat, before)          # maintained tree == rebuilt, bit for bit
+    np.testing.assert_array_equal(t._flat, before)  # maintained tree == rebuilt, bit for bit
 
 
 def test_stacked_trees_independent_and_vectorized():

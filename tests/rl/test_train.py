@@ -9,20 +9,38 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tests.conftest import ONTOLOGIES
 
-TINY = ["--grid-size", "5", "--epochs", "3", "--episodes-per-epoch", "6", "--train-episodes", "2",
-        "--max-steps", "25", "--no-progress", "--replay-size", "5000",
-        "--batch-size", "16", "--learning-starts", "16", "--target-update", "50"]
+TINY = [
+    "--grid-size",
+    "5",
+    "--epochs",
+    "3",
+    "--episodes-per-epoch",
+    "6",
+    "--train-episodes",
+    "2",
+    "--max-steps",
+    "25",
+    "--no-progress",
+    "--replay-size",
+    "5000",
+    "--batch-size",
+    "16",
+    "--learning-starts",
+    "16",
+    "--target-update",
+    "50",
+]
 FAST = TINY + ["--no-tensorboard"]
 TIMING_KEYS = {"steps_per_s"}
 
 
 def kbs_train(*args, cwd, timeout=300, **kw):
-    return subprocess.run([sys.executable, "-m", "kbs", "train", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "kbs", "train", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, **kw
+    )
 
 
 def metrics(run_dir: Path) -> list[dict]:
@@ -34,8 +52,16 @@ def test_train_smoke_writes_the_run(tmp_path):
     out = kbs_train("--name", "smoke", "--runs-dir", str(tmp_path), *TINY, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     d = tmp_path / "smoke"
-    for f in ("config.toml", "metrics.csv", "metrics.jsonl", "episodes.jsonl", "checkpoint.pt", "model.pt",
-              "summary.json", "ontology.json"):
+    for f in (
+        "config.toml",
+        "metrics.csv",
+        "metrics.jsonl",
+        "episodes.jsonl",
+        "checkpoint.pt",
+        "model.pt",
+        "summary.json",
+        "ontology.json",
+    ):
         assert (d / f).exists(), f
     assert list((d / "tb").glob("events.out.tfevents.*"))
     # the run keeps its own copy of the ontologies it was trained on
@@ -63,14 +89,41 @@ def test_same_seed_same_metrics_bit_for_bit(tmp_path):
 
 
 def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
-    args = ["--seed", "3", "--grid-size", "5", "--epochs", "5", "--episodes-per-epoch", "6", "--train-episodes",
-            "3", "--max-steps", "40", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
-            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50", "--prey-neighbours",
-            "--loss", "mse"]
+    args = [
+        "--seed",
+        "3",
+        "--grid-size",
+        "5",
+        "--epochs",
+        "5",
+        "--episodes-per-epoch",
+        "6",
+        "--train-episodes",
+        "3",
+        "--max-steps",
+        "40",
+        "--no-progress",
+        "--no-tensorboard",
+        "--replay-size",
+        "5000",
+        "--batch-size",
+        "16",
+        "--learning-starts",
+        "16",
+        "--target-update",
+        "50",
+        "--prey-neighbours",
+        "--loss",
+        "mse",
+    ]
     full = kbs_train("--name", "full", "--runs-dir", str(tmp_path), *args, cwd=tmp_path)
     assert full.returncode == 0, full.stderr
-    proc = subprocess.Popen([sys.executable, "-m", "kbs", "train", "--name", "killed", "--runs-dir", str(tmp_path),
-                             *args], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kbs", "train", "--name", "killed", "--runs-dir", str(tmp_path), *args],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     m = tmp_path / "killed" / "metrics.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -93,13 +146,41 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
     name it), and `--resume` ends with each episode recorded once."""
     from kbs.store import open_store
 
-    args = ["--seed", "4", "--grid-size", "5", "--epochs", "6", "--episodes-per-epoch", "6", "--train-episodes",
-            "2", "--max-steps", "40", "--no-progress", "--no-tensorboard", "--replay-size", "5000",
-            "--batch-size", "16", "--learning-starts", "16", "--target-update", "50",
-            "--replay", "aper", "--guidance", "oracle"]
-    proc = subprocess.Popen([sys.executable, "-m", "kbs", "train", "--name", "both", "--runs-dir", str(tmp_path),
-                             *args], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    args = [
+        "--seed",
+        "4",
+        "--grid-size",
+        "5",
+        "--epochs",
+        "6",
+        "--episodes-per-epoch",
+        "6",
+        "--train-episodes",
+        "2",
+        "--max-steps",
+        "40",
+        "--no-progress",
+        "--no-tensorboard",
+        "--replay-size",
+        "5000",
+        "--batch-size",
+        "16",
+        "--learning-starts",
+        "16",
+        "--target-update",
+        "50",
+        "--replay",
+        "aper",
+        "--guidance",
+        "oracle",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kbs", "train", "--name", "both", "--runs-dir", str(tmp_path), *args],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     m = tmp_path / "both" / "episodes.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -109,14 +190,15 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
     assert proc.poll() is None, "the run finished before it could be killed; give it more epochs"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    time.sleep(0.5)   # the recorder process is gone too (same group)
+    time.sleep(0.5)  # the recorder process is gone too (same group)
     finished = [json.loads(x) for x in m.read_text().splitlines()]
-    st = open_store(tmp_path / "both")          # read-write: commits what the journal still holds
+    st = open_store(tmp_path / "both")  # read-write: commits what the journal still holds
     got = st.episode_numbers("both")
-    steps = dict(st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } "
-                          "GROUP BY ?n").values())
+    steps = dict(
+        st.query("SELECT ?n (COUNT(?s) AS ?k) { ?e run:episodeNumber ?n . ?s run:inEpisode ?e } GROUP BY ?n").values()
+    )
     st.close()
-    assert got[:len(finished)] == list(range(1, len(finished) + 1))
+    assert got[: len(finished)] == list(range(1, len(finished) + 1))
     assert all(steps[i + 1] == e["steps"] for i, e in enumerate(finished))
     res = kbs_train("--resume", "both", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert res.returncode == 0, res.stderr
@@ -129,15 +211,17 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
     # store has the same salient cells
     log = [json.loads(x) for x in (tmp_path / "both" / "guidance.jsonl").read_text().splitlines()]
     keys = [(r["episode"], r["t"]) for r in log]
-    assert len(keys) == len(set(keys)) and {e for e, _ in keys} == {n for n, e in enumerate(final, 1) if e["kind"] == "train"}
-    (n_cells,), = st.query("SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }").values()
+    assert len(keys) == len(set(keys)) and {e for e, _ in keys} == {
+        n for n, e in enumerate(final, 1) if e["kind"] == "train"
+    }
+    ((n_cells,),) = st.query("SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }").values()
     assert n_cells == sum(len(r["cells"]) for r in log)
     st.close()
 
 
 def test_bad_config_is_refused_before_any_work(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text('[agent]\nlearning_rate = 0.1\n')
+    bad.write_text("[agent]\nlearning_rate = 0.1\n")
     out = kbs_train("--config", str(bad), "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 2 and "unknown key 'learning_rate'" in out.stderr and "did you mean" in out.stderr
     bad.write_text('batch_size = "big"\n')
@@ -153,7 +237,7 @@ def test_bad_config_is_refused_before_any_work(tmp_path):
     assert out.returncode == 2 and "prey_neighbours" in out.stderr
     out = kbs_train("--loss", "l1", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 2 and "loss" in out.stderr
-    assert not any(p.is_dir() for p in tmp_path.iterdir())   # no run directory was created
+    assert not any(p.is_dir() for p in tmp_path.iterdir())  # no run directory was created
 
 
 def test_ontology_without_actions_is_refused(tmp_path):
@@ -164,6 +248,7 @@ def test_ontology_without_actions_is_refused(tmp_path):
     def edit(world, ns):
         for a in list(world[ns["act"].base_iri + "Action"].instances(world=world)):
             owlready2.destroy_entity(a)
+
     d = protege_edit(tmp_path / "o", edit)
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
     assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
@@ -176,12 +261,26 @@ def test_each_episode_is_handed_to_the_recorder_the_step_it_ends(tmp_path):
     from rl.config import TrainConfig
     from rl.train import Trainer
 
-    cfg = TrainConfig(name="order", runs_dir=str(tmp_path), grid_size=5, epochs=1, episodes_per_epoch=12,
-                      train_episodes=2, max_steps=40, prey_mode="F", record=False, progress=False,
-                      tensorboard=False, replay_size=2000, batch_size=16, learning_starts=16, test_epsilon=0.3)
+    cfg = TrainConfig(
+        name="order",
+        runs_dir=str(tmp_path),
+        grid_size=5,
+        epochs=1,
+        episodes_per_epoch=12,
+        train_episodes=2,
+        max_steps=40,
+        prey_mode="F",
+        record=False,
+        progress=False,
+        tensorboard=False,
+        replay_size=2000,
+        batch_size=16,
+        learning_starts=16,
+        test_epsilon=0.3,
+    )
     tr = Trainer(cfg, log=lambda *a: None)
 
-    class Collect:            # the recorder's interface; what it writes is tested in tests/kbs
+    class Collect:  # the recorder's interface; what it writes is tested in tests/kbs
         def __init__(self):
             self.calls = []
 
@@ -199,5 +298,5 @@ def test_each_episode_is_handed_to_the_recorder_the_step_it_ends(tmp_path):
     for b, row in enumerate(rows):
         t, ep = got[b + 1]
         assert ep["steps_taken"] == row["steps"] == len(ep["steps"]["t"]) and ep["success"] == row["success"]
-        assert t == row["steps"]          # handed over in the step it ended, not at the batch's end
+        assert t == row["steps"]  # handed over in the step it ended, not at the batch's end
     assert len({r["steps"] for r in rows}) > 1
