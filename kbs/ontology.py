@@ -40,7 +40,9 @@ def default_ontology_dir() -> Path:
     here = Path("ontologies")
     if here.is_dir() and any(here.glob("*.owl")):
         return here
-    return Path(__file__).resolve().parent.parent / "ontologies"
+    from .data import shipped_ontology_dir
+
+    return shipped_ontology_dir()
 
 
 @dataclass
@@ -207,7 +209,7 @@ def load_world(files: list[Path]):
                 file=str(h.path),
                 hint="open it in Protégé, which shows where the RDF/XML is wrong, and re-save it",
             ) from None
-    world._kbs_files = {h.iri: h.path for h in headers}  # type: ignore[attr-defined]
+    world._kbs_files = {h.iri: h.path for h in headers}
     return world
 
 

@@ -265,11 +265,12 @@ def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> Tr
 def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
     p = Path(path)
     if not p.exists():
-        presets = Path(__file__).resolve().parent.parent / "examples" / f"{path}.toml"
-        if presets.exists():
-            p = presets
-        else:
-            raise ConfigError(f"no config file {path} (and no preset of that name in examples/)")
+        from kbs.data import preset_names, preset_path
+
+        preset = preset_path(str(path))
+        if preset is None:
+            raise ConfigError(f"no config file {path} (and no preset of that name: {', '.join(preset_names())})")
+        p = preset
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
