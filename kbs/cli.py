@@ -108,7 +108,8 @@ def _verify(kb, n: int) -> list[str]:
         H, W = int(rng.integers(2, 7)), int(rng.integers(2, 7))
         cells = rng.permutation(H * W)[: min(H * W, 4)]
         k = max(1, len(cells) - 1)
-        states.append(State((H, W), [divmod(int(c), W) for c in cells[:k]], [divmod(int(cells[-1]), W)]))
+        pred = np.array([divmod(int(c), W) for c in cells[:k]])
+        states.append(State((H, W), pred, np.array([divmod(int(cells[-1]), W)])))
     t0 = time.perf_counter()
     verdicts = verify_states(kb, states)
     dt = time.perf_counter() - t0
@@ -292,7 +293,7 @@ def query_command(args) -> int:
                     if args.store:
                         store.update(text, timeout=args.timeout)
                     else:
-                        store.update(text, timeout=args.timeout, runs=args.run or None)
+                        store.update(text, timeout=args.timeout, runs=args.run or None)  # type: ignore[call-arg]  # RunsStore.update takes runs
                     print("update applied")
                     return 0
             res = store.query(text, runs=args.run or None, timeout=args.timeout)

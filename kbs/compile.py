@@ -218,7 +218,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         )
     action_iris = tuple(r[1].iri for r in rows)
     action_delta = np.array([[r[2], r[3]] for r in rows], dtype=np.int64)
-    is_stay = np.array([r[4] for r in rows], dtype=bool)
+    is_stay_mask = np.array([r[4] for r in rows], dtype=bool)
     action_classes = tuple(r[5] for r in rows)
     action_individuals = [r[1] for r in rows]
 
@@ -320,7 +320,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             raise WrongValueError(
                 f"the union defining IllegalOption holds an anonymous class {rc}; name each rule", term="IllegalOption"
             )
-        parts = []
+        parts: list = []
         for eq in rc.equivalent_to:
             parts.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
         applies_cls, cell_cls = Action, None
@@ -366,7 +366,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     # ---- capture: CaptureBlockingCell ≡ D1 ⊔ D2 ...
     CBC = ctx.term(PU + "CaptureBlockingCell", "the class", "pursuit.owl")
     ctx.term(PU + "CapturedPrey", "the class", "pursuit.owl")
-    blocking = []
+    blocking: list = []
     for eq in CBC.equivalent_to:
         blocking.extend(eq.Classes if isinstance(eq, owlready2.Or) else [eq])
     blocking_names = tuple(getattr(b, "name", str(b)) for b in blocking)
@@ -453,7 +453,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         action_iris=action_iris,
         action_delta=action_delta,
         action_classes=action_classes,
-        is_stay=is_stay,
+        is_stay=is_stay_mask,
         neighbourhood=nbh.name,
         neighbour_offsets=np.array(offsets, dtype=np.int64),
         max_predators_per_cell=int(max_pred),

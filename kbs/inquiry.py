@@ -100,7 +100,7 @@ class _PaddedGrid:
         self.off = self.off.ravel()
         self.pred = np.zeros(B * self.size, dtype=bool)
         self.pred[(self.base + self.local_pred).ravel()] = True
-        self.prey = None
+        self.prey: np.ndarray = np.zeros(0, dtype=bool)  # set below when the grids hold live prey
         if need_prey:
             self.prey = np.zeros(B * self.size, dtype=bool)
             if prey.shape[1]:
@@ -211,20 +211,21 @@ def shortest_path(
     free = conflict_free_cells(rules, shape, predators, prey, prey_alive)[0, agent].copy()
     for r, c in blocked_extra:
         free[r, c] = False
-    start = tuple(int(x) for x in predators[0, agent])
+    start = (int(predators[0, agent, 0]), int(predators[0, agent, 1]))
     target = (int(target[0]), int(target[1]))
     if not (0 <= target[0] < H and 0 <= target[1] < W) or not free[target]:
         return None
     moves = [tuple(int(x) for x in d) for d, s in zip(rules.action_delta, rules.is_stay) if not s]
-    parent = {start: None}
+    parent: dict[tuple[int, int], tuple[int, int] | None] = {start: None}
     queue = deque([start])
     while queue:
         cell = queue.popleft()
         if cell == target:
             path = []
-            while cell is not None:
-                path.append(cell)
-                cell = parent[cell]
+            step: tuple[int, int] | None = cell
+            while step is not None:
+                path.append(step)
+                step = parent[step]
             return path[::-1]
         for dr, dc in moves:
             nxt = (cell[0] + dr, cell[1] + dc)

@@ -351,7 +351,7 @@ def check_files(
     cmd = [java, "-Xss8m", "-cp", os.pathsep.join([str(classes), classpath]), JAVA_MAIN_CLASS]
     for d in import_dirs:
         cmd += ["--import-dir", os.fspath(d)]
-    cmd += paths
+    cmd += [os.fspath(p) for p in paths]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired as e:

@@ -15,6 +15,7 @@ reasoner call as disjoint grids (their individuals are prefixed per state).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
     with abox:
         for k, s in enumerate(states):
             H, Wd = s.shape
-            cells: dict[tuple[int, int], object] = {}
+            cells: dict[tuple[int, int], Any] = {}
 
             def cell(r, c):
                 key = (r, c)
@@ -103,9 +104,9 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
                 p_occupies[a] = [cell(int(r), int(c))]
                 occupants.setdefault((int(r), int(c)), []).append(a)
                 preds.append(a)
-            prey_inds = []
+            prey_inds: list[Any] = []
             for j, (r, c) in enumerate(s.prey):
-                if not s.prey_alive[j]:
+                if s.prey_alive is not None and not s.prey_alive[j]:
                     prey_inds.append(None)
                     continue
                 a = c_Prey(f"s{k}_prey_{j}")
