@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import KbsError
+from .errors import EXIT_USAGE, KbsError, exit_code_of
 
 
 def _table(rows: list[tuple], header: tuple) -> str:
@@ -41,7 +41,7 @@ def ontology_check(args) -> int:
         dt = time.perf_counter() - t0
     except KbsError as e:
         print(f"\nPROBLEM: {e}", file=sys.stderr)
-        return 1
+        return exit_code_of(e)
     r = kb.rules
     print(
         f"\nreasoner: HermiT found the ontologies consistent, no unsatisfiable class "
@@ -148,10 +148,10 @@ def ontology_path(args) -> int:
         print(" ⊑ ".join(kb.class_path(args.term)))
     except KeyError as e:
         print(f"error: {e.args[0]}", file=sys.stderr)
-        return 1
+        return EXIT_USAGE
     except KbsError as e:
         print(f"PROBLEM: {e}", file=sys.stderr)
-        return 1
+        return exit_code_of(e)
     return 0
 
 

@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+from kbs.errors import EXIT_ONTOLOGY, EXIT_USAGE
 from tests.conftest import ONTOLOGIES
 
 
@@ -23,7 +24,7 @@ def test_ontology_check_fails_on_a_broken_file(onto_copy):
     p = onto_copy / "state.owl"
     p.write_text(p.read_text().replace("</owl:Class>", "</owl:Clas>", 1))
     out = kbs_cli("ontology", "check", str(onto_copy))
-    assert out.returncode == 1
+    assert out.returncode == EXIT_ONTOLOGY == 4
     assert "PROBLEM" in out.stderr and "state.owl:" in out.stderr and "malformed XML" in out.stderr
     assert "Traceback" not in out.stderr
 
@@ -32,4 +33,4 @@ def test_ontology_path():
     out = kbs_cli("ontology", "path", "left", str(ONTOLOGIES))
     assert out.returncode == 0 and out.stdout.strip() == "left ⊑ HorizontalMove ⊑ Move ⊑ Action"
     bad = kbs_cli("ontology", "path", "jump", str(ONTOLOGIES))
-    assert bad.returncode == 1 and "not an action" in bad.stderr
+    assert bad.returncode == EXIT_USAGE and "not an action" in bad.stderr
