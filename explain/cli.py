@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from kbs.commands import Command
+
 EPILOG = """examples:
   kbs explain --episode 12                         every step of episode 12 of the most recent run
   kbs explain --episode 12 --step 3 --agent predator_1
@@ -71,24 +73,18 @@ def main(argv: list[str] | None = None, prog: str = "kbs explain") -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse already printed its message (exit 2) or the help (exit 0)
         return int(e.code or 0)
-    from kbs.errors import KbsError
-
-    from .errors import ExplainError
+    from kbs.errors import EXIT_INTERRUPTED, KbsError, exit_code_of
 
     try:
         return _run(args)
-    except ExplainError as e:
+    except KbsError as e:  # bad input (ExplainError: 2), or the store could not be opened or read
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KbsError as e:  # the store could not be opened or read
-        name = type(e).__name__
-        print(f"error: {e}", file=sys.stderr)
-        return 2 if name in ("UnknownRunError", "QuerySyntaxError") else 1
+        return exit_code_of(e)
     except OSError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPTED
 
 
 def _run(args) -> int:
@@ -132,3 +128,6 @@ def _run(args) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+COMMAND = Command("explain", "explain a recorded episode's decisions as paths through the ontologies", main)

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from kbs.errors import KbsError
+from kbs.errors import UsageError
 
 
-class ExplainError(KbsError):
+class ExplainError(UsageError):
     """Bad input to an explanation: an unknown run, an episode, step or agent that is not recorded."""
 
 

@@ -6,15 +6,21 @@ kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one t
 kbs train --resume NAME                            continue a killed run where it stopped
 kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
 kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
+
+Each command is registered under the entry-point group kbs.commands (kbs/commands.py) by the
+package that owns it; `main` only dispatches by name.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
+from . import commands
+from .commands import Command
 from .errors import EXIT_USAGE, KbsError, exit_code_of
 
 
@@ -318,19 +324,9 @@ def query_command(args) -> int:
     return 0
 
 
-def explain_command(argv: list[str]) -> int:
-    # explain reads the recorded runs through kbs.store and the ontologies through kbs (never rl or torch)
-    from explain.cli import main as explain_main
-
-    return explain_main(argv, prog="kbs explain")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="kbs", description="ontology-first knowledge-base system with a multi-agent deep-RL plugin"
-    )
-    sub = p.add_subparsers(dest="command", required=True)
-    onto = sub.add_parser("ontology", help="check and inspect the ontologies").add_subparsers(dest="sub", required=True)
+def _ontology_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="check and inspect the ontologies")
+    onto = p.add_subparsers(dest="sub", required=True)
     chk = onto.add_parser(
         "check", help="load, reason with HermiT, compile; print what was loaded; exit non-zero on a problem"
     )
@@ -352,16 +348,13 @@ def build_parser() -> argparse.ArgumentParser:
     pth.add_argument("term")
     pth.add_argument("dir", nargs="?")
     pth.set_defaults(func=ontology_path)
-    sub.add_parser("train", help="train predators under the paper's protocol (kbs train --help)", add_help=False)
-    sub.add_parser(
-        "experiment", help="both methods side by side over seeds and modes (kbs experiment --help)", add_help=False
-    )
-    sub.add_parser(
-        "explain", help="explain a recorded episode's decisions as ontology paths (kbs explain --help)", add_help=False
-    )
-    qry = sub.add_parser(
-        "query",
-        help="SPARQL over the recorded runs",
+    return p
+
+
+def _query_parser(prog: str) -> argparse.ArgumentParser:
+    qry = argparse.ArgumentParser(
+        prog=prog,
+        description="SPARQL over the recorded runs",
         epilog=QUERY_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -380,20 +373,79 @@ def build_parser() -> argparse.ArgumentParser:
     )
     qry.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds (exit 3)")
     qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
-    qry.set_defaults(func=query_command)
-    return p
+    return qry
+
+
+def _argparse_main(parser_for, run):
+    """A Command main over an argparse parser: argparse's own exit (help 0, bad usage 2) is returned."""
+
+    def main(argv: list[str], prog: str) -> int:
+        try:
+            args = parser_for(prog).parse_args(argv)
+        except SystemExit as e:
+            return int(e.code or 0)
+        return int(run(args) or 0)
+
+    return main
+
+
+ONTOLOGY = Command(
+    "ontology", "check and inspect the ontologies (check, path)", _argparse_main(_ontology_parser, lambda a: a.func(a))
+)
+QUERY = Command("query", "SPARQL over the recorded runs", _argparse_main(_query_parser, lambda a: query_command(a)))
+TRAIN = Command("train", "train predators under the paper's protocol", lambda argv, prog: train_command(argv))
+EXPERIMENT = Command(
+    "experiment", "both methods side by side over seeds and modes", lambda argv, prog: experiment_command(argv)
+)
+
+USAGE = """usage: kbs COMMAND [ARGS ...]     (kbs COMMAND --help for each)
+
+ontology-first knowledge-base system with a multi-agent deep-RL plugin
+
+commands:
+{commands}
+
+exit codes (every command):
+{codes}"""
+
+
+def _usage() -> str:
+    from .errors import EXIT_CODES
+
+    lines = []
+    for name in sorted(commands.registered()):
+        try:
+            lines.append(f"  {name:<12}{commands.load(name).help}")
+        except Exception as e:  # a broken plugin must not hide the others
+            lines.append(f"  {name:<12}(cannot be loaded: {type(e).__name__}: {e})")
+    codes = "\n".join(f"  {k:>3}  {v}" for k, v in EXIT_CODES.items())
+    return USAGE.format(
+        commands="\n".join(lines) or "  (none registered: is kbs installed? pip install -e .)", codes=codes
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["train"]:
-        return train_command(argv[1:])
-    if argv[:1] == ["explain"]:
-        return explain_command(argv[1:])
-    if argv[:1] == ["experiment"]:
-        return experiment_command(argv[1:])
-    args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else EXIT_USAGE
+    name, rest = argv[0], argv[1:]
+    try:
+        command = commands.load(name)
+    except commands.CommandNotFound:
+        known = sorted(commands.registered())
+        print(f"error: no kbs command {name!r}; the commands are: {', '.join(known)}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return int(command.main(rest, f"kbs {name}") or 0)
+    except KbsError as e:  # a command that let one through: still no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return exit_code_of(e)
+    except KeyboardInterrupt:
+        return exit_code_of(KeyboardInterrupt())
+    except BrokenPipeError:  # `kbs ... | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
