@@ -118,13 +118,10 @@ def run_iri(name: str) -> str:
 
 
 def check_run_name(name: str) -> str:
-    name = str(name)
-    if not name or name in (".", "..") or "/" in name or "\\" in name or name.strip() != name:
-        raise ValueError(
-            f"bad run name {name!r}: a run name is a directory name under runs/ "
-            "(no slashes, no leading or trailing spaces)"
-        )
-    return name
+    """`name` if it is a plain run directory name (`kbs.paths.check_name`: BadNameError/PathEscapeError, both ValueErrors)."""
+    from .paths import check_name
+
+    return check_name(str(name), "run name")
 
 
 def file_iri(sha256_hex: str) -> str:
