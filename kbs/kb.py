@@ -2,21 +2,23 @@
 
 A cold load parses the ontology files with owlready2, runs HermiT once and compiles the
 result into `Rules`; the compiled result is cached by the files' content hash, so a warm load
-reads one pickle and never starts Java or imports owlready2.
+reads one ``.npz`` (numpy tables + JSON, no pickle: `kbs.rules.load_rules`) and never starts
+Java or imports owlready2. A damaged or foreign cache file is ignored (with a warning) and
+rebuilt; nothing in it is ever executed.
 """
 
 from __future__ import annotations
 
 import os
-import pickle
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from . import inquiry
 from .ontology import content_hash, find_files
-from .rules import Rules
+from .rules import CacheFormatError, Rules, load_rules, save_rules
 
 
 def cache_dir() -> Path:
@@ -97,23 +99,26 @@ def load(path: str | os.PathLike | None = None, *, cache: bool = True) -> Knowle
 
     files = find_files(path)
     digest = content_hash(files, salt=COMPILER_VERSION)
-    target = cache_dir() / f"compiled-{digest}.pkl"
+    target = cache_dir() / f"compiled-{digest}.npz"
     if cache and target.exists():
         try:
-            with open(target, "rb") as f:
-                rules = pickle.load(f)
-            if isinstance(rules, Rules) and rules.ontology_hash == digest:
-                return KnowledgeBase(rules, files, from_cache=True)
-        except Exception:  # a corrupt or foreign cache entry is recompiled, not trusted
-            pass
+            rules = load_rules(target)  # allow_pickle=False: a planted pickle is refused, never run
+            if rules.ontology_hash != digest:
+                raise CacheFormatError(f"it holds the rules of other ontologies ({rules.ontology_hash[:12]})")
+            return KnowledgeBase(rules, files, from_cache=True)
+        except (CacheFormatError, OSError) as e:  # damaged or foreign: recompiled and overwritten, not trusted
+            warnings.warn(f"kbs: ignored the compiled-rules cache {target} ({e}); recompiling it", stacklevel=2)
     rules = compile_files(files, digest)
     if cache:
+        tmp = None
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                pickle.dump(rules, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.close(fd)
+            save_rules(rules, tmp)
             os.replace(tmp, target)  # atomic: a concurrent reader never sees half a file
         except OSError:
-            pass  # a read-only cache directory only costs a recompile next time
+            if tmp and os.path.exists(tmp):
+                os.unlink(tmp)
+            # a read-only cache directory only costs a recompile next time
     return KnowledgeBase(rules, files, from_cache=False)

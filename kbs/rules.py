@@ -2,7 +2,9 @@
 
 `kbs.compile` turns the reasoned ontologies into one `Rules` object; everything that runs
 per step (the environment, the inquiry interface, the agents) reads only these tables.
-`Rules` pickles, which is what the content-hash cache stores.
+The content-hash cache stores them with `save_rules` / `load_rules`: one ``.npz`` of the numpy
+tables plus a JSON description of everything else, read with ``allow_pickle=False`` (no pickle:
+nothing in a cache file can run code on loading).
 
 Conventions (shared with `rl`):
 - A cell is ``(row, col)``; row 0 is the top row, so the action ``up`` has ``delta = (-1, 0)``.
@@ -15,6 +17,11 @@ resolve, capture is checked, prey move.
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
+import os
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,3 +119,88 @@ class Rules:
     def reward_value(self, event: str) -> float:
         """Sum of the values of all reward components triggered by `event`."""
         return float(sum(r.value for r in self.rewards if r.event == event))
+
+
+# ---------------------------------------------------------------------------- the cache format
+#: Version of the cache file layout (a file of another version is recompiled, not read).
+CACHE_FORMAT = "kbs-rules-npz/1"
+#: The only classes a cache file may name: nothing else is ever constructed from one.
+_CACHE_TYPES = {c.__name__: c for c in (IllegalityRule, PreyMode, RewardComponent)}
+
+
+class CacheFormatError(ValueError):
+    """A compiled-rules cache file that is not one `save_rules` wrote (damaged, foreign or older)."""
+
+
+def _encode(v, arrays: dict):
+    if isinstance(v, (np.ndarray, np.generic)):
+        key = f"a{len(arrays)}"
+        arrays[key] = np.asarray(v)
+        return {"$array": key} if isinstance(v, np.ndarray) else {"$scalar": key}
+    if dataclasses.is_dataclass(v) and type(v).__name__ in _CACHE_TYPES:
+        return {
+            "$type": type(v).__name__,
+            "fields": {f.name: _encode(getattr(v, f.name), arrays) for f in dataclasses.fields(v)},
+        }
+    if isinstance(v, tuple):
+        return {"$tuple": [_encode(x, arrays) for x in v]}
+    if isinstance(v, list):
+        return [_encode(x, arrays) for x in v]
+    if isinstance(v, dict):
+        if not all(isinstance(k, str) for k in v):
+            raise TypeError("a cached dict has non-string keys")
+        return {"$dict": {k: _encode(x, arrays) for k, x in v.items()}}
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    raise TypeError(f"cannot cache a {type(v).__name__}")
+
+
+def _decode(v, arrays):
+    if isinstance(v, list):
+        return [_decode(x, arrays) for x in v]
+    if not isinstance(v, dict):
+        return v
+    if set(v) == {"$array"}:
+        return arrays[v["$array"]]
+    if set(v) == {"$scalar"}:
+        return arrays[v["$scalar"]][()]
+    if set(v) == {"$tuple"}:
+        return tuple(_decode(x, arrays) for x in v["$tuple"])
+    if set(v) == {"$dict"}:
+        return {str(k): _decode(x, arrays) for k, x in v["$dict"].items()}
+    if set(v) == {"$type", "fields"} and v["$type"] in _CACHE_TYPES:
+        return _CACHE_TYPES[v["$type"]](**{k: _decode(x, arrays) for k, x in v["fields"].items()})
+    raise CacheFormatError(f"unexpected entry {sorted(v)[:3]}")
+
+
+def save_rules(rules: Rules, path: str | os.PathLike) -> None:
+    """Write `rules` to `path` as a ``.npz``: the arrays, and the rest as JSON (bytes in ``meta``)."""
+    arrays: dict = {}
+    meta = {
+        "format": CACHE_FORMAT,
+        "rules": {f.name: _encode(getattr(rules, f.name), arrays) for f in dataclasses.fields(rules)},
+    }
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+    with open(path, "wb") as f:
+        f.write(buf.getvalue())
+
+
+def load_rules(path: str | os.PathLike) -> Rules:
+    """Read a `save_rules` file with ``allow_pickle=False``; CacheFormatError (or OSError) if it is not one."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files") or "meta" not in z.files:
+                raise CacheFormatError("not a compiled-rules archive")
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta = json.loads(z["meta"].tobytes().decode("utf-8"))
+        if not isinstance(meta, dict) or meta.get("format") != CACHE_FORMAT:
+            raise CacheFormatError(
+                f"format {meta.get('format') if isinstance(meta, dict) else None!r}, not {CACHE_FORMAT}"
+            )
+        fields = {k: _decode(v, arrays) for k, v in meta["rules"].items()}
+        return Rules(**fields)
+    except CacheFormatError:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError, EOFError, zipfile.BadZipFile) as e:  # incl. JSON errors
+        raise CacheFormatError(f"{type(e).__name__}: {e}") from None
