@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import KbsError
+from .errors import KbsError, exit_code_of
 
 
 def _table(rows: list[tuple], header: tuple) -> str:
@@ -158,7 +158,11 @@ TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--KEY 
 
   --config FILE|PRESET  a TOML file of config keys (examples/paper.toml, examples/strong.toml) or a
                         preset's name (paper, strong); the command line overrides it
-  --resume NAME         continue the run runs/NAME from its last checkpoint (its own config)
+  --resume NAME         continue the run RUNS_DIR/NAME from its last checkpoint (its own config)
+  --runs-dir DIR        the directory of runs (default: runs); a run's name is one directory name in it
+
+exit codes: 0 ok, 2 bad argument or config, 5 damaged run or checkpoint, 6 refused (a name or link
+outside --runs-dir, a model or checkpoint file that is not weights-only), 7 too big for this machine
 """
 
 
@@ -170,19 +174,24 @@ def train_command(argv: list[str]) -> int:
     from rl.config import ConfigError, TrainConfig, load_toml
     from rl.train import format_summary, resume_config, train
 
+    from .paths import check_name
+
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config")
     pre.add_argument("--resume")
     pre.add_argument("--runs-dir", dest="runs_dir")
+    pre.add_argument("--name")
     known, rest = pre.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
         print(TRAIN_USAGE)
         tyro.cli(TrainConfig, args=["--help"], prog="kbs train")
         return 0
     try:
-        if known.resume:
+        if known.resume is not None:
             cfg = resume_config(known.resume, known.runs_dir or "runs")
             extra = [a for a in rest if a not in ("--no-progress", "--progress")]
+            if known.name is not None:
+                extra = ["--name", known.name, *extra]
             if extra:
                 raise ConfigError(f"--resume continues a run with its own config; drop {' '.join(extra)}")
             if "--no-progress" in rest:
@@ -191,11 +200,13 @@ def train_command(argv: list[str]) -> int:
             base = load_toml(known.config) if known.config else TrainConfig()
             if known.runs_dir:
                 base.runs_dir = known.runs_dir
+            if known.name is not None:  # given, even empty: it must be a directory name
+                base.name = check_name(known.name, "run name")
             cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
-        run = train(cfg, resume=bool(known.resume))
-    except (ConfigError, KbsError) as e:
+        run = train(cfg, resume=known.resume is not None)
+    except KbsError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return exit_code_of(e)
     print(format_summary(run))
     return 0
 
@@ -247,9 +258,9 @@ def experiment_command(argv: list[str]) -> int:
         out = run_experiment(
             base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods, workers=known.workers
         )
-    except (ConfigError, KbsError) as e:
+    except KbsError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return exit_code_of(e)
     print()
     print(out["text"])
     print(f"written: {out['dir'] / 'results.md'}, results.json" + (f", {out['plot'].name}" if out["plot"] else ""))

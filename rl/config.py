@@ -8,17 +8,37 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from kbs.errors import KbsError
+from kbs.errors import ResourceLimitError, UsageError
+from kbs.paths import check_name
 
 
-class ConfigError(KbsError):
-    """A bad configuration: unknown key, wrong type, impossible setting."""
+class ConfigError(UsageError):
+    """A bad configuration: unknown key, wrong type, impossible setting (exit code 2)."""
+
+
+#: Upper bounds of the sizes a config may ask for; the memory estimate (`check_memory`) bounds
+#: their product. Each is far above any run this project makes, and below what breaks a table.
+LIMITS = {
+    "grid_size": 1000,  # rows (and grid_width columns): the core's per-cell tables are O(H * W)
+    "grid_width": 1000,
+    "n_predators": 64,
+    "n_prey": 64,
+    "parallel_envs": 4096,  # grids stepped together; each holds per-cell arrays
+    "n_step": 100,  # gamma ** 100 is ~0 for any gamma this game uses
+    "replay_size": 10**10,  # per predator; check_memory is the real bound
+    "batch_size": 1 << 20,
+    "hidden_layers": 16,
+    "hidden_units": 16384,
+    "threads": 256,
+}
 
 
 @dataclass
@@ -36,6 +56,11 @@ class TrainConfig:
     """Directory of the .owl files (empty: ./ontologies)."""
     preset: str = "paper"
     """Name of the preset this configuration started from (recorded with the run)."""
+    threads: int = 1
+    """Torch threads of this run (intra-op; inter-op too where torch still allows it), set before any work.
+    1 by default: on a 2-core machine torch's default (one thread a core) oversubscribes the cores as soon as
+    another process runs (the recorder, another run), and a paper run then took over 180 s for its first epoch
+    instead of 96 s. Each `kbs experiment` worker applies it too."""
 
     # --- task
     grid_size: int = 10
@@ -125,7 +150,8 @@ class TrainConfig:
     share_experience: bool = False
     """Predators share experience (every predator learns from every predator's transitions)."""
     init_from: str = ""
-    """Start from the final model of this run (name under runs_dir, or a path): transfer to a new task."""
+    """Start from the final model of this run (a run name under runs_dir, or the path of a .pt file; loaded
+    weights-only, so a file that holds anything but tensors is refused): transfer to a new task."""
 
     # --- output
     record: bool = True
@@ -149,9 +175,14 @@ class TrainConfig:
         return self.name or f"{self.preset}-{self.prey_mode}-{self.network}-s{self.seed}"
 
     def validate(self) -> TrainConfig:
-        """Raise ConfigError on an impossible setting (before any work starts)."""
+        """Raise ConfigError on an impossible setting (before any work starts), BadNameError or
+        PathEscapeError on a run name that is not one directory name."""
+        check_name(self.run_name(), "run name")
         H, W = self.shape
         problems = []
+        for key, hint in _HINTS.items():
+            if hint is float and not math.isfinite(getattr(self, key)):
+                problems.append(f"{key} must be a finite number, got {getattr(self, key)}")
         if H < 1 or W < 1:
             problems.append(f"the grid must have at least one row and column, got {H}x{W}")
         if self.n_predators < 1:
@@ -177,9 +208,18 @@ class TrainConfig:
             "parallel_envs",
             "n_step",
             "gradient_steps",
+            "threads",
         ):
             if getattr(self, key) < 1:
                 problems.append(f"{key} must be at least 1, got {getattr(self, key)}")
+        for key in LIMITS.keys() - {"hidden_layers", "hidden_units"}:
+            if getattr(self, key) > LIMITS[key]:
+                problems.append(f"{key} must be at most {LIMITS[key]:,}, got {getattr(self, key):,}")
+        if len(self.hidden) > LIMITS["hidden_layers"] or any(not 1 <= h <= LIMITS["hidden_units"] for h in self.hidden):
+            problems.append(
+                f"hidden must be at most {LIMITS['hidden_layers']} layers of 1..{LIMITS['hidden_units']} units, "
+                f"got {list(self.hidden)}"
+            )
         if self.max_steps < 0 or self.eps_steps < 0 or self.learning_starts < 0:
             problems.append("max_steps, eps_steps and learning_starts must not be negative")
         if not (0.0 <= self.eps_end <= 1.0 and 0.0 <= self.eps_start <= 1.0 and 0.0 <= self.test_epsilon <= 1.0):
@@ -208,6 +248,96 @@ class TrainConfig:
         if problems:
             raise ConfigError("bad configuration:\n  - " + "\n  - ".join(problems))
         return self
+
+
+def memory_total() -> int:
+    """Bytes of memory this process may use: MemTotal of /proc/meminfo (else the physical pages),
+    lowered to the cgroup's memory.max when one is set."""
+    total = 0
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    total = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError):
+        pass
+    if not total:
+        try:
+            total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (OSError, ValueError, AttributeError):
+            total = 0
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit.isdigit() and (not total or int(limit) < total):
+            total = int(limit)
+    except OSError:
+        pass
+    return total
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, int(n) - 1).bit_length()
+
+
+def memory_estimate(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4) -> dict[str, int]:
+    """Bytes the big allocations of a run need, by what needs them (rl/replay.py, rl/segtree.py,
+    rl/networks.py, rl/core.py), without allocating anything. ``n_actions`` and ``n_neighbours``
+    come from the compiled rules (the paper's game: 5 and 4)."""
+    P, Q, A, K = cfg.n_predators, cfg.n_prey, n_actions, n_neighbours
+    H, W = cfg.shape
+    D = 2 + 3 * Q + 2 * (P - 1) + ((K + 2) * Q if cfg.prey_neighbours else 0)
+    joint = cfg.agent == "joint"
+    agents, out = (1, A**P) if joint else (P, A)
+    slots = agents * cfg.replay_size  # shared or not, the rings hold replay_size transitions a predator
+    per_slot = 2 * 4 * D + 8 + 4 + 4 + out + 1  # obs, next_obs float32; action int64; reward, discount; mask; guided
+    replay = slots * per_slot
+    leaves = cfg.replay_size * (P if cfg.share_experience and not joint else 1)  # leaves of each predator's tree
+    tree = 0 if cfg.replay == "uniform" else 2 * _next_pow2(agents) * _next_pow2(leaves) * 8
+    sizes = (D, *cfg.hidden, out)
+    params = agents * sum(a * b + b for a, b in zip(sizes, sizes[1:]))
+    # online + target + gradients + two Adam moments, and the checkpoint's clones of online and target
+    networks = 7 * 4 * params
+    grids = cfg.parallel_envs + max(1, cfg.test_episodes)
+    core = grids * H * W * 8 * 3 + 2 * H * W * (A + K + 1) * 8 + (2 * H - 1) * (2 * W - 1) * 8
+    windows = cfg.n_step * cfg.parallel_envs * agents * (4 * D + 8 + 8 + 1)
+    # a checkpoint copies the filled part of the replay (and its priorities) before saving it
+    return {
+        "replay": replay,
+        "priority tree": tree,
+        "checkpoint copy": replay + tree // 2,
+        "networks": networks,
+        "grids": core + windows,
+    }
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB"
+
+
+def check_memory(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4, total: int | None = None) -> int:
+    """Refuse (ResourceLimitError) a run whose estimated memory exceeds this machine's; the estimate in bytes."""
+    need = memory_estimate(cfg, n_actions, n_neighbours)
+    n = sum(need.values())
+    total = memory_total() if total is None else total
+    if total and n > total:
+        blame = {
+            "replay": "replay_size",
+            "checkpoint copy": "replay_size",
+            "priority tree": "replay_size",
+            "networks": "hidden",
+            "grids": "parallel_envs, grid_size",
+        }
+        big = max(need, key=need.get)
+        key = blame[big]
+        value = {"replay_size": f"{cfg.replay_size:,}", "hidden": str(list(cfg.hidden))}.get(
+            key, f"{cfg.parallel_envs} x {cfg.shape[0]}x{cfg.shape[1]}"
+        )
+        parts = ", ".join(f"{k} {_gib(v)}" for k, v in need.items() if v >= 2**20)
+        raise ResourceLimitError(
+            f"{key} {value} needs {_gib(n)} of memory ({parts}), this machine has {_gib(total)}: lower {key}"
+        )
+    return n
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
@@ -242,13 +372,19 @@ def _coerce(key: str, value, source: str):
 
 
 def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> TrainConfig:
-    """A config from a flat mapping (a TOML file's tables are flattened), unknown keys refused."""
-    flat = {}
+    """A config from a flat mapping (a TOML file's tables are flattened), unknown and repeated keys refused."""
+    flat: dict = {}
+    where: dict[str, str] = {}
     for k, v in data.items():
-        if isinstance(v, dict):  # [task], [agent] ... tables only group keys
-            flat.update(v)
-        else:
-            flat[k] = v
+        items = v.items() if isinstance(v, dict) else [(k, v)]  # [task], [agent] ... tables only group keys
+        table = f"[{k}]" if isinstance(v, dict) else "the top level"
+        for key, value in items:
+            if key in flat:
+                raise ConfigError(
+                    f"{source}: key {key!r} is set twice, in {where[key]} and in {table}; "
+                    "keep one (tables only group keys, so the last would silently win)"
+                )
+            flat[key], where[key] = value, table
     values = dataclasses.asdict(base) if base else {}
     for k, v in flat.items():
         if k not in FIELDS:
@@ -262,6 +398,9 @@ def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> Tr
     return TrainConfig(**values)
 
 
+MAX_CONFIG_BYTES = 1 << 20  # a config is a few dozen lines
+
+
 def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
     p = Path(path)
     if not p.exists():
@@ -270,8 +409,26 @@ def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
             p = presets
         else:
             raise ConfigError(f"no config file {path} (and no preset of that name in examples/)")
+    if p.is_dir():
+        raise ConfigError(f"config {p} is a directory: give a TOML file (e.g. examples/paper.toml) or a preset name")
+    if not p.is_file():
+        raise ConfigError(f"config {p} is not a regular file: give a TOML file (e.g. examples/paper.toml)")
     try:
-        data = tomllib.loads(p.read_text())
+        size = p.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config {p} is {size:,} bytes, too big for a config (a TOML file of a few keys)")
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
+    binary = ConfigError(f"config {p} is a binary file, not TOML text: give a TOML file of config keys")
+    if b"\0" in raw:
+        raise binary
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise binary from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     return from_mapping(data, str(p), base)

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kbs.paths import child_dir
+
 from .config import ConfigError, TrainConfig
 from .train import PAPER_TABLE_III
 
@@ -48,6 +50,7 @@ def run_configs(
             raise ConfigError(f"unknown method {m!r}: {', '.join(METHODS)}")
     if not seeds or not modes or not methods:
         raise ConfigError("an experiment needs at least one seed, one mode and one method")
+    root = child_dir(base.runs_dir, name, "experiment name")
     guidance = base.guidance if base.guidance != "none" else "oracle"
     out = []
     for method in methods:
@@ -56,7 +59,7 @@ def run_configs(
             for seed in seeds:
                 cfg = dataclasses.replace(
                     base,
-                    runs_dir=str(Path(base.runs_dir) / name),
+                    runs_dir=str(root),
                     seed=int(seed),
                     prey_mode=mode,
                     replay=spec["replay"],
@@ -69,11 +72,10 @@ def run_configs(
 
 def _run_one(cfg: TrainConfig) -> dict:
     """Train (or resume, or just read) one run; returns its summary and per-epoch ASR."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))  # before torch is imported in a worker
+    from .train import run_dir, set_threads, train
 
-    torch.set_num_threads(1)
-    from .train import run_dir, train
+    set_threads(cfg.threads)  # before any work (train() sets it again)
 
     d = run_dir(cfg)
     summary = d / "summary.json"
@@ -92,7 +94,8 @@ def _same_config(cfg: TrainConfig, d: Path) -> None:
     if not (d / "config.toml").exists():
         return
     mine, theirs = dataclasses.asdict(cfg), dataclasses.asdict(load_toml(d / "config.toml"))
-    diff = sorted(k for k in mine if k not in ("progress", "tensorboard") and mine[k] != theirs.get(k))
+    # runs_dir says where, not what: the same experiment may be reached by another path
+    diff = sorted(k for k in mine if k not in ("progress", "tensorboard", "runs_dir") and mine[k] != theirs.get(k))
     if diff:
         what = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} now" for k in diff[:4])
         raise ConfigError(f"{d} was started with another configuration ({what}); give the experiment another --name")
@@ -184,11 +187,13 @@ def plot(rows: list[dict], path: Path) -> Path | None:
 
 
 def run_experiment(base: TrainConfig, name: str, seeds, modes, methods, workers: int = 1, log=print) -> dict:
-    cfgs = run_configs(base, name, seeds, modes, methods)
-    root = Path(base.runs_dir) / name
-    for c in cfgs:  # refuse a changed configuration before any run starts
-        from .train import run_dir
+    from .train import preflight, run_dir
 
+    cfgs = run_configs(base, name, seeds, modes, methods)
+    root = child_dir(base.runs_dir, name, "experiment name")
+    kb = None
+    for c in cfgs:  # refuse a bad or changed configuration before any run starts or any directory is made
+        kb = preflight(c, kb)
         _same_config(c, run_dir(c))
     root.mkdir(parents=True, exist_ok=True)
     for c in cfgs:

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import shutil
 import time
 from dataclasses import dataclass
@@ -31,8 +32,10 @@ import numpy as np
 import torch
 
 import kbs
+from kbs.errors import DamagedRunError, RefusedError
+from kbs.paths import child_dir
 
-from .config import ConfigError, TrainConfig, load_toml, to_toml
+from .config import ConfigError, TrainConfig, check_memory, load_toml, to_toml
 from .core import PursuitCore
 
 PAPER_TABLE_III = {
@@ -52,7 +55,112 @@ class Run:
 
 
 def run_dir(cfg: TrainConfig) -> Path:
-    return Path(cfg.runs_dir) / cfg.run_name()
+    """runs_dir/NAME, refused (kbs.paths.child_dir) unless NAME is one directory name that resolves inside runs_dir."""
+    return child_dir(cfg.runs_dir, cfg.run_name(), "run name")
+
+
+def set_threads(n: int) -> None:
+    """Torch's intra-op threads, and its inter-op threads while torch still allows setting them (only
+    before its first inter-op parallel work, once a process)."""
+    torch.set_num_threads(int(n))
+    try:
+        torch.set_num_interop_threads(int(n))
+    except RuntimeError:
+        pass
+
+
+def model_path(cfg: TrainConfig) -> Path:
+    """The model `init_from` names: runs_dir/NAME/model.pt of a run NAME, or the path of a .pt file."""
+    source = cfg.init_from
+    p = Path(source)
+    if source.endswith(".pt") and p.is_file():
+        return p
+    d = child_dir(cfg.runs_dir, source, "--init-from run name")
+    if not (d / "model.pt").is_file():
+        raise ConfigError(
+            f"--init-from {source}: no trained model {d / 'model.pt'} (give the name of a finished run "
+            f"in {cfg.runs_dir}, or the path of a model.pt file)"
+        )
+    return d / "model.pt"
+
+
+def preflight(cfg: TrainConfig, kb=None):
+    """Every check a run's start makes before it allocates or writes anything: the config, the run's
+    directory name, the rules it needs, its memory estimate, the model it starts from. Returns the kb."""
+    cfg.validate()
+    run_dir(cfg)
+    kb = kb or kbs.load(cfg.ontologies or None)
+    rules = kb.rules
+    if cfg.prey_mode not in rules.prey_modes:
+        raise ConfigError(
+            f"prey_mode {cfg.prey_mode!r} is not a prey mode of the ontologies ({sorted(rules.prey_modes)})"
+        )
+    if rules.n_actions < 1:
+        raise ConfigError("the ontologies define no actions: a predator could not act")
+    if cfg.agent == "joint" and rules.n_actions**cfg.n_predators > 4096:
+        raise ConfigError(
+            f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
+            "it is meant for small n (at most 4096 joint actions)"
+        )
+    check_memory(cfg, rules.n_actions, len(rules.neighbour_offsets))
+    if cfg.init_from:
+        model_path(cfg)
+    return kb
+
+
+# --- checkpoint.pt and model.pt hold only tensors and plain containers, so they load with
+# torch.load(weights_only=True): nothing in a file a user is handed can run code. numpy arrays and
+# scalars (the replay, RNG-free buffers) are stored as tensors in a one-key dict and restored bit for bit.
+_NDARRAY, _NPSCALAR = "__ndarray__", "__numpy_scalar__"
+
+
+def _to_safe(obj):
+    if isinstance(obj, np.ndarray):
+        return {_NDARRAY: torch.from_numpy(np.array(obj, copy=True, order="C"))}
+    if isinstance(obj, np.generic):
+        return {_NPSCALAR: torch.from_numpy(np.array(obj))}
+    if isinstance(obj, dict):
+        return {k: _to_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_safe(v) for v in obj)
+    if obj is None or isinstance(obj, (bool, int, float, str, torch.Tensor)):
+        return obj
+    raise TypeError(f"cannot store a {type(obj).__name__} in a weights-only file")
+
+
+def _from_safe(obj):
+    if isinstance(obj, dict):
+        if len(obj) == 1 and _NDARRAY in obj:
+            return obj[_NDARRAY].numpy()
+        if len(obj) == 1 and _NPSCALAR in obj:
+            return obj[_NPSCALAR].numpy()[()]
+        return {k: _from_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_from_safe(v) for v in obj)
+    return obj
+
+
+def load_safe(path: Path, what: str) -> dict:
+    """A checkpoint.pt or model.pt, loaded with weights_only=True. RefusedError when the file holds
+    anything but tensors and plain containers (a pickle that could run code), DamagedRunError when it
+    is truncated or unreadable; both name the file."""
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
+        raise RefusedError(
+            f"{path}: refused to load this {what}: it is not a weights-only torch file (it holds Python objects "
+            f"that loading would have to construct, which can run code; {first[:160]}). kbs writes and loads only "
+            "tensors and plain containers: use a file kbs wrote, or retrain"
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise DamagedRunError(
+            f"{path}: cannot read this {what}, it is damaged or truncated ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__}); "
+            "a checkpoint is rewritten every epoch: start the run again, or restore the file"
+        ) from None
+    if not isinstance(obj, dict):
+        raise DamagedRunError(f"{path}: not a kbs {what} (it holds a {type(obj).__name__}, not a dict)")
+    return _from_safe(obj)
 
 
 def _rng_states(rngs: dict[str, np.random.Generator]) -> dict:
@@ -66,7 +174,7 @@ def _set_rng_states(rngs: dict[str, np.random.Generator], states: dict) -> None:
 
 def _atomic_save(obj, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
+    torch.save(_to_safe(obj), tmp)  # weights-only: see _to_safe
     os.replace(tmp, path)  # a kill during the save leaves the previous checkpoint intact
 
 
@@ -188,21 +296,11 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, *, resume: bool = False, log=print):
         self.cfg = cfg.validate()
+        set_threads(cfg.threads)  # before any torch work
         self.log = log
         self.dir = run_dir(cfg)
-        self.kb = kbs.load(cfg.ontologies or None)
+        self.kb = preflight(cfg)  # nothing is allocated or written before every check passed
         rules = self.kb.rules
-        if cfg.prey_mode not in rules.prey_modes:
-            raise ConfigError(
-                f"prey_mode {cfg.prey_mode!r} is not a prey mode of the ontologies ({sorted(rules.prey_modes)})"
-            )
-        if rules.n_actions < 1:
-            raise ConfigError("the ontologies define no actions: a predator could not act")
-        if cfg.agent == "joint" and rules.n_actions**cfg.n_predators > 4096:
-            raise ConfigError(
-                f"the joint-policy baseline has {rules.n_actions}^{cfg.n_predators} joint actions; "
-                "it is meant for small n (at most 4096 joint actions)"
-            )
         seeds = np.random.SeedSequence(cfg.seed).spawn(6)
         self.rngs = {
             "train_env": np.random.default_rng(seeds[0]),
@@ -308,8 +406,9 @@ class Trainer:
 
     def _resume(self):
         ck = self.dir / "checkpoint.pt"
+        state = load_safe(ck, "checkpoint") if ck.exists() else None  # refused or damaged: nothing opened yet
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
-        if not ck.exists():
+        if state is None:
             if not (self.dir / "config.toml").exists():
                 raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
             self.log(f"run {self.cfg.run_name()} has no checkpoint yet: starting it from the beginning")
@@ -319,7 +418,6 @@ class Trainer:
             self._open_recorder()
             return
         self._open_recorder()
-        state = torch.load(ck, weights_only=False)
         self.agent.load_state_dict(state["agent"])
         self.replay.load_state_dict(state["replay"])
         _set_rng_states(self.rngs, state["rng"])
@@ -336,14 +434,8 @@ class Trainer:
         self.log(f"resuming {self.cfg.run_name()} after epoch {self.start_epoch} of {self.cfg.epochs}")
 
     def _transfer(self, source: str):
-        p = Path(source)
-        cand = [Path(self.cfg.runs_dir) / source / "model.pt", p / "model.pt", p]
-        path = next((c for c in cand if c.is_file()), None)
-        if path is None:
-            raise ConfigError(
-                f"--init-from {source}: no trained model found (looked for {', '.join(str(c) for c in cand)})"
-            )
-        src = torch.load(path, weights_only=False)
+        path = model_path(self.cfg)
+        src = load_safe(path, "model")
         try:
             self.agent.load_transfer(src["agent"], src["n_predators"])
         except (ValueError, KeyError, RuntimeError) as e:
@@ -737,7 +829,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, log=print) -> Run:
 
 
 def resume_config(name: str, runs_dir: str = "runs") -> TrainConfig:
-    p = Path(runs_dir) / name / "config.toml"
+    """The config of run runs_dir/NAME, to continue it there: its runs_dir is the one given here (not the
+    one saved, which was relative to the directory the run was started from)."""
+    p = child_dir(runs_dir, name, "run name") / "config.toml"
     if not p.exists():
         there = (
             sorted(d.name for d in Path(runs_dir).glob("*") if (d / "config.toml").exists())
@@ -747,7 +841,11 @@ def resume_config(name: str, runs_dir: str = "runs") -> TrainConfig:
         raise ConfigError(
             f"no run {name!r} in {runs_dir}/ to resume" + (f"; the runs there are: {', '.join(there)}" if there else "")
         )
-    return load_toml(p)
+    cfg = load_toml(p)
+    cfg.runs_dir = str(runs_dir)
+    if cfg.run_name() != name:  # a directory renamed since: the run is the one asked for
+        cfg.name = name
+    return cfg
 
 
 def format_summary(run: Run) -> str:

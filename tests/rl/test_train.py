@@ -251,7 +251,7 @@ def test_ontology_without_actions_is_refused(tmp_path):
 
     d = protege_edit(tmp_path / "o", edit)
     out = kbs_train("--ontologies", str(d), "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
-    assert out.returncode == 2 and "no actions" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 4 and "no actions" in out.stderr and "Traceback" not in out.stderr  # EXIT_ONTOLOGY
     assert not (tmp_path / "runs").exists()
 
 
