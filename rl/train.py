@@ -406,30 +406,37 @@ class Trainer:
 
     def _resume(self):
         ck = self.dir / "checkpoint.pt"
+        if not ck.exists() and not (self.dir / "config.toml").exists():
+            raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
         state = load_safe(ck, "checkpoint") if ck.exists() else None  # refused or damaged: nothing opened yet
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         if state is None:
-            if not (self.dir / "config.toml").exists():
-                raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
             self.log(f"run {self.cfg.run_name()} has no checkpoint yet: starting it from the beginning")
             if self.cfg.init_from:
                 self._transfer(self.cfg.init_from)
             self.writer.rewrite([], [])
             self._open_recorder()
             return
-        self._open_recorder()
-        self.agent.load_state_dict(state["agent"])
-        self.replay.load_state_dict(state["replay"])
-        _set_rng_states(self.rngs, state["rng"])
-        torch.set_rng_state(state["torch_rng"])
-        self.epochs = state["epochs"]
-        self.episode_rows = state["episodes"]
-        self.global_step = state["global_step"]
+        try:
+            self.agent.load_state_dict(state["agent"])
+            self.replay.load_state_dict(state["replay"])
+            _set_rng_states(self.rngs, state["rng"])
+            torch.set_rng_state(state["torch_rng"])
+            self.epochs = state["epochs"]
+            self.episode_rows = state["episodes"]
+            self.global_step = state["global_step"]
+            self.start_epoch = state["epoch"] + 1
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            self.writer.close()
+            raise DamagedRunError(
+                f"{ck}: this checkpoint does not fit the run's config.toml ({type(e).__name__}: {str(e)[:200]}); "
+                "restore the run's files together, or start the run again under another --name"
+            ) from None
         g = self.dir / "guidance.jsonl"
         if g.exists():  # the steps after the checkpoint are played again: drop what they logged
             with open(g, "r+b") as f:
                 f.truncate(state.get("guidance_log_bytes", 0))
-        self.start_epoch = state["epoch"] + 1
+        self._open_recorder()
         self.writer.rewrite(self.epochs, self.episode_rows)
         self.log(f"resuming {self.cfg.run_name()} after epoch {self.start_epoch} of {self.cfg.epochs}")
 

@@ -182,6 +182,9 @@ def test_a_malicious_or_truncated_checkpoint_is_refused_on_resume(place, capsys,
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
     code, err = run_cli(capsys, "train", "--resume", "victim", "--runs-dir", "runs")
     assert code == EXIT_DAMAGED and "checkpoint.pt" in err and "damaged or truncated" in err
+    torch.save({"epoch": 0}, run / "checkpoint.pt")  # weights-only, but not this run's checkpoint
+    code, err = run_cli(capsys, "train", "--resume", "victim", "--runs-dir", "runs")
+    assert code == EXIT_DAMAGED and "does not fit" in err
 
 
 # ------------------------------------------------------------------ 5. config bounds
