@@ -1,0 +1,127 @@
+"""The `kbs train` and `kbs experiment` commands: rl registers them (entry-point group kbs.commands).
+
+Nothing heavy is imported at module level: `kbs --help` loads this module to list the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kbs.commands import Command
+from kbs.errors import KbsError, exit_code_of
+
+TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--KEY VALUE ...]
+
+  --config FILE|PRESET  a TOML file of config keys (examples/paper.toml, examples/strong.toml) or a
+                        preset's name (paper, strong); the command line overrides it
+  --resume NAME         continue the run RUNS_DIR/NAME from its last checkpoint (its own config)
+  --runs-dir DIR        the directory of runs (default: runs); a run's name is one directory name in it
+
+exit codes: 0 ok, 2 bad argument or config, 5 damaged run or checkpoint, 6 refused (a name or link
+outside --runs-dir, a model or checkpoint file that is not weights-only), 7 too big for this machine
+"""
+
+
+def train_command(argv: list[str], prog: str = "kbs train") -> int:
+    # The run's config is a typed dataclass: tyro makes its flags and --help from the docstrings.
+    # rl.train imports torch: only when a run starts, so `kbs --help` stays fast.
+    import tyro
+
+    from kbs.paths import check_name
+    from rl.config import ConfigError, TrainConfig, load_toml
+    from rl.train import format_summary, resume_config, train
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    pre.add_argument("--resume")
+    pre.add_argument("--runs-dir", dest="runs_dir")
+    pre.add_argument("--name")
+    known, rest = pre.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        print(TRAIN_USAGE)
+        tyro.cli(TrainConfig, args=["--help"], prog="kbs train")
+        return 0
+    try:
+        if known.resume is not None:
+            cfg = resume_config(known.resume, known.runs_dir or "runs")
+            extra = [a for a in rest if a not in ("--no-progress", "--progress")]
+            if known.name is not None:
+                extra = ["--name", known.name, *extra]
+            if extra:
+                raise ConfigError(f"--resume continues a run with its own config; drop {' '.join(extra)}")
+            if "--no-progress" in rest:
+                cfg.progress = False
+        else:
+            base = load_toml(known.config) if known.config else TrainConfig()
+            if known.runs_dir:
+                base.runs_dir = known.runs_dir
+            if known.name is not None:  # given, even empty: it must be a directory name
+                base.name = check_name(known.name, "run name")
+            cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
+        run = train(cfg, resume=known.resume is not None)
+    except KbsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return exit_code_of(e)
+    print(format_summary(run))
+    return 0
+
+
+EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
+                      [--methods baseline adaptable] [--workers N] [--runs-dir DIR] [TRAIN OVERRIDES ...]
+
+The paper's protocol (default config: the paper preset, examples/paper.toml) with both
+methods side by side: baseline (MADRL: PER, no guidance) and
+adaptable (Adaptable MADRL: aPER, guided training episodes; the scripted oracle unless
+--guidance names another source), for every prey mode and seed. Each run is a recorded
+`kbs train` run under RUNS_DIR/NAME/; running the same command again continues a killed
+experiment. Prints the table (mean ± sd over seeds, the paper's figures beside) and writes
+RUNS_DIR/NAME/results.md, results.json and asr.png. Any `kbs train` key overrides every run
+(`kbs train --help` lists them)."""
+
+
+def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
+    import tyro
+
+    from rl.config import ConfigError, TrainConfig, load_toml
+    from rl.experiment import METHODS, run_experiment
+
+    pre = argparse.ArgumentParser(prog="kbs experiment", add_help=False)
+    pre.add_argument("--config")
+    pre.add_argument("--name", default="experiment")
+    pre.add_argument("--seeds", type=int, nargs="+", default=[0])
+    pre.add_argument("--modes", nargs="+", default=None)
+    pre.add_argument("--methods", nargs="+", default=list(METHODS))
+    pre.add_argument("--workers", type=int, default=1)
+    pre.add_argument("--runs-dir", dest="runs_dir")
+    pre.add_argument("-h", "--help", action="store_true")
+    try:
+        known, rest = pre.parse_known_args(argv)
+    except SystemExit:
+        print(EXPERIMENT_USAGE, file=sys.stderr)
+        return 2
+    if known.help:
+        print(EXPERIMENT_USAGE)
+        return 0
+    try:
+        base = load_toml(known.config or "paper")  # the paper preset unless --config names another
+        if known.runs_dir:
+            base.runs_dir = known.runs_dir
+        if rest:
+            base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
+        if known.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {known.workers}")
+        out = run_experiment(
+            base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods, workers=known.workers
+        )
+    except KbsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return exit_code_of(e)
+    print()
+    print(out["text"])
+    print(f"written: {out['dir'] / 'results.md'}, results.json" + (f", {out['plot'].name}" if out["plot"] else ""))
+    return 0
+
+
+TRAIN = Command("train", "train predators under the paper's protocol", train_command)
+EXPERIMENT = Command("experiment", "both methods side by side over seeds and modes", experiment_command)
