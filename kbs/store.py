@@ -50,9 +50,11 @@ store for writing commits it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import shutil
 import threading
 import time
 import urllib.error
@@ -62,8 +64,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import KbsError
+from .errors import EXIT_REFUSED, EXIT_TIMEOUT, EXIT_USAGE, KbsError, RefusedError, UsageError
 from .record import RUN, RUN_DATA, check_run_name, run_iri
+from .sparql_guard import RDFLIB_CHECK_MAX_CHARS, Shape, check_timeout, shape
+from .sparql_guard import QueryTooLargeError as QueryTooLargeError  # a ResourceLimitError (exit 7), raised here too
 
 PREFIXES = {
     "act": "https://w3id.org/kbs/action#",
@@ -85,8 +89,10 @@ class StoreError(KbsError):
     """A store that cannot be opened or written."""
 
 
-class QuerySyntaxError(StoreError):
+class QuerySyntaxError(StoreError, UsageError):
     """A SPARQL text that does not parse; ``line`` and ``column`` are 1-based."""
+
+    exit_code = EXIT_USAGE
 
     def __init__(self, message: str, query: str = "", line: int | None = None, column: int | None = None):
         self.detail, self.query, self.line, self.column = message, query, line, column
@@ -103,7 +109,9 @@ class QuerySyntaxError(StoreError):
         return out
 
 
-class UnknownRunError(StoreError):
+class UnknownRunError(StoreError, UsageError):
+    exit_code = EXIT_USAGE
+
     def __init__(self, name: str, known: Sequence[str], where: str = ""):
         self.name, self.known = name, list(known)
         there = ", ".join(self.known) if self.known else "none"
@@ -111,11 +119,21 @@ class UnknownRunError(StoreError):
 
 
 class QueryTimeout(StoreError):
-    pass
+    """A query or update that did not finish within its timeout (exit 3)."""
+
+    exit_code = EXIT_TIMEOUT
 
 
-class ReadOnlyError(StoreError):
-    pass
+class ReadOnlyError(StoreError, RefusedError):
+    """An update of a store opened read-only, or given where only queries are allowed (exit 6)."""
+
+    exit_code = EXIT_REFUSED
+
+
+class ServiceRefusedError(StoreError, RefusedError):
+    """A SERVICE or LOAD (network access) that was not allowed (exit 6)."""
+
+    exit_code = EXIT_REFUSED
 
 
 _POS = re.compile(r"error at (\d+):(\d+):\s*(.*)", re.S)
@@ -157,7 +175,8 @@ def syntax_error(e: Exception, text: str, update: bool = False) -> QuerySyntaxEr
     try:
         from rdflib.plugins.sparql.parser import parseQuery, parseUpdate
 
-        (parseUpdate if update else parseQuery)(text)
+        if len(text) <= RDFLIB_CHECK_MAX_CHARS:  # pure Python: slow on long texts
+            (parseUpdate if update else parseQuery)(text)
     except Exception as pe:  # noqa: BLE001 - pyparsing's ParseException and friends
         ln, cl = getattr(pe, "lineno", None), getattr(pe, "col", None)
         if isinstance(ln, int) and isinstance(cl, int):
@@ -337,38 +356,61 @@ def is_per_run(sparql: str) -> bool:
     return not _GLOBAL.search(body)
 
 
-_UPDATE_WORDS = re.compile(r"\b(INSERT|DELETE|LOAD|CLEAR|CREATE|DROP|COPY|MOVE|ADD|WITH)\b", re.I)
-_QUERY_WORDS = re.compile(r"\b(SELECT|CONSTRUCT|DESCRIBE|ASK)\b", re.I)
-
-
-def _looks_like_update(sparql: str) -> bool:
-    body = _STRIP.sub(" ", sparql)
-    u, q = _UPDATE_WORDS.search(body), _QUERY_WORDS.search(body)
-    return bool(u) and (not q or u.start() < q.start())
-
-
 def _query_form(sparql: str) -> str:
-    """select | ask | graph | update, by parsing the text (raises QuerySyntaxError)."""
+    """select | ask | graph | update, from the text's first keyword (`kbs.sparql_guard`); runs nothing."""
+    return shape(sparql).form
+
+
+def check_sparql(sparql: str, *, allow_service: bool = False, update: bool = False) -> Shape:
+    """The text's `Shape`, after refusing what it may not do: a text too long or too deeply nested
+    (QueryTooLargeError), SERVICE or LOAD unless `allow_service` (ServiceRefusedError), an update
+    where a query is expected (ReadOnlyError). Runs nothing, so nothing reaches the network."""
+    sh = shape(sparql)
+    if sh.load and not allow_service:
+        raise ServiceRefusedError(
+            "this SPARQL Update uses LOAD, which fetches a document over the network; refused unless "
+            "asked: `kbs query --allow-update --allow-service` (update(..., allow_service=True))"
+        )
+    if sh.service and not allow_service:
+        raise ServiceRefusedError(
+            "this SPARQL uses SERVICE, which sends the query to another endpoint over the network; "
+            "refused unless asked: `kbs query --allow-service` (query(..., allow_service=True))"
+        )
+    if sh.form == "update" and not update:
+        raise ReadOnlyError(
+            "this is a SPARQL Update, and queries are read-only (use update(), or `kbs query --allow-update`)"
+        )
+    return sh
+
+
+def _local_syntax_check(sparql: str, sh: Shape) -> None:
+    """Parse the text with Oxigraph (line and column of a mistake) before sending it to an endpoint:
+    evaluated on an empty in-memory store, so only for a text without SERVICE or LOAD."""
     import pyoxigraph as ox
 
-    empty = ox.Store()
+    if sh.service or sh.load:
+        return
     try:
-        r = empty.query(sparql, prefixes=PREFIXES)
-    except SyntaxError as qe:
-        if not _looks_like_update(sparql):
-            raise syntax_error(qe, sparql) from None
-        try:
-            empty.update(sparql, prefixes=PREFIXES)
-        except SyntaxError as ue:
-            raise syntax_error(ue, sparql, update=True) from None
-        except Exception:
-            return "update"
-        return "update"
-    if isinstance(r, ox.QuerySolutions):
-        return "select"
-    if isinstance(r, ox.QueryBoolean):
-        return "ask"
-    return "graph"
+        if sh.form == "update":
+            ox.Store().update(sparql, prefixes=PREFIXES)
+        else:
+            r = ox.Store().query(sparql, prefixes=PREFIXES)
+            if not isinstance(r, ox.QueryBoolean):
+                next(iter(r), None)
+    except SyntaxError as e:
+        raise syntax_error(e, sparql, update=sh.form == "update") from None
+    except Exception:  # noqa: BLE001 - an evaluation error: the endpoint will say it again
+        pass
+
+
+def _execute(store, sparql: str, **kw) -> Result:
+    """store.query(...) materialized; Oxigraph's SyntaxError and OSError as our errors."""
+    try:
+        return _materialize(store.query(sparql, prefixes=PREFIXES, **kw))
+    except SyntaxError as e:
+        raise syntax_error(e, sparql) from None
+    except OSError as e:
+        raise StoreError(f"the query failed: {e}") from None
 
 
 def _materialize(r) -> Result:
@@ -415,11 +457,20 @@ class RunStore:
         raise NotImplementedError
 
     def query(
-        self, sparql: str, runs: Sequence[str] | None = None, timeout: float | None = None, merge: bool = False
+        self,
+        sparql: str,
+        runs: Sequence[str] | None = None,
+        timeout: float | None = None,
+        merge: bool = False,
+        allow_service: bool = False,
     ) -> Result:
+        """Evaluate a SPARQL query. `timeout` (seconds, positive and finite) bounds all of it:
+        the checks, opening the runs, building their union, evaluating. SERVICE is refused unless
+        `allow_service` (`check_sparql`). A timed-out query leaves its worker thread to finish."""
         raise NotImplementedError
 
-    def update(self, sparql: str, timeout: float | None = None) -> None:
+    def update(self, sparql: str, timeout: float | None = None, allow_service: bool = False) -> None:
+        """Apply a SPARQL Update atomically (LOAD and SERVICE refused unless `allow_service`)."""
         raise NotImplementedError
 
     def add_run_quads(self, run: str, ntriples: bytes) -> None:
@@ -505,6 +556,72 @@ def _fmt(format: str):
     raise ValueError(f"unknown export format {format!r}: nquads or trig")
 
 
+# ------------------------------------------------------------------ atomic store swap (updates)
+SWAP_NEW, SWAP_OLD, SWAP_MARKER, SWAP_LOCK = "store.new", "store.old", "store.swap", "store.lock"
+
+
+@contextlib.contextmanager
+def _swap_lock(run_dir: Path):
+    import fcntl
+
+    fd = os.open(run_dir / SWAP_LOCK, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # released by the kernel if its process dies
+        yield
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(d: Path) -> None:
+    fd = os.open(d, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(d: Path) -> None:
+    for f in d.rglob("*"):
+        if f.is_file():
+            fd = os.open(f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    _fsync_dir(d)
+
+
+def recover_swap(run_dir: str | os.PathLike) -> str | None:
+    """Finish or roll back a store swap that a killed update left in ``run_dir`` (see
+    `LocalRunStore._swap_in`): "finished", "rolled back", or None if there was none."""
+    d = Path(run_dir)
+    if not ((d / SWAP_MARKER).exists() or (d / SWAP_NEW).exists() or (d / SWAP_OLD).exists()):
+        return None
+    with _swap_lock(d):
+        return _recover_swap_locked(d)
+
+
+def _recover_swap_locked(d: Path) -> str | None:
+    cur, new, old, marker = d / STORE_DIR, d / SWAP_NEW, d / SWAP_OLD, d / SWAP_MARKER
+    if marker.exists():  # store.new/ is complete: finish the renames
+        if new.is_dir():
+            if cur.exists():
+                if old.exists():
+                    shutil.rmtree(old)
+                os.rename(cur, old)
+            os.rename(new, cur)
+            _fsync_dir(d)
+        os.unlink(marker)
+        _fsync_dir(d)
+        shutil.rmtree(old, ignore_errors=True)
+        return "finished"
+    if new.exists() or old.exists():  # a new store never completed, or an old one not yet deleted
+        shutil.rmtree(new, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+        return "rolled back"
+    return None
+
+
 class LocalRunStore(RunStore):
     """One run's embedded store: ``RUN_DIR/store/`` (Oxigraph), journal ``RUN_DIR/journal/``.
 
@@ -513,7 +630,8 @@ class LocalRunStore(RunStore):
     ~37% less CPU). To SPARQL the run is still the named graph ``<https://w3id.org/kbs/run/NAME>``:
     a query or update that names graphs (GRAPH, FROM, USING, WITH) is evaluated over an in-memory
     view holding the run in that named graph (exact; it costs a copy of the run, ~1 s per million
-    triples, and an update through it rewrites the store); any other reads the store directly.
+    triples, and an update through it writes a new store and swaps it in, see `_swap_in`); any
+    other reads the store directly.
     Exports carry the named graph. Stores written before this layout (the run in its named graph)
     are read as they are.
     """
@@ -530,6 +648,10 @@ class LocalRunStore(RunStore):
         self.graph = ox.NamedNode(run_iri(self.name))
         self._lock = threading.Lock()
         self._view_store = None
+        try:
+            recover_swap(self.run_dir)  # an update killed while swapping in its new store
+        except OSError as e:
+            raise StoreError(f"an update of {self.path} was interrupted and cannot be finished: {e}") from None
         try:
             if read_only:
                 if not self.path.is_dir():
@@ -653,22 +775,63 @@ class LocalRunStore(RunStore):
             self._view_store = mem
         return self._view_store
 
-    def _write_back(self, view) -> None:
-        """Make the store hold what the view holds (after an update through the view)."""
+    def _swap_in(self, view) -> None:
+        """Make the store hold what the view holds (after an update through the view), atomically.
+
+        The view is bulk-loaded into a new store ``store.new/``, flushed and synced; then the marker
+        ``store.swap`` says the new store is complete, ``store/`` is renamed ``store.old/`` and
+        ``store.new/`` renamed ``store/``, the marker removed and ``store.old/`` deleted. A process
+        killed before the marker leaves the old store (``store.new/`` is discarded when the store is
+        next opened), after it the new one (`recover_swap` finishes the renames). The swap holds
+        ``store.lock`` (flock), so an open in another process waits for it rather than racing it.
+        """
+        import gc
+
         import pyoxigraph as ox
 
-        self._st.clear()
-        self._st.bulk_load(
-            view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=self.graph),
-            format=ox.RdfFormat.N_TRIPLES,
-            to_graph=ox.DefaultGraph(),
-        )
-        for g in view.named_graphs():
-            if g != self.graph:
-                self._st.bulk_load(
-                    view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g), format=ox.RdfFormat.N_TRIPLES, to_graph=g
+        d = self.run_dir
+        new, old, marker = d / SWAP_NEW, d / SWAP_OLD, d / SWAP_MARKER
+        with _swap_lock(d):
+            _recover_swap_locked(d)  # what an earlier killed update left
+            st = ox.Store(str(new))
+            try:
+                st.bulk_load(
+                    view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=self.graph),
+                    format=ox.RdfFormat.N_TRIPLES,
+                    to_graph=ox.DefaultGraph(),
                 )
-        self._st.flush()
+                for g in view.named_graphs():
+                    if g != self.graph:
+                        st.bulk_load(
+                            view.dump(format=ox.RdfFormat.N_TRIPLES, from_graph=g),
+                            format=ox.RdfFormat.N_TRIPLES,
+                            to_graph=g,
+                        )
+                st.flush()
+            finally:
+                del st  # closes it (RocksDB)
+                gc.collect()
+            _fsync_tree(new)
+            tmp = d / (SWAP_MARKER + ".tmp")
+            with open(tmp, "w") as f:
+                f.write(f"{SWAP_NEW}/ is complete: it replaces {STORE_DIR}/ (kbs.store.recover_swap)\n")
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, marker)
+            _fsync_dir(d)
+            self._st = None  # let go of the old store before renaming it
+            gc.collect()
+            try:
+                os.rename(self.path, old)
+                os.rename(new, self.path)
+                _fsync_dir(d)
+                os.unlink(marker)
+                _fsync_dir(d)
+                shutil.rmtree(old, ignore_errors=True)
+            finally:
+                if marker.exists():  # a rename failed: finish or undo it as an open would
+                    _recover_swap_locked(d)
+                self._st = ox.Store(str(self.path))
 
     def add_episodes(self, run: str, episodes: Sequence[tuple[int, bytes, bool]], bulk: bool = False) -> None:
         if bulk:
@@ -699,41 +862,53 @@ class LocalRunStore(RunStore):
             b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True
         )
 
-    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+    def query(self, sparql, runs=None, timeout=None, merge=False, allow_service=False) -> Result:
+        timeout = check_timeout(timeout)
         for r in runs or ():
             self._check(r)
-        form = _query_form(sparql)
-        if form == "update":
-            raise ReadOnlyError(
-                "this is a SPARQL Update, and queries are read-only (use update(), or `kbs query --allow-update`)"
-            )
 
         def run():
-            if self.legacy:
-                return _materialize(self._st.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
-            if mentions_graphs(sparql):
-                return _materialize(self._view().query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
-            return _materialize(self._st.query(sparql, prefixes=PREFIXES))
+            check_sparql(sparql, allow_service=allow_service)
+            return self._evaluate(sparql)
 
         return _with_deadline(run, timeout, "the query")
 
-    def update(self, sparql: str, timeout: float | None = None) -> None:
+    def _evaluate(self, sparql: str) -> Result:
+        """Evaluate a query that `check_sparql` let through."""
+        if self.legacy:
+            return _execute(self._st, sparql, use_default_graph_as_union=True)
+        if mentions_graphs(sparql):
+            return _execute(self._view(), sparql, use_default_graph_as_union=True)
+        return _execute(self._st, sparql)
+
+    def update(self, sparql: str, timeout: float | None = None, allow_service: bool = False) -> None:
+        """Apply a SPARQL Update atomically: in one Oxigraph transaction, or (an update that names
+        graphs, evaluated over the named-graph view) by writing a new store and swapping it in
+        (`_swap_in`): a process killed at any moment leaves the old store or the new one."""
         if self.read_only:
             raise ReadOnlyError(f"{self.path} is open read-only")
+        timeout = check_timeout(timeout)
 
         def run():
+            check_sparql(sparql, allow_service=allow_service, update=True)
             if not self.legacy and mentions_graphs(sparql):
                 view = self._view()
-                view.update(sparql, prefixes=PREFIXES)
-                self._write_back(view)
+                try:
+                    view.update(sparql, prefixes=PREFIXES)
+                    self._swap_in(view)
+                except BaseException:
+                    self._view_store = None  # the view may be ahead of the store now
+                    raise
             else:
                 self._view_store = None
-                self._st.update(sparql, prefixes=PREFIXES)
+                self._st.update(sparql, prefixes=PREFIXES)  # one transaction
 
         try:
             _with_deadline(run, timeout, "the update")
         except SyntaxError as e:
-            raise syntax_error(e, sparql) from None
+            raise syntax_error(e, sparql, update=True) from None
+        except OSError as e:
+            raise StoreError(f"the update of {self.path} failed: {e}") from None
 
     def count(self) -> int:
         return len(self._st)
@@ -785,7 +960,7 @@ class RunsDirectory(RunStore):
         return sorted(
             p.name
             for p in self.runs_dir.iterdir()
-            if p.is_dir() and ((p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir())
+            if p.is_dir() and ((p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir() or (p / SWAP_MARKER).exists())
         )
 
     def store_of(self, name: str) -> LocalRunStore:
@@ -803,42 +978,33 @@ class RunsDirectory(RunStore):
             self._open[name] = st or LocalRunStore(d, read_only=True)
         return self._open[name]
 
-    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
-        try:
-            return self._query(sparql, runs, timeout, merge)
-        except QueryTimeout:
-            raise QueryTimeout(f"the query did not finish within {timeout:g} s (--timeout)") from None
+    def query(self, sparql, runs=None, timeout=None, merge=False, allow_service=False) -> Result:
+        timeout = check_timeout(timeout)
+        return _with_deadline(lambda: self._query(sparql, runs, merge, allow_service), timeout, "the query")
 
-    def _query(self, sparql, runs, timeout, merge) -> Result:
+    def _query(self, sparql, runs, merge, allow_service) -> Result:
+        check_sparql(sparql, allow_service=allow_service)
         names = list(runs) if runs else self.runs()
         known = self.runs()
         for n in names:
             if n not in known:
                 raise UnknownRunError(n, known, str(self.runs_dir))
-        form = _query_form(sparql)
-        if form == "update":
-            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (`kbs query --allow-update`)")
-        deadline = None if timeout is None else time.monotonic() + timeout
-        left = lambda: None if deadline is None else max(0.0, deadline - time.monotonic())  # noqa: E731
         if not names:
             import pyoxigraph as ox
 
-            return _materialize(ox.Store().query(sparql, prefixes=PREFIXES))
+            return _execute(ox.Store(), sparql)
         if len(names) == 1:
-            return self.store_of(names[0]).query(sparql, timeout=left())
+            return self.store_of(names[0])._evaluate(sparql)
         if merge or not is_per_run(sparql):
             import pyoxigraph as ox
 
-            def merged():
-                mem = ox.Store()
-                for n in names:
-                    self.store_of(n).load_into(mem)
-                return _materialize(mem.query(sparql, prefixes=PREFIXES, use_default_graph_as_union=True))
-
-            res = _with_deadline(merged, left(), "the query")
+            mem = ox.Store()
+            for n in names:
+                self.store_of(n).load_into(mem)
+            res = _execute(mem, sparql, use_default_graph_as_union=True)
             res.note = f"evaluated over an in-memory union of {len(names)} runs"
             return res
-        parts = [self.store_of(n).query(sparql, timeout=left()) for n in names]
+        parts = [self.store_of(n)._evaluate(sparql) for n in names]
         out = parts[0]
         if out.kind == "ask":
             return Result("ask", boolean=any(p.boolean for p in parts))
@@ -854,14 +1020,27 @@ class RunsDirectory(RunStore):
         out.note = f"evaluated run by run over {len(names)} runs"
         return out
 
-    def update(self, sparql: str, timeout: float | None = None, runs: Sequence[str] | None = None) -> None:
-        names = list(runs) if runs else self.runs()
-        for n in names:
-            st = self.store_of(n)
-            if st.read_only:
-                st.close()
-                self._open[n] = st = LocalRunStore(self.runs_dir / n)
-            st.update(sparql, timeout=timeout)
+    def update(
+        self,
+        sparql: str,
+        timeout: float | None = None,
+        runs: Sequence[str] | None = None,
+        allow_service: bool = False,
+    ) -> None:
+        """Apply the update to each selected run's store (each atomically; run by run)."""
+        timeout = check_timeout(timeout)
+
+        def run():
+            check_sparql(sparql, allow_service=allow_service, update=True)
+            names = list(runs) if runs else self.runs()
+            for n in names:
+                st = self.store_of(n)
+                if st.read_only:
+                    st.close()
+                    self._open[n] = st = LocalRunStore(self.runs_dir / n)
+                st.update(sparql, allow_service=allow_service)
+
+        _with_deadline(run, timeout, "the update")
 
     def export(self, run, path, format="nquads") -> Path:
         return self.store_of(run).export(run, path, format)
@@ -930,19 +1109,27 @@ class SparqlEndpointStore(RunStore):
     def _with_prefixes(sparql: str) -> str:
         return "".join(f"PREFIX {p}: <{ns}>\n" for p, ns in PREFIXES.items()) + sparql
 
-    def runs(self) -> list[str]:
-        r = self.query("SELECT DISTINCT ?g ?n WHERE { GRAPH ?g { ?g a run:Run ; run:runName ?n } }", runs=[])
+    def runs(self, timeout: float | None = None) -> list[str]:
+        r = self.query(
+            "SELECT DISTINCT ?g ?n WHERE { GRAPH ?g { ?g a run:Run ; run:runName ?n } }", runs=[], timeout=timeout
+        )
         return sorted({str(v[1]) for v in r.values()})
 
-    def query(self, sparql, runs=None, timeout=None, merge=False) -> Result:
+    def query(self, sparql, runs=None, timeout=None, merge=False, allow_service=False) -> Result:
+        timeout = check_timeout(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        left = lambda: None if deadline is None else max(0.001, deadline - time.monotonic())  # noqa: E731
+        return _with_deadline(lambda: self._query(sparql, runs, left, allow_service), timeout, "the query")
+
+    def _query(self, sparql, runs, left, allow_service) -> Result:
         import pyoxigraph as ox
 
-        form = _query_form(sparql)  # the syntax check, with line and column, happens here
-        if form == "update":
-            raise ReadOnlyError("this is a SPARQL Update, and queries are read-only (`kbs query --allow-update`)")
+        sh = check_sparql(sparql, allow_service=allow_service)  # nothing leaves this machine before it
+        _local_syntax_check(sparql, sh)  # line and column of a mistake
+        form = sh.form
         params = []
         if runs:
-            known = self.runs()
+            known = self.runs(timeout=left())
             for n in runs:
                 if n not in known:
                     raise UnknownRunError(n, known, self.url)
@@ -952,7 +1139,7 @@ class SparqlEndpointStore(RunStore):
             params.append(("union-default-graph", ""))  # Oxigraph: the default graph is the union
         url = self.query_url + ("?" + urllib.parse.urlencode(params) if params else "")
         accept = "application/n-triples" if form == "graph" else "application/sparql-results+json"
-        body = self._request(url, self._with_prefixes(sparql).encode(), "application/sparql-query", accept, timeout)
+        body = self._request(url, self._with_prefixes(sparql).encode(), "application/sparql-query", accept, left())
         if form == "graph":
             return Result(
                 "graph",
@@ -960,16 +1147,16 @@ class SparqlEndpointStore(RunStore):
             )
         return _materialize(ox.parse_query_results(body, format=ox.QueryResultsFormat.JSON))
 
-    def update(self, sparql: str, timeout: float | None = None) -> None:
-        import pyoxigraph as ox
+    def update(self, sparql: str, timeout: float | None = None, allow_service: bool = False) -> None:
+        timeout = check_timeout(timeout)
 
-        try:
-            ox.Store().update(sparql, prefixes=PREFIXES)
-        except SyntaxError as e:
-            raise syntax_error(e, sparql) from None
-        except Exception:
-            pass
-        self._request(self.update_url, self._with_prefixes(sparql).encode(), "application/sparql-update", None, timeout)
+        def run():
+            sh = check_sparql(sparql, allow_service=allow_service, update=True)
+            _local_syntax_check(sparql, Shape("update", sh.service, sh.load))  # a query is a syntax error here
+            data = self._with_prefixes(sparql).encode()
+            self._request(self.update_url, data, "application/sparql-update", None, timeout)
+
+        _with_deadline(run, timeout, "the update")
 
     def add_run_quads(self, run: str, ntriples: bytes) -> None:
         url = self.gsp_url + "?" + urllib.parse.urlencode({"graph": run_iri(run)})
