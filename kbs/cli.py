@@ -11,6 +11,7 @@ kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summ
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -261,60 +262,110 @@ each run is a named graph (https://w3id.org/kbs/run/NAME) and the default graph 
 the selected runs. Several embedded runs: a query without aggregates or solution modifiers runs
 on each run's store and the rows are concatenated; any other is evaluated over an in-memory
 union of the selected runs (exact; costs a copy of them).
-exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 1 other errors.
+nothing reaches the network unless asked: SERVICE needs --allow-service, LOAD --allow-update
+--allow-service. --timeout S bounds all of it (checks, opening the runs, evaluating); a query
+text is at most 1 MB. An update is atomic: a run's store holds all of it or none of it.
+exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 6 refused (an update without
+--allow-update, SERVICE/LOAD without --allow-service), 7 query too large, 1 other errors.
 examples: kbs query -f examples/queries/asr_per_epoch.rq
           kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
 
 
+def _seconds(text: str) -> float:
+    """argparse type of --timeout: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds, not {text!r}")
+    return value
+
+
 def query_command(args) -> int:
-    from .store import QuerySyntaxError, QueryTimeout, ReadOnlyError, StoreError, UnknownRunError, open_runs, open_store
+    """`kbs query`. With --timeout the work runs in a worker thread under a watchdog: past the
+    limit the command reports the timeout and, run as a program, ends the process (`os._exit(3)`)
+    so that no native work (Oxigraph evaluation, a hanging SERVICE) keeps it alive."""
+    import os
+    import threading
+
+    from .errors import EXIT_TIMEOUT
+
+    if args.timeout is None:
+        code, out, err = _query_work(args)
+    else:
+        box: dict = {}
+
+        def work():
+            try:
+                box["r"] = _query_work(args)
+            except BaseException as e:  # noqa: BLE001 - re-raised below
+                box["e"] = e
+
+        th = threading.Thread(target=work, name="kbs-query-command", daemon=True)
+        th.start()
+        th.join(args.timeout + 0.25)  # the store's own deadline fires first; this is the backstop
+        if th.is_alive():
+            code, out, err = EXIT_TIMEOUT, "", f"error: the query did not finish within {args.timeout:g} s (--timeout)"
+        elif "e" in box:
+            raise box["e"]
+        else:
+            code, out, err = box["r"]
+    if out:
+        sys.stdout.write(out)
+    if err:
+        print(err, file=sys.stderr)
+    if code == EXIT_TIMEOUT and getattr(args, "hard_exit", _running_as_program()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)  # the abandoned work may be native code that would keep the process alive
+    return code
+
+
+def _running_as_program() -> bool:
+    """Whether this process is the `kbs` program (python -m kbs, the console script), not a
+    caller of `main` such as a test: only then may a timed-out query end the process."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return (spec is not None and spec.name in ("kbs.__main__", "kbs.cli")) or Path(sys.argv[0]).name == "kbs"
+
+
+def _query_work(args) -> tuple[int, str, str]:
+    """(exit code, stdout text, stderr text) of `kbs query`."""
+    from .errors import exit_code_of
+    from .store import QuerySyntaxError, open_runs, open_store
 
     if (args.sparql is None) == (args.file is None):
-        print("error: give a query, or -f FILE (not both)", file=sys.stderr)
-        return 2
+        return 2, "", "error: give a query, or -f FILE (not both)"
     try:
         text = Path(args.file).read_text(encoding="utf-8") if args.file else args.sparql
     except OSError as e:
-        print(f"error: cannot read {args.file}: {e.strerror}", file=sys.stderr)
-        return 2
+        return 2, "", f"error: cannot read {args.file}: {e.strerror}"
+    except UnicodeDecodeError as e:
+        return 2, "", f"error: {args.file} is not UTF-8 text: {e.reason} at byte {e.start}"
+    allow_service = bool(getattr(args, "allow_service", False))
     try:
         store = open_store(args.store) if args.store else open_runs(args.runs_dir)
         if not args.store and not store.runs():
-            print(
-                f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)", file=sys.stderr
-            )
-            return 2
+            return 2, "", f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)"
         try:
-            if args.allow_update:
-                from .store import _query_form
+            from .store import check_sparql
 
-                if _query_form(text) == "update":
-                    if args.store:
-                        store.update(text, timeout=args.timeout)
-                    else:
-                        store.update(text, timeout=args.timeout, runs=args.run or None)
-                    print("update applied")
-                    return 0
-            res = store.query(text, runs=args.run or None, timeout=args.timeout)
+            if args.allow_update and check_sparql(text, allow_service=allow_service, update=True).form == "update":
+                if args.store:
+                    store.update(text, timeout=args.timeout, allow_service=allow_service)
+                else:
+                    store.update(text, timeout=args.timeout, runs=args.run or None, allow_service=allow_service)
+                return 0, "update applied\n", ""
+            res = store.query(text, runs=args.run or None, timeout=args.timeout, allow_service=allow_service)
         finally:
             store.close()
-    except StoreError as e:
-        # exit codes: 2 bad query / unknown run / update refused, 3 timeout, 1 anything else
-        code = (
-            2
-            if isinstance(e, (QuerySyntaxError, UnknownRunError, ReadOnlyError))
-            else 3
-            if isinstance(e, QueryTimeout)
-            else 1
-        )
+    except KbsError as e:
         where = f" in {args.file}" if isinstance(e, QuerySyntaxError) and args.file else ""
-        print(f"error{where}: {e}", file=sys.stderr)
-        return code
+        return exit_code_of(e), "", f"error{where}: {e}"
     out = res.serialize(args.format)
-    sys.stdout.write(out if out.endswith("\n") or not out else out + "\n")
-    if res.note and args.format == "table":
-        print(f"({res.note})", file=sys.stderr)
-    return 0
+    out = out if out.endswith("\n") or not out else out + "\n"
+    note = f"({res.note})" if res.note and args.format == "table" else ""
+    return 0, out, note
 
 
 def explain_command(argv: list[str]) -> int:
@@ -377,8 +428,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="table",
         help="table, or a SPARQL 1.1 results format (csv, tsv, json)",
     )
-    qry.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds (exit 3)")
+    qry.add_argument(
+        "--timeout", type=_seconds, metavar="S", help="give up after S seconds, all of it included (exit 3)"
+    )
     qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
+    qry.add_argument(
+        "--allow-service",
+        action="store_true",
+        help="allow network access: SERVICE (and LOAD, with --allow-update); refused otherwise (exit 6)",
+    )
     qry.set_defaults(func=query_command)
     return p
 

@@ -290,7 +290,7 @@ def test_cli_is_read_only_unless_allowed(kb, tmp_path, capsys):
     record_fixture(kb, tmp_path / "w", n_epochs=1, episodes_per_epoch=2)
     upd = 'INSERT DATA { GRAPH <https://w3id.org/kbs/run/w> { <urn:x> rdfs:label "hello" } }'
     rc, _, err = cli(capsys, upd, "--runs-dir", str(tmp_path))
-    assert rc == 2 and "read-only" in err
+    assert rc == 6 and "read-only" in err
     rc, _, err = cli(capsys, 'ASK { <urn:x> rdfs:label "hello" }', "--runs-dir", str(tmp_path), "--format", "json")
     rc, out, _ = cli(capsys, 'ASK { <urn:x> rdfs:label "hello" }', "--runs-dir", str(tmp_path), "--format", "json")
     assert json.loads(out)["boolean"] is False
