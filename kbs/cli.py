@@ -354,7 +354,9 @@ def _query_work(args) -> tuple[int, str, str]:
                 if args.store:
                     store.update(text, timeout=args.timeout, allow_service=allow_service)
                 else:
-                    store.update(text, timeout=args.timeout, runs=args.run or None, allow_service=allow_service)
+                    store.update(  # type: ignore[call-arg]  # RunsDirectory.update takes runs
+                        text, timeout=args.timeout, runs=args.run or None, allow_service=allow_service
+                    )
                 return 0, "update applied\n", ""
             res = store.query(text, runs=args.run or None, timeout=args.timeout, allow_service=allow_service)
         finally:

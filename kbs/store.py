@@ -394,9 +394,7 @@ def _local_syntax_check(sparql: str, sh: Shape) -> None:
         if sh.form == "update":
             ox.Store().update(sparql, prefixes=PREFIXES)
         else:
-            r = ox.Store().query(sparql, prefixes=PREFIXES)
-            if not isinstance(r, ox.QueryBoolean):
-                next(iter(r), None)
+            ox.Store().query(sparql, prefixes=PREFIXES)
     except SyntaxError as e:
         raise syntax_error(e, sparql, update=sh.form == "update") from None
     except Exception:  # noqa: BLE001 - an evaluation error: the endpoint will say it again
