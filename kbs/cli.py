@@ -6,6 +6,7 @@ kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one t
 kbs train --resume NAME                            continue a killed run where it stopped
 kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
 kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
+kbs runs list|check NAME|rebuild NAME|push NAME [--runs-dir DIR]   what a run holds; repair a damaged one
 """
 
 from __future__ import annotations
@@ -380,7 +381,16 @@ def build_parser() -> argparse.ArgumentParser:
     qry.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds (exit 3)")
     qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
     qry.set_defaults(func=query_command)
+    _add_runs(sub)
     return p
+
+
+# ---------------------------------------------------------------------------------------- kbs runs
+def _add_runs(sub) -> None:
+    """`kbs runs list|check|rebuild|push` (kbs.runs)."""
+    from .runs import add_parser
+
+    add_parser(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,8 +12,14 @@ write, about 20 KB for 100 steps of 3 predators, where its N-Triples are ~40 tim
 rule, reward-component and entity-class IRIs), so a journal is replayed into the store without
 loading the ontologies (`kbs.store.LocalRunStore.recover`).
 
+``run.json`` holds the run's provenance as the recorder first wrote it (config, ontology files
+and hash, start time), so `kbs runs rebuild` can write the run's own triples again.
+
 Who writes what: `kbs train` writes each finished episode here (cheap: the training loop never
-waits for RDF), the recorder process formats it, commits it to the store and deletes the file.
+waits for RDF), the recorder process formats it, commits it to the store and moves the file to
+``journal/done/`` (kept: a few KB an episode, ~1/40 of what the store takes, and what lets
+`kbs runs rebuild NAME` write a damaged store anew). A file that cannot be read is moved to
+``journal/bad/`` by `kbs runs check NAME`, so the rest still loads.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ import numpy as np
 
 JOURNAL_DIR = "journal"
 VOCABULARY_FILE = "recorder.json"
+RUN_FILE = "run.json"
+DONE_DIR = "done"  # episodes committed to the store, kept for `kbs runs rebuild`
+BAD_DIR = "bad"  # unreadable files, moved aside by `kbs runs check`
 _NAME = re.compile(r"(\d+)-e(\d+)\.ep$")
 _META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types")
 
@@ -36,12 +45,54 @@ def journal_dir(run_dir: str | os.PathLike) -> Path:
     return Path(run_dir) / JOURNAL_DIR
 
 
-def pending(run_dir: str | os.PathLike) -> list[Path]:
-    """The journal's episode files, oldest first."""
-    d = journal_dir(run_dir)
+def _episode_files(d: Path) -> list[Path]:
     if not d.is_dir():
         return []
     return sorted((p for p in d.iterdir() if _NAME.match(p.name)), key=lambda p: int(_NAME.match(p.name).group(1)))
+
+
+def pending(run_dir: str | os.PathLike) -> list[Path]:
+    """The journal's episode files not yet committed to the store, oldest first."""
+    return _episode_files(journal_dir(run_dir))
+
+
+def committed(run_dir: str | os.PathLike) -> list[Path]:
+    """The episode files already committed to the store (``journal/done/``), oldest first."""
+    return _episode_files(journal_dir(run_dir) / DONE_DIR)
+
+
+def quarantined(run_dir: str | os.PathLike) -> list[Path]:
+    """The files moved aside as unreadable (``journal/bad/``)."""
+    d = journal_dir(run_dir) / BAD_DIR
+    return sorted(d.iterdir()) if d.is_dir() else []
+
+
+def sequence_of(path: str | os.PathLike) -> int:
+    m = _NAME.match(Path(path).name)
+    if not m:
+        raise ValueError(f"{path} is not a journal episode file")
+    return int(m.group(1))
+
+
+def mark_committed(path: str | os.PathLike) -> None:
+    """Move a committed episode's file to ``journal/done/`` (a rename: whole or absent)."""
+    path = Path(path)
+    done = path.parent / DONE_DIR
+    done.mkdir(exist_ok=True)
+    try:
+        os.replace(path, done / path.name)
+    except FileNotFoundError:
+        pass
+
+
+def quarantine(path: str | os.PathLike) -> Path:
+    """Move an unreadable journal file to ``journal/bad/``; returns its new path."""
+    path = Path(path)
+    bad = path.parent / BAD_DIR
+    bad.mkdir(exist_ok=True)
+    dest = bad / path.name
+    os.replace(path, dest)
+    return dest
 
 
 def episode_of(path: str | os.PathLike) -> int:
@@ -64,8 +115,10 @@ class EpisodeJournal:
     def __init__(self, run_dir: str | os.PathLike):
         self.dir = journal_dir(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
-        existing = [int(_NAME.match(p.name).group(1)) for p in pending(self.dir.parent)]
-        self._seq = max(existing, default=0)
+        # numbers keep growing across committed and quarantined files: the order of recording stays known
+        names = [p.name for p in pending(self.dir.parent) + committed(self.dir.parent)]
+        names += [p.name for p in quarantined(self.dir.parent)]
+        self._seq = max((int(m.group(1)) for m in map(_NAME.match, names) if m), default=0)
 
     def save_vocabulary(self, vocabulary: dict) -> None:
         data = json.dumps(vocabulary, indent=1, sort_keys=True).encode()
@@ -78,6 +131,20 @@ class EpisodeJournal:
         data = pack(encode(ep))
         _atomic_write(path, lambda f: f.write(data))
         return path
+
+    def save_run(self, provenance: dict) -> None:
+        """The run's provenance (config, ontology files, hash); the first start time is kept."""
+        old = load_run(self.dir.parent) or {}
+        data = {**provenance, "started": old.get("started") or provenance.get("started")}
+        blob = json.dumps(data, indent=1, sort_keys=True, default=str).encode()
+        _atomic_write(self.dir / RUN_FILE, lambda f: f.write(blob))
+
+
+def load_run(run_dir: str | os.PathLike) -> dict | None:
+    try:
+        return json.loads((journal_dir(run_dir) / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def load_vocabulary(run_dir: str | os.PathLike) -> dict | None:
@@ -165,5 +232,5 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     data = Path(path).read_bytes()
     try:
         return decode(unpack(data))
-    except (ValueError, KeyError, TypeError, IndexError) as e:
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
         raise ValueError(f"{path} is not a readable journal episode ({e})") from None

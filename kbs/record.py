@@ -92,6 +92,8 @@ from urllib.parse import quote
 
 import numpy as np
 
+from .errors import KbsError
+
 RUN = "https://w3id.org/kbs/run#"
 RUN_DATA = "https://w3id.org/kbs/run/"
 ST = "https://w3id.org/kbs/state#"
@@ -157,6 +159,12 @@ def _dbl_strings(a: np.ndarray) -> list:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def file_time(path: str | os.PathLike) -> str:
+    """When a journal file was written (its episode's end), as an xsd:dateTime string."""
+    t = _dt.datetime.fromtimestamp(Path(path).stat().st_mtime, _dt.UTC)
+    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def _dt_lit(s: str) -> str:
@@ -237,8 +245,49 @@ def stack_steps(steps) -> dict[str, Any]:
     return out
 
 
-class RecordError(ValueError):
-    """An episode record that does not have the documented shape."""
+class RecordError(KbsError, ValueError):
+    """An episode record that does not have the documented shape, or a recorder that failed."""
+
+
+def replay_journal(store, name: str, run_dir: str | os.PathLike, files: Sequence[Path] | None = None) -> int:
+    """Commit journal episode files (default: the run's pending ones, oldest first) to `store`
+    (embedded or an endpoint), each replacing what an earlier recording of its episode number
+    left, and move each to ``journal/done/`` once committed. Unreadable files stay where they
+    are; once the others are committed they raise a `kbs.store.DamagedStoreError` naming them
+    (`kbs runs check NAME` moves them to ``journal/bad/``). Returns how many were committed."""
+    from .journal import load_vocabulary, mark_committed, pending, read
+    from .store import DamagedStoreError, what_to_do
+
+    run_dir = Path(run_dir)
+    files = pending(run_dir) if files is None else list(files)
+    if not files:
+        return 0
+    vocab = load_vocabulary(run_dir)
+    if vocab is None:
+        raise DamagedStoreError(
+            f"the journal {run_dir / 'journal'} has {len(files)} episode(s) but no readable recorder.json "
+            f"to format them with\n  {what_to_do(run_dir)}"
+        )
+    rec = RunRecorder(store, name, vocab, {}, [], "", background=False)
+    bad, done = [], 0
+    for p in files:
+        try:
+            ep = read(p)
+            ep["ended_at"] = file_time(p)  # the episode ended when its file was written
+            data = rec.format_episode(ep)
+        except (ValueError, OSError) as e:
+            bad.append((p, e))
+            continue
+        store.add_episode_quads(name, int(ep["episode"]), data, replace=True)
+        mark_committed(p)
+        done += 1
+    if bad:
+        more = f" (and {len(bad) - 1} more unreadable file(s))" if len(bad) > 1 else ""
+        raise DamagedStoreError(
+            f"{bad[0][1]}{more}; the {done} other pending episode(s) were committed\n"
+            f"  {what_to_do(run_dir)} (check moves the file to journal/bad/)"
+        )
+    return done
 
 
 def vocabulary(rules) -> dict:
@@ -445,7 +494,7 @@ class RunRecorder:
             f"{E} <{RUN}score> {lit_double(ep['score'])} .\n"
             f'{E} <{RUN}stepsTaken> "{int(ep["steps_taken"])}"{_INT} .\n'
             f'{E} <{RUN}gridRows> "{H}"{_INT} .\n{E} <{RUN}gridCols> "{W}"{_INT} .\n'
-            f"{E} <{PROV}endedAtTime> {_dt_lit(_now())} .\n"
+            f"{E} <{PROV}endedAtTime> {_dt_lit(ep.get('ended_at') or _now())} .\n"
         )
         T = len(st["t"])
         if T == 0:
@@ -500,8 +549,13 @@ class RunRecorder:
         action = st["action"].reshape(T, P).tolist()
         explored = st["explored"].reshape(T, P).tolist()
         legal_l = legal.tolist()
-        p_in, p_by, p_from, p_to = f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>"
-        p_act, p_rew, p_exp, p_part = f"<{RUN}chosenAction>", f"<{RUN}reward>", f"<{RUN}explored>", f"<{RUN}rewardPart>"
+        p_in, p_by, p_from, p_to = (f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>")
+        p_act, p_rew, p_exp, p_part = (
+            f"<{RUN}chosenAction>",
+            f"<{RUN}reward>",
+            f"<{RUN}explored>",
+            f"<{RUN}rewardPart>",
+        )
         p_breakdown = f"<{RUN}rewardBreakdown>"
         p_legal, p_member = f"<{RUN}legalActions>", f"<{RUN}member>"
         p_option, p_blocked = f"<{RUN}option>", f"<{RUN}blockedBy>"
@@ -742,8 +796,10 @@ class _Committer:
                     )
                     self.stats["commit_s"] += time.perf_counter() - t0
                     self.stats["commits"] = self.stats.get("commits", 0) + 1
+                    from .journal import mark_committed
+
                     for *_, path in work:
-                        Path(path).unlink(missing_ok=True)
+                        mark_committed(path)  # kept in journal/done/: `kbs runs rebuild` replays it
             except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush/close
                 self._error = e
             finally:
@@ -778,7 +834,7 @@ class _Committer:
 
 
 # --------------------------------------------------------------------------- a recorder in its own process
-def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash, run_dir):
+def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash, run_dir, create=None):
     """The child: owns the store and a RunRecorder; formats and commits what the parent journals.
 
     A thread drains the pipe into a queue at once (the parent never waits on a full pipe, even
@@ -795,10 +851,15 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
         os.nice(10)  # inherit it) gets the CPU the trainer leaves idle
     except OSError:
         pass
-    store = open_store(target, recover=False)  # the parent sends the journal's leftovers first
-    rec = RunRecorder(
-        store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk", run_dir=run_dir
-    )
+    try:
+        # the parent sends the journal's leftovers first; `create`: the parent's decision (a new run)
+        store = open_store(target, recover=False, create=create)
+        rec = RunRecorder(
+            store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk", run_dir=run_dir
+        )
+    except BaseException as e:  # noqa: BLE001 - told to the parent, which goes on training
+        _tell_failed(conn, e)
+        raise SystemExit(3) from None
     inbox: queue.Queue = queue.Queue()
     parent = os.getppid()
 
@@ -819,6 +880,7 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
                 return
 
     threading.Thread(target=receive, name="kbs-recorder-pipe", daemon=True).start()
+    failed = None
     try:
         while True:
             msg = inbox.get()
@@ -826,7 +888,12 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
             if kind == "start":
                 rec.start()
             elif kind == "episode":
-                rec.record_episode(read(msg[1]), journal_file=msg[1])
+                try:
+                    ep = read(msg[1])
+                    ep["ended_at"] = file_time(msg[1])
+                except (ValueError, OSError):
+                    continue  # an unreadable journal file stays where it is: `kbs runs check` sets it aside
+                rec.record_episode(ep, journal_file=msg[1])
             elif kind == "gone":
                 break
             elif kind == "close":
@@ -836,12 +903,30 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
                 use = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
                 conn.send(("closed", rec.episodes_recorded, {**rec.stats, "cpu_s": use.ru_utime + use.ru_stime}))
                 return
+    except BaseException as e:  # noqa: BLE001 - the endpoint is down, the store failed: the journal keeps the rest
+        failed = e
     finally:
-        if not rec._closed:
-            if rec._writer is not None:
+        if not rec._closed and rec._writer is not None:
+            try:
                 rec._writer.close()
+            except BaseException as e:  # noqa: BLE001
+                failed = failed or e
+        try:
             if hasattr(store, "flush"):
                 store.flush()
+        except BaseException:  # noqa: BLE001, S110 - nothing more to save
+            pass
+    if failed is not None:
+        _tell_failed(conn, failed)
+        raise SystemExit(3)
+
+
+def _tell_failed(conn, e: BaseException) -> None:
+    """Send the parent why recording stopped (it reads it at close); never raises."""
+    try:
+        conn.send(("failed", f"{type(e).__name__}: {e}" if not isinstance(e, KbsError) else str(e)))
+    except BaseException:  # noqa: BLE001, S110 - the parent is gone
+        pass
 
 
 class RecorderProcess:
@@ -852,6 +937,11 @@ class RecorderProcess:
     it into RDF and commits it, on the machine's other core. `close()` waits until every episode
     is committed. If the trainer is killed, the child records what was journaled and exits; if
     both are, the next read-write open of the store commits the journal.
+
+    If the child stops (killed, its store failed, its endpoint stayed down), training goes on:
+    each episode is still written to the journal, and `close()` does not raise but sets
+    `problem` (what happened, how many episodes wait in the journal, and the command that
+    commits them later: `kbs runs push NAME`) and `backlog` (the number of pending episodes).
     """
 
     def __init__(
@@ -863,13 +953,27 @@ class RecorderProcess:
         ontology_files,
         ontology_hash: str,
         run_dir: str | os.PathLike | None = None,
+        create: bool | None = None,
     ):
+        """`create`: True for a new run (its store is made), else as `kbs.store.LocalRunStore`."""
         import multiprocessing as mp
 
         from .journal import EpisodeJournal
 
+        self.target = str(target)
+        self.name = run_name
         self.journal = EpisodeJournal(run_dir if run_dir is not None else target)
         self.journal.save_vocabulary(vocabulary(rules))
+        self.journal.save_run(
+            {
+                "name": run_name,
+                "config": dict(config),
+                "ontology_files": [str(f) for f in ontology_files],
+                "ontology_hash": ontology_hash,
+                "store": self.target if self.target.startswith(("http://", "https://")) else "",
+                "started": _now(),
+            }
+        )
         from .journal import pending
 
         leftovers = pending(self.journal.dir.parent)  # a killed run's: recorded first, in order
@@ -887,48 +991,92 @@ class RecorderProcess:
                 [str(f) for f in ontology_files],
                 ontology_hash,
                 str(self.journal.dir.parent),
+                create,
             ),
         )
         self._proc.start()
         child.close()
+        self._down = False
+        self.problem: str | None = None  # why recording stopped (set by close or when the child dies)
+        self.backlog = 0  # episodes left in the journal after close
         for path in leftovers:
-            self._conn.send(("episode", str(path)))
+            self._send(("episode", str(path)))
         self.episodes_sent = 0
         self.send_seconds = 0.0  # what recording costs the training loop (journal file + pipe)
         self.stats: dict = {}  # the child's: format_s, commit_s, bytes (after close)
 
+    def _send(self, msg) -> None:
+        if self._down:
+            return
+        if not self._proc.is_alive():
+            self._stopped()
+            return
+        try:
+            self._conn.send(msg)
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            self._stopped()
+
+    def _stopped(self) -> None:
+        """The child is gone: keep journaling; say so once (stderr), the details at close."""
+        if self._down:
+            return
+        self._down = True
+        import sys
+
+        code = self._proc.exitcode if self._proc is not None else None
+        print(
+            f"warning: the recorder process of run {self.name} stopped (exit code {code}); training goes on "
+            f"and keeps every episode in {self.journal.dir}",
+            file=sys.stderr,
+            flush=True,
+        )
+
     def start(self) -> None:
-        self._conn.send(("start",))
+        self._send(("start",))
 
     def record_episode(self, ep: dict[str, Any]) -> None:
-        if not self._proc.is_alive():
-            raise RecordError(
-                f"the recorder process stopped (exit code {self._proc.exitcode}); "
-                f"the episodes not recorded are in {self.journal.dir}"
-            )
         t0 = time.perf_counter()
-        path = self.journal.write(ep)
-        self._conn.send(("episode", str(path)))
+        path = self.journal.write(ep)  # whatever happens to the recorder, the episode is journaled
+        self._send(("episode", str(path)))
         self.send_seconds += time.perf_counter() - t0
         self.episodes_sent += 1
 
     def close(self) -> int:
-        """Wait until everything sent is committed; returns the number of episodes recorded."""
+        """Wait until everything sent is committed; returns the number of episodes recorded.
+        A recorder that stopped does not raise: see `problem` and `backlog`."""
         if self._proc is None:
             return self.episodes_sent
-        n = self.episodes_sent
+        n = 0
+        reason = None
         try:
-            self._conn.send(("close",))
-            if self._conn.poll(3600):
-                _, n, self.stats = self._conn.recv()
-        except (BrokenPipeError, EOFError):
+            if self._proc.is_alive() and not self._down:
+                self._conn.send(("close",))
+            while self._proc.is_alive() or self._conn.poll(0):
+                if self._conn.poll(1.0):
+                    msg = self._conn.recv()
+                    if msg[0] == "closed":
+                        _, n, self.stats = msg
+                        break
+                    if msg[0] == "failed":
+                        reason = msg[1]
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
             pass
         self._proc.join(timeout=60)
         code = self._proc.exitcode
+        if code is None:  # pragma: no cover - a child that will not exit
+            self._proc.kill()
+            self._proc.join(10)
+            code = self._proc.exitcode
         self._proc = None
-        if code not in (0, None):
-            raise RecordError(
-                f"the recorder process failed (exit code {code}); the run's metrics are intact "
-                f"and the episodes not recorded are in {self.journal.dir}"
+        from .journal import pending
+
+        self.backlog = len(pending(self.journal.dir.parent))
+        if code != 0 or self.backlog:
+            why = reason or (f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}")
+            where = f" --store {self.target}" if self.target.startswith(("http://", "https://")) else ""
+            self.problem = (
+                f"recording stopped ({why}); training finished and its metrics and model are intact; "
+                f"{self.backlog} episode(s) not recorded are kept in {self.journal.dir}; "
+                f"commit them later with `kbs runs push {self.name} --runs-dir {self.journal.dir.parent.parent}{where}`"
             )
         return n

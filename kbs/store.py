@@ -44,12 +44,26 @@ at low priority on the other core does the rest (`kbs.record.RecorderProcess`); 
 its end only for the episodes of its last moments.
 
 Durability of the embedded store: see `kbs.record`. The journal in ``runs/NAME/journal/``
-holds episodes handed to the recorder but not yet committed (`kbs.journal`), and opening the
-store for writing commits it.
+holds episodes handed to the recorder but not yet committed (`kbs.journal`), and the functions
+that open a store for writing (`open_store`, `RunsDirectory.store_of`, `export`) commit it
+(`LocalRunStore.recover`; constructing a `LocalRunStore` never does).
+
+Damage: opening an existing run's store never creates one, and never opens a store whose
+RocksDB files are missing or cut short (RocksDB would write a new MANIFEST over them): a
+`DamagedStoreError` (exit 5) names the file and what to do (`kbs runs check NAME`,
+`kbs runs rebuild NAME`; see `kbs.runs`). A store is created only for a new run: a run
+directory with a checkpoint, episodes or committed journal files had one.
+
+Endpoints: every request has a connect timeout and a read timeout (`SparqlEndpointStore`,
+defaults from ``KBS_HTTP_CONNECT_TIMEOUT`` = 10 s and ``KBS_HTTP_TIMEOUT`` = 60 s), and the
+recorder's Graph Store Protocol POSTs (idempotent: RDF graphs are sets) are tried
+``KBS_HTTP_RETRIES`` = 3 times with backoff; a request never reached the server (refused,
+connect timeout) is tried again the same way.
 """
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import re
@@ -62,7 +76,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import KbsError
+from .errors import EXIT_UNAVAILABLE, DamagedRunError, KbsError
 from .record import RUN, RUN_DATA, check_run_name, run_iri
 
 PREFIXES = {
@@ -83,6 +97,84 @@ from .journal import JOURNAL_DIR as PENDING_DIR  # noqa: E402  (runs/NAME/journa
 # ---------------------------------------------------------------------------------------- errors
 class StoreError(KbsError):
     """A store that cannot be opened or written."""
+
+
+class DamagedStoreError(StoreError, DamagedRunError):
+    """A run's store, or its journal, is damaged (exit 5): the message names the file and what to do."""
+
+
+class StoreLockedError(StoreError):
+    """The store is open for writing by another process (a run still recording)."""
+
+
+class EndpointUnavailableError(StoreError):
+    """A SPARQL endpoint that cannot be reached, or does not answer in time (exit 8)."""
+
+    exit_code = EXIT_UNAVAILABLE
+
+
+def what_to_do(run_dir: str | os.PathLike) -> str:
+    """The commands that diagnose and repair a damaged run (named with its runs directory)."""
+    d = Path(run_dir)
+    where = "" if d.parent.name == "runs" and not d.parent.is_absolute() else f" --runs-dir {d.parent}"
+    return (
+        f"what to do: `kbs runs check {d.name}{where}` shows what agrees and what does not; "
+        f"`kbs runs rebuild {d.name}{where}` writes the store anew from the run's journal"
+    )
+
+
+_DAMAGED_FILE = re.compile(r"([^\s:]+?(?:\.sst|\.log|MANIFEST-\d+|CURRENT|OPTIONS-\d+))\b")
+
+
+def check_store_files(path: str | os.PathLike) -> None:
+    """Refuse a store directory RocksDB would misread or rewrite: CURRENT missing, empty or cut
+    short, or naming a MANIFEST that is not there (opening it for writing would write a new
+    MANIFEST, and the store's data would be lost for good)."""
+    path = Path(path)
+    run_dir = path.parent
+    current = path / "CURRENT"
+    if not current.is_file():
+        what = "is empty" if not any(path.iterdir()) else "has no CURRENT file"
+        raise DamagedStoreError(f"the run store {path} {what} (deleted?): it cannot be opened\n  {what_to_do(run_dir)}")
+    text = current.read_bytes()
+    if not text.endswith(b"\n") or not re.fullmatch(rb"MANIFEST-\d+\n", text):
+        raise DamagedStoreError(f"{current} is truncated or not a RocksDB CURRENT file\n  {what_to_do(run_dir)}")
+    manifest = path / text.strip().decode()
+    if not manifest.is_file() or manifest.stat().st_size == 0:
+        raise DamagedStoreError(
+            f"{manifest} (named by {current}) is {'empty' if manifest.is_file() else 'missing'}\n  {what_to_do(run_dir)}"
+        )
+
+
+def store_expected(run_dir: str | os.PathLike) -> str | None:
+    """Why a run directory must already have a store (a file only a recorded run writes), or None."""
+    from .journal import committed
+
+    d = Path(run_dir)
+    if committed(d):
+        return f"{d / 'journal' / 'done'} holds committed episodes"
+    for f in ("checkpoint.pt", "model.pt"):
+        if (d / f).is_file():
+            return f"{d / f} exists"
+    ep = d / "episodes.jsonl"
+    if ep.is_file() and ep.stat().st_size > 0:
+        return f"{ep} lists finished episodes"
+    return None
+
+
+def _open_error(e: BaseException, path: Path) -> StoreError:
+    """A StoreError for pyoxigraph's failure to open `path` (RocksDB's message names the file)."""
+    msg = str(e)
+    if "lock" in msg.lower():
+        return StoreLockedError(
+            f"the run store {path} is open for writing by another process (a run still recording?): {msg}"
+        )
+    if "Corruption" in msg or "No such file" in msg or "corrupt" in msg.lower() or "mismatch" in msg:
+        m = _DAMAGED_FILE.search(msg)
+        what = f"{m.group(1)} is missing or damaged" if m else f"the run store {path} is damaged"
+        first = msg.splitlines()[0][:300]
+        return DamagedStoreError(f"{what} (RocksDB: {first})\n  {what_to_do(path.parent)}")
+    return StoreError(f"cannot open the run store {path}: {msg}")
 
 
 class QuerySyntaxError(StoreError):
@@ -519,8 +611,16 @@ class LocalRunStore(RunStore):
     """
 
     def __init__(
-        self, run_dir: str | os.PathLike, *, read_only: bool = False, name: str | None = None, recover: bool = True
+        self,
+        run_dir: str | os.PathLike,
+        *,
+        read_only: bool = False,
+        name: str | None = None,
+        create: bool | None = None,
     ):
+        """Open ``RUN_DIR/store/``. `create`: None (default) creates it only for a new run (see
+        `store_expected`), True always when absent, False never. The journal is not committed
+        here: the functions that open a store do it (`open_store`; `recover`)."""
         import pyoxigraph as ox
 
         self.run_dir = Path(run_dir)
@@ -530,20 +630,27 @@ class LocalRunStore(RunStore):
         self.graph = ox.NamedNode(run_iri(self.name))
         self._lock = threading.Lock()
         self._view_store = None
+        self._st = None
+        fresh = not self.path.is_dir() or not any(self.path.iterdir())
+        if fresh:
+            why = store_expected(self.run_dir)
+            if read_only or create is False or (create is None and why):
+                if why:
+                    raise DamagedStoreError(
+                        f"the run store {self.path} is {'missing' if not self.path.is_dir() else 'empty'}, "
+                        f"though {why}; it is not created anew (that would hide the loss)\n  {what_to_do(self.run_dir)}"
+                    )
+                raise StoreError(f"no run store at {self.path}")
+        else:
+            check_store_files(self.path)
         try:
             if read_only:
-                if not self.path.is_dir():
-                    raise StoreError(f"no run store at {self.path}")
                 self._st = ox.Store.read_only(str(self.path))
             else:
                 self.path.mkdir(parents=True, exist_ok=True)
                 self._st = ox.Store(str(self.path))
-        except OSError as e:
-            if "lock" in str(e).lower():
-                raise StoreError(
-                    f"the run store {self.path} is open for writing by another process (a run still recording?): {e}"
-                ) from None
-            raise StoreError(f"cannot open the run store {self.path}: {e}") from None
+        except (OSError, RuntimeError) as e:
+            raise _open_error(e, self.path) from None
         # the layout: the run in the default graph, or (stores of older kbs versions) in its named graph
         self.legacy = self._st.contains_named_graph(self.graph)
         self._target = self.graph if self.legacy else ox.DefaultGraph()
@@ -551,8 +658,6 @@ class LocalRunStore(RunStore):
             for sol in self._st.query(f"SELECT ?n {{ ?r a <{RUN}Run> ; <{RUN}runName> ?n }} LIMIT 1"):
                 self.name = check_run_name(sol[0].value)
                 self.graph = ox.NamedNode(run_iri(self.name))
-        if not read_only and recover:
-            self.recover()
 
     # --- journal
     def pending(self) -> list[Path]:
@@ -562,28 +667,14 @@ class LocalRunStore(RunStore):
         return pending(self.run_dir)
 
     def recover(self, run: str | None = None) -> int:
-        """Commit the journal's episodes (left by a killed run); returns how many."""
+        """Commit the journal's episodes (left by a killed run or a stopped recorder) and move their
+        files to ``journal/done/``; returns how many. Unreadable files are left where they are and
+        raise a `DamagedStoreError` once the others are committed."""
         if self.read_only:
             return 0
-        files = self.pending()
-        if not files:
-            return 0
-        from .journal import load_vocabulary, read
-        from .record import RunRecorder
+        from .record import replay_journal
 
-        vocab = load_vocabulary(self.run_dir)
-        if vocab is None:
-            raise StoreError(
-                f"the journal {files[0].parent} has episodes but no recorder.json to format them "
-                "with; move its .ep files away to open the store"
-            )
-        rec = RunRecorder(self, self.name, vocab, {}, [], "", background=False)
-        for p in files:
-            ep = read(p)
-            data = rec.format_episode(ep)
-            self.add_episode_quads(self.name, int(ep["episode"]), data, replace=True)
-            p.unlink()
-        return len(files)
+        return replay_journal(self, self.name, self.run_dir)
 
     @property
     def store(self):
@@ -797,9 +888,15 @@ class RunsDirectory(RunStore):
             st = None
             if self._recover and bool(_pending(d)):
                 try:  # a killed run left episodes in its journal: commit them first
-                    st = LocalRunStore(d)
-                except StoreError:
+                    st = LocalRunStore(d, create=False)
+                except StoreLockedError:
                     st = None  # still being recorded: the live recorder commits them
+                if st is not None:
+                    try:
+                        st.recover()
+                    except BaseException:
+                        st.close()
+                        raise
             self._open[name] = st or LocalRunStore(d, read_only=True)
         return self._open[name]
 
@@ -860,7 +957,8 @@ class RunsDirectory(RunStore):
             st = self.store_of(n)
             if st.read_only:
                 st.close()
-                self._open[n] = st = LocalRunStore(self.runs_dir / n)
+                self._open[n] = st = LocalRunStore(self.runs_dir / n, create=False)
+                st.recover()
             st.update(sparql, timeout=timeout)
 
     def export(self, run, path, format="nquads") -> Path:
@@ -886,7 +984,9 @@ class SparqlEndpointStore(RunStore):
         query_url: str | None = None,
         update_url: str | None = None,
         gsp_url: str | None = None,
-        timeout: float = 60.0,
+        timeout: float | None = None,
+        connect_timeout: float | None = None,
+        retries: int | None = None,
     ):
         base = url.rstrip("/")
         for suffix in ("/query", "/sparql"):
@@ -896,7 +996,11 @@ class SparqlEndpointStore(RunStore):
         self.query_url = query_url or base + "/query"
         self.update_url = update_url or base + "/update"
         self.gsp_url = gsp_url or base + "/store"
-        self.http_timeout = timeout
+        self.http_timeout = _env_float("KBS_HTTP_TIMEOUT", 60.0) if timeout is None else float(timeout)
+        self.connect_timeout = (
+            _env_float("KBS_HTTP_CONNECT_TIMEOUT", 10.0) if connect_timeout is None else float(connect_timeout)
+        )
+        self.retries = max(1, int(_env_float("KBS_HTTP_RETRIES", 3) if retries is None else retries))
 
     def _request(
         self,
@@ -906,25 +1010,53 @@ class SparqlEndpointStore(RunStore):
         accept: str | None,
         timeout: float | None,
         method: str = "POST",
+        idempotent: bool = False,
     ) -> bytes:
-        req = urllib.request.Request(url, data=data, method=method)
+        """One HTTP request with a connect timeout and a read timeout (`timeout`, else the
+        store's). A request that never reached the server (refused, connect timeout) is tried
+        `retries` times with backoff; an `idempotent` one (the recorder's GSP POSTs: RDF graphs
+        are sets) also after a read timeout, a dropped connection or an HTTP 5xx."""
+        read_timeout = timeout or self.http_timeout
+        headers = {}
         if content_type:
-            req.add_header("Content-Type", content_type)
+            headers["Content-Type"] = content_type
         if accept:
-            req.add_header("Accept", accept)
-        try:
-            with urllib.request.urlopen(req, timeout=timeout or self.http_timeout) as resp:
-                return resp.read()
-        except urllib.error.HTTPError as e:
-            body = e.read().decode(errors="replace")[:2000]
-            raise StoreError(f"the endpoint {url} answered HTTP {e.code}: {body.strip()}") from None
-        except (urllib.error.URLError, TimeoutError, OSError) as e:
-            reason = getattr(e, "reason", e)
-            if isinstance(reason, TimeoutError) or "timed out" in str(reason):
-                raise QueryTimeout(
-                    f"the endpoint {url} did not answer within {timeout or self.http_timeout:g} s"
-                ) from None
-            raise StoreError(f"cannot reach the SPARQL endpoint {url}: {reason}") from None
+            headers["Accept"] = accept
+        last: BaseException | None = None
+        for attempt in range(self.retries):
+            if attempt:
+                time.sleep(min(8.0, 0.5 * 2 ** (attempt - 1)))
+            try:
+                return _http(method, url, data, headers, self.connect_timeout, read_timeout)
+            except _HttpStatus as e:
+                if e.code >= 500 and idempotent:
+                    last = e
+                    continue
+                raise StoreError(f"the endpoint {url} answered HTTP {e.code}: {e.body.strip()}") from None
+            except _ConnectFailed as e:
+                last = e
+                continue
+            except (TimeoutError, OSError, http.client.HTTPException) as e:
+                if idempotent:
+                    last = e
+                    continue
+                if isinstance(e, TimeoutError) or "timed out" in str(e):
+                    raise QueryTimeout(f"the endpoint {url} did not answer within {read_timeout:g} s") from None
+                raise EndpointUnavailableError(f"the SPARQL endpoint {url} failed: {e}") from None
+        tries = f"{self.retries} tr{'ies' if self.retries != 1 else 'y'}"
+        if isinstance(last, _ConnectFailed):
+            raise EndpointUnavailableError(
+                f"cannot reach the SPARQL endpoint {url} ({last}; {tries}, connect timeout {self.connect_timeout:g} s)"
+            ) from None
+        if isinstance(last, _HttpStatus):
+            raise EndpointUnavailableError(
+                f"the endpoint {url} answered HTTP {last.code} ({tries}): {last.body.strip()[:300]}"
+            ) from None
+        if isinstance(last, TimeoutError) or "timed out" in str(last):
+            raise EndpointUnavailableError(
+                f"the endpoint {url} did not answer within {read_timeout:g} s ({tries})"
+            ) from None
+        raise EndpointUnavailableError(f"the SPARQL endpoint {url} failed ({tries}): {last}") from None
 
     @staticmethod
     def _with_prefixes(sparql: str) -> str:
@@ -973,7 +1105,8 @@ class SparqlEndpointStore(RunStore):
 
     def add_run_quads(self, run: str, ntriples: bytes) -> None:
         url = self.gsp_url + "?" + urllib.parse.urlencode({"graph": run_iri(run)})
-        self._request(url, ntriples, "application/n-triples", None, None)  # GSP POST: merge into the graph
+        # GSP POST: merge into the graph (idempotent, so tried again after a timeout)
+        self._request(url, ntriples, "application/n-triples", None, None, idempotent=True)
 
     def add_episode_quads(self, run: str, episode: int, ntriples: bytes, replace: bool = False) -> None:
         if replace:
@@ -1012,19 +1145,73 @@ class SparqlEndpointStore(RunStore):
         return path
 
 
+def _env_float(name: str, default: float) -> float:
+    try:
+        v = float(os.environ.get(name, default))
+    except ValueError:
+        return default
+    import math
+
+    return v if v > 0 and math.isfinite(v) else default
+
+
+class _ConnectFailed(OSError):
+    """The request never reached the server (refused, unreachable, connect timeout)."""
+
+
+class _HttpStatus(Exception):
+    def __init__(self, code: int, body: str):
+        self.code, self.body = code, body
+        super().__init__(f"HTTP {code}")
+
+
+def _http(method: str, url: str, data, headers: dict, connect_timeout: float, read_timeout: float) -> bytes:
+    """One request: connect within `connect_timeout`, then each read within `read_timeout`."""
+    u = urllib.parse.urlsplit(url)
+    cls = http.client.HTTPSConnection if u.scheme == "https" else http.client.HTTPConnection
+    conn = cls(u.hostname, u.port, timeout=connect_timeout)
+    try:
+        try:
+            conn.connect()
+        except OSError as e:
+            raise _ConnectFailed(str(e) or type(e).__name__) from None
+        conn.sock.settimeout(read_timeout)
+        target = u.path or "/"
+        if u.query:
+            target += "?" + u.query
+        conn.request(method, target, body=data, headers=headers)
+        resp = conn.getresponse()
+        body = resp.read()
+        if resp.status >= 400:
+            raise _HttpStatus(resp.status, body.decode(errors="replace")[:2000])
+        return body
+    finally:
+        conn.close()
+
+
 # ---------------------------------------------------------------------------------------- opening
 def is_url(target) -> bool:
     return isinstance(target, str) and re.match(r"https?://", target) is not None
 
 
-def open_store(target: str | os.PathLike, *, read_only: bool = False, recover: bool = True) -> RunStore:
-    """A run directory (``runs/NAME``: its embedded store, created if absent), a runs directory
-    (every run in it), or an ``http(s)://`` SPARQL endpoint."""
+def open_store(
+    target: str | os.PathLike, *, read_only: bool = False, recover: bool = True, create: bool | None = None
+) -> RunStore:
+    """A run directory (``runs/NAME``: its embedded store; created only for a new run, see
+    `LocalRunStore`), a runs directory (every run in it), or an ``http(s)://`` SPARQL endpoint.
+    Opened for writing, a run's store first commits what its journal holds (`recover`)."""
     if is_url(target):
         return SparqlEndpointStore(str(target))
     p = Path(target)
     if (p / STORE_DIR).is_dir() or (p / PENDING_DIR).is_dir() or not p.exists() or not read_only and not _has_runs(p):
-        return LocalRunStore(p, read_only=read_only, recover=recover)
+        st = LocalRunStore(p, read_only=read_only, create=create)
+        if recover and not read_only:
+            try:
+                st.recover()
+            except BaseException:
+                st.close()
+                raise
+        return st
     return RunsDirectory(p)
 
 
@@ -1053,8 +1240,9 @@ def export(
         p = Path(runs_dir) / str(run)
     if not (p / STORE_DIR).is_dir():
         raise UnknownRunError(str(run), RunsDirectory(runs_dir).runs(), str(runs_dir))
-    st = LocalRunStore(p, read_only=not _pending(p))
+    st = LocalRunStore(p, read_only=not _pending(p), create=False)
     try:
+        st.recover()
         return st.export(st.name, path, format)
     finally:
         st.close()

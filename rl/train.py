@@ -23,6 +23,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -281,13 +282,13 @@ class Trainer:
             (self.dir / "fixed_start.json").write_text(json.dumps(self.options))
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         self.writer.rewrite([], [])
-        self._open_recorder()
+        self._open_recorder(create=True)  # a new run: its store is made (a resumed one's never is)
 
     def _ontology_files(self) -> list[Path]:
         copies = sorted((self.dir / "ontologies").glob("*.owl"))
         return copies or [Path(f) for f in self.kb.files]
 
-    def _open_recorder(self):
+    def _open_recorder(self, create: bool | None = None):
         """Every episode goes to the run's RDF store as it ends (append-only: a kill loses no finished episode)."""
         self.recorder = None
         if not self.cfg.record:
@@ -303,11 +304,16 @@ class Trainer:
             [str(f) for f in self._ontology_files()],
             self.kb.rules.ontology_hash,
             run_dir=self.dir,
+            create=create,
         )
         self.recorder.start()
 
     def _resume(self):
         ck = self.dir / "checkpoint.pt"
+        from kbs.runs import check_resumable
+
+        # a damaged checkpoint, journal or store stops here, with what to do, before anything is written
+        check_resumable(self.dir, store=self.cfg.store, record=self.cfg.record)
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         if not ck.exists():
             if not (self.dir / "config.toml").exists():
@@ -667,12 +673,15 @@ class Trainer:
             self.writer.close()
             if self.recorder:
                 t0 = time.perf_counter()
-                self.recorder.close()
+                self.recorder.close()  # a recorder that stopped does not raise: its backlog stays in the journal
                 self.recording = {
                     "send_s": self.recorder.send_seconds,
                     "wait_at_close_s": time.perf_counter() - t0,
                     **self.recorder.stats,
                 }
+                if self.recorder.problem:
+                    self.recording.update(backlog=self.recorder.backlog, problem=self.recorder.problem)
+                    print(f"warning: {self.recorder.problem}", file=sys.stderr, flush=True)
         summary = self._summary()
         if self.recording:
             summary["recording"] = self.recording

@@ -1,0 +1,603 @@
+"""`kbs runs`: check, rebuild, push and list recorded runs.
+
+    kbs runs list [--runs-dir DIR]                   the runs, with what each holds (cheap: no store opened)
+    kbs runs check NAME [--runs-dir DIR] [--store URL]
+    kbs runs rebuild NAME [--runs-dir DIR] [--force]
+    kbs runs push NAME [--runs-dir DIR] [--store URL]
+
+`check` compares the run's store (the episodes recorded), ``episodes.jsonl`` (the episodes
+finished), the checkpoint (the epochs and episodes a `--resume` continues from) and the
+journal (episodes waiting to be committed), prints what agrees and what does not with what to
+do, and exits 0 when all agree, 5 when the run is damaged (8: its endpoint is down). A journal
+file that cannot be read is moved to ``journal/bad/`` so the rest still loads.
+
+`rebuild` writes the store anew from what the run directory still holds: the run's provenance
+(``journal/run.json``: config, ontology files and hash, start time; or ``config.toml`` and
+``ontology.json`` for runs recorded before it) and every episode file of the journal, committed
+(``journal/done/``) or pending, the latest recording of each episode number winning (as in the
+store a resumed run leaves). It builds the new store beside the old (``.rebuild/store``) and
+swaps it in with a rename; the old store is kept as ``store.damaged-TIME``. It cannot recover an
+episode whose journal file is gone (runs recorded before the journal kept committed files, or a
+quarantined file), nor what a SPARQL Update wrote into the old store; when the old store still
+opens and holds episodes the journal does not, it refuses unless ``--force``.
+
+`push` commits the pending journal to the run's store, or to the endpoint (``--store URL``, by
+default the one the run was trained with): after a recorder that stopped or an endpoint that
+was down, nothing else is needed.
+
+The checkpoint is inspected without running anything from it: its zip entries' checksums are
+verified and its pickle is read by an unpickler that builds no object but dicts, lists and
+plain values (every class it names is replaced by an inert stub; tensors are never loaded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+from .errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, KbsError, UsageError
+
+
+# ---------------------------------------------------------------------------------------- checkpoint
+class _Stub:
+    """What a class named in a checkpoint's pickle becomes: inert, it accepts anything."""
+
+    def __init__(self, *args, **kw):
+        self.args = args
+
+    def __setstate__(self, state):
+        pass
+
+    def __setitem__(self, key, value):
+        pass
+
+    def append(self, x):
+        pass
+
+    def extend(self, xs):
+        pass
+
+
+class _InertUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) in (("collections", "OrderedDict"), ("builtins", "dict")):
+            return dict
+        if (module, name) in (("builtins", "list"),):
+            return list
+        return type(name, (_Stub,), {})
+
+    def persistent_load(self, pid):
+        return _Stub(pid)
+
+
+def checkpoint_info(path: str | os.PathLike) -> dict:
+    """{"epoch": last epoch done (1-based), "episodes": episodes done, "global_step": ...} of a
+    checkpoint; a missing, truncated or garbled one raises DamagedRunError naming it."""
+    path = Path(path)
+    run_dir = path.parent
+    hint = (
+        f"what to do: `kbs runs check {run_dir.name} --runs-dir {run_dir.parent}`; the run cannot be "
+        f"resumed from it: restore {path.name} from a copy, or train again under a new --name"
+    )
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+            if bad is not None:
+                raise DamagedRunError(f"{path} is damaged (entry {bad} fails its checksum)\n  {hint}")
+            pkl = next((n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl"), None)
+            if pkl is None:
+                raise DamagedRunError(f"{path} is not a checkpoint of kbs train (no data.pkl)\n  {hint}")
+            state = _InertUnpickler(z.open(pkl)).load()
+    except FileNotFoundError:
+        raise DamagedRunError(f"{path} is missing\n  {hint}") from None
+    except (zipfile.BadZipFile, EOFError, OSError, pickle.UnpicklingError, ValueError, KeyError) as e:
+        raise DamagedRunError(f"{path} is truncated or not a checkpoint ({type(e).__name__}: {e})\n  {hint}") from None
+    if not isinstance(state, dict) or not isinstance(state.get("episodes"), list) or "epoch" not in state:
+        raise DamagedRunError(f"{path} does not hold a kbs train checkpoint\n  {hint}")
+    return {
+        "epoch": int(state["epoch"]) + 1,
+        "episodes": len(state["episodes"]),
+        "global_step": state.get("global_step"),
+    }
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def _run_dir(name: str, runs_dir: str | os.PathLike) -> Path:
+    from .record import check_run_name
+
+    try:
+        check_run_name(name)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    d = Path(runs_dir) / name
+    if not d.is_dir():
+        there = sorted(p.name for p in Path(runs_dir).iterdir() if p.is_dir()) if Path(runs_dir).is_dir() else []
+        raise UsageError(f"no run named {name!r} in {runs_dir}; the runs there are: {', '.join(there) or 'none'}")
+    return d
+
+
+def _config(run_dir: Path) -> dict:
+    import tomllib
+
+    try:
+        return tomllib.loads((run_dir / "config.toml").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _store_url(run_dir: Path, store: str | None) -> str:
+    from .journal import load_run
+
+    if store:
+        return store
+    prov = load_run(run_dir) or {}
+    return prov.get("store") or str(_config(run_dir).get("store") or "")
+
+
+def _jsonl_rows(p: Path) -> list[dict]:
+    if not p.is_file():
+        return []
+    rows = []
+    for line in p.read_text(errors="replace").splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            break  # a torn last line (a kill mid-write): `--resume` rewrites it
+    return rows
+
+
+def _span(ns) -> str:
+    ns = sorted(ns)
+    if not ns:
+        return "none"
+    out, start, prev = [], ns[0], ns[0]
+    for n in ns[1:] + [None]:
+        if n is not None and n == prev + 1:
+            prev = n
+            continue
+        out.append(str(start) if start == prev else f"{start}-{prev}")
+        if n is not None:
+            start = prev = n
+    return ", ".join(out[:6]) + (", ..." if len(out) > 6 else "")
+
+
+def _recorded_by_journal(files) -> dict[int, Path]:
+    """Episode number -> its latest journal file (a resumed run records the replayed episodes again)."""
+    from .journal import episode_of, sequence_of
+
+    out: dict[int, Path] = {}
+    for p in sorted(files, key=sequence_of):
+        out[episode_of(p)] = p
+    return out
+
+
+def _store_locked(store_dir: Path) -> bool:
+    """Whether a process holds the store open for writing (RocksDB's fcntl lock on LOCK)."""
+    import fcntl
+
+    lock = store_dir / "LOCK"
+    if not lock.exists():
+        return False
+    with open(lock, "rb+") as f:
+        try:
+            fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.lockf(f, fcntl.LOCK_UN)
+    return False
+
+
+# ---------------------------------------------------------------------------------------- check
+def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantine: bool = True) -> dict:
+    """What agrees and what does not in a run directory (see the module doc). Returns
+    {"rows": [(what, status, detail)], "todo": [...], "code": exit status, "quarantined": [...]}."""
+    from . import journal as J
+    from .store import LocalRunStore, SparqlEndpointStore, StoreError, is_url
+
+    d = Path(run_dir)
+    name = d.name
+    rows: list[tuple[str, str, str]] = []
+    todo: list[str] = []
+    code = EXIT_OK
+    where = f" --runs-dir {d.parent}"
+
+    def damaged(what, detail, do=None):
+        nonlocal code
+        rows.append((what, "DAMAGED", detail))
+        if do:
+            todo.append(do)
+        code = EXIT_DAMAGED if code == EXIT_OK else code
+
+    # the checkpoint
+    ck = None
+    if (d / "checkpoint.pt").exists():
+        try:
+            ck = checkpoint_info(d / "checkpoint.pt")
+            rows.append(("checkpoint.pt", "ok", f"{ck['epoch']} epoch(s), episodes 1-{ck['episodes']} done"))
+        except DamagedRunError as e:
+            damaged(
+                "checkpoint.pt",
+                str(e).splitlines()[0],
+                "the checkpoint cannot be read: restore it from a copy, or train again under a new --name "
+                "(model.pt, if present, is the final model)",
+            )
+    else:
+        rows.append(("checkpoint.pt", "none", "no epoch finished yet" if not (d / "model.pt").exists() else "absent"))
+    # episodes.jsonl
+    eps = _jsonl_rows(d / "episodes.jsonl")
+    n_ck = ck["episodes"] if ck else None
+    detail = f"{len(eps)} episode(s) finished"
+    if n_ck is not None and len(eps) > n_ck:
+        detail += f"; {len(eps) - n_ck} after the checkpoint (played again by --resume)"
+    if n_ck is not None and len(eps) < n_ck:
+        detail += f"; fewer than the checkpoint's {n_ck} (`--resume` rewrites it from the checkpoint)"
+    rows.append(("episodes.jsonl", "ok", detail))
+    expected = set(range(1, (n_ck if n_ck is not None else len(eps)) + 1))
+    # the journal
+    moved = []
+    pend = J.pending(d)
+    readable = []
+    for p in pend:
+        try:
+            J.read(p)
+            readable.append(p)
+        except (ValueError, OSError) as e:
+            if quarantine:
+                dest = J.quarantine(p)
+                moved.append(dest)
+                damaged("journal", f"{p.name} is unreadable ({e}); moved to {dest.parent}")
+            else:
+                damaged("journal", f"{p} is unreadable ({e})", f"`kbs runs check {name}{where}` moves it aside")
+    if pend and J.load_vocabulary(d) is None:
+        damaged(
+            "journal",
+            f"{d / 'journal' / J.VOCABULARY_FILE} is missing or unreadable: pending episodes cannot be formatted",
+        )
+    done = J.committed(d)
+    pending_eps = set(_recorded_by_journal(readable))
+    journal_eps = set(_recorded_by_journal(done + readable))
+    rows.append(
+        (
+            "journal",
+            "ok" if not moved else "quarantined",
+            f"{len(readable)} pending (episodes {_span(pending_eps)}), {len(done)} committed file(s) kept, "
+            f"{len(J.quarantined(d))} in journal/bad/",
+        )
+    )
+    if readable:
+        todo.append(
+            f"`kbs runs push {name}{where}` commits the {len(readable)} pending episode(s) (any query of the run also does)"
+        )
+    # the store
+    cfg = _config(d)
+    url = _store_url(d, store)
+    recorded = None
+    if cfg.get("record") is False and not (d / "store").exists():
+        rows.append(("store", "none", "the run was trained without recording (record = false)"))
+    elif is_url(url):
+        try:
+            ep = SparqlEndpointStore(url, timeout=10, retries=1)
+            recorded = set(ep.episode_numbers(name))
+            rows.append(("store", "ok", f"endpoint {url}: episodes {_span(recorded)}"))
+        except StoreError as e:
+            rows.append(("store", "UNAVAILABLE", f"endpoint {url}: {e}"))
+            todo.append(f"start the endpoint, then `kbs runs check {name}{where} --store {url}`")
+            code = EXIT_UNAVAILABLE if code == EXIT_OK else code
+    else:
+        try:
+            st = LocalRunStore(d, read_only=True)
+            try:
+                recorded = set(st.episode_numbers(st.name))
+            finally:
+                st.close()
+            rows.append(("store", "ok", f"{d / 'store'}: episodes {_span(recorded)}"))
+        except StoreError as e:
+            first = str(e).splitlines()[0]
+            if not (d / "store").exists() and not expected and not journal_eps:
+                rows.append(("store", "none", "not created yet"))
+            else:
+                damaged("store", first, f"`kbs runs rebuild {name}{where}` writes it anew from the journal")
+    if recorded is not None:
+        missing = expected - recorded - pending_eps
+        if missing:
+            can = missing & journal_eps
+            damaged(
+                "store vs episodes",
+                f"episodes {_span(missing)} finished but are neither in the store nor pending",
+                f"`kbs runs rebuild {name}{where}` recovers {len(can)} of them from journal/done/"
+                + (f"; {len(missing - can)} have no journal file left and are lost" if missing - can else "")
+                if not is_url(url)
+                else f"`kbs runs rebuild` rebuilds only embedded stores; {len(missing & journal_eps)} are in journal/done/",
+            )
+        else:
+            extra = recorded - expected
+            rows.append(
+                (
+                    "store vs episodes",
+                    "ok",
+                    f"every finished episode is recorded or pending"
+                    + (f"; {len(extra)} after the checkpoint (replaced by --resume)" if extra else ""),
+                )
+            )
+    elif not any(r[0] == "store" and r[1] == "none" for r in rows) and code == EXIT_DAMAGED:
+        lost = expected - journal_eps
+        if any(r[0] == "store" for r in rows):
+            todo.append(
+                f"rebuild can recover {len(expected & journal_eps)} of the {len(expected)} finished episodes"
+                + (f" ({len(lost)} have no journal file left)" if lost else "")
+            )
+    return {"rows": rows, "todo": list(dict.fromkeys(todo)), "code": code, "quarantined": moved}
+
+
+def format_check(name: str, result: dict) -> str:
+    rows = result["rows"]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    out = [f"run {name}:"]
+    out += [f"  {a.ljust(w0)}  {b.ljust(w1)}  {c}" for a, b, c in rows]
+    verdict = {EXIT_OK: "all agree", EXIT_DAMAGED: "DAMAGED", EXIT_UNAVAILABLE: "endpoint unavailable"}
+    out.append(f"verdict: {verdict.get(result['code'], result['code'])}")
+    out += [f"  what to do: {t}" for t in result["todo"]]
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------- rebuild
+def _provenance(d: Path) -> dict:
+    from .journal import load_run
+
+    prov = load_run(d)
+    if prov:
+        return prov
+    cfg = _config(d)
+    try:
+        onto = json.loads((d / "ontology.json").read_text())
+    except (OSError, ValueError):
+        onto = {}
+    files = onto.get("copies") or sorted(str(p) for p in (d / "ontologies").glob("*.owl"))
+    return {
+        "name": d.name,
+        "config": cfg,
+        "ontology_files": files,
+        "ontology_hash": onto.get("hash", ""),
+        "started": None,
+    }
+
+
+def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -> dict:
+    """Write the run's store anew from its journal and swap it in (see the module doc)."""
+    import shutil
+
+    from . import journal as J
+    from .record import RunRecorder, _dt_lit, file_time
+    from .store import STORE_DIR, LocalRunStore, StoreError
+
+    d = Path(run_dir)
+    name = d.name
+    old = d / STORE_DIR
+    if old.is_dir() and _store_locked(old):
+        raise KbsError(f"the run store {old} is open for writing (a run still recording?): stop it first")
+    vocab = J.load_vocabulary(d)
+    files = J.committed(d) + J.pending(d)
+    if vocab is None:
+        raise DamagedRunError(
+            f"{d / 'journal' / J.VOCABULARY_FILE} is missing or unreadable: the journal's episodes cannot be "
+            "formatted, so the store cannot be rebuilt"
+        )
+    usable, bad = {}, []
+    for ep_no, p in _recorded_by_journal(files).items():
+        try:
+            usable[ep_no] = {**J.read(p), "ended_at": file_time(p)}
+        except (ValueError, OSError) as e:
+            bad.append((p, e))
+    old_eps: set[int] = set()
+    if old.is_dir():
+        try:
+            st = LocalRunStore(d, read_only=True)
+            old_eps = set(st.episode_numbers(st.name))
+            st.close()
+        except StoreError:
+            pass
+    lost = old_eps - set(usable)
+    if lost and not force:
+        raise KbsError(
+            f"the store {old} still opens and holds episodes {_span(lost)} that the journal has no file for: "
+            "a rebuild would lose them (pass --force to rebuild anyway)"
+        )
+    prov = _provenance(d)
+    tmp_run = d / ".rebuild"
+    shutil.rmtree(tmp_run, ignore_errors=True)
+    tmp_run.mkdir()
+    st = LocalRunStore(tmp_run, name=name, create=True)
+    try:
+        files_ok = [f for f in prov.get("ontology_files", []) if Path(f).is_file()]
+        rec = RunRecorder(
+            st, name, vocab, prov.get("config") or {}, files_ok, prov.get("ontology_hash", ""), background=False
+        )
+        rec.start()
+        if prov.get("started"):
+            r = f"<{rec.run}>"
+            st.update(f"DELETE WHERE {{ {r} prov:startedAtTime ?t }}")
+            st.add_run_quads(
+                name, f"{r} <http://www.w3.org/ns/prov#startedAtTime> {_dt_lit(prov['started'])} .\n".encode()
+            )
+        for n in sorted(usable):
+            rec.record_episode(usable[n])
+        if (d / "model.pt").is_file():  # the run finished: when it wrote its summary
+            end = d / "summary.json" if (d / "summary.json").is_file() else d / "model.pt"
+            stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(end.stat().st_mtime)) + "Z"
+            st.set_run_end(name, f"<{rec.run}> <http://www.w3.org/ns/prov#endedAtTime> {_dt_lit(stamp)} .\n".encode())
+        st.flush()
+    finally:
+        st.close()
+    kept = None
+    if old.exists():
+        kept = d / f"store.damaged-{time.strftime('%Y%m%d-%H%M%S')}"
+        os.replace(old, kept)
+    os.replace(tmp_run / STORE_DIR, old)
+    shutil.rmtree(tmp_run, ignore_errors=True)
+    for p in J.pending(d):  # now in the new store
+        if J.episode_of(p) in usable:
+            J.mark_committed(p)
+    return {"episodes": sorted(usable), "bad": bad, "kept": kept, "lost": sorted(lost)}
+
+
+# ---------------------------------------------------------------------------------------- push
+def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
+    """Commit the run's pending journal to its store or endpoint; returns how many episodes."""
+    from . import journal as J
+    from .record import RunRecorder, replay_journal
+    from .store import SparqlEndpointStore, is_url, open_store
+
+    d = Path(run_dir)
+    url = _store_url(d, store)
+    if not is_url(url):
+        st = open_store(d, create=False, recover=False)
+        try:
+            return st.recover()
+        finally:
+            st.close()
+    files = J.pending(d)
+    if not files:
+        return 0
+    vocab = J.load_vocabulary(d)
+    prov = _provenance(d)
+    ep = SparqlEndpointStore(url)
+    files_ok = [f for f in prov.get("ontology_files", []) if Path(f).is_file()]
+    rec = RunRecorder(
+        ep, d.name, vocab or {}, prov.get("config") or {}, files_ok, prov.get("ontology_hash", ""), background=False
+    )
+    rec.start()  # the run's provenance (idempotent), in case the endpoint was down from the start
+    return replay_journal(ep, d.name, d, files)
+
+
+# ---------------------------------------------------------------------------------------- list
+def list_runs(runs_dir: str | os.PathLike) -> list[tuple]:
+    from . import journal as J
+
+    d = Path(runs_dir)
+    out = []
+    if not d.is_dir():
+        return out
+    for p in sorted(d.iterdir()):
+        if not p.is_dir() or not any((p / f).exists() for f in ("config.toml", "store", "journal")):
+            continue
+        epochs = len(_jsonl_rows(p / "metrics.jsonl"))
+        eps = len(_jsonl_rows(p / "episodes.jsonl"))
+        url = _store_url(p, None)
+        store = url if url else ("store/" if (p / "store").is_dir() else "-")
+        state = (
+            "finished"
+            if (p / "model.pt").is_file()
+            else ("checkpointed" if (p / "checkpoint.pt").is_file() else "started")
+        )
+        out.append((p.name, state, epochs, eps, store, len(J.pending(p)), len(J.committed(p))))
+    return out
+
+
+# ---------------------------------------------------------------------------------------- resume
+def check_resumable(run_dir: str | os.PathLike, *, store: str = "", record: bool = True) -> None:
+    """Before `kbs train --resume`: raise DamagedRunError (naming the file and what to do) if the
+    checkpoint, the journal or the run's embedded store is damaged. Writes nothing."""
+    from . import journal as J
+    from .store import DamagedStoreError, LocalRunStore, StoreError, is_url, what_to_do
+
+    d = Path(run_dir)
+    if (d / "checkpoint.pt").exists():
+        checkpoint_info(d / "checkpoint.pt")
+    if not record:
+        return
+    pend = J.pending(d)
+    for p in pend:
+        try:
+            J.read(p)
+        except (ValueError, OSError) as e:
+            raise DamagedStoreError(f"{e}\n  {what_to_do(d)} (check moves it to journal/bad/)") from None
+    if pend and J.load_vocabulary(d) is None:
+        raise DamagedStoreError(f"{d / 'journal' / J.VOCABULARY_FILE} is missing or unreadable\n  {what_to_do(d)}")
+    if is_url(store):
+        return
+    try:
+        LocalRunStore(d, read_only=True).close()
+    except DamagedStoreError:
+        raise
+    except StoreError:
+        pass  # no store yet, and none expected: the recorder creates it
+
+
+# ---------------------------------------------------------------------------------------- command line
+def add_parser(sub) -> None:
+    """The `kbs runs` subcommands, on the `kbs` parser's subparsers."""
+    runs = sub.add_parser("runs", help="list, check, rebuild and push recorded runs (kbs runs --help)")
+    rsub = runs.add_subparsers(dest="runs_sub", required=True)
+    p = rsub.add_parser("list", help="the runs of a runs directory, with what each holds")
+    p.add_argument("--runs-dir", default="runs")
+    p = rsub.add_parser("check", help="store vs episodes.jsonl vs checkpoint vs journal; exit 0 agree, 5 damaged")
+    p.add_argument("name")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--store", metavar="URL", help="the endpoint the run records to (default: its own)")
+    p = rsub.add_parser("rebuild", help="write the run's store anew from its journal, swapped in by a rename")
+    p.add_argument("name")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument(
+        "--force", action="store_true", help="rebuild even if the old store holds episodes the journal lacks"
+    )
+    p = rsub.add_parser("push", help="commit the pending journal to the run's store or endpoint")
+    p.add_argument("name")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--store", metavar="URL", help="the endpoint to push to (default: the run's own)")
+    runs.set_defaults(func=runs_command)
+
+
+def runs_command(args) -> int:
+    from .errors import exit_code_of
+
+    try:
+        if args.runs_sub == "list":
+            rows = list_runs(args.runs_dir)
+            if not rows:
+                print(f"no runs in {args.runs_dir}")
+                return 0
+            head = ("run", "state", "epochs", "episodes", "store", "pending", "committed")
+            table = [head] + [tuple(str(x) for x in r) for r in rows]
+            w = [max(len(r[i]) for r in table) for i in range(len(head))]
+            for r in table:
+                print("  ".join(x.ljust(w[i]) for i, x in enumerate(r)).rstrip())
+            return 0
+        d = _run_dir(args.name, args.runs_dir)
+        if args.runs_sub == "check":
+            res = check_run(d, store=args.store)
+            print(format_check(args.name, res))
+            return res["code"]
+        if args.runs_sub == "rebuild":
+            out = rebuild_run(d, force=args.force)
+            print(
+                f"rebuilt {d / 'store'}: {len(out['episodes'])} episode(s) ({_span(out['episodes'])}) from {d / 'journal'}"
+            )
+            if out["kept"]:
+                print(f"the old store is kept as {out['kept']} (delete it once the new one serves you)")
+            for p, e in out["bad"]:
+                print(f"  not recovered: {p} ({e})")
+            if out["lost"]:
+                print(f"  lost (no journal file): episodes {_span(out['lost'])}")
+            return 0
+        if args.runs_sub == "push":
+            n = push_run(d, store=args.store)
+            print(f"pushed run {args.name}: the journal is committed ({n} episode file(s) committed in all)")
+            return 0
+    except KbsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return exit_code_of(e)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:  # pragma: no cover - `python -m kbs.runs`
+    p = argparse.ArgumentParser(prog="kbs")
+    add_parser(p.add_subparsers(dest="command", required=True))
+    args = p.parse_args(["runs", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
