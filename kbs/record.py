@@ -331,6 +331,7 @@ class RunRecorder:
         background: bool | None = None,
         commit: str = "bulk",
         run_dir: str | os.PathLike | None = None,
+        started: str | None = None,
     ):
         if commit not in ("transaction", "bulk"):
             raise ValueError(f"commit must be 'transaction' or 'bulk', not {commit!r}")
@@ -357,6 +358,7 @@ class RunRecorder:
         self._positions: dict[tuple, str] = {}
         self._options: dict[tuple, str] = {}
         self._started = False
+        self._started_at = started  # the run's start time (xsd:dateTime text); default: now
         self._closed = False
         v = self.vocabulary
         self._iris = v["iris"]
@@ -442,7 +444,7 @@ class RunRecorder:
                 f"{fi} <{RUN}sha256> {lit_str(digest)} .\n",
             ]
         if not known:
-            lines.append(f"{r} <{PROV}startedAtTime> {_dt_lit(_now())} .\n")
+            lines.append(f"{r} <{PROV}startedAtTime> {_dt_lit(self._started_at or _now())} .\n")
         self.store.add_run_quads(self.name, "".join(lines).encode())
         background = self._background
         run_dir = self._run_dir
@@ -735,8 +737,8 @@ class RunRecorder:
         if self._writer is not None:
             self._writer.flush()
 
-    def close(self) -> None:
-        """Commit what is pending, stamp the run's end time; the store stays open."""
+    def close(self, ended: str | None = None) -> None:
+        """Commit what is pending, stamp the run's end time (`ended`, default now); the store stays open."""
         if self._closed:
             return
         if self._started:
@@ -744,7 +746,7 @@ class RunRecorder:
                 self._writer.close()
                 self._writer = None
             r = f"<{self.run}>"
-            self.store.set_run_end(self.name, f"{r} <{PROV}endedAtTime> {_dt_lit(_now())} .\n".encode())
+            self.store.set_run_end(self.name, f"{r} <{PROV}endedAtTime> {_dt_lit(ended or _now())} .\n".encode())
             if hasattr(self.store, "flush"):
                 self.store.flush()  # readers then open the SST files, not a replay of the log
         self._closed = True
@@ -834,7 +836,9 @@ class _Committer:
 
 
 # --------------------------------------------------------------------------- a recorder in its own process
-def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_hash, run_dir, create=None):
+def _recorder_main(
+    conn, target, name, rules, config, ontology_files, ontology_hash, run_dir, create=None, started=None
+):
     """The child: owns the store and a RunRecorder; formats and commits what the parent journals.
 
     A thread drains the pipe into a queue at once (the parent never waits on a full pipe, even
@@ -855,7 +859,16 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
         # the parent sends the journal's leftovers first; `create`: the parent's decision (a new run)
         store = open_store(target, recover=False, create=create)
         rec = RunRecorder(
-            store, name, rules, config, ontology_files, ontology_hash, background=True, commit="bulk", run_dir=run_dir
+            store,
+            name,
+            rules,
+            config,
+            ontology_files,
+            ontology_hash,
+            background=True,
+            commit="bulk",
+            run_dir=run_dir,
+            started=started,
         )
     except BaseException as e:  # noqa: BLE001 - told to the parent, which goes on training
         _tell_failed(conn, e)
@@ -897,7 +910,7 @@ def _recorder_main(conn, target, name, rules, config, ontology_files, ontology_h
             elif kind == "gone":
                 break
             elif kind == "close":
-                rec.close()
+                rec.close(ended=msg[1] if len(msg) > 1 else None)
                 import resource
 
                 use = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
@@ -974,8 +987,9 @@ class RecorderProcess:
                 "started": _now(),
             }
         )
-        from .journal import pending
+        from .journal import load_run, pending
 
+        started = (load_run(self.journal.dir.parent) or {}).get("started")  # the first start, kept on resume
         leftovers = pending(self.journal.dir.parent)  # a killed run's: recorded first, in order
         ctx = mp.get_context("spawn")  # the child imports only kbs, never torch or the trainer's threads
         self._conn, child = ctx.Pipe()
@@ -992,6 +1006,7 @@ class RecorderProcess:
                 ontology_hash,
                 str(self.journal.dir.parent),
                 create,
+                started,
             ),
         )
         self._proc.start()
@@ -1046,11 +1061,15 @@ class RecorderProcess:
         A recorder that stopped does not raise: see `problem` and `backlog`."""
         if self._proc is None:
             return self.episodes_sent
+        from .journal import load_run
+
         n = 0
         reason = None
         try:
+            ended = _now()
+            self.journal.save_run({**(load_run(self.journal.dir.parent) or {}), "ended": ended})
             if self._proc.is_alive() and not self._down:
-                self._conn.send(("close",))
+                self._conn.send(("close", ended))
             while self._proc.is_alive() or self._conn.poll(0):
                 if self._conn.poll(1.0):
                     msg = self._conn.recv()

@@ -41,7 +41,14 @@ import time
 import zipfile
 from pathlib import Path
 
-from .errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, KbsError, UsageError
+from .errors import (
+    EXIT_DAMAGED,
+    EXIT_OK,
+    EXIT_UNAVAILABLE,
+    DamagedRunError,
+    KbsError,
+    UsageError,
+)
 
 
 # ---------------------------------------------------------------------------------------- checkpoint
@@ -321,7 +328,7 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
                 (
                     "store vs episodes",
                     "ok",
-                    f"every finished episode is recorded or pending"
+                    "every finished episode is recorded or pending"
                     + (f"; {len(extra)} after the checkpoint (replaced by --resume)" if extra else ""),
                 )
             )
@@ -375,7 +382,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
 
     from . import journal as J
     from .record import RunRecorder, _dt_lit, file_time
-    from .store import STORE_DIR, LocalRunStore, StoreError
+    from .store import STORE_DIR, STORE_MARKER, LocalRunStore, StoreError
 
     d = Path(run_dir)
     name = d.name
@@ -410,6 +417,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
             "a rebuild would lose them (pass --force to rebuild anyway)"
         )
     prov = _provenance(d)
+    name = prov.get("name") or name  # the run's own name (its IRIs), even in a renamed directory
     tmp_run = d / ".rebuild"
     shutil.rmtree(tmp_run, ignore_errors=True)
     tmp_run.mkdir()
@@ -417,20 +425,23 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
     try:
         files_ok = [f for f in prov.get("ontology_files", []) if Path(f).is_file()]
         rec = RunRecorder(
-            st, name, vocab, prov.get("config") or {}, files_ok, prov.get("ontology_hash", ""), background=False
+            st,
+            name,
+            vocab,
+            prov.get("config") or {},
+            files_ok,
+            prov.get("ontology_hash", ""),
+            background=False,
+            started=prov.get("started"),
         )
         rec.start()
-        if prov.get("started"):
-            r = f"<{rec.run}>"
-            st.update(f"DELETE WHERE {{ {r} prov:startedAtTime ?t }}")
-            st.add_run_quads(
-                name, f"{r} <http://www.w3.org/ns/prov#startedAtTime> {_dt_lit(prov['started'])} .\n".encode()
-            )
         for n in sorted(usable):
             rec.record_episode(usable[n])
-        if (d / "model.pt").is_file():  # the run finished: when it wrote its summary
+        stamp = prov.get("ended")  # when the recorder was closed (run.json)
+        if not stamp and (d / "model.pt").is_file():  # older runs: when the run wrote its summary
             end = d / "summary.json" if (d / "summary.json").is_file() else d / "model.pt"
             stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(end.stat().st_mtime)) + "Z"
+        if stamp:
             st.set_run_end(name, f"<{rec.run}> <http://www.w3.org/ns/prov#endedAtTime> {_dt_lit(stamp)} .\n".encode())
         st.flush()
     finally:
@@ -441,6 +452,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
         os.replace(old, kept)
     os.replace(tmp_run / STORE_DIR, old)
     shutil.rmtree(tmp_run, ignore_errors=True)
+    (J.journal_dir(d) / STORE_MARKER).touch()
     for p in J.pending(d):  # now in the new store
         if J.episode_of(p) in usable:
             J.mark_committed(p)
@@ -457,7 +469,7 @@ def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
     d = Path(run_dir)
     url = _store_url(d, store)
     if not is_url(url):
-        st = open_store(d, create=False, recover=False)
+        st = open_store(d, recover=False)  # created if the run never had one (its recorder died first)
         try:
             return st.recover()
         finally:

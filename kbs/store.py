@@ -146,13 +146,23 @@ def check_store_files(path: str | os.PathLike) -> None:
         )
 
 
+STORE_MARKER = "store-created"  # in journal/: written when a run's store is created
+
+
 def store_expected(run_dir: str | os.PathLike) -> str | None:
-    """Why a run directory must already have a store (a file only a recorded run writes), or None."""
-    from .journal import committed
+    """Why a run directory must already have a store (its creation was noted in the journal, or
+    the journal has committed episodes; for runs recorded before that note, a checkpoint, a model
+    or finished episodes), or None."""
+    from .journal import RUN_FILE, committed, journal_dir
 
     d = Path(run_dir)
+    j = journal_dir(d)
+    if (j / STORE_MARKER).exists():
+        return f"{j / STORE_MARKER} says it was created"
     if committed(d):
-        return f"{d / 'journal' / 'done'} holds committed episodes"
+        return f"{j / 'done'} holds committed episodes"
+    if (j / RUN_FILE).exists():
+        return None  # recorded by this version: the note above would be there
     for f in ("checkpoint.pt", "model.pt"):
         if (d / f).is_file():
             return f"{d / f} exists"
@@ -651,6 +661,11 @@ class LocalRunStore(RunStore):
                 self._st = ox.Store(str(self.path))
         except (OSError, RuntimeError) as e:
             raise _open_error(e, self.path) from None
+        if fresh and not read_only:  # from now on a missing store is a loss, not a new run
+            from .journal import journal_dir
+
+            journal_dir(self.run_dir).mkdir(parents=True, exist_ok=True)
+            (journal_dir(self.run_dir) / STORE_MARKER).touch()
         # the layout: the run in the default graph, or (stores of older kbs versions) in its named graph
         self.legacy = self._st.contains_named_graph(self.graph)
         self._target = self.graph if self.legacy else ox.DefaultGraph()
