@@ -664,8 +664,8 @@ class LocalRunStore(RunStore):
         if fresh and not read_only:  # from now on a missing store is a loss, not a new run
             from .journal import journal_dir
 
-            journal_dir(self.run_dir).mkdir(parents=True, exist_ok=True)
-            (journal_dir(self.run_dir) / STORE_MARKER).touch()
+            if journal_dir(self.run_dir).is_dir():  # (a synchronous recorder keeps no journal)
+                (journal_dir(self.run_dir) / STORE_MARKER).touch()
         # the layout: the run in the default graph, or (stores of older kbs versions) in its named graph
         self.legacy = self._st.contains_named_graph(self.graph)
         self._target = self.graph if self.legacy else ox.DefaultGraph()
