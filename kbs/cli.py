@@ -6,6 +6,7 @@ kbs train [--config FILE|PRESET] [--name N] [--seed S] [--KEY VALUE ...]   one t
 kbs train --resume NAME                            continue a killed run where it stopped
 kbs query 'SELECT ...' | -f Q.rq [--run NAME ...] [--format table|csv|tsv|json]   SPARQL over recorded runs
 kbs explain --episode N [--run NAME] [--step S] [--agent A] [--format F] [--summary highlights]   why, per step
+kbs runs list|check NAME|rebuild NAME|push NAME [--runs-dir DIR]   what a run holds; repair a damaged one
 
 Each command is registered under the entry-point group kbs.commands (kbs/commands.py) by the
 package that owns it; `main` only dispatches by name.
@@ -379,7 +380,14 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _dispatch(sys.argv[1:] if argv is None else list(argv))
+    except BrokenPipeError:  # `kbs ... | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _dispatch(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else EXIT_USAGE
@@ -397,9 +405,6 @@ def main(argv: list[str] | None = None) -> int:
         return exit_code_of(e)
     except KeyboardInterrupt:
         return exit_code_of(KeyboardInterrupt())
-    except BrokenPipeError:  # `kbs ... | head`: the reader left; say nothing more
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
 
 
 if __name__ == "__main__":
