@@ -1,4 +1,4 @@
-"""Recording cost and query speed of the run store (kbs.record, kbs.store).
+"""Recording cost and query speed of the run store (kbs.records).
 
     python benchmarks/bench_store.py              # 500 episodes x 50 steps x 3 predators (a few minutes)
     python benchmarks/bench_store.py --quick      # 100 episodes, no simulated training loop
@@ -81,8 +81,9 @@ def main(argv=None) -> int:
         args.episodes, args.train_ms = min(args.episodes, 100), 0
 
     import kbs
-    from kbs.record import RecorderProcess, RunRecorder
-    from kbs.store import open_store
+    from kbs.records.quads import RunRecorder
+    from kbs.records.recorder import RecorderProcess
+    from kbs.records.stores import open_store
     from tests.kbs.fixtures import generate_episodes
 
     kb = kbs.load()
@@ -203,7 +204,7 @@ def main(argv=None) -> int:
             )
 
         # --- (b) the query
-        from kbs.store import LocalRunStore
+        from kbs.records.local import LocalRunStore
 
         q = (REPO / "examples" / "queries" / "episode_steps.rq").read_text()
         st = LocalRunStore(run_dir, read_only=True)
@@ -235,7 +236,7 @@ def main(argv=None) -> int:
         if not args.no_rdflib:
             import rdflib
 
-            from kbs.store import PREFIXES
+            from kbs.records.sparql import PREFIXES
 
             print(f"loading {n_quads} quads into rdflib's in-memory Dataset ...", file=sys.stderr)
             t = time.perf_counter()

@@ -38,7 +38,7 @@ def _paper_run(mode: str, record: bool, runs_dir: str):
     train_time = sum(r["train_steps"] / r["steps_per_s"] for r in run.epochs)
     rec = dict(run.summary.get("recording") or {})
     if record:
-        from kbs.store import LocalRunStore
+        from kbs.records.local import LocalRunStore
 
         st = LocalRunStore(Path(runs_dir) / cfg.name, read_only=True)
         rec["quads"] = st.count()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from kbs.errors import UsageError
+from kbs.records import errors as records_errors
 
 
 class ExplainError(UsageError):
@@ -13,11 +14,8 @@ class NoRunsError(ExplainError):
     pass
 
 
-class UnknownRunError(ExplainError):
-    def __init__(self, name: str, known: list[str], where: str = ""):
-        self.name, self.known = name, list(known)
-        there = ", ".join(self.known) if self.known else "none"
-        super().__init__(f"no run named {name!r}{' in ' + where if where else ''}; the runs there are: {there}")
+# One UnknownRunError for every command: the records layer's (a UsageError, exit 2).
+UnknownRunError = records_errors.UnknownRunError
 
 
 class EpisodeOutOfRange(ExplainError):

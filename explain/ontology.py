@@ -8,14 +8,11 @@ explanation never fails for want of labels: it just has shorter paths.
 
 from __future__ import annotations
 
+from kbs.records.sparql import PREFIXES
+
 from .model import Term
 
-NAMESPACES = {
-    "act": "https://w3id.org/kbs/action#",
-    "st": "https://w3id.org/kbs/state#",
-    "pu": "https://w3id.org/kbs/pursuit#",
-    "run": "https://w3id.org/kbs/run#",
-}
+NAMESPACES = {k: PREFIXES[k] for k in ("act", "st", "pu", "run")}
 
 #: The compass directions of the state ontology (st:NeighbourOffset individuals) by the sign of
 #: their (rowOffset, colOffset); row 0 is the top row, so north is -1.

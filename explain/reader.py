@@ -4,9 +4,9 @@
     ex = explain.load_episode("runs/demo", 12)                    # a run directory
     ex = explain.load_episode("runs", 12)                          # the most recent run in runs/
     ex = explain.load_episode("runs", 12, run="demo", steps=[3], agent="predator_1")
-    ex = explain.load_episode(store, 12, run="demo")               # any kbs.store RunStore (or an endpoint URL)
+    ex = explain.load_episode(store, 12, run="demo")               # any kbs.records RunStore (or an endpoint URL)
 
-Everything comes from the record (the shapes `kbs.record` writes; see `ontologies/run.owl`):
+Everything comes from the record (the shapes `kbs.records.quads` writes; see `ontologies/run.owl`):
 positions, options with legality, the rules that blocked them (run:blockedBy), Q-values,
 observed entities with attention, salient cells, reward parts and captures. The ontologies add
 labels and class paths (`explain.ontology.OntologyView`, from the compiled rules of the run's
@@ -21,6 +21,8 @@ import os
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+
+from kbs.records.iris import PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
 
 from .errors import EpisodeOutOfRange, NoRunsError, StepOutOfRange, UnknownAgentError, UnknownRunError
 from .model import (
@@ -37,10 +39,6 @@ from .model import (
     StepExplanation,
 )
 from .ontology import OntologyView, local_name, where
-
-RUN_DATA = "https://w3id.org/kbs/run/"
-ST = "https://w3id.org/kbs/state#"
-PU = "https://w3id.org/kbs/pursuit#"
 
 ENTITY_ORDER = {"SelfLocation": 0, "PreyLocation": 1, "OtherPredatorLocation": 2, "SalientCellLocation": 3}
 
@@ -91,7 +89,9 @@ def resolve_run(runs_dir: str | os.PathLike = "runs", name: str | None = None) -
 def _open(source, run: str | None):
     """(store, run name, run dir or None, source text, owned, why chosen) for a run dir, a runs dir, a URL
     or a RunStore."""
-    from kbs.store import RunStore, is_url, open_runs, open_store
+    from kbs.records.base import RunStore
+    from kbs.records.directory import open_runs
+    from kbs.records.stores import is_url, open_store
 
     if isinstance(source, RunStore):
         names = source.runs()
@@ -132,7 +132,7 @@ def _open_with_retry(runs, name: str, attempts: int = 4) -> None:
     reader opens it (``No such file or directory ... .log``), so try again briefly."""
     import time
 
-    from kbs.store import StoreError
+    from kbs.records.errors import StoreError
 
     for i in range(attempts):
         try:
@@ -279,7 +279,7 @@ def load_episode(
     """The `Explanation` of one recorded episode (of the steps asked for, of one predator if `agent`).
 
     `source`: a run directory (``runs/NAME``), a runs directory (``run`` names the run, default
-    the most recent one), an ``http(s)://`` SPARQL endpoint, or a `kbs.store` RunStore.
+    the most recent one), an ``http(s)://`` SPARQL endpoint, or a `kbs.records` RunStore.
     `ontologies`: the ontology directory to label with (default: where the run loaded its own).
     """
     store, run, run_dir, src_text, owned, why = _open(source, run)
@@ -387,9 +387,9 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
 
 
 # ---------------------------------------------------------------------------------------- the records
-RDF_TYPE = "http://www.w3.org/1999/02/22-rdf-syntax-ns#type"
-RDFS_LABEL = "http://www.w3.org/2000/01/rdf-schema#label"
-R = "https://w3id.org/kbs/run#"
+RDF_TYPE = RDF + "type"
+RDFS_LABEL = RDFS + "label"
+R = RUN
 
 
 def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):

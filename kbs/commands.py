@@ -46,3 +46,17 @@ def load(name: str) -> Command:
                 raise TypeError(f"entry point {GROUP}:{name} = {ep.value} is not a kbs.commands.Command named {name!r}")
             return cmd
     raise CommandNotFound(name)
+
+
+def argparse_main(parser_for, run):
+    """A Command's main over an argparse parser built by `parser_for(prog)`; `run(args)` does the
+    work. argparse's own exits (the help: 0, a usage error: 2) are returned, not raised."""
+
+    def main(argv: list[str], prog: str) -> int:
+        try:
+            args = parser_for(prog).parse_args(argv)
+        except SystemExit as e:
+            return int(e.code or 0)
+        return int(run(args) or 0)
+
+    return main

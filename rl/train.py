@@ -157,7 +157,8 @@ def load_safe(path: Path, what: str) -> dict:
     except (RuntimeError, EOFError, OSError, ValueError) as e:
         raise DamagedRunError(
             f"{path}: cannot read this {what}, it is damaged or truncated ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__}); "
-            "a checkpoint is rewritten every epoch: start the run again, or restore the file"
+            "a checkpoint is rewritten every epoch: start the run again, or restore the file; "
+            f"`kbs runs check {Path(path).parent.name} --runs-dir {Path(path).parent.parent}` shows what else the run holds"
         ) from None
     if not isinstance(obj, dict):
         raise DamagedRunError(f"{path}: not a kbs {what} (it holds a {type(obj).__name__}, not a dict)")
@@ -391,7 +392,7 @@ class Trainer:
         self.recorder = None
         if not self.cfg.record:
             return
-        from kbs.record import RecorderProcess
+        from kbs.records.recorder import RecorderProcess
 
         target = self.cfg.store or self.dir
         self.recorder = RecorderProcess(
@@ -410,11 +411,12 @@ class Trainer:
         ck = self.dir / "checkpoint.pt"
         if not ck.exists() and not (self.dir / "config.toml").exists():
             raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
-        from kbs.runs import check_resumable
+        from kbs.records.runs import check_resumable
 
-        # a damaged checkpoint, journal or store stops here, with what to do, before anything is written
-        check_resumable(self.dir, store=self.cfg.store, record=self.cfg.record)
-        state = load_safe(ck, "checkpoint") if ck.exists() else None  # refused or damaged: nothing opened yet
+        # Before anything is written: the checkpoint through torch's weights-only loader (a pickle is
+        # refused, a truncated file is damaged), then the journal and the store.
+        state = load_safe(ck, "checkpoint") if ck.exists() else None
+        check_resumable(self.dir, store=self.cfg.store, record=self.cfg.record, checkpoint=False)
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         if state is None:
             self.log(f"run {self.cfg.run_name()} has no checkpoint yet: starting it from the beginning")

@@ -54,7 +54,7 @@ def real_run(kb, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def synthetic_run(kb, tmp_path_factory):
-    """(runs_dir, run_dir, episodes): the tests/kbs fixture run, recorded with kbs.record."""
+    """(runs_dir, run_dir, episodes): the tests/kbs fixture run, recorded with kbs.records."""
     from tests.kbs.fixtures import record_fixture
 
     runs_dir = tmp_path_factory.mktemp("explain-synthetic")

@@ -18,7 +18,7 @@ from kbs import inquiry
 # ---------------------------------------------------------------------------------------- helpers
 def recorded_options(run_dir, run, episode):
     """{(t, agent, action): (legal, q, {rules})} straight from the store (not through explain)."""
-    from kbs.store import open_runs
+    from kbs.records.directory import open_runs
 
     runs = open_runs(run_dir.parent)
     try:
@@ -253,7 +253,7 @@ def test_html_escapes_a_label_from_the_store(synthetic_run, tmp_path, kb):
     """A predator's rdfs:label in the record is `<script>`; the page shows it as text."""
     import shutil
 
-    from kbs.store import open_store
+    from kbs.records.stores import open_store
 
     runs_dir, run_dir, _ = synthetic_run
     copy_dir = tmp_path / "runs" / "synthetic"

@@ -3,7 +3,7 @@
 Episodes are played on a small grid with the real compiled rules and the real legality of
 `kbs.inquiry` (legal_action_mask, illegality_reasons, capture_mask); predators follow a simple
 seeded policy (mostly toward the prey, sometimes random, sometimes an illegal pick that counts
-as a stay). Nothing here imports rl: the records have the format `kbs.record` documents, and the
+as a stay). Nothing here imports rl: the records have the format `kbs.records.quads` documents, and the
 tests check query answers against values computed from these records in Python.
 """
 
@@ -39,7 +39,7 @@ def generate_episodes(
     with_attention: bool = True,
     fixed_steps: bool = False,
 ):
-    """Episode records (dicts, `kbs.record` format), numbered 1.. over all epochs.
+    """Episode records (dicts, `kbs.records.quads` format), numbered 1.. over all epochs.
 
     `fixed_steps`: every episode lasts exactly `max_steps` steps (a capture does not end it;
     captured prey stay captured) — the benchmark's 50-step episodes.
@@ -160,8 +160,8 @@ FIXTURE_CONFIG = {"preset": "fixture", "grid_size": 5, "n_predators": 3, "n_prey
 
 def record_fixture(kb, run_dir: Path, name: str | None = None, **kw):
     """Record the fixture episodes into ``run_dir`` (an embedded store); returns the episodes."""
-    from kbs.record import RunRecorder
-    from kbs.store import open_store
+    from kbs.records.quads import RunRecorder
+    from kbs.records.stores import open_store
 
     episodes = generate_episodes(kb.rules, **kw)
     store = open_store(run_dir)

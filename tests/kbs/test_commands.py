@@ -13,14 +13,18 @@ def _kbs(*args):
 
 def test_every_registered_command_loads_under_its_name():
     names = commands.registered()
-    assert {"ontology", "train", "experiment", "query", "explain"} <= set(names)
+    assert {"ontology", "train", "experiment", "query", "runs", "explain"} <= set(names)
     for name in names:
         cmd = commands.load(name)
         assert isinstance(cmd, commands.Command) and cmd.name == name and cmd.help
 
 
-def test_explain_is_registered_by_its_own_package():
-    assert commands.registered()["explain"].startswith("explain.")
+def test_each_package_registers_its_own_commands():
+    owner = {name: value.split(":")[0] for name, value in commands.registered().items()}
+    assert owner["explain"].startswith("explain.")
+    assert owner["train"].startswith("rl.") and owner["experiment"].startswith("rl.")
+    assert owner["query"].startswith("kbs.records.") and owner["runs"].startswith("kbs.records.")
+    assert owner["ontology"] == "kbs.cli"
 
 
 def test_unknown_command_lists_the_known_ones():

@@ -6,7 +6,7 @@ import pytest
 
 from kbs.errors import EXIT_REFUSED, EXIT_USAGE, exit_code_of
 from kbs.paths import BadNameError, PathEscapeError, check_name, child_dir
-from kbs.record import check_run_name
+from kbs.records.iris import check_run_name
 
 ESCAPES = ["..", ".", "../x", "/abs/path", "a/b", "a\\b", "x/..", "../../etc"]
 BAD = ["", " a", "a ", "\ta", "a\x00b", "a\x01b", "a\nb", "a\x7fb", "a\u200bb"]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from kbs.cli import main
-from kbs.store import open_runs
+from kbs.records.directory import open_runs
 from tests.conftest import REPO
 from tests.kbs.fixtures import FIXTURE_RUN, fixture_run  # noqa: F401 - a pytest fixture
 

@@ -11,9 +11,12 @@ import time
 import numpy as np
 import pytest
 
-from kbs.journal import pending
-from kbs.record import RecordError, RunRecorder, file_iri, run_iri
-from kbs.store import LocalRunStore, open_store
+from kbs.records.errors import RecordError
+from kbs.records.iris import file_iri, run_iri
+from kbs.records.journal import pending
+from kbs.records.local import LocalRunStore
+from kbs.records.quads import RunRecorder
+from kbs.records.stores import open_store
 from tests.conftest import REPO
 from tests.kbs.fixtures import FIXTURE_CONFIG, FIXTURE_RUN, fixture_run, generate_episodes  # noqa: F401
 
@@ -219,8 +222,8 @@ def test_background_and_synchronous_recording_write_the_same_graph(kb, tmp_path)
 KILL_SCRIPT = r"""
 import sys, time
 import kbs
-from kbs.record import RunRecorder
-from kbs.store import open_store
+from kbs.records.quads import RunRecorder
+from kbs.records.stores import open_store
 from tests.kbs.fixtures import generate_episodes
 kb = kbs.load(sys.argv[2])
 eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=400, max_steps=40, shape=(8, 8), fixed_steps=True)
@@ -297,8 +300,8 @@ def test_sigkill_mid_run_leaves_a_store_with_every_recorded_episode(tmp_path):
 def test_journal_round_trip_and_replay_on_open(kb, tmp_path):
     """An episode read back from the journal formats to the same triples, and a store opened for
     writing commits what a killed recorder left in the journal (no ontologies needed)."""
-    from kbs.journal import EpisodeJournal, read
-    from kbs.record import vocabulary
+    from kbs.records.journal import EpisodeJournal, read
+    from kbs.records.quads import vocabulary
 
     eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=11)
     journal = EpisodeJournal(tmp_path / "j")

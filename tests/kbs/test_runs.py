@@ -118,8 +118,8 @@ def test_a_damaged_store_gives_one_clear_error_and_resume_makes_nothing_worse(tr
 
 
 def test_rebuild_writes_the_same_graph_and_keeps_the_old_store(trained, tmp_path):
-    from kbs.runs import rebuild_run
-    from kbs.store import LocalRunStore
+    from kbs.records.local import LocalRunStore
+    from kbs.records.runs import rebuild_run
 
     runs = tmp_path / "runs"
     runs.mkdir()
@@ -177,7 +177,7 @@ def test_check_reads_the_checkpoint_without_running_it(trained, tmp_path):
     import pickle
     import zipfile
 
-    from kbs.runs import checkpoint_info
+    from kbs.records.runs import checkpoint_info
 
     info = checkpoint_info(trained / "checkpoint.pt")
     assert info["epoch"] == 2 and info["episodes"] == 12
@@ -196,9 +196,10 @@ def test_check_reads_the_checkpoint_without_running_it(trained, tmp_path):
 
 
 def test_opening_an_existing_run_never_creates_a_store_and_the_constructor_does_not_recover(trained, tmp_path):
-    from kbs import journal as J
     from kbs.errors import DamagedRunError
-    from kbs.store import LocalRunStore, open_store
+    from kbs.records import journal as J
+    from kbs.records.local import LocalRunStore
+    from kbs.records.stores import open_store
 
     runs = tmp_path / "runs"
     runs.mkdir()
@@ -221,7 +222,7 @@ def test_opening_an_existing_run_never_creates_a_store_and_the_constructor_does_
 
 def test_record_error_is_a_kbs_error():
     from kbs.errors import KbsError
-    from kbs.record import RecordError
+    from kbs.records.errors import RecordError
 
     assert issubclass(RecordError, KbsError) and issubclass(RecordError, ValueError)
 
@@ -257,8 +258,8 @@ def _recorder_pid(trainer: int) -> int | None:
 
 
 def test_a_recorder_killed_alone_does_not_stop_training_and_push_commits_the_backlog(tmp_path):
-    from kbs import journal as J
-    from kbs.store import open_store
+    from kbs.records import journal as J
+    from kbs.records.stores import open_store
 
     runs = tmp_path / "runs"
     proc = subprocess.Popen(
@@ -329,7 +330,8 @@ def silent_listener():
 
 def test_endpoint_requests_are_bounded_and_retried():
     from kbs.errors import EXIT_UNAVAILABLE
-    from kbs.store import EndpointUnavailableError, SparqlEndpointStore
+    from kbs.records.endpoint import SparqlEndpointStore
+    from kbs.records.errors import EndpointUnavailableError
 
     st = SparqlEndpointStore(f"http://127.0.0.1:{_free_port()}", retries=3)
     t0 = time.monotonic()
@@ -346,7 +348,7 @@ def test_endpoint_requests_are_bounded_and_retried():
 
 @pytest.mark.parametrize("endpoint", ["nothing listens", "never answers"])
 def test_training_finishes_when_its_endpoint_is_down_and_push_sends_the_backlog_later(tmp_path, endpoint):
-    from kbs import journal as J
+    from kbs.records import journal as J
     from tests.kbs.test_store import oxigraph_serve
 
     runs = tmp_path / "runs"
@@ -371,7 +373,7 @@ def test_training_finishes_when_its_endpoint_is_down_and_push_sends_the_backlog_
         p = kbs("runs", "push", "ep", "--runs-dir", str(runs), "--store", live, cwd=tmp_path)
         assert p.returncode == 0, p.stderr
         assert not J.pending(d)
-        from kbs.store import SparqlEndpointStore
+        from kbs.records.endpoint import SparqlEndpointStore
 
         st = SparqlEndpointStore(live)
         assert st.episode_numbers("ep") == list(range(1, 13))

@@ -17,17 +17,17 @@ import pytest
 
 from kbs.cli import main
 from kbs.errors import EXIT_REFUSED, EXIT_RESOURCES, EXIT_TIMEOUT, EXIT_USAGE, UsageError, exit_code_of
-from kbs.sparql_guard import MAX_QUERY_BYTES, check_timeout, shape
-from kbs.store import (
-    LocalRunStore,
+from kbs.records.directory import open_runs
+from kbs.records.errors import (
     QuerySyntaxError,
     QueryTimeout,
     QueryTooLargeError,
     ReadOnlyError,
     ServiceRefusedError,
     UnknownRunError,
-    open_runs,
 )
+from kbs.records.guard import MAX_QUERY_BYTES, check_timeout, shape
+from kbs.records.local import LocalRunStore
 from tests.conftest import REPO
 from tests.kbs.fixtures import FIXTURE_RUN, fixture_run  # noqa: F401 - a pytest fixture
 
@@ -177,7 +177,7 @@ def test_the_letters_in_strings_comments_iris_and_names_are_not_service(fixture_
 
 def test_the_lexer_agrees_with_rdflibs_parse_tree():
     """On texts rdflib parses, the lexer finds SERVICE and LOAD exactly where rdflib's syntax tree has them."""
-    from kbs.sparql_guard import _parsed_network_forms
+    from kbs.records.guard import _parsed_network_forms
     from tests.kbs.test_query import QUERIES
 
     texts = (
@@ -248,9 +248,7 @@ def test_timeout_bounds_a_values_bomb_and_a_hanging_service(fixture_run, tmp_pat
 def test_bad_timeouts_are_refused(fixture_run, capsys):  # noqa: F811
     runs_dir, _ = fixture_run
     for t in ("-1", "0", "nan", "inf", "-inf", "soon"):
-        with pytest.raises(SystemExit) as e:
-            main(["query", "ASK {}", "--runs-dir", str(runs_dir), f"--timeout={t}"])
-        assert e.value.code == EXIT_USAGE
+        assert main(["query", "ASK {}", "--runs-dir", str(runs_dir), f"--timeout={t}"]) == EXIT_USAGE
         assert "--timeout" in capsys.readouterr().err
     for t in (-1, 0, math.nan, math.inf, "5", True):
         with pytest.raises(UsageError):
@@ -281,7 +279,7 @@ def test_query_text_size_and_nesting_are_limited(fixture_run, capsys):  # noqa: 
 
 
 def test_store_errors_carry_the_exit_code_table():
-    from kbs.store import StoreError
+    from kbs.records.errors import StoreError
 
     assert exit_code_of(QuerySyntaxError("x")) == EXIT_USAGE
     assert exit_code_of(UnknownRunError("x", [])) == EXIT_USAGE
@@ -305,7 +303,7 @@ def test_cli_update_refused_is_exit_6_and_syntax_error_2(fixture_run, capsys):  
 N_TRIPLES = 60_000
 UPDATER = """
 import os, sys, time
-from kbs.store import LocalRunStore
+from kbs.records.local import LocalRunStore
 _rename = os.rename
 def slow_rename(a, b):  # widen the swap's window (marker, two renames) so that kills land in it
     time.sleep(0.4)
@@ -323,7 +321,7 @@ print("done", flush=True)
 def _make_store(run_dir, name="killme"):
     import pyoxigraph as ox
 
-    from kbs.record import RUN, run_iri
+    from kbs.records.iris import RUN, run_iri
 
     g = run_iri(name)
     lines = [f'<{g}> a <{RUN}Run> ; <{RUN}runName> "{name}" .']
@@ -349,7 +347,7 @@ def test_an_update_that_names_a_graph_survives_kill_9_at_any_moment(tmp_path):
     """An update through the named-graph view (it rewrites the store) killed at seeded random
     moments leaves the old store or the new one, never a half-written one (before: clear, then
     reload in place: killed in between, the store was left empty)."""
-    from kbs.record import run_iri
+    from kbs.records.iris import run_iri
 
     base = tmp_path / "base" / "killme"
     _make_store(base)
@@ -399,7 +397,7 @@ def test_an_update_that_names_a_graph_survives_kill_9_at_any_moment(tmp_path):
 
 def test_an_interrupted_swap_is_finished_or_rolled_back_when_the_store_opens(tmp_path):
     """Each state a kill can leave between writing store.new/ and deleting store.old/."""
-    from kbs.store import SWAP_MARKER, SWAP_NEW, SWAP_OLD
+    from kbs.records.local import SWAP_MARKER, SWAP_NEW, SWAP_OLD
 
     base = tmp_path / "base" / "killme"
     _make_store(base)

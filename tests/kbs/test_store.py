@@ -12,18 +12,14 @@ from pathlib import Path
 import pyoxigraph as ox
 import pytest
 
-from kbs.record import RunRecorder, run_iri
-from kbs.store import (
-    LocalRunStore,
-    ReadOnlyError,
-    SparqlEndpointStore,
-    UnknownRunError,
-    export,
-    is_per_run,
-    open_runs,
-    open_store,
-    rdflib_dataset,
-)
+from kbs.records.directory import open_runs
+from kbs.records.endpoint import SparqlEndpointStore
+from kbs.records.errors import ReadOnlyError, UnknownRunError
+from kbs.records.iris import run_iri
+from kbs.records.local import LocalRunStore
+from kbs.records.quads import RunRecorder
+from kbs.records.sparql import is_per_run
+from kbs.records.stores import export, open_store, rdflib_dataset
 from tests.kbs.fixtures import FIXTURE_RUN, fixture_run, generate_episodes, record_fixture  # noqa: F401
 
 COUNT_DECISIONS = "SELECT (COUNT(*) AS ?n) WHERE { GRAPH ?g { ?d a run:Decision } }"
@@ -34,7 +30,7 @@ def n_decisions(eps):
 
 
 def test_rdflib_reads_the_embedded_store(fixture_run, tmp_path):  # noqa: F811
-    """Through rdflib (oxrdflib) the run is the store's default graph; through kbs.store it is the
+    """Through rdflib (oxrdflib) the run is the store's default graph; through kbs.records it is the
     run's named graph as well (GRAPH queries, exports)."""
     runs_dir, eps = fixture_run
     copy = tmp_path / "copy"
@@ -259,7 +255,7 @@ def test_kbs_train_records_into_the_endpoint(endpoint, tmp_path):
     import json
     import sys
 
-    from kbs.journal import pending
+    from kbs.records.journal import pending
 
     out = subprocess.run(
         [
@@ -362,7 +358,7 @@ def test_one_run_store_layout_graph_queries_updates_and_legacy_stores(kb, tmp_pa
 
 def test_which_queries_name_graphs():
     """Only queries that name graphs take the (slower) named-graph view; every example query reads the store directly."""
-    from kbs.store import mentions_graphs
+    from kbs.records.sparql import mentions_graphs
     from tests.kbs.test_query import QUERIES
 
     assert not any(mentions_graphs(f.read_text()) for f in QUERIES.glob("*.rq"))

@@ -4,7 +4,7 @@ import json
 import subprocess
 import sys
 
-from kbs.store import open_runs
+from kbs.records.directory import open_runs
 
 TINY = [
     "--grid-size",

@@ -144,7 +144,7 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
     """kill -9 of the whole process group (the trainer and its recorder process): the store then
     opens with every episode the trainer had finished (each is in the journal before the metrics
     name it), and `--resume` ends with each episode recorded once."""
-    from kbs.store import open_store
+    from kbs.records.stores import open_store
 
     args = [
         "--seed",

@@ -1,14 +1,14 @@
-"""What a SPARQL text may do, decided before anything runs it: its size, its nesting, its form,
+r"""What a SPARQL text may do, decided before anything runs it: its size, its nesting, its form,
 and whether it reaches the network (``SERVICE``, ``LOAD``).
 
 Nothing here executes the text. The forms are found by a SPARQL lexer: every token that may hold
 letters without being a keyword (strings, short and long, with their escapes; IRIs; comments;
-variables; blank node labels; prefixed names' local parts, with their ``\\``-escapes) is masked,
+variables; blank node labels; prefixed names' local parts, with their ``\``-escapes) is masked,
 and what is left (keywords in any case, prefixes, language tags) is searched for SERVICE and
 LOAD. In SPARQL a bare ``SERVICE`` or ``LOAD`` is that operator wherever it stands (a subquery,
 an OPTIONAL, a UNION, an update's WHERE), so one left after masking is refused; a lexer that
 failed to recognise a token masks less and refuses more, never less. Oxigraph applies
-``\\uXXXX`` escapes only inside strings and IRIs, so a keyword cannot be spelled with escapes.
+``\uXXXX`` escapes only inside strings and IRIs, so a keyword cannot be spelled with escapes.
 When the text holds the letters only where they were masked, rdflib's SPARQL parser is asked too
 (on texts small enough for it: it is pure Python and slow), and a ``ServiceGraphPattern`` or
 ``Load`` node in its syntax tree is refused as well: both would have to miss the operator.
@@ -20,15 +20,22 @@ import math
 import re
 from dataclasses import dataclass
 
-from .errors import ResourceLimitError, UsageError
+from kbs.errors import ResourceLimitError, UsageError
 
 MAX_QUERY_BYTES = 1_000_000  # a SPARQL text longer than this is refused (ResourceLimitError)
+
+
 MAX_NESTING = 256  # brackets ( { [ nested deeper are refused: Oxigraph's parser recurses (3000 crashed it)
+
+
 RDFLIB_CHECK_MAX_CHARS = 64_000  # rdflib parses ~5-30 KB/s; above this the lexer decides alone
+
 
 # One alternative per token that may hold letters but is not a keyword (masked), then keywords
 # and brackets. Order matters only between tokens starting at the same character.
 _PN_LOCAL_ESC = r"\\[_~.\-!$&'()*+,;=/?#@%]"
+
+
 _TOKEN = re.compile(
     r'(?P<mask>"""(?:[^"\\]|\\.|"(?!""))*"""'
     r"|'''(?:[^'\\]|\\.|'(?!''))*'''"
@@ -44,7 +51,11 @@ _TOKEN = re.compile(
     r"|(?P<word>[A-Za-z_]\w*)"
     r"|(?P<open>[({\[])|(?P<close>[)}\]])"
 )
+
+
 _QUERY_FORMS = {"SELECT": "select", "ASK": "ask", "CONSTRUCT": "graph", "DESCRIBE": "graph"}
+
+
 _UPDATE_WORDS = {"INSERT", "DELETE", "LOAD", "CLEAR", "CREATE", "DROP", "COPY", "MOVE", "ADD", "WITH"}
 
 

@@ -3,14 +3,14 @@
 ``runs/NAME/journal/`` holds one ``.ep`` file per episode (``00000012-e12.ep``: a sequence
 number, then the episode number), written to a temporary name and renamed into place, so a
 process killed at any moment leaves each file whole or absent. The file holds the episode
-record of `kbs.record` as raw numpy arrays: an 8-byte little-endian length, a JSON header
+record of `kbs.records.quads` as raw numpy arrays: an 8-byte little-endian length, a JSON header
 (the episode's scalars, and each array's dtype, shape and offset), then the arrays' bytes. No
 pickle (nothing runs on reading it) and no zip (``np.savez`` costs ~0.1 ms an array): ~50 us to
 write, about 20 KB for 100 steps of 3 predators, where its N-Triples are ~40 times larger.
 
 ``recorder.json`` beside them holds the vocabulary the recorder formats with (the run's action,
 rule, reward-component and entity-class IRIs), so a journal is replayed into the store without
-loading the ontologies (`kbs.store.LocalRunStore.recover`).
+loading the ontologies (`kbs.records.local.LocalRunStore.recover`).
 
 ``run.json`` holds the run's provenance as the recorder first wrote it (config, ontology files
 and hash, start time), so `kbs runs rebuild` can write the run's own triples again.
@@ -32,12 +32,98 @@ from typing import Any
 
 import numpy as np
 
+_STEP_ARRAYS = {
+    "t": np.int64,
+    "predators": np.int64,
+    "next_predators": np.int64,
+    "prey": np.int64,
+    "prey_alive": bool,
+    "legal": bool,
+    "blocked_by": bool,
+    "action": np.int64,
+    "explored": bool,
+    "reward": np.float64,
+    "captured": bool,
+}
+
+
+def stack_steps(steps) -> dict[str, Any]:
+    """An episode's steps as stacked arrays (T first): from the list of per-step dicts of the
+    module docstring, or a dict already holding the stacked arrays (what `kbs train` sends).
+
+    Keys: the per-step keys, each stacked along a new first axis; ``q`` and ``attention`` are
+    None when absent; ``guidance`` is a list of T lists of (row, col); ``reward_parts`` maps each
+    component to a (T, P) array."""
+    if isinstance(steps, dict):
+        out: dict[str, Any] = {k: np.asarray(steps[k], dtype=dt) for k, dt in _STEP_ARRAYS.items() if k in steps}
+        T = len(out["t"])
+        P = out["predators"].shape[1] if T else 0
+        Q = out["prey"].shape[1] if T else 0
+        out.setdefault("prey_alive", np.ones((T, Q), bool))
+        out.setdefault("captured", np.zeros((T, Q), bool))
+        out.setdefault("explored", np.zeros((T, P), bool))
+        out["q"] = None if steps.get("q") is None else np.asarray(steps["q"], dtype=np.float64)
+        out["attention"] = None if steps.get("attention") is None else np.asarray(steps["attention"], dtype=np.float64)
+        g = steps.get("guidance")
+        out["guidance"] = (
+            [[(int(r), int(c)) for r, c in cells] for cells in g] if g is not None else [[] for _ in range(T)]
+        )
+        out["reward_parts"] = {k: np.asarray(v, dtype=np.float64) for k, v in (steps.get("reward_parts") or {}).items()}
+        missing = [
+            k
+            for k in ("predators", "next_predators", "prey", "legal", "blocked_by", "action", "reward")
+            if k not in out
+        ]
+        if missing:
+            raise KeyError(", ".join(missing))
+        return out
+    steps = list(steps)
+    if not steps:
+        return {"t": np.zeros(0, np.int64)}
+    out = {}
+    first = steps[0]
+    for k, dt in _STEP_ARRAYS.items():
+        if k in first:
+            out[k] = np.stack([np.asarray(st[k], dtype=dt) for st in steps])
+        elif k not in ("prey_alive", "captured", "explored"):
+            raise KeyError(k)
+    P = out["predators"].reshape(len(steps), -1, 2).shape[1]
+    out["predators"] = out["predators"].reshape(len(steps), P, 2)
+    out["next_predators"] = out["next_predators"].reshape(len(steps), P, 2)
+    out["prey"] = out["prey"].reshape(len(steps), -1, 2)
+    Q = out["prey"].shape[1]
+    T = len(steps)
+    out.setdefault("prey_alive", np.ones((T, Q), bool))
+    out.setdefault("captured", np.zeros((T, Q), bool))
+    out.setdefault("explored", np.zeros((T, P), bool))
+    out["q"] = None if first.get("q") is None else np.stack([np.asarray(st["q"], np.float64) for st in steps])
+    out["attention"] = (
+        None if first.get("attention") is None else np.stack([np.asarray(st["attention"], np.float64) for st in steps])
+    )
+    out["guidance"] = [[(int(r), int(c)) for r, c in (st.get("guidance") or ())] for st in steps]
+    names = first.get("reward_parts") or {}
+    out["reward_parts"] = {k: np.stack([np.asarray(st["reward_parts"][k], np.float64) for st in steps]) for k in names}
+    return out
+
+
 JOURNAL_DIR = "journal"
+
+
 VOCABULARY_FILE = "recorder.json"
+
+
 RUN_FILE = "run.json"
+
+
 DONE_DIR = "done"  # episodes committed to the store, kept for `kbs runs rebuild`
+
+
 BAD_DIR = "bad"  # unreadable files, moved aside by `kbs runs check`
+
+
 _NAME = re.compile(r"(\d+)-e(\d+)\.ep$")
+
+
 _META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types")
 
 
@@ -48,7 +134,8 @@ def journal_dir(run_dir: str | os.PathLike) -> Path:
 def _episode_files(d: Path) -> list[Path]:
     if not d.is_dir():
         return []
-    return sorted((p for p in d.iterdir() if _NAME.match(p.name)), key=lambda p: int(_NAME.match(p.name).group(1)))
+    numbered = [(m, p) for p in d.iterdir() if (m := _NAME.match(p.name))]
+    return [p for m, p in sorted(numbered, key=lambda mp: int(mp[0].group(1)))]
 
 
 def pending(run_dir: str | os.PathLike) -> list[Path]:
@@ -158,10 +245,9 @@ def load_vocabulary(run_dir: str | os.PathLike) -> dict | None:
 # ---------------------------------------------------------------------------------------- format
 def encode(ep: dict[str, Any]) -> dict[str, np.ndarray]:
     """An episode record as flat numpy arrays (see `decode`)."""
-    from .record import stack_steps
 
     st = stack_steps(ep["steps"])
-    meta = {k: ep.get(k) for k in _META}
+    meta: dict[str, Any] = {k: ep.get(k) for k in _META}
     meta["shape"] = [int(x) for x in meta["shape"]]
     meta["success"], meta["score"] = bool(meta["success"]), float(meta["score"])
     meta["steps_taken"], meta["episode"], meta["epoch"] = (
@@ -169,7 +255,7 @@ def encode(ep: dict[str, Any]) -> dict[str, np.ndarray]:
         int(meta["episode"]),
         int(meta["epoch"]),
     )
-    out = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+    out: dict[str, np.ndarray] = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
     for k, v in st.items():
         if k in ("reward_parts", "guidance") or v is None:
             continue
@@ -183,7 +269,7 @@ def encode(ep: dict[str, Any]) -> dict[str, np.ndarray]:
 
 
 def decode(arrays) -> dict[str, Any]:
-    """The episode record (steps stacked, as `kbs.record.stack_steps` gives) from `encode`'s arrays."""
+    """The episode record (steps stacked, as `kbs.records.journal.stack_steps` gives) from `encode`'s arrays."""
     meta = json.loads(arrays["meta"].tobytes())
     steps: dict[str, Any] = {"q": None, "attention": None, "reward_parts": {}}
     for key in arrays:

@@ -2,11 +2,11 @@
 
 The training loop hands the recorder plain episode records (dicts of numpy arrays, below); the
 recorder turns each into N-Triples text in one pass — f-strings over the arrays, no rdflib or
-pyoxigraph term objects — and appends it to a store (`kbs.store`) as the run's named graph.
+pyoxigraph term objects — and appends it to a store (`kbs.records`) as the run's named graph.
 kbs never imports rl: the records are plain data.
 
-    from kbs.record import RunRecorder
-    from kbs.store import open_store
+    from kbs.records import RunRecorder
+    from kbs.records import open_store
 
     store = open_store("runs/demo")                      # runs/demo/store/, an on-disk Oxigraph store
     rec = RunRecorder(store, "demo", kb.rules, config, ontology_files, kb.rules.ontology_hash)
@@ -67,24 +67,22 @@ guidance cell k. A captured prey or an absent salient cell is not attended to (i
 masked out of attention) and is not recorded. Reward parts equal to 0 are not recorded.
 
 Durability: with a local store the episode's record is in the run's journal
-(``runs/NAME/journal/``, `kbs.journal`: one file of raw arrays, renamed into place) before
+(``runs/NAME/journal/``, `kbs.records.journal`: one file of raw arrays, renamed into place) before
 `record_episode` returns; a background thread commits the backlog to Oxigraph and then deletes
 the files. `kbs train` goes further: its training loop only writes the journal file, and a
 `RecorderProcess` on the other core formats and commits. A run killed at any moment (kill -9,
 trainer and recorder alike) therefore loses no episode whose `record_episode` returned: the
 store holds every committed one, and opening it for writing commits the journal
-(`kbs.store.LocalRunStore.recover`). Recording an episode number that is already in the store
+(`kbs.records.local.LocalRunStore.recover`). Recording an episode number that is already in the store
 (a resumed run replaying the episodes after its last checkpoint) replaces it.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import hashlib
 import json
 import os
 import time
-from base64 import urlsafe_b64encode
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -92,199 +90,31 @@ from urllib.parse import quote
 
 import numpy as np
 
-from .errors import KbsError
-
-RUN = "https://w3id.org/kbs/run#"
-RUN_DATA = "https://w3id.org/kbs/run/"
-ST = "https://w3id.org/kbs/state#"
-PROV = "http://www.w3.org/ns/prov#"
-RDF_TYPE = "<http://www.w3.org/1999/02/22-rdf-syntax-ns#type>"
-RDFS_LABEL = "<http://www.w3.org/2000/01/rdf-schema#label>"
-XSD = "http://www.w3.org/2001/XMLSchema#"
-_INT = f"^^<{XSD}integer>"
-_DBL = f"^^<{XSD}double>"
-_BOOL = f"^^<{XSD}boolean>"
-_TRUE, _FALSE = f'"true"{_BOOL}', f'"false"{_BOOL}'
-
-ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT = (
-    "SelfLocation",
-    "PreyLocation",
-    "OtherPredatorLocation",
-    "SalientCellLocation",
+from .committer import _Committer
+from .errors import RecordError
+from .iris import (
+    _FALSE,
+    _INT,
+    _TRUE,
+    ENTITY_OTHER,
+    ENTITY_PREY,
+    ENTITY_SALIENT,
+    ENTITY_SELF,
+    PROV,
+    RDF_TYPE,
+    RDFS_LABEL,
+    RUN,
+    ST,
+    _dbl_strings,
+    _dt_lit,
+    _now,
+    check_run_name,
+    file_iri,
+    lit_double,
+    lit_str,
+    run_iri,
 )
-
-
-def run_iri(name: str) -> str:
-    """The IRI of a run, which is also the name of the run's named graph."""
-    return RUN_DATA + quote(str(name), safe="-._~")
-
-
-def check_run_name(name: str) -> str:
-    """`name` if it is a plain run directory name (`kbs.paths.check_name`: BadNameError/PathEscapeError, both ValueErrors)."""
-    from .paths import check_name
-
-    return check_name(str(name), "run name")
-
-
-def file_iri(sha256_hex: str) -> str:
-    """An RFC 6920 named-information IRI for content with this SHA-256: ``ni:///sha-256;...``."""
-    digest = bytes.fromhex(sha256_hex)
-    return "ni:///sha-256;" + urlsafe_b64encode(digest).decode().rstrip("=")
-
-
-def lit_str(s: str) -> str:
-    s = str(s).replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\r", "\\r")
-    return f'"{s}"'
-
-
-def lit_double(x: float) -> str:
-    x = float(x)
-    if x != x:
-        return f'"NaN"{_DBL}'
-    if x in (float("inf"), float("-inf")):
-        return f'"{"-" if x < 0 else ""}INF"{_DBL}'
-    return f'"{x!r}"{_DBL}'
-
-
-def _dbl_strings(a: np.ndarray) -> list:
-    """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
-    a = np.asarray(a, dtype=np.float64)
-    if np.isfinite(a).all():
-        return [f'"{f"{v:.9g}"}"{_DBL}' for v in a.ravel().tolist()]
-    return [lit_double(v) for v in a.ravel().tolist()]
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-def file_time(path: str | os.PathLike) -> str:
-    """When a journal file was written (its episode's end), as an xsd:dateTime string."""
-    t = _dt.datetime.fromtimestamp(Path(path).stat().st_mtime, _dt.UTC)
-    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-def _dt_lit(s: str) -> str:
-    return f'"{s}"^^<{XSD}dateTime>'
-
-
-_STEP_ARRAYS = {
-    "t": np.int64,
-    "predators": np.int64,
-    "next_predators": np.int64,
-    "prey": np.int64,
-    "prey_alive": bool,
-    "legal": bool,
-    "blocked_by": bool,
-    "action": np.int64,
-    "explored": bool,
-    "reward": np.float64,
-    "captured": bool,
-}
-
-
-def stack_steps(steps) -> dict[str, Any]:
-    """An episode's steps as stacked arrays (T first): from the list of per-step dicts of the
-    module docstring, or a dict already holding the stacked arrays (what `kbs train` sends).
-
-    Keys: the per-step keys, each stacked along a new first axis; ``q`` and ``attention`` are
-    None when absent; ``guidance`` is a list of T lists of (row, col); ``reward_parts`` maps each
-    component to a (T, P) array."""
-    if isinstance(steps, dict):
-        out = {k: np.asarray(steps[k], dtype=dt) for k, dt in _STEP_ARRAYS.items() if k in steps}
-        T = len(out["t"])
-        P = out["predators"].shape[1] if T else 0
-        Q = out["prey"].shape[1] if T else 0
-        out.setdefault("prey_alive", np.ones((T, Q), bool))
-        out.setdefault("captured", np.zeros((T, Q), bool))
-        out.setdefault("explored", np.zeros((T, P), bool))
-        out["q"] = None if steps.get("q") is None else np.asarray(steps["q"], dtype=np.float64)
-        out["attention"] = None if steps.get("attention") is None else np.asarray(steps["attention"], dtype=np.float64)
-        g = steps.get("guidance")
-        out["guidance"] = (
-            [[(int(r), int(c)) for r, c in cells] for cells in g] if g is not None else [[] for _ in range(T)]
-        )
-        out["reward_parts"] = {k: np.asarray(v, dtype=np.float64) for k, v in (steps.get("reward_parts") or {}).items()}
-        missing = [
-            k
-            for k in ("predators", "next_predators", "prey", "legal", "blocked_by", "action", "reward")
-            if k not in out
-        ]
-        if missing:
-            raise KeyError(", ".join(missing))
-        return out
-    steps = list(steps)
-    if not steps:
-        return {"t": np.zeros(0, np.int64)}
-    out = {}
-    first = steps[0]
-    for k, dt in _STEP_ARRAYS.items():
-        if k in first:
-            out[k] = np.stack([np.asarray(st[k], dtype=dt) for st in steps])
-        elif k not in ("prey_alive", "captured", "explored"):
-            raise KeyError(k)
-    P = out["predators"].reshape(len(steps), -1, 2).shape[1]
-    out["predators"] = out["predators"].reshape(len(steps), P, 2)
-    out["next_predators"] = out["next_predators"].reshape(len(steps), P, 2)
-    out["prey"] = out["prey"].reshape(len(steps), -1, 2)
-    Q = out["prey"].shape[1]
-    T = len(steps)
-    out.setdefault("prey_alive", np.ones((T, Q), bool))
-    out.setdefault("captured", np.zeros((T, Q), bool))
-    out.setdefault("explored", np.zeros((T, P), bool))
-    out["q"] = None if first.get("q") is None else np.stack([np.asarray(st["q"], np.float64) for st in steps])
-    out["attention"] = (
-        None if first.get("attention") is None else np.stack([np.asarray(st["attention"], np.float64) for st in steps])
-    )
-    out["guidance"] = [[(int(r), int(c)) for r, c in (st.get("guidance") or ())] for st in steps]
-    names = first.get("reward_parts") or {}
-    out["reward_parts"] = {k: np.stack([np.asarray(st["reward_parts"][k], np.float64) for st in steps]) for k in names}
-    return out
-
-
-class RecordError(KbsError, ValueError):
-    """An episode record that does not have the documented shape, or a recorder that failed."""
-
-
-def replay_journal(store, name: str, run_dir: str | os.PathLike, files: Sequence[Path] | None = None) -> int:
-    """Commit journal episode files (default: the run's pending ones, oldest first) to `store`
-    (embedded or an endpoint), each replacing what an earlier recording of its episode number
-    left, and move each to ``journal/done/`` once committed. Unreadable files stay where they
-    are; once the others are committed they raise a `kbs.store.DamagedStoreError` naming them
-    (`kbs runs check NAME` moves them to ``journal/bad/``). Returns how many were committed."""
-    from .journal import load_vocabulary, mark_committed, pending, read
-    from .store import DamagedStoreError, what_to_do
-
-    run_dir = Path(run_dir)
-    files = pending(run_dir) if files is None else list(files)
-    if not files:
-        return 0
-    vocab = load_vocabulary(run_dir)
-    if vocab is None:
-        raise DamagedStoreError(
-            f"the journal {run_dir / 'journal'} has {len(files)} episode(s) but no readable recorder.json "
-            f"to format them with\n  {what_to_do(run_dir)}"
-        )
-    rec = RunRecorder(store, name, vocab, {}, [], "", background=False)
-    bad, done = [], 0
-    for p in files:
-        try:
-            ep = read(p)
-            ep["ended_at"] = file_time(p)  # the episode ended when its file was written
-            data = rec.format_episode(ep)
-        except (ValueError, OSError) as e:
-            bad.append((p, e))
-            continue
-        store.add_episode_quads(name, int(ep["episode"]), data, replace=True)
-        mark_committed(p)
-        done += 1
-    if bad:
-        more = f" (and {len(bad) - 1} more unreadable file(s))" if len(bad) > 1 else ""
-        raise DamagedStoreError(
-            f"{bad[0][1]}{more}; the {done} other pending episode(s) were committed\n"
-            f"  {what_to_do(run_dir)} (check moves the file to journal/bad/)"
-        )
-    return done
+from .journal import stack_steps
 
 
 def vocabulary(rules) -> dict:
@@ -303,17 +133,17 @@ def vocabulary(rules) -> dict:
 class RunRecorder:
     """Turns episode records into RDF and appends them to a store.
 
-    Parameters: the store (`kbs.store.open_store`), the run's name, the compiled `Rules` (action,
+    Parameters: the store (`kbs.records.open_store`), the run's name, the compiled `Rules` (action,
     rule, reward component and state class IRIs come from it; or the `vocabulary` dict of them),
     the run's config (a JSON-able dict), the ontology files the run used and the ontology set's
     content hash.
 
     `background=None` commits in a background thread when there is a run directory (`run_dir`,
     default the local store's), else synchronously: `record_episode` then formats the episode, writes its record to
-    the run's journal (`kbs.journal`) and returns; the thread commits the backlog and deletes the
+    the run's journal (`kbs.records.journal`) and returns; the thread commits the backlog and deletes the
     journal files. `commit="bulk"` commits with Oxigraph's bulk loader (several times cheaper than
     a transaction; not atomic, which the journal makes up for: see
-    `kbs.store.LocalRunStore.add_episodes_bulk`), `commit="transaction"` one transaction an episode.
+    `kbs.records.local.LocalRunStore.add_episodes_bulk`), `commit="transaction"` one transaction an episode.
     """
 
     def __init__(
@@ -340,8 +170,8 @@ class RunRecorder:
         self.ontology_hash = str(ontology_hash or "")
         self.run = run_iri(self.name)
         self.base = self.run + "/"
-        self._writer = None
-        self._journal = None
+        self._writer: Any = None  # a _Committer when recording in the background
+        self._journal: Any = None  # an EpisodeJournal when the run has a journal
         self._background = background
         self._commit = commit
         self._run_dir = Path(run_dir) if run_dir is not None else getattr(store, "run_dir", None)
@@ -463,7 +293,9 @@ class RunRecorder:
         try:
             return self._format(ep)
         except (KeyError, IndexError, TypeError) as e:
-            raise RecordError(f"bad episode record ({type(e).__name__}: {e}); see kbs.record for the format") from None
+            raise RecordError(
+                f"bad episode record ({type(e).__name__}: {e}); see kbs.records.quads for the format"
+            ) from None
 
     def _format(self, ep: dict[str, Any]) -> bytes:
         base = self.base
@@ -754,345 +586,3 @@ class RunRecorder:
 
     def __exit__(self, *exc):
         self.close()
-
-
-# --------------------------------------------------------------------------- committing in the background
-class _Committer:
-    """Commits formatted episodes in a thread, several at a time, then deletes their journal files.
-
-    pyoxigraph releases the GIL while it loads, so the thread that formats keeps running. The
-    queue is bounded (`max_pending` episodes, their N-Triples in memory): when the store commits
-    slower than episodes arrive, `submit` waits, which is what lets a recorder fall behind by at
-    most that much. An error is raised by the next `submit`, `flush` or `close`; the episodes stay
-    in the journal, and the next read-write open of the store commits them.
-    """
-
-    def __init__(self, store, run: str, mode: str, stats: dict, max_pending: int = 64, batch_bytes: int = 64 << 20):
-        import queue
-        import threading
-
-        self.store, self.run, self.bulk = store, run, mode == "bulk"
-        self.stats, self.batch_bytes = stats, batch_bytes
-        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
-        self._error: BaseException | None = None
-        self._th = threading.Thread(target=self._loop, name=f"kbs-commit-{run}", daemon=True)
-        self._th.start()
-
-    def _loop(self):
-        while True:
-            items = [self._q.get()]
-            size = len(items[0][1]) if items[0] is not None else 0
-            while items[-1] is not None and size < self.batch_bytes and not self._q.empty():
-                items.append(self._q.get_nowait())  # catch up: one load for the backlog
-                size += len(items[-1][1]) if items[-1] is not None else 0
-            stop = items[-1] is None
-            work = [i for i in items if i is not None]
-            try:
-                if work and self._error is None:
-                    t0 = time.perf_counter()
-                    self.store.add_episodes(
-                        self.run, [(n, data, replace) for n, data, replace, _ in work], bulk=self.bulk
-                    )
-                    self.stats["commit_s"] += time.perf_counter() - t0
-                    self.stats["commits"] = self.stats.get("commits", 0) + 1
-                    from .journal import mark_committed
-
-                    for *_, path in work:
-                        mark_committed(path)  # kept in journal/done/: `kbs runs rebuild` replays it
-            except BaseException as e:  # noqa: BLE001 - reported by the next submit/flush/close
-                self._error = e
-            finally:
-                for _ in items:
-                    self._q.task_done()
-            if stop:
-                return
-
-    def _raise(self):
-        if self._error is not None:
-            from .store import StoreError
-
-            raise StoreError(
-                f"recording run {self.run} failed: {self._error} (the episodes not yet committed "
-                "are kept in the run's journal/ and are committed when the store is next opened "
-                "for writing)"
-            ) from self._error
-
-    def submit(self, episode: int, data: bytes, replace: bool, path: Path) -> None:
-        self._raise()
-        self._q.put((episode, data, replace, path))
-
-    def flush(self) -> None:
-        self._q.join()
-        self._raise()
-
-    def close(self) -> None:
-        self._q.join()
-        self._q.put(None)
-        self._th.join()
-        self._raise()
-
-
-# --------------------------------------------------------------------------- a recorder in its own process
-def _recorder_main(
-    conn, target, name, rules, config, ontology_files, ontology_hash, run_dir, create=None, started=None
-):
-    """The child: owns the store and a RunRecorder; formats and commits what the parent journals.
-
-    A thread drains the pipe into a queue at once (the parent never waits on a full pipe, even
-    when this process is descheduled); the main thread reads each journal file and formats it;
-    the recorder's committer thread bulk-loads the backlog. If the parent dies, what it had
-    journaled is still committed here (or, if this process dies too, on the next open)."""
-    import queue
-    import threading
-
-    from .journal import read
-    from .store import open_store
-
-    try:  # recording must never slow the training: this process (and the store's threads, which
-        os.nice(10)  # inherit it) gets the CPU the trainer leaves idle
-    except OSError:
-        pass
-    try:
-        # the parent sends the journal's leftovers first; `create`: the parent's decision (a new run)
-        store = open_store(target, recover=False, create=create)
-        rec = RunRecorder(
-            store,
-            name,
-            rules,
-            config,
-            ontology_files,
-            ontology_hash,
-            background=True,
-            commit="bulk",
-            run_dir=run_dir,
-            started=started,
-        )
-    except BaseException as e:  # noqa: BLE001 - told to the parent, which goes on training
-        _tell_failed(conn, e)
-        raise SystemExit(3) from None
-    inbox: queue.Queue = queue.Queue()
-    parent = os.getppid()
-
-    def receive():
-        while True:
-            try:
-                if not conn.poll(1.0):
-                    if os.getppid() != parent:  # the trainer was killed: keep what arrived, then stop
-                        inbox.put(("gone",))
-                        return
-                    continue
-                msg = conn.recv()
-            except (EOFError, OSError):  # the trainer died: what it journaled is recorded
-                inbox.put(("gone",))
-                return
-            inbox.put(msg)
-            if msg[0] == "close":
-                return
-
-    threading.Thread(target=receive, name="kbs-recorder-pipe", daemon=True).start()
-    failed = None
-    try:
-        while True:
-            msg = inbox.get()
-            kind = msg[0]
-            if kind == "start":
-                rec.start()
-            elif kind == "episode":
-                try:
-                    ep = read(msg[1])
-                    ep["ended_at"] = file_time(msg[1])
-                except (ValueError, OSError):
-                    continue  # an unreadable journal file stays where it is: `kbs runs check` sets it aside
-                rec.record_episode(ep, journal_file=msg[1])
-            elif kind == "gone":
-                break
-            elif kind == "close":
-                rec.close(ended=msg[1] if len(msg) > 1 else None)
-                import resource
-
-                use = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
-                conn.send(("closed", rec.episodes_recorded, {**rec.stats, "cpu_s": use.ru_utime + use.ru_stime}))
-                return
-    except BaseException as e:  # noqa: BLE001 - the endpoint is down, the store failed: the journal keeps the rest
-        failed = e
-    finally:
-        if not rec._closed and rec._writer is not None:
-            try:
-                rec._writer.close()
-            except BaseException as e:  # noqa: BLE001
-                failed = failed or e
-        try:
-            if hasattr(store, "flush"):
-                store.flush()
-        except BaseException:  # noqa: BLE001, S110 - nothing more to save
-            pass
-    if failed is not None:
-        _tell_failed(conn, failed)
-        raise SystemExit(3)
-
-
-def _tell_failed(conn, e: BaseException) -> None:
-    """Send the parent why recording stopped (it reads it at close); never raises."""
-    try:
-        conn.send(("failed", f"{type(e).__name__}: {e}" if not isinstance(e, KbsError) else str(e)))
-    except BaseException:  # noqa: BLE001, S110 - the parent is gone
-        pass
-
-
-class RecorderProcess:
-    """A `RunRecorder` in a child process, so formatting and committing overlap the training.
-
-    The training loop pays only for writing each finished episode's arrays to the run's journal
-    (`kbs.journal`, ~0.5 ms an episode) and sending the file's name down a pipe; the child turns
-    it into RDF and commits it, on the machine's other core. `close()` waits until every episode
-    is committed. If the trainer is killed, the child records what was journaled and exits; if
-    both are, the next read-write open of the store commits the journal.
-
-    If the child stops (killed, its store failed, its endpoint stayed down), training goes on:
-    each episode is still written to the journal, and `close()` does not raise but sets
-    `problem` (what happened, how many episodes wait in the journal, and the command that
-    commits them later: `kbs runs push NAME`) and `backlog` (the number of pending episodes).
-    """
-
-    def __init__(
-        self,
-        target,
-        run_name: str,
-        rules,
-        config: dict,
-        ontology_files,
-        ontology_hash: str,
-        run_dir: str | os.PathLike | None = None,
-        create: bool | None = None,
-    ):
-        """`create`: True for a new run (its store is made), else as `kbs.store.LocalRunStore`."""
-        import multiprocessing as mp
-
-        from .journal import EpisodeJournal
-
-        self.target = str(target)
-        self.name = run_name
-        self.journal = EpisodeJournal(run_dir if run_dir is not None else target)
-        self.journal.save_vocabulary(vocabulary(rules))
-        self.journal.save_run(
-            {
-                "name": run_name,
-                "config": dict(config),
-                "ontology_files": [str(f) for f in ontology_files],
-                "ontology_hash": ontology_hash,
-                "store": self.target if self.target.startswith(("http://", "https://")) else "",
-                "started": _now(),
-            }
-        )
-        from .journal import load_run, pending
-
-        started = (load_run(self.journal.dir.parent) or {}).get("started")  # the first start, kept on resume
-        leftovers = pending(self.journal.dir.parent)  # a killed run's: recorded first, in order
-        ctx = mp.get_context("spawn")  # the child imports only kbs, never torch or the trainer's threads
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_recorder_main,
-            name=f"kbs-recorder-{run_name}",
-            args=(
-                child,
-                str(target),
-                run_name,
-                vocabulary(rules),
-                dict(config),
-                [str(f) for f in ontology_files],
-                ontology_hash,
-                str(self.journal.dir.parent),
-                create,
-                started,
-            ),
-        )
-        self._proc.start()
-        child.close()
-        self._down = False
-        self.problem: str | None = None  # why recording stopped (set by close or when the child dies)
-        self.backlog = 0  # episodes left in the journal after close
-        for path in leftovers:
-            self._send(("episode", str(path)))
-        self.episodes_sent = 0
-        self.send_seconds = 0.0  # what recording costs the training loop (journal file + pipe)
-        self.stats: dict = {}  # the child's: format_s, commit_s, bytes (after close)
-
-    def _send(self, msg) -> None:
-        if self._down:
-            return
-        if not self._proc.is_alive():
-            self._stopped()
-            return
-        try:
-            self._conn.send(msg)
-        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
-            self._stopped()
-
-    def _stopped(self) -> None:
-        """The child is gone: keep journaling; say so once (stderr), the details at close."""
-        if self._down:
-            return
-        self._down = True
-        import sys
-
-        code = self._proc.exitcode if self._proc is not None else None
-        print(
-            f"warning: the recorder process of run {self.name} stopped (exit code {code}); training goes on "
-            f"and keeps every episode in {self.journal.dir}",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    def start(self) -> None:
-        self._send(("start",))
-
-    def record_episode(self, ep: dict[str, Any]) -> None:
-        t0 = time.perf_counter()
-        path = self.journal.write(ep)  # whatever happens to the recorder, the episode is journaled
-        self._send(("episode", str(path)))
-        self.send_seconds += time.perf_counter() - t0
-        self.episodes_sent += 1
-
-    def close(self) -> int:
-        """Wait until everything sent is committed; returns the number of episodes recorded.
-        A recorder that stopped does not raise: see `problem` and `backlog`."""
-        if self._proc is None:
-            return self.episodes_sent
-        from .journal import load_run
-
-        n = 0
-        reason = None
-        try:
-            ended = _now()
-            self.journal.save_run({**(load_run(self.journal.dir.parent) or {}), "ended": ended})
-            if self._proc.is_alive() and not self._down:
-                self._conn.send(("close", ended))
-            while self._proc.is_alive() or self._conn.poll(0):
-                if self._conn.poll(1.0):
-                    msg = self._conn.recv()
-                    if msg[0] == "closed":
-                        _, n, self.stats = msg
-                        break
-                    if msg[0] == "failed":
-                        reason = msg[1]
-        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
-            pass
-        self._proc.join(timeout=60)
-        code = self._proc.exitcode
-        if code is None:  # pragma: no cover - a child that will not exit
-            self._proc.kill()
-            self._proc.join(10)
-            code = self._proc.exitcode
-        self._proc = None
-        from .journal import pending
-
-        self.backlog = len(pending(self.journal.dir.parent))
-        if code != 0 or self.backlog:
-            why = reason or (f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}")
-            where = f" --store {self.target}" if self.target.startswith(("http://", "https://")) else ""
-            self.problem = (
-                f"recording stopped ({why}); training finished and its metrics and model are intact; "
-                f"{self.backlog} episode(s) not recorded are kept in {self.journal.dir}; "
-                f"commit them later with `kbs runs push {self.name} --runs-dir {self.journal.dir.parent.parent}{where}`"
-            )
-        return n

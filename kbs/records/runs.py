@@ -32,24 +32,14 @@ plain values (every class it names is replaced by an inert stub; tensors are nev
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pickle
-import sys
 import time
 import zipfile
 from pathlib import Path
 
-from .commands import Command
-from .errors import (
-    EXIT_DAMAGED,
-    EXIT_OK,
-    EXIT_UNAVAILABLE,
-    DamagedRunError,
-    KbsError,
-    UsageError,
-)
+from kbs.errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, KbsError, UsageError
 
 
 # ---------------------------------------------------------------------------------------- checkpoint
@@ -117,7 +107,7 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
 
 # ---------------------------------------------------------------------------------------- helpers
 def _run_dir(name: str, runs_dir: str | os.PathLike) -> Path:
-    from .record import check_run_name
+    from .iris import check_run_name
 
     try:
         check_run_name(name)
@@ -206,7 +196,10 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
     """What agrees and what does not in a run directory (see the module doc). Returns
     {"rows": [(what, status, detail)], "todo": [...], "code": exit status, "quarantined": [...]}."""
     from . import journal as J
-    from .store import LocalRunStore, SparqlEndpointStore, StoreError, is_url
+    from .endpoint import SparqlEndpointStore
+    from .errors import StoreError
+    from .local import LocalRunStore
+    from .stores import is_url
 
     d = Path(run_dir)
     name = d.name
@@ -382,8 +375,10 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
     import shutil
 
     from . import journal as J
-    from .record import RunRecorder, _dt_lit, file_time
-    from .store import STORE_DIR, STORE_MARKER, LocalRunStore, StoreError
+    from .errors import StoreError
+    from .iris import _dt_lit, file_time
+    from .local import STORE_DIR, STORE_MARKER, LocalRunStore
+    from .quads import RunRecorder
 
     d = Path(run_dir)
     name = d.name
@@ -464,8 +459,11 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
 def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
     """Commit the run's pending journal to its store or endpoint; returns how many episodes."""
     from . import journal as J
-    from .record import RunRecorder, replay_journal
-    from .store import LocalRunStore, SparqlEndpointStore, is_url, open_store
+    from .endpoint import SparqlEndpointStore
+    from .local import LocalRunStore
+    from .quads import RunRecorder
+    from .replay import replay_journal
+    from .stores import is_url, open_store
 
     d = Path(run_dir)
     url = _store_url(d, store)
@@ -515,14 +513,19 @@ def list_runs(runs_dir: str | os.PathLike) -> list[tuple]:
 
 
 # ---------------------------------------------------------------------------------------- resume
-def check_resumable(run_dir: str | os.PathLike, *, store: str = "", record: bool = True) -> None:
+def check_resumable(
+    run_dir: str | os.PathLike, *, store: str = "", record: bool = True, checkpoint: bool = True
+) -> None:
     """Before `kbs train --resume`: raise DamagedRunError (naming the file and what to do) if the
-    checkpoint, the journal or the run's embedded store is damaged. Writes nothing."""
+    checkpoint (unless `checkpoint=False`: the trainer loads it itself, weights-only), the journal
+    or the run's embedded store is damaged. Writes nothing."""
     from . import journal as J
-    from .store import DamagedStoreError, LocalRunStore, StoreError, is_url, what_to_do
+    from .errors import DamagedStoreError, StoreError, what_to_do
+    from .local import LocalRunStore
+    from .stores import is_url
 
     d = Path(run_dir)
-    if (d / "checkpoint.pt").exists():
+    if checkpoint and (d / "checkpoint.pt").exists():
         checkpoint_info(d / "checkpoint.pt")
     if not record:
         return
@@ -542,86 +545,3 @@ def check_resumable(run_dir: str | os.PathLike, *, store: str = "", record: bool
         raise
     except StoreError:
         pass  # no store yet, and none expected: the recorder creates it
-
-
-# ---------------------------------------------------------------------------------------- command line
-def add_parser(sub) -> None:
-    """The `kbs runs` subcommands, on the `kbs` parser's subparsers."""
-    runs = sub.add_parser("runs", help="list, check, rebuild and push recorded runs (kbs runs --help)")
-    rsub = runs.add_subparsers(dest="runs_sub", required=True)
-    p = rsub.add_parser("list", help="the runs of a runs directory, with what each holds")
-    p.add_argument("--runs-dir", default="runs")
-    p = rsub.add_parser("check", help="store vs episodes.jsonl vs checkpoint vs journal; exit 0 agree, 5 damaged")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--store", metavar="URL", help="the endpoint the run records to (default: its own)")
-    p = rsub.add_parser("rebuild", help="write the run's store anew from its journal, swapped in by a rename")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
-    p.add_argument(
-        "--force", action="store_true", help="rebuild even if the old store holds episodes the journal lacks"
-    )
-    p = rsub.add_parser("push", help="commit the pending journal to the run's store or endpoint")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--store", metavar="URL", help="the endpoint to push to (default: the run's own)")
-    runs.set_defaults(func=runs_command)
-
-
-def runs_command(args) -> int:
-    from .errors import exit_code_of
-
-    try:
-        if args.runs_sub == "list":
-            rows = list_runs(args.runs_dir)
-            if not rows:
-                print(f"no runs in {args.runs_dir}")
-                return 0
-            head = ("run", "state", "epochs", "episodes", "store", "pending", "committed")
-            table = [head] + [tuple(str(x) for x in r) for r in rows]
-            w = [max(len(r[i]) for r in table) for i in range(len(head))]
-            for r in table:
-                print("  ".join(x.ljust(w[i]) for i, x in enumerate(r)).rstrip())
-            return 0
-        d = _run_dir(args.name, args.runs_dir)
-        if args.runs_sub == "check":
-            res = check_run(d, store=args.store)
-            print(format_check(args.name, res))
-            return res["code"]
-        if args.runs_sub == "rebuild":
-            out = rebuild_run(d, force=args.force)
-            print(
-                f"rebuilt {d / 'store'}: {len(out['episodes'])} episode(s) ({_span(out['episodes'])}) from {d / 'journal'}"
-            )
-            if out["kept"]:
-                print(f"the old store is kept as {out['kept']} (delete it once the new one serves you)")
-            for p, e in out["bad"]:
-                print(f"  not recovered: {p} ({e})")
-            if out["lost"]:
-                print(f"  lost (no journal file): episodes {_span(out['lost'])}")
-            return 0
-        if args.runs_sub == "push":
-            n = push_run(d, store=args.store)
-            print(f"pushed run {args.name}: the journal is committed ({n} episode file(s) committed in all)")
-            return 0
-    except KbsError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return exit_code_of(e)
-    return 2
-
-
-def runs_main(argv: list[str], prog: str = "kbs runs") -> int:
-    root = argparse.ArgumentParser(prog=prog.rsplit(" ", 1)[0] or "kbs")
-    add_parser(root.add_subparsers(dest="command"))
-    try:
-        args = root.parse_args(["runs", *argv])
-    except SystemExit as e:  # argparse printed the help (0) or the usage error (2)
-        return int(e.code or 0)
-    return runs_command(args)
-
-
-RUNS = Command("runs", "list, check, rebuild and push recorded runs", runs_main)
-
-
-if __name__ == "__main__":  # python -m kbs.runs
-    sys.exit(runs_main(sys.argv[1:]))

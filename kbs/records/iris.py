@@ -1,0 +1,100 @@
+"""IRIs and RDF literals of recorded runs: the run namespace, run and file IRIs, literal formatting.
+
+Our namespaces come from the generated closed vocabulary (kbs.vocab).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from base64 import urlsafe_b64encode
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+
+from kbs import vocab
+
+# Our namespaces from the closed vocabularies (kbs.vocab, generated from the ontologies; plain
+# strings, no rdflib import); the W3C ones are fixed by their standards.
+ACT, PU, ST, RUN = vocab.ACT_IRI, vocab.PU_IRI, vocab.ST_IRI, vocab.RUN_IRI
+RUN_DATA = "https://w3id.org/kbs/run/"  # the runs themselves: https://w3id.org/kbs/run/NAME
+PROV = "http://www.w3.org/ns/prov#"
+RDF = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
+RDFS = "http://www.w3.org/2000/01/rdf-schema#"
+XSD = "http://www.w3.org/2001/XMLSchema#"
+OWL = "http://www.w3.org/2002/07/owl#"
+RDF_TYPE = f"<{RDF}type>"
+RDFS_LABEL = f"<{RDFS}label>"
+_INT = f"^^<{XSD}integer>"
+
+
+_DBL = f"^^<{XSD}double>"
+
+
+_BOOL = f"^^<{XSD}boolean>"
+
+
+_TRUE, _FALSE = f'"true"{_BOOL}', f'"false"{_BOOL}'
+
+
+ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT = (
+    "SelfLocation",
+    "PreyLocation",
+    "OtherPredatorLocation",
+    "SalientCellLocation",
+)
+
+
+def run_iri(name: str) -> str:
+    """The IRI of a run, which is also the name of the run's named graph."""
+    return RUN_DATA + quote(str(name), safe="-._~")
+
+
+def check_run_name(name: str) -> str:
+    """`name` if it is a plain run directory name (`kbs.paths.check_name`: BadNameError/PathEscapeError, both ValueErrors)."""
+    from kbs.paths import check_name
+
+    return check_name(str(name), "run name")
+
+
+def file_iri(sha256_hex: str) -> str:
+    """An RFC 6920 named-information IRI for content with this SHA-256: ``ni:///sha-256;...``."""
+    digest = bytes.fromhex(sha256_hex)
+    return "ni:///sha-256;" + urlsafe_b64encode(digest).decode().rstrip("=")
+
+
+def lit_str(s: str) -> str:
+    s = str(s).replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\r", "\\r")
+    return f'"{s}"'
+
+
+def lit_double(x: float) -> str:
+    x = float(x)
+    if x != x:
+        return f'"NaN"{_DBL}'
+    if x in (float("inf"), float("-inf")):
+        return f'"{"-" if x < 0 else ""}INF"{_DBL}'
+    return f'"{x!r}"{_DBL}'
+
+
+def _dbl_strings(a: np.ndarray) -> list:
+    """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
+    a = np.asarray(a, dtype=np.float64)
+    if np.isfinite(a).all():
+        return [f'"{f"{v:.9g}"}"{_DBL}' for v in a.ravel().tolist()]
+    return [lit_double(v) for v in a.ravel().tolist()]
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def file_time(path: str | os.PathLike) -> str:
+    """When a journal file was written (its episode's end), as an xsd:dateTime string."""
+    t = _dt.datetime.fromtimestamp(Path(path).stat().st_mtime, _dt.UTC)
+    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _dt_lit(s: str) -> str:
+    return f'"{s}"^^<{XSD}dateTime>'

@@ -1,0 +1,384 @@
+"""SPARQL forms and results: query shape checks, the result table/CSV/JSON, deadlines, graph views."""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from .errors import QuerySyntaxError, QueryTimeout, ReadOnlyError, ServiceRefusedError, StoreError
+from .guard import RDFLIB_CHECK_MAX_CHARS, Shape, shape
+from .iris import ACT, OWL, PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST, XSD, run_iri
+
+PREFIXES = {  # predeclared in every query
+    "act": ACT,
+    "st": ST,
+    "pu": PU,
+    "run": RUN,
+    "prov": PROV,
+    "rdf": RDF,
+    "rdfs": RDFS,
+    "xsd": XSD,
+    "owl": OWL,
+}
+
+
+_POS = re.compile(r"error at (\d+):(\d+):\s*(.*)", re.S)
+
+
+_POS2 = re.compile(r"line (\d+) column (\d+):?\s*(.*)", re.S)
+
+
+def syntax_error(e: Exception, text: str, update: bool = False) -> QuerySyntaxError:
+    """A QuerySyntaxError for pyoxigraph's SyntaxError on `text`, with the best position we have.
+
+    Oxigraph's parser reports the furthest point it reached (often the end of the text);
+    rdflib's parser (pyparsing) points at the start of the construct that fails, which is
+    closer to the mistake, so its position is used when it also rejects the text.
+    """
+    msg = str(e.args[0] if e.args else e)
+    line = col = None
+    detail = msg
+    for rx in (_POS, _POS2):
+        m = rx.search(msg)
+        if m:
+            line, col, detail = int(m.group(1)), int(m.group(2)), m.group(3).strip()
+            break
+    if "Prefix not found" in detail:
+        declared = set(PREFIXES) | {m.group(1) for m in re.finditer(r"PREFIX\s+([\w.-]*):", text, re.I)}
+        body = _STRIP.sub(lambda m: " " * len(m.group(0)), text)
+        for m in re.finditer(r"(?<![\w?$:])([A-Za-z][\w.-]*)?:[\w-]*", body):
+            if (m.group(1) or "") not in declared:
+                before = text[: m.start()]
+                line, col = before.count("\n") + 1, m.start() - (before.rfind("\n") + 1) + 1
+                return QuerySyntaxError(
+                    f"unknown prefix {(m.group(1) or '')}: (predeclared: {', '.join(p + ':' for p in PREFIXES)})",
+                    text,
+                    line,
+                    col,
+                )
+        detail = "unknown prefix"
+    detail = detail.splitlines()[0] if detail else detail
+    if len(detail) > 160:
+        detail = detail[:160].rsplit(",", 1)[0] + ", ..."
+    try:
+        from rdflib.plugins.sparql.parser import parseQuery, parseUpdate
+
+        if len(text) <= RDFLIB_CHECK_MAX_CHARS:  # pure Python: slow on long texts
+            (parseUpdate if update else parseQuery)(text)
+    except Exception as pe:  # noqa: BLE001 - pyparsing's ParseException and friends
+        ln, cl = getattr(pe, "lineno", None), getattr(pe, "col", None)
+        if isinstance(ln, int) and isinstance(cl, int):
+            near = ""
+            src = text.splitlines()[ln - 1] if 0 < ln <= len(text.splitlines()) else ""
+            tok = re.match(r"\S+", src[cl - 1 :]) if src else None
+            if tok:
+                near = f"near {tok.group(0)[:30]!r}: "
+            line, col, detail = ln, cl, near + detail
+    return QuerySyntaxError(detail, text, line, col)
+
+
+# ---------------------------------------------------------------------------------------- results
+@dataclass
+class Result:
+    """A query's answer: ``kind`` is "select" (variables, rows of pyoxigraph terms or None),
+    "ask" (boolean) or "graph" (triples)."""
+
+    kind: str
+    variables: list[str] = field(default_factory=list)
+    rows: list[tuple] = field(default_factory=list)
+    boolean: bool | None = None
+    triples: list = field(default_factory=list)
+    note: str = ""
+
+    def __len__(self):
+        return len(self.rows) if self.kind == "select" else len(self.triples)
+
+    def values(self) -> list[tuple]:
+        """Rows as plain Python values (ints, floats, bools, strings; IRIs as strings)."""
+        return [tuple(python_value(t) for t in r) for r in self.rows]
+
+    def column(self, name: str) -> list:
+        i = self.variables.index(name)
+        return [python_value(r[i]) for r in self.rows]
+
+    # --- SPARQL 1.1 results formats
+    def to_json(self) -> dict:
+        if self.kind == "ask":
+            return {"head": {}, "boolean": bool(self.boolean)}
+        bindings = []
+        for r in self.rows:
+            b = {}
+            for v, t in zip(self.variables, r):
+                if t is not None:
+                    b[v] = term_json(t)
+            bindings.append(b)
+        return {"head": {"vars": list(self.variables)}, "results": {"bindings": bindings}}
+
+    def serialize(self, fmt: str = "table") -> str:
+        import pyoxigraph as ox
+
+        if self.kind == "graph":
+            return (ox.serialize(self.triples, format=ox.RdfFormat.N_TRIPLES) or b"").decode() if self.triples else ""
+        if fmt == "table":
+            if self.kind == "ask":
+                return "true" if self.boolean else "false"
+            return format_table(self.variables, self.rows)
+        if fmt not in ("json", "csv", "tsv"):
+            raise ValueError(f"unknown results format {fmt!r} (table, csv, tsv, json)")
+        data = json.dumps(self.to_json()).encode()
+        if fmt == "json" or self.kind == "ask" and fmt != "json":
+            if self.kind == "ask" and fmt != "json":
+                return "true" if self.boolean else "false"
+            return (
+                ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(
+                    format=ox.QueryResultsFormat.JSON
+                )
+                or b""
+            ).decode()
+        f = ox.QueryResultsFormat.CSV if fmt == "csv" else ox.QueryResultsFormat.TSV
+        return (ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(format=f) or b"").decode()
+
+
+def term_json(t) -> dict:
+    import pyoxigraph as ox
+
+    if isinstance(t, ox.NamedNode):
+        return {"type": "uri", "value": t.value}
+    if isinstance(t, ox.BlankNode):
+        return {"type": "bnode", "value": t.value}
+    if isinstance(t, ox.Literal):
+        d = {"type": "literal", "value": t.value}
+        if t.language:
+            d["xml:lang"] = t.language
+        elif t.datatype.value != "http://www.w3.org/2001/XMLSchema#string":
+            d["datatype"] = t.datatype.value
+        return d
+    return {"type": "literal", "value": str(t)}
+
+
+_XSD = "http://www.w3.org/2001/XMLSchema#"
+
+
+_INTS = {
+    _XSD + x
+    for x in (
+        "integer",
+        "int",
+        "long",
+        "short",
+        "byte",
+        "nonNegativeInteger",
+        "positiveInteger",
+        "negativeInteger",
+        "nonPositiveInteger",
+        "unsignedInt",
+        "unsignedLong",
+    )
+}
+
+
+def python_value(t):
+    import pyoxigraph as ox
+
+    if t is None:
+        return None
+    if isinstance(t, ox.Literal):
+        dt = t.datatype.value
+        try:
+            if dt in _INTS:
+                return int(t.value)
+            if dt in (_XSD + "double", _XSD + "float", _XSD + "decimal"):
+                v = t.value
+                return float({"INF": "inf", "-INF": "-inf", "NaN": "nan"}.get(v, v))
+            if dt == _XSD + "boolean":
+                return t.value in ("true", "1")
+        except ValueError:
+            pass
+        return t.value
+    return t.value
+
+
+def short(t) -> str:
+    import pyoxigraph as ox
+
+    if t is None:
+        return ""
+    if isinstance(t, ox.NamedNode):
+        v = t.value
+        for p, ns in PREFIXES.items():
+            if v.startswith(ns) and re.fullmatch(r"[A-Za-z_][\w.-]*", v[len(ns) :] or "-"):
+                return f"{p}:{v[len(ns) :]}"
+        if v.startswith(RUN_DATA):
+            return "<…/" + v[len(RUN_DATA) :] + ">"
+        return f"<{v}>"
+    if isinstance(t, ox.BlankNode):
+        return f"_:{t.value}"
+    if isinstance(t, ox.Literal):
+        if t.language:
+            return f"{t.value}@{t.language}"
+        return t.value
+    return str(t)
+
+
+def format_table(variables: Sequence[str], rows: Sequence[tuple]) -> str:
+    cells = [[short(x) for x in r] for r in rows]
+    head = [f"?{v}" for v in variables]
+    widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(head)]
+    line = lambda r: "  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip()  # noqa: E731
+    out = [line(head), "  ".join("-" * w for w in widths)] + [line(c) for c in cells]
+    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------- query text
+_STRIP = re.compile(
+    r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\'|<[^<>"\s{}|^`\\]*>|#[^\n]*'
+)
+
+
+_GLOBAL = re.compile(
+    r"\b(GROUP\s+BY|ORDER\s+BY|LIMIT|OFFSET|DISTINCT|REDUCED|HAVING|COUNT|SUM|AVG|MIN|MAX|SAMPLE|"
+    r"GROUP_CONCAT)\b",
+    re.I,
+)
+
+
+def is_per_run(sparql: str) -> bool:
+    """True if the query's solutions can be computed run by run and concatenated (see module doc)."""
+    body = _STRIP.sub(" ", sparql)
+    return not _GLOBAL.search(body)
+
+
+def _query_form(sparql: str) -> str:
+    """select | ask | graph | update, from the text's first keyword (`kbs.records.guard`); runs nothing."""
+    return shape(sparql).form
+
+
+def check_sparql(sparql: str, *, allow_service: bool = False, update: bool = False) -> Shape:
+    """The text's `Shape`, after refusing what it may not do: a text too long or too deeply nested
+    (QueryTooLargeError), SERVICE or LOAD unless `allow_service` (ServiceRefusedError), an update
+    where a query is expected (ReadOnlyError). Runs nothing, so nothing reaches the network."""
+    sh = shape(sparql)
+    if sh.load and not allow_service:
+        raise ServiceRefusedError(
+            "this SPARQL Update uses LOAD, which fetches a document over the network; refused unless "
+            "asked: `kbs query --allow-update --allow-service` (update(..., allow_service=True))"
+        )
+    if sh.service and not allow_service:
+        raise ServiceRefusedError(
+            "this SPARQL uses SERVICE, which sends the query to another endpoint over the network; "
+            "refused unless asked: `kbs query --allow-service` (query(..., allow_service=True))"
+        )
+    if sh.form == "update" and not update:
+        raise ReadOnlyError(
+            "this is a SPARQL Update, and queries are read-only (use update(), or `kbs query --allow-update`)"
+        )
+    return sh
+
+
+def _local_syntax_check(sparql: str, sh: Shape) -> None:
+    """Parse the text with Oxigraph (line and column of a mistake) before sending it to an endpoint:
+    evaluated on an empty in-memory store, so only for a text without SERVICE or LOAD."""
+    import pyoxigraph as ox
+
+    if sh.service or sh.load:
+        return
+    try:
+        if sh.form == "update":
+            ox.Store().update(sparql, prefixes=PREFIXES)
+        else:
+            ox.Store().query(sparql, prefixes=PREFIXES)
+    except SyntaxError as e:
+        raise syntax_error(e, sparql, update=sh.form == "update") from None
+    except Exception:  # noqa: BLE001 - an evaluation error: the endpoint will say it again
+        pass
+
+
+def _execute(store, sparql: str, **kw) -> Result:
+    """store.query(...) materialized; Oxigraph's SyntaxError and OSError as our errors."""
+    try:
+        return _materialize(store.query(sparql, prefixes=PREFIXES, **kw))
+    except SyntaxError as e:
+        raise syntax_error(e, sparql) from None
+    except OSError as e:
+        raise StoreError(f"the query failed: {e}") from None
+
+
+def _materialize(r) -> Result:
+    import pyoxigraph as ox
+
+    if isinstance(r, ox.QuerySolutions):
+        vs = [v.value for v in r.variables]
+        rows = [tuple(s[i] for i in range(len(vs))) for s in r]
+        return Result("select", vs, rows)
+    if isinstance(r, ox.QueryBoolean):
+        return Result("ask", boolean=bool(r))
+    return Result("graph", triples=list(r))
+
+
+def _with_deadline(fn, timeout: float | None, what: str):
+    """Run fn() (which releases the GIL in pyoxigraph) with a wall-clock limit."""
+    if timeout is None:
+        return fn()
+    box: dict = {}
+
+    def work():
+        try:
+            box["v"] = fn()
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
+            box["e"] = e
+
+    th = threading.Thread(target=work, name="kbs-query", daemon=True)
+    th.start()
+    th.join(timeout)
+    if th.is_alive():
+        raise QueryTimeout(f"{what} did not finish within {timeout:g} s (--timeout)")
+    if "e" in box:
+        raise box["e"]
+    return box["v"]
+
+
+def _delete_episode_update(run: str, episode: int, in_graph: bool = True) -> str:
+    """Delete what a recording of this episode left: the episode, its steps, their decisions and
+    captures, and the decisions' attended entities (shared individuals stay: other episodes use them).
+    `in_graph=False`: the run is the store's default graph (an embedded run store)."""
+    g = run_iri(run)
+    e = f"{g}/e{int(episode)}"
+    body = (
+        f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
+        f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
+        f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }}"
+    )
+    if not in_graph:
+        return f"DELETE {{ ?s ?p ?o }} WHERE {{ {body} }}"
+    return f"DELETE {{ GRAPH <{g}> {{ ?s ?p ?o }} }} WHERE {{ GRAPH <{g}> {{ {body} }} }}"
+
+
+_NOT_KEYWORDS = re.compile(
+    r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\''
+    r'|<[^<>"{}|^`\\\s]*>|#[^\n]*'
+    r"|[?$]\w+|[A-Za-z_][\w.-]*:[\w.:%-]*|:[\w.:%-]+"
+)  # and variables, prefixed names
+
+
+_GRAPH_WORDS = re.compile(r"\b(GRAPH|FROM|USING|WITH)\b", re.I)
+
+
+def mentions_graphs(sparql: str) -> bool:
+    """Whether a query or update names graphs (the keywords GRAPH, FROM, USING or WITH; not inside
+    strings, IRIs, comments, variable names such as ?from, or prefixed names such as ex:graph)."""
+    return bool(_GRAPH_WORDS.search(_NOT_KEYWORDS.sub(" ", sparql)))
+
+
+def _fmt(format: str):
+    import pyoxigraph as ox
+
+    f = format.lower().replace("-", "")
+    if f in ("nquads", "nq"):
+        return ox.RdfFormat.N_QUADS
+    if f in ("trig",):
+        return ox.RdfFormat.TRIG
+    raise ValueError(f"unknown export format {format!r}: nquads or trig")
