@@ -29,7 +29,7 @@ import numpy as np
 JOURNAL_DIR = "journal"
 VOCABULARY_FILE = "recorder.json"
 _NAME = re.compile(r"(\d+)-e(\d+)\.ep$")
-_META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types")
+_META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types", "guides", "marks")
 
 
 def journal_dir(run_dir: str | os.PathLike) -> Path:

@@ -237,6 +237,56 @@ def stack_steps(steps) -> dict[str, Any]:
     return out
 
 
+def guidance_provenance(base: str, run: str, n_ep: int, guides, marks, declared: set) -> str:
+    """The N-Triples of who marked an episode's salient cells (issue 11): each guide once per run
+    (``<base>guide/ID``, a run:Guide and prov:Agent: a prov:Person per page connection, the oracle
+    or a run:GuidanceReplay, a prov:SoftwareAgent acting on behalf of the log's guides) and one
+    run:GuidanceMark per salient cell and step (``e12/t3/mark0``: run:atCell, prov:wasAttributedTo,
+    run:latencyMs for a click that took effect at that step). ``guides`` {id: {"kind", "label",
+    "file"?, "on_behalf_of"?}}; ``marks`` [[t, row, col, guide id, latency_ms or None], ...]."""
+    if not marks:
+        return ""
+    out: list[str] = []
+    guides = guides or {}
+
+    def guide(gid: str) -> str:
+        iri = f"<{base}guide/{quote(str(gid), safe='-._~')}>"
+        if gid in declared:
+            return iri
+        declared.add(gid)
+        info = guides.get(gid) or {"kind": "person" if str(gid).startswith("person") else "unknown"}
+        kinds = {"person": f"<{PROV}Person>", "oracle": f"<{PROV}SoftwareAgent>", "replay": f"<{RUN}GuidanceReplay>"}
+        out.append(
+            f"{iri} {RDF_TYPE} <{RUN}Guide> .\n{iri} {RDF_TYPE} <{PROV}Agent> .\n"
+            f"{iri} <{RUN}guideId> {lit_str(str(gid))} .\n{iri} {RDFS_LABEL} {lit_str(info.get('label') or str(gid))} .\n"
+            f"<{run}> <{PROV}wasAssociatedWith> {iri} .\n"
+        )
+        if info.get("kind") in kinds:
+            out.append(f"{iri} {RDF_TYPE} {kinds[info['kind']]} .\n")
+        if info.get("kind") == "replay":
+            out.append(f"{iri} {RDF_TYPE} <{PROV}SoftwareAgent> .\n")
+            if info.get("file"):
+                out.append(f"{iri} <{RUN}replaysFile> <{file_iri(str(info['file']))}> .\n")
+            for other in info.get("on_behalf_of") or ():
+                out.append(f"{iri} <{PROV}actedOnBehalfOf> {guide(str(other))} .\n")
+        return iri
+
+    k_of: dict[int, int] = {}
+    for t, r, c, gid, latency in marks:
+        t = int(t)
+        k = k_of.get(t, 0)
+        k_of[t] = k + 1
+        S = f"<{base}e{n_ep}/t{t}"
+        M = f"{S}/mark{k}>"
+        out.append(
+            f"{S}> <{RUN}guidanceMark> {M} .\n{M} {RDF_TYPE} <{RUN}GuidanceMark> .\n"
+            f"{M} <{RUN}atCell> <{base}cell/{int(r)}/{int(c)}> .\n{M} <{PROV}wasAttributedTo> {guide(str(gid))} .\n"
+        )
+        if latency is not None:
+            out.append(f"{M} <{RUN}latencyMs> {lit_double(float(latency))} .\n")
+    return "".join(out)
+
+
 class RecordError(ValueError):
     """An episode record that does not have the documented shape."""
 
@@ -307,6 +357,7 @@ class RunRecorder:
         self._breakdowns: dict[tuple, str] = {}
         self._positions: dict[tuple, str] = {}
         self._options: dict[tuple, str] = {}
+        self._guides: set[str] = set()
         self._started = False
         self._closed = False
         v = self.vocabulary
@@ -650,6 +701,7 @@ class RunRecorder:
                         + extra.replace("{N}", N)
                         + " .\n"
                     )
+        out.append(guidance_provenance(base, self.run, n_ep, ep.get("guides"), ep.get("marks"), self._guides))
         return "".join(out).encode()
 
     def record_episode(self, ep: dict[str, Any], journal_file: str | os.PathLike | None = None) -> None:

@@ -118,7 +118,7 @@ PU = ClosedNamespace(
     ],
 )
 
-# run.owl: 63 terms
+# run.owl: 70 terms
 RUN = ClosedNamespace(
     uri=URIRef("https://w3id.org/kbs/run#"),
     terms=[
@@ -128,6 +128,9 @@ RUN = ClosedNamespace(
         "Decision",
         "Episode",
         "Epoch",
+        "GuidanceMark",
+        "GuidanceReplay",
+        "Guide",
         "OntologyFile",
         "Position",
         "RewardBreakdown",
@@ -155,11 +158,14 @@ RUN = ClosedNamespace(
         "fromCell",
         "gridCols",
         "gridRows",
+        "guidanceMark",
+        "guideId",
         "importance",
         "inEpisode",
         "inEpoch",
         "inRun",
         "inStep",
+        "latencyMs",
         "legalActions",
         "member",
         "observedAgent",
@@ -171,6 +177,7 @@ RUN = ClosedNamespace(
         "partValue",
         "position",
         "qValues",
+        "replaysFile",
         "reward",
         "rewardBreakdown",
         "rewardPart",

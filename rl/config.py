@@ -116,12 +116,17 @@ class TrainConfig:
     n_step: int = 1
     """n-step returns."""
     guidance: str = "none"
-    """Who marks salient cells in training episodes: none, oracle (a scripted guide) or replay:PATH (a guidance
-    log); exploration is steered toward them and aPER boosts guided transitions (rl/guidance.py)."""
+    """Who marks salient cells in training episodes: none, oracle (a scripted guide), replay:PATH (a guidance
+    log) or web (a person at the guidance page, while the predators train); exploration is steered toward them and aPER boosts guided transitions (rl/guidance.py)."""
     guidance_rate: float = 1.0
     """The oracle's probability of marking cells at a step (a person does not click every step)."""
     guidance_boost: float = 2.0
     """aPER: the factor on a guided transition's priority."""
+    guide_host: str = ""
+    """guidance = "web": the address the guidance page listens on; empty is 127.0.0.1 (this machine only).
+    Any other address is reachable from elsewhere (a warning is printed; the token still guards it)."""
+    guide_port: int = 0
+    """guidance = "web": the guidance page's port; 0 takes a free one (the address is printed)."""
     share_experience: bool = False
     """Predators share experience (every predator learns from every predator's transitions)."""
     init_from: str = ""
@@ -197,8 +202,14 @@ class TrainConfig:
         if self.agent == "joint" and self.network != "mlp":
             problems.append('the joint-policy baseline uses the MLP network (network = "mlp")')
         g = self.guidance.partition(":")
-        if g[0] not in ("none", "oracle", "replay") or (g[0] == "replay" and not g[2]) or (g[0] != "replay" and g[2]):
-            problems.append(f"guidance must be none, oracle or replay:PATH, got {self.guidance!r}")
+        if (
+            g[0] not in ("none", "oracle", "replay", "web")
+            or (g[0] == "replay" and not g[2])
+            or (g[0] != "replay" and g[2])
+        ):
+            problems.append(f"guidance must be none, oracle, replay:PATH or web, got {self.guidance!r}")
+        if not 0 <= self.guide_port <= 65535:
+            problems.append(f"guide_port must be in 0..65535, got {self.guide_port}")
         if not 0.0 <= self.guidance_rate <= 1.0:
             problems.append(f"guidance_rate must be in [0, 1], got {self.guidance_rate}")
         if not self.guidance_boost > 0:

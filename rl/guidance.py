@@ -9,9 +9,14 @@ grid (possibly none). One interface, chosen by name (``TrainConfig.guidance``)::
                     predators already hold), marked at a step with probability guidance_rate
     replay:PATH     the cells of a guidance log replayed (a run's guidance.jsonl, written by
                     every guided run, so a person's session can be replayed exactly)
+    web             a person at a web page (rl.guide_server): clicks mark cells salient while the
+                    predators train; the page shows the live grid and the KBS's legal actions
 
-A person guiding through a web page is a source behind the same interface (the adaptable
-interface's issue); the scripted oracle is its reproducible twin for experiments and tests.
+The scripted oracle is the person's reproducible twin for experiments and tests. Every source
+says who marked each cell (``last_provenance``: per grid, the agent of each cell and the clicks
+that took effect at this step, with their latency) and describes its agents (``agents``: the
+prov:Agent individuals of the run store): a person (one per page connection), the oracle, or a
+replayed log acting on behalf of whoever made it.
 
 How training uses the cells (rl.train): an exploring predator (an epsilon draw) moves along a
 legal action that brings it closer to its nearest salient cell, when one does (steering
@@ -27,6 +32,9 @@ closer to a salient cell of that step, and aPER raises guided transitions' prior
 from __future__ import annotations
 
 import json
+import queue
+import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -51,6 +59,8 @@ class GuidanceSource(Protocol):
 
 class NoGuidance:
     name = "none"
+    agents: dict[str, dict] = {}
+    last_provenance = None
 
     def salient(self, episode, t, predators, prey, prey_alive) -> list[Cells]:
         return [[] for _ in range(len(predators))]
@@ -60,6 +70,7 @@ class ScriptedOracle:
     """Marks, for each live prey, its neighbour cells that predators must block and do not yet hold."""
 
     name = "oracle"
+    agents = {"oracle": {"kind": "oracle", "label": "the scripted oracle (rl.guidance.ScriptedOracle)"}}
 
     def __init__(self, rules: Rules, shape, seed: int = 0, rate: float = 1.0, rng: np.random.Generator | None = None):
         from .policies import blocking_cells
@@ -88,6 +99,7 @@ class ScriptedOracle:
                         if cell not in held and cell not in cells:
                             cells.append(cell)
             out.append(cells)
+        self.last_provenance = [(["oracle"] * len(c), []) for c in out]
         return out
 
 
@@ -101,6 +113,12 @@ class ReplayedGuidance:
         if not self.path.is_file():
             raise FileNotFoundError(f"no guidance log at {self.path} (a guided run writes runs/NAME/guidance.jsonl)")
         self._cells: dict[tuple[int, int], Cells] = {}
+        self._prov: dict[tuple[int, int], tuple[list[str], list[dict]]] = {}
+        import hashlib
+
+        self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        self.agent = f"replay-{self.sha256[:12]}"
+        made_by: list[str] = []
         for i, line in enumerate(self.path.read_text().splitlines(), 1):
             if not line.strip():
                 continue
@@ -108,14 +126,33 @@ class ReplayedGuidance:
                 row = json.loads(line)
                 key = (int(row["episode"]), int(row["t"]))
                 self._cells[key] = [(int(r), int(c)) for r, c in row["cells"]]
+                by = [str(x) for x in row.get("by", ())]
+                self._prov[key] = (by, list(row.get("marks", ())))
+                made_by += [x for x in by if x not in made_by]
             except (ValueError, KeyError, TypeError) as e:
                 raise ValueError(
                     f"{self.path}, line {i}: not a guidance record ({e}); expected "
                     '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
                 ) from None
 
+        self.agents = {
+            self.agent: {
+                "kind": "replay",
+                "label": f"a replay of {self.path.name} (sha-256 {self.sha256[:12]})",
+                "file": self.sha256,
+                "on_behalf_of": made_by,
+            }
+        }
+
     def salient(self, episode, t, predators, prey, prey_alive) -> list[Cells]:
-        return [list(self._cells.get((int(episode) + b, int(t)), [])) for b in range(len(predators))]
+        keys = [(int(episode) + b, int(t)) for b in range(len(predators))]
+        out = [list(self._cells.get(k, [])) for k in keys]
+        # the log's own attribution is kept (a replayed log equals the original); the run store says
+        # the replay marked them, on behalf of those (rl.train records self.agent beside)
+        self.last_provenance = [
+            (self._prov[k][0] if k in self._prov else [], self._prov[k][1] if k in self._prov else []) for k in keys
+        ]
+        return out
 
 
 def make_source(
@@ -131,7 +168,9 @@ def make_source(
         if not arg:
             raise ValueError("guidance 'replay:PATH' needs the path of a guidance log")
         return ReplayedGuidance(arg)
-    raise ValueError(f"unknown guidance source {spec!r}: none, oracle or replay:PATH")
+    if name == "web":
+        return WebGuidance(rules, shape)
+    raise ValueError(f"unknown guidance source {spec!r}: none, oracle, replay:PATH or web")
 
 
 # ---------------------------------------------------------------------------------------- steering
@@ -167,3 +206,256 @@ def closer(predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Ce
         after = np.abs(next_predators[b][:, None, :] - g[None]).sum(-1).min(1)
         out[b] = after < before
     return out
+
+
+# ---------------------------------------------------------------------------------------- a person
+class WebGuidance:
+    """A person at a web page marks the salient cells (issue 11): ``--guidance web``.
+
+    The page (rl.guide_server, on its own thread) shows the training episode's first grid; a
+    click toggles a cell salient for the coming steps, a shift-click marks it for one step only.
+    Each page connection is its own person (``person-N``), and the marks of each are kept apart: a
+    cell is salient while any person holds it, attributed to the first who marked it; a person's
+    marks end when the page closes. Pause / step / resume, the pace (steps a second while someone
+    watches) and how often guidance is asked for (every N steps the training pauses for it) are
+    the page's too. With no one connected `salient` only looks at an empty queue: training runs at
+    full speed, never waiting for the page.
+    """
+
+    name = "web"
+
+    def __init__(self, rules: Rules, shape, *, host: str = "", port: int = 0, run: str = "", log=print):
+        self.rules, self.shape = rules, (int(shape[0]), int(shape[1]))
+        self.host, self.port, self.run, self.log = host, int(port), run, log
+        self.server = None
+        self.agents: dict[str, dict] = {}
+        self.marks: dict[str, dict[tuple[int, int], float]] = {}  # person -> cell -> when marked
+        self.once: list[tuple[str, tuple[int, int]]] = []
+        self.clicks: list[dict] = []  # clicks not yet taken effect
+        self.paused, self.pace, self.ask_every, self.credit = False, 0.0, 0, 0
+        self.status: dict = {"epoch": 0, "epochs": 0, "asr": [], "phase": "train"}
+        self.last_actions: dict | None = None
+        self.last_provenance = None
+        self.seq = 0
+        self._n_predators = 0
+        self._view = None
+        self._opt_cache: tuple | None = None
+        self._steps, self._t0, self._sps = 0, time.perf_counter(), 0.0
+        self._last_step_time = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+    def attach(self, trainer) -> None:
+        """Start the page's server for `trainer` and print its address (one line)."""
+        cfg = trainer.cfg
+        self.run = cfg.run_name()
+        self._n_predators = cfg.n_predators
+        self.status["epochs"] = cfg.epochs
+        self._trainer = trainer
+        if self.server is None:
+            self.start(cfg.guide_host, cfg.guide_port)
+            trainer.log(f"guidance page: {self.server.url}")
+            sys.stdout.flush()
+
+    def start(self, host: str = "", port: int = 0):
+        from .guide_server import GuideServer, _is_loopback
+
+        if host and not _is_loopback(host):
+            print(
+                f"warning: the guidance page listens on {host}, not only on this machine: anyone who can "
+                "reach it and has the token can guide the training",
+                file=sys.stderr,
+                flush=True,
+            )
+        agents = [f"predator_{i}" for i in range(self._n_predators or 0)]
+        self.server = GuideServer(self.shape, agents, host=host or "127.0.0.1", port=port, options=self._options)
+        self.server.start()
+        return self.server
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+
+    # ------------------------------------------------------------------ the page's knowledge
+    def _options(self, snap: dict, agent: str) -> list[dict]:
+        """The agent's options in the snapshot's state, as `kbs explain` words them (server thread)."""
+        key = (snap.get("seq"), agent)
+        cached = self._opt_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        from explain.live import options
+        from explain.ontology import OntologyView
+
+        if self._view is None:
+            self._view = OntologyView(self.rules)
+        preds = {k: tuple(v) for k, v in snap["predators"].items()}
+        prey = {k: tuple(v) for k, v in snap["prey"].items()}
+        out = options(self.rules, self.shape, preds, prey, agent, self._view)
+        self._opt_cache = (key, out)
+        return out
+
+    # ------------------------------------------------------------------ events from the pages
+    def _handle(self, ev) -> None:
+        kind, who = ev[0], ev[1]
+        if kind == "join":
+            self.agents.setdefault(who, {"kind": "person", "label": f"a person at the guidance page ({who})"})
+            self.marks.setdefault(who, {})
+            return
+        if kind == "leave":
+            self.marks.pop(who, None)
+            self.once = [(w, c) for w, c in self.once if w != who]
+            if self.server is not None and not self.server.watching:
+                self.paused, self.credit = False, 0  # no one left: training goes on
+            return
+        msg, at = ev[2], ev[3]
+        t = msg["type"]
+        if t == "mark":
+            cell = (int(msg["cell"][0]), int(msg["cell"][1]))
+            mine = self.marks.setdefault(who, {})
+            if msg.get("once"):
+                how = "once"
+                self.once.append((who, cell))
+            elif cell in mine:
+                how = "off"
+                del mine[cell]
+            else:
+                how = "on"
+                mine[cell] = at
+            click = {"cell": list(cell), "agent": who, "kind": how}
+            if "latency_ms" in msg:
+                click["latency_ms"] = round(float(msg["latency_ms"]), 1)
+            if "shown" in msg:
+                click["shown"] = {k: int(v) for k, v in msg["shown"].items() if k != "seq"}
+            self.clicks.append(click)
+        elif t == "pause":
+            self.paused = True
+        elif t == "resume":
+            self.paused, self.credit = False, 0
+        elif t == "step":
+            self.paused, self.credit = True, self.credit + 1
+        elif t == "pace":
+            self.pace = float(msg["steps_per_s"])
+        elif t == "ask_every":
+            self.ask_every = int(msg["steps"])
+
+    def _drain(self) -> bool:
+        q = self.server.events
+        if q.empty():
+            return False
+        while not q.empty():
+            self._handle(q.get_nowait())
+        return True
+
+    # ------------------------------------------------------------------ snapshot
+    def _publish(self, episode, t, predators, prey, prey_alive, asked=False) -> None:
+        self.seq += 1
+        cells, by = self._cells()
+        snap = {
+            "seq": self.seq,
+            "run": self.run,
+            "phase": self.status["phase"],
+            "episode": int(episode),
+            "t": int(t),
+            "epoch": self.status["epoch"] + 1,
+            "epochs": self.status["epochs"],
+            "asr": self.status["asr"],
+            "steps_per_s": round(self._sps, 1),
+            "shape": list(self.shape),
+            "predators": {f"predator_{i}": [int(r), int(c)] for i, (r, c) in enumerate(np.asarray(predators).tolist())},
+            "prey": {
+                f"prey_{i}": [int(r), int(c)]
+                for i, (r, c) in enumerate(np.asarray(prey).tolist())
+                if prey_alive is None or bool(np.asarray(prey_alive)[i])
+            },
+            "salient": [{"cell": list(c), "by": b} for c, b in zip(cells, by)],
+            "marks": {w: [list(c) for c in m] for w, m in self.marks.items()},
+            "last": self.last_actions,
+            "paused": bool(self.paused and not self.credit),
+            "asked": bool(asked),
+            "pace": self.pace,
+            "ask_every": self.ask_every,
+            "watchers": self.server.watchers,
+            "time": time.time(),
+        }
+        self.server.publish(snap)
+
+    def _cells(self) -> tuple[Cells, list[str]]:
+        cells: Cells = []
+        by: list[str] = []
+        marked = sorted(((at, w, c) for w, m in self.marks.items() for c, at in m.items()), key=lambda x: x[0])
+        for _, w, c in marked:
+            if c not in cells:
+                cells.append(c)
+                by.append(w)
+        for w, c in self.once:
+            if c not in cells:
+                cells.append(c)
+                by.append(w)
+        return cells, by
+
+    # ------------------------------------------------------------------ the loop's side
+    def salient(self, episode, t, predators, prey, prey_alive) -> list[Cells]:
+        srv = self.server
+        B = len(predators)
+        self._steps += 1
+        now = time.perf_counter()
+        if now - self._t0 >= 0.5:
+            self._sps, self._steps, self._t0 = self._steps / (now - self._t0), 0, now
+        if srv is not None and (srv.watchers or not srv.events.empty()):
+            self._drain()
+            if srv.watching:
+                self._wait(episode, t, predators[0], prey[0], prey_alive[0])
+        cells, by = self._cells() if srv is not None else ([], [])
+        self.once = []
+        clicks, self.clicks = self.clicks, []
+        self.last_provenance = [(by, clicks)] + [([], []) for _ in range(B - 1)]
+        return [list(cells)] + [[] for _ in range(B - 1)]
+
+    def _wait(self, episode, t, predators, prey, alive) -> None:
+        """While a person watches: publish the state about to be acted on, then hold the step while
+        paused (or asked for guidance) and keep the pace; events are handled as they come."""
+        srv = self.server
+        asked = bool(self.ask_every) and int(t) % self.ask_every == 0
+        if asked:
+            self.paused = True
+        self._publish(episode, t, predators, prey, alive, asked)
+        while srv.watching:
+            if self.paused and self.credit == 0:
+                timeout = 0.25
+            elif self.pace > 0:
+                timeout = self._last_step_time + 1.0 / self.pace - time.perf_counter()
+                if timeout <= 0:
+                    break
+            else:
+                break
+            try:
+                ev = srv.events.get(timeout=timeout)
+            except queue.Empty:
+                continue
+            self._handle(ev)
+            self._drain()
+            self._publish(episode, t, predators, prey, alive, asked and self.paused)
+        if self.credit:
+            self.credit -= 1
+        self._last_step_time = time.perf_counter()
+
+    def hook(self, kind: str, trainer, **kw) -> None:
+        """What the training loop tells the page: a step's actions, a test phase, an epoch's end."""
+        if kind == "step":
+            if self.server is None or not self.server.watching:
+                return
+            names = self.rules.action_names
+            acts = np.asarray(kw["actions"])[0].tolist()
+            rew = np.asarray(kw["rewards"])[0].tolist()
+            self.last_actions = {
+                f"predator_{i}": {"action": names[a], "reward": round(float(r), 3)}
+                for i, (a, r) in enumerate(zip(acts, rew))
+            }
+        elif kind == "test":
+            self.status["phase"] = "test"
+            if self.server is not None and self.server.watching and self.server._latest:
+                self.seq += 1
+                self.server.publish(dict(self.server._latest, seq=self.seq, phase="test", paused=False))
+        elif kind == "epoch":
+            self.status["asr"] = [round(float(r["ASR"]), 4) for r in trainer.epochs]
+            self.status["epoch"] = len(trainer.epochs)
+            self.status["phase"] = "train"

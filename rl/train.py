@@ -235,6 +235,10 @@ class Trainer:
         except (ValueError, FileNotFoundError) as e:
             raise ConfigError(f"guidance: {e}") from None
         self.guided = cfg.guidance != "none"
+        # a live source (the guidance page, issue 11) starts with the trainer and hears the loop
+        self._guide_hook = getattr(self.guidance, "hook", None)
+        if hasattr(self.guidance, "attach"):
+            self.guidance.attach(self)
         torch.manual_seed(cfg.seed)
         self.agent = build_agent(cfg, self.train_env)
         self.replay = build_replay(cfg, self.train_env, seeds[3])
@@ -375,15 +379,40 @@ class Trainer:
         return p.stat().st_size if p.exists() else 0
 
     def _log_guidance(self, episode: int, t: np.ndarray, cells: list, active: np.ndarray) -> None:
-        """Append the step's salient cells (guided runs): runs/NAME/guidance.jsonl, replayable."""
-        rows = [
-            json.dumps({"episode": episode + b, "t": int(t[b]), "grid": b, "cells": [list(c) for c in cells[b]]})
-            for b in range(len(cells))
-            if active[b] and cells[b]
-        ]
+        """Append the step's salient cells (guided runs): runs/NAME/guidance.jsonl, replayable; with
+        who marked each cell ("by") and the clicks that took effect at this step ("marks")."""
+        prov = getattr(self.guidance, "last_provenance", None)
+        rows = []
+        for b in range(len(cells)):
+            by, clicks = prov[b] if prov else ([], [])
+            if active[b] and (cells[b] or clicks):
+                row = {"episode": episode + b, "t": int(t[b]), "grid": b, "cells": [list(c) for c in cells[b]]}
+                if by:
+                    row["by"] = list(by)
+                if clicks:
+                    row["marks"] = clicks
+                rows.append(json.dumps(row))
         if rows:
             with open(self.dir / "guidance.jsonl", "a") as f:
                 f.write("\n".join(rows) + "\n")
+
+    def _guide_marks(self, mine: list, b: int) -> tuple[dict, list]:
+        """Who marked each salient cell of grid b's steps (the run store's prov:Agent individuals and
+        run:GuidanceMark rows [t, row, col, agent, latency_ms or None]); a replay marks on behalf of
+        the log's agents."""
+        marks: list = []
+        replay_agent = getattr(self.guidance, "agent", None)
+        for st in mine:
+            prov = st.get("provenance")
+            if not prov or not st["guidance"] or not st["guidance"][b]:
+                continue
+            by, clicks = prov[b]
+            t = int(st["t"][b])
+            late = {(tuple(c["cell"]), c["agent"]): c.get("latency_ms") for c in clicks if c["kind"] != "off"}
+            for k, (r, c) in enumerate(st["guidance"][b]):
+                who = replay_agent or (by[k] if k < len(by) else self.guidance.name)
+                marks.append([t, int(r), int(c), who, late.get(((r, c), who))])
+        return dict(getattr(self.guidance, "agents", {}) or {}), marks
 
     def _fixed_start(self):
         H, W = self.cfg.shape
@@ -477,12 +506,15 @@ class Trainer:
                 self._log_guidance(episode, env.t, cells, active)
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
+            if self._guide_hook is not None:
+                self._guide_hook("step", self, actions=actions, rewards=rew)
             if self.guided:
                 from .guidance import closer
 
                 guided = closer(pred, env.predators, cells)
             if before is not None:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active, cells))
+                trace[-1]["provenance"] = getattr(self.guidance, "last_provenance", None) if self.guided else None
             self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
             ret += rew
             if before is not None:
@@ -510,6 +542,8 @@ class Trainer:
 
     def test_episodes(self) -> list[dict]:
         env = self.test_env
+        if self._guide_hook is not None:
+            self._guide_hook("test", self)
         obs, info = env.reset(options=self.options)
         mask = info["action_mask"]
         B = env.B
@@ -606,8 +640,11 @@ class Trainer:
             steps["reward_parts"] = {
                 k: np.stack([st["reward_parts"][k][b] for st in mine]) for k in mine[0]["reward_parts"]
             }
+            guides, marks = self._guide_marks(mine, b)
             self.recorder.record_episode(
                 {
+                    "guides": guides,
+                    "marks": marks,
                     "epoch": self._epoch + 1,
                     "episode": first + b,
                     "kind": kind,
@@ -659,11 +696,15 @@ class Trainer:
                 self.writer.episodes(train_rows + test_rows)
                 self.writer.epoch(row, self.epochs)
                 self._checkpoint(epoch)
+                if self._guide_hook is not None:
+                    self._guide_hook("epoch", self)
                 if bar:
                     bar.set_postfix(epoch=epoch + 1, ASR=f"{row['ASR']:.0%}", steps_s=f"{row['steps_per_s']:,.0f}")
         finally:
             if bar:
                 bar.close()
+            if hasattr(self.guidance, "close"):
+                self.guidance.close()
             self.writer.close()
             if self.recorder:
                 t0 = time.perf_counter()

@@ -1,0 +1,346 @@
+"""The guidance page (issue 11) in a real browser: Debian's headless Chromium through Selenium.
+
+The training runs in a thread of this process (as `kbs train --guidance web` runs it beside its
+server); the browser talks to the page's server on 127.0.0.1 only. Budgets are tiny: a 5x5
+grid, a few short episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+pytest.importorskip("aiohttp")
+webdriver = pytest.importorskip("selenium.webdriver")
+
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium") or "/usr/bin/chromium", "/usr/bin/chromedriver"
+FLAGS = (
+    "--headless --no-sandbox --disable-gpu --disable-quic --no-first-run --disable-background-networking "
+    "--disable-component-update --disable-sync --disable-dev-shm-usage"
+).split()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    import os
+
+    if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
+        pytest.skip("Debian's chromium and chromium-driver are not installed (scripts/setup installs them)")
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="kbs-chromium-")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for f in FLAGS:
+        opts.add_argument(f)
+    opts.add_argument("--window-size=1280,800")
+    opts.add_argument(f"--user-data-dir={profile}")
+    drv = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    drv.set_script_timeout(20)
+    yield drv
+    drv.quit()
+    shutil.rmtree(profile, ignore_errors=True)
+
+
+def _cfg(tmp_path, name, **kw):
+    from rl.config import TrainConfig
+
+    base = dict(
+        name=name,
+        runs_dir=str(tmp_path),
+        grid_size=5,
+        epochs=1,
+        episodes_per_epoch=3,
+        train_episodes=2,
+        max_steps=12,
+        guidance="web",
+        replay="aper",
+        record=False,
+        progress=False,
+        tensorboard=False,
+        replay_size=2000,
+        batch_size=16,
+        learning_starts=16,
+        target_update=50,
+        seed=3,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+class Training:
+    """A Trainer in a thread, and what it stored (the guided flags of each transition)."""
+
+    def __init__(self, cfg):
+        from rl.train import Trainer
+
+        self.trainer = Trainer(cfg, log=lambda *a: None)
+        self.stored: list = []
+        orig = self.trainer._store
+
+        def spy(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided=None):
+            self.stored.append((self.trainer._episodes_begun, None if guided is None else guided.copy()))
+            return orig(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
+
+        self.trainer._store = spy
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return self.trainer.guidance.server.url
+
+    def _run(self):
+        try:
+            self.result = self.trainer.run()
+        except BaseException as e:  # noqa: BLE001 - re-raised by join
+            self.error = e
+
+    def start(self):
+        self.thread.start()
+        return self
+
+    def join(self, timeout=120):
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "training did not finish"
+        if self.error:
+            raise self.error
+
+
+def _wait(pred, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _last(drv) -> dict | None:
+    return drv.execute_script("return window.kbsGuide && window.kbsGuide.last")
+
+
+def _grid(drv) -> dict:
+    out = {}
+    for el in drv.find_elements("css selector", ".cell"):
+        for name in (el.get_attribute("data-content") or "").split():
+            out[name] = [int(el.get_attribute("data-r")), int(el.get_attribute("data-c"))]
+    return out
+
+
+def _cell(drv, r, c):
+    return drv.find_element("css selector", f'.cell[data-r="{r}"][data-c="{c}"]')
+
+
+def _rows(path):
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_the_page_shows_the_live_grid_a_click_is_recorded_and_guides_pause_resume_and_close(browser, tmp_path, rules):
+    run = Training(_cfg(tmp_path, "web", record=True, max_steps=25))
+    browser.get(run.url)
+    _wait(lambda: "connected" in browser.find_element("id", "status").text, what="the page's connection")
+    browser.find_element("id", "pause").click()  # before the first step: training stops there
+    run.start()
+    s = _wait(lambda: (x := _last(browser)) and x["paused"] and x, what="a paused state")
+    env = run.trainer.train_env
+    # the grid shown equals the environment's positions at that step (the loop waits in it)
+    want = {f"predator_{i}": p for i, p in enumerate(env.predators[0].tolist())}
+    want |= {f"prey_{i}": p for i, p in enumerate(env.prey[0].tolist()) if env.prey_alive[0, i]}
+    assert _grid(browser) == want
+    assert (s["episode"], s["t"]) == (1, int(env.t[0]))
+    # pause stops steps
+    t_paused, n_stored = int(env.t[0]), len(run.stored)
+    time.sleep(0.4)
+    assert int(env.t[0]) == t_paused and len(run.stored) == n_stored
+    # the selected predator's options: the KBS's legal actions, worded as `kbs explain` words them
+    browser.find_element("css selector", '#predators button[data-agent="predator_0"]').click()
+    _wait(lambda: browser.find_elements("css selector", "#options li"), what="the options")
+    from explain.live import options
+
+    exp = options(
+        rules,
+        (5, 5),
+        {k: v for k, v in want.items() if k.startswith("predator")},
+        {k: v for k, v in want.items() if k.startswith("prey")},
+        "predator_0",
+    )
+    shown = {li.get_attribute("data-action"): li.text for li in browser.find_elements("css selector", "#options li")}
+    assert set(shown) == {o["action"] for o in exp}
+    for o in exp:
+        assert ("illegal" if not o["legal"] else "legal") in shown[o["action"]]
+        assert o["why"] in shown[o["action"]].replace("\n", " ")
+    # a click marks a cell not held by a predator, for the coming steps
+    held = {tuple(p) for p in want.values()}
+    target = next((r, c) for r in range(5) for c in range(5) if (r, c) not in held)
+    _cell(browser, *target).click()
+    _wait(lambda: _cell(browser, *target).get_attribute("data-salient") == "person-1", what="the mark shown")
+    browser.find_element("id", "step").click()  # one step
+    _wait(lambda: int(env.t[0]) == t_paused + 1, what="one step")
+    time.sleep(0.3)
+    assert int(env.t[0]) == t_paused + 1, "step takes one step only"
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    row = rows[-1]
+    assert (row["episode"], row["t"], row["cells"], row["by"]) == (1, t_paused, [list(target)], ["person-1"])
+    (click,) = row["marks"]
+    assert click["agent"] == "person-1" and click["kind"] == "on" and click["latency_ms"] >= 0
+    assert click["shown"] == {"episode": 1, "t": t_paused}
+    # the following transitions are guided: a predator that moves closer to the cell is flagged
+    browser.find_element("id", "resume").click()
+    _wait(lambda: len(run.stored) > n_stored + 5, what="training resumed")
+    browser.get("about:blank")  # close the page: training goes on to the end
+    run.join()
+    flags = [g for _, g in run.stored[n_stored:] if g is not None]
+    assert any(g.any() for g in flags)
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    assert all(r["cells"] == [list(target)] for r in rows)  # the mark held until the page closed
+    # in the run store too: the step's salient cell, marked by the person (a prov:Agent), with the latency
+    from kbs.store import open_store
+
+    store = open_store(run.trainer.dir, read_only=True)
+    q = f"""SELECT ?t ?r ?c ?id ?lat WHERE {{
+        ?s run:guidanceMark ?m ; run:stepIndex ?t ; run:inEpisode/run:episodeNumber 1 .
+        ?m run:atCell ?cell ; prov:wasAttributedTo ?g . ?cell <https://w3id.org/kbs/state#row> ?r ;
+        <https://w3id.org/kbs/state#col> ?c . ?g a prov:Person, prov:Agent ; run:guideId ?id .
+        OPTIONAL {{ ?m run:latencyMs ?lat }} FILTER(?t = {t_paused}) }}"""
+    got = store.query(q).values()
+    assert len(got) == 1
+    t, r, c, gid, lat = got[0]
+    assert (int(t), int(r), int(c), str(gid)) == (t_paused, *target, "person-1")
+    assert float(lat) == pytest.approx(click["latency_ms"])
+    store.close() if hasattr(store, "close") else None
+
+
+def test_a_wrong_token_a_foreign_host_or_origin_are_refused(browser, tmp_path):
+    run = Training(_cfg(tmp_path, "sec"))
+    srv = run.trainer.guidance.server
+    try:
+        base = f"http://127.0.0.1:{srv.port}"
+        browser.get(f"{base}/?token=wrong")
+        assert "unauthorized" in browser.find_element("tag name", "body").text
+        browser.get(f"{base}/")
+        assert "unauthorized" in browser.find_element("tag name", "body").text
+
+        def status(path, **headers):
+            req = urllib.request.Request(base + path, headers=headers)
+            try:
+                return urllib.request.urlopen(req, timeout=5).status
+            except urllib.error.HTTPError as e:
+                return e.code
+
+        tok = srv.token
+        assert status(f"/?token={tok}") == 200
+        assert status(f"/?token={tok[:-1]}") == 401
+        assert status(f"/static/app.js?token={tok}") == 200
+        assert status("/static/app.js") == 401
+        assert status("/ws?token=nope", Upgrade="websocket", Connection="Upgrade") == 401
+        assert status(f"/?token={tok}", Host=f"evil.example:{srv.port}") == 403  # DNS rebinding
+        assert status(f"/?token={tok}", Host=f"localhost:{srv.port}") == 200
+        ws_headers = {
+            "Upgrade": "websocket",
+            "Connection": "Upgrade",
+            "Sec-WebSocket-Version": "13",
+            "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+        }
+        assert status(f"/ws?token={tok}", Origin="http://evil.example", **ws_headers) == 403
+        assert status(f"/ws?token={tok}", **ws_headers) == 403  # no Origin: not a page of ours
+        assert len(tok) >= 22  # >= 128 bits of token_urlsafe
+    finally:
+        run.trainer.guidance.close()
+
+
+def test_bad_messages_get_an_error_reply_while_training_goes_on(browser, tmp_path):
+    run = Training(_cfg(tmp_path, "bad", episodes_per_epoch=4, train_episodes=3, max_steps=40))
+    browser.get(run.url)
+    _wait(lambda: "connected" in browser.find_element("id", "status").text, what="the page's connection")
+    browser.find_element("id", "pace").send_keys("30")  # a person watches at 30 steps/s
+    run.start()
+    _wait(lambda: (x := _last(browser)) and x["t"] > 0, what="training steps")
+    replies = browser.execute_async_script(
+        """
+        const done = arguments[arguments.length - 1];
+        const tok = document.getElementById("app").dataset.token;
+        const ws = new WebSocket(`ws://${location.host}/ws?token=${tok}`);
+        const errors = [];
+        const msgs = ['{"type": "mark", "cell": [9, 9]}', '{"type": "mark", "cell": [-1, 0]}', 'not json',
+                      '{"type": "mark", "cell": [1, 1], "colour": "red"}', '{"type": "nuke"}',
+                      JSON.stringify({type: "mark", cell: [1, 1], pad: "x".repeat(6000)})];
+        ws.onopen = () => { for (const m of msgs) ws.send(m); for (let i = 0; i < 120; i++) ws.send('{"type":"pause"}'); };
+        ws.onmessage = (ev) => { const m = JSON.parse(ev.data); if (m.type === "error") errors.push(m.error); };
+        setTimeout(() => { ws.send('{"type":"resume"}'); setTimeout(() => done({errors, open: ws.readyState === 1}), 300); }, 1500);
+        """
+    )
+    errs = replies["errors"]
+    assert replies["open"], "the connection stays open"
+    assert any("outside the 5x5 grid" in e for e in errs[:2]) and "outside" in errs[1]
+    assert "malformed JSON" in errs[2]
+    assert "unknown field" in errs[3] and "unknown message type" in errs[4]
+    assert "too large" in errs[5]
+    assert any("rate limit" in e for e in errs)  # 120 at once: a flood
+    t0 = _last(browser)["seq"]
+    _wait(lambda: _last(browser)["seq"] > t0, what="training going on")
+    browser.get("about:blank")
+    run.join()
+    assert not _rows(run.trainer.dir / "guidance.jsonl")  # nothing bad was marked
+    assert len(run.trainer.epochs) == 1
+
+
+def test_a_scripted_person_guides_through_the_page_and_the_log_replays_bit_identically(browser, tmp_path, rules):
+    """The oracle clicks through the page (not through Python): at every step the page asks for
+    guidance, the oracle shift-clicks (this step only) the cells it would choose, then presses Step."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    from rl.guidance import ScriptedOracle
+
+    tiny = dict(max_steps=8, learning_starts=8, batch_size=8)
+    run = Training(_cfg(tmp_path, "person", **tiny))
+    browser.get(run.url)
+    _wait(lambda: "connected" in browser.find_element("id", "status").text, what="the page's connection")
+    from selenium.webdriver.support.ui import Select
+
+    Select(browser.find_element("id", "ask")).select_by_value("1")  # ask me every step
+    run.start()
+    oracle = ScriptedOracle(rules, (5, 5), rate=1.0)
+    chosen, seen = [], set()
+    while run.thread.is_alive():
+        s = _last(browser)
+        if not s or not s["asked"] or (s["episode"], s["t"]) in seen:
+            time.sleep(0.02)
+            continue
+        seen.add((s["episode"], s["t"]))
+        pred = np.array([[s["predators"][f"predator_{i}"] for i in range(3)]])
+        prey = np.array([[s["prey"]["prey_0"]]])
+        cells = oracle.salient(s["episode"], s["t"], pred, prey, np.array([[True]]))[0]
+        for r, c in cells:
+            ActionChains(browser).key_down(Keys.SHIFT).click(_cell(browser, r, c)).key_up(Keys.SHIFT).perform()
+        if cells:
+            chosen.append({"episode": s["episode"], "t": s["t"], "cells": [list(x) for x in cells]})
+        browser.find_element("id", "step").click()
+    browser.get("about:blank")
+    run.join()
+    log = run.trainer.dir / "guidance.jsonl"
+    rows = _rows(log)
+    assert chosen and [{k: r[k] for k in ("episode", "t", "cells")} for r in rows] == chosen
+    assert all(r["by"] == ["person-1"] * len(r["cells"]) for r in rows)
+    assert all(m["kind"] == "once" for r in rows for m in r["marks"])
+    # replay:PATH reproduces the guided run without the person, bit for bit
+    rep = Training(_cfg(tmp_path, "replayed", guidance=f"replay:{log}", **tiny))
+    rep.start().join()
+    strip = lambda rows: json.dumps([{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows])  # noqa: E731
+    assert strip(rep.trainer.epochs) == strip(run.trainer.epochs)
+    assert not np.isnan(run.trainer.epochs[0]["loss"])  # the networks learned from the guided steps
+    import torch
+
+    a, b = run.trainer.agent.state_dict()["online"], rep.trainer.agent.state_dict()["online"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # the same networks, bit for bit
+    assert _rows(rep.trainer.dir / "guidance.jsonl") == rows
