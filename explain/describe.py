@@ -62,8 +62,16 @@ def step_title(s: StepExplanation) -> str:
 def step_state(s: StepExplanation) -> str:
     preds = ", ".join(f"{n} {cell(c)}" for n, c in s.predators.items())
     prey = ", ".join(f"{n} {cell(c)}" for n, c in s.prey.items()) or "none alive"
-    sal = ", ".join(cell(c) for c in s.salient) if s.salient else "none"
+    sal = ", ".join(cell(c) + marked(s.marked_by.get(tuple(c))) for c in s.salient) if s.salient else "none"
     return f"predators {preds}; prey {prey}; salient cells {sal}"
+
+
+def marked(by) -> str:
+    """ " marked by person-1 (412 ms after the step was shown)" for a recorded mark; "" for none."""
+    if not by or not by[0]:
+        return ""
+    who, latency = by
+    return f" marked by {who}" + (f" ({latency:.0f} ms after the step was shown)" if latency is not None else "")
 
 
 def captures(s: StepExplanation) -> str:
@@ -150,13 +158,16 @@ def guidance(d: DecisionExplanation) -> str:
     if d.toward is not None:
         g = next(g for g in d.guidance if g.cell == d.toward)
         return (
-            f"moved toward the salient cell {cell(g.cell)} (st:SalientCell): "
+            f"moved toward the salient cell {cell(g.cell)} (st:SalientCell{', marked by ' + g.by if g.by else ''}): "
             f"{g.distance_before} -> {g.distance_after} cells"
         )
     return (
         "salient cell"
         + ("s " if len(d.guidance) > 1 else " ")
-        + ", ".join(f"{cell(g.cell)} ({g.distance_before} -> {g.distance_after} cells)" for g in d.guidance)
+        + ", ".join(
+            f"{cell(g.cell)} ({g.distance_before} -> {g.distance_after} cells{', marked by ' + g.by if g.by else ''})"
+            for g in d.guidance
+        )
         + ": not approached"
     )
 

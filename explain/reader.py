@@ -368,6 +368,7 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
             predators=preds,
             prey=dict(sorted(prey.items())),
             salient=salient.get(t, []),
+            marked_by=dict(agents.get("marked_by", {}).get(t, {})),
             captures=sorted(captures.get(t, []), key=lambda c: c.prey),
         )
         for i in sorted(sd):
@@ -390,6 +391,7 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
 RDF_TYPE = "http://www.w3.org/1999/02/22-rdf-syntax-ns#type"
 RDFS_LABEL = "http://www.w3.org/2000/01/rdf-schema#label"
 R = "https://w3id.org/kbs/run#"
+PROV = "http://www.w3.org/ns/prov#"
 
 
 def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):
@@ -402,15 +404,15 @@ def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):
     """
     if steps is None:
         q = f"""SELECT ?x ?p ?v WHERE {{
-            <{e_iri}> ^run:inEpisode/(^run:inStep/(run:observes?))? ?x . ?x ?p ?v }}"""
+            <{e_iri}> ^run:inEpisode/(^run:inStep/(run:observes?)|run:guidanceMark)? ?x . ?x ?p ?v }}"""
     else:
         q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
             ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
-            ?s (^run:inStep/(run:observes?))? ?x . ?x ?p ?v }}"""
+            ?s (^run:inStep/(run:observes?)|run:guidanceMark)? ?x . ?x ?p ?v }}"""
     aux = """SELECT ?x ?p ?v WHERE {
         { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart }
         UNION { ?x a run:Run . ?x run:actionOrder ?o } UNION { ?x a run:ActionSet } UNION { ?x a pu:IllegalOption }
-        UNION { ?x a run:RewardBreakdown } UNION { ?x a run:Position }
+        UNION { ?x a run:RewardBreakdown } UNION { ?x a run:Position } UNION { ?x a run:Guide }
         ?x ?p ?v }"""
     by: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for query in (q, aux):
@@ -448,6 +450,7 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
     prey_at: dict[int, dict[str, tuple]] = defaultdict(dict)  # t -> prey IRI -> cell
     decs: dict[int, dict[int, dict]] = defaultdict(dict)
     salient: dict[int, list] = defaultdict(list)
+    marked_by: dict[int, dict] = defaultdict(dict)
     captures: dict[int, list] = defaultdict(list)
     for s_iri, t in step_t.items():
         for pos in by[s_iri].get(R + "position", ()):
@@ -459,6 +462,16 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
             cell = cell_of(c)
             if cell is not None and cell not in salient[t]:
                 salient[t].append(cell)
+        for m in by[s_iri].get(R + "guidanceMark", ()):  # who marked each salient cell (issue 11)
+            mp = by.get(m, {})
+            cell, g = cell_of(_one(mp, R + "atCell")), _one(mp, PROV + "wasAttributedTo")
+            if cell is not None and g is not None:
+                gp = by.get(g, {})
+                lat = _one(mp, R + "latencyMs")
+                marked_by[t][cell] = (
+                    str(_one(gp, R + "guideId") or local_name(g)),
+                    None if lat is None else float(lat),
+                )
     for x, p in by.items():
         types = p.get(RDF_TYPE, ())
         t = step_t.get(_one(p, R + "inStep"))
@@ -590,6 +603,7 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
                     }
                 )
             d["obs"] = obs
+    agents["marked_by"] = marked_by  # type: ignore[assignment]
     return decs, salient, captures, agents
 
 
@@ -754,7 +768,17 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
     # guidance: the salient cells of the step
     for g in step.salient:
         before, after = _manhattan(cell, g), _manhattan(d["to"], g)
-        de.guidance.append(Guidance(cell=tuple(g), distance_before=before, distance_after=after, toward=after < before))
+        who, latency = step.marked_by.get(tuple(g), ("", None))
+        de.guidance.append(
+            Guidance(
+                cell=tuple(g),
+                distance_before=before,
+                distance_after=after,
+                toward=after < before,
+                by=who,
+                latency_ms=latency,
+            )
+        )
     toward = [g for g in de.guidance if g.toward]
     if toward:
         de.toward = min(toward, key=lambda g: (g.distance_after, g.cell)).cell

@@ -191,6 +191,13 @@ def run_experiment(base: TrainConfig, name: str, seeds, modes, methods, workers:
 
         _same_config(c, run_dir(c))
     root.mkdir(parents=True, exist_ok=True)
+    if base.guidance == "web":  # one page for the whole experiment, naming the run being trained
+        from .guidance import shared_page
+
+        if workers > 1:
+            log("guidance web: the runs train one after another (one person, one page)")
+            workers = 1
+        log(f"guidance page: {shared_page(base.shape, base.n_predators, base.guide_host, base.guide_port).url}")
     for c in cfgs:
         c.progress = c.progress and workers == 1
     log(

@@ -209,6 +209,19 @@ def closer(predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Ce
 
 
 # ---------------------------------------------------------------------------------------- a person
+_SHARED: dict = {}  # the one page of `kbs experiment --guidance web`, shared by its runs
+
+
+def shared_page(shape, n_predators: int, host: str = "", port: int = 0):
+    """Start (once) the guidance page every WebGuidance of this process then uses (kbs experiment)."""
+    srv = _SHARED.get("server")
+    if srv is None:
+        src = WebGuidance(None, shape)
+        src._n_predators = int(n_predators)
+        srv = _SHARED["server"] = src.start(host, port)
+    return srv
+
+
 class WebGuidance:
     """A person at a web page marks the salient cells (issue 11): ``--guidance web``.
 
@@ -228,6 +241,7 @@ class WebGuidance:
         self.rules, self.shape = rules, (int(shape[0]), int(shape[1]))
         self.host, self.port, self.run, self.log = host, int(port), run, log
         self.server = None
+        self.shared = False
         self.agents: dict[str, dict] = {}
         self.marks: dict[str, dict[tuple[int, int], float]] = {}  # person -> cell -> when marked
         self.once: list[tuple[str, tuple[int, int]]] = []
@@ -251,7 +265,13 @@ class WebGuidance:
         self._n_predators = cfg.n_predators
         self.status["epochs"] = cfg.epochs
         self._trainer = trainer
-        if self.server is None:
+        shared = _SHARED.get("server")
+        if shared is not None:  # an experiment's page: this run takes it over, and its watchers
+            self.server, self.shared = shared, True
+            shared._options = self._options
+            for who in list(shared._conns):
+                self._handle(("join", who, time.time()))
+        elif self.server is None:
             self.start(cfg.guide_host, cfg.guide_port)
             trainer.log(f"guidance page: {self.server.url}")
             sys.stdout.flush()
@@ -272,7 +292,7 @@ class WebGuidance:
         return self.server
 
     def close(self) -> None:
-        if self.server is not None:
+        if self.server is not None and not self.shared:
             self.server.stop()
 
     # ------------------------------------------------------------------ the page's knowledge

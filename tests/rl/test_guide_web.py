@@ -217,7 +217,41 @@ def test_the_page_shows_the_live_grid_a_click_is_recorded_and_guides_pause_resum
     t, r, c, gid, lat = got[0]
     assert (int(t), int(r), int(c), str(gid)) == (t_paused, *target, "person-1")
     assert float(lat) == pytest.approx(click["latency_ms"])
-    store.close() if hasattr(store, "close") else None
+    # examples/queries/person_guided_steps.rq: the steps a person guided and what the predators did next
+    from pathlib import Path
+
+    rq = (Path(__file__).resolve().parents[2] / "examples" / "queries" / "person_guided_steps.rq").read_text()
+    guided = store.query(rq).values()
+    assert {(int(r[2]), str(r[3]), int(r[4]), int(r[5])) for r in guided} >= {(t_paused, "person-1", *target)}
+    assert {str(r[7]) for r in guided if int(r[2]) == t_paused} == {"predator_0", "predator_1", "predator_2"}
+    if hasattr(store, "close"):
+        store.close()
+    # kbs explain shows who marked the salient cell
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "kbs",
+            "explain",
+            "--runs-dir",
+            str(tmp_path),
+            "--run",
+            "web",
+            "--episode",
+            "1",
+            "--step",
+            str(t_paused),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert f"salient cells ({target[0]}, {target[1]}) marked by person-1 (" in out.stdout
+    assert "marked by person-1" in out.stdout.split("guidance:", 1)[1]
 
 
 def test_a_wrong_token_a_foreign_host_or_origin_are_refused(browser, tmp_path):
@@ -344,3 +378,75 @@ def test_a_scripted_person_guides_through_the_page_and_the_log_replays_bit_ident
     a, b = run.trainer.agent.state_dict()["online"], rep.trainer.agent.state_dict()["online"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # the same networks, bit for bit
     assert _rows(rep.trainer.dir / "guidance.jsonl") == rows
+
+
+def test_guides_are_prov_agents_the_oracle_and_a_replay_on_behalf_of_a_person():
+    from kbs.record import guidance_provenance
+
+    base, run, declared = "https://w3id.org/kbs/run/x/", "https://w3id.org/kbs/run/x", set()
+    guides = {
+        "replay-abc": {"kind": "replay", "label": "a replay", "file": "ab" * 32, "on_behalf_of": ["person-1"]},
+        "oracle": {"kind": "oracle", "label": "the oracle"},
+    }
+    nt = guidance_provenance(base, run, 3, guides, [[0, 1, 2, "replay-abc", None], [0, 2, 2, "oracle", 12.5]], declared)
+    assert f"<{base}e3/t0> <https://w3id.org/kbs/run#guidanceMark> <{base}e3/t0/mark1> ." in nt
+    assert f"<{base}guide/replay-abc> <http://www.w3.org/ns/prov#actedOnBehalfOf> <{base}guide/person-1> ." in nt
+    assert (
+        f"<{base}guide/person-1> <http://www.w3.org/1999/02/22-rdf-syntax-ns#type> <http://www.w3.org/ns/prov#Person> ."
+        in nt
+    )
+    assert (
+        f"<{base}guide/oracle> <http://www.w3.org/1999/02/22-rdf-syntax-ns#type> <http://www.w3.org/ns/prov#SoftwareAgent> ."
+        in nt
+    )
+    assert "<https://w3id.org/kbs/run#latencyMs>" in nt and "<ni:///sha-256;" in nt
+    assert guidance_provenance(base, run, 4, guides, [[0, 1, 2, "oracle", None]], declared).count("guideId") == 0
+
+
+def test_kbs_train_guidance_web_prints_the_page_address_once_and_finishes(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "kbs",
+            "train",
+            "--guidance",
+            "web",
+            "--name",
+            "cli",
+            "--runs-dir",
+            str(tmp_path),
+            "--grid-size",
+            "5",
+            "--epochs",
+            "1",
+            "--episodes-per-epoch",
+            "2",
+            "--train-episodes",
+            "1",
+            "--max-steps",
+            "10",
+            "--no-progress",
+            "--no-tensorboard",
+            "--no-record",
+            "--replay-size",
+            "500",
+            "--batch-size",
+            "8",
+            "--learning-starts",
+            "8",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    out, err = p.communicate(timeout=180)
+    assert p.returncode == 0, err
+    lines = [x for x in out.splitlines() if x.startswith("guidance page: ")]
+    assert len(lines) == 1 and lines[0].startswith("guidance page: http://127.0.0.1:")
+    assert "?token=" in lines[0] and len(lines[0].split("?token=")[1]) >= 22
+    assert "warning" not in err
