@@ -34,7 +34,9 @@ def f32(x):
 def test_there_are_at_least_eight_example_queries():
     names = sorted(p.name for p in QUERIES.glob("*.rq"))
     assert len(names) >= 8, names
-    assert set(names) <= set(EXPECTED), f"queries without a test: {set(names) - set(EXPECTED)}"
+    # a person's guidance needs the page: that query is answered on a browser-guided run there
+    elsewhere = {"person_guided_steps.rq": "tests/rl/test_guide_web.py"}
+    assert set(names) <= set(EXPECTED) | set(elsewhere), f"queries without a test: {set(names) - set(EXPECTED)}"
 
 
 # ---------------------------------------------------------------------- expected answers, from the records
