@@ -12,7 +12,7 @@ from typing import Any
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 37 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 40 terms
-RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 63 terms
+RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 70 terms
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "ACT": (
@@ -130,6 +130,9 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "Decision",
             "Episode",
             "Epoch",
+            "GuidanceMark",
+            "GuidanceReplay",
+            "Guide",
             "OntologyFile",
             "Position",
             "RewardBreakdown",
@@ -157,11 +160,14 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "fromCell",
             "gridCols",
             "gridRows",
+            "guidanceMark",
+            "guideId",
             "importance",
             "inEpisode",
             "inEpoch",
             "inRun",
             "inStep",
+            "latencyMs",
             "legalActions",
             "member",
             "observedAgent",
@@ -173,6 +179,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "partValue",
             "position",
             "qValues",
+            "replaysFile",
             "reward",
             "rewardBreakdown",
             "rewardPart",

@@ -124,7 +124,7 @@ BAD_DIR = "bad"  # unreadable files, moved aside by `kbs runs check`
 _NAME = re.compile(r"(\d+)-e(\d+)\.ep$")
 
 
-_META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types")
+_META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types", "guides", "marks")
 
 
 def journal_dir(run_dir: str | os.PathLike) -> Path:
