@@ -16,6 +16,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import vocab
 from .errors import (
     InconsistentOntologyError,
     OntologyError,
@@ -27,9 +28,8 @@ from .errors import (
 RDF_NS = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
 OWL_NS = "http://www.w3.org/2002/07/owl#"
 
-ACT = "https://w3id.org/kbs/action#"
-ST = "https://w3id.org/kbs/state#"
-PU = "https://w3id.org/kbs/pursuit#"
+# our namespaces, from the generated closed vocabulary (plain strings: no rdflib import)
+ACT, ST, PU = vocab.ACT_IRI, vocab.ST_IRI, vocab.PU_IRI
 
 
 def default_ontology_dir() -> Path:
