@@ -7,9 +7,6 @@ console script runs); the runs that train go through a subprocess like the other
 import os
 import pickle
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,6 +15,7 @@ import torch
 from kbs.cli import main
 from kbs.errors import EXIT_DAMAGED, EXIT_REFUSED, EXIT_RESOURCES, EXIT_USAGE
 from tests.rl.test_train import FAST, kbs_train, metrics
+from tests.runs_helpers import start_train, wait_for_lines
 
 TINY_NR = FAST + ["--no-record"]
 
@@ -122,19 +120,9 @@ def test_resume_with_runs_dir_continues_the_run_in_that_dir_from_any_cwd(tmp_pat
     args = [*FAST, "--no-record", "--epochs", "8", "--seed", "5"]
     full = kbs_train("--name", "full", "--runs-dir", "runs", *args, cwd=start)
     assert full.returncode == 0, full.stderr
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "kbs", "train", "--name", "cut", "--runs-dir", "runs", *args],
-        cwd=start,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_train(["--name", "cut", "--runs-dir", "runs", *args], start)
     m = start / "runs" / "cut" / "metrics.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if m.exists() and len(m.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run finished before it could be killed; give it more epochs"
+    wait_for_lines(proc, m, 2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert 'runs_dir = "runs"' in (start / "runs" / "cut" / "config.toml").read_text()  # saved relative

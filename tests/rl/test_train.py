@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from tests.conftest import ONTOLOGIES
+from tests.runs_helpers import start_train, wait_for_lines
 
 TINY = [
     "--grid-size",
@@ -118,19 +119,9 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     ]
     full = kbs_train("--name", "full", "--runs-dir", str(tmp_path), *args, cwd=tmp_path)
     assert full.returncode == 0, full.stderr
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "kbs", "train", "--name", "killed", "--runs-dir", str(tmp_path), *args],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_train(["--name", "killed", "--runs-dir", str(tmp_path), *args], tmp_path)
     m = tmp_path / "killed" / "metrics.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if m.exists() and len(m.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run finished before it could be killed; give it more epochs"
+    wait_for_lines(proc, m, 2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done_before = len(m.read_text().splitlines())
@@ -174,20 +165,9 @@ def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_pat
         "--guidance",
         "oracle",
     ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "kbs", "train", "--name", "both", "--runs-dir", str(tmp_path), *args],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    proc = start_train(["--name", "both", "--runs-dir", str(tmp_path), *args], tmp_path, start_new_session=True)
     m = tmp_path / "both" / "episodes.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if m.exists() and len(m.read_text().splitlines()) >= 12:
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run finished before it could be killed; give it more epochs"
+    wait_for_lines(proc, m, 12)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     time.sleep(0.5)  # the recorder process is gone too (same group)
