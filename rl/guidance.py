@@ -277,15 +277,9 @@ class WebGuidance:
             sys.stdout.flush()
 
     def start(self, host: str = "", port: int = 0):
-        from .guide_server import GuideServer, _is_loopback
+        from .guide_server import GuideServer, warn_if_exposed
 
-        if host and not _is_loopback(host):
-            print(
-                f"warning: the guidance page listens on {host}, not only on this machine: anyone who can "
-                "reach it and has the token can guide the training",
-                file=sys.stderr,
-                flush=True,
-            )
+        warn_if_exposed(host)
         agents = [f"predator_{i}" for i in range(self._n_predators or 0)]
         self.server = GuideServer(self.shape, agents, host=host or "127.0.0.1", port=port, options=self._options)
         self.server.start()

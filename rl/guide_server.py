@@ -146,6 +146,27 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def exposure_warning(host: str) -> str | None:
+    """The warning ``--guide-host HOST`` earns: None for the default (empty: 127.0.0.1) and loopback
+    addresses, else a sentence saying the page is reachable from elsewhere."""
+    if not host or _is_loopback(host):
+        return None
+    return (
+        f"warning: the guidance page listens on {host}, not only on this machine: anyone who can "
+        "reach it and has the token can guide the training"
+    )
+
+
+def warn_if_exposed(host: str, file=None) -> bool:
+    """Print `exposure_warning` (to stderr) if there is one; True if it was printed."""
+    import sys
+
+    text = exposure_warning(host)
+    if text is not None:
+        print(text, file=file if file is not None else sys.stderr, flush=True)
+    return text is not None
+
+
 class GuideServer:
     """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens."""
 
@@ -175,6 +196,7 @@ class GuideServer:
         self._ready = threading.Event()
         self._stop: asyncio.Event | None = None
         self._error: BaseException | None = None
+        self.bound: list[tuple] = []  #: the listening sockets' addresses, once started
 
     # ------------------------------------------------------------------ the loop's side
     @property
@@ -235,7 +257,8 @@ class GuideServer:
             loop.run_until_complete(site.start())
             server = getattr(site, "_server", None)
             if server is not None and server.sockets:
-                self.port = server.sockets[0].getsockname()[1]
+                self.bound = [sock.getsockname() for sock in server.sockets]
+                self.port = self.bound[0][1]
         except BaseException as e:  # noqa: BLE001 - reported to start()
             self._error = e
             self._ready.set()

@@ -450,3 +450,34 @@ def test_kbs_train_guidance_web_prints_the_page_address_once_and_finishes(tmp_pa
     assert len(lines) == 1 and lines[0].startswith("guidance page: http://127.0.0.1:")
     assert "?token=" in lines[0] and len(lines[0].split("?token=")[1]) >= 22
     assert "warning" not in err
+
+
+def test_the_page_listens_on_loopback_by_default_and_any_other_host_is_warned_about(tmp_path):
+    """`--guide-host` (gap 1): no host is 127.0.0.1 and no warning; a loopback host no warning; any
+    other address (all interfaces, a LAN address, a name) a warning on stderr. Only the default is
+    bound here: tests never listen beyond 127.0.0.1."""
+    import io
+
+    from rl.config import TrainConfig
+    from rl.guide_server import GuideServer, exposure_warning, warn_if_exposed
+
+    for host in ("", "127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        assert exposure_warning(host) is None, host
+        err = io.StringIO()
+        assert not warn_if_exposed(host, err) and err.getvalue() == ""
+    for host in ("0.0.0.0", "::", "192.168.1.5", "10.0.0.7", "fe80::1", "example.org", "my-laptop"):
+        err = io.StringIO()
+        assert warn_if_exposed(host, err), host
+        text = err.getvalue()
+        assert text.startswith(f"warning: the guidance page listens on {host}, not only on this machine")
+        assert text == exposure_warning(host) + "\n"
+    # the default: the config's empty host is 127.0.0.1, and the socket is bound there
+    assert TrainConfig().guide_host == ""
+    run = Training(_cfg(tmp_path, "host"))
+    srv = run.trainer.guidance.server
+    try:
+        assert srv.host == "127.0.0.1" and srv.url.startswith(f"http://127.0.0.1:{srv.port}/?token=")
+        assert srv.bound and all(addr[0] == "127.0.0.1" for addr in srv.bound)
+    finally:
+        run.trainer.guidance.close()
+    assert GuideServer((5, 5), ["predator_0"]).host == "127.0.0.1"
