@@ -481,3 +481,90 @@ def test_the_page_listens_on_loopback_by_default_and_any_other_host_is_warned_ab
     finally:
         run.trainer.guidance.close()
     assert GuideServer((5, 5), ["predator_0"]).host == "127.0.0.1"
+
+
+def _connected(drv):
+    _wait(lambda: "connected" in drv.find_element("id", "status").text, what="the page's connection")
+    return drv.execute_script("return window.kbsGuide && window.kbsGuide.last && window.kbsGuide.last.you")
+
+
+def _free_cells(want, n):
+    held = {tuple(p) for p in want.values()}
+    return [(r, c) for r in range(5) for c in range(5) if (r, c) not in held][:n]
+
+
+def _positions(env):
+    want = {f"predator_{i}": p for i, p in enumerate(env.predators[0].tolist())}
+    return want | {f"prey_{i}": p for i, p in enumerate(env.prey[0].tolist()) if env.prey_alive[0, i]}
+
+
+def test_two_tabs_are_two_people_and_their_marks_are_kept_apart(browser, tmp_path):
+    """Gap 2: two tabs at once, each its own person-N; each one's marks are its own on the page, in
+    guidance.jsonl and in the run store; closing one tab ends its marks only."""
+    run = Training(_cfg(tmp_path, "two", record=True, max_steps=20))
+    tab_a = browser.current_window_handle
+    browser.get(run.url)
+    _connected(browser)
+    browser.find_element("id", "pause").click()
+    browser.switch_to.new_window("tab")
+    tab_b = browser.current_window_handle
+    try:
+        browser.get(run.url)
+        _connected(browser)
+        run.start()
+        s = _wait(
+            lambda: (x := _last(browser)) and x["paused"] and x["watchers"] == 2 and x, what="paused, two watching"
+        )
+        assert s["you"] == "person-2"
+        env = run.trainer.train_env
+        t0 = int(env.t[0])
+        x, y = _free_cells(_positions(env), 2)
+        _cell(browser, *y).click()  # person-2 marks y
+        _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-2", what="person-2's mark shown")
+        browser.switch_to.window(tab_a)
+        assert _last(browser)["you"] == "person-1"
+        _cell(browser, *x).click()  # person-1 marks x
+        _wait(lambda: _cell(browser, *x).get_attribute("data-salient") == "person-1", what="person-1's mark shown")
+        _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-2", what="person-2's mark on tab A")
+        # each tab outlines its own marks only
+        assert "mine" in _cell(browser, *x).get_attribute("class") and "mine" not in _cell(browser, *y).get_attribute(
+            "class"
+        )
+        assert _last(browser)["marks"] == {"person-1": [list(x)], "person-2": [list(y)]}
+        browser.find_element("id", "step").click()
+        _wait(lambda: int(env.t[0]) == t0 + 1, what="one step")
+        browser.switch_to.window(tab_b)
+        _wait(lambda: _last(browser)["t"] == t0 + 1, what="tab B at the next step")
+        assert "mine" in _cell(browser, *y).get_attribute("class") and "mine" not in _cell(browser, *x).get_attribute(
+            "class"
+        )
+        row = _rows(run.trainer.dir / "guidance.jsonl")[-1]
+        assert (row["t"], row["cells"], row["by"]) == (t0, [list(y), list(x)], ["person-2", "person-1"])
+        assert sorted((m["agent"], tuple(m["cell"]), m["kind"]) for m in row["marks"]) == [
+            ("person-1", x, "on"),
+            ("person-2", y, "on"),
+        ]
+    finally:
+        if tab_b in browser.window_handles:
+            browser.switch_to.window(tab_b)
+            browser.close()  # tab B closes: person-2's marks end, person-1's hold
+        browser.switch_to.window(tab_a)
+    _wait(lambda: _last(browser)["watchers"] == 1 or None, what="one watcher left")
+    n = len(_rows(run.trainer.dir / "guidance.jsonl"))
+    browser.find_element("id", "resume").click()
+    _wait(lambda: len(_rows(run.trainer.dir / "guidance.jsonl")) > n + 3, what="training resumed")
+    browser.get("about:blank")
+    run.join()
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    assert all(r["cells"] == [list(x)] and r["by"] == ["person-1"] for r in rows[n:])
+    from kbs.records import open_store
+
+    store = open_store(run.trainer.dir, read_only=True)
+    q = f"""SELECT ?r ?c ?id WHERE {{
+        ?s run:guidanceMark ?m ; run:stepIndex {t0} ; run:inEpisode/run:episodeNumber 1 .
+        ?m run:atCell ?cell ; prov:wasAttributedTo ?g . ?cell <https://w3id.org/kbs/state#row> ?r ;
+        <https://w3id.org/kbs/state#col> ?c . ?g a prov:Person ; run:guideId ?id . }}"""
+    got = sorted((int(r), int(c), str(i)) for r, c, i in store.query(q).values())
+    assert got == sorted([(*x, "person-1"), (*y, "person-2")])
+    if hasattr(store, "close"):
+        store.close()
