@@ -568,3 +568,80 @@ def test_two_tabs_are_two_people_and_their_marks_are_kept_apart(browser, tmp_pat
     assert got == sorted([(*x, "person-1"), (*y, "person-2")])
     if hasattr(store, "close"):
         store.close()
+
+
+def test_the_page_is_usable_from_the_keyboard_alone(browser, tmp_path):
+    """Gap 3: keys only (Selenium send_keys to the focused element): p pauses, Tab reaches the grid,
+    the arrows move the cell cursor, Enter toggles a cell, o marks one for this step only, n takes
+    one step, 1 selects predator_0, r resumes, p pauses and p again resumes."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    def press(*keys):
+        for k in keys:
+            ActionChains(browser).send_keys(k).perform()
+
+    def focused():
+        el = browser.switch_to.active_element
+        return (
+            (int(el.get_attribute("data-r")), int(el.get_attribute("data-c"))) if el.get_attribute("data-r") else None
+        )
+
+    run = Training(_cfg(tmp_path, "keys", max_steps=25))
+    browser.get(run.url)
+    _connected(browser)
+    press("p")  # before the first step
+    run.start()
+    _wait(lambda: (x := _last(browser)) and x["paused"], what="paused by p")
+    env = run.trainer.train_env
+    t0 = int(env.t[0])
+    time.sleep(0.3)
+    assert int(env.t[0]) == t0
+    press(Keys.TAB)
+    assert focused() == (0, 0), "Tab reaches the grid's first cell"
+    press(Keys.ARROW_UP, Keys.ARROW_LEFT)
+    assert focused() == (0, 0), "the cursor stays on the grid"
+    x, y = _free_cells(_positions(env), 2)
+    press(*[Keys.ARROW_DOWN] * x[0], *[Keys.ARROW_RIGHT] * x[1])
+    assert focused() == x
+    press(Keys.ENTER)  # toggle x on, for the coming steps
+    _wait(lambda: _cell(browser, *x).get_attribute("data-salient") == "person-1", what="x marked by Enter")
+    dr, dc = y[0] - x[0], y[1] - x[1]
+    press(
+        *[Keys.ARROW_DOWN if dr > 0 else Keys.ARROW_UP] * abs(dr),
+        *[Keys.ARROW_RIGHT if dc > 0 else Keys.ARROW_LEFT] * abs(dc),
+    )
+    assert focused() == y
+    press("o")  # y for this step only
+    _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-1", what="y marked by o")
+    assert _last(browser)["t"] == t0 and int(env.t[0]) == t0, "marking does not step"
+    press("n")
+    _wait(lambda: int(env.t[0]) == t0 + 1, what="one step by n")
+    time.sleep(0.3)
+    assert int(env.t[0]) == t0 + 1, "n takes one step only"
+    (row,) = _rows(run.trainer.dir / "guidance.jsonl")
+    assert (row["t"], row["cells"], row["by"]) == (t0, [list(x), list(y)], ["person-1", "person-1"])
+    assert sorted((tuple(m["cell"]), m["kind"]) for m in row["marks"]) == sorted([(x, "on"), (y, "once")])
+    press("1")
+    _wait(lambda: browser.find_elements("css selector", "#options li"), what="predator_0's options by 1")
+    pressed = browser.find_element("css selector", '#predators button[data-agent="predator_0"]').get_attribute(
+        "aria-pressed"
+    )
+    assert pressed == "true"
+    press("r")
+    _wait(lambda: (x_ := _last(browser)) and not x_["paused"] and x_["t"] > t0 + 2, what="resumed by r")
+    press("p")
+    s = _wait(lambda: (x_ := _last(browser)) and x_["paused"] and x_, what="paused again by p")
+    t1 = int(env.t[0])
+    time.sleep(0.3)
+    assert int(env.t[0]) == t1 and s["t"] == t1
+    press("p")  # p toggles: resume
+    _wait(
+        lambda: (x_ := _last(browser)) and not x_["paused"] and (x_["t"] > t1 or x_["episode"] > 1), what="resumed by p"
+    )
+    browser.get("about:blank")
+    run.join()
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    assert len(rows) > 2 and all(r["cells"] == [list(x)] for r in rows[1:]), (
+        "o held for one step, Enter until the page closed"
+    )
