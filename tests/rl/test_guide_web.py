@@ -645,3 +645,55 @@ def test_the_page_is_usable_from_the_keyboard_alone(browser, tmp_path):
     assert len(rows) > 2 and all(r["cells"] == [list(x)] for r in rows[1:]), (
         "o held for one step, Enter until the page closed"
     )
+
+
+FIT = """
+const W = window.innerWidth, doc = document.documentElement, g = document.getElementById("grid").getBoundingClientRect();
+const boxes = {};
+for (const el of document.querySelectorAll("#grid, .cell, #pause, #step, #resume, #pace, #ask, #predators button, #options, #last"))
+  { const r = el.getBoundingClientRect(); boxes[el.id || el.className + (el.dataset.r !== undefined ? `@${el.dataset.r},${el.dataset.c}` : el.dataset.agent || "")] = [r.left, r.right, r.width, r.height]; }
+return {W, H: window.innerHeight, scrollWidth: doc.scrollWidth, grid: [g.left, g.right, g.width, g.height], boxes};
+"""
+
+
+@pytest.mark.parametrize("grid", [5, 10])
+@pytest.mark.parametrize("size", [(390, 844), (360, 740), (1280, 800)])
+def test_the_page_fits_a_phone_and_a_laptop_window_without_horizontal_scrolling(browser, tmp_path, size, grid):
+    """Gap 4: at 390x844 (a phone) and 1280x800 the grid (5x5 and the paper's 10x10) and the
+    controls fit the window's width: no horizontal scrolling, every cell and control inside it."""
+    run = Training(_cfg(tmp_path, f"fit{grid}", grid_size=grid, max_steps=12))
+    try:
+        browser.set_window_size(*size)
+        browser.get(run.url)
+        _connected(browser)
+        browser.find_element("id", "pause").click()
+        run.start()
+        _wait(lambda: (x := _last(browser)) and x["paused"], what="paused")
+        browser.find_element("id", "step").click()  # the last actions shown
+        browser.find_element("css selector", '#predators button[data-agent="predator_0"]').click()
+        _wait(
+            lambda: (
+                browser.find_elements("css selector", "#options li")
+                and browser.find_elements("css selector", "#last li")
+            ),
+            what="options and last actions",
+        )
+        m = browser.execute_script(FIT)
+        W = m["W"]
+        assert abs(W - size[0]) <= 20, m["W"]  # the window is the size asked for (no browser chrome headless)
+        assert m["scrollWidth"] <= W, f"horizontal scrolling: {m['scrollWidth']} > {W}"
+        left, right, width, height = m["grid"]
+        assert left >= 0 and right <= W, m["grid"]
+        assert len([k for k in m["boxes"] if k.startswith("cell")]) == grid * grid
+        for name, (lft, rgt, wd, ht) in m["boxes"].items():
+            assert lft >= 0 and rgt <= W + 0.5 and wd > 0 and ht > 0, (name, lft, rgt, W)
+        cell = m["boxes"]["cell@0,0"]
+        assert cell[2] >= 24 and abs(cell[2] - cell[3]) < 1, f"cells are square and at least 24 px: {cell}"
+        assert height <= m["H"], "the grid fits the window's height too"
+    finally:
+        browser.get("about:blank")
+        browser.set_window_size(1280, 800)
+        if run.thread.is_alive():
+            run.join()
+        else:
+            run.trainer.guidance.close()
