@@ -7,7 +7,10 @@
   const grid = $("grid");
   let ws = null, shape = null, agents = [], me = null, state = null, shownAt = 0, cursor = [0, 0];
   let selected = null, cells = [];
-  window.kbsGuide = { states: 0, errors: [], acks: 0, last: null };  // for tests and the curious
+  // for tests and the curious; `shown`: the last 500 states' times (ms since the epoch): published by
+  // the server (the snapshot's `time`), received, rendered into the DOM, and the next frame painted
+  window.kbsGuide = { states: 0, errors: [], acks: 0, last: null, shown: [] };
+  const now = () => performance.timeOrigin + performance.now();
 
   function send(msg) {
     if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(msg));
@@ -111,7 +114,13 @@
         });
         if (selected) select(selected);
         $("status").textContent = `connected as ${me}: waiting for the next training step`;
-      } else if (m.type === "state") render(m);
+      } else if (m.type === "state") {
+        const rec = { seq: m.seq, phase: m.phase, published: m.time * 1000, received: now(), rendered: null, painted: null };
+        render(m);
+        rec.rendered = now();
+        requestAnimationFrame(() => { rec.painted = now(); });
+        const shown = window.kbsGuide.shown; shown.push(rec); if (shown.length > 500) shown.shift();
+      }
       else if (m.type === "error") { window.kbsGuide.errors.push(m.error); $("error").textContent = m.error; }
       else if (m.type === "ack") window.kbsGuide.acks++;
     };

@@ -697,3 +697,45 @@ def test_the_page_fits_a_phone_and_a_laptop_window_without_horizontal_scrolling(
             run.join()
         else:
             run.trainer.guidance.close()
+
+
+def _latencies(drv, since_ms: float) -> dict[str, list[float]]:
+    shown = drv.execute_script("return window.kbsGuide.shown")
+    recs = [r for r in shown if r["phase"] == "train" and r["published"] > since_ms and r["painted"] is not None]
+    return {k: [r[k] - r["published"] for r in recs] for k in ("received", "rendered", "painted")}
+
+
+LATENCY: dict = {}  #: pace -> the measured latencies (printed by the test, for the report)
+
+
+@pytest.mark.parametrize("pace", [10, 30])
+def test_a_step_reaches_the_screen_within_100_ms_at_the_chosen_pace(browser, tmp_path, pace):
+    """Gap 5: from the server publishing a step's snapshot (its `time`) to the page having rendered
+    it (the DOM updated; and the next animation frame, i.e. painted), over the training steps at
+    the pace a person chose: the median is under 100 ms on loopback."""
+    from selenium.webdriver.support.ui import Select
+
+    run = Training(_cfg(tmp_path, f"lat{pace}", max_steps=40, episodes_per_epoch=3, train_episodes=2))
+    browser.get(run.url)
+    _connected(browser)
+    Select(browser.find_element("id", "pace")).select_by_value(str(pace))
+    _wait(lambda: browser.execute_script("return window.kbsGuide.acks") >= 1, what="the pace acknowledged")
+    since = browser.execute_script("return performance.timeOrigin + performance.now()")
+    run.start()
+    want = 25 if pace == 10 else 40
+    _wait(lambda: len(_latencies(browser, since)["painted"]) >= want, timeout=30, what=f"{want} steps shown")
+    lat = _latencies(browser, since)
+    s = _last(browser)
+    browser.get("about:blank")
+    run.join()
+    assert s["pace"] == pace
+    import statistics
+
+    stats = {k: (statistics.median(v), max(v), len(v)) for k, v in lat.items()}
+    LATENCY[pace] = stats
+    print(
+        f"\nlatency at {pace} steps/s: "
+        + "; ".join(f"{k} median {m:.1f} ms max {x:.1f} ms (n={n})" for k, (m, x, n) in stats.items())
+    )
+    assert all(x > -5 for v in lat.values() for x in v), "the page's clock is the server's (loopback)"
+    assert stats["rendered"][0] < 100 and stats["painted"][0] < 100, stats
