@@ -269,6 +269,9 @@ class WebGuidance:
         if shared is not None:  # an experiment's page: this run takes it over, and its watchers
             self.server, self.shared = shared, True
             shared._options = self._options
+            # the page's settings are the person's, not a run's: the pace and how often guidance is
+            # asked for carry over from the experiment's previous run
+            self.pace, self.ask_every = _SHARED.get("controls", (self.pace, self.ask_every))
             for who in list(shared._conns):
                 self._handle(("join", who, time.time()))
         elif self.server is None:
@@ -350,6 +353,8 @@ class WebGuidance:
             self.pace = float(msg["steps_per_s"])
         elif t == "ask_every":
             self.ask_every = int(msg["steps"])
+        if t in ("pace", "ask_every") and self.shared:
+            _SHARED["controls"] = (self.pace, self.ask_every)
 
     def _drain(self) -> bool:
         q = self.server.events

@@ -739,3 +739,58 @@ def test_a_step_reaches_the_screen_within_100_ms_at_the_chosen_pace(browser, tmp
     )
     assert all(x > -5 for v in lat.values() for x in v), "the page's clock is the server's (loopback)"
     assert stats["rendered"][0] < 100 and stats["painted"][0] < 100, stats
+
+
+def test_kbs_experiment_guidance_web_one_page_names_the_run_being_trained(browser, tmp_path):
+    """Gap 6: `kbs experiment --guidance web` on a tiny budget: the address is printed once, and the
+    one page shows each guided run by name while it trains, keeping the pace its person chose."""
+    import os
+    import subprocess
+    import sys
+
+    from selenium.webdriver.support.ui import Select
+
+    argv = [sys.executable, "-m", "kbs", "experiment", "--name", "ex", "--methods", "adaptable", "--seeds", "0", "1"]
+    argv += ["--runs-dir", str(tmp_path), "--guidance", "web", "--grid-size", "5", "--epochs", "1"]
+    argv += ["--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "10", "--no-progress"]
+    argv += ["--no-tensorboard", "--no-record", "--replay-size", "500", "--batch-size", "8", "--learning-starts", "8"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)
+    reader.start()
+    try:
+        url = _wait(
+            lambda: next((x.split(": ", 1)[1].strip() for x in lines if x.startswith("guidance page: ")), None),
+            timeout=60,
+            what="the page's address",
+        )
+        assert url.startswith("http://127.0.0.1:") and "?token=" in url
+        browser.get(url)
+        _connected(browser)
+        Select(browser.find_element("id", "pace")).select_by_value("10")
+        browser.execute_script(
+            """window.__runs = []; const el = document.getElementById("run");
+            new MutationObserver(() => { const n = el.textContent; if (n && window.__runs.at(-1) !== n) window.__runs.push(n); })
+              .observe(el, {childList: true, characterData: true, subtree: true});"""
+        )
+        seen = set()
+        while p.poll() is None:
+            s = _last(browser)
+            if s and s["phase"] == "train":
+                seen.add((s["run"], s["pace"]))
+            time.sleep(0.05)
+        runs = browser.execute_script("return window.__runs")
+    finally:
+        browser.get("about:blank")
+        if p.poll() is None:
+            p.kill()
+        p.wait(60)
+        reader.join(5)
+    err = p.stderr.read()
+    assert p.returncode == 0, err
+    assert sum(x.startswith("guidance page: ") for x in lines) == 1, lines
+    assert runs == ["— run adaptable-R-s0", "— run adaptable-R-s1"], runs
+    assert {r for r, _ in seen} == {"adaptable-R-s0", "adaptable-R-s1"}
+    assert {pace for _, pace in seen} == {10}, "the person's pace holds across the experiment's runs"
+    assert "warning" not in err
