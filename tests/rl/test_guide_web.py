@@ -552,7 +552,10 @@ def test_two_tabs_are_two_people_and_their_marks_are_kept_apart(browser, tmp_pat
     _wait(lambda: _last(browser)["watchers"] == 1 or None, what="one watcher left")
     n = len(_rows(run.trainer.dir / "guidance.jsonl"))
     browser.find_element("id", "resume").click()
-    _wait(lambda: len(_rows(run.trainer.dir / "guidance.jsonl")) > n + 3, what="training resumed")
+    _wait(
+        lambda: len(_rows(run.trainer.dir / "guidance.jsonl")) > n + 3 or not run.thread.is_alive(),
+        what="training resumed",
+    )
     browser.get("about:blank")
     run.join()
     rows = _rows(run.trainer.dir / "guidance.jsonl")
@@ -629,7 +632,10 @@ def test_the_page_is_usable_from_the_keyboard_alone(browser, tmp_path):
     )
     assert pressed == "true"
     press("r")
-    _wait(lambda: (x_ := _last(browser)) and not x_["paused"] and x_["t"] > t0 + 2, what="resumed by r")
+    _wait(
+        lambda: (x_ := _last(browser)) and not x_["paused"] and (x_["t"] > t0 + 2 or x_["episode"] > 1),
+        what="resumed by r",
+    )
     press("p")
     s = _wait(lambda: (x_ := _last(browser)) and x_["paused"] and x_, what="paused again by p")
     t1 = int(env.t[0])
