@@ -450,3 +450,353 @@ def test_kbs_train_guidance_web_prints_the_page_address_once_and_finishes(tmp_pa
     assert len(lines) == 1 and lines[0].startswith("guidance page: http://127.0.0.1:")
     assert "?token=" in lines[0] and len(lines[0].split("?token=")[1]) >= 22
     assert "warning" not in err
+
+
+def test_the_page_listens_on_loopback_by_default_and_any_other_host_is_warned_about(tmp_path):
+    """`--guide-host` (gap 1): no host is 127.0.0.1 and no warning; a loopback host no warning; any
+    other address (all interfaces, a LAN address, a name) a warning on stderr. Only the default is
+    bound here: tests never listen beyond 127.0.0.1."""
+    import io
+
+    from rl.config import TrainConfig
+    from rl.guide_server import GuideServer, exposure_warning, warn_if_exposed
+
+    for host in ("", "127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        assert exposure_warning(host) is None, host
+        err = io.StringIO()
+        assert not warn_if_exposed(host, err) and err.getvalue() == ""
+    for host in ("0.0.0.0", "::", "192.168.1.5", "10.0.0.7", "fe80::1", "example.org", "my-laptop"):
+        err = io.StringIO()
+        assert warn_if_exposed(host, err), host
+        text = err.getvalue()
+        assert text.startswith(f"warning: the guidance page listens on {host}, not only on this machine")
+        assert text == exposure_warning(host) + "\n"
+    # the default: the config's empty host is 127.0.0.1, and the socket is bound there
+    assert TrainConfig().guide_host == ""
+    run = Training(_cfg(tmp_path, "host"))
+    srv = run.trainer.guidance.server
+    try:
+        assert srv.host == "127.0.0.1" and srv.url.startswith(f"http://127.0.0.1:{srv.port}/?token=")
+        assert srv.bound and all(addr[0] == "127.0.0.1" for addr in srv.bound)
+    finally:
+        run.trainer.guidance.close()
+    assert GuideServer((5, 5), ["predator_0"]).host == "127.0.0.1"
+
+
+def _connected(drv):
+    _wait(lambda: "connected" in drv.find_element("id", "status").text, what="the page's connection")
+    return drv.execute_script("return window.kbsGuide && window.kbsGuide.last && window.kbsGuide.last.you")
+
+
+def _free_cells(want, n):
+    held = {tuple(p) for p in want.values()}
+    return [(r, c) for r in range(5) for c in range(5) if (r, c) not in held][:n]
+
+
+def _positions(env):
+    want = {f"predator_{i}": p for i, p in enumerate(env.predators[0].tolist())}
+    return want | {f"prey_{i}": p for i, p in enumerate(env.prey[0].tolist()) if env.prey_alive[0, i]}
+
+
+def test_two_tabs_are_two_people_and_their_marks_are_kept_apart(browser, tmp_path):
+    """Gap 2: two tabs at once, each its own person-N; each one's marks are its own on the page, in
+    guidance.jsonl and in the run store; closing one tab ends its marks only."""
+    run = Training(_cfg(tmp_path, "two", record=True, max_steps=20))
+    tab_a = browser.current_window_handle
+    browser.get(run.url)
+    _connected(browser)
+    browser.find_element("id", "pause").click()
+    browser.switch_to.new_window("tab")
+    tab_b = browser.current_window_handle
+    try:
+        browser.get(run.url)
+        _connected(browser)
+        run.start()
+        s = _wait(
+            lambda: (x := _last(browser)) and x["paused"] and x["watchers"] == 2 and x, what="paused, two watching"
+        )
+        assert s["you"] == "person-2"
+        env = run.trainer.train_env
+        t0 = int(env.t[0])
+        x, y = _free_cells(_positions(env), 2)
+        _cell(browser, *y).click()  # person-2 marks y
+        _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-2", what="person-2's mark shown")
+        browser.switch_to.window(tab_a)
+        assert _last(browser)["you"] == "person-1"
+        _cell(browser, *x).click()  # person-1 marks x
+        _wait(lambda: _cell(browser, *x).get_attribute("data-salient") == "person-1", what="person-1's mark shown")
+        _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-2", what="person-2's mark on tab A")
+        # each tab outlines its own marks only
+        assert "mine" in _cell(browser, *x).get_attribute("class") and "mine" not in _cell(browser, *y).get_attribute(
+            "class"
+        )
+        assert _last(browser)["marks"] == {"person-1": [list(x)], "person-2": [list(y)]}
+        browser.find_element("id", "step").click()
+        _wait(lambda: int(env.t[0]) == t0 + 1, what="one step")
+        browser.switch_to.window(tab_b)
+        _wait(lambda: _last(browser)["t"] == t0 + 1, what="tab B at the next step")
+        assert "mine" in _cell(browser, *y).get_attribute("class") and "mine" not in _cell(browser, *x).get_attribute(
+            "class"
+        )
+        row = _rows(run.trainer.dir / "guidance.jsonl")[-1]
+        assert (row["t"], row["cells"], row["by"]) == (t0, [list(y), list(x)], ["person-2", "person-1"])
+        assert sorted((m["agent"], tuple(m["cell"]), m["kind"]) for m in row["marks"]) == [
+            ("person-1", x, "on"),
+            ("person-2", y, "on"),
+        ]
+    finally:
+        if tab_b in browser.window_handles:
+            browser.switch_to.window(tab_b)
+            browser.close()  # tab B closes: person-2's marks end, person-1's hold
+        browser.switch_to.window(tab_a)
+    _wait(lambda: _last(browser)["watchers"] == 1 or None, what="one watcher left")
+    n = len(_rows(run.trainer.dir / "guidance.jsonl"))
+    browser.find_element("id", "resume").click()
+    _wait(
+        lambda: len(_rows(run.trainer.dir / "guidance.jsonl")) > n + 3 or not run.thread.is_alive(),
+        what="training resumed",
+    )
+    browser.get("about:blank")
+    run.join()
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    assert all(r["cells"] == [list(x)] and r["by"] == ["person-1"] for r in rows[n:])
+    from kbs.records import open_store
+
+    store = open_store(run.trainer.dir, read_only=True)
+    q = f"""SELECT ?r ?c ?id WHERE {{
+        ?s run:guidanceMark ?m ; run:stepIndex {t0} ; run:inEpisode/run:episodeNumber 1 .
+        ?m run:atCell ?cell ; prov:wasAttributedTo ?g . ?cell <https://w3id.org/kbs/state#row> ?r ;
+        <https://w3id.org/kbs/state#col> ?c . ?g a prov:Person ; run:guideId ?id . }}"""
+    got = sorted((int(r), int(c), str(i)) for r, c, i in store.query(q).values())
+    assert got == sorted([(*x, "person-1"), (*y, "person-2")])
+    if hasattr(store, "close"):
+        store.close()
+
+
+def test_the_page_is_usable_from_the_keyboard_alone(browser, tmp_path):
+    """Gap 3: keys only (Selenium send_keys to the focused element): p pauses, Tab reaches the grid,
+    the arrows move the cell cursor, Enter toggles a cell, o marks one for this step only, n takes
+    one step, 1 selects predator_0, r resumes, p pauses and p again resumes."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    def press(*keys):
+        for k in keys:
+            ActionChains(browser).send_keys(k).perform()
+
+    def focused():
+        el = browser.switch_to.active_element
+        return (
+            (int(el.get_attribute("data-r")), int(el.get_attribute("data-c"))) if el.get_attribute("data-r") else None
+        )
+
+    run = Training(_cfg(tmp_path, "keys", max_steps=25))
+    browser.get(run.url)
+    _connected(browser)
+    press("p")  # before the first step
+    run.start()
+    _wait(lambda: (x := _last(browser)) and x["paused"], what="paused by p")
+    env = run.trainer.train_env
+    t0 = int(env.t[0])
+    time.sleep(0.3)
+    assert int(env.t[0]) == t0
+    press(Keys.TAB)
+    assert focused() == (0, 0), "Tab reaches the grid's first cell"
+    press(Keys.ARROW_UP, Keys.ARROW_LEFT)
+    assert focused() == (0, 0), "the cursor stays on the grid"
+    x, y = _free_cells(_positions(env), 2)
+    press(*[Keys.ARROW_DOWN] * x[0], *[Keys.ARROW_RIGHT] * x[1])
+    assert focused() == x
+    press(Keys.ENTER)  # toggle x on, for the coming steps
+    _wait(lambda: _cell(browser, *x).get_attribute("data-salient") == "person-1", what="x marked by Enter")
+    dr, dc = y[0] - x[0], y[1] - x[1]
+    press(
+        *[Keys.ARROW_DOWN if dr > 0 else Keys.ARROW_UP] * abs(dr),
+        *[Keys.ARROW_RIGHT if dc > 0 else Keys.ARROW_LEFT] * abs(dc),
+    )
+    assert focused() == y
+    press("o")  # y for this step only
+    _wait(lambda: _cell(browser, *y).get_attribute("data-salient") == "person-1", what="y marked by o")
+    assert _last(browser)["t"] == t0 and int(env.t[0]) == t0, "marking does not step"
+    press("n")
+    _wait(lambda: int(env.t[0]) == t0 + 1, what="one step by n")
+    time.sleep(0.3)
+    assert int(env.t[0]) == t0 + 1, "n takes one step only"
+    (row,) = _rows(run.trainer.dir / "guidance.jsonl")
+    assert (row["t"], row["cells"], row["by"]) == (t0, [list(x), list(y)], ["person-1", "person-1"])
+    assert sorted((tuple(m["cell"]), m["kind"]) for m in row["marks"]) == sorted([(x, "on"), (y, "once")])
+    press("1")
+    _wait(lambda: browser.find_elements("css selector", "#options li"), what="predator_0's options by 1")
+    pressed = browser.find_element("css selector", '#predators button[data-agent="predator_0"]').get_attribute(
+        "aria-pressed"
+    )
+    assert pressed == "true"
+    press("r")
+    _wait(
+        lambda: (x_ := _last(browser)) and not x_["paused"] and (x_["t"] > t0 + 2 or x_["episode"] > 1),
+        what="resumed by r",
+    )
+    press("p")
+    s = _wait(lambda: (x_ := _last(browser)) and x_["paused"] and x_, what="paused again by p")
+    t1 = int(env.t[0])
+    time.sleep(0.3)
+    assert int(env.t[0]) == t1 and s["t"] == t1
+    press("p")  # p toggles: resume
+    _wait(
+        lambda: (x_ := _last(browser)) and not x_["paused"] and (x_["t"] > t1 or x_["episode"] > 1), what="resumed by p"
+    )
+    browser.get("about:blank")
+    run.join()
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    assert len(rows) > 2 and all(r["cells"] == [list(x)] for r in rows[1:]), (
+        "o held for one step, Enter until the page closed"
+    )
+
+
+FIT = """
+const W = window.innerWidth, doc = document.documentElement, g = document.getElementById("grid").getBoundingClientRect();
+const boxes = {};
+for (const el of document.querySelectorAll("#grid, .cell, #pause, #step, #resume, #pace, #ask, #predators button, #options, #last"))
+  { const r = el.getBoundingClientRect(); boxes[el.id || el.className + (el.dataset.r !== undefined ? `@${el.dataset.r},${el.dataset.c}` : el.dataset.agent || "")] = [r.left, r.right, r.width, r.height]; }
+return {W, H: window.innerHeight, scrollWidth: doc.scrollWidth, grid: [g.left, g.right, g.width, g.height], boxes};
+"""
+
+
+@pytest.mark.parametrize("grid", [5, 10])
+@pytest.mark.parametrize("size", [(390, 844), (360, 740), (1280, 800)])
+def test_the_page_fits_a_phone_and_a_laptop_window_without_horizontal_scrolling(browser, tmp_path, size, grid):
+    """Gap 4: at 390x844 (a phone) and 1280x800 the grid (5x5 and the paper's 10x10) and the
+    controls fit the window's width: no horizontal scrolling, every cell and control inside it."""
+    run = Training(_cfg(tmp_path, f"fit{grid}", grid_size=grid, max_steps=12))
+    try:
+        browser.set_window_size(*size)
+        browser.get(run.url)
+        _connected(browser)
+        browser.find_element("id", "pause").click()
+        run.start()
+        _wait(lambda: (x := _last(browser)) and x["paused"], what="paused")
+        browser.find_element("id", "step").click()  # the last actions shown
+        browser.find_element("css selector", '#predators button[data-agent="predator_0"]').click()
+        _wait(
+            lambda: (
+                browser.find_elements("css selector", "#options li")
+                and browser.find_elements("css selector", "#last li")
+            ),
+            what="options and last actions",
+        )
+        m = browser.execute_script(FIT)
+        W = m["W"]
+        assert abs(W - size[0]) <= 20, m["W"]  # the window is the size asked for (no browser chrome headless)
+        assert m["scrollWidth"] <= W, f"horizontal scrolling: {m['scrollWidth']} > {W}"
+        left, right, width, height = m["grid"]
+        assert left >= 0 and right <= W, m["grid"]
+        assert len([k for k in m["boxes"] if k.startswith("cell")]) == grid * grid
+        for name, (lft, rgt, wd, ht) in m["boxes"].items():
+            assert lft >= 0 and rgt <= W + 0.5 and wd > 0 and ht > 0, (name, lft, rgt, W)
+        cell = m["boxes"]["cell@0,0"]
+        assert cell[2] >= 24 and abs(cell[2] - cell[3]) < 1, f"cells are square and at least 24 px: {cell}"
+        assert height <= m["H"], "the grid fits the window's height too"
+    finally:
+        browser.get("about:blank")
+        browser.set_window_size(1280, 800)
+        if run.thread.is_alive():
+            run.join()
+        else:
+            run.trainer.guidance.close()
+
+
+def _latencies(drv, since_ms: float) -> dict[str, list[float]]:
+    shown = drv.execute_script("return window.kbsGuide.shown")
+    recs = [r for r in shown if r["phase"] == "train" and r["published"] > since_ms and r["painted"] is not None]
+    return {k: [r[k] - r["published"] for r in recs] for k in ("received", "rendered", "painted")}
+
+
+LATENCY: dict = {}  #: pace -> the measured latencies (printed by the test, for the report)
+
+
+@pytest.mark.parametrize("pace", [10, 30])
+def test_a_step_reaches_the_screen_within_100_ms_at_the_chosen_pace(browser, tmp_path, pace):
+    """Gap 5: from the server publishing a step's snapshot (its `time`) to the page having rendered
+    it (the DOM updated; and the next animation frame, i.e. painted), over the training steps at
+    the pace a person chose: the median is under 100 ms on loopback."""
+    from selenium.webdriver.support.ui import Select
+
+    run = Training(_cfg(tmp_path, f"lat{pace}", max_steps=40, episodes_per_epoch=3, train_episodes=2))
+    browser.get(run.url)
+    _connected(browser)
+    Select(browser.find_element("id", "pace")).select_by_value(str(pace))
+    _wait(lambda: browser.execute_script("return window.kbsGuide.acks") >= 1, what="the pace acknowledged")
+    since = browser.execute_script("return performance.timeOrigin + performance.now()")
+    run.start()
+    want = 25 if pace == 10 else 40
+    _wait(lambda: len(_latencies(browser, since)["painted"]) >= want, timeout=30, what=f"{want} steps shown")
+    lat = _latencies(browser, since)
+    s = _last(browser)
+    browser.get("about:blank")
+    run.join()
+    assert s["pace"] == pace
+    import statistics
+
+    stats = {k: (statistics.median(v), max(v), len(v)) for k, v in lat.items()}
+    LATENCY[pace] = stats
+    print(
+        f"\nlatency at {pace} steps/s: "
+        + "; ".join(f"{k} median {m:.1f} ms max {x:.1f} ms (n={n})" for k, (m, x, n) in stats.items())
+    )
+    assert all(x > -5 for v in lat.values() for x in v), "the page's clock is the server's (loopback)"
+    assert stats["rendered"][0] < 100 and stats["painted"][0] < 100, stats
+
+
+def test_kbs_experiment_guidance_web_one_page_names_the_run_being_trained(browser, tmp_path):
+    """Gap 6: `kbs experiment --guidance web` on a tiny budget: the address is printed once, and the
+    one page shows each guided run by name while it trains, keeping the pace its person chose."""
+    import os
+    import subprocess
+    import sys
+
+    from selenium.webdriver.support.ui import Select
+
+    argv = [sys.executable, "-m", "kbs", "experiment", "--name", "ex", "--methods", "adaptable", "--seeds", "0", "1"]
+    argv += ["--runs-dir", str(tmp_path), "--guidance", "web", "--grid-size", "5", "--epochs", "1"]
+    argv += ["--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "10", "--no-progress"]
+    argv += ["--no-tensorboard", "--no-record", "--replay-size", "500", "--batch-size", "8", "--learning-starts", "8"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)
+    reader.start()
+    try:
+        url = _wait(
+            lambda: next((x.split(": ", 1)[1].strip() for x in lines if x.startswith("guidance page: ")), None),
+            timeout=60,
+            what="the page's address",
+        )
+        assert url.startswith("http://127.0.0.1:") and "?token=" in url
+        browser.get(url)
+        _connected(browser)
+        Select(browser.find_element("id", "pace")).select_by_value("10")
+        browser.execute_script(
+            """window.__runs = []; const el = document.getElementById("run");
+            new MutationObserver(() => { const n = el.textContent; if (n && window.__runs.at(-1) !== n) window.__runs.push(n); })
+              .observe(el, {childList: true, characterData: true, subtree: true});"""
+        )
+        seen = set()
+        while p.poll() is None:
+            s = _last(browser)
+            if s and s["phase"] == "train":
+                seen.add((s["run"], s["pace"]))
+            time.sleep(0.05)
+        runs = browser.execute_script("return window.__runs")
+    finally:
+        browser.get("about:blank")
+        if p.poll() is None:
+            p.kill()
+        p.wait(60)
+        reader.join(5)
+    err = p.stderr.read()
+    assert p.returncode == 0, err
+    assert sum(x.startswith("guidance page: ") for x in lines) == 1, lines
+    assert runs == ["— run adaptable-R-s0", "— run adaptable-R-s1"], runs
+    assert {r for r, _ in seen} == {"adaptable-R-s0", "adaptable-R-s1"}
+    assert {pace for _, pace in seen} == {10}, "the person's pace holds across the experiment's runs"
+    assert "warning" not in err
