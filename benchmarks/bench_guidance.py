@@ -30,15 +30,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def one(cfg, guidance: str):
-    """(wall seconds of the training, its summary metrics without timings, the run directory)."""
+    """((wall s, CPU s of this process, all threads) of the training, its summary metrics, the run directory).
+    CPU time counts the page's server thread too, and is far less disturbed by other processes."""
     from rl.train import Trainer
 
     name = guidance.split(":")[0]
     c = dataclasses.replace(cfg, guidance=guidance, name=f"{name}-{time.monotonic_ns()}")
     tr = Trainer(c, log=lambda *a: None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run = tr.run()
-    dt = time.perf_counter() - t0
+    dt = (time.perf_counter() - t0, time.process_time() - c0)
     same = {k: v for k, v in run.summary.items() if k != "run"}  # the name differs; the training must not
     return dt, same, run.dir
 
@@ -48,7 +49,7 @@ def measure(cfg, repeats: int) -> dict[str, list[float]]:
     log = web_dir / "guidance.jsonl"
     if not log.exists():  # no one marked anything, so the run logged nothing: replay an empty log
         log.write_text("")
-    times: dict[str, list[float]] = {"none": [], "web": [], "replay": []}
+    times: dict[str, list] = {"none": [], "web": [], "replay": []}
     for i in range(repeats):
         order = ("replay", "web") if i % 2 == 0 else ("web", "replay")
         for g in order:
@@ -56,7 +57,7 @@ def measure(cfg, repeats: int) -> dict[str, list[float]]:
             if metrics != web_metrics:
                 raise SystemExit(f"the {g} arm trained differently from the first web run: not a fair comparison")
             times[g].append(dt)
-    times["none"].append(one(cfg, "none")[0])
+    times["none"].append(one(cfg, "none")[0])  # (wall, cpu)
     return times
 
 
@@ -93,24 +94,29 @@ def main(argv=None) -> int:
             if spin is not None:
                 spin.terminate()
                 spin.wait()
-        rep, web = statistics.median(t["replay"]), statistics.median(t["web"])
-        rows.append((load, rep, web, web / rep, t))
+        med = {g: [statistics.median(x[k] for x in t[g]) for k in (0, 1)] for g in ("replay", "web")}
+        rows.append((load, med["replay"], med["web"], med["web"][1] / med["replay"][1], t))
     print(
         f"paper preset, {args.epochs} epochs x {cfg.episodes_per_epoch} episodes, aPER, record={args.record}; "
         f"median of {args.repeats} alternating runs each; both arms train the same episodes (metrics checked equal)"
     )
     print()
     print(
-        "| other core | guided, no page (replay of an empty log) | --guidance web, no one connected | ratio | budget |"
+        "| other core | guided, no page: wall / CPU | --guidance web, no one connected: wall / CPU "
+        "| ratio, wall | ratio, CPU | budget |"
     )
-    print("|---|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|")
     for load, rep, web, ratio, _ in rows:
-        print(f"| {load} | {rep:.2f} s | {web:.2f} s | {ratio:.3f} | 1.05 |")
+        print(
+            f"| {load} | {rep[0]:.2f} s / {rep[1]:.2f} s | {web[0]:.2f} s / {web[1]:.2f} s "
+            f"| {web[0] / rep[0]:.3f} | {ratio:.3f} | 1.05 |"
+        )
     print()
     for load, _, _, _, t in rows:
+        fmt = lambda xs: [f"{w:.1f}/{c:.1f}" for w, c in xs]  # noqa: E731
         print(
-            f"{load}: replay {[round(x, 2) for x in t['replay']]} s; web {[round(x, 2) for x in t['web']]} s; "
-            f"(for reference, --guidance none, a different run: {[round(x, 2) for x in t['none']]} s)"
+            f"{load} (wall/CPU s): replay {fmt(t['replay'])}; web {fmt(t['web'])}; "
+            f"for reference, --guidance none, a different run: {fmt(t['none'])}"
         )
     return 0 if all(r[3] <= 1.05 for r in rows) else 1
 
