@@ -107,13 +107,9 @@ def checkpoint_info(path: str | os.PathLike) -> dict:
 
 # ---------------------------------------------------------------------------------------- helpers
 def _run_dir(name: str, runs_dir: str | os.PathLike) -> Path:
-    from .iris import check_run_name
+    from kbs.paths import child_dir
 
-    try:
-        check_run_name(name)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    d = Path(runs_dir) / name
+    d = child_dir(runs_dir, name, "run name")  # the one check every command uses (symlinks out included)
     if not d.is_dir():
         there = sorted(p.name for p in Path(runs_dir).iterdir() if p.is_dir()) if Path(runs_dir).is_dir() else []
         raise UsageError(f"no run named {name!r} in {runs_dir}; the runs there are: {', '.join(there) or 'none'}")
