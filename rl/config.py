@@ -146,7 +146,33 @@ class TrainConfig:
     guidance_rate: float = 1.0
     """The oracle's probability of marking cells at a step (a person does not click every step)."""
     guidance_boost: float = 2.0
-    """aPER: the factor on a guided transition's priority."""
+    """aPER: the factor on a guided transition's priority (aper_variant = "boost")."""
+    aper_variant: Literal["boost", "rank"] = "boost"
+    """aPER's reading of the paper: boost (a guided transition's priority times guidance_boost) or rank (rank-based
+    priorities, 1/rank by TD error, with guided transitions filtered to the top of the ranking; rl/replay.py)."""
+    # --- the augmentation, part by part (each acts only when guidance is not none; `kbs experiment --ablation`)
+    guided_exploration: bool = True
+    """Guided exploration: an exploring predator (an epsilon draw) takes a legal action toward its salient cell
+    when one gets closer, and on its own schedule (guide_explore_*) a predator steers so even after epsilon has
+    decayed. Off: exploration is plain epsilon-greedy, whatever the guide marks."""
+    guide_explore_start: float = 0.5
+    """Guided exploration: the probability that a predator with a salient cell steers toward it, at the start."""
+    guide_explore_end: float = 0.05
+    """Guided exploration: that probability at the end of its schedule."""
+    guide_explore_steps: int = 0
+    """Guided exploration: training steps over which the probability decays linearly; 0 = all training steps."""
+    shaping: bool = False
+    """Potential-based shaping toward salient cells (Ng, Harada & Russell 1999, which keeps the optimal policy):
+    the learning reward gets gamma * phi(s') - phi(s), phi = -shaping_scale * moves to the predator's salient cell
+    / (H + W - 2) (0 with no salient cell or at a terminal state). Learning only: scores and metrics are the game's."""
+    shaping_scale: float = 1.0
+    """Potential-based shaping: the potential's scale, in reward units."""
+    salient_tokens: bool = False
+    """The network sees the step's salient cells: salient_slots (drow, dcol, present) fields, nearest first, are
+    appended to each predator's observation (salient-cell tokens of the knowledge attention network; extra inputs
+    of the MLP). Training episodes only carry them: a test episode has no guide, so its slots are empty."""
+    salient_slots: int = 4
+    """salient_tokens: how many salient cells a predator sees (the nearest; the rest are left out)."""
     guide_host: str = ""
     """guidance = "web": the address the guidance page listens on; empty is 127.0.0.1 (this machine only).
     Any other address is reachable from elsewhere (a warning is printed; the token still guards it)."""
@@ -171,6 +197,11 @@ class TrainConfig:
     @property
     def shape(self) -> tuple[int, int]:
         return (self.grid_size, self.grid_width or self.grid_size)
+
+    @property
+    def salient_inputs(self) -> int:
+        """Salient-cell slots appended to each observation: salient_slots when salient_tokens acts (a guided run), else 0."""
+        return self.salient_slots if self.salient_tokens and self.guidance != "none" and self.agent != "joint" else 0
 
     @property
     def test_episodes(self) -> int:
@@ -254,6 +285,13 @@ class TrainConfig:
             problems.append(f"guidance_rate must be in [0, 1], got {self.guidance_rate}")
         if not self.guidance_boost > 0:
             problems.append(f"guidance_boost must be positive, got {self.guidance_boost}")
+        for key in ("guide_explore_start", "guide_explore_end"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                problems.append(f"{key} must be in [0, 1], got {getattr(self, key)}")
+        if self.guide_explore_steps < 0:
+            problems.append(f"guide_explore_steps must not be negative, got {self.guide_explore_steps}")
+        if not 0 <= self.salient_slots <= 64:
+            problems.append(f"salient_slots must be in 0..64, got {self.salient_slots}")
         if self.guidance != "none" and self.agent == "joint":
             problems.append("guidance steers each predator's exploration: use the independent agents")
         if problems:
@@ -297,7 +335,7 @@ def memory_estimate(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4)
     come from the compiled rules (the paper's game: 5 and 4)."""
     P, Q, A, K = cfg.n_predators, cfg.n_prey, n_actions, n_neighbours
     H, W = cfg.shape
-    D = 2 + 3 * Q + 2 * (P - 1) + ((K + 2) * Q if cfg.prey_neighbours else 0)
+    D = 2 + 3 * Q + 2 * (P - 1) + ((K + 2) * Q if cfg.prey_neighbours else 0) + 3 * cfg.salient_inputs
     joint = cfg.agent == "joint"
     agents, out = (1, A**P) if joint else (P, A)
     slots = agents * cfg.replay_size  # shared or not, the rings hold replay_size transitions a predator

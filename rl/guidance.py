@@ -174,38 +174,116 @@ def make_source(
 
 
 # ---------------------------------------------------------------------------------------- steering
-def toward(rules: Rules, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray) -> np.ndarray:
-    """(B, P, A) bool: the legal actions that bring each predator closer (Manhattan) to its nearest
-    salient cell of its grid; all False where the grid has no salient cell or no action does."""
+class Steering:
+    """How salient cells steer predators, in the action ontology's own distance (rl.core's move-distance table).
+
+    Each predator of a grid is given one salient cell, its *target*: pairs (predator, cell) are taken nearest
+    first, each cell and each predator once, so predators spread over the marked cells instead of all heading
+    for the same one; a predator left over (more predators than cells) takes its nearest cell. Distances are
+    the fewest moves on the empty grid (so with diagonal moves they are not Manhattan).
+
+        st = Steering(rules, (H, W))
+        target, has = st.targets(predators (B, P, 2), cells)      # (B, P, 2) int, (B, P) bool
+        ok = st.toward(predators, cells, mask)                     # (B, P, A) legal actions that get closer
+        st.closer(predators, next_predators, cells)                # (B, P) the step got closer to the target
+    """
+
+    def __init__(self, rules: Rules, shape):
+        from .core import _move_distances
+
+        self.rules = rules
+        self.H, self.W = int(shape[0]), int(shape[1])
+        self.table = _move_distances(rules, self.H, self.W)
+        self.delta = np.asarray(rules.action_delta, dtype=np.int64)  # (A, 2)
+
+    def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Fewest moves from cells ``a`` to cells ``b`` (broadcast, (..., 2) each) on the empty grid."""
+        d = np.asarray(b) - np.asarray(a)
+        r = np.clip(d[..., 0] + self.H - 1, 0, 2 * self.H - 2)  # a move off the grid: clipped (it is illegal anyway)
+        c = np.clip(d[..., 1] + self.W - 1, 0, 2 * self.W - 2)
+        return self.table[r, c]
+
+    def targets(self, predators: np.ndarray, cells: Sequence[Cells]) -> tuple[np.ndarray, np.ndarray]:
+        predators = np.asarray(predators)
+        B, P, _ = predators.shape
+        target = np.zeros((B, P, 2), dtype=np.int64)
+        has = np.zeros((B, P), dtype=bool)
+        for b in range(B):
+            if not cells[b]:
+                continue
+            g = np.asarray(cells[b], dtype=np.int64).reshape(-1, 2)
+            d = self.distance(predators[b][:, None, :], g[None])  # (P, G)
+            free = d.copy()
+            for _ in range(min(P, len(g))):
+                p, k = np.unravel_index(np.argmin(free), free.shape)  # nearest pair first; ties in index order
+                target[b, p], has[b, p] = g[k], True
+                free[p, :] = np.inf
+                free[:, k] = np.inf
+            for p in np.flatnonzero(~has[b]).tolist():
+                target[b, p], has[b, p] = g[int(np.argmin(d[p]))], True
+        return target, has
+
+    def toward(self, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray) -> np.ndarray:
+        predators = np.asarray(predators)
+        target, has = self.targets(predators, cells)
+        now = self.distance(predators, target)  # (B, P)
+        after = self.distance(predators[:, :, None, :] + self.delta, target[:, :, None, :])  # (B, P, A)
+        return (after < now[..., None]) & np.asarray(mask, bool) & has[..., None]
+
+    def closer(self, predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Cells]) -> np.ndarray:
+        target, has = self.targets(predators, cells)
+        return has & (self.distance(next_predators, target) < self.distance(predators, target))
+
+    def potential(self, predators: np.ndarray, cells: Sequence[Cells], scale: float = 1.0) -> np.ndarray:
+        """(B, P) float32 shaping potential: -scale * moves to the target / (H + W - 2); 0 without a salient cell."""
+        target, has = self.targets(predators, cells)
+        d = self.distance(predators, target) / max(1, self.H + self.W - 2)
+        return np.where(has, -float(scale) * d, 0.0).astype(np.float32)
+
+
+def _grid_of(predators, cells) -> tuple[int, int]:
+    """A grid shape holding every predator and cell (for the shape-free helpers below)."""
+    top = np.asarray(predators).reshape(-1, 2).max(0) if np.size(predators) else np.zeros(2, int)
+    for g in cells:
+        if g:
+            top = np.maximum(top, np.asarray(g).reshape(-1, 2).max(0))
+    return int(top[0]) + 2, int(top[1]) + 2
+
+
+def toward(rules: Rules, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray, shape=None) -> np.ndarray:
+    """(B, P, A) bool: the legal actions that bring each predator closer to its target salient cell
+    (:class:`Steering`); all False where the grid has no salient cell or no action does."""
+    return Steering(rules, shape or _grid_of(predators, cells)).toward(predators, cells, mask)
+
+
+def closer(
+    rules: Rules, predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Cells], shape=None
+) -> np.ndarray:
+    """(B, P) bool: the predators whose step brought them closer to their target salient cell (:class:`Steering`)."""
+    grid = shape or _grid_of(np.concatenate([np.asarray(predators), np.asarray(next_predators)], 1), cells)
+    return Steering(rules, grid).closer(predators, next_predators, cells)
+
+
+def salient_fields(predators: np.ndarray, cells: Sequence[Cells], shape, n_slots: int) -> np.ndarray:
+    """(B, P, 3 * n_slots) float32: each predator's nearest ``n_slots`` salient cells of its grid, as
+    (drow / (H-1), dcol / (W-1), present) like the observation's other offsets, nearest (Manhattan) first,
+    ties by (row, col); slots past the grid's cells are all 0."""
     predators = np.asarray(predators)
     B, P, _ = predators.shape
-    out = np.zeros(mask.shape, dtype=bool)
-    delta = np.asarray(rules.action_delta)  # (A, 2)
+    H, W = int(shape[0]), int(shape[1])
+    out = np.zeros((B, P, n_slots, 3), dtype=np.float32)
     for b in range(B):
-        if not cells[b]:
+        if not cells[b] or not n_slots:
             continue
-        g = np.asarray(cells[b])  # (G, 2)
-        here = np.abs(predators[b][:, None, :] - g[None]).sum(-1)  # (P, G)
-        nearest = g[here.argmin(1)]  # (P, 2)
-        now = here.min(1)  # (P,)
-        after = np.abs(predators[b][:, None, :] + delta[None] - nearest[:, None, :]).sum(-1)  # (P, A)
-        out[b] = (after < now[:, None]) & mask[b]
-    return out
-
-
-def closer(predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Cells]) -> np.ndarray:
-    """(B, P) bool: the predators whose step brought them closer to a salient cell of their grid."""
-    predators, next_predators = np.asarray(predators), np.asarray(next_predators)
-    B, P, _ = predators.shape
-    out = np.zeros((B, P), dtype=bool)
-    for b in range(B):
-        if not cells[b]:
-            continue
-        g = np.asarray(cells[b])
-        before = np.abs(predators[b][:, None, :] - g[None]).sum(-1).min(1)
-        after = np.abs(next_predators[b][:, None, :] - g[None]).sum(-1).min(1)
-        out[b] = after < before
-    return out
+        g = np.asarray(sorted(set(map(tuple, cells[b]))), dtype=np.int64)  # (G, 2) by (row, col)
+        d = predators[b][:, None, :] - g[None]  # (P, G, 2)
+        order = np.argsort(np.abs(d).sum(-1), axis=1, kind="stable")[:, :n_slots]  # (P, k)
+        k = order.shape[1]
+        off = g[order] - predators[b][:, None, :]  # (P, k, 2)
+        out[b, :, :k, 0] = off[..., 0] / max(H - 1, 1)
+        out[b, :, :k, 1] = off[..., 1] / max(W - 1, 1)
+        out[b, :, :k, 2] = 1.0
+    return out.reshape(B, P, 3 * n_slots)
 
 
 # ---------------------------------------------------------------------------------------- a person

@@ -258,8 +258,11 @@ def build_agent(cfg: TrainConfig, core: PursuitCore):
     )
     if cfg.agent == "joint":
         return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)
-    layout = TokenLayout.from_obs_layout(core.obs_layout) if cfg.network == "attention" else None
-    return IndependentDQN(core.P, core.obs_dim, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden, **common)
+    S = cfg.salient_inputs  # salient-cell slots appended by the trainer (Trainer._observe)
+    layout = TokenLayout.from_obs_layout(core.obs_layout, n_salient=S) if cfg.network == "attention" else None
+    return IndependentDQN(
+        core.P, core.obs_dim + 3 * S, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden, **common
+    )
 
 
 def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
@@ -271,7 +274,7 @@ def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
     return MultiAgentReplay(
         1 if joint else core.P,
         cfg.replay_size,
-        core.obs_dim,
+        core.obs_dim + 3 * cfg.salient_inputs,
         core.A**core.P if joint else core.A,
         kind=cfg.replay,
         omega=cfg.omega,
@@ -291,6 +294,20 @@ def _epsilon(cfg: TrainConfig, step: int) -> float:
         return cfg.eps_end
     frac = min(1.0, step / cfg.eps_steps)
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def _training_steps(cfg: TrainConfig, max_steps: int) -> int:
+    """The environment steps of a run's training episodes, if every episode ran to its step limit."""
+    return max(1, cfg.epochs * cfg.train_episodes * max_steps)
+
+
+def _guide_explore(cfg: TrainConfig, step: int, max_steps: int) -> float:
+    """Guided exploration's probability at a training step (its own linear schedule, independent of epsilon)."""
+    if not cfg.guided_exploration:
+        return 0.0
+    n = cfg.guide_explore_steps or _training_steps(cfg, max_steps)
+    frac = min(1.0, step / n)
+    return cfg.guide_explore_start + frac * (cfg.guide_explore_end - cfg.guide_explore_start)
 
 
 class Trainer:
@@ -335,6 +352,10 @@ class Trainer:
         except (ValueError, FileNotFoundError) as e:
             raise ConfigError(f"guidance: {e}") from None
         self.guided = cfg.guidance != "none"
+        if self.guided:
+            from .guidance import Steering
+
+            self.steering = Steering(rules, cfg.shape)
         # a live source (the guidance page, issue 11) starts with the trainer and hears the loop
         self._guide_hook = getattr(self.guidance, "hook", None)
         if hasattr(self.guidance, "attach"):
@@ -530,20 +551,49 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def _steer(self, greedy, mask, eps, predators, cells):
-        """Guided epsilon-greedy: with probability eps a predator explores, and an exploring predator
-        takes a random legal action toward its nearest salient cell when one gets closer, else any
-        random legal action; the others keep their greedy action."""
-        from .guidance import toward
-
+        """Guided epsilon-greedy. A predator explores with probability eps; with guided_exploration an exploring
+        predator takes a random legal action toward its target salient cell (rl.guidance.Steering) when one gets
+        closer, else any random legal action; and, on guided exploration's own schedule, a predator that is not
+        exploring also steers toward its target (so guidance still acts after epsilon has decayed). The rest keep
+        their greedy action."""
         rng = self.rngs["steer"]
         explore = rng.random(greedy.shape) < eps
-        if not explore.any():
+        steer = rng.random(greedy.shape) < _guide_explore(self.cfg, self.global_step, self.train_env.max_steps or 100)
+        if not (explore.any() or (self.cfg.guided_exploration and steer.any())):
             return greedy
-        ok = toward(self.kb.rules, predators, cells, mask)
         legal = mask | ~mask.any(-1, keepdims=True)  # boxed in: any action (carried out as a stay)
-        choose = np.where(ok.any(-1, keepdims=True), ok, legal)
+        if self.cfg.guided_exploration:
+            ok = self.steering.toward(predators, cells, mask)
+            has = ok.any(-1)
+            choose = np.where(has[..., None], ok, legal)
+            explore = explore | (steer & has)
+        else:
+            choose = legal
         pick = np.where(choose, rng.random(choose.shape), -1.0).argmax(-1)
         return np.where(explore, pick, greedy)
+
+    def _observe(self, obs, predators, cells):
+        """The network's input: the core's observation, then (salient_tokens) the salient-cell slots of the step."""
+        S = self.cfg.salient_inputs
+        if not S:
+            return obs
+        from .guidance import salient_fields
+
+        extra = (
+            salient_fields(predators, cells, self.cfg.shape, S)
+            if cells is not None
+            else np.zeros(obs.shape[:2] + (3 * S,), np.float32)
+        )
+        return np.concatenate([obs, extra], axis=-1)
+
+    def _ask(self, episode, env):
+        """The guide's salient cells of the grids' current state (logged), and who marked them."""
+        active = ~env.done
+        if not active.any():
+            return [[] for _ in range(env.B)], None
+        cells = self.guidance.salient(episode, int(env.t[active][0]), env.predators, env.prey, env.prey_alive)
+        self._log_guidance(episode, env.t, cells, active)
+        return cells, getattr(self.guidance, "last_provenance", None)
 
     def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active, guided=None):
         grids = np.flatnonzero(active)  # which grid each row is: n-step windows are per grid
@@ -598,31 +648,43 @@ class Trainer:
         trace = []
         episode = self._episodes_begun + 1  # grid b plays episode number episode + b
         self._episodes_begun += B
+        # the guide marks the cells of each state once: before the first step, then after every step (the
+        # next state's cells belong to the stored transition's next observation and shaping potential)
+        cells, prov = self._ask(episode, env) if self.guided else (None, None)
+        x = self._observe(obs, env.predators, cells)
         while not env.done.all():
             active = ~env.done
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
-            cells, guided = None, None
+            guided = None
             if not self.guided:
-                actions, q, att = self.agent.act(obs, mask, eps, self.rngs["act"])
+                actions, q, att = self.agent.act(x, mask, eps, self.rngs["act"])
             else:
-                actions, q, att = self.agent.act(obs, mask, 0.0, self.rngs["act"])  # greedy; exploration below
+                greedy, q, att = self.agent.act(x, mask, 0.0, self.rngs["act"])  # exploration below
                 pred = env.predators
-                cells = self.guidance.salient(episode, int(env.t[active][0]), pred, env.prey, env.prey_alive)
-                actions = self._steer(actions, mask, eps, pred, cells)
-                self._log_guidance(episode, env.t, cells, active)
+                actions = self._steer(greedy, mask, eps, pred, cells)
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
             if self._guide_hook is not None:
                 self._guide_hook("step", self, actions=actions, rewards=rew)
+            learn_rew = rew
+            next_cells, next_prov = cells, prov
             if self.guided:
-                from .guidance import closer
-
-                guided = closer(pred, env.predators, cells)
+                # guided: the step got the predator closer to its salient cell and is not what its greedy
+                # policy chose: information the agent did not already act on (what aPER raises)
+                guided = self.steering.closer(pred, env.predators, cells) & (actions != greedy)
+                next_cells, next_prov = self._ask(episode, env)
+                if cfg.shaping:  # potential-based: gamma * phi(s') - phi(s), phi(terminal) = 0
+                    phi = self.steering.potential(pred, cells, cfg.shaping_scale)
+                    phi_next = np.where(
+                        term[:, None], 0.0, self.steering.potential(env.predators, next_cells, cfg.shaping_scale)
+                    )
+                    learn_rew = rew + np.where(active[:, None], cfg.gamma * phi_next - phi, 0.0).astype(rew.dtype)
+            next_x = self._observe(next_obs, env.predators, next_cells)
             if before is not None:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active, cells))
-                trace[-1]["provenance"] = getattr(self.guidance, "last_provenance", None) if self.guided else None
-            self._store(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
+                trace[-1]["provenance"] = prov if self.guided else None
+            self._store(x, actions, learn_rew, next_x, term, trunc, next_mask, active, guided)
             ret += rew
             if before is not None:
                 self._record_ended(trace, active & env.done, episode, "train", ret.sum(1), env)
@@ -631,7 +693,7 @@ class Trainer:
             if out is not None:
                 losses.append(out["loss"])
                 qs.append(out["q_mean"])
-            obs, mask = next_obs, next_mask
+            x, mask, cells, prov = next_x, next_mask, next_cells, next_prov
         rows = []
         for b in range(B):
             rows.append(
@@ -662,7 +724,8 @@ class Trainer:
         while not env.done.all():
             active = ~env.done
             before = self._before(env, mask) if self.recorder else None
-            actions, q, att = self.agent.act(obs, mask, self.cfg.test_epsilon, self.rngs["test_act"])
+            x = self._observe(obs, None, None)  # no guide in a test episode: the salient slots are empty
+            actions, q, att = self.agent.act(x, mask, self.cfg.test_epsilon, self.rngs["test_act"])
             obs, rew, term, trunc, info = env.step(actions)
             if before is not None:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active))

@@ -36,8 +36,8 @@ def test_toward_and_closer(rules):
     assert not toward(rules, pred, [[(2, 5), (0, 3)]], mask)[0, 0].any()
     assert not toward(rules, pred, [[]], mask).any()
     nxt = np.array([[[2, 3], [1, 0]]])
-    assert closer(pred, nxt, [[(2, 5), (0, 3)]]).tolist() == [[True, False]]
-    assert closer(pred, nxt, [[]]).tolist() == [[False, False]]
+    assert closer(rules, pred, nxt, [[(2, 5), (0, 3)]]).tolist() == [[True, False]]
+    assert closer(rules, pred, nxt, [[]]).tolist() == [[False, False]]
 
 
 def test_make_source_and_bad_specs(rules, tmp_path):
