@@ -18,11 +18,22 @@ that took effect at this step, with their latency) and describes its agents (``a
 prov:Agent individuals of the run store): a person (one per page connection), the oracle, or a
 replayed log acting on behalf of whoever made it.
 
-How training uses the cells (rl.train): an exploring predator (an epsilon draw) moves along a
-legal action that brings it closer to its nearest salient cell, when one does (steering
-exploration toward salient cells); a transition is *guided* when the predator's step brought it
-closer to a salient cell of that step, and aPER raises guided transitions' priority
-(rl.replay). The cells are recorded with each step (run:salientCell) and show in explanations.
+How training uses the cells (rl.train), part by part, each a config switch (``kbs experiment --ablation``):
+
+- guided exploration (``guided_exploration``): each predator gets one target cell (:class:`Steering`:
+  predators spread over the cells, distances in the action ontology's moves); an exploring predator (an
+  epsilon draw) takes a legal action toward its target when one gets closer, and on guided exploration's
+  own schedule (``guide_explore_start`` -> ``guide_explore_end``) a predator steers even when it would not
+  explore, so guidance keeps acting after epsilon has decayed;
+- aPER (``replay = "aper"``): a transition is *guided* when the step brought the predator closer to its
+  target **and** its action was not the greedy one: information the agent did not already act on. aPER
+  raises guided transitions' priority (rl.replay, ``aper_variant``);
+- potential-based shaping (``shaping``): the learning reward gets gamma * phi(s') - phi(s), with phi minus
+  the moves to the target (Ng, Harada & Russell 1999: the optimal policy is kept);
+- salient-cell inputs (``salient_tokens``): the nearest ``salient_slots`` cells, as offsets, are appended
+  to each predator's observation (the knowledge attention network's SalientCellLocation tokens).
+
+The cells are recorded with each step (run:salientCell) and show in explanations.
 
     src = make_source("oracle", rules, shape=(10, 10), seed=0, rate=1.0)
     cells = src.salient(episode=3, t=0, predators=(B,P,2), prey=(B,Q,2), prey_alive=(B,Q))

@@ -165,3 +165,169 @@ def test_config_refuses_bad_guidance(tmp_path):
             TrainConfig(guidance=bad).validate()
     with pytest.raises(ConfigError, match="guidance_rate"):
         TrainConfig(guidance="oracle", guidance_rate=1.5).validate()
+
+
+def test_steering_spreads_predators_over_the_cells_in_move_distance(rules):
+    from rl.guidance import Steering
+
+    st = Steering(rules, (5, 8))  # non-square
+    pred = np.array([[[2, 2], [2, 3], [4, 7]]])
+    cells = [[(2, 4), (0, 2)]]
+    target, has = st.targets(pred, cells)
+    # nearest pair first: predator 1 takes (2, 4) (1 move); predator 0 then takes (0, 2), not the nearer-taken
+    # (2, 4); predator 2 is left over and heads for its own nearest cell
+    assert target[0].tolist() == [[0, 2], [2, 4], [2, 4]] and has.all()
+    assert st.distance(np.array([0, 0]), np.array([4, 7])) == 11  # four-neighbour moves: Manhattan here
+    none, has_none = st.targets(pred, [[]])
+    assert not has_none.any()
+    phi = st.potential(pred, cells, scale=2.0)
+    assert np.allclose(phi[0], [-2.0 * 2 / 11, -2.0 * 1 / 11, -2.0 * 5 / 11])
+    assert (st.potential(pred, [[]]) == 0).all()
+
+
+def test_salient_fields_nearest_first_and_padded():
+    from rl.guidance import salient_fields
+
+    pred = np.array([[[0, 0], [4, 6]]])
+    f = salient_fields(pred, [[(4, 5), (1, 1), (0, 3)]], (5, 7), 2).reshape(1, 2, 2, 3)
+    assert np.allclose(f[0, 0], [[1 / 4, 1 / 6, 1], [0, 3 / 6, 1]])  # (1, 1) at 2 moves, then (0, 3) at 3
+    assert np.allclose(f[0, 1, 0], [0, -1 / 6, 1])  # predator at (4, 6): (4, 5) first
+    empty = salient_fields(pred, [[]], (5, 7), 3)
+    assert empty.shape == (1, 2, 9) and not empty.any()
+
+
+def _guided_trainer(tmp_path, **kw):
+    from rl.config import TrainConfig
+    from rl.train import Trainer
+
+    base = dict(
+        runs_dir=str(tmp_path),
+        grid_size=6,
+        grid_width=7,
+        epochs=1,
+        episodes_per_epoch=2,
+        train_episodes=1,
+        max_steps=25,
+        replay="aper",
+        guidance="oracle",
+        record=False,
+        progress=False,
+        tensorboard=False,
+        learning_starts=10_000,
+        replay_size=1000,
+        batch_size=16,
+    )
+    base.update(kw)
+    return Trainer(TrainConfig(**base), log=lambda *a: None)
+
+
+def _spy_store(tr):
+    stored = []
+    orig = tr._store
+
+    def spy(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided=None):
+        stored.append(dict(obs=obs.copy(), rew=rew.copy(), next_obs=next_obs.copy(), term=term.copy(), active=active))
+        return orig(obs, actions, rew, next_obs, term, trunc, next_mask, active, guided)
+
+    tr._store = spy
+    return stored
+
+
+def test_guided_exploration_acts_after_epsilon_has_decayed(tmp_path):
+    """Epsilon 0 (never exploring): with guided exploration at probability 1 every predator that can get closer
+    to its salient cell does; switched off, guidance changes no action."""
+    on = _guided_trainer(
+        tmp_path, name="on", eps_start=0.0, eps_end=0.0, guide_explore_start=1.0, guide_explore_end=1.0
+    )
+    seen = []
+    orig = on._steer
+
+    def spy(greedy, mask, eps, predators, cells):
+        out = orig(greedy, mask, eps, predators, cells)
+        ok = on.steering.toward(predators, cells, mask)
+        seen.append((ok.any(-1), np.take_along_axis(ok, out[..., None], -1)[..., 0], out != greedy))
+        return out
+
+    on._steer = spy
+    on.train_episode()
+    can = np.concatenate([c.ravel() for c, _, _ in seen])
+    did = np.concatenate([d.ravel() for _, d, _ in seen])
+    assert can.any() and did[can].all()
+    # guided flags: the step got closer and was not the greedy action, so a steered step that the greedy policy
+    # would have taken anyway is not guided
+    changed = np.concatenate([x.ravel() for _, _, x in seen])
+    guided = on.replay._guided[:, : len(on.replay)]
+    assert guided.sum() <= changed.sum() and guided.any()
+
+    off = _guided_trainer(tmp_path, name="off", eps_start=0.0, eps_end=0.0, guided_exploration=False)
+    off_seen = []
+    orig_off = off._steer
+    off._steer = lambda g, m, e, p, c: off_seen.append(g) or orig_off(g, m, e, p, c)
+    acts = []
+    orig_act = off.agent.act
+
+    def act(x, mask, eps, rng):
+        a, q, att = orig_act(x, mask, eps, rng)
+        acts.append(a)
+        return a, q, att
+
+    off.agent.act = act
+    orig_step = off.train_env.step
+    taken = []
+    off.train_env.step = lambda a: taken.append(a.copy()) or orig_step(a)
+    off.train_episode()
+    assert all((a == t).all() for a, t in zip(acts, taken))  # epsilon 0, no steering: the greedy actions
+
+
+def test_shaping_is_potential_based(tmp_path):
+    """The learning reward is the game's plus gamma * phi(s') - phi(s) (phi = 0 at a terminal state); the
+    episode's scores stay the game's."""
+    from rl.guidance import Steering
+
+    gamma = 0.9
+    plain = _guided_trainer(tmp_path, name="plain", gamma=gamma, seed=3)
+    shaped = _guided_trainer(tmp_path, name="shaped", gamma=gamma, seed=3, shaping=True, shaping_scale=2.0)
+    a, b = _spy_store(plain), _spy_store(shaped)
+    cells_seen = []
+    orig = shaped._steer
+
+    def spy(greedy, mask, eps, predators, cells):
+        cells_seen.append((predators.copy(), [list(c) for c in cells]))
+        return orig(greedy, mask, eps, predators, cells)
+
+    shaped._steer = spy
+    ra, rb = plain.train_episode(), shaped.train_episode()
+    assert [r["score"] for r in ra] == [r["score"] for r in rb]  # same seed, same game: shaping is learning only
+    st = Steering(shaped.kb.rules, shaped.cfg.shape)
+    diffs = [y["rew"] - x["rew"] for x, y in zip(a, b)]
+    assert any(np.abs(d).max() > 0 for d in diffs)
+    for i, d in enumerate(diffs[:-1]):
+        pred, cells = cells_seen[i]
+        nxt_pred, nxt_cells = cells_seen[i + 1]
+        phi, phi_next = st.potential(pred, cells, 2.0), st.potential(nxt_pred, nxt_cells, 2.0)
+        phi_next = np.where(b[i]["term"][:, None], 0.0, phi_next)
+        assert np.allclose(d, gamma * phi_next - phi, atol=1e-5)
+
+
+def test_salient_tokens_reach_the_network_in_training_only(tmp_path):
+    from rl.guidance import salient_fields
+
+    tr = _guided_trainer(tmp_path, name="tok", salient_tokens=True, salient_slots=3, network="attention")
+    stored = _spy_store(tr)
+    D = tr.train_env.obs_dim
+    assert tr.agent.obs_dim == D + 9 and tr.agent.layout.count("SalientCellLocation") == 3
+    cells_seen = []
+    orig = tr._steer
+    tr._steer = lambda g, m, e, p, c: cells_seen.append((p.copy(), c)) or orig(g, m, e, p, c)
+    tr.train_episode()
+    for st, (pred, cells) in zip(stored, cells_seen):
+        assert np.allclose(st["obs"][..., D:], salient_fields(pred, cells, tr.cfg.shape, 3))
+    assert any(st["obs"][..., D + 2].any() for st in stored)  # some step had a salient cell present
+    seen = []
+    orig_act = tr.agent.act
+    tr.agent.act = lambda x, m, e, r: seen.append(x.copy()) or orig_act(x, m, e, r)
+    tr.test_episodes()
+    assert seen and all(x.shape[-1] == D + 9 and not x[..., D:].any() for x in seen)  # no guide in a test episode
+    from rl.config import TrainConfig
+
+    assert TrainConfig(salient_tokens=True).salient_inputs == 0  # unguided: nothing appended
