@@ -17,7 +17,8 @@
   }
   function build(H, W) {
     grid.textContent = "";
-    grid.style.setProperty("--cell", `min(64px, ${(72 / H).toFixed(2)}vh, ${(92 / W).toFixed(2)}vw)`);
+    // the grid's gaps and padding (2px each) come off the room before it is shared among the cells
+    grid.style.setProperty("--cell", `min(64px, calc((72vh - ${2 * (H + 1)}px) / ${H}), calc((92vw - ${2 * (W + 1)}px) / ${W}))`);
     grid.style.gridTemplateColumns = `repeat(${W}, var(--cell))`;
     cells = [];
     for (let r = 0; r < H; r++) {
