@@ -6,6 +6,7 @@ Nothing heavy is imported at module level: `kbs --help` loads this module to lis
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from kbs.commands import Command
@@ -68,32 +69,61 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
 
 
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
-                      [--methods baseline adaptable] [--workers N] [--runs-dir DIR] [TRAIN OVERRIDES ...]
+                      [--methods baseline adaptable] [--workers N] [--runs-dir DIR]
+                      [--convergence [--convergence-episodes N] [--cap STEPS]] [--threshold ASR]
+                      [--ablation [--variants V ...]] [TRAIN OVERRIDES ...]
 
 The paper's protocol (default config: the paper preset, examples/paper.toml) with both
 methods side by side: baseline (MADRL: PER, no guidance) and
 adaptable (Adaptable MADRL: aPER, guided training episodes; the scripted oracle unless
---guidance names another source), for every prey mode and seed. Each run is a recorded
-`kbs train` run under RUNS_DIR/NAME/; running the same command again continues a killed
-experiment. Prints the table (mean ± sd over seeds, the paper's figures beside) and writes
-RUNS_DIR/NAME/results.md, results.json and asr.png. Any `kbs train` key overrides every run
-(`kbs train --help` lists them)."""
+--guidance names another source), for every prey mode (default F and R) and seed (default
+0-9). Each run is a recorded `kbs train` run under RUNS_DIR/NAME/; running the same command
+again continues a killed experiment. Prints Table III (mean ± 95% CI over seeds, the paper's
+figures beside; Welch's t and Mann-Whitney U p-values of adaptable vs baseline per mode; the
+adaptable interface's sample-efficiency measures) and writes RUNS_DIR/NAME/results.md,
+results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides every run
+(`kbs train --help` lists them).
+
+  --workers N           runs trained at once, each in its own process (default: one a core)
+  --convergence         and the convergence test of Fig 6: the trained mode-F models, prey fixed,
+                        no step limit (a safety cap), from a fixed and from random starts
+                        (convergence.json, convergence.png); mode F is added if missing
+  --convergence-episodes N   test episodes per seed and start (default 20)
+  --cap STEPS           the convergence test's safety cap on an episode (default 10000)
+  --threshold ASR       the test ASR the sample-efficiency measures wait for (default 0.1)
+  --ablation            instead: each part of the augmentation alone and the other baselines
+                        (rl/experiment.py ABLATION) vs the baseline; default name "ablation",
+                        seeds 0-4, the config's prey mode; ablation.md, ablation.json, ablation.png
+  --variants V ...      the ablation's variants (default: all but aper_rank)"""
 
 
 def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
     import tyro
 
     from rl.config import ConfigError, TrainConfig, load_toml
-    from rl.experiment import METHODS, run_experiment
+    from rl.experiment import (
+        ABLATION_SEEDS,
+        DEFAULT_MODES,
+        DEFAULT_SEEDS,
+        METHODS,
+        run_ablation,
+        run_experiment,
+    )
 
     pre = argparse.ArgumentParser(prog="kbs experiment", add_help=False)
     pre.add_argument("--config")
-    pre.add_argument("--name", default="experiment")
-    pre.add_argument("--seeds", type=int, nargs="+", default=[0])
+    pre.add_argument("--name")
+    pre.add_argument("--seeds", type=int, nargs="+")
     pre.add_argument("--modes", nargs="+", default=None)
     pre.add_argument("--methods", nargs="+", default=list(METHODS))
-    pre.add_argument("--workers", type=int, default=1)
+    pre.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     pre.add_argument("--runs-dir", dest="runs_dir")
+    pre.add_argument("--convergence", action="store_true")
+    pre.add_argument("--convergence-episodes", dest="conv_episodes", type=int, default=None)
+    pre.add_argument("--cap", type=int, default=None)
+    pre.add_argument("--threshold", type=float, default=None)
+    pre.add_argument("--ablation", action="store_true")
+    pre.add_argument("--variants", nargs="+", default=None)
     pre.add_argument("-h", "--help", action="store_true")
     try:
         known, rest = pre.parse_known_args(argv)
@@ -111,15 +141,44 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
             base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
         if known.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {known.workers}")
-        out = run_experiment(
-            base, known.name, known.seeds, known.modes or [base.prey_mode], known.methods, workers=known.workers
-        )
+        if known.conv_episodes is not None and known.conv_episodes < 1:
+            raise ConfigError(f"--convergence-episodes must be at least 1, got {known.conv_episodes}")
+        if known.cap is not None and known.cap < 1:
+            raise ConfigError(f"--cap must be at least 1 step, got {known.cap}")
+        if known.threshold is not None and not 0.0 < known.threshold <= 1.0:
+            raise ConfigError(f"--threshold must be in (0, 1], got {known.threshold}")
+        if known.ablation and known.convergence:
+            raise ConfigError("--ablation and --convergence are separate experiments: run them one at a time")
+        if known.ablation:
+            out = run_ablation(
+                base,
+                known.name or "ablation",
+                known.seeds or ABLATION_SEEDS,
+                known.modes or [base.prey_mode],
+                known.variants,
+                workers=known.workers,
+            )
+        else:
+            out = run_experiment(
+                base,
+                known.name or "experiment",
+                known.seeds or DEFAULT_SEEDS,
+                known.modes or DEFAULT_MODES,
+                known.methods,
+                workers=known.workers,
+                convergence=known.convergence,
+                convergence_episodes=known.conv_episodes,
+                cap=known.cap,
+                threshold=known.threshold,
+            )
     except KbsError as e:
         print(f"error: {e}", file=sys.stderr)
         return exit_code_of(e)
     print()
     print(out["text"])
-    print(f"written: {out['dir'] / 'results.md'}, results.json" + (f", {out['plot'].name}" if out["plot"] else ""))
+    files = ["results.md", "results.json"] if not known.ablation else ["ablation.md", "ablation.json"]
+    files += ["report.md"] + [p.name for p in out.get("images", [out["plot"]]) if p]
+    print(f"written to {out['dir']}/: {', '.join(files)}")
     return 0
 
 

@@ -1,7 +1,9 @@
 """`kbs experiment`: the paper's protocol with both methods side by side, over seeds and prey modes.
 
-    kbs experiment                                   # paper preset (examples/paper.toml); both methods; mode R; seed 0
+    kbs experiment                                   # paper preset; both methods; modes F and R; seeds 0-9
     kbs experiment --name exp1 --seeds 0 1 2 --modes F R --workers 2
+    kbs experiment --convergence                     # and Fig 6: the no-step-limit test of the mode-F runs
+    kbs experiment --ablation                        # each part of the augmentation alone (seeds 0-4)
     kbs experiment --config examples/strong.toml --guidance-rate 0.5   # any TrainConfig key applies to every run
 
 The methods (paper, Table III)::
@@ -14,8 +16,31 @@ Every (method, mode, seed) is one `kbs train` run under ``RUNS_DIR/NAME/`` — i
 directory, so ``kbs query --runs-dir runs/NAME`` and ``kbs explain --runs-dir runs/NAME --run
 adaptable-R-s0 --episode 12`` see every run of the experiment, each recorded as it goes.
 Re-running the same command continues: finished runs are kept, a killed run resumes from its
-last checkpoint. The results go to ``RUNS_DIR/NAME/results.md`` (mean ± sd over seeds, the
-paper's figures beside), ``results.json`` and ``asr.png`` (test ASR per epoch, mean over seeds).
+last checkpoint. Up to ``workers`` runs train at once (processes; default: one a core), under one
+progress bar over the episodes of all runs (each run's metrics.jsonl, polled: it moves an epoch at a time).
+
+What it writes to ``RUNS_DIR/NAME/``:
+
+- ``results.md`` / ``results.json``: Table III (ASR, ASST, ASE, steps to capture) per method and
+  mode, mean ± the half-width of the 95% confidence interval over seeds (Student's t, n - 1
+  degrees of freedom; `rl.stats.mean_ci`), the paper's figures beside; per-seed values in
+  results.json; per mode, adaptable vs baseline by Welch's t test and by the Mann-Whitney U test
+  (two-sided p-values, each of the four measures over seeds); the adaptable interface's three
+  measures (`rl.report`: environment steps and guidance marks until the test ASR first reaches
+  10%, and the training steps with a predator beside the prey).
+- ``asr.png`` (test ASR per epoch, mean with a 95% band over seeds; in mode F the capture upper
+  bound: the fraction of prey cells where a prey that stands still can be captured at all by the
+  predators, `rl.policies.capture_upper_bound`; in mode R no bound is drawn), ``steps.png`` (steps
+  to capture per epoch, the same way).
+- with ``--convergence``: ``convergence.json``, ``convergence.png`` (Fig 6, `rl.convergence`).
+- ``report.md``: the tables and links to the plots.
+
+``--ablation`` (default name ``ablation``, seeds 0-4: 5 seeds to fit the time of ~11 variants)
+trains every variant of `ABLATION` (config overrides of the base config, all in that one dict) for
+each mode and seed, and writes the same kind of table (``ablation.md``, ``ablation.json``,
+``ablation.png``), each variant's p-values vs the baseline variant. A variant whose configuration
+is refused (e.g. a combination another part of kbs does not support yet) is listed as skipped
+with the reason; one whose runs fail is listed as failed.
 """
 
 from __future__ import annotations
@@ -24,6 +49,8 @@ import dataclasses
 import json
 import math
 import os
+import threading
+import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -39,6 +66,59 @@ METHODS = {
     "baseline": {"paper": "MADRL (baseline)", "label": "MADRL", "replay": "per", "guided": False},
     "adaptable": {"paper": "Adaptable MADRL", "label": "Adaptable MADRL", "replay": "aper", "guided": True},
 }
+MEASURES = ("ASR", "ASST", "ASE", "steps_to_capture")
+DEFAULT_SEEDS = list(range(10))
+DEFAULT_MODES = ["F", "R"]
+ABLATION_SEEDS = list(range(5))
+
+_OFF = {"guided_exploration": False, "shaping": False, "salient_tokens": False}
+GUIDED = "guided"  #: placeholder in ABLATION for the configured guidance source (default: the oracle)
+#: The ablation's variants: config overrides of the base config, each against "baseline".
+ABLATION: dict[str, dict] = {
+    "baseline": {"doc": "MADRL: PER, no guidance", "set": {"replay": "per", "guidance": "none"}},
+    "guided_exploration": {
+        "doc": "guided exploration only (PER)",
+        "set": {"replay": "per", "guidance": GUIDED, **_OFF, "guided_exploration": True},
+    },
+    "aper": {"doc": "aPER priority only (boost)", "set": {"replay": "aper", "guidance": GUIDED, **_OFF}},
+    "shaping": {
+        "doc": "potential-based shaping only (PER)",
+        "set": {"replay": "per", "guidance": GUIDED, **_OFF, "shaping": True},
+    },
+    "salient_tokens": {
+        "doc": "salient-cell inputs only (PER)",
+        "set": {"replay": "per", "guidance": GUIDED, **_OFF, "salient_tokens": True},
+    },
+    "all": {
+        "doc": "all four together (aPER)",
+        "set": {
+            "replay": "aper",
+            "guidance": GUIDED,
+            "guided_exploration": True,
+            "shaping": True,
+            "salient_tokens": True,
+        },
+    },
+    "adaptable": {
+        "doc": "Table III's adaptable method (aPER, guidance, the base config's switches)",
+        "set": {"replay": "aper", "guidance": GUIDED},
+    },
+    "attention": {
+        "doc": "baseline with the knowledge attention network",
+        "set": {"replay": "per", "guidance": "none", "network": "attention"},
+    },
+    "uer": {"doc": "baseline with uniform replay (UER)", "set": {"replay": "uniform", "guidance": "none"}},
+    "joint": {
+        "doc": "baseline with one joint-policy DQN",
+        "set": {"replay": "per", "guidance": "none", "agent": "joint"},
+    },
+    "aper_rank": {
+        "doc": "aPER priority only, rank-based variant",
+        "set": {"replay": "aper", "guidance": GUIDED, **_OFF, "aper_variant": "rank"},
+        "default": False,  # until the rank variant of rl/replay.py lands, it would train as boost
+    },
+}
+ABLATION_DEFAULT = [k for k, v in ABLATION.items() if v.get("default", True)]
 
 
 def run_configs(
@@ -70,8 +150,20 @@ def run_configs(
     return out
 
 
+def variant_config(base: TrainConfig, variant: str, root: str, mode: str, seed: int) -> TrainConfig:
+    """The validated config of one ablation run (ConfigError when the variant's combination is refused)."""
+    if variant not in ABLATION:
+        raise ConfigError(f"unknown ablation variant {variant!r}: {', '.join(ABLATION)}")
+    guidance = base.guidance if base.guidance != "none" else "oracle"
+    over = {k: (guidance if v == GUIDED else v) for k, v in ABLATION[variant]["set"].items()}
+    cfg = dataclasses.replace(
+        base, **over, runs_dir=str(root), seed=int(seed), prey_mode=mode, name=f"{variant}-{mode}-s{seed}"
+    )
+    return cfg.validate()
+
+
 def _run_one(cfg: TrainConfig) -> dict:
-    """Train (or resume, or just read) one run; returns its summary and per-epoch ASR."""
+    """Train (or resume, or just read) one run; returns its summary, per-epoch metrics and wall time."""
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))  # before torch is imported in a worker
     from .train import run_dir, set_threads, train
 
@@ -80,11 +172,31 @@ def _run_one(cfg: TrainConfig) -> dict:
     d = run_dir(cfg)
     summary = d / "summary.json"
     _same_config(cfg, d)
+    seconds, resume = None, False
     if not summary.exists():
         resume = (d / "checkpoint.pt").exists() or (d / "config.toml").exists()
+        t0 = time.perf_counter()
         train(cfg, resume=resume, log=lambda *a: None)
+        seconds = time.perf_counter() - t0
     rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
-    return {"run": cfg.name, "summary": json.loads(summary.read_text()), "asr": [r["ASR"] for r in rows]}
+    return {
+        "run": cfg.name,
+        "seed": cfg.seed,
+        "mode": cfg.prey_mode,
+        "summary": json.loads(summary.read_text()),
+        "asr": [r["ASR"] for r in rows],
+        "steps_per_epoch": [r["steps_to_capture"] for r in rows],
+        "seconds": seconds,
+        "resumed": resume,
+    }
+
+
+def _run_guarded(cfg: TrainConfig) -> dict:
+    """_run_one, a failure returned (ablation: one variant's failure does not stop the others)."""
+    try:
+        return _run_one(cfg)
+    except Exception as e:  # noqa: BLE001 - reported per variant, with its type and message
+        return {"run": cfg.name, "seed": cfg.seed, "mode": cfg.prey_mode, "error": f"{type(e).__name__}: {e}"}
 
 
 def _same_config(cfg: TrainConfig, d: Path) -> None:
@@ -101,33 +213,140 @@ def _same_config(cfg: TrainConfig, d: Path) -> None:
         raise ConfigError(f"{d} was started with another configuration ({what}); give the experiment another --name")
 
 
-def _mean_sd(xs) -> tuple[float | None, float | None]:
-    xs = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
-    if not xs:
-        return None, None
-    return float(np.mean(xs)), float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0
+# ---------------------------------------------------------------------- progress over all runs
+class _Progress:
+    """One tqdm bar over the episodes of all runs, moved by polling each run's metrics.jsonl (one line an
+    epoch): works the same whether the runs train in this process or in workers. Off without a terminal."""
+
+    def __init__(self, cfgs: list[TrainConfig], enabled: bool):
+        from .train import run_dir
+
+        self.files = [(run_dir(c) / "metrics.jsonl", c.episodes_per_epoch, c.epochs) for c in cfgs]
+        self.total = sum(e * n for _, e, n in self.files)
+        self.bar = None
+        self._stop = threading.Event()
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, unit="ep", desc=f"{len(cfgs)} runs", dynamic_ncols=True, disable=None)
+            if self.bar.disable:
+                self.bar = None
+        self._thread = threading.Thread(target=self._poll, daemon=True) if self.bar else None
+        if self._thread:
+            self._thread.start()
+
+    def done(self) -> int:
+        n = 0
+        for f, per, epochs in self.files:
+            try:
+                with open(f, "rb") as fh:
+                    n += per * min(epochs, sum(1 for _ in fh))
+            except OSError:
+                pass
+        return n
+
+    def _poll(self):
+        while not self._stop.wait(0.5):
+            self.update()
+
+    def update(self):
+        if self.bar is not None:
+            n = self.done()
+            if n > self.bar.n:
+                self.bar.update(n - self.bar.n)
+
+    def write(self, msg: str, log) -> None:
+        if self.bar is not None:
+            self.bar.write(msg)
+        else:
+            log(msg)
+
+    def close(self):
+        self._stop.set()
+        if self._thread:
+            self._thread.join()
+        self.update()
+        if self.bar is not None:
+            self.bar.close()
 
 
-def aggregate(results: list[dict], methods, modes) -> list[dict]:
+def _execute(cfgs: list[TrainConfig], fn, workers: int, log, progress: bool) -> list[dict]:
+    bar = _Progress(cfgs, progress)
+
+    def say(r):
+        if "error" in r:
+            bar.write(f"  {r['run']}: failed ({r['error'][:200]})", log)
+        else:
+            took = f", {r['seconds']:.0f} s" if r.get("seconds") else " (finished before)"
+            bar.write(f"  {r['run']}: ASR {r['summary']['ASR']:.1%}{took}", log)
+
+    out = []
+    try:
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as ex:
+                for f in [ex.submit(fn, c) for c in cfgs]:
+                    out.append(f.result())
+                    say(out[-1])
+        else:
+            for c in cfgs:
+                out.append(fn(c))
+                say(out[-1])
+    finally:
+        bar.close()
+    return out
+
+
+# ---------------------------------------------------------------------- aggregation
+def _curves(mine: list[dict], key: str) -> list[list[float]]:
+    n = max((len(r[key]) for r in mine), default=0)
+    return [[(float(x) if x is not None else math.nan) for x in r[key]] + [math.nan] * (n - len(r[key])) for r in mine]
+
+
+def aggregate(results: list[dict], methods, modes, group: str = "method") -> list[dict]:
+    """Per (method or variant, mode): each measure's per-seed values, their mean with a 95% t interval, and the
+    per-epoch test ASR and steps-to-capture curves (seeds x epochs)."""
+    from .stats import mean_ci
+
     rows = []
     for method in methods:
         for mode in modes:
-            mine = [r for r in results if r["run"].startswith(f"{method}-{mode}-")]
-            row = {"method": method, "paper_name": METHODS[method]["paper"], "mode": mode, "seeds": len(mine)}
-            for key in ("ASR", "ASST", "ASE", "steps_to_capture"):
-                row[key] = _mean_sd([r["summary"].get(key) for r in mine])
-            asr = np.array([r["asr"] for r in mine], dtype=float) if mine else np.zeros((0, 0))
-            row["asr_per_epoch"] = asr.mean(0).tolist() if asr.size else []
+            mine = sorted(
+                (r for r in results if "error" not in r and r["run"].startswith(f"{method}-{mode}-")),
+                key=lambda r: r["seed"],
+            )
+            row = {group: method, "mode": mode, "seeds": len(mine)}
+            if group == "method":
+                row["paper_name"] = METHODS[method]["paper"]
+            for key in MEASURES:
+                per_seed = {str(r["seed"]): r["summary"].get(key) for r in mine}
+                row[key] = {**mean_ci(per_seed.values()), "per_seed": per_seed}
+            row["asr_curves"] = _curves(mine, "asr")
+            row["steps_curves"] = _curves(mine, "steps_per_epoch")
+            a = np.array(row["asr_curves"], dtype=float)
+            row["asr_per_epoch"] = np.nanmean(a, 0).tolist() if a.size else []
             rows.append(row)
     return rows
 
 
-def format_results(rows: list[dict], title: str) -> str:
-    def f(ms, pct=False):
-        m, s = ms
-        if m is None:
-            return "-"
-        return f"{m:.1%} ± {s:.1%}" if pct else f"{m:.1f} ± {s:.1f}"
+def compare_rows(rows: list[dict], treated: str, control: str, group: str = "method") -> list[dict]:
+    """Per mode and measure: `treated` vs `control` by Welch's t test and Mann-Whitney U over seeds."""
+    from .stats import compare
+
+    out = []
+    for mode in dict.fromkeys(r["mode"] for r in rows):
+        t = next((r for r in rows if r[group] == treated and r["mode"] == mode), None)
+        c = next((r for r in rows if r[group] == control and r["mode"] == mode), None)
+        if t is None or c is None:
+            continue
+        for key in MEASURES:
+            res = compare(t[key]["per_seed"].values(), c[key]["per_seed"].values())
+            out.append({"mode": mode, "measure": key, "treated": treated, "control": control, **res})
+    return out
+
+
+# ---------------------------------------------------------------------- formatting
+def format_results(rows: list[dict], title: str, tests: list[dict] | None = None) -> str:
+    from .report import fmt_ci, fmt_p
 
     out = [
         f"# {title}",
@@ -138,64 +357,140 @@ def format_results(rows: list[dict], title: str) -> str:
     for r in rows:
         p = PAPER_TABLE_III[r["paper_name"]]
         out.append(
-            f"| {r['method']} ({METHODS[r['method']]['label']}) | {r['mode']} | {r['seeds']} | {f(r['ASR'], True)} | "
-            f"{f(r['ASST'])} | {f(r['ASE'])} | {f(r['steps_to_capture'])} | "
+            f"| {r['method']} ({METHODS[r['method']]['label']}) | {r['mode']} | {r['seeds']} | "
+            f"{fmt_ci(r['ASR'], True)} | {fmt_ci(r['ASST'])} | {fmt_ci(r['ASE'])} | {fmt_ci(r['steps_to_capture'])} | "
             f"{p['ASR']:.1%} / {p['ASST']} / {p['ASE']} |"
         )
     out += [
         "",
-        "Mean ± standard deviation over seeds; ASR over all test episodes of a run. The paper's figures "
-        "are on its own reward scale (Table III).",
+        "Mean ± half-width of the 95% confidence interval over seeds (Student's t, n - 1 degrees of freedom); "
+        "per-seed values in results.json. A run's ASR is over all its test episodes; ASST and steps to capture "
+        "over its successful ones (a seed without one is left out of those means). The paper's figures are on "
+        "its own reward scale (Table III) and give no steps to capture.",
+    ]
+    if tests:
+        out += [
+            "",
+            "## adaptable vs baseline",
+            "",
+            "| mode | measure | baseline | adaptable | Welch's t test p | Mann-Whitney U p |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
+        for t in tests:
+            b = next(r for r in rows if r["method"] == t["control"] and r["mode"] == t["mode"])
+            a = next(r for r in rows if r["method"] == t["treated"] and r["mode"] == t["mode"])
+            pct = t["measure"] == "ASR"
+            out.append(
+                f"| {t['mode']} | {t['measure']} | {fmt_ci(b[t['measure']], pct)} | {fmt_ci(a[t['measure']], pct)} | "
+                f"{fmt_p(t['welch']['p'])} | {fmt_p(t['mann_whitney']['p'])} |"
+            )
+        out += [
+            "",
+            "Two-sided tests over the per-seed values: Welch's unequal-variance t test (scipy.stats.ttest_ind, "
+            "equal_var=False) and the Mann-Whitney U test (scipy.stats.mannwhitneyu); '-' where a test is undefined "
+            "(fewer than two seeds with a value, or no variance in either group).",
+        ]
+    return "\n".join(out) + "\n"
+
+
+def format_convergence(summary: dict, cap: int, episodes: int) -> str:
+    from .report import fmt_ci
+
+    out = [
+        f"## Convergence test (Fig 6): prey fixed (mode F), no step limit (safety cap {cap:,} steps)",
+        "",
+        "| start | baseline steps | adaptable steps | ratio baseline / adaptable [95% CI] | capped episodes "
+        "(baseline, adaptable) | paper |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
+    for place in ("fixed", "random"):
+        row = summary[place]
+        b, a, r = row.get("baseline"), row.get("adaptable"), row.get("ratio") or {}
+        ratio = "-" if r.get("ratio") is None else f"{r['ratio']:.2f}x"
+        if r.get("lo") is not None:
+            ratio += f" [{r['lo']:.2f}, {r['hi']:.2f}]"
+        capped = f"{b['capped'] if b else '-'}/{b['episodes'] if b else '-'}, {a['capped'] if a else '-'}/{a['episodes'] if a else '-'}"
+        p = row["paper"]
+        out.append(
+            f"| {place} | {fmt_ci(b['steps']) if b else '-'} | {fmt_ci(a['steps']) if a else '-'} | {ratio} | "
+            f"{capped} | {p['baseline']} vs {p['adaptable']} ({p['ratio']}x) |"
+        )
+    out += [
+        "",
+        f"Each seed's trained mode-F model plays {episodes} test episodes per start at its test epsilon "
+        "(rl/convergence.py): 'fixed' from one placement per seed (the run's fixed_start.json if it was trained "
+        "with one, else drawn per seed with the prey on a capturable cell; the same for both methods), 'random' "
+        "from a new placement each episode (prey on a capturable cell). Steps: a seed's mean over its episodes, an "
+        "episode that reached the cap counted at the cap (a lower bound); mean ± 95% t half-width over seeds. "
+        "Ratio: of the means over seeds, with a percentile bootstrap interval (the seeds of each method resampled, "
+        "10,000 times).",
     ]
     return "\n".join(out) + "\n"
 
 
-def plot(rows: list[dict], path: Path) -> Path | None:
-    """Test ASR per epoch, one line per method and mode (mean over seeds); None without matplotlib."""
-    try:
-        import matplotlib
+def format_ablation(rows: list[dict], tests: list[dict], skipped: dict[str, str], title: str) -> str:
+    from .report import fmt_ci, fmt_p
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    from matplotlib.ticker import MaxNLocator
-
-    modes = list(dict.fromkeys(r["mode"] for r in rows))
-    fig, axes = plt.subplots(1, len(modes), figsize=(4.2 * len(modes), 3.4), dpi=120, squeeze=False, sharey=True)
-    top = max([5.0] + [100 * x for r in rows for x in r["asr_per_epoch"]])
-    for ax, mode in zip(axes[0], modes):
-        for r in rows:
-            if r["mode"] == mode and r["asr_per_epoch"]:
-                ax.plot(
-                    range(1, len(r["asr_per_epoch"]) + 1),
-                    [100 * x for x in r["asr_per_epoch"]],
-                    marker="o",
-                    label=f"{r['method']} ({METHODS[r['method']]['label']})",
-                )
-        ax.set_title(f"prey mode {mode}")
-        ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_ylim(0, top * 1.05)
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("test ASR (%), mean over seeds")
-    axes[0][-1].legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    out = [
+        f"# {title}",
+        "",
+        "| variant | what | mode | seeds | ASR | ASST | ASE | steps to capture | ASR vs baseline: Welch p | "
+        "Mann-Whitney p |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        t = next(
+            (t for t in tests if t["treated"] == r["variant"] and t["mode"] == r["mode"] and t["measure"] == "ASR"),
+            None,
+        )
+        out.append(
+            f"| {r['variant']} | {ABLATION[r['variant']]['doc']} | {r['mode']} | {r['seeds']} | {fmt_ci(r['ASR'], True)} | "
+            f"{fmt_ci(r['ASST'])} | {fmt_ci(r['ASE'])} | {fmt_ci(r['steps_to_capture'])} | "
+            f"{fmt_p(t['welch']['p']) if t else '-'} | {fmt_p(t['mann_whitney']['p']) if t else '-'} |"
+        )
+    for v, why in skipped.items():
+        out.append(
+            f"| {v} | {ABLATION[v]['doc']} | - | 0 | skipped: {why.splitlines()[-1].strip(' -')[:160]} | | | | | |"
+        )
+    out += [
+        "",
+        "Mean ± half-width of the 95% t interval over seeds; p-values two-sided, of each variant's per-seed ASR "
+        "against the baseline variant's (Welch's t test; Mann-Whitney U). Variants are config overrides of the "
+        "base config (rl.experiment.ABLATION); the augmentation's parts act only in guided runs.",
+    ]
+    return "\n".join(out) + "\n"
 
 
-def run_experiment(base: TrainConfig, name: str, seeds, modes, methods, workers: int = 1, log=print) -> dict:
+def plot(rows: list[dict], path: Path, bounds=None) -> Path | None:
+    """Test ASR per epoch per method and mode: mean with a 95% band over seeds (and the capture bound in mode F)."""
+    from .report import plot_curves
+
+    return plot_curves(rows, "asr_curves", path, "test ASR (%), 95% band over seeds", 100.0, bounds)
+
+
+def _upper_bounds(kb, cfg: TrainConfig, modes) -> dict:
+    """Mode F: the fraction of prey cells where a standing prey can be captured at all (random starts)."""
+    from .policies import capture_upper_bound
+
+    return {m: capture_upper_bound(kb.rules, cfg.shape, cfg.n_predators)[1] for m in modes if m == "F"}
+
+
+def _timing(results: list[dict], workers: int) -> dict:
+    took = [r["seconds"] for r in results if r.get("seconds") and not r.get("resumed")]
+    out = {"runs_trained": len(took), "workers": workers}
+    if took:
+        mean = float(np.mean(took))
+        out.update(mean_run_s=mean, projected_default_s=mean * 40 / workers)
+    return out
+
+
+def _prepare(cfgs: list[TrainConfig], base: TrainConfig, workers: int, log):
     from .train import preflight, run_dir
 
-    cfgs = run_configs(base, name, seeds, modes, methods)
-    root = child_dir(base.runs_dir, name, "experiment name")
     kb = None
     for c in cfgs:  # refuse a bad or changed configuration before any run starts or any directory is made
         kb = preflight(c, kb)
         _same_config(c, run_dir(c))
-    root.mkdir(parents=True, exist_ok=True)
     if base.guidance == "web":  # one page for the whole experiment, naming the run being trained
         from .guidance import shared_page
 
@@ -203,27 +498,169 @@ def run_experiment(base: TrainConfig, name: str, seeds, modes, methods, workers:
             log("guidance web: the runs train one after another (one person, one page)")
             workers = 1
         log(f"guidance page: {shared_page(base.shape, base.n_predators, base.guide_host, base.guide_port).url}")
+    progress = base.progress
     for c in cfgs:
-        c.progress = c.progress and workers == 1
+        c.progress = False  # the experiment's one bar instead
+    return kb, workers, progress
+
+
+def run_experiment(
+    base: TrainConfig,
+    name: str,
+    seeds,
+    modes,
+    methods,
+    workers: int = 1,
+    log=print,
+    *,
+    convergence: bool = False,
+    convergence_episodes: int | None = None,
+    cap: int | None = None,
+    threshold: float | None = None,
+) -> dict:
+    from . import convergence as conv
+    from . import report
+
+    modes = list(modes)
+    if convergence and "F" not in modes:
+        log("--convergence tests the mode-F runs: mode F is added")
+        modes.append("F")
+    cfgs = run_configs(base, name, seeds, modes, methods)
+    root = child_dir(base.runs_dir, name, "experiment name")
+    kb, workers, progress = _prepare(cfgs, base, workers, log)
+    root.mkdir(parents=True, exist_ok=True)
     log(
         f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/"
+        f"{' '.join(map(str, seeds))}) in {root}/, {workers} at once"
     )
-    results = []
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            for r in ex.map(_run_one, cfgs):
-                log(f"  {r['run']}: ASR {r['summary']['ASR']:.1%}")
-                results.append(r)
-    else:
-        for c in cfgs:
-            r = _run_one(c)
-            log(f"  {r['run']}: ASR {r['summary']['ASR']:.1%}")
-            results.append(r)
+    t0 = time.perf_counter()
+    results = _execute(cfgs, _run_one, workers, log, progress)
+    timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
     rows = aggregate(results, methods, modes)
+    tests = compare_rows(rows, "adaptable", "baseline")
     title = f"kbs experiment {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
-    text = format_results(rows, title)
+    text = format_results(rows, title, tests)
+    thr = report.THRESHOLD if threshold is None else threshold
+    measures = {c.name: report.run_measures(root / c.name, thr) for c in cfgs}
+    iface = report.interface_rows(measures, methods, modes)
+    text += "\n" + report.format_interface(iface)
+    bounds = _upper_bounds(kb, base, modes)
+    png = plot(rows, root / "asr.png", bounds)
+    steps_png = report.plot_curves(
+        rows, "steps_curves", root / "steps.png", "steps to capture (successful test episodes)"
+    )
+    out = {"table": rows, "tests": tests, "interface": iface, "upper_bound": bounds, "timing": timing}
+    images = [("test ASR per epoch", png), ("steps to capture per epoch", steps_png)]
+    if convergence:
+        cap = conv.CAP if cap is None else cap
+        n_ep = conv.EPISODES if convergence_episodes is None else convergence_episodes
+        f_runs = [root / c.name for c in cfgs if c.prey_mode == "F"]
+        log(f"convergence test: {len(f_runs)} mode-F runs, {n_ep} episodes per start, cap {cap:,} steps")
+        args = [(d, n_ep, cap) for d in f_runs]
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as ex:
+                per_run = list(ex.map(_evaluate, args))
+        else:
+            per_run = [_evaluate(a) for a in args]
+        summary = conv.summarize(per_run, methods)
+        (root / "convergence.json").write_text(
+            json.dumps({"cap": cap, "episodes": n_ep, "summary": summary, "runs": per_run}, indent=1)
+        )
+        ctext = format_convergence(summary, cap, n_ep)
+        text += "\n" + ctext
+        cpng = report.plot_convergence(summary, root / "convergence.png", cap)
+        images.append(("Fig 6: steps to capture, no step limit", cpng))
+        out["convergence"] = summary
+    if timing.get("runs_trained"):
+        text += (
+            f"\nTime: {timing['runs_trained']} runs trained here, {timing['mean_run_s']:.0f} s a run on average with "
+            f"{workers} at once; the default experiment (40 runs) would take about "
+            f"{timing['projected_default_s'] / 60:.0f} min at this budget.\n"
+        )
     (root / "results.md").write_text(text)
-    (root / "results.json").write_text(json.dumps({"runs": results, "table": rows}, indent=1))
-    png = plot(rows, root / "asr.png")
-    return {"table": rows, "text": text, "plot": png, "dir": root}
+    (root / "results.json").write_text(
+        json.dumps(
+            {
+                "runs": results,
+                "table": rows,
+                "tests": tests,
+                "interface": iface,
+                "upper_bound": bounds,
+                "timing": timing,
+            },
+            indent=1,
+        )
+    )
+    report.write_report(root, title, [text], images)
+    return {**out, "text": text, "plot": png, "dir": root, "images": [p for _, p in images if p]}
+
+
+def _evaluate(args) -> dict:
+    from .convergence import evaluate_run
+
+    d, n, cap = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from .train import set_threads
+
+    set_threads(1)
+    return evaluate_run(Path(d), episodes=n, cap=cap)
+
+
+def run_ablation(base: TrainConfig, name: str, seeds, modes, variants=None, workers: int = 1, log=print) -> dict:
+    """Every variant of ABLATION (or `variants`) x modes x seeds; the table and plot vs the baseline variant."""
+    from . import report
+
+    variants = list(variants or ABLATION_DEFAULT)
+    if "baseline" not in variants:
+        variants.insert(0, "baseline")
+    for v in variants:
+        if v not in ABLATION:
+            raise ConfigError(f"unknown ablation variant {v!r}: {', '.join(ABLATION)}")
+    if not seeds or not modes:
+        raise ConfigError("an ablation needs at least one seed and one mode")
+    root = child_dir(base.runs_dir, name, "experiment name")
+    cfgs, skipped = [], {}
+    for v in variants:
+        try:
+            cfgs += [variant_config(base, v, str(root), m, s) for m in modes for s in seeds]
+        except ConfigError as e:
+            if v == "baseline":
+                raise
+            skipped[v] = str(e)
+    _, workers, progress = _prepare(cfgs, base, workers, log)
+    root.mkdir(parents=True, exist_ok=True)
+    for v, why in skipped.items():
+        log(f"  {v}: skipped ({why.splitlines()[-1].strip(' -')})")
+    log(
+        f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} x seeds "
+        f"{' '.join(map(str, seeds))}) in {root}/, {workers} at once"
+    )
+    t0 = time.perf_counter()
+    results = _execute(cfgs, _run_guarded, workers, log, progress)
+    timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+    ran = [v for v in variants if v not in skipped]
+    rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]
+    failed = {r["run"]: r["error"] for r in results if "error" in r}
+    for v in ran:
+        if not any(r["variant"] == v for r in rows):
+            skipped[v] = "failed: " + next(e for k, e in failed.items() if k.startswith(f"{v}-"))
+    tests = [t for v in ran if v != "baseline" for t in compare_rows(rows, v, "baseline", group="variant")]
+    title = f"kbs experiment --ablation {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
+    text = format_ablation(rows, tests, skipped, title)
+    png = report.plot_ablation(rows, root / "ablation.png")
+    (root / "ablation.md").write_text(text)
+    (root / "ablation.json").write_text(
+        json.dumps(
+            {
+                "runs": results,
+                "table": rows,
+                "tests": tests,
+                "skipped": skipped,
+                "variants": {v: ABLATION[v] for v in variants},
+                "timing": timing,
+            },
+            indent=1,
+        )
+    )
+    report.write_report(root, title, [text], [("ASR per variant", png)])
+    return {"table": rows, "tests": tests, "skipped": skipped, "text": text, "plot": png, "dir": root}
