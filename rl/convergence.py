@@ -83,8 +83,8 @@ def fixed_placement(cfg, rules, d: Path) -> tuple[dict, str]:
 
 
 def load_model(d: Path):
-    """(cfg, rules, agent) of the finished run in directory d: its config.toml, its own ontology copy
-    (else the configured ontologies) and its model.pt, loaded weights-only."""
+    """(cfg, rules, agent) of the finished run in directory d: its config.toml, the rules it trained on (the
+    configured ontologies if their hash is the run's, else the run's own copy) and its model.pt, loaded weights-only."""
     import kbs
 
     from .config import ConfigError, load_toml
@@ -94,9 +94,13 @@ def load_model(d: Path):
     cfg = load_toml(d / "config.toml")
     if not (d / "model.pt").is_file():
         raise ConfigError(f"{d}: no trained model.pt (the run has not finished)")
+    # the configured ontologies (compiled once, cached) when they are the ones the run trained on, else its copy
+    rules = kbs.load(cfg.ontologies or None).rules
+    meta = d / "ontology.json"
+    trained_on = json.loads(meta.read_text()).get("hash") if meta.exists() else rules.ontology_hash
     copies = d / "ontologies"
-    kb = kbs.load(copies if any(copies.glob("*.owl")) else (cfg.ontologies or None))
-    rules = kb.rules
+    if trained_on != rules.ontology_hash and any(copies.glob("*.owl")):
+        rules = kbs.load(copies).rules
     probe = PursuitCore(
         rules,
         grid_size=cfg.shape,

@@ -233,8 +233,8 @@ def plot_curves(rows: list[dict], key: str, path: Path, ylabel: str, scale: floa
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
     axes[0][0].set_ylabel(ylabel)
-    axes[0][-1].legend(loc="best", fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -263,6 +263,8 @@ def plot_convergence(summary: dict, path: Path, cap: int) -> Path | None:
         ratio = "-" if r.get("ratio") is None else f"{r['ratio']:.2f}x"
         ax.set_title(f"{place} start: ratio {ratio} (paper {row['paper']['ratio']}x)", fontsize=9)
         ax.set_ylabel(f"steps to capture (cap {cap:,})")
+        top = max([row["paper"][m] for m in methods] + [row[m]["steps"]["mean"] or 0 for m in methods])
+        ax.set_ylim(0, min(cap, top) * 1.15)  # an interval over few seeds may reach below 0 or past the cap
         ax.grid(alpha=0.3, axis="y")
     axes[1].legend(fontsize=7)
     fig.tight_layout()

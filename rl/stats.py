@@ -16,6 +16,7 @@ with the result, so a table can say over how many seeds a figure is.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable
 
 import numpy as np
@@ -74,7 +75,9 @@ def welch(a: Iterable, b: Iterable) -> dict:
         return out
     if np.std(a) == 0 and np.std(b) == 0:
         return out  # no spread at all: t is undefined (scipy says nan)
-    r = stats.ttest_ind(a, b, equal_var=False)
+    with warnings.catch_warnings():  # one group without spread: scipy warns of precision loss, the p is right
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = stats.ttest_ind(a, b, equal_var=False)
     out.update(statistic=_nan_to_none(r.statistic), p=_nan_to_none(r.pvalue))
     return out
 
