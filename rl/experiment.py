@@ -228,7 +228,14 @@ class _Progress:
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, unit="ep", desc=f"{len(cfgs)} runs", dynamic_ncols=True, disable=None)
+            self.bar = tqdm(
+                total=self.total,
+                initial=self.done(),  # finished epochs of earlier attempts: done, not part of the rate
+                unit="ep",
+                desc=f"{len(cfgs)} runs",
+                dynamic_ncols=True,
+                disable=None,  # no bar without a terminal
+            )
             if self.bar.disable:
                 self.bar = None
         self._thread = threading.Thread(target=self._poll, daemon=True) if self.bar else None

@@ -67,14 +67,15 @@ def run_measures(d: Path, threshold: float = THRESHOLD, near: int = NEAR) -> dic
     marks = [(epoch_of.get(r["episode"]), len(r.get("cells", []))) for r in _rows(g)]
     out["marks_total"] = sum(n for _, n in marks)
     out["marks_to_threshold"] = None if last is None else sum(n for e, n in marks if e is not None and e <= last)
-    out.update(_prey_observations(d, near, last))
+    train = {i + 1 for i, r in enumerate(episodes) if r.get("kind") == "train"}
+    out.update(_prey_observations(d, near, last, train))
     return out
 
 
-def _prey_observations(d: Path, near: int, last_epoch: int | None) -> dict:
+def _prey_observations(d: Path, near: int, last_epoch: int | None, train: set[int]) -> dict:
     from kbs.records import journal
 
-    files = journal.committed(d) + journal.pending(d)
+    files = [f for f in journal.committed(d) + journal.pending(d) if journal.episode_of(f) in train]
     out = {"prey_observations": None, "prey_observations_to_threshold": None, "near": near}
     if not files:
         return out  # not recorded: the positions are not kept
