@@ -550,7 +550,7 @@ def run_experiment(
     thr = report.THRESHOLD if threshold is None else threshold
     measures = {c.name: report.run_measures(root / c.name, thr) for c in cfgs}
     iface = report.interface_rows(measures, methods, modes)
-    text += "\n" + report.format_interface(iface)
+    text += "\n" + report.format_interface(iface, thr)
     bounds = _upper_bounds(kb, base, modes)
     png = plot(rows, root / "asr.png", bounds)
     steps_png = report.plot_curves(
@@ -562,13 +562,24 @@ def run_experiment(
         cap = conv.CAP if cap is None else cap
         n_ep = conv.EPISODES if convergence_episodes is None else convergence_episodes
         f_runs = [root / c.name for c in cfgs if c.prey_mode == "F"]
-        log(f"convergence test: {len(f_runs)} mode-F runs, {n_ep} episodes per start, cap {cap:,} steps")
-        args = [(d, n_ep, cap) for d in f_runs]
-        if workers > 1:
+        # a run's test is kept from the last time when its model and the test's settings are the same
+        cached = root / "convergence.json"
+        before = json.loads(cached.read_text()) if cached.exists() else {}
+        same = before.get("cap") == cap and before.get("episodes") == n_ep
+        kept = {r["run"]: r for r in before.get("runs", []) if same}
+        todo = [d for d in f_runs if kept.get(d.name, {}).get("model_mtime_ns") != (d / "model.pt").stat().st_mtime_ns]
+        log(
+            f"convergence test: {len(f_runs)} mode-F runs ({len(todo)} to test), {n_ep} episodes per start, "
+            f"cap {cap:,} steps"
+        )
+        args = [(d, n_ep, cap) for d in todo]
+        if workers > 1 and len(args) > 1:
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                per_run = list(ex.map(_evaluate, args))
+                fresh = list(ex.map(_evaluate, args))
         else:
-            per_run = [_evaluate(a) for a in args]
+            fresh = [_evaluate(a) for a in args]
+        kept.update({r["run"]: r for r in fresh})
+        per_run = [kept[d.name] for d in f_runs]
         summary = conv.summarize(per_run, methods)
         (root / "convergence.json").write_text(
             json.dumps({"cap": cap, "episodes": n_ep, "summary": summary, "runs": per_run}, indent=1)
@@ -610,7 +621,8 @@ def _evaluate(args) -> dict:
     from .train import set_threads
 
     set_threads(1)
-    return evaluate_run(Path(d), episodes=n, cap=cap)
+    d = Path(d)
+    return {**evaluate_run(d, episodes=n, cap=cap), "model_mtime_ns": (d / "model.pt").stat().st_mtime_ns}
 
 
 def run_ablation(base: TrainConfig, name: str, seeds, modes, variants=None, workers: int = 1, log=print) -> dict:
@@ -626,10 +638,15 @@ def run_ablation(base: TrainConfig, name: str, seeds, modes, variants=None, work
     if not seeds or not modes:
         raise ConfigError("an ablation needs at least one seed and one mode")
     root = child_dir(base.runs_dir, name, "experiment name")
-    cfgs, skipped = [], {}
-    for v in variants:
+    from .train import preflight
+
+    cfgs, skipped, kb = [], {}, None
+    for v in variants:  # a variant refused by the config or the rules is skipped, with the reason
         try:
-            cfgs += [variant_config(base, v, str(root), m, s) for m in modes for s in seeds]
+            mine = [variant_config(base, v, str(root), m, s) for m in modes for s in seeds]
+            for c in mine:
+                kb = preflight(c, kb)
+            cfgs += mine
         except ConfigError as e:
             if v == "baseline":
                 raise

@@ -156,10 +156,9 @@ def fmt_p(p) -> str:
     return f"{p:.3g}" if p >= 1e-3 else f"{p:.1e}"
 
 
-def format_interface(rows: list[dict]) -> str:
+def format_interface(rows: list[dict], thr: float = THRESHOLD) -> str:
     if not rows:
         return ""
-    thr = next(iter(next(iter(rows))["per_seed"].values()), {}).get("threshold", THRESHOLD) if rows else THRESHOLD
     out = [
         f"## The adaptable interface's measures (test ASR threshold {thr:.0%})",
         "",

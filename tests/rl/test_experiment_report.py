@@ -73,6 +73,15 @@ def test_tiny_experiment_table_tests_report_and_plots(tmp_path):
         assert (root / png).read_bytes()[:8] == PNG
     assert (root / "results.md").read_text() == text
     assert "| F | ASR |" in report
+    # again: nothing is retrained or retested (the models did not change), the same tables come out
+    logged = []
+    again = run_experiment(
+        tiny(tmp_path), "e", [0, 1], ["F"], ["baseline", "adaptable"], workers=1, log=logged.append,
+        convergence=True, convergence_episodes=3, cap=150,
+    )  # fmt: skip
+    assert any("(0 to test)" in x for x in logged) and sum("finished before" in x for x in logged) == 4
+    assert text.startswith(again["text"]) and "Time:" in text and "Time:" not in again["text"]
+    assert json.loads((root / "convergence.json").read_text()) == conv
 
 
 def test_convergence_has_no_step_limit_but_the_cap(guided_run, rules):
