@@ -16,10 +16,11 @@ The measures of the adaptable interface (paper, IV.D and VI), per run, with a te
   mark: (baseline's mean env steps to the threshold - this method's) / this method's mean marks
   to the threshold, when both reached it.
 - **agent observations of the prey**: the training steps in which some predator was within
-  ``k`` moves (Manhattan distance; k = 1: on or beside a live prey) before the step, counted from the
-  run's recording journal (``journal/done/*.ep``, which holds every step's positions), in total
-  and up to the epoch that reached the threshold. A run recorded with ``record = false`` keeps no
-  positions: the measure is then "not computable" (None).
+  ``k`` moves (Manhattan distance; k = 1: on or beside a live prey) before the step, in total and up
+  to the epoch that reached the threshold: the trainer counts them (``train_prey_near`` of
+  metrics.jsonl, k = 1); for another k, or a run of an older kbs, they are counted from the run's
+  recording journal (``journal/done/*.ep``), and a run recorded with ``record = false`` then has
+  none ("not computable", None).
 """
 
 from __future__ import annotations
@@ -68,7 +69,15 @@ def run_measures(d: Path, threshold: float = THRESHOLD, near: int = NEAR) -> dic
     out["marks_total"] = sum(n for _, n in marks)
     out["marks_to_threshold"] = None if last is None else sum(n for e, n in marks if e is not None and e <= last)
     train = {i + 1 for i, r in enumerate(episodes) if r.get("kind") == "train"}
-    out.update(_prey_observations(d, near, last, train))
+    if near == NEAR and epochs and all("train_prey_near" in r for r in epochs):  # counted by the trainer
+        per = [int(r["train_prey_near"]) for r in epochs]
+        out.update(
+            prey_observations=sum(per),
+            prey_observations_to_threshold=None if last is None else sum(per[:last]),
+            near=near,
+        )
+    else:  # runs of an older kbs: from the recording journal
+        out.update(_prey_observations(d, near, last, train))
     return out
 
 

@@ -296,6 +296,13 @@ def _epsilon(cfg: TrainConfig, step: int) -> float:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
+def _prey_near(predators, prey, prey_alive, near: int = 1) -> np.ndarray:
+    """(B,) bool: some predator is within ``near`` cells (Manhattan) of a live prey: the agents observe the prey
+    (the paper's third measure of the adaptable interface; rl.report)."""
+    d = np.abs(predators[:, :, None, :] - prey[:, None, :, :]).sum(-1)  # (B, P, Q)
+    return (np.where(prey_alive[:, None, :], d, 1 << 30).min(axis=(1, 2))) <= near
+
+
 def _training_steps(cfg: TrainConfig, max_steps: int) -> int:
     """The environment steps of a run's training episodes, if every episode ran to its step limit."""
     return max(1, cfg.epochs * cfg.train_episodes * max_steps)
@@ -369,6 +376,7 @@ class Trainer:
         self.global_step = 0
         self.start_epoch = 0
         self.recorder = None
+        self._near, self._epoch_t0 = 0, time.perf_counter()  # this epoch's training steps near a prey, its start
         self.recording: dict = {}  # what recording cost (seconds in the loop, in the recorder, at close)
         if resume:
             self._resume()
@@ -657,6 +665,7 @@ class Trainer:
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
             guided = None
+            self._near += int((_prey_near(env.predators, env.prey, env.prey_alive) & active).sum())
             if not self.guided:
                 actions, q, att = self.agent.act(x, mask, eps, self.rngs["act"])
             else:
@@ -844,9 +853,9 @@ class Trainer:
         try:
             for epoch in range(self.start_epoch, cfg.epochs):
                 self._epoch = epoch
-                t0 = time.perf_counter()
+                t0 = self._epoch_t0 = time.perf_counter()
                 step0 = self.global_step
-                self._losses, self._qs = [], []
+                self._losses, self._qs, self._near = [], [], 0
                 train_rows = []
                 for _ in range(cfg.train_episodes):
                     train_rows += self.train_episode()
@@ -921,6 +930,8 @@ class Trainer:
             "q_mean": float(np.mean(self._qs)) if self._qs else float("nan"),
             "epsilon": _epsilon(self.cfg, self.global_step),
             "train_steps": int(steps),
+            "train_prey_near": int(self._near),
+            "seconds": time.perf_counter() - self._epoch_t0,
             "steps_per_s": steps / max(1e-9, train_time),
             "predator_train_return": [
                 float(np.mean([r["predator_return"][i] for r in train_rows])) for i in range(self.cfg.n_predators)
@@ -942,6 +953,7 @@ class Trainer:
             "ASE": float(np.mean([r["score"] for r in tests])) if tests else None,
             "steps_to_capture": float(np.mean([r["steps"] for r in succ])) if succ else None,
             "train_steps": self.global_step,
+            "seconds": float(sum(r.get("seconds", 0.0) for r in self.epochs)),
             "ontology_hash": self.kb.rules.ontology_hash,
         }
 

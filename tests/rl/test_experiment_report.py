@@ -102,6 +102,8 @@ def test_convergence_has_no_step_limit_but_the_cap(guided_run, rules):
 
 
 def test_interface_measures_from_the_run_files(guided_run):
+    from rl.report import _rows
+
     m = run_measures(guided_run, threshold=0.0)  # every epoch reaches 0: the first does
     rows = [json.loads(x) for x in (guided_run / "metrics.jsonl").read_text().splitlines()]
     assert m["epoch_reached"] == 1 and m["env_steps_to_threshold"] == rows[0]["train_steps"]
@@ -110,6 +112,13 @@ def test_interface_measures_from_the_run_files(guided_run):
     assert 0 < m["marks_to_threshold"] < m["marks_total"]  # epoch 1 of 2
     total_train_steps = sum(r["train_steps"] for r in rows)
     assert 0 <= m["prey_observations_to_threshold"] <= m["prey_observations"] <= total_train_steps
+    # the trainer's own count (metrics.jsonl) is the one the recording journal gives
+    from rl.report import _prey_observations
+
+    train = {i + 1 for i, r in enumerate(_rows(guided_run / "episodes.jsonl")) if r["kind"] == "train"}
+    from_journal = _prey_observations(guided_run, 1, m["epoch_reached"], train)
+    assert from_journal["prey_observations"] == m["prey_observations"] > 0
+    assert from_journal["prey_observations_to_threshold"] == m["prey_observations_to_threshold"]
     never = run_measures(guided_run, threshold=1.01)
     assert never["epoch_reached"] is None and never["env_steps_to_threshold"] is None
     assert never["marks_to_threshold"] is None
