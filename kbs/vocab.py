@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
-ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 37 terms
+ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 40 terms
 RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 70 terms
 
@@ -42,6 +42,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "ConflictCell",
             "ConflictFreeCell",
             "EmptyCell",
+            "FreeNeighbourCellLocation",
             "GridCell",
             "NeighbourOffset",
             "Neighbourhood",
@@ -53,6 +54,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "Prey",
             "PreyCell",
             "PreyLocation",
+            "PreyNeighbourCellLocation",
             "SalientCell",
             "SalientCellLocation",
             "SelfLocation",
