@@ -113,12 +113,16 @@ class KnowledgeAttentionNet(nn.Module):
     is the query of ``n_layers`` rounds of multi-head attention over all tokens (absent entities
     masked out; the self token is always present, so every softmax has support), each round
     ``h <- LayerNorm(h + Wo . attention(h Wq, E Wk, E Wv))``; then an MLP head on ``h`` gives
-    the Q-values. The returned attention (P, N, E) is the last round's, averaged over heads: it
-    sums to 1 over present entities and is exactly 0 on masked ones.
+    the Q-values. The last round's attention is returned per head by :meth:`forward_heads`
+    ((P, N, H, E): each head's weights sum to 1 over the present entities and are exactly 0 on
+    masked ones) and averaged over heads by :meth:`forward` ((P, N, E): a mean of distributions,
+    so it sums to 1 too).
 
-    Parameter shapes: (P, n_types=4, F=3, d), (P, 4, d), (P, d, d) x 4 per round, (P, d, hidden),
-    (P, hidden, A) and biases — none depends on the task's E, number of predators or grid size.
-    ``layout`` fixes only how observations split (it can be swapped with :meth:`set_layout`).
+    Parameter shapes: (P, n_types=6, F=3, d), (P, 6, d), (P, d, d) x 4 per round, (P, d, hidden),
+    (P, hidden, A) and biases — none depends on the task's E, number of predators, prey, salient
+    cells or grid size. ``layout`` fixes only how observations split (it can be swapped with
+    :meth:`set_layout`). A state dict saved when there were only the first four entity classes
+    loads with the new classes' rows zero (:meth:`upgrade_state_dict`).
     """
 
     returns_attention = True
@@ -174,78 +178,100 @@ class KnowledgeAttentionNet(nn.Module):
         self.layout = layout
         E, D, TF = layout.n_entities, layout.obs_dim, N_TYPES * FEATURE_DIM
         self.register_buffer("_types", torch.tensor(layout.types), persistent=False)
-        # constant selection matrices of the fast path (forward): the token embedding of all E tokens
-        # is one matmul of the observation with M = select @ token_weight, M[i, e*d:(e+1)*d] the
-        # weight row of token e's feature that reads observation entry i
+        # constant matrices of the fast path (forward): the token embedding of all E tokens is one
+        # matmul of the observation with M = select @ token_weight (M[i, e*d:(e+1)*d] the weight row
+        # of token e's feature that reads observation entry i) plus a bias, the class embedding and
+        # the layout's constants times their weight rows (const_select @ token_weight)
         select = torch.zeros(D, E, TF)
+        const_select = torch.zeros(E, TF)
         presence = torch.zeros(D, E)
-        always = torch.zeros(E)
+        threshold = torch.full((E,), 0.5)
+        const = layout.const if layout.const is not None else None
         for e in range(E):
             for f in range(FEATURE_DIM):
+                col = int(layout.types[e]) * FEATURE_DIM + f
                 i = int(layout.gather[e, f])
                 if i < D:
-                    select[i, e, int(layout.types[e]) * FEATURE_DIM + f] = 1.0
+                    select[i, e, col] = 1.0
+                if const is not None:
+                    const_select[e, col] = float(const[e, f])
             if layout.presence[e] >= 0:
                 presence[int(layout.presence[e]), e] = 1.0
             else:
-                always[e] = 1.0
+                threshold[e] = -1.0  # x @ presence is 0 there: never absent
         self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
+        self.register_buffer("_const_select", const_select if bool(const_select.any()) else None, persistent=False)
         self.register_buffer("_presence", presence, persistent=False)
-        self.register_buffer("_always", always, persistent=False)
+        self.register_buffer("_threshold", threshold, persistent=False)
 
     @property
     def in_dim(self) -> int:
         return self.layout.obs_dim
 
-    def forward(self, x: torch.Tensor):
-        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)).
-
-        Computes :meth:`reference_forward` with fewer, larger ops: the token split and per-class
-        embedding are one matmul with a weight matrix assembled from ``token_weight``; the
-        presence mask is a matmul with a 0/1 selection matrix; per head, ``Wq_h Wk_h^T`` and
-        ``Wv_h Wo_h`` are folded so that scores and context are two broadcast products over tokens.
-        """
+    def _check(self, x):
         if x.dim() != 3 or x.shape[0] != self.n_agents:
             raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
+        if x.shape[2] != self.layout.obs_dim:
+            raise ValueError(f"observation width {x.shape[2]} does not match the token layout's {self.layout.obs_dim}")
+
+    def forward_heads(self, x: torch.Tensor):
+        """x (P, N, D) -> (Q (P, N, A), per-head attention (P, N, H, E)) of the last round.
+
+        Computes :meth:`reference_forward` with fewer, larger ops: the token split, the per-class
+        embedding and every round's key and value projections are linear in the observation, so
+        they are one ``baddbmm`` of the observation with a weight matrix assembled once per call
+        from ``token_weight``, ``Wk`` and ``Wv`` (the layout's constants folded into its bias); the
+        presence mask is one matmul with a 0/1 selection matrix; scores and context are one
+        broadcast product and sum each, over all agents, rows, entities and heads at once (batched
+        matmuls of P*N tiny matrices are slower on CPU).
+        """
+        self._check(x)
         P, N, D = x.shape
-        if D != self.layout.obs_dim:
-            raise ValueError(f"observation width {D} does not match the token layout's {self.layout.obs_dim}")
-        E, H, dh, d = self.layout.n_entities, self.n_heads, self.d_head, self.d_model
-        # token embeddings (P, N, E, d): tokens @ W[type] + type_embedding[type], as one matmul
-        W = torch.matmul(self._select, self.token_weight.reshape(P, N_TYPES * FEATURE_DIM, d))  # (P, D*E, d)
-        bias = self.type_embedding.index_select(1, self._types).reshape(P, 1, E * d)
-        emb = torch.baddbmm(bias, x, W.reshape(P, D, E * d)).reshape(P, N, E, d)
-        absent = (torch.matmul(x, self._presence) + self._always <= 0.5).unsqueeze(-1)  # (P, N, E, 1)
-        h = emb[:, :, 0]  # the self token (P, N, d)
+        E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        TF = N_TYPES * FEATURE_DIM
+        tw = self.token_weight.reshape(P, TF, d)
+        # weight side (no rows): token embeddings emb = x @ W + bias, W (P, D, E, d) from token_weight,
+        # bias (P, E, d) the class embedding (+ the layout's constants times their weight rows)
+        W = torch.matmul(self._select, tw)  # (P, D*E, d)
+        bias = self.type_embedding.index_select(1, self._types)
+        if self._const_select is not None:
+            bias = bias + torch.matmul(self._const_select, tw)
+        emb = torch.baddbmm(bias.reshape(P, 1, E * d), x, W.reshape(P, D, E * d))  # (P, N, E*d)
+        h, _ = emb.split([d, (E - 1) * d], dim=2)  # the self token
+        # keys and values of every round: one bmm over all tokens
+        wkv = torch.cat([w for l in range(L) for w in (self.attn[5 * l + 1], self.attn[5 * l + 2])], dim=2)
+        kv = torch.bmm(emb.reshape(P, N * E, d), wkv).reshape(P, N, E, L, 2, H, dh).unbind(3)
+        with torch.no_grad():
+            absent = (torch.matmul(x, self._presence) <= self._threshold).reshape(P, N, E, 1)
         scale = 1.0 / math.sqrt(dh)
         attn = None
-        for l in range(self.n_layers):
-            wq, wk, wv, wo, bo = self.attn[5 * l : 5 * l + 5]
-            # scores[p,n,e,h] = (h Wq_h) . (emb_e Wk_h) = h (Wq_h Wk_h^T) . emb_e
-            qk = torch.matmul(
-                wq.reshape(P, d, H, dh).permute(0, 2, 1, 3), wk.reshape(P, d, H, dh).permute(0, 2, 3, 1)
-            )  # (P, H, d, d)
-            u = torch.bmm(h, qk.permute(0, 2, 1, 3).reshape(P, d, H * d)).reshape(P, N, H, d)
-            scores = (emb.unsqueeze(-2) * u.unsqueeze(-3)).sum(-1) * scale  # (P, N, E, H)
-            attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=-2)
-            # context_h = sum_e a_e emb_e Wv_h, projected by Wo_h: fold Wv_h Wo_h
-            vo = torch.matmul(wv.reshape(P, d, H, dh).permute(0, 2, 1, 3), wo.reshape(P, H, dh, d))  # (P, H, d, d)
-            pooled = (attn.unsqueeze(-1) * emb.unsqueeze(-2)).sum(-3)  # (P, N, H, d)
-            out = torch.baddbmm(bo, pooled.reshape(P, N, H * d), vo.reshape(P, H * d, d))
-            h = F.layer_norm(h + out, (d,))
+        for l in range(L):
+            wq, wo, bo = self.attn[5 * l], self.attn[5 * l + 3], self.attn[5 * l + 4]
+            q = torch.bmm(h, wq * scale).reshape(P, N, 1, H, dh)
+            keys, values = kv[l].unbind(3)  # (P, N, E, H, dh) each
+            scores = (keys * q).sum(-1)  # (P, N, E, H)
+            attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=2)
+            ctx = (attn.unsqueeze(-1) * values).sum(2).reshape(P, N, d)  # (P, N, H*dh)
+            h = F.layer_norm(torch.baddbmm(h + bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
         q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
-        return q_values, attn.mean(dim=-1)
+        return q_values, attn.transpose(2, 3)
 
-    def reference_forward(self, x: torch.Tensor):
-        """The same function as :meth:`forward`, written plainly (token split, per-head q/k/v).
+    def forward(self, x: torch.Tensor):
+        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)): :meth:`forward_heads` with the
+        attention averaged over heads (it sums to 1 over the present entities, 0 on masked ones)."""
+        q, attn = self.forward_heads(x)
+        return q, attn.mean(dim=2)
+
+    def reference_forward(self, x: torch.Tensor, heads: bool = False):
+        """The same function as :meth:`forward` (``heads=True``: :meth:`forward_heads`), written
+        plainly (token split, per-head q/k/v).
 
         Slower; kept as the readable definition the fast path is tested against.
         """
-        if x.dim() != 3 or x.shape[0] != self.n_agents:
-            raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
+        self._check(x)
         P, N = x.shape[0], x.shape[1]
-        tokens, _, mask = self.layout.split(x)  # (P,N,E,F), (P,N,E)
+        tokens, _, mask = self.layout.split(x)  # (P,N,E,F) (gathered features + the layout's constants), (P,N,E)
         E = tokens.shape[2]
         H, dh, d = self.n_heads, self.d_head, self.d_model
         types = self._types
@@ -267,10 +293,30 @@ class KnowledgeAttentionNet(nn.Module):
             h = F.layer_norm(h + torch.baddbmm(bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
         q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
-        return q_values, attn.mean(dim=2)
+        return q_values, (attn if heads else attn.mean(dim=2))
 
     def q_and_attention(self, x):
         return self.forward(x)
+
+    @staticmethod
+    def upgrade_state_dict(state_dict: dict) -> dict:
+        """A state dict saved with fewer entity classes (``token_weight`` (P, T<6, F, d)) with zero
+        rows for the classes added since (their tokens then embed to 0 until trained); others as is."""
+        out = dict(state_dict)
+        for name in ("token_weight", "type_embedding"):
+            t = out.get(name)
+            if t is not None and t.dim() >= 2 and t.shape[1] < N_TYPES:
+                pad = t.new_zeros((t.shape[0], N_TYPES - t.shape[1]) + tuple(t.shape[2:]))
+                out[name] = torch.cat([t, pad], dim=1)
+        return out
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("token_weight", "type_embedding"):
+            key = prefix + name
+            t = state_dict.get(key)
+            if t is not None and t.dim() >= 2 and t.shape[1] < N_TYPES:
+                state_dict[key] = self.upgrade_state_dict({name: t})[name]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def extra_repr(self):
         return (

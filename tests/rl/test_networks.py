@@ -17,7 +17,8 @@ torch.set_num_threads(1)
 # ---------------------------------------------------------------------- tokens
 def test_entity_classes_are_the_state_ontology_classes():
     owl = (Path(__file__).resolve().parents[2] / "ontologies" / "state.owl").read_text()
-    assert ENTITY_CLASSES == ("SelfLocation", "PreyLocation", "OtherPredatorLocation", "SalientCellLocation")
+    assert ENTITY_CLASSES[:4] == ("SelfLocation", "PreyLocation", "OtherPredatorLocation", "SalientCellLocation")
+    assert ENTITY_CLASSES[4:] == ("PreyNeighbourCellLocation", "FreeNeighbourCellLocation")
     for name in ENTITY_CLASSES:
         assert f'<owl:Class rdf:about="#{name}">' in owl
 
@@ -28,7 +29,7 @@ def test_layout_from_core_odd_prey_and_predators(rules):
     assert layout.obs_dim == core.obs_dim
     assert layout.names == ("self", "prey[0]", "prey[1]", "prey[2]", "other[0]", "other[1]", "other[2]", "other[3]")
     assert layout.type_names == ("SelfLocation",) + ("PreyLocation",) * 3 + ("OtherPredatorLocation",) * 4
-    assert [layout.count(c) for c in ENTITY_CLASSES] == [1, 3, 4, 0]
+    assert [layout.count(c) for c in ENTITY_CLASSES] == [1, 3, 4, 0, 0, 0]
     assert np.array_equal(TokenLayout.for_task(5, 3).gather, layout.gather)
 
     obs, _ = core.reset(seed=3)
