@@ -384,6 +384,8 @@ class IndependentDQN:
         if n_agents_src is None:
             n_agents_src = next(iter(src.values())).shape[0]
         n_src = int(n_agents_src)
+        if self.network_kind == "attention":  # saved before the prey-neighbour classes: zero rows for them
+            src = KnowledgeAttentionNet.upgrade_state_dict(src)
         mine = self.online.state_dict()
         if set(src) != set(mine):
             raise ValueError(
