@@ -40,7 +40,15 @@ from .model import (
 )
 from .ontology import OntologyView, local_name, where
 
-ENTITY_ORDER = {"SelfLocation": 0, "PreyLocation": 1, "OtherPredatorLocation": 2, "SalientCellLocation": 3}
+ENTITY_ORDER = {
+    "SelfLocation": 0,
+    "PreyLocation": 1,
+    "OtherPredatorLocation": 2,
+    "PreyNeighbourCellLocation": 3,
+    "FreeNeighbourCellLocation": 4,
+    "SalientCellLocation": 5,
+}
+_STATE_ENTITIES = ("SelfLocation", "PreyLocation", "OtherPredatorLocation", "SalientCellLocation")
 
 
 # ---------------------------------------------------------------------------------------- runs
@@ -549,6 +557,7 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
         pred_iri = {i: d["agent_iri"] for i, d in sd.items()}
         for i, d in sd.items():
             w = {}
+            d["obs_recorded"] = d["obs"]
             for o in d["obs"]:
                 w[
                     (
@@ -599,6 +608,22 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
                         "agent": None,
                         "agent_index": None,
                         "w": w.get(("SalientCellLocation", g)),
+                    }
+                )
+            # entities that are not the step's state itself (a prey's neighbour cells, its nearest
+            # free one): shown as recorded, with the prey they belong to
+            for o in d["obs_recorded"]:
+                if local_name(o["cls"]) in _STATE_ENTITIES:
+                    continue
+                a = o["agent_iri"]
+                obs.append(
+                    {
+                        "iri": o["iri"],
+                        "cls": o["cls"],
+                        "cell": o["cell"],
+                        "agent": label_of(a, local_name(a)) if a else None,
+                        "agent_index": idx_of.get(a),
+                        "w": o["w"],
                     }
                 )
             d["obs"] = obs
@@ -718,6 +743,15 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
         cname = local_name(o["cls"])
         if cname == "SelfLocation":
             name = "self"
+        elif cname in ("PreyNeighbourCellLocation", "FreeNeighbourCellLocation"):
+            # "prey_0 neighbour 2" / "prey_0 free neighbour" (the slug of .../prey0nb2, .../prey0free)
+            slug = local_name(o["iri"]).rsplit("/", 1)[-1]
+            who = o["agent"] or slug
+            name = f"{who} neighbour {slug.rsplit('nb', 1)[-1]}" if "nb" in slug else f"{who} free neighbour"
+            at = step.prey.get(who) if o["agent"] else None
+            if "nb" in slug and at is not None and o["cell"] is not None:  # "prey_1 north cell"
+                _, label = view.direction(o["cell"][0] - at[0], o["cell"][1] - at[1])
+                name = f"{who} {label} cell"
         elif o["agent"]:
             name = o["agent"]
         elif cname == "SalientCellLocation":

@@ -38,11 +38,13 @@ _BOOL = f"^^<{XSD}boolean>"
 _TRUE, _FALSE = f'"true"{_BOOL}', f'"false"{_BOOL}'
 
 
-ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT = (
+ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT, ENTITY_NEIGHBOUR, ENTITY_FREE = ENTITY_CLASSES = (
     "SelfLocation",
     "PreyLocation",
     "OtherPredatorLocation",
     "SalientCellLocation",
+    "PreyNeighbourCellLocation",
+    "FreeNeighbourCellLocation",
 )
 
 

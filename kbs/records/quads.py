@@ -46,6 +46,8 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
                        run:blockedBy pu:BoundaryBlockedOption                (once per run)
     e12/t3/p1/prey0    (attention networks only) a st:PreyLocation ; run:observedAgent prey_0 ;
                        run:attentionWeight 0.61
+    e12/t3/p1/prey0nb2 (prey_neighbours) a st:PreyNeighbourCellLocation ; run:observedAgent prey_0 ;
+                       run:atCell cell/5/4 ; run:attentionWeight 0.05
     cell/4/4           a st:GridCell ; st:row 4 ; st:col 4                  (once per run, as are:)
     position/prey_0/4/4   a run:Position ; run:ofAgent prey_0 ; run:atCell cell/4/4
     reward/step_cost=-1+distance_cost=-0.1   a run:RewardBreakdown ;
@@ -63,8 +65,18 @@ Attended entities follow the attention slots (``entity_types``; without it, the 
 self, prey in index order, the other predators in index order, one per guidance cell): the k-th
 ``PreyLocation`` slot is prey k, the k-th ``OtherPredatorLocation`` slot is the k-th other
 predator (indices other than the decider's, ascending), the k-th ``SalientCellLocation`` slot is
-guidance cell k. A captured prey or an absent salient cell is not attended to (its slot is
-masked out of attention) and is not recorded. Reward parts equal to 0 are not recorded.
+the k-th guidance cell nearest the decider (Manhattan distance from its ``fromCell``, ties by
+(row, col): the order of ``rl.tokens.salient_fields``, so the step's ``guidance`` must be the cells
+the observation's salient fields were made of; recorded as ``.../salient{g}`` with g the cell's
+index in ``guidance``), the k-th ``PreyNeighbourCellLocation`` slot is neighbour ``k % K`` of prey
+``k // K`` (K = ``len(rules.neighbour_offsets)``; ``run:observedAgent`` the prey, ``run:atCell``
+the neighbour cell, an ``st:OffGridCell`` past the boundary), the k-th ``FreeNeighbourCellLocation``
+slot is prey k's nearest fillable neighbour cell (``run:observedAgent`` the prey; its cell is not
+recorded). A captured prey (and its neighbour cells) or an absent salient cell is not attended to
+(its slot is masked out of attention, weight exactly 0) and is not recorded, so the recorded
+weights of a decision sum to 1. ``attention`` is the mean over the network's heads
+(``KnowledgeAttentionNet.forward``); each head's weights sum to 1 over the same entities
+(``forward_heads``), hence so does their mean. Reward parts equal to 0 are not recorded.
 
 Durability: with a local store the episode's record is in the run's journal
 (``runs/NAME/journal/``, `kbs.records.journal`: one file of raw arrays, renamed into place) before
@@ -96,6 +108,9 @@ from .iris import (
     _FALSE,
     _INT,
     _TRUE,
+    ENTITY_CLASSES,
+    ENTITY_FREE,
+    ENTITY_NEIGHBOUR,
     ENTITY_OTHER,
     ENTITY_PREY,
     ENTITY_SALIENT,
@@ -177,6 +192,7 @@ def vocabulary(rules) -> dict:
         "rule_iris": [r.iri for r in rules.illegality_rules],
         "components": {r.name: r.iri for r in rules.rewards},
         "iris": dict(rules.iris),
+        "neighbour_offsets": np.asarray(rules.neighbour_offsets).reshape(-1, 2).tolist(),
     }
 
 
@@ -252,13 +268,14 @@ class RunRecorder:
     def _cell(self, r: int, c: int) -> str:
         return f"<{self.base}cell/{r}/{c}>"
 
-    def _cell_lines(self, r: int, c: int, out: list) -> None:
+    def _cell_lines(self, r: int, c: int, out: list, off_grid: bool = False) -> None:
         key = (r, c)
         if key in self._cells:
             return
         self._cells.add(key)
         iri = self._cell(r, c)
-        out.append(f'{iri} {RDF_TYPE} <{ST}GridCell> .\n{iri} <{ST}row> "{r}"{_INT} .\n{iri} <{ST}col> "{c}"{_INT} .\n')
+        cls = "OffGridCell" if off_grid else "GridCell"
+        out.append(f'{iri} {RDF_TYPE} <{ST}{cls}> .\n{iri} <{ST}row> "{r}"{_INT} .\n{iri} <{ST}col> "{c}"{_INT} .\n')
 
     def _agent_lines(self, kind: str, i: int, out: list) -> str:
         name = f"{kind}_{i}"
@@ -275,12 +292,11 @@ class RunRecorder:
     def _entity_class(self, name: str) -> str:
         iri = self._iris.get(name)
         if iri is None:
-            if name in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT):
+            if name in ENTITY_CLASSES:
                 iri = ST + name
             else:
                 raise RecordError(
-                    f"entity type {name!r} is not a class of the state ontology "
-                    f"(expected {ENTITY_SELF}, {ENTITY_PREY}, {ENTITY_OTHER} or {ENTITY_SALIENT})"
+                    f"entity type {name!r} is not a class of the state ontology (expected one of {', '.join(ENTITY_CLASSES)})"
                 )
         return f"<{iri}>"
 
@@ -452,9 +468,12 @@ class RunRecorder:
         )
         p_pos, p_of = f"<{RUN}position>", f"<{RUN}ofAgent>"
         t_dec, t_step = f"{RDF_TYPE} <{RUN}Decision>", f"{RDF_TYPE} <{RUN}Step>"
-        cls_self, cls_prey, cls_other, cls_sal = (
-            self._entity_class(n) for n in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT)
+        cls_self, cls_prey, cls_other, cls_sal, cls_nb, cls_free = (
+            self._entity_class(n)
+            for n in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT, ENTITY_NEIGHBOUR, ENTITY_FREE)
         )
+        offsets = self.vocabulary.get("neighbour_offsets")  # None in a journal written before they were kept
+        K = len(offsets) if offsets else 0
         ts = st["t"].tolist()
         pl_all, nl_all, ql_all = preds.tolist(), nxt.tolist(), prey.tolist()
         alive_l, captured_l = alive.tolist(), captured.tolist()
@@ -553,8 +572,17 @@ class RunRecorder:
                         f"episode {n_ep} step {t}: attention has {att.shape[2]} slots but "
                         f"entity_types names {len(slots)}"
                     )
-                i_prey = i_other = i_sal = 0
+                i_prey = i_other = i_sal = i_nb = i_free = 0
                 others = [j for j in range(P) if j != p]
+                # salient slots are nearest first from this predator (rl.tokens.salient_fields)
+                sal_order = sorted(
+                    range(len(gcell)),
+                    key=lambda g: (
+                        abs(guidance[i][g][0] - pl_all[i][p][0]) + abs(guidance[i][g][1] - pl_all[i][p][1]),
+                        guidance[i][g][0],
+                        guidance[i][g][1],
+                    ),
+                )
                 for e, ec in enumerate(slots):
                     extra = ""
                     if ec == cls_self:
@@ -577,7 +605,26 @@ class RunRecorder:
                         i_sal += 1
                         if k >= len(gcell):
                             continue
-                        slug, extra = f"salient{k}", f" .\n{{N}} {p_at} {gcell[k]}"
+                        g = sal_order[k]
+                        slug, extra = f"salient{g}", f" .\n{{N}} {p_at} {gcell[g]}"
+                    elif ec == cls_nb:
+                        k = i_nb
+                        i_nb += 1
+                        q_k, n_k = divmod(k, K) if K else (k, 0)
+                        if q_k >= Q or not alive_l[i][q_k]:
+                            continue
+                        slug, extra = f"prey{q_k}nb{n_k}", f" .\n{{N}} {p_agent} {prey_iris[q_k]}"
+                        if K:
+                            r = ql_all[i][q_k][0] + int(offsets[n_k][0])
+                            c = ql_all[i][q_k][1] + int(offsets[n_k][1])
+                            self._cell_lines(r, c, out, off_grid=not (0 <= r < H and 0 <= c < W))
+                            extra += f" .\n{{N}} {p_at} {cell(r, c)}"
+                    elif ec == cls_free:
+                        k = i_free
+                        i_free += 1
+                        if k >= Q or not alive_l[i][k]:
+                            continue
+                        slug, extra = f"prey{k}free", f" .\n{{N}} {p_agent} {prey_iris[k]}"
                     else:
                         slug = f"entity{e}"
                     N = f"{Dn}/{slug}>"
