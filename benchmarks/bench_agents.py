@@ -1,6 +1,6 @@
 """Agent speed: one training round of 3 predators, stacked IndependentDQN vs a plain per-agent loop.
 
-    python benchmarks/bench_agents.py [--seconds 2] [--repeats 5]
+    python benchmarks/bench_agents.py [--seconds 2] [--repeats 5] [--no-busy]
 
 A round is what the training loop does per environment step: act on one (1, 3, D) observation
 (epsilon-greedy over legal actions) and one gradient update of every predator on a batch of 64
@@ -10,9 +10,12 @@ every 1000 updates). Ours runs the 3 predators as one stacked network
 MLPs, three target networks and three ``torch.optim.Adam`` — the same sizes (D -> 64 -> 64 -> 5),
 the same optimizer settings and the same work, looped over agents (:class:`PlainLoopDQN`; a
 test checks that it computes the same parameters as ours). The knowledge attention network's
-round is timed beside them. One thread (``torch.set_num_threads(1)``), everything measured in
-the same run; each figure is the median over ``--repeats`` timed blocks of ``--seconds`` each,
-the blocks of all agents interleaved. The plain loop is also timed with ``Adam(fused=True)``, the
+round is timed beside them, and against the stacked MLP on the same observations — the paper's
+task and the same task with every token kind (prey neighbour cells and salient cells) — once
+with the other core idle and once with it busy (a spinning process the script starts; ``--no-busy``
+skips it). One thread (``torch.set_num_threads(1)``), everything measured in the same run; each
+figure is the median over ``--repeats`` timed blocks of ``--seconds`` each, the blocks of all
+agents interleaved. The plain loop is also timed with ``Adam(fused=True)``, the
 fastest stock optimizer setting, so the comparison does not rest on a slow default.
 """
 
@@ -25,6 +28,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -41,6 +45,8 @@ from rl.tokens import TokenLayout  # noqa: E402
 
 P, Q, A, BATCH, HIDDEN = 3, 1, 5, 64, (64, 64)
 D = 2 + 3 * Q + 2 * (P - 1)
+N_SALIENT = 2
+NEIGHBOURS = ((-1, 0), (0, -1), (0, 1), (1, 0))  # the paper's 4-neighbourhood (the ontology's order)
 
 
 class PlainLoopDQN:
@@ -203,33 +209,69 @@ def _ms_per_round(runs: dict, seconds, repeats) -> dict:
     return {name: statistics.median(t) for name, t in times.items()}
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=2.0, help="seconds per timed block")
-    ap.add_argument("--repeats", type=int, default=5, help="timed blocks per measurement (median)")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(1)
-
+def _measure(args):
+    """ms / round of every runner, in one interleaved measurement (see `_ms_per_round`)."""
     batches = make_batches(16)
     rng = np.random.default_rng(1)
     obs = [rng.random((1, P, D), dtype=np.float32) for _ in range(16)]
     masks = [np.ones((1, P, A), bool) for _ in range(16)]
     layout = TokenLayout.for_task(P, Q)
+    # the same task with every token kind: prey neighbour cells (4-neighbourhood on 10x10) and salient cells
+    layout_nb = TokenLayout.for_task(
+        P, Q, n_salient=N_SALIENT, prey_neighbours=True, shape=10, neighbour_offsets=NEIGHBOURS
+    )
+    Dn = layout_nb.obs_dim
+    batches_nb = make_batches(16, d=Dn)
+    obs_nb = [rng.random((1, P, Dn), dtype=np.float32) for _ in range(16)]
     agents = {
-        "ours": IndependentDQN(P, D, A, hidden=HIDDEN, seed=0),
-        "plain": PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0),
-        "plain_fused": PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0, fused=True),
-        "attention": IndependentDQN(P, D, A, network="attention", layout=layout, hidden=HIDDEN, seed=0),
+        "ours": (IndependentDQN(P, D, A, hidden=HIDDEN, seed=0), batches, obs),
+        "plain": (PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0), batches, obs),
+        "plain_fused": (PlainLoopDQN(P, D, A, hidden=HIDDEN, seed=0, fused=True), batches, obs),
+        "attention": (
+            IndependentDQN(P, D, A, network="attention", layout=layout, hidden=HIDDEN, seed=0),
+            batches,
+            obs,
+        ),
+        "mlp_nb": (IndependentDQN(P, Dn, A, hidden=HIDDEN, seed=0), batches_nb, obs_nb),
+        "attention_nb": (
+            IndependentDQN(P, Dn, A, network="attention", layout=layout_nb, hidden=HIDDEN, seed=0),
+            batches_nb,
+            obs_nb,
+        ),
     }
     ms = _ms_per_round(
-        {name: _round_timer(agent, batches, obs, masks, np.random.default_rng(2)) for name, agent in agents.items()},
+        {name: _round_timer(agent, b, o, masks, np.random.default_rng(2)) for name, (agent, b, o) in agents.items()},
         args.seconds,
         args.repeats,
     )
+    return ms, layout, layout_nb
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=2.0, help="seconds per timed block")
+    ap.add_argument("--repeats", type=int, default=5, help="timed blocks per measurement (median)")
+    ap.add_argument("--no-busy", action="store_true", help="skip the measurement with the other core busy")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+
+    runs = {}
+    for load in ("idle", "busy") if not args.no_busy else ("idle",):
+        spin = None
+        if load == "busy":  # a spinning process on the other core, as when the recorder or a guide works
+            spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            runs[load] = _measure(args)
+        finally:
+            if spin is not None:
+                spin.terminate()
+                spin.wait()
+    ms, layout, layout_nb = runs["idle"]
     ratio = ms["plain"] / ms["ours"]
     print(
         f"One training round, {P} predators (act on (1,{P},{D}) + one update each on a batch of {BATCH}, "
-        f"MLP {D}-{HIDDEN[0]}-{HIDDEN[1]}-{A}), 1 thread, torch {torch.__version__}\n"
+        f"MLP {D}-{HIDDEN[0]}-{HIDDEN[1]}-{A}), 1 thread, torch {torch.__version__}; median of {args.repeats} "
+        f"interleaved blocks of {args.seconds:g} s; other core idle\n"
     )
     print("| ours | ms / round | plain loop | plain ms / round | plain / ours |")
     print("|---|---:|---|---:|---:|")
@@ -246,7 +288,20 @@ def main(argv=None):
         f"| {ms['attention']:.3f} | 3 x nn.Sequential + Adam (MLP) | {ms['plain']:.3f} "
         f"| {ms['plain'] / ms['attention']:.2f}x |"
     )
-    return ms
+    print(
+        "\nKnowledge attention vs the stacked MLP on the same observations (budget: attention / MLP <= 1.5); "
+        f"'+ neighbours, salient' = prey_neighbours (4 neighbour cells + the free one per prey) and "
+        f"{N_SALIENT} salient-cell slots, {layout_nb.n_entities} entities, D = {layout_nb.obs_dim}\n"
+    )
+    print("| other core | task | MLP ms / round | attention ms / round | attention / MLP |")
+    print("|---|---|---:|---:|---:|")
+    for load, (m, lay, lay_nb) in runs.items():
+        for task, mlp, att in (
+            (f"{P} predators, {Q} prey ({lay.n_entities} entities)", "ours", "attention"),
+            (f"+ neighbours, salient ({lay_nb.n_entities} entities)", "mlp_nb", "attention_nb"),
+        ):
+            print(f"| {load} | {task} | {m[mlp]:.3f} | {m[att]:.3f} | {m[att] / m[mlp]:.2f}x |")
+    return {k: ms[k] for k in ("ours", "plain", "plain_fused", "attention")}
 
 
 if __name__ == "__main__":

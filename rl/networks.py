@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -102,6 +103,10 @@ class StackedMLP(nn.Module):
 
     def extra_repr(self):
         return f"n_agents={self.n_agents}, in_dim={self.in_dim}, hidden={self.hidden}, n_actions={self.n_actions}"
+
+
+_NUMPY_ROWS = 4
+"""Inference on at most this many rows per agent (acting) runs in numpy; larger batches in torch."""
 
 
 class KnowledgeAttentionNet(nn.Module):
@@ -199,6 +204,13 @@ class KnowledgeAttentionNet(nn.Module):
                 presence[int(layout.presence[e]), e] = 1.0
             else:
                 threshold[e] = -1.0  # x @ presence is 0 there: never absent
+        self._np_layout = {
+            "select": select.reshape(D * E, TF).numpy(),
+            "const_select": const_select.numpy() if bool(const_select.any()) else None,
+            "presence": presence.numpy(),
+            "threshold": threshold.numpy(),
+            "types": np.asarray(layout.types),
+        }
         self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
         self.register_buffer("_const_select", const_select if bool(const_select.any()) else None, persistent=False)
         self.register_buffer("_presence", presence, persistent=False)
@@ -217,15 +229,25 @@ class KnowledgeAttentionNet(nn.Module):
     def forward_heads(self, x: torch.Tensor):
         """x (P, N, D) -> (Q (P, N, A), per-head attention (P, N, H, E)) of the last round.
 
-        Computes :meth:`reference_forward` with fewer, larger ops: the token split, the per-class
-        embedding and every round's key and value projections are linear in the observation, so
-        they are one ``baddbmm`` of the observation with a weight matrix assembled once per call
-        from ``token_weight``, ``Wk`` and ``Wv`` (the layout's constants folded into its bias); the
-        presence mask is one matmul with a 0/1 selection matrix; scores and context are one
-        broadcast product and sum each, over all agents, rows, entities and heads at once (batched
-        matmuls of P*N tiny matrices are slower on CPU).
+        Computes :meth:`reference_forward` with fewer, larger ops: the token split and per-class
+        embedding of all tokens are one ``baddbmm`` of the observation with a weight matrix
+        assembled from ``token_weight`` (the layout's constants folded into its bias); every
+        round's keys and values are one ``bmm`` over all tokens; the presence mask is one matmul
+        with a 0/1 selection matrix; scores and context are one broadcast product and sum each,
+        over all agents, rows, entities and heads at once (batched matmuls of P*N tiny matrices
+        are slower on CPU). Without autograd and on at most ``_NUMPY_ROWS`` rows per agent (acting)
+        the same computation runs in numpy (:meth:`_forward_numpy`), whose per-op cost on such
+        tiny arrays is a fraction of torch's.
         """
         self._check(x)
+        if (
+            x.shape[1] <= _NUMPY_ROWS
+            and x.device.type == "cpu"
+            and x.dtype == torch.float32
+            and not (torch.is_grad_enabled() and self._grad_needed(x))
+        ):
+            q, attn = self._forward_numpy(x.detach().numpy())
+            return torch.from_numpy(q), torch.from_numpy(attn)
         P, N, D = x.shape
         E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
         TF = N_TYPES * FEATURE_DIM
@@ -236,26 +258,77 @@ class KnowledgeAttentionNet(nn.Module):
         bias = self.type_embedding.index_select(1, self._types)
         if self._const_select is not None:
             bias = bias + torch.matmul(self._const_select, tw)
-        emb = torch.baddbmm(bias.reshape(P, 1, E * d), x, W.reshape(P, D, E * d))  # (P, N, E*d)
-        h, _ = emb.split([d, (E - 1) * d], dim=2)  # the self token
-        # keys and values of every round: one bmm over all tokens
-        wkv = torch.cat([w for l in range(L) for w in (self.attn[5 * l + 1], self.attn[5 * l + 2])], dim=2)
-        kv = torch.bmm(emb.reshape(P, N * E, d), wkv).reshape(P, N, E, L, 2, H, dh).unbind(3)
+        # the self token's embedding, and every round's keys and values, are linear in x: fold Wk and
+        # Wv into the embedding matrix (weight side, no rows), then one baddbmm each over the rows
+        Wx = W.reshape(P, D, E, d)
+        h = torch.baddbmm(bias[:, :1], x, Wx[:, :, 0])  # the self token (P, N, d)
         with torch.no_grad():
             absent = (torch.matmul(x, self._presence) <= self._threshold).reshape(P, N, E, 1)
         scale = 1.0 / math.sqrt(dh)
         attn = None
         for l in range(L):
-            wq, wo, bo = self.attn[5 * l], self.attn[5 * l + 3], self.attn[5 * l + 4]
-            q = torch.bmm(h, wq * scale).reshape(P, N, 1, H, dh)
-            keys, values = kv[l].unbind(3)  # (P, N, E, H, dh) each
-            scores = (keys * q).sum(-1)  # (P, N, E, H)
+            wq, wk, wv, wo, bo = self.attn[5 * l : 5 * l + 5]
+            keys = torch.baddbmm(torch.bmm(bias, wk).reshape(P, 1, E * d), x, torch.bmm(W, wk).reshape(P, D, E * d))
+            values = torch.baddbmm(torch.bmm(bias, wv).reshape(P, 1, E * d), x, torch.bmm(W, wv).reshape(P, D, E * d))
+            q = torch.bmm(h, wq).reshape(P, N, 1, H, dh)
+            scores = (keys.reshape(P, N, E, H, dh) * q).sum(-1) * scale  # (P, N, E, H)
             attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=2)
-            ctx = (attn.unsqueeze(-1) * values).sum(2).reshape(P, N, d)  # (P, N, H*dh)
+            ctx = (attn.unsqueeze(-1) * values.reshape(P, N, E, H, dh)).sum(2).reshape(P, N, d)  # (P, N, H*dh)
             h = F.layer_norm(torch.baddbmm(h + bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
         q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
         return q_values, attn.transpose(2, 3)
+
+    def _grad_needed(self, x) -> bool:
+        return x.requires_grad or any(p.requires_grad for p in self.parameters())
+
+    def _numpy_params(self) -> dict:
+        """numpy views of the parameters (they alias the live storage, so in-place updates show),
+        rebuilt when a parameter's storage moves (``flatten_parameters``, a deepcopy)."""
+        params = self.__dict__.get("_np_params")
+        if params is None:  # the Parameter objects never change (load_state_dict copies into them)
+            params = self.__dict__["_np_params"] = list(self.named_parameters())
+        key = [p.data_ptr() for _, p in params]
+        cache = self.__dict__.get("_np_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, {n: p.detach().numpy() for n, p in params})
+            self.__dict__["_np_cache"] = cache
+        return cache[1]
+
+    def _forward_numpy(self, x: np.ndarray):
+        """:meth:`forward_heads` in numpy, for inference: x (P, N, D) float32 -> (Q, attention (P, N, H, E))."""
+        w = self._numpy_params()
+        c = self._np_layout
+        P, N, D = x.shape
+        E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        tw = w["token_weight"].reshape(P, -1, d)
+        W = np.matmul(c["select"], tw)  # (P, D*E, d)
+        bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
+        if c["const_select"] is not None:
+            bias = bias + np.matmul(c["const_select"], tw)
+        emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
+        h = emb.reshape(P, N, E, d)[:, :, 0]
+        absent = (np.matmul(x, c["presence"]) <= c["threshold"])[..., None]  # (P, N, E, 1)
+        flat = emb.reshape(P, N * E, d)
+        scale, inv_d = np.float32(1.0 / math.sqrt(dh)), np.float32(1.0 / d)
+        attn = None
+        for l in range(L):
+            wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
+            keys = np.matmul(flat, wk).reshape(P, N, E, H, dh)
+            values = np.matmul(flat, wv).reshape(P, N, E, H, dh)
+            q = (np.matmul(h, wq) * scale).reshape(P, N, 1, H, dh)
+            scores = np.where(absent, np.float32(-np.inf), (keys * q).sum(-1))  # (P, N, E, H)
+            scores = np.exp(scores - scores.max(axis=2, keepdims=True))
+            attn = scores / scores.sum(axis=2, keepdims=True)
+            ctx = (attn[..., None] * values).sum(2).reshape(P, N, d)
+            z = h + np.matmul(ctx, wo) + bo
+            z -= z.sum(-1, keepdims=True) * inv_d
+            h = z / np.sqrt((z * z).sum(-1, keepdims=True) * inv_d + np.float32(1e-5))
+        z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
+        q_values = np.matmul(z, w["head_w1"]) + w["head_b1"]
+        return np.ascontiguousarray(q_values, dtype=np.float32), np.ascontiguousarray(
+            attn.transpose(0, 1, 3, 2), dtype=np.float32
+        )
 
     def forward(self, x: torch.Tensor):
         """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)): :meth:`forward_heads` with the

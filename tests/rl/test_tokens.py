@@ -185,3 +185,28 @@ def test_a_state_dict_from_before_the_neighbour_classes_still_loads():
     assert torch.equal(fresh.token_weight[:, :4], net.token_weight[:, :4]) and not fresh.token_weight[:, 4:].any()
     x = _random_obs(fresh.layout, 2, 3)
     torch.testing.assert_close(fresh(x)[0], net(x)[0])  # no token of the new classes in this task
+
+
+def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rules):
+    import copy
+
+    from rl.networks import _NUMPY_ROWS, flatten_parameters
+
+    core = _core(rules, P=3, Q=2)
+    layout = TokenLayout.for_core(core, n_salient=2)
+    net = KnowledgeAttentionNet(3, layout, 5, d_model=16, n_heads=4, n_layers=2, seed=7)
+    flat, _, _ = flatten_parameters(net, 3)
+    x = _random_obs(layout, 3, _NUMPY_ROWS, seed=1)
+    for _ in range(3):
+        with torch.no_grad():
+            q1, a1 = net.forward_heads(x)  # numpy (no autograd, few rows)
+            q2, a2 = net.reference_forward(x, heads=True)
+        assert q1.dtype == torch.float32 and a1.shape == a2.shape
+        torch.testing.assert_close(q1, q2, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(a1, a2, rtol=1e-5, atol=1e-6)
+        with torch.no_grad():  # an optimizer-like in-place update of the flat buffer: acting sees it
+            flat.add_(torch.randn_like(flat) * 0.1)
+    twin = copy.deepcopy(net)
+    with torch.no_grad():
+        twin.head_b1.add_(1.0)
+        torch.testing.assert_close(twin(x)[0], net(x)[0] + 1.0)  # the copy's own weights, not the original's
