@@ -9,9 +9,11 @@ batch of N observations in row ``i``.
 - :class:`StackedMLP` — the plain baseline: (P, N, D) -> Q (P, N, A).
 - :class:`KnowledgeAttentionNet` — the knowledge attention network: each observation is split
   into entity tokens typed by their state-ontology class (:mod:`rl.tokens`); the self token
-  attends over all present entities; returns Q (P, N, A) and the attention weights (P, N, E).
-  Its parameter shapes do not depend on the number of prey, predators, salient cells or the
-  grid size (observations are normalised coordinates), so one set of weights serves any task.
+  attends over all present entities; returns Q (P, N, A) and the attention weights (P, N, E)
+  (``forward_heads``: per head, (P, N, H, E)). Its parameter shapes do not depend on the number
+  of prey, predators, prey-neighbour or salient cells or the grid size (observations are
+  normalised coordinates), so one set of weights serves any task. ``reference_forward`` is its
+  readable definition; ``forward`` computes the same with fewer ops (and in numpy when acting).
 
 Both initialise deterministically from a torch seed (or a given ``torch.Generator``), with
 PyTorch's ``nn.Linear`` default scheme (uniform in +-1/sqrt(fan_in)) drawn agent by agent.
