@@ -9,9 +9,11 @@ batch of N observations in row ``i``.
 - :class:`StackedMLP` — the plain baseline: (P, N, D) -> Q (P, N, A).
 - :class:`KnowledgeAttentionNet` — the knowledge attention network: each observation is split
   into entity tokens typed by their state-ontology class (:mod:`rl.tokens`); the self token
-  attends over all present entities; returns Q (P, N, A) and the attention weights (P, N, E).
-  Its parameter shapes do not depend on the number of prey, predators, salient cells or the
-  grid size (observations are normalised coordinates), so one set of weights serves any task.
+  attends over all present entities; returns Q (P, N, A) and the attention weights (P, N, E)
+  (``forward_heads``: per head, (P, N, H, E)). Its parameter shapes do not depend on the number
+  of prey, predators, prey-neighbour or salient cells or the grid size (observations are
+  normalised coordinates), so one set of weights serves any task. ``reference_forward`` is its
+  readable definition; ``forward`` computes the same with fewer ops (and in numpy when acting).
 
 Both initialise deterministically from a torch seed (or a given ``torch.Generator``), with
 PyTorch's ``nn.Linear`` default scheme (uniform in +-1/sqrt(fan_in)) drawn agent by agent.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -104,6 +107,10 @@ class StackedMLP(nn.Module):
         return f"n_agents={self.n_agents}, in_dim={self.in_dim}, hidden={self.hidden}, n_actions={self.n_actions}"
 
 
+_NUMPY_ROWS = 4
+"""Inference on at most this many rows per agent (acting) runs in numpy; larger batches in torch."""
+
+
 class KnowledgeAttentionNet(nn.Module):
     """The knowledge attention Q-network over state-ontology entity tokens, stacked over P agents.
 
@@ -113,12 +120,16 @@ class KnowledgeAttentionNet(nn.Module):
     is the query of ``n_layers`` rounds of multi-head attention over all tokens (absent entities
     masked out; the self token is always present, so every softmax has support), each round
     ``h <- LayerNorm(h + Wo . attention(h Wq, E Wk, E Wv))``; then an MLP head on ``h`` gives
-    the Q-values. The returned attention (P, N, E) is the last round's, averaged over heads: it
-    sums to 1 over present entities and is exactly 0 on masked ones.
+    the Q-values. The last round's attention is returned per head by :meth:`forward_heads`
+    ((P, N, H, E): each head's weights sum to 1 over the present entities and are exactly 0 on
+    masked ones) and averaged over heads by :meth:`forward` ((P, N, E): a mean of distributions,
+    so it sums to 1 too).
 
-    Parameter shapes: (P, n_types=4, F=3, d), (P, 4, d), (P, d, d) x 4 per round, (P, d, hidden),
-    (P, hidden, A) and biases — none depends on the task's E, number of predators or grid size.
-    ``layout`` fixes only how observations split (it can be swapped with :meth:`set_layout`).
+    Parameter shapes: (P, n_types=6, F=3, d), (P, 6, d), (P, d, d) x 4 per round, (P, d, hidden),
+    (P, hidden, A) and biases — none depends on the task's E, number of predators, prey, salient
+    cells or grid size. ``layout`` fixes only how observations split (it can be swapped with
+    :meth:`set_layout`). A state dict saved when there were only the first four entity classes
+    loads with the new classes' rows zero (:meth:`upgrade_state_dict`).
     """
 
     returns_attention = True
@@ -174,78 +185,168 @@ class KnowledgeAttentionNet(nn.Module):
         self.layout = layout
         E, D, TF = layout.n_entities, layout.obs_dim, N_TYPES * FEATURE_DIM
         self.register_buffer("_types", torch.tensor(layout.types), persistent=False)
-        # constant selection matrices of the fast path (forward): the token embedding of all E tokens
-        # is one matmul of the observation with M = select @ token_weight, M[i, e*d:(e+1)*d] the
-        # weight row of token e's feature that reads observation entry i
+        # constant matrices of the fast path (forward): the token embedding of all E tokens is one
+        # matmul of the observation with M = select @ token_weight (M[i, e*d:(e+1)*d] the weight row
+        # of token e's feature that reads observation entry i) plus a bias, the class embedding and
+        # the layout's constants times their weight rows (const_select @ token_weight)
         select = torch.zeros(D, E, TF)
+        const_select = torch.zeros(E, TF)
         presence = torch.zeros(D, E)
-        always = torch.zeros(E)
+        threshold = torch.full((E,), 0.5)
+        const = layout.const if layout.const is not None else None
         for e in range(E):
             for f in range(FEATURE_DIM):
+                col = int(layout.types[e]) * FEATURE_DIM + f
                 i = int(layout.gather[e, f])
                 if i < D:
-                    select[i, e, int(layout.types[e]) * FEATURE_DIM + f] = 1.0
+                    select[i, e, col] = 1.0
+                if const is not None:
+                    const_select[e, col] = float(const[e, f])
             if layout.presence[e] >= 0:
                 presence[int(layout.presence[e]), e] = 1.0
             else:
-                always[e] = 1.0
+                threshold[e] = -1.0  # x @ presence is 0 there: never absent
+        self._np_layout = {
+            "select": select.reshape(D * E, TF).numpy(),
+            "const_select": const_select.numpy() if bool(const_select.any()) else None,
+            "presence": presence.numpy(),
+            "threshold": threshold.numpy(),
+            "types": np.asarray(layout.types),
+        }
         self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
+        self.register_buffer("_const_select", const_select if bool(const_select.any()) else None, persistent=False)
         self.register_buffer("_presence", presence, persistent=False)
-        self.register_buffer("_always", always, persistent=False)
+        self.register_buffer("_threshold", threshold, persistent=False)
 
     @property
     def in_dim(self) -> int:
         return self.layout.obs_dim
 
-    def forward(self, x: torch.Tensor):
-        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)).
-
-        Computes :meth:`reference_forward` with fewer, larger ops: the token split and per-class
-        embedding are one matmul with a weight matrix assembled from ``token_weight``; the
-        presence mask is a matmul with a 0/1 selection matrix; per head, ``Wq_h Wk_h^T`` and
-        ``Wv_h Wo_h`` are folded so that scores and context are two broadcast products over tokens.
-        """
+    def _check(self, x):
         if x.dim() != 3 or x.shape[0] != self.n_agents:
             raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
+        if x.shape[2] != self.layout.obs_dim:
+            raise ValueError(f"observation width {x.shape[2]} does not match the token layout's {self.layout.obs_dim}")
+
+    def forward_heads(self, x: torch.Tensor):
+        """x (P, N, D) -> (Q (P, N, A), per-head attention (P, N, H, E)) of the last round.
+
+        Computes :meth:`reference_forward` with fewer, larger ops: the token split and per-class
+        embedding of all tokens are one ``baddbmm`` of the observation with a weight matrix
+        assembled from ``token_weight`` (the layout's constants folded into its bias); every
+        round's keys and values are one ``bmm`` over all tokens; the presence mask is one matmul
+        with a 0/1 selection matrix; scores and context are one broadcast product and sum each,
+        over all agents, rows, entities and heads at once (batched matmuls of P*N tiny matrices
+        are slower on CPU). Without autograd and on at most ``_NUMPY_ROWS`` rows per agent (acting)
+        the same computation runs in numpy (:meth:`_forward_numpy`), whose per-op cost on such
+        tiny arrays is a fraction of torch's.
+        """
+        self._check(x)
+        if (
+            x.shape[1] <= _NUMPY_ROWS
+            and x.device.type == "cpu"
+            and x.dtype == torch.float32
+            and not (torch.is_grad_enabled() and self._grad_needed(x))
+        ):
+            q, attn = self._forward_numpy(x.detach().numpy())
+            return torch.from_numpy(q), torch.from_numpy(attn)
         P, N, D = x.shape
-        if D != self.layout.obs_dim:
-            raise ValueError(f"observation width {D} does not match the token layout's {self.layout.obs_dim}")
-        E, H, dh, d = self.layout.n_entities, self.n_heads, self.d_head, self.d_model
-        # token embeddings (P, N, E, d): tokens @ W[type] + type_embedding[type], as one matmul
-        W = torch.matmul(self._select, self.token_weight.reshape(P, N_TYPES * FEATURE_DIM, d))  # (P, D*E, d)
-        bias = self.type_embedding.index_select(1, self._types).reshape(P, 1, E * d)
-        emb = torch.baddbmm(bias, x, W.reshape(P, D, E * d)).reshape(P, N, E, d)
-        absent = (torch.matmul(x, self._presence) + self._always <= 0.5).unsqueeze(-1)  # (P, N, E, 1)
-        h = emb[:, :, 0]  # the self token (P, N, d)
+        E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        TF = N_TYPES * FEATURE_DIM
+        tw = self.token_weight.reshape(P, TF, d)
+        # weight side (no rows): token embeddings emb = x @ W + bias, W (P, D, E, d) from token_weight,
+        # bias (P, E, d) the class embedding (+ the layout's constants times their weight rows)
+        W = torch.matmul(self._select, tw)  # (P, D*E, d)
+        bias = self.type_embedding.index_select(1, self._types)
+        if self._const_select is not None:
+            bias = bias + torch.matmul(self._const_select, tw)
+        # the self token's embedding, and every round's keys and values, are linear in x: fold Wk and
+        # Wv into the embedding matrix (weight side, no rows), then one baddbmm each over the rows
+        Wx = W.reshape(P, D, E, d)
+        h = torch.baddbmm(bias[:, :1], x, Wx[:, :, 0])  # the self token (P, N, d)
+        with torch.no_grad():
+            absent = (torch.matmul(x, self._presence) <= self._threshold).reshape(P, N, E, 1)
         scale = 1.0 / math.sqrt(dh)
         attn = None
-        for l in range(self.n_layers):
+        for l in range(L):
             wq, wk, wv, wo, bo = self.attn[5 * l : 5 * l + 5]
-            # scores[p,n,e,h] = (h Wq_h) . (emb_e Wk_h) = h (Wq_h Wk_h^T) . emb_e
-            qk = torch.matmul(
-                wq.reshape(P, d, H, dh).permute(0, 2, 1, 3), wk.reshape(P, d, H, dh).permute(0, 2, 3, 1)
-            )  # (P, H, d, d)
-            u = torch.bmm(h, qk.permute(0, 2, 1, 3).reshape(P, d, H * d)).reshape(P, N, H, d)
-            scores = (emb.unsqueeze(-2) * u.unsqueeze(-3)).sum(-1) * scale  # (P, N, E, H)
-            attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=-2)
-            # context_h = sum_e a_e emb_e Wv_h, projected by Wo_h: fold Wv_h Wo_h
-            vo = torch.matmul(wv.reshape(P, d, H, dh).permute(0, 2, 1, 3), wo.reshape(P, H, dh, d))  # (P, H, d, d)
-            pooled = (attn.unsqueeze(-1) * emb.unsqueeze(-2)).sum(-3)  # (P, N, H, d)
-            out = torch.baddbmm(bo, pooled.reshape(P, N, H * d), vo.reshape(P, H * d, d))
-            h = F.layer_norm(h + out, (d,))
+            keys = torch.baddbmm(torch.bmm(bias, wk).reshape(P, 1, E * d), x, torch.bmm(W, wk).reshape(P, D, E * d))
+            values = torch.baddbmm(torch.bmm(bias, wv).reshape(P, 1, E * d), x, torch.bmm(W, wv).reshape(P, D, E * d))
+            q = torch.bmm(h, wq).reshape(P, N, 1, H, dh)
+            scores = (keys.reshape(P, N, E, H, dh) * q).sum(-1) * scale  # (P, N, E, H)
+            attn = torch.softmax(scores.masked_fill(absent, float("-inf")), dim=2)
+            ctx = (attn.unsqueeze(-1) * values.reshape(P, N, E, H, dh)).sum(2).reshape(P, N, d)  # (P, N, H*dh)
+            h = F.layer_norm(torch.baddbmm(h + bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
         q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
-        return q_values, attn.mean(dim=-1)
+        return q_values, attn.transpose(2, 3)
 
-    def reference_forward(self, x: torch.Tensor):
-        """The same function as :meth:`forward`, written plainly (token split, per-head q/k/v).
+    def _grad_needed(self, x) -> bool:
+        return x.requires_grad or any(p.requires_grad for p in self.parameters())
+
+    def _numpy_params(self) -> dict:
+        """numpy views of the parameters (they alias the live storage, so in-place updates show),
+        rebuilt when a parameter's storage moves (``flatten_parameters``, a deepcopy)."""
+        params = self.__dict__.get("_np_params")
+        if params is None:  # the Parameter objects never change (load_state_dict copies into them)
+            params = self.__dict__["_np_params"] = list(self.named_parameters())
+        key = [p.data_ptr() for _, p in params]
+        cache = self.__dict__.get("_np_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, {n: p.detach().numpy() for n, p in params})
+            self.__dict__["_np_cache"] = cache
+        return cache[1]
+
+    def _forward_numpy(self, x: np.ndarray):
+        """:meth:`forward_heads` in numpy, for inference: x (P, N, D) float32 -> (Q, attention (P, N, H, E))."""
+        w = self._numpy_params()
+        c = self._np_layout
+        P, N, D = x.shape
+        E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        tw = w["token_weight"].reshape(P, -1, d)
+        W = np.matmul(c["select"], tw)  # (P, D*E, d)
+        bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
+        if c["const_select"] is not None:
+            bias = bias + np.matmul(c["const_select"], tw)
+        emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
+        h = emb.reshape(P, N, E, d)[:, :, 0]
+        absent = (np.matmul(x, c["presence"]) <= c["threshold"])[..., None]  # (P, N, E, 1)
+        flat = emb.reshape(P, N * E, d)
+        scale, inv_d = np.float32(1.0 / math.sqrt(dh)), np.float32(1.0 / d)
+        attn = None
+        for l in range(L):
+            wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
+            keys = np.matmul(flat, wk).reshape(P, N, E, H, dh)
+            values = np.matmul(flat, wv).reshape(P, N, E, H, dh)
+            q = (np.matmul(h, wq) * scale).reshape(P, N, 1, H, dh)
+            scores = np.where(absent, np.float32(-np.inf), (keys * q).sum(-1))  # (P, N, E, H)
+            scores = np.exp(scores - scores.max(axis=2, keepdims=True))
+            attn = scores / scores.sum(axis=2, keepdims=True)
+            ctx = (attn[..., None] * values).sum(2).reshape(P, N, d)
+            z = h + np.matmul(ctx, wo) + bo
+            z -= z.sum(-1, keepdims=True) * inv_d
+            h = z / np.sqrt((z * z).sum(-1, keepdims=True) * inv_d + np.float32(1e-5))
+        z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
+        q_values = np.matmul(z, w["head_w1"]) + w["head_b1"]
+        return np.ascontiguousarray(q_values, dtype=np.float32), np.ascontiguousarray(
+            attn.transpose(0, 1, 3, 2), dtype=np.float32
+        )
+
+    def forward(self, x: torch.Tensor):
+        """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)): :meth:`forward_heads` with the
+        attention averaged over heads (it sums to 1 over the present entities, 0 on masked ones)."""
+        q, attn = self.forward_heads(x)
+        return q, attn.mean(dim=2)
+
+    def reference_forward(self, x: torch.Tensor, heads: bool = False):
+        """The same function as :meth:`forward` (``heads=True``: :meth:`forward_heads`), written
+        plainly (token split, per-head q/k/v).
 
         Slower; kept as the readable definition the fast path is tested against.
         """
-        if x.dim() != 3 or x.shape[0] != self.n_agents:
-            raise ValueError(f"KnowledgeAttentionNet expects input (P={self.n_agents}, N, D), got {tuple(x.shape)}")
+        self._check(x)
         P, N = x.shape[0], x.shape[1]
-        tokens, _, mask = self.layout.split(x)  # (P,N,E,F), (P,N,E)
+        tokens, _, mask = self.layout.split(x)  # (P,N,E,F) (gathered features + the layout's constants), (P,N,E)
         E = tokens.shape[2]
         H, dh, d = self.n_heads, self.d_head, self.d_model
         types = self._types
@@ -267,10 +368,30 @@ class KnowledgeAttentionNet(nn.Module):
             h = F.layer_norm(h + torch.baddbmm(bo, ctx, wo), (d,))
         z = torch.relu(torch.baddbmm(self.head_b0, h, self.head_w0))
         q_values = torch.baddbmm(self.head_b1, z, self.head_w1)
-        return q_values, attn.mean(dim=2)
+        return q_values, (attn if heads else attn.mean(dim=2))
 
     def q_and_attention(self, x):
         return self.forward(x)
+
+    @staticmethod
+    def upgrade_state_dict(state_dict: dict) -> dict:
+        """A state dict saved with fewer entity classes (``token_weight`` (P, T<6, F, d)) with zero
+        rows for the classes added since (their tokens then embed to 0 until trained); others as is."""
+        out = dict(state_dict)
+        for name in ("token_weight", "type_embedding"):
+            t = out.get(name)
+            if t is not None and t.dim() >= 2 and t.shape[1] < N_TYPES:
+                pad = t.new_zeros((t.shape[0], N_TYPES - t.shape[1]) + tuple(t.shape[2:]))
+                out[name] = torch.cat([t, pad], dim=1)
+        return out
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("token_weight", "type_embedding"):
+            key = prefix + name
+            t = state_dict.get(key)
+            if t is not None and t.dim() >= 2 and t.shape[1] < N_TYPES:
+                state_dict[key] = self.upgrade_state_dict({name: t})[name]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def extra_repr(self):
         return (
