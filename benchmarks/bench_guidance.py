@@ -40,7 +40,9 @@ def one(cfg, guidance: str):
     t0, c0 = time.perf_counter(), time.process_time()
     run = tr.run()
     dt = (time.perf_counter() - t0, time.process_time() - c0)
-    same = {k: v for k, v in run.summary.items() if k != "run"}  # the name differs; the training must not
+    same = {
+        k: v for k, v in run.summary.items() if k not in ("run", "seconds")
+    }  # name and time differ; not the training
     return dt, same, run.dir
 
 

@@ -266,10 +266,6 @@ class TrainConfig:
             problems.append(f"lr must be positive (or 0 for the optimizer's default), got {self.lr}")
         if self.batch_size > self.replay_size:
             problems.append(f"batch_size {self.batch_size} exceeds replay_size {self.replay_size}")
-        if self.prey_neighbours and self.network == "attention":
-            problems.append(
-                'prey_neighbours is not an entity token of the attention network yet: use network = "mlp" with it'
-            )
         if self.agent == "joint" and self.network != "mlp":
             problems.append('the joint-policy baseline uses the MLP network (network = "mlp")')
         g = self.guidance.partition(":")

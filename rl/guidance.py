@@ -275,28 +275,6 @@ def closer(
     return Steering(rules, grid).closer(predators, next_predators, cells)
 
 
-def salient_fields(predators: np.ndarray, cells: Sequence[Cells], shape, n_slots: int) -> np.ndarray:
-    """(B, P, 3 * n_slots) float32: each predator's nearest ``n_slots`` salient cells of its grid, as
-    (drow / (H-1), dcol / (W-1), present) like the observation's other offsets, nearest (Manhattan) first,
-    ties by (row, col); slots past the grid's cells are all 0."""
-    predators = np.asarray(predators)
-    B, P, _ = predators.shape
-    H, W = int(shape[0]), int(shape[1])
-    out = np.zeros((B, P, n_slots, 3), dtype=np.float32)
-    for b in range(B):
-        if not cells[b] or not n_slots:
-            continue
-        g = np.asarray(sorted(set(map(tuple, cells[b]))), dtype=np.int64)  # (G, 2) by (row, col)
-        d = predators[b][:, None, :] - g[None]  # (P, G, 2)
-        order = np.argsort(np.abs(d).sum(-1), axis=1, kind="stable")[:, :n_slots]  # (P, k)
-        k = order.shape[1]
-        off = g[order] - predators[b][:, None, :]  # (P, k, 2)
-        out[b, :, :k, 0] = off[..., 0] / max(H - 1, 1)
-        out[b, :, :k, 1] = off[..., 1] / max(W - 1, 1)
-        out[b, :, :k, 2] = 1.0
-    return out.reshape(B, P, 3 * n_slots)
-
-
 # ---------------------------------------------------------------------------------------- a person
 _SHARED: dict = {}  # the one page of `kbs experiment --guidance web`, shared by its runs
 

@@ -259,7 +259,7 @@ def build_agent(cfg: TrainConfig, core: PursuitCore):
     if cfg.agent == "joint":
         return JointDQN(core.P, core.obs_dim, core.A, hidden=cfg.hidden, **common)
     S = cfg.salient_inputs  # salient-cell slots appended by the trainer (Trainer._observe)
-    layout = TokenLayout.from_obs_layout(core.obs_layout, n_salient=S) if cfg.network == "attention" else None
+    layout = TokenLayout.for_core(core, n_salient=S) if cfg.network == "attention" else None
     return IndependentDQN(
         core.P, core.obs_dim + 3 * S, core.A, network=cfg.network, layout=layout, hidden=cfg.hidden, **common
     )
@@ -585,7 +585,7 @@ class Trainer:
         S = self.cfg.salient_inputs
         if not S:
             return obs
-        from .guidance import salient_fields
+        from .tokens import salient_fields
 
         extra = (
             salient_fields(predators, cells, self.cfg.shape, S)

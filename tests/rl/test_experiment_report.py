@@ -140,8 +140,7 @@ def test_tiny_ablation_table_and_plot(tmp_path):
     out = run_ablation(tiny(tmp_path), "a", [0, 1], ["R"], ["uer", "attention"], workers=1, log=lambda *a: None)
     names = [r["variant"] for r in out["table"]]
     assert names[:2] == ["baseline", "uer"]
-    # the attention network with the preset's prey_neighbours is refused by the config today: listed, not fatal
-    assert "attention" in names or "attention" in out["skipped"]
+    assert "attention" in names and not out["skipped"]  # the attention network trains with every token kind
     t = [t for t in out["tests"] if t["treated"] == "uer" and t["measure"] == "ASE"][0]
     assert t["control"] == "baseline" and 0.0 <= t["welch"]["p"] <= 1.0
     assert "| uer |" in out["text"] and "Welch p" in out["text"]

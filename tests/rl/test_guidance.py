@@ -103,7 +103,7 @@ def test_a_guided_run_replays_exactly_from_its_guidance_log(tmp_path):
     b = _train(
         tmp_path, "replayed", "--replay", "aper", "--guidance", f"replay:{tmp_path / 'oracle' / 'guidance.jsonl'}"
     )
-    drop = {"steps_per_s"}
+    drop = {"steps_per_s", "seconds"}
     assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [
         {k: v for k, v in r.items() if k not in drop} for r in b
     ]
@@ -186,7 +186,7 @@ def test_steering_spreads_predators_over_the_cells_in_move_distance(rules):
 
 
 def test_salient_fields_nearest_first_and_padded():
-    from rl.guidance import salient_fields
+    from rl.tokens import salient_fields
 
     pred = np.array([[[0, 0], [4, 6]]])
     f = salient_fields(pred, [[(4, 5), (1, 1), (0, 3)]], (5, 7), 2).reshape(1, 2, 2, 3)
@@ -310,7 +310,7 @@ def test_shaping_is_potential_based(tmp_path):
 
 
 def test_salient_tokens_reach_the_network_in_training_only(tmp_path):
-    from rl.guidance import salient_fields
+    from rl.tokens import salient_fields
 
     tr = _guided_trainer(tmp_path, name="tok", salient_tokens=True, salient_slots=3, network="attention")
     stored = _spy_store(tr)

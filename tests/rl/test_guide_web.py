@@ -370,7 +370,7 @@ def test_a_scripted_person_guides_through_the_page_and_the_log_replays_bit_ident
     # replay:PATH reproduces the guided run without the person, bit for bit
     rep = Training(_cfg(tmp_path, "replayed", guidance=f"replay:{log}", **tiny))
     rep.start().join()
-    strip = lambda rows: json.dumps([{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows])  # noqa: E731
+    strip = lambda rows: json.dumps([{k: v for k, v in r.items() if k not in ("steps_per_s", "seconds")} for r in rows])  # noqa: E731
     assert strip(rep.trainer.epochs) == strip(run.trainer.epochs)
     assert not np.isnan(run.trainer.epochs[0]["loss"])  # the networks learned from the guided steps
     import torch

@@ -35,7 +35,7 @@ TINY = [
     "50",
 ]
 FAST = TINY + ["--no-tensorboard"]
-TIMING_KEYS = {"steps_per_s"}
+TIMING_KEYS = {"steps_per_s", "seconds"}
 
 
 def kbs_train(*args, cwd, timeout=300, **kw):
