@@ -61,7 +61,31 @@ def default_lr(optimizer: str) -> float:
         raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {sorted(DEFAULT_LR)}") from None
 
 
-def _as(x, dtype, name, shape=None):
+_TINY, _HALF = np.float32(np.finfo(np.float32).tiny), np.float32(0.5)
+
+
+def _fused_adam(flat, st, group, beta1, beta2):
+    torch._fused_adam_(
+        [flat],
+        [flat.grad],
+        [st["exp_avg"]],
+        [st["exp_avg_sq"]],
+        [],
+        [st["step"]],
+        amsgrad=False,
+        lr=group["lr"],
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=0.0,
+        eps=group["eps"],
+        maximize=False,
+        grad_scale=None,
+        found_inf=None,
+    )
+
+
+def _np(x, dtype, name, shape=None) -> np.ndarray:
+    """The batch field as a C-contiguous numpy array of ``dtype`` (checked ``shape``)."""
     if x is None:
         raise KeyError(f"the batch has no {name!r}")
     a = np.asarray(x)
@@ -69,7 +93,7 @@ def _as(x, dtype, name, shape=None):
         a = a.astype(dtype)
     if shape is not None and a.shape != shape:
         raise ValueError(f"batch[{name!r}] has shape {a.shape}, expected {shape}")
-    return torch.from_numpy(np.ascontiguousarray(a))
+    return np.ascontiguousarray(a)
 
 
 def _masked_argmax(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -254,31 +278,49 @@ class IndependentDQN:
         per predator: mean over its rows of ``weight * huber(Q(obs, action) - y)``. Returns
         ``{"loss": float (mean over predators), "td_abs": (P, b) float32 |y - Q|, "q_mean": float}``.
         The target networks are synced every ``target_update`` calls.
+
+        Speed (the computation is the same, bit for bit): the shape/range checks and the mask
+        bookkeeping run in numpy on the batch (a numpy op on a few hundred entries costs ~1 us, a
+        torch op ~5-10 us), masking is skipped when every action is legal, per-predator clipping
+        is skipped when a cheap bound shows no predator's norm reaches ``grad_clip``, and Adam
+        steps through ``torch._fused_adam_`` directly (:meth:`_step`).
         """
         P, D, A = self.n_agents, self.obs_dim, self.n_actions
-        obs = _as(batch.get("obs"), np.float32, "obs")
-        if obs.dim() != 3 or obs.shape[0] != P or obs.shape[2] != D:
-            raise ValueError(f"batch['obs'] has shape {tuple(obs.shape)}, expected ({P}, b, {D})")
-        b = obs.shape[1]
-        action = _as(batch.get("action"), np.int64, "action", (P, b))
-        reward = _as(batch.get("reward"), np.float32, "reward", (P, b))
-        next_obs = _as(batch.get("next_obs"), np.float32, "next_obs", (P, b, D))
-        discount = _as(batch.get("discount"), np.float32, "discount", (P, b))
-        next_mask = _as(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A))
+        obs_np = _np(batch.get("obs"), np.float32, "obs")
+        if obs_np.ndim != 3 or obs_np.shape[0] != P or obs_np.shape[2] != D:
+            raise ValueError(f"batch['obs'] has shape {obs_np.shape}, expected ({P}, b, {D})")
+        b = obs_np.shape[1]
+        action_np = _np(batch.get("action"), np.int64, "action", (P, b))
+        reward = torch.from_numpy(_np(batch.get("reward"), np.float32, "reward", (P, b)))
+        next_obs = torch.from_numpy(_np(batch.get("next_obs"), np.float32, "next_obs", (P, b, D)))
+        discount = torch.from_numpy(_np(batch.get("discount"), np.float32, "discount", (P, b)))
+        mask_np = _np(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A))
         weight = batch.get("weight")
-        weight = _as(weight, np.float32, "weight", (P, b)) if weight is not None else None
-        if int(action.min()) < 0 or int(action.max()) >= A:
-            raise ValueError(f"batch['action'] must be in [0, {A}), got [{int(action.min())}, {int(action.max())}]")
+        weight = torch.from_numpy(_np(weight, np.float32, "weight", (P, b))) if weight is not None else None
+        if action_np.size:
+            lo, hi = int(action_np.min()), int(action_np.max())
+            if lo < 0 or hi >= A:
+                raise ValueError(f"batch['action'] must be in [0, {A}), got [{lo}, {hi}]")
+        obs = torch.from_numpy(obs_np)
+        action = torch.from_numpy(action_np)
+        all_legal = bool(mask_np.all())
+        if not all_legal:
+            illegal = torch.from_numpy(~mask_np)
+            any_legal_np = mask_np.any(axis=-1)
+            any_legal = None if any_legal_np.all() else torch.from_numpy(any_legal_np)
 
         with torch.no_grad():
             next_q = self._forward(self.target, next_obs)
             if self.double:
-                online_next = self._forward(self.online, next_obs).masked_fill(~next_mask, float("-inf"))
+                online_next = self._forward(self.online, next_obs)
+                if not all_legal:
+                    online_next = online_next.masked_fill(illegal, float("-inf"))
                 best = online_next.argmax(dim=-1, keepdim=True)
                 next_v = next_q.gather(-1, best).squeeze(-1)
             else:
-                next_v = next_q.masked_fill(~next_mask, float("-inf")).amax(dim=-1)
-            next_v = torch.where(next_mask.any(dim=-1), next_v, torch.zeros(()))
+                next_v = (next_q if all_legal else next_q.masked_fill(illegal, float("-inf"))).amax(dim=-1)
+            if not all_legal and any_legal is not None:  # where(True, v, 0) is v: skipped when all rows have one
+                next_v = torch.where(any_legal, next_v, torch.zeros(()))
             target = torch.addcmul(reward, discount, next_v)
 
         q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # (P, b)
@@ -290,16 +332,58 @@ class IndependentDQN:
         per_agent.sum().backward()  # grad of slice i = grad of predator i's loss
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
-        self.optimizer.step()
+        self._step()
         self.updates += 1
         if self.updates % self.target_update == 0:
             self.sync_target()
-        td = (target - q.detach()).abs()
-        return {"loss": float(per_agent.detach().mean()), "td_abs": td.numpy(), "q_mean": float(q.detach().mean())}
+        with torch.no_grad():
+            td = (target - q).abs_()
+            return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
+
+    def _step(self):
+        """``self.optimizer.step()``; for plain Adam, the same ``torch._fused_adam_`` call that
+        ``Adam(fused=True).step()`` makes, without its per-call Python machinery (~150 us, most of
+        a small network's optimizer step). Falls back to ``step()`` for anything else (RMSProp, the
+        first step, which creates the state, or options this path does not carry)."""
+        opt = self.optimizer
+        if type(opt) is torch.optim.Adam and not opt._optimizer_step_pre_hooks and not opt._optimizer_step_post_hooks:
+            group = opt.param_groups[0]
+            st = opt.state.get(self._flat)
+            if (
+                st
+                and group["fused"]
+                and not (group["amsgrad"] or group["maximize"] or group["capturable"] or group["differentiable"])
+                and not group["weight_decay"]
+                and not torch.is_tensor(group["lr"])
+                and len(opt.param_groups) == 1
+                and len(group["params"]) == 1
+                and self._flat.grad is not None
+            ):
+                beta1, beta2 = group["betas"]
+                step = st["step"]
+                torch._foreach_add_([step], 1)
+                ftz = _TINY * _HALF != 0  # denormals are on (the default): flush them for this step
+                if ftz:
+                    torch.set_flush_denormal(True)
+                try:
+                    _fused_adam(self._flat, st, group, beta1, beta2)
+                finally:
+                    if ftz:
+                        torch.set_flush_denormal(False)
+                return
+        opt.step()
 
     def _clip_per_agent(self, max_norm: float):
-        """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter)."""
+        """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter).
+
+        Every predator's norm is at most the norm of the whole gradient: when that (one float32 dot
+        product, with a 2 % margin for its rounding) is below ``max_norm``, no predator clips and
+        nothing is done (the exact test would scale by 1.0, a no-op). Otherwise, and for NaN/inf
+        gradients, the exact per-predator computation runs."""
         g = self._flat.grad
+        gn = g.numpy()
+        if float(np.dot(gn, gn)) < (0.98 * max_norm) ** 2:
+            return
         norm = torch.mv(self._agent_rows, g.square()).sqrt_()  # (P,) each predator's gradient norm
         coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)  # as torch.nn.utils.clip_grad_norm_
         if bool((coef < 1.0).any()):  # (scaling by 1.0 would change nothing)
