@@ -61,6 +61,8 @@ def default_lr(optimizer: str) -> float:
         raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {sorted(DEFAULT_LR)}") from None
 
 
+_SMOOTH_L1_BACKWARD = torch.ops.aten.smooth_l1_loss_backward.default
+_MSE_BACKWARD = torch.ops.aten.mse_loss_backward.default
 _TINY, _HALF = np.float32(np.finfo(np.float32).tiny), np.float32(0.5)
 
 
@@ -186,6 +188,7 @@ class IndependentDQN:
         self.optimizer = self._make_optimizer()
         self.updates = 0
         self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
+        self._mean_grads: dict = {}
 
     # ------------------------------------------------------------------ construction
     def _infer_layout(self) -> TokenLayout:
@@ -323,13 +326,23 @@ class IndependentDQN:
                 next_v = torch.where(any_legal, next_v, torch.zeros(()))
             target = torch.addcmul(reward, discount, next_v)
 
-        q = self._forward(self.online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # (P, b)
-        per_sample = self._loss_fn(q, target, reduction="none")
-        if weight is not None:
-            per_sample = per_sample * weight
-        per_agent = per_sample.mean(dim=1)  # (P,): each predator's own loss
+        # The loss head's backward is done by hand with the very kernels autograd would call
+        # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
+        # the network's output, which saves six graph nodes per step and gives the same gradients.
+        q_all = self._forward(self.online, obs)  # (P, b, A), records the graph of the network
+        with torch.no_grad():
+            idx = action.unsqueeze(-1)
+            q = q_all.gather(-1, idx).squeeze(-1)  # (P, b)
+            per_sample = self._loss_fwd(q, target)
+            g_out = self._mean_grad(P, b)  # d(sum_p mean_b)/d(per-sample loss): 1/b, as MeanBackward
+            if weight is not None:
+                per_sample = per_sample * weight
+                g_out = g_out * weight  # MulBackward: grad * weight
+            per_agent = per_sample.mean(dim=1)  # (P,): each predator's own loss
+            g_q = self._loss_bwd(g_out, q, target)
+            g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
         self._link_grads()  # zero the flat gradient buffer
-        per_agent.sum().backward()  # grad of slice i = grad of predator i's loss
+        q_all.backward(g_all)  # grad of slice i = grad of predator i's loss
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
         self._step()
@@ -339,6 +352,22 @@ class IndependentDQN:
         with torch.no_grad():
             td = (target - q).abs_()
             return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
+
+    def _mean_grad(self, P: int, b: int) -> torch.Tensor:
+        """``ones(P, b) / b``: the gradient MeanBackward passes on (cached per shape; never written)."""
+        g = self._mean_grads.get((P, b))
+        if g is None:
+            g = self._mean_grads[(P, b)] = torch.ones(P, b) / b
+        return g
+
+    def _loss_fwd(self, q, target):
+        return self._loss_fn(q, target, reduction="none")
+
+    def _loss_bwd(self, grad, q, target):
+        """The backward kernel autograd runs for :meth:`_loss_fwd` (reduction none)."""
+        if self.loss_name == "huber":
+            return _SMOOTH_L1_BACKWARD(grad, q, target, 0, 1.0)  # reduction none, beta 1
+        return _MSE_BACKWARD(grad, q, target, 0)
 
     def _step(self):
         """``self.optimizer.step()``; for plain Adam, the same ``torch._fused_adam_`` call that
