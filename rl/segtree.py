@@ -21,6 +21,15 @@ therefore a deterministic function of its leaves: no floating-point drift howeve
 ``rebuild()`` reproduces the incrementally maintained tree bit for bit, and ``total`` is a
 pairwise sum of the leaves (relative error about ``log2(L) * 2**-53``).
 
+Speed: the tree remembers the highest leaf index ever written (``_hi``). Every leaf above it is
+0, so each tree's nodes covering ``[0, 2**h)`` (``2**h > _hi``) and their ancestors ("the spine")
+all hold the same value, the tree's total. A descent starts at the spine node of height ``h``
+instead of the root and an update rewrites paths only up to it (then copies its value up the
+spine): ``h`` levels of numpy calls instead of ``log2(L)``, e.g. 14 instead of 20 for 10,000
+filled leaves of a 1,000,000-leaf tree. Results are bit for bit those of the full walk (the
+skipped levels of a descent all go left, except for a prefix ``>= total``, which the full walk
+sends into the zero subtree and then redoes safely, and so does this one).
+
 Guarantee of :meth:`SumTree.find_prefixsum_idx`: it never returns a leaf whose value is 0 (so
 never an unfilled slot nor a padding leaf beyond ``capacity``), whatever the prefix (``prefix ==
 total``, round-off in the descent, negative or too large prefixes): samples whose fast descent
@@ -71,6 +80,8 @@ class SumTree:
         self._roots = np.arange(self._TP, self._TP + self._T, dtype=np.int64)
         self._leaf_off = (self._base + self._L * np.arange(self._T, dtype=np.int64))[:, None]
         self._max = np.zeros(self._T, dtype=np.float64)
+        self._hi = -1  # highest leaf index ever written (any tree); every leaf above it is 0
+        self._starts: dict = {}  # cached start nodes of descents and spine nodes, by height
 
     # ------------------------------------------------------------------ views
     @property
@@ -113,12 +124,25 @@ class SumTree:
         return self._flat.take(self._leaf_off + idx)
 
     # ------------------------------------------------------------------ writes
-    def _check_idx(self, idx: np.ndarray) -> np.ndarray:
+    def _check_idx(self, idx: np.ndarray, grow: bool = False) -> np.ndarray:
         if idx.dtype.kind not in "iu":
             raise TypeError(f"leaf indices must be integers, got dtype {idx.dtype}")
-        if idx.size and (idx.min() < 0 or idx.max() >= self.capacity):
-            raise IndexError(f"leaf index out of range [0, {self.capacity})")
+        if idx.size:
+            hi = int(idx.max())
+            if idx.min() < 0 or hi >= self.capacity:
+                raise IndexError(f"leaf index out of range [0, {self.capacity})")
+            if grow:  # about to be written (before any value check: _hi only has to bound)
+                self._grow(hi)
         return idx.astype(np.int64, copy=False)
+
+    def _grow(self, hi: int) -> None:
+        if hi > self._hi:
+            self._hi = hi
+
+    @property
+    def _height(self) -> int:
+        """Levels below the spine node every descent starts at and every update rewrites up to."""
+        return min(self._depth, max(self._hi, 0).bit_length())
 
     def update(self, idx, values, *, validate: bool = True) -> None:
         """Set leaves ``idx`` to ``values`` (broadcast) and refresh their ancestors.
@@ -133,13 +157,18 @@ class SumTree:
         if not validate:
             vals = np.asarray(values, dtype=np.float64)
             if self.n_trees is None:
-                nodes = self._base + np.asarray(idx, dtype=np.int64).reshape(-1)
+                idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+                nodes = self._base + idx
+                if idx.size:
+                    self._grow(int(idx.max()))
                 self._write(nodes, np.broadcast_to(vals, nodes.shape).reshape(-1), None, check=False)
             else:
                 nodes = (self._leaf_off + idx).reshape(-1)
+                if nodes.size:
+                    self._grow(int(idx.max()))
                 self._write(nodes, vals.reshape(-1), vals.max(axis=1) if vals.shape[1] else None, check=False)
             return
-        idx = self._check_idx(np.asarray(idx))
+        idx = self._check_idx(np.asarray(idx), grow=True)
         if self.n_trees is None:
             nodes = self._base + idx.reshape(-1)
             vals = np.broadcast_to(np.asarray(values, dtype=np.float64), idx.shape).reshape(-1)
@@ -157,7 +186,7 @@ class SumTree:
     def update_flat(self, tree, idx, values) -> None:
         """Set leaf ``idx[j]`` of tree ``tree[j]`` to ``values[j]`` (1-D arrays, broadcast)."""
         tree, idx, values = np.broadcast_arrays(np.asarray(tree), np.asarray(idx), np.asarray(values, dtype=np.float64))
-        idx = self._check_idx(idx.reshape(-1))
+        idx = self._check_idx(idx.reshape(-1), grow=True)
         tree = tree.reshape(-1).astype(np.int64, copy=False)
         if tree.size and (tree.min() < 0 or tree.max() >= self._T):
             raise IndexError(f"tree index out of range [0, {self._T})")
@@ -183,11 +212,24 @@ class SumTree:
             if tree is None:
                 tree = (nodes - self._base) // self._L
             np.maximum.at(self._max, tree, vals)
+        h = self._height
         node = nodes >> 1
-        for _ in range(self._depth):  # rewrite each path from the children
+        for _ in range(h):  # rewrite each path from the children, up to the spine node
             ch = pairs.take(node, axis=0)
             flat[node] = ch[:, 0] + ch[:, 1]
             node >>= 1
+        if h < self._depth:  # above it, every node is its left child + 0.0: the same value
+            spine = self._spine(h)
+            flat[spine] = np.repeat(flat[self._roots << (self._depth - h)], spine.size // self._T)
+
+    def _spine(self, h: int) -> np.ndarray:
+        """Flat indices of each tree's spine nodes above height h (tree-major), cached."""
+        key = ("spine", h)
+        s = self._starts.get(key)
+        if s is None:
+            s = (self._roots[:, None] << np.arange(self._depth - h, dtype=np.int64)[None, :]).reshape(-1)
+            self._starts[key] = s
+        return s
 
     def rebuild(self) -> None:
         """Recompute every internal node from the leaves (bit-identical to the maintained tree)."""
@@ -200,6 +242,7 @@ class SumTree:
     def clear(self) -> None:
         self._flat[:] = 0.0
         self._max[:] = 0.0
+        self._hi = -1
 
     def set_leaves(self, values, max_value=None) -> None:
         """Replace all leaves (``(capacity,)`` or ``(n_trees, capacity)``, zero-padded if shorter
@@ -213,6 +256,7 @@ class SumTree:
         self._flat[:] = 0.0
         leaves = self._flat[self._base : self._base + self._T * self._L].reshape(self._T, self._L)
         leaves[:, : v.shape[1]] = v
+        self._hi = v.shape[1] - 1
         self.rebuild()
         if max_value is None:
             self._max[:] = v.max(axis=1) if v.shape[1] else 0.0
@@ -230,43 +274,64 @@ class SumTree:
         searched tree is all zeros. With ``return_values`` returns ``(idx, leaf_values)``.
         """
         pre = np.array(prefix, dtype=np.float64)  # a copy: the descent works in place
+        return self._find(pre, return_values)
+
+    def _find(self, pre: np.ndarray, return_values: bool = False):
+        """The descent of :meth:`find_prefixsum_idx` on ``pre`` (a float64 array it may overwrite)."""
         shape = pre.shape
+        flat = self._flat
         if self.n_trees is None:
-            if self._flat[self._TP] <= 0.0:
+            if flat[self._TP] <= 0.0:
                 raise ValueError("cannot search an empty sum tree (total is 0)")
-            pre = pre.reshape(-1)
-            node = np.full(pre.shape, self._TP, dtype=np.int64)
+            k = pre.size
         else:
             if pre.ndim != 2 or pre.shape[0] != self._T:
                 raise ValueError(f"stacked search needs prefixes of shape ({self._T}, k), got {shape}")
-            if (self._flat[self._roots] <= 0.0).any():
+            if (flat[self._roots] <= 0.0).any():
                 raise ValueError("cannot search an empty sum tree (total is 0)")
-            node = np.repeat(self._roots, pre.shape[1])
-            pre = pre.reshape(-1)
-        start = node.copy()
-        flat = self._flat
-        for _ in range(self._depth):
+            k = shape[1]
+        pre = pre.reshape(-1)
+        h = self._height
+        start = self._start_nodes(h, k)
+        node = start.copy()
+        orig = pre.copy()
+        over = None
+        if h < self._depth:  # the full walk's first step: a prefix >= total goes into the zero half
+            over = pre >= flat[node]
+        for _ in range(h):  # (plain fancy indexing and |= are the fastest numpy spellings here)
             node <<= 1
-            lv = flat.take(node)
+            lv = flat[node]
             right = pre >= lv
             pre -= lv * right
-            node += right
-        vals = flat.take(node)
+            node |= right  # the low bit is 0 after the shift: the same as += right
+        vals = flat[node]
         bad = vals <= 0.0
+        if over is not None:
+            bad |= over
         if bad.any():  # round-off or boundary: redo those safely
             b = np.flatnonzero(bad)
-            node[b] = self._safe_descent(start[b], np.array(prefix, dtype=np.float64).reshape(-1)[b])
-            vals[b] = flat.take(node[b])
-        leaf = node - self._base
-        if self.n_trees is not None:
-            leaf -= self._L * np.arange(self._T, dtype=np.int64).repeat(shape[1])
+            node[b] = self._safe_descent(start[b], orig[b], h)
+            vals[b] = flat[node[b]]
+        if self.n_trees is None:
+            leaf = node - self._base
+        else:
+            leaf = (node - self._base) & (self._L - 1)  # node = base + p * L + leaf
         leaf = leaf.reshape(shape)
         return (leaf, vals.reshape(shape)) if return_values else leaf
 
-    def _safe_descent(self, node: np.ndarray, pre: np.ndarray) -> np.ndarray:
+    def _start_nodes(self, h: int, k: int) -> np.ndarray:
+        """Each tree's spine node of height h, repeated k times (cached; copy before writing)."""
+        key = (h, k)
+        s = self._starts.get(key)
+        if s is None:
+            s = np.repeat(self._roots << (self._depth - h), k)
+            self._starts[key] = s
+        return s
+
+    def _safe_descent(self, node: np.ndarray, pre: np.ndarray, levels: int) -> np.ndarray:
         """Descent that never enters a zero subtree (the current node stays > 0 all the way)."""
         flat = self._flat
-        for _ in range(self._depth):
+        for _ in range(levels):
             node = node << 1
             lv, rv = flat.take(node), flat.take(node + 1)
             right = (rv > 0.0) & ((pre >= lv) | (lv <= 0.0))
@@ -285,7 +350,7 @@ class SumTree:
             u = rng.random(size) * self._flat[self._TP]
         else:
             u = rng.random((self._T, int(size))) * self._flat[self._roots][:, None]
-        return self.find_prefixsum_idx(u, return_values=return_values)
+        return self._find(np.asarray(u, dtype=np.float64), return_values)
 
     def __repr__(self) -> str:
         trees = "" if self.n_trees is None else f", n_trees={self.n_trees}"

@@ -200,3 +200,63 @@ def test_unvalidated_fast_path_matches_validated():
     np.testing.assert_array_equal(a.max, b.max)
     np.testing.assert_array_equal(c._flat, d._flat)
     assert c.max == d.max
+
+
+def _full_walk(flat, root, depth, prefix):
+    """The descent over every level from the root, one prefix at a time (plain Python floats): the
+    fast walk, redone with the walk that never enters a zero subtree when it ends on a zero leaf."""
+    node, pre = root, float(prefix)
+    for _ in range(depth):
+        node <<= 1
+        if pre >= flat[node]:
+            pre -= flat[node]
+            node += 1
+    if flat[node] > 0.0:
+        return node
+    node, pre = root, float(prefix)
+    for _ in range(depth):
+        node <<= 1
+        lv, rv = flat[node], flat[node + 1]
+        if rv > 0.0 and (pre >= lv or lv <= 0.0):
+            pre -= lv
+            node += 1
+    return node
+
+
+@pytest.mark.parametrize("n_trees", [None, 1, 3])
+def test_spine_shortcut_equals_the_full_walk_and_a_full_rebuild(n_trees):
+    """Descents start below the root and writes stop there while only low leaves are filled: the
+    results must be exactly those of walking every level, as the tree fills up."""
+    rng = np.random.default_rng(7)
+    cap = 5000
+    t = SumTree(cap, n_trees=n_trees)
+    T = 1 if n_trees is None else n_trees
+    heights = set()
+    for fill in (1, 2, 3, 7, 60, 61, 700, 2049, 5000):
+        k = 40
+        idx = rng.integers(0, fill, (T, k))
+        idx[:, -1] = fill - 1  # the last write of a slot wins: this one, non-zero
+        vals = rng.random((T, k)) * (rng.random((T, k)) < 0.8)
+        vals[:, -1] += 0.1
+        if n_trees is None:
+            t.update(idx[0], vals[0])
+        else:
+            t.update(idx, vals, validate=bool(fill % 2))
+        heights.add(t._height)
+        flat = t._flat.copy()
+        t.rebuild()  # (it also fills the nodes above the trees' roots, which updates leave alone)
+        np.testing.assert_array_equal(t._flat[t._TP :], flat[t._TP :])  # every node = sum of its children
+        tot = np.atleast_1d(t.total)
+        u = rng.random((T, 64)) * tot[:, None]
+        u[:, 0] = tot  # == total
+        u[:, 1] = np.nextafter(tot, 0)
+        u[:, 2] = -1.0
+        u[:, 3] = 2 * tot
+        got = t.find_prefixsum_idx(u[0] if n_trees is None else u)
+        got = np.atleast_2d(got)
+        for p in range(T):
+            root = t._TP + p
+            for j in range(u.shape[1]):
+                want = _full_walk(flat, root, t._depth, u[p, j]) - t._base - p * t._L
+                assert got[p, j] == want, (fill, p, j, u[p, j])
+    assert len(heights) > 3 and min(heights) < t._depth
