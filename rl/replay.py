@@ -341,20 +341,23 @@ class MultiAgentReplay:
             self._ptr = (self._ptr + rows - C) % C
             rows = C
         pos = (self._ptr + np.arange(rows)) % C
+        # a run of slots without wrap-around is written through a slice (cheaper than fancy indexing)
+        at = slice(self._ptr, self._ptr + rows) if self._ptr + rows <= C else pos
         stores = (self._obs, self._action, self._reward, self._next_obs, self._discount, self._next_mask, self._guided)
         for arr, x in zip(stores, data):
             if self.shared:
-                arr[0, pos] = x
+                arr[0, at] = x
             else:
-                arr[:, pos] = x
+                arr[:, at] = x
         self._ptr = (self._ptr + rows) % C
         self._size = min(self._size + rows, C)
         if self._tree is not None:
             g = data[-1]  # (rows,) pooled or (P, rows)
-            prio = np.broadcast_to(self._max_prio[:, None], (self.n_agents, rows))
+            prio = np.repeat(self._max_prio[:, None], rows, axis=1)  # (P, rows), finite and > 0
             if self.kind == "aper":
                 prio = prio * np.where(g, self.guidance_boost, 1.0)
-            self._tree.update(pos[None, :], prio)
+            # slots in range and values finite > 0 by construction: the unchecked path
+            self._tree.update(np.broadcast_to(pos, prio.shape), prio, validate=False)
 
     # ------------------------------------------------------------------ sample
     def sample(self, batch_size: int, beta: float | None = None) -> dict:
