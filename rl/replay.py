@@ -44,6 +44,29 @@ stays unboosted, so boosts never compound). :meth:`~MultiAgentReplay.boost` mult
 priorities of given stored transitions directly (with ``mark_guided=True`` it also flags them
 guided, so later priority updates keep the boost).
 
+Rank-based aPER (``kind="aper", aper_variant="rank"``)
+------------------------------------------------------
+The paper ranks guided samples "in the priority list by filtering the error samples". This
+variant is the rank-based prioritization of Schaul et al. (2016), ``P(i) = p_i**omega / sum_k
+p_k**omega`` with ``p_i = 1 / rank(i)``, over a ranking in which **every guided transition comes
+before every unguided one** (the filter), each of the two groups ordered by ``|delta|``, largest
+first (ties: lower slot first). A new transition has not been replayed: it ranks first of its
+group (its key is ``+inf``, as Schaul's new transitions enter at the top).
+
+The ranking is kept lazily (the approximation; Schaul et al. re-sort periodically too): every
+``rank_every`` calls of :meth:`~MultiAgentReplay.update_priorities` (and at the first one) the
+whole filled buffer is re-ranked exactly (one ``lexsort`` per predator's keys, the tree leaves
+rewritten as ``rank**-omega`` in O(n)), and a sorted snapshot of the keys is kept. Between
+re-ranks, a transition whose ``|delta|`` is updated gets the rank its key would have in that
+snapshot (``1 + #guided keys greater``, or ``1 + #guided + #unguided keys greater``; a binary
+search), and a new one the first rank of its group in it. So right after a re-rank the sampling
+distribution is exactly ``rank**-omega / sum_r r**-omega`` (``r = 1..N``); between re-ranks ranks
+may tie or lag by the transitions added or updated since. ``guidance_boost`` plays no part in
+this variant (:meth:`~MultiAgentReplay.boost` still multiplies leaves, until the next re-rank;
+with ``mark_guided=True`` the transitions join the guided group from the next re-rank on).
+Importance weights are as above. ``aper_variant="boost"`` (the default) is the multiplier
+scheme of the previous paragraph.
+
 n-step returns (``n_step > 1``)
 -------------------------------
 Each grid keeps a window of its last ``n`` steps. A stored transition is ``(obs_t, action_t,
@@ -68,6 +91,7 @@ from .segtree import SumTree
 __all__ = ["MultiAgentReplay"]
 
 KINDS = ("uniform", "per", "aper")
+APER_VARIANTS = ("boost", "rank")
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "discount", "next_mask", "guided")
 
@@ -101,6 +125,8 @@ class MultiAgentReplay:
         gamma: float = 0.95,
         shared: bool = False,
         seed=None,
+        aper_variant: str = "boost",
+        rank_every: int = 100,
     ):
         for name, v in (
             ("n_agents", n_agents),
@@ -109,11 +135,16 @@ class MultiAgentReplay:
             ("n_actions", n_actions),
             ("beta_steps", beta_steps),
             ("n_step", n_step),
+            ("rank_every", rank_every),
         ):
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if aper_variant not in APER_VARIANTS:
+            raise ValueError(f"aper_variant must be one of {APER_VARIANTS}, got {aper_variant!r}")
+        if aper_variant != "boost" and kind != "aper":
+            raise ValueError(f"aper_variant={aper_variant!r} needs kind='aper', got kind={kind!r}")
         if not omega >= 0:
             raise ValueError(f"omega must be >= 0, got {omega!r}")
         if not eps > 0:
@@ -136,6 +167,9 @@ class MultiAgentReplay:
         self.n_step = int(n_step)
         self.gamma = float(gamma)
         self.shared = bool(shared)
+        self.aper_variant = aper_variant
+        self.rank_every = int(rank_every)
+        self._rank = kind == "aper" and aper_variant == "rank"
 
         S = 1 if self.shared else P
         C = self.capacity * P if self.shared else self.capacity
@@ -160,6 +194,13 @@ class MultiAgentReplay:
         self._win = None  # n-step windows (n, G, P, ...), at the first add
         self._wlen = None  # (G,) pending steps in each window
         self._wt = None  # (G,) steps each window has seen (ring slot)
+        # rank variant: |delta| of every slot per predator (+inf: not replayed yet), the sorted
+        # snapshot of the last re-rank (row p: unguided keys ascending, then guided ascending),
+        # its guided counts, and the priority updates since that re-rank
+        self._key = np.zeros((P, C), np.float64) if self._rank else None
+        self._snap = None
+        self._snap_ng = None
+        self._since_rank = 0
 
     # ------------------------------------------------------------------ info
     def __len__(self) -> int:
@@ -353,6 +394,13 @@ class MultiAgentReplay:
         self._size = min(self._size + rows, C)
         if self._tree is not None:
             g = data[-1]  # (rows,) pooled or (P, rows)
+            if self._rank:
+                self._key[:, pos] = np.inf
+                prio = self._rank_values(
+                    np.full((self.n_agents, rows), np.inf), np.broadcast_to(g, (self.n_agents, rows))
+                )
+                self._tree.update(np.broadcast_to(pos, prio.shape), prio, validate=False)
+                return
             prio = np.repeat(self._max_prio[:, None], rows, axis=1)  # (P, rows), finite and > 0
             if self.kind == "aper":
                 prio = prio * np.where(g, self.guidance_boost, 1.0)
@@ -434,10 +482,61 @@ class MultiAgentReplay:
         if not (row_max < np.inf).all():  # NaN or inf TD errors
             raise ValueError("td_abs must be finite")
         np.maximum(self._max_prio, row_max, out=self._max_prio)
+        if self._rank:
+            self._rank_update(index, np.abs(td))
+            return
         if self.kind == "aper":
             g = self._guided.reshape(-1).take(self._row0 + index)
             prio = np.where(g, prio * self.guidance_boost, prio)
         self._tree.update(index, prio, validate=False)  # index and values checked above
+
+    # ------------------------------------------------------------------ rank variant
+    def _guided_of(self, index: np.ndarray) -> np.ndarray:
+        return self._guided.reshape(-1).take(self._row0 + index)
+
+    def _rank_values(self, key: np.ndarray, guided: np.ndarray) -> np.ndarray:
+        """``rank**-omega`` of keys (P, k) in the last snapshot (before the first re-rank: rank 1)."""
+        if self._snap is None:
+            return np.ones(key.shape, np.float64)
+        n = self._snap.shape[1]
+        rank = np.empty(key.shape, np.float64)
+        for p in range(self.n_agents):
+            ng = int(self._snap_ng[p])
+            nu = n - ng
+            row = self._snap[p]
+            g = guided[p]
+            # keys greater than k in a sorted run: len - searchsorted(run, k, "right")
+            above_g = ng - np.searchsorted(row[nu:], key[p], side="right")
+            above_u = nu - np.searchsorted(row[:nu], key[p], side="right")
+            rank[p] = 1.0 + np.where(g, above_g, ng + above_u)
+        return rank ** (-self.omega)
+
+    def _rank_update(self, index: np.ndarray, td: np.ndarray) -> None:
+        rows = np.arange(self.n_agents)[:, None]
+        self._key[rows, index] = td  # repeated slots: the last one stays, as in the tree
+        self._since_rank += 1
+        if self._snap is None or self._since_rank >= self.rank_every:
+            self.rerank()
+            return
+        vals = self._rank_values(td, self._guided_of(index))
+        self._tree.update(index, vals, validate=False)
+
+    def rerank(self) -> None:
+        """Rank variant: rank the whole filled buffer exactly now (guided first, then by |delta|)."""
+        if not self._rank:
+            raise ValueError("rerank needs kind='aper', aper_variant='rank'")
+        n, P = self._size, self.n_agents
+        self._since_rank = 0
+        if n == 0:
+            return
+        key = self._key[:, :n]
+        g = np.broadcast_to(self._guided[:, :n], (P, n))
+        order = np.lexsort((-key, ~g), axis=-1)  # guided first, then the largest |delta|; stable
+        rank = np.empty((P, n), np.float64)
+        np.put_along_axis(rank, order, np.arange(1, n + 1, dtype=np.float64)[None, :], axis=1)
+        self._tree.write_prefix(rank ** (-self.omega))
+        self._snap = np.ascontiguousarray(np.take_along_axis(key, order, axis=1)[:, ::-1])
+        self._snap_ng = g.sum(axis=1).astype(np.int64)
 
     def boost(self, index, factor: float, mark_guided: bool = False) -> None:
         """Multiply the priorities of stored transitions by ``factor`` (> 0).
@@ -488,6 +587,7 @@ class MultiAgentReplay:
             n_step=self.n_step,
             gamma=self.gamma,
             shared=self.shared,
+            **({"aper_variant": self.aper_variant, "rank_every": self.rank_every} if self._rank else {}),
         )
 
     def state_dict(self) -> dict:
@@ -511,6 +611,13 @@ class MultiAgentReplay:
             "wlen": None if self._wlen is None else self._wlen.copy(),
             "wt": None if self._wt is None else self._wt.copy(),
         }
+        if self._rank:
+            state["rank"] = {
+                "key": self._key[:, :n].copy(),
+                "snap": None if self._snap is None else self._snap.copy(),
+                "snap_ng": None if self._snap_ng is None else self._snap_ng.copy(),
+                "since": self._since_rank,
+            }
         return state
 
     def _arrays(self):
@@ -542,9 +649,19 @@ class MultiAgentReplay:
         self._win = None if state["window"] is None else {k: v.copy() for k, v in state["window"].items()}
         self._wlen = None if state["wlen"] is None else np.array(state["wlen"], np.int64)
         self._wt = None if state["wt"] is None else np.array(state["wt"], np.int64)
+        if self._rank:
+            r = state["rank"]
+            self._key[:, :n] = r["key"]
+            if old > n:
+                self._key[:, n:old] = 0
+            self._snap = None if r["snap"] is None else np.array(r["snap"], np.float64)
+            self._snap_ng = None if r["snap_ng"] is None else np.array(r["snap_ng"], np.int64)
+            self._since_rank = int(r["since"])
 
     def __repr__(self) -> str:
         return (
             f"MultiAgentReplay(kind={self.kind!r}, n_agents={self.n_agents}, size={self._size}/{self._C}, "
-            f"n_step={self.n_step}, shared={self.shared})"
+            f"n_step={self.n_step}, shared={self.shared}"
+            + (f", aper_variant={self.aper_variant!r}" if self._rank else "")
+            + ")"
         )

@@ -231,6 +231,31 @@ class SumTree:
             self._starts[key] = s
         return s
 
+    def write_prefix(self, values) -> None:
+        """Set leaves ``[0, n)`` of every tree to ``values`` (``(n,)`` or ``(n_trees, n)``, finite
+        and >= 0, unchecked) in O(n): the nodes over ``[0, 2**h)`` are recomputed level by level
+        (one strided add per level for all trees), the same sums an update would write. Leaves
+        ``>= n`` keep their values; the running max takes the new values' row maxima."""
+        v = np.asarray(values, dtype=np.float64).reshape(self._T, -1)
+        n = v.shape[1]
+        if not n:
+            return
+        if n > self.capacity:
+            raise ValueError(f"{n} leaves for a capacity of {self.capacity}")
+        self._grow(n - 1)
+        flat, T, TP, depth = self._flat, self._T, self._TP, self._depth
+        flat[self._base : self._base + T * self._L].reshape(T, self._L)[:, :n] = v
+        np.maximum(self._max, v.max(axis=1), out=self._max)
+        h = self._height
+        for j in range(1, h + 1):  # level j above the leaves, nodes covering [0, 2**h)
+            d = depth - j
+            parent = flat[TP << d : (2 * TP) << d].reshape(TP, 1 << d)[:T, : 1 << (h - j)]
+            child = flat[TP << (d + 1) : (2 * TP) << (d + 1)].reshape(TP, 2 << d)[:T, : 2 << (h - j)]
+            np.add(child[:, 0::2], child[:, 1::2], out=parent)
+        if h < depth:
+            spine = self._spine(h)
+            flat[spine] = np.repeat(flat[self._roots << (depth - h)], spine.size // T)
+
     def rebuild(self) -> None:
         """Recompute every internal node from the leaves (bit-identical to the maintained tree)."""
         flat = self._flat

@@ -274,6 +274,93 @@ def test_aper_guided_transitions_enter_and_update_boosted():
     np.testing.assert_allclose(per.priorities[:, :20], 1.0)
 
 
+def _rank_buffer(n=20, capacity=64, rank_every=100, shared=False):
+    rb = MultiAgentReplay(P, capacity, D, A, kind="aper", aper_variant="rank", rank_every=rank_every, shared=shared)
+    rng = np.random.default_rng(0)
+    guided = np.zeros((n, P), bool)
+    guided[:5] = True  # rows 0-4 guided
+    for t in range(n):
+        rb.add(**_step(rng, 1, t=t, guided=guided[t : t + 1]))
+    return rb, guided
+
+
+def test_aper_rank_guided_ranked_ahead_of_unguided_with_equal_td():
+    rb, guided = _rank_buffer()
+    assert "rank" in repr(rb)
+    np.testing.assert_array_equal(rb.priorities[:, :20], 1.0)  # nothing ranked yet: all new, rank 1
+    idx = np.tile(np.arange(20), (P, 1))
+    rb.update_priorities(idx, np.full((P, 20), 0.5))  # the first update ranks everything
+    # equal |delta|: the 5 guided first (ranks 1-5, by slot), then the 15 unguided (6-20)
+    np.testing.assert_array_equal(rb.priorities[:, :20], np.tile(np.arange(1.0, 21.0) ** -0.5, (P, 1)))
+    s = rb.sample(200_000)
+    p = np.arange(1.0, 21.0) ** -0.5
+    frac = (s["index"] < 5).mean()
+    assert frac == pytest.approx(p[:5].sum() / p.sum(), abs=0.01)
+    per_guided = np.bincount(s["index"][0], minlength=20)
+    assert per_guided[:5].min() > per_guided[5:].max()  # every guided one more often than any unguided
+    # a larger |delta| does not lift an unguided transition above the guided ones ...
+    td = np.full((P, 20), 0.5)
+    td[:, 19] = 100.0
+    td[:, 0] = 0.0
+    rb.update_priorities(idx, td)
+    rb.rerank()
+    r = np.round(rb.priorities[:, :20] ** -2).astype(int)  # back to ranks (omega 0.5)
+    np.testing.assert_array_equal(r[:, 0], 5)  # last of the guided
+    np.testing.assert_array_equal(r[:, 19], 6)  # first of the unguided
+    np.testing.assert_array_equal(np.sort(r, axis=1), np.tile(np.arange(1, 21), (P, 1)))
+
+
+def test_aper_rank_distribution_matches_inverse_rank():
+    n = 300
+    rb, _ = _rank_buffer(n=n, capacity=n, rank_every=1)
+    rng = np.random.default_rng(3)
+    td = rng.exponential(size=(P, n))
+    rb.update_priorities(np.tile(np.arange(n), (P, 1)), td)
+    g = np.zeros(n, bool)
+    g[:5] = True
+    for p in range(P):  # rank by (guided first, larger |delta| first)
+        order = np.lexsort((-td[p], ~g))
+        rank = np.empty(n)
+        rank[order] = np.arange(1, n + 1)
+        probs = rank**-0.5 / (rank**-0.5).sum()
+        np.testing.assert_allclose(rb.priorities[p, :n], rank**-0.5)
+        counts = np.bincount(rb.sample(100_000)["index"][p], minlength=n)
+        ok, chi2 = _chi2_ok(counts, probs)
+        assert ok, chi2
+
+
+def test_aper_rank_between_reranks_uses_the_snapshot_rank():
+    rb, _ = _rank_buffer(rank_every=1000)
+    idx = np.tile(np.arange(20), (P, 1))
+    rb.update_priorities(idx, np.tile(np.arange(20, 0, -1) / 10.0, (P, 1)))  # ranks = slot + 1
+    np.testing.assert_allclose(rb.priorities[:, :20], np.tile(np.arange(1.0, 21.0) ** -0.5, (P, 1)))
+    # unguided slot 12 gets the largest |delta|: first of the unguided in the snapshot (rank 6)
+    rb.update_priorities(np.array([[12], [12], [12]]), np.full((P, 1), 50.0))
+    np.testing.assert_allclose(rb.priorities[:, 12], 6.0**-0.5)
+    # a new unguided transition: first of its group too; a new guided one: rank 1
+    rng = np.random.default_rng(9)
+    rb.add(**_step(rng, 1, t=50, guided=np.array([[True, False, False]])))
+    np.testing.assert_allclose(rb.priorities[:, 20], [1.0, 6.0**-0.5, 6.0**-0.5])
+    assert np.isinf(rb._key[:, 20]).all()
+
+
+def test_aper_variant_arguments():
+    with pytest.raises(ValueError, match="aper_variant"):
+        MultiAgentReplay(P, 10, D, A, kind="aper", aper_variant="heap")
+    with pytest.raises(ValueError, match="needs kind='aper'"):
+        MultiAgentReplay(P, 10, D, A, kind="per", aper_variant="rank")
+    with pytest.raises(ValueError, match="rank_every"):
+        MultiAgentReplay(P, 10, D, A, kind="aper", aper_variant="rank", rank_every=0)
+    # the default variant is the boost: its config (and so its saved states) did not change
+    b = MultiAgentReplay(P, 10, D, A, kind="aper")
+    assert b.aper_variant == "boost" and "aper_variant" not in b.state_dict()["config"]
+    r = MultiAgentReplay(P, 10, D, A, kind="aper", aper_variant="rank")
+    with pytest.raises(ValueError, match="other arguments"):
+        r.load_state_dict(b.state_dict())
+    with pytest.raises(ValueError, match="rerank needs"):
+        b.rerank()
+
+
 def test_boost_hook_changes_sampling_frequency():
     rb = _filled("per", capacity=64, n=20)
     rb.update_priorities(np.tile(np.arange(20), (P, 1)), np.ones((P, 20)))
@@ -461,9 +548,18 @@ def test_shared_uniform_and_guided_pool():
 
 
 # ---------------------------------------------------------------- checkpoints
-@pytest.mark.parametrize("kind,shared", [("per", False), ("aper", True), ("uniform", False)])
-def test_state_dict_roundtrip_resumes_identically(kind, shared):
-    rb = MultiAgentReplay(P, 30, D, A, kind=kind, shared=shared, beta_steps=7, seed=5)
+@pytest.mark.parametrize(
+    "kind,shared,extra",
+    [
+        ("per", False, {}),
+        ("aper", True, {}),
+        ("uniform", False, {}),
+        ("aper", False, {"aper_variant": "rank", "rank_every": 4}),
+        ("aper", True, {"aper_variant": "rank", "rank_every": 2}),
+    ],
+)
+def test_state_dict_roundtrip_resumes_identically(kind, shared, extra):
+    rb = MultiAgentReplay(P, 30, D, A, kind=kind, shared=shared, beta_steps=7, seed=5, **extra)
     rng = np.random.default_rng(0)
     for t in range(45 if not shared else 12):  # wrapped
         rb.add(**_step(rng, 1, t=t, guided=rng.random((1, P)) < 0.3))
@@ -471,7 +567,7 @@ def test_state_dict_roundtrip_resumes_identically(kind, shared):
         s = rb.sample(8)
         rb.update_priorities(s["index"], rng.exponential(size=(P, 8)))
     state = pickle.loads(pickle.dumps(rb.state_dict()))
-    clone = MultiAgentReplay(P, 30, D, A, kind=kind, shared=shared, beta_steps=7, seed=123)
+    clone = MultiAgentReplay(P, 30, D, A, kind=kind, shared=shared, beta_steps=7, seed=123, **extra)
     clone.load_state_dict(state)
     assert len(clone) == len(rb) and clone.beta == rb.beta
     for i in range(6):

@@ -260,3 +260,18 @@ def test_spine_shortcut_equals_the_full_walk_and_a_full_rebuild(n_trees):
                 want = _full_walk(flat, root, t._depth, u[p, j]) - t._base - p * t._L
                 assert got[p, j] == want, (fill, p, j, u[p, j])
     assert len(heights) > 3 and min(heights) < t._depth
+
+
+@pytest.mark.parametrize("n_trees", [None, 1, 3])
+def test_write_prefix_equals_updates_of_those_leaves(n_trees):
+    rng = np.random.default_rng(11)
+    T = 1 if n_trees is None else n_trees
+    for cap in (1, 2, 7, 1000, 4096, 5000):
+        a, b = SumTree(cap, n_trees=n_trees), SumTree(cap, n_trees=n_trees)
+        for n in sorted({1, cap // 3 + 1, cap}):
+            v = rng.random((T, n))
+            a.write_prefix(v if n_trees else v[0])
+            idx = np.tile(np.arange(n), (T, 1))
+            b.update(idx if n_trees else idx[0], v if n_trees else v[0])
+            np.testing.assert_array_equal(a._flat[a._TP :], b._flat[b._TP :])
+            np.testing.assert_array_equal(np.atleast_1d(a.max), np.atleast_1d(b.max))
