@@ -373,7 +373,16 @@ class IndependentDQN:
         """``self.optimizer.step()``; for plain Adam, the same ``torch._fused_adam_`` call that
         ``Adam(fused=True).step()`` makes, without its per-call Python machinery (~150 us, most of
         a small network's optimizer step). Falls back to ``step()`` for anything else (RMSProp, the
-        first step, which creates the state, or options this path does not carry)."""
+        first step, which creates the state, or options this path does not carry).
+
+        Denormals are flushed to zero during this call only (``torch.set_flush_denormal``, undone
+        after unless it was already on): an input that never receives gradient lets its
+        ``exp_avg`` decay by 0.9 a step through the denormal range, and arithmetic on denormals is
+        ~100x slower on x86 (a few % of the entries made Adam's step 3x slower in a paper run).
+        What changes is only entries of ``exp_avg``/``exp_avg_sq`` below 1.2e-38, which become 0:
+        their contribution to a parameter (``lr * m / (sqrt(v) + eps)``, ~1e-39) is far below
+        one ulp of any parameter, so the parameters, and everything trained, stay bit for bit the
+        same (``tests/rl/test_agents.py`` compares with the plain autograd + ``step()`` update)."""
         opt = self.optimizer
         if type(opt) is torch.optim.Adam and not opt._optimizer_step_pre_hooks and not opt._optimizer_step_post_hooks:
             group = opt.param_groups[0]

@@ -486,3 +486,81 @@ def test_joint_dqn_with_the_attention_network():
     assert out["td_abs"].shape == (3, 8)
     actions, q, attn = agent.act(rng.random((2, 3, 9), dtype=np.float32), np.ones((2, 3, A), bool), 0.1, rng)
     assert actions.shape == (2, 3) and q.shape == (2, 3, A) and attn.shape == (2, 3, 4)
+
+
+def _autograd_update(agent, batch):
+    """The plain formulation of IndependentDQN.update (full autograd graph from the loss, the exact
+    per-predator clipping, ``optimizer.step()``): the fast path must give the same bits."""
+    t = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items() if k != "index"}
+    obs, action, reward, next_obs = t["obs"], t["action"].long(), t["reward"], t["next_obs"]
+    discount, next_mask, weight = t["discount"], t["next_mask"].bool(), t.get("weight")
+    with torch.no_grad():
+        next_q = agent.target.q_and_attention(next_obs)[0]
+        if agent.double:
+            online_next = agent.online.q_and_attention(next_obs)[0].masked_fill(~next_mask, float("-inf"))
+            next_v = next_q.gather(-1, online_next.argmax(dim=-1, keepdim=True)).squeeze(-1)
+        else:
+            next_v = next_q.masked_fill(~next_mask, float("-inf")).amax(dim=-1)
+        next_v = torch.where(next_mask.any(dim=-1), next_v, torch.zeros(()))
+        target = torch.addcmul(reward, discount, next_v)
+    q = agent.online.q_and_attention(obs)[0].gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    loss_fn = F.smooth_l1_loss if agent.loss_name == "huber" else F.mse_loss
+    per_sample = loss_fn(q, target, reduction="none")
+    if weight is not None:
+        per_sample = per_sample * weight
+    per_agent = per_sample.mean(dim=1)
+    agent._link_grads()
+    per_agent.sum().backward()
+    if agent.grad_clip:
+        g = agent._flat.grad
+        norm = torch.mv(agent._agent_rows, g.square()).sqrt_()
+        coef = (agent.grad_clip / (norm + 1e-6)).clamp_(max=1.0)
+        if bool((coef < 1.0).any()):
+            g.mul_(coef.index_select(0, agent._agent_of))
+    agent.optimizer.step()
+    agent.updates += 1
+    if agent.updates % agent.target_update == 0:
+        agent.sync_target()
+    return {"loss": float(per_agent.detach().mean()), "td_abs": (target - q.detach()).abs().numpy()}
+
+
+@pytest.mark.parametrize(
+    "kw, weighted, masks",
+    [
+        (dict(), True, "some"),  # the paper's: huber, Adam, clip 10 (not reached)
+        (dict(grad_clip=0.05, lr=1e-2), True, "some"),  # clipping active
+        (dict(loss="mse", double=True), False, "none-legal-rows"),
+        (dict(optimizer="rmsprop", grad_clip=None), True, "all"),
+        (dict(network="attention", double=True, grad_clip=0.5), True, "some"),
+    ],
+)
+def test_fast_update_is_bit_identical_to_the_autograd_formulation(kw, weighted, masks):
+    P, D = 3, 15 if kw.get("network") != "attention" else None
+    if kw.get("network") == "attention":
+        D = 2 + 3 + 2 * (P - 1)
+    fast = IndependentDQN(P, D, A, target_update=7, seed=3, **kw)
+    ref = IndependentDQN(P, D, A, target_update=7, seed=3, **kw)
+    rng = np.random.default_rng(0)
+    for step in range(25):
+        batch = make_batch(rng, P, 32, D, reward_scale=5.0)
+        if masks == "all":
+            batch["next_mask"][:] = True
+        elif masks == "none-legal-rows":
+            batch["next_mask"][:, :3] = False
+        if not weighted:
+            del batch["weight"]
+        a, b = fast.update(batch), _autograd_update(ref, batch)
+        assert a["loss"] == b["loss"], step
+        np.testing.assert_array_equal(a["td_abs"], b["td_abs"])
+        for k, v in ref.online.state_dict().items():
+            assert torch.equal(fast.online.state_dict()[k], v), (step, k)
+        for k, v in ref.target.state_dict().items():
+            assert torch.equal(fast.target.state_dict()[k], v), (step, k)
+    sa, sb = fast.optimizer.state_dict()["state"], ref.optimizer.state_dict()["state"]
+    for i in sb:
+        for k, v in sb[i].items():
+            if k == "exp_avg":  # denormals are flushed in the fast Adam step: equal but for those
+                tiny = v.abs() < torch.finfo(torch.float32).tiny
+                assert torch.equal(sa[i][k][~tiny], v[~tiny]) and (sa[i][k][tiny].abs() < 1e-37).all()
+            else:
+                assert torch.equal(sa[i][k], v), k
