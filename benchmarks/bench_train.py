@@ -1,6 +1,7 @@
 """A full paper-preset run: wall time, training steps/s, and what recording every step costs.
 
     python benchmarks/bench_train.py [--mode R] [--sb3-steps 20000]
+    python benchmarks/bench_train.py --baseline-rev REV [--epochs 2] [--repeats 3] [--busy] [--only-speed]
 
 Measured in one process, one thread, in this order:
 1. `kbs train --config examples/paper.toml` (10 x 50 episodes, 3 predators) without recording;
@@ -8,28 +9,44 @@ Measured in one process, one thread, in this order:
 3. Stable-Baselines3 DQN on CartPole-v1 with the same MLP (64, 64), train_freq=1 and the preset's
    gradient steps per environment step (4), batch 64: the peer for training steps/s.
 Prints a markdown table; the budget is 2 minutes for the run and 10% for recording.
+
+Before/after (``--baseline-rev REV``): the same preset run without recording (``--epochs`` of
+it) is timed with this checkout's code and with the code of git revision REV (extracted with
+``git archive`` into a temporary directory), each in its own child process, alternating,
+``--repeats`` times each; the table gives the median training steps/s of both, their ratio, and
+whether the two runs' metrics (every epoch row but its steps/s, every episode row) and final
+networks are identical (same seed: they should be, unless REV changed what training computes).
+``--busy`` keeps the other core busy with a spinning process meanwhile; ``--only-speed`` skips
+the recording and SB3 rows.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+if "--child" not in sys.argv:  # a child times whichever checkout its PYTHONPATH names
+    sys.path.insert(0, str(ROOT))
 
 
-def _paper_run(mode: str, record: bool, runs_dir: str):
+def _paper_run(mode: str, record: bool, runs_dir: str, epochs: int | None = None, name: str | None = None):
     from rl.config import load_toml
     from rl.train import train
 
     cfg = load_toml("paper")
     cfg.prey_mode, cfg.runs_dir, cfg.record = mode, runs_dir, record
-    cfg.name = f"bench-{mode}-{'rec' if record else 'norec'}"
+    if epochs:
+        cfg.epochs = epochs
+    cfg.name = name or f"bench-{mode}-{'rec' if record else 'norec'}"
     cfg.progress, cfg.tensorboard = False, False
     t0 = time.perf_counter()
     run = train(cfg, log=lambda *a: None)
@@ -48,6 +65,112 @@ def _paper_run(mode: str, record: bool, runs_dir: str):
             sum(f.stat().st_size for f in (Path(runs_dir) / cfg.name / "store").rglob("*") if f.is_file()) / 1e6
         )
     return wall, steps, steps / train_time, run.summary["ASR"], rec
+
+
+def _fingerprint(run_dir: Path) -> str:
+    """sha1 of a run's metrics (without the timing field), episodes and final networks."""
+    import hashlib
+
+    import torch
+
+    h = hashlib.sha1()
+    for f in ("metrics.jsonl", "episodes.jsonl"):
+        for line in (run_dir / f).read_text().splitlines():
+            row = json.loads(line)
+            row.pop("steps_per_s", None)
+            h.update(json.dumps(row, sort_keys=True).encode())
+    agent = torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True)["agent"]
+    for part in ("online", "target"):
+        for k in sorted(agent[part]):
+            h.update(k.encode() + agent[part][k].numpy().tobytes())
+    return h.hexdigest()
+
+
+def _child(args) -> None:
+    """One timed run without recording with whatever `rl` is on the path; prints one JSON line."""
+    import torch
+
+    from rl import train as train_mod
+
+    torch.set_num_threads(1)
+    # CPU time of the training episodes too: on a shared machine wall time also counts the time
+    # this process waited for a core, CPU time (of this thread) only the work it did
+    cpu = [0.0]
+    episode = train_mod.Trainer.train_episode
+
+    def timed_episode(self, *a, **k):
+        t0 = time.thread_time()
+        try:
+            return episode(self, *a, **k)
+        finally:
+            cpu[0] += time.thread_time() - t0
+
+    train_mod.Trainer.train_episode = timed_episode
+    runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
+    wall, steps, sps, asr, _ = _paper_run(args.mode, False, runs, epochs=args.epochs, name="speed")
+    fp = _fingerprint(Path(runs) / "speed")
+    import shutil
+
+    shutil.rmtree(runs, ignore_errors=True)
+    print(
+        json.dumps({"wall": wall, "steps": steps, "sps": sps, "cpu_sps": steps / cpu[0], "ASR": asr, "fingerprint": fp})
+    )
+
+
+def _timed_child(tree: Path, args) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--mode", args.mode, "--epochs", str(args.epochs)]
+    out = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=True).stdout
+    res = json.loads(out.strip().splitlines()[-1])
+    if Path(res["code"]) != Path(tree).resolve():
+        raise RuntimeError(f"the child ran the code in {res['code']}, not {tree}")
+    return res
+
+
+def _spinner():
+    """A process that keeps one core busy (the 'other core busy' condition)."""
+    code = "import time\nwhile True:\n    sum(range(10000))"
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def _before_after(args) -> None:
+    base = Path(tempfile.mkdtemp(prefix="kbs-bench-base-"))
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.baseline_rev], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(base)], input=archive.stdout, check=True)
+    arms = {"before": base, "after": ROOT}
+    res: dict[str, list[dict]] = {k: [] for k in arms}
+    spin = _spinner() if args.busy else None
+    try:
+        for i in range(args.repeats):
+            for name in list(arms) if i % 2 == 0 else list(arms)[::-1]:
+                res[name].append(_timed_child(arms[name], args))
+    finally:
+        if spin is not None:
+            spin.kill()
+            spin.wait()
+        import shutil
+
+        shutil.rmtree(base, ignore_errors=True)
+    med = {k: statistics.median(r["sps"] for r in v) for k, v in res.items()}
+    cmed = {k: statistics.median(r["cpu_sps"] for r in v) for k, v in res.items()}
+    fps = {k: {r["fingerprint"] for r in v} for k, v in res.items()}
+    same = len(fps["before"] | fps["after"]) == 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"# bench_train before/after: paper preset, mode {args.mode}, {args.epochs} epoch(s), no recording, "
+        f"one thread, {args.repeats} run(s) each, alternating; other core {'busy (spinner)' if args.busy else 'not loaded by us'}; "
+        f"load average at the end {load:.1f}\n"
+    )
+    print("| code | training steps/s, wall (median) | all runs | per CPU second (median) | test ASR |")
+    print("|---|---:|---|---:|---:|")
+    for k, v in res.items():
+        rev = args.baseline_rev if k == "before" else "this checkout"
+        every = ", ".join(f"{r['sps']:.1f}" for r in v)
+        print(f"| {k} ({rev}) | {med[k]:,.1f} | {every} | {cmed[k]:,.1f} | {v[-1]['ASR']:.1%} |")
+    print(
+        f"| speed-up (after / before) | {med['after'] / med['before']:.2f}x | | {cmed['after'] / cmed['before']:.2f}x | |"
+    )
+    print(f"| metrics, episodes and final networks identical (same seed) | {'yes' if same else 'NO'} | | | |\n")
 
 
 def _sb3_cartpole(steps: int, gradient_steps: int = 1):
@@ -81,12 +204,28 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", default="R")
     ap.add_argument("--sb3-steps", type=int, default=20_000)
+    ap.add_argument("--baseline-rev", help="also time the code of this git revision, alternating (before/after)")
+    ap.add_argument("--epochs", type=int, default=10, help="epochs of the before/after runs (the preset has 10)")
+    ap.add_argument("--repeats", type=int, default=3, help="before/after runs of each arm")
+    ap.add_argument("--busy", action="store_true", help="keep the other core busy during the before/after runs")
+    ap.add_argument("--only-speed", action="store_true", help="skip the recording and SB3 measurements")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child:
+        return _child(args)
+    if args.baseline_rev:
+        _before_after(args)
+        if args.only_speed:
+            return
     import torch
 
     torch.set_num_threads(1)
     runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
     wall0, steps0, sps0, asr0, _ = _paper_run(args.mode, False, runs)
+    if args.only_speed:
+        print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
+        print(f"training steps/s (act + store + 3 predators' gradient steps): {sps0:,.1f}; wall {wall0:.1f} s")
+        return
     wall1, steps1, sps1, asr1, rec = _paper_run(args.mode, True, runs)
     from rl.config import load_toml
 
