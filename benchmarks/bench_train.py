@@ -112,9 +112,9 @@ def _child(args) -> None:
     import shutil
 
     shutil.rmtree(runs, ignore_errors=True)
-    print(
-        json.dumps({"wall": wall, "steps": steps, "sps": sps, "cpu_sps": steps / cpu[0], "ASR": asr, "fingerprint": fp})
-    )
+    code = str(Path(train_mod.__file__).resolve().parents[1])
+    row = {"wall": wall, "steps": steps, "sps": sps, "cpu_sps": steps / cpu[0], "ASR": asr, "fingerprint": fp}
+    print(json.dumps(dict(row, code=code)))
 
 
 def _timed_child(tree: Path, args) -> dict:
