@@ -628,3 +628,52 @@ def test_bench_replay_smoke(capsys, monkeypatch, without_cpprb):
     assert ("could not be imported" in out) == without_cpprb
     assert ("cpprb.PrioritizedReplayBuffer" in out) != without_cpprb
     assert out.count("| PER sample 64") == len(res) and "looped" in out
+
+
+def test_aper_rank_training_run_resumes_identically(tmp_path, monkeypatch):
+    """A training run whose replay is the rank variant, interrupted after its epoch-2 checkpoint and
+    resumed, ends with the metrics of the uninterrupted run (the ranking state is checkpointed)."""
+    import functools
+    import json
+
+    import torch
+
+    import rl.replay
+    from rl import train as T
+    from rl.config import TrainConfig
+
+    torch.set_num_threads(1)
+    # (the config key is wired separately: here the trainer's replay is built as the rank variant)
+    monkeypatch.setattr(
+        rl.replay, "MultiAgentReplay", functools.partial(MultiAgentReplay, aper_variant="rank", rank_every=7)
+    )
+
+    def cfg(name):
+        c = TrainConfig(grid_size=5, epochs=3, episodes_per_epoch=4, train_episodes=2, max_steps=25)
+        c.replay, c.replay_size, c.batch_size, c.learning_starts, c.target_update = "aper", 5000, 16, 16, 50
+        c.runs_dir, c.name, c.record, c.progress, c.tensorboard = str(tmp_path), name, False, False, False
+        return c
+
+    def metrics(name):
+        rows = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+
+    T.train(cfg("full"), log=lambda *a: None)
+    test_episodes = T.Trainer.test_episodes
+    calls = {"n": 0}
+
+    def crash_in_epoch_3(self):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt  # after the epoch-2 checkpoint
+        return test_episodes(self)
+
+    monkeypatch.setattr(T.Trainer, "test_episodes", crash_in_epoch_3)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(cfg("cut"), log=lambda *a: None)
+    assert len(metrics("cut")) == 2
+    monkeypatch.setattr(T.Trainer, "test_episodes", test_episodes)
+    state = T.load_safe(tmp_path / "cut" / "checkpoint.pt", "checkpoint")["replay"]
+    assert state["config"]["aper_variant"] == "rank" and state["rank"]["snap"] is not None
+    T.train(T.resume_config("cut", str(tmp_path)), resume=True, log=lambda *a: None)
+    assert metrics("cut") == metrics("full")
