@@ -286,6 +286,7 @@ def build_replay(cfg: TrainConfig, core: PursuitCore, seed):
         shared=cfg.share_experience,
         seed=seed,
         guidance_boost=cfg.guidance_boost,
+        **({"aper_variant": cfg.aper_variant} if cfg.replay == "aper" else {}),
     )
 
 
