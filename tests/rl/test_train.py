@@ -213,8 +213,8 @@ def test_bad_config_is_refused_before_any_work(tmp_path):
     assert out.returncode == 2 and "prey_mode 'Z'" in out.stderr
     out = kbs_train("--resume", "nothing", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 2 and "no run 'nothing'" in out.stderr
-    out = kbs_train("--prey-neighbours", "--network", "attention", "--runs-dir", str(tmp_path), cwd=tmp_path)
-    assert out.returncode == 2 and "prey_neighbours" in out.stderr
+    out = kbs_train("--agent", "joint", "--network", "attention", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert out.returncode == 2 and "joint-policy baseline uses the MLP" in out.stderr
     out = kbs_train("--loss", "l1", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 2 and "loss" in out.stderr
     assert not any(p.is_dir() for p in tmp_path.iterdir())  # no run directory was created
