@@ -88,7 +88,6 @@ def load_model(d: Path):
     import kbs
 
     from .config import ConfigError, load_toml
-    from .core import PursuitCore
     from .train import build_agent, load_safe
 
     cfg = load_toml(d / "config.toml")
@@ -101,35 +100,31 @@ def load_model(d: Path):
     copies = d / "ontologies"
     if trained_on != rules.ontology_hash and any(copies.glob("*.owl")):
         rules = kbs.load(copies).rules
-    probe = PursuitCore(
+    agent = build_agent(cfg, _fixed_prey_core(cfg, rules))
+    agent.load_state_dict(load_safe(d / "model.pt", "model")["agent"])
+    return cfg, rules, agent
+
+
+def _fixed_prey_core(cfg, rules, **kw):
+    """The run's task with the prey fixed (mode F), as a PursuitCore."""
+    from .core import PursuitCore
+
+    return PursuitCore(
         rules,
         grid_size=cfg.shape,
         n_predators=cfg.n_predators,
         n_prey=cfg.n_prey,
         prey_mode="F",
         prey_neighbours=cfg.prey_neighbours,
+        **kw,
     )
-    agent = build_agent(cfg, probe)
-    agent.load_state_dict(load_safe(d / "model.pt", "model")["agent"])
-    return cfg, rules, agent
 
 
 def play(cfg, rules, agent, options, n: int, cap: int, place_seed, act_seed) -> dict:
     """n test episodes of `agent` at once (prey mode F, step cap `cap`, the run's test_epsilon), placed by
     `options` (as PursuitCore.reset takes them). Per episode: steps, captured (bool), capped (bool)."""
-    from .core import PursuitCore
 
-    core = PursuitCore(
-        rules,
-        grid_size=cfg.shape,
-        n_predators=cfg.n_predators,
-        n_prey=cfg.n_prey,
-        prey_mode="F",
-        prey_neighbours=cfg.prey_neighbours,
-        batch_size=n,
-        max_steps=cap,
-        seed=np.random.default_rng(place_seed),
-    )
+    core = _fixed_prey_core(cfg, rules, batch_size=n, max_steps=cap, seed=np.random.default_rng(place_seed))
     rng = np.random.default_rng(act_seed)
     obs, info = core.reset(options=options)
     mask = info["action_mask"]

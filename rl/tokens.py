@@ -48,14 +48,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ENTITY_CLASSES: tuple[str, ...] = (
-    "SelfLocation",
-    "PreyLocation",
-    "OtherPredatorLocation",
-    "SalientCellLocation",
-    "PreyNeighbourCellLocation",
-    "FreeNeighbourCellLocation",
-)
+from kbs.records.iris import ENTITY_CLASSES  # the st: class of each type id: one list, shared with the recorder
+
 SELF, PREY, OTHER, SALIENT, NEIGHBOUR, FREE = range(6)
 N_TYPES = len(ENTITY_CLASSES)
 FEATURE_DIM = 3
