@@ -472,8 +472,9 @@ class RunRecorder:
             self._entity_class(n)
             for n in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT, ENTITY_NEIGHBOUR, ENTITY_FREE)
         )
-        offsets = self.vocabulary.get("neighbour_offsets")  # None in a journal written before they were kept
-        K = len(offsets) if offsets else 0
+        # absent from a journal written before they were kept
+        offsets: list = self.vocabulary.get("neighbour_offsets") or []
+        K = len(offsets)
         ts = st["t"].tolist()
         pl_all, nl_all, ql_all = preds.tolist(), nxt.tolist(), prey.tolist()
         alive_l, captured_l = alive.tolist(), captured.tolist()
@@ -605,8 +606,8 @@ class RunRecorder:
                         i_sal += 1
                         if k >= len(gcell):
                             continue
-                        g = sal_order[k]
-                        slug, extra = f"salient{g}", f" .\n{{N}} {p_at} {gcell[g]}"
+                        s_k = sal_order[k]
+                        slug, extra = f"salient{s_k}", f" .\n{{N}} {p_at} {gcell[s_k]}"
                     elif ec == cls_nb:
                         k = i_nb
                         i_nb += 1
