@@ -189,7 +189,7 @@ def format_interface(rows: list[dict], thr: float = THRESHOLD) -> str:
         "until then; env steps saved per mark: (baseline's mean - this method's) / this method's mean marks. "
         "Means ± 95% t interval over the seeds that reached the threshold ('reached'); a seed that never did is "
         "not in the mean. Prey observations: training steps with some predator on or beside a live prey "
-        "(from the recording journal; '-' when the runs were not recorded).",
+        "(counted by the trainer, train_prey_near of metrics.jsonl).",
         "",
     ]
     return "\n".join(out)
@@ -240,9 +240,10 @@ def plot_curves(rows: list[dict], key: str, path: Path, ylabel: str, scale: floa
         ax.set_title(f"prey mode {mode}")
         ax.set_xlabel("epoch")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=7)
+    # once every panel holds its data: the shared top then fits the highest band of any panel
+    axes[0][0].set_ylim(bottom=0)
     axes[0][0].set_ylabel(ylabel)
     fig.tight_layout()
     fig.savefig(path)
