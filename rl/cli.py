@@ -152,7 +152,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
         if known.ablation:
             out = run_ablation(
                 base,
-                known.name or "ablation",
+                "ablation" if known.name is None else known.name,  # given, even empty: a directory name
                 known.seeds or ABLATION_SEEDS,
                 known.modes or [base.prey_mode],
                 known.variants,
@@ -161,7 +161,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
         else:
             out = run_experiment(
                 base,
-                known.name or "experiment",
+                "experiment" if known.name is None else known.name,
                 known.seeds or DEFAULT_SEEDS,
                 known.modes or DEFAULT_MODES,
                 known.methods,

@@ -721,7 +721,8 @@ def test_a_step_reaches_the_screen_within_100_ms_at_the_chosen_pace(browser, tmp
     the pace a person chose: the median is under 100 ms on loopback."""
     from selenium.webdriver.support.ui import Select
 
-    run = Training(_cfg(tmp_path, f"lat{pace}", max_steps=40, episodes_per_epoch=3, train_episodes=2))
+    # enough training episodes for 40 shown steps even when the guided predators capture early
+    run = Training(_cfg(tmp_path, f"lat{pace}", max_steps=40, episodes_per_epoch=6, train_episodes=5))
     browser.get(run.url)
     _connected(browser)
     Select(browser.find_element("id", "pace")).select_by_value(str(pace))
@@ -756,7 +757,8 @@ def test_kbs_experiment_guidance_web_one_page_names_the_run_being_trained(browse
 
     from selenium.webdriver.support.ui import Select
 
-    argv = [sys.executable, "-m", "kbs", "experiment", "--name", "ex", "--methods", "adaptable", "--seeds", "0", "1"]
+    argv = [sys.executable, "-m", "kbs", "experiment", "--name", "ex", "--methods", "adaptable", "--modes", "R"]
+    argv += ["--seeds", "0", "1"]
     argv += ["--runs-dir", str(tmp_path), "--guidance", "web", "--grid-size", "5", "--epochs", "1"]
     argv += ["--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "10", "--no-progress"]
     argv += ["--no-tensorboard", "--no-record", "--replay-size", "500", "--batch-size", "8", "--learning-starts", "8"]

@@ -643,20 +643,19 @@ def test_aper_rank_training_run_resumes_identically(tmp_path, monkeypatch):
     from rl.config import TrainConfig
 
     torch.set_num_threads(1)
-    # (the config key is wired separately: here the trainer's replay is built as the rank variant)
-    monkeypatch.setattr(
-        rl.replay, "MultiAgentReplay", functools.partial(MultiAgentReplay, aper_variant="rank", rank_every=7)
-    )
+    # the config's aper_variant picks the variant; rank_every is lowered so the run re-ranks often
+    monkeypatch.setattr(rl.replay, "MultiAgentReplay", functools.partial(MultiAgentReplay, rank_every=7))
 
     def cfg(name):
         c = TrainConfig(grid_size=5, epochs=3, episodes_per_epoch=4, train_episodes=2, max_steps=25)
         c.replay, c.replay_size, c.batch_size, c.learning_starts, c.target_update = "aper", 5000, 16, 16, 50
+        c.aper_variant = "rank"
         c.runs_dir, c.name, c.record, c.progress, c.tensorboard = str(tmp_path), name, False, False, False
         return c
 
     def metrics(name):
         rows = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
-        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+        return [{k: v for k, v in r.items() if k not in ("steps_per_s", "seconds")} for r in rows]
 
     T.train(cfg("full"), log=lambda *a: None)
     test_episodes = T.Trainer.test_episodes
