@@ -234,20 +234,23 @@ class Steering:
                 target[b, p], has[b, p] = g[int(np.argmin(d[p]))], True
         return target, has
 
-    def toward(self, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray) -> np.ndarray:
+    def toward(self, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray, targets=None) -> np.ndarray:
+        """``targets``: this step's ``targets(predators, cells)`` when the caller has them already."""
         predators = np.asarray(predators)
-        target, has = self.targets(predators, cells)
+        target, has = targets or self.targets(predators, cells)
         now = self.distance(predators, target)  # (B, P)
         after = self.distance(predators[:, :, None, :] + self.delta, target[:, :, None, :])  # (B, P, A)
         return (after < now[..., None]) & np.asarray(mask, bool) & has[..., None]
 
-    def closer(self, predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Cells]) -> np.ndarray:
-        target, has = self.targets(predators, cells)
+    def closer(
+        self, predators: np.ndarray, next_predators: np.ndarray, cells: Sequence[Cells], targets=None
+    ) -> np.ndarray:
+        target, has = targets or self.targets(predators, cells)
         return has & (self.distance(next_predators, target) < self.distance(predators, target))
 
-    def potential(self, predators: np.ndarray, cells: Sequence[Cells], scale: float = 1.0) -> np.ndarray:
+    def potential(self, predators: np.ndarray, cells: Sequence[Cells], scale: float = 1.0, targets=None) -> np.ndarray:
         """(B, P) float32 shaping potential: -scale * moves to the target / (H + W - 2); 0 without a salient cell."""
-        target, has = self.targets(predators, cells)
+        target, has = targets or self.targets(predators, cells)
         d = self.distance(predators, target) / max(1, self.H + self.W - 2)
         return np.where(has, -float(scale) * d, 0.0).astype(np.float32)
 

@@ -559,7 +559,7 @@ class Trainer:
         return {"predators": cells[: self.cfg.n_predators], "prey": cells[self.cfg.n_predators :]}
 
     # ------------------------------------------------------------------ the loop
-    def _steer(self, greedy, mask, eps, predators, cells):
+    def _steer(self, greedy, mask, eps, predators, cells, targets=None):
         """Guided epsilon-greedy. A predator explores with probability eps; with guided_exploration an exploring
         predator takes a random legal action toward its target salient cell (rl.guidance.Steering) when one gets
         closer, else any random legal action; and, on guided exploration's own schedule, a predator that is not
@@ -572,7 +572,7 @@ class Trainer:
             return greedy
         legal = mask | ~mask.any(-1, keepdims=True)  # boxed in: any action (carried out as a stay)
         if self.cfg.guided_exploration:
-            ok = self.steering.toward(predators, cells, mask)
+            ok = self.steering.toward(predators, cells, mask, targets)
             has = ok.any(-1)
             choose = np.where(has[..., None], ok, legal)
             explore = explore | (steer & has)
@@ -672,7 +672,8 @@ class Trainer:
             else:
                 greedy, q, att = self.agent.act(x, mask, 0.0, self.rngs["act"])  # exploration below
                 pred = env.predators
-                actions = self._steer(greedy, mask, eps, pred, cells)
+                tgt = self.steering.targets(pred, cells)  # each predator's salient cell: steering, flags, shaping
+                actions = self._steer(greedy, mask, eps, pred, cells, tgt)
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
             if self._guide_hook is not None:
@@ -682,10 +683,10 @@ class Trainer:
             if self.guided:
                 # guided: the step got the predator closer to its salient cell and is not what its greedy
                 # policy chose: information the agent did not already act on (what aPER raises)
-                guided = self.steering.closer(pred, env.predators, cells) & (actions != greedy)
+                guided = self.steering.closer(pred, env.predators, cells, tgt) & (actions != greedy)
                 next_cells, next_prov = self._ask(episode, env)
                 if cfg.shaping:  # potential-based: gamma * phi(s') - phi(s), phi(terminal) = 0
-                    phi = self.steering.potential(pred, cells, cfg.shaping_scale)
+                    phi = self.steering.potential(pred, cells, cfg.shaping_scale, tgt)
                     phi_next = np.where(
                         term[:, None], 0.0, self.steering.potential(env.predators, next_cells, cfg.shaping_scale)
                     )

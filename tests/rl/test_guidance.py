@@ -141,8 +141,8 @@ def test_guided_training_steers_exploration_and_flags_guided_transitions(tmp_pat
     seen = []
     orig = tr._steer
 
-    def spy(greedy, mask, eps, predators, cells):
-        out = orig(greedy, mask, eps, predators, cells)
+    def spy(greedy, mask, eps, predators, cells, *targets):
+        out = orig(greedy, mask, eps, predators, cells, *targets)
         ok = toward(tr.kb.rules, predators, cells, mask)
         seen.append((ok.any(-1), ok[np.arange(ok.shape[0])[:, None], np.arange(ok.shape[1])[None], out]))
         return out
@@ -242,8 +242,8 @@ def test_guided_exploration_acts_after_epsilon_has_decayed(tmp_path):
     seen = []
     orig = on._steer
 
-    def spy(greedy, mask, eps, predators, cells):
-        out = orig(greedy, mask, eps, predators, cells)
+    def spy(greedy, mask, eps, predators, cells, *targets):
+        out = orig(greedy, mask, eps, predators, cells, *targets)
         ok = on.steering.toward(predators, cells, mask)
         seen.append((ok.any(-1), np.take_along_axis(ok, out[..., None], -1)[..., 0], out != greedy))
         return out
@@ -262,7 +262,7 @@ def test_guided_exploration_acts_after_epsilon_has_decayed(tmp_path):
     off = _guided_trainer(tmp_path, name="off", eps_start=0.0, eps_end=0.0, guided_exploration=False)
     off_seen = []
     orig_off = off._steer
-    off._steer = lambda g, m, e, p, c: off_seen.append(g) or orig_off(g, m, e, p, c)
+    off._steer = lambda g, m, e, p, c, *t: off_seen.append(g) or orig_off(g, m, e, p, c, *t)
     acts = []
     orig_act = off.agent.act
 
@@ -291,9 +291,9 @@ def test_shaping_is_potential_based(tmp_path):
     cells_seen = []
     orig = shaped._steer
 
-    def spy(greedy, mask, eps, predators, cells):
+    def spy(greedy, mask, eps, predators, cells, *targets):
         cells_seen.append((predators.copy(), [list(c) for c in cells]))
-        return orig(greedy, mask, eps, predators, cells)
+        return orig(greedy, mask, eps, predators, cells, *targets)
 
     shaped._steer = spy
     ra, rb = plain.train_episode(), shaped.train_episode()
@@ -318,7 +318,7 @@ def test_salient_tokens_reach_the_network_in_training_only(tmp_path):
     assert tr.agent.obs_dim == D + 9 and tr.agent.layout.count("SalientCellLocation") == 3
     cells_seen = []
     orig = tr._steer
-    tr._steer = lambda g, m, e, p, c: cells_seen.append((p.copy(), c)) or orig(g, m, e, p, c)
+    tr._steer = lambda g, m, e, p, c, *t: cells_seen.append((p.copy(), c)) or orig(g, m, e, p, c, *t)
     tr.train_episode()
     for st, (pred, cells) in zip(stored, cells_seen):
         assert np.allclose(st["obs"][..., D:], salient_fields(pred, cells, tr.cfg.shape, 3))
