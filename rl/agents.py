@@ -185,6 +185,7 @@ class IndependentDQN:
         self._flat, self._agent_of, self._link_grads = flatten_parameters(self.online, self.n_agents)
         self._target_flat, _, _ = flatten_parameters(self.target, self.n_agents)
         self._agent_rows = F.one_hot(self._agent_of, self.n_agents).T.to(self._flat.dtype).contiguous()  # (P, K)
+        self._named_params = list(self.online.named_parameters())
         self.optimizer = self._make_optimizer()
         self.updates = 0
         self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
@@ -329,7 +330,12 @@ class IndependentDQN:
         # The loss head's backward is done by hand with the very kernels autograd would call
         # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
         # the network's output, which saves six graph nodes per step and gives the same gradients.
-        q_all = self._forward(self.online, obs)  # (P, b, A), records the graph of the network
+        manual = hasattr(self.online, "backward_numpy")  # the attention network: its backward is hand-written
+        if manual:
+            q_np, _, cache = self.online._forward_numpy(obs_np, keep=True)
+            q_all = torch.from_numpy(q_np)
+        else:
+            q_all = self._forward(self.online, obs)  # (P, b, A), records the graph of the network
         with torch.no_grad():
             idx = action.unsqueeze(-1)
             q = q_all.gather(-1, idx).squeeze(-1)  # (P, b)
@@ -342,7 +348,12 @@ class IndependentDQN:
             g_q = self._loss_bwd(g_out, q, target)
             g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
         self._link_grads()  # zero the flat gradient buffer
-        q_all.backward(g_all)  # grad of slice i = grad of predator i's loss
+        if manual:
+            grads = self.online.backward_numpy(cache, g_all.numpy())
+            for name, p in self._named_params:
+                p.grad.numpy()[...] = grads[name]  # p.grad is a view of the flat gradient buffer
+        else:
+            q_all.backward(g_all)  # grad of slice i = grad of predator i's loss
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
         self._step()

@@ -107,8 +107,9 @@ class StackedMLP(nn.Module):
         return f"n_agents={self.n_agents}, in_dim={self.in_dim}, hidden={self.hidden}, n_actions={self.n_actions}"
 
 
-_NUMPY_ROWS = 4
-"""Inference on at most this many rows per agent (acting) runs in numpy; larger batches in torch."""
+_NUMPY_ROWS = 1 << 16
+"""Inference on at most this many rows per agent runs in numpy (acting, the DQN target's forward on a
+batch of 64: both faster than torch's ops on arrays this small); larger batches in torch."""
 
 
 class KnowledgeAttentionNet(nn.Module):
@@ -213,6 +214,15 @@ class KnowledgeAttentionNet(nn.Module):
             "threshold": threshold.numpy(),
             "types": np.asarray(layout.types),
         }
+        # for the hand-written backward: select transposed, and which class each token is (T, E)
+        self._np_layout["select_t"] = np.ascontiguousarray(self._np_layout["select"].T)
+        onehot = np.zeros((N_TYPES, E), np.float32)
+        onehot[np.asarray(layout.types), np.arange(E)] = 1.0
+        self._np_layout["type_onehot_t"] = onehot
+        head_mask = np.zeros((self.n_heads, self.d_model), np.float32)
+        for k in range(self.n_heads):
+            head_mask[k, k * self.d_head : (k + 1) * self.d_head] = 1.0
+        self._np_layout["head_mask"] = head_mask
         self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
         self.register_buffer("_const_select", const_select if bool(const_select.any()) else None, persistent=False)
         self.register_buffer("_presence", presence, persistent=False)
@@ -237,8 +247,8 @@ class KnowledgeAttentionNet(nn.Module):
         round's keys and values are one ``bmm`` over all tokens; the presence mask is one matmul
         with a 0/1 selection matrix; scores and context are one broadcast product and sum each,
         over all agents, rows, entities and heads at once (batched matmuls of P*N tiny matrices
-        are slower on CPU). Without autograd and on at most ``_NUMPY_ROWS`` rows per agent (acting)
-        the same computation runs in numpy (:meth:`_forward_numpy`), whose per-op cost on such
+        are slower on CPU). Without autograd and on at most ``_NUMPY_ROWS`` rows per agent (acting,
+        DQN targets) the same computation runs in numpy (:meth:`_forward_numpy`), whose per-op cost on such
         tiny arrays is a fraction of torch's.
         """
         self._check(x)
@@ -297,40 +307,121 @@ class KnowledgeAttentionNet(nn.Module):
             self.__dict__["_np_cache"] = cache
         return cache[1]
 
-    def _forward_numpy(self, x: np.ndarray):
-        """:meth:`forward_heads` in numpy, for inference: x (P, N, D) float32 -> (Q, attention (P, N, H, E))."""
+    def _forward_numpy(self, x: np.ndarray, keep: bool = False):
+        """:meth:`forward_heads` in numpy: x (P, N, D) float32 -> (Q, attention (P, N, H, E)).
+
+        Keys and values are never formed: a head's scores are its query through ``Wk`` (one
+        (d)-vector per row and head) against the token embeddings, and its context is the
+        attention-weighted embedding through ``Wv``, so the per-row products are tiny stacked
+        matmuls ((H, d) x (d, E) and (H, E) x (E, d)) instead of (P, N, E, H, d_head) broadcasts
+        and reductions over short axes, which numpy runs slowly. With ``keep``, also what
+        :meth:`backward_numpy` needs (a third value): the training forward of
+        :meth:`rl.agents.IndependentDQN.update`, whose backward is written by hand (a few dozen
+        numpy ops on these arrays cost a fraction of autograd's per-node overhead)."""
         w = self._numpy_params()
         c = self._np_layout
         P, N, D = x.shape
         E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        M = P * N
         tw = w["token_weight"].reshape(P, -1, d)
         W = np.matmul(c["select"], tw)  # (P, D*E, d)
         bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
         if c["const_select"] is not None:
             bias = bias + np.matmul(c["const_select"], tw)
         emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
-        h = emb.reshape(P, N, E, d)[:, :, 0]
-        absent = (np.matmul(x, c["presence"]) <= c["threshold"])[..., None]  # (P, N, E, 1)
-        flat = emb.reshape(P, N * E, d)
+        tokens = emb.reshape(M, E, d)  # every row's token embeddings
+        tokens_t = tokens.transpose(0, 2, 1)  # (M, d, E), a view (matmul reads it transposed)
+        h = emb.reshape(P, N, E, d)[:, :, 0]  # the self token
+        absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
+        head_mask = c["head_mask"]  # (H, d): 1 on head h's coordinates
         scale, inv_d = np.float32(1.0 / math.sqrt(dh)), np.float32(1.0 / d)
         attn = None
+        rounds = []
         for l in range(L):
             wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
-            keys = np.matmul(flat, wk).reshape(P, N, E, H, dh)
-            values = np.matmul(flat, wv).reshape(P, N, E, H, dh)
-            q = (np.matmul(h, wq) * scale).reshape(P, N, 1, H, dh)
-            scores = np.where(absent, np.float32(-np.inf), (keys * q).sum(-1))  # (P, N, E, H)
-            scores = np.exp(scores - scores.max(axis=2, keepdims=True))
-            attn = scores / scores.sum(axis=2, keepdims=True)
-            ctx = (attn[..., None] * values).sum(2).reshape(P, N, d)
+            q = np.matmul(h, wq) * scale  # (P, N, d)
+            q_heads = (q[:, :, None, :] * head_mask).reshape(P, N * H, d)  # head h's part of q, zeros elsewhere
+            qk = np.matmul(q_heads, wk.transpose(0, 2, 1)).reshape(M, H, d)  # Wk_h q_h: scores = qk . token
+            scores = np.matmul(qk, tokens_t)  # (M, H, E)
+            scores = np.where(absent, np.float32(-np.inf), scores)
+            scores = np.exp(scores - scores.max(axis=-1, keepdims=True))
+            attn = scores / scores.sum(axis=-1, keepdims=True)  # (M, H, E)
+            u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
+            ctx = _head_blocks(np.matmul(u, wv), P, N, H)  # head h's block of u_h Wv
             z = h + np.matmul(ctx, wo) + bo
             z -= z.sum(-1, keepdims=True) * inv_d
-            h = z / np.sqrt((z * z).sum(-1, keepdims=True) * inv_d + np.float32(1e-5))
+            rstd = 1.0 / np.sqrt((z * z).sum(-1, keepdims=True) * inv_d + np.float32(1e-5))
+            h_next = z * rstd
+            if keep:
+                rounds.append((h, q_heads, qk, attn, u, ctx, h_next, rstd))
+            h = h_next
         z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
-        q_values = np.matmul(z, w["head_w1"]) + w["head_b1"]
-        return np.ascontiguousarray(q_values, dtype=np.float32), np.ascontiguousarray(
-            attn.transpose(0, 1, 3, 2), dtype=np.float32
-        )
+        q_values = np.ascontiguousarray(np.matmul(z, w["head_w1"]) + w["head_b1"], dtype=np.float32)
+        heads = attn.reshape(P, N, H, E)
+        if keep:
+            return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
+        return q_values, heads
+
+    def backward_numpy(self, cache, g_q: np.ndarray) -> dict[str, np.ndarray]:
+        """The gradient of ``sum(Q * g_q)`` w.r.t. every parameter, by name (shapes as the
+        parameters), for the Q-values of ``_forward_numpy(x, keep=True)`` (``cache`` its third
+        value). The chain rule of that forward written out: the head MLP, each attention round
+        (layer norm, output projection, values, softmax, scores, queries, in reverse), and the
+        token embedding. ``tests/rl/test_tokens.py`` compares it with autograd on
+        :meth:`reference_forward`."""
+        w = self._numpy_params()
+        c = self._np_layout
+        x, tokens, tokens_t, rounds, h, z1 = cache
+        P, N, D = x.shape
+        E, H, d = self.layout.n_entities, self.n_heads, self.d_model
+        M = P * N
+        head_mask = c["head_mask"]
+        scale, inv_d = np.float32(1.0 / math.sqrt(self.d_head)), np.float32(1.0 / d)
+
+        def t(a):  # batched transpose of the last two axes
+            return a.transpose(0, 2, 1)
+
+        g: dict[str, np.ndarray] = {}
+        g["head_w1"] = np.matmul(t(z1), g_q)
+        g["head_b1"] = g_q.sum(1, keepdims=True)
+        g_z1 = np.matmul(g_q, t(w["head_w1"]))
+        g_z1 *= z1 > 0
+        g["head_w0"] = np.matmul(t(h), g_z1)
+        g["head_b0"] = g_z1.sum(1, keepdims=True)
+        g_h = np.matmul(g_z1, t(w["head_w0"]))
+        g_tokens = np.zeros_like(tokens)  # (M, E, d)
+        for l in reversed(range(len(rounds))):
+            h_in, q_heads, qk, attn, u, ctx, h_out, rstd = rounds[l]
+            wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
+            # layer norm (no affine): dz = rstd * (dy - mean(dy) - y * mean(dy * y))
+            mean_g = g_h.sum(-1, keepdims=True) * inv_d
+            mean_gy = (g_h * h_out).sum(-1, keepdims=True) * inv_d
+            g_z = rstd * (g_h - mean_g - h_out * mean_gy)
+            g[f"attn.{5 * l + 4}"] = g_z.sum(1, keepdims=True)
+            g[f"attn.{5 * l + 3}"] = np.matmul(t(ctx), g_z)
+            g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * head_mask).reshape(P, N * H, d)
+            g[f"attn.{5 * l + 2}"] = np.matmul(t(u), g_uv)
+            g_u = np.matmul(g_uv, t(wv)).reshape(M, H, d)
+            g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
+            g_scores = attn * (g_attn - (g_attn * attn).sum(-1, keepdims=True))  # softmax; 0 where masked
+            g_qk = np.matmul(g_scores, tokens).reshape(P, N * H, d)
+            # the tokens' gradient from the values and the scores, in one stacked matmul
+            g_tokens += np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
+            g[f"attn.{5 * l + 1}"] = np.matmul(t(g_qk), q_heads)
+            g_q_in = _head_blocks(np.matmul(g_qk, wk), P, N, H) * scale  # d/d(h @ wq)
+            g[f"attn.{5 * l}"] = np.matmul(t(h_in), g_q_in)
+            g_h = g_z + np.matmul(g_q_in, t(wq))
+        g_emb = g_tokens.reshape(P, N, E, d)
+        g_emb[:, :, 0] += g_h  # the self token's embedding is the first query
+        g_emb = g_emb.reshape(P, N, E * d)
+        g_W = np.matmul(t(x), g_emb).reshape(P, D * E, d)
+        g_bias = g_emb.sum(1).reshape(P, E, d)
+        g_tw = np.matmul(c["select_t"], g_W)  # (P, TF, d)
+        if c["const_select"] is not None:
+            g_tw += np.matmul(c["const_select"].T, g_bias)
+        g["token_weight"] = g_tw.reshape(self.token_weight.shape)
+        g["type_embedding"] = np.matmul(c["type_onehot_t"], g_bias)
+        return g
 
     def forward(self, x: torch.Tensor):
         """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)): :meth:`forward_heads` with the
@@ -398,6 +489,15 @@ class KnowledgeAttentionNet(nn.Module):
             f"n_agents={self.n_agents}, d_model={self.d_model}, n_heads={self.n_heads}, "
             f"n_layers={self.n_layers}, hidden={self.hidden}, n_actions={self.n_actions}, layout={self.layout!r}"
         )
+
+
+def _head_blocks(a: np.ndarray, P: int, N: int, H: int) -> np.ndarray:
+    """(P, N*H, d) with one row per (row, head) -> (P, N, d): head h's coordinates of its own row
+    (the block diagonal), without a mask product and a reduction over the short head axis."""
+    d = a.shape[-1]
+    dh = d // H
+    blocks = a.reshape(P, N, H, H, dh).diagonal(axis1=2, axis2=3)  # (P, N, dh, H), a view
+    return blocks.transpose(0, 1, 3, 2).reshape(P, N, d)
 
 
 def tile_agents(state_dict: dict, n_src: int, n_dst: int) -> dict:

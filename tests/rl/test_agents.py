@@ -531,7 +531,6 @@ def _autograd_update(agent, batch):
         (dict(grad_clip=0.05, lr=1e-2), True, "some"),  # clipping active
         (dict(loss="mse", double=True), False, "none-legal-rows"),
         (dict(optimizer="rmsprop", grad_clip=None), True, "all"),
-        (dict(network="attention", double=True, grad_clip=0.5), True, "some"),
     ],
 )
 def test_fast_update_is_bit_identical_to_the_autograd_formulation(kw, weighted, masks):
@@ -564,3 +563,25 @@ def test_fast_update_is_bit_identical_to_the_autograd_formulation(kw, weighted, 
                 assert torch.equal(sa[i][k][~tiny], v[~tiny]) and (sa[i][k][tiny].abs() < 1e-37).all()
             else:
                 assert torch.equal(sa[i][k], v), k
+
+
+def test_the_attention_update_trains_as_autograd_does_within_float_tolerance():
+    """The attention network's update runs a hand-written numpy backward (rl.networks
+    KnowledgeAttentionNet.backward_numpy) instead of autograd: not the same bits (another order of
+    float32 sums), the same training to float tolerance over many steps, clipping and Double DQN on."""
+    P = 3
+    D = 2 + 3 + 2 * (P - 1)
+    kw = dict(network="attention", double=True, grad_clip=0.5, lr=1e-3)
+    fast = IndependentDQN(P, D, A, target_update=7, seed=3, **kw)
+    ref = IndependentDQN(P, D, A, target_update=7, seed=3, **kw)
+    rng = np.random.default_rng(0)
+    for step in range(25):
+        batch = make_batch(rng, P, 32, D, reward_scale=5.0)
+        a, b = fast.update(batch), _autograd_update(ref, batch)
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4), step
+        np.testing.assert_allclose(a["td_abs"], b["td_abs"], rtol=1e-3, atol=1e-4)
+    moved = 0.0
+    for k, v in ref.online.state_dict().items():
+        torch.testing.assert_close(fast.online.state_dict()[k], v, rtol=1e-4, atol=2e-5, msg=k)
+        moved = max(moved, float((v - IndependentDQN(P, D, A, seed=3, **kw).online.state_dict()[k]).abs().max()))
+    assert moved > 1e-2  # the networks did train: the tolerance is far below what 25 steps changed

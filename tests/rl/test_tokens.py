@@ -190,13 +190,13 @@ def test_a_state_dict_from_before_the_neighbour_classes_still_loads():
 def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rules):
     import copy
 
-    from rl.networks import _NUMPY_ROWS, flatten_parameters
+    from rl.networks import flatten_parameters
 
     core = _core(rules, P=3, Q=2)
     layout = TokenLayout.for_core(core, n_salient=2)
     net = KnowledgeAttentionNet(3, layout, 5, d_model=16, n_heads=4, n_layers=2, seed=7)
     flat, _, _ = flatten_parameters(net, 3)
-    x = _random_obs(layout, 3, _NUMPY_ROWS, seed=1)
+    x = _random_obs(layout, 3, 64, seed=1)  # a DQN target's batch
     for _ in range(3):
         with torch.no_grad():
             q1, a1 = net.forward_heads(x)  # numpy (no autograd, few rows)
@@ -210,3 +210,25 @@ def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rule
     with torch.no_grad():
         twin.head_b1.add_(1.0)
         torch.testing.assert_close(twin(x)[0], net(x)[0] + 1.0)  # the copy's own weights, not the original's
+
+
+def test_the_hand_written_backward_equals_autograd_on_the_reference(rules):
+    """``backward_numpy`` (the training update's backward) against autograd on ``reference_forward``:
+    every token kind, several heads and rounds, absent entities, a weighted output gradient."""
+    core = _core(rules, P=3, Q=2)
+    layout = TokenLayout.for_core(core, n_salient=2)
+    for H, L, N in [(2, 1, 64), (4, 2, 9)]:
+        net = KnowledgeAttentionNet(3, layout, 5, d_model=16, n_heads=H, n_layers=L, seed=H + L)
+        x = _random_obs(layout, 3, N, seed=L)
+        g_q = torch.from_numpy(np.random.default_rng(H).standard_normal((3, N, 5)).astype(np.float32))
+        q_np, heads, cache = net._forward_numpy(x.numpy(), keep=True)
+        q_ref, heads_ref = net.reference_forward(x, heads=True)
+        torch.testing.assert_close(torch.from_numpy(q_np), q_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(torch.from_numpy(heads), heads_ref, rtol=1e-5, atol=1e-6)
+        names = [n for n, _ in net.named_parameters()]
+        want = torch.autograd.grad((q_ref * g_q).sum(), list(net.parameters()))
+        got = net.backward_numpy(cache, g_q.numpy())
+        assert sorted(got) == sorted(names)
+        for name, ref in zip(names, want):
+            assert got[name].shape == tuple(ref.shape), name
+            torch.testing.assert_close(torch.from_numpy(np.asarray(got[name])), ref, rtol=1e-4, atol=1e-5, msg=name)
