@@ -165,7 +165,7 @@ def variant_config(base: TrainConfig, variant: str, root: str, mode: str, seed: 
 def _run_one(cfg: TrainConfig) -> dict:
     """Train (or resume, or just read) one run; returns its summary, per-epoch metrics and wall time."""
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))  # before torch is imported in a worker
-    from .train import run_dir, set_threads, train
+    from .train import read_metrics, run_dir, set_threads, train
 
     set_threads(cfg.threads)  # before any work (train() sets it again)
 
@@ -178,7 +178,7 @@ def _run_one(cfg: TrainConfig) -> dict:
         t0 = time.perf_counter()
         train(cfg, resume=resume, log=lambda *a: None)
         seconds = time.perf_counter() - t0
-    rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+    rows = read_metrics(d / "metrics.jsonl")
     return {
         "run": cfg.name,
         "seed": cfg.seed,

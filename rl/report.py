@@ -36,9 +36,11 @@ NEAR = 1  #: "observes the prey": a predator within this many moves (Manhattan) 
 
 
 def _rows(path: Path) -> list[dict]:
+    """A run's JSONL rows; a null measure (metrics.jsonl's "nothing to measure") reads as NaN."""
     if not path.exists():
         return []
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [{k: float("nan") if v is None else v for k, v in r.items()} for r in rows]
 
 
 def _num(x) -> float | None:

@@ -180,6 +180,20 @@ def _atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)  # a kill during the save leaves the previous checkpoint intact
 
 
+def _json_line(row: dict) -> str:
+    """One JSONL line of a metrics row. A measure with nothing to measure (ASST and steps to capture
+    of an epoch without a success, the loss before learning starts) is NaN in memory and null in
+    the file: NaN is not JSON, and other JSON readers refuse it."""
+    clean = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
+    return json.dumps(clean, allow_nan=False) + "\n"
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The rows of a run's metrics.jsonl, with null measures back as NaN (as the trainer holds them)."""
+    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [{k: float("nan") if v is None else v for k, v in r.items()} for r in rows]
+
+
 class _Writer:
     """Metrics files (CSV + JSONL per epoch, JSONL per episode) and TensorBoard scalars."""
 
@@ -198,11 +212,11 @@ class _Writer:
         """Files hold exactly what the checkpoint holds (a resumed run drops a half-written epoch)."""
         with open(self.d / "metrics.jsonl", "w") as f:
             for row in epochs:
-                f.write(json.dumps(row) + "\n")
+                f.write(_json_line(row))
         self._csv(epochs)
         with open(self.d / "episodes.jsonl", "w") as f:
             for row in episodes:
-                f.write(json.dumps(row) + "\n")
+                f.write(_json_line(row))
 
     def _csv(self, epochs):
         if not epochs:
@@ -216,7 +230,7 @@ class _Writer:
 
     def epoch(self, row: dict, epochs: list[dict]) -> None:
         with open(self.d / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+            f.write(_json_line(row))
         self._csv(epochs)
         if self.tb:
             e = row["epoch"]
@@ -237,7 +251,7 @@ class _Writer:
     def episodes(self, rows: list[dict]) -> None:
         with open(self.d / "episodes.jsonl", "a") as f:
             for row in rows:
-                f.write(json.dumps(row) + "\n")
+                f.write(_json_line(row))
 
     def close(self):
         if self.tb:

@@ -66,7 +66,7 @@ def exp_asr_per_epoch(eps, rules):
     for epoch in sorted({e["epoch"] for e in eps}):
         tests = [e for e in eps if e["epoch"] == epoch and e["kind"] == "test"]
         ok = [e for e in tests if e["success"]]
-        asst = sum(e["score"] for e in ok) / len(ok) if ok else math.nan
+        asst = sum(e["score"] for e in ok) / len(ok) if ok else None  # unbound, not NaN
         rows.append(
             (
                 FIXTURE_RUN,
@@ -229,6 +229,8 @@ def test_example_query_answers(fixture_run, rules, name):  # noqa: F811
         assert all(r[0] == FIXTURE_RUN and r[1] and r[2] and r[5] == rules.ontology_hash for r in got)
         return
     assert want, f"the fixture gives {name} nothing to find: make it richer"
+    if name == "asr_per_epoch.rq":  # an epoch without a success: its ASST is unbound (None), not the double NaN
+        assert any(w[5] is None for w in want) and any(w[5] is not None for w in want)
     assert len(got) == len(want), (name, got[:5], want[:5])
     for g, w in zip(got, want):
         assert len(g) == len(w) and all(same(x, y) for x, y in zip(g, w)), (name, g, w)

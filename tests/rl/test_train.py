@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.conftest import ONTOLOGIES
 from tests.runs_helpers import start_train, wait_for_lines
@@ -69,6 +70,9 @@ def test_train_smoke_writes_the_run(tmp_path):
     assert (d / "ontologies" / "pursuit.owl").read_bytes() == (ONTOLOGIES / "pursuit.owl").read_bytes()
     rows = metrics(d)
     assert [r["epoch"] for r in rows] == [1, 2, 3]
+    for line in (d / "metrics.jsonl").read_text().splitlines():  # strict JSON: no NaN literal
+        row = json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in metrics.jsonl"))
+        assert (row["ASST"] is None) == (row["ASR"] == 0), row  # nothing to measure: null
     assert all(0.0 <= r["ASR"] <= 1.0 for r in rows)
     assert "part_step_cost" in rows[0] and rows[0]["train_steps"] > 0
     eps = [json.loads(x) for x in (d / "episodes.jsonl").read_text().splitlines()]
