@@ -94,7 +94,7 @@ results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides ev
   --ablation            instead: each part of the augmentation alone and the other baselines
                         (rl/experiment.py ABLATION) vs the baseline; default name "ablation",
                         seeds 0-4, the config's prey mode; ablation.md, ablation.json, ablation.png
-  --variants V ...      the ablation's variants (default: all but aper_rank)"""
+  --variants V ...      the ablation's variants (default: all of them)"""
 
 
 def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:

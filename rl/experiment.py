@@ -115,7 +115,6 @@ ABLATION: dict[str, dict] = {
     "aper_rank": {
         "doc": "aPER priority only, rank-based variant",
         "set": {"replay": "aper", "guidance": GUIDED, **_OFF, "aper_variant": "rank"},
-        "default": False,  # until the rank variant of rl/replay.py lands, it would train as boost
     },
 }
 ABLATION_DEFAULT = [k for k, v in ABLATION.items() if v.get("default", True)]
