@@ -33,6 +33,7 @@ suite checks bit-for-bit reproducibility with and without it).
 from __future__ import annotations
 
 import copy
+import itertools
 
 import numpy as np
 import torch
@@ -186,6 +187,8 @@ class IndependentDQN:
         self._target_flat, _, _ = flatten_parameters(self.target, self.n_agents)
         self._agent_rows = F.one_hot(self._agent_of, self.n_agents).T.to(self._flat.dtype).contiguous()  # (P, K)
         self._named_params = list(self.online.named_parameters())
+        self._target_named = list(self.target.named_parameters())
+        self._target_version = next(_VERSIONS)  # renewed whenever the target network changes (update_together)
         self.optimizer = self._make_optimizer()
         self.updates = 0
         self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
@@ -289,71 +292,49 @@ class IndependentDQN:
         is skipped when a cheap bound shows no predator's norm reaches ``grad_clip``, and Adam
         steps through ``torch._fused_adam_`` directly (:meth:`_step`).
         """
+        return update_together([self], [batch])[0]
+
+    def _checked(self, batch: dict) -> dict:
+        """The batch's fields as C-contiguous numpy arrays of the right dtypes, shapes and ranges."""
         P, D, A = self.n_agents, self.obs_dim, self.n_actions
-        obs_np = _np(batch.get("obs"), np.float32, "obs")
-        if obs_np.ndim != 3 or obs_np.shape[0] != P or obs_np.shape[2] != D:
-            raise ValueError(f"batch['obs'] has shape {obs_np.shape}, expected ({P}, b, {D})")
-        b = obs_np.shape[1]
-        action_np = _np(batch.get("action"), np.int64, "action", (P, b))
-        reward = torch.from_numpy(_np(batch.get("reward"), np.float32, "reward", (P, b)))
-        next_obs = torch.from_numpy(_np(batch.get("next_obs"), np.float32, "next_obs", (P, b, D)))
-        discount = torch.from_numpy(_np(batch.get("discount"), np.float32, "discount", (P, b)))
-        mask_np = _np(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A))
-        weight = batch.get("weight")
-        weight = torch.from_numpy(_np(weight, np.float32, "weight", (P, b))) if weight is not None else None
-        if action_np.size:
-            lo, hi = int(action_np.min()), int(action_np.max())
+        obs = _np(batch.get("obs"), np.float32, "obs")
+        if obs.ndim != 3 or obs.shape[0] != P or obs.shape[2] != D:
+            raise ValueError(f"batch['obs'] has shape {obs.shape}, expected ({P}, b, {D})")
+        b = obs.shape[1]
+        out = {
+            "obs": obs,
+            "action": _np(batch.get("action"), np.int64, "action", (P, b)),
+            "reward": _np(batch.get("reward"), np.float32, "reward", (P, b)),
+            "next_obs": _np(batch.get("next_obs"), np.float32, "next_obs", (P, b, D)),
+            "discount": _np(batch.get("discount"), np.float32, "discount", (P, b)),
+            "next_mask": _np(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A)),
+            "weight": None if batch.get("weight") is None else _np(batch["weight"], np.float32, "weight", (P, b)),
+        }
+        if out["action"].size:
+            lo, hi = int(out["action"].min()), int(out["action"].max())
             if lo < 0 or hi >= A:
                 raise ValueError(f"batch['action'] must be in [0, {A}), got [{lo}, {hi}]")
-        obs = torch.from_numpy(obs_np)
-        action = torch.from_numpy(action_np)
-        all_legal = bool(mask_np.all())
-        if not all_legal:
-            illegal = torch.from_numpy(~mask_np)
-            any_legal_np = mask_np.any(axis=-1)
-            any_legal = None if any_legal_np.all() else torch.from_numpy(any_legal_np)
+        return out
 
-        with torch.no_grad():
-            next_q = self._forward(self.target, next_obs)
-            if self.double:
-                online_next = self._forward(self.online, next_obs)
-                if not all_legal:
-                    online_next = online_next.masked_fill(illegal, float("-inf"))
-                best = online_next.argmax(dim=-1, keepdim=True)
-                next_v = next_q.gather(-1, best).squeeze(-1)
-            else:
-                next_v = (next_q if all_legal else next_q.masked_fill(illegal, float("-inf"))).amax(dim=-1)
-            if not all_legal and any_legal is not None:  # where(True, v, 0) is v: skipped when all rows have one
-                next_v = torch.where(any_legal, next_v, torch.zeros(()))
-            target = torch.addcmul(reward, discount, next_v)
+    def _stack_key(self):
+        """Agents with equal keys can update stacked (:func:`update_together`)."""
+        return (
+            type(self),
+            self.network_kind,
+            self.n_agents,
+            self.obs_dim,
+            self.n_actions,
+            self.hidden,
+            self.d_model,
+            self.n_heads,
+            self.n_layers,
+            self.double,
+            self.loss_name,
+            getattr(self.online, "layout", None),
+        )
 
-        # The loss head's backward is done by hand with the very kernels autograd would call
-        # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
-        # the network's output, which saves six graph nodes per step and gives the same gradients.
-        manual = hasattr(self.online, "backward_numpy")  # the attention network: its backward is hand-written
-        if manual:
-            q_np, _, cache = self.online._forward_numpy(obs_np, keep=True)
-            q_all = torch.from_numpy(q_np)
-        else:
-            q_all = self._forward(self.online, obs)  # (P, b, A), records the graph of the network
-        with torch.no_grad():
-            idx = action.unsqueeze(-1)
-            q = q_all.gather(-1, idx).squeeze(-1)  # (P, b)
-            per_sample = self._loss_fwd(q, target)
-            g_out = self._mean_grad(P, b)  # d(sum_p mean_b)/d(per-sample loss): 1/b, as MeanBackward
-            if weight is not None:
-                per_sample = per_sample * weight
-                g_out = g_out * weight  # MulBackward: grad * weight
-            per_agent = per_sample.mean(dim=1)  # (P,): each predator's own loss
-            g_q = self._loss_bwd(g_out, q, target)
-            g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
-        self._link_grads()  # zero the flat gradient buffer
-        if manual:
-            grads = self.online.backward_numpy(cache, g_all.numpy())
-            for name, p in self._named_params:
-                p.grad.numpy()[...] = grads[name]  # p.grad is a view of the flat gradient buffer
-        else:
-            q_all.backward(g_all)  # grad of slice i = grad of predator i's loss
+    def _finish(self, q, target, per_agent) -> dict:
+        """After the gradient is in the flat buffer: clip, Adam, count, sync; this agent's outputs."""
         if self.grad_clip:
             self._clip_per_agent(self.grad_clip)
         self._step()
@@ -442,6 +423,7 @@ class IndependentDQN:
         """Copy the online networks' parameters to the target networks."""
         with torch.no_grad():
             self._target_flat.copy_(self._flat)
+        self._target_version = next(_VERSIONS)
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
@@ -490,6 +472,7 @@ class IndependentDQN:
                 )
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
+        self._target_version = next(_VERSIONS)
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
 
@@ -537,6 +520,7 @@ class IndependentDQN:
         tiled = tile_agents(src, n_src, self.n_agents)
         self.online.load_state_dict(tiled)
         self.target.load_state_dict(tiled)
+        self._target_version = next(_VERSIONS)
         self.optimizer = self._make_optimizer()
         self.updates = 0
 
@@ -568,6 +552,166 @@ def _epsilon_greedy(q, mask, epsilon, rng):
 
 def _clone(sd):
     return {k: v.detach().clone() for k, v in sd.items()}
+
+
+def update_together(agents: list, batches: list[dict]) -> list[dict]:
+    """One gradient step of each agent on its own batch (:meth:`IndependentDQN.update`), the forward
+    and backward passes of all of them stacked: several seeds' networks side by side, as one agent's
+    predators already are, so the per-op cost of these tiny networks is paid once per step rather
+    than once per seed (:func:`rl.train.train_together`). Every agent's numbers are the same, bit for
+    bit, as its own update alone (each predator's network is a separate slice of every batched
+    product and reduction; ``tests/rl/test_agents.py``); each agent keeps its own clipping, Adam state,
+    update count and target sync. Agents that cannot be stacked (another kind or shape, or a batch
+    with importance weights beside one without) update one by one.
+
+    Target ``y = reward + discount * V(next)``, with ``V(next)`` the target network's max over legal
+    next actions (``next_mask``), or with ``double`` the target network's value of the online
+    network's legal argmax; a next state without any legal action has ``V = 0``. Loss per predator:
+    mean over its rows of ``weight * huber(Q(obs, action) - y)``. Returns, per agent, ``{"loss":
+    float (mean over its predators), "td_abs": (P, b) float32 |y - Q|, "q_mean": float}``. The
+    target networks are synced every ``target_update`` calls.
+
+    Speed (the computation is the same, bit for bit, as the plain autograd formulation, except the
+    attention network's hand-written backward, which agrees to float tolerance): the shape/range
+    checks and the mask bookkeeping run in numpy on the batch (a numpy op on a few hundred entries
+    costs ~1 us, a torch op ~5-10 us), masking is skipped when every action is legal, the loss
+    head's backward is done by hand, per-predator clipping is skipped when a cheap bound shows no
+    predator's norm reaches ``grad_clip``, and Adam steps through ``torch._fused_adam_`` directly
+    (:meth:`IndependentDQN._step`).
+    """
+    if len(agents) != len(batches):
+        raise ValueError(f"{len(agents)} agents but {len(batches)} batches")
+    out: list = [None] * len(agents)
+    fields: list = [None] * len(agents)
+    groups: dict = {}
+    for i, (a, b) in enumerate(zip(agents, batches)):
+        if not isinstance(a, IndependentDQN):  # the joint-policy DQN: its own update
+            out[i] = a.update(b)
+            continue
+        f = fields[i] = a._checked(b)
+        groups.setdefault((a._stack_key(), f["obs"].shape[1], f["weight"] is None), []).append(i)
+    for idx in groups.values():
+        for i, r in zip(idx, _update_stack([agents[i] for i in idx], [fields[i] for i in idx])):
+            out[i] = r
+    return out
+
+
+def _stacked_params(agents, network: str, version: tuple | None = None) -> dict:
+    """Each parameter of the agents' ``network`` ("online" or "target"), concatenated over agents
+    (agent-major: agent k's predators are rows k*P..k*P+P-1). Target parameters are cached per
+    ``version`` (they change only when an agent syncs or loads)."""
+    if version is not None:
+        hit = _TARGET_CACHE.get(version)
+        if hit is not None:
+            return hit
+    lists = [a._named_params if network == "online" else a._target_named for a in agents]
+    with torch.no_grad():
+        params = {n: torch.cat([named[i][1] for named in lists]) for i, (n, _) in enumerate(lists[0])}
+    if version is not None:
+        _TARGET_CACHE.clear()  # one stack at a time: the versions of the last one
+        _TARGET_CACHE[version] = params
+    return params
+
+
+_TARGET_CACHE: dict = {}
+_VERSIONS = itertools.count(1)  # target-network versions, unique over every agent of the process
+
+
+def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
+    a0 = agents[0]
+    S, P = len(agents), a0.n_agents
+    one = S == 1
+
+    def cat(k):
+        return fields[0][k] if one else np.concatenate([f[k] for f in fields])
+
+    obs_np, action_np, mask_np = cat("obs"), cat("action"), cat("next_mask")
+    reward, next_obs, discount = (torch.from_numpy(cat(k)) for k in ("reward", "next_obs", "discount"))
+    weight = None if fields[0]["weight"] is None else torch.from_numpy(cat("weight"))
+    R, b = obs_np.shape[0], obs_np.shape[1]  # R = S * P stacked predators
+    obs, action = torch.from_numpy(obs_np), torch.from_numpy(action_np)
+    all_legal = bool(mask_np.all())
+    if not all_legal:
+        illegal = torch.from_numpy(~mask_np)
+        any_legal_np = mask_np.any(axis=-1)
+        any_legal = None if any_legal_np.all() else torch.from_numpy(any_legal_np)
+    manual = hasattr(a0.online, "backward_numpy")  # the attention network: its backward is hand-written
+    if one:
+        on_params = tg_params = None
+    else:
+        on_params = _stacked_params(agents, "online")
+        tg_params = _stacked_params(agents, "target", tuple(a._target_version for a in agents))
+
+    def forward(net, params, x):
+        if params is None:
+            return a0._forward(net, x)
+        if manual:
+            return torch.from_numpy(a0.online._forward_numpy(x.numpy(), w=_np_views(params))[0])
+        return a0.online.forward_with(params, x)
+
+    with torch.no_grad():
+        next_q = forward(a0.target if one else None, tg_params, next_obs)
+        if a0.double:
+            online_next = forward(a0.online if one else None, on_params, next_obs)
+            if not all_legal:
+                online_next = online_next.masked_fill(illegal, float("-inf"))
+            best = online_next.argmax(dim=-1, keepdim=True)
+            next_v = next_q.gather(-1, best).squeeze(-1)
+        else:
+            next_v = (next_q if all_legal else next_q.masked_fill(illegal, float("-inf"))).amax(dim=-1)
+        if not all_legal and any_legal is not None:  # where(True, v, 0) is v: skipped when all rows have one
+            next_v = torch.where(any_legal, next_v, torch.zeros(()))
+        target = torch.addcmul(reward, discount, next_v)
+
+    # The loss head's backward is done by hand with the very kernels autograd would call
+    # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
+    # the network's output, which saves six graph nodes per step and gives the same gradients.
+    if manual:
+        w = None if one else _np_views(on_params)
+        q_np, _, cache = a0.online._forward_numpy(obs_np, keep=True, w=w)
+        q_all = torch.from_numpy(q_np)
+    elif one:
+        q_all = a0._forward(a0.online, obs)  # (P, b, A), records the graph of the network
+    else:
+        for t in on_params.values():
+            t.requires_grad_(True)
+        q_all = a0.online.forward_with(on_params, obs)
+    with torch.no_grad():
+        idx = action.unsqueeze(-1)
+        q = q_all.gather(-1, idx).squeeze(-1)  # (R, b)
+        per_sample = a0._loss_fwd(q, target)
+        g_out = a0._mean_grad(R, b)  # d(sum_p mean_b)/d(per-sample loss): 1/b, as MeanBackward
+        if weight is not None:
+            per_sample = per_sample * weight
+            g_out = g_out * weight  # MulBackward: grad * weight
+        per_agent = per_sample.mean(dim=1)  # (R,): each predator's own loss
+        g_q = a0._loss_bwd(g_out, q, target)
+        g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
+    if manual:
+        grads = a0.online.backward_numpy(cache, g_all.numpy(), w=None if one else _np_views(on_params))
+    elif one:
+        a0._link_grads()  # zero the flat gradient buffer
+        q_all.backward(g_all)  # grad of slice i = grad of predator i's loss
+    else:
+        q_all.backward(g_all)
+        grads = {n: t.grad for n, t in on_params.items()}
+    results = []
+    for k, a in enumerate(agents):
+        rows = slice(k * P, (k + 1) * P)
+        if manual or not one:
+            a._link_grads()
+            for name, p in a._named_params:
+                g = grads[name][rows]
+                if manual:
+                    p.grad.numpy()[...] = g  # p.grad is a view of the flat gradient buffer
+                else:
+                    p.grad.copy_(g)
+        results.append(a._finish(q[rows], target[rows], per_agent[rows]))
+    return results
+
+
+def _np_views(params: dict) -> dict:
+    return {n: t.detach().numpy() for n, t in params.items()}
 
 
 class JointDQN:

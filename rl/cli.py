@@ -69,7 +69,7 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
 
 
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
-                      [--methods baseline adaptable] [--workers N] [--runs-dir DIR]
+                      [--methods baseline adaptable] [--workers N] [--together N] [--runs-dir DIR]
                       [--convergence [--convergence-episodes N] [--cap STEPS]] [--threshold ASR]
                       [--ablation [--variants V ...]] [TRAIN OVERRIDES ...]
 
@@ -84,7 +84,9 @@ adaptable interface's sample-efficiency measures) and writes RUNS_DIR/NAME/resul
 results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides every run
 (`kbs train --help` lists them).
 
-  --workers N           runs trained at once, each in its own process (default: one a core)
+  --workers N           processes training at once (default: one a core)
+  --together N          runs a process trains at once, their gradient steps stacked into one
+                        (default 10; each run's numbers are those it trains alone; 1: one by one)
   --convergence         and the convergence test of Fig 6: the trained mode-F models, prey fixed,
                         no step limit (a safety cap), from a fixed and from random starts
                         (convergence.json, convergence.png); mode F is added if missing
@@ -106,6 +108,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
         DEFAULT_MODES,
         DEFAULT_SEEDS,
         METHODS,
+        TOGETHER,
         run_ablation,
         run_experiment,
     )
@@ -117,6 +120,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
     pre.add_argument("--modes", nargs="+", default=None)
     pre.add_argument("--methods", nargs="+", default=list(METHODS))
     pre.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    pre.add_argument("--together", type=int, default=None)
     pre.add_argument("--runs-dir", dest="runs_dir")
     pre.add_argument("--convergence", action="store_true")
     pre.add_argument("--convergence-episodes", dest="conv_episodes", type=int, default=None)
@@ -141,6 +145,9 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
             base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
         if known.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {known.workers}")
+        if known.together is not None and known.together < 1:
+            raise ConfigError(f"--together must be at least 1, got {known.together}")
+        together = TOGETHER if known.together is None else known.together
         if known.conv_episodes is not None and known.conv_episodes < 1:
             raise ConfigError(f"--convergence-episodes must be at least 1, got {known.conv_episodes}")
         if known.cap is not None and known.cap < 1:
@@ -157,6 +164,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
                 known.modes or [base.prey_mode],
                 known.variants,
                 workers=known.workers,
+                together=together,
             )
         else:
             out = run_experiment(
@@ -170,6 +178,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
                 convergence_episodes=known.conv_episodes,
                 cap=known.cap,
                 threshold=known.threshold,
+                together=together,
             )
     except KbsError as e:
         print(f"error: {e}", file=sys.stderr)

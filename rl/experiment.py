@@ -161,41 +161,75 @@ def variant_config(base: TrainConfig, variant: str, root: str, mode: str, seed: 
     return cfg.validate()
 
 
+TOGETHER = 10
+"""Runs an experiment worker trains at once in its one process, their gradient steps stacked
+(:func:`rl.train.train_together`): the seeds side by side, as one agent's predators are."""
+
+
+def _run_many(cfgs: list[TrainConfig], guarded: bool = False) -> list[dict]:
+    """Train (or resume, or just read) these runs together in this process; per run its summary,
+    per-epoch metrics and wall time (a run trained with others gets an equal share of their wall
+    time). ``guarded``: a failure is returned as the run's ``error`` (ablation: one variant's
+    failure does not stop the others) instead of raised."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfgs[0].threads))  # before torch is imported in a worker
+    from .train import Trainer, read_metrics, run_dir, set_threads, train_together
+
+    set_threads(cfgs[0].threads)  # before any work (the trainers set it again)
+
+    def failed(cfg, e):
+        if not guarded:
+            raise e
+        return {"run": cfg.name, "seed": cfg.seed, "mode": cfg.prey_mode, "error": f"{type(e).__name__}: {e}"}
+
+    out: dict[str, dict] = {}
+    trainers, resumed = [], {}
+    for cfg in cfgs:
+        d = run_dir(cfg)
+        try:
+            _same_config(cfg, d)
+            if not (d / "summary.json").exists():
+                resumed[cfg.name] = (d / "checkpoint.pt").exists() or (d / "config.toml").exists()
+                trainers.append(Trainer(cfg, resume=resumed[cfg.name], log=lambda *a: None))
+        except Exception as e:  # noqa: BLE001 - reported per run when guarded
+            out[cfg.name] = failed(cfg, e)
+    t0 = time.perf_counter()
+    if trainers:
+        try:
+            train_together(trainers)
+        except Exception as e:  # noqa: BLE001 - every run of the group stopped with it
+            for t in trainers:
+                out[t.cfg.name] = failed(t.cfg, e)
+    share = (time.perf_counter() - t0) / max(1, len(trainers))
+    for cfg in cfgs:
+        if cfg.name in out:
+            continue
+        d = run_dir(cfg)
+        rows = read_metrics(d / "metrics.jsonl")
+        out[cfg.name] = {
+            "run": cfg.name,
+            "seed": cfg.seed,
+            "mode": cfg.prey_mode,
+            "summary": json.loads((d / "summary.json").read_text()),
+            "asr": [r["ASR"] for r in rows],
+            "steps_per_epoch": [r["steps_to_capture"] for r in rows],
+            "seconds": share if cfg.name in resumed else None,
+            "resumed": resumed.get(cfg.name, False),
+        }
+    return [out[c.name] for c in cfgs]
+
+
 def _run_one(cfg: TrainConfig) -> dict:
     """Train (or resume, or just read) one run; returns its summary, per-epoch metrics and wall time."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))  # before torch is imported in a worker
-    from .train import read_metrics, run_dir, set_threads, train
-
-    set_threads(cfg.threads)  # before any work (train() sets it again)
-
-    d = run_dir(cfg)
-    summary = d / "summary.json"
-    _same_config(cfg, d)
-    seconds, resume = None, False
-    if not summary.exists():
-        resume = (d / "checkpoint.pt").exists() or (d / "config.toml").exists()
-        t0 = time.perf_counter()
-        train(cfg, resume=resume, log=lambda *a: None)
-        seconds = time.perf_counter() - t0
-    rows = read_metrics(d / "metrics.jsonl")
-    return {
-        "run": cfg.name,
-        "seed": cfg.seed,
-        "mode": cfg.prey_mode,
-        "summary": json.loads(summary.read_text()),
-        "asr": [r["ASR"] for r in rows],
-        "steps_per_epoch": [r["steps_to_capture"] for r in rows],
-        "seconds": seconds,
-        "resumed": resume,
-    }
+    return _run_many([cfg])[0]
 
 
 def _run_guarded(cfg: TrainConfig) -> dict:
     """_run_one, a failure returned (ablation: one variant's failure does not stop the others)."""
-    try:
-        return _run_one(cfg)
-    except Exception as e:  # noqa: BLE001 - reported per variant, with its type and message
-        return {"run": cfg.name, "seed": cfg.seed, "mode": cfg.prey_mode, "error": f"{type(e).__name__}: {e}"}
+    return _run_many([cfg], guarded=True)[0]
+
+
+def _run_many_guarded(cfgs: list[TrainConfig]) -> list[dict]:
+    return _run_many(cfgs, guarded=True)
 
 
 def _same_config(cfg: TrainConfig, d: Path) -> None:
@@ -276,27 +310,42 @@ class _Progress:
             self.bar.close()
 
 
-def _execute(cfgs: list[TrainConfig], fn, workers: int, log, progress: bool) -> list[dict]:
-    bar = _Progress(cfgs, progress)
+def _groups(cfgs: list[TrainConfig], workers: int, together: int) -> list[list[TrainConfig]]:
+    """The runs in groups of at most ``together`` (each group one process's runs, trained at once),
+    at least one group a worker while there are runs enough, sizes as equal as they can be."""
+    if together <= 1 or len(cfgs) <= 1:
+        return [[c] for c in cfgs]
+    n = max(min(workers, len(cfgs)), math.ceil(len(cfgs) / together))
+    size = math.ceil(len(cfgs) / n)
+    return [cfgs[i : i + size] for i in range(0, len(cfgs), size)]
 
-    def say(r):
-        if "error" in r:
-            bar.write(f"  {r['run']}: failed ({r['error'][:200]})", log)
-        else:
-            took = f", {r['seconds']:.0f} s" if r.get("seconds") else " (finished before)"
-            bar.write(f"  {r['run']}: ASR {r['summary']['ASR']:.1%}{took}", log)
+
+def _execute(
+    cfgs: list[TrainConfig], guarded: bool, workers: int, log, progress: bool, together: int = TOGETHER
+) -> list[dict]:
+    bar = _Progress(cfgs, progress)
+    fn = _run_many_guarded if guarded else _run_many
+
+    def say(rs):
+        for r in rs:
+            if "error" in r:
+                bar.write(f"  {r['run']}: failed ({r['error'][:200]})", log)
+            else:
+                took = f", {r['seconds']:.0f} s" if r.get("seconds") else " (finished before)"
+                bar.write(f"  {r['run']}: ASR {r['summary']['ASR']:.1%}{took}", log)
 
     out = []
+    groups = _groups(cfgs, workers, together)
     try:
-        if workers > 1:
+        if workers > 1 and len(groups) > 1:
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                for f in [ex.submit(fn, c) for c in cfgs]:
-                    out.append(f.result())
-                    say(out[-1])
+                for f in [ex.submit(fn, g) for g in groups]:
+                    out += f.result()
+                    say(out[-len(f.result()) :])
         else:
-            for c in cfgs:
-                out.append(fn(c))
-                say(out[-1])
+            for g in groups:
+                out += fn(g)
+                say(out[-len(g) :])
     finally:
         bar.close()
     return out
@@ -523,6 +572,7 @@ def run_experiment(
     convergence_episodes: int | None = None,
     cap: int | None = None,
     threshold: float | None = None,
+    together: int = TOGETHER,
 ) -> dict:
     from . import convergence as conv
     from . import report
@@ -534,13 +584,14 @@ def run_experiment(
     cfgs = run_configs(base, name, seeds, modes, methods)
     root = child_dir(base.runs_dir, name, "experiment name")
     kb, workers, progress = _prepare(cfgs, base, workers, log)
+    together = 1 if base.guidance == "web" else together  # one person, one page: one run at a time
     root.mkdir(parents=True, exist_ok=True)
     log(
         f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/, {workers} at once"
+        f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}"
     )
     t0 = time.perf_counter()
-    results = _execute(cfgs, _run_one, workers, log, progress)
+    results = _execute(cfgs, False, workers, log, progress, together)
     timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
     rows = aggregate(results, methods, modes)
     tests = compare_rows(rows, "adaptable", "baseline")
@@ -624,7 +675,25 @@ def _evaluate(args) -> dict:
     return {**evaluate_run(d, episodes=n, cap=cap), "model_mtime_ns": (d / "model.pt").stat().st_mtime_ns}
 
 
-def run_ablation(base: TrainConfig, name: str, seeds, modes, variants=None, workers: int = 1, log=print) -> dict:
+def _at_once(workers: int, together: int, n: int) -> str:
+    groups = _groups([None] * n, workers, together)  # type: ignore[list-item]
+    if len(groups) == n:
+        return f"{workers} at once"
+    return (
+        f"{len(groups)} groups of up to {max(map(len, groups))} trained together, {min(workers, len(groups))} at once"
+    )
+
+
+def run_ablation(
+    base: TrainConfig,
+    name: str,
+    seeds,
+    modes,
+    variants=None,
+    workers: int = 1,
+    log=print,
+    together: int = TOGETHER,
+) -> dict:
     """Every variant of ABLATION (or `variants`) x modes x seeds; the table and plot vs the baseline variant."""
     from . import report
 
@@ -651,15 +720,16 @@ def run_ablation(base: TrainConfig, name: str, seeds, modes, variants=None, work
                 raise
             skipped[v] = str(e)
     _, workers, progress = _prepare(cfgs, base, workers, log)
+    together = 1 if base.guidance == "web" else together
     root.mkdir(parents=True, exist_ok=True)
     for v, why in skipped.items():
         log(f"  {v}: skipped ({why.splitlines()[-1].strip(' -')})")
     log(
         f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/, {workers} at once"
+        f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}"
     )
     t0 = time.perf_counter()
-    results = _execute(cfgs, _run_guarded, workers, log, progress)
+    results = _execute(cfgs, True, workers, log, progress, together)
     timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
     ran = [v for v in variants if v not in skipped]
     rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]

@@ -93,9 +93,15 @@ class StackedMLP(nn.Module):
         """x (P, N, D) -> Q (P, N, A)."""
         if x.dim() != 3 or x.shape[0] != self.n_agents or x.shape[2] != self.in_dim:
             raise ValueError(f"StackedMLP expects input (P={self.n_agents}, N, D={self.in_dim}), got {tuple(x.shape)}")
+        return self.forward_with(None, x)
+
+    def forward_with(self, params: dict | None, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` with other weights of the same names and per-agent shapes, stacked over any
+        number of agents (``None``: this module's own): e.g. several seeds' networks concatenated."""
         last = self.n_layers - 1
         for l, (wn, bn) in enumerate(self._layers):
-            x = torch.baddbmm(getattr(self, bn), x, getattr(self, wn))
+            w, bias = (getattr(self, wn), getattr(self, bn)) if params is None else (params[wn], params[bn])
+            x = torch.baddbmm(bias, x, w)
             if l < last:
                 x = torch.relu(x)
         return x
@@ -307,7 +313,7 @@ class KnowledgeAttentionNet(nn.Module):
             self.__dict__["_np_cache"] = cache
         return cache[1]
 
-    def _forward_numpy(self, x: np.ndarray, keep: bool = False):
+    def _forward_numpy(self, x: np.ndarray, keep: bool = False, w: dict | None = None):
         """:meth:`forward_heads` in numpy: x (P, N, D) float32 -> (Q, attention (P, N, H, E)).
 
         Keys and values are never formed: a head's scores are its query through ``Wk`` (one
@@ -318,9 +324,9 @@ class KnowledgeAttentionNet(nn.Module):
         :meth:`backward_numpy` needs (a third value): the training forward of
         :meth:`rl.agents.IndependentDQN.update`, whose backward is written by hand (a few dozen
         numpy ops on these arrays cost a fraction of autograd's per-node overhead)."""
-        w = self._numpy_params()
+        w = self._numpy_params() if w is None else w
         c = self._np_layout
-        P, N, D = x.shape
+        P, N, D = x.shape  # P: the rows of x and w, this network's agents or several networks' stacked
         E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
         M = P * N
         tw = w["token_weight"].reshape(P, -1, d)
@@ -362,14 +368,14 @@ class KnowledgeAttentionNet(nn.Module):
             return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
         return q_values, heads
 
-    def backward_numpy(self, cache, g_q: np.ndarray) -> dict[str, np.ndarray]:
+    def backward_numpy(self, cache, g_q: np.ndarray, w: dict | None = None) -> dict[str, np.ndarray]:
         """The gradient of ``sum(Q * g_q)`` w.r.t. every parameter, by name (shapes as the
         parameters), for the Q-values of ``_forward_numpy(x, keep=True)`` (``cache`` its third
         value). The chain rule of that forward written out: the head MLP, each attention round
         (layer norm, output projection, values, softmax, scores, queries, in reverse), and the
         token embedding. ``tests/rl/test_tokens.py`` compares it with autograd on
         :meth:`reference_forward`."""
-        w = self._numpy_params()
+        w = self._numpy_params() if w is None else w
         c = self._np_layout
         x, tokens, tokens_t, rounds, h, z1 = cache
         P, N, D = x.shape
@@ -419,7 +425,7 @@ class KnowledgeAttentionNet(nn.Module):
         g_tw = np.matmul(c["select_t"], g_W)  # (P, TF, d)
         if c["const_select"] is not None:
             g_tw += np.matmul(c["const_select"].T, g_bias)
-        g["token_weight"] = g_tw.reshape(self.token_weight.shape)
+        g["token_weight"] = g_tw.reshape((P,) + tuple(self.token_weight.shape[1:]))
         g["type_embedding"] = np.matmul(c["type_onehot_t"], g_bias)
         return g
 

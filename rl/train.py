@@ -649,19 +649,35 @@ class Trainer:
                 grids=grids,
             )
 
-    def _learn(self) -> dict | None:
+    def _learn(self):
+        """This step's gradient steps, as a generator: each replay batch is yielded to whoever drives
+        the trainer, which sends back the update's result (:meth:`_drive`: this agent's own update;
+        :func:`train_together`: one update of several runs' networks at once). Returns the last result."""
         cfg = self.cfg
         if len(self.replay) < max(cfg.learning_starts, cfg.batch_size) or self.global_step % cfg.train_freq:
             return None
         out = None
         for _ in range(cfg.gradient_steps):
             batch = self.replay.sample(cfg.batch_size)
-            out = self.agent.update(batch)
+            out = yield batch
             if cfg.replay != "uniform":
                 self.replay.update_priorities(batch["index"], out["td_abs"])
         return out
 
+    def _drive(self, steps):
+        """Run a generator of this trainer alone: every yielded batch is this agent's own update."""
+        try:
+            batch = next(steps)
+            while True:
+                batch = steps.send(self.agent.update(batch))
+        except StopIteration as stop:
+            return stop.value
+
     def train_episode(self) -> list[dict]:
+        """One training episode (of each of the parallel grids): its rows."""
+        return self._drive(self._train_episode())
+
+    def _train_episode(self):
         env, cfg = self.train_env, self.cfg
         obs, info = env.reset(options=self.options)
         mask = info["action_mask"]
@@ -714,7 +730,7 @@ class Trainer:
             if before is not None:
                 self._record_ended(trace, active & env.done, episode, "train", ret.sum(1), env)
             self.global_step += 1
-            out = self._learn()
+            out = yield from self._learn()
             if out is not None:
                 losses.append(out["loss"])
                 qs.append(out["q_mean"])
@@ -853,6 +869,10 @@ class Trainer:
             )
 
     def run(self) -> Run:
+        """Train the remaining epochs; the finished run."""
+        return self._drive(self._run())
+
+    def _run(self):
         cfg = self.cfg
         bar = None
         done_eps = self.start_epoch * cfg.episodes_per_epoch
@@ -874,7 +894,7 @@ class Trainer:
                 self._losses, self._qs, self._near = [], [], 0
                 train_rows = []
                 for _ in range(cfg.train_episodes):
-                    train_rows += self.train_episode()
+                    train_rows += yield from self._train_episode()
                     if bar:
                         bar.update(1)
                         sps = (self.global_step - step0) / max(1e-9, time.perf_counter() - t0)
@@ -972,6 +992,41 @@ class Trainer:
             "seconds": float(sum(r.get("seconds", 0.0) for r in self.epochs)),
             "ontology_hash": self.kb.rules.ontology_hash,
         }
+
+
+def train_together(trainers: list[Trainer]) -> list[Run]:
+    """Train several runs in one process, their gradient steps stacked: each trainer plays on alone
+    (its own environments, replay, guide, random streams, files and records) until its next gradient
+    step, then the waiting steps of all of them are one :func:`rl.agents.update_together` (the seeds of
+    an experiment side by side, as one agent's predators are). Each run's numbers are bit for bit those
+    it has trained alone (``tests/rl/test_train.py``): nothing but the arithmetic is shared, and the
+    stacked arithmetic is the same per network. A run that ends leaves the others to go on; an error in
+    one closes all of them (each keeps what it checkpointed) and is raised."""
+    from .agents import update_together
+
+    steps = [t._run() for t in trainers]
+    runs: list = [None] * len(trainers)
+    waiting: dict[int, dict] = {}
+
+    def advance(i: int, out) -> None:
+        try:
+            waiting[i] = next(steps[i]) if out is None else steps[i].send(out)
+        except StopIteration as stop:
+            waiting.pop(i, None)
+            runs[i] = stop.value
+
+    try:
+        for i in range(len(trainers)):
+            advance(i, None)
+        while waiting:
+            ids = list(waiting)
+            outs = update_together([trainers[i].agent for i in ids], [waiting[i] for i in ids])
+            for i, out in zip(ids, outs):
+                advance(i, out)
+    finally:
+        for g in steps:
+            g.close()  # a trainer stopped midway runs its clean-up (files, recorder, guidance page)
+    return runs
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, log=print) -> Run:

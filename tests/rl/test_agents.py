@@ -585,3 +585,39 @@ def test_the_attention_update_trains_as_autograd_does_within_float_tolerance():
         torch.testing.assert_close(fast.online.state_dict()[k], v, rtol=1e-4, atol=2e-5, msg=k)
         moved = max(moved, float((v - IndependentDQN(P, D, A, seed=3, **kw).online.state_dict()[k]).abs().max()))
     assert moved > 1e-2  # the networks did train: the tolerance is far below what 25 steps changed
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(double=True, grad_clip=0.05, lr=1e-2),
+        dict(loss="mse", optimizer="rmsprop"),
+        dict(network="attention"),
+    ],
+)
+def test_updates_stacked_over_agents_are_bit_identical_to_each_agent_alone(kw):
+    """rl.agents.update_together (several seeds' agents in one stacked update) against each agent's own
+    update: the same losses, TD errors, parameters and target syncs, bit for bit, over 30 steps with
+    rows that have illegal next actions; a joint-policy agent in the same call updates on its own."""
+    from rl.agents import update_together
+
+    P, D = 3, 9
+    alone = [IndependentDQN(P, D, A, seed=s, target_update=7, **kw) for s in range(4)]
+    stacked = [IndependentDQN(P, D, A, seed=s, target_update=7, **kw) for s in range(4)]
+    joint, joint_ref = JointDQN(P, D, A, seed=9), JointDQN(P, D, A, seed=9)
+    rngs = [np.random.default_rng(s) for s in range(4)]
+    for step in range(30):
+        batches = [make_batch(r, P, 32, D, reward_scale=5.0) for r in rngs]
+        if step % 3 == 0:
+            batches[1]["next_mask"][:, :4] = False
+        jb = make_batch(rngs[0], P, 8, D, same_index=True)
+        want = [a.update(b) for a, b in zip(alone, batches)] + [joint_ref.update(jb)]
+        got = update_together(stacked + [joint], batches + [jb])
+        for w, g in zip(want, got):
+            assert w["loss"] == g["loss"] and w["q_mean"] == g["q_mean"], step
+            np.testing.assert_array_equal(w["td_abs"], g["td_abs"])
+    for a, s in zip(alone + [joint_ref.core], stacked + [joint.core]):
+        for net in ("online", "target"):
+            want_sd, got_sd = getattr(a, net).state_dict(), getattr(s, net).state_dict()
+            assert all(torch.equal(want_sd[k], got_sd[k]) for k in want_sd), net

@@ -147,3 +147,20 @@ def test_tiny_ablation_table_and_plot(tmp_path):
     root = tmp_path / "a"
     assert (root / "ablation.png").read_bytes()[:8] == PNG and "](ablation.png)" in (root / "report.md").read_text()
     assert json.loads((root / "ablation.json").read_text())["variants"]["uer"]["set"]["replay"] == "uniform"
+
+
+def test_an_experiment_trained_in_groups_equals_one_trained_run_by_run(tmp_path):
+    """--together (the default: each worker trains its runs at once, their gradient steps stacked)
+    gives the table run by run gives, per seed; two workers split the runs into two groups."""
+    kw = dict(seeds=[0, 1, 2], modes=["R"], methods=["baseline", "adaptable"], log=lambda *a: None)
+    one = run_experiment(tiny(tmp_path / "one"), "e", workers=1, together=1, **kw)
+    grouped = run_experiment(tiny(tmp_path / "grouped"), "e", workers=2, together=10, **kw)
+    from rl.experiment import _groups
+
+    assert [len(g) for g in _groups(list(range(6)), 2, 10)] == [3, 3]  # one group a worker
+    assert [len(g) for g in _groups(list(range(40)), 2, 10)] == [10] * 4
+    assert [len(g) for g in _groups(list(range(6)), 2, 1)] == [1] * 6
+    for a, b in zip(one["table"], grouped["table"]):
+        for m in ("ASR", "ASST", "ASE", "steps_to_capture"):
+            assert a[m]["per_seed"] == b[m]["per_seed"], m
+        assert a["asr_curves"] == b["asr_curves"]

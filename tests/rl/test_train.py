@@ -284,3 +284,49 @@ def test_each_episode_is_handed_to_the_recorder_the_step_it_ends(tmp_path):
         assert ep["steps_taken"] == row["steps"] == len(ep["steps"]["t"]) and ep["success"] == row["success"]
         assert t == row["steps"]  # handed over in the step it ended, not at the batch's end
     assert len({r["steps"] for r in rows}) > 1
+
+
+def _tiny_config(tmp_path, **kw):
+    from rl.config import TrainConfig
+
+    base = dict(
+        grid_size=5, epochs=3, episodes_per_epoch=6, train_episodes=2, max_steps=25, progress=False,
+        tensorboard=False, record=False, replay_size=5000, batch_size=16, learning_starts=16, target_update=50,
+        runs_dir=str(tmp_path),
+    )  # fmt: skip
+    return TrainConfig(**{**base, **kw})
+
+
+def test_runs_trained_together_are_bit_identical_to_each_trained_alone(tmp_path):
+    """Seeds as a batch (rl.train.train_together): a run's metrics, episodes and weights do not depend on
+    which other runs share its gradient steps, nor on whether it has company at all. The group mixes
+    guided and unguided runs, PER and aPER, the MLP and the attention network (stacked by kind)."""
+    import torch
+
+    from rl.train import Trainer, train_together
+
+    kinds = [
+        dict(seed=0),
+        dict(seed=1, guidance="oracle", replay="aper"),
+        dict(seed=2, network="attention"),
+        dict(seed=3, guidance="oracle", replay="aper", shaping=True),
+        dict(seed=4),
+    ]
+    alone = [
+        Trainer(_tiny_config(tmp_path / "alone", name=f"r{i}", **k), log=lambda *a: None).run()
+        for i, k in enumerate(kinds)
+    ]
+    pair = train_together(
+        [Trainer(_tiny_config(tmp_path / "pair", name=f"r{i}", **kinds[i]), log=lambda *a: None) for i in (0, 4)]
+    )
+    group = train_together(
+        [Trainer(_tiny_config(tmp_path / "group", name=f"r{i}", **k), log=lambda *a: None) for i, k in enumerate(kinds)]
+    )
+    for together, ids in ((group, range(5)), (pair, (0, 4))):
+        for run, i in zip(together, ids):
+            assert metrics(run.dir) == metrics(alone[i].dir), i
+            assert (run.dir / "episodes.jsonl").read_text() == (alone[i].dir / "episodes.jsonl").read_text()
+            a = torch.load(run.dir / "model.pt", weights_only=True)["agent"]["online"]
+            b = torch.load(alone[i].dir / "model.pt", weights_only=True)["agent"]["online"]
+            assert all(torch.equal(a[k], b[k]) for k in b), i
+    assert metrics(group[0].dir) != metrics(group[4].dir)  # different seeds did train differently
