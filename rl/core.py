@@ -571,8 +571,13 @@ class PursuitCore:
         return self.observe(), {"action_mask": self._mask.copy()}
 
     # ------------------------------------------------------------------ step
-    def step(self, actions):
+    def step(self, actions, hold=None):
         """Advance every grid one step with `actions` (B, P) int (a (P,) array when B == 1).
+
+        `hold` (B, P) bool, optional: predators that make no move this step (e.g. an agent a
+        PettingZoo ``step()`` left out when the ontology has no stay action): their action is
+        ignored and they keep their cell, carried out exactly as an illegal action is (the same
+        "no move"), but not flagged illegal.
 
         Returns (obs (B,P,D) float32, rewards (B,P) float32, terminated (B,), truncated (B,), info)
         with info: action_mask (B,P,A) bool for the next decision, reward_parts {name: (B,P)},
@@ -595,15 +600,28 @@ class PursuitCore:
         # one check for both ends: a negative action wraps to a huge unsigned value
         if actions.astype(np.uint64).max() >= self.A:
             raise ValueError(f"actions must be in [0, {self.A}), got values in [{actions.min()}, {actions.max()}]")
+        if hold is not None:
+            hold = np.asarray(hold, dtype=bool)
+            if hold.shape != (B, P):
+                if B == 1 and hold.shape == (P,):
+                    hold = hold[None]
+                else:
+                    raise ValueError(f"hold must have shape ({B}, {P}), got {hold.shape}")
+            if not hold.any():
+                hold = None
         any_done = self._any_done
         active = ~self.done if any_done else None
 
-        # (1) predators move: illegal (or off-grid) actions are carried out as stay
+        # (1) predators move: illegal (or off-grid) actions are carried out as stay ("no move": the
+        # predator keeps its cell); so are held predators' (`hold`)
         flat_idx = self._pa_base + actions
         legal = self._mask.reshape(-1)[flat_idx]
         ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
         if any_done:
             ok = ok & active[:, None]
+        if hold is not None:
+            ok = ok & ~hold
+            legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
         cur = self._pred
         new = np.where(ok, self._tgt.reshape(-1)[flat_idx], cur)
         moving = new != cur

@@ -15,6 +15,8 @@ The teammates (predators 1..P-1) follow ``teammates``: ``"greedy"`` (:func:`rl.p
 which also keeps clear of the cell predator_0 is entering), ``"random"``
 (:func:`rl.policies.random_policy`) or any ``policy(core, rng) -> (1, P) actions``. All randomness
 (placement, prey moves, random teammates) comes from ``env.np_random``, seeded by ``reset(seed=...)``.
+With no stay action in the action ontology the scripted teammates never choose to stay (they keep
+their cell only when boxed in, as the game carries out an illegal action; see the policies).
 """
 
 from __future__ import annotations

@@ -26,22 +26,26 @@ __all__ = ["random_policy", "greedy_chase", "capture_upper_bound", "blocking_cel
 
 
 def random_policy(core, rng: np.random.Generator) -> np.ndarray:
-    """Uniformly random legal actions, (B, P) int64 (stay when nothing is legal)."""
+    """Uniformly random legal actions, (B, P) int64.
+
+    A predator with no legal action (boxed in) plays the ontology's stay action, or, when the
+    action ontology has none, action 0: every action is illegal then, and the game carries an
+    illegal action out as keeping the cell, so either way it keeps its cell.
+    """
     mask = core.action_mask
     keys = rng.random(mask.shape)
     keys[~mask] = -1.0
-    actions = keys.argmax(-1)
-    if not mask.any(-1).all():
-        stay = _stay_index(core.rules)
+    actions = keys.argmax(-1)  # boxed in (all keys -1): action 0
+    stay = _stay_index(core.rules)
+    if stay is not None and not mask.any(-1).all():
         actions = np.where(mask.any(-1), actions, stay)
     return actions.astype(np.int64)
 
 
-def _stay_index(rules: Rules) -> int:
+def _stay_index(rules: Rules) -> int | None:
+    """The first stay action's index, or None when the action ontology defines no stay."""
     stays = np.flatnonzero(rules.is_stay)
-    if not len(stays):
-        raise ValueError("the action ontology has no stay action")
-    return int(stays[0])
+    return int(stays[0]) if len(stays) else None
 
 
 # ------------------------------------------------------------------ geometry helpers
@@ -124,6 +128,26 @@ def _assign(costs: np.ndarray) -> list[int]:
     return out
 
 
+def _hold(stay, legal_mask, here, free, claimed, delta) -> tuple[int, tuple[int, int]]:
+    """(action, cell it enters) of a predator that would stay: the stay action, or, with no stay action, its
+    first legal action into a conflict-free cell not claimed (else its first legal action); boxed in, action 0
+    (illegal, so carried out as keeping the cell)."""
+    if stay is not None:
+        return stay, here
+    legal = np.flatnonzero(legal_mask)
+    if not len(legal):
+        return 0, here
+    H, W = free.shape
+    pick = int(legal[0])
+    for a in legal:
+        r, c = here[0] + int(delta[a, 0]), here[1] + int(delta[a, 1])
+        if 0 <= r < H and 0 <= c < W and free[r, c] and (r, c) not in claimed and (r, c) != here:
+            pick = int(a)
+            break
+    r, c = here[0] + int(delta[pick, 0]), here[1] + int(delta[pick, 1])
+    return pick, ((r, c) if 0 <= r < H and 0 <= c < W else here)
+
+
 def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray | None = None) -> np.ndarray:
     """Each predator heads for a distinct blocking cell of its nearest live prey and stays there.
 
@@ -135,6 +159,11 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
     (``kbs.inquiry.conflict_free_cells`` + ``kbs.inquiry.distance_map``), never into a cell an
     earlier predator of the same grid is about to enter; it stays when it is there or stuck.
 
+    When the action ontology has no stay action a predator cannot choose to stay: where it would
+    stay it takes its first legal action into a conflict-free cell no earlier predator is entering
+    (else its first legal action); boxed in (nothing legal) it plays action 0, which the game
+    carries out as keeping its cell, as it does every illegal action.
+
     `given` (B, P) int, optional: actions already chosen for some predators (-1 elsewhere, e.g.
     a learner's); they are kept, and the cells they enter are avoided by the others.
     """
@@ -143,7 +172,7 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
     H, W = shape
     B, P = core.B, core.P
     stay = _stay_index(rules)
-    actions = np.full((B, P), stay, dtype=np.int64)
+    actions = np.full((B, P), 0 if stay is None else stay, dtype=np.int64)
     pred, prey, alive = core.predators, core.prey, core.prey_alive
     mask = core.action_mask
     free_all = inquiry.conflict_free_cells(rules, shape, pred, prey, alive)  # (B, P, H, W)
@@ -184,15 +213,17 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
                     r, c = pcells[p][0] + delta[a, 0], pcells[p][1] + delta[a, 1]
                     moves = mask[b, p, a] and 0 <= r < H and 0 <= c < W
                     claimed.add((int(r), int(c)) if moves else pcells[p])
+
         for p in planned:
             here, goal = pcells[p], targets[p]
-            if here == goal:
-                claimed.add(here)
-                continue
             free = free_all[b, p].copy()
             for c in claimed:
                 free[c] = False
             free[here] = True
+            if here == goal:
+                actions[b, p], cell = _hold(stay, mask[b, p], here, free, claimed, delta)
+                claimed.add(cell)
+                continue
             best = None
             if free[goal]:
                 dist = inquiry.distance_map(rules, shape, free, goal)
@@ -212,7 +243,8 @@ def greedy_chase(core, rng: np.random.Generator | None = None, given: np.ndarray
                         best = int(a)
                         break
             if best is None:
-                claimed.add(here)
+                actions[b, p], cell = _hold(stay, mask[b, p], here, free, claimed, delta)
+                claimed.add(cell)
                 continue
             actions[b, p] = best
             claimed.add((int(here[0] + delta[best, 0]), int(here[1] + delta[best, 1])))

@@ -24,7 +24,9 @@ the prey modes, the rewards and the step limit. Built on the batched core
 
 An H x W grid (row 0 on top, ``up`` decreases the row) with `n_predators` learning predators
 and `n_prey` prey. A cell holds at most one agent, except that one prey and one single
-predator may share it. Each step: the predators move (an illegal action is carried out as stay),
+predator may share it. Each step: the predators move (an illegal action is carried out as stay:
+the predator keeps its cell; so is a live agent left out of ``step()``'s actions, which plays the
+ontology's stay action, or makes no move when the action ontology has none),
 conflicts resolve (by default two predators aiming at one cell both stay and get the conflict
 penalty), captured prey are removed (a prey is captured when every neighbouring cell is off the
 grid or holds a predator), then the live prey move (mode `"F"` stands still, mode `"R"` moves to
@@ -170,16 +172,20 @@ class PursuitParallelEnv(ParallelEnv):
     def step(self, actions):
         if not self.agents:
             raise RuntimeError("step() called on an ended episode; call reset() first")
-        acts = np.empty(self.core.P, dtype=np.int64)
-        if self._stay is not None:
-            acts.fill(self._stay)  # a live agent without an action stays
+        # a live agent left out of `actions` keeps its cell: it plays the ontology's stay, or, when the
+        # action ontology has none, makes no move (the core's `hold`: carried out as an illegal action is)
+        P = self.core.P
+        acts = np.full(P, self._stay if self._stay is not None else 0, dtype=np.int64)
+        given = np.zeros(P, dtype=bool)
         index = self._index
         for agent, a in actions.items():
             i = index.get(agent)
             if i is None:
                 raise ValueError(f"unknown agent {agent!r}; live agents: {self.agents}")
             acts[i] = a
-        obs, rew, term, trunc, info = self.core.step(acts[None])
+            given[i] = True
+        hold = None if self._stay is not None or given.all() else ~given
+        obs, rew, term, trunc, info = self.core.step(acts[None], hold=None if hold is None else hold[None])
         self._obs = obs
         agents = self.agents
         term0, trunc0 = bool(term[0]), bool(trunc[0])
