@@ -209,6 +209,22 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             term=names[0],
             hint="give every action its own actionIndex 0, 1, 2, ...",
         )
+    if idxs != list(range(len(idxs))):
+        # the index a policy outputs: renumbering silently would give a trained policy's outputs other meanings
+        missing = sorted(set(range(max(idxs[-1], len(idxs) - 1) + 1)) - set(idxs))
+        after = next(r for r in rows if r[0] > missing[0]) if any(r[0] > missing[0] for r in rows) else rows[0]
+        file, line = ctx.where(after[1])
+        declared = ", ".join(f"{r[1].name} {r[0]}" for r in rows)
+        renumber = ", ".join(f"{r[1].name} {i}" for i, r in enumerate(rows) if r[0] != i)
+        raise WrongValueError(
+            f"actionIndex values must run 0..{len(rows) - 1} with no gap (the index a policy outputs); "
+            f"declared: {declared}; missing: {', '.join(str(m) for m in missing)}",
+            file=file,
+            line=line,
+            term=f"{after[1].name}.actionIndex",
+            hint=f"in Protégé renumber the actions ({renumber}) or restore the deleted action; "
+            "a model trained before the change reads the renumbered indices as other actions",
+        )
     action_names = tuple(label_of(r[1]) for r in rows)
     if len(set(action_names)) != len(action_names):
         raise WrongValueError(
