@@ -66,9 +66,10 @@ class KnowledgeBase:
     def world(self):
         """The reasoned owlready2 world (loaded on first use; costs a HermiT run)."""
         if self._world is None:
-            from .ontology import load_world, reason
+            from .ontology import load_world, precheck, reason
 
             self._world = load_world(self.files)
+            precheck(self._world)
             reason(self._world)
         return self._world
 
@@ -81,10 +82,10 @@ class KnowledgeBase:
 
 def compile_files(files: list[Path], digest: str) -> Rules:
     from .compile import compile_world
-    from .ontology import check_datatypes, load_world, reason
+    from .ontology import load_world, precheck, reason
 
     world = load_world(files)
-    check_datatypes(world)
+    precheck(world)  # the causes HermiT would only call "inconsistent", named with file and line
     reason(world)
     return compile_world(world, ontology_hash=digest, files=tuple(str(f) for f in files))
 

@@ -294,3 +294,202 @@ def check_datatypes(world) -> None:
 
 
 _XSD_NAME = {int: "integer", float: "decimal", str: "string", bool: "boolean"}
+
+
+# ---------------------------------------------------------------------------- pre-checks before HermiT
+def precheck(world) -> None:
+    """The cheap checks that name the cause of what HermiT would only call "inconsistent".
+
+    A data value of the wrong type (`check_datatypes`), a functional data property given two
+    values (`check_functional`), an individual asserted in two disjoint classes
+    (`check_disjoint_types`). Each raises with the individual, the property or classes, the values
+    and the file and line.
+    """
+    check_datatypes(world)
+    check_functional(world)
+    check_disjoint_types(world)
+
+
+def _value_key(v) -> tuple:
+    import decimal
+
+    if isinstance(v, bool):
+        return ("boolean", v)
+    if isinstance(v, (int, float, decimal.Decimal)):
+        return ("number", float(v))  # 100 and 100.0 are one value (xsd:integer is derived from xsd:decimal)
+    return (type(v).__name__, str(v), str(getattr(v, "lang", "")))
+
+
+def _loaded_files(world) -> list[Path]:
+    return list(getattr(world, "_kbs_files", {}).values())
+
+
+def _value_lines(world, subj, prop, values) -> list[tuple[Path | None, int | None]]:
+    """(file, line) of each of `values` of `prop` on `subj`, found by reading the files (best effort)."""
+    local = prop.name
+    tag = re.compile(rf"<(?:[\w.-]+:)?{re.escape(local)}\b[^>]*>([^<]*)<")
+    about = re.compile(rf'rdf:about="(?:{re.escape(subj.iri)}|#{re.escape(subj.name)})"')
+    found: list[tuple[Path, int, str]] = []
+    files = _loaded_files(world)
+    home = file_of(world, subj)
+    for path in sorted(files, key=lambda p: p != home):  # the subject's own file first
+        try:
+            lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            continue
+        inside = None  # the closing tag of the subject's element we are in
+        for i, line in enumerate(lines, 1):
+            if inside is None:
+                m = re.match(r"\s*<([\w.:-]+)\b", line)
+                if m and about.search(line) and not line.rstrip().endswith("/>"):
+                    inside = f"</{m.group(1)}>"
+                continue
+            if inside in line:
+                inside = None
+                continue
+            t = tag.search(line)
+            if t:
+                found.append((path, i, t.group(1).strip()))
+    out: list[tuple[Path | None, int | None]] = []
+    used: set[int] = set()
+    for v in values:
+        hit = None
+        for k, (_path, _i, text) in enumerate(found):
+            if k in used:
+                continue
+            try:
+                same = _value_key(v)[0] == "number" and float(text) == float(v)
+            except ValueError:
+                same = False
+            if same or text == str(v) or (isinstance(v, bool) and text.lower() == str(v).lower()):
+                hit = k
+                break
+        if hit is None:
+            out.append((home, line_of(home, subj.iri) if home else None))
+        else:
+            used.add(hit)
+            out.append((found[hit][0], found[hit][1]))
+    return out
+
+
+def _where(path: Path | None, line: int | None) -> str:
+    if path is None:
+        return "?"
+    return f"{path.name}:{line}" if line else path.name
+
+
+def check_functional(world) -> None:
+    """A functional data property (``owl:FunctionalProperty``, at most one value) with two values is named.
+
+    The usual slip in Protégé: a second `stepLimit` added beside the first. HermiT would only say
+    the ontologies are inconsistent; this names the individual, the property, both values and their
+    lines, before HermiT runs.
+    """
+    import owlready2
+
+    from .errors import WrongValueError
+
+    for prop in world.data_properties():
+        if owlready2.FunctionalProperty not in prop.is_a:
+            continue
+        seen: dict = {}
+        for subj, value in prop.get_relations():
+            vals = seen.setdefault(subj, {})
+            vals.setdefault(_value_key(value), value)
+        for subj, vals in seen.items():
+            if len(vals) < 2:
+                continue
+            values = list(vals.values())
+            where = _value_lines(world, subj, prop, values)
+            shown = " and ".join(f"{v!r} ({_where(p, n)})" for v, (p, n) in zip(values, where))
+            path, line = where[1]
+            raise WrongValueError(
+                f"{subj.name}.{prop.name} has {len(values)} values, {shown}, but {prop.name} is a functional "
+                "property (at most one value per individual); HermiT would only call the ontologies inconsistent",
+                file=str(path) if path else None,
+                line=line,
+                term=f"{subj.name}.{prop.name}",
+                hint=f"keep one value: in Protégé, delete the other {prop.name} assertion of {subj.name} "
+                "(Individuals tab, Property assertions)",
+            )
+
+
+def _disjoint_line(world, a, b) -> tuple[Path | None, int | None]:
+    """Where a and b are declared disjoint: an owl:disjointWith in one's block, or an owl:AllDisjointClasses."""
+    for path in _loaded_files(world):
+        try:
+            lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            continue
+        for x, y in ((a, b), (b, a)):
+            start = line_of(path, x.iri) if file_of(world, x) == path else None
+            if start:
+                for i in range(start, min(start + 40, len(lines)) + 1):
+                    text = lines[i - 1]
+                    if "disjointWith" in text and (f'#{y.name}"' in text or f'"{y.iri}"' in text):
+                        return path, i
+                    if i > start and re.match(r"\s*</", text):
+                        break
+        group: tuple[int, set[str]] | None = None
+        for i, text in enumerate(lines, 1):
+            if "AllDisjointClasses" in text and not text.strip().startswith("</"):
+                group = (i, set())
+            elif group is not None:
+                for z in (a, b):
+                    if f'#{z.name}"' in text or f'"{z.iri}"' in text:
+                        group[1].add(z.name)
+                if "</owl:AllDisjointClasses>" in text:
+                    if group[1] == {a.name, b.name}:
+                        return path, group[0]
+                    group = None
+    return None, None
+
+
+def check_disjoint_types(world) -> None:
+    """An individual whose asserted classes (with their told superclasses) include two disjoint classes is named.
+
+    A cheap check before HermiT (the told hierarchy only; what needs reasoning is left to HermiT): it
+    names the individual, the two asserted classes, the disjoint pair they fall under and where
+    each is stated.
+    """
+    import owlready2
+
+    from .errors import InconsistentOntologyError
+
+    groups = [[e for e in d.entities if isinstance(e, owlready2.ThingClass)] for d in world.disjoint_classes()]
+    groups = [g for g in groups if len(g) >= 2]
+    if not groups:
+        return
+    for ind in world.individuals():
+        told = [c for c in ind.is_a if isinstance(c, owlready2.ThingClass)]
+        if len(told) < 2:
+            continue
+        via: dict = {}  # ancestor -> the asserted class it comes from
+        for c in told:
+            for anc in c.ancestors():
+                via.setdefault(anc, c)
+        for g in groups:
+            hit = [e for e in g if e in via]
+            pairs = [(x, y) for i, x in enumerate(hit) for y in hit[i + 1 :] if via[x] is not via[y]]
+            if not pairs:
+                continue
+            x, y = pairs[0]
+            cx, cy = via[x], via[y]
+            path = file_of(world, ind)
+            line = line_of(path, ind.iri) if path else None
+            dpath, dline = _disjoint_line(world, x, y)
+
+            def how(asserted, cls):
+                return asserted.name if asserted is cls else f"{asserted.name} (a {cls.name})"
+
+            raise InconsistentOntologyError(
+                f"{ind.name} is asserted to be a {how(cx, x)} and a {how(cy, y)}, but {x.name} and {y.name} are "
+                f"disjoint ({_where(dpath, dline) if dpath else 'a disjointness axiom'}); no individual can be both, "
+                "so the ontologies are inconsistent",
+                file=str(path) if path else None,
+                line=line,
+                term=ind.name,
+                hint=f"in Protégé remove one of {ind.name}'s types ({cx.name} or {cy.name}), "
+                f"or the disjointness of {x.name} and {y.name} (Reasoner > HermiT, then Explain inconsistency, "
+                "shows the same axioms)",
+            )

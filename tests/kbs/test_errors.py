@@ -44,6 +44,8 @@ def test_inconsistent_ontology(onto_copy):
     with pytest.raises(InconsistentOntologyError, match="inconsistent") as e:
         kbs.load(onto_copy, cache=False)
     assert "Explain inconsistency" in str(e.value)
+    # named before HermiT runs: the action, its two classes and the disjointness
+    assert "up is asserted to be a VerticalMove (a Move) and a Stay, but Move and Stay are disjoint" in str(e.value)
 
 
 def test_unsatisfiable_class_is_named(onto_copy):
