@@ -22,6 +22,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from kbs.ontology import ontology_files_in
 from kbs.records.iris import PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
 
 from .errors import EpisodeOutOfRange, NoRunsError, StepOutOfRange, UnknownAgentError, UnknownRunError
@@ -197,7 +198,7 @@ def _ontology_dir(run_dir: Path | None, config: dict, ontologies) -> Path | None
         return Path(ontologies)
     if run_dir is not None:
         own = run_dir / "ontologies"  # the copy `kbs train` keeps with the run
-        if own.is_dir() and any(own.glob("*.owl")):
+        if ontology_files_in(own):
             return own
         f = run_dir / "ontology.json"
         try:

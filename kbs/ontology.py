@@ -38,11 +38,18 @@ def default_ontology_dir() -> Path:
     if env:
         return Path(env)
     here = Path("ontologies")
-    if here.is_dir() and any(here.glob("*.owl")):
+    if ontology_files_in(here):
         return here
     from .data import shipped_ontology_dir
 
     return shipped_ontology_dir()
+
+
+#: The file name endings kbs reads as ontologies (whatever the ending, the syntax is read from the content).
+ONTOLOGY_SUFFIXES = (".owl", ".rdf", ".owx", ".ttl", ".nt")
+
+#: The syntaxes kbs loads, by the name `read_header` gives them.
+SYNTAX_NAMES = {"rdfxml": "RDF/XML", "owlxml": "OWL/XML", "turtle": "Turtle", "ntriples": "N-Triples"}
 
 
 @dataclass
@@ -50,11 +57,22 @@ class OntologyFile:
     path: Path
     iri: str  #: the owl:Ontology IRI (no trailing '#')
     imports: list[str] = field(default_factory=list)
-    data: bytes = b""
+    data: bytes = b""  #: what owlready2 parses (Turtle converted to N-Triples)
+    syntax: str = "rdfxml"  #: the file's own syntax: a key of SYNTAX_NAMES
+    load_format: str = "rdfxml"  #: owlready2's name of the format of `data`
+
+
+def ontology_files_in(directory: str | os.PathLike) -> list[Path]:
+    """The files of `directory` kbs reads as ontologies (by ONTOLOGY_SUFFIXES), sorted; [] if it is not a directory."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    return sorted(f for f in d.iterdir() if f.suffix.lower() in ONTOLOGY_SUFFIXES and f.is_file())
 
 
 def find_files(path: str | os.PathLike | None = None) -> list[Path]:
-    """The .owl files of a directory (or one file), sorted by name."""
+    """The ontology files of a directory (or one file), sorted by name: every ``.owl``, ``.rdf``,
+    ``.owx``, ``.ttl`` and ``.nt`` file (two files defining one ontology are refused by `load_world`)."""
     p = Path(path) if path is not None else default_ontology_dir()
     if p.is_file():
         return [p]
@@ -63,10 +81,12 @@ def find_files(path: str | os.PathLike | None = None) -> list[Path]:
             f"no ontology directory or file at {p}",
             hint="pass the directory holding action.owl, state.owl and pursuit.owl (default: ./ontologies)",
         )
-    files = sorted(p.glob("*.owl"))
+    files = ontology_files_in(p)
     if not files:
         raise OntologyError(
-            f"no .owl files in {p}", file=str(p), hint="the directory must hold the ontologies saved as RDF/XML (.owl)"
+            f"no ontology files ({', '.join('*' + x for x in ONTOLOGY_SUFFIXES)}) in {p}",
+            file=str(p),
+            hint="the directory must hold the ontologies, saved from Protégé (RDF/XML .owl is what kbs ships)",
         )
     return files
 
@@ -80,24 +100,143 @@ def content_hash(files: list[Path], salt: str = "") -> str:
     return h.hexdigest()
 
 
+def sniff_syntax(data: bytes) -> str:
+    """The syntax of an ontology file from its content, whatever its name ends in.
+
+    "xml" (RDF/XML or OWL/XML: the root element decides), "turtle", "ntriples", "functional" (OWL
+    functional syntax), "manchester" (Manchester syntax), or "unknown".
+    """
+    text = data.lstrip(b"\xef\xbb\xbf").decode("utf-8", errors="replace")
+    lines = [ln.strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith("#")]
+    if not lines:
+        return "unknown"
+    first = lines[0]
+    if first.startswith("<") and not re.match(r"<[^>\s]*>\s", first):  # an element, not an N-Triples <iri>
+        return "xml"
+    if re.match(r"(Prefix|Ontology|Import|Declaration)\(", first):
+        return "functional"
+    if re.match(r"(Prefix|Ontology|Class|ObjectProperty|DataProperty|Individual):", first):
+        return "manchester"
+    if re.match(r"(@prefix|@base)\b", first) or re.match(r"(PREFIX|BASE)\b", first, re.IGNORECASE):
+        return "turtle"
+    nt = re.compile(r'^(<[^>]*>|_:\S+)\s+<[^>]*>\s+(<[^>]*>|_:\S+|".*"(\^\^<[^>]*>|@[\w-]+)?)\s*\.$')
+    if all(nt.match(ln) for ln in lines):
+        return "ntriples"
+    return "turtle"  # Turtle need not declare a prefix; rdflib says where it is wrong if it is not Turtle
+
+
+def _xml_error(path: Path, data: bytes, e: ET.ParseError) -> OntologySyntaxError:
+    """The error for malformed XML, at the line where the mistake is.
+
+    Expat reports where it noticed the mistake: for an element left unclosed (a deleted
+    ``</rdfs:label>``) that is the closing tag of the element around it, on a later line. The start
+    tag left open is found by replaying the parse up to the error.
+    """
+    import xml.parsers.expat
+
+    line, col = e.position
+    msg = str(e.msg) if hasattr(e, "msg") else str(e)
+    msg = re.sub(r": line \d+, column \d+$", "", msg)
+    hint = "fix the XML at that line (an unclosed tag, a stray character), or re-save the file from Protégé"
+    if msg.startswith("mismatched tag"):
+        parser = xml.parsers.expat.ParserCreate()
+        stack: list[tuple[str, int, int]] = []
+        parser.StartElementHandler = lambda name, attrs: stack.append(
+            (name, parser.CurrentLineNumber, parser.CurrentColumnNumber)
+        )
+        parser.EndElementHandler = lambda name: stack.pop() if stack else None
+        try:
+            parser.Parse(data, True)
+        except xml.parsers.expat.ExpatError:
+            pass
+        if stack:
+            name, sline, scol = stack[-1]
+            lines = data.decode("utf-8", errors="replace").splitlines()
+            closing = lines[line - 1][col:].split(">")[0] + ">" if line <= len(lines) else "a closing tag"
+            return OntologySyntaxError(
+                f"malformed XML: <{name}> is not closed (the next closing tag, {closing.strip()} at line {line}, "
+                "belongs to an element around it)",
+                file=str(path),
+                line=sline,
+                column=scol + 1,
+                hint=f"close <{name}> with </{name}> on that line, or re-save the file from Protégé",
+            )
+    return OntologySyntaxError(f"malformed XML: {msg}", file=str(path), line=line, column=col + 1, hint=hint)
+
+
+def _rdf_graph_header(path: Path, data: bytes, syntax: str) -> OntologyFile:
+    """Read a Turtle or N-Triples file with rdflib: its ontology IRI and imports, and N-Triples for owlready2."""
+    import rdflib
+    from rdflib.namespace import OWL, RDF
+
+    name = SYNTAX_NAMES[syntax]
+    g = rdflib.Graph()
+    try:
+        g.parse(data=data.decode("utf-8"), format="turtle" if syntax == "turtle" else "nt", publicID=path.as_uri())
+    except Exception as e:  # rdflib's parser errors: BadSyntax, ParserError, ...
+        text = str(e)
+        m = re.search(r"line (\d+)", text)
+        raise OntologySyntaxError(
+            f"the file reads as {name} (kbs found no XML in it), and rdflib cannot parse it: "
+            f"{' '.join(text.split())[:400]}",
+            file=str(path),
+            line=int(m.group(1)) if m else None,
+            hint=f"fix the {name} at that line, or save the ontology from Protégé as RDF/XML "
+            "(File > Save as > RDF/XML Syntax)",
+        ) from None
+    ontos = sorted(str(o) for o in g.subjects(RDF.type, OWL.Ontology))
+    if len(ontos) != 1:
+        raise OntologyError(
+            f"the {name} file declares {len(ontos)} ontologies (subjects of rdf:type owl:Ontology), not one"
+            + (f": {', '.join(ontos)}" if ontos else ""),
+            file=str(path),
+            hint="every file must declare its one ontology IRI (Protégé does this on save)",
+        )
+    iri = ontos[0]
+    imports = sorted(str(o).rstrip("#") for o in g.objects(rdflib.URIRef(iri), OWL.imports))
+    nt = g.serialize(format="nt", encoding="utf-8")
+    return OntologyFile(path=path, iri=iri.rstrip("#"), imports=imports, data=nt, syntax=syntax, load_format="ntriples")
+
+
 def read_header(path: Path) -> OntologyFile:
-    """Parse the file as XML (reporting line and column on error) and read its ontology IRI and imports."""
+    """Read the file's syntax from its content (RDF/XML, OWL/XML, Turtle, N-Triples; others are refused by name)
+    and its ontology IRI and imports; malformed XML is reported with its line and column."""
     data = path.read_bytes()
+    syntax = sniff_syntax(data)
+    if syntax in ("functional", "manchester"):
+        name = "OWL functional syntax" if syntax == "functional" else "Manchester syntax"
+        raise OntologySyntaxError(
+            f"the file is in {name}, which kbs does not read (it reads RDF/XML, OWL/XML, Turtle and N-Triples)",
+            file=str(path),
+            line=1,
+            hint="in Protégé: File > Save as..., choose RDF/XML Syntax (or Turtle or OWL/XML)",
+        )
+    if syntax in ("turtle", "ntriples"):
+        return _rdf_graph_header(path, data, syntax)
+    if syntax == "unknown":
+        raise OntologySyntaxError(
+            "the file is empty", file=str(path), hint="save the ontology from Protégé in the RDF/XML format"
+        )
     try:
         root = ET.fromstring(data)
     except ET.ParseError as e:
-        line, col = e.position
-        raise OntologySyntaxError(
-            f"malformed XML: {e.msg if hasattr(e, 'msg') else e}",
-            file=str(path),
-            line=line,
-            column=col + 1,
-            hint="fix the XML at that line (an unclosed tag, a stray character), "
-            "or re-save the file from Protégé as RDF/XML",
-        ) from None
+        raise _xml_error(path, data, e) from None
+    if root.tag == f"{{{OWL_NS}}}Ontology":  # OWL/XML: owlready2 reads it
+        iri = (root.get("ontologyIRI") or "").rstrip("#")
+        if not iri:
+            raise OntologyError(
+                "the OWL/XML file's Ontology element has no ontologyIRI",
+                file=str(path),
+                line=1,
+                hint="every file must declare its ontology IRI (Protégé does this on save)",
+            )
+        imports = [(e.text or "").strip().rstrip("#") for e in root.findall(f"{{{OWL_NS}}}Import")]
+        return OntologyFile(path=path, iri=iri, imports=imports, data=data, syntax="owlxml", load_format="owlxml")
     if root.tag != f"{{{RDF_NS}}}RDF":
         raise OntologySyntaxError(
-            f"not an RDF/XML document: the root element is {root.tag}, expected rdf:RDF",
+            f"not an RDF/XML or OWL/XML document: the root element is {root.tag}, expected rdf:RDF "
+            f"(RDF/XML) or owl:Ontology (OWL/XML)",
             file=str(path),
             line=1,
             hint="save the ontology from Protégé in the RDF/XML format",
@@ -194,13 +333,27 @@ def load_world(files: list[Path]):
     import owlready2
 
     headers = [read_header(f) for f in files]
+    by_iri: dict[str, list[OntologyFile]] = {}
+    for h in headers:
+        by_iri.setdefault(h.iri, []).append(h)
+    for iri, same in by_iri.items():
+        if len(same) > 1:
+            paths = [str(h.path) for h in same]
+            raise OntologyError(
+                f"{len(same)} files define the ontology <{iri}>: {' and '.join(paths)}; kbs loads every "
+                f"{'/'.join(ONTOLOGY_SUFFIXES)} file of the folder and cannot tell which one you mean",
+                file=paths[-1],
+                term=iri,
+                hint="keep one of them in the folder (move the other away, e.g. an old pursuit.owl beside a new "
+                "pursuit.ttl)",
+            )
     world = owlready2.World()
     for h in load_order(headers):
         onto = world.get_ontology(h.iri + "#")
         try:
             import io
 
-            onto.load(fileobj=io.BytesIO(h.data), reload=True)
+            onto.load(fileobj=io.BytesIO(h.data), reload=True, format=h.load_format)
         except OntologyError:
             raise
         except Exception as e:  # owlready2's parser errors carry no position; name the file at least

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kbs.ontology import ontology_files_in
+
 CAP = 10_000  #: the safety cap on an episode's steps ("no step limit")
 EPISODES = 20  #: test episodes per seed and placement
 PAPER_FIG6 = {
@@ -98,7 +100,7 @@ def load_model(d: Path):
     meta = d / "ontology.json"
     trained_on = json.loads(meta.read_text()).get("hash") if meta.exists() else rules.ontology_hash
     copies = d / "ontologies"
-    if trained_on != rules.ontology_hash and any(copies.glob("*.owl")):
+    if trained_on != rules.ontology_hash and ontology_files_in(copies):
         rules = kbs.load(copies).rules
     agent = build_agent(cfg, _fixed_prey_core(cfg, rules))
     agent.load_state_dict(load_safe(d / "model.pt", "model")["agent"])

@@ -40,6 +40,7 @@ import zipfile
 from pathlib import Path
 
 from kbs.errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, KbsError, UsageError
+from kbs.ontology import ontology_files_in
 
 
 # ---------------------------------------------------------------------------------------- checkpoint
@@ -356,7 +357,7 @@ def _provenance(d: Path) -> dict:
         onto = json.loads((d / "ontology.json").read_text())
     except (OSError, ValueError):
         onto = {}
-    files = onto.get("copies") or sorted(str(p) for p in (d / "ontologies").glob("*.owl"))
+    files = onto.get("copies") or [str(p) for p in ontology_files_in(d / "ontologies")]
     return {
         "name": d.name,
         "config": cfg,

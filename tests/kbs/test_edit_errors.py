@@ -6,7 +6,7 @@ import owlready2
 import pytest
 
 import kbs
-from kbs.errors import InconsistentOntologyError, WrongValueError
+from kbs.errors import InconsistentOntologyError, OntologyError, OntologySyntaxError, WrongValueError
 from tests.kbs.conftest import protege_edit
 
 
@@ -126,3 +126,112 @@ def test_an_action_in_two_disjoint_classes_is_named_before_hermit(tmp_path, no_j
     assert m, err.message
     axiom = f.read_text().splitlines()[int(m.group(1)) - 1]
     assert "disjointWith" in axiom or "AllDisjointClasses" in axiom
+
+
+# ---------------------------------------------------------------------------- formats
+def _same_game(a, b):
+    import dataclasses
+
+    import numpy as np
+
+    for f in dataclasses.fields(a):
+        if f.name in ("ontology_hash", "ontology_files"):
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "illegality_rules":
+            assert [(r.name, r.cell, r.applies_to.tolist()) for r in x] == [
+                (r.name, r.cell, r.applies_to.tolist()) for r in y
+            ]
+        elif isinstance(x, np.ndarray):
+            assert np.array_equal(x, y), f.name
+        else:
+            assert x == y, f.name
+
+
+def _resave(path, fmt):
+    """The file re-saved in another syntax (rdflib's serializer; Protégé's File > Save as does the same)."""
+    import rdflib
+
+    g = rdflib.Graph().parse(path, format="xml")
+    return g.serialize(format=fmt, encoding="utf-8")
+
+
+@pytest.mark.parametrize("fmt", ["turtle", "nt"])
+def test_turtle_or_ntriples_saved_as_owl_loads_to_the_same_game(onto_copy, rules, fmt):
+    f = onto_copy / "pursuit.owl"
+    f.write_bytes(_resave(f, fmt))
+    from kbs.ontology import read_header
+
+    assert read_header(f).syntax == {"turtle": "turtle", "nt": "ntriples"}[fmt]
+    kb = kbs.load(onto_copy, cache=False)
+    _same_game(kb.rules, rules)
+
+
+def test_a_turtle_file_with_its_own_suffix_is_loaded(onto_copy, rules):
+    f = onto_copy / "action.owl"
+    (onto_copy / "action.ttl").write_bytes(_resave(f, "turtle"))
+    f.unlink()
+    kb = kbs.load(onto_copy, cache=False)
+    assert any(p.name == "action.ttl" for p in kb.files)
+    _same_game(kb.rules, rules)
+
+
+def test_pursuit_ttl_beside_the_old_pursuit_owl_is_refused_naming_both(onto_copy):
+    (onto_copy / "pursuit.ttl").write_bytes(_resave(onto_copy / "pursuit.owl", "turtle"))
+    with pytest.raises(OntologyError) as e:
+        kbs.load(onto_copy, cache=False)
+    msg = str(e.value)
+    assert f"2 files define the ontology <https://w3id.org/kbs/pursuit>: {onto_copy / 'pursuit.owl'} and " in msg
+    assert str(onto_copy / "pursuit.ttl") in msg and "keep one of them" in msg
+
+
+def test_broken_turtle_names_the_syntax_and_line(onto_copy):
+    f = onto_copy / "pursuit.owl"
+    lines = _resave(f, "turtle").decode().splitlines()
+    bad = next(i for i, ln in enumerate(lines) if "stepLimit" in ln and ln.strip().startswith(":stepLimit"))
+    lines[bad] = lines[bad].replace(" ;", " ;;;;", 1).replace("100", '"100', 1)
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(OntologySyntaxError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert "reads as Turtle" in e.value.message and "malformed XML" not in str(e.value)
+    assert e.value.line == bad + 1
+
+
+def test_functional_syntax_is_refused_by_name(onto_copy):
+    (onto_copy / "state.owl").write_text(
+        "Prefix(:=<https://w3id.org/kbs/state#>)\nOntology(<https://w3id.org/kbs/state>\n)\n"
+    )
+    with pytest.raises(OntologySyntaxError, match="OWL functional syntax, which kbs does not read") as e:
+        kbs.load(onto_copy, cache=False)
+    assert "RDF/XML" in e.value.hint and e.value.file == str(onto_copy / "state.owl")
+
+
+def test_an_owl_xml_file_is_read(onto_copy):
+    from kbs.ontology import find_files, load_world, read_header
+
+    (onto_copy / "notes.owx").write_text(
+        '<?xml version="1.0"?>\n'
+        '<Ontology xmlns="http://www.w3.org/2002/07/owl#" ontologyIRI="https://example.org/notes">\n'
+        "  <Import>https://w3id.org/kbs/pursuit</Import>\n"
+        '  <Declaration><Class IRI="https://example.org/notes#Remark"/></Declaration>\n'
+        "</Ontology>\n"
+    )
+    h = read_header(onto_copy / "notes.owx")
+    assert (h.syntax, h.iri, h.imports) == ("owlxml", "https://example.org/notes", ["https://w3id.org/kbs/pursuit"])
+    world = load_world(find_files(onto_copy))
+    assert world["https://example.org/notes#Remark"] is not None
+    assert kbs.load(onto_copy, cache=False).rules.step_limit == 100
+
+
+def test_an_unclosed_element_is_reported_at_its_own_line(onto_copy):
+    """Expat notices a deleted end tag at the next closing tag; kbs names the line of the element left open."""
+    f = onto_copy / "action.owl"
+    lines = f.read_text().splitlines()
+    bad = next(i for i, ln in enumerate(lines) if "<rdfs:label" in ln and "</rdfs:label>" in ln)
+    lines[bad] = lines[bad].replace("</rdfs:label>", "")
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(OntologySyntaxError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert e.value.line == bad + 1 and e.value.column == lines[bad].index("<rdfs:label") + 1
+    assert "<rdfs:label> is not closed" in e.value.message
+    assert str(e.value).startswith(f"{f}:{bad + 1}:")
