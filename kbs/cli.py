@@ -168,7 +168,9 @@ def _ontology_parser(prog: str) -> argparse.ArgumentParser:
     chk = onto.add_parser(
         "check", help="load, reason with HermiT, compile; print what was loaded; exit non-zero on a problem"
     )
-    chk.add_argument("dir", nargs="?", help="directory of .owl files (default: ./ontologies)")
+    chk.add_argument(
+        "dir", nargs="?", help="directory of ontology files: .owl .rdf .owx .ttl .nt (default: ./ontologies)"
+    )
     chk.add_argument(
         "--verify",
         type=int,
