@@ -432,7 +432,9 @@ class Trainer:
         self._open_recorder(create=True)  # a new run: its store is made (a resumed one's never is)
 
     def _ontology_files(self) -> list[Path]:
-        copies = sorted((self.dir / "ontologies").glob("*.owl"))
+        from kbs.ontology import ontology_files_in
+
+        copies = ontology_files_in(self.dir / "ontologies")  # .owl, .ttl, ... as kbs reads them
         return copies or [Path(f) for f in self.kb.files]
 
     def _open_recorder(self, create: bool | None = None):
