@@ -12,11 +12,13 @@ import sys
 from kbs.commands import Command
 from kbs.errors import KbsError, exit_code_of
 
-TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--KEY VALUE ...]
+TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--seeds N ...] [--KEY VALUE ...]
 
   --config FILE|PRESET  a TOML file of config keys (examples/paper.toml, examples/strong.toml) or a
                         preset's name (paper, strong); the command line overrides it
   --resume NAME         continue the run RUNS_DIR/NAME from its last checkpoint (its own config)
+  --seeds N ...         one run per seed (NAME-sN with --name), trained at once in this process with
+                        their gradient steps stacked; each run's numbers are those it trains alone
   --runs-dir DIR        the directory of runs (default: runs); a run's name is one directory name in it
 
 exit codes: 0 ok, 2 bad argument or config, 5 damaged run or checkpoint, 6 refused (a name or link
@@ -33,11 +35,12 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
     from rl.config import ConfigError, TrainConfig, load_toml
     from rl.train import format_summary, resume_config, train
 
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --seed is a config key, not --seeds
     pre.add_argument("--config")
     pre.add_argument("--resume")
     pre.add_argument("--runs-dir", dest="runs_dir")
     pre.add_argument("--name")
+    pre.add_argument("--seeds", type=int, nargs="+")
     known, rest = pre.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
         print(TRAIN_USAGE)
@@ -60,12 +63,39 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
             if known.name is not None:  # given, even empty: it must be a directory name
                 base.name = check_name(known.name, "run name")
             cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
-        run = train(cfg, resume=known.resume is not None)
+        if known.seeds:
+            if known.resume is not None:
+                raise ConfigError("--seeds starts new runs; continue each with `kbs train --resume NAME`")
+            runs = _train_seeds(cfg, known.seeds)
+        else:
+            runs = [train(cfg, resume=known.resume is not None)]
     except KbsError as e:
         print(f"error: {e}", file=sys.stderr)
         return exit_code_of(e)
-    print(format_summary(run))
+    print("\n\n".join(format_summary(run) for run in runs))
     return 0
+
+
+def _train_seeds(cfg, seeds: list[int]):
+    """One run per seed (named NAME-sSEED, or each its derived name), trained at once in this process:
+    their gradient steps stacked (rl.train.train_together), each run's numbers those it trains alone."""
+    import dataclasses
+
+    from rl.config import ConfigError
+    from rl.train import Trainer, preflight, run_dir, train_together
+
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds lists a seed twice: {' '.join(map(str, seeds))}")
+    cfgs = [dataclasses.replace(cfg, seed=s, name=f"{cfg.name}-s{s}" if cfg.name else "") for s in seeds]
+    kb = None
+    for c in cfgs:  # every run is checked before any is created
+        kb = preflight(c, kb)
+        if (run_dir(c) / "checkpoint.pt").exists() or (run_dir(c) / "metrics.jsonl").exists():
+            raise ConfigError(
+                f"run {c.run_name()!r} already exists in {run_dir(c).parent}: continue it with "
+                f"`kbs train --resume {c.run_name()}` or choose another --name"
+            )
+    return train_together([Trainer(c) for c in cfgs])
 
 
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
@@ -113,7 +143,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
         run_experiment,
     )
 
-    pre = argparse.ArgumentParser(prog="kbs experiment", add_help=False)
+    pre = argparse.ArgumentParser(prog="kbs experiment", add_help=False, allow_abbrev=False)
     pre.add_argument("--config")
     pre.add_argument("--name")
     pre.add_argument("--seeds", type=int, nargs="+")

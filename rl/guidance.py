@@ -210,8 +210,9 @@ class Steering:
     def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Fewest moves from cells ``a`` to cells ``b`` (broadcast, (..., 2) each) on the empty grid."""
         d = np.asarray(b) - np.asarray(a)
-        r = np.clip(d[..., 0] + self.H - 1, 0, 2 * self.H - 2)  # a move off the grid: clipped (it is illegal anyway)
-        c = np.clip(d[..., 1] + self.W - 1, 0, 2 * self.W - 2)
+        # a move off the grid: clipped (it is illegal anyway); minimum/maximum, as np.clip costs ~10x more here
+        r = np.minimum(np.maximum(d[..., 0] + (self.H - 1), 0), 2 * self.H - 2)
+        c = np.minimum(np.maximum(d[..., 1] + (self.W - 1), 0), 2 * self.W - 2)
         return self.table[r, c]
 
     def targets(self, predators: np.ndarray, cells: Sequence[Cells]) -> tuple[np.ndarray, np.ndarray]:

@@ -330,3 +330,17 @@ def test_runs_trained_together_are_bit_identical_to_each_trained_alone(tmp_path)
             b = torch.load(alone[i].dir / "model.pt", weights_only=True)["agent"]["online"]
             assert all(torch.equal(a[k], b[k]) for k in b), i
     assert metrics(group[0].dir) != metrics(group[4].dir)  # different seeds did train differently
+
+
+def test_kbs_train_seeds_writes_one_run_per_seed_each_as_trained_alone(tmp_path):
+    out = kbs_train("--name", "t", "--runs-dir", str(tmp_path), "--seeds", "3", "4", *FAST, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("paper (Table III") == 2
+    solo = kbs_train("--name", "solo", "--runs-dir", str(tmp_path), "--seed", "4", *FAST, cwd=tmp_path)
+    assert solo.returncode == 0, solo.stderr
+    assert metrics(tmp_path / "t-s4") == metrics(tmp_path / "solo") != metrics(tmp_path / "t-s3")
+    again = kbs_train("--name", "t", "--runs-dir", str(tmp_path), "--seeds", "5", "4", *FAST, cwd=tmp_path)
+    assert again.returncode == 2 and "'t-s4' already exists" in again.stderr
+    assert not (tmp_path / "t-s5").exists()  # checked before any run is made
+    twice = kbs_train("--name", "u", "--runs-dir", str(tmp_path), "--seeds", "1", "1", *FAST, cwd=tmp_path)
+    assert twice.returncode == 2 and "lists a seed twice" in twice.stderr
