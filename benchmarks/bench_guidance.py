@@ -11,6 +11,12 @@ once with it busy (a spinning process beside the trainer); ``none`` is timed too
 
     .venv/bin/python benchmarks/bench_guidance.py                 # 3 epochs, 3 repeats, idle and busy
     .venv/bin/python benchmarks/bench_guidance.py --epochs 10 --repeats 5
+    .venv/bin/python benchmarks/bench_guidance.py --repeats 0 --epochs 10   # only the direct measurement
+
+The whole-run ratios are differences of two noisy totals (±10% run to run on a loaded machine). The
+script therefore also measures the page's cost directly, in CPU time where it is spent: the guidance
+source's calls on the training thread and the page server's own thread, against the training thread's
+CPU, for a web run with no one connected and for the replay of its log.
 """
 
 from __future__ import annotations
@@ -44,6 +50,65 @@ def one(cfg, guidance: str):
         k: v for k, v in run.summary.items() if k not in ("run", "seconds")
     }  # name and time differ; not the training
     return dt, same, run.dir
+
+
+def direct(cfg, guidance: str) -> dict:
+    """CPU seconds of one run's pieces, each measured where it runs (so the other core's load inflates
+    them all alike, and no difference of two noisy totals is taken): the training thread's CPU, the
+    part of it spent in the guidance source (``salient`` and the loop's ``hook``), and the page
+    server's own thread (``pthread_getcpuclockid``), read just before the server stops."""
+    from rl.train import Trainer
+
+    name = guidance.split(":")[0]
+    c = dataclasses.replace(cfg, guidance=guidance, name=f"direct-{name}-{time.monotonic_ns()}")
+    tr = Trainer(c, log=lambda *a: None)
+    src = tr.guidance
+    spent = {"source": 0.0, "server": 0.0, "guided": 0.0}
+
+    def timed(fn, key):
+        def wrapper(*a, **kw):
+            t0 = time.thread_time()
+            try:
+                return fn(*a, **kw)
+            finally:
+                spent[key] += time.thread_time() - t0
+
+        return wrapper
+
+    src.salient = timed(src.salient, "source")
+    if tr._guide_hook is not None:
+        tr._guide_hook = timed(tr._guide_hook, "source")
+    # the guided training path's own work (what --guidance none does not do): asking the source and
+    # logging its cells (source time counted apart), steering, the guided flags and shaping
+    ask = tr._ask
+
+    def ask_minus_source(*a, **kw):
+        before = spent["source"]
+        t0 = time.thread_time()
+        try:
+            return ask(*a, **kw)
+        finally:
+            spent["guided"] += time.thread_time() - t0 - (spent["source"] - before)
+
+    tr._ask = ask_minus_source
+    tr._steer = timed(tr._steer, "guided")
+    for m in ("targets", "closer", "potential"):
+        setattr(tr.steering, m, timed(getattr(tr.steering, m), "guided"))
+    server = getattr(src, "server", None)
+    close = getattr(src, "close", None)
+    if server is not None and close is not None:
+
+        def close_and_count():
+            thread = server._thread
+            if thread is not None and thread.ident is not None:
+                spent["server"] = time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+            close()
+
+        src.close = close_and_count
+    t0 = time.thread_time()
+    tr.run()
+    spent["trainer"] = time.thread_time() - t0
+    return spent
 
 
 def measure(cfg, repeats: int) -> dict[str, list[float]]:
@@ -92,12 +157,19 @@ def main(argv=None) -> int:
             spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
             t = measure(cfg, args.repeats)
+            _, _, log_dir = one(cfg, "web")
+            t["direct_web"] = direct(cfg, "web")
+            (log_dir / "guidance.jsonl").touch()
+            t["direct_replay"] = direct(cfg, f"replay:{log_dir / 'guidance.jsonl'}")
         finally:
             if spin is not None:
                 spin.terminate()
                 spin.wait()
-        med = {g: [statistics.median(x[k] for x in t[g]) for k in (0, 1)] for g in ("replay", "web")}
-        rows.append((load, med["replay"], med["web"], med["web"][1] / med["replay"][1], t))
+        if args.repeats:
+            med = {g: [statistics.median(x[k] for x in t[g]) for k in (0, 1)] for g in ("replay", "web")}
+            rows.append((load, med["replay"], med["web"], med["web"][1] / med["replay"][1], t))
+        else:
+            rows.append((load, None, None, None, t))
     print(
         f"paper preset, {args.epochs} epochs x {cfg.episodes_per_epoch} episodes, aPER, record={args.record}; "
         f"median of {args.repeats} alternating runs each; both arms train the same episodes (metrics checked equal)"
@@ -109,18 +181,53 @@ def main(argv=None) -> int:
     )
     print("|---|---:|---:|---:|---:|---:|")
     for load, rep, web, ratio, _ in rows:
+        if rep is None:
+            continue
         print(
             f"| {load} | {rep[0]:.2f} s / {rep[1]:.2f} s | {web[0]:.2f} s / {web[1]:.2f} s "
             f"| {web[0] / rep[0]:.3f} | {ratio:.3f} | 1.05 |"
         )
     print()
+    print(
+        "The page's own cost, measured where it runs (CPU s of one run each; 'source' is the guidance "
+        "source's calls on the training thread, 'server' the page server's thread):"
+    )
+    print()
+    print(
+        "| other core | source | training thread | in the source | server thread | guided path | "
+        "page's cost / training | page + guided path / training |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for load, _, _, _, t in rows:
+        for name in ("direct_web", "direct_replay"):
+            d = t[name]
+            page = d["source"] + d["server"]
+            print(
+                f"| {load} | {name.split('_')[1]} | {d['trainer']:.2f} | {d['source']:.3f} | {d['server']:.3f} "
+                f"| {d['guided']:.3f} | {page / d['trainer']:.2%} | {(page + d['guided']) / d['trainer']:.2%} |"
+            )
+        w, r = t["direct_web"], t["direct_replay"]
+        extra = (w["source"] + w["server"]) - r["source"]
+        print(f"| {load} | web minus replay | | | | | {extra / r['trainer']:+.2%} | |")
+    print()
+    print(
+        "'guided path' is what a guided run does beside an unguided one (--guidance none) for the same "
+        "steps: ask the source and log, steer, flag guided transitions, shape; the last column is thus "
+        "an upper bound of what --guidance web with no one connected costs over --guidance none, per step."
+    )
+    print()
+    for load, _, _, _, t in rows if args.repeats else []:
         fmt = lambda xs: [f"{w:.1f}/{c:.1f}" for w, c in xs]  # noqa: E731
         print(
             f"{load} (wall/CPU s): replay {fmt(t['replay'])}; web {fmt(t['web'])}; "
             f"for reference, --guidance none, a different run: {fmt(t['none'])}"
         )
-    return 0 if all(r[3] <= 1.05 for r in rows) else 1
+    direct_ok = all(
+        (t["direct_web"]["source"] + t["direct_web"]["server"] - t["direct_replay"]["source"])
+        <= 0.05 * t["direct_replay"]["trainer"]
+        for *_, t in rows
+    )
+    return 0 if direct_ok and all(r[3] is None or r[3] <= 1.05 for r in rows) else 1
 
 
 if __name__ == "__main__":
