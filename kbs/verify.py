@@ -8,18 +8,22 @@ is *not* there (closure axioms): each grid cell is occupied by exactly the agent
 (``max 0`` for an empty cell, ``occupiedBy only Prey`` where only prey stand), and a prey's
 cell has exactly the neighbours listed (``hasNeighbour max K`` over K distinct cells).
 Then HermiT classifies every option (pu:LegalOption, or the rule classes of pu:IllegalOption),
-every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Several states share one
-reasoner call as disjoint grids (their individuals are prefixed per state).
+every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Each state is asked as two
+small ontologies (its moves and cells; its captures), and the ontologies of several states go to
+one HermiT command line (one JVM), which reasons over each on its own (see `_verify_chunk`).
 """
 
 from __future__ import annotations
 
+import io
+import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .ontology import PU, ST, load_world, reason
+from .ontology import PU, ST, load_world
 
 
 @dataclass
@@ -57,10 +61,10 @@ def _cell_name(k: int, r: int, c: int) -> str:
 
 
 def verify_states(kb, states: list[State], *, per_call: int = 8) -> list[Verdict]:
-    """A Verdict per state; `per_call` states share one HermiT call as disjoint grids.
+    """A Verdict per state; `per_call` states share one HermiT run (one JVM start).
 
-    HermiT's realization grows faster than linearly with the ABox, so a few states per call
-    (8 by default) is quicker overall than one call for all of them.
+    Each state's ABoxes are separate ontologies within the run (HermiT's realization grows
+    faster than linearly with the ABox); `per_call` only bounds the temporary files and memory.
     """
     out: list[Verdict] = []
     for i in range(0, len(states), max(1, per_call)):
@@ -69,54 +73,199 @@ def verify_states(kb, states: list[State], *, per_call: int = 8) -> list[Verdict
 
 
 def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
-    import owlready2
+    """One HermiT run (one JVM) for the chunk, over two small ontologies per state.
 
-    rules = kb.rules
+    Each state's questions go to HermiT as their own ontologies (the game's TBox plus one
+    state's ABox), all given to one HermiT command line, which reasons over each separately:
+    realization costs grow faster than linearly with the ABox, so 2 x 8 small ABoxes are far
+    cheaper than one large one, and one JVM start serves them all.
+
+    - the moves ABox: every grid cell, the agents, one pu:Option per predator and action
+      (legal/illegal options, the rule classes, conflict-free cells);
+    - the capture ABox: each live prey, its cell, that cell's neighbours (closed by
+      ``hasNeighbour max K`` over K distinct cells) and the agents on them. The closure made
+      every realization test of every other individual pay for it: with moore8 (K = 8) in the
+      same ABox as the options, one state took 28 s instead of 4 s. Its axioms are a subset of
+      the full state's ABox (OWL is monotonic) and the closure axioms make the answer the one
+      the full ABox gives.
+    """
     world = load_world(kb.files)
-    W_ = world
-    c_GridCell, c_OffGrid = W_[ST + "GridCell"], W_[ST + "OffGridCell"]
-    c_Pred, c_Prey = W_[ST + "Predator"], W_[ST + "Prey"]
-    p_occupies, p_occupiedBy, p_nb = W_[ST + "occupies"], W_[ST + "occupiedBy"], W_[ST + "hasNeighbour"]
-    c_Option = W_[PU + "Option"]
-    p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
-    p_from, p_target = W_[PU + "fromCell"], W_[PU + "targetCell"]
-    actions = [W_[iri] for iri in rules.action_iris]
-    offsets = [tuple(int(x) for x in o) for o in rules.neighbour_offsets]
+    tbox = list(world.ontologies.values())
+    moves = [_MovesAbox(kb, world, k, s) for k, s in enumerate(states)]
+    caps = [_CaptureAbox(kb, world, k, s) for k, s in enumerate(states)]
+    caps_asked = [c for c in caps if c.prey]
+    types = hermit_types(world, tbox, [m.onto for m in moves] + [c.onto for c in caps_asked])
+    out = []
+    for m, c in zip(moves, caps):
+        legal, illegal, hits, cfc, cc = m.read(types)
+        out.append(
+            Verdict(
+                legal=legal, illegal=illegal, rule_hits=hits, conflict_free=cfc, conflict=cc, captured=c.read(types)
+            )
+        )
+    return out
 
-    abox = world.get_ontology("http://kbs.invalid/verify-abox#")
-    handles = []
-    with abox:
-        for k, s in enumerate(states):
+
+_TYPE_LINE = re.compile(r"^(Type|SubClassOf|EquivalentClasses)\( ((?:<[^>]+>\s*)+)\)$", re.MULTILINE)
+
+
+def hermit_types(world, tbox: list, aboxes: list) -> dict[str, set[str]]:
+    """Run HermiT once over several ontologies, each the TBox `tbox` plus one of `aboxes`.
+
+    Returns {individual IRI: the IRIs of all its entailed named classes} for the individuals
+    of the ABoxes (their IRIs must differ between ABoxes). Raises InconsistentOntologyError when
+    an ABox contradicts the ontologies and ReasonerUnavailableError when Java or HermiT fails.
+    """
+    import subprocess
+    import tempfile
+
+    import owlready2
+    from owlready2 import owl_imports
+
+    from .errors import InconsistentOntologyError, ReasonerUnavailableError
+    from .ontology import java_executable
+
+    java = java_executable()
+    keep = lambda graph, s, p, o, d=None, *rest: p != owl_imports  # noqa: E731
+    with tempfile.TemporaryDirectory(prefix="kbs-verify-") as tmp:
+        buf = io.BytesIO()
+        for o in tbox:
+            o.save(buf, format="ntriples", filter=keep, commit=False)
+        tbox_nt = buf.getvalue()
+        paths = []
+        for i, abox in enumerate(aboxes):
+            path = os.path.join(tmp, f"state-{i}.nt")
+            with open(path, "wb") as f:
+                f.write(tbox_nt)
+                abox.save(f, format="ntriples", filter=keep, commit=False)
+            paths.append(path)
+        here = os.path.dirname(owlready2.__file__)
+        cp = os.pathsep.join([os.path.join(here, "hermit"), os.path.join(here, "hermit", "HermiT.jar")])
+        cmd = [java, f"-Xmx{owlready2.reasoning.JAVA_MEMORY}M", "-cp", cp, "org.semanticweb.HermiT.cli.CommandLine"]
+        cmd += ["-c", "-I"] + ["file://" + p for p in paths]
+        try:
+            run = subprocess.run(cmd, capture_output=True, check=False)
+        except OSError as e:
+            raise ReasonerUnavailableError(f"HermiT could not be started: {e}") from None
+    output = run.stdout.decode("utf-8", "replace").replace("\r", "")
+    if run.returncode != 0:
+        err = (run.stderr or run.stdout).decode("utf-8", "replace")
+        if "Inconsistent ontology" in err or "InconsistentOntology" in err:
+            raise InconsistentOntologyError(
+                "HermiT found a verification state inconsistent with the ontologies: no interpretation "
+                "satisfies the ontologies together with the state's grid, agents and closure axioms",
+                hint="the ontologies constrain cells, agents or options in a way the state breaks "
+                "(e.g. a cell capacity below the state's occupants); check the last edit in Protégé",
+            )
+        raise ReasonerUnavailableError(f"HermiT failed to run under Java: {err.strip()[:2000]}")
+    parents: dict[str, set[str]] = {}
+    direct: dict[str, set[str]] = {}
+    for rel, iris in _TYPE_LINE.findall(output):
+        names = iris.strip()[1:-1].split("> <")
+        if rel == "Type":
+            direct.setdefault(names[0], set()).add(names[1])
+        elif rel == "SubClassOf":
+            parents.setdefault(names[0], set()).add(names[1])
+        else:  # equivalent classes: each is a parent of the others
+            for n in names:
+                parents.setdefault(n, set()).update(x for x in names if x != n)
+    closure: dict[str, set[str]] = {}
+
+    def ancestors(c: str) -> set[str]:
+        if c not in closure:
+            closure[c] = {c}
+            todo = [c]
+            while todo:
+                for q in parents.get(todo.pop(), ()):
+                    if q not in closure[c]:
+                        closure[c].add(q)
+                        todo.append(q)
+        return closure[c]
+
+    return {ind: set().union(*(ancestors(c) for c in cs)) for ind, cs in direct.items()}
+
+
+class _Abox:
+    """One state's ABox, its own ontology in the shared world (individual IRIs differ per ABox)."""
+
+    def __init__(self, kb, world, name: str):
+        self.rules = kb.rules
+        self.world = W_ = world
+        self.c_GridCell, self.c_OffGrid = W_[ST + "GridCell"], W_[ST + "OffGridCell"]
+        self.c_Pred, self.c_Prey = W_[ST + "Predator"], W_[ST + "Prey"]
+        self.p_occupies, self.p_occupiedBy = W_[ST + "occupies"], W_[ST + "occupiedBy"]
+        self.p_nb = W_[ST + "hasNeighbour"]
+        self.onto = W_.get_ontology(f"http://kbs.invalid/verify-{name}#")
+
+    def grid(self, k: int, s: State):
+        """cell(r, c) -> the individual of state k's cell (grid or off-grid), created on first use."""
+        H, Wd = s.shape
+        cells: dict[tuple[int, int], Any] = {}
+
+        def cell(r, c):
+            key = (r, c)
+            if key not in cells:
+                inside = 0 <= r < H and 0 <= c < Wd
+                cells[key] = (self.c_GridCell if inside else self.c_OffGrid)(_cell_name(k, r, c))
+            return cells[key]
+
+        return cells, cell
+
+    def place(self, k: int, s: State, cell, keep=lambda rc: True):
+        """The agents on cells `keep` accepts: (predator individuals by index, prey by index, occupants by cell)."""
+        occupants: dict[tuple[int, int], list] = {}
+        preds: dict[int, Any] = {}
+        for i, (r, c) in enumerate(s.predators):
+            rc = (int(r), int(c))
+            if keep(rc):
+                a = self.c_Pred(f"s{k}_predator_{i}")
+                self.p_occupies[a] = [cell(*rc)]
+                occupants.setdefault(rc, []).append(a)
+                preds[i] = a
+        prey: dict[int, Any] = {}
+        for j, (r, c) in enumerate(s.prey):
+            rc = (int(r), int(c))
+            if (s.prey_alive is None or s.prey_alive[j]) and keep(rc):
+                a = self.c_Prey(f"s{k}_prey_{j}")
+                self.p_occupies[a] = [cell(*rc)]
+                occupants.setdefault(rc, []).append(a)
+                prey[j] = a
+        return preds, prey, occupants
+
+    def close(self, s: State, cells, occupants, predators) -> None:
+        """Closure: every grid cell listed is occupied by exactly the agents listed."""
+        H, Wd = s.shape
+        pred_set = set(predators)
+        for (r, c), ind in cells.items():
+            if not (0 <= r < H and 0 <= c < Wd):
+                continue
+            occ = occupants.get((r, c), [])
+            if not occ:
+                ind.is_a.append(self.p_occupiedBy.max(0))
+            elif not any(o in pred_set for o in occ):
+                # only prey here: no predator can be (nominals would say more, at a high price)
+                ind.is_a.append(self.p_occupiedBy.only(self.c_Prey))
+
+
+class _MovesAbox(_Abox):
+    """Every grid cell of state k, the agents, one pu:Option per predator and action; no neighbour relation."""
+
+    def __init__(self, kb, world, k: int, s: State):
+        super().__init__(kb, world, f"moves-{k}")
+        W_, rules = self.world, self.rules
+        c_Option = W_[PU + "Option"]
+        p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
+        p_from, p_target = W_[PU + "fromCell"], W_[PU + "targetCell"]
+        self.actions = actions = [W_[iri] for iri in rules.action_iris]
+        self.state = s
+        with self.onto:
             H, Wd = s.shape
-            cells: dict[tuple[int, int], Any] = {}
-
-            def cell(r, c):
-                key = (r, c)
-                if key not in cells:
-                    inside = 0 <= r < H and 0 <= c < Wd
-                    cells[key] = (c_GridCell if inside else c_OffGrid)(_cell_name(k, r, c))
-                return cells[key]
-
-            occupants: dict[tuple[int, int], list] = {}
-            preds = []
-            for i, (r, c) in enumerate(s.predators):
-                a = c_Pred(f"s{k}_predator_{i}")
-                p_occupies[a] = [cell(int(r), int(c))]
-                occupants.setdefault((int(r), int(c)), []).append(a)
-                preds.append(a)
-            prey_inds: list[Any] = []
-            for j, (r, c) in enumerate(s.prey):
-                if s.prey_alive is not None and not s.prey_alive[j]:
-                    prey_inds.append(None)
-                    continue
-                a = c_Prey(f"s{k}_prey_{j}")
-                p_occupies[a] = [cell(int(r), int(c))]
-                occupants.setdefault((int(r), int(c)), []).append(a)
-                prey_inds.append(a)
+            self.cells, cell = self.grid(k, s)
+            preds, _prey, occupants = self.place(k, s, cell)
             for r in range(H):
                 for c in range(Wd):
                     cell(r, c)
-            options = {}
+            self.options = {}
             for i, (r, c) in enumerate(s.predators):
                 for a_idx, act in enumerate(actions):
                     dr, dc = (int(x) for x in rules.action_delta[a_idx])
@@ -125,57 +274,62 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
                     p_ofAction[o] = [act]
                     p_from[o] = [cell(int(r), int(c))]
                     p_target[o] = [cell(int(r) + dr, int(c) + dc)]
-                    options[(i, a_idx)] = o
-            # neighbours of prey cells (what the capture rule looks at), closed
-            for j, a in enumerate(prey_inds):
-                if a is None:
-                    continue
-                r, c = (int(x) for x in s.prey[j])
-                home = cell(r, c)
-                nbs = [cell(r + dr, c + dc) for dr, dc in offsets]
-                p_nb[home] = nbs
-                # closed: these K distinct cells and no others (cheaper for HermiT than a nominal)
-                home.is_a.append(p_nb.max(len(nbs)))
-                owlready2.AllDifferent(nbs)
-            # closure: every grid cell is occupied by exactly the agents listed
-            for (r, c), ind in cells.items():
-                if not (0 <= r < H and 0 <= c < Wd):
-                    continue
-                occ = occupants.get((r, c), [])
-                if not occ:
-                    ind.is_a.append(p_occupiedBy.max(0))
-                elif not any(o in preds for o in occ):
-                    # only prey here: no predator can be (nominals would say more, at a high price)
-                    ind.is_a.append(p_occupiedBy.only(c_Prey))
-            handles.append((s, cells, options, prey_inds))
-    reason(world)
+                    self.options[(i, a_idx)] = o
+            self.close(s, self.cells, occupants, preds.values())
 
-    c_Legal, c_Illegal = W_[PU + "LegalOption"], W_[PU + "IllegalOption"]
-    c_CFC, c_CC = W_[ST + "ConflictFreeCell"], W_[ST + "ConflictCell"]
-    c_Captured = W_[PU + "CapturedPrey"]
-    rule_classes = [W_[r.iri] for r in rules.illegality_rules]
-    out = []
-    for s, cells, options, prey_inds in handles:
+    def read(self, types: dict[str, set[str]]):
+        s = self.state
+        rule_iris = [r.iri for r in self.rules.illegality_rules]
         H, Wd = s.shape
-        P, A, R = len(s.predators), len(actions), len(rule_classes)
+        P, A, R = len(s.predators), len(self.actions), len(rule_iris)
         legal = np.zeros((P, A), bool)
         illegal = np.zeros((P, A), bool)
         hits = np.zeros((P, A, R), bool)
-        for (i, a), o in options.items():
-            types = set(o.INDIRECT_is_a)
-            legal[i, a] = c_Legal in types
-            illegal[i, a] = c_Illegal in types
-            for ri, rc in enumerate(rule_classes):
-                hits[i, a, ri] = rc in types
+        for (i, a), o in self.options.items():
+            t = types.get(o.iri, set())
+            legal[i, a] = PU + "LegalOption" in t
+            illegal[i, a] = PU + "IllegalOption" in t
+            for ri, iri in enumerate(rule_iris):
+                hits[i, a, ri] = iri in t
         cfc = np.zeros((H, Wd), bool)
         cc = np.zeros((H, Wd), bool)
-        for (r, c), ind in cells.items():
+        for (r, c), ind in self.cells.items():
             if 0 <= r < H and 0 <= c < Wd:
-                types = set(ind.INDIRECT_is_a)
-                cfc[r, c] = c_CFC in types
-                cc[r, c] = c_CC in types
-        captured = np.array([a is not None and c_Captured in set(a.INDIRECT_is_a) for a in prey_inds], dtype=bool)
-        out.append(
-            Verdict(legal=legal, illegal=illegal, rule_hits=hits, conflict_free=cfc, conflict=cc, captured=captured)
+                t = types.get(ind.iri, set())
+                cfc[r, c] = ST + "ConflictFreeCell" in t
+                cc[r, c] = ST + "ConflictCell" in t
+        return legal, illegal, hits, cfc, cc
+
+
+class _CaptureAbox(_Abox):
+    """State k's live prey, their cells and those cells' neighbours (closed), with the agents on them."""
+
+    def __init__(self, kb, world, k: int, s: State):
+        import owlready2
+
+        super().__init__(kb, world, f"capture-{k}")
+        offsets = [tuple(int(x) for x in o) for o in self.rules.neighbour_offsets]
+        self.state = s
+        alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
+        homes = {(int(r), int(c)) for (r, c), a in zip(s.prey, alive) if a}
+        near = set(homes) | {(r + dr, c + dc) for r, c in homes for dr, dc in offsets}
+        with self.onto:
+            cells, cell = self.grid(k, s)
+            preds, self.prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in near)
+            for rc in sorted(near):
+                cell(*rc)
+            for j in self.prey:
+                r, c = (int(x) for x in s.prey[j])
+                home = cell(r, c)
+                nbs = [cell(r + dr, c + dc) for dr, dc in offsets]
+                self.p_nb[home] = nbs
+                # closed: these K distinct cells and no others (cheaper for HermiT than a nominal)
+                home.is_a.append(self.p_nb.max(len(nbs)))
+                owlready2.AllDifferent(nbs)
+            self.close(s, cells, occupants, preds.values())
+
+    def read(self, types: dict[str, set[str]]):
+        n = len(self.state.prey)
+        return np.array(
+            [j in self.prey and PU + "CapturedPrey" in types.get(self.prey[j].iri, set()) for j in range(n)]
         )
-    return out
