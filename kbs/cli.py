@@ -106,8 +106,7 @@ def ontology_check(args) -> int:
 def _verify(kb, n: int) -> list[str]:
     import numpy as np
 
-    from . import inquiry
-    from .verify import State, verify_states
+    from .verify import State, compare
 
     rng = np.random.default_rng(0)
     states = []
@@ -118,15 +117,14 @@ def _verify(kb, n: int) -> list[str]:
         pred = np.array([divmod(int(c), W) for c in cells[:k]])
         states.append(State((H, W), pred, np.array([divmod(int(cells[-1]), W)])))
     t0 = time.perf_counter()
-    verdicts = verify_states(kb, states)
+    report = compare(kb, states)
     dt = time.perf_counter() - t0
-    bad = []
-    for s, v in zip(states, verdicts):
-        m = inquiry.legal_action_mask(kb.rules, s.shape, s.predators, s.prey)[0]
-        if not (m == v.legal).all() or not (~m == v.illegal).all():
-            bad.append(f"compiled legal actions differ from HermiT's in state {s}")
-    print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: {n - len(bad)} agree with the compiled tables")
-    return bad
+    print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: {report.n_agree} agree with the compiled tables")
+    for line in report.checked:
+        print(f"  checked: {line}")
+    for line in report.not_checked:
+        print(f"  not checked: {line}")
+    return [f"HermiT disagrees with the compiled game in {d}" for d in report.disagreements]
 
 
 def _owlapi(files) -> list[str]:

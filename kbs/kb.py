@@ -74,10 +74,15 @@ class KnowledgeBase:
         return self._world
 
     def verify(self, states, shape=None):
-        """Ask HermiT about concrete states; see `kbs.verify.verify_states`."""
-        from .verify import verify_states
+        """Ask HermiT about concrete states (`kbs.verify.State`) and compare with the compiled game.
 
-        return verify_states(self, states)
+        Returns a `kbs.verify.Report`: HermiT's verdicts, what was checked and what not (and
+        why), and one line per disagreement (`report.ok` when there is none); see
+        `kbs.verify.compare`.
+        """
+        from .verify import compare
+
+        return compare(self, list(states))
 
 
 def compile_files(files: list[Path], digest: str) -> Rules:

@@ -333,3 +333,166 @@ class _CaptureAbox(_Abox):
         return np.array(
             [j in self.prey and PU + "CapturedPrey" in types.get(self.prey[j].iri, set()) for j in range(n)]
         )
+
+
+# ---------------------------------------------------------------------------- HermiT vs the compiled game
+#: What `compare` checks, in the order it reports them.
+ASPECTS = (
+    ("legal actions", "each predator's legal actions: kbs.inquiry.legal_action_mask and the game core's action mask"),
+    ("blocking rules", "the legality rule(s) that block each illegal action: kbs.inquiry.illegality_reasons"),
+    ("conflict-free cells", "the cells each predator may stand on: kbs.inquiry.conflict_free_cells"),
+    ("captures", "which live prey are captured: kbs.inquiry.capture_mask and the game core's capture step"),
+)
+
+
+@dataclass
+class Report:
+    """HermiT's verdicts on some states, compared with what the compiled game computes."""
+
+    states: list[State]
+    verdicts: list[Verdict]
+    checked: list[str]  #: one line per aspect compared
+    not_checked: list[str]  #: one line per aspect not compared, with the reason
+    disagreements: list[str]  #: one line per disagreement: state, predator, action or cell, both answers
+    disagreeing_states: set[int]  #: indices of the states with a disagreement
+
+    @property
+    def ok(self) -> bool:
+        return not self.disagreements
+
+    @property
+    def n_agree(self) -> int:
+        return len(self.states) - len(self.disagreeing_states)
+
+
+def _describe(k: int, s: State) -> str:
+    pred = [tuple(int(x) for x in p) for p in s.predators]
+    alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
+    prey = [tuple(int(x) for x in q) + (() if a else ("captured",)) for q, a in zip(s.prey, alive)]
+    return f"state {k} ({s.shape[0]}x{s.shape[1]} grid, predators {pred}, prey {prey})"
+
+
+def _game_core(rules, s: State):
+    """(action mask (P, A), captured (Q,)) as the game's batched core computes them, or a reason it cannot."""
+    try:
+        from rl.core import PursuitCore
+    except ImportError as e:  # kbs without its rl plugin
+        return None, f"the game core rl.core is not importable ({e})"
+    try:
+        mode = "F" if "F" in rules.prey_modes else next(iter(rules.prey_modes))
+        core = PursuitCore(rules, grid_size=s.shape, n_predators=len(s.predators), n_prey=len(s.prey), prey_mode=mode)
+        _, info = core.set_state(s.predators, s.prey, s.prey_alive)
+        mask = info["action_mask"][0].copy()
+        # nobody moves (every predator held): the capture check runs on the state as it is
+        _, _, _, _, info2 = core.step(np.zeros(len(s.predators), np.int64), hold=np.ones(len(s.predators), bool))
+        return (mask, info2["captured"][0].copy()), None
+    except ValueError as e:
+        return None, f"the game core refuses the state: {e}"
+
+
+def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, rules=None) -> Report:
+    """Ask HermiT about `states` (unless `verdicts` are given) and compare with the compiled game.
+
+    `rules` (default ``kb.rules``) are the compiled tables compared against; HermiT always reasons
+    over ``kb.files``. A disagreement names the state, the predator and action (or cell, or
+    prey) and both answers.
+    """
+    from . import inquiry
+
+    rules = kb.rules if rules is None else rules
+    if verdicts is None:
+        verdicts = verify_states(kb, states)
+    names = list(rules.action_names)
+    rule_names = [r.name for r in rules.illegality_rules]
+    bad: list[str] = []
+    bad_states: set[int] = set()
+    whys: set[str] = set()
+
+    def rules_of(hits) -> str:
+        return ", ".join(n for n, h in zip(rule_names, hits) if h) or "none"
+
+    for k, (s, v) in enumerate(zip(states, verdicts)):
+        where = _describe(k, s)
+        P = len(s.predators)
+        inq = inquiry.legal_action_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
+        reasons = inquiry.illegality_reasons(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
+        core, why = _game_core(rules, s)
+        if why:
+            whys.add(why)
+        n_before = len(bad)
+        # legal actions
+        if v.legal.shape != inq.shape:
+            bad.append(
+                f"{where}: HermiT was asked about {v.legal.shape[1]} actions, the compiled tables have {len(names)}"
+            )
+            bad_states.add(k)
+            continue
+        for i in range(P):
+            for a in range(len(names)):
+                hermit = "legal" if v.legal[i, a] else "illegal" if v.illegal[i, a] else "undecided"
+                hermit_full = hermit + (f" ({rules_of(v.rule_hits[i, a])})" if hermit == "illegal" else "")
+                for who, mask in (("kbs.inquiry", inq), ("the game core", core[0] if core else None)):
+                    if mask is None:
+                        continue
+                    compiled = "legal" if mask[i, a] else "illegal"
+                    if compiled != hermit:
+                        comp_full = compiled + (f" ({rules_of(reasons[i, a])})" if compiled == "illegal" else "")
+                        bad.append(
+                            f"{where}: predator {i}, action {names[a]!r} ({a}): "
+                            f"HermiT: {hermit_full}; {who}: {comp_full}"
+                        )
+                # blocking rules (only where both call the action illegal: else the line above says it)
+                if v.illegal[i, a] and not inq[i, a] and not np.array_equal(v.rule_hits[i, a], reasons[i, a]):
+                    bad.append(
+                        f"{where}: predator {i}, action {names[a]!r} ({a}) is illegal by "
+                        f"HermiT: {rules_of(v.rule_hits[i, a])}; kbs.inquiry: {rules_of(reasons[i, a])}"
+                    )
+        # conflict-free cells (a predator's own cell is conflict-free for it)
+        cfc = inquiry.conflict_free_cells(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
+        H, W = s.shape
+        for r in range(H):
+            for c in range(W):
+                if v.conflict_free[r, c] == v.conflict[r, c]:
+                    bad.append(
+                        f"{where}: cell ({r}, {c}): HermiT: "
+                        + ("both st:ConflictFreeCell and st:ConflictCell" if v.conflict[r, c] else "undecided")
+                    )
+                    continue
+                for i in range(P):
+                    own = (r, c) == (int(s.predators[i][0]), int(s.predators[i][1]))
+                    hermit_free = bool(v.conflict_free[r, c] or own)
+                    if hermit_free != bool(cfc[i, r, c]):
+                        yes = lambda x: "conflict-free" if x else "not conflict-free"  # noqa: E731
+                        bad.append(
+                            f"{where}: cell ({r}, {c}) for predator {i}: HermiT: {yes(hermit_free)}; "
+                            f"kbs.inquiry: {yes(cfc[i, r, c])}"
+                        )
+        # captures
+        cap = inquiry.capture_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
+        for j in range(len(s.prey)):
+            at = tuple(int(x) for x in s.prey[j])
+            for who, got in (("kbs.inquiry", cap), ("the game core", core[1] if core else None)):
+                if got is not None and bool(got[j]) != bool(v.captured[j]):
+                    said = lambda x: "captured" if x else "not captured"  # noqa: E731
+                    bad.append(f"{where}: prey {j} at {at}: HermiT: {said(v.captured[j])}; {who}: {said(got[j])}")
+        if len(bad) > n_before:
+            bad_states.add(k)
+    checked = [f"{name}: {what}" for name, what in ASPECTS]
+    not_checked = [
+        f"conflict outcomes (the ontology gives no class for it: {rules.conflict_resolution} is an individual "
+        "of pu:ConflictResolution, and no class of joint moves says who moves, so HermiT has nothing to classify)",
+        "reward components (the ontology gives no class for it: each pu:RewardComponent is an individual paid on "
+        "an individual of pu:RewardEvent (here: "
+        + ", ".join(sorted({r.event for r in rules.rewards}))
+        + "), not a class of transitions HermiT could classify)",
+    ]
+    if whys:
+        not_checked.append("the game core's masks and captures (" + "; ".join(sorted(whys)) + ")")
+    return Report(
+        states=list(states),
+        verdicts=list(verdicts),
+        checked=checked,
+        not_checked=not_checked,
+        disagreements=bad,
+        disagreeing_states=bad_states,
+    )
