@@ -6,7 +6,7 @@ game's neighbourhood, and one pu:Option per predator and action (its target cell
 action's displacement leads). OWL reasons under the open world, so the ABox also states what
 is *not* there (closure axioms): each grid cell is occupied by exactly the agents listed
 (``max 0`` for an empty cell, ``occupiedBy only Prey`` where only prey stand), and a prey's
-cell has exactly the neighbours listed (``hasNeighbour max K`` over K distinct cells).
+cell has exactly the neighbours listed (``hasNeighbour only {n1, ..., nK}`` over K distinct cells).
 Then HermiT classifies every option (pu:LegalOption, or the rule classes of pu:IllegalOption),
 every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Each state is asked as two
 small ontologies (its moves and cells; its captures), and the ontologies of several states go to
@@ -83,7 +83,7 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
     - the moves ABox: every grid cell, the agents, one pu:Option per predator and action
       (legal/illegal options, the rule classes, conflict-free cells);
     - the capture ABox: each live prey, its cell, that cell's neighbours (closed by
-      ``hasNeighbour max K`` over K distinct cells) and the agents on them. The closure made
+      ``hasNeighbour only {n1, ..., nK}`` over K distinct cells) and the agents on them. The closure made
       every realization test of every other individual pay for it: with moore8 (K = 8) in the
       same ABox as the options, one state took 28 s instead of 4 s. Its axioms are a subset of
       the full state's ABox (OWL is monotonic) and the closure axioms make the answer the one
@@ -323,8 +323,9 @@ class _CaptureAbox(_Abox):
                 home = cell(r, c)
                 nbs = [cell(r + dr, c + dc) for dr, dc in offsets]
                 self.p_nb[home] = nbs
-                # closed: these K distinct cells and no others (cheaper for HermiT than a nominal)
-                home.is_a.append(self.p_nb.max(len(nbs)))
+                # closed: these K distinct cells and no others. In this small ABox a nominal is the
+                # cheaper closure for HermiT (moore8, 8 states: 7 s against 36 s for `max K`)
+                home.is_a.append(self.p_nb.only(owlready2.OneOf(nbs)))
                 owlready2.AllDifferent(nbs)
             self.close(s, cells, occupants, preds.values())
 
