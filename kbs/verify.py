@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .ontology import PU, ST, load_world
+from .ontology import ACT, PU, ST, load_world
 
 
 @dataclass
@@ -54,6 +54,7 @@ class Verdict:
     conflict_free: np.ndarray  #: (H, W) bool: cell entailed to be a st:ConflictFreeCell
     conflict: np.ndarray  #: (H, W) bool: cell entailed to be a st:ConflictCell
     captured: np.ndarray  #: (Q,) bool: live prey entailed to be a pu:CapturedPrey
+    rule_iris: tuple[str, ...] = ()  #: the rule classes of `rule_hits`' last axis, by IRI
 
 
 def _cell_name(k: int, r: int, c: int) -> str:
@@ -257,6 +258,13 @@ class _MovesAbox(_Abox):
         p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
         p_from, p_target = W_[PU + "fromCell"], W_[PU + "targetCell"]
         self.actions = actions = [W_[iri] for iri in rules.action_iris]
+        # displacements as the ontology states them (not the compiled table, which may be stale)
+        self.deltas = {}
+        for a_idx, act in enumerate(actions):
+            if act is not None:
+                dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]
+                if len(dr) == 1 and len(dc) == 1:
+                    self.deltas[a_idx] = (int(dr[0]), int(dc[0]))
         self.state = s
         with self.onto:
             H, Wd = s.shape
@@ -268,7 +276,9 @@ class _MovesAbox(_Abox):
             self.options = {}
             for i, (r, c) in enumerate(s.predators):
                 for a_idx, act in enumerate(actions):
-                    dr, dc = (int(x) for x in rules.action_delta[a_idx])
+                    if act is None or a_idx not in self.deltas:
+                        continue  # not an action of these ontologies: HermiT leaves it undecided
+                    dr, dc = self.deltas[a_idx]
                     o = c_Option(f"s{k}_option_{i}_{a_idx}")
                     p_ofAgent[o] = [preds[i]]
                     p_ofAction[o] = [act]
@@ -301,6 +311,24 @@ class _MovesAbox(_Abox):
         return legal, illegal, hits, cfc, cc
 
 
+def _ontology_offsets(world, rules) -> list[tuple[int, int]]:
+    """The game's neighbourhood offsets as the ontology asserts them (pu:usesNeighbourhood, st:hasOffset).
+
+    Read from the files HermiT reasons over, not from the compiled tables (which may be stale);
+    the compiled ones only when the ontology names no single neighbourhood (the compiler refuses that).
+    """
+    uses = list(world[PU + "usesNeighbourhood"].get_relations())
+    hoods = {o for _s, o in uses}
+    if len(hoods) != 1:
+        return [(int(o[0]), int(o[1])) for o in rules.neighbour_offsets]
+    out = []
+    for off in world[ST + "hasOffset"][hoods.pop()]:
+        r, c = world[ST + "rowOffset"][off], world[ST + "colOffset"][off]
+        if len(r) == 1 and len(c) == 1:
+            out.append((int(r[0]), int(c[0])))
+    return out
+
+
 class _CaptureAbox(_Abox):
     """State k's live prey, their cells and those cells' neighbours (closed), with the agents on them."""
 
@@ -308,7 +336,7 @@ class _CaptureAbox(_Abox):
         import owlready2
 
         super().__init__(kb, world, f"capture-{k}")
-        offsets = [tuple(int(x) for x in o) for o in self.rules.neighbour_offsets]
+        offsets = _ontology_offsets(world, self.rules)
         self.state = s
         alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
         homes = {(int(r), int(c)) for (r, c), a in zip(s.prey, alive) if a}
@@ -409,8 +437,10 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
     bad_states: set[int] = set()
     whys: set[str] = set()
 
-    def rules_of(hits) -> str:
-        return ", ".join(n for n, h in zip(rule_names, hits) if h) or "none"
+    def rules_of(hits, iris=None) -> str:
+        """The names of the rules `hits` marks (HermiT's: by the IRIs it was asked about)."""
+        names_ = [i.rsplit("#", 1)[-1] for i in iris] if iris is not None else rule_names
+        return ", ".join(sorted(n for n, h in zip(names_, hits) if h)) or "none"
 
     for k, (s, v) in enumerate(zip(states, verdicts)):
         where = _describe(k, s)
@@ -421,6 +451,7 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         if why:
             whys.add(why)
         n_before = len(bad)
+        iris = v.rule_iris or tuple(r.iri for r in kb.rules.illegality_rules)
         # legal actions
         if v.legal.shape != inq.shape:
             bad.append(
@@ -431,7 +462,7 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         for i in range(P):
             for a in range(len(names)):
                 hermit = "legal" if v.legal[i, a] else "illegal" if v.illegal[i, a] else "undecided"
-                hermit_full = hermit + (f" ({rules_of(v.rule_hits[i, a])})" if hermit == "illegal" else "")
+                hermit_full = hermit + (f" ({rules_of(v.rule_hits[i, a], iris)})" if hermit == "illegal" else "")
                 for who, mask in (("kbs.inquiry", inq), ("the game core", core[0] if core else None)):
                     if mask is None:
                         continue
@@ -443,11 +474,13 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
                             f"HermiT: {hermit_full}; {who}: {comp_full}"
                         )
                 # blocking rules (only where both call the action illegal: else the line above says it)
-                if v.illegal[i, a] and not inq[i, a] and not np.array_equal(v.rule_hits[i, a], reasons[i, a]):
-                    bad.append(
-                        f"{where}: predator {i}, action {names[a]!r} ({a}) is illegal by "
-                        f"HermiT: {rules_of(v.rule_hits[i, a])}; kbs.inquiry: {rules_of(reasons[i, a])}"
-                    )
+                if v.illegal[i, a] and not inq[i, a]:
+                    said, ours = rules_of(v.rule_hits[i, a], iris), rules_of(reasons[i, a])
+                    if said != ours:
+                        bad.append(
+                            f"{where}: predator {i}, action {names[a]!r} ({a}) is illegal by "
+                            f"HermiT: {said}; kbs.inquiry: {ours}"
+                        )
         # conflict-free cells (a predator's own cell is conflict-free for it)
         cfc = inquiry.conflict_free_cells(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         H, W = s.shape
@@ -474,8 +507,10 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
             at = tuple(int(x) for x in s.prey[j])
             for who, got in (("kbs.inquiry", cap), ("the game core", core[1] if core else None)):
                 if got is not None and bool(got[j]) != bool(v.captured[j]):
-                    said = lambda x: "captured" if x else "not captured"  # noqa: E731
-                    bad.append(f"{where}: prey {j} at {at}: HermiT: {said(v.captured[j])}; {who}: {said(got[j])}")
+                    cap_word = lambda x: "captured" if x else "not captured"  # noqa: E731
+                    bad.append(
+                        f"{where}: prey {j} at {at}: HermiT: {cap_word(v.captured[j])}; {who}: {cap_word(got[j])}"
+                    )
         if len(bad) > n_before:
             bad_states.add(k)
     checked = [f"{name}: {what}" for name, what in ASPECTS]

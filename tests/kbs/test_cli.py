@@ -17,6 +17,10 @@ def test_ontology_check_prints_what_was_loaded():
     assert "right ⊑ HorizontalMove ⊑ Move ⊑ Action" in text
     assert "vonNeumann4" in text and "ConflictBlockedOption" in text and "step limit: 100" in text
     assert "step_cost" in text and "3 agree with the compiled tables" in text
+    assert "checked: legal actions" in text and "checked: blocking rules" in text
+    assert "checked: conflict-free cells" in text and "checked: captures" in text
+    assert "not checked: conflict outcomes (the ontology gives no class for it" in text
+    assert "not checked: reward components (the ontology gives no class for it" in text
     assert text.rstrip().endswith("ok")
 
 

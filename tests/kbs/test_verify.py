@@ -79,3 +79,160 @@ def test_capture_agrees_with_hermit(kb, verdicts):
         compiled = inquiry.capture_mask(kb.rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         np.testing.assert_array_equal(compiled, v.captured, err_msg=str(s))
     assert vs[-1].captured[0]
+
+
+# ---------------------------------------------------------------------------- kb.verify / kbs.verify.compare
+# Each aspect compare() checks is shown to catch a wrong compiled answer: HermiT reasons over the
+# real ontology files, the compiled side is given deliberately wrong tables (as a stale or tampered
+# cache would hold), and the disagreement must name the state, predator, action or cell and both answers.
+
+import dataclasses  # noqa: E402
+import time  # noqa: E402
+
+from kbs.kb import KnowledgeBase  # noqa: E402
+from kbs.verify import compare  # noqa: E402
+
+
+def _rule(rules, name):
+    return next(r for r in rules.illegality_rules if r.name == name)
+
+
+def test_compare_agrees_and_says_what_it_checked(kb, verdicts):
+    states, vs = verdicts
+    report = compare(kb, states, vs)
+    assert report.ok, report.disagreements[:5]
+    assert report.n_agree == len(states)
+    assert [c.split(":")[0] for c in report.checked] == [
+        "legal actions",
+        "blocking rules",
+        "conflict-free cells",
+        "captures",
+    ]
+    assert any("game core" in c for c in report.checked)
+    text = "\n".join(report.not_checked)
+    assert "conflict outcomes (the ontology gives no class for it" in text
+    assert "reward components (the ontology gives no class for it" in text
+
+
+def test_compare_catches_a_wrong_legal_mask(kb, verdicts):
+    states, vs = verdicts
+    r = kb.rules
+    cb = _rule(r, "ConflictBlockedOption")
+    wrong = dataclasses.replace(cb, applies_to=np.ones_like(cb.applies_to))  # stay blocked by the own cell
+    tampered = dataclasses.replace(r, illegality_rules=tuple(wrong if x is cb else x for x in r.illegality_rules))
+    report = compare(kb, states, vs, rules=tampered)
+    assert not report.ok and report.n_agree == 0  # every state has a predator that may stay
+    stay = r.action_index("stay")
+    line = next(d for d in report.disagreements if f"action 'stay' ({stay})" in d and "kbs.inquiry" in d)
+    assert line.startswith("state 0 (3x3 grid, predators [")
+    assert "predator 0" in line and "HermiT: legal; kbs.inquiry: illegal (ConflictBlockedOption)" in line
+    assert any("HermiT: legal; the game core: illegal" in d for d in report.disagreements)
+
+
+def test_compare_catches_a_wrong_blocking_rule(kb, verdicts):
+    states, vs = verdicts
+    r = kb.rules
+    a, b = r.illegality_rules
+    # the same masks, but each rule's name and IRI on the other's condition
+    swapped = (
+        dataclasses.replace(a, name=b.name, iri=b.iri, label=b.label),
+        dataclasses.replace(b, name=a.name, iri=a.iri, label=a.label),
+    )
+    report = compare(kb, states, vs, rules=dataclasses.replace(r, illegality_rules=swapped))
+    assert not report.ok
+    assert all("is illegal by HermiT:" in d for d in report.disagreements)  # the masks still agree
+    assert any(
+        "is illegal by HermiT: BoundaryBlockedOption; kbs.inquiry: ConflictBlockedOption" in d
+        for d in report.disagreements
+    )
+
+
+def test_compare_catches_wrong_conflict_free_cells(kb, verdicts):
+    states, vs = verdicts
+    # a stale table saying a prey never shares a cell with a predator
+    report = compare(kb, states, vs, rules=dataclasses.replace(kb.rules, prey_may_share_with_predator=False))
+    assert not report.ok
+    assert all(" for predator " in d and "cell (" in d for d in report.disagreements)
+    assert any("HermiT: conflict-free; kbs.inquiry: not conflict-free" in d for d in report.disagreements)
+
+
+DIAGONALS = [("up_left", "up-left", -1, -1), ("up_right", "up-right", -1, 1)]
+DIAGONALS += [("down_left", "down-left", 1, -1), ("down_right", "down-right", 1, 1)]
+
+
+@pytest.fixture(scope="module")
+def moore8_dir(tmp_path_factory):
+    """moore8 and the four diagonal moves (9 actions), saved the way Protégé saves."""
+    from kbs.ontology import ACT, PU, ST
+    from tests.kbs.conftest import protege_edit
+
+    def edit(world, ns):
+        world[PU + "usesNeighbourhood"][world[PU + "paperGame"]] = [world[ST + "moore8"]]
+        for k, (name, label, dr, dc) in enumerate(DIAGONALS):
+            with ns["act"]:
+                ind = world[ACT + "DiagonalMove"](name)
+                ind.label = [label]
+                ind.comment = [f"Move one cell {label}."]
+            world[ACT + "rowDelta"][ind] = [dr]
+            world[ACT + "colDelta"][ind] = [dc]
+            world[ACT + "actionIndex"][ind] = [5 + k]
+
+    return protege_edit(tmp_path_factory.mktemp("moore8") / "o", edit)
+
+
+def test_compare_catches_a_wrong_capture_from_a_stale_cache(kb, moore8_dir):
+    import kbs
+
+    # the moore8 files, but the 4-neighbourhood tables of the shipped ontologies (and 5 actions)
+    files = kbs.load(moore8_dir, cache=False).files
+    stale = KnowledgeBase(kb.rules, files, from_cache=True)
+    corner = State((4, 4), [(0, 1), (1, 0)], [(0, 0)])  # the diagonal (1, 1) is empty
+    report = compare(stale, [corner])
+    assert not report.ok
+    assert report.verdicts[0].captured.tolist() == [False]
+    assert report.disagreements == [
+        "state 0 (4x4 grid, predators [(0, 1), (1, 0)], prey [(0, 0)]): prey 0 at (0, 0): "
+        "HermiT: not captured; kbs.inquiry: captured",
+        "state 0 (4x4 grid, predators [(0, 1), (1, 0)], prey [(0, 0)]): prey 0 at (0, 0): "
+        "HermiT: not captured; the game core: captured",
+    ]
+
+
+def test_moore8_with_diagonal_moves_verifies_and_agrees(moore8_dir):
+    """The moore8 + 9-action game agrees with HermiT on 8 states, captures included.
+
+    Measured 2026-12-15 on the loaded 2-core machine: about 15 s (it was ~11 minutes before the
+    capture question got its own small ABox).
+    """
+    import kbs
+
+    kb8 = kbs.load(moore8_dir, cache=False)
+    assert kb8.rules.n_actions == 9 and kb8.rules.neighbourhood == "moore8"
+    states = random_states(6, seed=3) + [
+        State((3, 4), [(0, 1), (1, 0), (1, 1)], [(0, 0)]),  # every moore8 neighbour blocked
+        State((3, 4), [(0, 1), (1, 0)], [(0, 0)]),  # the diagonal is free
+    ]
+    t0 = time.perf_counter()
+    report = kb8.verify(states)
+    dt = time.perf_counter() - t0
+    assert report.ok, report.disagreements[:5]
+    assert [v.captured[0] for v in report.verdicts[-2:]] == [True, False]
+    assert sum(int(v.illegal[:, 5:].sum()) for v in report.verdicts) > 5  # diagonal moves blocked somewhere
+    assert dt < 120, f"moore8 verification took {dt:.0f} s"
+
+
+def test_ontology_check_verify_names_each_disagreement(kb, capsys):
+    """`kbs ontology check --verify N`'s comparison, given tables where the boundary blocks nothing."""
+    from kbs.cli import _verify
+
+    r = kb.rules
+    bb = _rule(r, "BoundaryBlockedOption")
+    wrong = dataclasses.replace(bb, applies_to=np.zeros_like(bb.applies_to))
+    tampered = dataclasses.replace(r, illegality_rules=tuple(wrong if x is bb else x for x in r.illegality_rules))
+    problems = _verify(KnowledgeBase(tampered, kb.files, from_cache=True), 3)
+    out = capsys.readouterr().out
+    assert "verify: 3 random states asked of HermiT" in out and "0 agree with the compiled tables" in out
+    assert "checked: captures" in out and "not checked: conflict outcomes" in out
+    assert problems and all(p.startswith("HermiT disagrees with the compiled game in state ") for p in problems)
+    assert any("HermiT: illegal (BoundaryBlockedOption); kbs.inquiry: legal" in p for p in problems)
+    assert any("HermiT: illegal (BoundaryBlockedOption); the game core: legal" in p for p in problems)
