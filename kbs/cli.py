@@ -174,7 +174,8 @@ def _ontology_parser(prog: str) -> argparse.ArgumentParser:
         type=int,
         default=0,
         metavar="N",
-        help="also ask HermiT about N random states and compare with the compiled tables",
+        help="also ask HermiT about N random states and compare with the compiled game: legal actions, "
+        "blocking rules, conflict-free cells, captures (exit 1 on a disagreement)",
     )
     chk.add_argument(
         "--owlapi",
