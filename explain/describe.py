@@ -127,7 +127,16 @@ def option_line(o: Option, chosen: bool) -> str:
 
 
 def choice(d: DecisionExplanation) -> str:
-    how = "an exploratory (epsilon-random) choice" if d.explored else "greedy: the highest Q of the legal actions"
+    if d.drawn:  # run:explorationDraw: the action was drawn at random, instead of taken greedily
+        how = (
+            "an exploration draw: drawn at random, not the greedy action"
+            if d.explored
+            else "an exploration draw, which landed on the greedy action"
+        )
+    elif d.explored:  # run:explored without a recorded draw (a run recorded before draws were)
+        how = "an exploratory choice: not the greedy action"
+    else:
+        how = "greedy: the highest Q of the legal actions"
     s = f"chose {path(d.chosen)} ({how})"
     if not d.chosen_legal:
         s += (

@@ -141,7 +141,8 @@ class DecisionExplanation:
     runner_up_q: float | None = None
     margin: float | None = None  #: q[chosen] - q[runner_up] (None: no other legal action or no Q-values)
     greedy: str | None = None  #: the legal action of highest Q
-    explored: bool = False  #: an exploratory (epsilon-random) choice
+    explored: bool = False  #: the choice differs from the greedy one (run:explored)
+    drawn: bool = False  #: an exploration draw happened (run:explorationDraw; it may land on the greedy action)
     attention: list[Observation] = field(default_factory=list)  #: observations by attention, highest first
     guidance: list[Guidance] = field(default_factory=list)
     toward: Cell | None = None  #: the salient cell it moved toward, if any

@@ -504,6 +504,7 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
             "to": cell_of(_one(p, R + "toCell")),
             "act_iri": _one(p, R + "chosenAction", ""),
             "explored": bool(_one(p, R + "explored", False)),
+            "drawn": bool(_one(p, R + "explorationDraw", False)),  # absent: no draw, or recorded before it existed
             "reward": float(_one(p, R + "reward", 0.0)),
             "options": {},
             "obs": [],
@@ -730,6 +731,7 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
         to_cell=d["to"],
         edges=_edges(cell, shape),
         explored=d["explored"],
+        drawn=d["drawn"],
         reward=d["reward"],
     )
     # observations, in the order self, prey, other predators, salient cells

@@ -12,7 +12,7 @@ from typing import Any
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 40 terms
-RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 70 terms
+RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 72 terms
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "ACT": (
@@ -157,6 +157,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "decidedBy",
             "episodeNumber",
             "epochNumber",
+            "explorationDraw",
             "explored",
             "fileName",
             "fromCell",
@@ -180,6 +181,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "option",
             "partValue",
             "position",
+            "positionAfter",
             "qValues",
             "replaysFile",
             "reward",

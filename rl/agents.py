@@ -258,7 +258,7 @@ class IndependentDQN:
         q = q.numpy().transpose(1, 0, 2)
         return q, (attn.numpy().transpose(1, 0, 2) if attn is not None else None)
 
-    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator, draws: bool = False):
         """Epsilon-greedy over legal actions.
 
         obs (B, P, D) float32, mask (B, P, A) bool (legal actions). With probability ``epsilon``
@@ -267,9 +267,12 @@ class IndependentDQN:
         ``(actions (B, P) int64, q (B, P, A) float32, attention (B, P, E) float32 or None)``;
         ``q`` is the raw Q of every action. A row with no legal action (a predator boxed in by an
         ontology without a stay) picks by Q among all actions; the environment carries it out as a stay.
+        ``draws=True`` appends a fourth value, the exploration draws (B, P) bool: which actions were
+        drawn at random (the draw may land on the greedy action); the same random numbers either way.
         """
         q, attn = self.q_values(obs)
-        return _epsilon_greedy(q, mask, epsilon, rng), q, attn
+        actions, drawn = _epsilon_greedy(q, mask, epsilon, rng, with_draws=True)
+        return (actions, q, attn, drawn) if draws else (actions, q, attn)
 
     # ------------------------------------------------------------------ learning
     def _forward(self, net, x):
@@ -532,7 +535,8 @@ class IndependentDQN:
         )
 
 
-def _epsilon_greedy(q, mask, epsilon, rng):
+def _epsilon_greedy(q, mask, epsilon, rng, with_draws: bool = False):
+    """The epsilon-greedy actions; ``with_draws``: and which of them were exploration draws (bool)."""
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != q.shape:
         raise ValueError(f"mask must have shape {q.shape}, got {mask.shape}")
@@ -542,12 +546,15 @@ def _epsilon_greedy(q, mask, epsilon, rng):
         # carried out as a stay by the environment, so choose by Q among all actions.
         mask = mask | ~legal_any[..., None]
     actions = _masked_argmax(q, mask)
+    explore = None
     if epsilon > 0:
         explore = rng.random(actions.shape) < epsilon
         if explore.any():
             u = np.where(mask, rng.random(q.shape), -1.0)
             actions = np.where(explore, u.argmax(axis=-1), actions)
-    return actions.astype(np.int64)
+    if not with_draws:
+        return actions.astype(np.int64)
+    return actions.astype(np.int64), (explore if explore is not None else np.zeros(actions.shape, bool))
 
 
 def _clone(sd):
@@ -823,7 +830,7 @@ class JointDQN:
     def online(self):
         return self.core.online
 
-    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+    def act(self, obs: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator, draws: bool = False):
         """Epsilon-greedy over legal joint actions; obs (B, P, D), mask (B, P, A).
 
         Returns ``(actions (B, P) int64, q (B, P, A) max-marginals, attention (B, P, E) or None)``
@@ -835,7 +842,8 @@ class JointDQN:
         B = obs.shape[0]
         jm = self.joint_mask(mask)[:, None]  # (B, 1, J)
         qj, attn = self.core.q_values(obs[:, :1])  # (B, 1, J)
-        joint = _epsilon_greedy(qj, jm, epsilon, rng)[:, 0]  # uniform over legal joint actions when exploring
+        joint, drawn = _epsilon_greedy(qj, jm, epsilon, rng, with_draws=True)  # uniform over legal joint actions
+        joint = joint[:, 0]
         grid = qj[:, 0].reshape((B,) + (self.n_actions,) * self.n_agents)
         marg = np.stack(
             [
@@ -846,6 +854,8 @@ class JointDQN:
         )
         if attn is not None:
             attn = np.repeat(attn, self.n_agents, axis=1)
+        if draws:  # one draw for the joint action: every predator's action was drawn with it
+            return self.decode(joint), marg.astype(np.float32), attn, np.repeat(drawn, self.n_agents, axis=1)
         return self.decode(joint), marg.astype(np.float32), attn
 
     # ------------------------------------------------------------------ learning

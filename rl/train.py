@@ -580,10 +580,12 @@ class Trainer:
         predator takes a random legal action toward its target salient cell (rl.guidance.Steering) when one gets
         closer, else any random legal action; and, on guided exploration's own schedule, a predator that is not
         exploring also steers toward its target (so guidance still acts after epsilon has decayed). The rest keep
-        their greedy action."""
+        their greedy action. Which actions were drawn (explored or steered) rather than greedy is left in
+        ``self._drawn`` (B, P) bool: what the recorder calls run:explorationDraw."""
         rng = self.rngs["steer"]
         explore = rng.random(greedy.shape) < eps
         steer = rng.random(greedy.shape) < _guide_explore(self.cfg, self.global_step, self.train_env.max_steps or 100)
+        self._drawn = explore  # run:explorationDraw (replaced below when guided exploration adds steered draws)
         if not (explore.any() or (self.cfg.guided_exploration and steer.any())):
             return greedy
         legal = mask | ~mask.any(-1, keepdims=True)  # boxed in: any action (carried out as a stay)
@@ -595,6 +597,7 @@ class Trainer:
         else:
             choose = legal
         pick = np.where(choose, rng.random(choose.shape), -1.0).argmax(-1)
+        self._drawn = explore
         return np.where(explore, pick, greedy)
 
     def _observe(self, obs, predators, cells):
@@ -700,12 +703,13 @@ class Trainer:
             guided = None
             self._near += int((_prey_near(env.predators, env.prey, env.prey_alive) & active).sum())
             if not self.guided:
-                actions, q, att = self.agent.act(x, mask, eps, self.rngs["act"])
+                actions, q, att, drawn = self.agent.act(x, mask, eps, self.rngs["act"], draws=True)
             else:
                 greedy, q, att = self.agent.act(x, mask, 0.0, self.rngs["act"])  # exploration below
                 pred = env.predators
                 tgt = self.steering.targets(pred, cells)  # each predator's salient cell: steering, flags, shaping
                 actions = self._steer(greedy, mask, eps, pred, cells, tgt)
+                drawn = self._drawn
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
             if self._guide_hook is not None:
@@ -725,7 +729,7 @@ class Trainer:
                     learn_rew = rew + np.where(active[:, None], cfg.gamma * phi_next - phi, 0.0).astype(rew.dtype)
             next_x = self._observe(next_obs, env.predators, next_cells)
             if before is not None:
-                trace.append(self._after(before, env, actions, q, att, rew, info, active, cells))
+                trace.append(self._after(before, env, actions, q, att, rew, info, active, cells, drawn))
                 trace[-1]["provenance"] = prov if self.guided else None
             self._store(x, actions, learn_rew, next_x, term, trunc, next_mask, active, guided)
             ret += rew
@@ -768,10 +772,10 @@ class Trainer:
             active = ~env.done
             before = self._before(env, mask) if self.recorder else None
             x = self._observe(obs, None, None)  # no guide in a test episode: the salient slots are empty
-            actions, q, att = self.agent.act(x, mask, self.cfg.test_epsilon, self.rngs["test_act"])
+            actions, q, att, drawn = self.agent.act(x, mask, self.cfg.test_epsilon, self.rngs["test_act"], draws=True)
             obs, rew, term, trunc, info = env.step(actions)
             if before is not None:
-                trace.append(self._after(before, env, actions, q, att, rew, info, active))
+                trace.append(self._after(before, env, actions, q, att, rew, info, active, None, drawn))
             mask = info["action_mask"]
             score += rew.sum(1)
             for k, v in info["reward_parts"].items():
@@ -802,11 +806,12 @@ class Trainer:
             "t": env.t.copy(),
         }
 
-    def _after(self, before, env, actions, q, att, rew, info, active, cells=None):
+    def _after(self, before, env, actions, q, att, rew, info, active, cells=None, drawn=None):
         greedy = np.where(before["legal"], q, -np.inf).argmax(-1)
         before.update(
             action=actions.copy(),
-            explored=actions != greedy,
+            explored=actions != greedy,  # the choice differs from the greedy one (run:explored)
+            exploration_draw=np.zeros(actions.shape, bool) if drawn is None else np.asarray(drawn, bool).copy(),
             q=q,
             attention=att,
             reward=rew.copy(),
@@ -814,6 +819,7 @@ class Trainer:
             reward_parts={k: v.copy() for k, v in info["reward_parts"].items()},
             captured=info["captured"].copy(),
             next_predators=env.predators,
+            next_prey=env.prey,  # after the step (the prey moved): run:positionAfter of an episode's last step
             active=active,
         )
         return before
@@ -837,9 +843,11 @@ class Trainer:
             "legal",
             "action",
             "explored",
+            "exploration_draw",
             "reward",
             "captured",
             "next_predators",
+            "next_prey",
             "q",
         )
         for b in np.flatnonzero(ended).tolist():

@@ -42,8 +42,10 @@ _STEP_ARRAYS = {
     "blocked_by": bool,
     "action": np.int64,
     "explored": bool,
+    "exploration_draw": bool,
     "reward": np.float64,
     "captured": bool,
+    "next_prey": np.int64,
 }
 
 
@@ -85,13 +87,15 @@ def stack_steps(steps) -> dict[str, Any]:
     for k, dt in _STEP_ARRAYS.items():
         if k in first:
             out[k] = np.stack([np.asarray(st[k], dtype=dt) for st in steps])
-        elif k not in ("prey_alive", "captured", "explored"):
+        elif k not in ("prey_alive", "captured", "explored", "exploration_draw", "next_prey"):
             raise KeyError(k)
     P = out["predators"].reshape(len(steps), -1, 2).shape[1]
     out["predators"] = out["predators"].reshape(len(steps), P, 2)
     out["next_predators"] = out["next_predators"].reshape(len(steps), P, 2)
     out["prey"] = out["prey"].reshape(len(steps), -1, 2)
     Q = out["prey"].shape[1]
+    if "next_prey" in out:
+        out["next_prey"] = out["next_prey"].reshape(len(steps), Q, 2)
     T = len(steps)
     out.setdefault("prey_alive", np.ones((T, Q), bool))
     out.setdefault("captured", np.zeros((T, Q), bool))

@@ -22,7 +22,9 @@ The episode record::
      "steps": [{"t": 0, "predators": (P, 2), "prey": (Q, 2), "prey_alive": (Q,), "legal": (P, A),
                 "blocked_by": (P, A, R), "action": (P,), "explored": (P,), "q": (P, A) or None,
                 "attention": (P, E) or None, "guidance": [(row, col), ...], "reward": (P,),
-                "reward_parts": {component: (P,)}, "captured": (Q,), "next_predators": (P, 2)}, ...]}
+                "reward_parts": {component: (P,)}, "captured": (Q,), "next_predators": (P, 2),
+                "next_prey": (Q, 2) (optional: the prey's cells after the step),
+                "exploration_draw": (P,) (optional: the action was drawn, not taken greedily)}, ...]}
 
 ``steps`` may instead be one dict of the same keys with every array stacked along a first axis
 of length T (``guidance`` a list of T lists of cells): `stack_steps`. That is what `kbs train`
@@ -34,13 +36,16 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
                        run:episodeNumber 12 ; run:success ; run:score ; run:stepsTaken ; run:gridRows/Cols
     e12/t3             a run:Step ; run:inEpisode e12 ; run:stepIndex 3 ; run:salientCell cell/2/5 ;
                        run:position position/prey_0/4/4                     (each live prey)
+                       run:positionAfter position/prey_0/4/5    (the last step only: each prey
+                                                        alive after it, where it stood then)
     e12/t3/capture0    a run:Capture ; run:inStep e12/t3 ; run:capturedPrey prey_0 ; run:atCell cell/0/0
     e12/t3/p1          a run:Decision ; run:inStep ; run:decidedBy predator_1 ; run:fromCell ; run:toCell ;
                        run:chosenAction act:right ; run:reward -1.1 ;
                        run:rewardBreakdown reward/step_cost=-1+distance_cost=-0.1 ;
                        run:legalActions actions/down+right+stay ; run:option option/up/BoundaryBlockedOption ;
                        run:qValues "0.12 -0.3 0.5 0.41 0.2" ; run:importance 0.8 ;
-                       run:explored true                                    (only if it was)
+                       run:explored true          (only if it was: the choice was not the greedy one)
+                       run:explorationDraw true   (only if it was: the action was drawn at random)
     actions/down+right+stay   a run:ActionSet ; run:member act:down, act:right, act:stay    (once per run)
     option/up/BoundaryBlockedOption   a pu:IllegalOption ; pu:ofAction act:up ;
                        run:blockedBy pu:BoundaryBlockedOption                (once per run)
@@ -277,6 +282,19 @@ class RunRecorder:
         cls = "OffGridCell" if off_grid else "GridCell"
         out.append(f'{iri} {RDF_TYPE} <{ST}{cls}> .\n{iri} <{ST}row> "{r}"{_INT} .\n{iri} <{ST}col> "{c}"{_INT} .\n')
 
+    def _position(self, k: int, rc, prey_iri: str, out: list) -> str:
+        """Prey k's run:Position at cell rc: one individual per prey and cell, declared once per run."""
+        key = (k, int(rc[0]), int(rc[1]))
+        N = self._positions.get(key)
+        if N is None:
+            N = f"<{self.base}position/prey_{k}/{key[1]}/{key[2]}>"
+            self._positions[key] = N
+            out.append(
+                f"{N} {RDF_TYPE} <{RUN}Position> .\n{N} <{RUN}ofAgent> {prey_iri} .\n"
+                f"{N} <{RUN}atCell> {self._cell(key[1], key[2])} .\n"
+            )
+        return N
+
     def _agent_lines(self, kind: str, i: int, out: list) -> str:
         name = f"{kind}_{i}"
         iri = f"<{self.base}{name}>"
@@ -446,6 +464,12 @@ class RunRecorder:
         comp_iri = {name: comp for name, comp, _, _ in parts}
         action = st["action"].reshape(T, P).tolist()
         explored = st["explored"].reshape(T, P).tolist()
+        draws = st["exploration_draw"].reshape(T, P).tolist() if "exploration_draw" in st else None
+        nq = st.get("next_prey")
+        if nq is not None:  # the prey after the last step (the state no recorded step starts from)
+            nq = np.asarray(nq).reshape(T, Q, 2)[-1].tolist()
+            for r, c in nq:
+                self._cell_lines(r, c, out)
         legal_l = legal.tolist()
         p_in, p_by, p_from, p_to = (f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>")
         p_act, p_rew, p_exp, p_part = (
@@ -466,7 +490,7 @@ class RunRecorder:
             f"<{RUN}observedAgent>",
             f"<{RUN}attentionWeight>",
         )
-        p_pos, p_of = f"<{RUN}position>", f"<{RUN}ofAgent>"
+        p_pos = f"<{RUN}position>"
         t_dec, t_step = f"{RDF_TYPE} <{RUN}Decision>", f"{RDF_TYPE} <{RUN}Step>"
         cls_self, cls_prey, cls_other, cls_sal, cls_nb, cls_free = (
             self._entity_class(n)
@@ -491,15 +515,11 @@ class RunRecorder:
                 out.append(f"{S} <{RUN}salientCell> {g} .\n")
             for k in range(Q):
                 if alive_l[i][k]:
-                    key = (k, *ql_all[i][k])
-                    N = self._positions.get(key)
-                    if N is None:  # one Position individual per prey and cell, declared once per run
-                        N = f"<{base}position/prey_{k}/{ql_all[i][k][0]}/{ql_all[i][k][1]}>"
-                        self._positions[key] = N
-                        out.append(
-                            f"{N} {RDF_TYPE} <{RUN}Position> .\n{N} {p_of} {prey_iris[k]} .\n{N} {p_at} {qcell[k]} .\n"
-                        )
+                    N = self._position(k, ql_all[i][k], prey_iris[k], out)
                     out.append(f"{S} {p_pos} {N} .\n")
+                if nq is not None and i == T - 1 and alive_l[i][k] and not captured_l[i][k]:
+                    N = self._position(k, nq[k], prey_iris[k], out)
+                    out.append(f"{S} <{RUN}positionAfter> {N} .\n")
                 if captured_l[i][k]:
                     C = f"{Sn}/capture{k}>"
                     out.append(
@@ -516,6 +536,8 @@ class RunRecorder:
                 )
                 if explored[i][p]:
                     out.append(f"{D} {p_exp} {_TRUE} .\n")
+                if draws is not None and draws[i][p]:
+                    out.append(f"{D} <{RUN}explorationDraw> {_TRUE} .\n")
                 combo = tuple((name, lits[i, p]) for name, comp, nonzero, lits in parts if nonzero[i, p])
                 if combo:
                     RB = self._breakdowns.get(combo)

@@ -320,3 +320,103 @@ def test_journal_round_trip_and_replay_on_open(kb, tmp_path):
     n = sum(3 * len(e["steps"]) for e in eps)
     assert st.query("SELECT (COUNT(*) AS ?n) { ?d a run:Decision }").values() == [(n,)]
     st.close()
+
+
+# ---------------------------------------------------------------------- issue 12: what the record left out
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A tiny run trained and recorded by rl.train (real environment, real epsilon-greedy, mode R prey)."""
+    from rl.config import TrainConfig
+    from rl.train import Trainer
+
+    tmp = tmp_path_factory.mktemp("trained")
+    cfg = TrainConfig(
+        grid_size=5, epochs=2, episodes_per_epoch=6, train_episodes=2, max_steps=15, progress=False,
+        tensorboard=False, record=True, replay_size=2000, batch_size=16, learning_starts=16, target_update=50,
+        runs_dir=str(tmp), name="gaps", prey_mode="R", eps_start=0.6, eps_end=0.3, test_epsilon=0.3, seed=4,
+    )  # fmt: skip
+    tr = Trainer(cfg, log=lambda *a: None)
+    tr.run()
+    st = LocalRunStore(tmp / "gaps", read_only=True)
+    yield tr, st
+    st.close()
+
+
+def test_the_last_steps_distance_cost_is_recomputed_from_the_store(trained_run):
+    """run:positionAfter on an episode's last step: with the predators' run:toCell it gives back the
+    distance cost the environment paid at that step (pu:BlockingCellDistanceEvent, rl.core)."""
+    from rl.core import PursuitCore
+
+    tr, st = trained_run
+    cfg = tr.cfg
+    per_move = tr.kb.rules.reward_value("blocking_distance")
+    rows = st.query(
+        """SELECT ?n ?s ?p ?tr ?tc ?part WHERE {
+          ?e run:episodeNumber ?n ; run:stepsTaken ?T . ?s run:inEpisode ?e ; run:stepIndex ?t .
+          FILTER(?t = ?T - 1)
+          ?d run:inStep ?s ; run:decidedBy/run:agentIndex ?p ; run:toCell [ st:row ?tr ; st:col ?tc ] .
+          OPTIONAL { ?d run:rewardBreakdown/run:rewardPart [ run:component pu:distance_cost ; run:partValue ?part ] }
+        }"""
+    ).values()
+    after = st.query(
+        """SELECT ?s ?k ?r ?c WHERE { ?s run:positionAfter [ run:ofAgent/run:agentIndex ?k ; run:atCell [ st:row ?r ; st:col ?c ] ] }"""
+    ).values()
+    prey_after: dict = {}
+    for s, k, r, c in after:
+        prey_after.setdefault(str(s), {})[int(k)] = (int(r), int(c))
+    episodes = {int(n) for n, *_ in rows}
+    assert len(episodes) == 12  # every episode has its last step's decisions
+    env = PursuitCore(tr.kb.rules, grid_size=cfg.shape, n_predators=cfg.n_predators, n_prey=cfg.n_prey)
+    H, W = env.shape
+    by_step: dict = {}
+    for _n, s, p, r, c, part in rows:
+        by_step.setdefault(str(s), {})[int(p)] = (int(r), int(c), 0.0 if part is None else float(part))
+    truncated = 0
+    for s, decs in by_step.items():
+        live = prey_after.get(s, {})
+        truncated += bool(live)
+        pred = np.array([[decs[p][0] * W + decs[p][1] for p in range(cfg.n_predators)]])
+        alive = np.array([[k in live for k in range(cfg.n_prey)]])
+        prey = np.array([[live[k][0] * W + live[k][1] if k in live else 0 for k in range(cfg.n_prey)]])
+        env._pred, env._prey, env.prey_alive = pred, prey, alive
+        want = env._blocking_distance_counts(None)[0] * per_move
+        got = np.array([decs[p][2] for p in range(cfg.n_predators)])
+        assert np.allclose(got, want, atol=1e-6), (s, got, want)
+    assert truncated  # some episode ended with its prey alive: its cell after the last step was needed
+
+
+def test_exploration_draws_are_recorded_beside_explored(trained_run):
+    """run:explorationDraw (a draw happened) vs run:explored (the choice differed from the greedy one): every
+    explored decision drew, and some draws landed on the greedy action (recorded as draws, not explored)."""
+    tr, st = trained_run
+    (n_dec, n_draw, n_exp, n_exp_not_drawn, n_drawn_greedy) = (
+        int(v)
+        for v in st.query(
+            """SELECT (COUNT(?d) AS ?n) (SUM(?dr) AS ?draws) (SUM(?ex) AS ?explored)
+                      (SUM(IF(?ex = 1 && ?dr = 0, 1, 0)) AS ?exNoDraw) (SUM(IF(?ex = 0 && ?dr = 1, 1, 0)) AS ?drawGreedy)
+               WHERE { ?d a run:Decision ; run:legalActions/run:member [] .
+                 OPTIONAL { ?d run:explorationDraw ?a } OPTIONAL { ?d run:explored ?b }
+                 BIND(IF(BOUND(?a), 1, 0) AS ?dr) BIND(IF(BOUND(?b), 1, 0) AS ?ex) }"""
+        ).values()[0]
+    )
+    assert n_dec > 100 and n_exp > 0
+    assert n_exp_not_drawn == 0  # a choice other than the greedy one was always a draw
+    assert n_drawn_greedy > 0  # a draw may pick the greedy action: explored alone undercounts the draws
+    assert n_draw == n_exp + n_drawn_greedy
+    # the share of draws is near epsilon (0.3 to 0.6 over training, 0.3 in tests)
+    assert 0.2 < n_draw / n_dec < 0.7
+
+
+def test_explain_says_whether_a_decision_drew(trained_run):
+    import explain
+    from explain.describe import choice
+
+    tr, st = trained_run
+    (row,) = st.query(
+        "SELECT ?n ?t WHERE { ?d run:explorationDraw true ; run:inStep [ run:stepIndex ?t ; run:inEpisode "
+        "[ run:episodeNumber ?n ] ] FILTER NOT EXISTS { ?d run:explored true } } ORDER BY ?n ?t LIMIT 1"
+    ).values()
+    ep = explain.load_episode(st, int(row[0]), run="gaps", steps=[int(row[1])])
+    texts = [choice(d) for s in ep.steps for d in s.decisions]
+    assert any("an exploration draw, which landed on the greedy action" in t for t in texts), texts
+    assert not any("an exploration draw: drawn at random" in t for t in texts if "landed" in t)

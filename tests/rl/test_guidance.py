@@ -325,7 +325,7 @@ def test_salient_tokens_reach_the_network_in_training_only(tmp_path):
     assert any(st["obs"][..., D + 2].any() for st in stored)  # some step had a salient cell present
     seen = []
     orig_act = tr.agent.act
-    tr.agent.act = lambda x, m, e, r: seen.append(x.copy()) or orig_act(x, m, e, r)
+    tr.agent.act = lambda x, m, e, r, **kw: seen.append(x.copy()) or orig_act(x, m, e, r, **kw)
     tr.test_episodes()
     assert seen and all(x.shape[-1] == D + 9 and not x[..., D:].any() for x in seen)  # no guide in a test episode
     from rl.config import TrainConfig

@@ -274,7 +274,14 @@ def test_each_episode_is_handed_to_the_recorder_the_step_it_ends(tmp_path):
     from rl.policies import greedy_chase
 
     # the scripted chase captures at varied steps (an untrained network rarely captures at all)
-    tr.agent.act = lambda obs, mask, eps, rng: (greedy_chase(tr.test_env, rng), np.zeros(mask.shape, np.float32), None)
+    tr.agent.act = lambda obs, mask, eps, rng, draws=False: (
+        (
+            greedy_chase(tr.test_env, rng),
+            np.zeros(mask.shape, np.float32),
+            None,
+        )
+        + ((np.zeros(mask.shape[:2], bool),) if draws else ())
+    )
     tr.recorder = rec = Collect()
     rows = tr.test_episodes()
     got = {ep["episode"]: (t, ep) for t, ep in rec.calls}
