@@ -15,6 +15,15 @@
 (b) Query: "all steps of episode 12" (examples/queries/episode_steps.rq) on that 500-episode run,
     median of repeated runs, against the 50 ms budget; beside it the same query on rdflib's
     in-memory store (a Dataset loaded with the same quads).
+
+    python benchmarks/bench_store.py --queries runs/q  # every example query on a recorded run
+
+(c) `--queries RUN_DIR`: every example query (examples/queries/*.rq) on a run recorded by
+    `kbs train` (e.g. `kbs train --config examples/paper.toml --name q --runs-dir /tmp/qruns`,
+    then `--queries /tmp/qruns/q`), as `kbs query` runs it (the run's store opened read-only, the
+    best of --repeat runs), against the 2 s budget; the same query with its WHERE body inside
+    ``GRAPH ?g { ... }`` (the run as a named graph) against 2x that; and rdflib's in-memory Dataset
+    on the same quads (each query in a forked process, given up after --rdflib-timeout s).
 """
 
 from __future__ import annotations
@@ -76,7 +85,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rdflib", action="store_true", help="skip the rdflib comparison")
     ap.add_argument("--quick", action="store_true", help="100 episodes, no stand-in training loop")
     ap.add_argument("--keep", metavar="DIR", help="record into DIR/bench (kept) instead of a temp dir")
+    ap.add_argument("--queries", metavar="RUN_DIR", help="(c): time every example query on this recorded run")
+    ap.add_argument("--only", nargs="*", metavar="NAME", help="(c): only these example queries (file stems)")
+    ap.add_argument("--rdflib-timeout", type=float, default=60.0, help="(c): seconds per rdflib query")
     args = ap.parse_args(argv)
+    if args.queries:
+        return bench_queries(Path(args.queries), args)
     if args.quick:
         args.episodes, args.train_ms = min(args.episodes, 100), 0
 
@@ -285,6 +299,103 @@ def main(argv=None) -> int:
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+def graph_form(q: str) -> str:
+    """The query with its WHERE body inside ``GRAPH ?g { ... }`` (and ?g unused elsewhere)."""
+    import re
+
+    body = "\n".join(line for line in q.splitlines() if not line.lstrip().startswith("#"))
+    m = re.search(r"WHERE\s*\{", body)
+    end = body.rindex("}")  # the WHERE's closing brace: solution modifiers hold no braces
+    return body[: m.end()] + " GRAPH ?kbsBenchGraph { " + body[m.end() : end] + " } " + body[end:]
+
+
+def _rdflib_child(conn, ds, text):
+    try:
+        t = time.perf_counter()
+        n = len(list(ds.query(text)))
+        conn.send((time.perf_counter() - t, n))
+    except BaseException as e:  # noqa: BLE001 - reported by the parent
+        conn.send((None, f"{type(e).__name__}: {e}"))
+
+
+def bench_queries(run_dir: Path, args) -> int:
+    """(c): each example query on a recorded run: Oxigraph as `kbs query` runs it, its GRAPH form, rdflib."""
+    import multiprocessing as mp
+
+    from kbs.records.local import LocalRunStore
+    from kbs.records.sparql import PREFIXES
+
+    names = sorted(p.stem for p in (REPO / "examples" / "queries").glob("*.rq"))
+    if args.only:
+        names = [n for n in names if n in set(args.only)]
+    st = LocalRunStore(run_dir, read_only=True)
+    n_quads = st.count()
+    rows = []
+    for name in names:
+        q = (REPO / "examples" / "queries" / f"{name}.rq").read_text()
+        best = {}
+        for label, text in (("default", q), ("graph", graph_form(q))):
+            ts, n = [], None
+            for _ in range(max(1, args.repeat)):
+                t = time.perf_counter()
+                n = len(st.query(text))
+                ts.append(time.perf_counter() - t)
+            best[label] = (min(ts), n)
+            print(f"  {name} ({label}): {min(ts):.2f} s, {n} rows", file=sys.stderr)
+        rows.append([name, *best["default"], *best["graph"]])
+    dump = None if args.no_rdflib else st.dump_bytes()
+    st.close()
+    if dump is not None:
+        import rdflib
+
+        print(f"loading {n_quads:,} quads into rdflib's in-memory Dataset ...", file=sys.stderr)
+        t = time.perf_counter()
+        ds = rdflib.Dataset(default_union=True)
+        ds.parse(data=dump, format="nquads")
+        t_load = time.perf_counter() - t
+        del dump
+        pre = "".join(f"PREFIX {p}: <{ns}>\n" for p, ns in PREFIXES.items())
+        ctx = mp.get_context("fork")  # the loaded Dataset is shared copy-on-write
+        for row in rows:
+            text = pre + (REPO / "examples" / "queries" / f"{row[0]}.rq").read_text()
+            a, b = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_rdflib_child, args=(b, ds, text))
+            proc.start()
+            got = a.recv() if a.poll(args.rdflib_timeout) else None
+            proc.kill()
+            proc.join()
+            row.append(got)
+            print(f"  {row[0]} (rdflib): {got}", file=sys.stderr)
+    print(f"\n## bench_store --queries {run_dir}: {n_quads:,} quads; best of {args.repeat}; {os.cpu_count()} CPUs\n")
+    head = "| query | rows | Oxigraph | budget 2 s | GRAPH ?g form | GRAPH / default |"
+    sep = "| --- | ---: | ---: | --- | ---: | ---: |"
+    if dump is not None:
+        head += f" rdflib in memory (load {t_load:.0f} s) |"
+        sep += " ---: |"
+    print(head)
+    print(sep)
+    for row in rows:
+        name, t_d, n_d, t_g, n_g = row[:5]
+        cells = [
+            name,
+            str(n_d) if n_d == n_g else f"{n_d} / GRAPH {n_g} (DIFFER)",
+            f"{t_d:.3f} s",
+            "ok" if t_d <= 2.0 else "OVER",
+            f"{t_g:.3f} s",
+            f"{t_g / max(t_d, 1e-9):.1f}x " + ("ok" if t_g <= 2 * t_d or t_g < 0.05 else "OVER"),
+        ]
+        if len(row) > 5:
+            got = row[5]
+            if got is None:
+                cells.append(f"> {args.rdflib_timeout:g} s")
+            elif got[0] is None:
+                cells.append(f"error: {got[1]}")
+            else:
+                cells.append(f"{got[0]:.2f} s" + ("" if got[1] == n_d else f" ({got[1]} rows: DIFFER)"))
+        print("| " + " | ".join(cells) + " |")
     return 0
 
 

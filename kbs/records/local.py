@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Any
 
 from .base import RunStore
-from .errors import DamagedStoreError, ReadOnlyError, StoreError, StoreLockedError, UnknownRunError, what_to_do
+from .errors import (
+    DamagedStoreError,
+    QuerySyntaxError,
+    ReadOnlyError,
+    StoreError,
+    StoreLockedError,
+    UnknownRunError,
+    what_to_do,
+)
 from .guard import check_timeout
 from .iris import RUN, check_run_name, run_iri
 from .sparql import (
@@ -25,6 +33,7 @@ from .sparql import (
     _fmt,
     _with_deadline,
     check_sparql,
+    graph_free,
     mentions_graphs,
     syntax_error,
 )
@@ -423,8 +432,19 @@ class LocalRunStore(RunStore):
         if self.legacy:
             return _execute(self._st, sparql, use_default_graph_as_union=True)
         if mentions_graphs(sparql):
+            # the run as its named graph, without the view: GRAPH rewritten to the default graph (exact
+            # while the store holds no named graph of its own; else, or for FROM and the like, the view)
+            text = None if self._has_named_graphs() else graph_free(sparql, self.graph.value)
+            if text is not None:
+                try:
+                    return _execute(self._st, text)
+                except QuerySyntaxError:
+                    pass  # reported on the text as written, below
             return _execute(self._view(), sparql, use_default_graph_as_union=True)
         return _execute(self._st, sparql)
+
+    def _has_named_graphs(self) -> bool:
+        return next(iter(self._st.named_graphs()), None) is not None
 
     def update(self, sparql: str, timeout: float | None = None, allow_service: bool = False) -> None:
         """Apply a SPARQL Update atomically: in one Oxigraph transaction, or (an update that names

@@ -382,3 +382,68 @@ def _fmt(format: str):
     if f in ("trig",):
         return ox.RdfFormat.TRIG
     raise ValueError(f"unknown export format {format!r}: nquads or trig")
+
+
+_TOKEN = re.compile(
+    r'(?P<skip>"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'(?:[^\'\\\n]|\\.)*\'|#[^\n]*)'
+    r'|(?P<iri><[^<>"{}|^`\\\s]*>)|(?P<var>[?$]\w+)|(?P<pname>(?:[A-Za-z_][\w.-]*)?:[\w.:%-]*)'
+    r"|(?P<word>[A-Za-z_]\w*)|(?P<brace>[{}])|(?P<other>\S)"
+)
+
+
+def graph_free(sparql: str, graph: str) -> str | None:
+    """The query with every ``GRAPH <graph> { P }`` written ``{ P }`` and every ``GRAPH ?g { P }``
+    written ``{ { P } VALUES ?g { <graph> } }``: the same answers on a store that holds the graph as
+    its default graph and no named graph (an embedded run store, `LocalRunStore`), without copying
+    the run into a named graph first. ``GRAPH`` naming another IRI is kept (no such graph: no
+    solutions, as before). None when the text is not such a query: a dataset clause (FROM), SERVICE,
+    BASE, a relative or escaped graph IRI, an unknown prefix, or braces that do not balance."""
+    toks = [
+        (m.lastgroup, m.group(), m.start(), m.end())
+        for m in _TOKEN.finditer(sparql)
+        if m.lastgroup != "skip"  # strings and comments are kept as they are, never rewritten
+    ]
+    words = {t[1].upper() for t in toks if t[0] == "word"}
+    if words & {"FROM", "SERVICE", "BASE", "WITH", "USING", "INSERT", "DELETE", "LOAD", "CLEAR", "DROP", "CREATE"}:
+        return None
+    prefixes = dict(PREFIXES)
+    for i, (kind, text, _, _) in enumerate(toks[:-2]):
+        if kind == "word" and text.upper() == "PREFIX" and toks[i + 1][0] == "pname" and toks[i + 2][0] == "iri":
+            prefixes[toks[i + 1][1].rstrip(":")] = toks[i + 2][1][1:-1]
+    edits: list[tuple[int, int, str]] = []  # (start, end, replacement) of the original text
+    for i, (kind, text, start, _) in enumerate(toks):
+        if kind != "word" or text.upper() != "GRAPH":
+            continue
+        if i + 2 >= len(toks) or toks[i + 2][1] != "{":
+            return None
+        gk, gt, _, _ = toks[i + 1]
+        if gk == "pname":
+            pre, _, local = gt.partition(":")
+            if pre not in prefixes or "\\" in local or "%" in local:
+                return None
+            gt, gk = f"<{prefixes[pre]}{local}>", "iri"
+        if gk == "iri" and (not re.match(r"<[A-Za-z][\w+.-]*:", gt) or "\\" in gt):
+            return None
+        depth, j = 0, i + 2
+        for j in range(i + 2, len(toks)):
+            if toks[j][0] == "brace":
+                depth += 1 if toks[j][1] == "{" else -1
+                if depth == 0:
+                    break
+        if depth != 0:
+            return None
+        open_end, close_start = toks[i + 2][3], toks[j][2]
+        if gk == "var":
+            edits.append((start, open_end, "{ {"))
+            edits.append((close_start, close_start, f"}} VALUES {gt} {{ <{graph}> }} "))
+        elif gk == "iri" and gt[1:-1] == graph:
+            edits.append((start, open_end, "{"))
+        elif gk != "iri":
+            return None
+    out, pos = [], 0
+    for s, e, r in sorted(edits, key=lambda x: (x[0], x[1])):
+        out.append(sparql[pos:s])
+        out.append(r)
+        pos = e
+    out.append(sparql[pos:])
+    return "".join(out)

@@ -377,3 +377,54 @@ def test_which_queries_name_graphs():
         "SELECT * { <urn:graph> ?p $with }",
     ):
         assert not mentions_graphs(q), q
+
+
+def test_graph_queries_are_answered_without_a_view(kb, tmp_path):
+    """A query naming the run's graph (GRAPH ?g, GRAPH <run>, a prefixed name for it) is rewritten to the
+    store's default graph (kbs.records.sparql.graph_free): the same answers as the in-memory named-graph
+    view, and no view is built. Another graph's IRI matches nothing; FROM, or a store that holds named
+    graphs of its own, still goes through the view."""
+    from kbs.records.sparql import graph_free
+
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=9)
+    st = open_store(tmp_path / "gq")
+    rec = RunRecorder(st, "gq", kb.rules, {}, [], "", background=False)
+    for e in eps:
+        rec.record_episode(e)
+    rec.close()
+    g = run_iri("gq")
+    queries = [
+        "SELECT ?g (COUNT(*) AS ?n) { GRAPH ?g { ?d a run:Decision ; run:reward ?r } } GROUP BY ?g",
+        f"SELECT ?e ?n {{ GRAPH <{g}> {{ ?e run:episodeNumber ?n }} }} ORDER BY ?n",
+        f"PREFIX me: <{g}/>\nSELECT ?n {{ GRAPH <{g}> {{ me:e2 run:episodeNumber ?n }} }}",
+        "SELECT ?g ?h ?n { GRAPH ?g { ?e run:episodeNumber ?n GRAPH ?h { ?e run:success ?s } } } ORDER BY ?n",
+        "SELECT ?n { GRAPH <urn:other> { ?e run:episodeNumber ?n } }",
+        "SELECT ?n { GRAPH ?g { ?e run:episodeNumber ?n # a } in a comment\n FILTER(?n > 1) } } ORDER BY ?n",
+        'SELECT ?g ?s { GRAPH ?g { ?r run:runName ?s FILTER(?s != "}{") } }',
+        "ASK { GRAPH ?g { ?r a run:Run } }",
+    ]
+    view = st._view()
+    from kbs.records.sparql import _execute
+
+    want = [_execute(view, q, use_default_graph_as_union=True) for q in queries]
+    st._view_store = None
+    for q, w in zip(queries, want):
+        assert graph_free(q, g) is not None, q
+        got = st.query(q)
+        assert (got.values(), got.boolean) == (w.values(), w.boolean), q
+        assert st._view_store is None, q  # answered on the store itself
+    assert st.query(queries[0]).values() == [(g, n_decisions(eps))]
+    assert st.query(queries[4]).values() == []
+    for q in (f"SELECT ?n FROM <{g}> {{ ?e run:episodeNumber ?n }}", "SELECT * { SERVICE <urn:x> { ?s ?p ?o } }"):
+        assert graph_free(q, g) is None
+    assert graph_free("SELECT * { GRAPH ?g { ?s ?p ?o ", g) is None  # unbalanced: left to the parser's error
+    from kbs.records.errors import QuerySyntaxError
+
+    with pytest.raises(QuerySyntaxError) as err:  # a mistake is reported on the text as written
+        st.query("SELECT * {\n GRAPH ?g { ?s ?p ?o }")
+    assert "VALUES" not in str(err.value)
+    # a named graph of the store's own: the view, which holds it beside the run
+    st.update('INSERT DATA { GRAPH <urn:notes> { <urn:y> rdfs:label "elsewhere" } }')
+    got = st.query("SELECT ?g { GRAPH ?g { ?s rdfs:label ?l } FILTER(?s = <urn:y>) }").values()
+    assert got == [("urn:notes",)]
+    st.close()
