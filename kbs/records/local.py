@@ -177,10 +177,12 @@ class LocalRunStore(RunStore):
     The store holds one run, as its default graph: Oxigraph keeps three indexes for default-graph
     triples and six for named-graph quads, so this halves what recording writes (bulk loads take
     ~37% less CPU). To SPARQL the run is still the named graph ``<https://w3id.org/kbs/run/NAME>``:
-    a query or update that names graphs (GRAPH, FROM, USING, WITH) is evaluated over an in-memory
-    view holding the run in that named graph (exact; it costs a copy of the run, ~1 s per million
-    triples, and an update through it writes a new store and swaps it in, see `_swap_in`); any
-    other reads the store directly.
+    a query whose GRAPH patterns name the run or a variable is rewritten to the default graph and
+    read from the store directly (`kbs.records.sparql.graph_free`: exact while the store holds no
+    named graph of its own); any other query or update that names graphs (FROM, USING, WITH, an
+    update's GRAPH) is evaluated over an in-memory view holding the run in that named graph (exact;
+    it costs a copy of the run, ~1 s per million triples, and an update through it writes a new
+    store and swaps it in, see `_swap_in`); any other reads the store directly.
     Exports carry the named graph. Stores written before this layout (the run in its named graph)
     are read as they are.
     """
