@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Any
 
 from .base import RunStore
-from .errors import DamagedStoreError, ReadOnlyError, StoreError, StoreLockedError, UnknownRunError, what_to_do
+from .errors import (
+    DamagedStoreError,
+    QuerySyntaxError,
+    ReadOnlyError,
+    StoreError,
+    StoreLockedError,
+    UnknownRunError,
+    what_to_do,
+)
 from .guard import check_timeout
 from .iris import RUN, check_run_name, run_iri
 from .sparql import (
@@ -25,6 +33,7 @@ from .sparql import (
     _fmt,
     _with_deadline,
     check_sparql,
+    graph_free,
     mentions_graphs,
     syntax_error,
 )
@@ -168,10 +177,12 @@ class LocalRunStore(RunStore):
     The store holds one run, as its default graph: Oxigraph keeps three indexes for default-graph
     triples and six for named-graph quads, so this halves what recording writes (bulk loads take
     ~37% less CPU). To SPARQL the run is still the named graph ``<https://w3id.org/kbs/run/NAME>``:
-    a query or update that names graphs (GRAPH, FROM, USING, WITH) is evaluated over an in-memory
-    view holding the run in that named graph (exact; it costs a copy of the run, ~1 s per million
-    triples, and an update through it writes a new store and swaps it in, see `_swap_in`); any
-    other reads the store directly.
+    a query whose GRAPH patterns name the run or a variable is rewritten to the default graph and
+    read from the store directly (`kbs.records.sparql.graph_free`: exact while the store holds no
+    named graph of its own); any other query or update that names graphs (FROM, USING, WITH, an
+    update's GRAPH) is evaluated over an in-memory view holding the run in that named graph (exact;
+    it costs a copy of the run, ~1 s per million triples, and an update through it writes a new
+    store and swaps it in, see `_swap_in`); any other reads the store directly.
     Exports carry the named graph. Stores written before this layout (the run in its named graph)
     are read as they are.
     """
@@ -423,8 +434,19 @@ class LocalRunStore(RunStore):
         if self.legacy:
             return _execute(self._st, sparql, use_default_graph_as_union=True)
         if mentions_graphs(sparql):
+            # the run as its named graph, without the view: GRAPH rewritten to the default graph (exact
+            # while the store holds no named graph of its own; else, or for FROM and the like, the view)
+            text = None if self._has_named_graphs() else graph_free(sparql, self.graph.value)
+            if text is not None:
+                try:
+                    return _execute(self._st, text)
+                except QuerySyntaxError:
+                    pass  # reported on the text as written, below
             return _execute(self._view(), sparql, use_default_graph_as_union=True)
         return _execute(self._st, sparql)
+
+    def _has_named_graphs(self) -> bool:
+        return next(iter(self._st.named_graphs()), None) is not None
 
     def update(self, sparql: str, timeout: float | None = None, allow_service: bool = False) -> None:
         """Apply a SPARQL Update atomically: in one Oxigraph transaction, or (an update that names
