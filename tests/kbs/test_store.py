@@ -307,16 +307,22 @@ def test_kbs_train_records_into_the_endpoint(endpoint, tmp_path):
     assert not pending(tmp_path / "to-endpoint") and not (tmp_path / "to-endpoint" / "store").exists()
 
 
+def _recorded_store(kb, tmp_path, name: str, episodes: int, seed: int):
+    """A one-run store of `episodes` fixture episodes, recorded in the foreground; (store, episodes)."""
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=episodes, seed=seed)
+    st = open_store(tmp_path / name)
+    rec = RunRecorder(st, name, kb.rules, {}, [], "", background=False)
+    for e in eps:
+        rec.record_episode(e)
+    rec.close()
+    return st, eps
+
+
 def test_one_run_store_layout_graph_queries_updates_and_legacy_stores(kb, tmp_path):
     """The run is the store's default graph, and its named graph to SPARQL: GRAPH queries and
     updates go through the named-graph view, and an update through it lands in the store. A store
     of the older layout (the run in its named graph) reads the same."""
-    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=2, seed=8)
-    st = open_store(tmp_path / "lay")
-    rec = RunRecorder(st, "lay", kb.rules, {}, [], "", background=False)
-    for e in eps:
-        rec.record_episode(e)
-    rec.close()
+    st, eps = _recorded_store(kb, tmp_path, "lay", episodes=2, seed=8)
     g = run_iri("lay")
     raw = st.store
     assert not st.legacy and len(raw) > 0 and not list(raw.named_graphs())  # everything in the default graph
@@ -386,12 +392,7 @@ def test_graph_queries_are_answered_without_a_view(kb, tmp_path):
     graphs of its own, still goes through the view."""
     from kbs.records.sparql import graph_free
 
-    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=9)
-    st = open_store(tmp_path / "gq")
-    rec = RunRecorder(st, "gq", kb.rules, {}, [], "", background=False)
-    for e in eps:
-        rec.record_episode(e)
-    rec.close()
+    st, eps = _recorded_store(kb, tmp_path, "gq", episodes=3, seed=9)
     g = run_iri("gq")
     queries = [
         "SELECT ?g (COUNT(*) AS ?n) { GRAPH ?g { ?d a run:Decision ; run:reward ?r } } GROUP BY ?g",
