@@ -367,10 +367,10 @@ class _CaptureAbox(_Abox):
 # ---------------------------------------------------------------------------- HermiT vs the compiled game
 #: What `compare` checks, in the order it reports them.
 ASPECTS = (
-    ("legal actions", "each predator's legal actions: kbs.inquiry.legal_action_mask and the game core's action mask"),
+    ("legal actions", "each predator's legal actions: kbs.inquiry.legal_action_mask"),
     ("blocking rules", "the legality rule(s) that block each illegal action: kbs.inquiry.illegality_reasons"),
     ("conflict-free cells", "the cells each predator may stand on: kbs.inquiry.conflict_free_cells"),
-    ("captures", "which live prey are captured: kbs.inquiry.capture_mask and the game core's capture step"),
+    ("captures", "which live prey are captured: kbs.inquiry.capture_mask"),
 )
 
 
@@ -401,30 +401,17 @@ def _describe(k: int, s: State) -> str:
     return f"state {k} ({s.shape[0]}x{s.shape[1]} grid, predators {pred}, prey {prey})"
 
 
-def _game_core(rules, s: State):
-    """(action mask (P, A), captured (Q,)) as the game's batched core computes them, or a reason it cannot."""
-    try:
-        from rl.core import PursuitCore
-    except ImportError as e:  # kbs without its rl plugin
-        return None, f"the game core rl.core is not importable ({e})"
-    try:
-        mode = "F" if "F" in rules.prey_modes else next(iter(rules.prey_modes))
-        core = PursuitCore(rules, grid_size=s.shape, n_predators=len(s.predators), n_prey=len(s.prey), prey_mode=mode)
-        _, info = core.set_state(s.predators, s.prey, s.prey_alive)
-        mask = info["action_mask"][0].copy()
-        # nobody moves (every predator held): the capture check runs on the state as it is
-        _, _, _, _, info2 = core.step(np.zeros(len(s.predators), np.int64), hold=np.ones(len(s.predators), bool))
-        return (mask, info2["captured"][0].copy()), None
-    except ValueError as e:
-        return None, f"the game core refuses the state: {e}"
-
-
-def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, rules=None) -> Report:
+def compare(
+    kb, states: list[State], verdicts: list[Verdict] | None = None, *, rules=None, engines: dict | None = None
+) -> Report:
     """Ask HermiT about `states` (unless `verdicts` are given) and compare with the compiled game.
 
     `rules` (default ``kb.rules``) are the compiled tables compared against; HermiT always reasons
-    over ``kb.files``. A disagreement names the state, the predator and action (or cell, or
-    prey) and both answers.
+    over ``kb.files``. Besides kbs.inquiry, `engines` may name other implementations of the
+    compiled game to hold against HermiT's answers (a higher layer's, which this module cannot
+    import: ``{"the game core": rl.core.verify_answers}``): each maps ``(rules, state)`` to
+    ``((action mask (P, A), captured (Q,)), None)`` or ``(None, why it cannot answer)``. A
+    disagreement names the state, the predator and action (or cell, or prey) and both answers.
     """
     from . import inquiry
 
@@ -447,9 +434,13 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         P = len(s.predators)
         inq = inquiry.legal_action_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         reasons = inquiry.illegality_reasons(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
-        core, why = _game_core(rules, s)
-        if why:
-            whys.add(why)
+        others = []  # (name, (mask, captured)) of each engine that answered
+        for name, engine in (engines or {}).items():
+            answer, why = engine(rules, s)
+            if why:
+                whys.add(f"{name}: {why}")
+            else:
+                others.append((name, answer))
         n_before = len(bad)
         iris = v.rule_iris or tuple(r.iri for r in kb.rules.illegality_rules)
         # legal actions
@@ -463,9 +454,7 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
             for a in range(len(names)):
                 hermit = "legal" if v.legal[i, a] else "illegal" if v.illegal[i, a] else "undecided"
                 hermit_full = hermit + (f" ({rules_of(v.rule_hits[i, a], iris)})" if hermit == "illegal" else "")
-                for who, mask in (("kbs.inquiry", inq), ("the game core", core[0] if core else None)):
-                    if mask is None:
-                        continue
+                for who, mask in [("kbs.inquiry", inq)] + [(n, ans[0]) for n, ans in others]:
                     compiled = "legal" if mask[i, a] else "illegal"
                     if compiled != hermit:
                         comp_full = compiled + (f" ({rules_of(reasons[i, a])})" if compiled == "illegal" else "")
@@ -505,8 +494,8 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         cap = inquiry.capture_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         for j in range(len(s.prey)):
             at = tuple(int(x) for x in s.prey[j])
-            for who, got in (("kbs.inquiry", cap), ("the game core", core[1] if core else None)):
-                if got is not None and bool(got[j]) != bool(v.captured[j]):
+            for who, got in [("kbs.inquiry", cap)] + [(n, ans[1]) for n, ans in others]:
+                if bool(got[j]) != bool(v.captured[j]):
                     cap_word = lambda x: "captured" if x else "not captured"  # noqa: E731
                     bad.append(
                         f"{where}: prey {j} at {at}: HermiT: {cap_word(v.captured[j])}; {who}: {cap_word(got[j])}"
@@ -514,6 +503,8 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         if len(bad) > n_before:
             bad_states.add(k)
     checked = [f"{name}: {what}" for name, what in ASPECTS]
+    if engines:
+        checked.append(f"legal actions and captures also as {', '.join(engines)} computes them")
     not_checked = [
         f"conflict outcomes (the ontology gives no class for it: {rules.conflict_resolution} is an individual "
         "of pu:ConflictResolution, and no class of joint moves says who moves, so HermiT has nothing to classify)",
@@ -523,7 +514,7 @@ def compare(kb, states: list[State], verdicts: list[Verdict] | None = None, *, r
         + "), not a class of transitions HermiT could classify)",
     ]
     if whys:
-        not_checked.append("the game core's masks and captures (" + "; ".join(sorted(whys)) + ")")
+        not_checked.append("other engines' masks and captures (" + "; ".join(sorted(whys)) + ")")
     return Report(
         states=list(states),
         verdicts=list(verdicts),

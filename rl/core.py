@@ -833,3 +833,21 @@ def _move_distances(rules: Rules, H: int, W: int) -> np.ndarray:
     out = dist.astype(np.float64)
     out[dist < 0] = H + W
     return out
+
+
+def verify_answers(rules, state):
+    """What this core computes for one concrete state (a kbs.verify.State), for kbs.verify.compare's
+    ``engines``: ``((action mask (P, A), captured (Q,)), None)``, or ``(None, why)`` when the core
+    refuses the state. The capture is checked on the state as it is (every predator held)."""
+    try:
+        mode = "F" if "F" in rules.prey_modes else next(iter(rules.prey_modes))
+        core = PursuitCore(
+            rules, grid_size=state.shape, n_predators=len(state.predators), n_prey=len(state.prey), prey_mode=mode
+        )
+        _, info = core.set_state(state.predators, state.prey, state.prey_alive)
+        mask = info["action_mask"][0].copy()
+        P = len(state.predators)
+        _, _, _, _, after = core.step(np.zeros(P, np.int64), hold=np.ones(P, bool))
+        return (mask, after["captured"][0].copy()), None
+    except ValueError as e:
+        return None, f"the game core refuses the state: {e}"

@@ -91,6 +91,9 @@ import time  # noqa: E402
 
 from kbs.kb import KnowledgeBase  # noqa: E402
 from kbs.verify import compare  # noqa: E402
+from rl.core import verify_answers  # noqa: E402
+
+CORE = {"the game core": verify_answers}  # the game's batched core held against HermiT too (rl is above kbs)
 
 
 def _rule(rules, name):
@@ -99,7 +102,7 @@ def _rule(rules, name):
 
 def test_compare_agrees_and_says_what_it_checked(kb, verdicts):
     states, vs = verdicts
-    report = compare(kb, states, vs)
+    report = compare(kb, states, vs, engines=CORE)
     assert report.ok, report.disagreements[:5]
     assert report.n_agree == len(states)
     assert [c.split(":")[0] for c in report.checked] == [
@@ -107,6 +110,7 @@ def test_compare_agrees_and_says_what_it_checked(kb, verdicts):
         "blocking rules",
         "conflict-free cells",
         "captures",
+        "legal actions and captures also as the game core computes them",
     ]
     assert any("game core" in c for c in report.checked)
     text = "\n".join(report.not_checked)
@@ -120,7 +124,7 @@ def test_compare_catches_a_wrong_legal_mask(kb, verdicts):
     cb = _rule(r, "ConflictBlockedOption")
     wrong = dataclasses.replace(cb, applies_to=np.ones_like(cb.applies_to))  # stay blocked by the own cell
     tampered = dataclasses.replace(r, illegality_rules=tuple(wrong if x is cb else x for x in r.illegality_rules))
-    report = compare(kb, states, vs, rules=tampered)
+    report = compare(kb, states, vs, rules=tampered, engines=CORE)
     assert not report.ok and report.n_agree == 0  # every state has a predator that may stay
     stay = r.action_index("stay")
     line = next(d for d in report.disagreements if f"action 'stay' ({stay})" in d and "kbs.inquiry" in d)
@@ -187,7 +191,7 @@ def test_compare_catches_a_wrong_capture_from_a_stale_cache(kb, moore8_dir):
     files = kbs.load(moore8_dir, cache=False).files
     stale = KnowledgeBase(kb.rules, files, from_cache=True)
     corner = State((4, 4), [(0, 1), (1, 0)], [(0, 0)])  # the diagonal (1, 1) is empty
-    report = compare(stale, [corner])
+    report = compare(stale, [corner], engines=CORE)
     assert not report.ok
     assert report.verdicts[0].captured.tolist() == [False]
     assert report.disagreements == [
@@ -235,4 +239,3 @@ def test_ontology_check_verify_names_each_disagreement(kb, capsys):
     assert "checked: captures" in out and "not checked: conflict outcomes" in out
     assert problems and all(p.startswith("HermiT disagrees with the compiled game in state ") for p in problems)
     assert any("HermiT: illegal (BoundaryBlockedOption); kbs.inquiry: legal" in p for p in problems)
-    assert any("HermiT: illegal (BoundaryBlockedOption); the game core: legal" in p for p in problems)
