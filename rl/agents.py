@@ -674,7 +674,7 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
     # the network's output, which saves six graph nodes per step and gives the same gradients.
     if manual:
-        w = None if one else _np_views(on_params)
+        w = None if one else _np_views(on_params)  # the stacked weights as numpy views, for both passes
         q_np, _, cache = a0.online._forward_numpy(obs_np, keep=True, w=w)
         q_all = torch.from_numpy(q_np)
     elif one:
@@ -695,7 +695,7 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         g_q = a0._loss_bwd(g_out, q, target)
         g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
     if manual:
-        grads = a0.online.backward_numpy(cache, g_all.numpy(), w=None if one else _np_views(on_params))
+        grads = a0.online.backward_numpy(cache, g_all.numpy(), w=w)
     elif one:
         a0._link_grads()  # zero the flat gradient buffer
         q_all.backward(g_all)  # grad of slice i = grad of predator i's loss

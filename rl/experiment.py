@@ -172,7 +172,8 @@ def _run_many(cfgs: list[TrainConfig], guarded: bool = False) -> list[dict]:
     time). ``guarded``: a failure is returned as the run's ``error`` (ablation: one variant's
     failure does not stop the others) instead of raised."""
     os.environ.setdefault("OMP_NUM_THREADS", str(cfgs[0].threads))  # before torch is imported in a worker
-    from .train import Trainer, read_metrics, run_dir, set_threads, train_together
+    from .report import read_rows
+    from .train import Trainer, run_dir, set_threads, train_together
 
     set_threads(cfgs[0].threads)  # before any work (the trainers set it again)
 
@@ -204,7 +205,7 @@ def _run_many(cfgs: list[TrainConfig], guarded: bool = False) -> list[dict]:
         if cfg.name in out:
             continue
         d = run_dir(cfg)
-        rows = read_metrics(d / "metrics.jsonl")
+        rows = read_rows(d / "metrics.jsonl")
         out[cfg.name] = {
             "run": cfg.name,
             "seed": cfg.seed,
@@ -340,12 +341,14 @@ def _execute(
         if workers > 1 and len(groups) > 1:
             with ProcessPoolExecutor(max_workers=workers) as ex:
                 for f in [ex.submit(fn, g) for g in groups]:
-                    out += f.result()
-                    say(out[-len(f.result()) :])
+                    rs = f.result()
+                    out += rs
+                    say(rs)
         else:
             for g in groups:
-                out += fn(g)
-                say(out[-len(g) :])
+                rs = fn(g)
+                out += rs
+                say(rs)
     finally:
         bar.close()
     return out

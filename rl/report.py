@@ -35,8 +35,9 @@ THRESHOLD = 0.10  #: test ASR an epoch must reach for the sample-efficiency meas
 NEAR = 1  #: "observes the prey": a predator within this many moves (Manhattan) of a live prey
 
 
-def _rows(path: Path) -> list[dict]:
-    """A run's JSONL rows; a null measure (metrics.jsonl's "nothing to measure") reads as NaN."""
+def read_rows(path: Path) -> list[dict]:
+    """A run's JSONL rows (metrics.jsonl, episodes.jsonl); a null measure (the trainer's "nothing to
+    measure", NaN in memory) reads as NaN again."""
     if not path.exists():
         return []
     rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
@@ -53,8 +54,8 @@ def _num(x) -> float | None:
 # ---------------------------------------------------------------------- interface measures
 def run_measures(d: Path, threshold: float = THRESHOLD, near: int = NEAR) -> dict:
     """The three measures of one run directory (see the module docstring)."""
-    epochs = _rows(d / "metrics.jsonl")
-    episodes = _rows(d / "episodes.jsonl")
+    epochs = read_rows(d / "metrics.jsonl")
+    episodes = read_rows(d / "episodes.jsonl")
     reached = next((i for i, r in enumerate(epochs) if r["ASR"] >= threshold), None)
     steps = np.cumsum([r["train_steps"] for r in epochs]).tolist() if epochs else []
     out: dict = {
@@ -67,7 +68,7 @@ def run_measures(d: Path, threshold: float = THRESHOLD, near: int = NEAR) -> dic
     epoch_of = {i + 1: r["epoch"] for i, r in enumerate(episodes)}
     last = out["epoch_reached"]
     g = d / "guidance.jsonl"
-    marks = [(epoch_of.get(r["episode"]), len(r.get("cells", []))) for r in _rows(g)]
+    marks = [(epoch_of.get(r["episode"]), len(r.get("cells", []))) for r in read_rows(g)]
     out["marks_total"] = sum(n for _, n in marks)
     out["marks_to_threshold"] = None if last is None else sum(n for e, n in marks if e is not None and e <= last)
     train = {i + 1 for i, r in enumerate(episodes) if r.get("kind") == "train"}

@@ -188,12 +188,6 @@ def _json_line(row: dict) -> str:
     return json.dumps(clean, allow_nan=False) + "\n"
 
 
-def read_metrics(path: Path) -> list[dict]:
-    """The rows of a run's metrics.jsonl, with null measures back as NaN (as the trainer holds them)."""
-    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    return [{k: float("nan") if v is None else v for k, v in r.items()} for r in rows]
-
-
 class _Writer:
     """Metrics files (CSV + JSONL per epoch, JSONL per episode) and TensorBoard scalars."""
 

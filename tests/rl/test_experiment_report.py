@@ -102,7 +102,7 @@ def test_convergence_has_no_step_limit_but_the_cap(guided_run, rules):
 
 
 def test_interface_measures_from_the_run_files(guided_run):
-    from rl.report import _rows
+    from rl.report import read_rows
 
     m = run_measures(guided_run, threshold=0.0)  # every epoch reaches 0: the first does
     rows = [json.loads(x) for x in (guided_run / "metrics.jsonl").read_text().splitlines()]
@@ -115,7 +115,7 @@ def test_interface_measures_from_the_run_files(guided_run):
     # the trainer's own count (metrics.jsonl) is the one the recording journal gives
     from rl.report import _prey_observations
 
-    train = {i + 1 for i, r in enumerate(_rows(guided_run / "episodes.jsonl")) if r["kind"] == "train"}
+    train = {i + 1 for i, r in enumerate(read_rows(guided_run / "episodes.jsonl")) if r["kind"] == "train"}
     from_journal = _prey_observations(guided_run, 1, m["epoch_reached"], train)
     assert from_journal["prey_observations"] == m["prey_observations"] > 0
     assert from_journal["prey_observations_to_threshold"] == m["prey_observations_to_threshold"]
