@@ -194,6 +194,11 @@ class IndependentDQN:
         self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
         self._mean_grads: dict = {}
 
+    @property
+    def _numpy_forward(self) -> bool:
+        """Acting runs the network's numpy forward directly (the attention network has one)."""
+        return isinstance(self.online, KnowledgeAttentionNet)
+
     # ------------------------------------------------------------------ construction
     def _infer_layout(self) -> TokenLayout:
         return _infer_layout(self.n_agents, self.obs_dim)
@@ -252,9 +257,13 @@ class IndependentDQN:
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 3 or obs.shape[1:] != (self.n_agents, self.obs_dim):
             raise ValueError(f"obs must have shape (B, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
-        x = torch.from_numpy(np.ascontiguousarray(obs.transpose(1, 0, 2)))
+        x = np.ascontiguousarray(obs.transpose(1, 0, 2))
+        if self._numpy_forward:  # the attention network's numpy forward, without torch's wrappers
+            q, heads = self.online._forward_numpy(x)
+            attn = heads.sum(axis=2) * np.float32(1.0 / heads.shape[2])  # the mean over heads
+            return q.transpose(1, 0, 2), attn.transpose(1, 0, 2)
         with torch.no_grad():
-            q, attn = self.online.q_and_attention(x)
+            q, attn = self.online.q_and_attention(torch.from_numpy(x))
         q = q.numpy().transpose(1, 0, 2)
         return q, (attn.numpy().transpose(1, 0, 2) if attn is not None else None)
 
@@ -649,17 +658,31 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         on_params = _stacked_params(agents, "online")
         tg_params = _stacked_params(agents, "target", tuple(a._target_version for a in agents))
 
-    def forward(net, params, x):
-        if params is None:
-            return a0._forward(net, x)
-        if manual:
-            return torch.from_numpy(a0.online._forward_numpy(x.numpy(), w=_np_views(params))[0])
-        return a0.online.forward_with(params, x)
-
-    with torch.no_grad():
-        next_q = forward(a0.target if one else None, tg_params, next_obs)
+    if manual:
+        # the attention network, all in numpy: the online network on the batch, the target network
+        # (and with Double DQN the online one) on the next states, as one stacked forward pass of
+        # 2 (3) x R networks; the backward then runs on the first R (each network's rows are their
+        # own slice of every stacked product, so this is the same as separate passes)
+        w = a0.online._numpy_params() if one else _np_views(on_params)  # the online weights, for both passes
+        w_tg = a0.target._numpy_params() if one else _np_views(tg_params)
+        parts = [(w, obs_np), (w_tg, next_obs.numpy())]
         if a0.double:
-            online_next = forward(a0.online if one else None, on_params, next_obs)
+            parts.append((w, parts[1][1]))
+        w_all = {n: np.concatenate([p[n] for p, _ in parts]) for n in w}
+        x_all = np.concatenate([x for _, x in parts])
+        q_np, _, cache = a0.online._forward_numpy(x_all, keep=True, w=w_all, keep_rows=R)
+        q_stacked = torch.from_numpy(q_np)
+        q_all, next_q, online_next = q_stacked[:R], q_stacked[R : 2 * R], q_stacked[2 * R :]
+    else:
+        with torch.no_grad():
+            if one:
+                next_q = a0._forward(a0.target, next_obs)
+                online_next = a0._forward(a0.online, next_obs) if a0.double else None
+            else:
+                next_q = a0.online.forward_with(tg_params, next_obs)
+                online_next = a0.online.forward_with(on_params, next_obs) if a0.double else None
+    with torch.no_grad():
+        if a0.double:
             if not all_legal:
                 online_next = online_next.masked_fill(illegal, float("-inf"))
             best = online_next.argmax(dim=-1, keepdim=True)
@@ -673,13 +696,10 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     # The loss head's backward is done by hand with the very kernels autograd would call
     # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
     # the network's output, which saves six graph nodes per step and gives the same gradients.
-    if manual:
-        w = None if one else _np_views(on_params)  # the stacked weights as numpy views, for both passes
-        q_np, _, cache = a0.online._forward_numpy(obs_np, keep=True, w=w)
-        q_all = torch.from_numpy(q_np)
-    elif one:
+    # (the attention network's q_all and its backward's cache came from the stacked forward above)
+    if not manual and one:
         q_all = a0._forward(a0.online, obs)  # (P, b, A), records the graph of the network
-    else:
+    elif not manual:
         for t in on_params.values():
             t.requires_grad_(True)
         q_all = a0.online.forward_with(on_params, obs)

@@ -229,6 +229,13 @@ class KnowledgeAttentionNet(nn.Module):
         for k in range(self.n_heads):
             head_mask[k, k * self.d_head : (k + 1) * self.d_head] = 1.0
         self._np_layout["head_mask"] = head_mask
+        # the same with the scores' 1/sqrt(d_head) folded in (one product fewer per round)
+        self._np_layout["scale"] = np.float32(1.0 / math.sqrt(self.d_head))
+        self._np_layout["head_mask_scaled"] = head_mask * self._np_layout["scale"]
+        # sums over short last axes as matrix products with a ones column: numpy's reductions over an
+        # axis of 4-32 entries cost ~10x a one-column matmul on these arrays
+        self._np_layout["ones_d"] = np.ones((self.d_model, 1), np.float32)
+        self._np_layout["ones_e"] = np.ones((E, 1), np.float32)
         self.register_buffer("_select", select.reshape(D * E, TF), persistent=False)
         self.register_buffer("_const_select", const_select if bool(const_select.any()) else None, persistent=False)
         self.register_buffer("_presence", presence, persistent=False)
@@ -306,28 +313,34 @@ class KnowledgeAttentionNet(nn.Module):
         params = self.__dict__.get("_np_params")
         if params is None:  # the Parameter objects never change (load_state_dict copies into them)
             params = self.__dict__["_np_params"] = list(self.named_parameters())
-        key = [p.data_ptr() for _, p in params]
+        # the first and last parameters' storage stand for all: every path that moves storage
+        # (flatten_parameters, a deepcopy, .to()) moves every parameter
+        key = (params[0][1].data_ptr(), params[-1][1].data_ptr())
         cache = self.__dict__.get("_np_cache")
         if cache is None or cache[0] != key:
             cache = (key, {n: p.detach().numpy() for n, p in params})
             self.__dict__["_np_cache"] = cache
         return cache[1]
 
-    def _forward_numpy(self, x: np.ndarray, keep: bool = False, w: dict | None = None):
+    def _forward_numpy(self, x: np.ndarray, keep: bool = False, w: dict | None = None, keep_rows: int | None = None):
         """:meth:`forward_heads` in numpy: x (P, N, D) float32 -> (Q, attention (P, N, H, E)).
 
         Keys and values are never formed: a head's scores are its query through ``Wk`` (one
         (d)-vector per row and head) against the token embeddings, and its context is the
         attention-weighted embedding through ``Wv``, so the per-row products are tiny stacked
         matmuls ((H, d) x (d, E) and (H, E) x (E, d)) instead of (P, N, E, H, d_head) broadcasts
-        and reductions over short axes, which numpy runs slowly. With ``keep``, also what
-        :meth:`backward_numpy` needs (a third value): the training forward of
-        :meth:`rl.agents.IndependentDQN.update`, whose backward is written by hand (a few dozen
-        numpy ops on these arrays cost a fraction of autograd's per-node overhead)."""
+        and reductions over short axes, which numpy runs slowly (sums over the model or entity
+        axis are products with a ones column, the softmax's row maximum is read at the row's
+        argmax). With ``keep``, also what :meth:`backward_numpy` needs (a third value): the
+        training forward of :meth:`rl.agents.IndependentDQN.update`, whose backward is written by
+        hand (a few dozen numpy ops on these arrays cost a fraction of autograd's per-node
+        overhead); ``keep_rows`` keeps it for the first ``keep_rows`` of the P stacked networks
+        only (the update evaluates the online network on the batch and the target network on the
+        next states in one stacked call, and differentiates the first part)."""
         w = self._numpy_params() if w is None else w
         c = self._np_layout
         P, N, D = x.shape  # P: the rows of x and w, this network's agents or several networks' stacked
-        E, H, dh, d, L = self.layout.n_entities, self.n_heads, self.d_head, self.d_model, self.n_layers
+        E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
         M = P * N
         tw = w["token_weight"].reshape(P, -1, d)
         W = np.matmul(c["select"], tw)  # (P, D*E, d)
@@ -339,24 +352,24 @@ class KnowledgeAttentionNet(nn.Module):
         tokens_t = tokens.transpose(0, 2, 1)  # (M, d, E), a view (matmul reads it transposed)
         h = emb.reshape(P, N, E, d)[:, :, 0]  # the self token
         absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
-        head_mask = c["head_mask"]  # (H, d): 1 on head h's coordinates
-        scale, inv_d = np.float32(1.0 / math.sqrt(dh)), np.float32(1.0 / d)
+        head_mask = c["head_mask_scaled"]  # (H, d): 1/sqrt(d_head) on head h's coordinates, 0 elsewhere
+        ones_d, ones_e = c["ones_d"], c["ones_e"]
+        inv_d = np.float32(1.0 / d)
+        rows = np.arange(M * H)
         attn = None
         rounds = []
         for l in range(L):
             wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
-            q = np.matmul(h, wq) * scale  # (P, N, d)
-            q_heads = (q[:, :, None, :] * head_mask).reshape(P, N * H, d)  # head h's part of q, zeros elsewhere
+            q_heads = (np.matmul(h, wq)[:, :, None, :] * head_mask).reshape(P, N * H, d)  # head h's scaled query
             qk = np.matmul(q_heads, wk.transpose(0, 2, 1)).reshape(M, H, d)  # Wk_h q_h: scores = qk . token
-            scores = np.matmul(qk, tokens_t)  # (M, H, E)
-            scores = np.where(absent, np.float32(-np.inf), scores)
-            scores = np.exp(scores - scores.max(axis=-1, keepdims=True))
-            attn = scores / scores.sum(axis=-1, keepdims=True)  # (M, H, E)
+            scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
+            scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
+            attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
             u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
             ctx = _head_blocks(np.matmul(u, wv), P, N, H)  # head h's block of u_h Wv
             z = h + np.matmul(ctx, wo) + bo
-            z -= z.sum(-1, keepdims=True) * inv_d
-            rstd = 1.0 / np.sqrt((z * z).sum(-1, keepdims=True) * inv_d + np.float32(1e-5))
+            z -= np.matmul(z, ones_d) * inv_d
+            rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
             h_next = z * rstd
             if keep:
                 rounds.append((h, q_heads, qk, attn, u, ctx, h_next, rstd))
@@ -364,9 +377,18 @@ class KnowledgeAttentionNet(nn.Module):
         z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
         q_values = np.ascontiguousarray(np.matmul(z, w["head_w1"]) + w["head_b1"], dtype=np.float32)
         heads = attn.reshape(P, N, H, E)
-        if keep:
-            return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
-        return q_values, heads
+        if not keep:
+            return q_values, heads
+        r = P if keep_rows is None else int(keep_rows)
+        if r != P:  # the leading networks' part: a view of each array (agent-major rows)
+            m = r * N
+            x, tokens, h, z = x[:r], tokens[:m], h[:r], z[:r]
+            tokens_t = tokens.transpose(0, 2, 1)
+            rounds = [
+                (hi[:r], qh[:r], qk[:m], at[:m], u[:r], ctx[:r], ho[:r], rs[:r])
+                for hi, qh, qk, at, u, ctx, ho, rs in rounds
+            ]
+        return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
 
     def backward_numpy(self, cache, g_q: np.ndarray, w: dict | None = None) -> dict[str, np.ndarray]:
         """The gradient of ``sum(Q * g_q)`` w.r.t. every parameter, by name (shapes as the
@@ -381,47 +403,49 @@ class KnowledgeAttentionNet(nn.Module):
         P, N, D = x.shape
         E, H, d = self.layout.n_entities, self.n_heads, self.d_model
         M = P * N
-        head_mask = c["head_mask"]
-        scale, inv_d = np.float32(1.0 / math.sqrt(self.d_head)), np.float32(1.0 / d)
+        ones_d, ones_e, ones_n = c["ones_d"], c["ones_e"], np.ones((1, N), np.float32)
+        inv_d = np.float32(1.0 / d)
 
         def t(a):  # batched transpose of the last two axes
             return a.transpose(0, 2, 1)
 
         g: dict[str, np.ndarray] = {}
         g["head_w1"] = np.matmul(t(z1), g_q)
-        g["head_b1"] = g_q.sum(1, keepdims=True)
+        g["head_b1"] = np.matmul(ones_n, g_q)  # the sum over rows
         g_z1 = np.matmul(g_q, t(w["head_w1"]))
         g_z1 *= z1 > 0
         g["head_w0"] = np.matmul(t(h), g_z1)
-        g["head_b0"] = g_z1.sum(1, keepdims=True)
+        g["head_b0"] = np.matmul(ones_n, g_z1)
         g_h = np.matmul(g_z1, t(w["head_w0"]))
-        g_tokens = np.zeros_like(tokens)  # (M, E, d)
+        g_tokens = None  # (M, E, d)
         for l in reversed(range(len(rounds))):
             h_in, q_heads, qk, attn, u, ctx, h_out, rstd = rounds[l]
             wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
             # layer norm (no affine): dz = rstd * (dy - mean(dy) - y * mean(dy * y))
-            mean_g = g_h.sum(-1, keepdims=True) * inv_d
-            mean_gy = (g_h * h_out).sum(-1, keepdims=True) * inv_d
+            mean_g = np.matmul(g_h, ones_d) * inv_d
+            mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
             g_z = rstd * (g_h - mean_g - h_out * mean_gy)
-            g[f"attn.{5 * l + 4}"] = g_z.sum(1, keepdims=True)
+            g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
             g[f"attn.{5 * l + 3}"] = np.matmul(t(ctx), g_z)
-            g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * head_mask).reshape(P, N * H, d)
+            g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * c["head_mask"]).reshape(P, N * H, d)
             g[f"attn.{5 * l + 2}"] = np.matmul(t(u), g_uv)
             g_u = np.matmul(g_uv, t(wv)).reshape(M, H, d)
             g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
-            g_scores = attn * (g_attn - (g_attn * attn).sum(-1, keepdims=True))  # softmax; 0 where masked
+            dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
+            g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
             g_qk = np.matmul(g_scores, tokens).reshape(P, N * H, d)
             # the tokens' gradient from the values and the scores, in one stacked matmul
-            g_tokens += np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
+            g_l = np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
+            g_tokens = g_l if g_tokens is None else g_tokens + g_l
             g[f"attn.{5 * l + 1}"] = np.matmul(t(g_qk), q_heads)
-            g_q_in = _head_blocks(np.matmul(g_qk, wk), P, N, H) * scale  # d/d(h @ wq)
+            g_q_in = _head_blocks(np.matmul(g_qk, wk), P, N, H) * c["scale"]  # d/d(h @ wq)
             g[f"attn.{5 * l}"] = np.matmul(t(h_in), g_q_in)
             g_h = g_z + np.matmul(g_q_in, t(wq))
         g_emb = g_tokens.reshape(P, N, E, d)
         g_emb[:, :, 0] += g_h  # the self token's embedding is the first query
         g_emb = g_emb.reshape(P, N, E * d)
         g_W = np.matmul(t(x), g_emb).reshape(P, D * E, d)
-        g_bias = g_emb.sum(1).reshape(P, E, d)
+        g_bias = np.matmul(ones_n, g_emb).reshape(P, E, d)
         g_tw = np.matmul(c["select_t"], g_W)  # (P, TF, d)
         if c["const_select"] is not None:
             g_tw += np.matmul(c["const_select"].T, g_bias)
