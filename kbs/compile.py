@@ -404,6 +404,9 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
                 line=l,
                 term=b,
             )
+    # a union is a set: the compiler's own order, not the RDF list's (the OWL API's serializer, and so
+    # Protégé's File > Save, may write the members in another order; tests/kbs/test_owlapi.py)
+    blocking_names = tuple(c for c in CELL_PREDICATES if c in blocking_names)
 
     # ---- episode
     step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')

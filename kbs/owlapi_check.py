@@ -112,6 +112,7 @@ class FileReport:
     guessed_declarations: list[str] = field(default_factory=list)
     ontology_iri: str | None = None
     triple_count: int = -1
+    saved_to: str | None = None  #: where check_files(save_dir=...) saved the OWL API's RDF/XML
 
     @property
     def ok(self) -> bool:
@@ -326,6 +327,7 @@ def _report_from_json(d: dict) -> FileReport:
         guessed_declarations=list(d.get("guessed_declarations") or []),
         ontology_iri=d.get("ontology_iri"),
         triple_count=int(d.get("triple_count", -1)),
+        saved_to=d.get("saved_to"),
     )
 
 
@@ -333,11 +335,15 @@ def check_files(
     paths: Sequence[str | os.PathLike],
     import_dirs: Sequence[str | os.PathLike] = (),
     timeout: float = 600,
+    save_dir: str | os.PathLike | None = None,
 ) -> list[FileReport]:
     """Load each file with the OWL API; one FileReport per path, in order.
 
     owl:imports resolve only to local files: those in each file's own
-    directory and in ``import_dirs`` (matched by ontology IRI).
+    directory and in ``import_dirs`` (matched by ontology IRI). With
+    ``save_dir`` (an existing directory), each file that loads is also saved
+    there under its own name as RDF/XML with its prefixes, as Protégé's
+    File > Save writes it (``FileReport.saved_to``).
 
     Raises OwlApiUnavailable if java, javac or the OWL API jars are missing,
     OwlApiError if the checker itself fails.
@@ -351,6 +357,10 @@ def check_files(
     cmd = [java, "-Xss8m", "-cp", os.pathsep.join([str(classes), classpath]), JAVA_MAIN_CLASS]
     for d in import_dirs:
         cmd += ["--import-dir", os.fspath(d)]
+    if save_dir is not None:
+        if not Path(save_dir).is_dir():
+            raise OwlApiError(f"save_dir {os.fspath(save_dir)} is not a directory")
+        cmd += ["--save-dir", os.fspath(save_dir)]
     cmd += [os.fspath(p) for p in paths]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)

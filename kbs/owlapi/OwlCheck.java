@@ -11,7 +11,11 @@
 // Written against OWL API 5.1 (Debian package libowlapi-java, 5.1.20 in
 // bookworm). Used by kbs/owlapi_check.py, which compiles and runs it.
 //
-// Usage: java -cp <owlapi classpath>:<dir> OwlCheck [--import-dir DIR]... FILE...
+// Usage: java -cp <owlapi classpath>:<dir> OwlCheck [--import-dir DIR]... [--save-dir DIR] FILE...
+//
+// --save-dir DIR: each file that loads is also saved into DIR, under its own
+// file name, as RDF/XML with the prefixes it was read with -- what Protege's
+// File > Save writes for an ontology opened from RDF/XML (the round-trip test).
 //
 // owl:imports are resolved ONLY locally: every *.owl file in the directory of
 // each given file (and in each --import-dir) is mapped from its ontology IRI to
@@ -65,6 +69,7 @@ import org.semanticweb.owlapi.model.OWLOntology;
 import org.semanticweb.owlapi.model.OWLOntologyIRIMapper;
 import org.semanticweb.owlapi.model.OWLOntologyLoaderConfiguration;
 import org.semanticweb.owlapi.model.OWLOntologyManager;
+import org.semanticweb.owlapi.model.OWLOntologyStorageException;
 import org.semanticweb.owlapi.profiles.OWL2DLProfile;
 import org.semanticweb.owlapi.profiles.OWLProfileReport;
 import org.semanticweb.owlapi.profiles.OWLProfileViolation;
@@ -151,6 +156,7 @@ public final class OwlCheck {
         final List<String> guessed = new ArrayList<>();
         final List<String> warnings = new ArrayList<>();
         String error;
+        String savedTo;
 
         boolean ok() {
             return loaded && error == null && unparsed.isEmpty() && violations.isEmpty()
@@ -171,6 +177,7 @@ public final class OwlCheck {
             out.append(", \"guessed_declarations\": ").append(json(guessed));
             out.append(", \"warnings\": ").append(json(warnings));
             out.append(", \"error\": ").append(json(error));
+            out.append(", \"saved_to\": ").append(json(savedTo));
             return out.append("}").toString();
         }
     }
@@ -178,22 +185,29 @@ public final class OwlCheck {
     public static void main(String[] args) {
         List<File> files = new ArrayList<>();
         Set<File> importDirs = new LinkedHashSet<>();
+        File saveDir = null;
         for (int i = 0; i < args.length; i++) {
-            if (args[i].equals("--import-dir")) {
+            if (args[i].equals("--save-dir")) {
+                if (i + 1 >= args.length) {
+                    System.err.println("OwlCheck: --save-dir needs a directory");
+                    System.exit(2);
+                }
+                saveDir = new File(args[++i]).getAbsoluteFile();
+            } else if (args[i].equals("--import-dir")) {
                 if (i + 1 >= args.length) {
                     System.err.println("OwlCheck: --import-dir needs a directory");
                     System.exit(2);
                 }
                 importDirs.add(new File(args[++i]).getAbsoluteFile());
             } else if (args[i].equals("-h") || args[i].equals("--help")) {
-                System.err.println("usage: OwlCheck [--import-dir DIR]... FILE.owl...");
+                System.err.println("usage: OwlCheck [--import-dir DIR]... [--save-dir DIR] FILE.owl...");
                 System.exit(2);
             } else {
                 files.add(new File(args[i]));
             }
         }
         if (files.isEmpty()) {
-            System.err.println("usage: OwlCheck [--import-dir DIR]... FILE.owl...");
+            System.err.println("usage: OwlCheck [--import-dir DIR]... [--save-dir DIR] FILE.owl...");
             System.exit(2);
         }
         for (File f : files) {
@@ -213,7 +227,7 @@ public final class OwlCheck {
 
         boolean allOk = true;
         for (File f : files) {
-            Result r = checkOne(f, importDirs, capture);
+            Result r = checkOne(f, importDirs, capture, saveDir);
             System.out.println(r.toJson());
             System.out.flush();
             allOk &= r.ok();
@@ -227,7 +241,7 @@ public final class OwlCheck {
         return t.getSubject().getIRI() + " -> " + t.getPredicate().getIRI() + " -> " + obj;
     }
 
-    static Result checkOne(File file, Collection<File> importDirs, Capture capture) {
+    static Result checkOne(File file, Collection<File> importDirs, Capture capture, File saveDir) {
         Result r = new Result();
         r.file = file.getPath();
         if (!file.isFile()) {
@@ -274,6 +288,20 @@ public final class OwlCheck {
             OWLProfileReport report = new OWL2DLProfile().checkOntology(ont);
             for (OWLProfileViolation v : report.getViolations()) {
                 r.violations.add(v.toString().trim());
+            }
+            if (saveDir != null) {
+                RDFXMLDocumentFormat out = new RDFXMLDocumentFormat();
+                if (format != null && format.isPrefixOWLDocumentFormat()) {
+                    out.copyPrefixesFrom(format.asPrefixOWLDocumentFormat());
+                }
+                File target = new File(saveDir, file.getName());
+                try {
+                    manager.saveOntology(ont, out, IRI.create(target.toURI()));
+                    r.savedTo = target.getPath();
+                } catch (OWLOntologyStorageException e) {
+                    r.error = "the OWL API could not save " + file.getPath() + " to " + target.getPath()
+                            + ": " + e.getMessage();
+                }
             }
         } catch (UnparsableOntologyException e) {
             StringBuilder sb = new StringBuilder("could not parse " + file.getPath() + " as RDF/XML");

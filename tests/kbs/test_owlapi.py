@@ -180,3 +180,50 @@ def test_missing_owlapi_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(oc, "JAVA_DIR", tmp_path)  # no jars there
     with pytest.raises(OwlApiUnavailable, match="libowlapi-java"):
         oc.check_files([ONTOLOGY_FILES[0] if ONTOLOGY_FILES else "x.owl"])
+
+
+# --------------------------------------------------------------------------
+# a round trip through the OWL API's serializer, as Protégé's File > Save writes
+
+
+def test_every_shipped_ontology_saved_by_the_owl_api_loads_to_the_same_game(tmp_path, rules):
+    """Each shipped .owl loaded and saved by the OWL API (RDF/XML with the file's prefixes, what
+    Protégé's File > Save writes) compiles to the same game: the serializer reorders lists and
+    axioms, types plain literals, writes disjointness the other way round, and kbs must not care."""
+    import kbs
+    from tests.kbs.test_edit_errors import _same_game
+
+    reports = _check(ONTOLOGY_FILES, save_dir=tmp_path)
+    for r in reports:
+        assert r.ok and r.saved_to, r.summary()
+    saved = sorted(tmp_path.glob("*.owl"))
+    assert [p.name for p in saved] == [p.name for p in ONTOLOGY_FILES]
+    for p in saved:  # really the OWL API's own output, not a copy
+        assert p.read_bytes() != (ONTOLOGIES / p.name).read_bytes(), p.name
+    resaved = kbs.load(tmp_path, cache=False).rules
+    assert resaved.ontology_hash != rules.ontology_hash  # other bytes ...
+    _same_game(rules, resaved)  # ... the same game
+
+
+def test_the_run_vocabulary_saved_by_the_owl_api_declares_the_same_terms(tmp_path):
+    """run.owl (the record's vocabulary, kbs.vocab) keeps every class and property through the round trip."""
+    import rdflib
+    from rdflib.namespace import OWL, RDF
+
+    (r,) = _check([ONTOLOGIES / "run.owl"], save_dir=tmp_path)
+    assert r.ok and r.saved_to, r.summary()
+
+    def terms(path):
+        g = rdflib.Graph().parse(path, format="xml")
+        kinds = (OWL.Class, OWL.ObjectProperty, OWL.DatatypeProperty, OWL.AnnotationProperty)
+        return {(s, k) for k in kinds for s in g.subjects(RDF.type, k) if isinstance(s, rdflib.URIRef)}
+
+    want = terms(ONTOLOGIES / "run.owl")
+    assert len(want) > 20 and terms(tmp_path / "run.owl") == want
+
+
+def test_save_dir_must_exist(tmp_path):
+    from kbs.owlapi_check import OwlApiError
+
+    with pytest.raises(OwlApiError, match="not a directory"):
+        _check(ONTOLOGY_FILES[:1], save_dir=tmp_path / "missing")
