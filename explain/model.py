@@ -69,7 +69,7 @@ class Observation:
     direction_label: str = ""  #: its label ("north-east"), or "same cell"
     d_rows: int = 0  #: rows away (+ = south)
     d_cols: int = 0  #: columns away (+ = east)
-    distance: int = 0  #: moves away (|d_rows| + |d_cols|)
+    distance: int = 0  #: moves away: the fewest of the action ontology's moves on the empty grid (kbs.grid)
     attention: float | None = None  #: the knowledge attention network's weight
 
 
@@ -110,7 +110,7 @@ class Guidance:
     """A salient cell of the step and what the decision did about it."""
 
     cell: Cell
-    distance_before: int
+    distance_before: int  #: in the action ontology's moves on the empty grid (kbs.grid), as Observation.distance
     distance_after: int
     toward: bool  #: the predator's move brought it closer
     by: str = ""  #: who marked it (the run:Guide's id: person-N, oracle, replay-SHA), if recorded

@@ -22,6 +22,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from kbs.grid import move_distance
 from kbs.ontology import ontology_files_in
 from kbs.records.iris import PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
 
@@ -649,8 +650,12 @@ def _edges(cell, shape) -> list[str]:
     return out
 
 
-def _manhattan(a, b) -> int:
-    return abs(a[0] - b[0]) + abs(a[1] - b[1])
+def _moves_between(view: OntologyView, shape, a, b) -> int:
+    """The fewest of the run's moves from cell ``a`` to cell ``b`` on the empty grid (kbs.grid: with
+    diagonal moves not the Manhattan distance); the Manhattan distance when the run's rules are unknown."""
+    if view.rules is None or shape is None:
+        return abs(a[0] - b[0]) + abs(a[1] - b[1])
+    return move_distance(view.rules, shape, a, b)
 
 
 def _boundary_text(target, shape) -> str:
@@ -766,7 +771,7 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
         )
         if o["cell"] is not None:
             ob.d_rows, ob.d_cols = o["cell"][0] - cell[0], o["cell"][1] - cell[1]
-            ob.distance = abs(ob.d_rows) + abs(ob.d_cols)
+            ob.distance = _moves_between(view, shape, cell, o["cell"])
             ob.direction, ob.direction_label = view.direction(ob.d_rows, ob.d_cols)
         de.observations.append(ob)
     # options in the action ontology's index order
@@ -803,7 +808,7 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
     de.attention = sorted([o for o in de.observations if o.attention is not None], key=lambda o: -o.attention)
     # guidance: the salient cells of the step
     for g in step.salient:
-        before, after = _manhattan(cell, g), _manhattan(d["to"], g)
+        before, after = _moves_between(view, shape, cell, g), _moves_between(view, shape, d["to"], g)
         who, latency = step.marked_by.get(tuple(g), ("", None))
         de.guidance.append(
             Guidance(

@@ -75,6 +75,7 @@ import warnings
 
 import numpy as np
 
+from kbs.grid import move_distance_table
 from kbs.rules import (
     CELL_CONFLICT,
     CELL_OCCUPIED,
@@ -153,7 +154,7 @@ class PursuitCore:
         self._build_tables()
         self.prey_neighbours = bool(prey_neighbours)
         self._dist_table = (
-            _move_distances(rules, H, W)
+            move_distance_table(rules, H, W)
             if self.prey_neighbours or any(c.event in ("distance", "blocking_distance") for c in rules.rewards)
             else None
         )
@@ -812,27 +813,6 @@ class PursuitCore:
                 occ_prey[boff[:, 0] + np.where(alive, cur, self._DUMP)] = False
                 occ_prey[boff[:, 0] + np.where(alive, new, self._DUMP)] = True
             self._prey[:, q] = new
-
-
-def _move_distances(rules: Rules, H: int, W: int) -> np.ndarray:
-    """(2H-1, 2W-1) float: fewest moves (the action ontology's displacements) for each (drow, dcol) on an
-    empty H x W grid, by breadth-first search from the centre; H + W where a displacement is unreachable."""
-    moves = [tuple(int(x) for x in d) for d, st in zip(rules.action_delta, rules.is_stay) if not st]
-    dist = np.full((2 * H - 1, 2 * W - 1), -1, dtype=np.int64)
-    dist[H - 1, W - 1] = 0
-    frontier = [(H - 1, W - 1)]
-    while frontier:
-        nxt = []
-        for r, c in frontier:
-            for dr, dc in moves:
-                rr, cc = r + dr, c + dc
-                if 0 <= rr < 2 * H - 1 and 0 <= cc < 2 * W - 1 and dist[rr, cc] < 0:
-                    dist[rr, cc] = dist[r, c] + 1
-                    nxt.append((rr, cc))
-        frontier = nxt
-    out = dist.astype(np.float64)
-    out[dist < 0] = H + W
-    return out
 
 
 def verify_answers(rules, state):

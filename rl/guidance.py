@@ -52,6 +52,7 @@ from typing import Protocol
 
 import numpy as np
 
+from kbs.grid import move_distance_table
 from kbs.rules import Rules
 
 Cells = list[tuple[int, int]]
@@ -186,7 +187,7 @@ def make_source(
 
 # ---------------------------------------------------------------------------------------- steering
 class Steering:
-    """How salient cells steer predators, in the action ontology's own distance (rl.core's move-distance table).
+    """How salient cells steer predators, in the action ontology's own distance (kbs.grid's move-distance table).
 
     Each predator of a grid is given one salient cell, its *target*: pairs (predator, cell) are taken nearest
     first, each cell and each predator once, so predators spread over the marked cells instead of all heading
@@ -200,11 +201,9 @@ class Steering:
     """
 
     def __init__(self, rules: Rules, shape):
-        from .core import _move_distances
-
         self.rules = rules
         self.H, self.W = int(shape[0]), int(shape[1])
-        self.table = _move_distances(rules, self.H, self.W)
+        self.table = move_distance_table(rules, self.H, self.W)
         self.delta = np.asarray(rules.action_delta, dtype=np.int64)  # (A, 2)
 
     def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

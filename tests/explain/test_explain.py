@@ -510,3 +510,52 @@ def test_a_run_on_a_sparql_endpoint_explains_the_same(kb, synthetic_run, tmp_pat
         ]
         remote.pop("run"), local.pop("run")
         assert remote == local and len(remote["steps"]) == 10
+
+
+# ---------------------------------------------------------------------------------------- distances
+def test_distances_count_the_ontologys_moves_with_diagonal_moves(tmp_path):
+    """Four diagonal moves added as Protégé saves them: an explanation's distances are the fewest of those
+    moves (Chebyshev here), not |rows| + |cols|, for what a predator saw and for the salient cells."""
+    from kbs.ontology import ACT
+    from tests.explain.conftest import kbs_cmd
+    from tests.kbs.conftest import protege_edit
+    from tests.kbs.test_edits import _individual
+
+    diagonals = {"up_left": (-1, -1), "up_right": (-1, 1), "down_left": (1, -1), "down_right": (1, 1)}
+
+    def edit(world, ns):
+        for i, (name, (dr, dc)) in enumerate(diagonals.items()):
+            _individual(
+                ns["act"],
+                world[ACT + "DiagonalMove"],
+                name,
+                name.replace("_", "-"),
+                "Move one cell diagonally.",
+                **{ACT + "rowDelta": dr, ACT + "colDelta": dc, ACT + "actionIndex": 5 + i},
+            )
+
+    onto = protege_edit(tmp_path / "o", edit)
+    runs = tmp_path / "runs"
+    p = kbs_cmd(
+        *("train", "--runs-dir", str(runs), "--name", "diag", "--ontologies", str(onto), "--grid-size", "7"),
+        *("--epochs", "1", "--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "12"),
+        *("--guidance", "oracle", "--no-progress", "--no-tensorboard"),
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    seen = differs = guided = 0
+    for episode in (1, 2):
+        ex = explain.load_episode(runs / "diag", episode)
+        for s in ex.steps:
+            for d in s.decisions:
+                me = s.predators[d.agent]
+                for o in d.observations:
+                    if o.cell is None or o.name == "self":
+                        continue
+                    dr, dc = abs(o.cell[0] - me[0]), abs(o.cell[1] - me[1])
+                    assert o.distance == max(dr, dc), (o.name, o.cell, me)
+                    seen += 1
+                    differs += min(dr, dc) > 0  # where Manhattan would say more
+                for g in d.guidance:
+                    assert g.distance_before == max(abs(g.cell[0] - me[0]), abs(g.cell[1] - me[1]))
+                    guided += 1
+    assert seen and differs and guided
