@@ -67,24 +67,50 @@ _MSE_BACKWARD = torch.ops.aten.mse_loss_backward.default
 _TINY, _HALF = np.float32(np.finfo(np.float32).tiny), np.float32(0.5)
 
 
-def _fused_adam(flat, st, group, beta1, beta2):
-    torch._fused_adam_(
-        [flat],
-        [flat.grad],
-        [st["exp_avg"]],
-        [st["exp_avg_sq"]],
-        [],
-        [st["step"]],
-        amsgrad=False,
-        lr=group["lr"],
-        beta1=beta1,
-        beta2=beta2,
-        weight_decay=0.0,
-        eps=group["eps"],
-        maximize=False,
-        grad_scale=None,
-        found_inf=None,
-    )
+def _fused_adam_steps(steps: list) -> None:
+    """Adam steps of several flat parameters, ``[(flat, state, group), ...]``, as few
+    ``torch._fused_adam_`` calls as their settings allow (one per (lr, eps, betas)): the kernel
+    updates each tensor of its lists on its own, elementwise, so each parameter's step is the same,
+    bit for bit, as its own call, and as ``Adam(fused=True).step()``.
+
+    Denormals are flushed to zero during these calls only (``torch.set_flush_denormal``, undone
+    after unless it was already on): an input that never receives gradient lets its ``exp_avg``
+    decay by 0.9 a step through the denormal range, and arithmetic on denormals is ~100x slower on
+    x86 (a few % of the entries made Adam's step 3x slower in a paper run). What changes is only
+    entries of ``exp_avg``/``exp_avg_sq`` below 1.2e-38, which become 0: their contribution to a
+    parameter (``lr * m / (sqrt(v) + eps)``, ~1e-39) is far below one ulp of any parameter, so the
+    parameters, and everything trained, stay bit for bit the same (``tests/rl/test_agents.py``
+    compares with the plain autograd + ``step()`` update)."""
+    by_settings: dict = {}
+    for flat, st, group in steps:
+        by_settings.setdefault((group["lr"], group["eps"], *group["betas"]), []).append((flat, st))
+    ftz = _TINY * _HALF != 0  # denormals are on (the default): flush them for these steps
+    if ftz:
+        torch.set_flush_denormal(True)
+    try:
+        for (lr, eps, beta1, beta2), items in by_settings.items():
+            counts = [st["step"] for _, st in items]
+            torch._foreach_add_(counts, 1)
+            torch._fused_adam_(
+                [f for f, _ in items],
+                [f.grad for f, _ in items],
+                [st["exp_avg"] for _, st in items],
+                [st["exp_avg_sq"] for _, st in items],
+                [],
+                counts,
+                amsgrad=False,
+                lr=lr,
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=eps,
+                maximize=False,
+                grad_scale=None,
+                found_inf=None,
+            )
+    finally:
+        if ftz:
+            torch.set_flush_denormal(False)
 
 
 def _np(x, dtype, name, shape=None) -> np.ndarray:
@@ -345,11 +371,13 @@ class IndependentDQN:
             getattr(self.online, "layout", None),
         )
 
-    def _finish(self, q, target, per_agent) -> dict:
-        """After the gradient is in the flat buffer: clip, Adam, count, sync; this agent's outputs."""
-        if self.grad_clip:
-            self._clip_per_agent(self.grad_clip)
-        self._step()
+    def _finish(self, q, target, per_agent, stepped: bool = False) -> dict:
+        """After the gradient is in the flat buffer: clip, Adam (unless ``stepped``: done by the
+        caller, :func:`_step_together`), count, sync; this agent's outputs."""
+        if not stepped:
+            if self.grad_clip:
+                self._clip_per_agent(self.grad_clip)
+            self._step()
         self.updates += 1
         if self.updates % self.target_update == 0:
             self.sync_target()
@@ -376,44 +404,35 @@ class IndependentDQN:
     def _step(self):
         """``self.optimizer.step()``; for plain Adam, the same ``torch._fused_adam_`` call that
         ``Adam(fused=True).step()`` makes, without its per-call Python machinery (~150 us, most of
-        a small network's optimizer step). Falls back to ``step()`` for anything else (RMSProp, the
-        first step, which creates the state, or options this path does not carry).
+        a small network's optimizer step; denormals flushed during it, see :func:`_fused_adam_steps`).
+        Falls back to ``step()`` for anything else (RMSProp, the first step, which creates the
+        state, or options this path does not carry)."""
+        fast = self._fast_adam()
+        if fast is None:
+            self.optimizer.step()
+        else:
+            _fused_adam_steps([(self._flat, *fast)])
 
-        Denormals are flushed to zero during this call only (``torch.set_flush_denormal``, undone
-        after unless it was already on): an input that never receives gradient lets its
-        ``exp_avg`` decay by 0.9 a step through the denormal range, and arithmetic on denormals is
-        ~100x slower on x86 (a few % of the entries made Adam's step 3x slower in a paper run).
-        What changes is only entries of ``exp_avg``/``exp_avg_sq`` below 1.2e-38, which become 0:
-        their contribution to a parameter (``lr * m / (sqrt(v) + eps)``, ~1e-39) is far below
-        one ulp of any parameter, so the parameters, and everything trained, stay bit for bit the
-        same (``tests/rl/test_agents.py`` compares with the plain autograd + ``step()`` update)."""
+    def _fast_adam(self):
+        """``(state, group)`` when this agent's optimizer step can be the bare ``torch._fused_adam_``
+        call (plain fused Adam, its state created, one flat parameter), else None."""
         opt = self.optimizer
-        if type(opt) is torch.optim.Adam and not opt._optimizer_step_pre_hooks and not opt._optimizer_step_post_hooks:
-            group = opt.param_groups[0]
-            st = opt.state.get(self._flat)
-            if (
-                st
-                and group["fused"]
-                and not (group["amsgrad"] or group["maximize"] or group["capturable"] or group["differentiable"])
-                and not group["weight_decay"]
-                and not torch.is_tensor(group["lr"])
-                and len(opt.param_groups) == 1
-                and len(group["params"]) == 1
-                and self._flat.grad is not None
-            ):
-                beta1, beta2 = group["betas"]
-                step = st["step"]
-                torch._foreach_add_([step], 1)
-                ftz = _TINY * _HALF != 0  # denormals are on (the default): flush them for this step
-                if ftz:
-                    torch.set_flush_denormal(True)
-                try:
-                    _fused_adam(self._flat, st, group, beta1, beta2)
-                finally:
-                    if ftz:
-                        torch.set_flush_denormal(False)
-                return
-        opt.step()
+        if type(opt) is not torch.optim.Adam or opt._optimizer_step_pre_hooks or opt._optimizer_step_post_hooks:
+            return None
+        group = opt.param_groups[0]
+        st = opt.state.get(self._flat)
+        if (
+            st
+            and group["fused"]
+            and not (group["amsgrad"] or group["maximize"] or group["capturable"] or group["differentiable"])
+            and not group["weight_decay"]
+            and not torch.is_tensor(group["lr"])
+            and len(opt.param_groups) == 1
+            and len(group["params"]) == 1
+            and self._flat.grad is not None
+        ):
+            return st, group
+        return None
 
     def _clip_per_agent(self, max_norm: float):
         """``clip_grad_norm_`` applied to each predator's own gradient (slice i of every parameter).
@@ -722,7 +741,6 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     else:
         q_all.backward(g_all)
         grads = {n: t.grad for n, t in on_params.items()}
-    results = []
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
         if manual or not one:
@@ -733,8 +751,27 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
                     p.grad.numpy()[...] = g  # p.grad is a view of the flat gradient buffer
                 else:
                     p.grad.copy_(g)
-        results.append(a._finish(q[rows], target[rows], per_agent[rows]))
-    return results
+    _step_together(agents)
+    return [
+        a._finish(q[k * P : (k + 1) * P], target[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P], stepped=True)
+        for k, a in enumerate(agents)
+    ]
+
+
+def _step_together(agents: list) -> None:
+    """Each agent's gradient clipping and optimizer step, the plain-Adam ones in one fused call
+    (:func:`_fused_adam_steps`: each agent's parameters step as they would alone, bit for bit)."""
+    fast = []
+    for a in agents:
+        if a.grad_clip:
+            a._clip_per_agent(a.grad_clip)
+        st = a._fast_adam()
+        if st is None:
+            a.optimizer.step()
+        else:
+            fast.append((a._flat, *st))
+    if fast:
+        _fused_adam_steps(fast)
 
 
 def _np_views(params: dict) -> dict:

@@ -42,6 +42,49 @@ import numpy as np
 
 __all__ = ["SumTree"]
 
+#: Walk the tree's paths with compiled loops (numba) instead of one numpy call per level: a
+#: descent or an update of a few hundred leaves is ~15 numpy calls of a few us each, and the
+#: compiled walk does the same float64 operations in the same order per path, so every result is
+#: the same bit for bit (tests/rl/test_segtree.py runs both). False: the numpy walk only.
+USE_JIT = True
+_KERNELS: dict = {}
+
+
+def _kernels() -> dict:
+    """The compiled walks, built on first use (numba's on-disk cache keeps later processes fast)."""
+    if not _KERNELS:
+        import numba
+
+        jit = numba.njit(cache=True, nogil=True)
+
+        @jit
+        def descend(flat, node, pre, levels):  # pragma: no cover - compiled
+            # each prefix's walk down: right when the prefix reaches the left child's sum, minus it
+            for i in range(node.shape[0]):
+                nd = node[i]
+                p = pre[i]
+                for _ in range(levels):
+                    nd = nd << 1
+                    lv = flat[nd]
+                    if p >= lv:
+                        p = p - lv
+                        nd = nd | 1
+                node[i] = nd
+                pre[i] = p
+
+        @jit
+        def refresh(flat, nodes, levels):  # pragma: no cover - compiled
+            # each written leaf's path up, every node rewritten from its children; a node on several
+            # paths is rewritten last on the walk of the last of its leaves, after all below it
+            for i in range(nodes.shape[0]):
+                nd = nodes[i] >> 1
+                for _ in range(levels):
+                    flat[nd] = flat[2 * nd] + flat[2 * nd + 1]
+                    nd = nd >> 1
+
+        _KERNELS.update(descend=descend, refresh=refresh)
+    return _KERNELS
+
 
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n) - 1).bit_length()
@@ -213,11 +256,14 @@ class SumTree:
                 tree = (nodes - self._base) // self._L
             np.maximum.at(self._max, tree, vals)
         h = self._height
-        node = nodes >> 1
-        for _ in range(h):  # rewrite each path from the children, up to the spine node
-            ch = pairs.take(node, axis=0)
-            flat[node] = ch[:, 0] + ch[:, 1]
-            node >>= 1
+        if USE_JIT:
+            _kernels()["refresh"](flat, np.ascontiguousarray(nodes, dtype=np.int64), h)
+        else:
+            node = nodes >> 1
+            for _ in range(h):  # rewrite each path from the children, up to the spine node
+                ch = pairs.take(node, axis=0)
+                flat[node] = ch[:, 0] + ch[:, 1]
+                node >>= 1
         if h < self._depth:  # above it, every node is its left child + 0.0: the same value
             spine = self._spine(h)
             flat[spine] = np.repeat(flat[self._roots << (self._depth - h)], spine.size // self._T)
@@ -323,12 +369,15 @@ class SumTree:
         over = None
         if h < self._depth:  # the full walk's first step: a prefix >= total goes into the zero half
             over = pre >= flat[node]
-        for _ in range(h):  # (plain fancy indexing and |= are the fastest numpy spellings here)
-            node <<= 1
-            lv = flat[node]
-            right = pre >= lv
-            pre -= lv * right
-            node |= right  # the low bit is 0 after the shift: the same as += right
+        if USE_JIT:
+            _kernels()["descend"](flat, node, np.ascontiguousarray(pre), h)
+        else:
+            for _ in range(h):  # (plain fancy indexing and |= are the fastest numpy spellings here)
+                node <<= 1
+                lv = flat[node]
+                right = pre >= lv
+                pre -= lv * right
+                node |= right  # the low bit is 0 after the shift: the same as += right
         vals = flat[node]
         bad = vals <= 0.0
         if over is not None:

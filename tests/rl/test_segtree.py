@@ -5,7 +5,15 @@ import math
 import numpy as np
 import pytest
 
+from rl import segtree
 from rl.segtree import SumTree
+
+
+@pytest.fixture(autouse=True, params=[True, False], ids=["compiled", "numpy"])
+def walk(request, monkeypatch):
+    """Every test runs on both walks of the tree: the compiled one (numba) and the numpy one."""
+    monkeypatch.setattr(segtree, "USE_JIT", request.param)
+    return request.param
 
 
 def _ref_find(leaves, prefix):
@@ -275,3 +283,28 @@ def test_write_prefix_equals_updates_of_those_leaves(n_trees):
             b.update(idx if n_trees else idx[0], v if n_trees else v[0])
             np.testing.assert_array_equal(a._flat[a._TP :], b._flat[b._TP :])
             np.testing.assert_array_equal(np.atleast_1d(a.max), np.atleast_1d(b.max))
+
+
+def test_the_compiled_walk_equals_the_numpy_walk_bit_for_bit(monkeypatch):
+    """The same random mix of stacked writes (duplicates, zeros, growing ranges) and searches
+    (boundary prefixes too) on two trees, one walked by each path: the same nodes and answers."""
+    rng = np.random.default_rng(7)
+    trees = {True: SumTree(5000, n_trees=3), False: SumTree(5000, n_trees=3)}
+    for step in range(300):
+        hi = min(5000, 20 + 17 * step)
+        idx = rng.integers(0, hi, (3, 64))
+        idx[:, :4] = idx[:, 4:8]  # duplicates: the last write wins on both
+        vals = rng.random((3, 64)) * (rng.random((3, 64)) > 0.1)
+        prefixes = rng.random((3, 64))
+        got = {}
+        for jit, t in trees.items():
+            monkeypatch.setattr(segtree, "USE_JIT", jit)
+            t.update(idx, vals, validate=False)
+            if (t.total <= 0).any():
+                continue
+            p = prefixes * t.total[:, None]
+            p[:, 0] = t.total  # prefix == total: the boundary the safe descent redoes
+            got[jit] = t.find_prefixsum_idx(p, return_values=True)
+        assert np.array_equal(trees[True]._flat, trees[False]._flat), step
+        if got:
+            assert np.array_equal(got[True][0], got[False][0]) and np.array_equal(got[True][1], got[False][1])
