@@ -58,19 +58,33 @@ def _kernels() -> dict:
         jit = numba.njit(cache=True, nogil=True)
 
         @jit
-        def descend(flat, node, pre, levels):  # pragma: no cover - compiled
-            # each prefix's walk down: right when the prefix reaches the left child's sum, minus it
-            for i in range(node.shape[0]):
-                nd = node[i]
+        def find(flat, start, pre, levels, check_over, node_out, vals_out):  # pragma: no cover - compiled
+            # each prefix's walk down from its tree's start node: right when the prefix reaches the
+            # left child's sum, minus it; a walk that ends on a zero leaf (round-off, a prefix >= the
+            # total) is redone by the walk that never enters a zero subtree (SumTree._safe_descent)
+            for i in range(start.shape[0]):
+                nd = start[i]
                 p = pre[i]
+                over = check_over and p >= flat[nd]
                 for _ in range(levels):
                     nd = nd << 1
                     lv = flat[nd]
                     if p >= lv:
                         p = p - lv
                         nd = nd | 1
-                node[i] = nd
-                pre[i] = p
+                v = flat[nd]
+                if v <= 0.0 or over:
+                    nd = start[i]
+                    p = pre[i]
+                    for _ in range(levels):
+                        nd = nd << 1
+                        lv = flat[nd]
+                        if flat[nd + 1] > 0.0 and (p >= lv or lv <= 0.0):
+                            p = p - lv
+                            nd = nd + 1
+                    v = flat[nd]
+                node_out[i] = nd
+                vals_out[i] = v
 
         @jit
         def refresh(flat, nodes, levels):  # pragma: no cover - compiled
@@ -82,7 +96,41 @@ def _kernels() -> dict:
                     flat[nd] = flat[2 * nd] + flat[2 * nd + 1]
                     nd = nd >> 1
 
-        _KERNELS.update(descend=descend, refresh=refresh)
+        @jit
+        def stacked_max(idx, vals, maxes):  # pragma: no cover - compiled
+            # the running maximum of each tree and the highest leaf index written
+            hi = -1
+            for t in range(idx.shape[0]):
+                m = maxes[t]
+                for j in range(idx.shape[1]):
+                    if vals[t, j] > m:
+                        m = vals[t, j]
+                    if idx[t, j] > hi:
+                        hi = idx[t, j]
+                maxes[t] = m
+            return hi
+
+        @jit
+        def stacked_write(flat, idx, vals, leaf_off, levels, roots, depth):  # pragma: no cover - compiled
+            # the leaves (in row-major order: the last of duplicates wins), their paths up to the
+            # spine node of height `levels`, then each tree's spine above it (SumTree._write)
+            T, k = idx.shape
+            for t in range(T):
+                for j in range(k):
+                    flat[leaf_off[t] + idx[t, j]] = vals[t, j]
+            for t in range(T):
+                for j in range(k):
+                    nd = (leaf_off[t] + idx[t, j]) >> 1
+                    for _ in range(levels):
+                        flat[nd] = flat[2 * nd] + flat[2 * nd + 1]
+                        nd = nd >> 1
+            if levels < depth:
+                for t in range(T):
+                    v = flat[roots[t] << (depth - levels)]
+                    for j in range(depth - levels):
+                        flat[roots[t] << j] = v
+
+        _KERNELS.update(find=find, refresh=refresh, stacked_max=stacked_max, stacked_write=stacked_write)
     return _KERNELS
 
 
@@ -205,6 +253,15 @@ class SumTree:
                 if idx.size:
                     self._grow(int(idx.max()))
                 self._write(nodes, np.broadcast_to(vals, nodes.shape).reshape(-1), None, check=False)
+            elif USE_JIT:
+                idx = np.ascontiguousarray(idx, dtype=np.int64)
+                vals = np.ascontiguousarray(vals)
+                if idx.size:
+                    k = _kernels()
+                    self._grow(int(k["stacked_max"](idx, vals, self._max)))
+                    k["stacked_write"](
+                        self._flat, idx, vals, self._leaf_off[:, 0], self._height, self._roots, self._depth
+                    )
             else:
                 nodes = (self._leaf_off + idx).reshape(-1)
                 if nodes.size:
@@ -365,27 +422,28 @@ class SumTree:
         h = self._height
         start = self._start_nodes(h, k)
         node = start.copy()
-        orig = pre.copy()
-        over = None
-        if h < self._depth:  # the full walk's first step: a prefix >= total goes into the zero half
-            over = pre >= flat[node]
-        if USE_JIT:
-            _kernels()["descend"](flat, node, np.ascontiguousarray(pre), h)
+        if USE_JIT:  # the same walks, compiled (the safe redo included)
+            vals = np.empty(node.shape, np.float64)
+            _kernels()["find"](flat, start, np.ascontiguousarray(pre), h, h < self._depth, node, vals)
         else:
+            orig = pre.copy()
+            over = None
+            if h < self._depth:  # the full walk's first step: a prefix >= total goes into the zero half
+                over = pre >= flat[node]
             for _ in range(h):  # (plain fancy indexing and |= are the fastest numpy spellings here)
                 node <<= 1
                 lv = flat[node]
                 right = pre >= lv
                 pre -= lv * right
                 node |= right  # the low bit is 0 after the shift: the same as += right
-        vals = flat[node]
-        bad = vals <= 0.0
-        if over is not None:
-            bad |= over
-        if bad.any():  # round-off or boundary: redo those safely
-            b = np.flatnonzero(bad)
-            node[b] = self._safe_descent(start[b], orig[b], h)
-            vals[b] = flat[node[b]]
+            vals = flat[node]
+            bad = vals <= 0.0
+            if over is not None:
+                bad |= over
+            if bad.any():  # round-off or boundary: redo those safely
+                b = np.flatnonzero(bad)
+                node[b] = self._safe_descent(start[b], orig[b], h)
+                vals[b] = flat[node[b]]
         if self.n_trees is None:
             leaf = node - self._base
         else:

@@ -306,5 +306,6 @@ def test_the_compiled_walk_equals_the_numpy_walk_bit_for_bit(monkeypatch):
             p[:, 0] = t.total  # prefix == total: the boundary the safe descent redoes
             got[jit] = t.find_prefixsum_idx(p, return_values=True)
         assert np.array_equal(trees[True]._flat, trees[False]._flat), step
+        assert np.array_equal(trees[True]._max, trees[False]._max) and trees[True]._hi == trees[False]._hi
         if got:
             assert np.array_equal(got[True][0], got[False][0]) and np.array_equal(got[True][1], got[False][1])
