@@ -100,6 +100,7 @@ def _train_seeds(cfg, seeds: list[int]):
 
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]
                       [--methods baseline adaptable] [--workers N] [--together N] [--runs-dir DIR]
+                      [--ray [--address ADDR]]
                       [--convergence [--convergence-episodes N] [--cap STEPS]] [--threshold ASR]
                       [--ablation [--variants V ...]] [TRAIN OVERRIDES ...]
 
@@ -117,6 +118,13 @@ results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides ev
   --workers N           processes training at once (default: one a core)
   --together N          runs a process trains at once, their gradient steps stacked into one
                         (default 10; each run's numbers are those it trains alone; 1: one by one)
+  --ray                 run the groups of runs (one a process above) as Ray tasks: on a local Ray
+                        of --workers CPUs, loopback only (needs pip install -e '.[ray]'); the same
+                        results as without, and resumable the same way
+  --address ADDR        with --ray: join the Ray cluster at ADDR (auto: the one `ray start` made
+                        on this machine) instead; --workers then caps the tasks at once (default:
+                        every CPU of the cluster). Every node must see RUNS_DIR at the same path
+                        (a shared directory) and have kbs installed (README: "Ray")
   --convergence         and the convergence test of Fig 6: the trained mode-F models, prey fixed,
                         no step limit (a safety cap), from a fixed and from random starts
                         (convergence.json, convergence.png); mode F is added if missing
@@ -149,7 +157,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
     pre.add_argument("--seeds", type=int, nargs="+")
     pre.add_argument("--modes", nargs="+", default=None)
     pre.add_argument("--methods", nargs="+", default=list(METHODS))
-    pre.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    pre.add_argument("--workers", type=int, default=None)
     pre.add_argument("--together", type=int, default=None)
     pre.add_argument("--runs-dir", dest="runs_dir")
     pre.add_argument("--convergence", action="store_true")
@@ -158,6 +166,8 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
     pre.add_argument("--threshold", type=float, default=None)
     pre.add_argument("--ablation", action="store_true")
     pre.add_argument("--variants", nargs="+", default=None)
+    pre.add_argument("--ray", action="store_true")
+    pre.add_argument("--address", default=None)
     pre.add_argument("-h", "--help", action="store_true")
     try:
         known, rest = pre.parse_known_args(argv)
@@ -173,8 +183,19 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
             base.runs_dir = known.runs_dir
         if rest:
             base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
-        if known.workers < 1:
+        if known.workers is not None and known.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {known.workers}")
+        workers = known.workers or os.cpu_count() or 1
+        if known.address is not None and not known.ray:
+            raise ConfigError(f"--address {known.address} joins a Ray cluster: add --ray")
+        if known.address is not None and not known.address.strip():
+            raise ConfigError("--address needs an address: auto, HOST:PORT or ray://HOST:PORT")
+        ray = None
+        if known.ray:
+            from rl.cluster import RayOptions, import_ray
+
+            import_ray(local=known.address is None)  # before any work: Ray missing is a config error
+            ray = RayOptions(known.address, known.workers)
         if known.together is not None and known.together < 1:
             raise ConfigError(f"--together must be at least 1, got {known.together}")
         together = TOGETHER if known.together is None else known.together
@@ -193,8 +214,9 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
                 known.seeds or ABLATION_SEEDS,
                 known.modes or [base.prey_mode],
                 known.variants,
-                workers=known.workers,
+                workers=workers,
                 together=together,
+                ray=ray,
             )
         else:
             out = run_experiment(
@@ -203,12 +225,13 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
                 known.seeds or DEFAULT_SEEDS,
                 known.modes or DEFAULT_MODES,
                 known.methods,
-                workers=known.workers,
+                workers=workers,
                 convergence=known.convergence,
                 convergence_episodes=known.conv_episodes,
                 cap=known.cap,
                 threshold=known.threshold,
                 together=together,
+                ray=ray,
             )
     except KbsError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -18,6 +18,8 @@ adaptable-R-s0 --episode 12`` see every run of the experiment, each recorded as 
 Re-running the same command continues: finished runs are kept, a killed run resumes from its
 last checkpoint. Up to ``workers`` runs train at once (processes; default: one a core), under one
 progress bar over the episodes of all runs (each run's metrics.jsonl, polled: it moves an epoch at a time).
+With ``--ray`` the same groups of runs are Ray tasks instead (`rl.cluster`): on a local Ray of
+``workers`` CPUs, or with ``--address`` on a cluster whose nodes share the runs directory.
 
 What it writes to ``RUNS_DIR/NAME/``:
 
@@ -59,6 +61,7 @@ import numpy as np
 
 from kbs.paths import child_dir
 
+from . import cluster
 from .config import ConfigError, TrainConfig
 from .train import PAPER_TABLE_III
 
@@ -322,7 +325,13 @@ def _groups(cfgs: list[TrainConfig], workers: int, together: int) -> list[list[T
 
 
 def _execute(
-    cfgs: list[TrainConfig], guarded: bool, workers: int, log, progress: bool, together: int = TOGETHER
+    cfgs: list[TrainConfig],
+    guarded: bool,
+    workers: int,
+    log,
+    progress: bool,
+    together: int = TOGETHER,
+    pool: cluster.RayPool | None = None,
 ) -> list[dict]:
     bar = _Progress(cfgs, progress)
     fn = _run_many_guarded if guarded else _run_many
@@ -338,7 +347,10 @@ def _execute(
     out = []
     groups = _groups(cfgs, workers, together)
     try:
-        if workers > 1 and len(groups) > 1:
+        if pool is not None:  # Ray tasks, each group's results reported as it finishes
+            for rs in pool.run(fn, groups, say):
+                out += rs
+        elif workers > 1 and len(groups) > 1:
             with ProcessPoolExecutor(max_workers=workers) as ex:
                 for f in [ex.submit(fn, g) for g in groups]:
                     rs = f.result()
@@ -542,9 +554,11 @@ def _timing(results: list[dict], workers: int) -> dict:
     return out
 
 
-def _prepare(cfgs: list[TrainConfig], base: TrainConfig, workers: int, log):
+def _prepare(cfgs: list[TrainConfig], base: TrainConfig, workers: int, log, ray: cluster.RayOptions | None = None):
     from .train import preflight, run_dir
 
+    if ray is not None and base.guidance == "web":
+        raise ConfigError("--guidance web serves its page from this process, where the runs must train: drop --ray")
     kb = None
     for c in cfgs:  # refuse a bad or changed configuration before any run starts or any directory is made
         kb = preflight(c, kb)
@@ -576,7 +590,10 @@ def run_experiment(
     cap: int | None = None,
     threshold: float | None = None,
     together: int = TOGETHER,
+    ray: cluster.RayOptions | None = None,
 ) -> dict:
+    """Train (or continue) every (method, mode, seed) run and write the experiment's tables and plots
+    under ``base.runs_dir/name/``; ``ray``: the groups of runs as Ray tasks (`rl.cluster`)."""
     from . import convergence as conv
     from . import report
 
@@ -586,16 +603,18 @@ def run_experiment(
         modes.append("F")
     cfgs = run_configs(base, name, seeds, modes, methods)
     root = child_dir(base.runs_dir, name, "experiment name")
-    kb, workers, progress = _prepare(cfgs, base, workers, log)
+    kb, workers, progress = _prepare(cfgs, base, workers, log, ray)
     together = 1 if base.guidance == "web" else together  # one person, one page: one run at a time
     root.mkdir(parents=True, exist_ok=True)
-    log(
-        f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}"
-    )
-    t0 = time.perf_counter()
-    results = _execute(cfgs, False, workers, log, progress, together)
-    timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+    with cluster.session(ray, workers) as pool:
+        workers = pool.slots if pool is not None else workers
+        log(
+            f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
+            f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}{_on(pool)}"
+        )
+        t0 = time.perf_counter()
+        results = _execute(cfgs, False, workers, log, progress, together, pool)
+        timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
     rows = aggregate(results, methods, modes)
     tests = compare_rows(rows, "adaptable", "baseline")
     title = f"kbs experiment {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
@@ -678,6 +697,10 @@ def _evaluate(args) -> dict:
     return {**evaluate_run(d, episodes=n, cap=cap), "model_mtime_ns": (d / "model.pt").stat().st_mtime_ns}
 
 
+def _on(pool: cluster.RayPool | None) -> str:
+    return "" if pool is None else " as Ray tasks"
+
+
 def _at_once(workers: int, together: int, n: int) -> str:
     groups = _groups([None] * n, workers, together)  # type: ignore[list-item]
     if len(groups) == n:
@@ -696,6 +719,7 @@ def run_ablation(
     workers: int = 1,
     log=print,
     together: int = TOGETHER,
+    ray: cluster.RayOptions | None = None,
 ) -> dict:
     """Every variant of ABLATION (or `variants`) x modes x seeds; the table and plot vs the baseline variant."""
     from . import report
@@ -722,18 +746,20 @@ def run_ablation(
             if v == "baseline":
                 raise
             skipped[v] = str(e)
-    _, workers, progress = _prepare(cfgs, base, workers, log)
+    _, workers, progress = _prepare(cfgs, base, workers, log, ray)
     together = 1 if base.guidance == "web" else together
     root.mkdir(parents=True, exist_ok=True)
     for v, why in skipped.items():
         log(f"  {v}: skipped ({why.splitlines()[-1].strip(' -')})")
-    log(
-        f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} x seeds "
-        f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}"
-    )
-    t0 = time.perf_counter()
-    results = _execute(cfgs, True, workers, log, progress, together)
-    timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+    with cluster.session(ray, workers) as pool:
+        workers = pool.slots if pool is not None else workers
+        log(
+            f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} "
+            f"x seeds {' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}{_on(pool)}"
+        )
+        t0 = time.perf_counter()
+        results = _execute(cfgs, True, workers, log, progress, together, pool)
+        timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
     ran = [v for v in variants if v not in skipped]
     rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]
     failed = {r["run"]: r["error"] for r in results if "error" in r}
