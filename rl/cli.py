@@ -124,7 +124,8 @@ results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides ev
   --address ADDR        with --ray: join the Ray cluster at ADDR (auto: the one `ray start` made
                         on this machine) instead; --workers then caps the tasks at once (default:
                         every CPU of the cluster). Every node must see RUNS_DIR at the same path
-                        (a shared directory) and have kbs installed (README: "Ray")
+                        (a shared directory) and have kbs installed (README: "On a Ray
+                        cluster"); exit code 8 when no cluster answers there
   --convergence         and the convergence test of Fig 6: the trained mode-F models, prey fixed,
                         no step limit (a safety cap), from a fixed and from random starts
                         (convergence.json, convergence.png); mode F is added if missing

@@ -17,12 +17,20 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from kbs.errors import EXIT_UNAVAILABLE, KbsError
+
 from .config import ConfigError
 
 RAY_MISSING = "kbs experiment --ray needs Ray: pip install -e '.[ray]'"
 
 #: Plenty for the results the tasks return (a few kB a run); Ray's default takes 30% of the memory.
 LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
+
+
+class ClusterUnavailableError(KbsError):
+    """No Ray cluster answers at the address given (exit code 8: something outside kbs is down)."""
+
+    exit_code = EXIT_UNAVAILABLE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,10 +115,10 @@ def session(options: RayOptions | None, workers: int) -> Iterator[RayPool | None
         else:
             try:
                 ray.init(address=options.address, include_dashboard=False, configure_logging=False)
-            except (ConnectionError, ValueError, RuntimeError) as e:
-                raise ConfigError(
+            except ConnectionError as e:
+                raise ClusterUnavailableError(
                     f"--address {options.address}: no Ray cluster reached ({e}); start one with "
-                    "`ray start --head` (README: Ray)"
+                    '`ray start --head` (README: "On a Ray cluster")'
                 ) from e
         started = True
     try:

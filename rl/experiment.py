@@ -605,8 +605,8 @@ def run_experiment(
     root = child_dir(base.runs_dir, name, "experiment name")
     kb, workers, progress = _prepare(cfgs, base, workers, log, ray)
     together = 1 if base.guidance == "web" else together  # one person, one page: one run at a time
-    root.mkdir(parents=True, exist_ok=True)
-    with cluster.session(ray, workers) as pool:
+    with cluster.session(ray, workers) as pool:  # a cluster that does not answer: before any directory
+        root.mkdir(parents=True, exist_ok=True)
         workers = pool.slots if pool is not None else workers
         log(
             f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
@@ -748,10 +748,10 @@ def run_ablation(
             skipped[v] = str(e)
     _, workers, progress = _prepare(cfgs, base, workers, log, ray)
     together = 1 if base.guidance == "web" else together
-    root.mkdir(parents=True, exist_ok=True)
     for v, why in skipped.items():
         log(f"  {v}: skipped ({why.splitlines()[-1].strip(' -')})")
     with cluster.session(ray, workers) as pool:
+        root.mkdir(parents=True, exist_ok=True)
         workers = pool.slots if pool is not None else workers
         log(
             f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} "

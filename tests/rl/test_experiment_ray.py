@@ -90,6 +90,10 @@ def test_ray_options_refuse_bad_input(tmp_path):
     assert out.returncode == 2 and "--address auto joins a Ray cluster: add --ray" in out.stderr
     out = kbs_experiment("--runs-dir", str(tmp_path), "--ray", "--guidance", "web", *TINY, cwd=tmp_path)
     assert out.returncode == 2 and "drop --ray" in out.stderr and "Traceback" not in out.stderr
+    # no cluster running here: `auto` finds none (something outside kbs is down: exit code 8)
+    out = kbs_experiment("--runs-dir", str(tmp_path), "--ray", "--address", "auto", *TINY, cwd=tmp_path)
+    assert out.returncode == 8 and "no Ray cluster reached" in out.stderr and "Traceback" not in out.stderr
+    assert not any(tmp_path.iterdir())  # nothing made before the cluster answered
     out = kbs_experiment("--help", cwd=tmp_path)
     assert "--ray" in out.stdout and "--address ADDR" in out.stdout
 
