@@ -1,0 +1,130 @@
+"""More edits a knowledge engineer makes in Protégé (loaded, changed, saved as RDF/XML), each changing the
+game with no code change: a 2-cell move class, RandomWinner, a new reward component, a new prey mode,
+cell capacity 2, and a legality rule over a cell class the compiler cannot evaluate (refused by name)."""
+
+import numpy as np
+import owlready2
+import pytest
+
+import kbs
+from kbs.errors import KbsError
+from kbs.grid import move_distance
+from kbs.ontology import ACT, PU, ST
+from rl.core import PursuitCore
+from tests.kbs.conftest import protege_edit
+from tests.kbs.test_edits import _individual
+
+UP, DOWN, LEFT, RIGHT, STAY = range(5)
+
+
+def _core(rules, predators, prey, mode="F", shape=(5, 6), **kw):
+    core = PursuitCore(rules, grid_size=shape, n_predators=len(predators), n_prey=len(prey), prey_mode=mode, **kw)
+    core.set_state(predators, prey)
+    return core
+
+
+def test_a_new_move_class_with_a_two_cell_displacement(tmp_path):
+    def edit(world, ns):
+        with ns["act"]:
+            jump = type("JumpMove", (world[ACT + "Move"],), {})
+            jump.label = ["jump move"]
+            jump.comment = ["A move of two cells."]
+        _individual(
+            ns["act"],
+            jump,
+            "jump_down",
+            "jump-down",
+            "Two cells down.",
+            **{ACT + "rowDelta": 2, ACT + "colDelta": 0, ACT + "actionIndex": 5},
+        )
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    assert rules.action_names[5] == "jump-down" and rules.action_classes[5][:2] == ("JumpMove", "Move")
+    core = _core(rules, [(0, 0), (3, 5), (0, 3)], [(4, 2)])
+    mask = core.set_state([(0, 0), (3, 5), (0, 3)], [(4, 2)])[1]["action_mask"][0]
+    assert mask[0, 5] and not mask[1, 5]  # from row 3 two cells down is off a 5-row grid
+    core.step(np.array([5, STAY, STAY]))
+    assert tuple(core.predators[0, 0]) == (2, 0)
+    assert move_distance(rules, (5, 6), (0, 0), (4, 0)) == 2  # two jumps, not four steps
+
+
+def test_random_winner_lets_one_contender_move(tmp_path):
+    def edit(world, ns):
+        world[PU + "resolvesConflictsBy"][ns["pu"].paperGame] = [world[PU + "RandomWinner"]]
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    assert rules.conflict_resolution == "RandomWinner"
+    winners = set()
+    for seed in range(12):
+        core = _core(rules, [(2, 1), (2, 3), (4, 5)], [(0, 0)], seed=seed)
+        _, _, _, _, info = core.step(np.array([RIGHT, LEFT, STAY]))  # both into (2, 2)
+        at = [tuple(c) for c in core.predators[0, :2]]
+        assert at.count((2, 2)) == 1 and info["conflict"][0, :2].sum() == 1
+        winners.add(at.index((2, 2)))
+    assert winners == {0, 1}  # either may win
+
+
+def test_a_new_reward_component_is_paid(tmp_path):
+    def edit(world, ns):
+        idle = _individual(ns["pu"], world[PU + "RewardComponent"], "idle_cost", "idle cost", "Paid each step.")
+        world[PU + "paidOn"][idle] = [world[PU + "StepEvent"]]
+        world[PU + "rewardValue"][idle] = [-0.5]
+        world[PU + "hasRewardComponent"][ns["pu"].paperGame].append(idle)
+
+    plain = kbs.load(cache=False).rules
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    assert "idle_cost" in [r.name for r in rules.rewards]
+    a, b = (_core(r, [(2, 1), (2, 3), (4, 5)], [(0, 0)]) for r in (plain, rules))
+    _, ra, _, _, _ = a.step(np.array([UP, DOWN, STAY]))
+    _, rb, _, _, info = b.step(np.array([UP, DOWN, STAY]))
+    np.testing.assert_allclose(rb - ra, -0.5)
+    np.testing.assert_allclose(info["reward_parts"]["idle_cost"], -0.5)
+
+
+def test_a_new_prey_mode(tmp_path):
+    def edit(world, ns):
+        mode = _individual(ns["pu"], world[PU + "PreyMode"], "restlessPrey", "restless prey", "Always moves.")
+        world[PU + "modeCode"][mode] = ["M"]
+        world[PU + "escapes"][mode] = [True]
+        world[PU + "mayStay"][mode] = [False]
+        world[PU + "supportsPreyMode"][ns["pu"].paperGame].append(mode)
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    assert rules.prey_modes["M"].escapes and not rules.prey_modes["M"].may_stay
+    core = _core(rules, [(4, 0), (4, 1), (4, 2)], [(1, 3)], mode="M", seed=0)
+    for _ in range(10):  # a prey that may not stay moves every step it has a free neighbour
+        before = tuple(core.prey[0, 0])
+        core.step(np.array([STAY, STAY, STAY]))
+        assert tuple(core.prey[0, 0]) != before
+
+
+def test_cell_capacity_two(tmp_path):
+    def edit(world, ns):
+        grid_cell, predator = world[ST + "GridCell"], world[ST + "Predator"]
+        for r in grid_cell.is_a:
+            if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
+                r.cardinality = 2
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    assert rules.max_predators_per_cell == 2
+    core = _core(rules, [(2, 1), (2, 3), (1, 2)], [(4, 5)])
+    _, _, _, _, info = core.step(np.array([RIGHT, LEFT, STAY]))  # two into (2, 2): allowed now
+    assert [tuple(c) for c in core.predators[0, :2]] == [(2, 2), (2, 2)] and not info["conflict"].any()
+    mask = info["action_mask"][0]
+    assert not mask[2, DOWN]  # a third one into the full cell: more than two
+    _, _, _, _, info = core.step(np.array([STAY, STAY, DOWN]))
+    assert tuple(core.predators[0, 2]) == (1, 2) and info["illegal"][0, 2]
+
+
+def test_a_legality_rule_over_a_new_cell_class_is_refused_by_name(tmp_path):
+    def edit(world, ns):
+        with ns["st"]:
+            swamp = type("SwampCell", (world[ST + "GridCell"],), {})
+        with ns["pu"]:
+            rule = type("SwampBlockedOption", (world[PU + "IllegalOption"],), {})
+            rule.equivalent_to.append(world[PU + "Option"] & world[PU + "targetCell"].some(swamp))
+        world[PU + "IllegalOption"].equivalent_to[0].Classes.append(rule)
+
+    with pytest.raises(KbsError) as e:
+        kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+    assert "SwampCell" in str(e.value) and "OffGridCell" in str(e.value)
