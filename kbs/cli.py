@@ -22,7 +22,7 @@ from pathlib import Path
 
 from . import commands
 from .commands import Command, argparse_main
-from .errors import EXIT_USAGE, KbsError, exit_code_of
+from .errors import EXIT_USAGE, InconsistentOntologyError, KbsError, exit_code_of
 
 
 def _table(rows: list[tuple], header: tuple) -> str:
@@ -48,6 +48,8 @@ def ontology_check(args) -> int:
         dt = time.perf_counter() - t0
     except KbsError as e:
         print(f"\nPROBLEM: {e}", file=sys.stderr)
+        if isinstance(e, InconsistentOntologyError):
+            _explain_inconsistency(files, e)
         return exit_code_of(e)
     r = kb.rules
     print(
@@ -101,6 +103,26 @@ def ontology_check(args) -> int:
         return 1
     print("\nok")
     return 0
+
+
+def _explain_inconsistency(files, e) -> None:
+    """Print a minimal set of axioms that causes the inconsistency (or the first unsatisfiable class)."""
+    from .justify import justify
+
+    target = e.unsatisfiable_iris[0] if e.unsatisfiable_iris else None
+    what = f"{e.unsatisfiable[0]} unsatisfiable" if target else "the ontologies inconsistent"
+    print(f"\nfinding which axioms make {what} (HermiT on subsets of them) ...", file=sys.stderr, flush=True)
+    try:
+        j = justify(files, target=target)
+    except (KbsError, ValueError, OSError) as err:  # the explanation is a help: its failure must not hide the problem
+        print(f"  (no explanation: {err})", file=sys.stderr)
+        return
+    minimal = (
+        "a minimal set of axioms" if j.complete else "axioms (the search stopped at its budget: maybe not minimal)"
+    )
+    print(f"why: {minimal} that makes {what} ({j.checks} HermiT runs, {j.seconds:.0f} s):", file=sys.stderr)
+    for ax in j.axioms:
+        print(f"  {ax}", file=sys.stderr)
 
 
 def _verify(kb, n: int) -> list[str]:

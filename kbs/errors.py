@@ -117,8 +117,11 @@ class OntologyImportError(OntologyError):
 class InconsistentOntologyError(OntologyError):
     """HermiT found the ontologies inconsistent, or some classes unsatisfiable."""
 
-    def __init__(self, message: str, *, unsatisfiable: list[str] | None = None, **kw):
+    def __init__(
+        self, message: str, *, unsatisfiable: list[str] | None = None, unsatisfiable_iris: list[str] | None = None, **kw
+    ):
         self.unsatisfiable = list(unsatisfiable or [])
+        self.unsatisfiable_iris = list(unsatisfiable_iris or [])  #: the same classes' IRIs (kbs.justify)
         super().__init__(message, **kw)
 
 

@@ -389,24 +389,26 @@ def reason(world) -> None:
             "HermiT found the ontologies inconsistent: no interpretation satisfies all axioms "
             "(typically an individual asserted to be in two disjoint classes, a functional property "
             "given two different values, or a cardinality restriction violated)",
-            hint="open the ontologies in Protégé, start HermiT (Reasoner > HermiT, then Start reasoner) and "
-            "use 'Explain inconsistency' to see the axioms in the clash",
+            hint="`kbs ontology check` names a minimal set of axioms that causes it (as Protégé's "
+            "'Explain inconsistency' does), each with its file and line",
         ) from None
     except owlready2.OwlReadyJavaError as e:
         raise ReasonerUnavailableError(f"HermiT failed to run under Java: {str(e).strip()[:2000]}") from None
     bad = [c for c in world.inconsistent_classes() if c is not owlready2.Nothing]
     if bad:
-        names = sorted(c.name for c in bad)
+        bad = sorted(bad, key=lambda c: c.name)
+        names = [c.name for c in bad]
         first = bad[0]
         path = file_of(world, first)
         raise InconsistentOntologyError(
             f"HermiT found unsatisfiable classes (no individual can belong to them): {', '.join(names)}",
             unsatisfiable=names,
+            unsatisfiable_iris=[c.iri for c in bad],
             file=str(path) if path else None,
             line=line_of(path, first.iri) if path else None,
             term=first.name,
             hint="a class equivalent to owl:Nothing usually sits below two disjoint classes; "
-            "check its superclasses and definitions in Protégé",
+            "`kbs ontology check` names a minimal set of axioms that causes it, each with its file and line",
         )
 
 
