@@ -605,16 +605,11 @@ def run_experiment(
     root = child_dir(base.runs_dir, name, "experiment name")
     kb, workers, progress = _prepare(cfgs, base, workers, log, ray)
     together = 1 if base.guidance == "web" else together  # one person, one page: one run at a time
-    with cluster.session(ray, workers) as pool:  # a cluster that does not answer: before any directory
-        root.mkdir(parents=True, exist_ok=True)
-        workers = pool.slots if pool is not None else workers
-        log(
-            f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
-            f"{' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}{_on(pool)}"
-        )
-        t0 = time.perf_counter()
-        results = _execute(cfgs, False, workers, log, progress, together, pool)
-        timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+    headline = (
+        f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
+        f"{' '.join(map(str, seeds))}) in {root}/"
+    )
+    results, timing = _train_all(cfgs, root, False, workers, log, progress, together, ray, headline)
     rows = aggregate(results, methods, modes)
     tests = compare_rows(rows, "adaptable", "baseline")
     title = f"kbs experiment {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
@@ -697,6 +692,18 @@ def _evaluate(args) -> dict:
     return {**evaluate_run(d, episodes=n, cap=cap), "model_mtime_ns": (d / "model.pt").stat().st_mtime_ns}
 
 
+def _train_all(cfgs, root: Path, guarded: bool, workers: int, log, progress: bool, together: int, ray, headline: str):
+    """Train (or continue) the runs, here or as Ray tasks: ``(results, timing)``. A cluster that does not
+    answer fails before any directory is made."""
+    with cluster.session(ray, workers) as pool:
+        root.mkdir(parents=True, exist_ok=True)
+        workers = pool.slots if pool is not None else workers
+        log(f"{headline}, {_at_once(workers, together, len(cfgs))}{_on(pool)}")
+        t0 = time.perf_counter()
+        results = _execute(cfgs, guarded, workers, log, progress, together, pool)
+        return results, {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+
+
 def _on(pool: cluster.RayPool | None) -> str:
     return "" if pool is None else " as Ray tasks"
 
@@ -750,16 +757,11 @@ def run_ablation(
     together = 1 if base.guidance == "web" else together
     for v, why in skipped.items():
         log(f"  {v}: skipped ({why.splitlines()[-1].strip(' -')})")
-    with cluster.session(ray, workers) as pool:
-        root.mkdir(parents=True, exist_ok=True)
-        workers = pool.slots if pool is not None else workers
-        log(
-            f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} "
-            f"x seeds {' '.join(map(str, seeds))}) in {root}/, {_at_once(workers, together, len(cfgs))}{_on(pool)}"
-        )
-        t0 = time.perf_counter()
-        results = _execute(cfgs, True, workers, log, progress, together, pool)
-        timing = {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+    headline = (
+        f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} "
+        f"x seeds {' '.join(map(str, seeds))}) in {root}/"
+    )
+    results, timing = _train_all(cfgs, root, True, workers, log, progress, together, ray, headline)
     ran = [v for v in variants if v not in skipped]
     rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]
     failed = {r["run"]: r["error"] for r in results if "error" in r}

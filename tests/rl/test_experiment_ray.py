@@ -14,6 +14,8 @@ import sys
 
 import pytest
 
+from tests.rl.test_experiment import kbs_experiment
+
 if importlib.util.find_spec("ray") is None:
     if os.environ.get("CI"):
         raise ImportError("CI installs the ray extra (scripts/setup KBS_EXTRAS): Ray is missing")
@@ -40,12 +42,6 @@ TINY = [
     "--learning-starts",
     "16",
 ]
-
-
-def kbs_experiment(*args, cwd):
-    return subprocess.run(
-        [sys.executable, "-m", "kbs", "experiment", *args], cwd=cwd, capture_output=True, text=True, timeout=600
-    )
 
 
 def results_without_times(path) -> str:
