@@ -356,16 +356,23 @@ class KnowledgeAttentionNet(nn.Module):
         ones_d, ones_e = c["ones_d"], c["ones_e"]
         inv_d = np.float32(1.0 / d)
         rows = np.arange(M * H)
+        attend = _jit("attend")
+        absent2 = absent.reshape(M, E)
         attn = None
         rounds = []
         for l in range(L):
             wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
             q_heads = (np.matmul(h, wq)[:, :, None, :] * head_mask).reshape(P, N * H, d)  # head h's scaled query
             qk = np.matmul(q_heads, wk.transpose(0, 2, 1)).reshape(M, H, d)  # Wk_h q_h: scores = qk . token
-            scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
-            scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
-            attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
-            u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
+            if attend is not None:  # the same per-row core, compiled (rl.attention_jit)
+                attn, u3 = np.empty((M, H, E), np.float32), np.empty((M, H, d), np.float32)
+                attend(qk, tokens, absent2, attn, u3)
+                u = u3.reshape(P, N * H, d)
+            else:
+                scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
+                scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
+                attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
+                u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
             ctx = _head_blocks(np.matmul(u, wv), P, N, H)  # head h's block of u_h Wv
             z = h + np.matmul(ctx, wo) + bo
             z -= np.matmul(z, ones_d) * inv_d
@@ -418,6 +425,7 @@ class KnowledgeAttentionNet(nn.Module):
         g["head_b0"] = np.matmul(ones_n, g_z1)
         g_h = np.matmul(g_z1, t(w["head_w0"]))
         g_tokens = None  # (M, E, d)
+        attend_backward = _jit("attend_backward")
         for l in reversed(range(len(rounds))):
             h_in, q_heads, qk, attn, u, ctx, h_out, rstd = rounds[l]
             wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
@@ -430,13 +438,20 @@ class KnowledgeAttentionNet(nn.Module):
             g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * c["head_mask"]).reshape(P, N * H, d)
             g[f"attn.{5 * l + 2}"] = np.matmul(t(u), g_uv)
             g_u = np.matmul(g_uv, t(wv)).reshape(M, H, d)
-            g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
-            dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
-            g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
-            g_qk = np.matmul(g_scores, tokens).reshape(P, N * H, d)
-            # the tokens' gradient from the values and the scores, in one stacked matmul
-            g_l = np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
-            g_tokens = g_l if g_tokens is None else g_tokens + g_l
+            if attend_backward is not None:  # the same, compiled (rl.attention_jit)
+                if g_tokens is None:
+                    g_tokens = np.zeros(tokens.shape, np.float32)
+                g_qk3 = np.empty((M, H, d), np.float32)
+                attend_backward(g_u, attn, tokens, qk, g_qk3, g_tokens)
+                g_qk = g_qk3.reshape(P, N * H, d)
+            else:
+                g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
+                dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
+                g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
+                g_qk = np.matmul(g_scores, tokens).reshape(P, N * H, d)
+                # the tokens' gradient from the values and the scores, in one stacked matmul
+                g_l = np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
+                g_tokens = g_l if g_tokens is None else g_tokens + g_l
             g[f"attn.{5 * l + 1}"] = np.matmul(t(g_qk), q_heads)
             g_q_in = _head_blocks(np.matmul(g_qk, wk), P, N, H) * c["scale"]  # d/d(h @ wq)
             g[f"attn.{5 * l}"] = np.matmul(t(h_in), g_q_in)
@@ -519,6 +534,13 @@ class KnowledgeAttentionNet(nn.Module):
             f"n_agents={self.n_agents}, d_model={self.d_model}, n_heads={self.n_heads}, "
             f"n_layers={self.n_layers}, hidden={self.hidden}, n_actions={self.n_actions}, layout={self.layout!r}"
         )
+
+
+def _jit(name: str):
+    """The compiled kernel ``name`` of :mod:`rl.attention_jit`, or None when that is switched off."""
+    from . import attention_jit
+
+    return attention_jit.kernels()[name] if attention_jit.USE_JIT else None
 
 
 def _head_blocks(a: np.ndarray, P: int, N: int, H: int) -> np.ndarray:

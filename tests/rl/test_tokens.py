@@ -187,7 +187,16 @@ def test_a_state_dict_from_before_the_neighbour_classes_still_loads():
     torch.testing.assert_close(fresh(x)[0], net(x)[0])  # no token of the new classes in this task
 
 
-def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rules):
+@pytest.fixture(params=[True, False], ids=["compiled", "numpy"])
+def attention_core(request, monkeypatch):
+    """Both paths of the attention core: compiled (rl.attention_jit) and numpy's stacked matmuls."""
+    from rl import attention_jit
+
+    monkeypatch.setattr(attention_jit, "USE_JIT", request.param)
+    return request.param
+
+
+def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rules, attention_core):
     import copy
 
     from rl.networks import flatten_parameters
@@ -212,7 +221,7 @@ def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rule
         torch.testing.assert_close(twin(x)[0], net(x)[0] + 1.0)  # the copy's own weights, not the original's
 
 
-def test_the_hand_written_backward_equals_autograd_on_the_reference(rules):
+def test_the_hand_written_backward_equals_autograd_on_the_reference(rules, attention_core):
     """``backward_numpy`` (the training update's backward) against autograd on ``reference_forward``:
     every token kind, several heads and rounds, absent entities, a weighted output gradient."""
     core = _core(rules, P=3, Q=2)
