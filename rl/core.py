@@ -88,6 +88,10 @@ from kbs.rules import (
 
 from ._rules import grid_shape, resolve_rules
 
+#: Compute the prey-neighbour observation fields and the blocking-distance reward with the compiled
+#: loops of :mod:`rl.core_jit` (the same results bit for bit) rather than numpy's array operations.
+USE_JIT = True
+
 _DEFAULT = object()
 _EVENTS = ("step", "capture", "conflict", "distance", "blocking_distance")
 _OPTION_KEYS = ("predators", "prey")
@@ -407,6 +411,17 @@ class PursuitCore:
         from the predator to the nearest of them it could still fill (on the grid, held by no other predator;
         (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
         n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
+        if USE_JIT:
+            from .core_jit import kernels
+
+            out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
+            cb = self._cap_block
+            kernels()["neighbour_fields"](
+                pred, prey, alive, self._nb, self.OFF, self._dist_table, self.H, self.W,
+                CELL_OFF_GRID in cb, CELL_CONFLICT in cb or CELL_OCCUPIED in cb, CELL_PREY in cb or CELL_OCCUPIED in cb,
+                out,
+            )  # fmt: skip
+            return out
         blocked = self._prey_blocked(pred, prey, alive)  # (n, Q, K)
         d, nr, nc = self._free_cells(pred, prey, alive)  # (n, P, Q, K)
         k = d.argmin(-1)  # (n, P, Q)
@@ -771,7 +786,14 @@ class PursuitCore:
         """(B, P) float32: moves from each predator to the nearest in-grid neighbour cell of a live prey that no
         other predator holds (0 on such a cell; the distance to the prey, at least 1, if every such cell of every
         live prey is held by others; 0 when no prey is left)."""
-        if self.Q:
+        if self.Q and USE_JIT:
+            from .core_jit import kernels
+
+            d = np.empty(self._pred.shape, dtype=np.float64)
+            kernels()["nearest_free"](
+                self._pred, self._prey, self.prey_alive, self._nb, self.OFF, self._dist_table, self.H, self.W, d
+            )
+        elif self.Q:
             d = self._free_cells(self._pred, self._prey, self.prey_alive)[0].min((-1, -2))
         else:
             d = np.full(self._pred.shape, np.inf)

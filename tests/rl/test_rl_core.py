@@ -475,3 +475,39 @@ def test_step_before_reset_is_an_error(rules):
     c = core(rules)
     with pytest.raises(RuntimeError, match="reset"):
         c.step(stay_all(c))
+
+
+@pytest.mark.parametrize("shape", ODD_SHAPES)
+@pytest.mark.parametrize("blocking", ["shipped", "occupied", "prey_too"])
+def test_compiled_neighbour_fields_and_blocking_distance_equal_numpy_bit_for_bit(rules, shape, blocking, monkeypatch):
+    """rl.core_jit against the numpy path: the same observations and rewards, bit for bit, along random
+    games (mode F, auto-reset, 64 grids, 4 predators and 2 prey, so prey die, cells are shared and held), for the
+    shipped capture rule and for others a knowledge engineer could write."""
+    import rl.core as core_module
+    from kbs.rules import CELL_CONFLICT, CELL_OFF_GRID, CELL_PREY
+
+    r = {
+        "shipped": rules,
+        "occupied": dataclasses.replace(rules, capture_blocking=(CELL_OCCUPIED, CELL_OFF_GRID)),
+        "prey_too": dataclasses.replace(rules, capture_blocking=(CELL_PREY, CELL_CONFLICT, CELL_OFF_GRID)),
+    }[blocking]
+    twins = [core(r, shape, P=4, Q=2, mode="F", B=64, seed=5, prey_neighbours=True, auto_reset=True) for _ in "ab"]
+    outs = []
+    for flag, c in zip((True, False), twins):
+        monkeypatch.setattr(core_module, "USE_JIT", flag)
+        obs, _ = c.reset()
+        outs.append([obs])
+    rng = np.random.default_rng(7)
+    captures = 0
+    for _ in range(60):
+        a = rng.integers(0, twins[0].A, (64, 4))
+        got = []
+        for flag, c in zip((True, False), twins):
+            monkeypatch.setattr(core_module, "USE_JIT", flag)
+            obs, rew, term, trunc, info = c.step(a)
+            got.append((obs, rew, c._blocking_distance_counts(None) if r.rewards else None))
+        (o1, r1, d1), (o2, r2, d2) = got
+        assert o1.tobytes() == o2.tobytes() and r1.tobytes() == r2.tobytes()
+        assert d1 is None or d1.tobytes() == d2.tobytes()
+        captures += int(info["captured"].sum())
+    assert captures  # some prey were captured on the way (their fields are zeros)
