@@ -684,11 +684,10 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         # own slice of every stacked product, so this is the same as separate passes)
         w = a0.online._numpy_params() if one else _np_views(on_params)  # the online weights, for both passes
         w_tg = a0.target._numpy_params() if one else _np_views(tg_params)
-        parts = [(w, obs_np), (w_tg, next_obs.numpy())]
-        if a0.double:
-            parts.append((w, parts[1][1]))
-        w_all = {n: np.concatenate([p[n] for p, _ in parts]) for n in w}
-        x_all = np.concatenate([x for _, x in parts])
+        version = a0._target_version if one else tuple(a._target_version for a in agents)
+        w_all = _stacked_weights(agents, w, w_tg, a0.double, version)
+        nx = next_obs.numpy()
+        x_all = np.concatenate([obs_np, nx, nx] if a0.double else [obs_np, nx])
         q_np, _, cache = a0.online._forward_numpy(x_all, keep=True, w=w_all, keep_rows=R)
         q_stacked = torch.from_numpy(q_np)
         q_all, next_q, online_next = q_stacked[:R], q_stacked[R : 2 * R], q_stacked[2 * R :]
@@ -772,6 +771,41 @@ def _step_together(agents: list) -> None:
             fast.append((a._flat, *st))
     if fast:
         _fused_adam_steps(fast)
+
+
+_WEIGHTS_CACHE: dict = {}
+
+
+def _stacked_weights(agents: list, w: dict, w_tg: dict, double: bool, version) -> dict:
+    """The attention update's stacked weights: per parameter, the online networks' rows, the target
+    networks' rows, and (Double DQN) the online rows again, as :func:`numpy.concatenate` of the three
+    would give, in buffers kept per group of agents: the online rows are copied in every update, the
+    target rows only when ``version`` (the agents' target versions, renewed whenever a target network
+    changes) differs from the last time."""
+    key = (tuple(id(a) for a in agents), bool(double))
+    ent = _WEIGHTS_CACHE.get(key)
+    parts = 3 if double else 2
+    if ent is None or any(
+        b.shape[1:] != w[n].shape[1:] or b.shape[0] != parts * w[n].shape[0] for n, b in ent[1].items()
+    ):
+        if len(_WEIGHTS_CACHE) > 16:  # a few groups live at once; agents that are gone leave theirs behind
+            _WEIGHTS_CACHE.clear()
+        ent = _WEIGHTS_CACHE[key] = [
+            None,
+            {n: np.empty((parts * a.shape[0],) + a.shape[1:], a.dtype) for n, a in w.items()},
+        ]
+    bufs = ent[1]
+    for n, b in bufs.items():
+        r = w[n].shape[0]
+        b[:r] = w[n]
+        if double:
+            b[2 * r :] = w[n]
+    if ent[0] != version:
+        for n, b in bufs.items():
+            r = w[n].shape[0]
+            b[r : 2 * r] = w_tg[n]
+        ent[0] = version
+    return bufs
 
 
 def _np_views(params: dict) -> dict:

@@ -95,5 +95,155 @@ def kernels() -> dict:
                             g_qk[m, h, k] += gs * tokens[m, e, k]
                             g_tokens[m, e, k] += a * g_u[m, h, k] + gs * qk[m, h, k]
 
-        _KERNELS.update(attend=attend, attend_backward=attend_backward)
+        @jit
+        def forward_rows(
+            x, gather, const, types, presence, tw, temb, rounds, hw0, hb0, hw1, hb1, H, q_out, attn_out
+        ):  # pragma: no cover
+            # the whole network on a few rows (acting): KnowledgeAttentionNet.reference_forward, one row at
+            # a time, every product a loop (at a few rows numpy's per-call cost is all of the time).
+            # x (P, N, D); rounds: per round (wq, wk, wv, wo, bo) stacked over P; q_out (P, N, A), attn_out (P, N, H, E)
+            P, N, D = x.shape
+            E, F = gather.shape
+            d = tw.shape[3]
+            dh = d // H
+            hidden = hw0.shape[2]
+            A = hw1.shape[2]
+            scale = np.float32(1.0 / np.sqrt(dh))
+            emb = np.empty((E, d), np.float32)
+            absent = np.empty(E, np.bool_)
+            h = np.empty(d, np.float32)
+            q = np.empty(d, np.float32)
+            qk = np.empty(d, np.float32)
+            u = np.empty(d, np.float32)
+            ctx = np.empty(d, np.float32)
+            z = np.empty(d, np.float32)
+            z1 = np.empty(hidden, np.float32)
+            s = np.empty(E, np.float32)
+            for p in range(P):
+                for n in range(N):
+                    for e in range(E):
+                        t = types[e]
+                        for k in range(d):
+                            emb[e, k] = temb[p, t, k]
+                        for f in range(F):
+                            g = gather[e, f]
+                            v = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                            if v != 0.0:
+                                for k in range(d):
+                                    emb[e, k] += v * tw[p, t, f, k]
+                        absent[e] = presence[e] >= 0 and x[p, n, presence[e]] <= 0.5
+                    for k in range(d):
+                        h[k] = emb[0, k]
+                    for wq, wk, wv, wo, bo in rounds:
+                        for j in range(d):
+                            acc = np.float32(0.0)
+                            for k in range(d):
+                                acc += h[k] * wq[p, k, j]
+                            q[j] = acc
+                        for hh in range(H):
+                            # the head's query through Wk: qk[j] = sum over the head's coordinates k of q[k] wk[j, k]
+                            for j in range(d):
+                                acc = np.float32(0.0)
+                                for k in range(hh * dh, (hh + 1) * dh):
+                                    acc += q[k] * wk[p, j, k]
+                                qk[j] = acc * scale
+                            best = np.float32(-np.inf)
+                            for e in range(E):
+                                if absent[e]:
+                                    continue
+                                acc = np.float32(0.0)
+                                for k in range(d):
+                                    acc += qk[k] * emb[e, k]
+                                s[e] = acc
+                                if acc > best:
+                                    best = acc
+                            total = np.float32(0.0)
+                            for e in range(E):
+                                s[e] = np.float32(0.0) if absent[e] else np.exp(s[e] - best)
+                                total += s[e]
+                            for k in range(d):
+                                u[k] = 0.0
+                            for e in range(E):
+                                a = s[e] / total
+                                attn_out[p, n, hh, e] = a
+                                for k in range(d):
+                                    u[k] += a * emb[e, k]
+                            for j in range(hh * dh, (hh + 1) * dh):  # the head's block of u Wv
+                                acc = np.float32(0.0)
+                                for k in range(d):
+                                    acc += u[k] * wv[p, k, j]
+                                ctx[j] = acc
+                        mean = np.float32(0.0)
+                        for j in range(d):
+                            acc = h[j] + bo[p, 0, j]
+                            for k in range(d):
+                                acc += ctx[k] * wo[p, k, j]
+                            z[j] = acc
+                            mean += acc
+                        mean /= d
+                        var = np.float32(0.0)
+                        for j in range(d):
+                            z[j] -= mean
+                            var += z[j] * z[j]
+                        rstd = np.float32(1.0) / np.sqrt(var / d + np.float32(1e-5))
+                        for j in range(d):
+                            h[j] = z[j] * rstd
+                    for j in range(hidden):
+                        acc = hb0[p, 0, j]
+                        for k in range(d):
+                            acc += h[k] * hw0[p, k, j]
+                        z1[j] = max(acc, np.float32(0.0))
+                    for a_ in range(A):
+                        acc = hb1[p, 0, a_]
+                        for k in range(hidden):
+                            acc += z1[k] * hw1[p, k, a_]
+                        q_out[p, n, a_] = acc
+
+        @jit
+        def residual_norm(h, zz, bo, out, rstd_out):  # pragma: no cover - compiled
+            # out = LayerNorm(h + zz + bo) (no affine, eps 1e-5) per row; h, zz, out (P, N, d), bo (P, 1, d);
+            # rstd_out (P, N, 1) the rows' 1 / std, which the backward needs
+            P, N, d = h.shape
+            z = np.empty(d, np.float32)
+            for p in range(P):
+                for n in range(N):
+                    mean = np.float32(0.0)
+                    for k in range(d):
+                        v = h[p, n, k] + zz[p, n, k] + bo[p, 0, k]
+                        z[k] = v
+                        mean += v
+                    mean /= d
+                    var = np.float32(0.0)
+                    for k in range(d):
+                        z[k] -= mean
+                        var += z[k] * z[k]
+                    r = np.float32(1.0) / np.sqrt(var / d + np.float32(1e-5))
+                    rstd_out[p, n, 0] = r
+                    for k in range(d):
+                        out[p, n, k] = z[k] * r
+
+        @jit
+        def residual_norm_backward(g_y, y, rstd, g_z):  # pragma: no cover - compiled
+            # the layer norm's backward: g_z = rstd * (g_y - mean(g_y) - y * mean(g_y * y)), per row
+            P, N, d = y.shape
+            for p in range(P):
+                for n in range(N):
+                    mg = np.float32(0.0)
+                    mgy = np.float32(0.0)
+                    for k in range(d):
+                        mg += g_y[p, n, k]
+                        mgy += g_y[p, n, k] * y[p, n, k]
+                    mg /= d
+                    mgy /= d
+                    r = rstd[p, n, 0]
+                    for k in range(d):
+                        g_z[p, n, k] = r * (g_y[p, n, k] - mg - y[p, n, k] * mgy)
+
+        _KERNELS.update(
+            attend=attend,
+            attend_backward=attend_backward,
+            forward_rows=forward_rows,
+            residual_norm=residual_norm,
+            residual_norm_backward=residual_norm_backward,
+        )
     return _KERNELS

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import attention_jit as _attention_jit
 from .tokens import FEATURE_DIM, N_TYPES, TokenLayout
 
 
@@ -114,6 +115,9 @@ class StackedMLP(nn.Module):
 
 
 _NUMPY_ROWS = 1 << 16
+#: at most this many rows (agents x observations) go through the compiled whole-network loop
+#: (rl.attention_jit.forward_rows) when no gradient is needed: acting; more go through numpy's matmuls
+_KERNEL_ROWS = 32
 """Inference on at most this many rows per agent runs in numpy (acting, the DQN target's forward on a
 batch of 64: both faster than torch's ops on arrays this small); larger batches in torch."""
 
@@ -340,6 +344,10 @@ class KnowledgeAttentionNet(nn.Module):
         w = self._numpy_params() if w is None else w
         c = self._np_layout
         P, N, D = x.shape  # P: the rows of x and w, this network's agents or several networks' stacked
+        if not keep and P * N <= _KERNEL_ROWS:
+            kernel = _jit("forward_rows")
+            if kernel is not None:  # a few rows (acting): the whole network as one compiled loop
+                return self._forward_rows(kernel, x, w)
         E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
         M = P * N
         tw = w["token_weight"].reshape(P, -1, d)
@@ -356,7 +364,7 @@ class KnowledgeAttentionNet(nn.Module):
         ones_d, ones_e = c["ones_d"], c["ones_e"]
         inv_d = np.float32(1.0 / d)
         rows = np.arange(M * H)
-        attend = _jit("attend")
+        attend, norm = _jit("attend"), _jit("residual_norm")
         absent2 = absent.reshape(M, E)
         attn = None
         rounds = []
@@ -374,10 +382,14 @@ class KnowledgeAttentionNet(nn.Module):
                 attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
                 u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
             ctx = _head_blocks(np.matmul(u, wv), P, N, H)  # head h's block of u_h Wv
-            z = h + np.matmul(ctx, wo) + bo
-            z -= np.matmul(z, ones_d) * inv_d
-            rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
-            h_next = z * rstd
+            if norm is not None:  # the residual and the layer norm, compiled (rl.attention_jit)
+                h_next, rstd = np.empty((P, N, d), np.float32), np.empty((P, N, 1), np.float32)
+                norm(h, np.matmul(ctx, wo), bo, h_next, rstd)
+            else:
+                z = h + np.matmul(ctx, wo) + bo
+                z -= np.matmul(z, ones_d) * inv_d
+                rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
+                h_next = z * rstd
             if keep:
                 rounds.append((h, q_heads, qk, attn, u, ctx, h_next, rstd))
             h = h_next
@@ -396,6 +408,33 @@ class KnowledgeAttentionNet(nn.Module):
                 for hi, qh, qk, at, u, ctx, ho, rs in rounds
             ]
         return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
+
+    def _forward_rows(self, kernel, x: np.ndarray, w: dict):
+        """:meth:`_forward_numpy` on a few rows with :mod:`rl.attention_jit`'s ``forward_rows``."""
+        lay = self.layout
+        key = "_rows_layout"
+        fixed = self.__dict__.get(key)
+        if fixed is None or fixed[0] is not lay:
+            const = lay.const if lay.const is not None else np.zeros(lay.gather.shape, np.float32)
+            fixed = (
+                lay,
+                np.ascontiguousarray(lay.gather, np.int64),
+                np.ascontiguousarray(const, np.float32),
+                np.ascontiguousarray(lay.types, np.int64),
+                np.ascontiguousarray(lay.presence, np.int64),
+            )
+            self.__dict__[key] = fixed
+        P, N, _ = x.shape
+        E, H = lay.n_entities, self.n_heads
+        tw = w["token_weight"]
+        rounds = tuple(tuple(w[f"attn.{5 * l + i}"] for i in range(5)) for l in range(self.n_layers))
+        q = np.empty((P, N, self.n_actions), np.float32)
+        attn = np.empty((P, N, H, E), np.float32)
+        kernel(
+            np.ascontiguousarray(x, np.float32), *fixed[1:], tw, w["type_embedding"], rounds,
+            w["head_w0"], w["head_b0"], w["head_w1"], w["head_b1"], H, q, attn,
+        )  # fmt: skip
+        return q, attn
 
     def backward_numpy(self, cache, g_q: np.ndarray, w: dict | None = None) -> dict[str, np.ndarray]:
         """The gradient of ``sum(Q * g_q)`` w.r.t. every parameter, by name (shapes as the
@@ -425,14 +464,18 @@ class KnowledgeAttentionNet(nn.Module):
         g["head_b0"] = np.matmul(ones_n, g_z1)
         g_h = np.matmul(g_z1, t(w["head_w0"]))
         g_tokens = None  # (M, E, d)
-        attend_backward = _jit("attend_backward")
+        attend_backward, norm_backward = _jit("attend_backward"), _jit("residual_norm_backward")
         for l in reversed(range(len(rounds))):
             h_in, q_heads, qk, attn, u, ctx, h_out, rstd = rounds[l]
             wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
             # layer norm (no affine): dz = rstd * (dy - mean(dy) - y * mean(dy * y))
-            mean_g = np.matmul(g_h, ones_d) * inv_d
-            mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
-            g_z = rstd * (g_h - mean_g - h_out * mean_gy)
+            if norm_backward is not None:
+                g_z = np.empty((P, N, d), np.float32)
+                norm_backward(np.ascontiguousarray(g_h), h_out, rstd, g_z)
+            else:
+                mean_g = np.matmul(g_h, ones_d) * inv_d
+                mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
+                g_z = rstd * (g_h - mean_g - h_out * mean_gy)
             g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
             g[f"attn.{5 * l + 3}"] = np.matmul(t(ctx), g_z)
             g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * c["head_mask"]).reshape(P, N * H, d)
@@ -538,9 +581,7 @@ class KnowledgeAttentionNet(nn.Module):
 
 def _jit(name: str):
     """The compiled kernel ``name`` of :mod:`rl.attention_jit`, or None when that is switched off."""
-    from . import attention_jit
-
-    return attention_jit.kernels()[name] if attention_jit.USE_JIT else None
+    return _attention_jit.kernels()[name] if _attention_jit.USE_JIT else None
 
 
 def _head_blocks(a: np.ndarray, P: int, N: int, H: int) -> np.ndarray:

@@ -215,6 +215,12 @@ def test_acting_in_numpy_equals_the_reference_and_follows_parameter_updates(rule
         torch.testing.assert_close(a1, a2, rtol=1e-5, atol=1e-6)
         with torch.no_grad():  # an optimizer-like in-place update of the flat buffer: acting sees it
             flat.add_(torch.randn_like(flat) * 0.1)
+    for n in (1, 3):  # a few rows (acting): the whole network as one compiled loop when compiled
+        with torch.no_grad():
+            q1, a1 = net.forward_heads(x[:, :n])
+            q2, a2 = net.reference_forward(x[:, :n], heads=True)
+        torch.testing.assert_close(q1, q2, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(a1, a2, rtol=1e-5, atol=1e-6)
     twin = copy.deepcopy(net)
     with torch.no_grad():
         twin.head_b1.add_(1.0)
