@@ -621,3 +621,36 @@ def test_updates_stacked_over_agents_are_bit_identical_to_each_agent_alone(kw):
         for net in ("online", "target"):
             want_sd, got_sd = getattr(a, net).state_dict(), getattr(s, net).state_dict()
             assert all(torch.equal(want_sd[k], got_sd[k]) for k in want_sd), net
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_attention_update_uses_the_current_target_network(double):
+    """The attention update's TD errors equal those computed from the reference forward of the online and
+    target networks as they are before each update, across target syncs (rl.agents._stacked_weights keeps
+    the target rows between syncs and must renew them at each one), alone and stacked with another agent."""
+    from rl.agents import update_together
+
+    agents = [
+        IndependentDQN(3, 9, A, network="attention", lr=3e-3, target_update=3, double=double, seed=s) for s in (4, 5)
+    ]
+    rng = np.random.default_rng(1)
+    for step in range(9):
+        batches = [make_batch(rng, 3, 16, 9, reward_scale=5.0) for _ in agents]
+        want = []
+        for agent, batch in zip(agents, batches):
+            with torch.no_grad():
+                q = agent.online.reference_forward(torch.from_numpy(batch["obs"]))[0]
+                nq = agent.target.reference_forward(torch.from_numpy(batch["next_obs"]))[0]
+                illegal = torch.from_numpy(~batch["next_mask"])
+                if double:
+                    on = agent.online.reference_forward(torch.from_numpy(batch["next_obs"]))[0]
+                    v = nq.gather(-1, on.masked_fill(illegal, -np.inf).argmax(-1, keepdim=True)).squeeze(-1)
+                else:
+                    v = nq.masked_fill(illegal, -np.inf).amax(-1)
+                y = torch.from_numpy(batch["reward"]) + torch.from_numpy(batch["discount"]) * v
+                qa = q.gather(-1, torch.from_numpy(batch["action"]).unsqueeze(-1)).squeeze(-1)
+                want.append((y - qa).abs().numpy())
+        outs = update_together(agents, batches) if step % 2 else [a.update(b) for a, b in zip(agents, batches)]
+        for out, w in zip(outs, want):
+            np.testing.assert_allclose(out["td_abs"], w, rtol=1e-4, atol=1e-4)
+    assert all(a.updates == 9 for a in agents)
