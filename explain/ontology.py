@@ -39,9 +39,6 @@ _WHERE = {
     (1, -1): "the cell below and to the left",
 }
 
-#: Cell classes of the state ontology a legality rule may name (kbs.rules.CELL_PREDICATES).
-CELL_CLASSES = ("OffGridCell", "ConflictCell", "OccupiedCell", "PreyCell")
-
 
 def local_name(iri: str) -> str:
     for sep in ("#", "/"):

@@ -22,7 +22,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from kbs.grid import move_distance
+from kbs.grid import CELL_CLASSES, move_distance
 from kbs.ontology import ontology_files_in
 from kbs.records.iris import PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
 
@@ -685,19 +685,13 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
     cls = view.rule_cell(rule_iri)
     if cls is None:  # rules unknown: infer the class from what is there
         cls = "OffGridCell" if off else ("ConflictCell" if preds_there else ("PreyCell" if prey_there else None))
+    meaning = CELL_CLASSES.get(cls) if cls else None  # what the class means: kbs.grid, as the game evaluates it
     occupants = [("itself" if n == me else n) for n in preds_there] + prey_there
-    if cls == "OffGridCell":
-        holds = off
-    elif cls == "ConflictCell":
-        holds = not off and bool(preds_there)
-        occupants = [("itself" if n == me else n) for n in preds_there]
-    elif cls == "OccupiedCell":
-        holds = not off and bool(preds_there or prey_there)
-    elif cls == "PreyCell":
-        holds = not off and bool(prey_there)
-        occupants = prey_there
-    else:
-        holds = None
+    holds = None
+    if meaning is not None:
+        holds = bool(meaning.holds(off, bool(preds_there), bool(prey_there)))
+        occupants = [("itself" if n == me else n) for n in preds_there] if meaning.needs_predators else []
+        occupants += prey_there if meaning.needs_prey else []
     wh = where(delta) if delta is not None else "the target cell"
     cell_term = view.term(ST + cls) if cls else None
     tgt = f"({target[0]}, {target[1]})"
@@ -708,7 +702,7 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
             f"{wh} {tgt} would have to be {_article(cls)} {cls}, but the recorded positions do not show it "
             "(were the ontologies edited since the run?)"
         )
-    elif cls == "OffGridCell":
+    elif meaning is not None and meaning.off_grid:
         fact = f"{wh} {tgt} is an OffGridCell: {_boundary_text(target, shape)}"
     else:
         who = " and ".join(occupants)

@@ -17,13 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .rules import (
-    CELL_CONFLICT,
-    CELL_OCCUPIED,
-    CELL_OFF_GRID,
-    CELL_PREY,
-    Rules,
-)
+from .grid import CELL_CLASSES, cell_class
+from .rules import Rules
 
 
 def _as_state(predators, prey=None, prey_alive=None):
@@ -73,12 +68,7 @@ def cell_predicates(shape: tuple[int, int], pred_count: np.ndarray, prey_count: 
     b = np.arange(B).reshape((B,) + (1,) * (rows.ndim - 1))
     preds = pred_count[b, r, c] > 0
     preys = prey_count[b, r, c] > 0
-    return {
-        CELL_OFF_GRID: off,
-        CELL_CONFLICT: ~off & preds,
-        CELL_OCCUPIED: ~off & (preds | preys),
-        CELL_PREY: ~off & preys,
-    }
+    return {name: cls.holds(off, preds, preys) for name, cls in CELL_CLASSES.items()}  # kbs.grid: one meaning
 
 
 class _PaddedGrid:
@@ -111,17 +101,13 @@ class _PaddedGrid:
         return (cells[..., 0] + self.pad) * self.Wp + cells[..., 1] + self.pad
 
     def predicate(self, name: str, local, base):
-        """Cell predicate `name` at padded-local flat cells `local` of the grids at offsets `base`."""
-        if name == CELL_OFF_GRID:
-            return self.off[local]
-        if name == CELL_CONFLICT:
-            return self.pred[base + local]
-        if name == CELL_PREY:
-            return self.prey[base + local]
-        if name == CELL_OCCUPIED:
-            g = base + local
-            return self.pred[g] | self.prey[g]
-        raise KeyError(name)
+        """Cell class `name` (kbs.grid.CELL_CLASSES) at padded-local flat cells `local` of the grids at offsets `base`."""
+        cls = cell_class(name)
+        off = self.off[local]
+        if cls.off_grid:
+            return off
+        g = base + local
+        return cls.holds(off, self.pred[g] if cls.needs_predators else None, self.prey[g] if cls.needs_prey else None)
 
 
 def _pad_for(deltas) -> int:
@@ -143,7 +129,7 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
         predators,
         prey,
         prey_alive,
-        need_prey=bool(need & {CELL_OCCUPIED, CELL_PREY}),
+        need_prey=any(cell_class(c).needs_prey for c in need),
     )
     dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]  # (A,)
     target = grid.local_pred[:, :, None] + dflat  # (B, P, A)
@@ -291,7 +277,7 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.nd
         predators,
         prey,
         prey_alive,
-        need_prey=bool(set(rules.capture_blocking) & {CELL_OCCUPIED, CELL_PREY}),
+        need_prey=any(cell_class(c).needs_prey for c in rules.capture_blocking),
     )
     off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]  # (K,)
     nb = grid.local(prey)[:, :, None] + off  # (B, Q, K)

@@ -75,16 +75,8 @@ import warnings
 
 import numpy as np
 
-from kbs.grid import move_distance_table
-from kbs.rules import (
-    CELL_CONFLICT,
-    CELL_OCCUPIED,
-    CELL_OFF_GRID,
-    CELL_PREY,
-    CONFLICT_ALL_STAY,
-    CONFLICT_RANDOM_WINNER,
-    Rules,
-)
+from kbs.grid import CELL_CLASSES, cell_class, move_distance_table
+from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, Rules
 
 from ._rules import grid_shape, resolve_rules
 
@@ -209,21 +201,17 @@ class PursuitCore:
             applies = np.asarray(rule.applies_to, dtype=bool)
             illegal[rule.cell] = illegal.get(rule.cell, np.zeros(self.A, dtype=bool)) | applies
         for cell in illegal:
-            if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
-                raise ValueError(f"illegality rule on unknown cell predicate {cell!r}")
+            cell_class(cell, "an illegality rule")  # a ValueError naming the known classes
         self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
         self._illegal_cells = [c for c, _, _ in self._illegal_rules]
         # does legality alone already keep every move on the grid?
-        self._legal_in_grid = any(c == CELL_OFF_GRID and every for c, _, every in self._illegal_rules)
-        for cell in rules.capture_blocking:
-            if cell not in (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY):
-                raise ValueError(f"capture rule on unknown cell predicate {cell!r}")
+        self._legal_in_grid = any(CELL_CLASSES[c].off_grid and every for c, _, every in self._illegal_rules)
         self._cap_block = tuple(rules.capture_blocking)
+        self._cap_classes = [cell_class(cell, "the capture rule") for cell in self._cap_block]
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
-        prey_preds = {CELL_OCCUPIED, CELL_PREY}
-        self._need_prey_occ = Q > 1 or bool(
-            prey_preds & (set(self._cap_block) | {c for c, _, _ in self._illegal_rules})
+        self._need_prey_occ = Q > 1 or any(
+            cell_class(c).needs_prey for c in set(self._cap_block) | {c for c, _, _ in self._illegal_rules}
         )
         # batch offsets into flattened occupancy arrays
         self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]  # (B, 1)
@@ -307,23 +295,22 @@ class PursuitCore:
             self._occ_prey.reshape(-1)[self._boff1 + cells] = True
 
     def _predicates(self, cells, boff, needed):
-        """Cell predicates at flat `cells` (batch-first, OFF = off grid) for the names in `needed`."""
+        """Cell classes (kbs.grid.CELL_CLASSES) at flat `cells` (batch-first, OFF = off grid) for the names in
+        `needed`. The occupancy is looked up once per kind; what each class means is kbs.grid's."""
         out = {}
-        idx = None
+        off = cells == self.OFF
+        idx = pred = prey = None
         for name in needed:
             if name in out:
                 continue
-            if name == CELL_OFF_GRID:
-                out[name] = cells == self.OFF
-                continue
-            if idx is None:
+            cls = CELL_CLASSES[name]
+            if not cls.off_grid and idx is None:
                 idx = boff + cells
-            if name == CELL_CONFLICT:
-                out[name] = self._occ_pred.reshape(-1)[idx]
-            elif name == CELL_PREY:
-                out[name] = self._occ_prey.reshape(-1)[idx]
-            elif name == CELL_OCCUPIED:
-                out[name] = self._occ_pred.reshape(-1)[idx] | self._occ_prey.reshape(-1)[idx]
+            if cls.needs_predators and pred is None:
+                pred = self._occ_pred.reshape(-1)[idx]
+            if cls.needs_prey and prey is None:
+                prey = self._occ_prey.reshape(-1)[idx]
+            out[name] = cls.holds(off, pred, prey)
         return out
 
     def _compute_mask(self):
@@ -388,21 +375,15 @@ class PursuitCore:
         off the grid, holds a predator, ...); 0 for a captured prey."""
         nb = self._nb[prey]  # (n, Q, K)
         blocked = np.zeros(nb.shape, dtype=bool)
+        off = nb == self.OFF
         holds_pred = holds_prey = None
-        for name in self._cap_block:
-            if name == CELL_OFF_GRID:
-                blocked |= nb == self.OFF
-                continue
-            if holds_pred is None:
+        for cls in self._cap_classes:
+            if cls.needs_predators and holds_pred is None:
                 holds_pred = (nb[..., None] == pred[:, None, None, :]).any(-1)
+            if cls.needs_prey and holds_prey is None:
                 live = np.where(alive, prey, -1)
                 holds_prey = (nb[..., None] == live[:, None, None, :]).any(-1)
-            if name == CELL_CONFLICT:
-                blocked |= holds_pred
-            elif name == CELL_PREY:
-                blocked |= holds_prey
-            elif name == CELL_OCCUPIED:
-                blocked |= holds_pred | holds_prey
+            blocked |= cls.holds(off, holds_pred, holds_prey)
         blocked &= alive[:, :, None]
         return blocked.astype(np.float32)
 
@@ -415,10 +396,10 @@ class PursuitCore:
             from .core_jit import kernels
 
             out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
-            cb = self._cap_block
+            cc = self._cap_classes  # which kinds of cell block (kbs.grid.CELL_CLASSES): off-grid, predators, prey
             kernels()["neighbour_fields"](
                 pred, prey, alive, self._nb, self.OFF, self._dist_table, self.H, self.W,
-                CELL_OFF_GRID in cb, CELL_CONFLICT in cb or CELL_OCCUPIED in cb, CELL_PREY in cb or CELL_OCCUPIED in cb,
+                any(c.off_grid for c in cc), any(c.needs_predators for c in cc), any(c.needs_prey for c in cc),
                 out,
             )  # fmt: skip
             return out

@@ -20,7 +20,8 @@ from itertools import permutations
 import numpy as np
 
 from kbs import inquiry
-from kbs.rules import CELL_OFF_GRID, Rules
+from kbs.grid import CELL_CLASSES
+from kbs.rules import Rules
 
 __all__ = ["random_policy", "greedy_chase", "capture_upper_bound", "blocking_cells"]
 
@@ -70,7 +71,7 @@ def blocking_cells(rules: Rules, shape, cell) -> list[tuple[int, int]]:
 
     A neighbour needs a predator unless the grid alone blocks it: every neighbour under
     ``rules.neighbour_offsets`` that is not off the grid, when off-grid cells count as blocking
-    (``CELL_OFF_GRID in rules.capture_blocking``); otherwise every neighbour, and off-grid ones
+    (an off-grid class, kbs.grid.CELL_CLASSES, in ``rules.capture_blocking``); otherwise every neighbour, and off-grid ones
     can never be blocked.
     """
     H, W = shape
@@ -79,7 +80,7 @@ def blocking_cells(rules: Rules, shape, cell) -> list[tuple[int, int]]:
         r, c = cell[0] + dr, cell[1] + dc
         if 0 <= r < H and 0 <= c < W:
             out.append((r, c))
-        elif CELL_OFF_GRID not in rules.capture_blocking:
+        elif not any(CELL_CLASSES[b].off_grid for b in rules.capture_blocking):
             out.append((r, c))  # off grid and not blocking: this prey cannot be captured
     return out
 

@@ -1,8 +1,9 @@
-"""kbs.grid: distances in the action ontology's own moves."""
+"""kbs.grid: distances in the action ontology's own moves, and the one meaning of the cell classes."""
 
 import dataclasses
 
 import numpy as np
+import pytest
 
 from kbs.grid import move_distance, move_distance_table
 
@@ -40,3 +41,30 @@ def test_moves_that_cannot_reach_a_cell_say_so(rules):
     # the table is cached per moves and shape, and another move set gets its own
     assert move_distance_table(r, H, W) is move_distance_table(r, H, W)
     assert move_distance(rules, (H, W), (0, 0), (1, 0)) == 1
+
+
+def test_cell_classes_mean_the_same_on_single_cells_and_on_arrays():
+    """kbs.grid.CELL_CLASSES is the one meaning of the cell classes: an explanation asks it about one cell
+    (Python bools), the game and kbs.inquiry about arrays of cells; both must agree, for every combination."""
+    import itertools
+
+    from kbs.grid import CELL_CLASSES
+    from kbs.rules import CELL_PREDICATES
+
+    assert tuple(CELL_CLASSES) == CELL_PREDICATES
+    combos = list(itertools.product([False, True], repeat=3))
+    off, pred, prey = (np.array(col) for col in zip(*combos))
+    for name, cls in CELL_CLASSES.items():
+        arr = cls.holds(off, pred, prey)
+        assert arr.dtype == bool and arr.shape == off.shape
+        for (o, p, q), want in zip(combos, arr):
+            assert bool(cls.holds(o, p, q)) == bool(want), (name, o, p, q)
+        assert not arr[off].any() or cls.off_grid  # a grid class never holds off the grid
+        assert arr[off].all() or not cls.off_grid
+
+
+def test_an_unknown_cell_class_is_refused_with_the_known_ones():
+    from kbs.grid import cell_class
+
+    with pytest.raises(ValueError, match=r"'FrozenCell'.*known cell classes: OffGridCell, ConflictCell"):
+        cell_class("FrozenCell", "the rule pu:FrozenBlockedOption")
