@@ -125,10 +125,10 @@ def _explain_inconsistency(files, e) -> None:
         print(f"  {ax}", file=sys.stderr)
 
 
-def _verify(kb, n: int) -> list[str]:
+def _verify(kb, n: int, engines=None) -> list[str]:
     import numpy as np
 
-    from .verify import State, compare
+    from .verify import State, compare, registered_engines
 
     rng = np.random.default_rng(0)
     states = []
@@ -139,7 +139,7 @@ def _verify(kb, n: int) -> list[str]:
         pred = np.array([divmod(int(c), W) for c in cells[:k]])
         states.append(State((H, W), pred, np.array([divmod(int(cells[-1]), W)])))
     t0 = time.perf_counter()
-    report = compare(kb, states)
+    report = compare(kb, states, engines=registered_engines() if engines is None else engines)
     dt = time.perf_counter() - t0
     print(f"\nverify: {n} random states asked of HermiT in {dt:.1f} s: {report.n_agree} agree with the compiled tables")
     for line in report.checked:
@@ -197,7 +197,8 @@ def _ontology_parser(prog: str) -> argparse.ArgumentParser:
         default=0,
         metavar="N",
         help="also ask HermiT about N random states and compare with the compiled game: legal actions, "
-        "blocking rules, conflict-free cells, captures (exit 1 on a disagreement)",
+        "blocking rules, conflict-free cells, captures, and each state's step under a joint action: conflict "
+        "outcomes and reward components (exit 1 on a disagreement)",
     )
     chk.add_argument(
         "--owlapi",

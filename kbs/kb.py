@@ -73,16 +73,18 @@ class KnowledgeBase:
             reason(self._world)
         return self._world
 
-    def verify(self, states, shape=None):
+    def verify(self, states, shape=None, engines=None):
         """Ask HermiT about concrete states (`kbs.verify.State`) and compare with the compiled game.
 
         Returns a `kbs.verify.Report`: HermiT's verdicts, what was checked and what not (and
         why), and one line per disagreement (`report.ok` when there is none); see
-        `kbs.verify.compare`.
+        `kbs.verify.compare`. `engines` (default: the registered ones, `kbs.verify.registered_engines`,
+        e.g. rl's game core) are the implementations of the game held against HermiT besides
+        kbs.inquiry; their steps give the conflict outcomes and reward components.
         """
-        from .verify import compare
+        from .verify import compare, registered_engines
 
-        return compare(self, list(states))
+        return compare(self, list(states), engines=registered_engines() if engines is None else engines)
 
 
 def compile_files(files: list[Path], digest: str) -> Rules:

@@ -18,7 +18,8 @@ from __future__ import annotations
 import io
 import os
 import re
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,12 +29,17 @@ from .ontology import ACT, PU, ST, load_world
 
 @dataclass
 class State:
-    """One concrete grid state: shape (H, W), predators (P, 2), prey (Q, 2), which prey are alive."""
+    """One concrete grid state: shape (H, W), predators (P, 2), prey (Q, 2), which prey are alive.
+
+    `actions` (P,) is the joint action whose step (conflicts, rewards) is asked about; None: `compare`
+    picks one (`joint_actions`: contending moves where two predators can reach one cell).
+    """
 
     shape: tuple[int, int]
     predators: np.ndarray
     prey: np.ndarray
     prey_alive: np.ndarray | None = None
+    actions: np.ndarray | None = None
 
     def __post_init__(self):
         self.shape = (int(self.shape[0]), int(self.shape[1]))
@@ -42,6 +48,8 @@ class State:
         if self.prey_alive is None:
             self.prey_alive = np.ones(len(self.prey), dtype=bool)
         self.prey_alive = np.asarray(self.prey_alive, dtype=bool)
+        if self.actions is not None:
+            self.actions = np.asarray(self.actions, dtype=np.int64).reshape(-1)
 
 
 @dataclass
@@ -55,25 +63,70 @@ class Verdict:
     conflict: np.ndarray  #: (H, W) bool: cell entailed to be a st:ConflictCell
     captured: np.ndarray  #: (Q,) bool: live prey entailed to be a pu:CapturedPrey
     rule_iris: tuple[str, ...] = ()  #: the rule classes of `rule_hits`' last axis, by IRI
+    step: StepVerdict | None = None  #: HermiT on the state's step under a joint action, when asked
+
+
+#: prefix of a complement in `StepVerdict.option_types`: "not <IRI>" is entailed when the individual
+#: is entailed to be outside the class <IRI> (the ABox defines a class equivalent to its complement)
+NOT = "not "
+
+
+@dataclass
+class StepVerdict:
+    """What HermiT concluded about one step: each predator's chosen option, and the prey after the move."""
+
+    actions: np.ndarray  #: (P,) the joint action asked about
+    targets: np.ndarray  #: (P, 2) each chosen option's target cell
+    option_types: list[set[str]]  #: per predator: the chosen option's entailed classes (IRIs, complements as NOT + IRI)
+    #: per state after the predators' move that was asked about (the predators' cells, as a tuple of
+    #: (row, col)): per prey, the entailed classes of that prey (empty for a prey captured before)
+    after: dict[tuple, list[set[str]]]
+
+    def outcome(self, i: int) -> str:
+        """HermiT's outcome of predator i's chosen option.
+
+        "illegal" (carried out as a stay), "cancelled" (a conflict cancelled the move: the predator
+        stays), "executed" (it ends on its target), "either" (a contender no single outcome is entailed
+        for: a random resolution decides), "undecided" (none of these).
+        """
+        t = self.option_types[i]
+        if PU + "IllegalOption" in t:
+            return "illegal"
+        if PU + "CancelledOption" in t:
+            return "cancelled"
+        if PU + "ExecutedOption" in t:
+            return "executed"
+        if PU + "ContenderOption" in t:
+            return "either"
+        return "undecided"
+
+    def count(self, i: int, cls: str) -> int | None:
+        """1 if predator i's chosen option is entailed to be in class `cls`, 0 if outside it, None if neither."""
+        t = self.option_types[i]
+        return 1 if cls in t else 0 if NOT + cls in t else None
 
 
 def _cell_name(k: int, r: int, c: int) -> str:
     return f"s{k}_r{r}_c{c}".replace("-", "m")
 
 
-def verify_states(kb, states: list[State], *, per_call: int = 8) -> list[Verdict]:
+def verify_states(kb, states: list[State], *, per_call: int = 8, steps: list | None = None) -> list[Verdict]:
     """A Verdict per state; `per_call` states share one HermiT run (one JVM start).
 
     Each state's ABoxes are separate ontologies within the run (HermiT's realization grows
     faster than linearly with the ABox); `per_call` only bounds the temporary files and memory.
+    `steps`, one per state (or None), asks about the state's step too: ``(actions (P,), [predator
+    cells (P, 2) after the move, ...])``: each predator's chosen option (`_StepAbox`) and the live
+    prey in each state after the move (a `_CaptureAbox` of it).
     """
     out: list[Verdict] = []
-    for i in range(0, len(states), max(1, per_call)):
-        out.extend(_verify_chunk(kb, states[i : i + per_call]))
+    n = max(1, per_call)
+    for i in range(0, len(states), n):
+        out.extend(_verify_chunk(kb, states[i : i + n], steps[i : i + n] if steps is not None else None))
     return out
 
 
-def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
+def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Verdict]:
     """One HermiT run (one JVM) for the chunk, over two small ontologies per state.
 
     Each state's questions go to HermiT as their own ontologies (the game's TBox plus one
@@ -95,13 +148,47 @@ def _verify_chunk(kb, states: list[State]) -> list[Verdict]:
     moves = [_MovesAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps = [_CaptureAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps_asked = [c for c in caps if c.prey]
-    types = hermit_types(world, tbox, [m.onto for m in moves] + [c.onto for c in caps_asked])
+    step_aboxes: list = []
+    for k, s in enumerate(states):
+        st = steps[k] if steps is not None else None
+        if st is None:
+            step_aboxes.append(None)
+            continue
+        actions, afters = st
+        after = {}
+        for j, cells in enumerate(afters):
+            key = tuple((int(r), int(c)) for r, c in np.asarray(cells).reshape(-1, 2))
+            if key not in after:
+                moved = State(s.shape, np.asarray(key).reshape(-1, 2), s.prey, s.prey_alive)
+                after[key] = _CaptureAbox(kb, world, k, moved, tag=f"-after{j}")
+        step_aboxes.append((_StepAbox(kb, world, k, s, actions), after))
+    asked = [m.onto for m in moves] + [c.onto for c in caps_asked]
+    for sa in step_aboxes:
+        if sa is not None:
+            asked.append(sa[0].onto)
+            asked.extend(c.onto for c in sa[1].values() if c.prey)
+    types = hermit_types(world, tbox, asked)
     out = []
-    for m, c in zip(moves, caps):
+    for m, c, sa in zip(moves, caps, step_aboxes):
         legal, illegal, hits, cfc, cc = m.read(types)
+        step = None
+        if sa is not None:
+            step_abox, after = sa
+            step = StepVerdict(
+                actions=step_abox.actions_asked,
+                targets=step_abox.targets,
+                option_types=step_abox.read(types),
+                after={key: ab.read_types(types) for key, ab in after.items()},
+            )
         out.append(
             Verdict(
-                legal=legal, illegal=illegal, rule_hits=hits, conflict_free=cfc, conflict=cc, captured=c.read(types)
+                legal=legal,
+                illegal=illegal,
+                rule_hits=hits,
+                conflict_free=cfc,
+                conflict=cc,
+                captured=c.read(types),
+                step=step,
             )
         )
     return out
@@ -332,10 +419,10 @@ def _ontology_offsets(world, rules) -> list[tuple[int, int]]:
 class _CaptureAbox(_Abox):
     """State k's live prey, their cells and those cells' neighbours (closed), with the agents on them."""
 
-    def __init__(self, kb, world, k: int, s: State):
+    def __init__(self, kb, world, k: int, s: State, tag: str = ""):
         import owlready2
 
-        super().__init__(kb, world, f"capture-{k}")
+        super().__init__(kb, world, f"capture-{k}{tag}")
         offsets = _ontology_offsets(world, self.rules)
         self.state = s
         alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
@@ -363,15 +450,317 @@ class _CaptureAbox(_Abox):
             [j in self.prey and PU + "CapturedPrey" in types.get(self.prey[j].iri, set()) for j in range(n)]
         )
 
+    def read_types(self, types: dict[str, set[str]]) -> list[set[str]]:
+        """Per prey (index order): its entailed classes; empty for a prey captured before."""
+        return [
+            set(types.get(self.prey[j].iri, set())) if j in self.prey else set() for j in range(len(self.state.prey))
+        ]
+
+
+def _is_option_class(cls, Option) -> bool:
+    """Whether the ontologies state `cls` below pu:Option (a superclass, or a conjunct of a definition)."""
+    import owlready2
+
+    todo, seen = [cls], set()
+    while todo:
+        c = todo.pop()
+        if c is Option:
+            return True
+        if c in seen or not isinstance(c, owlready2.ThingClass):
+            continue
+        seen.add(c)
+        todo.extend(p for p in c.is_a if isinstance(p, owlready2.ThingClass))
+        for eq in c.equivalent_to:
+            todo.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
+    return False
+
+
+def option_occurrence_classes(world) -> list[str]:
+    """The IRIs of the classes of options some reward event occurs as (pu:occursAs), e.g. pu:ChosenOption."""
+    Option = world[PU + "Option"]
+    prop = world[PU + "occursAs"]
+    out: list[str] = []
+    if prop is None:
+        return out
+    for _ev, cls in prop.get_relations():
+        if hasattr(cls, "iri") and _is_option_class(cls, Option) and cls.iri not in out:
+            out.append(cls.iri)
+    return out
+
+
+class _StepAbox(_Abox):
+    """State k's step under a joint action: one pu:ChosenOption per predator and the cells they concern.
+
+    The cells are the predators' own and the options' targets, each closed as the moves ABox closes
+    them (who occupies it) and also by who moves there: ``targetOf max n`` with the n chosen options
+    targeting it, the options pairwise different (so n of them count as n). Each option is in the
+    game individual's game (pu:inGame), whose pu:resolvesConflictsBy decides a contested cell. For the
+    classes whose complement is read (pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption and the
+    reward events' option classes) the ABox defines a class equivalent to "a pu:ChosenOption outside
+    it", so HermiT says "outside" as it says "inside" and leaves the rest undecided.
+    """
+
+    def __init__(self, kb, world, k: int, s: State, actions):
+        import types as pytypes
+
+        import owlready2
+
+        super().__init__(kb, world, f"step-{k}")
+        W_ = world
+        rules = self.rules
+        c_Chosen = W_[PU + "ChosenOption"]
+        p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
+        p_from, p_target = W_[PU + "fromCell"], W_[PU + "targetCell"]
+        p_inGame, p_targetOf = W_[PU + "inGame"], W_[PU + "targetOf"]
+        games = list(W_[PU + "Game"].instances(world=W_))
+        acts = [W_[iri] for iri in rules.action_iris]
+        self.state = s
+        self.actions_asked = np.asarray(actions, dtype=np.int64).reshape(-1)
+        P = len(s.predators)
+        targets = np.zeros((P, 2), dtype=np.int64)
+        for i, a in enumerate(self.actions_asked):
+            act = acts[int(a)]
+            dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]  # as the ontology states them
+            targets[i] = s.predators[i] + (int(dr[0]), int(dc[0]))
+        self.targets = targets
+        wanted = {(int(r), int(c)) for r, c in s.predators} | {(int(r), int(c)) for r, c in targets}
+        H, Wd = s.shape
+        with self.onto:
+            cells, cell = self.grid(k, s)
+            preds, _prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in wanted)
+            for rc in sorted(wanted):
+                cell(*rc)
+            self.options = []
+            into: dict[tuple[int, int], int] = {}
+            for i in range(P):
+                o = c_Chosen(f"s{k}_chosen_{i}")
+                p_ofAgent[o] = [preds[i]]
+                p_ofAction[o] = [acts[int(self.actions_asked[i])]]
+                p_from[o] = [cell(int(s.predators[i][0]), int(s.predators[i][1]))]
+                t = (int(targets[i][0]), int(targets[i][1]))
+                p_target[o] = [cell(*t)]
+                into[t] = into.get(t, 0) + 1
+                if len(games) == 1:
+                    p_inGame[o] = [games[0]]
+                self.options.append(o)
+            if len(self.options) > 1:
+                owlready2.AllDifferent(self.options)
+            for rc, ind in cells.items():
+                if 0 <= rc[0] < H and 0 <= rc[1] < Wd:
+                    ind.is_a.append(p_targetOf.max(into.get(rc, 0)))
+            self.close(s, cells, occupants, preds.values())
+            asked = [PU + "ExecutedOption", PU + "CancelledOption", PU + "ContenderOption"]
+            asked += [c for c in option_occurrence_classes(W_) if c not in asked]
+            self.complements = {}
+            for n, iri in enumerate(asked):
+                cls = W_[iri]
+                if cls is None:
+                    continue
+                comp: Any = pytypes.new_class(f"not_{n}_{cls.name}", (owlready2.Thing,))
+                # a chosen option outside the class: the conjunct keeps HermiT from testing every
+                # cell and agent against a bare complement (47 s instead of 2.5 s for one state)
+                comp.equivalent_to = [c_Chosen & owlready2.Not(cls)]
+                self.complements[comp.iri] = iri
+
+    def read(self, types: dict[str, set[str]]) -> list[set[str]]:
+        out = []
+        for o in self.options:
+            t = types.get(o.iri, set())
+            out.append(
+                {x for x in t if x not in self.complements}
+                | {NOT + self.complements[x] for x in t if x in self.complements}
+            )
+        return out
+
 
 # ---------------------------------------------------------------------------- HermiT vs the compiled game
-#: What `compare` checks, in the order it reports them.
+#: What `compare` checks, in the order it reports them (the last two need an engine of the game's step).
 ASPECTS = (
     ("legal actions", "each predator's legal actions: kbs.inquiry.legal_action_mask"),
     ("blocking rules", "the legality rule(s) that block each illegal action: kbs.inquiry.illegality_reasons"),
     ("conflict-free cells", "the cells each predator may stand on: kbs.inquiry.conflict_free_cells"),
     ("captures", "which live prey are captured: kbs.inquiry.capture_mask"),
 )
+
+#: draws of an engine's random choices per step (a random conflict resolution): the outcomes seen over
+#: them must be the ones HermiT leaves possible
+DRAWS = 32
+
+
+@dataclass
+class StepAnswer:
+    """What an engine of the compiled game did in one state's step, in each of D draws of its random choices."""
+
+    cells: np.ndarray  #: (D, P, 2) the predators' cells after the move
+    conflict: np.ndarray  #: (D, P) bool: a conflict cancelled the predator's move
+    illegal: np.ndarray  #: (D, P) bool: the chosen action was illegal (carried out as a stay)
+    captured: np.ndarray  #: (D, Q) bool: prey captured in the step
+    parts: dict[str, np.ndarray] = field(default_factory=dict)  #: reward component name -> (D, P) reward
+
+
+@dataclass(frozen=True)
+class Engine:
+    """An implementation of the compiled game that `compare` holds against HermiT (a higher layer's).
+
+    ``answers(rules, state) -> ((action mask (P, A), captured (Q,)), None)`` or ``(None, why)``;
+    ``transition(rules, state, actions (P,)) -> (StepAnswer, None)`` or ``(None, why)``.
+    """
+
+    name: str
+    answers: Callable | None = None
+    transition: Callable | None = None
+
+
+#: the entry-point group where packages above kbs register their `Engine` (rl: the game core)
+ENGINE_GROUP = "kbs.verify_engines"
+
+
+def registered_engines() -> dict[str, Engine]:
+    """The engines registered under the entry-point group `ENGINE_GROUP`, by name (imports their packages)."""
+    from importlib.metadata import entry_points
+
+    out: dict[str, Engine] = {}
+    for ep in entry_points(group=ENGINE_GROUP):
+        e = ep.load()
+        if not isinstance(e, Engine):
+            raise TypeError(f"entry point {ENGINE_GROUP}:{ep.name} = {ep.value} is not a kbs.verify.Engine")
+        out[e.name] = e
+    return out
+
+
+def joint_actions(rules, s: State, seed: int = 0) -> np.ndarray:
+    """A joint action (P,) for state `s`: where more predators than a cell holds have a legal move into
+    one cell they all make it (a conflict), the others act at random (legal or not)."""
+    from . import inquiry
+
+    rng = np.random.default_rng(seed)
+    P, A = len(s.predators), rules.n_actions
+    legal = inquiry.legal_action_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
+    acts = rng.integers(A, size=P)
+    reach: dict[tuple[int, int], dict[int, int]] = {}
+    for i in range(P):
+        for a in range(A):
+            if legal[i, a] and not rules.is_stay[a]:
+                t = (
+                    int(s.predators[i][0] + rules.action_delta[a][0]),
+                    int(s.predators[i][1] + rules.action_delta[a][1]),
+                )
+                reach.setdefault(t, {}).setdefault(i, a)
+    contested = [t for t in sorted(reach) if len(reach[t]) > rules.max_predators_per_cell]
+    if contested:
+        for i, a in reach[contested[int(rng.integers(len(contested)))]].items():
+            acts[i] = a
+    return acts
+
+
+def _reward_spec(world) -> list[tuple[str, float, str, str | None, bool]]:
+    """The ontology's reward components: (name, rewardValue, event, the event's pu:occursAs IRI or None,
+    whether that class is a class of options), as the files state them."""
+    Option = world[PU + "Option"]
+    occurs = world[PU + "occursAs"]
+    out = []
+    for game in world[PU + "Game"].instances(world=world):
+        for rc in world[PU + "hasRewardComponent"][game]:
+            vals, evs = world[PU + "rewardValue"][rc], world[PU + "paidOn"][rc]
+            if len(vals) != 1 or len(evs) != 1:
+                continue  # the compiler refuses it with file and line
+            occ = [c for c in (occurs[evs[0]] if occurs is not None else []) if hasattr(c, "iri")]
+            cls = occ[0] if len(occ) == 1 else None
+            is_opt = cls is not None and _is_option_class(cls, Option)
+            out.append((rc.name, float(vals[0]), evs[0].name, cls.iri if cls is not None else None, is_opt))
+    return sorted(out)
+
+
+def _local(iri: str) -> str:
+    return iri.rsplit("#", 1)[-1]
+
+
+_HERMIT_OUTCOME = {
+    "illegal": "illegal (pu:IllegalOption: no move)",
+    "cancelled": "cancelled (pu:CancelledOption: the predator stays)",
+    "executed": "executed (pu:ExecutedOption: the predator ends on the target)",
+    "either": "either (pu:ContenderOption, neither cancelled nor executed entailed: the resolution draws)",
+    "undecided": "undecided (no outcome entailed)",
+}
+
+
+def _compiled_outcomes(ans: StepAnswer, s: State, targets: np.ndarray, i: int) -> list[str]:
+    out = []
+    own = (int(s.predators[i][0]), int(s.predators[i][1]))
+    tgt = (int(targets[i][0]), int(targets[i][1]))
+    for d in range(ans.cells.shape[0]):
+        cell = (int(ans.cells[d, i, 0]), int(ans.cells[d, i, 1]))
+        if ans.illegal[d, i]:
+            out.append("illegal" if cell == own else f"illegal but ended on {cell}")
+        elif ans.conflict[d, i]:
+            out.append("cancelled" if cell == own else f"cancelled but ended on {cell}")
+        elif cell == tgt:
+            out.append("executed")
+        else:
+            out.append(f"ended on {cell}, not its target {tgt}")
+    return out
+
+
+def _compare_step(
+    where: str, rules, s: State, step: StepVerdict, engine: str, ans: StepAnswer, spec, bad: list[str]
+) -> None:
+    """Conflict outcomes and reward components of one state's step: HermiT vs one engine's answer."""
+    from collections import Counter
+
+    names = list(rules.action_names)
+    acts = [int(a) for a in step.actions]
+    here = f"{where}, joint action [{', '.join(names[a] if 0 <= a < len(names) else str(a) for a in acts)}]"
+    P, D = len(s.predators), ans.cells.shape[0]
+    for i in range(P):
+        h = step.outcome(i)
+        seen = Counter(_compiled_outcomes(ans, s, step.targets, i))
+        ok = set(seen) == ({"executed", "cancelled"} if h == "either" else {h})
+        if not ok:
+            got = ", ".join(f"{o} in {n} of {D} draws" for o, n in sorted(seen.items()))
+            tgt = tuple(int(x) for x in step.targets[i])
+            bad.append(
+                f"{here}: predator {i}, conflict outcome of {names[acts[i]]!r} ({acts[i]}) towards {tgt}: "
+                f"HermiT: {_HERMIT_OUTCOME[h]}; {engine}: {got}"
+            )
+    for cname, value, event, occ, is_opt in spec:
+        if occ is None:
+            continue
+        c: int | None
+        if cname not in ans.parts:
+            bad.append(
+                f"{here}: reward component {cname!r} (paid on {event}): HermiT: paid on {_local(occ)}; "
+                f"{engine}: no such component"
+            )
+            continue
+        for i in range(P):
+            for d in range(D):
+                value_got = float(ans.parts[cname][d, i])
+                if is_opt:
+                    c = step.count(i, occ)
+                    expect = [0.0, value] if c is None else [c * value]
+                    said = (
+                        f"0 or 1 occurrence ({_local(occ)} neither entailed nor excluded) x {value:g}"
+                        if c is None
+                        else f"{c} occurrence ({'' if c else 'not '}{_local(occ)}) x {value:g} = {c * value + 0.0:+g}"
+                    )
+                else:
+                    key = tuple((int(r), int(cc)) for r, cc in ans.cells[d])
+                    prey_types = step.after.get(key)
+                    if prey_types is None:
+                        continue  # that state after the move was not asked about (verdicts given)
+                    c = sum(occ in t for t in prey_types)
+                    expect = [c * value]
+                    said = f"{c} occurrence(s) ({_local(occ)} after the move to {list(key)}) x {value:g} = {c * value + 0.0:+g}"
+                if not any(abs(value_got - e) <= 1e-5 * max(1.0, abs(e)) for e in expect):
+                    bad.append(
+                        f"{here}: predator {i}, reward component {cname!r} (paid on {event})"
+                        + (f", draw {d} of {D}" if D > 1 else "")
+                        + f": HermiT: {said}; {engine}: {value_got + 0.0:+g}"
+                    )
+                    break
+    known = {c[0] for c in spec}
+    for cname in sorted(set(ans.parts) - known):
+        bad.append(f"{here}: reward component {cname!r}: HermiT: no such component in the ontologies; {engine}: paid")
 
 
 @dataclass
@@ -409,15 +798,39 @@ def compare(
     `rules` (default ``kb.rules``) are the compiled tables compared against; HermiT always reasons
     over ``kb.files``. Besides kbs.inquiry, `engines` may name other implementations of the
     compiled game to hold against HermiT's answers (a higher layer's, which this module cannot
-    import: ``{"the game core": rl.core.verify_answers}``): each maps ``(rules, state)`` to
-    ``((action mask (P, A), captured (Q,)), None)`` or ``(None, why it cannot answer)``. A
-    disagreement names the state, the predator and action (or cell, or prey) and both answers.
+    import; `registered_engines` finds them): each an `Engine`, or a bare ``answers`` function
+    (``{"the game core": rl.core.verify_answers}``) mapping ``(rules, state)`` to ``((action mask
+    (P, A), captured (Q,)), None)`` or ``(None, why it cannot answer)``. An engine with a
+    ``transition`` is also asked about each state's step under a joint action (``state.actions``, or
+    `joint_actions`), and so is HermiT: the conflict outcome of each predator's chosen option and each
+    reward component paid to it. A disagreement names the state, the predator and action (or cell,
+    or prey, or reward component), the measure and both answers.
     """
     from . import inquiry
 
     rules = kb.rules if rules is None else rules
+    engs = {n: (e if isinstance(e, Engine) else Engine(name=n, answers=e)) for n, e in (engines or {}).items()}
+    answer_engines = {n: e.answers for n, e in engs.items() if e.answers is not None}
+    step_engines = {n: e.transition for n, e in engs.items() if e.transition is not None}
+    joint = [s.actions if s.actions is not None else joint_actions(rules, s, seed=k) for k, s in enumerate(states)]
+    step_answers: dict[str, list] = {
+        n: [fn(rules, s, a) for s, a in zip(states, joint)] for n, fn in step_engines.items()
+    }
     if verdicts is None:
-        verdicts = verify_states(kb, states)
+        steps = None
+        if step_engines:
+            steps = []
+            for k in range(len(states)):
+                afters = [
+                    ans.cells[d]
+                    for answers in step_answers.values()
+                    for ans, _why in [answers[k]]
+                    if ans is not None
+                    for d in range(ans.cells.shape[0])
+                ]
+                steps.append((joint[k], afters))
+        verdicts = verify_states(kb, states, steps=steps)
+    spec = _reward_spec(load_world(kb.files)) if step_engines else []
     names = list(rules.action_names)
     rule_names = [r.name for r in rules.illegality_rules]
     bad: list[str] = []
@@ -435,7 +848,7 @@ def compare(
         inq = inquiry.legal_action_mask(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         reasons = inquiry.illegality_reasons(rules, s.shape, s.predators, s.prey, s.prey_alive)[0]
         others = []  # (name, (mask, captured)) of each engine that answered
-        for name, engine in (engines or {}).items():
+        for name, engine in answer_engines.items():
             answer, why = engine(rules, s)
             if why:
                 whys.add(f"{name}: {why}")
@@ -500,21 +913,49 @@ def compare(
                     bad.append(
                         f"{where}: prey {j} at {at}: HermiT: {cap_word(v.captured[j])}; {who}: {cap_word(got[j])}"
                     )
+        # the step: conflict outcomes and reward components
+        for name, answers in step_answers.items():
+            ans, why = answers[k]
+            if why:
+                whys.add(f"{name}: {why}")
+            elif v.step is None:
+                whys.add(f"{name}: HermiT was not asked about the steps (verdicts given without them)")
+            else:
+                _compare_step(where, rules, s, v.step, name, ans, spec, bad)
         if len(bad) > n_before:
             bad_states.add(k)
     checked = [f"{name}: {what}" for name, what in ASPECTS]
-    if engines:
-        checked.append(f"legal actions and captures also as {', '.join(engines)} computes them")
-    not_checked = [
-        f"conflict outcomes (the ontology gives no class for it: {rules.conflict_resolution} is an individual "
-        "of pu:ConflictResolution, and no class of joint moves says who moves, so HermiT has nothing to classify)",
-        "reward components (the ontology gives no class for it: each pu:RewardComponent is an individual paid on "
-        "an individual of pu:RewardEvent (here: "
-        + ", ".join(sorted({r.event for r in rules.rewards}))
-        + "), not a class of transitions HermiT could classify)",
-    ]
+    if answer_engines:
+        checked.append(f"legal actions and captures also as {', '.join(answer_engines)} computes them")
+    not_checked = []
+    if step_engines:
+        who = ", ".join(step_engines)
+        checked.append(
+            "conflict outcomes: each predator's chosen option in the step under a joint action (contending "
+            "moves where two predators can reach one cell): executed, cancelled or illegal, or either under a "
+            f"random resolution (pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption; {rules.conflict_resolution}), "
+            f"as {who} carries it out over {DRAWS} draws"
+        )
+        paid = [f"{c[0]} ({c[2]}: {_local(c[3])})" for c in spec if c[3] is not None]
+        checked.append(
+            "reward components: each predator's reward per component for that step, HermiT's occurrences of "
+            "the event (pu:occursAs; prey classes in the state after the move) x the ontology's rewardValue, "
+            f"as {who} pays it: {', '.join(paid) or 'none'}"
+        )
+        unpaid = [f"{c[0]} ({c[2]})" for c in spec if c[3] is None]
+        if unpaid:
+            not_checked.append(
+                f"reward components {', '.join(unpaid)}: the event has no pu:occursAs class (its count is a "
+                "number of moves on the grid, which no class of the ontologies classifies)"
+            )
+    else:
+        not_checked.append(
+            "conflict outcomes and reward components: no engine of the game's step to compare HermiT with "
+            f"(none registered under the entry-point group {ENGINE_GROUP}: rl registers the game core there; "
+            "if it is missing, reinstall kbs: pip install -e .)"
+        )
     if whys:
-        not_checked.append("other engines' masks and captures (" + "; ".join(sorted(whys)) + ")")
+        not_checked.append("other engines' answers (" + "; ".join(sorted(whys)) + ")")
     return Report(
         states=list(states),
         verdicts=list(verdicts),

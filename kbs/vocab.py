@@ -11,7 +11,7 @@ from typing import Any
 
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
-PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 40 terms
+PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 50 terms
 RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 72 terms
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -82,21 +82,28 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
         PU_IRI,
         (
             "AllContendersStay",
+            "AllStayContender",
             "BlockingCellDistanceEvent",
             "BoundaryBlockedOption",
+            "CancelledOption",
             "CaptureBlockingCell",
             "CaptureEvent",
             "CapturedPrey",
+            "ChosenOption",
             "ConflictBlockedOption",
             "ConflictEvent",
             "ConflictResolution",
+            "ContenderOption",
+            "ContestedCell",
             "DistanceEvent",
+            "ExecutedOption",
             "Game",
             "IllegalOption",
             "LegalOption",
             "Option",
             "PreyMode",
             "RandomWinner",
+            "RandomWinnerCell",
             "RewardComponent",
             "RewardEvent",
             "StepEvent",
@@ -107,8 +114,10 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "fixedPrey",
             "fromCell",
             "hasRewardComponent",
+            "inGame",
             "mayStay",
             "modeCode",
+            "occursAs",
             "ofAction",
             "ofAgent",
             "paidOn",
@@ -120,6 +129,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "step_cost",
             "supportsPreyMode",
             "targetCell",
+            "targetOf",
             "usesNeighbourhood",
         ),
     ),

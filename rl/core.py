@@ -831,3 +831,53 @@ def verify_answers(rules, state):
         return (mask, after["captured"][0].copy()), None
     except ValueError as e:
         return None, f"the game core refuses the state: {e}"
+
+
+def verify_transition(rules, state, actions, draws: int | None = None):
+    """What this core does in one state's step under the joint action `actions` (P,), in each of `draws`
+    grids (one draw of the core's random choices each, e.g. a RandomWinner's): for kbs.verify.compare,
+    ``(kbs.verify.StepAnswer, None)``, or ``(None, why)`` when the core refuses the state. The prey
+    mode is one whose prey stay (if the rules have one), so the state after the move is the one the
+    capture was checked on."""
+    from kbs.verify import DRAWS, StepAnswer
+
+    D = int(draws or DRAWS)
+    try:
+        still = [code for code, m in rules.prey_modes.items() if not m.escapes]
+        mode = still[0] if still else next(iter(rules.prey_modes))
+        P, Q = len(state.predators), len(state.prey)
+        core = PursuitCore(
+            rules,
+            grid_size=state.shape,
+            n_predators=P,
+            n_prey=Q,
+            prey_mode=mode,
+            batch_size=D,
+            max_steps=None,
+            seed=0,
+        )
+        core.set_state(state.predators, state.prey, state.prey_alive)
+        acts = np.broadcast_to(np.asarray(actions, dtype=np.int64).reshape(1, P), (D, P)).copy()
+        _, _, _, _, info = core.step(acts)
+        return (
+            StepAnswer(
+                cells=core.predators,
+                conflict=info["conflict"].copy(),
+                illegal=info["illegal"].copy(),
+                captured=info["captured"].copy(),
+                parts={k: np.asarray(v).copy() for k, v in info["reward_parts"].items()},
+            ),
+            None,
+        )
+    except ValueError as e:
+        return None, f"the game core refuses the state: {e}"
+
+
+def _verify_engine():
+    from kbs.verify import Engine
+
+    return Engine(name="the game core", answers=verify_answers, transition=verify_transition)
+
+
+#: this core as a kbs.verify engine (registered under the entry-point group kbs.verify_engines)
+VERIFY = _verify_engine()

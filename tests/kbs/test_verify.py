@@ -91,7 +91,7 @@ import time  # noqa: E402
 
 from kbs.kb import KnowledgeBase  # noqa: E402
 from kbs.verify import compare  # noqa: E402
-from rl.core import verify_answers  # noqa: E402
+from rl.core import VERIFY, verify_answers  # noqa: E402
 
 CORE = {"the game core": verify_answers}  # the game's batched core held against HermiT too (rl is above kbs)
 
@@ -113,9 +113,12 @@ def test_compare_agrees_and_says_what_it_checked(kb, verdicts):
         "legal actions and captures also as the game core computes them",
     ]
     assert any("game core" in c for c in report.checked)
-    text = "\n".join(report.not_checked)
-    assert "conflict outcomes (the ontology gives no class for it" in text
-    assert "reward components (the ontology gives no class for it" in text
+    # an engine with no step (only masks and captures): the step is not checked, and it says why
+    assert report.not_checked == [
+        "conflict outcomes and reward components: no engine of the game's step to compare HermiT with "
+        "(none registered under the entry-point group kbs.verify_engines: rl registers the game core there; "
+        "if it is missing, reinstall kbs: pip install -e .)"
+    ]
 
 
 def test_compare_catches_a_wrong_legal_mask(kb, verdicts):
@@ -233,9 +236,10 @@ def test_ontology_check_verify_names_each_disagreement(kb, capsys):
     bb = _rule(r, "BoundaryBlockedOption")
     wrong = dataclasses.replace(bb, applies_to=np.zeros_like(bb.applies_to))
     tampered = dataclasses.replace(r, illegality_rules=tuple(wrong if x is bb else x for x in r.illegality_rules))
-    problems = _verify(KnowledgeBase(tampered, kb.files, from_cache=True), 3)
+    problems = _verify(KnowledgeBase(tampered, kb.files, from_cache=True), 3, engines={"the game core": VERIFY})
     out = capsys.readouterr().out
     assert "verify: 3 random states asked of HermiT" in out and "0 agree with the compiled tables" in out
-    assert "checked: captures" in out and "not checked: conflict outcomes" in out
+    assert "checked: captures" in out and "checked: conflict outcomes" in out and "checked: reward components" in out
+    assert "not checked: reward components distance_cost (BlockingCellDistanceEvent)" in out
     assert problems and all(p.startswith("HermiT disagrees with the compiled game in state ") for p in problems)
     assert any("HermiT: illegal (BoundaryBlockedOption); kbs.inquiry: legal" in p for p in problems)
