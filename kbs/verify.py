@@ -813,6 +813,8 @@ def compare(
     answer_engines = {n: e.answers for n, e in engs.items() if e.answers is not None}
     step_engines = {n: e.transition for n, e in engs.items() if e.transition is not None}
     joint = [s.actions if s.actions is not None else joint_actions(rules, s, seed=k) for k, s in enumerate(states)]
+    if verdicts is not None:  # the joint actions HermiT was asked about
+        joint = [v.step.actions if v.step is not None else a for v, a in zip(verdicts, joint)]
     step_answers: dict[str, list] = {
         n: [fn(rules, s, a) for s, a in zip(states, joint)] for n, fn in step_engines.items()
     }

@@ -1,0 +1,171 @@
+"""HermiT on a state's step: conflict outcomes and reward components, against the game core (rl.core).
+
+The step's classes are the ontology's (pursuit.owl: pu:ChosenOption, pu:ContestedCell,
+pu:ContenderOption, pu:CancelledOption, pu:ExecutedOption, the resolutions' axioms, the events'
+pu:occursAs); the compiled side is the batched core's step (`rl.core.VERIFY`, 32 draws). Each check
+is also shown to fail: the compiled tables altered in memory (as a stale or tampered cache would
+hold them) while HermiT reasons over the real files.
+"""
+
+import dataclasses
+
+import pytest
+
+from kbs.verify import DRAWS, State, compare, verify_states
+from rl.core import VERIFY
+
+ENGINES = {"the game core": VERIFY}
+UP, DOWN, LEFT, RIGHT, STAY = range(5)  # the shipped action indices (asserted below)
+
+
+def step_states() -> list[State]:
+    """States with a joint action each: conflicts of 2 and 3 predators, a capture by a move, an illegal move."""
+    return [
+        # predators 0 and 1 both move into (0, 1); predator 2 stays
+        State((3, 3), [(0, 0), (0, 2), (2, 2)], [(2, 0)], actions=[RIGHT, LEFT, STAY]),
+        # three predators move into (1, 1); the prey at (2, 2) is not touched
+        State((3, 3), [(0, 1), (1, 0), (1, 2)], [(2, 2)], actions=[DOWN, RIGHT, LEFT]),
+        # predator 1 fills the corner prey's last free neighbour: a capture in the step
+        State((3, 4), [(0, 1), (2, 0)], [(0, 0)], actions=[STAY, UP]),
+        # predator 0 walks off the grid (illegal: carried out as a stay); predator 1 moves freely
+        State((4, 4), [(0, 0), (2, 2)], [(3, 3)], actions=[UP, LEFT]),
+        # a contest next to a captured prey (it no longer occupies its cell) and a live one
+        State((4, 5), [(1, 1), (1, 3), (3, 4)], [(0, 0), (1, 2)], prey_alive=[True, False], actions=[RIGHT, LEFT, UP]),
+    ]
+
+
+@pytest.fixture(scope="module")
+def shipped(kb):
+    """One HermiT run over the hand-made steps and 4 random states with joint_actions' contending moves."""
+    from tests.kbs.test_verify import random_states
+
+    assert kb.rules.action_names == ("up", "down", "left", "right", "stay")
+    states = step_states() + random_states(4, seed=5)
+    report = compare(kb, states, engines=ENGINES)
+    return states, report
+
+
+def test_the_shipped_game_agrees_on_conflict_outcomes_and_rewards(shipped):
+    states, report = shipped
+    assert report.ok, report.disagreements[:5]
+    checked = [c.split(":")[0] for c in report.checked]
+    assert checked[-2:] == ["conflict outcomes", "reward components"]
+    assert "capture_reward (CaptureEvent: CapturedPrey)" in report.checked[-1]
+    assert "conflict_penalty (ConflictEvent: CancelledOption)" in report.checked[-1]
+    assert report.not_checked == [
+        "reward components distance_cost (BlockingCellDistanceEvent): the event has no pu:occursAs class "
+        "(its count is a number of moves on the grid, which no class of the ontologies classifies)"
+    ]
+    steps = [v.step for v in report.verdicts]
+    assert [steps[0].outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]  # AllContendersStay
+    assert [steps[1].outcome(i) for i in range(3)] == ["cancelled"] * 3
+    assert [steps[2].outcome(i) for i in range(2)] == ["executed", "executed"]
+    assert [steps[3].outcome(i) for i in range(2)] == ["illegal", "executed"]
+    assert [steps[4].outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]
+    # the conflict penalty's occurrences: entailed in or out of pu:CancelledOption, never left open
+    cancelled = "https://w3id.org/kbs/pursuit#CancelledOption"
+    assert [steps[0].count(i, cancelled) for i in range(3)] == [1, 1, 0]
+    assert steps[3].count(0, cancelled) == 0  # an illegal option is no contender
+    # the capture by predator 1's move: HermiT's pu:CapturedPrey in the state after the move
+    after = steps[2].after[((0, 1), (1, 0))]
+    assert "https://w3id.org/kbs/pursuit#CapturedPrey" in after[0]
+    # the random states got contending moves too
+    assert sum(s.outcome(i) == "cancelled" for s in steps[5:] for i in range(len(s.actions))) >= 2
+
+
+def _with_component(rules, name, **change):
+    return dataclasses.replace(
+        rules, rewards=tuple(dataclasses.replace(c, **change) if c.name == name else c for c in rules.rewards)
+    )
+
+
+def test_a_wrong_reward_value_is_reported(kb, shipped):
+    states, report = shipped
+    wrong = _with_component(kb.rules, "conflict_penalty", value=-2.0)
+    bad = compare(kb, states, report.verdicts, rules=wrong, engines=ENGINES)
+    assert not bad.ok
+    assert all("reward component 'conflict_penalty' (paid on ConflictEvent)" in d for d in bad.disagreements)
+    assert bad.disagreements[0] == (
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "predator 0, reward component 'conflict_penalty' (paid on ConflictEvent), draw 0 of 32: "
+        "HermiT: 1 occurrence (CancelledOption) x -1 = -1; the game core: -2"
+    )
+
+
+def test_a_reward_paid_on_the_wrong_event_is_reported(kb, shipped):
+    states, report = shipped
+    # the capture reward paid every step instead of per prey captured
+    wrong = _with_component(kb.rules, "capture_reward", event="step")
+    bad = compare(kb, states, report.verdicts, rules=wrong, engines=ENGINES)
+    assert not bad.ok
+    line = next(d for d in bad.disagreements if d.startswith("state 0 "))
+    assert "predator 0, reward component 'capture_reward' (paid on CaptureEvent)" in line
+    assert "HermiT: 0 occurrence(s) (CapturedPrey after the move to [(0, 0), (0, 2), (2, 2)]) x 10 = +0" in line
+    assert line.endswith("the game core: +10")
+    # where the step does capture, both pay 10 to each predator: state 2 agrees on it
+    assert not any(d.startswith("state 2 ") for d in bad.disagreements)
+
+
+def test_a_wrong_conflict_resolution_is_reported(kb, shipped):
+    states, report = shipped
+    wrong = dataclasses.replace(kb.rules, conflict_resolution="RandomWinner")  # the ontology says AllContendersStay
+    bad = compare(kb, states, report.verdicts, rules=wrong, engines=ENGINES)
+    assert not bad.ok
+    outcome = [d for d in bad.disagreements if "conflict outcome" in d]
+    assert outcome[0].startswith(
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "predator 0, conflict outcome of 'right' (3) towards (0, 1): "
+        "HermiT: cancelled (pu:CancelledOption: the predator stays); the game core: cancelled in "
+    )
+    assert f"executed in {DRAWS - int(outcome[0].split('cancelled in ')[1].split()[0])} of {DRAWS} draws" in outcome[0]
+    # the winner is not penalised: the conflict penalty disagrees in the draws it wins
+    assert any("reward component 'conflict_penalty'" in d and "the game core: +0" in d for d in bad.disagreements)
+
+
+def test_the_step_is_asked_only_with_an_engine_that_steps(kb):
+    s = step_states()[:1]
+    (v,) = verify_states(kb, s)
+    assert v.step is None
+    rep = compare(kb, s, [v], engines=ENGINES)
+    assert rep.ok
+    assert any("HermiT was not asked about the steps" in n for n in rep.not_checked)
+
+
+# ---------------------------------------------------------------------------- RandomWinner
+
+
+@pytest.fixture(scope="module")
+def random_winner(tmp_path_factory):
+    import kbs
+    from kbs.ontology import PU
+    from tests.kbs.conftest import protege_edit
+
+    def edit(world, ns):
+        world[PU + "resolvesConflictsBy"][ns["pu"].paperGame] = [world[PU + "RandomWinner"]]
+
+    kbr = kbs.load(protege_edit(tmp_path_factory.mktemp("rw") / "o", edit), cache=False)
+    assert kbr.rules.conflict_resolution == "RandomWinner"
+    states = step_states()[:2]
+    return kbr, states, compare(kbr, states, engines=ENGINES)
+
+
+def test_random_winner_leaves_each_contender_possible_and_agrees(random_winner):
+    kbr, states, report = random_winner
+    assert report.ok, report.disagreements[:5]
+    s0, s1 = (v.step for v in report.verdicts[:2])
+    assert [s0.outcome(i) for i in range(3)] == ["either", "either", "executed"]
+    assert [s1.outcome(i) for i in range(3)] == ["either"] * 3
+    cancelled = "https://w3id.org/kbs/pursuit#CancelledOption"
+    assert s0.count(0, cancelled) is None and s0.count(2, cancelled) == 0  # the penalty: 0 or 1 for a contender
+
+
+def test_random_winner_tables_that_let_all_contenders_stay_are_reported(random_winner):
+    kbr, states, report = random_winner
+    wrong = dataclasses.replace(kbr.rules, conflict_resolution="AllContendersStay")
+    bad = compare(kbr, states, report.verdicts, rules=wrong, engines=ENGINES)
+    assert not bad.ok
+    assert bad.disagreements[0] == (
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "predator 0, conflict outcome of 'right' (3) towards (0, 1): HermiT: either (pu:ContenderOption, neither "
+        "cancelled nor executed entailed: the resolution draws); the game core: cancelled in 32 of 32 draws"
+    )
