@@ -81,6 +81,9 @@ class StepVerdict:
     #: per state after the predators' move that was asked about (the predators' cells, as a tuple of
     #: (row, col)): per prey, the entailed classes of that prey (empty for a prey captured before)
     after: dict[tuple, list[set[str]]]
+    #: per grid cell two or more chosen options move into: how many of them HermiT entails are carried
+    #: out (a pu:ExecutedOption targeting it), None if no number is entailed
+    winners: dict[tuple[int, int], int | None] = field(default_factory=dict)
 
     def outcome(self, i: int) -> str:
         """HermiT's outcome of predator i's chosen option.
@@ -178,6 +181,7 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
                 actions=step_abox.actions_asked,
                 targets=step_abox.targets,
                 option_types=step_abox.read(types),
+                winners=step_abox.read_winners(types),
                 after={key: ab.read_types(types) for key, ab in after.items()},
             )
         out.append(
@@ -561,6 +565,23 @@ class _StepAbox(_Abox):
                 # cell and agent against a bare complement (47 s instead of 2.5 s for one state)
                 comp.equivalent_to = [c_Chosen & owlready2.Not(cls)]
                 self.complements[comp.iri] = iri
+            # where two or more chosen options lead: how many are carried out (0 .. all of them)
+            self.contested = {rc: cells[rc] for rc, n in into.items() if n > 1 and 0 <= rc[0] < H and 0 <= rc[1] < Wd}
+            self.winner_classes: dict[int, str] = {}
+            if self.contested:
+                c_Grid, c_Exec = W_[ST + "GridCell"], W_[PU + "ExecutedOption"]
+                for n in range(max(into[rc] for rc in self.contested) + 1):
+                    w: Any = pytypes.new_class(f"executed_into_{n}", (owlready2.Thing,))
+                    w.equivalent_to = [c_Grid & p_targetOf.exactly(n, c_Exec)]
+                    self.winner_classes[n] = w.iri
+
+    def read_winners(self, types: dict[str, set[str]]) -> dict[tuple[int, int], int | None]:
+        out: dict[tuple[int, int], int | None] = {}
+        for rc, ind in self.contested.items():
+            t = types.get(ind.iri, set())
+            ns = [n for n, iri in self.winner_classes.items() if iri in t]
+            out[rc] = ns[0] if len(ns) == 1 else None
+        return out
 
     def read(self, types: dict[str, set[str]]) -> list[set[str]]:
         out = []
@@ -721,6 +742,18 @@ def _compare_step(
             bad.append(
                 f"{here}: predator {i}, conflict outcome of {names[acts[i]]!r} ({acts[i]}) towards {tgt}: "
                 f"HermiT: {_HERMIT_OUTCOME[h]}; {engine}: {got}"
+            )
+    for cell, n in sorted(step.winners.items()):
+        movers = [i for i in range(P) if tuple(int(x) for x in step.targets[i]) == cell]
+        per_draw = Counter(
+            sum(_compiled_outcomes(ans, s, step.targets, i)[d] == "executed" for i in movers) for d in range(D)
+        )
+        if n is None or set(per_draw) != {n}:
+            said = "undecided (no number of pu:ExecutedOption targeting it entailed)" if n is None else str(n)
+            got = ", ".join(f"{m} in {c} of {D} draws" for m, c in sorted(per_draw.items()))
+            bad.append(
+                f"{here}: cell {cell}, predators carried into it of the {len(movers)} choosing it "
+                f"(predators {movers}): HermiT: {said}; {engine}: {got}"
             )
     for cname, value, event, occ, is_opt in spec:
         if occ is None:
@@ -936,7 +969,7 @@ def compare(
             "conflict outcomes: each predator's chosen option in the step under a joint action (contending "
             "moves where two predators can reach one cell): executed, cancelled or illegal, or either under a "
             f"random resolution (pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption; {rules.conflict_resolution}), "
-            f"as {who} carries it out over {DRAWS} draws"
+            f"and how many of those choosing one cell are carried into it, as {who} carries it out over {DRAWS} draws"
         )
         paid = [f"{c[0]} ({c[2]}: {_local(c[3])})" for c in spec if c[3] is not None]
         checked.append(

@@ -206,25 +206,32 @@ def test_compare_catches_a_wrong_capture_from_a_stale_cache(kb, moore8_dir):
 
 
 def test_moore8_with_diagonal_moves_verifies_and_agrees(moore8_dir):
-    """The moore8 + 9-action game agrees with HermiT on 8 states, captures included.
+    """The moore8 + 9-action game agrees with HermiT on 8 states, captures and steps included.
 
-    Measured 2026-12-15 on the loaded 2-core machine: about 15 s (it was ~11 minutes before the
-    capture question got its own small ABox).
+    Measured 2026-12-18 on the loaded 2-core machine: about 12 s with the steps (it was ~11 minutes
+    before the capture question got its own small ABox); benchmarks/bench_verify.py times the CLI.
     """
     import kbs
 
     kb8 = kbs.load(moore8_dir, cache=False)
     assert kb8.rules.n_actions == 9 and kb8.rules.neighbourhood == "moore8"
-    states = random_states(6, seed=3) + [
+    down_left, down_right = kb8.rules.action_index("down-left"), kb8.rules.action_index("down-right")
+    states = random_states(5, seed=3) + [
         State((3, 4), [(0, 1), (1, 0), (1, 1)], [(0, 0)]),  # every moore8 neighbour blocked
         State((3, 4), [(0, 1), (1, 0)], [(0, 0)]),  # the diagonal is free
+        # two diagonal moves into (1, 1), both cancelled; the third predator stays beside the prey
+        State((4, 4), [(0, 0), (0, 2), (2, 3)], [(3, 3)], actions=[down_right, down_left, 4]),
     ]
     t0 = time.perf_counter()
-    report = kb8.verify(states)
+    report = kb8.verify(states, engines={"the game core": VERIFY})
     dt = time.perf_counter() - t0
     assert report.ok, report.disagreements[:5]
-    assert [v.captured[0] for v in report.verdicts[-2:]] == [True, False]
+    assert [v.captured[0] for v in report.verdicts[-3:-1]] == [True, False]
     assert sum(int(v.illegal[:, 5:].sum()) for v in report.verdicts) > 5  # diagonal moves blocked somewhere
+    assert [c.split(":")[0] for c in report.checked][-2:] == ["conflict outcomes", "reward components"]
+    step = report.verdicts[-1].step
+    assert [step.outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]
+    assert step.winners == {(1, 1): 0}
     assert dt < 120, f"moore8 verification took {dt:.0f} s"
 
 

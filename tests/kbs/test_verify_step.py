@@ -62,6 +62,8 @@ def test_the_shipped_game_agrees_on_conflict_outcomes_and_rewards(shipped):
     assert [steps[2].outcome(i) for i in range(2)] == ["executed", "executed"]
     assert [steps[3].outcome(i) for i in range(2)] == ["illegal", "executed"]
     assert [steps[4].outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]
+    # how many of those choosing a contested cell get into it: none under AllContendersStay
+    assert steps[0].winners == {(0, 1): 0} and steps[1].winners == {(1, 1): 0} and steps[2].winners == {}
     # the conflict penalty's occurrences: entailed in or out of pu:CancelledOption, never left open
     cancelled = "https://w3id.org/kbs/pursuit#CancelledOption"
     assert [steps[0].count(i, cancelled) for i in range(3)] == [1, 1, 0]
@@ -118,6 +120,11 @@ def test_a_wrong_conflict_resolution_is_reported(kb, shipped):
         "HermiT: cancelled (pu:CancelledOption: the predator stays); the game core: cancelled in "
     )
     assert f"executed in {DRAWS - int(outcome[0].split('cancelled in ')[1].split()[0])} of {DRAWS} draws" in outcome[0]
+    assert (
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "cell (0, 1), predators carried into it of the 2 choosing it (predators [0, 1]): HermiT: 0; "
+        "the game core: 1 in 32 of 32 draws"
+    ) in bad.disagreements
     # the winner is not penalised: the conflict penalty disagrees in the draws it wins
     assert any("reward component 'conflict_penalty'" in d and "the game core: +0" in d for d in bad.disagreements)
 
@@ -155,6 +162,7 @@ def test_random_winner_leaves_each_contender_possible_and_agrees(random_winner):
     s0, s1 = (v.step for v in report.verdicts[:2])
     assert [s0.outcome(i) for i in range(3)] == ["either", "either", "executed"]
     assert [s1.outcome(i) for i in range(3)] == ["either"] * 3
+    assert s0.winners == {(0, 1): 1} and s1.winners == {(1, 1): 1}  # exactly one of them moves
     cancelled = "https://w3id.org/kbs/pursuit#CancelledOption"
     assert s0.count(0, cancelled) is None and s0.count(2, cancelled) == 0  # the penalty: 0 or 1 for a contender
 
@@ -168,4 +176,8 @@ def test_random_winner_tables_that_let_all_contenders_stay_are_reported(random_w
         "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
         "predator 0, conflict outcome of 'right' (3) towards (0, 1): HermiT: either (pu:ContenderOption, neither "
         "cancelled nor executed entailed: the resolution draws); the game core: cancelled in 32 of 32 draws"
+    )
+    assert any(
+        "cell (1, 1), predators carried into it of the 3 choosing it" in d and "HermiT: 1; " in d
+        for d in bad.disagreements
     )
