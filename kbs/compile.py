@@ -24,7 +24,7 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "1"
+COMPILER_VERSION = "2"
 
 REWARD_EVENTS = {
     "StepEvent": "step",
@@ -456,7 +456,9 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     ours = (ACT, ST, PU)
     for c in world.classes():
         if c.iri.startswith(ours):
-            class_parents[c.name] = tuple(p.name for p in _named_parents(c))
+            # by name: the reasoner's order of a defined class's inferred parents (ConflictCell's
+            # CaptureBlockingCell and OccupiedCell) varies between runs and with the file's order
+            class_parents[c.name] = tuple(sorted(p.name for p in _named_parents(c)))
             labels[c.name], comments[c.name], iris[c.name] = label_of(c), comment_of(c), c.iri
     for i in world.individuals():
         if i.iri.startswith(ours):

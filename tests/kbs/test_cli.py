@@ -19,8 +19,15 @@ def test_ontology_check_prints_what_was_loaded():
     assert "step_cost" in text and "3 agree with the compiled tables" in text
     assert "checked: legal actions" in text and "checked: blocking rules" in text
     assert "checked: conflict-free cells" in text and "checked: captures" in text
-    assert "not checked: conflict outcomes (the ontology gives no class for it" in text
-    assert "not checked: reward components (the ontology gives no class for it" in text
+    from kbs.verify import registered_engines
+
+    if registered_engines():  # rl's game core, registered by the installed kbs (pyproject's kbs.verify_engines)
+        assert "checked: legal actions and captures also as the game core computes them" in text
+        assert "checked: conflict outcomes: " in text and "checked: reward components: " in text
+        assert "not checked: reward components distance_cost (BlockingCellDistanceEvent)" in text
+    else:  # an install older than the entry point: the step is not checked, and it says how to fix that
+        assert "not checked: conflict outcomes and reward components: no engine of the game's step" in text
+        assert "reinstall kbs: pip install -e ." in text
     assert text.rstrip().endswith("ok")
 
 
