@@ -9,7 +9,9 @@ copy edited as Protégé saves it (every file loaded and saved as RDF/XML by owl
 tests/kbs/conftest.py's ``protege_edit`` does) with ``pu:usesNeighbourhood st:moore8`` and the
 four diagonal moves (individuals of act:DiagonalMove, actionIndex 5..8). "seconds" is the verify
 time the command prints (the HermiT runs and the comparison; the best of --repeat runs), "total" the
-whole command's wall time (loading, the compile from a cold cache, printing); "agree" what it says.
+whole command's wall time (loading, the compile from a cold cache, printing); "agree" what it says;
+"steps checked" whether it compared the steps (conflict outcomes, rewards) too, which needs rl's
+engine registered (entry-point group kbs.verify_engines). The runs of the two games alternate.
 The budget (issue 9): moore8 at most 3x the vonNeumann4 time.
 """
 
@@ -87,24 +89,29 @@ def main(argv=None) -> int:
             ("vonNeumann4", REPO / "ontologies"),
             ("moore8", moore8_copy(Path(tmp) / "moore8")),
         ]
-        rows = []
+        n_actions = {}
         for hood, d in games:
             rules = load(d, cache=False).rules
             assert rules.neighbourhood == hood, (hood, rules.neighbourhood)
-            best = None
-            for i in range(args.repeat):
+            n_actions[hood] = rules.n_actions
+        best: dict[str, tuple] = {}
+        for i in range(args.repeat):  # interleaved, so a change of the machine's load hits both
+            for hood, d in games:
                 res = run(d, args.states, Path(tmp) / f"cache-{hood}-{i}")
-                if best is None or res[0] < best[0]:
-                    best = res
-            assert best is not None
-            rows.append((hood, rules.n_actions, args.states, best[0], best[1], best[2]))
+                if hood not in best or res[0] < best[hood][0]:
+                    best[hood] = res
+        rows = []
+        for hood, _d in games:
+            secs, total, agree, out = best[hood]
+            step = "yes" if "checked: conflict outcomes: " in out else "no (no engine registered)"
+            rows.append((hood, n_actions[hood], args.states, secs, total, agree, step))
             if args.show:
-                print(best[3][best[3].index("verify:") :])
+                print(out[out.index("verify:") :])
     cmd = f"python -m kbs ontology check DIR --verify {args.states}"
     print(f"command: {cmd} (best of {args.repeat}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f})\n")
-    head = ("neighbourhood", "actions", "states", "seconds", "total s", "x baseline", "agree")
+    head = ("neighbourhood", "actions", "states", "seconds", "total s", "x baseline", "agree", "steps checked")
     lines = [head] + [
-        (h, str(a), str(n), f"{s:.1f}", f"{t:.1f}", f"{s / rows[0][3]:.2f}", ag) for h, a, n, s, t, ag in rows
+        (h, str(a), str(n), f"{s:.1f}", f"{t:.1f}", f"{s / rows[0][3]:.2f}", ag, st) for h, a, n, s, t, ag, st in rows
     ]
     widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
     for k, r in enumerate(lines):
