@@ -496,8 +496,9 @@ class _StepAbox(_Abox):
     """State k's step under a joint action: one pu:ChosenOption per predator and the cells they concern.
 
     The cells are the predators' own and the options' targets, each closed as the moves ABox closes
-    them (who occupies it) and also by who moves there: ``targetOf max n`` with the n chosen options
-    targeting it, the options pairwise different (so n of them count as n). Each option is in the
+    them (who occupies it) and also by who moves there: ``targetOf max n ChosenOption`` with the n
+    chosen options targeting it (other, unchosen options may lead there too), the options pairwise
+    different (so n of them count as n). Each option is in the
     game individual's game (pu:inGame), whose pu:resolvesConflictsBy decides a contested cell. For the
     classes whose complement is read (pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption and the
     reward events' option classes) the ABox defines a class equivalent to "a pu:ChosenOption outside
@@ -551,7 +552,7 @@ class _StepAbox(_Abox):
                 owlready2.AllDifferent(self.options)
             for rc, ind in cells.items():
                 if 0 <= rc[0] < H and 0 <= rc[1] < Wd:
-                    ind.is_a.append(p_targetOf.max(into.get(rc, 0)))
+                    ind.is_a.append(p_targetOf.max(into.get(rc, 0), c_Chosen))
             self.close(s, cells, occupants, preds.values())
             asked = [PU + "ExecutedOption", PU + "CancelledOption", PU + "ContenderOption"]
             asked += [c for c in option_occurrence_classes(W_) if c not in asked]
