@@ -11,6 +11,14 @@ Then HermiT classifies every option (pu:LegalOption, or the rule classes of pu:I
 every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Each state is asked as two
 small ontologies (its moves and cells; its captures), and the ontologies of several states go to
 one HermiT command line (one JVM), which reasons over each on its own (see `_verify_chunk`).
+
+With an engine of the game's step (`Engine.transition`, e.g. rl.core's), each state's step under a
+joint action is asked too, as more small ontologies: one pu:ChosenOption per predator
+(`_StepAbox`: HermiT classifies each as pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption or
+pu:IllegalOption under the game's conflict resolution, and counts the executed options into each
+cell two or more choose), and each state after the move the engine made (a capture ABox: the prey
+that the move captures). `compare` holds these against the engine's step: the outcomes, and each
+reward component as HermiT's occurrences of its event (pu:occursAs) times the ontology's rewardValue.
 """
 
 from __future__ import annotations
