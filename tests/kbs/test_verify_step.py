@@ -181,3 +181,18 @@ def test_random_winner_tables_that_let_all_contenders_stay_are_reported(random_w
         "cell (1, 1), predators carried into it of the 3 choosing it" in d and "HermiT: 1; " in d
         for d in bad.disagreements
     )
+
+
+def test_pyproject_registers_the_game_core_as_a_verify_engine():
+    """kb.verify and `kbs ontology check --verify` find rl's engine under this entry point once kbs is installed."""
+    import importlib
+    import tomllib
+
+    from kbs.verify import ENGINE_GROUP, Engine
+    from tests.conftest import REPO
+
+    eps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["entry-points"][ENGINE_GROUP]
+    mod, attr = eps["core"].split(":")
+    engine = getattr(importlib.import_module(mod), attr)
+    assert isinstance(engine, Engine) and engine is VERIFY
+    assert engine.name == "the game core" and engine.answers and engine.transition
