@@ -974,11 +974,14 @@ def compare(
     not_checked = []
     if step_engines:
         who = ", ".join(step_engines)
+        asked_steps = [v.step for v in verdicts if v.step is not None]
+        n_steps, n_contested = len(asked_steps), sum(bool(st.winners) for st in asked_steps)
         checked.append(
             "conflict outcomes: each predator's chosen option in the step under a joint action (contending "
             "moves where two predators can reach one cell): executed, cancelled or illegal, or either under a "
             f"random resolution (pu:ExecutedOption, pu:CancelledOption, pu:ContenderOption; {rules.conflict_resolution}), "
-            f"and how many of those choosing one cell are carried into it, as {who} carries it out over {DRAWS} draws"
+            f"and how many of those choosing one cell are carried into it, as {who} carries it out over {DRAWS} draws "
+            f"({n_contested} of {n_steps} steps asked had two or more predators choosing one cell)"
         )
         paid = [f"{c[0]} ({c[2]}: {_local(c[3])})" for c in spec if c[3] is not None]
         checked.append(
