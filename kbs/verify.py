@@ -755,7 +755,7 @@ def _compare_step(
     for cell, n in sorted(step.winners.items()):
         movers = [i for i in range(P) if tuple(int(x) for x in step.targets[i]) == cell]
         per_draw = Counter(
-            sum(_compiled_outcomes(ans, s, step.targets, i)[d] == "executed" for i in movers) for d in range(D)
+            sum((int(ans.cells[d, i, 0]), int(ans.cells[d, i, 1])) == cell for i in movers) for d in range(D)
         )
         if n is None or set(per_draw) != {n}:
             said = "undecided (no number of pu:ExecutedOption targeting it entailed)" if n is None else str(n)

@@ -9,6 +9,7 @@ hold them) while HermiT reasons over the real files.
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from kbs.verify import DRAWS, State, compare, verify_states
@@ -196,3 +197,30 @@ def test_pyproject_registers_the_game_core_as_a_verify_engine():
     engine = getattr(importlib.import_module(mod), attr)
     assert isinstance(engine, Engine) and engine is VERIFY
     assert engine.name == "the game core" and engine.answers and engine.transition
+
+
+def test_a_loser_that_does_not_stay_is_reported(random_winner):
+    """An engine whose RandomWinner loser still lands on the contested cell (its penalty paid)."""
+    from kbs.verify import Engine
+
+    kbr, states, report = random_winner
+
+    def loser_moves(rules, state, actions):
+        ans, why = VERIFY.transition(rules, state, actions)
+        if ans is not None:
+            ans = dataclasses.replace(ans, cells=ans.cells.copy())
+            target = state.predators + rules.action_delta[actions]
+            ans.cells[ans.conflict] = np.broadcast_to(target, ans.cells.shape)[ans.conflict]
+        return ans, why
+
+    bad = compare(
+        kbr, states, report.verdicts, engines={"a broken core": Engine("a broken core", transition=loser_moves)}
+    )
+    assert not bad.ok
+    first = bad.disagreements[0]
+    assert first.startswith(
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "predator 0, conflict outcome of 'right' (3) towards (0, 1): HermiT: either (pu:ContenderOption, "
+        "neither cancelled nor executed entailed: the resolution draws); a broken core: cancelled but ended on (0, 1) in "
+    )
+    assert any("cell (0, 1), predators carried into it of the 2 choosing it" in d for d in bad.disagreements)
