@@ -37,11 +37,11 @@ def step_states() -> list[State]:
 
 @pytest.fixture(scope="module")
 def shipped(kb):
-    """One HermiT run over the hand-made steps and 4 random states with joint_actions' contending moves."""
+    """One HermiT run over the hand-made steps and 3 random states with joint_actions' contending moves."""
     from tests.kbs.test_verify import random_states
 
     assert kb.rules.action_names == ("up", "down", "left", "right", "stay")
-    states = step_states() + random_states(4, seed=5)
+    states = step_states() + random_states(3, seed=5)  # 8 states: one HermiT run (per_call=8)
     report = compare(kb, states, engines=ENGINES)
     return states, report
 
