@@ -91,7 +91,7 @@ import time  # noqa: E402
 
 from kbs.kb import KnowledgeBase  # noqa: E402
 from kbs.verify import compare  # noqa: E402
-from rl.core import verify_answers  # noqa: E402
+from rl.core import VERIFY, verify_answers  # noqa: E402
 
 CORE = {"the game core": verify_answers}  # the game's batched core held against HermiT too (rl is above kbs)
 
@@ -113,9 +113,12 @@ def test_compare_agrees_and_says_what_it_checked(kb, verdicts):
         "legal actions and captures also as the game core computes them",
     ]
     assert any("game core" in c for c in report.checked)
-    text = "\n".join(report.not_checked)
-    assert "conflict outcomes (the ontology gives no class for it" in text
-    assert "reward components (the ontology gives no class for it" in text
+    # an engine with no step (only masks and captures): the step is not checked, and it says why
+    assert report.not_checked == [
+        "conflict outcomes and reward components: no engine of the game's step to compare HermiT with "
+        "(none registered under the entry-point group kbs.verify_engines: rl registers the game core there; "
+        "if it is missing, reinstall kbs: pip install -e .)"
+    ]
 
 
 def test_compare_catches_a_wrong_legal_mask(kb, verdicts):
@@ -203,25 +206,32 @@ def test_compare_catches_a_wrong_capture_from_a_stale_cache(kb, moore8_dir):
 
 
 def test_moore8_with_diagonal_moves_verifies_and_agrees(moore8_dir):
-    """The moore8 + 9-action game agrees with HermiT on 8 states, captures included.
+    """The moore8 + 9-action game agrees with HermiT on 8 states, captures and steps included.
 
-    Measured 2026-12-15 on the loaded 2-core machine: about 15 s (it was ~11 minutes before the
-    capture question got its own small ABox).
+    Measured 2026-12-18 on the loaded 2-core machine: about 12 s with the steps (it was ~11 minutes
+    before the capture question got its own small ABox); benchmarks/bench_verify.py times the CLI.
     """
     import kbs
 
     kb8 = kbs.load(moore8_dir, cache=False)
     assert kb8.rules.n_actions == 9 and kb8.rules.neighbourhood == "moore8"
-    states = random_states(6, seed=3) + [
+    down_left, down_right = kb8.rules.action_index("down-left"), kb8.rules.action_index("down-right")
+    states = random_states(5, seed=3) + [
         State((3, 4), [(0, 1), (1, 0), (1, 1)], [(0, 0)]),  # every moore8 neighbour blocked
         State((3, 4), [(0, 1), (1, 0)], [(0, 0)]),  # the diagonal is free
+        # two diagonal moves into (1, 1), both cancelled; the third predator stays beside the prey
+        State((4, 4), [(0, 0), (0, 2), (2, 3)], [(3, 3)], actions=[down_right, down_left, 4]),
     ]
     t0 = time.perf_counter()
-    report = kb8.verify(states)
+    report = kb8.verify(states, engines={"the game core": VERIFY})
     dt = time.perf_counter() - t0
     assert report.ok, report.disagreements[:5]
-    assert [v.captured[0] for v in report.verdicts[-2:]] == [True, False]
+    assert [v.captured[0] for v in report.verdicts[-3:-1]] == [True, False]
     assert sum(int(v.illegal[:, 5:].sum()) for v in report.verdicts) > 5  # diagonal moves blocked somewhere
+    assert [c.split(":")[0] for c in report.checked][-2:] == ["conflict outcomes", "reward components"]
+    step = report.verdicts[-1].step
+    assert [step.outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]
+    assert step.winners == {(1, 1): 0}
     assert dt < 120, f"moore8 verification took {dt:.0f} s"
 
 
@@ -233,9 +243,10 @@ def test_ontology_check_verify_names_each_disagreement(kb, capsys):
     bb = _rule(r, "BoundaryBlockedOption")
     wrong = dataclasses.replace(bb, applies_to=np.zeros_like(bb.applies_to))
     tampered = dataclasses.replace(r, illegality_rules=tuple(wrong if x is bb else x for x in r.illegality_rules))
-    problems = _verify(KnowledgeBase(tampered, kb.files, from_cache=True), 3)
+    problems = _verify(KnowledgeBase(tampered, kb.files, from_cache=True), 3, engines={"the game core": VERIFY})
     out = capsys.readouterr().out
     assert "verify: 3 random states asked of HermiT" in out and "0 agree with the compiled tables" in out
-    assert "checked: captures" in out and "not checked: conflict outcomes" in out
+    assert "checked: captures" in out and "checked: conflict outcomes" in out and "checked: reward components" in out
+    assert "not checked: reward components distance_cost (BlockingCellDistanceEvent)" in out
     assert problems and all(p.startswith("HermiT disagrees with the compiled game in state ") for p in problems)
     assert any("HermiT: illegal (BoundaryBlockedOption); kbs.inquiry: legal" in p for p in problems)
