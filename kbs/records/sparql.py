@@ -312,7 +312,7 @@ def _materialize(r) -> Result:
 
     if isinstance(r, ox.QuerySolutions):
         vs = [v.value for v in r.variables]
-        rows = [tuple(s[i] for i in range(len(vs))) for s in r]
+        rows = [tuple(s) for s in r]  # a solution iterates over its values in variable order (None: unbound)
         return Result("select", vs, rows)
     if isinstance(r, ox.QueryBoolean):
         return Result("ask", boolean=bool(r))
