@@ -10,6 +10,13 @@ Measured in one process, one thread, in this order:
    gradient steps per environment step (4), batch 64: the peer for training steps/s.
 Prints a markdown table; the budget is 2 minutes for the run and 10% for recording.
 
+Recording is judged with the other core busy: 1 and 2 run while a spinning process this script
+starts keeps the machine's other core busy (``--no-busy`` leaves it idle), and they run twice each,
+alternating (``--record-repeats``), the table giving the median. Two budgets: the wall time
+overhead (2 against 1) at most 10%, and the recorder's CPU (its process, every thread: formatting
+and Oxigraph's bulk loads) at most 10% of the trainer's CPU in the same run (the training
+process's own CPU time, all threads, which includes journaling each episode).
+
 Before/after (``--baseline-rev REV``): the same preset run without recording (``--epochs`` of
 it) is timed with this checkout's code and with the code of git revision REV (extracted with
 ``git archive`` into a temporary directory), each in its own child process, alternating,
@@ -25,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -48,12 +56,18 @@ def _paper_run(mode: str, record: bool, runs_dir: str, epochs: int | None = None
         cfg.epochs = epochs
     cfg.name = name or f"bench-{mode}-{'rec' if record else 'norec'}"
     cfg.progress, cfg.tensorboard = False, False
+    import resource
+
     t0 = time.perf_counter()
+    u0 = resource.getrusage(resource.RUSAGE_SELF)
     run = train(cfg, log=lambda *a: None)
+    u1 = resource.getrusage(resource.RUSAGE_SELF)
     wall = time.perf_counter() - t0
+    cpu = (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime)  # this process: the trainer, not the recorder
     steps = run.summary["train_steps"]
     train_time = sum(r["train_steps"] / r["steps_per_s"] for r in run.epochs)
     rec = dict(run.summary.get("recording") or {})
+    rec["trainer_cpu_s"] = cpu
     if record:
         from kbs.records.local import LocalRunStore
 
@@ -209,6 +223,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="before/after runs of each arm")
     ap.add_argument("--busy", action="store_true", help="keep the other core busy during the before/after runs")
     ap.add_argument("--only-speed", action="store_true", help="skip the recording and SB3 measurements")
+    ap.add_argument("--no-busy", action="store_true", help="leave the other core idle while timing recording")
+    ap.add_argument("--record-repeats", type=int, default=2, help="runs with and without recording, alternating")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -221,29 +237,62 @@ def main(argv=None):
 
     torch.set_num_threads(1)
     runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
-    wall0, steps0, sps0, asr0, _ = _paper_run(args.mode, False, runs)
     if args.only_speed:
+        wall0, steps0, sps0, asr0, _ = _paper_run(args.mode, False, runs)
         print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
         print(f"training steps/s (act + store + 3 predators' gradient steps): {sps0:,.1f}; wall {wall0:.1f} s")
         return
-    wall1, steps1, sps1, asr1, rec = _paper_run(args.mode, True, runs)
+    spin = None if args.no_busy else _spinner()
+    plain, recorded = [], []
+    try:
+        for i in range(max(1, args.record_repeats)):
+            for record in (False, True) if i % 2 == 0 else (True, False):
+                r = _paper_run(args.mode, record, runs, name=f"bench-{args.mode}-{'rec' if record else 'norec'}-{i}")
+                (recorded if record else plain).append(r)
+                if record:
+                    shutil.rmtree(Path(runs) / f"bench-{args.mode}-rec-{i}", ignore_errors=True)
+    finally:
+        if spin is not None:
+            spin.kill()
+            spin.wait()
+    wall0 = statistics.median(r[0] for r in plain)
+    wall1 = statistics.median(r[0] for r in recorded)
+    _, steps0, sps0, asr0, _ = plain[0]
+    _, steps1, sps1, asr1, rec = recorded[0]
+    rec_cpu = statistics.median(r[4].get("cpu_s", 0.0) for r in recorded)
+    trainer_cpu = statistics.median(r[4]["trainer_cpu_s"] for r in recorded)
+    trainer_cpu0 = statistics.median(r[4]["trainer_cpu_s"] for r in plain)
     from rl.config import load_toml
 
     gsteps = load_toml("paper").gradient_steps
     try:
-        sb3 = _sb3_cartpole(args.sb3_steps, gsteps)
+        sb3 = _sb3_cartpole(args.sb3_steps, gsteps) if args.sb3_steps > 0 else None
     except ImportError:
         sb3 = None
-    import shutil
-
-    shutil.rmtree(runs, ignore_errors=True)  # a full recorded run's store takes ~800 MB
+    shutil.rmtree(runs, ignore_errors=True)  # a full recorded run's store takes ~250 MB
     overhead = (wall1 - wall0) / wall0
-    print(f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread\n")
+    busy = "busy (a spinner this script started)" if spin is not None else "not loaded by us"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"# bench_train: paper preset, mode {args.mode}, 10 epochs x 50 episodes, 3 predators, one thread; "
+        f"other core {busy}; median of {len(plain)} run(s) each, alternating; load average at the end {load:.1f}\n"
+    )
     print("| measurement | value | budget / peer |")
     print("|---|---:|---|")
     print(f"| full run wall time, no recording | {wall0:.1f} s | under 120 s |")
     print(f"| full run wall time, recording every step as RDF | {wall1:.1f} s | |")
-    print(f"| recording overhead | {overhead:+.1%} | at most +10% |")
+    print(
+        f"| all runs' wall times (no recording; recording) | {', '.join(f'{r[0]:.1f}' for r in plain)}; "
+        f"{', '.join(f'{r[0]:.1f}' for r in recorded)} s | |"
+    )
+    print(f"| recording overhead, wall | {overhead:+.1%} | at most +10% |")
+    ratio = rec_cpu / trainer_cpu if trainer_cpu else float("nan")
+    print(
+        f"| trainer CPU (its process, all threads): no recording / recording | {trainer_cpu0:.1f} s / {trainer_cpu:.1f} s | |"
+    )
+    print(
+        f"| recorder CPU (its process, all threads) / trainer CPU | {rec_cpu:.1f} s / {trainer_cpu:.1f} s = {ratio:.1%} | at most 10% |"
+    )
     print(f"| - in the training loop: journal files + pipe | {rec.get('send_s', 0):.2f} s | |")
     print(f"| - at the end: waiting for the recorder's last commits | {rec.get('wait_at_close_s', 0):.2f} s | |")
     print(
@@ -261,7 +310,11 @@ def main(argv=None):
         + (
             f"SB3 DQN CartPole-v1, MLP (64, 64), train_freq=1, gradient_steps={gsteps}: {sb3:,.0f} steps/s |"
             if sb3
-            else "SB3 not installed (pip install -e .[bench]) |"
+            else (
+                "SB3 skipped (--sb3-steps 0) |"
+                if args.sb3_steps <= 0
+                else "SB3 not installed (pip install -e .[bench]) |"
+            )
         )
     )
     print(f"| gradient steps per environment step (both) | {gsteps} | |")
