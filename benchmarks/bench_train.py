@@ -92,6 +92,7 @@ def _fingerprint(run_dir: Path) -> str:
         for line in (run_dir / f).read_text().splitlines():
             row = json.loads(line)
             row.pop("steps_per_s", None)
+            row.pop("seconds", None)  # timing fields: the rest must match
             h.update(json.dumps(row, sort_keys=True).encode())
     agent = torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True)["agent"]
     for part in ("online", "target"):
@@ -107,27 +108,19 @@ def _child(args) -> None:
     from rl import train as train_mod
 
     torch.set_num_threads(1)
-    # CPU time of the training episodes too: on a shared machine wall time also counts the time
-    # this process waited for a core, CPU time (of this thread) only the work it did
-    cpu = [0.0]
-    episode = train_mod.Trainer.train_episode
-
-    def timed_episode(self, *a, **k):
-        t0 = time.thread_time()
-        try:
-            return episode(self, *a, **k)
-        finally:
-            cpu[0] += time.thread_time() - t0
-
-    train_mod.Trainer.train_episode = timed_episode
+    # CPU time too: on a shared machine wall time also counts the time this process waited for a
+    # core, CPU time only the work it did (this process, the whole run: its test episodes included;
+    # the training loop is a generator driven from several places, so its episodes are not timed alone)
+    cpu0 = time.process_time()
     runs = tempfile.mkdtemp(prefix="kbs-bench-train-")
     wall, steps, sps, asr, _ = _paper_run(args.mode, False, runs, epochs=args.epochs, name="speed")
+    cpu = time.process_time() - cpu0
     fp = _fingerprint(Path(runs) / "speed")
     import shutil
 
     shutil.rmtree(runs, ignore_errors=True)
     code = str(Path(train_mod.__file__).resolve().parents[1])
-    row = {"wall": wall, "steps": steps, "sps": sps, "cpu_sps": steps / cpu[0], "ASR": asr, "fingerprint": fp}
+    row = {"wall": wall, "steps": steps, "sps": sps, "cpu_sps": steps / cpu, "ASR": asr, "fingerprint": fp}
     print(json.dumps(dict(row, code=code)))
 
 
