@@ -163,28 +163,18 @@ def test_compare_catches_wrong_conflict_free_cells(kb, verdicts):
     assert any("HermiT: conflict-free; kbs.inquiry: not conflict-free" in d for d in report.disagreements)
 
 
-DIAGONALS = [("up_left", "up-left", -1, -1), ("up_right", "up-right", -1, 1)]
-DIAGONALS += [("down_left", "down-left", 1, -1), ("down_right", "down-right", 1, 1)]
-
-
 @pytest.fixture(scope="module")
 def moore8_dir(tmp_path_factory):
-    """moore8 and the four diagonal moves (9 actions), saved the way Protégé saves."""
-    from kbs.ontology import ACT, PU, ST
-    from tests.kbs.conftest import protege_edit
+    """moore8 and the four diagonal moves (9 actions), saved the way Protégé saves: the game
+    benchmarks/bench_verify.py times (one definition of the edit, so the bench measures what is tested)."""
+    import importlib.util
+    from pathlib import Path
 
-    def edit(world, ns):
-        world[PU + "usesNeighbourhood"][world[PU + "paperGame"]] = [world[ST + "moore8"]]
-        for k, (name, label, dr, dc) in enumerate(DIAGONALS):
-            with ns["act"]:
-                ind = world[ACT + "DiagonalMove"](name)
-                ind.label = [label]
-                ind.comment = [f"Move one cell {label}."]
-            world[ACT + "rowDelta"][ind] = [dr]
-            world[ACT + "colDelta"][ind] = [dc]
-            world[ACT + "actionIndex"][ind] = [5 + k]
-
-    return protege_edit(tmp_path_factory.mktemp("moore8") / "o", edit)
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_verify.py"
+    spec = importlib.util.spec_from_file_location("bench_verify", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench.moore8_copy(tmp_path_factory.mktemp("moore8") / "o")
 
 
 def test_compare_catches_a_wrong_capture_from_a_stale_cache(kb, moore8_dir):
