@@ -208,6 +208,13 @@ class PursuitCore:
         self._legal_in_grid = any(CELL_CLASSES[c].off_grid and every for c, _, every in self._illegal_rules)
         self._cap_block = tuple(rules.capture_blocking)
         self._cap_classes = [cell_class(cell, "the capture rule") for cell in self._cap_block]
+        # which kinds of cell block a capture, for the compiled loops (rl.core_jit): off-grid, predators, prey
+        cc = self._cap_classes
+        self._cap_kinds = (
+            any(c.off_grid for c in cc),
+            any(c.needs_predators for c in cc),
+            any(c.needs_prey for c in cc),
+        )
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
         self._need_prey_occ = Q > 1 or any(
@@ -396,12 +403,9 @@ class PursuitCore:
             from .core_jit import kernels
 
             out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
-            cc = self._cap_classes  # which kinds of cell block (kbs.grid.CELL_CLASSES): off-grid, predators, prey
             kernels()["neighbour_fields"](
-                pred, prey, alive, self._nb, self.OFF, self._dist_table, self.H, self.W,
-                any(c.off_grid for c in cc), any(c.needs_predators for c in cc), any(c.needs_prey for c in cc),
-                out,
-            )  # fmt: skip
+                pred, prey, alive, self._nb, self.OFF, self._dist_table, self.H, self.W, *self._cap_kinds, out
+            )
             return out
         blocked = self._prey_blocked(pred, prey, alive)  # (n, Q, K)
         d, nr, nc = self._free_cells(pred, prey, alive)  # (n, P, Q, K)
