@@ -22,7 +22,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from kbs.grid import CELL_CLASSES, move_distance
+from kbs.grid import move_distance
 from kbs.ontology import ontology_files_in
 from kbs.records.iris import PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
 
@@ -683,13 +683,16 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
     preds_there = [n for n, cell in step.predators.items() if tuple(cell) == tuple(target)]
     prey_there = [n for n, cell in step.prey.items() if tuple(cell) == tuple(target)]
     cls = view.rule_cell(rule_iri)
-    if cls is None:  # rules unknown: infer the class from what is there
+    inferred = cls is None
+    if inferred:  # rules unknown: infer the class from what is there (so it holds, by construction)
         cls = "OffGridCell" if off else ("ConflictCell" if preds_there else ("PreyCell" if prey_there else None))
-    meaning = CELL_CLASSES.get(cls) if cls else None  # what the class means: kbs.grid, as the game evaluates it
+    # what the class means: compiled from its class expression, as the game evaluates it
+    known = view.rules.cell_classes if view.rules is not None else {}
+    meaning = known.get(cls) if cls else None
     occupants = [("itself" if n == me else n) for n in preds_there] + prey_there
-    holds = None
+    holds = True if inferred and cls is not None else None
     if meaning is not None:
-        holds = bool(meaning.holds(off, bool(preds_there), bool(prey_there)))
+        holds = bool(meaning.holds(off, len(preds_there), len(prey_there)))
         occupants = [("itself" if n == me else n) for n in preds_there] if meaning.needs_predators else []
         occupants += prey_there if meaning.needs_prey else []
     wh = where(delta) if delta is not None else "the target cell"
@@ -702,7 +705,7 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
             f"{wh} {tgt} would have to be {_article(cls)} {cls}, but the recorded positions do not show it "
             "(were the ontologies edited since the run?)"
         )
-    elif meaning is not None and meaning.off_grid:
+    elif off and (meaning is None or meaning.off_grid):
         fact = f"{wh} {tgt} is an OffGridCell: {_boundary_text(target, shape)}"
     else:
         who = " and ".join(occupants)

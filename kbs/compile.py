@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cell_expr import compile_cell_classes
 from .errors import MissingTermError, WrongValueError
 from .ontology import ACT, PU, ST, file_of, line_of
 from .rules import (
@@ -24,7 +25,7 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "2"
+COMPILER_VERSION = "3"
 
 REWARD_EVENTS = {
     "StepEvent": "step",
@@ -330,6 +331,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             hint="make IllegalOption equivalent to BoundaryBlockedOption or ConflictBlockedOption (or your rules)",
         )
     rules = []
+    cell_names: list[str] = list(CELL_PREDICATES)  # the cell classes to compile: these, and those rules name
     for rc in rule_classes:
         f, l = ctx.where(rc) if isinstance(rc, owlready2.ThingClass) else (None, None)
         if not isinstance(rc, owlready2.ThingClass):
@@ -354,16 +356,16 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
                 term=rc.name,
                 hint="define the rule as an equivalent class of that shape in Protégé",
             )
-        cell_name = getattr(cell_cls, "name", str(cell_cls))
-        if cell_name not in CELL_PREDICATES:
+        if not isinstance(cell_cls, owlready2.ThingClass):
             raise WrongValueError(
-                f"legality rule {rc.name} blocks target cells of class {cell_name}, which the compiler cannot "
-                f"evaluate on a grid; it knows {', '.join(CELL_PREDICATES)}",
+                f"legality rule {rc.name} blocks target cells of the anonymous class {cell_cls}; name it",
                 file=f,
                 line=l,
                 term=rc.name,
-                hint="use one of those state-ontology classes as the target cell's class",
+                hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+        cell_name = cell_cls.name
+        cell_names.append(cell_name)
         applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
@@ -395,18 +397,24 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             term="CaptureBlockingCell",
             hint="define it as OffGridCell or ConflictCell (the paper's capture rule)",
         )
-    for b in blocking_names:
-        if b not in CELL_PREDICATES:
+    for b, member in zip(blocking_names, blocking):
+        if not isinstance(member, owlready2.ThingClass):
             raise WrongValueError(
-                f"CaptureBlockingCell includes {b}, which the compiler cannot evaluate; it knows "
-                f"{', '.join(CELL_PREDICATES)}",
+                f"CaptureBlockingCell includes the anonymous class {b}; name it",
                 file=f,
                 line=l,
-                term=b,
+                term="CaptureBlockingCell",
+                hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+    cell_names.extend(blocking_names)
     # a union is a set: the compiler's own order, not the RDF list's (the OWL API's serializer, and so
     # Protégé's File > Save, may write the members in another order; tests/kbs/test_owlapi.py)
-    blocking_names = tuple(c for c in CELL_PREDICATES if c in blocking_names)
+    blocking_names = tuple(
+        [c for c in CELL_PREDICATES if c in blocking_names] + sorted(set(blocking_names) - set(CELL_PREDICATES))
+    )
+    # what each cell class means, from its class expression (kbs.cell_expr): the one meaning the game,
+    # kbs.inquiry, the policies and explanations evaluate
+    cell_classes = compile_cell_classes(world, ctx.where, dict.fromkeys(cell_names))
 
     # ---- episode
     step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')
@@ -492,4 +500,5 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         labels=labels,
         comments=comments,
         iris=iris,
+        cell_classes=cell_classes,
     )

@@ -17,8 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .grid import CELL_CLASSES, cell_class
-from .rules import Rules
+from .rules import CellClass, Rules
 
 
 def _as_state(predators, prey=None, prey_alive=None):
@@ -55,10 +54,9 @@ def occupancy(shape: tuple[int, int], predators, prey=None, prey_alive=None):
     return pred_count.reshape(B, H, W), prey_count.reshape(B, H, W)
 
 
-def cell_predicates(shape: tuple[int, int], pred_count: np.ndarray, prey_count: np.ndarray, rows, cols):
-    """Evaluate every cell predicate at cells (rows, cols) (any shape, batch-first, may be off grid).
-
-    Returns a dict predicate-name -> bool array of the shape of `rows`.
+def cell_predicates(rules: Rules, shape: tuple[int, int], pred_count: np.ndarray, prey_count: np.ndarray, rows, cols):
+    """Evaluate every compiled cell class (``rules.cell_classes``) at cells (rows, cols) (any shape,
+    batch-first, may be off grid). Returns a dict class-name -> bool array of the shape of `rows`.
     """
     H, W = shape
     off = (rows < 0) | (rows >= H) | (cols < 0) | (cols >= W)
@@ -66,9 +64,9 @@ def cell_predicates(shape: tuple[int, int], pred_count: np.ndarray, prey_count: 
     c = np.clip(cols, 0, W - 1)
     B = pred_count.shape[0]
     b = np.arange(B).reshape((B,) + (1,) * (rows.ndim - 1))
-    preds = pred_count[b, r, c] > 0
-    preys = prey_count[b, r, c] > 0
-    return {name: cls.holds(off, preds, preys) for name, cls in CELL_CLASSES.items()}  # kbs.grid: one meaning
+    preds = pred_count[b, r, c]
+    preys = prey_count[b, r, c]
+    return {name: cls.holds(off, preds, preys) for name, cls in rules.cell_classes.items()}  # one meaning
 
 
 class _PaddedGrid:
@@ -78,7 +76,7 @@ class _PaddedGrid:
     1024 grids costs a few numpy calls, not a loop.
     """
 
-    def __init__(self, shape, pad: int, predators, prey, prey_alive, need_prey: bool):
+    def __init__(self, shape, pad: int, predators, prey, prey_alive, need_prey: bool, counts: bool = False):
         H, W = shape
         self.pad, self.Hp, self.Wp = pad, H + 2 * pad, W + 2 * pad
         B, P, _ = predators.shape
@@ -88,26 +86,49 @@ class _PaddedGrid:
         self.off = np.ones((self.Hp, self.Wp), dtype=bool)
         self.off[pad : pad + H, pad : pad + W] = False
         self.off = self.off.ravel()
-        self.pred = np.zeros(B * self.size, dtype=bool)
-        self.pred[(self.base + self.local_pred).ravel()] = True
+        # occupancy per padded cell: bools, or counts when a class tells one occupant from two
+        n = B * self.size
+        at = (self.base + self.local_pred).ravel()
+        if counts:
+            self.pred = np.bincount(at, minlength=n)
+        else:
+            self.pred = np.zeros(n, dtype=bool)
+            self.pred[at] = True
         self.prey: np.ndarray = np.zeros(0, dtype=bool)  # set below when the grids hold live prey
         if need_prey:
-            self.prey = np.zeros(B * self.size, dtype=bool)
+            self.prey = np.zeros(n, dtype=np.int64 if counts else bool)
             if prey.shape[1]:
                 local = (prey[..., 0] + pad) * self.Wp + prey[..., 1] + pad
-                self.prey[(self.base + local)[prey_alive]] = True
+                live = (self.base + local)[prey_alive]
+                if counts:
+                    self.prey = np.bincount(live, minlength=n)
+                else:
+                    self.prey[live] = True
 
     def local(self, cells):
         return (cells[..., 0] + self.pad) * self.Wp + cells[..., 1] + self.pad
 
-    def predicate(self, name: str, local, base):
-        """Cell class `name` (kbs.grid.CELL_CLASSES) at padded-local flat cells `local` of the grids at offsets `base`."""
-        cls = cell_class(name)
+    def predicate(self, cls: CellClass, local, base):
+        """Cell class `cls` (compiled, ``Rules.cell_classes``) at padded-local flat cells `local` of the grids
+        at offsets `base`."""
         off = self.off[local]
-        if cls.off_grid:
-            return off
         g = base + local
         return cls.holds(off, self.pred[g] if cls.needs_predators else None, self.prey[g] if cls.needs_prey else None)
+
+
+def _grid_for(rules: Rules, names, shape, pad, predators, prey, prey_alive) -> tuple[_PaddedGrid, list[CellClass]]:
+    """The padded occupancy these cell classes need, and the classes."""
+    classes = [rules.cell_class(n) for n in names]
+    grid = _PaddedGrid(
+        shape,
+        pad,
+        predators,
+        prey,
+        prey_alive,
+        need_prey=any(c.needs_prey for c in classes),
+        counts=any(c.needs_counts for c in classes),
+    )
+    return grid, classes
 
 
 def _pad_for(deltas) -> int:
@@ -122,21 +143,21 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
     a predator).
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    need = {r.cell for r in rules.illegality_rules}
-    grid = _PaddedGrid(
+    grid, classes = _grid_for(
+        rules,
+        [r.cell for r in rules.illegality_rules],
         shape,
         _pad_for(rules.action_delta),
         predators,
         prey,
         prey_alive,
-        need_prey=any(cell_class(c).needs_prey for c in need),
     )
     dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]  # (A,)
     target = grid.local_pred[:, :, None] + dflat  # (B, P, A)
     base = grid.base[:, :, None]
     legal = np.ones(target.shape, dtype=bool)
-    for rule in rules.illegality_rules:
-        legal &= ~(grid.predicate(rule.cell, target, base) & rule.applies_to)
+    for rule, cls in zip(rules.illegality_rules, classes):
+        legal &= ~(grid.predicate(cls, target, base) & rule.applies_to)
     return legal
 
 
@@ -145,7 +166,7 @@ def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=Non
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
     pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
     target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]
-    preds = cell_predicates(shape, pred_count, prey_count, target[..., 0], target[..., 1])
+    preds = cell_predicates(rules, shape, pred_count, prey_count, target[..., 0], target[..., 1])
     return (
         np.stack([preds[r.cell] & r.applies_to for r in rules.illegality_rules], axis=-1)
         if rules.illegality_rules
@@ -271,18 +292,13 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.nd
     does not matter.
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    grid = _PaddedGrid(
-        shape,
-        _pad_for(rules.neighbour_offsets),
-        predators,
-        prey,
-        prey_alive,
-        need_prey=any(cell_class(c).needs_prey for c in rules.capture_blocking),
+    grid, classes = _grid_for(
+        rules, rules.capture_blocking, shape, _pad_for(rules.neighbour_offsets), predators, prey, prey_alive
     )
     off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]  # (K,)
     nb = grid.local(prey)[:, :, None] + off  # (B, Q, K)
     base = grid.base[:, :, None]
     blocked = np.zeros(nb.shape, dtype=bool)
-    for name in rules.capture_blocking:
-        blocked |= grid.predicate(name, nb, base)
+    for cls in classes:
+        blocked |= grid.predicate(cls, nb, base)
     return blocked.all(axis=-1) & prey_alive

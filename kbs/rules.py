@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: Cell predicates a legality or capture rule may refer to. Each names a state-ontology class
-#: the compiler knows how to evaluate on a grid state.
+#: The state ontology's cell classes every game has (kbs.compile requires them). What each means is
+#: compiled from its OWL class expression (``Rules.cell_classes``), like any other cell class a rule names.
 CELL_OFF_GRID = "OffGridCell"  # outside the grid (a boundary cannot be crossed)
 CELL_CONFLICT = "ConflictCell"  # in the grid and occupied by a predator
 CELL_OCCUPIED = "OccupiedCell"  # in the grid and occupied by any agent
@@ -39,6 +39,74 @@ CONFLICT_ALL_STAY = "AllContendersStay"
 CONFLICT_RANDOM_WINNER = "RandomWinner"
 
 
+@dataclass(frozen=True, eq=False)
+class CellClass:
+    """What one cell class of the state ontology means on a grid state, compiled from its OWL class
+    expression (``kbs.cell_expr``): a truth table over what a cell holds. The one meaning of a cell class
+    that every evaluator uses (``kbs.inquiry``, the batched core and its compiled loops, the scripted
+    policies, explanations); each looks the occupancy up its own way and asks :meth:`holds`.
+
+    A cell outside the grid holds no agent, so one bool says whether off-grid cells are of the class.
+    A grid cell holding ``p`` predators and ``q`` live prey is of the class iff
+    ``table[min(p, C), min(q, C)]`` with ``C = table.shape[0] - 1``: counts above the largest number the
+    expression names (plus one) all behave alike, so the table is small and exact."""
+
+    name: str  #: the class's local name in the state ontology, e.g. "ConflictCell"
+    off_grid: bool  #: whether the cells outside the grid are of this class (st:OffGridCell: yes)
+    table: np.ndarray  #: (C + 1, C + 1) bool over (predators, prey) on a grid cell, counts clipped at C
+    definition: str = ""  #: the class expression it was compiled from, in Manchester syntax
+
+    def __eq__(self, other) -> bool:  # the table is an array: compare it by value (the same class, the same game)
+        if not isinstance(other, CellClass):
+            return NotImplemented
+        return (self.name, self.off_grid, self.definition) == (other.name, other.off_grid, other.definition) and bool(
+            np.array_equal(self.table, other.table)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.off_grid, self.definition, self.table.tobytes()))
+
+    @property
+    def needs_predators(self) -> bool:
+        """Whether the class depends on how many predators stand on a grid cell."""
+        return bool((self.table != self.table[:1, :]).any())
+
+    @property
+    def needs_prey(self) -> bool:
+        """Whether the class depends on how many live prey stand on a grid cell."""
+        return bool((self.table != self.table[:, :1]).any())
+
+    @property
+    def needs_counts(self) -> bool:
+        """Whether "some" is not enough: the class tells 1 from 2 or more of a kind (``occupiedBy min 2``)."""
+        return bool((self.table[2:, :] != self.table[1:2, :]).any() or (self.table[:, 2:] != self.table[:, 1:2]).any())
+
+    @property
+    def grid_part(self) -> bool:
+        """Whether some grid cell is of this class (False for st:OffGridCell)."""
+        return bool(self.table.any())
+
+    def holds(self, off, predator=None, prey=None):
+        """Whether cells are of this class, from arrays (or scalars) of one shape: ``off`` the cell is outside
+        the grid; ``predator`` / ``prey`` how many (live) ones stand on it, as counts or as bools (None where
+        this class does not look at them). A bool array, or a numpy bool for scalars."""
+        off = np.asarray(off, dtype=bool)
+        C = self.table.shape[0] - 1
+        ip = iq = 0
+        if self.needs_predators:
+            if predator is None:
+                raise ValueError(f"{self.name} needs to know where the predators are")
+            ip = np.minimum(np.asarray(predator, dtype=np.int64), C)
+        if self.needs_prey:
+            if prey is None:
+                raise ValueError(f"{self.name} needs to know where the prey are")
+            iq = np.minimum(np.asarray(prey, dtype=np.int64), C)
+        on_grid = self.table[ip, iq]
+        if self.off_grid:
+            return np.logical_or(off, on_grid)  # the counts passed for an off-grid cell are not looked at
+        return np.logical_and(np.logical_not(off), on_grid)
+
+
 @dataclass(frozen=True)
 class IllegalityRule:
     """One rule that makes an action illegal: `applies_to[a]` and target cell is `cell`."""
@@ -46,7 +114,7 @@ class IllegalityRule:
     name: str  #: local name of the rule class in pursuit.owl, e.g. "ConflictBlockedOption"
     iri: str  #: full IRI of the rule class
     label: str  #: rdfs:label, for explanations
-    cell: str  #: one of CELL_PREDICATES: the target cell's class that blocks
+    cell: str  #: the target cell's class that blocks (a key of ``Rules.cell_classes``)
     applies_to: np.ndarray  #: (A,) bool: actions this rule constrains (e.g. only Moves)
 
 
@@ -93,7 +161,7 @@ class Rules:
     illegality_rules: tuple[IllegalityRule, ...]
     conflict_resolution: str  #: CONFLICT_ALL_STAY or CONFLICT_RANDOM_WINNER
     # --- capture ---
-    capture_blocking: tuple[str, ...]  #: cell predicates that block a prey's neighbour (OffGridCell, ConflictCell)
+    capture_blocking: tuple[str, ...]  #: cell classes that block a prey's neighbour (OffGridCell, ConflictCell)
     # --- episode ---
     step_limit: int  #: 100
     prey_modes: dict[str, PreyMode]  #: by code
@@ -105,6 +173,9 @@ class Rules:
     labels: dict[str, str] = field(default_factory=dict)  #: local name -> rdfs:label
     comments: dict[str, str] = field(default_factory=dict)  #: local name -> rdfs:comment
     iris: dict[str, str] = field(default_factory=dict)  #: local name -> IRI
+    #: local name -> what the cell class means, compiled from its class expression: the four of
+    #: CELL_PREDICATES and every class a legality or capture rule names
+    cell_classes: dict[str, CellClass] = field(default_factory=dict)
 
     @property
     def n_actions(self) -> int:
@@ -116,6 +187,16 @@ class Rules:
         except ValueError:
             raise KeyError(f"unknown action {name!r}; the action ontology defines {list(self.action_names)}") from None
 
+    def cell_class(self, name: str, what: str = "a rule") -> CellClass:
+        """The compiled :class:`CellClass` named ``name``; a ValueError that lists the known ones otherwise."""
+        try:
+            return self.cell_classes[name]
+        except KeyError:
+            raise ValueError(
+                f"{what} refers to the cell class {name!r}, which these rules do not define; "
+                f"known cell classes: {', '.join(self.cell_classes) or '(none)'}"
+            ) from None
+
     def reward_value(self, event: str) -> float:
         """Sum of the values of all reward components triggered by `event`."""
         return float(sum(r.value for r in self.rewards if r.event == event))
@@ -125,7 +206,7 @@ class Rules:
 #: Version of the cache file layout (a file of another version is recompiled, not read).
 CACHE_FORMAT = "kbs-rules-npz/1"
 #: The only classes a cache file may name: nothing else is ever constructed from one.
-_CACHE_TYPES = {c.__name__: c for c in (IllegalityRule, PreyMode, RewardComponent)}
+_CACHE_TYPES = {c.__name__: c for c in (CellClass, IllegalityRule, PreyMode, RewardComponent)}
 
 
 class CacheFormatError(ValueError):

@@ -75,7 +75,7 @@ import warnings
 
 import numpy as np
 
-from kbs.grid import CELL_CLASSES, cell_class, move_distance_table
+from kbs.grid import move_distance_table
 from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, Rules
 
 from ._rules import grid_shape, resolve_rules
@@ -200,26 +200,26 @@ class PursuitCore:
         for rule in rules.illegality_rules:
             applies = np.asarray(rule.applies_to, dtype=bool)
             illegal[rule.cell] = illegal.get(rule.cell, np.zeros(self.A, dtype=bool)) | applies
-        for cell in illegal:
-            cell_class(cell, "an illegality rule")  # a ValueError naming the known classes
+        # what each cell class a rule names means: compiled from its class expression (Rules.cell_classes)
+        self._classes = {c: rules.cell_class(c, "an illegality rule") for c in illegal}
         self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
         self._illegal_cells = [c for c, _, _ in self._illegal_rules]
         # does legality alone already keep every move on the grid?
-        self._legal_in_grid = any(CELL_CLASSES[c].off_grid and every for c, _, every in self._illegal_rules)
+        self._legal_in_grid = any(self._classes[c].off_grid and every for c, _, every in self._illegal_rules)
         self._cap_block = tuple(rules.capture_blocking)
-        self._cap_classes = [cell_class(cell, "the capture rule") for cell in self._cap_block]
-        # which kinds of cell block a capture, for the compiled loops (rl.core_jit): off-grid, predators, prey
-        cc = self._cap_classes
-        self._cap_kinds = (
-            any(c.off_grid for c in cc),
-            any(c.needs_predators for c in cc),
-            any(c.needs_prey for c in cc),
-        )
+        self._cap_classes = [rules.cell_class(cell, "the capture rule") for cell in self._cap_block]
+        self._classes.update(zip(self._cap_block, self._cap_classes))
+        # the capture rule for the compiled loops (rl.core_jit): whether off-grid neighbours block, and
+        # the union of the blocking classes' tables over (predators, live prey) on a grid cell
+        C = max([1] + [c.table.shape[0] - 1 for c in self._cap_classes])
+        idx = [np.minimum(np.arange(C + 1), c.table.shape[0] - 1) for c in self._cap_classes]
+        self._cap_off = any(c.off_grid for c in self._cap_classes)
+        self._cap_table = np.zeros((C + 1, C + 1), dtype=np.bool_)
+        for c, i in zip(self._cap_classes, idx):
+            self._cap_table |= c.table[np.ix_(i, i)]
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
-        self._need_prey_occ = Q > 1 or any(
-            cell_class(c).needs_prey for c in set(self._cap_block) | {c for c, _, _ in self._illegal_rules}
-        )
+        self._need_prey_occ = Q > 1 or any(c.needs_prey for c in self._classes.values())
         # batch offsets into flattened occupancy arrays
         self._boff1 = (np.arange(B, dtype=np.int64) * self._ow)[:, None]  # (B, 1)
         self._boff2 = self._boff1[:, :, None]  # (B, 1, 1)
@@ -302,21 +302,27 @@ class PursuitCore:
             self._occ_prey.reshape(-1)[self._boff1 + cells] = True
 
     def _predicates(self, cells, boff, needed):
-        """Cell classes (kbs.grid.CELL_CLASSES) at flat `cells` (batch-first, OFF = off grid) for the names in
-        `needed`. The occupancy is looked up once per kind; what each class means is kbs.grid's."""
+        """Cell classes (compiled: Rules.cell_classes) at flat `cells` (batch-first, OFF = off grid) for the
+        names in `needed`. The occupancy is looked up once per kind (as counts only for a class that tells
+        one occupant from two); what each class means is its compiled table."""
         out = {}
         off = cells == self.OFF
-        idx = pred = prey = None
+        pred = prey = None
+        counted = False
         for name in needed:
             if name in out:
                 continue
-            cls = CELL_CLASSES[name]
-            if not cls.off_grid and idx is None:
-                idx = boff + cells
+            cls = self._classes[name]
+            if cls.needs_counts and not counted:  # rare (an edited ontology): count by comparison
+                shape = (cells.shape[0],) + (1,) * (cells.ndim - 1) + (-1,)
+                pred = (cells[..., None] == self._pred.reshape(shape)).sum(-1)
+                live = np.where(self.prey_alive, self._prey, -1)
+                prey = (cells[..., None] == live.reshape(shape)).sum(-1)
+                counted = True
             if cls.needs_predators and pred is None:
-                pred = self._occ_pred.reshape(-1)[idx]
+                pred = self._occ_pred.reshape(-1)[boff + cells]
             if cls.needs_prey and prey is None:
-                prey = self._occ_prey.reshape(-1)[idx]
+                prey = self._occ_prey.reshape(-1)[boff + cells]
             out[name] = cls.holds(off, pred, prey)
         return out
 
@@ -386,10 +392,10 @@ class PursuitCore:
         holds_pred = holds_prey = None
         for cls in self._cap_classes:
             if cls.needs_predators and holds_pred is None:
-                holds_pred = (nb[..., None] == pred[:, None, None, :]).any(-1)
+                holds_pred = (nb[..., None] == pred[:, None, None, :]).sum(-1)
             if cls.needs_prey and holds_prey is None:
                 live = np.where(alive, prey, -1)
-                holds_prey = (nb[..., None] == live[:, None, None, :]).any(-1)
+                holds_prey = (nb[..., None] == live[:, None, None, :]).sum(-1)
             blocked |= cls.holds(off, holds_pred, holds_prey)
         blocked &= alive[:, :, None]
         return blocked.astype(np.float32)
@@ -404,7 +410,17 @@ class PursuitCore:
 
             out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
             kernels()["neighbour_fields"](
-                pred, prey, alive, self._nb, self.OFF, self._dist_table, self.H, self.W, *self._cap_kinds, out
+                pred,
+                prey,
+                alive,
+                self._nb,
+                self.OFF,
+                self._dist_table,
+                self.H,
+                self.W,
+                self._cap_off,
+                self._cap_table,
+                out,
             )
             return out
         blocked = self._prey_blocked(pred, prey, alive)  # (n, Q, K)

@@ -58,12 +58,16 @@ def kernels() -> dict:
 
         @jit
         def neighbour_fields(
-            pred, prey, alive, nb, off_cell, dist, H, W, by_off, by_pred, by_prey, out
+            pred, prey, alive, nb, off_cell, dist, H, W, off_blocks, grid_blocks, out
         ):  # pragma: no cover
-            # out (n, P, Q * (K + 2)) float32: PursuitCore._prey_neighbour_fields
+            # out (n, P, Q * (K + 2)) float32: PursuitCore._prey_neighbour_fields. A neighbour blocks the
+            # capture when off the grid and off_blocks, or, on the grid, when grid_blocks[p, q] for the
+            # predators p and live prey q standing there, counts clipped at the table's last index (the
+            # union of the capture rule's compiled cell classes, kbs.rules.CellClass)
             n, P = pred.shape
             Q = prey.shape[1]
             K = nb.shape[1]
+            C = grid_blocks.shape[0] - 1
             sr = max(H - 1, 1)
             sc = max(W - 1, 1)
             for b in range(n):
@@ -74,17 +78,18 @@ def kernels() -> dict:
                         cell = nb[prey[b, q], k]
                         blocked = False
                         if alive[b, q]:
-                            if by_off and cell == off_cell:
-                                blocked = True
-                            if (by_pred or by_prey) and cell != off_cell:
-                                if by_pred:
-                                    for j in range(P):
-                                        if pred[b, j] == cell:
-                                            blocked = True
-                                if by_prey:
-                                    for r in range(Q):
-                                        if alive[b, r] and prey[b, r] == cell:
-                                            blocked = True
+                            if cell == off_cell:
+                                blocked = off_blocks
+                            else:
+                                np_ = 0
+                                for j in range(P):
+                                    if pred[b, j] == cell:
+                                        np_ += 1
+                                nq = 0
+                                for r in range(Q):
+                                    if alive[b, r] and prey[b, r] == cell:
+                                        nq += 1
+                                blocked = grid_blocks[min(np_, C), min(nq, C)]
                         v = np.float32(1.0) if blocked else np.float32(0.0)
                         for p in range(P):
                             out[b, p, q * (K + 2) + k] = v

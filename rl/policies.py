@@ -20,7 +20,6 @@ from itertools import permutations
 import numpy as np
 
 from kbs import inquiry
-from kbs.grid import CELL_CLASSES
 from kbs.rules import Rules
 
 __all__ = ["random_policy", "greedy_chase", "capture_upper_bound", "blocking_cells"]
@@ -71,7 +70,7 @@ def blocking_cells(rules: Rules, shape, cell) -> list[tuple[int, int]]:
 
     A neighbour needs a predator unless the grid alone blocks it: every neighbour under
     ``rules.neighbour_offsets`` that is not off the grid, when off-grid cells count as blocking
-    (an off-grid class, kbs.grid.CELL_CLASSES, in ``rules.capture_blocking``); otherwise every neighbour, and off-grid ones
+    (a class in ``rules.capture_blocking`` that holds off-grid cells, as compiled); otherwise every neighbour, and off-grid ones
     can never be blocked.
     """
     H, W = shape
@@ -80,7 +79,7 @@ def blocking_cells(rules: Rules, shape, cell) -> list[tuple[int, int]]:
         r, c = cell[0] + dr, cell[1] + dc
         if 0 <= r < H and 0 <= c < W:
             out.append((r, c))
-        elif not any(CELL_CLASSES[b].off_grid for b in rules.capture_blocking):
+        elif not any(rules.cell_class(b).off_grid for b in rules.capture_blocking):
             out.append((r, c))  # off grid and not blocking: this prey cannot be captured
     return out
 

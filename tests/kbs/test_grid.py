@@ -43,28 +43,34 @@ def test_moves_that_cannot_reach_a_cell_say_so(rules):
     assert move_distance(rules, (H, W), (0, 0), (1, 0)) == 1
 
 
-def test_cell_classes_mean_the_same_on_single_cells_and_on_arrays():
-    """kbs.grid.CELL_CLASSES is the one meaning of the cell classes: an explanation asks it about one cell
-    (Python bools), the game and kbs.inquiry about arrays of cells; both must agree, for every combination."""
+def test_the_shipped_cell_classes_compile_to_their_definitions(rules):
+    """The shipped classes' compiled tables mean what state.owl's definitions say: ConflictCell is a grid
+    cell some predator occupies, PreyCell one some prey occupies, OccupiedCell either, OffGridCell beyond
+    the boundary; and single cells (an explanation's Python ints) agree with arrays (the game's)."""
     import itertools
 
-    from kbs.grid import CELL_CLASSES
     from kbs.rules import CELL_PREDICATES
 
-    assert tuple(CELL_CLASSES) == CELL_PREDICATES
-    combos = list(itertools.product([False, True], repeat=3))
+    classes = rules.cell_classes
+    assert set(CELL_PREDICATES) <= set(classes)
+    want = {
+        "OffGridCell": lambda o, p, q: o,
+        "ConflictCell": lambda o, p, q: not o and p > 0,
+        "PreyCell": lambda o, p, q: not o and q > 0,
+        "OccupiedCell": lambda o, p, q: not o and (p > 0 or q > 0),
+    }
+    combos = [(o, p, q) for o, p, q in itertools.product([False, True], range(3), range(3)) if not (o and (p or q))]
     off, pred, prey = (np.array(col) for col in zip(*combos))
-    for name, cls in CELL_CLASSES.items():
-        arr = cls.holds(off, pred, prey)
+    for name, meaning in want.items():
+        arr = classes[name].holds(off, pred, prey)
         assert arr.dtype == bool and arr.shape == off.shape
-        for (o, p, q), want in zip(combos, arr):
-            assert bool(cls.holds(o, p, q)) == bool(want), (name, o, p, q)
-        assert not arr[off].any() or cls.off_grid  # a grid class never holds off the grid
-        assert arr[off].all() or not cls.off_grid
+        for (o, p, q), got in zip(combos, arr):
+            assert bool(got) == meaning(o, p, q), (name, o, p, q)
+            assert bool(classes[name].holds(o, p, q)) == bool(got)
+            assert bool(classes[name].holds(o, p > 0, q > 0)) == bool(got)  # bools are counts of 0 and 1
+    assert "st:occupiedBy some st:Predator" in classes["ConflictCell"].definition
 
 
-def test_an_unknown_cell_class_is_refused_with_the_known_ones():
-    from kbs.grid import cell_class
-
+def test_an_unknown_cell_class_is_refused_with_the_known_ones(rules):
     with pytest.raises(ValueError, match=r"'FrozenCell'.*known cell classes: OffGridCell, ConflictCell"):
-        cell_class("FrozenCell", "the rule pu:FrozenBlockedOption")
+        rules.cell_class("FrozenCell", "the rule pu:FrozenBlockedOption")

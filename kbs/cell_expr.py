@@ -1,0 +1,219 @@
+"""Cell classes compiled from their OWL class expressions: what a knowledge engineer defines in Protégé
+is what the game evaluates, with no code per class.
+
+A cell class of the state ontology (``st:ConflictCell ≡ st:GridCell and (st:occupiedBy some st:Predator)``)
+is read from its equivalent-class expression and turned into a :class:`kbs.rules.CellClass`: a truth table
+over what a cell holds. The building blocks the compiler can evaluate on a grid state:
+
+- the named classes ``st:Cell`` and ``owl:Thing`` (every cell), ``st:GridCell`` (the cells of the grid),
+  ``st:OffGridCell`` (the cells beyond its boundary, which hold no agent), and any other named class that
+  is itself defined by an equivalent class built from these blocks;
+- ``st:occupiedBy some K``, ``st:occupiedBy min n K``, ``max n K``, ``exactly n K``, with ``K`` one of
+  ``st:Predator``, ``st:Prey`` or ``st:Agent`` (either; an unqualified count counts agents);
+- ``and``, ``or`` and ``not`` of these (``not`` within the cells: ``not OffGridCell`` is the grid).
+
+The game closes the world: a cell holds exactly the agents the state puts on it, so ``max`` and
+``not`` mean what a reader of the state expects (``kbs.verify`` closes the world the same way when it
+asks HermiT). Anything else (a property other than ``occupiedBy``, ``only``, ``value``, a class of
+agents other than those three, a primitive class with no definition) is refused with the file, the
+line and the building blocks above.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import WrongValueError
+from .ontology import ST
+from .rules import CellClass
+
+__all__ = ["BUILDING_BLOCKS", "compile_cell_classes"]
+
+#: What a cell class may be built from, for error messages.
+BUILDING_BLOCKS = (
+    "st:Cell, st:GridCell, st:OffGridCell, another cell class defined from these; "
+    "st:occupiedBy some / min n / max n / exactly n of st:Predator, st:Prey or st:Agent; "
+    "and, or, not of these"
+)
+
+_KINDS = {ST + "Predator": "predator", ST + "Prey": "prey", ST + "Agent": "agent"}
+
+
+class _Refused(Exception):
+    """A part of an expression the compiler cannot evaluate: the message says which part."""
+
+
+def _local(iri: str) -> str:
+    return iri.rsplit("#", 1)[-1]
+
+
+class _Compiler:
+    """Compiles named cell classes of one reasoned world, each once (a definition may name others)."""
+
+    def __init__(self, world, where):
+        import owlready2
+
+        self.o = owlready2
+        self.world = world
+        self.where = where  # entity -> (file, line)
+        self.occupied_by = world[ST + "occupiedBy"]
+        self.cell = world[ST + "Cell"]
+        self.grid = world[ST + "GridCell"]
+        self.off = world[ST + "OffGridCell"]
+        self.done: dict[str, CellClass] = {}
+        self._open: list[str] = []  # the classes being compiled: a definition that reaches one is a cycle
+
+    # ---------------------------------------------------------------- the largest count an expression names
+    def _max_count(self, e, seen) -> int:
+        o = self.o
+        if isinstance(e, (o.And, o.Or)):
+            return max([0] + [self._max_count(c, seen) for c in e.Classes])
+        if isinstance(e, o.Not):
+            return self._max_count(e.Class, seen)
+        if isinstance(e, o.Restriction):
+            return int(e.cardinality or 0) if e.type in (o.MIN, o.MAX, o.EXACTLY) else 0
+        if isinstance(e, o.ThingClass) and e.iri not in seen and e.iri.startswith(ST):
+            seen.add(e.iri)
+            d = self._definition(e)
+            return self._max_count(d, seen) if d is not None else 0
+        return 0
+
+    def _definition(self, cls):
+        """The class expression ``cls`` is equivalent to (its first anonymous one; a named one otherwise)."""
+        eqs = [e for e in cls.equivalent_to if e is not cls]
+        anon = [e for e in eqs if not isinstance(e, self.o.ThingClass)]
+        return anon[0] if anon else (eqs[0] if eqs else None)
+
+    # ---------------------------------------------------------------- evaluation on (off, predators, prey)
+    def _eval(self, e, C: int):
+        """(off-grid value, (C+1, C+1) grid table, Manchester text) of expression ``e``."""
+        o = self.o
+        p, q = np.meshgrid(np.arange(C + 1), np.arange(C + 1), indexing="ij")
+        if isinstance(e, o.ThingClass) or e is o.Thing:
+            iri = getattr(e, "iri", "")
+            if e is o.Thing or iri == "http://www.w3.org/2002/07/owl#Thing" or e is self.cell:
+                return True, np.ones_like(p, dtype=bool), f"st:{_local(iri)}" if e is self.cell else "owl:Thing"
+            if e is self.grid:
+                return False, np.ones_like(p, dtype=bool), "st:GridCell"
+            if e is self.off:
+                return True, np.zeros_like(p, dtype=bool), "st:OffGridCell"
+            sub = self._named(e)  # its own counts never exceed C: _max_count reads the classes it names
+            return sub.off_grid, _widen(sub, C).table, f"st:{e.name}" if iri.startswith(ST) else e.name
+        if isinstance(e, o.And) or isinstance(e, o.Or):
+            parts = [self._eval(c, C) for c in e.Classes]
+            conj = isinstance(e, o.And)
+            off = all(x[0] for x in parts) if conj else any(x[0] for x in parts)
+            tabs = [x[1] for x in parts]
+            tab = np.logical_and.reduce(tabs) if conj else np.logical_or.reduce(tabs)
+            word = " and " if conj else " or "
+            return off, tab, "(" + word.join(x[2] for x in parts) + ")"
+        if isinstance(e, o.Not):
+            off, tab, text = self._eval(e.Class, C)
+            return (not off), ~tab, f"not ({text})" if " " in text and not text.startswith("(") else f"not {text}"
+        if isinstance(e, o.Restriction):
+            if e.property is not self.occupied_by:
+                prop = getattr(e.property, "name", str(e.property))
+                raise _Refused(f"a restriction on {prop} (only st:occupiedBy can be evaluated on a cell)")
+            value = e.value
+            kind: str | None = "agent" if value is None or value is o.Thing else _KINDS.get(getattr(value, "iri", ""))
+            if kind is None:
+                raise _Refused(f"occupiedBy of {getattr(value, 'name', value)} (the kinds are Predator, Prey, Agent)")
+            count = {"predator": p, "prey": q, "agent": p + q}[kind]
+            kname = "st:" + {"predator": "Predator", "prey": "Prey", "agent": "Agent"}[kind]
+            if e.type == o.SOME:
+                tab, text = count >= 1, f"st:occupiedBy some {kname}"
+            elif e.type in (o.MIN, o.MAX, o.EXACTLY):
+                n = int(e.cardinality)
+                op = {o.MIN: np.greater_equal, o.MAX: np.less_equal, o.EXACTLY: np.equal}[e.type]
+                word = {o.MIN: "min", o.MAX: "max", o.EXACTLY: "exactly"}[e.type]
+                tab, text = op(count, n), f"st:occupiedBy {word} {n} {kname}"
+            else:
+                word = {o.ONLY: "only", o.VALUE: "value", o.HAS_SELF: "Self"}.get(e.type, str(e.type))
+                raise _Refused(f"occupiedBy {word} ... (the compiler counts occupants: some, min, max, exactly)")
+            # an off-grid cell holds no agent: it has 0 of each kind
+            return bool(tab[0, 0]), tab, text
+        raise _Refused(f"the expression {e}")
+
+    def _named(self, cls) -> CellClass:
+        """The compiled class (its smallest exact table), each class once."""
+        name = cls.name
+        if name in self.done:
+            return self.done[name]
+        if cls is self.grid or cls is self.off or cls is self.cell:  # the building blocks themselves
+            off, tab, text = self._eval(cls, 1)
+            self.done[name] = CellClass(name=name, off_grid=off, table=tab, definition=text)
+            return self.done[name]
+        file, line = self.where(cls)
+        if name in self._open:
+            raise WrongValueError(
+                f"the cell class {name} is defined in terms of itself ({' -> '.join(self._open + [name])})",
+                file=file,
+                line=line,
+                term=name,
+                hint="give it a definition from the building blocks: " + BUILDING_BLOCKS,
+            )
+        d = self._definition(cls)
+        if d is None:
+            raise WrongValueError(
+                f"the cell class {name} has no definition the compiler can evaluate on a grid (it is a "
+                "primitive class: nothing says which cells are one)",
+                file=file,
+                line=line,
+                term=name,
+                hint="make it equivalent to a class expression built from " + BUILDING_BLOCKS,
+            )
+        # counts up to one more than the largest number the definition (and those it names) mentions
+        C = max(1, self._max_count(d, {cls.iri})) + 1
+        self._open.append(name)
+        try:
+            off, tab, text = self._eval(d, C)
+        except _Refused as why:
+            raise WrongValueError(
+                f"the cell class {name} is defined with {why}, which the compiler cannot evaluate on a grid",
+                file=file,
+                line=line,
+                term=name,
+                hint="build it from " + BUILDING_BLOCKS,
+            ) from None
+        finally:
+            self._open.pop()
+        text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
+        out = _narrow(CellClass(name=name, off_grid=bool(off), table=tab, definition=text))
+        self.done[name] = out
+        return out
+
+
+def _narrow(c: CellClass) -> CellClass:
+    """The same class with the smallest table that means the same (counts clipped at the first that
+    behaves like all larger ones): what the game stores."""
+    t = c.table
+    C = t.shape[0] - 1
+    while C > 1 and (t[C] == t[C - 1]).all() and (t[:, C] == t[:, C - 1]).all():
+        C -= 1
+        t = t[: C + 1, : C + 1]
+    return CellClass(name=c.name, off_grid=c.off_grid, table=np.ascontiguousarray(t), definition=c.definition)
+
+
+def _widen(c: CellClass, C: int) -> CellClass:
+    """The same class's table over counts up to ``C`` (the last row and column repeat: clipped counts)."""
+    t = c.table
+    idx = np.minimum(np.arange(C + 1), t.shape[0] - 1)
+    return CellClass(name=c.name, off_grid=c.off_grid, table=t[np.ix_(idx, idx)], definition=c.definition)
+
+
+def compile_cell_classes(world, where, names) -> dict[str, CellClass]:
+    """The :class:`CellClass` of each state-ontology class named in ``names`` (local names; those a
+    definition names are compiled too, and returned as well), from the reasoned ``world``. ``where``
+    maps an entity to its (file, line). Raises WrongValueError (file, line, term, the building blocks)
+    for a class it cannot evaluate."""
+    comp = _Compiler(world, where)
+    for name in names:
+        cls = world[ST + name]
+        if cls is None:
+            raise WrongValueError(
+                f"a rule names the cell class st:{name}, which the state ontology does not define",
+                term=name,
+                hint="define it in state.owl from " + BUILDING_BLOCKS,
+            )
+        comp._named(cls)
+    return dict(comp.done)
