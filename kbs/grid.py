@@ -16,7 +16,7 @@ import numpy as np
 
 from .rules import Rules
 
-__all__ = ["move_distance", "move_distance_table"]
+__all__ = ["move_distance", "move_distance_table", "move_distances"]
 
 
 _TABLES: dict[tuple, np.ndarray] = {}
@@ -55,3 +55,15 @@ def move_distance(rules: Rules, shape, a, b) -> int:
     H, W = int(shape[0]), int(shape[1])
     table = move_distance_table(rules, H, W)
     return int(table[H - 1 + int(b[0]) - int(a[0]), W - 1 + int(b[1]) - int(a[1])])
+
+
+def move_distances(rules: Rules | None, shape, d) -> np.ndarray:
+    """int64 array: the fewest of the ontology's moves for each displacement ``d`` (..., 2) (drow, dcol)
+    on an empty grid of ``shape``; the Manhattan distance (the paper's four moves) when ``rules`` is None
+    (a record whose rules are not known). Displacements beyond the grid's size are clipped to its edge."""
+    d = np.asarray(d, dtype=np.int64)
+    if rules is None:
+        return np.abs(d).sum(-1)
+    H, W = int(shape[0]), int(shape[1])
+    table = move_distance_table(rules, H, W).astype(np.int64)
+    return table[np.clip(H - 1 + d[..., 0], 0, 2 * H - 2), np.clip(W - 1 + d[..., 1], 0, 2 * W - 2)]

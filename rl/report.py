@@ -16,7 +16,7 @@ The measures of the adaptable interface (paper, IV.D and VI), per run, with a te
   mark: (baseline's mean env steps to the threshold - this method's) / this method's mean marks
   to the threshold, when both reached it.
 - **agent observations of the prey**: the training steps in which some predator was within
-  ``k`` moves (Manhattan distance; k = 1: on or beside a live prey) before the step, in total and up
+  ``k`` of the action ontology's moves (``kbs.grid``; k = 1: on or beside a live prey) before the step, in total and up
   to the epoch that reached the threshold: the trainer counts them (``train_prey_near`` of
   metrics.jsonl, k = 1); for another k, or a run of an older kbs, they are counted from the run's
   recording journal (``journal/done/*.ep``), and a run recorded with ``record = false`` then has
@@ -31,8 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
+from kbs.grid import move_distances
+
 THRESHOLD = 0.10  #: test ASR an epoch must reach for the sample-efficiency measures
-NEAR = 1  #: "observes the prey": a predator within this many moves (Manhattan) of a live prey
+NEAR = 1  #: "observes the prey": a predator within this many of the ontology's moves of a live prey
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -84,6 +86,19 @@ def run_measures(d: Path, threshold: float = THRESHOLD, near: int = NEAR) -> dic
     return out
 
 
+def _run_rules(d: Path):
+    """(rules, grid shape) of a run from its own copy of the ontologies and its config; (None, None), and so
+    the Manhattan distance, when they cannot be read."""
+    try:
+        import kbs
+
+        from .config import load_toml
+
+        return kbs.load(d / "ontologies").rules, load_toml(d / "config.toml").shape
+    except Exception:  # noqa: BLE001 - an old or damaged run: count in the paper's four moves
+        return None, None
+
+
 def _prey_observations(d: Path, near: int, last_epoch: int | None, train: set[int]) -> dict:
     from kbs.records import journal
 
@@ -91,6 +106,7 @@ def _prey_observations(d: Path, near: int, last_epoch: int | None, train: set[in
     out = {"prey_observations": None, "prey_observations_to_threshold": None, "near": near}
     if not files:
         return out  # not recorded: the positions are not kept
+    rules, shape = _run_rules(d)
     total = upto = 0
     for f in files:
         try:
@@ -103,7 +119,7 @@ def _prey_observations(d: Path, near: int, last_epoch: int | None, train: set[in
         pred, prey, alive = st["predators"], st["prey"], st["prey_alive"]  # (T,P,2) (T,Q,2) (T,Q)
         if not len(pred):
             continue
-        dist = np.abs(pred[:, :, None, :] - prey[:, None, :, :]).sum(-1)  # (T, P, Q)
+        dist = move_distances(rules, shape, pred[:, :, None, :] - prey[:, None, :, :])  # (T, P, Q)
         dist = np.where(alive[:, None, :], dist, 1 << 30)
         n = int((dist.min(axis=(1, 2)) <= near).sum())
         total += n

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kbs.grid import move_distances
 from kbs.records.iris import ENTITY_CLASSES  # the st: class of each type id: one list, shared with the recorder
 
 SELF, PREY, OTHER, SALIENT, NEIGHBOUR, FREE = range(6)
@@ -325,20 +326,30 @@ class TokenLayout:
         return tokens, self.types, mask
 
 
-def salient_order(predator, cells) -> list:
-    """``cells`` ((row, col) pairs) nearest first from ``predator`` (row, col): by Manhattan
-    distance, ties by (row, col). The order of the salient-cell tokens (:func:`salient_fields`);
+def salient_order(predator, cells, rules=None, shape=None) -> list:
+    """``cells`` ((row, col) pairs) nearest first from ``predator`` (row, col): by the fewest of the action
+    ontology's moves on the empty grid of ``shape`` (``kbs.grid``; the Manhattan distance without
+    ``rules``), ties by (row, col). The order of the salient-cell tokens (:func:`salient_fields`);
     ``kbs.records`` orders a decision's recorded salient slots the same way."""
     r, c = int(predator[0]), int(predator[1])
-    return sorted(((int(a), int(b)) for a, b in cells), key=lambda x: (abs(x[0] - r) + abs(x[1] - c), x[0], x[1]))
+    cs = [(int(a), int(b)) for a, b in cells]
+    if not cs:
+        return []
+    d = np.array(cs, dtype=np.int64) - np.array([r, c], dtype=np.int64)
+    if rules is not None and shape is None:
+        raise ValueError("salient_order needs the grid's shape to measure moves")
+    hw = None if shape is None else ((int(shape), int(shape)) if np.ndim(shape) == 0 else tuple(map(int, shape)))
+    dist = move_distances(rules, hw, d)
+    return [cs[i] for i in sorted(range(len(cs)), key=lambda i: (int(dist[i]), cs[i][0], cs[i][1]))]
 
 
-def salient_fields(predators, cells, shape, n_slots: int) -> np.ndarray:
+def salient_fields(predators, cells, shape, n_slots: int, rules=None) -> np.ndarray:
     """The salient-cell observation fields of every predator: (B, P, 3 * n_slots) float32.
 
     ``predators`` (B, P, 2) int (row, col); ``cells`` one list of (row, col) per grid b (any
     length, may be empty); ``shape`` (H, W) or N. For each predator the cells nearest first
-    (:func:`salient_order`: Manhattan distance, ties by (row, col)), the first ``n_slots`` as
+    (:func:`salient_order`: the fewest of ``rules``' moves, Manhattan without them; ties by (row, col)),
+    the first ``n_slots`` as
     ``salient[s].drow, salient[s].dcol, salient[s].present`` = ``((row - own_row)/(H-1),
     (col - own_col)/(W-1), 1)`` (a grid one cell high or wide divides by 1); slots beyond the
     grid's cells are all 0. This is what ``TokenLayout.from_obs_layout(..., n_salient=n_slots)``
@@ -365,7 +376,7 @@ def salient_fields(predators, cells, shape, n_slots: int) -> np.ndarray:
             cell[b, : len(cs)] = np.asarray(cs, dtype=np.int64).reshape(-1, 2)
             valid[b, : len(cs)] = True
     d = cell[:, None, :, :] - pred[:, :, None, :]  # (B, P, C, 2)
-    dist = np.abs(d).sum(-1)
+    dist = move_distances(rules, (H, W), d)
     # one sort key: distance, then row, then column (cells may lie anywhere, so offset them)
     lo = cell.reshape(-1, 2).min(0) if valid.any() else np.zeros(2, np.int64)
     rc = cell - lo  # non-negative

@@ -305,10 +305,13 @@ def _epsilon(cfg: TrainConfig, step: int) -> float:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
-def _prey_near(predators, prey, prey_alive, near: int = 1) -> np.ndarray:
-    """(B,) bool: some predator is within ``near`` cells (Manhattan) of a live prey: the agents observe the prey
-    (the paper's third measure of the adaptable interface; rl.report)."""
-    d = np.abs(predators[:, :, None, :] - prey[:, None, :, :]).sum(-1)  # (B, P, Q)
+def _prey_near(predators, prey, prey_alive, near: int = 1, rules=None, shape=None) -> np.ndarray:
+    """(B,) bool: some predator is within ``near`` of the action ontology's moves (kbs.grid; Manhattan without
+    ``rules``) of a live prey: the agents observe the prey (the paper's third measure of the adaptable
+    interface; rl.report)."""
+    from kbs.grid import move_distances
+
+    d = move_distances(rules, shape, predators[:, :, None, :] - prey[:, None, :, :])  # (B, P, Q)
     return (np.where(prey_alive[:, None, :], d, 1 << 30).min(axis=(1, 2))) <= near
 
 
@@ -602,7 +605,7 @@ class Trainer:
         from .tokens import salient_fields
 
         extra = (
-            salient_fields(predators, cells, self.cfg.shape, S)
+            salient_fields(predators, cells, self.cfg.shape, S, rules=self.kb.rules)
             if cells is not None
             else np.zeros(obs.shape[:2] + (3 * S,), np.float32)
         )
@@ -695,7 +698,8 @@ class Trainer:
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
             guided = None
-            self._near += int((_prey_near(env.predators, env.prey, env.prey_alive) & active).sum())
+            near = _prey_near(env.predators, env.prey, env.prey_alive, rules=self.kb.rules, shape=self.cfg.shape)
+            self._near += int((near & active).sum())
             if not self.guided:
                 actions, q, att, drawn = self.agent.act(x, mask, eps, self.rngs["act"], draws=True)
             else:

@@ -101,6 +101,30 @@ def test_salient_fields_nearest_first(shape):
     assert not salient_fields(pred, cells, shape, 3)[0].any()  # no cells: every slot all zero
 
 
+def test_salient_cells_are_ordered_by_the_ontologys_moves(rules):
+    """With diagonal moves (an edited action ontology) the nearest salient cell is the one fewest moves
+    away, not the Manhattan-nearest: the network's slots, the recorded slots' order (salient_order) and
+    the trainer's "observes the prey" count all use kbs.grid's move distances."""
+    import dataclasses
+
+    from rl.train import _prey_near
+
+    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
+    diag = dataclasses.replace(rules, action_delta=king, is_stay=(king == 0).all(axis=1))
+    pred = np.array([[[0, 0]]])
+    cells = [[(0, 4), (3, 3)]]  # 4 moves either way by Manhattan order (4 vs 6); 4 vs 3 with diagonals
+    assert salient_order((0, 0), cells[0]) == [(0, 4), (3, 3)]
+    assert salient_order((0, 0), cells[0], rules=diag, shape=(5, 6)) == [(3, 3), (0, 4)]
+    assert salient_order((0, 0), cells[0], rules=rules, shape=(5, 6)) == [(0, 4), (3, 3)]
+    got = salient_fields(pred, cells, (5, 6), 1, rules=diag).reshape(3)
+    np.testing.assert_allclose(got, [3 / 4, 3 / 5, 1.0])
+    np.testing.assert_allclose(salient_fields(pred, cells, (5, 6), 1, rules=rules).reshape(3), [0.0, 4 / 5, 1.0])
+    # a prey diagonally beside a predator: one move away with diagonal moves, two without
+    prey, alive = np.array([[[1, 1]]]), np.array([[True]])
+    assert _prey_near(pred, prey, alive, rules=diag, shape=(5, 6)).tolist() == [True]
+    assert _prey_near(pred, prey, alive, rules=rules, shape=(5, 6)).tolist() == [False]
+
+
 def test_salient_fields_ties_by_row_then_column():
     pred = np.array([[[2, 2]]])
     cells = [[(3, 2), (2, 1), (1, 2), (2, 3), (4, 4)]]  # four at distance 1
