@@ -1,5 +1,6 @@
-"""Cell classes compiled from their OWL class expressions: what a knowledge engineer defines in Protégé
-is what the game evaluates, with no code per class.
+"""Cell classes and option classes compiled from their OWL class expressions: what a knowledge engineer
+defines in Protégé is what the game evaluates, with no code per class. (Option classes, the pu:occursAs
+of a new reward event, are at the end of this module.)
 
 A cell class of the state ontology (``st:ConflictCell ≡ st:GridCell and (st:occupiedBy some st:Predator)``)
 is read from its equivalent-class expression and turned into a :class:`kbs.rules.CellClass`: a truth table
@@ -24,10 +25,10 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import WrongValueError
-from .ontology import ST
-from .rules import CellClass
+from .ontology import ACT, PU, ST
+from .rules import OUTCOMES, CellClass, OptionClass
 
-__all__ = ["BUILDING_BLOCKS", "compile_cell_classes"]
+__all__ = ["BUILDING_BLOCKS", "OPTION_BLOCKS", "compile_cell_classes", "compile_option_class"]
 
 #: What a cell class may be built from, for error messages.
 BUILDING_BLOCKS = (
@@ -217,3 +218,162 @@ def compile_cell_classes(world, where, names) -> dict[str, CellClass]:
             )
         comp._named(cls)
     return dict(comp.done)
+
+
+# -------------------------------------------------------------------------------------------- option classes
+#: What an option class (the pu:occursAs of a new reward event) may be built from, for error messages.
+OPTION_BLOCKS = (
+    "pu:Option, pu:ChosenOption, pu:LegalOption, pu:IllegalOption, pu:ContenderOption, pu:CancelledOption, "
+    "pu:ExecutedOption, a legality rule's class or another option class defined from these; "
+    "pu:ofAction some <an action class> or pu:ofAction value <an action>; "
+    "pu:targetCell some <a cell class or cell expression built from " + BUILDING_BLOCKS + ">; and, or, not of these"
+)
+
+
+def _outcomes(*names: str) -> np.ndarray:
+    return np.array([o in names for o in OUTCOMES], dtype=bool)
+
+
+class _OptionCompiler:
+    """Compiles option classes (pursuit.owl) to ``OptionClass`` truth tables, each named class once."""
+
+    def __init__(self, cells: _Compiler, world, where, actions):
+        self.cells, self.world, self.where, self.o = cells, world, where, cells.o
+        self.actions = list(actions)  # the action individuals, in index order
+        A = len(self.actions)
+        self.A = A
+        self.of_action, self.target = world[PU + "ofAction"], world[PU + "targetCell"]
+        self.blocks = {
+            PU + "Option": _outcomes(*OUTCOMES),
+            PU + "ChosenOption": _outcomes(*OUTCOMES),
+            PU + "LegalOption": _outcomes(*OUTCOMES[1:]),
+            PU + "IllegalOption": _outcomes("illegal"),
+            PU + "ContenderOption": _outcomes("cancelled_contender", "executed_contender"),
+            PU + "CancelledOption": _outcomes("cancelled_contender", "cancelled_cascade"),
+            PU + "ExecutedOption": _outcomes("executed_contender", "executed"),
+        }
+        self.done: dict[str, OptionClass] = {}
+        self._open: list[str] = []
+
+    def _table(self, outcome=None, action=None, cell=None) -> np.ndarray:
+        """A (len(OUTCOMES), A, 2, C+1, C+1) table from a mask over one axis group (the others all True)."""
+        n = len(OUTCOMES)
+        if cell is None:
+            cell = np.ones((2, 2, 2), dtype=bool)
+        t = np.ones((n, self.A) + cell.shape, dtype=bool)
+        if outcome is not None:
+            t &= outcome[:, None, None, None, None]
+        if action is not None:
+            t &= action[None, :, None, None, None]
+        return t & cell[None, None]
+
+    def _eval(self, e):
+        o = self.o
+        if isinstance(e, o.ThingClass):
+            iri = e.iri
+            if iri in self.blocks:
+                return self._table(outcome=self.blocks[iri]), f"pu:{e.name}"
+            return self._named(e).table, f"pu:{e.name}" if iri.startswith(PU) else e.name
+        if isinstance(e, (o.And, o.Or)):
+            parts = [self._eval(c) for c in e.Classes]
+            C = max(t.shape[-1] for t, _ in parts) - 1
+            tabs = [_widen_option(t, C) for t, _ in parts]
+            conj = isinstance(e, o.And)
+            tab = np.logical_and.reduce(tabs) if conj else np.logical_or.reduce(tabs)
+            return tab, "(" + (" and " if conj else " or ").join(x for _, x in parts) + ")"
+        if isinstance(e, o.Not):
+            tab, text = self._eval(e.Class)
+            return ~tab, f"not ({text})" if " " in text and not text.startswith("(") else f"not {text}"
+        if isinstance(e, o.Restriction):
+            if e.property is self.of_action:
+                if e.type == o.SOME and isinstance(e.value, o.ThingClass):
+                    mask = np.array([e.value in a.INDIRECT_is_a for a in self.actions], dtype=bool)
+                    return self._table(action=mask), f"pu:ofAction some {_prefixed(e.value)}"
+                if e.type == o.VALUE:
+                    mask = np.array([a is e.value for a in self.actions], dtype=bool)
+                    return self._table(action=mask), f"pu:ofAction value {_prefixed(e.value)}"
+                raise _Refused("an ofAction restriction other than `some <action class>` or `value <action>`")
+            if e.property is self.target:
+                if e.type != o.SOME:
+                    raise _Refused("a targetCell restriction other than `some <cell class>`")
+                d = e.value
+                if isinstance(d, o.ThingClass):
+                    cc = self.cells._named(d)
+                    off_value, grid, text = cc.off_grid, cc.table, _prefixed(d)
+                else:
+                    C = max(1, self.cells._max_count(d, set())) + 1
+                    off_value, grid, text = self.cells._eval(d, C)
+                cell = np.empty((2,) + grid.shape, dtype=bool)
+                cell[0], cell[1] = grid, off_value
+                return self._table(cell=cell), f"pu:targetCell some {text}"
+            prop = getattr(e.property, "name", str(e.property))
+            raise _Refused(f"a restriction on {prop}")
+        raise _Refused(f"the expression {e}")
+
+    def _named(self, cls) -> OptionClass:
+        name = cls.name
+        if name in self.done:
+            return self.done[name]
+        file, line = self.where(cls)
+        if name in self._open:
+            raise WrongValueError(
+                f"the option class {name} is defined in terms of itself ({' -> '.join(self._open + [name])})",
+                file=file,
+                line=line,
+                term=name,
+                hint="build it from " + OPTION_BLOCKS,
+            )
+        if cls.iri in self.blocks:
+            out = OptionClass(name=name, table=self._table(outcome=self.blocks[cls.iri]), definition=f"pu:{name}")
+            self.done[name] = out
+            return out
+        d = self.cells._definition(cls)
+        if d is None:
+            raise WrongValueError(
+                f"the option class {name} has no definition the compiler can evaluate on a step (it is a "
+                "primitive class: nothing says which options are one)",
+                file=file,
+                line=line,
+                term=name,
+                hint="make it equivalent to a class expression built from " + OPTION_BLOCKS,
+            )
+        self._open.append(name)
+        try:
+            tab, text = self._eval(d)
+        except _Refused as why:
+            raise WrongValueError(
+                f"the option class {name} is defined with {why}, which the compiler cannot evaluate on a step",
+                file=file,
+                line=line,
+                term=name,
+                hint="build it from " + OPTION_BLOCKS,
+            ) from None
+        except WrongValueError:
+            raise
+        finally:
+            self._open.pop()
+        text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
+        out = OptionClass(name=name, table=np.ascontiguousarray(tab), definition=text)
+        self.done[name] = out
+        return out
+
+
+def _prefixed(e) -> str:
+    iri = getattr(e, "iri", "")
+    for ns, pre in ((ST, "st"), (PU, "pu"), (ACT, "act")):
+        if iri.startswith(ns):
+            return f"{pre}:{e.name}"
+    return getattr(e, "name", str(e))
+
+
+def _widen_option(t: np.ndarray, C: int) -> np.ndarray:
+    """An option table's last two axes (predator and prey counts) over counts up to ``C`` (clipped counts)."""
+    idx = np.minimum(np.arange(C + 1), t.shape[-1] - 1)
+    return t[..., idx, :][..., idx]
+
+
+def compile_option_class(world, where, cls, actions) -> OptionClass:
+    """The :class:`OptionClass` of the option class ``cls`` (an owlready2 class of the reasoned ``world``),
+    for the ``actions`` (individuals, in index order). Raises WrongValueError (file, line, term, the
+    building blocks) for a class it cannot evaluate."""
+    return _OptionCompiler(_Compiler(world, where), world, where, actions)._named(cls)

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cell_expr import compile_cell_classes
+from .cell_expr import OPTION_BLOCKS, compile_cell_classes, compile_option_class
 from .errors import MissingTermError, WrongValueError
 from .ontology import ACT, PU, ST, file_of, line_of
 from .rules import (
     CELL_PREDICATES,
     CONFLICT_ALL_STAY,
     CONFLICT_RANDOM_WINNER,
+    REWARD_EVENTS,
     IllegalityRule,
     PreyMode,
     RewardComponent,
@@ -25,15 +26,8 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "3"
+COMPILER_VERSION = "4"
 
-REWARD_EVENTS = {
-    "StepEvent": "step",
-    "CaptureEvent": "capture",
-    "ConflictEvent": "conflict",
-    "DistanceEvent": "distance",
-    "BlockingCellDistanceEvent": "blocking_distance",
-}
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
 
@@ -437,6 +431,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             f"{game.name} supports no prey mode (pu:supportsPreyMode)", file=gfile, line=gline, term="supportsPreyMode"
         )
     rewards = []
+    option_events: dict = {}
     import decimal
 
     for rc in ctx.values(game, PU + "hasRewardComponent"):
@@ -445,18 +440,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         )
         ev = ctx.values(rc, PU + "paidOn")
         f, l = ctx.where(rc)
-        if len(ev) != 1 or ev[0].name not in REWARD_EVENTS:
+        if len(ev) != 1:
             raise MissingTermError(
-                f"reward component {rc.name} must be paid on one event (pu:paidOn), one of {sorted(REWARD_EVENTS)}",
+                f"reward component {rc.name} must be paid on one event (pu:paidOn), one of {sorted(REWARD_EVENTS)} "
+                "or a new pu:RewardEvent whose pu:occursAs is an option class",
                 file=f,
                 line=l,
                 term=rc.name,
             )
-        rewards.append(
-            RewardComponent(
-                name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=REWARD_EVENTS[ev[0].name]
-            )
-        )
+        event = REWARD_EVENTS.get(ev[0].name)
+        if event is None:  # a new event: the option class it occurs as, compiled (kbs.cell_expr)
+            event = ev[0].name
+            option_events[event] = _option_event(ctx, world, ev[0], rc, action_individuals)
+        rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=event))
     rewards.sort(key=lambda r: r.name)
 
     # ---- vocabulary tables for explanations
@@ -501,4 +497,25 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         comments=comments,
         iris=iris,
         cell_classes=cell_classes,
+        option_events=option_events,
     )
+
+
+def _option_event(ctx, world, event, component, actions):
+    """The compiled option class a new reward event occurs as (its one pu:occursAs)."""
+    import owlready2
+
+    occurs = world[PU + "occursAs"]
+    classes = [c for c in (occurs[event] if occurs is not None else []) if isinstance(c, owlready2.ThingClass)]
+    f, l = ctx.where(event)
+    if len(classes) != 1:
+        raise MissingTermError(
+            f"reward component {component.name} is paid on {event.name}, which is not one of the built-in events "
+            f"({', '.join(sorted(REWARD_EVENTS))}) and names {len(classes)} option classes by pu:occursAs; "
+            "a new event needs exactly one",
+            file=f,
+            line=l,
+            term=event.name,
+            hint="give the event one pu:occursAs: an option class built from " + OPTION_BLOCKS,
+        )
+    return compile_option_class(world, ctx.where, classes[0], actions)

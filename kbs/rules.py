@@ -34,6 +34,16 @@ CELL_OCCUPIED = "OccupiedCell"  # in the grid and occupied by any agent
 CELL_PREY = "PreyCell"  # in the grid and occupied by a prey
 CELL_PREDICATES = (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY)
 
+#: The built-in reward events (pursuit.owl's pu:RewardEvent individuals) and the kind each is counted as
+#: (RewardComponent.event); a new event is counted by its option class (Rules.option_events).
+REWARD_EVENTS = {
+    "StepEvent": "step",
+    "CaptureEvent": "capture",
+    "ConflictEvent": "conflict",
+    "DistanceEvent": "distance",
+    "BlockingCellDistanceEvent": "blocking_distance",
+}
+
 #: What happens when two or more predators choose the same free cell in one step.
 CONFLICT_ALL_STAY = "AllContendersStay"
 CONFLICT_RANDOM_WINNER = "RandomWinner"
@@ -107,6 +117,49 @@ class CellClass:
         return np.logical_and(np.logical_not(off), on_grid)
 
 
+#: What became of a predator's chosen option in a step, the first axis of ``OptionClass.table``: illegal
+#: (carried out as a stay); cancelled by a conflict it contended in (pu:CancelledOption, pu:ContenderOption);
+#: cancelled by a conflict it was carried into (a predator it moved towards had to stay); executed as a
+#: contender (it won its contested cell); executed, uncontested.
+OUTCOMES = ("illegal", "cancelled_contender", "cancelled_cascade", "executed_contender", "executed")
+
+
+@dataclass(frozen=True, eq=False)
+class OptionClass:
+    """What a class of options (pursuit.owl) means for a predator's chosen option in a step, compiled from
+    its OWL class expression (``kbs.cell_expr.compile_option_class``): a truth table over what became of
+    the option (:data:`OUTCOMES`), its action, and its target cell in the state it was chosen in (off the
+    grid, and how many predators and live prey it holds, clipped at ``C`` as in :class:`CellClass`).
+    A reward event whose ``pu:occursAs`` is such a class is paid once per predator per step whose chosen
+    option is in it."""
+
+    name: str  #: the class's local name, e.g. "IdleOption"
+    table: np.ndarray  #: (len(OUTCOMES), A, 2, C + 1, C + 1) bool: [outcome, action, off, predators, prey]
+    definition: str = ""  #: the class expression it was compiled from, in Manchester syntax
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, OptionClass):
+            return NotImplemented
+        return (self.name, self.definition) == (other.name, other.definition) and bool(
+            np.array_equal(self.table, other.table)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.definition, self.table.tobytes()))
+
+    def holds(self, outcome, action, off, predator, prey):
+        """Whether chosen options are in this class, from int arrays of one shape: ``outcome`` an index into
+        :data:`OUTCOMES`, ``action`` the action index, ``off`` the target is off the grid, ``predator`` /
+        ``prey`` how many stand on the target before the move (ignored off the grid)."""
+        C = self.table.shape[-1] - 1
+        off = np.asarray(off, dtype=bool)
+        ip = np.where(off, 0, np.minimum(np.asarray(predator, dtype=np.int64), C))
+        iq = np.where(off, 0, np.minimum(np.asarray(prey, dtype=np.int64), C))
+        return self.table[
+            np.asarray(outcome, dtype=np.int64), np.asarray(action, dtype=np.int64), off.astype(np.int64), ip, iq
+        ]
+
+
 @dataclass(frozen=True)
 class IllegalityRule:
     """One rule that makes an action illegal: `applies_to[a]` and target cell is `cell`."""
@@ -137,7 +190,9 @@ class RewardComponent:
     #: captured), "conflict" (a predator whose move a conflict cancelled),
     #: "distance" (each predator each step, per move to the nearest live prey, >= 1),
     #: "blocking_distance" (each predator each step, per move to the nearest on-grid neighbour
-    #: cell of a live prey that no other predator holds; 0 on one)
+    #: cell of a live prey that no other predator holds; 0 on one), or the local name of a new
+    #: pu:RewardEvent whose pu:occursAs is an option class (Rules.option_events: once per predator
+    #: per step whose chosen option is in it)
 
 
 @dataclass(frozen=True)
@@ -176,6 +231,9 @@ class Rules:
     #: local name -> what the cell class means, compiled from its class expression: the four of
     #: CELL_PREDICATES and every class a legality or capture rule names
     cell_classes: dict[str, CellClass] = field(default_factory=dict)
+    #: reward event local name -> the option class it occurs as (pu:occursAs), compiled, for every event
+    #: a reward component is paid on beyond the five built-in ones (RewardComponent.event is that name)
+    option_events: dict[str, OptionClass] = field(default_factory=dict)
 
     @property
     def n_actions(self) -> int:
@@ -206,7 +264,7 @@ class Rules:
 #: Version of the cache file layout (a file of another version is recompiled, not read).
 CACHE_FORMAT = "kbs-rules-npz/1"
 #: The only classes a cache file may name: nothing else is ever constructed from one.
-_CACHE_TYPES = {c.__name__: c for c in (CellClass, IllegalityRule, PreyMode, RewardComponent)}
+_CACHE_TYPES = {c.__name__: c for c in (CellClass, IllegalityRule, OptionClass, PreyMode, RewardComponent)}
 
 
 class CacheFormatError(ValueError):

@@ -483,6 +483,8 @@ def _is_option_class(cls, Option) -> bool:
         seen.add(c)
         todo.extend(p for p in c.is_a if isinstance(p, owlready2.ThingClass))
         for eq in c.equivalent_to:
+            if isinstance(eq, owlready2.Or) and eq.Classes and all(_is_option_class(m, Option) for m in eq.Classes):
+                return True  # a union of option classes (pu:IllegalOption, the union of the legality rules)
             todo.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
     return False
 

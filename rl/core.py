@@ -76,7 +76,7 @@ import warnings
 import numpy as np
 
 from kbs.grid import move_distance_table
-from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, Rules
+from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, REWARD_EVENTS, Rules
 
 from ._rules import grid_shape, resolve_rules
 
@@ -85,7 +85,7 @@ from ._rules import grid_shape, resolve_rules
 USE_JIT = True
 
 _DEFAULT = object()
-_EVENTS = ("step", "capture", "conflict", "distance", "blocking_distance")
+_EVENTS = tuple(REWARD_EVENTS.values())  # the built-in kinds; a new event is one of rules.option_events
 _OPTION_KEYS = ("predators", "prey")
 
 
@@ -143,9 +143,10 @@ class PursuitCore:
         if rules.conflict_resolution not in (CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER):
             raise ValueError(f"unknown conflict resolution {rules.conflict_resolution!r}")
         for comp in rules.rewards:
-            if comp.event not in _EVENTS:
+            if comp.event not in _EVENTS and comp.event not in rules.option_events:
                 raise ValueError(
-                    f"reward component {comp.name!r} has unknown event {comp.event!r}; known events: {_EVENTS}"
+                    f"reward component {comp.name!r} has unknown event {comp.event!r}; known events: "
+                    f"{_EVENTS + tuple(rules.option_events)}"
                 )
         self._build_tables()
         self.prey_neighbours = bool(prey_neighbours)
@@ -233,6 +234,7 @@ class PursuitCore:
         # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
         self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
+        self._option_events = dict(rules.option_events)  # new reward events: event name -> OptionClass
         #: [(component, (1, P) float32 row of its value)] in the rules' order
         self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
 
@@ -640,7 +642,10 @@ class PursuitCore:
             ok = ok & ~hold
             legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
         cur = self._pred
-        new = np.where(ok, self._tgt.reshape(-1)[flat_idx], cur)
+        chosen_tgt = self._tgt.reshape(-1)[flat_idx]
+        if self._option_events:  # what a new reward event's option class reads: the state it was chosen in
+            before = self._option_state(actions, legal, chosen_tgt)
+        new = np.where(ok, chosen_tgt, cur)
         moving = new != cur
         # (2) conflicts: more than max_predators_per_cell predators end in one cell
         conflict = np.zeros((B, P), dtype=bool)
@@ -707,8 +712,10 @@ class PursuitCore:
                     counts[event] = self._distance_counts(active if any_done else None)
                 elif event == "blocking_distance":
                     counts[event] = self._blocking_distance_counts(active if any_done else None)
-                else:  # conflict
+                elif event == "conflict":
                     counts[event] = conflict
+                else:  # a new event: once per predator whose chosen option is in its class
+                    counts[event] = self._option_counts(self._option_events[event], before, conflict, active)
             cnt = counts[event]
             if cnt is None:
                 parts[comp.name] = row.repeat(B, 0)
@@ -750,6 +757,29 @@ class PursuitCore:
         self._compute_mask()
         info["action_mask"] = self._mask.copy()
         return self.observe(), rewards, terminated, truncated, info
+
+    def _option_state(self, actions, legal, target):
+        """What the option classes of new reward events read of the chosen options before the move: the
+        actions, legality, contention (a legal move into a cell more legal moves target than it holds:
+        pu:ContenderOption) and the target cells' occupancy."""
+        off = target == self.OFF
+        move = legal & ~self._is_stay[actions] & ~off
+        aim = np.where(move, target, -1)
+        contender = move & ((aim[:, :, None] == aim[:, None, :]).sum(-1) > self.rules.max_predators_per_cell)
+        n_pred = (target[:, :, None] == self._pred[:, None, :]).sum(-1)
+        live = np.where(self.prey_alive, self._prey, -1)
+        n_prey = (target[:, :, None] == live[:, None, :]).sum(-1)
+        return actions, legal, contender, off, n_pred, n_prey
+
+    def _option_counts(self, option, before, conflict, active):
+        """(B, P) float32: 1 where the predator's chosen option is in ``option`` (kbs.rules.OptionClass)."""
+        actions, legal, contender, off, n_pred, n_prey = before
+        # kbs.rules.OUTCOMES: illegal, cancelled (contender, cascade), executed (contender, uncontested)
+        outcome = np.where(~legal, 0, np.where(conflict, np.where(contender, 1, 2), np.where(contender, 3, 4)))
+        hit = option.holds(outcome, actions, off, n_pred, n_prey)
+        if active is not None:
+            hit = hit & active[:, None]
+        return hit.astype(np.float32)
 
     def _distance_counts(self, active):
         """(B, P) float32: moves from each predator to the nearest live prey (at least 1; 0 when none is left)."""
