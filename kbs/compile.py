@@ -15,6 +15,7 @@ from .cell_expr import OPTION_BLOCKS, compile_cell_classes, compile_option_class
 from .errors import MissingTermError, WrongValueError
 from .ontology import ACT, PU, ST, file_of, line_of
 from .rules import (
+    CELL_CONFLICT_FREE,
     CELL_PREDICATES,
     CONFLICT_ALL_STAY,
     CONFLICT_RANDOM_WINNER,
@@ -408,7 +409,8 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     )
     # what each cell class means, from its class expression (kbs.cell_expr): the one meaning the game,
     # kbs.inquiry, the policies and explanations evaluate
-    cell_classes = compile_cell_classes(world, ctx.where, dict.fromkeys(cell_names))
+    cell_classes = compile_cell_classes(world, ctx.where, dict.fromkeys(cell_names + [CELL_CONFLICT_FREE]))
+    _check_capacity(ctx, world, cell_classes[CELL_CONFLICT_FREE], int(max_pred), bool(prey_share))
 
     # ---- episode
     step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')
@@ -499,6 +501,51 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         cell_classes=cell_classes,
         option_events=option_events,
     )
+
+
+def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:
+    """The classes that restate st:GridCell's capacity agree with it: st:ConflictFreeCell (a grid cell with
+    room for one more predator) and pu:ContestedCell (more predators move into it than it holds). The game
+    counts conflicts from the capacity; HermiT reads these classes: an edit of one without the others
+    would make them disagree, so it is refused here, naming the class and what it should say."""
+    import owlready2
+
+    C = free.table.shape[0] - 1
+    p, q = np.meshgrid(np.arange(C + 1), np.arange(C + 1), indexing="ij")
+    want = (p < max_pred) & (prey_share | (q == 0))
+    # the table clips counts at C: it can only say 'max_pred or more' when C >= max_pred
+    if free.off_grid or C < max_pred or not np.array_equal(free.table, want):
+        f, l = ctx.where(world[ST + CELL_CONFLICT_FREE])
+        raise WrongValueError(
+            f"st:ConflictFreeCell is defined as {free.definition!r}, which does not match st:GridCell's capacity "
+            f"of {max_pred} predator(s) per cell" + ("" if prey_share else " with no prey sharing a predator's cell"),
+            file=f,
+            line=l,
+            term=CELL_CONFLICT_FREE,
+            hint=f"define it as `GridCell and (occupiedBy max {max_pred - 1} Predator)`"
+            + ("" if prey_share else " and not (occupiedBy some Prey)")
+            + " (the cells with room for one more predator); change it together with GridCell's capacity",
+        )
+    contested = world[PU + "ContestedCell"]
+    if contested is None:
+        return
+    for eq in contested.equivalent_to:
+        for part in eq.Classes if isinstance(eq, owlready2.And) else [eq]:
+            if (
+                isinstance(part, owlready2.Restriction)
+                and part.type == owlready2.MIN
+                and part.cardinality != max_pred + 1
+            ):
+                f, l = ctx.where(contested)
+                raise WrongValueError(
+                    f"pu:ContestedCell counts {part.cardinality} chosen moves into a cell as a conflict, but "
+                    f"st:GridCell holds {max_pred} predator(s): a conflict starts at {max_pred + 1}",
+                    file=f,
+                    line=l,
+                    term="ContestedCell",
+                    hint=f"change its `targetOf min {part.cardinality}` to `min {max_pred + 1}`, together with "
+                    "GridCell's capacity",
+                )
 
 
 def _option_event(ctx, world, event, component, actions):

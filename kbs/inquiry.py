@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .rules import CellClass, Rules
+from .rules import CELL_CONFLICT_FREE, CellClass, Rules
 
 
 def _as_state(predators, prey=None, prey_alive=None):
@@ -177,22 +177,20 @@ def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=Non
 def conflict_free_cells(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
     """Cells each predator may stand on without conflict: (B, P, H, W) bool.
 
-    A cell is conflict-free for predator p when no *other* predator occupies it (a ConflictCell
-    is one a predator occupies; p's own cell is free for p). A live prey there does not conflict
-    when the ontology lets one prey share a cell with one single predator.
+    A cell is conflict-free for predator p when it is a st:ConflictFreeCell (compiled from its class
+    expression: by default a grid cell no predator occupies) counting its occupants other than p, so
+    p's own cell is free for p. The compiler checks that the class agrees with st:GridCell's capacity
+    (kbs.compile: at most that many predators, and a live prey only where a prey may share a cell).
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    H, W = shape
     pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
     B, P, _ = predators.shape
     others = pred_count[:, None, :, :].repeat(P, axis=1).astype(np.int16)  # (B, P, H, W)
     bi = np.arange(B)[:, None]
     pi = np.arange(P)[None, :]
     others[bi, pi, predators[..., 0], predators[..., 1]] -= 1
-    free = others < rules.max_predators_per_cell
-    if not rules.prey_may_share_with_predator:
-        free &= (prey_count == 0)[:, None]
-    return free
+    free = rules.cell_class(CELL_CONFLICT_FREE, "kbs.inquiry.conflict_free_cells")
+    return free.holds(np.zeros(others.shape, dtype=bool), others, prey_count[:, None])
 
 
 def shortest_path(

@@ -33,6 +33,9 @@ CELL_CONFLICT = "ConflictCell"  # in the grid and occupied by a predator
 CELL_OCCUPIED = "OccupiedCell"  # in the grid and occupied by any agent
 CELL_PREY = "PreyCell"  # in the grid and occupied by a prey
 CELL_PREDICATES = (CELL_OFF_GRID, CELL_CONFLICT, CELL_OCCUPIED, CELL_PREY)
+#: The cells a predator may stand on without conflict (kbs.inquiry.conflict_free_cells), its other occupants
+#: counted: compiled from its class expression too, and checked against st:GridCell's capacity
+CELL_CONFLICT_FREE = "ConflictFreeCell"
 
 #: The built-in reward events (pursuit.owl's pu:RewardEvent individuals) and the kind each is counted as
 #: (RewardComponent.event); a new event is counted by its option class (Rules.option_events).

@@ -72,6 +72,9 @@ class Verdict:
     captured: np.ndarray  #: (Q,) bool: live prey entailed to be a pu:CapturedPrey
     rule_iris: tuple[str, ...] = ()  #: the rule classes of `rule_hits`' last axis, by IRI
     step: StepVerdict | None = None  #: HermiT on the state's step under a joint action, when asked
+    #: (H, W) bool: cell entailed to be outside st:ConflictFreeCell (None: read `conflict` as that, which is
+    #: its complement only while a cell holds one predator)
+    not_conflict_free: np.ndarray | None = None
 
 
 #: prefix of a complement in `StepVerdict.option_types`: "not <IRI>" is entailed when the individual
@@ -181,7 +184,7 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
     types = hermit_types(world, tbox, asked)
     out = []
     for m, c, sa in zip(moves, caps, step_aboxes):
-        legal, illegal, hits, cfc, cc = m.read(types)
+        legal, illegal, hits, cfc, cc, ncfc = m.read(types)
         step = None
         if sa is not None:
             step_abox, after = sa
@@ -199,6 +202,7 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
                 rule_hits=hits,
                 conflict_free=cfc,
                 conflict=cc,
+                not_conflict_free=ncfc,
                 captured=c.read(types),
                 step=step,
             )
@@ -333,18 +337,31 @@ class _Abox:
         return preds, prey, occupants
 
     def close(self, s: State, cells, occupants, predators) -> None:
-        """Closure: every grid cell listed is occupied by exactly the agents listed."""
+        """Closure: every grid cell listed is occupied by exactly the agents listed. Where a cell class
+        counts occupants (``occupiedBy min 2 Predator``) or a cell holds more than one predator, each
+        cell's counts are closed too (``max n Predator``, ``max m Prey``) and the agents are pairwise
+        different, so HermiT can count them."""
+        import owlready2
+
         H, Wd = s.shape
         pred_set = set(predators)
+        counts = self.rules.max_predators_per_cell > 1 or any(c.needs_counts for c in self.rules.cell_classes.values())
         for (r, c), ind in cells.items():
             if not (0 <= r < H and 0 <= c < Wd):
                 continue
             occ = occupants.get((r, c), [])
             if not occ:
                 ind.is_a.append(self.p_occupiedBy.max(0))
+            elif counts:
+                n_pred = sum(o in pred_set for o in occ)
+                ind.is_a.append(self.p_occupiedBy.max(n_pred, self.c_Pred))
+                ind.is_a.append(self.p_occupiedBy.max(len(occ) - n_pred, self.c_Prey))
             elif not any(o in pred_set for o in occ):
                 # only prey here: no predator can be (nominals would say more, at a high price)
                 ind.is_a.append(self.p_occupiedBy.only(self.c_Prey))
+        agents = [a for occ in occupants.values() for a in occ]
+        if counts and len(agents) > 1:
+            owlready2.AllDifferent(agents)
 
 
 class _MovesAbox(_Abox):
@@ -385,6 +402,15 @@ class _MovesAbox(_Abox):
                     p_target[o] = [cell(int(r) + dr, int(c) + dc)]
                     self.options[(i, a_idx)] = o
             self.close(s, self.cells, occupants, preds.values())
+            # a grid cell outside st:ConflictFreeCell, as HermiT says "inside" (with capacity above 1 a cell
+            # can be both a ConflictCell and conflict-free: ConflictCell is no complement then)
+            import types as pytypes
+
+            import owlready2
+
+            not_free: Any = pytypes.new_class("not_conflict_free", (owlready2.Thing,))
+            self.not_free = not_free
+            not_free.equivalent_to = [W_[ST + "GridCell"] & owlready2.Not(W_[ST + "ConflictFreeCell"])]
 
     def read(self, types: dict[str, set[str]]):
         s = self.state
@@ -402,12 +428,14 @@ class _MovesAbox(_Abox):
                 hits[i, a, ri] = iri in t
         cfc = np.zeros((H, Wd), bool)
         cc = np.zeros((H, Wd), bool)
+        ncfc = np.zeros((H, Wd), bool)
         for (r, c), ind in self.cells.items():
             if 0 <= r < H and 0 <= c < Wd:
                 t = types.get(ind.iri, set())
                 cfc[r, c] = ST + "ConflictFreeCell" in t
                 cc[r, c] = ST + "ConflictCell" in t
-        return legal, illegal, hits, cfc, cc
+                ncfc[r, c] = self.not_free.iri in t
+        return legal, illegal, hits, cfc, cc, ncfc
 
 
 def _ontology_offsets(world, rules) -> list[tuple[int, int]]:
@@ -934,10 +962,11 @@ def compare(
         H, W = s.shape
         for r in range(H):
             for c in range(W):
-                if v.conflict_free[r, c] == v.conflict[r, c]:
+                outside = v.conflict[r, c] if v.not_conflict_free is None else v.not_conflict_free[r, c]
+                if v.conflict_free[r, c] == outside:
                     bad.append(
                         f"{where}: cell ({r}, {c}): HermiT: "
-                        + ("both st:ConflictFreeCell and st:ConflictCell" if v.conflict[r, c] else "undecided")
+                        + ("both st:ConflictFreeCell and outside it" if outside else "undecided")
                     )
                     continue
                 for i in range(P):

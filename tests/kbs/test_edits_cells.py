@@ -15,6 +15,7 @@ from kbs.verify import State
 from rl import core as core_module
 from rl.core import VERIFY, PursuitCore
 from tests.kbs.conftest import protege_edit
+from tests.kbs.test_edits_more import set_capacity
 
 UP, DOWN, LEFT, RIGHT, STAY = range(5)
 
@@ -93,9 +94,7 @@ def test_a_count_class_with_cell_capacity_two(tmp_path):
 
     def edit(world, ns):
         grid_cell, predator, occ = world[ST + "GridCell"], world[ST + "Predator"], world[ST + "occupiedBy"]
-        for r in grid_cell.is_a:
-            if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
-                r.cardinality = 2
+        set_capacity(world, 2)
         full = _cell_class(world, ns, "FullCell", grid_cell & occ.min(2, predator))
         rule = world[PU + "ConflictBlockedOption"]
         rule.equivalent_to[0] = (

@@ -98,14 +98,26 @@ def test_a_new_prey_mode(tmp_path):
         assert tuple(core.prey[0, 0]) != before
 
 
+def set_capacity(world, n: int, *, restate: bool = True) -> None:
+    """st:GridCell holds up to `n` predators; with `restate`, the two classes that restate the capacity follow
+    (st:ConflictFreeCell: room for one more; pu:ContestedCell: a conflict starts at n + 1), as the README says."""
+    grid_cell, predator, occ = world[ST + "GridCell"], world[ST + "Predator"], world[ST + "occupiedBy"]
+    for r in grid_cell.is_a:
+        if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
+            r.cardinality = n
+    if restate:
+        world[ST + "ConflictFreeCell"].equivalent_to = [grid_cell & occ.max(n - 1, predator)]
+        for part in world[PU + "ContestedCell"].equivalent_to[0].Classes:
+            if isinstance(part, owlready2.Restriction) and part.type == owlready2.MIN:
+                part.cardinality = n + 1
+
+
 def test_cell_capacity_two(tmp_path):
     def edit(world, ns):
-        grid_cell, predator = world[ST + "GridCell"], world[ST + "Predator"]
-        for r in grid_cell.is_a:
-            if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
-                r.cardinality = 2
+        set_capacity(world, 2)
 
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+    rules = kb.rules
     assert rules.max_predators_per_cell == 2
     core = _core(rules, [(2, 1), (2, 3), (1, 2)], [(4, 5)])
     _, _, _, _, info = core.step(np.array([RIGHT, LEFT, STAY]))  # two into (2, 2): allowed now
@@ -114,9 +126,45 @@ def test_cell_capacity_two(tmp_path):
     assert not mask[2, DOWN]  # a third one into the full cell: more than two
     _, _, _, _, info = core.step(np.array([STAY, STAY, DOWN]))
     assert tuple(core.predators[0, 2]) == (1, 2) and info["illegal"][0, 2]
+    # HermiT agrees: conflict-free cells with room for one more, conflicts from three movers on
+    from kbs.verify import State
+    from rl.core import VERIFY
+
+    states = [
+        State((4, 5), [(2, 1), (2, 3), (1, 2)], [(3, 4)], actions=[RIGHT, LEFT, DOWN]),
+        State((4, 5), [(2, 2), (2, 2), (0, 0)], [(3, 4)], actions=[STAY, UP, RIGHT]),
+    ]
+    report = kb.verify(states, engines={"the game core": VERIFY})
+    assert report.ok, report.disagreements[:5]
+    assert not report.verdicts[1].conflict_free[2, 2]  # two predators: full
+    assert report.verdicts[0].conflict_free[2, 1] and report.verdicts[0].conflict[2, 1]  # one predator: both
 
 
-def test_a_legality_rule_over_a_new_cell_class_is_refused_by_name(tmp_path):
+def test_a_capacity_edit_without_the_classes_that_restate_it_is_refused(tmp_path):
+    """GridCell's capacity changed alone: ConflictFreeCell (and ContestedCell) still say 1, so the game's
+    conflicts and HermiT's would disagree; the compiler says which class to change, and to what."""
+
+    def edit(world, ns):
+        set_capacity(world, 2, restate=False)
+
+    with pytest.raises(KbsError) as e:
+        kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+    msg = str(e.value)
+    assert "state.owl:" in msg and "ConflictFreeCell" in msg and "capacity of 2" in msg
+    assert "occupiedBy max 1 Predator" in msg
+
+    def edit_contested_only(world, ns):
+        set_capacity(world, 2)
+        for part in world[PU + "ContestedCell"].equivalent_to[0].Classes:
+            if isinstance(part, owlready2.Restriction) and part.type == owlready2.MIN:
+                part.cardinality = 2
+
+    with pytest.raises(KbsError) as e:
+        kbs.load(protege_edit(tmp_path / "o2", edit_contested_only), cache=False)
+    assert "pursuit.owl:" in str(e.value) and "ContestedCell" in str(e.value) and "`min 3`" in str(e.value)
+
+
+def test_a_legality_rule_over_a_primitive_cell_class_is_refused_by_name(tmp_path):
     def edit(world, ns):
         with ns["st"]:
             swamp = type("SwampCell", (world[ST + "GridCell"],), {})

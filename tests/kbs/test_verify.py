@@ -156,8 +156,11 @@ def test_compare_catches_a_wrong_blocking_rule(kb, verdicts):
 
 def test_compare_catches_wrong_conflict_free_cells(kb, verdicts):
     states, vs = verdicts
-    # a stale table saying a prey never shares a cell with a predator
-    report = compare(kb, states, vs, rules=dataclasses.replace(kb.rules, prey_may_share_with_predator=False))
+    # a stale table saying a prey never shares a cell with a predator (ConflictFreeCell compiled without prey)
+    free = kb.rules.cell_classes["ConflictFreeCell"]
+    no_prey = dataclasses.replace(free, table=np.array([[True, False], [False, False]]))
+    stale = dataclasses.replace(kb.rules, cell_classes={**kb.rules.cell_classes, "ConflictFreeCell": no_prey})
+    report = compare(kb, states, vs, rules=stale)
     assert not report.ok
     assert all(" for predator " in d and "cell (" in d for d in report.disagreements)
     assert any("HermiT: conflict-free; kbs.inquiry: not conflict-free" in d for d in report.disagreements)
