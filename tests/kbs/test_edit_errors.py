@@ -16,13 +16,15 @@ def _line(path, pattern):
 
 
 # ---------------------------------------------------------------------------- actionIndex gaps
-def test_deleting_down_leaves_an_action_index_gap_that_is_refused_not_renumbered(tmp_path):
+def edit_delete_down(world, ns):
+    """Delete the action `down` (actionIndex 1), leaving the others' indices 0, 2, 3, 4."""
     from kbs.ontology import ACT
 
-    def edit(world, ns):
-        owlready2.destroy_entity(world[ACT + "down"])
+    owlready2.destroy_entity(world[ACT + "down"])
 
-    d = protege_edit(tmp_path / "o", edit)
+
+def test_deleting_down_leaves_an_action_index_gap_that_is_refused_not_renumbered(tmp_path):
+    d = protege_edit(tmp_path / "o", edit_delete_down)
     with pytest.raises(WrongValueError) as e:
         kbs.load(d, cache=False)
     err = e.value

@@ -47,13 +47,15 @@ def test_added_diagonal_move_appears_in_every_action_space(tmp_path):
     assert env.positions()["predator_0"] == (1, 3)
 
 
-def test_removing_stay_removes_it(tmp_path):
+def edit_no_stay(world, ns):
+    """Delete the action `stay`."""
     from kbs.ontology import ACT
 
-    def edit(world, ns):
-        owlready2.destroy_entity(world[ACT + "stay"])
+    owlready2.destroy_entity(world[ACT + "stay"])
 
-    kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+
+def test_removing_stay_removes_it(tmp_path):
+    kb = kbs.load(protege_edit(tmp_path / "o", edit_no_stay), cache=False)
     assert kb.rules.action_names == ("up", "down", "left", "right")
     env = pursuit.parallel_env(grid_size=5, rules=kb.rules)
     env.reset(seed=1)
@@ -81,13 +83,15 @@ def test_eight_neighbourhood_changes_the_capture(tmp_path, rules):
         assert all(term.values()) is expect
 
 
-def test_changed_reward_value_changes_the_score(tmp_path, rules):
+def edit_step_cost(world, ns):
+    """The step cost's rewardValue -1 -> -2.5."""
     from kbs.ontology import PU
 
-    def edit(world, ns):
-        world[PU + "rewardValue"][world[PU + "step_cost"]] = [-2.5]
+    world[PU + "rewardValue"][world[PU + "step_cost"]] = [-2.5]
 
-    kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+
+def test_changed_reward_value_changes_the_score(tmp_path, rules):
+    kb = kbs.load(protege_edit(tmp_path / "o", edit_step_cost), cache=False)
     scores = []
     for r in (rules, kb.rules):
         env = pursuit.parallel_env(grid_size=6, n_predators=3, prey_mode="F", rules=r)

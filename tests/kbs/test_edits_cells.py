@@ -45,19 +45,20 @@ def _core(rules, predators, prey, shape=(4, 5), **kw):
     return core
 
 
+def edit_guarded_prey_cell(world, ns):
+    """A legality rule LonePreyBlockedOption over a new cell class GuardedPreyCell (a prey alone on it)."""
+    occ = world[ST + "occupiedBy"]
+    lone_prey = owlready2.And(
+        [world[ST + "GridCell"], occ.some(world[ST + "Prey"]), owlready2.Not(occ.some(world[ST + "Predator"]))]
+    )
+    guarded = _cell_class(world, ns, "GuardedPreyCell", lone_prey)
+    _new_rule(world, ns, "LonePreyBlockedOption", guarded)
+
+
 def test_a_legality_rule_over_a_new_cell_class_is_played_and_agrees_with_hermit(tmp_path):
     """GuardedPreyCell ≡ GridCell ⊓ ∃occupiedBy.Prey ⊓ ¬∃occupiedBy.Predator: a predator may no longer step
     onto a prey that stands alone. The game core, kbs.inquiry and HermiT agree on it."""
-
-    def edit(world, ns):
-        occ = world[ST + "occupiedBy"]
-        lone_prey = owlready2.And(
-            [world[ST + "GridCell"], occ.some(world[ST + "Prey"]), owlready2.Not(occ.some(world[ST + "Predator"]))]
-        )
-        guarded = _cell_class(world, ns, "GuardedPreyCell", lone_prey)
-        _new_rule(world, ns, "LonePreyBlockedOption", guarded)
-
-    kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+    kb = kbs.load(protege_edit(tmp_path / "o", edit_guarded_prey_cell), cache=False)
     cls = kb.rules.cell_class("GuardedPreyCell")
     assert cls.definition == ("st:GridCell and st:occupiedBy some st:Prey and not (st:occupiedBy some st:Predator)"), (
         cls.definition
@@ -87,24 +88,23 @@ def test_a_legality_rule_over_a_new_cell_class_is_played_and_agrees_with_hermit(
     assert any(v.illegal.any() for v in report.verdicts)
 
 
+def edit_full_cell(world, ns):
+    """Cell capacity 2, and ConflictBlockedOption over a new count class FullCell (>= 2 predators)."""
+    grid_cell, predator, occ = world[ST + "GridCell"], world[ST + "Predator"], world[ST + "occupiedBy"]
+    for r in grid_cell.is_a:
+        if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
+            r.cardinality = 2
+    full = _cell_class(world, ns, "FullCell", grid_cell & occ.min(2, predator))
+    rule = world[PU + "ConflictBlockedOption"]
+    rule.equivalent_to[0] = (
+        world[PU + "Option"] & world[PU + "ofAction"].some(world[ACT + "Move"]) & world[PU + "targetCell"].some(full)
+    )
+
+
 def test_a_count_class_with_cell_capacity_two(tmp_path):
     """GridCell holds up to 2 predators, and the conflict rule blocks only a full cell:
     FullCell ≡ GridCell ⊓ ≥2 occupiedBy.Predator. A predator may join one other, not two."""
-
-    def edit(world, ns):
-        grid_cell, predator, occ = world[ST + "GridCell"], world[ST + "Predator"], world[ST + "occupiedBy"]
-        for r in grid_cell.is_a:
-            if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
-                r.cardinality = 2
-        full = _cell_class(world, ns, "FullCell", grid_cell & occ.min(2, predator))
-        rule = world[PU + "ConflictBlockedOption"]
-        rule.equivalent_to[0] = (
-            world[PU + "Option"]
-            & world[PU + "ofAction"].some(world[ACT + "Move"])
-            & world[PU + "targetCell"].some(full)
-        )
-
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_full_cell), cache=False).rules
     full = rules.cell_class("FullCell")
     assert full.needs_counts and full.definition == "st:GridCell and st:occupiedBy min 2 st:Predator"
     assert [bool(full.holds(False, n, 0)) for n in range(4)] == [False, False, True, True]
@@ -119,20 +119,22 @@ def test_a_count_class_with_cell_capacity_two(tmp_path):
     assert np.array_equal(inquiry.legal_action_mask(rules, (4, 5), preds, core.prey), info["action_mask"])
 
 
+def edit_herd_cell(world, ns):
+    """A new cell class HerdCell (holds a prey) added to CaptureBlockingCell's union."""
+    herd = _cell_class(
+        world, ns, "HerdCell", world[ST + "GridCell"] & world[ST + "occupiedBy"].some(world[ST + "Prey"])
+    )
+    cbc = world[PU + "CaptureBlockingCell"]
+    cbc.equivalent_to[0] = owlready2.Or([*cbc.equivalent_to[0].Classes, herd])
+
+
 @pytest.mark.parametrize("jit", [True, False])
 def test_a_capture_rule_over_a_new_cell_class(tmp_path, monkeypatch, jit):
     """CaptureBlockingCell ≡ OffGridCell ⊔ ConflictCell ⊔ HerdCell, HerdCell ≡ GridCell ⊓ ∃occupiedBy.Prey:
     another prey now blocks a neighbour too. The core (compiled loops and numpy), kbs.inquiry and HermiT agree."""
     monkeypatch.setattr(core_module, "USE_JIT", jit)
 
-    def edit(world, ns):
-        herd = _cell_class(
-            world, ns, "HerdCell", world[ST + "GridCell"] & world[ST + "occupiedBy"].some(world[ST + "Prey"])
-        )
-        cbc = world[PU + "CaptureBlockingCell"]
-        cbc.equivalent_to[0] = owlready2.Or([*cbc.equivalent_to[0].Classes, herd])
-
-    kb = kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
+    kb = kbs.load(protege_edit(tmp_path / "o", edit_herd_cell), cache=False)
     rules = kb.rules
     assert rules.capture_blocking == ("OffGridCell", "ConflictCell", "HerdCell")
     # prey 0 in the corner (0, 0): (0, 1) holds prey 1, (1, 0) a predator: captured only under the edit

@@ -23,22 +23,24 @@ def _core(rules, predators, prey, mode="F", shape=(5, 6), **kw):
     return core
 
 
-def test_a_new_move_class_with_a_two_cell_displacement(tmp_path):
-    def edit(world, ns):
-        with ns["act"]:
-            jump = type("JumpMove", (world[ACT + "Move"],), {})
-            jump.label = ["jump move"]
-            jump.comment = ["A move of two cells."]
-        _individual(
-            ns["act"],
-            jump,
-            "jump_down",
-            "jump-down",
-            "Two cells down.",
-            **{ACT + "rowDelta": 2, ACT + "colDelta": 0, ACT + "actionIndex": 5},
-        )
+def edit_jump_move(world, ns):
+    """A new move class JumpMove (under act:Move) and its individual jump-down: two cells down, actionIndex 5."""
+    with ns["act"]:
+        jump = type("JumpMove", (world[ACT + "Move"],), {})
+        jump.label = ["jump move"]
+        jump.comment = ["A move of two cells."]
+    _individual(
+        ns["act"],
+        jump,
+        "jump_down",
+        "jump-down",
+        "Two cells down.",
+        **{ACT + "rowDelta": 2, ACT + "colDelta": 0, ACT + "actionIndex": 5},
+    )
 
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+
+def test_a_new_move_class_with_a_two_cell_displacement(tmp_path):
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_jump_move), cache=False).rules
     assert rules.action_names[5] == "jump-down" and rules.action_classes[5][:2] == ("JumpMove", "Move")
     core = _core(rules, [(0, 0), (3, 5), (0, 3)], [(4, 2)])
     mask = core.set_state([(0, 0), (3, 5), (0, 3)], [(4, 2)])[1]["action_mask"][0]
@@ -48,11 +50,13 @@ def test_a_new_move_class_with_a_two_cell_displacement(tmp_path):
     assert move_distance(rules, (5, 6), (0, 0), (4, 0)) == 2  # two jumps, not four steps
 
 
-def test_random_winner_lets_one_contender_move(tmp_path):
-    def edit(world, ns):
-        world[PU + "resolvesConflictsBy"][ns["pu"].paperGame] = [world[PU + "RandomWinner"]]
+def edit_random_winner(world, ns):
+    """Conflicts resolved by pu:RandomWinner instead of AllContendersStay."""
+    world[PU + "resolvesConflictsBy"][ns["pu"].paperGame] = [world[PU + "RandomWinner"]]
 
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+
+def test_random_winner_lets_one_contender_move(tmp_path):
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_random_winner), cache=False).rules
     assert rules.conflict_resolution == "RandomWinner"
     winners = set()
     for seed in range(12):
@@ -64,15 +68,17 @@ def test_random_winner_lets_one_contender_move(tmp_path):
     assert winners == {0, 1}  # either may win
 
 
-def test_a_new_reward_component_is_paid(tmp_path):
-    def edit(world, ns):
-        idle = _individual(ns["pu"], world[PU + "RewardComponent"], "idle_cost", "idle cost", "Paid each step.")
-        world[PU + "paidOn"][idle] = [world[PU + "StepEvent"]]
-        world[PU + "rewardValue"][idle] = [-0.5]
-        world[PU + "hasRewardComponent"][ns["pu"].paperGame].append(idle)
+def edit_idle_cost(world, ns):
+    """A new reward component idle_cost, -0.5 paid on every step."""
+    idle = _individual(ns["pu"], world[PU + "RewardComponent"], "idle_cost", "idle cost", "Paid each step.")
+    world[PU + "paidOn"][idle] = [world[PU + "StepEvent"]]
+    world[PU + "rewardValue"][idle] = [-0.5]
+    world[PU + "hasRewardComponent"][ns["pu"].paperGame].append(idle)
 
+
+def test_a_new_reward_component_is_paid(tmp_path):
     plain = kbs.load(cache=False).rules
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_idle_cost), cache=False).rules
     assert "idle_cost" in [r.name for r in rules.rewards]
     a, b = (_core(r, [(2, 1), (2, 3), (4, 5)], [(0, 0)]) for r in (plain, rules))
     _, ra, _, _, _ = a.step(np.array([UP, DOWN, STAY]))
@@ -81,15 +87,17 @@ def test_a_new_reward_component_is_paid(tmp_path):
     np.testing.assert_allclose(info["reward_parts"]["idle_cost"], -0.5)
 
 
-def test_a_new_prey_mode(tmp_path):
-    def edit(world, ns):
-        mode = _individual(ns["pu"], world[PU + "PreyMode"], "restlessPrey", "restless prey", "Always moves.")
-        world[PU + "modeCode"][mode] = ["M"]
-        world[PU + "escapes"][mode] = [True]
-        world[PU + "mayStay"][mode] = [False]
-        world[PU + "supportsPreyMode"][ns["pu"].paperGame].append(mode)
+def edit_restless_prey(world, ns):
+    """A new prey mode M (restless prey): escapes and may not stay."""
+    mode = _individual(ns["pu"], world[PU + "PreyMode"], "restlessPrey", "restless prey", "Always moves.")
+    world[PU + "modeCode"][mode] = ["M"]
+    world[PU + "escapes"][mode] = [True]
+    world[PU + "mayStay"][mode] = [False]
+    world[PU + "supportsPreyMode"][ns["pu"].paperGame].append(mode)
 
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+
+def test_a_new_prey_mode(tmp_path):
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_restless_prey), cache=False).rules
     assert rules.prey_modes["M"].escapes and not rules.prey_modes["M"].may_stay
     core = _core(rules, [(4, 0), (4, 1), (4, 2)], [(1, 3)], mode="M", seed=0)
     for _ in range(10):  # a prey that may not stay moves every step it has a free neighbour
@@ -98,14 +106,16 @@ def test_a_new_prey_mode(tmp_path):
         assert tuple(core.prey[0, 0]) != before
 
 
-def test_cell_capacity_two(tmp_path):
-    def edit(world, ns):
-        grid_cell, predator = world[ST + "GridCell"], world[ST + "Predator"]
-        for r in grid_cell.is_a:
-            if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
-                r.cardinality = 2
+def edit_capacity_two(world, ns):
+    """GridCell's `occupiedBy max 1 Predator` -> max 2."""
+    grid_cell, predator = world[ST + "GridCell"], world[ST + "Predator"]
+    for r in grid_cell.is_a:
+        if isinstance(r, owlready2.Restriction) and r.value is predator and r.type == owlready2.MAX:
+            r.cardinality = 2
 
-    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+
+def test_cell_capacity_two(tmp_path):
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_capacity_two), cache=False).rules
     assert rules.max_predators_per_cell == 2
     core = _core(rules, [(2, 1), (2, 3), (1, 2)], [(4, 5)])
     _, _, _, _, info = core.step(np.array([RIGHT, LEFT, STAY]))  # two into (2, 2): allowed now

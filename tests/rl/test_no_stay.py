@@ -12,7 +12,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import owlready2
 import pytest
 
 import kbs
@@ -21,18 +20,14 @@ from rl import pursuit
 from rl.core import PursuitCore
 from rl.policies import greedy_chase, random_policy
 from tests.kbs.conftest import protege_edit
+from tests.kbs.test_edits import edit_no_stay
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def no_stay(tmp_path_factory):
-    from kbs.ontology import ACT
-
-    def edit(world, ns):
-        owlready2.destroy_entity(world[ACT + "stay"])
-
-    d = protege_edit(tmp_path_factory.mktemp("nostay") / "ontologies", edit)
+    d = protege_edit(tmp_path_factory.mktemp("nostay") / "ontologies", edit_no_stay)
     kb = kbs.load(d)
     assert kb.rules.action_names == ("up", "down", "left", "right") and not kb.rules.is_stay.any()
     return d, kb.rules
