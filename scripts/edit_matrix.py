@@ -145,6 +145,8 @@ def first_error(text: str, hide: Path | None = None) -> str:
     if not lines:
         return "(no output)"
     line = lines[0]
+    if re.fullmatch(r"[A-Z]+:", line) and len(lines) > 1:  # a heading (PROBLEMS:): its first item
+        line = lines[1].removeprefix("- ")
     if line.startswith("Traceback"):
         line = next((ln for ln in reversed(lines) if re.match(r"[\w.]*(Error|Exception)\b", ln)), lines[-1])
     return line.replace(str(hide), "DIR") if hide else line
@@ -250,7 +252,8 @@ def measure_verify(d: Path, cache: Path, work: Path) -> Cell:
     agree = f"{m.group(3)}/{m.group(1)} agree"
     data = {"verify_s": float(m.group(2)), "agree": agree}
     if code != 0:
-        return fail(code, f"{agree}; {first_error(err or out, work)}", secs, **data)
+        problems = len(re.findall(r"^  - ", err, flags=re.M))
+        return fail(code, f"{agree}, {problems} disagreements; first: {first_error(err or out, work)}", secs, **data)
     return Cell(True, f"ok: {agree}, verify {float(m.group(2)):.1f} s (wall {secs:.1f} s)", secs, code, data)
 
 
@@ -339,7 +342,9 @@ def main(argv=None) -> int:
         else:
             work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="kbs-edit-matrix-")))
         started = datetime.datetime.now().astimezone()
-        print(f"{started:%Y-%m-%d %H:%M %Z} on {machine()}; train: kbs train {' '.join(TRAIN_ARGS)}\n")
+        load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+        print(f"{started:%Y-%m-%d %H:%M %Z} on {machine()}, load average {load}")
+        print(f"train: kbs train {' '.join(TRAIN_ARGS)}\n")
         print(table_head(), flush=True)
         results: list[dict] = []
         all_expected = True
@@ -348,7 +353,7 @@ def main(argv=None) -> int:
             expected = as_expected(edit, cells)
             all_expected &= expected
             print(table_row(edit, cells), flush=True)
-            results.append({"name": edit.name, "what": edit.what, "as_expected": expected})
+            results.append({"name": edit.name, "what": edit.what, "as_expected": expected, "load": os.getloadavg()})
             results[-1] |= {c: asdict(cell) for c, cell in cells.items()}
         bench_out = ""
         if bench:
