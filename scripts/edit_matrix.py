@@ -226,9 +226,11 @@ def measure_train(d: Path, prey_mode: str, runs: Path, name: str, cache: Path, w
     code, out, err, secs = kbs_cli([*args, "--runs-dir", str(runs), "--name", name], cache)
     if code != 0:
         return fail(code, first_error(err or out, work), secs)
-    m = re.search(r"^\s+all\s+(\S+)", out, flags=re.M)
-    asr = m.group(1) if m else "?"
-    return Cell(True, f"ok: {secs:.1f} s, ASR {asr}", secs, code, {"asr": asr, "final_line": m and m.group(0).strip()})
+    m = re.search(r"^\s+all\s+(\S+)\s+(\S+)\s+(\S+).*$", out, flags=re.M)  # all: ASR ASST ASE steps
+    if m is None:
+        return fail(code, "no final `all` line", secs)
+    text = f"ok: {secs:.1f} s, ASR {m.group(1)}, ASE {m.group(3)}"
+    return Cell(True, text, secs, code, {"asr": m.group(1), "ase": m.group(3), "final_line": m.group(0).strip()})
 
 
 def measure_explain(runs: Path, name: str, cache: Path, work: Path) -> Cell:
