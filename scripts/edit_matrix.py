@@ -32,7 +32,6 @@ import json
 import os
 import platform
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -325,7 +324,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--only", action="append", metavar="NAME", choices=names, help="run only this edit's row")
     ap.add_argument("--json", default="edit_matrix.json", help="where to write the measurements")
-    ap.add_argument("--workdir", help="keep the edited ontologies, caches and runs here (default: a temp dir)")
+    ap.add_argument("--workdir", help="an empty directory to keep the edited files, caches and runs in (default: temp)")
     ap.add_argument(
         "--bench",
         action=argparse.BooleanOptionalAction,
@@ -339,8 +338,9 @@ def main(argv=None) -> int:
     with contextlib.ExitStack() as stack:
         if args.workdir:
             work = Path(args.workdir).resolve()
-            shutil.rmtree(work, ignore_errors=True)
-            work.mkdir(parents=True)
+            if work.exists() and any(work.iterdir()):
+                ap.error(f"--workdir {work} is not empty")
+            work.mkdir(parents=True, exist_ok=True)
         else:
             work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="kbs-edit-matrix-")))
         started = datetime.datetime.now().astimezone()
