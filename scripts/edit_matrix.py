@@ -44,7 +44,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from tests.kbs import test_edit_errors, test_edits, test_edits_cells, test_edits_more  # noqa: E402
+from tests.kbs import test_edit_errors, test_edits, test_edits_cells, test_edits_events, test_edits_more  # noqa: E402
 from tests.kbs.conftest import protege_edit  # noqa: E402
 
 
@@ -105,7 +105,19 @@ EDITS = [
         "capacity 2 + conflict rule over a count class FullCell (>= 2)",
         protege(test_edits_cells.edit_full_cell),
     ),
+    Edit(
+        "capacity-2-alone",
+        "cell capacity 2 without restating it in ConflictFreeCell and ContestedCell",
+        protege(lambda world, ns: test_edits_more.set_capacity(world, 2, restate=False)),
+        refused="ConflictFreeCell",
+    ),
     Edit("herd-cell", "capture rule over a new cell class HerdCell", protege(test_edits_cells.edit_herd_cell)),
+    Edit(
+        "reward-events",
+        "new reward events from option classes: idle (ExecutedOption and ofAction some Stay), bump "
+        "(IllegalOption), stepping onto a prey",
+        protege(test_edits_events.edit_reward_events),
+    ),
     Edit(
         "index-gap",
         "delete `down`: actionIndex 0, 2, 3, 4 (a gap)",

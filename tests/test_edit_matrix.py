@@ -18,10 +18,10 @@ def matrix():
     return module
 
 
-def test_every_edit_has_its_own_name_and_the_gap_is_the_one_refused(matrix):
+def test_every_edit_has_its_own_name_and_the_expected_refusals(matrix):
     names = [e.name for e in matrix.EDITS]
     assert len(set(names)) == len(names) and names[0] == "shipped"
-    assert [e.name for e in matrix.EDITS if e.refused] == ["index-gap"]
+    assert [e.name for e in matrix.EDITS if e.refused] == ["capacity-2-alone", "index-gap"]
     with pytest.raises(SystemExit) as e:
         matrix.main(["--only", "no-such-edit"])
     assert e.value.code == 2

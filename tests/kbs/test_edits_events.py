@@ -36,7 +36,8 @@ def _option_class(world, ns, name, definition):
     return cls
 
 
-def _edit(world, ns):
+def edit_reward_events(world, ns):
+    """Three new reward events, each from an option class (kbs.cell_expr): idle, bump, stepping onto a prey."""
     # staying, carried out: an idle predator pays 0.5
     idle = _option_class(
         world, ns, "IdleOption", world[PU + "ExecutedOption"] & world[PU + "ofAction"].some(world[ACT + "Stay"])
@@ -57,7 +58,7 @@ def _edit(world, ns):
 
 @pytest.fixture(scope="module")
 def events_kb(tmp_path_factory):
-    return kbs.load(protege_edit(tmp_path_factory.mktemp("events") / "o", _edit), cache=False)
+    return kbs.load(protege_edit(tmp_path_factory.mktemp("events") / "o", edit_reward_events), cache=False)
 
 
 def test_new_reward_events_compile_from_their_option_classes(events_kb):
