@@ -42,7 +42,15 @@ from torch.nn import functional as F
 from .networks import KnowledgeAttentionNet, StackedMLP, flatten_parameters, tile_agents
 from .tokens import TokenLayout
 
-__all__ = ["IndependentDQN", "JointDQN", "default_lr", "DEFAULT_LR", "MAX_JOINT_ACTIONS"]
+__all__ = [
+    "IndependentDQN",
+    "JointDQN",
+    "default_lr",
+    "DEFAULT_LR",
+    "MAX_JOINT_ACTIONS",
+    "q_values_together",
+    "update_together",
+]
 
 DEFAULT_LR = {"adam": 6.25e-5, "rmsprop": 5e-5}
 """Table II of the paper: Adam 0.0000625, RMSProp 0.00005."""
@@ -306,8 +314,15 @@ class IndependentDQN:
         drawn at random (the draw may land on the greedy action); the same random numbers either way.
         """
         q, attn = self.q_values(obs)
-        actions, drawn = _epsilon_greedy(q, mask, epsilon, rng, with_draws=True)
+        actions, drawn = self.choose(q, mask, epsilon, rng)
         return (actions, q, attn, drawn) if draws else (actions, q, attn)
+
+    @staticmethod
+    def choose(q: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+        """The epsilon-greedy choice of :meth:`act` from Q-values already computed (``q_values``, or
+        :func:`q_values_together` for several agents at once): ``(actions (B, P) int64, drawn (B, P) bool)``,
+        the same random numbers drawn from ``rng`` as ``act``."""
+        return _epsilon_greedy(q, mask, epsilon, rng, with_draws=True)
 
     # ------------------------------------------------------------------ learning
     def _forward(self, net, x):
@@ -628,6 +643,38 @@ def update_together(agents: list, batches: list[dict]) -> list[dict]:
     for idx in groups.values():
         for i, r in zip(idx, _update_stack([agents[i] for i in idx], [fields[i] for i in idx])):
             out[i] = r
+    return out
+
+
+def q_values_together(agents: list, observations: list) -> list:
+    """Each agent's :meth:`IndependentDQN.q_values` of its observations (B, P, D), the forward passes of
+    the MLP agents of equal shapes and batch sizes stacked into one (several seeds' acting at once,
+    :func:`rl.train.train_together`; as :func:`update_together` stacks their updates). Each agent's
+    Q-values are the same, bit for bit, as its own call: its networks are their own slices of every
+    batched product. The attention network acts through its numpy forward, agent by agent."""
+    if len(agents) != len(observations):
+        raise ValueError(f"{len(agents)} agents but {len(observations)} observation batches")
+    out: list = [None] * len(agents)
+    groups: dict = {}
+    for i, (a, obs) in enumerate(zip(agents, observations)):
+        if len(agents) == 1 or not isinstance(a, IndependentDQN) or a._numpy_forward:
+            out[i] = a.q_values(obs)
+            continue
+        groups.setdefault((a._stack_key(), np.shape(obs)), []).append(i)
+    for idx in groups.values():
+        if len(idx) == 1:
+            out[idx[0]] = agents[idx[0]].q_values(observations[idx[0]])
+            continue
+        group = [agents[i] for i in idx]
+        a0, P = group[0], group[0].n_agents
+        obs = np.asarray(observations[idx[0]]).shape
+        if len(obs) != 3 or obs[1:] != (P, a0.obs_dim):
+            raise ValueError(f"obs must have shape (B, {P}, {a0.obs_dim}), got {obs}")
+        x = np.concatenate([np.asarray(observations[i], np.float32).transpose(1, 0, 2) for i in idx])  # (S*P, B, D)
+        with torch.no_grad():
+            q = a0.online.forward_with(_stacked_params(group, "online"), torch.from_numpy(x)).numpy()
+        for k, i in enumerate(idx):
+            out[i] = (q[k * P : (k + 1) * P].transpose(1, 0, 2), None)
     return out
 
 

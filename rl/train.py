@@ -326,6 +326,13 @@ def _guide_explore(cfg: TrainConfig, step: int, max_steps: int) -> float:
     return cfg.guide_explore_start + frac * (cfg.guide_explore_end - cfg.guide_explore_start)
 
 
+@dataclass(frozen=True)
+class ActRequest:
+    """A trainer's request for its agent's Q-values of observations (B, P, D) (:meth:`Trainer._act`)."""
+
+    obs: np.ndarray
+
+
 class Trainer:
     """One run: build everything, then `run()` the epochs; resumable from its checkpoint."""
 
@@ -648,6 +655,18 @@ class Trainer:
                 grids=grids,
             )
 
+    def _act(self, x, mask, eps, rng):
+        """The agent's epsilon-greedy actions, as a generator: the observations are yielded (an
+        :class:`ActRequest`) to whoever drives the trainer, which sends back their Q-values (:meth:`_drive`:
+        this agent's own forward pass; :func:`train_together`: one forward pass of several runs'
+        networks at once); the random choice stays here, from this run's own stream. Returns
+        ``(actions, q, attention, drawn)`` as ``agent.act(..., draws=True)``."""
+        if self.joint:  # the joint-policy network chooses among joint actions: its own act
+            return self.agent.act(x, mask, eps, rng, draws=True)
+        q, att = yield ActRequest(x)
+        actions, drawn = self.agent.choose(q, mask, eps, rng)
+        return actions, q, att, drawn
+
     def _learn(self):
         """This step's gradient steps, as a generator: each replay batch is yielded to whoever drives
         the trainer, which sends back the update's result (:meth:`_drive`: this agent's own update;
@@ -664,11 +683,13 @@ class Trainer:
         return out
 
     def _drive(self, steps):
-        """Run a generator of this trainer alone: every yielded batch is this agent's own update."""
+        """Run a generator of this trainer alone: every yielded request is answered by this agent
+        (an :class:`ActRequest` by its Q-values, a replay batch by its update)."""
+        agent = self.agent
         try:
-            batch = next(steps)
+            req = next(steps)
             while True:
-                batch = steps.send(self.agent.update(batch))
+                req = steps.send(agent.q_values(req.obs) if type(req) is ActRequest else agent.update(req))
         except StopIteration as stop:
             return stop.value
 
@@ -697,9 +718,9 @@ class Trainer:
             guided = None
             self._near += int((_prey_near(env.predators, env.prey, env.prey_alive) & active).sum())
             if not self.guided:
-                actions, q, att, drawn = self.agent.act(x, mask, eps, self.rngs["act"], draws=True)
+                actions, q, att, drawn = yield from self._act(x, mask, eps, self.rngs["act"])
             else:
-                greedy, q, att = self.agent.act(x, mask, 0.0, self.rngs["act"])  # exploration below
+                greedy, q, att, _ = yield from self._act(x, mask, 0.0, self.rngs["act"])  # exploration below
                 pred = env.predators
                 tgt = self.steering.targets(pred, cells)  # each predator's salient cell: steering, flags, shaping
                 actions = self._steer(greedy, mask, eps, pred, cells, tgt)
@@ -999,18 +1020,19 @@ class Trainer:
 
 
 def train_together(trainers: list[Trainer]) -> list[Run]:
-    """Train several runs in one process, their gradient steps stacked: each trainer plays on alone
-    (its own environments, replay, guide, random streams, files and records) until its next gradient
-    step, then the waiting steps of all of them are one :func:`rl.agents.update_together` (the seeds of
-    an experiment side by side, as one agent's predators are). Each run's numbers are bit for bit those
+    """Train several runs in one process, their acting and gradient steps stacked: each trainer plays
+    on alone (its own environments, replay, guide, random streams, files and records) until it needs its
+    networks (its next action, or its next gradient step), then the waiting requests of all of them are
+    one :func:`rl.agents.q_values_together` and one :func:`rl.agents.update_together` (the seeds of an
+    experiment side by side, as one agent's predators are). Each run's numbers are bit for bit those
     it has trained alone (``tests/rl/test_train.py``): nothing but the arithmetic is shared, and the
     stacked arithmetic is the same per network. A run that ends leaves the others to go on; an error in
     one closes all of them (each keeps what it checkpointed) and is raised."""
-    from .agents import update_together
+    from .agents import q_values_together, update_together
 
     steps = [t._run() for t in trainers]
     runs: list = [None] * len(trainers)
-    waiting: dict[int, dict] = {}
+    waiting: dict[int, object] = {}
 
     def advance(i: int, out) -> None:
         try:
@@ -1023,10 +1045,17 @@ def train_together(trainers: list[Trainer]) -> list[Run]:
         for i in range(len(trainers)):
             advance(i, None)
         while waiting:
-            ids = list(waiting)
-            outs = update_together([trainers[i].agent for i in ids], [waiting[i] for i in ids])
-            for i, out in zip(ids, outs):
-                advance(i, out)
+            # the runs waiting to act, then those waiting for a gradient step: each kind answered at once
+            acting = [i for i, r in waiting.items() if type(r) is ActRequest]
+            learning = [i for i, r in waiting.items() if type(r) is not ActRequest]
+            if acting:
+                qs = q_values_together([trainers[i].agent for i in acting], [waiting[i].obs for i in acting])
+                for i, q in zip(acting, qs):
+                    advance(i, q)
+            if learning:
+                outs = update_together([trainers[i].agent for i in learning], [waiting[i] for i in learning])
+                for i, out in zip(learning, outs):
+                    advance(i, out)
     finally:
         for g in steps:
             g.close()  # a trainer stopped midway runs its clean-up (files, recorder, guidance page)
