@@ -665,3 +665,185 @@ class MultiAgentReplay:
             + (f", aper_variant={self.aper_variant!r}" if self._rank else "")
             + ")"
         )
+
+
+_GROUP_KERNEL: dict = {}
+
+
+def _group_sample_kernel():
+    """The compiled sampling of several runs' replays (:meth:`ReplayGroup.sample`), built on first use
+    (numba's on-disk cache keeps later processes fast): each prefix's descent is the walk of
+    :mod:`rl.segtree`'s compiled ``find``, step for step (written out here: a compiled function that
+    calls another one built at run time is compiled again in every process), then its transition is
+    copied out of the group's storage."""
+    if not _GROUP_KERNEL:
+        import numba
+
+        @numba.njit(cache=True, nogil=True)
+        def sample_rows(
+            trees, members, heights, depth, TP, base, L, pre, stores, outs, index, prio
+        ):  # pragma: no cover
+            obs, action, reward, next_obs, discount, next_mask, guided = stores
+            o_obs, o_action, o_reward, o_next_obs, o_discount, o_next_mask, o_guided = outs
+            m, P, b = pre.shape
+            for r in range(m):
+                s = members[r]
+                h = heights[r]
+                check_over = h < depth
+                flat = trees[s]
+                for p in range(P):
+                    start = (TP + p) << (depth - h)
+                    row = r * P + p
+                    for j in range(b):
+                        # SumTree._find's compiled walk (rl.segtree, find): the same float64 steps
+                        nd = start
+                        x = pre[r, p, j]
+                        over = check_over and x >= flat[nd]
+                        for _ in range(h):
+                            nd = nd << 1
+                            lv = flat[nd]
+                            if x >= lv:
+                                x = x - lv
+                                nd = nd | 1
+                        v = flat[nd]
+                        if v <= 0.0 or over:
+                            nd = start
+                            x = pre[r, p, j]
+                            for _ in range(h):
+                                nd = nd << 1
+                                lv = flat[nd]
+                                if flat[nd + 1] > 0.0 and (x >= lv or lv <= 0.0):
+                                    x = x - lv
+                                    nd = nd + 1
+                            v = flat[nd]
+                        leaf = (nd - base) & (L - 1)
+                        index[r, p, j] = leaf
+                        prio[r, p, j] = v
+                        o_obs[row, j] = obs[s, p, leaf]
+                        o_action[row, j] = action[s, p, leaf]
+                        o_reward[row, j] = reward[s, p, leaf]
+                        o_next_obs[row, j] = next_obs[s, p, leaf]
+                        o_discount[row, j] = discount[s, p, leaf]
+                        o_next_mask[row, j] = next_mask[s, p, leaf]
+                        o_guided[row, j] = guided[s, p, leaf]
+
+        _GROUP_KERNEL["sample_rows"] = sample_rows
+    return _GROUP_KERNEL["sample_rows"]
+
+
+class ReplayGroup:
+    """The prioritized replays of several runs (one per seed, :func:`rl.train.train_together`) sampled
+    in one call and their priorities updated in one call, as one replay's predators already are.
+
+    The group takes over its replays' storage: each replay's arrays and its sum tree's nodes become
+    its row of the group's arrays (their contents copied once; every :class:`MultiAgentReplay` method
+    keeps working on them), so one compiled loop samples every member's batch. Each replay keeps its
+    own random stream, beta schedule, running maximum priority and tree (height, running max): a
+    member's batches and priorities are the same, bit for bit, as its own :meth:`MultiAgentReplay.sample`
+    and :meth:`MultiAgentReplay.update_priorities` calls in the same order (``tests/rl/test_replay.py``).
+    Groups hold proportional PER / aPER replays of equal shapes and priority settings without sharing
+    (:meth:`fits`); others sample on their own."""
+
+    def __init__(self, replays: list):
+        if not replays or not all(self.fits(r, replays[0]) for r in replays):
+            raise ValueError("a replay group needs replays of equal shapes and settings (ReplayGroup.fits)")
+        self.replays = list(replays)
+        r0, S = replays[0], len(replays)
+        self._stores = tuple(np.zeros((S,) + a.shape, a.dtype) for a in r0._arrays())
+        self._trees = np.zeros((S, r0._tree._flat.size), np.float64)
+        for k, r in enumerate(replays):
+            n = r._size
+            for store, a in zip(self._stores, r._arrays()):
+                store[k][:, :n] = a[:, :n]  # slots >= size were never written: zeros in both
+            r._obs, r._action, r._reward, r._next_obs, r._discount, r._next_mask, r._guided = (
+                store[k] for store in self._stores
+            )
+            tree = r._tree
+            if tree._hi >= 0:  # an empty tree is all zeros: nothing to copy (no page of the group's touched)
+                self._trees[k] = tree._flat
+            tree._flat = self._trees[k]
+            tree._pairs = tree._flat.reshape(-1, 2)
+
+    @staticmethod
+    def fits(replay, like) -> bool:
+        """Whether ``replay`` can join a group with ``like``."""
+        return (
+            replay._tree is not None
+            and not replay._rank
+            and not replay.shared
+            and (replay.n_agents, replay._C, replay.obs_dim, replay.n_actions)
+            == (like.n_agents, like._C, like.obs_dim, like.n_actions)
+        )
+
+    def sample(self, members: list[int], batch_size: int) -> list[dict]:
+        """``self.replays[i].sample(batch_size)`` for each i of ``members`` (each drawing from its own
+        stream and counting its own call for beta's annealing), in one compiled loop."""
+        batch_size = int(batch_size)
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        r0 = self.replays[0]
+        P, m, tree0 = r0.n_agents, len(members), r0._tree
+        pre = np.empty((m, P, batch_size), np.float64)
+        heights = np.empty(m, np.int64)
+        for r, i in enumerate(members):
+            rep = self.replays[i]
+            if rep._size == 0:
+                raise ValueError("cannot sample from an empty replay buffer")
+            tree = rep._tree
+            total = tree._flat[tree._roots]
+            if (total <= 0.0).any():
+                raise ValueError("cannot search an empty sum tree (total is 0)")
+            np.multiply(rep._rng.random((P, batch_size)), total[:, None], out=pre[r])  # as sample's draws
+            heights[r] = tree._height
+        rows = m * P
+        outs = tuple(np.empty((rows, batch_size) + a.shape[3:], a.dtype) for a in self._stores)
+        index = np.empty((m, P, batch_size), np.int64)
+        prio = np.empty((m, P, batch_size), np.float64)
+        _group_sample_kernel()(
+            self._trees,
+            np.asarray(members, np.int64),
+            heights,
+            tree0._depth,
+            tree0._TP,
+            tree0._base,
+            tree0._L,
+            pre,
+            self._stores,
+            outs,
+            index,
+            prio,
+        )
+        batches = []
+        for r, i in enumerate(members):
+            rep = self.replays[i]
+            b = rep.beta
+            pr = prio[r]
+            # as MultiAgentReplay.sample: w_i / max_j w_j = (min_j p_j / p_i)^b
+            weight = ((pr.min(axis=1, keepdims=True) / pr) ** b).astype(np.float32)
+            rep._sample_calls += 1
+            rows_r = slice(r * P, (r + 1) * P)
+            batch = dict(zip(_FIELDS, (o[rows_r] for o in outs)))
+            batch["index"] = index[r]
+            batch["weight"] = weight
+            batches.append(batch)
+        return batches
+
+    def update_priorities(self, members: list[int], indices: list, td_abs: list) -> None:
+        """``self.replays[i].update_priorities(index, td)`` for each i of ``members`` with the
+        indices of this group's :meth:`sample` (so not checked again)."""
+        for i, index, td in zip(members, indices, td_abs):
+            rep = self.replays[i]
+            td = np.asarray(td, np.float64)
+            if td.shape != index.shape:
+                raise ValueError(f"td_abs must have shape {index.shape}, got {td.shape}")
+            if not index.shape[1]:
+                continue
+            prio = (np.abs(td) + rep.eps) ** rep.omega
+            row_max = prio.max(axis=1)
+            if not (row_max < np.inf).all():  # NaN or inf TD errors
+                raise ValueError("td_abs must be finite")
+            np.maximum(rep._max_prio, row_max, out=rep._max_prio)
+            if rep.kind == "aper":
+                g = rep._guided.reshape(-1).take(rep._row0 + index)
+                prio = np.where(g, prio * rep.guidance_boost, prio)
+            rep._tree.update(index, prio, validate=False)

@@ -333,6 +333,24 @@ class ActRequest:
     obs: np.ndarray
 
 
+@dataclass(frozen=True)
+class GradientStep:
+    """A trainer's request for one gradient step on a batch of ``batch_size`` from its replay (:meth:`Trainer._learn`)."""
+
+    batch_size: int
+
+
+def gradient_step(agent, replay, batch_size: int) -> dict:
+    """One gradient step of a run: a batch sampled from its replay, the agent's update on it, then the
+    batch's priorities from the update's TD errors (prioritized replay). The update's result.
+    (:func:`train_together` does the same for several runs at once.)"""
+    batch = replay.sample(batch_size)
+    out = agent.update(batch)
+    if replay.kind != "uniform":
+        replay.update_priorities(batch["index"], out["td_abs"])
+    return out
+
+
 class Trainer:
     """One run: build everything, then `run()` the epochs; resumable from its checkpoint."""
 
@@ -668,18 +686,16 @@ class Trainer:
         return actions, q, att, drawn
 
     def _learn(self):
-        """This step's gradient steps, as a generator: each replay batch is yielded to whoever drives
-        the trainer, which sends back the update's result (:meth:`_drive`: this agent's own update;
-        :func:`train_together`: one update of several runs' networks at once). Returns the last result."""
+        """This step's gradient steps, as a generator: each is yielded (a :class:`GradientStep`) to
+        whoever drives the trainer, which samples the replay, updates the agent and the priorities and
+        sends back the update's result (:meth:`_drive`: :func:`gradient_step`, this run alone;
+        :func:`train_together`: the same for several runs at once). Returns the last result."""
         cfg = self.cfg
         if len(self.replay) < max(cfg.learning_starts, cfg.batch_size) or self.global_step % cfg.train_freq:
             return None
         out = None
         for _ in range(cfg.gradient_steps):
-            batch = self.replay.sample(cfg.batch_size)
-            out = yield batch
-            if cfg.replay != "uniform":
-                self.replay.update_priorities(batch["index"], out["td_abs"])
+            out = yield GradientStep(cfg.batch_size)
         return out
 
     def _drive(self, steps):
@@ -689,7 +705,10 @@ class Trainer:
         try:
             req = next(steps)
             while True:
-                req = steps.send(agent.q_values(req.obs) if type(req) is ActRequest else agent.update(req))
+                if type(req) is ActRequest:
+                    req = steps.send(agent.q_values(req.obs))
+                else:
+                    req = steps.send(gradient_step(agent, self.replay, req.batch_size))
         except StopIteration as stop:
             return stop.value
 
@@ -1029,10 +1048,38 @@ def train_together(trainers: list[Trainer]) -> list[Run]:
     stacked arithmetic is the same per network. A run that ends leaves the others to go on; an error in
     one closes all of them (each keeps what it checkpointed) and is raised."""
     from .agents import q_values_together, update_together
+    from .replay import ReplayGroup
 
     steps = [t._run() for t in trainers]
     runs: list = [None] * len(trainers)
     waiting: dict[int, object] = {}
+    # the replays that fit one group are sampled together (each still from its own stream); the rest alone
+    like = next((t.replay for t in trainers if ReplayGroup.fits(t.replay, t.replay)), None)
+    grouped = [i for i, t in enumerate(trainers) if like is not None and ReplayGroup.fits(t.replay, like)]
+    group = ReplayGroup([trainers[i].replay for i in grouped]) if len(grouped) > 1 else None
+    member = {i: k for k, i in enumerate(grouped)} if group is not None else {}
+
+    def gradient_steps(ids: list[int]) -> list[dict]:
+        # gradient_step of every run of ids: the samples, one stacked update, the priorities
+        inside = [i for i in ids if i in member]
+        size = waiting[inside[0]].batch_size if inside else 0
+        inside = [i for i in inside if waiting[i].batch_size == size]
+        batches = dict(zip(inside, group.sample([member[i] for i in inside], size))) if inside else {}
+        for i in ids:
+            if i not in batches:
+                batches[i] = trainers[i].replay.sample(waiting[i].batch_size)
+        outs = update_together([trainers[i].agent for i in ids], [batches[i] for i in ids])
+        if inside:
+            group.update_priorities(
+                [member[i] for i in inside],
+                [batches[i]["index"] for i in inside],
+                [outs[ids.index(i)]["td_abs"] for i in inside],
+            )
+        for i, out in zip(ids, outs):
+            rep = trainers[i].replay
+            if i not in inside and rep.kind != "uniform":
+                rep.update_priorities(batches[i]["index"], out["td_abs"])
+        return outs
 
     def advance(i: int, out) -> None:
         try:
@@ -1053,7 +1100,7 @@ def train_together(trainers: list[Trainer]) -> list[Run]:
                 for i, q in zip(acting, qs):
                     advance(i, q)
             if learning:
-                outs = update_together([trainers[i].agent for i in learning], [waiting[i] for i in learning])
+                outs = gradient_steps(learning)
                 for i, out in zip(learning, outs):
                     advance(i, out)
     finally:

@@ -676,3 +676,58 @@ def test_aper_rank_training_run_resumes_identically(tmp_path, monkeypatch):
     assert state["config"]["aper_variant"] == "rank" and state["rank"]["snap"] is not None
     T.train(T.resume_config("cut", str(tmp_path)), resume=True, log=lambda *a: None)
     assert metrics("cut") == metrics("full")
+
+
+def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
+    """rl.replay.ReplayGroup (several runs' replays sampled and updated in one call each, as
+    rl.train.train_together does) against the same replays sampling and updating on their own: every
+    batch, priority, tree and random stream the same bit for bit; PER and aPER (boosted guided
+    transitions), a ring that wraps around, members that skip rounds, and one that starts non-empty."""
+    from rl.replay import ReplayGroup
+
+    P, D, A, C = 3, 5, 4, 40
+
+    def make(kind, seed):
+        return MultiAgentReplay(P, C, D, A, kind=kind, beta_steps=50, seed=seed)
+
+    kinds = ["per", "aper", "per", "aper"]
+    alone = [make(k, s) for s, k in enumerate(kinds)]
+    mine = [make(k, s) for s, k in enumerate(kinds)]
+    data = np.random.default_rng(7)
+
+    def add(reps, step):
+        g = np.random.default_rng(step)  # the same transitions for both sets
+        for r in reps:
+            B = 2
+            r.add(
+                g.random((B, P, D), dtype=np.float32),
+                g.integers(0, A, (B, P)),
+                g.normal(size=(B, P)),
+                g.random((B, P, D), dtype=np.float32),
+                g.random(B) < 0.1,
+                g.random((B, P, A)) < 0.8,
+                guided=g.random((B, P)) < 0.3,
+            )
+
+    for step in range(3):  # the last member joins the group non-empty: its contents are moved in
+        add(alone, step)
+        add(mine, step)
+    group = ReplayGroup(mine)
+    for step in range(3, 60):
+        add(alone, step)
+        add(mine, step)
+        members = [i for i in range(len(kinds)) if data.random() < 0.8] or [0]
+        got = group.sample(members, 16)
+        tds = [data.random((P, 16)).astype(np.float32) * 3 for _ in members]
+        for i, b, td in zip(members, got, tds):
+            want = alone[i].sample(16)
+            assert set(b) == set(want)
+            for k in want:
+                assert b[k].dtype == want[k].dtype and np.array_equal(b[k], want[k]), (step, i, k)
+            alone[i].update_priorities(want["index"], td)
+        group.update_priorities(members, [b["index"] for b in got], tds)
+    for a, m in zip(alone, mine):
+        assert np.array_equal(a.priorities, m.priorities) and np.array_equal(a.max_priority, m.max_priority)
+        assert a._rng.bit_generator.state == m._rng.bit_generator.state and a.beta == m.beta
+        sa, sm = a.state_dict(), m.state_dict()
+        assert all(np.array_equal(sa["data"][f], sm["data"][f]) for f in sa["data"])
