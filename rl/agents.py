@@ -386,19 +386,13 @@ class IndependentDQN:
             getattr(self.online, "layout", None),
         )
 
-    def _finish(self, q, target, per_agent, stepped: bool = False) -> dict:
-        """After the gradient is in the flat buffer: clip, Adam (unless ``stepped``: done by the
-        caller, :func:`_step_together`), count, sync; this agent's outputs."""
-        if not stepped:
-            if self.grad_clip:
-                self._clip_per_agent(self.grad_clip)
-            self._step()
+    def _finish(self, q, td, per_agent) -> dict:
+        """After the optimizer step (:func:`_step_together`): count, sync; this agent's outputs from its
+        rows of the update's Q-values, absolute TD errors and per-predator losses (no gradient)."""
         self.updates += 1
         if self.updates % self.target_update == 0:
             self.sync_target()
-        with torch.no_grad():
-            td = (target - q).abs_()
-            return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
+        return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
 
     def _mean_grad(self, P: int, b: int) -> torch.Tensor:
         """``ones(P, b) / b``: the gradient MeanBackward passes on (cached per shape; never written)."""
@@ -787,19 +781,24 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     else:
         q_all.backward(g_all)
         grads = {n: t.grad for n, t in on_params.items()}
+    if not (manual or one):
+        # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
+        # order, each (P, ...) block row-major): row k of one (S, K) tensor, copied in with one op
+        flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
-        if manual or not one:
+        if manual:
             a._link_grads()
             for name, p in a._named_params:
-                g = grads[name][rows]
-                if manual:
-                    p.grad.numpy()[...] = g  # p.grad is a view of the flat gradient buffer
-                else:
-                    p.grad.copy_(g)
+                p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer
+        elif not one:
+            a._link_grads()
+            a._flat.grad.copy_(flat_grads[k])
     _step_together(agents)
+    with torch.no_grad():
+        td = (target - q).abs_()  # elementwise: each agent's rows as its own
     return [
-        a._finish(q[k * P : (k + 1) * P], target[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P], stepped=True)
+        a._finish(q[k * P : (k + 1) * P], td[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P])
         for k, a in enumerate(agents)
     ]
 
