@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/bench_seeds.py --sizes 1 4 10 32 --epochs 2 --no-busy
 
 ``rl.train.train_together`` trains S runs (seeds 0..S-1 of the paper preset, the baseline's PER and
-the adaptable method's oracle-guided aPER alternating) in this process, their gradient steps stacked
-into one (``rl.agents.update_together``). The baseline is what one core did before: the same S runs,
+the adaptable method's oracle-guided aPER alternating) in this process, their acting, replay sampling
+and gradient steps stacked (``rl.agents.q_values_together``, ``rl.replay.ReplayGroup``,
+``rl.agents.update_together``). The baseline is what one core did before: the same S runs,
 each alone (``Trainer.run``), one after another in this process. Both give the same runs bit for bit
 (the script checks every run's metrics), so the ratio of wall times is the ratio of throughputs: the
 aggregate training steps/s of the S runs. Sizes above ``--alone-max`` are not also trained alone:
