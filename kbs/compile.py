@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cell_expr import OPTION_BLOCKS, compile_cell_classes, compile_option_class
 from .errors import MissingTermError, WrongValueError
 from .ontology import ACT, PU, ST, file_of, line_of
 from .rules import (
+    CELL_CONFLICT_FREE,
     CELL_PREDICATES,
     CONFLICT_ALL_STAY,
     CONFLICT_RANDOM_WINNER,
+    REWARD_EVENTS,
     IllegalityRule,
     PreyMode,
     RewardComponent,
@@ -24,15 +27,8 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "2"
+COMPILER_VERSION = "4"
 
-REWARD_EVENTS = {
-    "StepEvent": "step",
-    "CaptureEvent": "capture",
-    "ConflictEvent": "conflict",
-    "DistanceEvent": "distance",
-    "BlockingCellDistanceEvent": "blocking_distance",
-}
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
 
@@ -330,6 +326,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             hint="make IllegalOption equivalent to BoundaryBlockedOption or ConflictBlockedOption (or your rules)",
         )
     rules = []
+    cell_names: list[str] = list(CELL_PREDICATES)  # the cell classes to compile: these, and those rules name
     for rc in rule_classes:
         f, l = ctx.where(rc) if isinstance(rc, owlready2.ThingClass) else (None, None)
         if not isinstance(rc, owlready2.ThingClass):
@@ -354,16 +351,16 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
                 term=rc.name,
                 hint="define the rule as an equivalent class of that shape in Protégé",
             )
-        cell_name = getattr(cell_cls, "name", str(cell_cls))
-        if cell_name not in CELL_PREDICATES:
+        if not isinstance(cell_cls, owlready2.ThingClass):
             raise WrongValueError(
-                f"legality rule {rc.name} blocks target cells of class {cell_name}, which the compiler cannot "
-                f"evaluate on a grid; it knows {', '.join(CELL_PREDICATES)}",
+                f"legality rule {rc.name} blocks target cells of the anonymous class {cell_cls}; name it",
                 file=f,
                 line=l,
                 term=rc.name,
-                hint="use one of those state-ontology classes as the target cell's class",
+                hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+        cell_name = cell_cls.name
+        cell_names.append(cell_name)
         applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
@@ -395,18 +392,25 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             term="CaptureBlockingCell",
             hint="define it as OffGridCell or ConflictCell (the paper's capture rule)",
         )
-    for b in blocking_names:
-        if b not in CELL_PREDICATES:
+    for b, member in zip(blocking_names, blocking):
+        if not isinstance(member, owlready2.ThingClass):
             raise WrongValueError(
-                f"CaptureBlockingCell includes {b}, which the compiler cannot evaluate; it knows "
-                f"{', '.join(CELL_PREDICATES)}",
+                f"CaptureBlockingCell includes the anonymous class {b}; name it",
                 file=f,
                 line=l,
-                term=b,
+                term="CaptureBlockingCell",
+                hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+    cell_names.extend(blocking_names)
     # a union is a set: the compiler's own order, not the RDF list's (the OWL API's serializer, and so
     # Protégé's File > Save, may write the members in another order; tests/kbs/test_owlapi.py)
-    blocking_names = tuple(c for c in CELL_PREDICATES if c in blocking_names)
+    blocking_names = tuple(
+        [c for c in CELL_PREDICATES if c in blocking_names] + sorted(set(blocking_names) - set(CELL_PREDICATES))
+    )
+    # what each cell class means, from its class expression (kbs.cell_expr): the one meaning the game,
+    # kbs.inquiry, the policies and explanations evaluate
+    cell_classes = compile_cell_classes(world, ctx.where, dict.fromkeys(cell_names + [CELL_CONFLICT_FREE]))
+    _check_capacity(ctx, world, cell_classes[CELL_CONFLICT_FREE], int(max_pred), bool(prey_share))
 
     # ---- episode
     step_limit = ctx.one(game, PU + "stepLimit", int, "a positive xsd:integer", '"100"^^xsd:positiveInteger')
@@ -429,6 +433,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             f"{game.name} supports no prey mode (pu:supportsPreyMode)", file=gfile, line=gline, term="supportsPreyMode"
         )
     rewards = []
+    option_events: dict = {}
     import decimal
 
     for rc in ctx.values(game, PU + "hasRewardComponent"):
@@ -437,18 +442,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         )
         ev = ctx.values(rc, PU + "paidOn")
         f, l = ctx.where(rc)
-        if len(ev) != 1 or ev[0].name not in REWARD_EVENTS:
+        if len(ev) != 1:
             raise MissingTermError(
-                f"reward component {rc.name} must be paid on one event (pu:paidOn), one of {sorted(REWARD_EVENTS)}",
+                f"reward component {rc.name} must be paid on one event (pu:paidOn), one of {sorted(REWARD_EVENTS)} "
+                "or a new pu:RewardEvent whose pu:occursAs is an option class",
                 file=f,
                 line=l,
                 term=rc.name,
             )
-        rewards.append(
-            RewardComponent(
-                name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=REWARD_EVENTS[ev[0].name]
-            )
-        )
+        event = REWARD_EVENTS.get(ev[0].name)
+        if event is None:  # a new event: the option class it occurs as, compiled (kbs.cell_expr)
+            event = ev[0].name
+            option_events[event] = _option_event(ctx, world, ev[0], rc, action_individuals)
+        rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=event))
     rewards.sort(key=lambda r: r.name)
 
     # ---- vocabulary tables for explanations
@@ -492,4 +498,71 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         labels=labels,
         comments=comments,
         iris=iris,
+        cell_classes=cell_classes,
+        option_events=option_events,
     )
+
+
+def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:
+    """The classes that restate st:GridCell's capacity agree with it: st:ConflictFreeCell (a grid cell with
+    room for one more predator) and pu:ContestedCell (more predators move into it than it holds). The game
+    counts conflicts from the capacity; HermiT reads these classes: an edit of one without the others
+    would make them disagree, so it is refused here, naming the class and what it should say."""
+    import owlready2
+
+    C = free.table.shape[0] - 1
+    p, q = np.meshgrid(np.arange(C + 1), np.arange(C + 1), indexing="ij")
+    want = (p < max_pred) & (prey_share | (q == 0))
+    # the table clips counts at C: it can only say 'max_pred or more' when C >= max_pred
+    if free.off_grid or C < max_pred or not np.array_equal(free.table, want):
+        f, l = ctx.where(world[ST + CELL_CONFLICT_FREE])
+        raise WrongValueError(
+            f"st:ConflictFreeCell is defined as {free.definition!r}, which does not match st:GridCell's capacity "
+            f"of {max_pred} predator(s) per cell" + ("" if prey_share else " with no prey sharing a predator's cell"),
+            file=f,
+            line=l,
+            term=CELL_CONFLICT_FREE,
+            hint=f"define it as `GridCell and (occupiedBy max {max_pred - 1} Predator)`"
+            + ("" if prey_share else " and not (occupiedBy some Prey)")
+            + " (the cells with room for one more predator); change it together with GridCell's capacity",
+        )
+    contested = world[PU + "ContestedCell"]
+    if contested is None:
+        return
+    for eq in contested.equivalent_to:
+        for part in eq.Classes if isinstance(eq, owlready2.And) else [eq]:
+            if (
+                isinstance(part, owlready2.Restriction)
+                and part.type == owlready2.MIN
+                and part.cardinality != max_pred + 1
+            ):
+                f, l = ctx.where(contested)
+                raise WrongValueError(
+                    f"pu:ContestedCell counts {part.cardinality} chosen moves into a cell as a conflict, but "
+                    f"st:GridCell holds {max_pred} predator(s): a conflict starts at {max_pred + 1}",
+                    file=f,
+                    line=l,
+                    term="ContestedCell",
+                    hint=f"change its `targetOf min {part.cardinality}` to `min {max_pred + 1}`, together with "
+                    "GridCell's capacity",
+                )
+
+
+def _option_event(ctx, world, event, component, actions):
+    """The compiled option class a new reward event occurs as (its one pu:occursAs)."""
+    import owlready2
+
+    occurs = world[PU + "occursAs"]
+    classes = [c for c in (occurs[event] if occurs is not None else []) if isinstance(c, owlready2.ThingClass)]
+    f, l = ctx.where(event)
+    if len(classes) != 1:
+        raise MissingTermError(
+            f"reward component {component.name} is paid on {event.name}, which is not one of the built-in events "
+            f"({', '.join(sorted(REWARD_EVENTS))}) and names {len(classes)} option classes by pu:occursAs; "
+            "a new event needs exactly one",
+            file=f,
+            line=l,
+            term=event.name,
+            hint="give the event one pu:occursAs: an option class built from " + OPTION_BLOCKS,
+        )
+    return compile_option_class(world, ctx.where, classes[0], actions)

@@ -12,71 +12,11 @@ grid's own size (displacements beyond ``(H-1, W-1)`` do not exist on it).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from .rules import CELL_CONFLICT, CELL_OCCUPIED, CELL_OFF_GRID, CELL_PREDICATES, CELL_PREY, Rules
+from .rules import Rules
 
-__all__ = ["CELL_CLASSES", "CellClass", "cell_class", "move_distance", "move_distance_table"]
-
-
-@dataclass(frozen=True)
-class CellClass:
-    """What one cell class of the state ontology means on a grid state, in the building blocks the
-    compiler can evaluate: the cells outside the grid, or the grid cells occupied by at least one
-    agent of the given kinds. The one definition every evaluator uses (``kbs.inquiry``, the batched
-    core and its compiled loops, explanations); each of them looks up the occupancy its own way and
-    asks :meth:`holds`."""
-
-    name: str  #: the class's local name in the state ontology, e.g. "ConflictCell"
-    off_grid: bool  #: True: the cells outside the grid (st:OffGridCell); False: grid cells
-    occupants: tuple[str, ...] = ()  #: grid cells holding an agent of one of these kinds ("predator", "prey")
-
-    @property
-    def needs_predators(self) -> bool:
-        return "predator" in self.occupants
-
-    @property
-    def needs_prey(self) -> bool:
-        return "prey" in self.occupants
-
-    def holds(self, off, predator=None, prey=None):
-        """Whether cells are of this class, from bool arrays (or bools) of the same shape: ``off`` the cell
-        is outside the grid, ``predator`` / ``prey`` a (live) one stands on it (None where this class does
-        not look at it)."""
-        if self.off_grid:
-            return off
-        hit = None
-        for kind, there in (("predator", predator), ("prey", prey)):
-            if kind in self.occupants:
-                if there is None:
-                    raise ValueError(f"{self.name} needs to know where the {kind} are")
-                hit = there if hit is None else np.logical_or(hit, there)
-        if hit is None:  # a grid class with no occupant kind: no cell (not one of CELL_CLASSES)
-            return np.zeros_like(off, dtype=bool)
-        return np.logical_and(np.logical_not(off), hit)  # arrays, or numpy bools for single cells
-
-
-#: The cell classes the compiler knows, by local name (kbs.rules.CELL_PREDICATES).
-CELL_CLASSES: dict[str, CellClass] = {
-    CELL_OFF_GRID: CellClass(CELL_OFF_GRID, off_grid=True),
-    CELL_CONFLICT: CellClass(CELL_CONFLICT, off_grid=False, occupants=("predator",)),
-    CELL_OCCUPIED: CellClass(CELL_OCCUPIED, off_grid=False, occupants=("predator", "prey")),
-    CELL_PREY: CellClass(CELL_PREY, off_grid=False, occupants=("prey",)),
-}
-assert tuple(CELL_CLASSES) == CELL_PREDICATES
-
-
-def cell_class(name: str, what: str = "a rule") -> CellClass:
-    """The :class:`CellClass` named ``name``; a ValueError that lists the known ones otherwise."""
-    try:
-        return CELL_CLASSES[name]
-    except KeyError:
-        raise ValueError(
-            f"{what} refers to the cell class {name!r}, which the compiler cannot evaluate; "
-            f"known cell classes: {', '.join(CELL_CLASSES)}"
-        ) from None
+__all__ = ["move_distance", "move_distance_table", "move_distances"]
 
 
 _TABLES: dict[tuple, np.ndarray] = {}
@@ -115,3 +55,15 @@ def move_distance(rules: Rules, shape, a, b) -> int:
     H, W = int(shape[0]), int(shape[1])
     table = move_distance_table(rules, H, W)
     return int(table[H - 1 + int(b[0]) - int(a[0]), W - 1 + int(b[1]) - int(a[1])])
+
+
+def move_distances(rules: Rules | None, shape, d) -> np.ndarray:
+    """int64 array: the fewest of the ontology's moves for each displacement ``d`` (..., 2) (drow, dcol)
+    on an empty grid of ``shape``; the Manhattan distance (the paper's four moves) when ``rules`` is None
+    (a record whose rules are not known). Displacements beyond the grid's size are clipped to its edge."""
+    d = np.asarray(d, dtype=np.int64)
+    if rules is None:
+        return np.abs(d).sum(-1)
+    H, W = int(shape[0]), int(shape[1])
+    table = move_distance_table(rules, H, W).astype(np.int64)
+    return table[np.clip(H - 1 + d[..., 0], 0, 2 * H - 2), np.clip(W - 1 + d[..., 1], 0, 2 * W - 2)]
