@@ -42,7 +42,15 @@ from torch.nn import functional as F
 from .networks import KnowledgeAttentionNet, StackedMLP, flatten_parameters, tile_agents
 from .tokens import TokenLayout
 
-__all__ = ["IndependentDQN", "JointDQN", "default_lr", "DEFAULT_LR", "MAX_JOINT_ACTIONS"]
+__all__ = [
+    "IndependentDQN",
+    "JointDQN",
+    "default_lr",
+    "DEFAULT_LR",
+    "MAX_JOINT_ACTIONS",
+    "q_values_together",
+    "update_together",
+]
 
 DEFAULT_LR = {"adam": 6.25e-5, "rmsprop": 5e-5}
 """Table II of the paper: Adam 0.0000625, RMSProp 0.00005."""
@@ -306,8 +314,15 @@ class IndependentDQN:
         drawn at random (the draw may land on the greedy action); the same random numbers either way.
         """
         q, attn = self.q_values(obs)
-        actions, drawn = _epsilon_greedy(q, mask, epsilon, rng, with_draws=True)
+        actions, drawn = self.choose(q, mask, epsilon, rng)
         return (actions, q, attn, drawn) if draws else (actions, q, attn)
+
+    @staticmethod
+    def choose(q: np.ndarray, mask: np.ndarray, epsilon: float, rng: np.random.Generator):
+        """The epsilon-greedy choice of :meth:`act` from Q-values already computed (``q_values``, or
+        :func:`q_values_together` for several agents at once): ``(actions (B, P) int64, drawn (B, P) bool)``,
+        the same random numbers drawn from ``rng`` as ``act``."""
+        return _epsilon_greedy(q, mask, epsilon, rng, with_draws=True)
 
     # ------------------------------------------------------------------ learning
     def _forward(self, net, x):
@@ -371,19 +386,13 @@ class IndependentDQN:
             getattr(self.online, "layout", None),
         )
 
-    def _finish(self, q, target, per_agent, stepped: bool = False) -> dict:
-        """After the gradient is in the flat buffer: clip, Adam (unless ``stepped``: done by the
-        caller, :func:`_step_together`), count, sync; this agent's outputs."""
-        if not stepped:
-            if self.grad_clip:
-                self._clip_per_agent(self.grad_clip)
-            self._step()
+    def _finish(self, q, td, per_agent) -> dict:
+        """After the optimizer step (:func:`_step_together`): count, sync; this agent's outputs from its
+        rows of the update's Q-values, absolute TD errors and per-predator losses (no gradient)."""
         self.updates += 1
         if self.updates % self.target_update == 0:
             self.sync_target()
-        with torch.no_grad():
-            td = (target - q).abs_()
-            return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
+        return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
 
     def _mean_grad(self, P: int, b: int) -> torch.Tensor:
         """``ones(P, b) / b``: the gradient MeanBackward passes on (cached per shape; never written)."""
@@ -631,6 +640,38 @@ def update_together(agents: list, batches: list[dict]) -> list[dict]:
     return out
 
 
+def q_values_together(agents: list, observations: list) -> list:
+    """Each agent's :meth:`IndependentDQN.q_values` of its observations (B, P, D), the forward passes of
+    the MLP agents of equal shapes and batch sizes stacked into one (several seeds' acting at once,
+    :func:`rl.train.train_together`; as :func:`update_together` stacks their updates). Each agent's
+    Q-values are the same, bit for bit, as its own call: its networks are their own slices of every
+    batched product. The attention network acts through its numpy forward, agent by agent."""
+    if len(agents) != len(observations):
+        raise ValueError(f"{len(agents)} agents but {len(observations)} observation batches")
+    out: list = [None] * len(agents)
+    groups: dict = {}
+    for i, (a, obs) in enumerate(zip(agents, observations)):
+        if len(agents) == 1 or not isinstance(a, IndependentDQN) or a._numpy_forward:
+            out[i] = a.q_values(obs)
+            continue
+        groups.setdefault((a._stack_key(), np.shape(obs)), []).append(i)
+    for idx in groups.values():
+        if len(idx) == 1:
+            out[idx[0]] = agents[idx[0]].q_values(observations[idx[0]])
+            continue
+        group = [agents[i] for i in idx]
+        a0, P = group[0], group[0].n_agents
+        obs = np.asarray(observations[idx[0]]).shape
+        if len(obs) != 3 or obs[1:] != (P, a0.obs_dim):
+            raise ValueError(f"obs must have shape (B, {P}, {a0.obs_dim}), got {obs}")
+        x = np.concatenate([np.asarray(observations[i], np.float32).transpose(1, 0, 2) for i in idx])  # (S*P, B, D)
+        with torch.no_grad():
+            q = a0.online.forward_with(_stacked_params(group, "online"), torch.from_numpy(x)).numpy()
+        for k, i in enumerate(idx):
+            out[i] = (q[k * P : (k + 1) * P].transpose(1, 0, 2), None)
+    return out
+
+
 def _stacked_params(agents, network: str, version: tuple | None = None) -> dict:
     """Each parameter of the agents' ``network`` ("online" or "target"), concatenated over agents
     (agent-major: agent k's predators are rows k*P..k*P+P-1). Target parameters are cached per
@@ -740,19 +781,24 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     else:
         q_all.backward(g_all)
         grads = {n: t.grad for n, t in on_params.items()}
+    if not (manual or one):
+        # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
+        # order, each (P, ...) block row-major): row k of one (S, K) tensor, copied in with one op
+        flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
-        if manual or not one:
+        if manual:
             a._link_grads()
             for name, p in a._named_params:
-                g = grads[name][rows]
-                if manual:
-                    p.grad.numpy()[...] = g  # p.grad is a view of the flat gradient buffer
-                else:
-                    p.grad.copy_(g)
+                p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer
+        elif not one:
+            a._link_grads()
+            a._flat.grad.copy_(flat_grads[k])
     _step_together(agents)
+    with torch.no_grad():
+        td = (target - q).abs_()  # elementwise: each agent's rows as its own
     return [
-        a._finish(q[k * P : (k + 1) * P], target[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P], stepped=True)
+        a._finish(q[k * P : (k + 1) * P], td[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P])
         for k, a in enumerate(agents)
     ]
 

@@ -329,6 +329,31 @@ def _guide_explore(cfg: TrainConfig, step: int, max_steps: int) -> float:
     return cfg.guide_explore_start + frac * (cfg.guide_explore_end - cfg.guide_explore_start)
 
 
+@dataclass(frozen=True)
+class ActRequest:
+    """A trainer's request for its agent's Q-values of observations (B, P, D) (:meth:`Trainer._act`)."""
+
+    obs: np.ndarray
+
+
+@dataclass(frozen=True)
+class GradientStep:
+    """A trainer's request for one gradient step on a batch of ``batch_size`` from its replay (:meth:`Trainer._learn`)."""
+
+    batch_size: int
+
+
+def gradient_step(agent, replay, batch_size: int) -> dict:
+    """One gradient step of a run: a batch sampled from its replay, the agent's update on it, then the
+    batch's priorities from the update's TD errors (prioritized replay). The update's result.
+    (:func:`train_together` does the same for several runs at once.)"""
+    batch = replay.sample(batch_size)
+    out = agent.update(batch)
+    if replay.kind != "uniform":
+        replay.update_priorities(batch["index"], out["td_abs"])
+    return out
+
+
 class Trainer:
     """One run: build everything, then `run()` the epochs; resumable from its checkpoint."""
 
@@ -651,27 +676,42 @@ class Trainer:
                 grids=grids,
             )
 
+    def _act(self, x, mask, eps, rng):
+        """The agent's epsilon-greedy actions, as a generator: the observations are yielded (an
+        :class:`ActRequest`) to whoever drives the trainer, which sends back their Q-values (:meth:`_drive`:
+        this agent's own forward pass; :func:`train_together`: one forward pass of several runs'
+        networks at once); the random choice stays here, from this run's own stream. Returns
+        ``(actions, q, attention, drawn)`` as ``agent.act(..., draws=True)``."""
+        if self.joint:  # the joint-policy network chooses among joint actions: its own act
+            return self.agent.act(x, mask, eps, rng, draws=True)
+        q, att = yield ActRequest(x)
+        actions, drawn = self.agent.choose(q, mask, eps, rng)
+        return actions, q, att, drawn
+
     def _learn(self):
-        """This step's gradient steps, as a generator: each replay batch is yielded to whoever drives
-        the trainer, which sends back the update's result (:meth:`_drive`: this agent's own update;
-        :func:`train_together`: one update of several runs' networks at once). Returns the last result."""
+        """This step's gradient steps, as a generator: each is yielded (a :class:`GradientStep`) to
+        whoever drives the trainer, which samples the replay, updates the agent and the priorities and
+        sends back the update's result (:meth:`_drive`: :func:`gradient_step`, this run alone;
+        :func:`train_together`: the same for several runs at once). Returns the last result."""
         cfg = self.cfg
         if len(self.replay) < max(cfg.learning_starts, cfg.batch_size) or self.global_step % cfg.train_freq:
             return None
         out = None
         for _ in range(cfg.gradient_steps):
-            batch = self.replay.sample(cfg.batch_size)
-            out = yield batch
-            if cfg.replay != "uniform":
-                self.replay.update_priorities(batch["index"], out["td_abs"])
+            out = yield GradientStep(cfg.batch_size)
         return out
 
     def _drive(self, steps):
-        """Run a generator of this trainer alone: every yielded batch is this agent's own update."""
+        """Run a generator of this trainer alone: every yielded request is answered by this agent
+        (an :class:`ActRequest` by its Q-values, a replay batch by its update)."""
+        agent = self.agent
         try:
-            batch = next(steps)
+            req = next(steps)
             while True:
-                batch = steps.send(self.agent.update(batch))
+                if type(req) is ActRequest:
+                    req = steps.send(agent.q_values(req.obs))
+                else:
+                    req = steps.send(gradient_step(agent, self.replay, req.batch_size))
         except StopIteration as stop:
             return stop.value
 
@@ -701,9 +741,9 @@ class Trainer:
             near = _prey_near(env.predators, env.prey, env.prey_alive, rules=self.kb.rules, shape=self.cfg.shape)
             self._near += int((near & active).sum())
             if not self.guided:
-                actions, q, att, drawn = self.agent.act(x, mask, eps, self.rngs["act"], draws=True)
+                actions, q, att, drawn = yield from self._act(x, mask, eps, self.rngs["act"])
             else:
-                greedy, q, att = self.agent.act(x, mask, 0.0, self.rngs["act"])  # exploration below
+                greedy, q, att, _ = yield from self._act(x, mask, 0.0, self.rngs["act"])  # exploration below
                 pred = env.predators
                 tgt = self.steering.targets(pred, cells)  # each predator's salient cell: steering, flags, shaping
                 actions = self._steer(greedy, mask, eps, pred, cells, tgt)
@@ -1003,18 +1043,47 @@ class Trainer:
 
 
 def train_together(trainers: list[Trainer]) -> list[Run]:
-    """Train several runs in one process, their gradient steps stacked: each trainer plays on alone
-    (its own environments, replay, guide, random streams, files and records) until its next gradient
-    step, then the waiting steps of all of them are one :func:`rl.agents.update_together` (the seeds of
-    an experiment side by side, as one agent's predators are). Each run's numbers are bit for bit those
+    """Train several runs in one process, their acting and gradient steps stacked: each trainer plays
+    on alone (its own environments, replay, guide, random streams, files and records) until it needs its
+    networks (its next action, or its next gradient step), then the waiting requests of all of them are
+    one :func:`rl.agents.q_values_together` and one :func:`rl.agents.update_together` (the seeds of an
+    experiment side by side, as one agent's predators are). Each run's numbers are bit for bit those
     it has trained alone (``tests/rl/test_train.py``): nothing but the arithmetic is shared, and the
     stacked arithmetic is the same per network. A run that ends leaves the others to go on; an error in
     one closes all of them (each keeps what it checkpointed) and is raised."""
-    from .agents import update_together
+    from .agents import q_values_together, update_together
+    from .replay import ReplayGroup
 
     steps = [t._run() for t in trainers]
     runs: list = [None] * len(trainers)
-    waiting: dict[int, dict] = {}
+    waiting: dict[int, object] = {}
+    # the replays that fit one group are sampled together (each still from its own stream); the rest alone
+    like = next((t.replay for t in trainers if ReplayGroup.fits(t.replay, t.replay)), None)
+    grouped = [i for i, t in enumerate(trainers) if like is not None and ReplayGroup.fits(t.replay, like)]
+    group = ReplayGroup([trainers[i].replay for i in grouped]) if len(grouped) > 1 else None
+    member = {i: k for k, i in enumerate(grouped)} if group is not None else {}
+
+    def gradient_steps(ids: list[int]) -> list[dict]:
+        # gradient_step of every run of ids: the samples, one stacked update, the priorities
+        inside = [i for i in ids if i in member]
+        size = waiting[inside[0]].batch_size if inside else 0
+        inside = [i for i in inside if waiting[i].batch_size == size]
+        batches = dict(zip(inside, group.sample([member[i] for i in inside], size))) if inside else {}
+        for i in ids:
+            if i not in batches:
+                batches[i] = trainers[i].replay.sample(waiting[i].batch_size)
+        outs = update_together([trainers[i].agent for i in ids], [batches[i] for i in ids])
+        if inside:
+            group.update_priorities(
+                [member[i] for i in inside],
+                [batches[i]["index"] for i in inside],
+                [outs[ids.index(i)]["td_abs"] for i in inside],
+            )
+        for i, out in zip(ids, outs):
+            rep = trainers[i].replay
+            if i not in inside and rep.kind != "uniform":
+                rep.update_priorities(batches[i]["index"], out["td_abs"])
+        return outs
 
     def advance(i: int, out) -> None:
         try:
@@ -1027,10 +1096,17 @@ def train_together(trainers: list[Trainer]) -> list[Run]:
         for i in range(len(trainers)):
             advance(i, None)
         while waiting:
-            ids = list(waiting)
-            outs = update_together([trainers[i].agent for i in ids], [waiting[i] for i in ids])
-            for i, out in zip(ids, outs):
-                advance(i, out)
+            # the runs waiting to act, then those waiting for a gradient step: each kind answered at once
+            acting = [i for i, r in waiting.items() if type(r) is ActRequest]
+            learning = [i for i, r in waiting.items() if type(r) is not ActRequest]
+            if acting:
+                qs = q_values_together([trainers[i].agent for i in acting], [waiting[i].obs for i in acting])
+                for i, q in zip(acting, qs):
+                    advance(i, q)
+            if learning:
+                outs = gradient_steps(learning)
+                for i, out in zip(learning, outs):
+                    advance(i, out)
     finally:
         for g in steps:
             g.close()  # a trainer stopped midway runs its clean-up (files, recorder, guidance page)
