@@ -144,44 +144,59 @@ class _Compiler:
             off, tab, text = self._eval(cls, 1)
             self.done[name] = CellClass(name=name, off_grid=off, table=tab, definition=text)
             return self.done[name]
-        file, line = self.where(cls)
-        if name in self._open:
-            raise WrongValueError(
-                f"the cell class {name} is defined in terms of itself ({' -> '.join(self._open + [name])})",
-                file=file,
-                line=line,
-                term=name,
-                hint="give it a definition from the building blocks: " + BUILDING_BLOCKS,
-            )
-        d = self._definition(cls)
-        if d is None:
-            raise WrongValueError(
-                f"the cell class {name} has no definition the compiler can evaluate on a grid (it is a "
-                "primitive class: nothing says which cells are one)",
-                file=file,
-                line=line,
-                term=name,
-                hint="make it equivalent to a class expression built from " + BUILDING_BLOCKS,
-            )
-        # counts up to one more than the largest number the definition (and those it names) mentions
-        C = max(1, self._max_count(d, {cls.iri})) + 1
-        self._open.append(name)
-        try:
-            off, tab, text = self._eval(d, C)
-        except _Refused as why:
-            raise WrongValueError(
-                f"the cell class {name} is defined with {why}, which the compiler cannot evaluate on a grid",
-                file=file,
-                line=line,
-                term=name,
-                hint="build it from " + BUILDING_BLOCKS,
-            ) from None
-        finally:
-            self._open.pop()
+
+        def evaluate(d):
+            # counts up to one more than the largest number the definition (and those it names) mentions
+            return self._eval(d, max(1, self._max_count(d, {cls.iri})) + 1)
+
+        off, tab, text = _compile_named(
+            cls, "cell", BUILDING_BLOCKS, self._open, self.where, self._definition, evaluate
+        )
         text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
         out = _narrow(CellClass(name=name, off_grid=bool(off), table=tab, definition=text))
         self.done[name] = out
         return out
+
+
+def _compile_named(cls, kind: str, blocks: str, open_names: list, where, definition, evaluate):
+    """What compiling a named class of either kind ("cell": evaluated on a grid; "option": on a step) shares:
+    a class defined in terms of itself or with no definition is refused, and a part ``evaluate`` cannot
+    evaluate (``_Refused``) becomes an error with the file, the line and the building blocks. Returns
+    ``evaluate(definition)``."""
+    name = cls.name
+    on = "a grid" if kind == "cell" else "a step"
+    file, line = where(cls)
+    if name in open_names:
+        raise WrongValueError(
+            f"the {kind} class {name} is defined in terms of itself ({' -> '.join(open_names + [name])})",
+            file=file,
+            line=line,
+            term=name,
+            hint="give it a definition from the building blocks: " + blocks,
+        )
+    d = definition(cls)
+    if d is None:
+        raise WrongValueError(
+            f"the {kind} class {name} has no definition the compiler can evaluate on {on} (it is a primitive "
+            f"class: nothing says which {kind}s are one)",
+            file=file,
+            line=line,
+            term=name,
+            hint="make it equivalent to a class expression built from " + blocks,
+        )
+    open_names.append(name)
+    try:
+        return evaluate(d)
+    except _Refused as why:
+        raise WrongValueError(
+            f"the {kind} class {name} is defined with {why}, which the compiler cannot evaluate on {on}",
+            file=file,
+            line=line,
+            term=name,
+            hint="build it from " + blocks,
+        ) from None
+    finally:
+        open_names.pop()
 
 
 def _narrow(c: CellClass) -> CellClass:
@@ -314,44 +329,13 @@ class _OptionCompiler:
         name = cls.name
         if name in self.done:
             return self.done[name]
-        file, line = self.where(cls)
-        if name in self._open:
-            raise WrongValueError(
-                f"the option class {name} is defined in terms of itself ({' -> '.join(self._open + [name])})",
-                file=file,
-                line=line,
-                term=name,
-                hint="build it from " + OPTION_BLOCKS,
-            )
         if cls.iri in self.blocks:
             out = OptionClass(name=name, table=self._table(outcome=self.blocks[cls.iri]), definition=f"pu:{name}")
             self.done[name] = out
             return out
-        d = self.cells._definition(cls)
-        if d is None:
-            raise WrongValueError(
-                f"the option class {name} has no definition the compiler can evaluate on a step (it is a "
-                "primitive class: nothing says which options are one)",
-                file=file,
-                line=line,
-                term=name,
-                hint="make it equivalent to a class expression built from " + OPTION_BLOCKS,
-            )
-        self._open.append(name)
-        try:
-            tab, text = self._eval(d)
-        except _Refused as why:
-            raise WrongValueError(
-                f"the option class {name} is defined with {why}, which the compiler cannot evaluate on a step",
-                file=file,
-                line=line,
-                term=name,
-                hint="build it from " + OPTION_BLOCKS,
-            ) from None
-        except WrongValueError:
-            raise
-        finally:
-            self._open.pop()
+        tab, text = _compile_named(
+            cls, "option", OPTION_BLOCKS, self._open, self.where, self.cells._definition, self._eval
+        )
         text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
         out = OptionClass(name=name, table=np.ascontiguousarray(tab), definition=text)
         self.done[name] = out
