@@ -25,6 +25,7 @@ from pathlib import Path
 from kbs.grid import move_distance
 from kbs.ontology import ontology_files_in
 from kbs.records.iris import PROV, PU, RDF, RDFS, RUN, RUN_DATA, ST  # one home for the IRIs
+from kbs.rules import CELL_PREDICATES
 
 from .errors import EpisodeOutOfRange, NoRunsError, StepOutOfRange, UnknownAgentError, UnknownRunError
 from .model import (
@@ -708,9 +709,11 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
     elif off and (meaning is None or meaning.off_grid):
         fact = f"{wh} {tgt} is an OffGridCell: {_boundary_text(target, shape)}"
     else:
-        who = " and ".join(occupants)
+        who = " and ".join(occupants) or "nobody"
         verb = "occupy" if len(occupants) > 1 else "occupies"
-        fact = f"{wh} {tgt} is {_article(cls)} {cls} because {who} {verb} it"
+        # a class the shipped ontologies do not have: say what it means, as compiled from its definition
+        means = f" ({meaning.definition})" if meaning is not None and cls not in CELL_PREDICATES else ""
+        fact = f"{wh} {tgt} is {_article(cls)} {cls}{means} because {who} {verb} it"
     return Reason(
         rule=view.term(rule_iri),
         cell_class=cell_term,

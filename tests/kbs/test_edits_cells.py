@@ -176,3 +176,25 @@ def test_what_cannot_be_evaluated_is_refused_with_the_building_blocks(tmp_path):
     msg = str(e.value)
     assert "OnlyPredatorCell" in msg and "occupiedBy only" in msg
     assert "state.owl" in msg and "min n / max n / exactly n" in msg
+
+
+def test_an_explanation_says_what_a_new_cell_class_means(tmp_path):
+    """kbs explain's reason for a move blocked by a rule over GuardedPreyCell names the class and its
+    compiled definition, and who is there (explain.reader._reason, as `kbs explain` phrases an option)."""
+    from explain.model import StepExplanation
+    from explain.ontology import OntologyView
+    from explain.reader import _reason
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit_guarded_prey_cell), cache=False).rules
+    rule = next(r for r in rules.illegality_rules if r.name == "LonePreyBlockedOption")
+    step = StepExplanation(t=0, predators={"predator_0": (1, 1), "predator_1": (3, 0)}, prey={"prey_0": (1, 2)})
+    reason = _reason(OntologyView(rules), rule.iri, (1, 2), (0, 1), (4, 5), step, "predator_0")
+    assert reason.holds and reason.occupants == ["prey_0"]
+    assert (
+        "is a GuardedPreyCell (st:GridCell and st:occupiedBy some st:Prey and not (st:occupiedBy some st:Predator))"
+        in (reason.fact)
+    )
+    assert reason.fact.endswith("because prey_0 occupies it")
+    # the same cell with a predator on it as well is no GuardedPreyCell: the explanation says it does not hold
+    step.predators["predator_1"] = (1, 2)
+    assert not _reason(OntologyView(rules), rule.iri, (1, 2), (0, 1), (4, 5), step, "predator_0").holds
