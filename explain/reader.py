@@ -404,7 +404,7 @@ R = RUN
 
 
 def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):
-    """Every triple of the episode's steps, decisions, captures, options and observed entities.
+    """Every triple of the episode's steps, decisions (and their run:Choice), captures and observed entities.
 
     One query, a property path walked from the episode's IRI: Oxigraph follows it through the
     indexes (a few ms per step), where a join of many triple patterns over the whole run can be
@@ -413,11 +413,11 @@ def _episode_triples(store, run: str, e_iri: str, steps: list[int] | None):
     """
     if steps is None:
         q = f"""SELECT ?x ?p ?v WHERE {{
-            <{e_iri}> ^run:inEpisode/(^run:inStep/(run:observes?)|run:guidanceMark)? ?x . ?x ?p ?v }}"""
+            <{e_iri}> ^run:inEpisode/(^run:inStep/(run:observes|run:choice)?|run:guidanceMark)? ?x . ?x ?p ?v }}"""
     else:
         q = f"""SELECT ?x ?p ?v WHERE {{ {_values_clause("t", steps)}
             ?s run:inEpisode <{e_iri}> ; run:stepIndex ?t .
-            ?s (^run:inStep/(run:observes?)|run:guidanceMark)? ?x . ?x ?p ?v }}"""
+            ?s (^run:inStep/(run:observes|run:choice)?|run:guidanceMark)? ?x . ?x ?p ?v }}"""
     aux = """SELECT ?x ?p ?v WHERE {
         { ?x run:agentIndex ?i } UNION { ?x a st:GridCell } UNION { ?x a run:RewardPart }
         UNION { ?x a run:Run . ?x run:actionOrder ?o } UNION { ?x a run:ActionSet } UNION { ?x a pu:IllegalOption }
@@ -494,6 +494,8 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
             continue
         if R + "Decision" not in types:
             continue
+        # what the decision shares with alike ones (who, from, to, action, reward, options) is its run:Choice
+        p = {**by.get(_one(p, R + "choice"), {}), **p}
         agent = _one(p, R + "decidedBy")
         i = _one(by.get(agent, {}), R + "agentIndex")
         if i is None:

@@ -12,7 +12,7 @@ from typing import Any
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 50 terms
-RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 72 terms
+RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 74 terms
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "ACT": (
@@ -138,6 +138,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
         (
             "ActionSet",
             "Capture",
+            "Choice",
             "Configuration",
             "Decision",
             "Episode",
@@ -160,6 +161,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "attentionWeight",
             "blockedBy",
             "capturedPrey",
+            "choice",
             "chosenAction",
             "component",
             "configJson",

@@ -80,6 +80,11 @@ def lit_double(x: float) -> str:
     return f'"{x!r}"{_DBL}'
 
 
+def _dbl(v: float) -> str:
+    """The xsd:double literal of one number, as `_dbl_strings` writes it."""
+    return f'"{v:.9g}"{_DBL}' if v - v == 0.0 else lit_double(v)  # v - v: NaN for NaN and the infinities
+
+
 def _dbl_strings(a: np.ndarray) -> list:
     """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
     a = np.asarray(a, dtype=np.float64)

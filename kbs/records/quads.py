@@ -125,6 +125,7 @@ from .iris import (
     RDFS_LABEL,
     RUN,
     ST,
+    _dbl,
     _dbl_strings,
     _dt_lit,
     _now,
@@ -185,6 +186,16 @@ def guidance_provenance(base: str, run: str, n_ep: int, guides, marks, declared:
         if latency is not None:
             out.append(f"{M} <{RUN}latencyMs> {lit_double(float(latency))} .\n")
     return "".join(out)
+
+
+def _bit_columns(bits: np.ndarray) -> list[np.ndarray]:
+    """The rows of an (N, k) bool array as integer columns of at most 62 bits each (for keys)."""
+    n, k = bits.shape
+    out = []
+    for lo in range(0, k, 62):
+        chunk = bits[:, lo : lo + 62].astype(np.int64)
+        out.append(chunk @ (np.int64(1) << np.arange(chunk.shape[1], dtype=np.int64)))
+    return out or [np.zeros(n, np.int64)]
 
 
 def vocabulary(rules) -> dict:
@@ -255,6 +266,7 @@ class RunRecorder:
         self._breakdowns: dict[tuple, str] = {}
         self._positions: dict[tuple, str] = {}
         self._options: dict[tuple, str] = {}
+        self._choices: dict[tuple, str] = {}  # a decision's key (see _choice_iris) -> its run:Choice
         self._guides: set[str] = set()
         self._started = False
         self._started_at = started  # the run's start time (xsd:dateTime text); default: now
@@ -420,7 +432,6 @@ class RunRecorder:
         P, Q = preds.shape[1], prey.shape[1]
         alive, captured = st["prey_alive"], st["captured"]
         legal = st["legal"].reshape(T, P, A)
-        blocked = st["blocked_by"].reshape(T, P, A, R)
         entity_types = ep.get("entity_types")
         ent_cls = [self._entity_class(n) for n in entity_types] if entity_types is not None else None
         pred_iris = [self._agent_lines("predator", i, out) for i in range(P)]
@@ -435,63 +446,209 @@ class RunRecorder:
             for r, c in cells:
                 self._cell_lines(r, c, out)
         cell = self._cell
-        actions, slugs, rule_iris = self._actions, self._action_slug, self._rules_iri
-        # per-decision strings, built array-wise
-        reward = np.asarray(_dbl_strings(st["reward"]), dtype=object).reshape(T, P)
-        q = st["q"]
-        if q is not None:
-            q = np.asarray(q, dtype=np.float64).reshape(T, P, A)
-            q_text = [" ".join(f"{v:.9g}" for v in row) for row in q.reshape(-1, A).tolist()]
-            big = np.where(legal, q, -np.inf).max(-1)
-            small = np.where(legal, q, np.inf).min(-1)
-            has_legal = legal.any(-1)
-            importance = np.asarray(_dbl_strings(np.where(has_legal, big - small, 0.0)), dtype=object).reshape(T, P)
-        att = st["attention"]
-        if att is not None:
-            att = np.asarray(att, dtype=np.float64).reshape(T, P, -1)
-            att_text = np.asarray(_dbl_strings(att), dtype=object).reshape(att.shape)
-        parts = []
-        for name, vals in st["reward_parts"].items():
-            comp = self._components.get(name) or self._iris.get(name)
-            if comp is None:
+        # the reward parts: each a reward component of the ontology
+        for name in st["reward_parts"]:
+            if (self._components.get(name) or self._iris.get(name)) is None:
                 raise RecordError(
                     f"reward part {name!r} is not a reward component of the ontology "
                     f"({', '.join(sorted(self._components))})"
                 )
-            vals = np.asarray(vals, dtype=np.float64).reshape(T, P)
-            lits = np.asarray(_dbl_strings(vals), dtype=object).reshape(T, P)
-            parts.append((name, comp, vals != 0.0, lits))
-        comp_iri = {name: comp for name, comp, _, _ in parts}
-        action = st["action"].reshape(T, P).tolist()
-        explored = st["explored"].reshape(T, P).tolist()
-        draws = st["exploration_draw"].reshape(T, P).tolist() if "exploration_draw" in st else None
         nq = st.get("next_prey")
         if nq is not None:  # the prey after the last step (the state no recorded step starts from)
             nq = np.asarray(nq).reshape(T, Q, 2)[-1].tolist()
             for r, c in nq:
                 self._cell_lines(r, c, out)
-        legal_l = legal.tolist()
-        p_in, p_by, p_from, p_to = (f"<{RUN}inStep>", f"<{RUN}decidedBy>", f"<{RUN}fromCell>", f"<{RUN}toCell>")
-        p_act, p_rew, p_exp, p_part = (
-            f"<{RUN}chosenAction>",
-            f"<{RUN}reward>",
-            f"<{RUN}explored>",
-            f"<{RUN}rewardPart>",
-        )
-        p_breakdown = f"<{RUN}rewardBreakdown>"
-        p_legal, p_member = f"<{RUN}legalActions>", f"<{RUN}member>"
-        p_option, p_blocked = f"<{RUN}option>", f"<{RUN}blockedBy>"
-        p_ofaction = "<https://w3id.org/kbs/pursuit#ofAction>"
-        illegal_t = f"{RDF_TYPE} <https://w3id.org/kbs/pursuit#IllegalOption>"
+        p_in, p_at, p_pos = f"<{RUN}inStep>", f"<{RUN}atCell>", f"<{RUN}position>"
+        ts = st["t"].tolist()
+        ql_all = prey.tolist()
+        alive_l, captured_l = alive.tolist(), captured.tolist()
+        # the steps: their salient cells, the live prey's positions, the captures
+        steps: list[str] = []
+        for i in range(T):
+            t = ts[i]
+            S = f"<{base}e{n_ep}/t{t}>"
+            steps.append(S)
+            out.append(
+                f'{S} {RDF_TYPE} <{RUN}Step> .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> "{t}"{_INT} .\n'
+            )
+            for r, c in guidance[i]:
+                out.append(f"{S} <{RUN}salientCell> {cell(r, c)} .\n")
+            for k in range(Q):
+                if alive_l[i][k]:
+                    out.append(f"{S} {p_pos} {self._position(k, ql_all[i][k], prey_iris[k], out)} .\n")
+                if nq is not None and i == T - 1 and alive_l[i][k] and not captured_l[i][k]:
+                    out.append(f"{S} <{RUN}positionAfter> {self._position(k, nq[k], prey_iris[k], out)} .\n")
+                if captured_l[i][k]:
+                    C = f"{S[:-1]}/capture{k}>"
+                    out.append(
+                        f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
+                        f"{C} <{RUN}capturedPrey> {prey_iris[k]} .\n{C} {p_at} {cell(*ql_all[i][k])} .\n"
+                    )
+        # the decisions: a handful of triples each, what they share in their run:Choice
+        choices = self._choice_iris(st, T, P, A, R, pred_iris, out)
+        q = st["q"]
+        N = T * P
+        if q is not None:
+            q = np.asarray(q, dtype=np.float64).reshape(T, P, A)
+            rows = q.reshape(N, A).tolist()
+            if np.isfinite(q).all():  # one C-level format a decision (the same text as f"{v:.9g}")
+                fmt = " ".join(["%.9g"] * A)
+                q_text = [fmt % tuple(row) for row in rows]
+            else:
+                q_text = [" ".join(f"{v:.9g}" for v in row) for row in rows]
+            has_legal = legal.any(-1)
+            big = np.where(legal, q, -np.inf).max(-1)
+            small = np.where(legal, q, np.inf).min(-1)
+            importance = _dbl_strings(np.where(has_legal, big - small, 0.0))
+            has_l = has_legal.reshape(N).tolist()
+        explored = st["explored"].reshape(N).tolist()
+        draws = st["exploration_draw"].reshape(N).tolist() if "exploration_draw" in st else None
+        t_dec, p_choice = f"{RDF_TYPE} <{RUN}Decision>", f"<{RUN}choice>"
         p_qs, p_imp = f"<{RUN}qValues>", f"<{RUN}importance>"
+        p_exp, p_draw = f"<{RUN}explored>", f"<{RUN}explorationDraw>"
+        j = 0
+        for i in range(T):
+            S = steps[i]
+            Sn = S[:-1]
+            for p in range(P):
+                D = f"{Sn}/p{p}>"
+                line = f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_choice} {choices[j]} .\n"
+                if q is not None:
+                    line += f'{D} {p_qs} "{q_text[j]}" .\n'
+                    if has_l[j]:
+                        line += f"{D} {p_imp} {importance[j]} .\n"
+                if explored[j]:
+                    line += f"{D} {p_exp} {_TRUE} .\n"
+                if draws is not None and draws[j]:
+                    line += f"{D} {p_draw} {_TRUE} .\n"
+                out.append(line)
+                j += 1
+        att = st["attention"]
+        if att is not None:
+            self._attention_lines(ep, st, n_ep, T, P, Q, H, W, ent_cls, steps, pred_iris, prey_iris, out)
+        out.append(guidance_provenance(base, self.run, n_ep, ep.get("guides"), ep.get("marks"), self._guides))
+        return "".join(out).encode()
+
+    def _choice_iris(self, st, T: int, P: int, A: int, R: int, pred_iris: list, out: list) -> list[str]:
+        """The run:Choice of each decision (t-major, then predator), declaring the new ones.
+
+        A choice is what a decision was apart from its Q-values and exploration: who decided, from
+        and to which cell, which action, the reward and its parts, the legal actions and the
+        illegal options. A run has ~30k of them for ~150k decisions (paper preset), so each is
+        written once per run. Decisions are keyed array-wise (one integer row each), so only the
+        distinct rows of an episode are looked at one by one."""
+        n = T * P
+        legal = st["legal"].reshape(n, A)
+        blocked = st["blocked_by"].reshape(n, A, R) & ~legal[:, :, None]  # a legal action's rules do not count
+        preds = st["predators"].reshape(n, 2)
+        nxt = st["next_predators"].reshape(n, 2)
+        action = st["action"].reshape(n)
+        reward = np.asarray(st["reward"], dtype=np.float64).reshape(n) + 0.0  # + 0.0: -0.0 is 0.0
+        names = list(st["reward_parts"])  # the episode's order: a RewardBreakdown's IRI lists its parts in it
+        parts = [np.asarray(st["reward_parts"][k], dtype=np.float64).reshape(n) + 0.0 for k in names]
+        cols = [np.tile(np.arange(P), T), preds[:, 0], preds[:, 1], action, nxt[:, 0], nxt[:, 1]]
+        cols += _bit_columns(legal) + _bit_columns(blocked.reshape(n, A * R))
+        cols += [reward.view(np.int64)] + [v.view(np.int64) for v in parts]
+        keys = np.column_stack([np.asarray(c, dtype=np.int64) for c in cols])
+        uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        iris = []
+        reward_l, parts_l = reward.tolist(), [v.tolist() for v in parts]  # (Python floats: cheaper to index)
+        for key, j in zip(map(tuple, uniq.tolist()), first.tolist()):
+            C = self._choices.get(key)
+            if C is None:
+                combo = tuple((k, _dbl(v[j])) for k, v in zip(names, parts_l) if v[j] != 0.0)
+                C = self._choice_lines(
+                    key,
+                    pred_iris[j % P],
+                    preds[j].tolist(),
+                    nxt[j].tolist(),
+                    int(action[j]),
+                    _dbl(reward_l[j]),
+                    combo,
+                    tuple(legal[j].tolist()),
+                    [tuple(b) for b in blocked[j].tolist()],
+                    out,
+                )
+                self._choices[key] = C
+            iris.append(C)
+        return [iris[x] for x in inverse.reshape(-1).tolist()]
+
+    def _choice_lines(self, key, who, fr, to, a, reward, combo, lg, why, out) -> str:
+        base, A = self.base, len(self._actions)
+        digest = hashlib.blake2b(repr(key).encode(), digest_size=6).hexdigest()  # the same in every process
+        C = f"<{base}choice/{who[len(base) + 1 : -1]}/{fr[0]}/{fr[1]}/{self._action_slug[a]}/{to[0]}/{to[1]}/{digest}>"
+        lines = [
+            f"{C} {RDF_TYPE} <{RUN}Choice> .\n{C} <{RUN}decidedBy> {who} .\n"
+            f"{C} <{RUN}fromCell> {self._cell(*fr)} .\n{C} <{RUN}toCell> {self._cell(*to)} .\n"
+            f"{C} <{RUN}chosenAction> {self._actions[a]} .\n{C} <{RUN}reward> {reward} .\n"
+            f"{C} <{RUN}legalActions> {self._legal_set(lg, out)} .\n"
+        ]
+        if combo:
+            lines.append(f"{C} <{RUN}rewardBreakdown> {self._breakdown(combo, out)} .\n")
+        for k in range(A):
+            if not lg[k]:
+                lines.append(f"{C} <{RUN}option> {self._option(k, why[k], out)} .\n")
+        out.extend(lines)
+        return C
+
+    def _legal_set(self, lg: tuple, out: list) -> str:
+        """The run:ActionSet of these legal actions: one individual per distinct set, declared once per run."""
+        LS = self._legal_sets.get(lg)
+        if LS is None:
+            slugs = self._action_slug
+            LS = f"<{self.base}actions/{'+'.join(slugs[k] for k in range(len(lg)) if lg[k]) or 'none'}>"
+            self._legal_sets[lg] = LS
+            out.append(f"{LS} {RDF_TYPE} <{RUN}ActionSet> .\n")
+            out.extend(f"{LS} <{RUN}member> {self._actions[k]} .\n" for k in range(len(lg)) if lg[k])
+        return LS
+
+    def _option(self, k: int, why: tuple, out: list) -> str:
+        """The pu:IllegalOption of action k blocked by these rules: one per action and set of rules, per run."""
+        O = self._options.get((k, why))
+        if O is None:
+            O = f"<{self.base}option/{self._action_slug[k]}" + "".join(
+                "/" + self._rule_slug[r] for r, b in enumerate(why) if b
+            )
+            O += ">"
+            self._options[(k, why)] = O
+            out.append(
+                f"{O} {RDF_TYPE} <https://w3id.org/kbs/pursuit#IllegalOption> .\n"
+                f"{O} <https://w3id.org/kbs/pursuit#ofAction> {self._actions[k]} .\n"
+            )
+            out.extend(f"{O} <{RUN}blockedBy> {self._rules_iri[r]} .\n" for r, b in enumerate(why) if b)
+        return O
+
+    def _breakdown(self, combo: tuple, out: list) -> str:
+        """The run:RewardBreakdown of these (component, literal) parts: one per combination, per run."""
+        RB = self._breakdowns.get(combo)
+        if RB is None:
+            base = self.base
+            RB = f"<{base}reward/" + "+".join(f"{n}={lit.split(chr(34))[1]}" for n, lit in combo) + ">"
+            self._breakdowns[combo] = RB
+            out.append(f"{RB} {RDF_TYPE} <{RUN}RewardBreakdown> .\n")
+            for name, lit in combo:
+                RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
+                if (name, RP) not in self._parts:
+                    self._parts.add((name, RP))
+                    comp = self._components.get(name) or self._iris.get(name)
+                    out.append(
+                        f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> "
+                        f"<{comp}> .\n{RP} <{RUN}partValue> {lit} .\n"
+                    )
+                out.append(f"{RB} <{RUN}rewardPart> {RP} .\n")
+        return RB
+
+    def _attention_lines(self, ep, st, n_ep, T, P, Q, H, W, ent_cls, steps, pred_iris, prey_iris, out) -> None:
+        """Attended entities, one per attention slot (see the module docstring)."""
+        cell = self._cell
+        att = np.asarray(st["attention"], dtype=np.float64).reshape(T, P, -1)
+        att_text = np.asarray(_dbl_strings(att), dtype=object).reshape(att.shape)
         p_obs, p_at, p_agent, p_w = (
             f"<{RUN}observes>",
             f"<{RUN}atCell>",
             f"<{RUN}observedAgent>",
             f"<{RUN}attentionWeight>",
         )
-        p_pos = f"<{RUN}position>"
-        t_dec, t_step = f"{RDF_TYPE} <{RUN}Decision>", f"{RDF_TYPE} <{RUN}Step>"
         cls_self, cls_prey, cls_other, cls_sal, cls_nb, cls_free = (
             self._entity_class(n)
             for n in (ENTITY_SELF, ENTITY_PREY, ENTITY_OTHER, ENTITY_SALIENT, ENTITY_NEIGHBOUR, ENTITY_FREE)
@@ -499,92 +656,16 @@ class RunRecorder:
         # absent from a journal written before they were kept
         offsets: list = self.vocabulary.get("neighbour_offsets") or []
         K = len(offsets)
+        guidance = st["guidance"]
         ts = st["t"].tolist()
-        pl_all, nl_all, ql_all = preds.tolist(), nxt.tolist(), prey.tolist()
-        alive_l, captured_l = alive.tolist(), captured.tolist()
+        pl_all, ql_all = st["predators"].tolist(), st["prey"].tolist()
+        alive_l = st["prey_alive"].tolist()
         for i in range(T):
             t = ts[i]
-            S = f"<{base}e{n_ep}/t{t}>"
-            Sn = S[:-1]
-            pcell = [cell(r, c) for r, c in pl_all[i]]
-            ncell = [cell(r, c) for r, c in nl_all[i]]
-            qcell = [cell(r, c) for r, c in ql_all[i]]
             gcell = [cell(r, c) for r, c in guidance[i]]
-            out.append(f'{S} {t_step} .\n{S} <{RUN}inEpisode> {E} .\n{S} <{RUN}stepIndex> "{t}"{_INT} .\n')
-            for g in gcell:
-                out.append(f"{S} <{RUN}salientCell> {g} .\n")
-            for k in range(Q):
-                if alive_l[i][k]:
-                    N = self._position(k, ql_all[i][k], prey_iris[k], out)
-                    out.append(f"{S} {p_pos} {N} .\n")
-                if nq is not None and i == T - 1 and alive_l[i][k] and not captured_l[i][k]:
-                    N = self._position(k, nq[k], prey_iris[k], out)
-                    out.append(f"{S} <{RUN}positionAfter> {N} .\n")
-                if captured_l[i][k]:
-                    C = f"{Sn}/capture{k}>"
-                    out.append(
-                        f"{C} {RDF_TYPE} <{RUN}Capture> .\n{C} {p_in} {S} .\n"
-                        f"{C} <{RUN}capturedPrey> {prey_iris[k]} .\n{C} {p_at} {qcell[k]} .\n"
-                    )
             for p in range(P):
-                D = f"{Sn}/p{p}>"
+                D = f"{steps[i][:-1]}/p{p}>"
                 Dn = D[:-1]
-                out.append(
-                    f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_by} {pred_iris[p]} .\n"
-                    f"{D} {p_from} {pcell[p]} .\n{D} {p_to} {ncell[p]} .\n"
-                    f"{D} {p_act} {actions[action[i][p]]} .\n{D} {p_rew} {reward[i, p]} .\n"
-                )
-                if explored[i][p]:
-                    out.append(f"{D} {p_exp} {_TRUE} .\n")
-                if draws is not None and draws[i][p]:
-                    out.append(f"{D} <{RUN}explorationDraw> {_TRUE} .\n")
-                combo = tuple((name, lits[i, p]) for name, comp, nonzero, lits in parts if nonzero[i, p])
-                if combo:
-                    RB = self._breakdowns.get(combo)
-                    if RB is None:  # one RewardBreakdown per distinct combination of parts, once per run
-                        RB = f"<{base}reward/" + "+".join(f"{n}={lit.split(chr(34))[1]}" for n, lit in combo) + ">"
-                        self._breakdowns[combo] = RB
-                        out.append(f"{RB} {RDF_TYPE} <{RUN}RewardBreakdown> .\n")
-                        for name, lit in combo:
-                            RP = f"<{base}reward/{name}/{lit.split(chr(34))[1]}>"
-                            if (name, RP) not in self._parts:
-                                self._parts.add((name, RP))
-                                out.append(
-                                    f"{RP} {RDF_TYPE} <{RUN}RewardPart> .\n{RP} <{RUN}component> "
-                                    f"<{comp_iri[name]}> .\n{RP} <{RUN}partValue> {lit} .\n"
-                                )
-                            out.append(f"{RB} {p_part} {RP} .\n")
-                    out.append(f"{D} {p_breakdown} {RB} .\n")
-                lg = tuple(legal_l[i][p])
-                LS = self._legal_sets.get(lg)
-                if LS is None:  # one ActionSet individual per distinct set, declared once per run
-                    LS = f"<{base}actions/{'+'.join(slugs[k] for k in range(A) if lg[k]) or 'none'}>"
-                    self._legal_sets[lg] = LS
-                    out.append(f"{LS} {RDF_TYPE} <{RUN}ActionSet> .\n")
-                    out.extend(f"{LS} {p_member} {actions[k]} .\n" for k in range(A) if lg[k])
-                out.append(f"{D} {p_legal} {LS} .\n")
-                for k in range(A):
-                    if lg[k]:
-                        continue
-                    why = tuple(blocked[i, p, k].tolist())
-                    O = self._options.get((k, why))
-                    if O is None:  # one IllegalOption individual per action and set of rules, per run
-                        O = (
-                            f"<{base}option/{slugs[k]}"
-                            + "".join("/" + self._rule_slug[r] for r, b in enumerate(why) if b)
-                            + ">"
-                        )
-                        self._options[(k, why)] = O
-                        out.append(f"{O} {illegal_t} .\n{O} {p_ofaction} {actions[k]} .\n")
-                        out.extend(f"{O} {p_blocked} {rule_iris[r]} .\n" for r, b in enumerate(why) if b)
-                    out.append(f"{D} {p_option} {O} .\n")
-                if q is not None:
-                    out.append(f'{D} {p_qs} "{q_text[i * P + p]}" .\n')
-                    if has_legal[i, p]:
-                        out.append(f"{D} {p_imp} {importance[i, p]} .\n")
-                if att is None:
-                    continue
-                # attended entities, one per attention slot (see the module docstring)
                 slots = (
                     ent_cls
                     if ent_cls is not None
@@ -656,8 +737,6 @@ class RunRecorder:
                         + extra.replace("{N}", N)
                         + " .\n"
                     )
-        out.append(guidance_provenance(base, self.run, n_ep, ep.get("guides"), ep.get("marks"), self._guides))
-        return "".join(out).encode()
 
     def record_episode(self, ep: dict[str, Any], journal_file: str | os.PathLike | None = None) -> None:
         """Format one finished episode and append it. In the background mode it is in the journal

@@ -103,7 +103,7 @@ def _weights(run_dir, t, p):
         rows = runs.query(
             f"""SELECT ?n ?cls ?w ?agent ?r ?c WHERE {{
               ?e run:episodeNumber 1 . ?s run:inEpisode ?e ; run:stepIndex {t} .
-              ?d run:inStep ?s ; run:decidedBy/run:agentIndex {p} ; run:observes ?n .
+              ?d run:inStep ?s ; run:choice/run:decidedBy/run:agentIndex {p} ; run:observes ?n .
               ?n a ?cls ; run:attentionWeight ?w .
               OPTIONAL {{ ?n run:observedAgent/rdfs:label ?agent }}
               OPTIONAL {{ ?n run:atCell [ st:row ?r ; st:col ?c ] }} }}""",

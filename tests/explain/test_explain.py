@@ -28,9 +28,9 @@ def recorded_options(run_dir, run, episode):
             f"""
             SELECT ?t ?agent ?qs ?legal ?illegal ?rule WHERE {{
               ?e run:episodeNumber {episode} . ?s run:inEpisode ?e ; run:stepIndex ?t .
-              ?d run:inStep ?s ; run:decidedBy/rdfs:label ?agent ; run:qValues ?qs .
-              {{ ?d run:legalActions/run:member ?legal }} UNION
-              {{ ?d run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?illegal OPTIONAL {{ ?o run:blockedBy ?rule }} }}
+              ?d run:inStep ?s ; run:choice/run:decidedBy/rdfs:label ?agent ; run:qValues ?qs .
+              {{ ?d run:choice/run:legalActions/run:member ?legal }} UNION
+              {{ ?d run:choice/run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?illegal OPTIONAL {{ ?o run:blockedBy ?rule }} }}
             }}""",
             runs=[run],
         ).values()

@@ -70,8 +70,8 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s a run:Step }") == (sum(len(e["steps"]) for e in eps),)
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }") == (decisions,)
     legal = sum(int(np.sum(st["legal"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:legalActions/run:member ?a }") == (legal,)
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option ?o . ?o a pu:IllegalOption }") == (
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:choice/run:legalActions/run:member ?a }") == (legal,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:choice/run:option ?o . ?o a pu:IllegalOption }") == (
         decisions * A - legal,
     )
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:qValues ?q }") == (decisions,)
@@ -82,7 +82,7 @@ def test_counts_match_the_records(store, fixture_run, rules):  # noqa: F811
     explored = sum(int(np.sum(st["explored"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:explored true }") == (explored,) and explored > 0
     blocked = sum(int(np.sum(st["blocked_by"])) for e in eps for st in e["steps"])
-    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:option/run:blockedBy ?r }") == (blocked,)
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:choice/run:option/run:blockedBy ?r }") == (blocked,)
     captures = sum(int(np.sum(st["captured"])) for e in eps for st in e["steps"])
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?c a run:Capture }") == (captures,) and captures > 0
     assert one(store, "SELECT (COUNT(*) AS ?n) { ?s run:salientCell ?c }") == (
@@ -99,20 +99,20 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     D = f"{G}/e{ep['episode']}/t{t}/p{p}"
     row = one(
         store,
-        f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:chosenAction ?a ; "
+        f"SELECT ?a ?fr ?fc ?tr ?tc ?x ?rw ?who {{ <{D}> a run:Decision ; run:choice [ a run:Choice ; run:chosenAction ?a ; "
         f"run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ; "
-        f"run:reward ?rw ; run:decidedBy ?who ; run:inStep/run:stepIndex {t} "
+        f"run:reward ?rw ; run:decidedBy ?who ] ; run:inStep/run:stepIndex {t} "
         f"OPTIONAL {{ <{D}> run:explored ?x }} }}",
     )
     assert row[0] == rules.action_iris[st["action"][p]]
     assert row[1:5] == (*map(int, st["predators"][p]), *map(int, st["next_predators"][p]))
     assert bool(row[5]) == bool(st["explored"][p]) and row[6] == float(st["reward"][p])
     assert row[7] == f"{G}/predator_{p}"
-    legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:legalActions/run:member ?a }}").values()}
+    legal = {a for (a,) in store.query(f"SELECT ?a {{ <{D}> run:choice/run:legalActions/run:member ?a }}").values()}
     illegal = {
         a
         for (a,) in store.query(
-            f"SELECT ?a {{ <{D}> run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}"
+            f"SELECT ?a {{ <{D}> run:choice/run:option ?o . ?o a pu:IllegalOption ; pu:ofAction ?a }}"
         ).values()
     }
     assert legal == {rules.action_iris[k] for k in np.flatnonzero(st["legal"][p])}
@@ -124,7 +124,9 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     assert (q.astype(np.float32) == st["q"][p]).all()  # 9 significant digits: the float32 round-trips
     lq = st["q"][p][st["legal"][p]].astype(np.float64)
     assert imp == pytest.approx(lq.max() - lq.min())
-    rules_of = store.query(f"SELECT ?a ?r {{ <{D}> run:option ?o . ?o pu:ofAction ?a ; run:blockedBy ?r }}").values()
+    rules_of = store.query(
+        f"SELECT ?a ?r {{ <{D}> run:choice/run:option ?o . ?o pu:ofAction ?a ; run:blockedBy ?r }}"
+    ).values()
     want = {(rules.action_iris[a], rules.illegality_rules[r].iri) for a, r in zip(*np.nonzero(st["blocked_by"][p]))}
     assert set(rules_of) == want and want
     ((pr, pc, who),) = store.query(
@@ -148,7 +150,7 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     assert by[("SalientCellLocation", None, gr, gc)] == st["attention"][p, types.index("SalientCellLocation")]
     parts = dict(
         store.query(
-            f"SELECT ?comp ?v {{ <{D}> run:rewardBreakdown/run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}"
+            f"SELECT ?comp ?v {{ <{D}> run:choice/run:rewardBreakdown/run:rewardPart ?rp . ?rp run:component ?comp ; run:partValue ?v }}"
         ).values()
     )
     want_parts = {
@@ -354,8 +356,8 @@ def test_the_last_steps_distance_cost_is_recomputed_from_the_store(trained_run):
         """SELECT ?n ?s ?p ?tr ?tc ?part WHERE {
           ?e run:episodeNumber ?n ; run:stepsTaken ?T . ?s run:inEpisode ?e ; run:stepIndex ?t .
           FILTER(?t = ?T - 1)
-          ?d run:inStep ?s ; run:decidedBy/run:agentIndex ?p ; run:toCell [ st:row ?tr ; st:col ?tc ] .
-          OPTIONAL { ?d run:rewardBreakdown/run:rewardPart [ run:component pu:distance_cost ; run:partValue ?part ] }
+          ?d run:inStep ?s ; run:choice [ run:decidedBy/run:agentIndex ?p ; run:toCell [ st:row ?tr ; st:col ?tc ] ] .
+          OPTIONAL { ?d run:choice/run:rewardBreakdown/run:rewardPart [ run:component pu:distance_cost ; run:partValue ?part ] }
         }"""
     ).values()
     after = st.query(
@@ -394,7 +396,7 @@ def test_exploration_draws_are_recorded_beside_explored(trained_run):
         for v in st.query(
             """SELECT (COUNT(?d) AS ?n) (SUM(?dr) AS ?draws) (SUM(?ex) AS ?explored)
                       (SUM(IF(?ex = 1 && ?dr = 0, 1, 0)) AS ?exNoDraw) (SUM(IF(?ex = 0 && ?dr = 1, 1, 0)) AS ?drawGreedy)
-               WHERE { ?d a run:Decision ; run:legalActions/run:member [] .
+               WHERE { ?d a run:Decision ; run:choice/run:legalActions/run:member [] .
                  OPTIONAL { ?d run:explorationDraw ?a } OPTIONAL { ?d run:explored ?b }
                  BIND(IF(BOUND(?a), 1, 0) AS ?dr) BIND(IF(BOUND(?b), 1, 0) AS ?ex) }"""
         ).values()[0]

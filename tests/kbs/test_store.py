@@ -395,7 +395,7 @@ def test_graph_queries_are_answered_without_a_view(kb, tmp_path):
     st, eps = _recorded_store(kb, tmp_path, "gq", episodes=3, seed=9)
     g = run_iri("gq")
     queries = [
-        "SELECT ?g (COUNT(*) AS ?n) { GRAPH ?g { ?d a run:Decision ; run:reward ?r } } GROUP BY ?g",
+        "SELECT ?g (COUNT(*) AS ?n) { GRAPH ?g { ?d a run:Decision ; run:choice/run:reward ?r } } GROUP BY ?g",
         f"SELECT ?e ?n {{ GRAPH <{g}> {{ ?e run:episodeNumber ?n }} }} ORDER BY ?n",
         f"PREFIX me: <{g}/>\nSELECT ?n {{ GRAPH <{g}> {{ me:e2 run:episodeNumber ?n }} }}",
         "SELECT ?g ?h ?n { GRAPH ?g { ?e run:episodeNumber ?n GRAPH ?h { ?e run:success ?s } } } ORDER BY ?n",
