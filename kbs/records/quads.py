@@ -39,13 +39,16 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
                        run:positionAfter position/prey_0/4/5    (the last step only: each prey
                                                         alive after it, where it stood then)
     e12/t3/capture0    a run:Capture ; run:inStep e12/t3 ; run:capturedPrey prey_0 ; run:atCell cell/0/0
-    e12/t3/p1          a run:Decision ; run:inStep ; run:decidedBy predator_1 ; run:fromCell ; run:toCell ;
-                       run:chosenAction act:right ; run:reward -1.1 ;
-                       run:rewardBreakdown reward/step_cost=-1+distance_cost=-0.1 ;
-                       run:legalActions actions/down+right+stay ; run:option option/up/BoundaryBlockedOption ;
+    e12/t3/p1          a run:Decision ; run:inStep e12/t3 ; run:choice choice/predator_1/2/5/right/2/6/9f1c0e5a7b3d ;
                        run:qValues "0.12 -0.3 0.5 0.41 0.2" ; run:importance 0.8 ;
                        run:explored true          (only if it was: the choice was not the greedy one)
                        run:explorationDraw true   (only if it was: the action was drawn at random)
+    choice/predator_1/2/5/right/2/6/9f1c0e5a7b3d   (once per run: every decision alike shares it)
+                       a run:Choice ; run:decidedBy predator_1 ; run:fromCell cell/2/5 ; run:toCell cell/2/6 ;
+                       run:chosenAction act:right ; run:reward -1.1 ;
+                       run:rewardBreakdown reward/step_cost=-1+distance_cost=-0.1 ;
+                       run:legalActions actions/down+right+stay ; run:option option/up/BoundaryBlockedOption
+                       (the IRI's last part: a hash of the legal actions, options and reward, the same in every process)
     actions/down+right+stay   a run:ActionSet ; run:member act:down, act:right, act:stay    (once per run)
     option/up/BoundaryBlockedOption   a pu:IllegalOption ; pu:ofAction act:up ;
                        run:blockedBy pu:BoundaryBlockedOption                (once per run)
@@ -59,12 +62,17 @@ What is written, per episode (IRIs under ``https://w3id.org/kbs/run/NAME/``; see
                        run:rewardPart reward/step_cost/-1, reward/distance_cost/-0.1
     reward/step_cost/-1   a run:RewardPart ; run:component pu:step_cost ; run:partValue -1
 
-About 13 triples a decision: the legal actions are one shared ``run:ActionSet``, an illegal option
-is one shared individual per action and set of blocking rules, the reward's parts one shared
-``run:RewardBreakdown`` and a prey's position one shared ``run:Position``, the Q-values
-are one literal in the run's ``run:actionOrder``, and what a predator observed is its step's state
-(its own ``run:fromCell``, the other decisions' cells, the prey's ``run:position``), not a copy
-per decision.
+About 8 triples a decision (paper preset: 1.18M for 144k decisions; 13 before choices were shared):
+a decision holds its step, its ``run:Choice``, its Q-values (one literal in the run's
+``run:actionOrder``), importance and exploration flags. Everything else it shares: a run:Choice
+(who, from and to which cell, the action, the reward, the legal actions and illegal options) is
+written once per run for all the decisions alike in it (~30k choices for 144k decisions), the legal
+actions are one shared ``run:ActionSet``, an illegal option one shared individual per action and
+set of blocking rules, the reward's parts one shared ``run:RewardBreakdown`` and a prey's position
+one shared ``run:Position``; and what a predator observed is its step's state (its own
+``run:choice/run:fromCell``, the other decisions' cells, the prey's ``run:position``), not a copy
+per decision. Bulk loading costs Oxigraph a few microseconds of CPU a quad, so the quads a decision
+takes are most of what recording costs (issue 12).
 
 Attended entities follow the attention slots (``entity_types``; without it, the canonical order
 self, prey in index order, the other predators in index order, one per guidance cell): the k-th

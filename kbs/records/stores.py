@@ -36,9 +36,10 @@ selected runs (exact, at the cost of copying them: about 1 s per million quads).
 ``merge=True`` to always do that.
 
 Cost (benchmarks/bench_store.py, bench_train.py; this project's 2-core machine): a decision is
-~13 quads (see `kbs.records.quads`), so a full paper-preset run (500 episodes, ~150k decisions) is ~2M
-quads. Formatting costs under 1 us a quad; Oxigraph's bulk loader commits ~170k quads per CPU
-second into a named graph (RocksDB writes six indexes per quad; a transaction is ~3x slower),
+~8 quads (see `kbs.records.quads`), so a full paper-preset run (500 episodes, ~150k decisions) is ~1.2M
+quads. Formatting costs ~1 us a quad; Oxigraph's bulk loader commits ~200k quads per CPU
+second into the default graph in loads of ~100k quads (`kbs.records.committer`: one load an
+episode costs over twice that; a transaction ~3x more),
 and the store takes ~280 B a quad on disk. `kbs train` therefore never formats or commits in
 its training loop: it writes each finished episode to the run's journal and a recorder process
 at low priority on the other core does the rest (`kbs.records.recorder.RecorderProcess`); a run waits at
