@@ -161,6 +161,66 @@ def test_one_decision_in_detail(store, fixture_run, rules):  # noqa: F811
     assert parts == want_parts and sum(parts.values()) == pytest.approx(float(st["reward"][p]))
 
 
+def test_every_decision_reaches_its_own_record_through_its_shared_choice(store, fixture_run, rules):  # noqa: F811
+    """Each decision has one run:Choice, and the choice holds that decision's predator, cells,
+    action, reward and legal and illegal actions; decisions alike share it (fewer choices)."""
+    _, eps = fixture_run
+    rows = store.query(
+        """SELECT ?d ?who ?fr ?fc ?tr ?tc ?a ?rw (COUNT(DISTINCT ?legal) AS ?nl) (COUNT(DISTINCT ?o) AS ?no)
+           WHERE { ?d a run:Decision ; run:choice ?c .
+                   ?c a run:Choice ; run:decidedBy/run:agentIndex ?who ; run:chosenAction ?a ; run:reward ?rw ;
+                      run:fromCell [ st:row ?fr ; st:col ?fc ] ; run:toCell [ st:row ?tr ; st:col ?tc ] ;
+                      run:legalActions/run:member ?legal .
+                   OPTIONAL { ?c run:option ?o } }
+           GROUP BY ?d ?who ?fr ?fc ?tr ?tc ?a ?rw"""
+    ).values()
+    got = {d: tuple(v) for d, *v in rows}
+    want = {}
+    for e in eps:
+        for t, st in enumerate(e["steps"]):
+            for p in range(3):
+                want[f"{G}/e{e['episode']}/t{t}/p{p}"] = (
+                    p,
+                    *map(int, st["predators"][p]),
+                    *map(int, st["next_predators"][p]),
+                    rules.action_iris[st["action"][p]],
+                    float(st["reward"][p]),
+                    int(st["legal"][p].sum()),
+                    int((~st["legal"][p]).sum()),
+                )
+    assert got.keys() == want.keys()
+    for d in want:
+        assert got[d][:6] == want[d][:6] and got[d][6] == pytest.approx(want[d][6]) and got[d][7:] == want[d][7:], d
+    (n_choices,) = one(store, "SELECT (COUNT(DISTINCT ?c) AS ?n) { ?d run:choice ?c }")
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?c a run:Choice }") == (n_choices,)
+    assert n_choices < len(want)  # shared: the fixture's 5x5 grid repeats choices
+    assert one(store, "SELECT (COUNT(*) AS ?n) { ?d run:choice ?c1, ?c2 FILTER(?c1 != ?c2) }") == (0,)
+
+
+def test_a_choice_has_the_same_iri_in_every_recorder(kb):
+    """A resumed run's recorder (a new process, nothing cached) names a choice as the first did,
+    so the run keeps one individual per choice."""
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=11)
+
+    class NoStore:
+        def has_run(self, run):
+            return False
+
+        def add_run_quads(self, run, data):
+            pass
+
+    def choices(rec, ep):
+        lines = rec.format_episode({**ep, "ended_at": "2024-01-01T00:00:00.000Z"}).decode().splitlines()
+        return {ln.split()[2] for ln in lines if "#choice>" in ln.split()[1]}
+
+    first = RunRecorder(NoStore(), "same", kb.rules, {}, [], "h", background=False)
+    first.start()
+    seen = set().union(*(choices(first, e) for e in eps))
+    again = RunRecorder(NoStore(), "same", kb.rules, {}, [], "h", background=False)
+    again.start()
+    assert choices(again, eps[2]) <= seen and choices(again, eps[2])
+
+
 def test_start_is_idempotent_and_episodes_are_replaced_on_resume(kb, tmp_path):
     eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=5)
     st = open_store(tmp_path / "r")
