@@ -6,12 +6,14 @@ import time
 from pathlib import Path
 
 # A bulk load has a fixed cost (new SST files for every index, and the compactions that merging
-# them costs RocksDB later): on a paper run, one load an episode (~4k quads) took ~2.4x the CPU of
-# loads of 50 episodes. So episodes are loaded in batches of at least BATCH_BYTES of N-Triples
-# (~100k quads), or once the oldest has waited MAX_DELAY_S; flush/close load what is pending at once.
-# Nothing waits in memory only: every pending episode is in the run's journal until its load returns.
-BATCH_BYTES = 16 << 20
-MAX_DELAY_S = 20.0
+# them costs RocksDB later): on a paper run, one load an episode took ~2.4x the CPU of loads of 50
+# episodes (1.9M quads, before run:Choice), and of its 1.2M quads now loads of 170 episodes take
+# ~15% less than loads of 40. So episodes are loaded in batches of at least BATCH_BYTES of N-Triples
+# (~300k quads), or once the oldest has waited MAX_DELAY_S (what a query of a live run may lag
+# behind); flush/close load what is pending at once. Nothing waits in memory only: every pending
+# episode is in the run's journal until its load returns.
+BATCH_BYTES = 48 << 20
+MAX_DELAY_S = 60.0
 
 
 # --------------------------------------------------------------------------- committing in the background
@@ -35,7 +37,7 @@ class _Committer:
         stats: dict,
         batch_bytes: int = BATCH_BYTES,
         max_delay: float = MAX_DELAY_S,
-        max_bytes: int = 8 * BATCH_BYTES,
+        max_bytes: int = 2 * BATCH_BYTES,
     ):
         import threading
 
