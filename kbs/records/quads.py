@@ -543,8 +543,8 @@ class RunRecorder:
         A choice is what a decision was apart from its Q-values and exploration: who decided, from
         and to which cell, which action, the reward and its parts, the legal actions and the
         illegal options. A run has ~30k of them for ~150k decisions (paper preset), so each is
-        written once per run. Decisions are keyed array-wise (one integer row each), so only the
-        distinct rows of an episode are looked at one by one."""
+        written once per run. Decisions are keyed array-wise (one integer row each, the same in every
+        process: a choice's IRI ends with a hash of it)."""
         n = T * P
         legal = st["legal"].reshape(n, A)
         blocked = st["blocked_by"].reshape(n, A, R) & ~legal[:, :, None]  # a legal action's rules do not count
@@ -558,28 +558,21 @@ class RunRecorder:
         cols += _bit_columns(legal) + _bit_columns(blocked.reshape(n, A * R))
         cols += [reward.view(np.int64)] + [v.view(np.int64) for v in parts]
         keys = np.column_stack([np.asarray(c, dtype=np.int64) for c in cols])
-        uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        known = self._choices
         iris = []
-        reward_l, parts_l = reward.tolist(), [v.tolist() for v in parts]  # (Python floats: cheaper to index)
-        for key, j in zip(map(tuple, uniq.tolist()), first.tolist()):
-            C = self._choices.get(key)
+        lists = None  # the episode's arrays as Python lists, once it has a new choice
+        for j, key in enumerate(map(tuple, keys.tolist())):  # (a dict of tuples: cheaper than np.unique rows)
+            C = known.get(key)
             if C is None:
-                combo = tuple((k, _dbl(v[j])) for k, v in zip(names, parts_l) if v[j] != 0.0)
-                C = self._choice_lines(
-                    key,
-                    pred_iris[j % P],
-                    preds[j].tolist(),
-                    nxt[j].tolist(),
-                    int(action[j]),
-                    _dbl(reward_l[j]),
-                    combo,
-                    tuple(legal[j].tolist()),
-                    [tuple(b) for b in blocked[j].tolist()],
-                    out,
+                if lists is None:
+                    lists = [a.tolist() for a in (preds, nxt, action, reward, legal, blocked, *parts)]
+                pl, nl, al, rl, ll, bl, *vl = lists
+                combo = tuple((k, _dbl(v[j])) for k, v in zip(names, vl) if v[j] != 0.0)
+                C = known[key] = self._choice_lines(
+                    key, pred_iris[j % P], pl[j], nl[j], al[j], _dbl(rl[j]), combo, tuple(ll[j]), bl[j], out
                 )
-                self._choices[key] = C
             iris.append(C)
-        return [iris[x] for x in inverse.reshape(-1).tolist()]
+        return iris
 
     def _choice_lines(self, key, who, fr, to, a, reward, combo, lg, why, out) -> str:
         base, A = self.base, len(self._actions)
@@ -595,7 +588,7 @@ class RunRecorder:
             lines.append(f"{C} <{RUN}rewardBreakdown> {self._breakdown(combo, out)} .\n")
         for k in range(A):
             if not lg[k]:
-                lines.append(f"{C} <{RUN}option> {self._option(k, why[k], out)} .\n")
+                lines.append(f"{C} <{RUN}option> {self._option(k, tuple(why[k]), out)} .\n")
         out.extend(lines)
         return C
 
