@@ -16,7 +16,7 @@ import numpy as np
 
 from .rules import Rules
 
-__all__ = ["move_distance", "move_distance_table", "move_distances"]
+__all__ = ["move_distance", "move_distance_table", "move_distances", "moves_distance_table", "moves_of"]
 
 
 _TABLES: dict[tuple, np.ndarray] = {}
@@ -26,8 +26,18 @@ def move_distance_table(rules: Rules, H: int, W: int) -> np.ndarray:
     """(2H-1, 2W-1) float64, read-only: the fewest moves for each displacement (drow, dcol), at
     ``[H - 1 + drow, W - 1 + dcol]``, on an empty H x W grid; ``H + W`` where no sequence of the
     ontology's moves reaches it. Cached per (moves, H, W)."""
+    return moves_distance_table(moves_of(rules), H, W)
+
+
+def moves_of(rules: Rules) -> tuple[tuple[int, int], ...]:
+    """The (drow, dcol) displacements of the action ontology's non-stay actions."""
+    return tuple((int(d[0]), int(d[1])) for d, st in zip(rules.action_delta, rules.is_stay) if not st)
+
+
+def moves_distance_table(moves, H: int, W: int) -> np.ndarray:
+    """:func:`move_distance_table` for these (drow, dcol) moves (a record's vocabulary keeps them, not the rules)."""
     H, W = int(H), int(W)
-    moves = tuple((int(d[0]), int(d[1])) for d, st in zip(rules.action_delta, rules.is_stay) if not st)
+    moves = tuple((int(a), int(b)) for a, b in moves if (int(a), int(b)) != (0, 0))
     key = (moves, H, W)
     table = _TABLES.get(key)
     if table is None:

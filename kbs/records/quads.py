@@ -78,7 +78,8 @@ Attended entities follow the attention slots (``entity_types``; without it, the 
 self, prey in index order, the other predators in index order, one per guidance cell): the k-th
 ``PreyLocation`` slot is prey k, the k-th ``OtherPredatorLocation`` slot is the k-th other
 predator (indices other than the decider's, ascending), the k-th ``SalientCellLocation`` slot is
-the k-th guidance cell nearest the decider (Manhattan distance from its ``fromCell``, ties by
+the k-th guidance cell nearest the decider (the fewest of the action ontology's moves from its
+``fromCell``, kbs.grid; Manhattan for a journal without the moves; ties by
 (row, col): the order of ``rl.tokens.salient_fields``, so the step's ``guidance`` must be the cells
 the observation's salient fields were made of; recorded as ``.../salient{g}`` with g the cell's
 index in ``guidance``), the k-th ``PreyNeighbourCellLocation`` slot is neighbour ``k % K`` of prey
@@ -115,6 +116,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ..grid import moves_distance_table, moves_of
 from .committer import _Committer
 from .errors import RecordError
 from .iris import (
@@ -206,6 +208,14 @@ def _bit_columns(bits: np.ndarray) -> list[np.ndarray]:
     return out or [np.zeros(n, np.int64)]
 
 
+def _moves_apart(dist, H: int, W: int, a, b) -> int:
+    """Moves from cell a to cell b by the distance table (``kbs.grid``), or Manhattan when it is None."""
+    dr, dc = int(b[0]) - int(a[0]), int(b[1]) - int(a[1])
+    if dist is None:
+        return abs(dr) + abs(dc)
+    return int(dist[H - 1 + dr, W - 1 + dc])
+
+
 def vocabulary(rules) -> dict:
     """What the recorder needs of the compiled rules, as JSON-able data (saved with the journal)."""
     if isinstance(rules, dict):
@@ -217,6 +227,8 @@ def vocabulary(rules) -> dict:
         "components": {r.name: r.iri for r in rules.rewards},
         "iris": dict(rules.iris),
         "neighbour_offsets": np.asarray(rules.neighbour_offsets).reshape(-1, 2).tolist(),
+        # the action ontology's moves: salient slots are ordered by the fewest of them (kbs.grid)
+        "moves": [list(m) for m in moves_of(rules)],
     }
 
 
@@ -642,6 +654,8 @@ class RunRecorder:
     def _attention_lines(self, ep, st, n_ep, T, P, Q, H, W, ent_cls, steps, pred_iris, prey_iris, out) -> None:
         """Attended entities, one per attention slot (see the module docstring)."""
         cell = self._cell
+        moves = self.vocabulary.get("moves")
+        dist = moves_distance_table(moves, H, W) if moves else None
         att = np.asarray(st["attention"], dtype=np.float64).reshape(T, P, -1)
         att_text = np.asarray(_dbl_strings(att), dtype=object).reshape(att.shape)
         p_obs, p_at, p_agent, p_w = (
@@ -679,11 +693,12 @@ class RunRecorder:
                     )
                 i_prey = i_other = i_sal = i_nb = i_free = 0
                 others = [j for j in range(P) if j != p]
-                # salient slots are nearest first from this predator (rl.tokens.salient_fields)
+                # salient slots are nearest first from this predator, in the ontology's moves
+                # (rl.tokens.salient_fields; Manhattan for a journal written before the moves were kept)
                 sal_order = sorted(
                     range(len(gcell)),
                     key=lambda g: (
-                        abs(guidance[i][g][0] - pl_all[i][p][0]) + abs(guidance[i][g][1] - pl_all[i][p][1]),
+                        _moves_apart(dist, H, W, pl_all[i][p], guidance[i][g]),
                         guidance[i][g][0],
                         guidance[i][g][1],
                     ),

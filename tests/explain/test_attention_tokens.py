@@ -17,14 +17,39 @@ S = 2  # salient slots; each step has three guidance cells, so the farthest neve
 NAME = "tokens"
 
 
-def _play(kb, seed=0, steps=6):
+def _diagonal(rules):
+    """The rules with the four diagonal moves added (what an edited action ontology compiles to)."""
+    import dataclasses
+
+    king = [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)]
+    delta = np.array(king, dtype=np.int64)
+    names = (*rules.action_names[:4], "up-left", "up-right", "down-left", "down-right", "stay")
+    iris = (*rules.action_iris[:4], *(rules.action_iris[0] + f"_diag{i}" for i in range(4)), rules.action_iris[4])
+    classes = (*rules.action_classes[:4], *(rules.action_classes[0],) * 4, rules.action_classes[4])
+    applies = [
+        dataclasses.replace(r, applies_to=np.r_[r.applies_to[:4], [True] * 4, r.applies_to[4:]])
+        for r in rules.illegality_rules
+    ]
+    return dataclasses.replace(
+        rules,
+        action_delta=delta,
+        is_stay=(delta == 0).all(axis=1),
+        action_names=names,
+        action_iris=iris,
+        action_classes=classes,
+        illegality_rules=tuple(applies),
+    )
+
+
+def _play(kb, seed=0, steps=6, rules=None):
     """One recorded-format episode of 3 predators, 2 prey on a 6x7 grid, decisions by an attention
-    network; prey 0 starts in a corner with two predators beside it, who stay: captured at step 0."""
+    network; prey 0 starts in a corner with two predators beside it, who stay: captured at step 0.
+    The salient slots are ordered by the rules' moves (``rules``: kb's, or other moves)."""
     from rl.agents import IndependentDQN
     from rl.core import PursuitCore
     from rl.tokens import TokenLayout, salient_fields
 
-    rules = kb.rules
+    rules = kb.rules if rules is None else rules
     core = PursuitCore(rules, grid_size=(6, 7), n_predators=3, n_prey=2, prey_mode="F", prey_neighbours=True, seed=seed)
     layout = TokenLayout.for_core(core, n_salient=S)
     agent = IndependentDQN(3, layout.obs_dim, rules.n_actions, network="attention", layout=layout, seed=seed)
@@ -34,9 +59,10 @@ def _play(kb, seed=0, steps=6):
     rng = np.random.default_rng(seed)
     trace, observed = [], []
     for t in range(steps):
-        guidance = [(0, 0), (5, 6), (2, 3)]
+        # from (4, 4): (5, 6) is nearest either way; then (4, 0) by Manhattan (4 vs 6), (1, 1) by diagonal moves (3 vs 4)
+        guidance = [(1, 1), (4, 0), (5, 6)]
         pred, prey, alive = core.predators[0].copy(), core.prey[0].copy(), core.prey_alive[0].copy()
-        x = np.concatenate([obs, salient_fields(core.predators, [guidance], core.shape, S)], axis=-1)
+        x = np.concatenate([obs, salient_fields(core.predators, [guidance], core.shape, S, rules=rules)], axis=-1)
         actions, q, att = agent.act(x, mask, 0.3, rng)
         if t == 0:
             actions[0, :2] = stay
@@ -78,15 +104,17 @@ def _play(kb, seed=0, steps=6):
     return ep, layout, agent, np.stack(observed)
 
 
-@pytest.fixture(scope="module")
-def recorded(kb, tmp_path_factory):
+@pytest.fixture(scope="module", params=["shipped", "diagonal"])
+def recorded(kb, tmp_path_factory, request):
     from kbs.records.quads import RunRecorder
     from kbs.records.stores import open_store
 
-    ep, layout, agent, observed = _play(kb)
+    rules = kb.rules if request.param == "shipped" else _diagonal(kb.rules)
+    ep, layout, agent, observed = _play(kb, rules=rules)
+    ep["rules"] = rules
     run_dir = tmp_path_factory.mktemp("att-runs") / NAME
     store = open_store(run_dir)
-    rec = RunRecorder(store, NAME, kb.rules, {"network": "attention"}, [], kb.rules.ontology_hash, background=False)
+    rec = RunRecorder(store, NAME, rules, {"network": "attention"}, [], kb.rules.ontology_hash, background=False)
     rec.start()
     rec.record_episode(ep)
     rec.close()
@@ -118,6 +146,8 @@ def _weights(run_dir, t, p):
 
 
 def test_every_token_is_recorded_with_its_weight(kb, recorded):
+    from rl.tokens import salient_order
+
     run_dir, ep, layout, agent, observed = recorded
     offsets = np.asarray(kb.rules.neighbour_offsets).tolist()
     H, W = ep["shape"]
@@ -138,15 +168,8 @@ def test_every_token_is_recorded_with_its_weight(kb, recorded):
                     j = others[int(name[6:-1])]
                     key = (cls, f"pred{j}", f"predator_{j}", None)
                 elif name.startswith("salient["):
-                    order = sorted(
-                        range(3),
-                        key=lambda g: (
-                            abs(st["guidance"][g][0] - st["predators"][p][0])
-                            + abs(st["guidance"][g][1] - st["predators"][p][1]),
-                            st["guidance"][g],
-                        ),
-                    )
-                    g = order[int(name[8:-1])]
+                    nearest = salient_order(st["predators"][p], st["guidance"], rules=ep["rules"], shape=(H, W))
+                    g = [tuple(c) for c in st["guidance"]].index(nearest[int(name[8:-1])])
                     key = (cls, f"salient{g}", None, tuple(st["guidance"][g]))
                 else:
                     q = int(name[5])
@@ -200,6 +223,8 @@ def test_off_grid_neighbour_cells_are_typed_off_grid(recorded):
 
 
 def test_explain_shows_every_entity_with_its_weight(recorded):
+    from rl.tokens import salient_order
+
     run_dir, ep, layout, agent, observed = recorded
     ex = explain.load_episode(run_dir, 1)
     for s, st in zip(ex.steps, ep["steps"]):
@@ -213,7 +238,7 @@ def test_explain_shows_every_entity_with_its_weight(recorded):
             classes = {o.entity_class.qname for o in d.attention}
             assert {"st:PreyNeighbourCellLocation", "st:FreeNeighbourCellLocation", "st:SalientCellLocation"} <= classes
             sal = {tuple(o.cell): o.attention for o in d.attention if o.entity_class.qname == "st:SalientCellLocation"}
-            near = sorted(st["guidance"], key=lambda g: (abs(g[0] - d.cell[0]) + abs(g[1] - d.cell[1]), g))
+            near = salient_order(d.cell, st["guidance"], rules=ep["rules"], shape=(6, 7))  # in the rules' moves
             assert set(sal) == set(near[:S])  # the farthest guidance cell had no slot
             e = layout.names.index("salient[0]")
             assert sal[tuple(near[0])] == pytest.approx(float(st["attention"][p, e]), rel=1e-6)
