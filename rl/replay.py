@@ -477,18 +477,28 @@ class MultiAgentReplay:
             return
         if not index.shape[1]:
             return
+        prio = self._priorities(td)
+        if self._rank:
+            self._rank_update(index, np.abs(td))
+            return
+        self._tree.update(index, self._boosted(index, prio), validate=False)  # index and values checked above
+
+    def _priorities(self, td: np.ndarray) -> np.ndarray:
+        """``(|td| + eps)**omega`` of (P, k) TD errors, which must be finite; raises the running maximum
+        (a new transition's priority). The one formula, for this replay and for a ReplayGroup's members."""
         prio = (np.abs(td) + self.eps) ** self.omega
         row_max = prio.max(axis=1)
         if not (row_max < np.inf).all():  # NaN or inf TD errors
             raise ValueError("td_abs must be finite")
         np.maximum(self._max_prio, row_max, out=self._max_prio)
-        if self._rank:
-            self._rank_update(index, np.abs(td))
-            return
+        return prio
+
+    def _boosted(self, index: np.ndarray, prio: np.ndarray) -> np.ndarray:
+        """``prio`` x guidance_boost where the transition at ``index`` is guided (aPER); as is otherwise."""
         if self.kind == "aper":
             g = self._guided.reshape(-1).take(self._row0 + index)
             prio = np.where(g, prio * self.guidance_boost, prio)
-        self._tree.update(index, prio, validate=False)  # index and values checked above
+        return prio
 
     # ------------------------------------------------------------------ rank variant
     def _guided_of(self, index: np.ndarray) -> np.ndarray:
@@ -838,12 +848,4 @@ class ReplayGroup:
                 raise ValueError(f"td_abs must have shape {index.shape}, got {td.shape}")
             if not index.shape[1]:
                 continue
-            prio = (np.abs(td) + rep.eps) ** rep.omega
-            row_max = prio.max(axis=1)
-            if not (row_max < np.inf).all():  # NaN or inf TD errors
-                raise ValueError("td_abs must be finite")
-            np.maximum(rep._max_prio, row_max, out=rep._max_prio)
-            if rep.kind == "aper":
-                g = rep._guided.reshape(-1).take(rep._row0 + index)
-                prio = np.where(g, prio * rep.guidance_boost, prio)
-            rep._tree.update(index, prio, validate=False)
+            rep._tree.update(index, rep._boosted(index, rep._priorities(td)), validate=False)
