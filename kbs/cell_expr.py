@@ -212,9 +212,7 @@ def _narrow(c: CellClass) -> CellClass:
 
 def _widen(c: CellClass, C: int) -> CellClass:
     """The same class's table over counts up to ``C`` (the last row and column repeat: clipped counts)."""
-    t = c.table
-    idx = np.minimum(np.arange(C + 1), t.shape[0] - 1)
-    return CellClass(name=c.name, off_grid=c.off_grid, table=t[np.ix_(idx, idx)], definition=c.definition)
+    return CellClass(name=c.name, off_grid=c.off_grid, table=c.upto(C), definition=c.definition)
 
 
 def compile_cell_classes(world, where, names) -> dict[str, CellClass]:

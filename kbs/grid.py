@@ -20,6 +20,7 @@ __all__ = ["move_distance", "move_distance_table", "move_distances", "moves_dist
 
 
 _TABLES: dict[tuple, np.ndarray] = {}
+_INT_TABLES: dict[tuple, np.ndarray] = {}
 
 
 def move_distance_table(rules: Rules, H: int, W: int) -> np.ndarray:
@@ -31,7 +32,8 @@ def move_distance_table(rules: Rules, H: int, W: int) -> np.ndarray:
 
 def moves_of(rules: Rules) -> tuple[tuple[int, int], ...]:
     """The (drow, dcol) displacements of the action ontology's non-stay actions."""
-    return tuple((int(d[0]), int(d[1])) for d, st in zip(rules.action_delta, rules.is_stay) if not st)
+    delta = np.asarray(rules.action_delta).reshape(-1, 2)[~np.asarray(rules.is_stay, dtype=bool)]
+    return tuple((a, b) for a, b in delta.tolist())
 
 
 def moves_distance_table(moves, H: int, W: int) -> np.ndarray:
@@ -75,5 +77,8 @@ def move_distances(rules: Rules | None, shape, d) -> np.ndarray:
     if rules is None:
         return np.abs(d).sum(-1)
     H, W = int(shape[0]), int(shape[1])
-    table = move_distance_table(rules, H, W).astype(np.int64)
+    key = (moves_of(rules), H, W)
+    table = _INT_TABLES.get(key)
+    if table is None:  # the int64 copy once per (moves, shape): this runs on every training step
+        table = _INT_TABLES[key] = moves_distance_table(key[0], H, W).astype(np.int64)
     return table[np.clip(H - 1 + d[..., 0], 0, 2 * H - 2), np.clip(W - 1 + d[..., 1], 0, 2 * W - 2)]

@@ -18,6 +18,7 @@ resolve, capture is checked, prey move.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -79,25 +80,26 @@ class CellClass:
     def __hash__(self) -> int:
         return hash((self.name, self.off_grid, self.definition, self.table.tobytes()))
 
-    @property
+    # derived from the table once (the game asks them on every step): cached on the instance
+    @functools.cached_property
     def needs_predators(self) -> bool:
         """Whether the class depends on how many predators stand on a grid cell."""
         return bool((self.table != self.table[:1, :]).any())
 
-    @property
+    @functools.cached_property
     def needs_prey(self) -> bool:
         """Whether the class depends on how many live prey stand on a grid cell."""
         return bool((self.table != self.table[:, :1]).any())
 
-    @property
+    @functools.cached_property
     def needs_counts(self) -> bool:
         """Whether "some" is not enough: the class tells 1 from 2 or more of a kind (``occupiedBy min 2``)."""
         return bool((self.table[2:, :] != self.table[1:2, :]).any() or (self.table[:, 2:] != self.table[:, 1:2]).any())
 
-    @property
-    def grid_part(self) -> bool:
-        """Whether some grid cell is of this class (False for st:OffGridCell)."""
-        return bool(self.table.any())
+    def upto(self, C: int) -> np.ndarray:
+        """The table over counts up to ``C`` >= its own (the last row and column repeat: clipped counts)."""
+        idx = np.minimum(np.arange(C + 1), self.table.shape[0] - 1)
+        return self.table[np.ix_(idx, idx)]
 
     def holds(self, off, predator=None, prey=None):
         """Whether cells are of this class, from arrays (or scalars) of one shape: ``off`` the cell is outside

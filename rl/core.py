@@ -213,11 +213,10 @@ class PursuitCore:
         # the capture rule for the compiled loops (rl.core_jit): whether off-grid neighbours block, and
         # the union of the blocking classes' tables over (predators, live prey) on a grid cell
         C = max([1] + [c.table.shape[0] - 1 for c in self._cap_classes])
-        idx = [np.minimum(np.arange(C + 1), c.table.shape[0] - 1) for c in self._cap_classes]
         self._cap_off = any(c.off_grid for c in self._cap_classes)
         self._cap_table = np.zeros((C + 1, C + 1), dtype=np.bool_)
-        for c, i in zip(self._cap_classes, idx):
-            self._cap_table |= c.table[np.ix_(i, i)]
+        for c in self._cap_classes:
+            self._cap_table |= c.upto(C)
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
         self._need_prey_occ = Q > 1 or any(c.needs_prey for c in self._classes.values())

@@ -34,6 +34,7 @@ import torch
 
 import kbs
 from kbs.errors import DamagedRunError, RefusedError
+from kbs.grid import move_distances
 from kbs.paths import child_dir
 
 from .config import ConfigError, TrainConfig, check_memory, load_toml, to_toml
@@ -309,8 +310,6 @@ def _prey_near(predators, prey, prey_alive, near: int = 1, rules=None, shape=Non
     """(B,) bool: some predator is within ``near`` of the action ontology's moves (kbs.grid; Manhattan without
     ``rules``) of a live prey: the agents observe the prey (the paper's third measure of the adaptable
     interface; rl.report)."""
-    from kbs.grid import move_distances
-
     d = move_distances(rules, shape, predators[:, :, None, :] - prey[:, None, :, :])  # (B, P, Q)
     return (np.where(prey_alive[:, None, :], d, 1 << 30).min(axis=(1, 2))) <= near
 
