@@ -19,6 +19,9 @@ pu:IllegalOption under the game's conflict resolution, and counts the executed o
 cell two or more choose), and each state after the move the engine made (a capture ABox: the prey
 that the move captures). `compare` holds these against the engine's step: the outcomes, and each
 reward component as HermiT's occurrences of its event (pu:occursAs) times the ontology's rewardValue.
+The distance events count moves, which no class classifies: per state after the move, HermiT finds the
+cells next to each prey each predator could still fill (`_FreeCellsAbox`) and the fewest of the action
+ontology's moves from each predator to each cell (`_DistanceAbox`: Horn chains, a breadth-first search).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .ontology import ACT, PU, ST, load_world
+from .rules import REWARD_EVENTS
 
 
 @dataclass
@@ -95,6 +99,10 @@ class StepVerdict:
     #: per grid cell two or more chosen options move into: how many of them HermiT entails are carried
     #: out (a pu:ExecutedOption targeting it), None if no number is entailed
     winners: dict[tuple[int, int], int | None] = field(default_factory=dict)
+    #: per state after the move asked about (the same keys as `after`), per predator: the fewest of the
+    #: ontology's moves HermiT finds from its cell to a live prey's cell and to a free neighbour cell of
+    #: a live prey (`_DistanceAbox`), None where no such cell is within reach
+    distances: dict[tuple, list[tuple[int | None, int | None]]] = field(default_factory=dict)
 
     def outcome(self, i: int) -> str:
         """HermiT's outcome of predator i's chosen option.
@@ -159,41 +167,58 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
     """
     world = load_world(kb.files)
     tbox = list(world.ontologies.values())
+    state_tbox = [o for o in tbox if o.base_iri == ST]
     moves = [_MovesAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps = [_CaptureAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps_asked = [c for c in caps if c.prey]
     step_aboxes: list = []
+    counts_moves = any(c.event in DISTANCE_EVENTS for c in kb.rules.rewards)
     for k, s in enumerate(states):
         st = steps[k] if steps is not None else None
         if st is None:
             step_aboxes.append(None)
             continue
         actions, afters = st
-        after = {}
+        after: dict[tuple, _CaptureAbox] = {}
+        free: dict[tuple, tuple[_FreeCellsAbox, _DistanceAbox]] = {}
         for j, cells in enumerate(afters):
             key = tuple((int(r), int(c)) for r, c in np.asarray(cells).reshape(-1, 2))
             if key not in after:
                 moved = State(s.shape, np.asarray(key).reshape(-1, 2), s.prey, s.prey_alive)
                 after[key] = _CaptureAbox(kb, world, k, moved, tag=f"-after{j}")
-        step_aboxes.append((_StepAbox(kb, world, k, s, actions), after))
+                if counts_moves:
+                    free[key] = (
+                        _FreeCellsAbox(kb, world, k, moved, tag=f"-after{j}"),
+                        _DistanceAbox(kb, world, k, moved, tag=f"-after{j}"),
+                    )
+        step_aboxes.append((_StepAbox(kb, world, k, s, actions), after, free))
     asked = [m.onto for m in moves] + [c.onto for c in caps_asked]
     for sa in step_aboxes:
         if sa is not None:
             asked.append(sa[0].onto)
             asked.extend(c.onto for c in sa[1].values() if c.prey)
+            # the free cells need only the state ontology's terms: its TBox alone (1.6x faster); the moves, none
+            asked.extend((fc.onto, state_tbox) for fc, _d in sa[2].values())
+            asked.extend((d.onto, []) for _fc, d in sa[2].values())
     types = hermit_types(world, tbox, asked)
+    distances: list[dict] = [{} for _ in states]
+    for k, sa in enumerate(step_aboxes):
+        for key, (fc, dab) in sa[2].items() if sa is not None else []:
+            moved = State(states[k].shape, np.asarray(key).reshape(-1, 2), states[k].prey, states[k].prey_alive)
+            distances[k][key] = _distances(dab.read(types), fc.read(types), moved, sa[1][key].read(types))
     out = []
-    for m, c, sa in zip(moves, caps, step_aboxes):
+    for k, (m, c, sa) in enumerate(zip(moves, caps, step_aboxes)):
         legal, illegal, hits, cfc, cc, ncfc = m.read(types)
         step = None
         if sa is not None:
-            step_abox, after = sa
+            step_abox, after, _free = sa
             step = StepVerdict(
                 actions=step_abox.actions_asked,
                 targets=step_abox.targets,
                 option_types=step_abox.read(types),
                 winners=step_abox.read_winners(types),
                 after={key: ab.read_types(types) for key, ab in after.items()},
+                distances=distances[k],
             )
         out.append(
             Verdict(
@@ -216,6 +241,8 @@ _TYPE_LINE = re.compile(r"^(Type|SubClassOf|EquivalentClasses)\( ((?:<[^>]+>\s*)
 def hermit_types(world, tbox: list, aboxes: list) -> dict[str, set[str]]:
     """Run HermiT once over several ontologies, each the TBox `tbox` plus one of `aboxes`.
 
+    An entry of `aboxes` may be a pair (ABox, TBox) to reason over another TBox (a part of the
+    game's, where a question needs only that part: a smaller TBox is a faster realization).
     Returns {individual IRI: the IRIs of all its entailed named classes} for the individuals
     of the ABoxes (their IRIs must differ between ABoxes). Raises InconsistentOntologyError when
     an ABox contradicts the ontologies and ReasonerUnavailableError when Java or HermiT fails.
@@ -232,15 +259,19 @@ def hermit_types(world, tbox: list, aboxes: list) -> dict[str, set[str]]:
     java = java_executable()
     keep = lambda graph, s, p, o, d=None, *rest: p != owl_imports  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="kbs-verify-") as tmp:
-        buf = io.BytesIO()
-        for o in tbox:
-            o.save(buf, format="ntriples", filter=keep, commit=False)
-        tbox_nt = buf.getvalue()
+        tbox_nt: dict[tuple, bytes] = {}
         paths = []
-        for i, abox in enumerate(aboxes):
+        for i, entry in enumerate(aboxes):
+            abox, its_tbox = entry if isinstance(entry, tuple) else (entry, tbox)
+            key = tuple(id(o) for o in its_tbox)
+            if key not in tbox_nt:
+                buf = io.BytesIO()
+                for o in its_tbox:
+                    o.save(buf, format="ntriples", filter=keep, commit=False)
+                tbox_nt[key] = buf.getvalue()
             path = os.path.join(tmp, f"state-{i}.nt")
             with open(path, "wb") as f:
-                f.write(tbox_nt)
+                f.write(tbox_nt[key])
                 abox.save(f, format="ntriples", filter=keep, commit=False)
             paths.append(path)
         here = os.path.dirname(owlready2.__file__)
@@ -495,6 +526,176 @@ class _CaptureAbox(_Abox):
         return [
             set(types.get(self.prey[j].iri, set())) if j in self.prey else set() for j in range(len(self.state.prey))
         ]
+
+
+#: the built-in reward events whose count is a number of moves (kbs.rules.REWARD_EVENTS' values)
+DISTANCE_EVENTS = ("distance", "blocking_distance")
+
+
+class _FreeCellsAbox(_Abox):
+    """The cells next to each prey that each predator could still fill (pu:BlockingCellDistanceEvent), found by HermiT.
+
+    Each prey alive before the step (the one member of a class ``prey_j``) on its cell, that cell's neighbours under
+    the game's neighbourhood (``st:hasNeighbour``), the predators on them, each neighbour cell's occupants closed
+    (``occupiedBy max n``, the agents pairwise different). Per predator i, a class ``other_i`` that every other
+    predator is in and i is not (identity, no game rule: with nominals instead this ABox was 100 times slower).
+    HermiT classifies each neighbour cell under ``free_i_j ≡ st:GridCell ⊓ ∃st:hasNeighbour⁻.(∃st:occupiedBy.prey_j)
+    ⊓ ¬∃st:occupiedBy.(st:Predator ⊓ other_i)``: on the grid, next to prey j, held by no predator but i.
+    """
+
+    def __init__(self, kb, world, k: int, s: State, tag: str = ""):
+        import types as pytypes
+
+        import owlready2
+
+        super().__init__(kb, world, f"free-{k}{tag}")
+        self.state = s
+        H, Wd = s.shape
+        offsets = _ontology_offsets(world, self.rules)
+        alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
+        homes = {(int(r), int(c)) for (r, c), a in zip(s.prey, alive) if a}
+        near = homes | {(r + dr, c + dc) for r, c in homes for dr, dc in offsets}
+        Thing, Not, Inverse = owlready2.Thing, owlready2.Not, owlready2.Inverse
+        with self.onto:
+            cells, cell = self.grid(k, s)
+            preds, prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in near)
+            # every predator, wherever it stands: `other_i` must know them all
+            for i in range(len(s.predators)):
+                if i not in preds:
+                    preds[i] = self.c_Pred(f"s{k}_predator_{i}")
+            self.nbs: dict[int, list[tuple[int, int]]] = {}
+            for j in prey:
+                r, c = (int(x) for x in s.prey[j])
+                self.nbs[j] = [(r + dr, c + dc) for dr, dc in offsets]
+                self.p_nb[cell(r, c)] = [cell(*rc) for rc in self.nbs[j]]
+            for rc in sorted(near):
+                if 0 <= rc[0] < H and 0 <= rc[1] < Wd:
+                    cell(*rc).is_a.append(self.p_occupiedBy.max(len(occupants.get(rc, []))))
+            agents = list(preds.values()) + list(prey.values())
+            if len(agents) > 1:
+                owlready2.AllDifferent(agents)
+            others: dict[int, Any] = {i: pytypes.new_class(f"other_{i}", (Thing,)) for i in preds}
+            for i, a in preds.items():
+                a.is_a.extend(o for i2, o in others.items() if i2 != i)
+                a.is_a.append(Not(others[i]))
+            self.free: dict[tuple[int, int], str] = {}
+            for j, q in prey.items():
+                mark: Any = pytypes.new_class(f"prey_{j}", (Thing,))
+                q.is_a.append(mark)
+                for i in preds:
+                    f: Any = pytypes.new_class(f"free_{i}_{j}", (Thing,))
+                    # fresh constructs for each use: owlready2 copies a construct already used elsewhere
+                    f.equivalent_to = [
+                        self.c_GridCell
+                        & Inverse(self.p_nb).some(self.p_occupiedBy.some(mark))
+                        & Not(self.p_occupiedBy.some(self.c_Pred & others[i]))
+                    ]
+                    self.free[(i, j)] = f.iri
+        self.cells = cells
+
+    def read(self, types: dict[str, set[str]]) -> dict[tuple[int, int], list[tuple[int, int]]]:
+        """(predator i, prey j) -> the cells next to prey j HermiT entails predator i could fill."""
+        return {
+            (i, j): [rc for rc in self.nbs[j] if iri in types.get(self.cells[rc].iri, set())]
+            for (i, j), iri in self.free.items()
+        }
+
+
+class _DistanceAbox(_Abox):
+    """The fewest moves from each predator to every grid cell, found by HermiT.
+
+    Every grid cell of the state (after the move), with an edge ``oneMoveFrom`` (a property of this ABox)
+    to each cell from the grid cells the moves of the action ontology lead from: their rowDelta and colDelta
+    as the files state them, not the compiled tables; a move off the grid is no edge (a predator cannot make
+    it). Other agents are no obstacle: the events count moves on an empty grid. Per predator i, its cell is
+    asserted in ``from_i``, and ``from_i ⊑ reach_i_0``, ``reach_i_(n-1) ⊔ ∃oneMoveFrom.reach_i_(n-1) ⊑ reach_i_n``
+    up to n = H W - 1 (every reachable cell): Horn axioms, whose least model is the breadth-first search, so
+    HermiT never branches (the same chains as equivalences took 100 times longer). A cell is n moves from
+    predator i where n is the least ``reach_i_n`` HermiT entails for it. No TBox of the game is needed.
+    """
+
+    def __init__(self, kb, world, k: int, s: State, tag: str = ""):
+        import types as pytypes
+
+        import owlready2
+
+        super().__init__(kb, world, f"distance-{k}{tag}")
+        W_ = self.world
+        self.state = s
+        H, Wd = s.shape
+        moves = []
+        for iri in self.rules.action_iris:
+            act = W_[iri]
+            if act is None:
+                continue
+            dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]
+            if len(dr) == 1 and len(dc) == 1 and (int(dr[0]), int(dc[0])) != (0, 0):
+                moves.append((int(dr[0]), int(dc[0])))
+        with self.onto:
+            self.cells = cell = {(r, c): owlready2.Thing(_cell_name(k, r, c)) for r in range(H) for c in range(Wd)}
+            one_move_from: Any = pytypes.new_class("oneMoveFrom", (owlready2.ObjectProperty,))
+            for (r, c), ind in cell.items():
+                one_move_from[ind] = [cell[t] for t in sorted({(r - dr, c - dc) for dr, dc in moves}) if t in cell]
+            self.reach: dict[int, list[str]] = {}
+            for i, (r, c) in enumerate(s.predators):
+                start: Any = pytypes.new_class(f"from_{i}", (owlready2.Thing,))
+                cell[(int(r), int(c))].is_a.append(start)
+                chain, prev = [], start
+                for n in range(max(1, H * Wd)):
+                    c_n: Any = pytypes.new_class(f"reach_{i}_{n}", (owlready2.Thing,))
+                    prev.is_a.append(c_n)
+                    if n:
+                        owlready2.GeneralClassAxiom(one_move_from.some(prev)).is_a.append(c_n)
+                    chain.append(c_n.iri)
+                    prev = c_n
+                self.reach[i] = chain
+
+    def read(self, types: dict[str, set[str]]) -> list[dict[tuple[int, int], int]]:
+        """Per predator: {grid cell: the fewest moves to it} for the cells HermiT entails it reaches."""
+        out = []
+        for chain in self.reach.values():
+            d = {}
+            for rc, ind in self.cells.items():
+                t = types.get(ind.iri, set())
+                n = next((n for n, iri in enumerate(chain) if iri in t), None)
+                if n is not None:
+                    d[rc] = n
+            out.append(d)
+        return out
+
+
+def _distances(moves: list[dict], free: dict, s: State, captured: np.ndarray) -> list[tuple[int | None, int | None]]:
+    """Per predator: (moves to the nearest live prey's cell, moves to the nearest cell it could fill), None where
+    no such cell is within reach; from HermiT's moves (`_DistanceAbox.read`), its free cells
+    (`_FreeCellsAbox.read`) and the prey the step captured (`captured` (Q,), left out)."""
+    alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
+    live = [j for j in range(len(s.prey)) if alive[j] and not captured[j]]
+
+    def nearest(d: dict, cells) -> int | None:
+        vals = [d[rc] for rc in cells if rc in d]
+        return min(vals) if vals else None
+
+    return [
+        (
+            nearest(d, [(int(s.prey[j][0]), int(s.prey[j][1])) for j in live]),
+            nearest(d, [rc for j in live for rc in free.get((i, j), [])]),
+        )
+        for i, d in enumerate(moves)
+    ]
+
+
+def expected_distance_count(event: str, d: tuple[int | None, int | None], any_prey: bool) -> int | None:
+    """The count of a distance event (kbs.rules.REWARD_EVENTS' "distance" or "blocking_distance") for a predator
+    whose HermiT distances are ``d`` (`_DistanceAbox.read`), as pu:DistanceEvent's and pu:BlockingCellDistanceEvent's
+    comments define it: the moves to the nearest live prey, at least one; the moves to the nearest cell the predator
+    could still fill, else (every such cell held by others) the moves to the nearest live prey, at least one; 0 when
+    no prey is left. None: HermiT gave no distance where one is needed."""
+    to_prey, to_free = d
+    if not any_prey:
+        return 0
+    if event == "blocking_distance" and to_free is not None:
+        return to_free
+    return None if to_prey is None else max(1, to_prey)
 
 
 def _is_option_class(cls, Option) -> bool:
@@ -796,6 +997,8 @@ def _compare_step(
             )
     for cname, value, event, occ, is_opt in spec:
         if occ is None:
+            if REWARD_EVENTS.get(event) in DISTANCE_EVENTS and cname in ans.parts:
+                _compare_distance(here, s, step, engine, ans, cname, value, event, bad)
             continue
         c: int | None
         if cname not in ans.parts:
@@ -833,6 +1036,41 @@ def _compare_step(
     known = {c[0] for c in spec}
     for cname in sorted(set(ans.parts) - known):
         bad.append(f"{here}: reward component {cname!r}: HermiT: no such component in the ontologies; {engine}: paid")
+
+
+def _compare_distance(here, s: State, step: StepVerdict, engine: str, ans: StepAnswer, cname, value, event, bad):
+    """A distance reward component of one step: HermiT's moves (`_DistanceAbox`) x rewardValue vs the engine's."""
+    kind = REWARD_EVENTS[event]
+    alive = np.asarray(s.prey_alive, dtype=bool)
+    for i in range(len(s.predators)):
+        for d in range(ans.cells.shape[0]):
+            key = tuple((int(r), int(cc)) for r, cc in ans.cells[d])
+            dist = step.distances.get(key)
+            if dist is None:
+                continue  # that state after the move was not asked about
+            prey_types = step.after.get(key, [set()] * len(alive))  # HermiT's captures in that state
+            any_prey = any(a and PU + "CapturedPrey" not in t for a, t in zip(alive, prey_types))
+            n = expected_distance_count(kind, dist[i], any_prey)
+            got = float(ans.parts[cname][d, i])
+            to_prey, to_free = dist[i]
+            if not any_prey:
+                how = "no live prey after the step"
+            else:
+                how = "no live prey within reach" if to_prey is None else f"{to_prey} moves to the nearest live prey"
+                if kind == "blocking_distance":
+                    how += (
+                        ", no cell it could fill"
+                        if to_free is None
+                        else f", {to_free} to the nearest cell it could fill"
+                    )
+            if n is None or abs(got - n * value) > 1e-5 * max(1.0, abs(n * value)):
+                said = "no count (no distance entailed)" if n is None else f"{n} x {value:g} = {n * value + 0.0:+g}"
+                bad.append(
+                    f"{here}: predator {i} at {key[i]} after the move, reward component {cname!r} (paid on {event})"
+                    + (f", draw {d} of {ans.cells.shape[0]}" if ans.cells.shape[0] > 1 else "")
+                    + f": HermiT: {how}: {said}; {engine}: {got + 0.0:+g}"
+                )
+                break
 
 
 @dataclass
@@ -1020,11 +1258,17 @@ def compare(
             "the event (pu:occursAs; prey classes in the state after the move) x the ontology's rewardValue, "
             f"as {who} pays it: {', '.join(paid) or 'none'}"
         )
-        unpaid = [f"{c[0]} ({c[2]})" for c in spec if c[3] is None]
+        moved = [f"{c[0]} ({c[2]})" for c in spec if c[3] is None and REWARD_EVENTS.get(c[2]) in DISTANCE_EVENTS]
+        if moved:
+            checked.append(
+                f"distance rewards: {', '.join(moved)} for that step, HermiT's fewest moves (over the action "
+                "ontology's rowDelta and colDelta, between grid cells) from each predator to the live prey's cells "
+                "or the cells it could still fill, x the ontology's rewardValue, as " + who + " pays it"
+            )
+        unpaid = [f"{c[0]} ({c[2]})" for c in spec if c[3] is None and REWARD_EVENTS.get(c[2]) not in DISTANCE_EVENTS]
         if unpaid:
             not_checked.append(
-                f"reward components {', '.join(unpaid)}: the event has no pu:occursAs class (its count is a "
-                "number of moves on the grid, which no class of the ontologies classifies)"
+                f"reward components {', '.join(unpaid)}: the event has no pu:occursAs class and is no distance event"
             )
     else:
         not_checked.append(

@@ -24,7 +24,8 @@ def test_ontology_check_prints_what_was_loaded():
     if registered_engines():  # rl's game core, registered by the installed kbs (pyproject's kbs.verify_engines)
         assert "checked: legal actions and captures also as the game core computes them" in text
         assert "checked: conflict outcomes: " in text and "checked: reward components: " in text
-        assert "not checked: reward components distance_cost (BlockingCellDistanceEvent)" in text
+        assert "checked: distance rewards: distance_cost (BlockingCellDistanceEvent)" in text
+        assert "not checked" not in text  # every reward component of the shipped game is held against HermiT
     else:  # an install older than the entry point: the step is not checked, and it says how to fix that
         assert "not checked: conflict outcomes and reward components: no engine of the game's step" in text
         assert "reinstall kbs: pip install -e ." in text

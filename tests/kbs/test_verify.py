@@ -221,10 +221,17 @@ def test_moore8_with_diagonal_moves_verifies_and_agrees(moore8_dir):
     assert report.ok, report.disagreements[:5]
     assert [v.captured[0] for v in report.verdicts[-3:-1]] == [True, False]
     assert sum(int(v.illegal[:, 5:].sum()) for v in report.verdicts) > 5  # diagonal moves blocked somewhere
-    assert [c.split(":")[0] for c in report.checked][-2:] == ["conflict outcomes", "reward components"]
+    assert [c.split(":")[0] for c in report.checked][-3:] == [
+        "conflict outcomes",
+        "reward components",
+        "distance rewards",
+    ]
     step = report.verdicts[-1].step
     assert [step.outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]
     assert step.winners == {(1, 1): 0}
+    # HermiT's moves are diagonal too: (0, 0) is 2 moves from (2, 2), a free cell next to the prey at (3, 3);
+    # predator 2 stands on one, (2, 3), which predator 1 therefore cannot use: its nearest is (2, 2) or (3, 2)
+    assert step.distances == {((0, 0), (0, 2), (2, 3)): [(3, 2), (3, 2), (1, 0)]}
     assert dt < 120, f"moore8 verification took {dt:.0f} s"
 
 
@@ -240,6 +247,6 @@ def test_ontology_check_verify_names_each_disagreement(kb, capsys):
     out = capsys.readouterr().out
     assert "verify: 3 random states asked of HermiT" in out and "0 agree with the compiled tables" in out
     assert "checked: captures" in out and "checked: conflict outcomes" in out and "checked: reward components" in out
-    assert "not checked: reward components distance_cost (BlockingCellDistanceEvent)" in out
+    assert "checked: distance rewards: distance_cost (BlockingCellDistanceEvent)" in out and "not checked" not in out
     assert problems and all(p.startswith("HermiT disagrees with the compiled game in state ") for p in problems)
     assert any("HermiT: illegal (BoundaryBlockedOption); kbs.inquiry: legal" in p for p in problems)

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kbs.verify import DRAWS, State, compare, verify_states
+from kbs.verify import DRAWS, Engine, State, compare, verify_states
 from rl.core import VERIFY
 
 ENGINES = {"the game core": VERIFY}
@@ -50,13 +50,11 @@ def test_the_shipped_game_agrees_on_conflict_outcomes_and_rewards(shipped):
     states, report = shipped
     assert report.ok, report.disagreements[:5]
     checked = [c.split(":")[0] for c in report.checked]
-    assert checked[-2:] == ["conflict outcomes", "reward components"]
-    assert "capture_reward (CaptureEvent: CapturedPrey)" in report.checked[-1]
-    assert "conflict_penalty (ConflictEvent: CancelledOption)" in report.checked[-1]
-    assert report.not_checked == [
-        "reward components distance_cost (BlockingCellDistanceEvent): the event has no pu:occursAs class "
-        "(its count is a number of moves on the grid, which no class of the ontologies classifies)"
-    ]
+    assert checked[-3:] == ["conflict outcomes", "reward components", "distance rewards"]
+    assert "capture_reward (CaptureEvent: CapturedPrey)" in report.checked[-2]
+    assert "conflict_penalty (ConflictEvent: CancelledOption)" in report.checked[-2]
+    assert report.checked[-1].startswith("distance rewards: distance_cost (BlockingCellDistanceEvent) for that step")
+    assert report.not_checked == []  # every reward component of the shipped game is held against HermiT
     steps = [v.step for v in report.verdicts]
     assert [steps[0].outcome(i) for i in range(3)] == ["cancelled", "cancelled", "executed"]  # AllContendersStay
     assert [steps[1].outcome(i) for i in range(3)] == ["cancelled"] * 3
@@ -224,3 +222,81 @@ def test_a_loser_that_does_not_stay_is_reported(random_winner):
         "neither cancelled nor executed entailed: the resolution draws); a broken core: cancelled but ended on (0, 1) in "
     )
     assert any("cell (0, 1), predators carried into it of the 2 choosing it" in d for d in bad.disagreements)
+
+
+# ---------------------------------------------------------------------------- the distance rewards
+def test_hermit_counts_the_moves_to_the_prey_and_to_the_cells_a_predator_could_fill(shipped):
+    """pu:BlockingCellDistanceEvent: moves to the nearest neighbour cell of a live prey no other predator holds."""
+    _states, report = shipped
+    steps = [v.step for v in report.verdicts]
+    # state 0: both contenders stay (AllContendersStay); the prey at (2, 0) of a 3x3 grid has two neighbour
+    # cells on the grid, (1, 0) and (2, 1), both free: (moves to the prey, moves to the nearest free cell)
+    assert steps[0].distances == {((0, 0), (0, 2), (2, 2)): [(2, 1), (4, 3), (2, 1)]}
+    # state 2: the move captures the only prey: no live prey after the step, so no distance to count
+    assert steps[2].distances == {((0, 1), (1, 0)): [(None, None), (None, None)]}
+    # state 4: prey 1 was captured before; predator 2 moves up to (2, 4), next to nothing; prey 0 at (0, 0) has
+    # (1, 0) and (0, 1) on the grid, neither held after the move (the contenders stay at (1, 1) and (1, 3))
+    (key,) = steps[4].distances
+    assert key == ((1, 1), (1, 3), (2, 4))
+    assert steps[4].distances[key] == [(2, 1), (4, 3), (6, 5)]
+
+
+def test_a_free_cell_held_by_the_predator_itself_counts_zero_and_by_another_is_skipped(kb):
+    # prey at (0, 0) of a 3x3 grid: neighbour cells (1, 0) and (0, 1); predator 0 holds (1, 0), predator 1 at (2, 2)
+    s = State((3, 3), [(1, 0), (2, 2)], [(0, 0)], actions=[STAY, STAY])
+    report = compare(kb, [s], engines=ENGINES)
+    assert report.ok, report.disagreements[:3]
+    # predator 0 fills (1, 0) itself: 0 moves; predator 1 cannot use (1, 0) (held by predator 0): (0, 1) is 3 away
+    assert report.verdicts[0].step.distances == {((1, 0), (2, 2)): [(1, 0), (4, 3)]}
+
+
+def test_a_wrong_distance_is_reported(kb, shipped):
+    states, report = shipped
+
+    def one_move_too_many(rules, state, actions):
+        ans, why = VERIFY.transition(rules, state, actions)
+        if ans is not None:
+            ans.parts["distance_cost"] = ans.parts["distance_cost"] - np.float32(0.1)
+        return ans, why
+
+    broken = {"a broken core": Engine("a broken core", transition=one_move_too_many)}
+    bad = compare(kb, states, report.verdicts, engines=broken)
+    assert not bad.ok
+    lines = [d for d in bad.disagreements if "distance_cost" in d]
+    assert lines and all("reward component 'distance_cost' (paid on BlockingCellDistanceEvent)" in d for d in lines)
+    assert lines[0] == (
+        "state 0 (3x3 grid, predators [(0, 0), (0, 2), (2, 2)], prey [(2, 0)]), joint action [right, left, stay]: "
+        "predator 0 at (0, 0) after the move, reward component 'distance_cost' (paid on BlockingCellDistanceEvent), "
+        "draw 0 of 32: HermiT: 2 moves to the nearest live prey, 1 to the nearest cell it could fill: "
+        "1 x -0.1 = -0.1; a broken core: -0.2"
+    )
+    # where no prey is left (state 2), HermiT counts no moves: 0 x -0.1, and the broken core's -0.1 disagrees
+    assert any(
+        d.startswith("state 2 ") and "HermiT: no live prey after the step: 0 x -0.1 = +0; a broken core: -0.1" in d
+        for d in lines
+    )
+
+
+def test_the_distance_to_the_prey_itself_once_the_ontology_pays_on_it(tmp_path_factory):
+    """An edit: the distance cost paid on pu:DistanceEvent (the moves to the prey, at least one) agrees with HermiT."""
+    import kbs
+    from kbs.ontology import PU
+    from tests.kbs.conftest import protege_edit
+
+    def edit(world, ns):
+        world[PU + "paidOn"][ns["pu"].distance_cost] = [world[PU + "DistanceEvent"]]
+
+    kbd = kbs.load(protege_edit(tmp_path_factory.mktemp("dist") / "o", edit), cache=False)
+    assert {c.name: c.event for c in kbd.rules.rewards}["distance_cost"] == "distance"
+    states = step_states()[:1]
+    report = compare(kbd, states, engines=ENGINES)
+    assert report.ok, report.disagreements[:3]
+    assert report.checked[-1].startswith("distance rewards: distance_cost (DistanceEvent)")
+    # the same step with the compiled tables still paying the blocking-cell distance: HermiT says otherwise
+    wrong = _with_component(kbd.rules, "distance_cost", event="blocking_distance")
+    bad = compare(kbd, states, report.verdicts, rules=wrong, engines=ENGINES)
+    assert any(
+        "predator 0 at (0, 0) after the move, reward component 'distance_cost' (paid on DistanceEvent)" in d
+        and "HermiT: 2 moves to the nearest live prey: 2 x -0.1 = -0.2; the game core: -0.1" in d
+        for d in bad.disagreements
+    ), bad.disagreements[:3]
