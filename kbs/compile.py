@@ -27,7 +27,7 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "4"
+COMPILER_VERSION = "5"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
@@ -366,15 +366,17 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
 
     # ---- conflicts
     res = ctx.values(game, PU + "resolvesConflictsBy")
-    if len(res) != 1 or res[0].name not in CONFLICT_RESOLUTIONS:
+    if len(res) != 1:
         raise MissingTermError(
             f"{game.name} must name one conflict resolution (pu:resolvesConflictsBy), one of "
-            f"{sorted(CONFLICT_RESOLUTIONS)}; found {[r.name for r in res]}",
+            f"{sorted(CONFLICT_RESOLUTIONS)} or a new pu:ConflictResolution with pu:favours; "
+            f"found {[r.name for r in res]}",
             file=gfile,
             line=gline,
             term="resolvesConflictsBy",
         )
     conflict = res[0].name
+    favours = None if conflict in CONFLICT_RESOLUTIONS else _favoured(ctx, world, res[0], action_individuals)
 
     # ---- capture: CaptureBlockingCell ≡ D1 ⊔ D2 ...
     CBC = ctx.term(PU + "CaptureBlockingCell", "the class", "pursuit.owl")
@@ -488,6 +490,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         prey_may_share_with_predator=bool(prey_share),
         illegality_rules=tuple(rules),
         conflict_resolution=conflict,
+        conflict_favours=favours,
         capture_blocking=blocking_names,
         step_limit=int(step_limit),
         prey_modes=modes,
@@ -546,6 +549,43 @@ def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:
                     hint=f"change its `targetOf min {part.cardinality}` to `min {max_pred + 1}`, together with "
                     "GridCell's capacity",
                 )
+
+
+def _favoured(ctx, world, resolution, actions):
+    """The compiled option class a new conflict resolution favours (its one pu:favours): the contenders it lets
+    move, at random when more of them choose one cell than it holds; the other contenders stay."""
+    import owlready2
+
+    from .rules import OUTCOMES
+
+    prop = world[PU + "favours"]
+    classes = [c for c in (prop[resolution] if prop is not None else []) if isinstance(c, owlready2.ThingClass)]
+    f, l = ctx.where(resolution)
+    if len(classes) != 1:
+        raise MissingTermError(
+            f"the game resolves conflicts by {resolution.name}, which is neither of the built-in resolutions "
+            f"({', '.join(sorted(CONFLICT_RESOLUTIONS))}) and names {len(classes)} option classes by pu:favours; "
+            "a new resolution needs exactly one: the contenders it lets move (at random when more of them choose "
+            "one cell than it holds); the others stay",
+            file=f,
+            line=l,
+            term=resolution.name,
+            hint="give the resolution one pu:favours: an option class built from " + OPTION_BLOCKS,
+        )
+    favoured = compile_option_class(world, ctx.where, classes[0], actions)
+    cancelled, executed = OUTCOMES.index("cancelled_contender"), OUTCOMES.index("executed_contender")
+    if not np.array_equal(favoured.table[cancelled], favoured.table[executed]):
+        f, l = ctx.where(classes[0])
+        raise WrongValueError(
+            f"{resolution.name} favours {classes[0].name} ({favoured.definition}), which depends on whether the "
+            "contender's move is cancelled or executed: that is what the resolution decides",
+            file=f,
+            line=l,
+            term=classes[0].name,
+            hint="build the favoured class from what is known before the resolution: pu:ContenderOption, "
+            "pu:ofAction, pu:targetCell (not pu:CancelledOption or pu:ExecutedOption)",
+        )
+    return favoured
 
 
 def _option_event(ctx, world, event, component, actions):

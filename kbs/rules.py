@@ -219,7 +219,7 @@ class Rules:
     prey_may_share_with_predator: bool  #: True: one prey and one single predator may share
     # --- legality (the mapping ontology) ---
     illegality_rules: tuple[IllegalityRule, ...]
-    conflict_resolution: str  #: CONFLICT_ALL_STAY or CONFLICT_RANDOM_WINNER
+    conflict_resolution: str  #: CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER or a new resolution's local name
     # --- capture ---
     capture_blocking: tuple[str, ...]  #: cell classes that block a prey's neighbour (OffGridCell, ConflictCell)
     # --- episode ---
@@ -239,6 +239,11 @@ class Rules:
     #: reward event local name -> the option class it occurs as (pu:occursAs), compiled, for every event
     #: a reward component is paid on beyond the five built-in ones (RewardComponent.event is that name)
     option_events: dict[str, OptionClass] = field(default_factory=dict)
+    #: a new conflict resolution's favoured contenders (its pu:favours option class, compiled): those it lets
+    #: move into a cell more predators choose than it holds, drawn at random when more of them choose it than
+    #: it holds; the other contenders stay. None for the two built-in resolutions (all stay: none favoured;
+    #: RandomWinner: every contender favoured)
+    conflict_favours: OptionClass | None = None
 
     @property
     def n_actions(self) -> int:

@@ -805,6 +805,8 @@ class _StepAbox(_Abox):
                 # cell and agent against a bare complement (47 s instead of 2.5 s for one state)
                 comp.equivalent_to = [c_Chosen & owlready2.Not(cls)]
                 self.complements[comp.iri] = iri
+            if rules.conflict_favours is not None:
+                self._favours_axioms(W_, games)
             # where two or more chosen options lead: how many are carried out (0 .. all of them)
             self.contested = {rc: cells[rc] for rc, n in into.items() if n > 1 and 0 <= rc[0] < H and 0 <= rc[1] < Wd}
             self.winner_classes: dict[int, str] = {}
@@ -814,6 +816,41 @@ class _StepAbox(_Abox):
                     w: Any = pytypes.new_class(f"executed_into_{n}", (owlready2.Thing,))
                     w.equivalent_to = [c_Grid & p_targetOf.exactly(n, c_Exec)]
                     self.winner_classes[n] = w.iri
+
+    def _favours_axioms(self, W_, games) -> None:
+        """A new conflict resolution R (pu:favours F) as axioms, as pu:AllStayContender and pu:RandomWinnerCell
+        state the built-in ones (pursuit.owl's comment on pu:favours): with n the cell's capacity,
+
+        - ``ContenderOption ⊓ ∃inGame.∃resolvesConflictsBy.{R} ⊓ ¬F ⊑ CancelledOption``: the unfavoured stay;
+        - ``ContestedCell ⊓ ≥k targetOf.(ContenderOption ⊓ F ⊓ ∃inGame…{R}) ⊑ ≥k targetOf.ExecutedOption``,
+          k = 1 .. n: as many favoured contenders move as there are, up to n;
+        - ``ContestedCell ⊓ ∃targetOf.(ContenderOption ⊓ ∃inGame…{R}) ⊑ ≤n targetOf.ExecutedOption``.
+        """
+        import owlready2
+
+        prop = W_[PU + "favours"]
+        resolutions = {g2 for g in games for g2 in W_[PU + "resolvesConflictsBy"][g]}
+        for res in resolutions:
+            favoured = [c for c in (prop[res] if prop is not None else []) if isinstance(c, owlready2.ThingClass)]
+            if len(favoured) != 1:
+                continue  # a built-in resolution (its axioms are pursuit.owl's), or one the compiler refuses
+            F = favoured[0]
+            contender, cancelled = W_[PU + "ContenderOption"], W_[PU + "CancelledOption"]
+            executed, contested = W_[PU + "ExecutedOption"], W_[PU + "ContestedCell"]
+            in_game, resolves, target_of = W_[PU + "inGame"], W_[PU + "resolvesConflictsBy"], W_[PU + "targetOf"]
+
+            def under():  # a fresh construct each time (owlready2 copies one already used elsewhere)
+                return in_game.some(resolves.value(res))
+
+            owlready2.GeneralClassAxiom(contender & under() & owlready2.Not(F)).is_a.append(cancelled)
+            n = int(self.rules.max_predators_per_cell)
+            for k in range(1, n + 1):
+                owlready2.GeneralClassAxiom(contested & target_of.min(k, contender & F & under())).is_a.append(
+                    target_of.min(k, executed)
+                )
+            owlready2.GeneralClassAxiom(contested & target_of.some(contender & under())).is_a.append(
+                target_of.max(n, executed)
+            )
 
     def read_winners(self, types: dict[str, set[str]]) -> dict[tuple[int, int], int | None]:
         out: dict[tuple[int, int], int | None] = {}

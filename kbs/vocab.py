@@ -11,7 +11,7 @@ from typing import Any
 
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
-PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 50 terms
+PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 51 terms
 RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 74 terms
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -111,6 +111,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "conflict_penalty",
             "distance_cost",
             "escapes",
+            "favours",
             "fixedPrey",
             "fromCell",
             "hasRewardComponent",

@@ -76,7 +76,7 @@ import warnings
 import numpy as np
 
 from kbs.grid import move_distance_table
-from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, REWARD_EVENTS, Rules
+from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, OUTCOMES, REWARD_EVENTS, Rules
 
 from ._rules import grid_shape, resolve_rules
 
@@ -140,8 +140,14 @@ class PursuitCore:
         self.auto_reset = bool(auto_reset)
         self.A = A = rules.n_actions
         self.action_names = tuple(rules.action_names)
-        if rules.conflict_resolution not in (CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER):
-            raise ValueError(f"unknown conflict resolution {rules.conflict_resolution!r}")
+        builtin = rules.conflict_resolution in (CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER)
+        if not builtin and rules.conflict_favours is None:
+            raise ValueError(
+                f"unknown conflict resolution {rules.conflict_resolution!r}: neither {CONFLICT_ALL_STAY} nor "
+                f"{CONFLICT_RANDOM_WINNER}, and the rules give it no favoured contenders (pu:favours)"
+            )
+        #: a new resolution's favoured contenders (kbs.rules.Rules.conflict_favours); None: a built-in one
+        self._favours = None if builtin else rules.conflict_favours
         for comp in rules.rewards:
             if comp.event not in _EVENTS and comp.event not in rules.option_events:
                 raise ValueError(
@@ -642,7 +648,8 @@ class PursuitCore:
             legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
         cur = self._pred
         chosen_tgt = self._tgt.reshape(-1)[flat_idx]
-        if self._option_events:  # what a new reward event's option class reads: the state it was chosen in
+        before = None
+        if self._option_events or self._favours is not None:  # what option classes read: the state it was chosen in
             before = self._option_state(actions, legal, chosen_tgt)
         new = np.where(ok, chosen_tgt, cur)
         moving = new != cur
@@ -660,10 +667,20 @@ class PursuitCore:
                 break
             if self.rules.conflict_resolution == CONFLICT_ALL_STAY:
                 cancel = over
-            else:  # RandomWinner: stayers keep their cells; movers win in a seeded random order
+            elif self._favours is None:  # RandomWinner: stayers keep their cells; movers win in a seeded random order
                 prio = np.where(moving, self.rng.random((B, P)), -1.0)
                 ahead = same & (prio[:, None, :] < prio[:, :, None])
                 cancel = over & (ahead.sum(-1) >= cap)
+                if not cancel.any():
+                    break
+            else:  # a new resolution: the contenders it does not favour stay; the favoured win in a random order
+                favoured = self._favoured(before)
+                cancel = over & ~favoured
+                fav_over = over & favoured
+                if fav_over.any():  # stayers (-1) are ahead of every mover; the cancelled (2) of none
+                    prio = np.where(moving & favoured, self.rng.random((B, P)), np.where(cancel, 2.0, -1.0))
+                    ahead = same & (prio[:, None, :] < prio[:, :, None])
+                    cancel |= fav_over & (ahead.sum(-1) >= cap)
                 if not cancel.any():
                     break
             conflict |= cancel
@@ -769,6 +786,13 @@ class PursuitCore:
         live = np.where(self.prey_alive, self._prey, -1)
         n_prey = (target[:, :, None] == live[:, None, :]).sum(-1)
         return actions, legal, contender, off, n_pred, n_prey
+
+    def _favoured(self, before):
+        """(B, P) bool: the chosen options a new conflict resolution favours (``Rules.conflict_favours``), read as
+        contenders (the class may not depend on the resolution's own outcome: kbs.compile refuses that)."""
+        actions, _legal, _contender, off, n_pred, n_prey = before
+        outcome = np.full(actions.shape, OUTCOMES.index("executed_contender"))
+        return self._favours.holds(outcome, actions, off, n_pred, n_prey)
 
     def _option_counts(self, option, before, conflict, active):
         """(B, P) float32: 1 where the predator's chosen option is in ``option`` (kbs.rules.OptionClass)."""

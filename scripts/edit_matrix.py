@@ -44,7 +44,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from tests.kbs import test_edit_errors, test_edits, test_edits_cells, test_edits_events, test_edits_more  # noqa: E402
+from tests.kbs import (  # noqa: E402
+    test_edit_errors,
+    test_edits,
+    test_edits_cells,
+    test_edits_conflicts,
+    test_edits_events,
+    test_edits_more,
+)
 from tests.kbs.conftest import protege_edit  # noqa: E402
 
 
@@ -91,6 +98,11 @@ EDITS = [
         protege(test_edits_cells.edit_guarded_prey_cell),
     ),
     Edit("random-winner", "conflicts resolved by `RandomWinner`", protege(test_edits_more.edit_random_winner)),
+    Edit(
+        "right-of-way",
+        "new conflict resolution VerticalRightOfWay (pu:favours ContenderOption and ofAction some VerticalMove)",
+        protege(test_edits_conflicts.edit_vertical_right_of_way),
+    ),
     Edit("step-cost", "reward value: step_cost -1 -> -2.5", protege(test_edits.edit_step_cost)),
     Edit("idle-cost", "new reward component idle_cost -0.5 a step", protege(test_edits_more.edit_idle_cost)),
     Edit(
