@@ -680,6 +680,38 @@ def _article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
+def _holds_on_grid(rules, meaning, target, shape, step: StepExplanation, me: str) -> bool:
+    """Whether the cell `target` is of the compiled class `meaning` in the step's state, evaluated on the grid
+    as the game evaluates it (kbs.grid.cell_class_at: its neighbours, and `me` as the asking predator)."""
+    import numpy as np
+
+    from kbs.grid import cell_class_at, grid_tables, occupancy_counts
+
+    H, W = shape
+    tables = grid_tables(rules, H, W)
+    flat = lambda rc: int(rc[0]) * W + int(rc[1])  # noqa: E731
+    preds = np.array([[flat(c) for c in step.predators.values()]], dtype=np.int64).reshape(1, -1)
+    prey = np.array([[flat(c) for c in step.prey.values()]], dtype=np.int64).reshape(1, -1)
+    pc, qc = occupancy_counts(tables, preds, prey)
+    r, c = target
+    cell = tables.OFF if not (0 <= r < H and 0 <= c < W) else r * W + c
+    asking = flat(step.predators[me]) if me in step.predators else None
+    return bool(cell_class_at(meaning, tables, np.array([[cell]]), pc, qc, asking)[0, 0])
+
+
+def _neighbour_occupants(rules, target, shape, step: StepExplanation, me: str) -> list[str]:
+    """Who stands on the neighbour cells of `target` (the ontology's neighbourhood), "off the grid" for those beyond it."""
+    H, W = shape
+    out = []
+    for dr, dc in rules.neighbour_offsets.tolist():
+        rc = (target[0] + dr, target[1] + dc)
+        if not (0 <= rc[0] < H and 0 <= rc[1] < W):
+            continue
+        out += [("itself" if n == me else n) for n, cell in step.predators.items() if tuple(cell) == rc]
+        out += [n for n, cell in step.prey.items() if tuple(cell) == rc]
+    return out
+
+
 def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepExplanation, me: str) -> Reason:
     H, W = shape
     off = not (0 <= target[0] < H and 0 <= target[1] < W)
@@ -694,7 +726,15 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
     meaning = known.get(cls) if cls else None
     occupants = [("itself" if n == me else n) for n in preds_there] + prey_there
     holds = True if inferred and cls is not None else None
-    if meaning is not None:
+    around = ""
+    if meaning is not None and not meaning.local:  # it looks at the neighbours, or at the asking predator
+        holds = _holds_on_grid(view.rules, meaning, target, shape, step, me)
+        occupants = [("itself" if n == me else n) for n in preds_there] if meaning.needs_predators else []
+        occupants += prey_there if meaning.needs_prey else []
+        if meaning.neighbours:
+            near = _neighbour_occupants(view.rules, target, shape, step, me)
+            around = f"{' and '.join(near) or 'nobody'} on its neighbours"
+    elif meaning is not None:
         holds = bool(meaning.holds(off, len(preds_there), len(prey_there)))
         occupants = [("itself" if n == me else n) for n in preds_there] if meaning.needs_predators else []
         occupants += prey_there if meaning.needs_prey else []
@@ -715,7 +755,10 @@ def _reason(view: OntologyView, rule_iri: str, target, delta, shape, step: StepE
         verb = "occupy" if len(occupants) > 1 else "occupies"
         # a class the shipped ontologies do not have: say what it means, as compiled from its definition
         means = f" ({meaning.definition})" if meaning is not None and cls not in CELL_PREDICATES else ""
-        fact = f"{wh} {tgt} is {_article(cls)} {cls}{means} because {who} {verb} it"
+        because = f"{who} {verb} it" + (f", with {around}" if around else "")
+        if around and not occupants:
+            because = around.replace(" on its", " stand on its" if " and " in around else " stands on its", 1)
+        fact = f"{wh} {tgt} is {_article(cls)} {cls}{means} because {because}"
     return Reason(
         rule=view.term(rule_iri),
         cell_class=cell_term,

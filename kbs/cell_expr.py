@@ -4,19 +4,31 @@ of a new reward event, are at the end of this module.)
 
 A cell class of the state ontology (``st:ConflictCell ≡ st:GridCell and (st:occupiedBy some st:Predator)``)
 is read from its equivalent-class expression and turned into a :class:`kbs.rules.CellClass`: a truth table
-over what a cell holds. The building blocks the compiler can evaluate on a grid state:
+over what a cell holds and what its neighbours are. The building blocks the compiler can evaluate on a
+grid state:
 
 - the named classes ``st:Cell`` and ``owl:Thing`` (every cell), ``st:GridCell`` (the cells of the grid),
   ``st:OffGridCell`` (the cells beyond its boundary, which hold no agent), and any other named class that
   is itself defined by an equivalent class built from these blocks;
-- ``st:occupiedBy some K``, ``st:occupiedBy min n K``, ``max n K``, ``exactly n K``, with ``K`` one of
-  ``st:Predator``, ``st:Prey`` or ``st:Agent`` (either; an unqualified count counts agents);
+- ``st:occupiedBy some K``, ``st:occupiedBy min n K``, ``max n K``, ``exactly n K``, with ``K``
+  ``st:Predator``, ``st:Prey``, ``st:Agent`` (either), ``st:AskingPredator`` (the predator whose option
+  is asked about: "me") or ``and`` / ``or`` / ``not`` of these (``st:Predator and not st:AskingPredator``:
+  another predator); an unqualified count counts agents;
+- ``st:hasNeighbour some D``, ``min n D``, ``max n D``, ``exactly n D``, ``only D``, with ``D`` a cell
+  class built from the blocks above (not itself looking at neighbours): the cell's neighbours are those of
+  the game's neighbourhood (``pu:usesNeighbourhood``: ``st:vonNeumann4``, ``st:moore8``), an off-grid one
+  an ``st:OffGridCell``; a cell outside the grid has no neighbours;
 - ``and``, ``or`` and ``not`` of these (``not`` within the cells: ``not OffGridCell`` is the grid).
 
-The game closes the world: a cell holds exactly the agents the state puts on it, so ``max`` and
-``not`` mean what a reader of the state expects (``kbs.verify`` closes the world the same way when it
-asks HermiT). Anything else (a property other than ``occupiedBy``, ``only``, ``value``, a class of
-agents other than those three, a primitive class with no definition) is refused with the file, the
+``st:AskingPredator`` (state.owl) is a subclass of ``st:Predator`` whose one member in a state is the
+predator whose option a legality rule is asked about; where nobody asks (the capture rule) it has none,
+so ``st:Predator and not st:AskingPredator`` is every predator there.
+
+The game closes the world: a cell holds exactly the agents the state puts on it and has exactly the
+neighbours of its neighbourhood, so ``max``, ``only`` and ``not`` mean what a reader of the state expects
+(``kbs.verify`` closes the world the same way when it asks HermiT). Anything else (a property other than
+``occupiedBy`` and ``hasNeighbour``, ``occupiedBy only``, ``value``, a class of agents other than those, a
+neighbourhood inside a neighbourhood, a primitive class with no definition) is refused with the file, the
 line and the building blocks above.
 """
 
@@ -33,19 +45,57 @@ __all__ = ["BUILDING_BLOCKS", "OPTION_BLOCKS", "compile_cell_classes", "compile_
 #: What a cell class may be built from, for error messages.
 BUILDING_BLOCKS = (
     "st:Cell, st:GridCell, st:OffGridCell, another cell class defined from these; "
-    "st:occupiedBy some / min n / max n / exactly n of st:Predator, st:Prey or st:Agent; "
-    "and, or, not of these"
+    "st:occupiedBy some / min n / max n / exactly n of st:Predator, st:Prey, st:Agent, st:AskingPredator "
+    "(the predator whose option is asked about) or and / or / not of these; "
+    "st:hasNeighbour some / min n / max n / exactly n / only of a cell class built from these blocks "
+    "(one level: not itself about neighbours); and, or, not of these"
 )
 
-_KINDS = {ST + "Predator": "predator", ST + "Prey": "prey", ST + "Agent": "agent"}
+#: the kinds of occupant a count can tell apart: the asking predator, the other predators, the prey
+_TYPES = frozenset({"self", "other", "prey"})
+_KINDS = {
+    ST + "Predator": frozenset({"self", "other"}),
+    ST + "Prey": frozenset({"prey"}),
+    ST + "Agent": _TYPES,
+    ST + "AskingPredator": frozenset({"self"}),
+}
 
 
 class _Refused(Exception):
     """A part of an expression the compiler cannot evaluate: the message says which part."""
 
 
+class _NeedAxis(Exception):
+    """The evaluation context lacks an axis the expression reads: the asking predator, or a neighbour count."""
+
+    def __init__(self, what, n: int = 0):
+        super().__init__(what)
+        self.what, self.n = what, n
+
+
 def _local(iri: str) -> str:
     return iri.rsplit("#", 1)[-1]
+
+
+class _Ctx:
+    """The finite domain an expression is evaluated on: a grid cell's predator and prey counts (clipped at
+    C), whether the asking predator stands on it (when read) and, per neighbour term, how many of its
+    neighbours are of that term's class (clipped at N_j). Arrays of that shape, ``ij`` indexing."""
+
+    def __init__(self, C: int, asking: bool, terms: list, local: bool):
+        self.C, self.asking, self.terms, self.local = C, asking, terms, local  # terms: [(key, CellClass, N)]
+        sizes = [C + 1, C + 1] + ([2] if asking else []) + [n + 1 for _k, _d, n in terms]
+        grids = np.meshgrid(*[np.arange(n) for n in sizes], indexing="ij")
+        self.p, self.q = grids[0], grids[1]
+        self.s = grids[2] if asking else np.zeros_like(self.p)
+        self.n = grids[2 + int(asking) :]
+        self.shape = tuple(sizes)
+
+    def term(self, key) -> int | None:
+        for j, (k, _d, _n) in enumerate(self.terms):
+            if k == key:
+                return j
+        return None
 
 
 class _Compiler:
@@ -58,6 +108,7 @@ class _Compiler:
         self.world = world
         self.where = where  # entity -> (file, line)
         self.occupied_by = world[ST + "occupiedBy"]
+        self.has_neighbour = world[ST + "hasNeighbour"]
         self.cell = world[ST + "Cell"]
         self.grid = world[ST + "GridCell"]
         self.off = world[ST + "OffGridCell"]
@@ -85,23 +136,60 @@ class _Compiler:
         anon = [e for e in eqs if not isinstance(e, self.o.ThingClass)]
         return anon[0] if anon else (eqs[0] if eqs else None)
 
-    # ---------------------------------------------------------------- evaluation on (off, predators, prey)
-    def _eval(self, e, C: int):
-        """(off-grid value, (C+1, C+1) grid table, Manchester text) of expression ``e``."""
+    # ---------------------------------------------------------------- the kinds of occupant a class names
+    def _kinds(self, value) -> frozenset:
         o = self.o
-        p, q = np.meshgrid(np.arange(C + 1), np.arange(C + 1), indexing="ij")
+        if value is None or value is o.Thing or getattr(value, "iri", "") == "http://www.w3.org/2002/07/owl#Thing":
+            return _TYPES
+        if isinstance(value, o.ThingClass):
+            if value.iri in _KINDS:
+                return _KINDS[value.iri]
+            raise _Refused(
+                f"occupiedBy of {value.name} (the kinds are Predator, Prey, Agent, AskingPredator and "
+                "and / or / not of these)"
+            )
+        if isinstance(value, (o.And, o.Or)):
+            parts = [self._kinds(c) for c in value.Classes]
+            out = parts[0]
+            for x in parts[1:]:
+                out = out & x if isinstance(value, o.And) else out | x
+            return out
+        if isinstance(value, o.Not):
+            return _TYPES - self._kinds(value.Class)
+        raise _Refused(f"occupiedBy of {value} (the kinds are Predator, Prey, Agent, AskingPredator)")
+
+    @staticmethod
+    def _kind_text(kinds: frozenset) -> str:
+        names = {
+            _TYPES: "st:Agent",
+            frozenset({"self", "other"}): "st:Predator",
+            frozenset({"prey"}): "st:Prey",
+            frozenset({"self"}): "st:AskingPredator",
+            frozenset({"other"}): "(st:Predator and not st:AskingPredator)",
+            frozenset({"self", "prey"}): "(st:AskingPredator or st:Prey)",
+            frozenset({"other", "prey"}): "(st:Agent and not st:AskingPredator)",
+            frozenset(): "owl:Nothing",
+        }
+        return names[kinds]
+
+    # ---------------------------------------------------------------- evaluation on a context
+    def _eval(self, e, ctx: _Ctx):
+        """(off-grid value, grid table over ``ctx.shape``, Manchester text) of expression ``e``."""
+        o = self.o
+        ones = np.ones(ctx.shape, dtype=bool)
         if isinstance(e, o.ThingClass) or e is o.Thing:
             iri = getattr(e, "iri", "")
             if e is o.Thing or iri == "http://www.w3.org/2002/07/owl#Thing" or e is self.cell:
-                return True, np.ones_like(p, dtype=bool), f"st:{_local(iri)}" if e is self.cell else "owl:Thing"
+                return True, ones, f"st:{_local(iri)}" if e is self.cell else "owl:Thing"
             if e is self.grid:
-                return False, np.ones_like(p, dtype=bool), "st:GridCell"
+                return False, ones, "st:GridCell"
             if e is self.off:
-                return True, np.zeros_like(p, dtype=bool), "st:OffGridCell"
-            sub = self._named(e)  # its own counts never exceed C: _max_count reads the classes it names
-            return sub.off_grid, _widen(sub, C).table, f"st:{e.name}" if iri.startswith(ST) else e.name
+                return True, ~ones, "st:OffGridCell"
+            self._named(e)  # compiled on its own too (refused there if it cannot be), then read here
+            off, tab, _text = self._eval(self._definition(e), ctx)
+            return off, tab, f"st:{e.name}" if iri.startswith(ST) else e.name
         if isinstance(e, o.And) or isinstance(e, o.Or):
-            parts = [self._eval(c, C) for c in e.Classes]
+            parts = [self._eval(c, ctx) for c in e.Classes]
             conj = isinstance(e, o.And)
             off = all(x[0] for x in parts) if conj else any(x[0] for x in parts)
             tabs = [x[1] for x in parts]
@@ -109,31 +197,118 @@ class _Compiler:
             word = " and " if conj else " or "
             return off, tab, "(" + word.join(x[2] for x in parts) + ")"
         if isinstance(e, o.Not):
-            off, tab, text = self._eval(e.Class, C)
+            off, tab, text = self._eval(e.Class, ctx)
             return (not off), ~tab, f"not ({text})" if " " in text and not text.startswith("(") else f"not {text}"
         if isinstance(e, o.Restriction):
-            if e.property is not self.occupied_by:
-                prop = getattr(e.property, "name", str(e.property))
-                raise _Refused(f"a restriction on {prop} (only st:occupiedBy can be evaluated on a cell)")
-            value = e.value
-            kind: str | None = "agent" if value is None or value is o.Thing else _KINDS.get(getattr(value, "iri", ""))
-            if kind is None:
-                raise _Refused(f"occupiedBy of {getattr(value, 'name', value)} (the kinds are Predator, Prey, Agent)")
-            count = {"predator": p, "prey": q, "agent": p + q}[kind]
-            kname = "st:" + {"predator": "Predator", "prey": "Prey", "agent": "Agent"}[kind]
-            if e.type == o.SOME:
-                tab, text = count >= 1, f"st:occupiedBy some {kname}"
-            elif e.type in (o.MIN, o.MAX, o.EXACTLY):
-                n = int(e.cardinality)
-                op = {o.MIN: np.greater_equal, o.MAX: np.less_equal, o.EXACTLY: np.equal}[e.type]
-                word = {o.MIN: "min", o.MAX: "max", o.EXACTLY: "exactly"}[e.type]
-                tab, text = op(count, n), f"st:occupiedBy {word} {n} {kname}"
-            else:
-                word = {o.ONLY: "only", o.VALUE: "value", o.HAS_SELF: "Self"}.get(e.type, str(e.type))
-                raise _Refused(f"occupiedBy {word} ... (the compiler counts occupants: some, min, max, exactly)")
-            # an off-grid cell holds no agent: it has 0 of each kind
-            return bool(tab[0, 0]), tab, text
+            if e.property is self.occupied_by:
+                return self._occupied_by(e, ctx)
+            if e.property is self.has_neighbour and self.has_neighbour is not None:
+                return self._neighbours(e, ctx)
+            prop = getattr(e.property, "name", str(e.property))
+            raise _Refused(
+                f"a restriction on {prop} (only st:occupiedBy and st:hasNeighbour can be evaluated on a cell)"
+            )
         raise _Refused(f"the expression {e}")
+
+    def _count_op(self, e, count, what: str):
+        o = self.o
+        if e.type == o.SOME:
+            return count >= 1, f"some {what}", 1
+        if e.type in (o.MIN, o.MAX, o.EXACTLY):
+            n = int(e.cardinality)
+            op = {o.MIN: np.greater_equal, o.MAX: np.less_equal, o.EXACTLY: np.equal}[e.type]
+            word = {o.MIN: "min", o.MAX: "max", o.EXACTLY: "exactly"}[e.type]
+            return op(count, n), f"{word} {n} {what}", n
+        return None
+
+    def _occupied_by(self, e, ctx: _Ctx):
+        o = self.o
+        if e.type not in (o.SOME, o.MIN, o.MAX, o.EXACTLY):
+            word = {o.ONLY: "only", o.VALUE: "value", o.HAS_SELF: "Self"}.get(e.type, str(e.type))
+            raise _Refused(f"occupiedBy {word} ... (the compiler counts occupants: some, min, max, exactly)")
+        kinds = self._kinds(e.value)
+        if ("self" in kinds) != ("other" in kinds) and not ctx.asking:
+            raise _NeedAxis("asking")  # it tells the asking predator from the others
+        count = np.zeros(ctx.shape, dtype=np.int64)
+        if "self" in kinds and "other" in kinds:
+            count = count + ctx.p
+        elif "self" in kinds:
+            count = count + ctx.s
+        elif "other" in kinds:
+            count = count + np.maximum(ctx.p - ctx.s, 0)  # the asking predator is one of those counted
+        if "prey" in kinds:
+            count = count + ctx.q
+        tab, text, n = self._count_op(e, count, self._kind_text(kinds))
+        # an off-grid cell holds no agent: it has 0 of each kind
+        return bool(self._count_op(e, np.zeros((), dtype=np.int64), "")[0]), tab, f"st:occupiedBy {text}"
+
+    def _neighbours(self, e, ctx: _Ctx):
+        o = self.o
+        if ctx.local:
+            raise _Refused(
+                "hasNeighbour inside a class of a neighbour (a neighbourhood is looked at one level deep: "
+                "the class of the neighbours is built from occupiedBy, GridCell, OffGridCell)"
+            )
+        d = e.value if e.value is not None else o.Thing
+        if e.type == o.ONLY:  # every neighbour is a D: none is a not-D (a closed neighbourhood)
+            cls, text = self._term_class(d, negate=True)
+            key, n, word = self._key(cls), 0, "only"
+        elif e.type in (o.SOME, o.MIN, o.MAX, o.EXACTLY):
+            cls, text = self._term_class(d, negate=False)
+            key, n, word = self._key(cls), (1 if e.type == o.SOME else int(e.cardinality)), None
+        else:
+            word = {o.VALUE: "value", o.HAS_SELF: "Self"}.get(e.type, str(e.type))
+            raise _Refused(f"hasNeighbour {word} ... (the compiler counts neighbours: some, min, max, exactly, only)")
+        j = ctx.term(key)
+        if j is None or ctx.terms[j][2] < n + 1:
+            raise _NeedAxis((key, cls), n + 1)
+        count = ctx.n[j]
+        if word == "only":
+            return True, count == 0, f"st:hasNeighbour only {text}"
+        tab, what, _n = self._count_op(e, count, text)
+        off_val = bool(self._count_op(e, np.zeros((), dtype=np.int64), "")[0])  # no neighbours off the grid
+        return off_val, tab, f"st:hasNeighbour {what}"
+
+    def _term_class(self, d, negate: bool) -> tuple[CellClass, str]:
+        """The local class of the neighbours a hasNeighbour restriction counts (its complement for ``only``)."""
+        o = self.o
+        cls = self._local_class(o.Not(d) if negate else d)
+        text = f"st:{d.name}" if isinstance(d, o.ThingClass) and d.iri.startswith(ST) else None
+        if text is None:
+            text = self._local_class(d).definition
+            text = f"({text})" if " " in text else text
+        return cls, text
+
+    @staticmethod
+    def _key(cls: CellClass):
+        return (cls.off_grid, cls.table.shape, cls.table.tobytes())
+
+    def _local_class(self, d) -> CellClass:
+        """A class of one cell (no neighbours), compiled from expression ``d``, its smallest table."""
+        (off, tab, text), ctx = self._evaluate(d, set(), local=True)
+        text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
+        return _make(text, bool(off), tab, text, ctx)
+
+    def _evaluate(self, d, seen, local: bool):
+        """(off value, table, text) of ``d`` on the smallest context it reads: the asking predator's axis and
+        the neighbour counts are added as the expression asks for them."""
+        C = max(1, self._max_count(d, set(seen))) + 2
+        asking = False
+        terms: list = []
+        while True:
+            ctx = _Ctx(C, asking, terms, local)
+            try:
+                return self._eval(d, ctx), ctx
+            except _NeedAxis as need:
+                if need.what == "asking":
+                    asking = True
+                    continue
+                key, cls = need.what
+                j = ctx.term(self._key(cls))
+                if j is None:
+                    terms = terms + [(self._key(cls), cls, need.n)]
+                else:
+                    terms = [(k, c, max(n, need.n) if i == j else n) for i, (k, c, n) in enumerate(terms)]
 
     def _named(self, cls) -> CellClass:
         """The compiled class (its smallest exact table), each class once."""
@@ -141,21 +316,32 @@ class _Compiler:
         if name in self.done:
             return self.done[name]
         if cls is self.grid or cls is self.off or cls is self.cell:  # the building blocks themselves
-            off, tab, text = self._eval(cls, 1)
-            self.done[name] = CellClass(name=name, off_grid=off, table=tab, definition=text)
+            (off, tab, text), ctx = self._evaluate(cls, set(), local=False)
+            self.done[name] = _make(name, off, tab, text, ctx)
             return self.done[name]
 
         def evaluate(d):
-            # counts up to one more than the largest number the definition (and those it names) mentions
-            return self._eval(d, max(1, self._max_count(d, {cls.iri})) + 1)
+            return self._evaluate(d, {cls.iri}, local=False)
 
-        off, tab, text = _compile_named(
+        (off, tab, text), ctx = _compile_named(
             cls, "cell", BUILDING_BLOCKS, self._open, self.where, self._definition, evaluate
         )
         text = text[1:-1] if text.startswith("(") and text.endswith(")") else text
-        out = _narrow(CellClass(name=name, off_grid=bool(off), table=tab, definition=text))
+        out = _make(name, bool(off), tab, text, ctx)
         self.done[name] = out
         return out
+
+
+def _make(name: str, off: bool, tab: np.ndarray, text: str, ctx: _Ctx) -> CellClass:
+    """The CellClass of a table over ``ctx``: local (C+1, C+1) when it reads neither the asking predator nor
+    neighbours, else (C+1, C+1, 2, N_1+1, ...)."""
+    if not ctx.asking and not ctx.terms:
+        return _narrow(CellClass(name=name, off_grid=off, table=tab, definition=text))
+    if not ctx.asking:
+        tab = np.repeat(tab[:, :, None], 2, axis=2)
+    return _narrow(
+        CellClass(name=name, off_grid=off, table=tab, definition=text, neighbours=tuple(d for _k, d, _n in ctx.terms))
+    )
 
 
 def _compile_named(cls, kind: str, blocks: str, open_names: list, where, definition, evaluate):
@@ -201,18 +387,25 @@ def _compile_named(cls, kind: str, blocks: str, open_names: list, where, definit
 
 def _narrow(c: CellClass) -> CellClass:
     """The same class with the smallest table that means the same (counts clipped at the first that
-    behaves like all larger ones): what the game stores."""
+    behaves like all larger ones): what the game stores. A class that reads the asking predator only
+    where nobody can tell (the same table either way) and no neighbours is stored as a local one."""
     t = c.table
     C = t.shape[0] - 1
     while C > 1 and (t[C] == t[C - 1]).all() and (t[:, C] == t[:, C - 1]).all():
         C -= 1
         t = t[: C + 1, : C + 1]
-    return CellClass(name=c.name, off_grid=c.off_grid, table=np.ascontiguousarray(t), definition=c.definition)
-
-
-def _widen(c: CellClass, C: int) -> CellClass:
-    """The same class's table over counts up to ``C`` (the last row and column repeat: clipped counts)."""
-    return CellClass(name=c.name, off_grid=c.off_grid, table=c.upto(C), definition=c.definition)
+    for ax in range(3, t.ndim):  # each neighbour count, on its own
+        while t.shape[ax] > 2 and (t.take([-1], ax) == t.take([-2], ax)).all():
+            t = t.take(range(t.shape[ax] - 1), ax)
+    if t.ndim == 3 and (t[:, :, 0] == t[:, :, 1]).all():
+        t = t[:, :, 0]
+    return CellClass(
+        name=c.name,
+        off_grid=c.off_grid,
+        table=np.ascontiguousarray(t),
+        definition=c.definition,
+        neighbours=c.neighbours if t.ndim > 2 else (),
+    )
 
 
 def compile_cell_classes(world, where, names) -> dict[str, CellClass]:
@@ -311,11 +504,16 @@ class _OptionCompiler:
                     raise _Refused("a targetCell restriction other than `some <cell class>`")
                 d = e.value
                 if isinstance(d, o.ThingClass):
-                    cc = self.cells._named(d)
-                    off_value, grid, text = cc.off_grid, cc.table, _prefixed(d)
+                    cc, text = self.cells._named(d), _prefixed(d)
                 else:
-                    C = max(1, self.cells._max_count(d, set())) + 1
-                    off_value, grid, text = self.cells._eval(d, C)
+                    (off_value, grid, text), ctx = self.cells._evaluate(d, set(), local=False)
+                    cc = _make(text, bool(off_value), grid, text, ctx)
+                if not cc.local:
+                    raise _Refused(
+                        f"targetCell some {text}, a cell class that looks at the cell's neighbours or at the asking "
+                        "predator (an option class reads only the target cell's own occupants)"
+                    )
+                off_value, grid = cc.off_grid, cc.table
                 cell = np.empty((2,) + grid.shape, dtype=bool)
                 cell[0], cell[1] = grid, off_value
                 return self._table(cell=cell), f"pu:targetCell some {text}"

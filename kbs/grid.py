@@ -1,5 +1,11 @@
-"""Distances on the grid in the action ontology's own moves: one table, used by the game core, guidance,
-the scripted policies and explanations.
+"""The grid's compiled tables, one builder for every user: where each action leads and which cells are
+each cell's neighbours (:func:`grid_tables`, used by the game core and ``kbs.inquiry``), any compiled
+cell class evaluated on grid states through them (:func:`cell_class_at`: a class that looks at its
+neighbours or at the asking predator, as ``kbs.cell_expr`` compiles it), and distances in the action
+ontology's own moves (used by the game core, guidance, the scripted policies and explanations).
+
+Cells are flat indices ``r * W + c``; ``OFF = H * W`` stands for every cell outside the grid (a
+boundary cannot be crossed, and an off-grid cell has no neighbours the game looks at).
 
 A predator moves by the displacements of the action ontology's non-stay actions (``Rules.action_delta``):
 with the paper's four moves the fewest moves between two cells is the Manhattan distance, with the
@@ -12,11 +18,106 @@ grid's own size (displacements beyond ``(H-1, W-1)`` do not exist on it).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .rules import Rules
+from .rules import CellClass, Rules
 
-__all__ = ["move_distance", "move_distance_table", "move_distances", "moves_distance_table", "moves_of"]
+__all__ = [
+    "GridTables",
+    "cell_class_at",
+    "grid_tables",
+    "move_distance",
+    "move_distance_table",
+    "move_distances",
+    "moves_distance_table",
+    "moves_of",
+    "occupancy_counts",
+]
+
+
+@dataclass(frozen=True)
+class GridTables:
+    """The flat-cell tables of one H x W grid under one game's actions and neighbourhood (read-only arrays)."""
+
+    H: int
+    W: int
+    OFF: int  #: H * W: the index of "off the grid"
+    act_target: np.ndarray  #: (H*W, A) int64: the cell each action leads to from each cell (OFF beyond the grid)
+    nb: np.ndarray  #: (H*W, K) int64: each cell's neighbours in Rules.neighbour_offsets order (OFF beyond it)
+    nb_ext: np.ndarray  #: (H*W + 1, K) int64: ``nb`` and a row of OFF for the off-grid cell (masked: no neighbours)
+
+
+_GRID_TABLES: dict[tuple, GridTables] = {}
+
+
+def _targets(H: int, W: int, deltas: np.ndarray) -> np.ndarray:
+    HW = H * W
+    rows, cols = np.divmod(np.arange(HW), W)
+    r = rows[:, None] + deltas[None, :, 0]
+    c = cols[:, None] + deltas[None, :, 1]
+    off = (r < 0) | (r >= H) | (c < 0) | (c >= W)
+    return np.where(off, HW, r * W + c).astype(np.int64)
+
+
+def grid_tables(rules: Rules, H: int, W: int) -> GridTables:
+    """The action-target and neighbour tables of an H x W grid under ``rules`` (cached per actions,
+    neighbourhood and shape)."""
+    H, W = int(H), int(W)
+    delta = np.asarray(rules.action_delta, dtype=np.int64).reshape(-1, 2)
+    offs = np.asarray(rules.neighbour_offsets, dtype=np.int64).reshape(-1, 2)
+    key = (delta.tobytes(), offs.tobytes(), H, W)
+    t = _GRID_TABLES.get(key)
+    if t is None:
+        act, nb = _targets(H, W, delta), _targets(H, W, offs)
+        nb_ext = np.concatenate([nb, np.full((1, nb.shape[1]), H * W, dtype=np.int64)])
+        for a in (act, nb, nb_ext):
+            a.setflags(write=False)
+        t = _GRID_TABLES[key] = GridTables(H=H, W=W, OFF=H * W, act_target=act, nb=nb, nb_ext=nb_ext)
+    return t
+
+
+def occupancy_counts(tables: GridTables, pred, prey=None, alive=None, width: int | None = None):
+    """(B, width) int64 counts of predators and of live prey per flat cell (slot OFF and above stay 0) from
+    flat cells ``pred`` (B, P) and ``prey`` (B, Q) with ``alive`` (B, Q) bool; ``width`` >= H*W + 1."""
+    pred = np.asarray(pred, dtype=np.int64)
+    B = pred.shape[0]
+    n = int(width or tables.OFF + 1)
+    base = (np.arange(B, dtype=np.int64) * n)[:, None]
+    pc = np.bincount((base + pred).ravel(), minlength=B * n).reshape(B, n)
+    qc = np.zeros((B, n), dtype=np.int64)
+    if prey is not None and np.shape(prey)[1]:
+        prey = np.asarray(prey, dtype=np.int64)
+        live = (base + prey)[np.asarray(alive, dtype=bool)] if alive is not None else (base + prey).ravel()
+        qc = np.bincount(live, minlength=B * n).reshape(B, n)
+    return pc, qc
+
+
+def cell_class_at(cls: CellClass, tables: GridTables, cells, pred_count, prey_count, asking=None) -> np.ndarray:
+    """Whether flat ``cells`` (B, ...) int (``tables.OFF``: off the grid) of B grids are of the compiled cell
+    class ``cls``: ``pred_count`` / ``prey_count`` (B, >= H*W + 1) how many predators and live prey stand
+    on each cell (0 at OFF, :func:`occupancy_counts`); ``asking`` (broadcast to ``cells``) the flat cell of
+    the predator whose option is asked about (st:AskingPredator), None when nobody asks. A class that looks
+    at its neighbours counts them through ``tables.nb`` (an off-grid cell has none). Bool, ``cells``' shape."""
+    cells = np.asarray(cells, dtype=np.int64)
+    B = cells.shape[0]
+    b = np.arange(B).reshape((B,) + (1,) * (cells.ndim - 1))
+    off = cells == tables.OFF
+    pred = pred_count[b, cells] if cls.needs_predators else None
+    prey = prey_count[b, cells] if cls.needs_prey else None
+    if cls.local:
+        return cls.holds(off, pred, prey)
+    me = None if asking is None else np.broadcast_to(np.asarray(asking, dtype=np.int64), cells.shape)
+    on = None if me is None else (cells == me)
+    counts = []
+    if cls.neighbours:
+        nbc = tables.nb_ext[cells]  # (..., K)
+        me_nb = None if me is None else me[..., None]
+        for d in cls.neighbours:
+            n = cell_class_at(d, tables, nbc, pred_count, prey_count, me_nb).sum(-1)
+            counts.append(np.where(off, 0, n))  # an off-grid cell has no neighbours
+    return cls.holds(off, pred, prey, on, counts)
 
 
 _TABLES: dict[tuple, np.ndarray] = {}

@@ -17,7 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .rules import CELL_CONFLICT_FREE, CellClass, Rules
+from .grid import cell_class_at, grid_tables, occupancy_counts
+from .rules import CELL_CONFLICT_FREE, Rules
 
 
 def _as_state(predators, prey=None, prey_alive=None):
@@ -54,85 +55,40 @@ def occupancy(shape: tuple[int, int], predators, prey=None, prey_alive=None):
     return pred_count.reshape(B, H, W), prey_count.reshape(B, H, W)
 
 
-def cell_predicates(rules: Rules, shape: tuple[int, int], pred_count: np.ndarray, prey_count: np.ndarray, rows, cols):
+def _flat(shape, cells) -> np.ndarray:
+    """Flat cell indices ``r * W + c`` of (..., 2) cells, ``H * W`` (kbs.grid's OFF) where off the grid."""
+    H, W = shape
+    r, c = cells[..., 0], cells[..., 1]
+    off = (r < 0) | (r >= H) | (c < 0) | (c >= W)
+    return np.where(off, H * W, r * W + c).astype(np.int64)
+
+
+def _counts(rules: Rules, shape, predators, prey, prey_alive):
+    """The grid tables (kbs.grid) and the (B, H*W + 1) predator and live-prey counts per flat cell."""
+    tables = grid_tables(rules, shape[0], shape[1])
+    pc, qc = occupancy_counts(tables, _flat(shape, predators), _flat(shape, prey), prey_alive)
+    return tables, pc, qc
+
+
+def cell_predicates(
+    rules: Rules, shape: tuple[int, int], pred_count: np.ndarray, prey_count: np.ndarray, rows, cols, asking=None
+):
     """Evaluate every compiled cell class (``rules.cell_classes``) at cells (rows, cols) (any shape,
-    batch-first, may be off grid). Returns a dict class-name -> bool array of the shape of `rows`.
+    batch-first, may be off grid) from the (B, H, W) counts of :func:`occupancy`; ``asking`` (..., 2)
+    broadcast to `rows`: the cell of the predator whose option is asked about (st:AskingPredator; None:
+    nobody asks). Returns a dict class-name -> bool array of the shape of `rows`.
     """
     H, W = shape
-    off = (rows < 0) | (rows >= H) | (cols < 0) | (cols >= W)
-    r = np.clip(rows, 0, H - 1)
-    c = np.clip(cols, 0, W - 1)
+    tables = grid_tables(rules, H, W)
     B = pred_count.shape[0]
-    b = np.arange(B).reshape((B,) + (1,) * (rows.ndim - 1))
-    preds = pred_count[b, r, c]
-    preys = prey_count[b, r, c]
-    return {name: cls.holds(off, preds, preys) for name, cls in rules.cell_classes.items()}  # one meaning
-
-
-class _PaddedGrid:
-    """Occupancy of B grids on one flat array, padded so any displacement lands on a real index.
-
-    Off-grid cells are the padding; looking a cell predicate up is one gather, so asking about
-    1024 grids costs a few numpy calls, not a loop.
-    """
-
-    def __init__(self, shape, pad: int, predators, prey, prey_alive, need_prey: bool, counts: bool = False):
-        H, W = shape
-        self.pad, self.Hp, self.Wp = pad, H + 2 * pad, W + 2 * pad
-        B, P, _ = predators.shape
-        self.size = self.Hp * self.Wp
-        self.base = (np.arange(B) * self.size)[:, None]
-        self.local_pred = (predators[..., 0] + pad) * self.Wp + predators[..., 1] + pad  # (B, P)
-        self.off = np.ones((self.Hp, self.Wp), dtype=bool)
-        self.off[pad : pad + H, pad : pad + W] = False
-        self.off = self.off.ravel()
-        # occupancy per padded cell: bools, or counts when a class tells one occupant from two
-        n = B * self.size
-        at = (self.base + self.local_pred).ravel()
-        if counts:
-            self.pred = np.bincount(at, minlength=n)
-        else:
-            self.pred = np.zeros(n, dtype=bool)
-            self.pred[at] = True
-        self.prey: np.ndarray = np.zeros(0, dtype=bool)  # set below when the grids hold live prey
-        if need_prey:
-            self.prey = np.zeros(n, dtype=np.int64 if counts else bool)
-            if prey.shape[1]:
-                local = (prey[..., 0] + pad) * self.Wp + prey[..., 1] + pad
-                live = (self.base + local)[prey_alive]
-                if counts:
-                    self.prey = np.bincount(live, minlength=n)
-                else:
-                    self.prey[live] = True
-
-    def local(self, cells):
-        return (cells[..., 0] + self.pad) * self.Wp + cells[..., 1] + self.pad
-
-    def predicate(self, cls: CellClass, local, base):
-        """Cell class `cls` (compiled, ``Rules.cell_classes``) at padded-local flat cells `local` of the grids
-        at offsets `base`."""
-        off = self.off[local]
-        g = base + local
-        return cls.holds(off, self.pred[g] if cls.needs_predators else None, self.prey[g] if cls.needs_prey else None)
-
-
-def _grid_for(rules: Rules, names, shape, pad, predators, prey, prey_alive) -> tuple[_PaddedGrid, list[CellClass]]:
-    """The padded occupancy these cell classes need, and the classes."""
-    classes = [rules.cell_class(n) for n in names]
-    grid = _PaddedGrid(
-        shape,
-        pad,
-        predators,
-        prey,
-        prey_alive,
-        need_prey=any(c.needs_prey for c in classes),
-        counts=any(c.needs_counts for c in classes),
-    )
-    return grid, classes
-
-
-def _pad_for(deltas) -> int:
-    return max(1, int(np.abs(deltas).max())) if len(deltas) else 1
+    pc = np.zeros((B, H * W + 1), dtype=np.int64)
+    qc = np.zeros((B, H * W + 1), dtype=np.int64)
+    pc[:, : H * W] = pred_count.reshape(B, -1)
+    qc[:, : H * W] = prey_count.reshape(B, -1)
+    cells = _flat(shape, np.stack(np.broadcast_arrays(rows, cols), axis=-1))
+    me = None if asking is None else _flat(shape, np.asarray(asking))
+    # one meaning: each class's compiled table, evaluated on the grid by kbs.grid
+    return {name: cell_class_at(cls, tables, cells, pc, qc, me) for name, cls in rules.cell_classes.items()}
 
 
 def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None, prey_alive=None) -> np.ndarray:
@@ -140,38 +96,31 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
 
     An action is illegal when any illegality rule of the ontology applies to it and its target
     cell belongs to that rule's blocking class (off the grid; a ConflictCell, i.e. occupied by
-    a predator).
+    a predator; any class compiled from its expression, which may look at the target's neighbours
+    and at the asking predator: the one whose action it is).
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    grid, classes = _grid_for(
-        rules,
-        [r.cell for r in rules.illegality_rules],
-        shape,
-        _pad_for(rules.action_delta),
-        predators,
-        prey,
-        prey_alive,
-    )
-    dflat = rules.action_delta[:, 0] * grid.Wp + rules.action_delta[:, 1]  # (A,)
-    target = grid.local_pred[:, :, None] + dflat  # (B, P, A)
-    base = grid.base[:, :, None]
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    own = _flat(shape, predators)  # (B, P)
+    target = tables.act_target[own]  # (B, P, A): kbs.grid's one action-target table
     legal = np.ones(target.shape, dtype=bool)
-    for rule, cls in zip(rules.illegality_rules, classes):
-        legal &= ~(grid.predicate(cls, target, base) & rule.applies_to)
+    for rule in rules.illegality_rules:
+        cls = rules.cell_class(rule.cell)
+        legal &= ~(cell_class_at(cls, tables, target, pc, qc, own[:, :, None]) & rule.applies_to)
     return legal
 
 
 def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
     """(B, P, A, R) bool: which illegality rule (in `rules.illegality_rules` order) blocks each action."""
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    pred_count, prey_count = occupancy(shape, predators, prey, prey_alive)
-    target = predators[:, :, None, :] + rules.action_delta[None, None, :, :]
-    preds = cell_predicates(rules, shape, pred_count, prey_count, target[..., 0], target[..., 1])
-    return (
-        np.stack([preds[r.cell] & r.applies_to for r in rules.illegality_rules], axis=-1)
-        if rules.illegality_rules
-        else np.zeros(target.shape[:3] + (0,), dtype=bool)
-    )
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    own = _flat(shape, predators)
+    target = tables.act_target[own]
+    hits = [
+        cell_class_at(rules.cell_class(r.cell), tables, target, pc, qc, own[:, :, None]) & r.applies_to
+        for r in rules.illegality_rules
+    ]
+    return np.stack(hits, axis=-1) if hits else np.zeros(target.shape + (0,), dtype=bool)
 
 
 def conflict_free_cells(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
@@ -287,16 +236,12 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.nd
 
     Every neighbour under the ontology's neighbourhood must be a capture-blocking cell
     (by default: off the grid, or occupied by a predator). A predator on the prey's own cell
-    does not matter.
+    does not matter. Nobody is the asking predator here.
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    grid, classes = _grid_for(
-        rules, rules.capture_blocking, shape, _pad_for(rules.neighbour_offsets), predators, prey, prey_alive
-    )
-    off = rules.neighbour_offsets[:, 0] * grid.Wp + rules.neighbour_offsets[:, 1]  # (K,)
-    nb = grid.local(prey)[:, :, None] + off  # (B, Q, K)
-    base = grid.base[:, :, None]
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    nb = tables.nb[_flat(shape, prey)]  # (B, Q, K): kbs.grid's one neighbour table
     blocked = np.zeros(nb.shape, dtype=bool)
-    for cls in classes:
-        blocked |= grid.predicate(cls, nb, base)
+    for name in rules.capture_blocking:
+        blocked |= cell_class_at(rules.cell_class(name), tables, nb, pc, qc)
     return blocked.all(axis=-1) & prey_alive

@@ -56,55 +56,86 @@ CONFLICT_RANDOM_WINNER = "RandomWinner"
 @dataclass(frozen=True, eq=False)
 class CellClass:
     """What one cell class of the state ontology means on a grid state, compiled from its OWL class
-    expression (``kbs.cell_expr``): a truth table over what a cell holds. The one meaning of a cell class
-    that every evaluator uses (``kbs.inquiry``, the batched core and its compiled loops, the scripted
-    policies, explanations); each looks the occupancy up its own way and asks :meth:`holds`.
+    expression (``kbs.cell_expr``): a truth table over what a cell holds and, for a class that looks at
+    its neighbours, over how many of them are of other classes. The one meaning of a cell class that
+    every evaluator uses (``kbs.inquiry``, the batched core and its compiled loops, the scripted
+    policies, explanations): a class of one cell's occupants each looks the occupancy up its own way and
+    asks :meth:`holds`; any class can be evaluated on a grid by :func:`kbs.grid.cell_class_at`.
 
-    A cell outside the grid holds no agent, so one bool says whether off-grid cells are of the class.
-    A grid cell holding ``p`` predators and ``q`` live prey is of the class iff
-    ``table[min(p, C), min(q, C)]`` with ``C = table.shape[0] - 1``: counts above the largest number the
-    expression names (plus one) all behave alike, so the table is small and exact."""
+    A cell outside the grid holds no agent and has no neighbours (the game does not look beyond its
+    boundary), so one bool says whether off-grid cells are of the class.
+
+    A *local* class (``table.ndim == 2``, no ``neighbours``: every class of the shipped game): a grid cell
+    holding ``p`` predators and ``q`` live prey is of the class iff ``table[min(p, C), min(q, C)]`` with
+    ``C = table.shape[0] - 1``: counts above the largest number the expression names (plus one) all
+    behave alike, so the table is small and exact.
+
+    Otherwise the table has more axes: ``table[p, q, s, n_1, ..., n_k]`` (each clipped at its last index)
+    with ``s`` 1 where the asking predator (st:AskingPredator: the predator whose option is asked about)
+    stands on the cell, and ``n_j`` how many of the cell's neighbours (``Rules.neighbour_offsets``; an
+    off-grid neighbour is an st:OffGridCell) are of the local class ``neighbours[j]``."""
 
     name: str  #: the class's local name in the state ontology, e.g. "ConflictCell"
     off_grid: bool  #: whether the cells outside the grid are of this class (st:OffGridCell: yes)
-    table: np.ndarray  #: (C + 1, C + 1) bool over (predators, prey) on a grid cell, counts clipped at C
+    table: np.ndarray  #: (C + 1, C + 1) bool over (predators, prey) on a grid cell, counts clipped at C;
+    #: (C + 1, C + 1, 2, N_1 + 1, ..., N_k + 1) for a class that reads the asking predator or neighbours
     definition: str = ""  #: the class expression it was compiled from, in Manchester syntax
+    #: the local classes whose counts among the cell's neighbours the class reads (``table``'s axes 3, 4, ...)
+    neighbours: tuple[CellClass, ...] = ()
 
     def __eq__(self, other) -> bool:  # the table is an array: compare it by value (the same class, the same game)
         if not isinstance(other, CellClass):
             return NotImplemented
-        return (self.name, self.off_grid, self.definition) == (other.name, other.off_grid, other.definition) and bool(
-            np.array_equal(self.table, other.table)
+        return (
+            (self.name, self.off_grid, self.definition) == (other.name, other.off_grid, other.definition)
+            and bool(np.array_equal(self.table, other.table))
+            and self.neighbours == other.neighbours
         )
 
     def __hash__(self) -> int:
-        return hash((self.name, self.off_grid, self.definition, self.table.tobytes()))
+        return hash((self.name, self.off_grid, self.definition, self.table.tobytes(), self.neighbours))
 
     # derived from the table once (the game asks them on every step): cached on the instance
     @functools.cached_property
+    def local(self) -> bool:
+        """Whether the class reads only one cell's predator and prey counts (the (C+1, C+1) table)."""
+        return self.table.ndim == 2
+
+    @functools.cached_property
+    def reads_self(self) -> bool:
+        """Whether the class tells the asking predator (st:AskingPredator) from the other predators."""
+        t = self.table
+        return bool(t.ndim > 2 and (t != t[:, :, :1]).any()) or any(d.reads_self for d in self.neighbours)
+
+    @functools.cached_property
     def needs_predators(self) -> bool:
-        """Whether the class depends on how many predators stand on a grid cell."""
-        return bool((self.table != self.table[:1, :]).any())
+        """Whether the class depends on how many predators stand on a grid cell (or on its neighbours)."""
+        return bool((self.table != self.table[:1, :]).any()) or any(d.needs_predators for d in self.neighbours)
 
     @functools.cached_property
     def needs_prey(self) -> bool:
-        """Whether the class depends on how many live prey stand on a grid cell."""
-        return bool((self.table != self.table[:, :1]).any())
+        """Whether the class depends on how many live prey stand on a grid cell (or on its neighbours)."""
+        return bool((self.table != self.table[:, :1]).any()) or any(d.needs_prey for d in self.neighbours)
 
     @functools.cached_property
     def needs_counts(self) -> bool:
         """Whether "some" is not enough: the class tells 1 from 2 or more of a kind (``occupiedBy min 2``)."""
-        return bool((self.table[2:, :] != self.table[1:2, :]).any() or (self.table[:, 2:] != self.table[:, 1:2]).any())
+        t = self.table
+        own = bool((t[2:, :] != t[1:2, :]).any() or (t[:, 2:] != t[:, 1:2]).any())
+        return own or any(d.needs_counts for d in self.neighbours)
 
     def upto(self, C: int) -> np.ndarray:
         """The table over counts up to ``C`` >= its own (the last row and column repeat: clipped counts)."""
         idx = np.minimum(np.arange(C + 1), self.table.shape[0] - 1)
-        return self.table[np.ix_(idx, idx)]
+        return self.table[np.ix_(idx, idx)] if self.local else self.table[idx][:, idx]
 
-    def holds(self, off, predator=None, prey=None):
+    def holds(self, off, predator=None, prey=None, asking=None, counts=None):
         """Whether cells are of this class, from arrays (or scalars) of one shape: ``off`` the cell is outside
         the grid; ``predator`` / ``prey`` how many (live) ones stand on it, as counts or as bools (None where
-        this class does not look at them). A bool array, or a numpy bool for scalars."""
+        this class does not look at them); for a class that is not local also ``asking``, 1 where the asking
+        predator stands on it (None: nobody asks), and ``counts``, per class of ``neighbours`` how many of the
+        cell's neighbours are of it (:func:`kbs.grid.cell_class_at` computes them). A bool array, or a numpy
+        bool for scalars."""
         off = np.asarray(off, dtype=bool)
         C = self.table.shape[0] - 1
         ip = iq = 0
@@ -116,7 +147,15 @@ class CellClass:
             if prey is None:
                 raise ValueError(f"{self.name} needs to know where the prey are")
             iq = np.minimum(np.asarray(prey, dtype=np.int64), C)
-        on_grid = self.table[ip, iq]
+        if self.local:
+            on_grid = self.table[ip, iq]
+        else:
+            if len(counts or ()) != len(self.neighbours):
+                raise ValueError(f"{self.name} needs the counts of its neighbours' classes")
+            idx = [ip, iq, 0 if asking is None else np.minimum(np.asarray(asking, dtype=np.int64), 1)]
+            for j, n in enumerate(counts or ()):
+                idx.append(np.minimum(np.asarray(n, dtype=np.int64), self.table.shape[3 + j] - 1))
+            on_grid = self.table[tuple(idx)]
         if self.off_grid:
             return np.logical_or(off, on_grid)  # the counts passed for an off-grid cell are not looked at
         return np.logical_and(np.logical_not(off), on_grid)

@@ -159,7 +159,14 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
     """
     world = load_world(kb.files)
     tbox = list(world.ontologies.values())
-    moves = [_MovesAbox(kb, world, k, s) for k, s in enumerate(states)]
+    # a legality rule over st:AskingPredator: one moves ABox per predator, the asking one typed as such
+    per_predator = _legality_reads(kb.rules)[1]
+    moves = [
+        [_MovesAbox(kb, world, k, s, asker=i) for i in range(len(s.predators))]
+        if per_predator
+        else [_MovesAbox(kb, world, k, s)]
+        for k, s in enumerate(states)
+    ]
     caps = [_CaptureAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps_asked = [c for c in caps if c.prey]
     step_aboxes: list = []
@@ -176,15 +183,17 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
                 moved = State(s.shape, np.asarray(key).reshape(-1, 2), s.prey, s.prey_alive)
                 after[key] = _CaptureAbox(kb, world, k, moved, tag=f"-after{j}")
         step_aboxes.append((_StepAbox(kb, world, k, s, actions), after))
-    asked = [m.onto for m in moves] + [c.onto for c in caps_asked]
+    asked = [m.onto for ms in moves for m in ms] + [c.onto for c in caps_asked]
     for sa in step_aboxes:
         if sa is not None:
             asked.append(sa[0].onto)
             asked.extend(c.onto for c in sa[1].values() if c.prey)
     types = hermit_types(world, tbox, asked)
     out = []
-    for m, c, sa in zip(moves, caps, step_aboxes):
-        legal, illegal, hits, cfc, cc, ncfc = m.read(types)
+    for ms, c, sa in zip(moves, caps, step_aboxes):
+        legal, illegal, hits, cfc, cc, ncfc = ms[0].read(types)
+        for i, m in enumerate(ms[1:], 1):  # predator i's options from its own ABox
+            legal[i], illegal[i], hits[i] = (x[i] for x in m.read(types)[:3])
         step = None
         if sa is not None:
             step_abox, after = sa
@@ -299,11 +308,44 @@ class _Abox:
         self.c_Pred, self.c_Prey = W_[ST + "Predator"], W_[ST + "Prey"]
         self.p_occupies, self.p_occupiedBy = W_[ST + "occupies"], W_[ST + "occupiedBy"]
         self.p_nb = W_[ST + "hasNeighbour"]
+        self.c_Asking = W_[ST + "AskingPredator"]
         self.onto = W_.get_ontology(f"http://kbs.invalid/verify-{name}#")
+
+    def neighbours_of(self, cells) -> set[tuple[int, int]]:
+        """The neighbour cells (as the ontology states the neighbourhood) of the grid cells among `cells`."""
+        H, Wd = self.shape
+        offsets = _ontology_offsets(self.world, self.rules)
+        return {(r + dr, c + dc) for r, c in cells if 0 <= r < H and 0 <= c < Wd for dr, dc in offsets}
+
+    def close_neighbours(self, cell, which) -> None:
+        """Closure of the neighbourhood for a class that counts neighbours (st:hasNeighbour min 2 ...): each
+        grid cell of `which` has exactly its K distinct neighbours (a nominal: ``hasNeighbour only {n1, ...,
+        nK}``), an off-grid one none (``hasNeighbour max 0``), as the game has them."""
+        import owlready2
+
+        H, Wd = self.shape
+        offsets = _ontology_offsets(self.world, self.rules)
+        for r, c in sorted(which):
+            home = cell(r, c)
+            if not (0 <= r < H and 0 <= c < Wd):
+                home.is_a.append(self.p_nb.max(0))
+                continue
+            nbs = [cell(r + dr, c + dc) for dr, dc in offsets]
+            self.p_nb[home] = nbs
+            home.is_a.append(self.p_nb.only(owlready2.OneOf(nbs)))
+            if len(nbs) > 1:
+                owlready2.AllDifferent(nbs)
+
+    def type_asking(self, preds: dict, asker: int | None) -> None:
+        """st:AskingPredator: predator `asker` is it, every other predator is not (None: nobody asks)."""
+        import owlready2
+
+        for i, a in preds.items():
+            a.is_a.append(self.c_Asking if i == asker else owlready2.Not(self.c_Asking))
 
     def grid(self, k: int, s: State):
         """cell(r, c) -> the individual of state k's cell (grid or off-grid), created on first use."""
-        H, Wd = s.shape
+        self.shape = H, Wd = s.shape
         cells: dict[tuple[int, int], Any] = {}
 
         def cell(r, c):
@@ -346,6 +388,7 @@ class _Abox:
         H, Wd = s.shape
         pred_set = set(predators)
         counts = self.rules.max_predators_per_cell > 1 or any(c.needs_counts for c in self.rules.cell_classes.values())
+        complete = any(not c.local for c in self.rules.cell_classes.values())
         for (r, c), ind in cells.items():
             if not (0 <= r < H and 0 <= c < Wd):
                 continue
@@ -359,16 +402,32 @@ class _Abox:
             elif not any(o in pred_set for o in occ):
                 # only prey here: no predator can be (nominals would say more, at a high price)
                 ind.is_a.append(self.p_occupiedBy.only(self.c_Prey))
+            elif complete and all(o in pred_set for o in occ):
+                # only predators here: no prey (a class of neighbours may ask any cell what it holds)
+                ind.is_a.append(self.p_occupiedBy.only(self.c_Pred))
         agents = [a for occ in occupants.values() for a in occ]
         if counts and len(agents) > 1:
             owlready2.AllDifferent(agents)
 
 
-class _MovesAbox(_Abox):
-    """Every grid cell of state k, the agents, one pu:Option per predator and action; no neighbour relation."""
+def _reads(rules, names) -> tuple[bool, bool]:
+    """Whether the cell classes `names` look at neighbours (st:hasNeighbour) and at the asking predator."""
+    classes = [rules.cell_classes[n] for n in names if n in rules.cell_classes]
+    return any(bool(c.neighbours) for c in classes), any(c.reads_self for c in classes)
 
-    def __init__(self, kb, world, k: int, s: State):
-        super().__init__(kb, world, f"moves-{k}")
+
+def _legality_reads(rules) -> tuple[bool, bool]:
+    return _reads(rules, [r.cell for r in rules.illegality_rules])
+
+
+class _MovesAbox(_Abox):
+    """Every grid cell of state k, the agents, one pu:Option per predator and action; the neighbour relation
+    of the options' target cells only when a legality rule's class counts neighbours. When one reads the
+    asking predator (st:AskingPredator) the ABox asks about one predator's options (`asker`): the state is
+    then asked as one such ABox per predator."""
+
+    def __init__(self, kb, world, k: int, s: State, asker: int | None = None):
+        super().__init__(kb, world, f"moves-{k}" + ("" if asker is None else f"-p{asker}"))
         W_, rules = self.world, self.rules
         c_Option = W_[PU + "Option"]
         p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
@@ -391,6 +450,8 @@ class _MovesAbox(_Abox):
                     cell(r, c)
             self.options = {}
             for i, (r, c) in enumerate(s.predators):
+                if asker is not None and i != asker:
+                    continue
                 for a_idx, act in enumerate(actions):
                     if act is None or a_idx not in self.deltas:
                         continue  # not an action of these ontologies: HermiT leaves it undecided
@@ -401,6 +462,14 @@ class _MovesAbox(_Abox):
                     p_from[o] = [cell(int(r), int(c))]
                     p_target[o] = [cell(int(r) + dr, int(c) + dc)]
                     self.options[(i, a_idx)] = o
+            nbhood, _self = _legality_reads(rules)
+            if nbhood:  # the targets' neighbours (all grid cells are here already, their occupants closed)
+                at = {(i, self.deltas[a]) for i, a in self.options}
+                self.close_neighbours(
+                    cell, {(int(s.predators[i][0]) + d[0], int(s.predators[i][1]) + d[1]) for i, d in at}
+                )
+            if asker is not None:
+                self.type_asking(preds, asker)
             self.close(s, self.cells, occupants, preds.values())
             # a grid cell outside st:ConflictFreeCell, as HermiT says "inside" (with capacity above 1 a cell
             # can be both a ConflictCell and conflict-free: ConflictCell is no complement then)
@@ -468,11 +537,18 @@ class _CaptureAbox(_Abox):
         alive = s.prey_alive if s.prey_alive is not None else np.ones(len(s.prey), bool)
         homes = {(int(r), int(c)) for (r, c), a in zip(s.prey, alive) if a}
         near = set(homes) | {(r + dr, c + dc) for r, c in homes for dr, dc in offsets}
+        nbhood, reads_self = _reads(self.rules, self.rules.capture_blocking)
         with self.onto:
             cells, cell = self.grid(k, s)
-            preds, self.prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in near)
-            for rc in sorted(near):
+            # a class of the capture rule that counts neighbours: the prey's neighbours' neighbours too
+            seen = near | self.neighbours_of(near - homes) if nbhood else near
+            preds, self.prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in seen)
+            for rc in sorted(seen):
                 cell(*rc)
+            if reads_self:
+                self.type_asking(preds, None)  # nobody asks about a capture
+            if nbhood:
+                self.close_neighbours(cell, near - homes)
             for j in self.prey:
                 r, c = (int(x) for x in s.prey[j])
                 home = cell(r, c)
@@ -570,6 +646,9 @@ class _StepAbox(_Abox):
         H, Wd = s.shape
         with self.onto:
             cells, cell = self.grid(k, s)
+            nbhood, _self = _legality_reads(rules)
+            aims = {(int(r), int(c)) for r, c in targets}
+            wanted |= self.neighbours_of(aims) if nbhood else set()  # a legality class counts neighbours
             preds, _prey, occupants = self.place(k, s, cell, keep=lambda rc: rc in wanted)
             for rc in sorted(wanted):
                 cell(*rc)
@@ -586,6 +665,8 @@ class _StepAbox(_Abox):
                 if len(games) == 1:
                     p_inGame[o] = [games[0]]
                 self.options.append(o)
+            if nbhood:
+                self.close_neighbours(cell, aims)
             if len(self.options) > 1:
                 owlready2.AllDifferent(self.options)
             for rc, ind in cells.items():
@@ -884,6 +965,11 @@ def compare(
     engs = {n: (e if isinstance(e, Engine) else Engine(name=n, answers=e)) for n, e in (engines or {}).items()}
     answer_engines = {n: e.answers for n, e in engs.items() if e.answers is not None}
     step_engines = {n: e.transition for n, e in engs.items() if e.transition is not None}
+    # a legality rule over st:AskingPredator: a step's ABox holds every predator's chosen option, and the
+    # asking predator is one per ABox, so HermiT is not asked about the steps
+    unasked_steps = bool(step_engines) and _legality_reads(rules)[1]
+    if unasked_steps:
+        step_engines = {}
     joint = [s.actions if s.actions is not None else joint_actions(rules, s, seed=k) for k, s in enumerate(states)]
     if verdicts is not None:  # the joint actions HermiT was asked about
         joint = [v.step.actions if v.step is not None else a for v, a in zip(verdicts, joint)]
@@ -1026,6 +1112,11 @@ def compare(
                 f"reward components {', '.join(unpaid)}: the event has no pu:occursAs class (its count is a "
                 "number of moves on the grid, which no class of the ontologies classifies)"
             )
+    elif unasked_steps:
+        not_checked.append(
+            "conflict outcomes and reward components: a legality rule reads st:AskingPredator, whose member is "
+            "the one predator asked about, and a step's options are every predator's at once"
+        )
     else:
         not_checked.append(
             "conflict outcomes and reward components: no engine of the game's step to compare HermiT with "

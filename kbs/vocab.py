@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
-ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 39 terms
+ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 40 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 50 terms
 RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 74 terms
 
@@ -38,6 +38,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
         ST_IRI,
         (
             "Agent",
+            "AskingPredator",
             "Cell",
             "ConflictCell",
             "ConflictFreeCell",

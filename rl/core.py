@@ -75,7 +75,7 @@ import warnings
 
 import numpy as np
 
-from kbs.grid import move_distance_table
+from kbs.grid import cell_class_at, grid_tables, move_distance_table, occupancy_counts
 from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, REWARD_EVENTS, Rules
 
 from ._rules import grid_shape, resolve_rules
@@ -180,19 +180,11 @@ class PursuitCore:
         self._DUMP = HW + 1  # occupancy slot where captured prey are written (never read)
         self._ow = HW + 2  # occupancy row width
         rows, cols = np.divmod(np.arange(HW), W)
-
-        def targets(deltas):
-            r = rows[:, None] + deltas[None, :, 0]
-            c = cols[:, None] + deltas[None, :, 1]
-            off = (r < 0) | (r >= H) | (c < 0) | (c >= W)
-            return np.where(off, HW, r * W + c).astype(np.int64)
-
-        delta = np.asarray(rules.action_delta, dtype=np.int64).reshape(-1, 2)
-        self._act_target = targets(delta)  # (HW, A)
+        self._grid = grid = grid_tables(rules, H, W)  # kbs.grid: the one builder of these tables
+        self._act_target = grid.act_target  # (HW, A)
         self._is_stay = np.asarray(rules.is_stay, dtype=bool)
-        offs = np.asarray(rules.neighbour_offsets, dtype=np.int64).reshape(-1, 2)
-        self.K = offs.shape[0]
-        self._nb = targets(offs)  # (HW, K)
+        self._nb = grid.nb  # (HW, K)
+        self.K = self._nb.shape[1]
         self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
@@ -212,11 +204,15 @@ class PursuitCore:
         self._classes.update(zip(self._cap_block, self._cap_classes))
         # the capture rule for the compiled loops (rl.core_jit): whether off-grid neighbours block, and
         # the union of the blocking classes' tables over (predators, live prey) on a grid cell
+        # (a class that looks at neighbours is evaluated by kbs.grid.cell_class_at and handed to the loops)
+        self._cap_local = all(c.local for c in self._cap_classes)
+        self._no_given = np.zeros((0, Q, self.K), dtype=np.bool_)
         C = max([1] + [c.table.shape[0] - 1 for c in self._cap_classes])
         self._cap_off = any(c.off_grid for c in self._cap_classes)
         self._cap_table = np.zeros((C + 1, C + 1), dtype=np.bool_)
         for c in self._cap_classes:
-            self._cap_table |= c.upto(C)
+            if c.local:
+                self._cap_table |= c.upto(C)
         # the prey occupancy is kept only when something reads it: a rule on prey cells, or other
         # prey to avoid when prey move
         self._need_prey_occ = Q > 1 or any(c.needs_prey for c in self._classes.values())
@@ -302,18 +298,30 @@ class PursuitCore:
             cells = np.where(self.prey_alive, self._prey, self._DUMP)
             self._occ_prey.reshape(-1)[self._boff1 + cells] = True
 
-    def _predicates(self, cells, boff, needed):
+    def _counts(self, pred, prey, alive):
+        """(n, HW + 2) predator and live-prey counts per flat cell (kbs.grid.occupancy_counts) of n grids."""
+        return occupancy_counts(self._grid, pred, prey, alive, width=self._ow)
+
+    def _predicates(self, cells, boff, needed, asking=None):
         """Cell classes (compiled: Rules.cell_classes) at flat `cells` (batch-first, OFF = off grid) for the
-        names in `needed`. The occupancy is looked up once per kind (as counts only for a class that tells
-        one occupant from two); what each class means is its compiled table."""
+        names in `needed`; `asking` (broadcast to `cells`) the flat cell of the predator whose option is
+        asked about. The occupancy is looked up once per kind (as counts only for a class that tells one
+        occupant from two); what each class means is its compiled table. A class that looks at neighbours
+        or at the asking predator is evaluated on the grid by kbs.grid.cell_class_at."""
         out = {}
         off = cells == self.OFF
         pred = prey = None
         counted = False
+        counts = None
         for name in needed:
             if name in out:
                 continue
             cls = self._classes[name]
+            if not cls.local:
+                if counts is None:
+                    counts = self._counts(self._pred, self._prey, self.prey_alive)
+                out[name] = cell_class_at(cls, self._grid, cells, counts[0], counts[1], asking)
+                continue
             if cls.needs_counts and not counted:  # rare (an edited ontology): count by comparison
                 shape = (cells.shape[0],) + (1,) * (cells.ndim - 1) + (-1,)
                 pred = (cells[..., None] == self._pred.reshape(shape)).sum(-1)
@@ -330,7 +338,7 @@ class PursuitCore:
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
         tgt = self._act_target[self._pred]  # (B, P, A) flat targets
-        preds = self._predicates(tgt, self._boff2, self._illegal_cells)
+        preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
         legal = None
         for cell, applies, all_actions in self._illegal_rules:
             blocked = preds[cell] if all_actions else preds[cell] & applies
@@ -391,7 +399,13 @@ class PursuitCore:
         blocked = np.zeros(nb.shape, dtype=bool)
         off = nb == self.OFF
         holds_pred = holds_prey = None
+        counts = None
         for cls in self._cap_classes:
+            if not cls.local:  # evaluated on the grid (kbs.grid): its neighbours' occupants too
+                if counts is None:
+                    counts = self._counts(pred, prey, alive)
+                blocked |= cell_class_at(cls, self._grid, nb, counts[0], counts[1])
+                continue
             if cls.needs_predators and holds_pred is None:
                 holds_pred = (nb[..., None] == pred[:, None, None, :]).sum(-1)
             if cls.needs_prey and holds_prey is None:
@@ -410,6 +424,9 @@ class PursuitCore:
             from .core_jit import kernels
 
             out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
+            # the capture rule's classes: the loop looks up the local ones' union; the others are evaluated
+            # on the grid here and handed in (empty when every class is local)
+            given = self._no_given if self._cap_local else self._prey_blocked(pred, prey, alive).astype(np.bool_)
             kernels()["neighbour_fields"](
                 pred,
                 prey,
@@ -421,6 +438,7 @@ class PursuitCore:
                 self.W,
                 self._cap_off,
                 self._cap_table,
+                given,
                 out,
             )
             return out

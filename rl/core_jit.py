@@ -54,11 +54,14 @@ def nearest_free_cell(pred, prey, alive, nb, off_cell, dist, H, W, b, p, q):  # 
 
 
 @_jit
-def neighbour_fields(pred, prey, alive, nb, off_cell, dist, H, W, off_blocks, grid_blocks, out):  # pragma: no cover
+def neighbour_fields(
+    pred, prey, alive, nb, off_cell, dist, H, W, off_blocks, grid_blocks, given, out
+):  # pragma: no cover
     # out (n, P, Q * (K + 2)) float32: PursuitCore._prey_neighbour_fields. A neighbour blocks the
     # capture when off the grid and off_blocks, or, on the grid, when grid_blocks[p, q] for the
     # predators p and live prey q standing there, counts clipped at the table's last index (the
-    # union of the capture rule's compiled cell classes, kbs.rules.CellClass)
+    # union of the capture rule's compiled cell classes, kbs.rules.CellClass); or, when `given`
+    # (n, Q, K) is not empty (a class that looks at neighbours: kbs.grid.cell_class_at), where it says so
     n, P = pred.shape
     Q = prey.shape[1]
     K = nb.shape[1]
@@ -72,7 +75,9 @@ def neighbour_fields(pred, prey, alive, nb, off_cell, dist, H, W, off_blocks, gr
             for k in range(K):
                 cell = nb[prey[b, q], k]
                 blocked = False
-                if alive[b, q]:
+                if given.shape[0] > 0:
+                    blocked = given[b, q, k] and alive[b, q]
+                elif alive[b, q]:
                     if cell == off_cell:
                         blocked = off_blocks
                     else:
