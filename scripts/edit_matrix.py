@@ -44,7 +44,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from tests.kbs import test_edit_errors, test_edits, test_edits_cells, test_edits_events, test_edits_more  # noqa: E402
+from tests.kbs import (  # noqa: E402
+    test_edit_errors,
+    test_edits,
+    test_edits_cells,
+    test_edits_events,
+    test_edits_more,
+    test_edits_neighbours,
+)
 from tests.kbs.conftest import protege_edit  # noqa: E402
 
 
@@ -112,6 +119,22 @@ EDITS = [
         refused="ConflictFreeCell",
     ),
     Edit("herd-cell", "capture rule over a new cell class HerdCell", protege(test_edits_cells.edit_herd_cell)),
+    Edit(
+        "beside-prey",
+        "legality rule over a neighbourhood class BesidePreyCell (no move next to a prey)",
+        protege(test_edits_neighbours.edit_beside_prey),
+    ),
+    Edit(
+        "other-predator",
+        "conflict rule over OtherPredatorCell (a predator other than the asking one) + a rule over CrowdedCell "
+        "(>= 2 predator neighbours)",
+        protege(test_edits_neighbours.edit_other_predator),
+    ),
+    Edit(
+        "hemmed-cell",
+        "capture rule over a neighbourhood class HemmedCell (>= 2 neighbours held or off the grid)",
+        protege(test_edits_neighbours.edit_surrounded),
+    ),
     Edit(
         "reward-events",
         "new reward events from option classes: idle (ExecutedOption and ofAction some Stay), bump "
