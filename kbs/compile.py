@@ -27,7 +27,7 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
-COMPILER_VERSION = "4"
+COMPILER_VERSION = "5"  # 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator)
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 

@@ -78,19 +78,36 @@ def grid_tables(rules: Rules, H: int, W: int) -> GridTables:
     return t
 
 
-def occupancy_counts(tables: GridTables, pred, prey=None, alive=None, width: int | None = None):
-    """(B, width) int64 counts of predators and of live prey per flat cell (slot OFF and above stay 0) from
-    flat cells ``pred`` (B, P) and ``prey`` (B, Q) with ``alive`` (B, Q) bool; ``width`` >= H*W + 1."""
+def occupancy_counts(
+    tables: GridTables,
+    pred,
+    prey=None,
+    alive=None,
+    width: int | None = None,
+    counts: bool = True,
+    need_prey: bool = True,
+):
+    """(B, width) predator and live-prey counts per flat cell (slot OFF and above stay 0) from flat cells
+    ``pred`` (B, P) and ``prey`` (B, Q) with ``alive`` (B, Q) bool; ``width`` >= H*W + 1. With ``counts``
+    False, bools (whether any stands there: enough for a class that does not count, and cheaper); with
+    ``need_prey`` False the prey's are all 0."""
     pred = np.asarray(pred, dtype=np.int64)
     B = pred.shape[0]
     n = int(width or tables.OFF + 1)
     base = (np.arange(B, dtype=np.int64) * n)[:, None]
-    pc = np.bincount((base + pred).ravel(), minlength=B * n).reshape(B, n)
-    qc = np.zeros((B, n), dtype=np.int64)
-    if prey is not None and np.shape(prey)[1]:
+    if counts:
+        pc = np.bincount((base + pred).ravel(), minlength=B * n).reshape(B, n)
+    else:
+        pc = np.zeros((B, n), dtype=bool)
+        pc.reshape(-1)[(base + pred).ravel()] = True
+    qc = np.zeros((B, n), dtype=np.int64 if counts else bool)
+    if need_prey and prey is not None and np.shape(prey)[1]:
         prey = np.asarray(prey, dtype=np.int64)
         live = (base + prey)[np.asarray(alive, dtype=bool)] if alive is not None else (base + prey).ravel()
-        qc = np.bincount(live, minlength=B * n).reshape(B, n)
+        if counts:
+            qc = np.bincount(live, minlength=B * n).reshape(B, n)
+        else:
+            qc.reshape(-1)[live] = True
     return pc, qc
 
 
@@ -101,11 +118,11 @@ def cell_class_at(cls: CellClass, tables: GridTables, cells, pred_count, prey_co
     the predator whose option is asked about (st:AskingPredator), None when nobody asks. A class that looks
     at its neighbours counts them through ``tables.nb`` (an off-grid cell has none). Bool, ``cells``' shape."""
     cells = np.asarray(cells, dtype=np.int64)
-    B = cells.shape[0]
-    b = np.arange(B).reshape((B,) + (1,) * (cells.ndim - 1))
+    B, n = cells.shape[0], pred_count.shape[1]
+    at = cells + (np.arange(B, dtype=np.int64) * n).reshape((B,) + (1,) * (cells.ndim - 1))  # one flat gather
     off = cells == tables.OFF
-    pred = pred_count[b, cells] if cls.needs_predators else None
-    prey = prey_count[b, cells] if cls.needs_prey else None
+    pred = pred_count.reshape(-1)[at] if cls.needs_predators else None
+    prey = prey_count.reshape(-1)[at] if cls.needs_prey else None
     if cls.local:
         return cls.holds(off, pred, prey)
     me = None if asking is None else np.broadcast_to(np.asarray(asking, dtype=np.int64), cells.shape)

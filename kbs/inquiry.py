@@ -63,10 +63,20 @@ def _flat(shape, cells) -> np.ndarray:
     return np.where(off, H * W, r * W + c).astype(np.int64)
 
 
-def _counts(rules: Rules, shape, predators, prey, prey_alive):
-    """The grid tables (kbs.grid) and the (B, H*W + 1) predator and live-prey counts per flat cell."""
+def _counts(rules: Rules, shape, predators, prey, prey_alive, names):
+    """The grid tables (kbs.grid) and the (B, H*W + 1) predator and live-prey occupancy per flat cell that the
+    cell classes `names` need (counts only where one tells one occupant from two)."""
     tables = grid_tables(rules, shape[0], shape[1])
-    pc, qc = occupancy_counts(tables, _flat(shape, predators), _flat(shape, prey), prey_alive)
+    classes = [rules.cell_class(n) for n in names]
+    need_prey = any(c.needs_prey for c in classes)
+    pc, qc = occupancy_counts(
+        tables,
+        _flat(shape, predators),
+        _flat(shape, prey) if need_prey else None,
+        prey_alive,
+        counts=any(c.needs_counts for c in classes),
+        need_prey=need_prey,
+    )
     return tables, pc, qc
 
 
@@ -100,7 +110,7 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
     and at the asking predator: the one whose action it is).
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive, [r.cell for r in rules.illegality_rules])
     own = _flat(shape, predators)  # (B, P)
     target = tables.act_target[own]  # (B, P, A): kbs.grid's one action-target table
     legal = np.ones(target.shape, dtype=bool)
@@ -113,7 +123,7 @@ def legal_action_mask(rules: Rules, shape: tuple[int, int], predators, prey=None
 def illegality_reasons(rules: Rules, shape, predators, prey=None, prey_alive=None) -> np.ndarray:
     """(B, P, A, R) bool: which illegality rule (in `rules.illegality_rules` order) blocks each action."""
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive, [r.cell for r in rules.illegality_rules])
     own = _flat(shape, predators)
     target = tables.act_target[own]
     hits = [
@@ -239,7 +249,7 @@ def capture_mask(rules: Rules, shape, predators, prey, prey_alive=None) -> np.nd
     does not matter. Nobody is the asking predator here.
     """
     predators, prey, prey_alive = _as_state(predators, prey, prey_alive)
-    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive)
+    tables, pc, qc = _counts(rules, shape, predators, prey, prey_alive, rules.capture_blocking)
     nb = tables.nb[_flat(shape, prey)]  # (B, Q, K): kbs.grid's one neighbour table
     blocked = np.zeros(nb.shape, dtype=bool)
     for name in rules.capture_blocking:

@@ -74,3 +74,31 @@ def test_the_shipped_cell_classes_compile_to_their_definitions(rules):
 def test_an_unknown_cell_class_is_refused_with_the_known_ones(rules):
     with pytest.raises(ValueError, match=r"'FrozenCell'.*known cell classes: OffGridCell, ConflictCell"):
         rules.cell_class("FrozenCell", "the rule pu:FrozenBlockedOption")
+
+
+def test_one_action_target_and_neighbour_table_for_the_core_and_the_inquiry(rules):
+    """kbs.grid.grid_tables: where each action leads and each cell's neighbours on a 5 x 7 grid (a 2-cell jump
+    too), built once per (actions, neighbourhood, shape) and the very arrays the game core steps with."""
+    from kbs import inquiry
+    from kbs.grid import grid_tables
+    from rl.core import PursuitCore
+
+    r = _with_moves(rules, [(-1, 0), (1, 0), (0, -1), (2, 0)])  # right replaced by a 2-cell jump down
+    H, W = 5, 7
+    t = grid_tables(r, H, W)
+    assert t.OFF == H * W and t.act_target.shape == (H * W, 5) and t.nb.shape == (H * W, 4)
+    for cell in range(H * W):
+        row, col = divmod(cell, W)
+        for a, (dr, dc) in enumerate(r.action_delta.tolist()):
+            rr, cc = row + dr, col + dc
+            assert t.act_target[cell, a] == (rr * W + cc if 0 <= rr < H and 0 <= cc < W else H * W)
+        for k, (dr, dc) in enumerate(r.neighbour_offsets.tolist()):
+            rr, cc = row + dr, col + dc
+            assert t.nb[cell, k] == (rr * W + cc if 0 <= rr < H and 0 <= cc < W else H * W)
+    assert grid_tables(r, H, W) is t and not t.act_target.flags.writeable
+    core = PursuitCore(r, grid_size=(H, W), n_predators=2, n_prey=1, prey_mode="F")
+    assert core._act_target is t.act_target and core._nb is t.nb
+    # the jump from row 3 leaves the grid: illegal for the core and kbs.inquiry alike
+    core.set_state([(3, 2), (0, 0)], [(0, 6)])
+    assert not core.action_mask[0, 0, 3] and core.action_mask[0, 1, 3]
+    assert np.array_equal(inquiry.legal_action_mask(r, (H, W), core.predators, core.prey), core.action_mask)
