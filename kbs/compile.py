@@ -27,6 +27,7 @@ from .rules import (
 )
 
 #: Bump when the compiled form changes, so stale caches are not reused.
+#: 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator); Rules.conflict_favours
 COMPILER_VERSION = "5"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
