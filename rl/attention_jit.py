@@ -239,9 +239,56 @@ def kernels() -> dict:
                     for k in range(d):
                         g_z[p, n, k] = r * (g_y[p, n, k] - mg - y[p, n, k] * mgy)
 
+        @jit
+        def embed(x, gather, const, types, presence, tw, temb, tokens, absent):  # pragma: no cover - compiled
+            # the token split and per-class embedding of every row: tokens[p, n, e] = temb[p, t] + sum_f
+            # v_f tw[p, t, f] with t = types[e] and v_f = const[e, f] + x[p, n, gather[e, f]] (gather[e, f]
+            # >= D: the constant alone); absent[p, n, e]: the token's presence field is <= 0.5.
+            # x (P, N, D), tw (P, T, F, d), temb (P, T, d) -> tokens (P, N, E, d), absent (P, N, E)
+            P, N, D = x.shape
+            E, F = gather.shape
+            d = tw.shape[3]
+            for p in range(P):
+                for n in range(N):
+                    for e in range(E):
+                        t = types[e]
+                        for k in range(d):
+                            tokens[p, n, e, k] = temb[p, t, k]
+                        for f in range(F):
+                            g = gather[e, f]
+                            v = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                            if v != 0.0:
+                                for k in range(d):
+                                    tokens[p, n, e, k] += v * tw[p, t, f, k]
+                        absent[p, n, e] = presence[e] >= 0 and x[p, n, presence[e]] <= 0.5
+
+        @jit
+        def embed_backward(x, gather, const, types, g_tokens, g_tw, g_temb):  # pragma: no cover - compiled
+            # embed's parameter gradients given the tokens' g_tokens (P, N, E, d): g_tw (P, T, F, d) and
+            # g_temb (P, T, d), both overwritten (classes without a token get 0)
+            P, N, D = x.shape
+            E, F = gather.shape
+            d = g_tw.shape[3]
+            g_tw[...] = 0.0
+            g_temb[...] = 0.0
+            for p in range(P):
+                for n in range(N):
+                    for e in range(E):
+                        t = types[e]
+                        for k in range(d):
+                            g_temb[p, t, k] += g_tokens[p, n, e, k]
+                        for f in range(F):
+                            g = gather[e, f]
+                            v = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                            if v != 0.0:
+                                for k in range(d):
+                                    g_tw[p, t, f, k] += v * g_tokens[p, n, e, k]
+
         _KERNELS.update(
             attend=attend,
             attend_backward=attend_backward,
+            embed=embed,
+            embed_backward=embed_backward,
             forward_rows=forward_rows,
             residual_norm=residual_norm,
             residual_norm_backward=residual_norm_backward,

@@ -229,13 +229,7 @@ class KnowledgeAttentionNet(nn.Module):
         onehot = np.zeros((N_TYPES, E), np.float32)
         onehot[np.asarray(layout.types), np.arange(E)] = 1.0
         self._np_layout["type_onehot_t"] = onehot
-        head_mask = np.zeros((self.n_heads, self.d_model), np.float32)
-        for k in range(self.n_heads):
-            head_mask[k, k * self.d_head : (k + 1) * self.d_head] = 1.0
-        self._np_layout["head_mask"] = head_mask
-        # the same with the scores' 1/sqrt(d_head) folded in (one product fewer per round)
-        self._np_layout["scale"] = np.float32(1.0 / math.sqrt(self.d_head))
-        self._np_layout["head_mask_scaled"] = head_mask * self._np_layout["scale"]
+        self._np_layout["scale"] = np.float32(1.0 / math.sqrt(self.d_head))  # the scores' 1/sqrt(d_head)
         # sums over short last axes as matrix products with a ones column: numpy's reductions over an
         # axis of 4-32 entries cost ~10x a one-column matmul on these arrays
         self._np_layout["ones_d"] = np.ones((self.d_model, 1), np.float32)
@@ -350,17 +344,24 @@ class KnowledgeAttentionNet(nn.Module):
                 return self._forward_rows(kernel, x, w)
         E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
         M = P * N
-        tw = w["token_weight"].reshape(P, -1, d)
-        W = np.matmul(c["select"], tw)  # (P, D*E, d)
-        bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
-        if c["const_select"] is not None:
-            bias = bias + np.matmul(c["const_select"], tw)
-        emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
+        embed = _jit("embed")
+        if embed is not None:  # the token split and embedding, compiled: only the products that are not 0
+            emb = np.empty((P, N, E * d), np.float32)
+            absent = np.empty((M, 1, E), np.bool_)
+            _, gather, const, types, presence = self._kernel_layout()
+            embed(x, gather, const, types, presence, w["token_weight"], w["type_embedding"],
+                  emb.reshape(P, N, E, d), absent.reshape(P, N, E))  # fmt: skip
+        else:
+            tw = w["token_weight"].reshape(P, -1, d)
+            W = np.matmul(c["select"], tw)  # (P, D*E, d)
+            bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
+            if c["const_select"] is not None:
+                bias = bias + np.matmul(c["const_select"], tw)
+            emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
+            absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
         tokens = emb.reshape(M, E, d)  # every row's token embeddings
         tokens_t = tokens.transpose(0, 2, 1)  # (M, d, E), a view (matmul reads it transposed)
         h = emb.reshape(P, N, E, d)[:, :, 0]  # the self token
-        absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
-        head_mask = c["head_mask_scaled"]  # (H, d): 1/sqrt(d_head) on head h's coordinates, 0 elsewhere
         ones_d, ones_e = c["ones_d"], c["ones_e"]
         inv_d = np.float32(1.0 / d)
         rows = np.arange(M * H)
@@ -370,28 +371,28 @@ class KnowledgeAttentionNet(nn.Module):
         rounds = []
         for l in range(L):
             wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
-            q_heads = (np.matmul(h, wq)[:, :, None, :] * head_mask).reshape(P, N * H, d)  # head h's scaled query
-            qk = np.matmul(q_heads, wk.transpose(0, 2, 1)).reshape(M, H, d)  # Wk_h q_h: scores = qk . token
+            w_qk, w_vo = _fused_round_weights(wq, wk, wv, wo, H, c["scale"])
+            qk = np.matmul(h, w_qk).reshape(M, H, d)  # each head's scaled query through its Wk: scores = qk . token
             if attend is not None:  # the same per-row core, compiled (rl.attention_jit)
                 attn, u3 = np.empty((M, H, E), np.float32), np.empty((M, H, d), np.float32)
                 attend(qk, tokens, absent2, attn, u3)
-                u = u3.reshape(P, N * H, d)
             else:
                 scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
                 scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
                 attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
-                u = np.matmul(attn, tokens).reshape(P, N * H, d)  # attention-weighted token embedding per head
-            ctx = _head_blocks(np.matmul(u, wv), P, N, H)  # head h's block of u_h Wv
+                u3 = np.matmul(attn, tokens)  # attention-weighted token embedding per head
+            u = u3.reshape(P, N, H * d)
+            out = np.matmul(u, w_vo)  # sum over heads of u_h Wv_h Wo_h: the attention's output through Wo
             if norm is not None:  # the residual and the layer norm, compiled (rl.attention_jit)
                 h_next, rstd = np.empty((P, N, d), np.float32), np.empty((P, N, 1), np.float32)
-                norm(h, np.matmul(ctx, wo), bo, h_next, rstd)
+                norm(h, out, bo, h_next, rstd)
             else:
-                z = h + np.matmul(ctx, wo) + bo
+                z = h + out + bo
                 z -= np.matmul(z, ones_d) * inv_d
                 rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
                 h_next = z * rstd
             if keep:
-                rounds.append((h, q_heads, qk, attn, u, ctx, h_next, rstd))
+                rounds.append((h, qk, attn, u, h_next, rstd, w_qk, w_vo))
             h = h_next
         z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
         q_values = np.ascontiguousarray(np.matmul(z, w["head_w1"]) + w["head_b1"], dtype=np.float32)
@@ -404,16 +405,16 @@ class KnowledgeAttentionNet(nn.Module):
             x, tokens, h, z = x[:r], tokens[:m], h[:r], z[:r]
             tokens_t = tokens.transpose(0, 2, 1)
             rounds = [
-                (hi[:r], qh[:r], qk[:m], at[:m], u[:r], ctx[:r], ho[:r], rs[:r])
-                for hi, qh, qk, at, u, ctx, ho, rs in rounds
+                (hi[:r], qk[:m], at[:m], u[:r], ho[:r], rs[:r], wqk[:r], wvo[:r])
+                for hi, qk, at, u, ho, rs, wqk, wvo in rounds
             ]
         return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
 
-    def _forward_rows(self, kernel, x: np.ndarray, w: dict):
-        """:meth:`_forward_numpy` on a few rows with :mod:`rl.attention_jit`'s ``forward_rows``."""
+    def _kernel_layout(self) -> tuple:
+        """``(layout, gather, const, types, presence)``: the layout's arrays as the compiled kernels take
+        them (contiguous int64 / float32; const 0 for a layout without constants), cached per layout."""
         lay = self.layout
-        key = "_rows_layout"
-        fixed = self.__dict__.get(key)
+        fixed = self.__dict__.get("_rows_layout")
         if fixed is None or fixed[0] is not lay:
             const = lay.const if lay.const is not None else np.zeros(lay.gather.shape, np.float32)
             fixed = (
@@ -423,7 +424,13 @@ class KnowledgeAttentionNet(nn.Module):
                 np.ascontiguousarray(lay.types, np.int64),
                 np.ascontiguousarray(lay.presence, np.int64),
             )
-            self.__dict__[key] = fixed
+            self.__dict__["_rows_layout"] = fixed
+        return fixed
+
+    def _forward_rows(self, kernel, x: np.ndarray, w: dict):
+        """:meth:`_forward_numpy` on a few rows with :mod:`rl.attention_jit`'s ``forward_rows``."""
+        lay = self.layout
+        fixed = self._kernel_layout()
         P, N, _ = x.shape
         E, H = lay.n_entities, self.n_heads
         tw = w["token_weight"]
@@ -466,8 +473,7 @@ class KnowledgeAttentionNet(nn.Module):
         g_tokens = None  # (M, E, d)
         attend_backward, norm_backward = _jit("attend_backward"), _jit("residual_norm_backward")
         for l in reversed(range(len(rounds))):
-            h_in, q_heads, qk, attn, u, ctx, h_out, rstd = rounds[l]
-            wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
+            h_in, qk, attn, u, h_out, rstd, w_qk, w_vo = rounds[l]
             # layer norm (no affine): dz = rstd * (dy - mean(dy) - y * mean(dy * y))
             if norm_backward is not None:
                 g_z = np.empty((P, N, d), np.float32)
@@ -477,30 +483,38 @@ class KnowledgeAttentionNet(nn.Module):
                 mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
                 g_z = rstd * (g_h - mean_g - h_out * mean_gy)
             g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
-            g[f"attn.{5 * l + 3}"] = np.matmul(t(ctx), g_z)
-            g_uv = (np.matmul(g_z, t(wo))[:, :, None, :] * c["head_mask"]).reshape(P, N * H, d)
-            g[f"attn.{5 * l + 2}"] = np.matmul(t(u), g_uv)
-            g_u = np.matmul(g_uv, t(wv)).reshape(M, H, d)
+            g_vo = np.matmul(t(u), g_z)  # (P, H*d, d)
+            g_u = np.matmul(g_z, t(w_vo)).reshape(M, H, d)
             if attend_backward is not None:  # the same, compiled (rl.attention_jit)
                 if g_tokens is None:
                     g_tokens = np.zeros(tokens.shape, np.float32)
                 g_qk3 = np.empty((M, H, d), np.float32)
                 attend_backward(g_u, attn, tokens, qk, g_qk3, g_tokens)
-                g_qk = g_qk3.reshape(P, N * H, d)
             else:
                 g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
                 dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
                 g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
-                g_qk = np.matmul(g_scores, tokens).reshape(P, N * H, d)
+                g_qk3 = np.matmul(g_scores, tokens)
                 # the tokens' gradient from the values and the scores, in one stacked matmul
                 g_l = np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
                 g_tokens = g_l if g_tokens is None else g_tokens + g_l
-            g[f"attn.{5 * l + 1}"] = np.matmul(t(g_qk), q_heads)
-            g_q_in = _head_blocks(np.matmul(g_qk, wk), P, N, H) * c["scale"]  # d/d(h @ wq)
-            g[f"attn.{5 * l}"] = np.matmul(t(h_in), g_q_in)
-            g_h = g_z + np.matmul(g_q_in, t(wq))
+            g_qk = g_qk3.reshape(P, N, H * d)
+            g_w_qk = np.matmul(t(h_in), g_qk)  # (P, d, H*d)
+            g_h = g_z + np.matmul(g_qk, t(w_qk))
+            wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
+            grads = _fused_round_backward(wq, wk, wv, wo, H, c["scale"], g_w_qk, g_vo)
+            for i, gi in enumerate(grads):
+                g[f"attn.{5 * l + i}"] = gi
         g_emb = g_tokens.reshape(P, N, E, d)
         g_emb[:, :, 0] += g_h  # the self token's embedding is the first query
+        embed_backward = _jit("embed_backward")
+        if embed_backward is not None:  # the same, compiled (rl.attention_jit)
+            _, gather, const, types, _ = self._kernel_layout()
+            g_tw = np.empty((P,) + tuple(self.token_weight.shape[1:]), np.float32)
+            g_temb = np.empty((P,) + tuple(self.type_embedding.shape[1:]), np.float32)
+            embed_backward(x, gather, const, types, g_emb, g_tw, g_temb)
+            g["token_weight"], g["type_embedding"] = g_tw, g_temb
+            return g
         g_emb = g_emb.reshape(P, N, E * d)
         g_W = np.matmul(t(x), g_emb).reshape(P, D * E, d)
         g_bias = np.matmul(ones_n, g_emb).reshape(P, E, d)
@@ -584,13 +598,44 @@ def _jit(name: str):
     return _attention_jit.kernels()[name] if _attention_jit.USE_JIT else None
 
 
-def _head_blocks(a: np.ndarray, P: int, N: int, H: int) -> np.ndarray:
-    """(P, N*H, d) with one row per (row, head) -> (P, N, d): head h's coordinates of its own row
-    (the block diagonal), without a mask product and a reduction over the short head axis."""
-    d = a.shape[-1]
+def _fused_round_weights(wq, wk, wv, wo, H: int, scale) -> tuple[np.ndarray, np.ndarray]:
+    """An attention round's per-head products on the weight side (no rows), all heads side by side:
+    ``w_qk`` (P, d, H*d), block h ``scale * Wq_h Wk_h^T`` (a row's ``h @ w_qk`` is each head's scaled
+    query through its key map, whose dot with a token is the head's score), and ``w_vo`` (P, H*d, d),
+    block h ``Wv_h Wo_h`` (``u @ w_vo`` is the round's output through ``Wo`` of the attention-weighted
+    token embeddings u (P, N, H*d)); ``Wq_h`` is head h's columns of ``Wq`` (d, d_head), ``Wo_h`` its rows
+    of ``Wo``. One matmul per round and side then covers every head."""
+    P, d, _ = wq.shape
     dh = d // H
-    blocks = a.reshape(P, N, H, H, dh).diagonal(axis1=2, axis2=3)  # (P, N, dh, H), a view
-    return blocks.transpose(0, 1, 3, 2).reshape(P, N, d)
+    w_qk = np.empty((P, d, H, d), np.float32)
+    np.multiply(np.matmul(_heads(wq, H), _heads(wk, H).transpose(0, 1, 3, 2)).transpose(0, 2, 1, 3), scale, out=w_qk)
+    w_vo = np.matmul(_heads(wv, H), wo.reshape(P, H, dh, d))  # (P, H, d, d): contiguous as (P, H*d, d)
+    return w_qk.reshape(P, d, H * d), w_vo.reshape(P, H * d, d)
+
+
+def _fused_round_backward(wq, wk, wv, wo, H: int, scale, g_w_qk, g_w_vo) -> tuple:
+    """The gradients of ``Wq, Wk, Wv, Wo`` (each (P, d, d)) from those of :func:`_fused_round_weights`'
+    ``w_qk`` (P, d, H*d) and ``w_vo`` (P, H*d, d)."""
+    P, d, _ = wq.shape
+    dh = d // H
+    g_qk4 = g_w_qk.reshape(P, d, H, d).transpose(0, 2, 1, 3)  # (P, H, d, d): block h
+    wq_h, wk_h, wv_h = _heads(wq, H), _heads(wk, H), _heads(wv, H)  # (P, H, d, dh)
+    g_wq = np.matmul(g_qk4, wk_h)  # (P, H, d, dh), times scale below
+    g_wk = np.matmul(g_qk4.transpose(0, 1, 3, 2), wq_h)
+    g_vo4 = g_w_vo.reshape(P, H, d, d)
+    g_wv = np.matmul(g_vo4, wo.reshape(P, H, dh, d).transpose(0, 1, 3, 2))  # (P, H, d, dh)
+    g_wo = np.matmul(wv_h.transpose(0, 1, 3, 2), g_vo4)  # (P, H, dh, d): Wo's rows, head-major
+    out_q, out_k, out_v = (np.empty((P, d, H, dh), np.float32) for _ in range(3))
+    np.multiply(g_wq.transpose(0, 2, 1, 3), scale, out=out_q)
+    np.multiply(g_wk.transpose(0, 2, 1, 3), scale, out=out_k)
+    out_v[...] = g_wv.transpose(0, 2, 1, 3)
+    return out_q.reshape(P, d, d), out_k.reshape(P, d, d), out_v.reshape(P, d, d), g_wo.reshape(P, d, d)
+
+
+def _heads(w: np.ndarray, H: int) -> np.ndarray:
+    """(P, d, d) -> (P, H, d, d_head): head h's columns, a view."""
+    P, d, _ = w.shape
+    return w.reshape(P, d, H, d // H).transpose(0, 2, 1, 3)
 
 
 def tile_agents(state_dict: dict, n_src: int, n_dst: int) -> dict:
