@@ -33,67 +33,137 @@ def kernels() -> dict:
         import numba
 
         jit = numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+        inline = numba.njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+
+        @inline
+        def token_values(x, p, n, gather, const, presence, v, absent):  # pragma: no cover - compiled
+            # row (p, n)'s token features v (E, F): v[e, f] = const[e, f] + x[p, n, gather[e, f]] (gather >= D:
+            # the constant alone); absent (E,): the token's presence field is <= 0.5
+            D = x.shape[2]
+            E, F = gather.shape
+            for e in range(E):
+                for f in range(F):
+                    g = gather[e, f]
+                    v[e, f] = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                absent[e] = presence[e] >= 0 and x[p, n, presence[e]] <= 0.5
 
         @jit
-        def attend(qk, tokens, absent, attn, u):  # pragma: no cover - compiled
-            # qk (M, H, d): each row's and head's scaled query through Wk; tokens (M, E, d); absent
-            # (M, E) bool -> attn (M, H, E) the softmax over the present tokens, u (M, H, d) = attn @ tokens
-            M, H, d = qk.shape
-            E = tokens.shape[1]
-            s = np.empty(E, np.float32)
-            for m in range(M):
-                for h in range(H):
-                    best = np.float32(-np.inf)
-                    for e in range(E):
-                        if absent[m, e]:
-                            continue
-                        acc = np.float32(0.0)
-                        for k in range(d):
-                            acc += qk[m, h, k] * tokens[m, e, k]
-                        s[e] = acc
-                        if acc > best:
-                            best = acc
-                    total = np.float32(0.0)
-                    for e in range(E):
-                        if absent[m, e]:
-                            s[e] = 0.0
-                        else:
-                            s[e] = np.exp(s[e] - best)
-                            total += s[e]
-                    inv = np.float32(1.0) / total
+        def embed_self(x, gather, const, types, presence, tw, temb, h):  # pragma: no cover - compiled
+            # the first (self) token's embedding of every row, h (P, N, d): temb[p, t] + sum_f v_f tw[p, t, f]
+            P, N, D = x.shape
+            F = gather.shape[1]
+            d = h.shape[2]
+            t = types[0]
+            for p in range(P):
+                for n in range(N):
                     for k in range(d):
-                        u[m, h, k] = 0.0
-                    for e in range(E):
-                        a = s[e] * inv
-                        attn[m, h, e] = a
-                        if a != 0.0:
+                        h[p, n, k] = temb[p, t, k]
+                    for f in range(F):
+                        g = gather[0, f]
+                        v = const[0, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                        if v != 0.0:
                             for k in range(d):
-                                u[m, h, k] += a * tokens[m, e, k]
+                                h[p, n, k] += v * tw[p, t, f, k]
 
         @jit
-        def attend_backward(g_u, attn, tokens, qk, g_qk, g_tokens):  # pragma: no cover - compiled
-            # the gradient of the loss through u = softmax(scores) @ tokens and scores = qk . tokens,
-            # given g_u (M, H, d): g_qk (M, H, d) written, the tokens' gradient added into g_tokens (M, E, d)
-            M, H, d = qk.shape
-            E = tokens.shape[1]
-            ga = np.empty(E, np.float32)
-            for m in range(M):
-                for h in range(H):
-                    dot = np.float32(0.0)
-                    for e in range(E):
-                        acc = np.float32(0.0)
-                        for k in range(d):
-                            acc += g_u[m, h, k] * tokens[m, e, k]
-                        ga[e] = acc
-                        dot += acc * attn[m, h, e]
+        def embed_self_backward(x, gather, const, types, g_h, g_tw, g_temb):  # pragma: no cover - compiled
+            # embed_self's parameter gradients given g_h (P, N, d), added into g_tw (P, T, F, d), g_temb (P, T, d)
+            P, N, D = x.shape
+            F = gather.shape[1]
+            d = g_h.shape[2]
+            t = types[0]
+            for p in range(P):
+                for n in range(N):
                     for k in range(d):
-                        g_qk[m, h, k] = 0.0
-                    for e in range(E):
-                        a = attn[m, h, e]
-                        gs = a * (ga[e] - dot)  # the softmax's backward; 0 where masked (a = 0)
-                        for k in range(d):
-                            g_qk[m, h, k] += gs * tokens[m, e, k]
-                            g_tokens[m, e, k] += a * g_u[m, h, k] + gs * qk[m, h, k]
+                        g_temb[p, t, k] += g_h[p, n, k]
+                    for f in range(F):
+                        g = gather[0, f]
+                        v = const[0, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                        if v != 0.0:
+                            for k in range(d):
+                                g_tw[p, t, f, k] += v * g_h[p, n, k]
+
+        @jit
+        def attend(x, gather, const, types, presence, coef, attn, beta):  # pragma: no cover - compiled
+            # one attention round of every row in the coordinates of the class weights: token e's embedding
+            # is sum_j c_e[j] wt[j] over the K = T * (F + 1) rows of wt (per class t: temb[t], tw[t, 0..F-1])
+            # with c_e = 1 at t_e's first slot and v[e, f] at its next F, 0 elsewhere. coef (P, N, H, K): each
+            # row's and head's scaled query through Wk against every wt row, so head h's score of token e
+            # is c_e . coef[h] -> attn (P, N, H, E) the softmax over the present tokens, beta (P, N, H, K) =
+            # sum_e attn[e] c_e (the attention-weighted token embedding is beta[h] @ wt)
+            P, N, H, K = coef.shape
+            E, F = gather.shape
+            S = F + 1
+            v = np.empty((E, F), np.float32)
+            absent = np.empty(E, np.bool_)
+            s = np.empty(E, np.float32)
+            for p in range(P):
+                for n in range(N):
+                    token_values(x, p, n, gather, const, presence, v, absent)
+                    for h in range(H):
+                        best = np.float32(-np.inf)
+                        for e in range(E):
+                            if absent[e]:
+                                continue
+                            b = types[e] * S
+                            acc = coef[p, n, h, b]
+                            for f in range(F):
+                                acc += v[e, f] * coef[p, n, h, b + 1 + f]
+                            s[e] = acc
+                            if acc > best:
+                                best = acc
+                        total = np.float32(0.0)
+                        for e in range(E):
+                            if absent[e]:
+                                s[e] = 0.0
+                            else:
+                                s[e] = np.exp(s[e] - best)
+                                total += s[e]
+                        inv = np.float32(1.0) / total
+                        for j in range(K):
+                            beta[p, n, h, j] = 0.0
+                        for e in range(E):
+                            a = s[e] * inv
+                            attn[p, n, h, e] = a
+                            if a != 0.0:
+                                b = types[e] * S
+                                beta[p, n, h, b] += a
+                                for f in range(F):
+                                    beta[p, n, h, b + 1 + f] += a * v[e, f]
+
+        @jit
+        def attend_backward(x, gather, const, types, presence, attn, g_beta, g_coef):  # pragma: no cover - compiled
+            # attend's backward: g_coef (P, N, H, K) written, given g_beta (P, N, H, K) (the features v carry
+            # no gradient: they are the observation)
+            P, N, H, K = g_beta.shape
+            E, F = gather.shape
+            S = F + 1
+            v = np.empty((E, F), np.float32)
+            absent = np.empty(E, np.bool_)
+            ga = np.empty(E, np.float32)
+            for p in range(P):
+                for n in range(N):
+                    token_values(x, p, n, gather, const, presence, v, absent)
+                    for h in range(H):
+                        dot = np.float32(0.0)
+                        for e in range(E):
+                            b = types[e] * S
+                            acc = g_beta[p, n, h, b]
+                            for f in range(F):
+                                acc += v[e, f] * g_beta[p, n, h, b + 1 + f]
+                            ga[e] = acc
+                            dot += acc * attn[p, n, h, e]
+                        for j in range(K):
+                            g_coef[p, n, h, j] = 0.0
+                        for e in range(E):
+                            a = attn[p, n, h, e]
+                            if a == 0.0:  # a masked token: no gradient through it
+                                continue
+                            gs = a * (ga[e] - dot)  # the softmax's backward
+                            b = types[e] * S
+                            g_coef[p, n, h, b] += gs
+                            for f in range(F):
+                                g_coef[p, n, h, b + 1 + f] += gs * v[e, f]
 
         @jit
         def forward_rows(
@@ -239,56 +309,11 @@ def kernels() -> dict:
                     for k in range(d):
                         g_z[p, n, k] = r * (g_y[p, n, k] - mg - y[p, n, k] * mgy)
 
-        @jit
-        def embed(x, gather, const, types, presence, tw, temb, tokens, absent):  # pragma: no cover - compiled
-            # the token split and per-class embedding of every row: tokens[p, n, e] = temb[p, t] + sum_f
-            # v_f tw[p, t, f] with t = types[e] and v_f = const[e, f] + x[p, n, gather[e, f]] (gather[e, f]
-            # >= D: the constant alone); absent[p, n, e]: the token's presence field is <= 0.5.
-            # x (P, N, D), tw (P, T, F, d), temb (P, T, d) -> tokens (P, N, E, d), absent (P, N, E)
-            P, N, D = x.shape
-            E, F = gather.shape
-            d = tw.shape[3]
-            for p in range(P):
-                for n in range(N):
-                    for e in range(E):
-                        t = types[e]
-                        for k in range(d):
-                            tokens[p, n, e, k] = temb[p, t, k]
-                        for f in range(F):
-                            g = gather[e, f]
-                            v = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
-                            if v != 0.0:
-                                for k in range(d):
-                                    tokens[p, n, e, k] += v * tw[p, t, f, k]
-                        absent[p, n, e] = presence[e] >= 0 and x[p, n, presence[e]] <= 0.5
-
-        @jit
-        def embed_backward(x, gather, const, types, g_tokens, g_tw, g_temb):  # pragma: no cover - compiled
-            # embed's parameter gradients given the tokens' g_tokens (P, N, E, d): g_tw (P, T, F, d) and
-            # g_temb (P, T, d), both overwritten (classes without a token get 0)
-            P, N, D = x.shape
-            E, F = gather.shape
-            d = g_tw.shape[3]
-            g_tw[...] = 0.0
-            g_temb[...] = 0.0
-            for p in range(P):
-                for n in range(N):
-                    for e in range(E):
-                        t = types[e]
-                        for k in range(d):
-                            g_temb[p, t, k] += g_tokens[p, n, e, k]
-                        for f in range(F):
-                            g = gather[e, f]
-                            v = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
-                            if v != 0.0:
-                                for k in range(d):
-                                    g_tw[p, t, f, k] += v * g_tokens[p, n, e, k]
-
         _KERNELS.update(
             attend=attend,
             attend_backward=attend_backward,
-            embed=embed,
-            embed_backward=embed_backward,
+            embed_self=embed_self,
+            embed_self_backward=embed_self_backward,
             forward_rows=forward_rows,
             residual_norm=residual_norm,
             residual_norm_backward=residual_norm_backward,

@@ -230,6 +230,11 @@ class KnowledgeAttentionNet(nn.Module):
         onehot[np.asarray(layout.types), np.arange(E)] = 1.0
         self._np_layout["type_onehot_t"] = onehot
         self._np_layout["scale"] = np.float32(1.0 / math.sqrt(self.d_head))  # the scores' 1/sqrt(d_head)
+        # which head each model coordinate k belongs to, for the compiled forward's weight maps
+        # (_forward_coef): mask_qk[k, h] = scale if k is head h's (d, H, 1); mask_vo[h, 0, k] = 1 if so
+        of_head = np.arange(self.d_model)[:, None] // self.d_head == np.arange(self.n_heads)[None, :]  # (d, H)
+        self._np_layout["mask_qk"] = (of_head * self._np_layout["scale"]).astype(np.float32)[:, :, None]
+        self._np_layout["mask_vo"] = np.ascontiguousarray(of_head.T.astype(np.float32)[:, None, :])
         # sums over short last axes as matrix products with a ones column: numpy's reductions over an
         # axis of 4-32 entries cost ~10x a one-column matmul on these arrays
         self._np_layout["ones_d"] = np.ones((self.d_model, 1), np.float32)
@@ -323,18 +328,23 @@ class KnowledgeAttentionNet(nn.Module):
     def _forward_numpy(self, x: np.ndarray, keep: bool = False, w: dict | None = None, keep_rows: int | None = None):
         """:meth:`forward_heads` in numpy: x (P, N, D) float32 -> (Q, attention (P, N, H, E)).
 
-        Keys and values are never formed: a head's scores are its query through ``Wk`` (one
-        (d)-vector per row and head) against the token embeddings, and its context is the
-        attention-weighted embedding through ``Wv``, so the per-row products are tiny stacked
-        matmuls ((H, d) x (d, E) and (H, E) x (E, d)) instead of (P, N, E, H, d_head) broadcasts
-        and reductions over short axes, which numpy runs slowly (sums over the model or entity
-        axis are products with a ones column, the softmax's row maximum is read at the row's
-        argmax). With ``keep``, also what :meth:`backward_numpy` needs (a third value): the
-        training forward of :meth:`rl.agents.IndependentDQN.update`, whose backward is written by
-        hand (a few dozen numpy ops on these arrays cost a fraction of autograd's per-node
-        overhead); ``keep_rows`` keeps it for the first ``keep_rows`` of the P stacked networks
-        only (the update evaluates the online network on the batch and the target network on the
-        next states in one stacked call, and differentiates the first part)."""
+        Keys and values are never formed: a head's scores are its query through ``Wk`` against the
+        token embeddings, and its output the attention-weighted embedding through ``Wv`` and ``Wo``;
+        both heads' products are fused on the weight side (:func:`_fused_round_weights`). Compiled
+        (:mod:`rl.attention_jit`), the tokens are not formed either: every token's embedding is a
+        combination of the K = 24 class weight rows (per class, its embedding and F = 3 feature
+        rows) with coefficients 1 and the token's features, so a round is one matmul of the rows
+        with the weights (the query through ``Wk`` against every class weight row), a per-row kernel
+        on 24-vectors (scores, softmax, the attention-weighted coefficients) and one matmul back
+        (through ``Wv`` and ``Wo``) (:meth:`_forward_coef`). In numpy (``USE_JIT = False``) the
+        per-row products are tiny stacked matmuls ((H, d) x (d, E) and (H, E) x (E, d)) and sums over
+        the model or entity axis are products with a ones column. With ``keep``, also what
+        :meth:`backward_numpy` needs (a third value): the training forward of
+        :meth:`rl.agents.IndependentDQN.update`, whose backward is written by hand (a few dozen numpy
+        ops on these arrays cost a fraction of autograd's per-node overhead); ``keep_rows`` keeps it
+        for the first ``keep_rows`` of the P stacked networks only (the update evaluates the online
+        network on the batch and the target network on the next states in one stacked call, and
+        differentiates the first part)."""
         w = self._numpy_params() if w is None else w
         c = self._np_layout
         P, N, D = x.shape  # P: the rows of x and w, this network's agents or several networks' stacked
@@ -342,55 +352,37 @@ class KnowledgeAttentionNet(nn.Module):
             kernel = _jit("forward_rows")
             if kernel is not None:  # a few rows (acting): the whole network as one compiled loop
                 return self._forward_rows(kernel, x, w)
+        if _jit("attend") is not None:
+            return self._forward_coef(x, w, keep, keep_rows)
         E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
         M = P * N
-        embed = _jit("embed")
-        if embed is not None:  # the token split and embedding, compiled: only the products that are not 0
-            emb = np.empty((P, N, E * d), np.float32)
-            absent = np.empty((M, 1, E), np.bool_)
-            _, gather, const, types, presence = self._kernel_layout()
-            embed(x, gather, const, types, presence, w["token_weight"], w["type_embedding"],
-                  emb.reshape(P, N, E, d), absent.reshape(P, N, E))  # fmt: skip
-        else:
-            tw = w["token_weight"].reshape(P, -1, d)
-            W = np.matmul(c["select"], tw)  # (P, D*E, d)
-            bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
-            if c["const_select"] is not None:
-                bias = bias + np.matmul(c["const_select"], tw)
-            emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
-            absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
+        tw = w["token_weight"].reshape(P, -1, d)
+        W = np.matmul(c["select"], tw)  # (P, D*E, d)
+        bias = w["type_embedding"][:, c["types"]]  # (P, E, d)
+        if c["const_select"] is not None:
+            bias = bias + np.matmul(c["const_select"], tw)
+        emb = np.matmul(x, W.reshape(P, D, E * d)) + bias.reshape(P, 1, E * d)  # (P, N, E*d)
+        absent = (np.matmul(x, c["presence"]) <= c["threshold"]).reshape(M, 1, E)
         tokens = emb.reshape(M, E, d)  # every row's token embeddings
         tokens_t = tokens.transpose(0, 2, 1)  # (M, d, E), a view (matmul reads it transposed)
         h = emb.reshape(P, N, E, d)[:, :, 0]  # the self token
         ones_d, ones_e = c["ones_d"], c["ones_e"]
         inv_d = np.float32(1.0 / d)
         rows = np.arange(M * H)
-        attend, norm = _jit("attend"), _jit("residual_norm")
-        absent2 = absent.reshape(M, E)
         attn = None
         rounds = []
         for l in range(L):
             wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
             w_qk, w_vo = _fused_round_weights(wq, wk, wv, wo, H, c["scale"])
             qk = np.matmul(h, w_qk).reshape(M, H, d)  # each head's scaled query through its Wk: scores = qk . token
-            if attend is not None:  # the same per-row core, compiled (rl.attention_jit)
-                attn, u3 = np.empty((M, H, E), np.float32), np.empty((M, H, d), np.float32)
-                attend(qk, tokens, absent2, attn, u3)
-            else:
-                scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
-                scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
-                attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
-                u3 = np.matmul(attn, tokens)  # attention-weighted token embedding per head
-            u = u3.reshape(P, N, H * d)
-            out = np.matmul(u, w_vo)  # sum over heads of u_h Wv_h Wo_h: the attention's output through Wo
-            if norm is not None:  # the residual and the layer norm, compiled (rl.attention_jit)
-                h_next, rstd = np.empty((P, N, d), np.float32), np.empty((P, N, 1), np.float32)
-                norm(h, out, bo, h_next, rstd)
-            else:
-                z = h + out + bo
-                z -= np.matmul(z, ones_d) * inv_d
-                rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
-                h_next = z * rstd
+            scores = np.where(absent, np.float32(-np.inf), np.matmul(qk, tokens_t)).reshape(M * H, E)
+            scores = np.exp(scores - scores[rows, scores.argmax(-1)][:, None])  # the row max (never -inf: self)
+            attn = (scores / np.matmul(scores, ones_e)).reshape(M, H, E)
+            u = np.matmul(attn, tokens).reshape(P, N, H * d)  # attention-weighted token embedding per head
+            z = h + np.matmul(u, w_vo) + bo  # sum over heads of u_h Wv_h Wo_h: the output through Wo
+            z -= np.matmul(z, ones_d) * inv_d
+            rstd = 1.0 / np.sqrt(np.matmul(z * z, ones_d) * inv_d + np.float32(1e-5))
+            h_next = z * rstd
             if keep:
                 rounds.append((h, qk, attn, u, h_next, rstd, w_qk, w_vo))
             h = h_next
@@ -408,7 +400,61 @@ class KnowledgeAttentionNet(nn.Module):
                 (hi[:r], qk[:m], at[:m], u[:r], ho[:r], rs[:r], wqk[:r], wvo[:r])
                 for hi, qk, at, u, ho, rs, wqk, wvo in rounds
             ]
-        return q_values, heads, (x, tokens, tokens_t, rounds, h, z)
+        return q_values, heads, ("tokens", x, tokens, tokens_t, rounds, h, z)
+
+    def _forward_coef(self, x: np.ndarray, w: dict, keep: bool, keep_rows: int | None):
+        """:meth:`_forward_numpy` with the compiled kernels, in the coordinates of the class weights.
+
+        ``wt`` (P, K, d) stacks every class's embedding and feature weight rows (K = T * (F + 1));
+        token e's embedding is ``c_e @ wt`` (``c_e`` 1 at its class's embedding row and its features
+        at its class's feature rows). A round: ``coef = h @ w_c`` (P, N, H*K), with ``w_c`` the
+        queries' map through each head's ``Wk`` onto every row of ``wt`` (head h's score of token e
+        is ``c_e . coef[h]``), then ``attend`` (rl.attention_jit: scores, softmax and the
+        attention-weighted coefficients ``beta[h] = sum_e attn[h, e] c_e``), then the round's output
+        ``beta @ w_bo`` with ``w_bo`` (P, H*K, d) block h ``wt Wv_h Wo_h``. Both weight maps are
+        built per call from the weights alone (no rows); the tokens (E x d per row) never exist."""
+        c = self._np_layout
+        P, N, _ = x.shape
+        E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
+        K = N_TYPES * (FEATURE_DIM + 1)
+        M = P * N
+        _, gather, const, types, presence = self._kernel_layout()
+        tw, temb = w["token_weight"], w["type_embedding"]
+        wt = np.concatenate([temb[:, :, None, :], tw], axis=2).reshape(P, K, d)  # class t's rows: t*(F+1)...
+        h = np.empty((P, N, d), np.float32)
+        _jit("embed_self")(x, gather, const, types, presence, tw, temb, h)  # the self token, the first query
+        attend, norm = _jit("attend"), _jit("residual_norm")
+        mask_qk, mask_vo = c["mask_qk"], c["mask_vo"]
+        attn = None
+        rounds = []
+        for l in range(L):
+            wq, wk, wv, wo, bo = (w[f"attn.{5 * l + i}"] for i in range(5))
+            # z_bd (P, d, H*K): row k, block h: (Wk^T wt^T)[k] * scale if coordinate k is head h's, else 0
+            z_bd = (np.matmul(wt, wk).transpose(0, 2, 1)[:, :, None, :] * mask_qk).reshape(P, d, H * K)
+            w_c = np.matmul(wq, z_bd)
+            # y_bd (P, H*K, d): block h, column k: (wt Wv)[:, k] if coordinate k is head h's, else 0
+            y_bd = (np.matmul(wt, wv)[:, None] * mask_vo).reshape(P, H * K, d)
+            w_bo = np.matmul(y_bd, wo)
+            coef = np.matmul(h, w_c)
+            attn, beta = np.empty((M, H, E), np.float32), np.empty((P, N, H * K), np.float32)
+            attend(x, gather, const, types, presence, coef.reshape(P, N, H, K), attn.reshape(P, N, H, E),
+                   beta.reshape(P, N, H, K))  # fmt: skip
+            h_next, rstd = np.empty((P, N, d), np.float32), np.empty((P, N, 1), np.float32)
+            norm(h, np.matmul(beta, w_bo), bo, h_next, rstd)
+            if keep:
+                rounds.append((h, attn, beta, h_next, rstd, w_c, w_bo, z_bd, y_bd))
+            h = h_next
+        z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
+        q_values = np.ascontiguousarray(np.matmul(z, w["head_w1"]) + w["head_b1"], dtype=np.float32)
+        heads = attn.reshape(P, N, H, E)
+        if not keep:
+            return q_values, heads
+        r = P if keep_rows is None else int(keep_rows)
+        if r != P:  # the leading networks' part: a view of each array (agent-major rows)
+            m = r * N
+            x, wt, h, z = x[:r], wt[:r], h[:r], z[:r]
+            rounds = [tuple(a[:m] if k == 1 else a[:r] for k, a in enumerate(rd)) for rd in rounds]
+        return q_values, heads, ("coef", x, wt, rounds, h, z)
 
     def _kernel_layout(self) -> tuple:
         """``(layout, gather, const, types, presence)``: the layout's arrays as the compiled kernels take
@@ -451,79 +497,101 @@ class KnowledgeAttentionNet(nn.Module):
         token embedding. ``tests/rl/test_tokens.py`` compares it with autograd on
         :meth:`reference_forward`."""
         w = self._numpy_params() if w is None else w
+        kind, x, *rest, h, z1 = cache
+        N = x.shape[1]
+        ones_n = np.ones((1, N), np.float32)
+        g: dict[str, np.ndarray] = {}
+        g["head_w1"] = np.matmul(_t(z1), g_q)
+        g["head_b1"] = np.matmul(ones_n, g_q)  # the sum over rows
+        g_z1 = np.matmul(g_q, _t(w["head_w1"]))
+        g_z1 *= z1 > 0
+        g["head_w0"] = np.matmul(_t(h), g_z1)
+        g["head_b0"] = np.matmul(ones_n, g_z1)
+        g_h = np.matmul(g_z1, _t(w["head_w0"]))
+        if kind == "coef":
+            self._backward_coef(x, *rest, g_h, w, g)
+        else:
+            self._backward_tokens(x, *rest, g_h, w, g)
+        return g
+
+    def _backward_coef(self, x, wt, rounds, g_h, w, g):
+        """:meth:`backward_numpy` through :meth:`_forward_coef`'s rounds and the class weights ``wt``."""
         c = self._np_layout
-        x, tokens, tokens_t, rounds, h, z1 = cache
+        P, N, _ = x.shape
+        H, d = self.n_heads, self.d_model
+        K = N_TYPES * (FEATURE_DIM + 1)
+        ones_n = np.ones((1, N), np.float32)
+        _, gather, const, types, presence = self._kernel_layout()
+        attend_backward, norm_backward = _jit("attend_backward"), _jit("residual_norm_backward")
+        mask_qk, mask_vo = c["mask_qk"], c["mask_vo"]
+        g_wt = np.zeros((P, K, d), np.float32)
+        for l in reversed(range(len(rounds))):
+            h_in, attn, beta, h_out, rstd, w_c, w_bo, z_bd, y_bd = rounds[l]
+            wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
+            g_z = np.empty((P, N, d), np.float32)
+            norm_backward(np.ascontiguousarray(g_h), h_out, rstd, g_z)  # the layer norm
+            g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
+            g_w_bo = np.matmul(_t(beta), g_z)  # (P, H*K, d)
+            g_beta = np.matmul(g_z, _t(w_bo))
+            g_coef = np.empty((P, N, H * K), np.float32)
+            attend_backward(x, gather, const, types, presence, attn.reshape(P, N, H, -1),
+                            g_beta.reshape(P, N, H, K), g_coef.reshape(P, N, H, K))  # fmt: skip
+            g_w_c = np.matmul(_t(h_in), g_coef)  # (P, d, H*K)
+            g_h = g_z + np.matmul(g_coef, _t(w_c))
+            # the weight side: w_bo = y_bd Wo, y_bd = blocks of wt Wv; w_c = Wq z_bd, z_bd = blocks of (wt Wk)^T
+            g[f"attn.{5 * l + 3}"] = np.matmul(_t(y_bd), g_w_bo)
+            g_y = (np.matmul(g_w_bo, _t(wo)).reshape(P, H, K, d) * mask_vo).sum(axis=1)  # (P, K, d)
+            g[f"attn.{5 * l + 2}"] = np.matmul(_t(wt), g_y)
+            g_wt += np.matmul(g_y, _t(wv))
+            g[f"attn.{5 * l}"] = np.matmul(g_w_c, _t(z_bd))
+            g_zt = _t((np.matmul(_t(wq), g_w_c).reshape(P, d, H, K) * mask_qk).sum(axis=2))  # (P, K, d)
+            g[f"attn.{5 * l + 1}"] = np.matmul(_t(wt), g_zt)
+            g_wt += np.matmul(g_zt, _t(wk))
+        g_wt4 = g_wt.reshape(P, N_TYPES, FEATURE_DIM + 1, d)
+        g_tw, g_temb = np.ascontiguousarray(g_wt4[:, :, 1:]), np.ascontiguousarray(g_wt4[:, :, 0])
+        _jit("embed_self_backward")(x, gather, const, types, np.ascontiguousarray(g_h), g_tw, g_temb)
+        g["token_weight"], g["type_embedding"] = g_tw, g_temb
+
+    def _backward_tokens(self, x, tokens, tokens_t, rounds, g_h, w, g):
+        """:meth:`backward_numpy` through the numpy forward's rounds and token embeddings."""
+        c = self._np_layout
         P, N, D = x.shape
         E, H, d = self.layout.n_entities, self.n_heads, self.d_model
         M = P * N
         ones_d, ones_e, ones_n = c["ones_d"], c["ones_e"], np.ones((1, N), np.float32)
         inv_d = np.float32(1.0 / d)
-
-        def t(a):  # batched transpose of the last two axes
-            return a.transpose(0, 2, 1)
-
-        g: dict[str, np.ndarray] = {}
-        g["head_w1"] = np.matmul(t(z1), g_q)
-        g["head_b1"] = np.matmul(ones_n, g_q)  # the sum over rows
-        g_z1 = np.matmul(g_q, t(w["head_w1"]))
-        g_z1 *= z1 > 0
-        g["head_w0"] = np.matmul(t(h), g_z1)
-        g["head_b0"] = np.matmul(ones_n, g_z1)
-        g_h = np.matmul(g_z1, t(w["head_w0"]))
         g_tokens = None  # (M, E, d)
-        attend_backward, norm_backward = _jit("attend_backward"), _jit("residual_norm_backward")
         for l in reversed(range(len(rounds))):
             h_in, qk, attn, u, h_out, rstd, w_qk, w_vo = rounds[l]
             # layer norm (no affine): dz = rstd * (dy - mean(dy) - y * mean(dy * y))
-            if norm_backward is not None:
-                g_z = np.empty((P, N, d), np.float32)
-                norm_backward(np.ascontiguousarray(g_h), h_out, rstd, g_z)
-            else:
-                mean_g = np.matmul(g_h, ones_d) * inv_d
-                mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
-                g_z = rstd * (g_h - mean_g - h_out * mean_gy)
+            mean_g = np.matmul(g_h, ones_d) * inv_d
+            mean_gy = np.matmul(g_h * h_out, ones_d) * inv_d
+            g_z = rstd * (g_h - mean_g - h_out * mean_gy)
             g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
-            g_vo = np.matmul(t(u), g_z)  # (P, H*d, d)
-            g_u = np.matmul(g_z, t(w_vo)).reshape(M, H, d)
-            if attend_backward is not None:  # the same, compiled (rl.attention_jit)
-                if g_tokens is None:
-                    g_tokens = np.zeros(tokens.shape, np.float32)
-                g_qk3 = np.empty((M, H, d), np.float32)
-                attend_backward(g_u, attn, tokens, qk, g_qk3, g_tokens)
-            else:
-                g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
-                dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
-                g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
-                g_qk3 = np.matmul(g_scores, tokens)
-                # the tokens' gradient from the values and the scores, in one stacked matmul
-                g_l = np.matmul(t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
-                g_tokens = g_l if g_tokens is None else g_tokens + g_l
-            g_qk = g_qk3.reshape(P, N, H * d)
-            g_w_qk = np.matmul(t(h_in), g_qk)  # (P, d, H*d)
-            g_h = g_z + np.matmul(g_qk, t(w_qk))
+            g_vo = np.matmul(_t(u), g_z)  # (P, H*d, d)
+            g_u = np.matmul(g_z, _t(w_vo)).reshape(M, H, d)
+            g_attn = np.matmul(g_u, tokens_t)  # (M, H, E)
+            dot = np.matmul((g_attn * attn).reshape(M * H, E), ones_e).reshape(M, H, 1)
+            g_scores = attn * (g_attn - dot)  # the softmax's backward; 0 where masked
+            g_qk = np.matmul(g_scores, tokens).reshape(P, N, H * d)
+            # the tokens' gradient from the values and the scores, in one stacked matmul
+            g_l = np.matmul(_t(np.concatenate([attn, g_scores], axis=1)), np.concatenate([g_u, qk], axis=1))
+            g_tokens = g_l if g_tokens is None else g_tokens + g_l
+            g_w_qk = np.matmul(_t(h_in), g_qk)  # (P, d, H*d)
+            g_h = g_z + np.matmul(g_qk, _t(w_qk))
             wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
-            grads = _fused_round_backward(wq, wk, wv, wo, H, c["scale"], g_w_qk, g_vo)
-            for i, gi in enumerate(grads):
+            for i, gi in enumerate(_fused_round_backward(wq, wk, wv, wo, H, c["scale"], g_w_qk, g_vo)):
                 g[f"attn.{5 * l + i}"] = gi
         g_emb = g_tokens.reshape(P, N, E, d)
         g_emb[:, :, 0] += g_h  # the self token's embedding is the first query
-        embed_backward = _jit("embed_backward")
-        if embed_backward is not None:  # the same, compiled (rl.attention_jit)
-            _, gather, const, types, _ = self._kernel_layout()
-            g_tw = np.empty((P,) + tuple(self.token_weight.shape[1:]), np.float32)
-            g_temb = np.empty((P,) + tuple(self.type_embedding.shape[1:]), np.float32)
-            embed_backward(x, gather, const, types, g_emb, g_tw, g_temb)
-            g["token_weight"], g["type_embedding"] = g_tw, g_temb
-            return g
         g_emb = g_emb.reshape(P, N, E * d)
-        g_W = np.matmul(t(x), g_emb).reshape(P, D * E, d)
+        g_W = np.matmul(_t(x), g_emb).reshape(P, D * E, d)
         g_bias = np.matmul(ones_n, g_emb).reshape(P, E, d)
         g_tw = np.matmul(c["select_t"], g_W)  # (P, TF, d)
         if c["const_select"] is not None:
             g_tw += np.matmul(c["const_select"].T, g_bias)
         g["token_weight"] = g_tw.reshape((P,) + tuple(self.token_weight.shape[1:]))
         g["type_embedding"] = np.matmul(c["type_onehot_t"], g_bias)
-        return g
 
     def forward(self, x: torch.Tensor):
         """x (P, N, D) -> (Q (P, N, A), attention (P, N, E)): :meth:`forward_heads` with the
@@ -596,6 +664,11 @@ class KnowledgeAttentionNet(nn.Module):
 def _jit(name: str):
     """The compiled kernel ``name`` of :mod:`rl.attention_jit`, or None when that is switched off."""
     return _attention_jit.kernels()[name] if _attention_jit.USE_JIT else None
+
+
+def _t(a: np.ndarray) -> np.ndarray:
+    """Batched transpose of the last two axes (a view)."""
+    return a.transpose(0, 2, 1)
 
 
 def _fused_round_weights(wq, wk, wv, wo, H: int, scale) -> tuple[np.ndarray, np.ndarray]:
