@@ -459,6 +459,15 @@ class IndependentDQN:
         if bool((coef < 1.0).any()):  # (scaling by 1.0 would change nothing)
             g.mul_(coef.index_select(0, self._agent_of))
 
+    def _grad_arrays(self) -> dict:
+        """numpy views of the parameters' gradients by name (views of the flat gradient buffer, which
+        :meth:`_link_grads` zeroes in place and keeps attached), rebuilt if that buffer moves."""
+        key = self._flat.grad.data_ptr()
+        cached = self.__dict__.get("_grad_np")
+        if cached is None or cached[0] != key:
+            cached = self.__dict__["_grad_np"] = (key, {n: p.grad.numpy() for n, p in self._named_params})
+        return cached[1]
+
     def sync_target(self):
         """Copy the online networks' parameters to the target networks."""
         with torch.no_grad():
@@ -773,7 +782,10 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         per_agent = per_sample.mean(dim=1)  # (R,): each predator's own loss
         g_q = a0._loss_bwd(g_out, q, target)
         g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
-    if manual:
+    if manual and one:  # the gradients written straight into the flat gradient buffer
+        a0._link_grads()
+        a0.online.backward_numpy(cache, g_all.numpy(), w=w, out=a0._grad_arrays())
+    elif manual:
         grads = a0.online.backward_numpy(cache, g_all.numpy(), w=w)
     elif one:
         a0._link_grads()  # zero the flat gradient buffer
@@ -787,7 +799,7 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
-        if manual:
+        if manual and not one:
             a._link_grads()
             for name, p in a._named_params:
                 p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer

@@ -489,32 +489,40 @@ class KnowledgeAttentionNet(nn.Module):
         )  # fmt: skip
         return q, attn
 
-    def backward_numpy(self, cache, g_q: np.ndarray, w: dict | None = None) -> dict[str, np.ndarray]:
+    def backward_numpy(
+        self, cache, g_q: np.ndarray, w: dict | None = None, out: dict | None = None
+    ) -> dict[str, np.ndarray]:
         """The gradient of ``sum(Q * g_q)`` w.r.t. every parameter, by name (shapes as the
         parameters), for the Q-values of ``_forward_numpy(x, keep=True)`` (``cache`` its third
         value). The chain rule of that forward written out: the head MLP, each attention round
         (layer norm, output projection, values, softmax, scores, queries, in reverse), and the
         token embedding. ``tests/rl/test_tokens.py`` compares it with autograd on
-        :meth:`reference_forward`."""
+        :meth:`reference_forward`. ``out``: float32 C-contiguous arrays by name (the parameters'
+        shapes) to write the compiled path's gradients into, e.g. views of an optimizer's gradient
+        buffer (the returned dict then holds them)."""
         w = self._numpy_params() if w is None else w
         kind, x, *rest, h, z1 = cache
         N = x.shape[1]
         ones_n = np.ones((1, N), np.float32)
+        o = (out or {}).get if kind == "coef" else {}.get
         g: dict[str, np.ndarray] = {}
-        g["head_w1"] = np.matmul(_t(z1), g_q)
-        g["head_b1"] = np.matmul(ones_n, g_q)  # the sum over rows
+        g["head_w1"] = np.matmul(_t(z1), g_q, out=o("head_w1"))
+        g["head_b1"] = np.matmul(ones_n, g_q, out=o("head_b1"))  # the sum over rows
         g_z1 = np.matmul(g_q, _t(w["head_w1"]))
         g_z1 *= z1 > 0
-        g["head_w0"] = np.matmul(_t(h), g_z1)
-        g["head_b0"] = np.matmul(ones_n, g_z1)
+        g["head_w0"] = np.matmul(_t(h), g_z1, out=o("head_w0"))
+        g["head_b0"] = np.matmul(ones_n, g_z1, out=o("head_b0"))
         g_h = np.matmul(g_z1, _t(w["head_w0"]))
         if kind == "coef":
-            self._backward_coef(x, *rest, g_h, w, g)
+            self._backward_coef(x, *rest, g_h, w, g, o)
         else:
             self._backward_tokens(x, *rest, g_h, w, g)
+            for name, a in (out or {}).items():
+                np.copyto(a, g[name])
+                g[name] = a
         return g
 
-    def _backward_coef(self, x, wt, rounds, g_h, w, g):
+    def _backward_coef(self, x, wt, rounds, g_h, w, g, o):
         """:meth:`backward_numpy` through :meth:`_forward_coef`'s rounds and the class weights ``wt``."""
         c = self._np_layout
         P, N, _ = x.shape
@@ -530,7 +538,7 @@ class KnowledgeAttentionNet(nn.Module):
             wq, wk, wv, wo = (w[f"attn.{5 * l + i}"] for i in range(4))
             g_z = np.empty((P, N, d), np.float32)
             norm_backward(np.ascontiguousarray(g_h), h_out, rstd, g_z)  # the layer norm
-            g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z)
+            g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z, out=o(f"attn.{5 * l + 4}"))
             g_w_bo = np.matmul(_t(beta), g_z)  # (P, H*K, d)
             g_beta = np.matmul(g_z, _t(w_bo))
             g_coef = np.empty((P, N, H * K), np.float32)
@@ -539,16 +547,23 @@ class KnowledgeAttentionNet(nn.Module):
             g_w_c = np.matmul(_t(h_in), g_coef)  # (P, d, H*K)
             g_h = g_z + np.matmul(g_coef, _t(w_c))
             # the weight side: w_bo = y_bd Wo, y_bd = blocks of wt Wv; w_c = Wq z_bd, z_bd = blocks of (wt Wk)^T
-            g[f"attn.{5 * l + 3}"] = np.matmul(_t(y_bd), g_w_bo)
+            name_q, name_k, name_v, name_o = (f"attn.{5 * l + i}" for i in range(4))
+            g[name_o] = np.matmul(_t(y_bd), g_w_bo, out=o(name_o))
             g_y = (np.matmul(g_w_bo, _t(wo)).reshape(P, H, K, d) * mask_vo).sum(axis=1)  # (P, K, d)
-            g[f"attn.{5 * l + 2}"] = np.matmul(_t(wt), g_y)
+            g[name_v] = np.matmul(_t(wt), g_y, out=o(name_v))
             g_wt += np.matmul(g_y, _t(wv))
-            g[f"attn.{5 * l}"] = np.matmul(g_w_c, _t(z_bd))
+            g[name_q] = np.matmul(g_w_c, _t(z_bd), out=o(name_q))
             g_zt = _t((np.matmul(_t(wq), g_w_c).reshape(P, d, H, K) * mask_qk).sum(axis=2))  # (P, K, d)
-            g[f"attn.{5 * l + 1}"] = np.matmul(_t(wt), g_zt)
+            g[name_k] = np.matmul(_t(wt), g_zt, out=o(name_k))
             g_wt += np.matmul(g_zt, _t(wk))
         g_wt4 = g_wt.reshape(P, N_TYPES, FEATURE_DIM + 1, d)
-        g_tw, g_temb = np.ascontiguousarray(g_wt4[:, :, 1:]), np.ascontiguousarray(g_wt4[:, :, 0])
+        g_tw, g_temb = o("token_weight"), o("type_embedding")
+        if g_tw is None:
+            g_tw = np.empty((P, N_TYPES, FEATURE_DIM, d), np.float32)
+        if g_temb is None:
+            g_temb = np.empty((P, N_TYPES, d), np.float32)
+        np.copyto(g_tw, g_wt4[:, :, 1:])
+        np.copyto(g_temb, g_wt4[:, :, 0])
         _jit("embed_self_backward")(x, gather, const, types, np.ascontiguousarray(g_h), g_tw, g_temb)
         g["token_weight"], g["type_embedding"] = g_tw, g_temb
 
