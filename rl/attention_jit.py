@@ -36,16 +36,24 @@ def kernels() -> dict:
         inline = numba.njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
 
         @inline
-        def token_values(x, p, n, gather, const, presence, v, absent):  # pragma: no cover - compiled
-            # row (p, n)'s token features v (E, F): v[e, f] = const[e, f] + x[p, n, gather[e, f]] (gather >= D:
-            # the constant alone); absent (E,): the token's presence field is <= 0.5
-            D = x.shape[2]
+        def token_values(xt, p, gather, const, presence, v, absent):  # pragma: no cover - compiled
+            # agent p's token features of every row, v (E, F, N): v[e, f, n] = const[e, f] + xt[p, gather[e, f], n]
+            # (gather >= D: the constant alone); absent (E, N): the token's presence field is <= 0.5
+            D, N = xt.shape[1], xt.shape[2]
             E, F = gather.shape
             for e in range(E):
                 for f in range(F):
                     g = gather[e, f]
-                    v[e, f] = const[e, f] + (x[p, n, g] if g < D else np.float32(0.0))
-                absent[e] = presence[e] >= 0 and x[p, n, presence[e]] <= 0.5
+                    c = const[e, f]
+                    if g < D:
+                        for n in range(N):
+                            v[e, f, n] = c + xt[p, g, n]
+                    else:
+                        for n in range(N):
+                            v[e, f, n] = c
+                pe = presence[e]
+                for n in range(N):
+                    absent[e, n] = pe >= 0 and xt[p, pe, n] <= 0.5
 
         @jit
         def embed_self(x, gather, const, types, presence, tw, temb, h):  # pragma: no cover - compiled
@@ -84,86 +92,97 @@ def kernels() -> dict:
                                 g_tw[p, t, f, k] += v * g_h[p, n, k]
 
         @jit
-        def attend(x, gather, const, types, presence, coef, attn, beta):  # pragma: no cover - compiled
+        def attend(xt, gather, const, types, presence, coef, attn, beta):  # pragma: no cover - compiled
             # one attention round of every row in the coordinates of the class weights: token e's embedding
             # is sum_j c_e[j] wt[j] over the K = T * (F + 1) rows of wt (per class t: temb[t], tw[t, 0..F-1])
-            # with c_e = 1 at t_e's first slot and v[e, f] at its next F, 0 elsewhere. coef (P, N, H, K): each
-            # row's and head's scaled query through Wk against every wt row, so head h's score of token e
-            # is c_e . coef[h] -> attn (P, N, H, E) the softmax over the present tokens, beta (P, N, H, K) =
-            # sum_e attn[e] c_e (the attention-weighted token embedding is beta[h] @ wt)
-            P, N, H, K = coef.shape
+            # with c_e = 1 at t_e's first slot and v[e, f] at its next F, 0 elsewhere. xt (P, D, N) the
+            # observations transposed; coef (P, H, K, N): each row's and head's scaled query through Wk against
+            # every wt row, so head h's score of token e is c_e . coef[h] -> attn (P, H, E, N) the softmax over
+            # the present tokens, beta (P, H, K, N) = sum_e attn[e] c_e (the attention-weighted token
+            # embedding is beta[h] @ wt). Rows are the last axis: every row has the same tokens, so the
+            # loops over them run as SIMD lanes.
+            P, D, N = xt.shape
+            H = coef.shape[1]
             E, F = gather.shape
             S = F + 1
-            v = np.empty((E, F), np.float32)
-            absent = np.empty(E, np.bool_)
-            s = np.empty(E, np.float32)
+            v = np.empty((E, F, N), np.float32)
+            absent = np.empty((E, N), np.bool_)
+            s = np.empty((E, N), np.float32)
+            best = np.empty(N, np.float32)
+            total = np.empty(N, np.float32)
             for p in range(P):
-                for n in range(N):
-                    token_values(x, p, n, gather, const, presence, v, absent)
-                    for h in range(H):
-                        best = np.float32(-np.inf)
-                        for e in range(E):
-                            if absent[e]:
-                                continue
-                            b = types[e] * S
-                            acc = coef[p, n, h, b]
-                            for f in range(F):
-                                acc += v[e, f] * coef[p, n, h, b + 1 + f]
-                            s[e] = acc
-                            if acc > best:
-                                best = acc
-                        total = np.float32(0.0)
-                        for e in range(E):
-                            if absent[e]:
-                                s[e] = 0.0
+                token_values(xt, p, gather, const, presence, v, absent)
+                for h in range(H):
+                    for n in range(N):
+                        best[n] = -np.inf
+                        total[n] = 0.0
+                    for e in range(E):  # every loop over n innermost: the SIMD lanes
+                        b = types[e] * S
+                        for n in range(N):
+                            s[e, n] = coef[p, h, b, n]
+                        for f in range(F):
+                            for n in range(N):
+                                s[e, n] += v[e, f, n] * coef[p, h, b + 1 + f, n]
+                        for n in range(N):
+                            if absent[e, n]:
+                                s[e, n] = -np.inf
+                            best[n] = max(best[n], s[e, n])
+                    for e in range(E):
+                        for n in range(N):
+                            if absent[e, n]:
+                                s[e, n] = 0.0
                             else:
-                                s[e] = np.exp(s[e] - best)
-                                total += s[e]
-                        inv = np.float32(1.0) / total
-                        for j in range(K):
-                            beta[p, n, h, j] = 0.0
-                        for e in range(E):
-                            a = s[e] * inv
-                            attn[p, n, h, e] = a
-                            if a != 0.0:
-                                b = types[e] * S
-                                beta[p, n, h, b] += a
-                                for f in range(F):
-                                    beta[p, n, h, b + 1 + f] += a * v[e, f]
+                                s[e, n] = np.exp(s[e, n] - best[n])
+                                total[n] += s[e, n]
+                    for n in range(N):
+                        total[n] = np.float32(1.0) / total[n]
+                    beta[p, h] = 0.0
+                    for e in range(E):
+                        b = types[e] * S
+                        for n in range(N):
+                            a = s[e, n] * total[n]
+                            attn[p, h, e, n] = a
+                            beta[p, h, b, n] += a
+                        for f in range(F):
+                            for n in range(N):
+                                beta[p, h, b + 1 + f, n] += attn[p, h, e, n] * v[e, f, n]
 
         @jit
-        def attend_backward(x, gather, const, types, presence, attn, g_beta, g_coef):  # pragma: no cover - compiled
-            # attend's backward: g_coef (P, N, H, K) written, given g_beta (P, N, H, K) (the features v carry
-            # no gradient: they are the observation)
-            P, N, H, K = g_beta.shape
+        def attend_backward(xt, gather, const, types, presence, attn, g_beta, g_coef):  # pragma: no cover - compiled
+            # attend's backward: g_coef (P, H, K, N) written, given g_beta (P, H, K, N) (the features v carry
+            # no gradient: they are the observation); a masked token has attn 0 and so no gradient
+            P, D, N = xt.shape
+            H = g_beta.shape[1]
             E, F = gather.shape
             S = F + 1
-            v = np.empty((E, F), np.float32)
-            absent = np.empty(E, np.bool_)
-            ga = np.empty(E, np.float32)
+            v = np.empty((E, F, N), np.float32)
+            absent = np.empty((E, N), np.bool_)
+            ga = np.empty((E, N), np.float32)
+            dot = np.empty(N, np.float32)
+            gs = np.empty(N, np.float32)
             for p in range(P):
-                for n in range(N):
-                    token_values(x, p, n, gather, const, presence, v, absent)
-                    for h in range(H):
-                        dot = np.float32(0.0)
-                        for e in range(E):
-                            b = types[e] * S
-                            acc = g_beta[p, n, h, b]
-                            for f in range(F):
-                                acc += v[e, f] * g_beta[p, n, h, b + 1 + f]
-                            ga[e] = acc
-                            dot += acc * attn[p, n, h, e]
-                        for j in range(K):
-                            g_coef[p, n, h, j] = 0.0
-                        for e in range(E):
-                            a = attn[p, n, h, e]
-                            if a == 0.0:  # a masked token: no gradient through it
-                                continue
-                            gs = a * (ga[e] - dot)  # the softmax's backward
-                            b = types[e] * S
-                            g_coef[p, n, h, b] += gs
-                            for f in range(F):
-                                g_coef[p, n, h, b + 1 + f] += gs * v[e, f]
+                token_values(xt, p, gather, const, presence, v, absent)
+                for h in range(H):
+                    for n in range(N):
+                        dot[n] = 0.0
+                    for e in range(E):  # every loop over n innermost: the SIMD lanes
+                        b = types[e] * S
+                        for n in range(N):
+                            ga[e, n] = g_beta[p, h, b, n]
+                        for f in range(F):
+                            for n in range(N):
+                                ga[e, n] += v[e, f, n] * g_beta[p, h, b + 1 + f, n]
+                        for n in range(N):
+                            dot[n] += ga[e, n] * attn[p, h, e, n]
+                    g_coef[p, h] = 0.0
+                    for e in range(E):
+                        b = types[e] * S
+                        for n in range(N):
+                            gs[n] = attn[p, h, e, n] * (ga[e, n] - dot[n])  # the softmax's backward
+                            g_coef[p, h, b, n] += gs[n]
+                        for f in range(F):
+                            for n in range(N):
+                                g_coef[p, h, b + 1 + f, n] += gs[n] * v[e, f, n]
 
         @jit
         def forward_rows(

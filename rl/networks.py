@@ -417,12 +417,12 @@ class KnowledgeAttentionNet(nn.Module):
         P, N, _ = x.shape
         E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
         K = N_TYPES * (FEATURE_DIM + 1)
-        M = P * N
         _, gather, const, types, presence = self._kernel_layout()
         tw, temb = w["token_weight"], w["type_embedding"]
         wt = np.concatenate([temb[:, :, None, :], tw], axis=2).reshape(P, K, d)  # class t's rows: t*(F+1)...
         h = np.empty((P, N, d), np.float32)
         _jit("embed_self")(x, gather, const, types, presence, tw, temb, h)  # the self token, the first query
+        xt = np.ascontiguousarray(_t(x))  # (P, D, N)
         attend, norm = _jit("attend"), _jit("residual_norm")
         mask_qk, mask_vo = c["mask_qk"], c["mask_vo"]
         attn = None
@@ -435,26 +435,24 @@ class KnowledgeAttentionNet(nn.Module):
             # y_bd (P, H*K, d): block h, column k: (wt Wv)[:, k] if coordinate k is head h's, else 0
             y_bd = (np.matmul(wt, wv)[:, None] * mask_vo).reshape(P, H * K, d)
             w_bo = np.matmul(y_bd, wo)
-            coef = np.matmul(h, w_c)
-            attn, beta = np.empty((M, H, E), np.float32), np.empty((P, N, H * K), np.float32)
-            attend(x, gather, const, types, presence, coef.reshape(P, N, H, K), attn.reshape(P, N, H, E),
-                   beta.reshape(P, N, H, K))  # fmt: skip
+            coef = np.matmul(_t(w_c), _t(h))  # (P, H*K, N): rows last, the kernel's SIMD lanes
+            attn, beta = np.empty((P, H, E, N), np.float32), np.empty((P, H * K, N), np.float32)
+            attend(xt, gather, const, types, presence, coef.reshape(P, H, K, N), attn, beta.reshape(P, H, K, N))
             h_next, rstd = np.empty((P, N, d), np.float32), np.empty((P, N, 1), np.float32)
-            norm(h, np.matmul(beta, w_bo), bo, h_next, rstd)
+            norm(h, np.matmul(_t(beta), w_bo), bo, h_next, rstd)
             if keep:
                 rounds.append((h, attn, beta, h_next, rstd, w_c, w_bo, z_bd, y_bd))
             h = h_next
         z = np.maximum(np.matmul(h, w["head_w0"]) + w["head_b0"], np.float32(0.0))
         q_values = np.ascontiguousarray(np.matmul(z, w["head_w1"]) + w["head_b1"], dtype=np.float32)
-        heads = attn.reshape(P, N, H, E)
+        heads = attn.transpose(0, 3, 1, 2)  # (P, N, H, E)
         if not keep:
-            return q_values, heads
+            return q_values, np.ascontiguousarray(heads)
         r = P if keep_rows is None else int(keep_rows)
         if r != P:  # the leading networks' part: a view of each array (agent-major rows)
-            m = r * N
-            x, wt, h, z = x[:r], wt[:r], h[:r], z[:r]
-            rounds = [tuple(a[:m] if k == 1 else a[:r] for k, a in enumerate(rd)) for rd in rounds]
-        return q_values, heads, ("coef", x, wt, rounds, h, z)
+            x, xt, wt, h, z = x[:r], xt[:r], wt[:r], h[:r], z[:r]
+            rounds = [tuple(a[:r] for a in rd) for rd in rounds]
+        return q_values, heads, ("coef", x, xt, wt, rounds, h, z)
 
     def _kernel_layout(self) -> tuple:
         """``(layout, gather, const, types, presence)``: the layout's arrays as the compiled kernels take
@@ -522,7 +520,7 @@ class KnowledgeAttentionNet(nn.Module):
                 g[name] = a
         return g
 
-    def _backward_coef(self, x, wt, rounds, g_h, w, g, o):
+    def _backward_coef(self, x, xt, wt, rounds, g_h, w, g, o):
         """:meth:`backward_numpy` through :meth:`_forward_coef`'s rounds and the class weights ``wt``."""
         c = self._np_layout
         P, N, _ = x.shape
@@ -539,13 +537,13 @@ class KnowledgeAttentionNet(nn.Module):
             g_z = np.empty((P, N, d), np.float32)
             norm_backward(np.ascontiguousarray(g_h), h_out, rstd, g_z)  # the layer norm
             g[f"attn.{5 * l + 4}"] = np.matmul(ones_n, g_z, out=o(f"attn.{5 * l + 4}"))
-            g_w_bo = np.matmul(_t(beta), g_z)  # (P, H*K, d)
-            g_beta = np.matmul(g_z, _t(w_bo))
-            g_coef = np.empty((P, N, H * K), np.float32)
-            attend_backward(x, gather, const, types, presence, attn.reshape(P, N, H, -1),
-                            g_beta.reshape(P, N, H, K), g_coef.reshape(P, N, H, K))  # fmt: skip
-            g_w_c = np.matmul(_t(h_in), g_coef)  # (P, d, H*K)
-            g_h = g_z + np.matmul(g_coef, _t(w_c))
+            g_w_bo = np.matmul(beta, g_z)  # (P, H*K, d)
+            g_beta = np.matmul(w_bo, _t(g_z))  # (P, H*K, N), as beta
+            g_coef = np.empty((P, H * K, N), np.float32)
+            attend_backward(xt, gather, const, types, presence, attn, g_beta.reshape(P, H, K, N),
+                            g_coef.reshape(P, H, K, N))  # fmt: skip
+            g_w_c = np.matmul(_t(h_in), _t(g_coef))  # (P, d, H*K)
+            g_h = g_z + np.matmul(_t(g_coef), _t(w_c))
             # the weight side: w_bo = y_bd Wo, y_bd = blocks of wt Wv; w_c = Wq z_bd, z_bd = blocks of (wt Wk)^T
             name_q, name_k, name_v, name_o = (f"attn.{5 * l + i}" for i in range(4))
             g[name_o] = np.matmul(_t(y_bd), g_w_bo, out=o(name_o))
