@@ -271,3 +271,47 @@ def test_the_hand_written_backward_equals_autograd_on_the_reference(rules, atten
         for name, ref in zip(names, want):
             assert got[name].shape == tuple(ref.shape), name
             torch.testing.assert_close(torch.from_numpy(np.asarray(got[name])), ref, rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("P, N", [(1, 1), (1, 37), (5, 9), (5, 64)])
+def test_the_training_forward_and_backward_equal_autograd_on_odd_shapes(rules, attention_core, P, N):
+    """The update's forward and hand-written backward (compiled: rounds in the class weights'
+    coordinates, rl.networks._forward_coef, whose kernels run the rows as SIMD lanes, so odd row
+    counts leave a remainder) against ``reference_forward`` and autograd: a 7x12 grid, 1 and 5
+    predators, 2 prey with neighbour cells, 3 salient slots (the last always absent, others at
+    random), 1 and 4 heads, one and two rounds; the network stacked with a second one (the
+    update's online + target call, ``keep_rows``) gives the same; gradients written into given
+    arrays (``out``) are the same values, in those arrays."""
+    core = _core(rules, shape=(7, 12), P=P, Q=2)
+    layout = TokenLayout.for_core(core, n_salient=3)
+    e_last = layout.names.index("salient[2]")
+    last_salient = int(layout.presence[e_last])  # its presence field
+    for H, L in [(1, 1), (4, 2)]:
+        net = KnowledgeAttentionNet(P, layout, 5, d_model=16, n_heads=H, n_layers=L, seed=P + H)
+        other = KnowledgeAttentionNet(P, layout, 5, d_model=16, n_heads=H, n_layers=L, seed=99)
+        x = _random_obs(layout, P, N, seed=N + H)
+        x[..., last_salient] = 0.0  # a padded slot: no salient cell there
+        g_q = torch.from_numpy(np.random.default_rng(N).standard_normal((P, N, 5)).astype(np.float32))
+        q_np, heads, cache = net._forward_numpy(x.numpy(), keep=True)
+        q_ref, heads_ref = net.reference_forward(x, heads=True)
+        torch.testing.assert_close(torch.from_numpy(q_np), q_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(torch.from_numpy(np.ascontiguousarray(heads)), heads_ref, rtol=1e-5, atol=1e-6)
+        assert (heads[..., e_last] == 0).all() and (heads.sum(-1) > 0.999).all()
+        names = [n for n, _ in net.named_parameters()]
+        want = dict(zip(names, torch.autograd.grad((q_ref * g_q).sum(), list(net.parameters()))))
+        got = net.backward_numpy(cache, g_q.numpy())
+        for name in names:
+            torch.testing.assert_close(
+                torch.from_numpy(np.asarray(got[name])), want[name], rtol=1e-4, atol=1e-5, msg=name
+            )
+        # stacked with another network on other rows, the first P networks' part (keep_rows)
+        mine, theirs = dict(net.named_parameters()), dict(other.named_parameters())
+        w2 = {n: np.concatenate([mine[n].detach().numpy(), theirs[n].detach().numpy()]) for n in names}
+        x2 = np.concatenate([x.numpy(), _random_obs(layout, P, N, seed=7).numpy()])
+        q2, _, cache2 = net._forward_numpy(x2, keep=True, w=w2, keep_rows=P)
+        np.testing.assert_allclose(q2[:P], q_np, rtol=1e-6, atol=1e-6)
+        out = {n: np.full(tuple(p.shape), np.nan, np.float32) for n, p in net.named_parameters()}
+        got2 = net.backward_numpy(cache2, g_q.numpy(), out=out)
+        for name in names:
+            assert got2[name] is out[name], name
+            np.testing.assert_allclose(out[name], got[name], rtol=1e-5, atol=1e-6, err_msg=name)
