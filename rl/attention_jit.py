@@ -2,15 +2,21 @@
 
 A round of :class:`rl.networks.KnowledgeAttentionNet` attends, for every row (one predator's
 observation) and head, over the row's few entity tokens: scores = the head's query through
-``Wk`` against each token, a masked softmax, and the attention-weighted token embedding. In
-numpy these are stacked matmuls of thousands of (2 x 32) x (32 x 4) matrices, which numpy's
-batched matmul runs at a few GFLOP/s (its per-matrix overhead dominates at this size); written
-as one loop over rows they are a few vector operations per row, with no temporaries. The
-backward pass of the same core (the softmax's and both products') is the second kernel.
+``Wk`` against each token, a masked softmax, and the attention-weighted token embedding. The
+training update (:meth:`~rl.networks.KnowledgeAttentionNet._forward_coef`) never forms the
+tokens: a token's embedding is a combination of the K = 24 class weight rows (per ontology
+class, its embedding and its 3 feature rows) with coefficients 1 and the token's features, so
+the dense products are a few batched matmuls on the weight side and the rows' side, and
+``attend`` only works on 24-vectors per row and head: the scores, the masked softmax and the
+attention-weighted coefficients; ``attend_backward`` is its backward. Their rows are the last
+axis and every loop over rows is innermost, so they run as SIMD lanes (every row has the same
+tokens). ``embed_self`` (and its backward) is the self token's embedding, the first query;
+``residual_norm`` (and its backward) the residual and layer norm; ``forward_rows`` the whole
+network on a few rows (acting), one row at a time.
 
 The kernels compute the same function as the numpy path (``USE_JIT = False``), to float
-tolerance: the dot products sum in another order (``fastmath`` reassociation lets them run as
-SIMD lanes; it never assumes finite values, so the -inf of masked scores keeps its meaning).
+tolerance: sums run in another order (``fastmath`` reassociation lets them run as SIMD lanes;
+it never assumes finite values, so the -inf of masked scores keeps its meaning).
 ``tests/rl/test_tokens.py`` compares both paths and autograd. The compiled code is cached on
 disk (numba's ``cache=True``), so only a fresh machine's first process compiles it (~1 s).
 """
@@ -28,7 +34,7 @@ _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
 
 def kernels() -> dict:
-    """``attend`` and ``attend_backward``, compiled on first use."""
+    """The kernels by name (module docstring), compiled on first use."""
     if not _KERNELS:
         import numba
 
