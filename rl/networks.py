@@ -407,12 +407,14 @@ class KnowledgeAttentionNet(nn.Module):
 
         ``wt`` (P, K, d) stacks every class's embedding and feature weight rows (K = T * (F + 1));
         token e's embedding is ``c_e @ wt`` (``c_e`` 1 at its class's embedding row and its features
-        at its class's feature rows). A round: ``coef = h @ w_c`` (P, N, H*K), with ``w_c`` the
+        at its class's feature rows). A round: ``coef = h @ w_c``, with ``w_c`` (P, d, H*K) the
         queries' map through each head's ``Wk`` onto every row of ``wt`` (head h's score of token e
         is ``c_e . coef[h]``), then ``attend`` (rl.attention_jit: scores, softmax and the
         attention-weighted coefficients ``beta[h] = sum_e attn[h, e] c_e``), then the round's output
         ``beta @ w_bo`` with ``w_bo`` (P, H*K, d) block h ``wt Wv_h Wo_h``. Both weight maps are
-        built per call from the weights alone (no rows); the tokens (E x d per row) never exist."""
+        built per call from the weights alone (no rows); the tokens (E x d per row) never exist.
+        The kernels' arrays hold the rows on the last axis (``coef`` and ``beta`` (P, H*K, N), the
+        attention (P, H, E, N), the observations transposed (P, D, N)): their SIMD lanes."""
         c = self._np_layout
         P, N, _ = x.shape
         E, H, d, L = self.layout.n_entities, self.n_heads, self.d_model, self.n_layers
