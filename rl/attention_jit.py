@@ -2,15 +2,21 @@
 
 A round of :class:`rl.networks.KnowledgeAttentionNet` attends, for every row (one predator's
 observation) and head, over the row's few entity tokens: scores = the head's query through
-``Wk`` against each token, a masked softmax, and the attention-weighted token embedding. In
-numpy these are stacked matmuls of thousands of (2 x 32) x (32 x 4) matrices, which numpy's
-batched matmul runs at a few GFLOP/s (its per-matrix overhead dominates at this size); written
-as one loop over rows they are a few vector operations per row, with no temporaries. The
-backward pass of the same core (the softmax's and both products') is the second kernel.
+``Wk`` against each token, a masked softmax, and the attention-weighted token embedding. The
+training update (:meth:`~rl.networks.KnowledgeAttentionNet._forward_coef`) never forms the
+tokens: a token's embedding is a combination of the K = 24 class weight rows (per ontology
+class, its embedding and its 3 feature rows) with coefficients 1 and the token's features, so
+the dense products are a few batched matmuls on the weight side and the rows' side, and
+``attend`` only works on 24-vectors per row and head: the scores, the masked softmax and the
+attention-weighted coefficients; ``attend_backward`` is its backward. Their rows are the last
+axis and every loop over rows is innermost, so they run as SIMD lanes (every row has the same
+tokens). ``embed_self`` (and its backward) is the self token's embedding, the first query;
+``residual_norm`` (and its backward) the residual and layer norm; ``forward_rows`` the whole
+network on a few rows (acting), one row at a time.
 
 The kernels compute the same function as the numpy path (``USE_JIT = False``), to float
-tolerance: the dot products sum in another order (``fastmath`` reassociation lets them run as
-SIMD lanes; it never assumes finite values, so the -inf of masked scores keeps its meaning).
+tolerance: sums run in another order (``fastmath`` reassociation lets them run as SIMD lanes;
+it never assumes finite values, so the -inf of masked scores keeps its meaning).
 ``tests/rl/test_tokens.py`` compares both paths and autograd. The compiled code is cached on
 disk (numba's ``cache=True``), so only a fresh machine's first process compiles it (~1 s).
 """
@@ -28,72 +34,161 @@ _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
 
 def kernels() -> dict:
-    """``attend`` and ``attend_backward``, compiled on first use."""
+    """The kernels by name (module docstring), compiled on first use."""
     if not _KERNELS:
         import numba
 
         jit = numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+        inline = numba.njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+
+        @inline
+        def token_values(xt, p, gather, const, presence, v, absent):  # pragma: no cover - compiled
+            # agent p's token features of every row, v (E, F, N): v[e, f, n] = const[e, f] + xt[p, gather[e, f], n]
+            # (gather >= D: the constant alone); absent (E, N): the token's presence field is <= 0.5
+            D, N = xt.shape[1], xt.shape[2]
+            E, F = gather.shape
+            for e in range(E):
+                for f in range(F):
+                    g = gather[e, f]
+                    c = const[e, f]
+                    if g < D:
+                        for n in range(N):
+                            v[e, f, n] = c + xt[p, g, n]
+                    else:
+                        for n in range(N):
+                            v[e, f, n] = c
+                pe = presence[e]
+                for n in range(N):
+                    absent[e, n] = pe >= 0 and xt[p, pe, n] <= 0.5
 
         @jit
-        def attend(qk, tokens, absent, attn, u):  # pragma: no cover - compiled
-            # qk (M, H, d): each row's and head's scaled query through Wk; tokens (M, E, d); absent
-            # (M, E) bool -> attn (M, H, E) the softmax over the present tokens, u (M, H, d) = attn @ tokens
-            M, H, d = qk.shape
-            E = tokens.shape[1]
-            s = np.empty(E, np.float32)
-            for m in range(M):
-                for h in range(H):
-                    best = np.float32(-np.inf)
-                    for e in range(E):
-                        if absent[m, e]:
-                            continue
-                        acc = np.float32(0.0)
-                        for k in range(d):
-                            acc += qk[m, h, k] * tokens[m, e, k]
-                        s[e] = acc
-                        if acc > best:
-                            best = acc
-                    total = np.float32(0.0)
-                    for e in range(E):
-                        if absent[m, e]:
-                            s[e] = 0.0
-                        else:
-                            s[e] = np.exp(s[e] - best)
-                            total += s[e]
-                    inv = np.float32(1.0) / total
+        def embed_self(x, gather, const, types, presence, tw, temb, h):  # pragma: no cover - compiled
+            # the first (self) token's embedding of every row, h (P, N, d): temb[p, t] + sum_f v_f tw[p, t, f]
+            P, N, D = x.shape
+            F = gather.shape[1]
+            d = h.shape[2]
+            t = types[0]
+            for p in range(P):
+                for n in range(N):
                     for k in range(d):
-                        u[m, h, k] = 0.0
-                    for e in range(E):
-                        a = s[e] * inv
-                        attn[m, h, e] = a
-                        if a != 0.0:
+                        h[p, n, k] = temb[p, t, k]
+                    for f in range(F):
+                        g = gather[0, f]
+                        v = const[0, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                        if v != 0.0:
                             for k in range(d):
-                                u[m, h, k] += a * tokens[m, e, k]
+                                h[p, n, k] += v * tw[p, t, f, k]
 
         @jit
-        def attend_backward(g_u, attn, tokens, qk, g_qk, g_tokens):  # pragma: no cover - compiled
-            # the gradient of the loss through u = softmax(scores) @ tokens and scores = qk . tokens,
-            # given g_u (M, H, d): g_qk (M, H, d) written, the tokens' gradient added into g_tokens (M, E, d)
-            M, H, d = qk.shape
-            E = tokens.shape[1]
-            ga = np.empty(E, np.float32)
-            for m in range(M):
-                for h in range(H):
-                    dot = np.float32(0.0)
-                    for e in range(E):
-                        acc = np.float32(0.0)
-                        for k in range(d):
-                            acc += g_u[m, h, k] * tokens[m, e, k]
-                        ga[e] = acc
-                        dot += acc * attn[m, h, e]
+        def embed_self_backward(x, gather, const, types, g_h, g_tw, g_temb):  # pragma: no cover - compiled
+            # embed_self's parameter gradients given g_h (P, N, d), added into g_tw (P, T, F, d), g_temb (P, T, d)
+            P, N, D = x.shape
+            F = gather.shape[1]
+            d = g_h.shape[2]
+            t = types[0]
+            for p in range(P):
+                for n in range(N):
                     for k in range(d):
-                        g_qk[m, h, k] = 0.0
+                        g_temb[p, t, k] += g_h[p, n, k]
+                    for f in range(F):
+                        g = gather[0, f]
+                        v = const[0, f] + (x[p, n, g] if g < D else np.float32(0.0))
+                        if v != 0.0:
+                            for k in range(d):
+                                g_tw[p, t, f, k] += v * g_h[p, n, k]
+
+        @jit
+        def attend(xt, gather, const, types, presence, coef, attn, beta):  # pragma: no cover - compiled
+            # one attention round of every row in the coordinates of the class weights: token e's embedding
+            # is sum_j c_e[j] wt[j] over the K = T * (F + 1) rows of wt (per class t: temb[t], tw[t, 0..F-1])
+            # with c_e = 1 at t_e's first slot and v[e, f] at its next F, 0 elsewhere. xt (P, D, N) the
+            # observations transposed; coef (P, H, K, N): each row's and head's scaled query through Wk against
+            # every wt row, so head h's score of token e is c_e . coef[h] -> attn (P, H, E, N) the softmax over
+            # the present tokens, beta (P, H, K, N) = sum_e attn[e] c_e (the attention-weighted token
+            # embedding is beta[h] @ wt). Rows are the last axis: every row has the same tokens, so the
+            # loops over them run as SIMD lanes.
+            P, D, N = xt.shape
+            H = coef.shape[1]
+            E, F = gather.shape
+            S = F + 1
+            v = np.empty((E, F, N), np.float32)
+            absent = np.empty((E, N), np.bool_)
+            s = np.empty((E, N), np.float32)
+            best = np.empty(N, np.float32)
+            total = np.empty(N, np.float32)
+            for p in range(P):
+                token_values(xt, p, gather, const, presence, v, absent)
+                for h in range(H):
+                    for n in range(N):
+                        best[n] = -np.inf
+                        total[n] = 0.0
+                    for e in range(E):  # every loop over n innermost: the SIMD lanes
+                        b = types[e] * S
+                        for n in range(N):
+                            s[e, n] = coef[p, h, b, n]
+                        for f in range(F):
+                            for n in range(N):
+                                s[e, n] += v[e, f, n] * coef[p, h, b + 1 + f, n]
+                        for n in range(N):
+                            if absent[e, n]:
+                                s[e, n] = -np.inf
+                            best[n] = max(best[n], s[e, n])
                     for e in range(E):
-                        a = attn[m, h, e]
-                        gs = a * (ga[e] - dot)  # the softmax's backward; 0 where masked (a = 0)
-                        for k in range(d):
-                            g_qk[m, h, k] += gs * tokens[m, e, k]
-                            g_tokens[m, e, k] += a * g_u[m, h, k] + gs * qk[m, h, k]
+                        for n in range(N):
+                            if absent[e, n]:
+                                s[e, n] = 0.0
+                            else:
+                                s[e, n] = np.exp(s[e, n] - best[n])
+                                total[n] += s[e, n]
+                    for n in range(N):
+                        total[n] = np.float32(1.0) / total[n]
+                    beta[p, h] = 0.0
+                    for e in range(E):
+                        b = types[e] * S
+                        for n in range(N):
+                            a = s[e, n] * total[n]
+                            attn[p, h, e, n] = a
+                            beta[p, h, b, n] += a
+                        for f in range(F):
+                            for n in range(N):
+                                beta[p, h, b + 1 + f, n] += attn[p, h, e, n] * v[e, f, n]
+
+        @jit
+        def attend_backward(xt, gather, const, types, presence, attn, g_beta, g_coef):  # pragma: no cover - compiled
+            # attend's backward: g_coef (P, H, K, N) written, given g_beta (P, H, K, N) (the features v carry
+            # no gradient: they are the observation); a masked token has attn 0 and so no gradient
+            P, D, N = xt.shape
+            H = g_beta.shape[1]
+            E, F = gather.shape
+            S = F + 1
+            v = np.empty((E, F, N), np.float32)
+            absent = np.empty((E, N), np.bool_)
+            ga = np.empty((E, N), np.float32)
+            dot = np.empty(N, np.float32)
+            gs = np.empty(N, np.float32)
+            for p in range(P):
+                token_values(xt, p, gather, const, presence, v, absent)
+                for h in range(H):
+                    for n in range(N):
+                        dot[n] = 0.0
+                    for e in range(E):  # every loop over n innermost: the SIMD lanes
+                        b = types[e] * S
+                        for n in range(N):
+                            ga[e, n] = g_beta[p, h, b, n]
+                        for f in range(F):
+                            for n in range(N):
+                                ga[e, n] += v[e, f, n] * g_beta[p, h, b + 1 + f, n]
+                        for n in range(N):
+                            dot[n] += ga[e, n] * attn[p, h, e, n]
+                    g_coef[p, h] = 0.0
+                    for e in range(E):
+                        b = types[e] * S
+                        for n in range(N):
+                            gs[n] = attn[p, h, e, n] * (ga[e, n] - dot[n])  # the softmax's backward
+                            g_coef[p, h, b, n] += gs[n]
+                        for f in range(F):
+                            for n in range(N):
+                                g_coef[p, h, b + 1 + f, n] += gs[n] * v[e, f, n]
 
         @jit
         def forward_rows(
@@ -242,6 +337,8 @@ def kernels() -> dict:
         _KERNELS.update(
             attend=attend,
             attend_backward=attend_backward,
+            embed_self=embed_self,
+            embed_self_backward=embed_self_backward,
             forward_rows=forward_rows,
             residual_norm=residual_norm,
             residual_norm_backward=residual_norm_backward,
