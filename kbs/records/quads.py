@@ -286,7 +286,7 @@ class RunRecorder:
         self._breakdowns: dict[tuple, str] = {}
         self._positions: dict[tuple, str] = {}
         self._options: dict[tuple, str] = {}
-        self._choices: dict[tuple, str] = {}  # a decision's key (see _choice_iris) -> its run:Choice
+        self._choices: dict[bytes, str] = {}  # a decision's key (see _choice_iris) -> its run:Choice
         self._guides: set[str] = set()
         self._started = False
         self._started_at = started  # the run's start time (xsd:dateTime text); default: now
@@ -521,28 +521,28 @@ class RunRecorder:
             small = np.where(legal, q, np.inf).min(-1)
             importance = _dbl_strings(np.where(has_legal, big - small, 0.0))
             has_l = has_legal.reshape(N).tolist()
-        explored = st["explored"].reshape(N).tolist()
-        draws = st["exploration_draw"].reshape(N).tolist() if "exploration_draw" in st else None
-        t_dec, p_choice = f"{RDF_TYPE} <{RUN}Decision>", f"<{RUN}choice>"
-        p_qs, p_imp = f"<{RUN}qValues>", f"<{RUN}importance>"
-        p_exp, p_draw = f"<{RUN}explored>", f"<{RUN}explorationDraw>"
-        j = 0
-        for i in range(T):
-            S = steps[i]
-            Sn = S[:-1]
-            for p in range(P):
-                D = f"{Sn}/p{p}>"
-                line = f"{D} {t_dec} .\n{D} {p_in} {S} .\n{D} {p_choice} {choices[j]} .\n"
-                if q is not None:
-                    line += f'{D} {p_qs} "{q_text[j]}" .\n'
-                    if has_l[j]:
-                        line += f"{D} {p_imp} {importance[j]} .\n"
-                if explored[j]:
-                    line += f"{D} {p_exp} {_TRUE} .\n"
-                if draws is not None and draws[j]:
-                    line += f"{D} {p_draw} {_TRUE} .\n"
-                out.append(line)
-                j += 1
+        # one f-string a decision over precomputed columns; the rare flags patched in after
+        Ds = [f"{S[:-1]}/p{p}>" for S in steps for p in range(P)]
+        Ss = [S for S in steps for _ in range(P)]
+        head = f" {RDF_TYPE} <{RUN}Decision> .\n"
+        p_in_ = f" {p_in} "
+        if q is None:
+            lines = [f"{D}{head}{D}{p_in_}{S} .\n{D} <{RUN}choice> {C} .\n" for D, S, C in zip(Ds, Ss, choices)]
+        else:
+            lines = [
+                f'{D}{head}{D}{p_in_}{S} .\n{D} <{RUN}choice> {C} .\n{D} <{RUN}qValues> "{qt}" .\n'
+                f"{D} <{RUN}importance> {imp} .\n"
+                if hl
+                else f'{D}{head}{D}{p_in_}{S} .\n{D} <{RUN}choice> {C} .\n{D} <{RUN}qValues> "{qt}" .\n'
+                for D, S, C, qt, imp, hl in zip(Ds, Ss, choices, q_text, importance, has_l)
+            ]
+        flags = st["explored"].reshape(N)
+        for j in np.flatnonzero(flags).tolist():
+            lines[j] += f"{Ds[j]} <{RUN}explored> {_TRUE} .\n"
+        if "exploration_draw" in st:
+            for j in np.flatnonzero(st["exploration_draw"].reshape(N)).tolist():
+                lines[j] += f"{Ds[j]} <{RUN}explorationDraw> {_TRUE} .\n"
+        out += lines
         att = st["attention"]
         if att is not None:
             self._attention_lines(ep, st, n_ep, T, P, Q, H, W, ent_cls, steps, pred_iris, prey_iris, out)
@@ -569,21 +569,35 @@ class RunRecorder:
         cols = [np.tile(np.arange(P), T), preds[:, 0], preds[:, 1], action, nxt[:, 0], nxt[:, 1]]
         cols += _bit_columns(legal) + _bit_columns(blocked.reshape(n, A * R))
         cols += [reward.view(np.int64)] + [v.view(np.int64) for v in parts]
-        keys = np.column_stack([np.asarray(c, dtype=np.int64) for c in cols])
+        keys = np.ascontiguousarray(np.column_stack([np.asarray(c, dtype=np.int64) for c in cols]))
+        # each row's bytes are its key: a dict of bytes (hashed in C, not tracked by the garbage
+        # collector, unlike ~30k tuples of a dozen ints) answers the decisions alike in one pass
+        rows = keys.view(np.dtype((np.void, keys.shape[1] * 8))).reshape(n).tolist()
         known = self._choices
-        iris = []
-        lists = None  # the episode's arrays as Python lists, once it has a new choice
-        for j, key in enumerate(map(tuple, keys.tolist())):  # (a dict of tuples: cheaper than np.unique rows)
-            C = known.get(key)
-            if C is None:
-                if lists is None:
-                    lists = [a.tolist() for a in (preds, nxt, action, reward, legal, blocked, *parts)]
-                pl, nl, al, rl, ll, bl, *vl = lists
-                combo = tuple((k, _dbl(v[j])) for k, v in zip(names, vl) if v[j] != 0.0)
-                C = known[key] = self._choice_lines(
-                    key, pred_iris[j % P], pl[j], nl[j], al[j], _dbl(rl[j]), combo, tuple(ll[j]), bl[j], out
-                )
-            iris.append(C)
+        iris = [known.get(b) for b in rows]
+        if None in iris:  # new choices: only their rows become Python lists
+            new = [j for j, C in enumerate(iris) if C is None]
+            cols_new = (keys[new], preds[new], nxt[new], action[new], reward[new], legal[new], blocked[new])
+            kl, pl, nl, al, rl, ll, bl = (c.tolist() for c in cols_new)
+            vl = [v[new].tolist() for v in parts]
+            for m, j in enumerate(new):
+                b = rows[j]
+                C = known.get(b)  # an earlier decision of this episode alike
+                if C is None:
+                    combo = tuple((k, _dbl(v[m])) for k, v in zip(names, vl) if v[m] != 0.0)
+                    C = known[b] = self._choice_lines(
+                        tuple(kl[m]),  # its repr is hashed into the IRI
+                        pred_iris[j % P],
+                        pl[m],
+                        nl[m],
+                        al[m],
+                        _dbl(rl[m]),
+                        combo,
+                        tuple(ll[m]),
+                        bl[m],
+                        out,
+                    )
+                iris[j] = C
         return iris
 
     def _choice_lines(self, key, who, fr, to, a, reward, combo, lg, why, out) -> str:
