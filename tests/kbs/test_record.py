@@ -482,3 +482,45 @@ def test_explain_says_whether_a_decision_drew(trained_run):
     texts = [choice(d) for s in ep.steps for d in s.decisions]
     assert any("an exploration draw, which landed on the greedy action" in t for t in texts), texts
     assert not any("an exploration draw: drawn at random" in t for t in texts if "landed" in t)
+
+
+# The N-Triples the recorder wrote for these episodes before its formatting was vectorised
+# (session 9): the same bytes now. A deliberate change of the layout changes the digest: update it then.
+GOLDEN_SHA256 = "a456318843826faaf2786b9303454512ef7f00d65689200bee9c448aae3c5a96"
+
+
+def _corner_episodes(rules):
+    """Fixture episodes with the rare parts: exploration draws, a step without any legal action
+    (no run:importance), an episode without Q-values or attention."""
+    eps = generate_episodes(rules, n_epochs=1, episodes_per_epoch=3, seed=21)
+    eps += generate_episodes(rules, n_epochs=1, episodes_per_epoch=1, seed=22, with_q=False, with_attention=False)
+    eps[-1]["episode"] = 4
+    ep = eps[1]
+    for k, st in enumerate(ep["steps"]):
+        st["exploration_draw"] = np.array([k % 2 == 0, k % 3 == 0, False])[: len(st["action"])]
+    ep["steps"][0]["legal"] = np.zeros_like(ep["steps"][0]["legal"])
+    return eps
+
+
+def test_formatting_is_byte_for_byte_unchanged(kb):
+    class NoStore:
+        def has_run(self, run):
+            return False
+
+        def add_run_quads(self, run, data):
+            pass
+
+    rec = RunRecorder(NoStore(), "golden", kb.rules, {}, [], "h", background=False)
+    rec.start()
+    eps = _corner_episodes(kb.rules)
+    h = hashlib.sha256()
+    text = b""
+    for ep in eps:
+        data = rec.format_episode({**ep, "ended_at": "2024-01-01T00:00:00.000Z"})
+        h.update(data)
+        text += data
+    # the corners are there: draws, a decision without importance, decisions without Q-values
+    assert b"#explorationDraw>" in text and b"#explored>" in text
+    n_dec = text.count(b"#Decision> .")
+    assert text.count(b"#importance>") < text.count(b"#qValues>") < n_dec
+    assert h.hexdigest() == GOLDEN_SHA256
