@@ -88,8 +88,8 @@ def _dbl(v: float) -> str:
 def _dbl_strings(a: np.ndarray) -> list:
     """xsd:double literals of an array (float32 keeps 9 significant digits: it round-trips)."""
     a = np.asarray(a, dtype=np.float64)
-    if np.isfinite(a).all():
-        return [f'"{f"{v:.9g}"}"{_DBL}' for v in a.ravel().tolist()]
+    if a.size and np.isfinite(a).all():  # one C-level %-format for the whole array ("%.9g" is f"{v:.9g}")
+        return ((f'"%.9g"{_DBL}\0' * a.size)[:-1] % tuple(a.ravel().tolist())).split("\0")
     return [lit_double(v) for v in a.ravel().tolist()]
 
 

@@ -510,12 +510,11 @@ class RunRecorder:
         N = T * P
         if q is not None:
             q = np.asarray(q, dtype=np.float64).reshape(T, P, A)
-            rows = q.reshape(N, A).tolist()
-            if np.isfinite(q).all():  # one C-level format a decision (the same text as f"{v:.9g}")
+            if np.isfinite(q).all():  # one C-level %-format for the episode ("%.9g" is f"{v:.9g}")
                 fmt = " ".join(["%.9g"] * A)
-                q_text = [fmt % tuple(row) for row in rows]
+                q_text = (((fmt + "\0") * N)[:-1] % tuple(q.ravel().tolist())).split("\0")
             else:
-                q_text = [" ".join(f"{v:.9g}" for v in row) for row in rows]
+                q_text = [" ".join(f"{v:.9g}" for v in row) for row in q.reshape(N, A).tolist()]
             has_legal = legal.any(-1)
             big = np.where(legal, q, -np.inf).max(-1)
             small = np.where(legal, q, np.inf).min(-1)
@@ -572,9 +571,9 @@ class RunRecorder:
         keys = np.ascontiguousarray(np.column_stack([np.asarray(c, dtype=np.int64) for c in cols]))
         # each row's bytes are its key: a dict of bytes (hashed in C, not tracked by the garbage
         # collector, unlike ~30k tuples of a dozen ints) answers the decisions alike in one pass
-        rows = keys.view(np.dtype((np.void, keys.shape[1] * 8))).reshape(n).tolist()
+        rows: list[Any] = keys.view(np.dtype((np.void, keys.shape[1] * 8))).reshape(n).tolist()
         known = self._choices
-        iris = [known.get(b) for b in rows]
+        iris: list[Any] = [known.get(b) for b in rows]
         if None in iris:  # new choices: only their rows become Python lists
             new = [j for j, C in enumerate(iris) if C is None]
             cols_new = (keys[new], preds[new], nxt[new], action[new], reward[new], legal[new], blocked[new])
