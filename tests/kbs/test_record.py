@@ -524,3 +524,33 @@ def test_formatting_is_byte_for_byte_unchanged(kb):
     n_dec = text.count(b"#Decision> .")
     assert text.count(b"#importance>") < text.count(b"#qValues>") < n_dec
     assert h.hexdigest() == GOLDEN_SHA256
+
+
+def test_the_recorder_process_collects_garbage_seldom_and_still_collects_cycles():
+    """`_quiet_collector` (the recorder process's setup): young collections every GC_THRESHOLD0
+    allocations, the setup frozen; a reference cycle made afterwards is still freed, by the
+    collector running on its own."""
+    import gc
+    import weakref
+
+    from kbs.records.recorder import GC_THRESHOLD0, _quiet_collector
+
+    before = gc.get_threshold()
+    try:
+        _quiet_collector()
+        assert gc.get_threshold()[0] == GC_THRESHOLD0 and gc.get_freeze_count() > 0
+
+        class Node:
+            pass
+
+        gc.collect()  # the young generation empty: the cycle below is in it until the next collection
+        a, b = Node(), Node()
+        a.other, b.other = b, a
+        gone = weakref.ref(a)
+        del a, b
+        assert gone() is not None  # a cycle: reference counting does not free it
+        alive = [[] for _ in range(2 * GC_THRESHOLD0)]  # allocations past the threshold: a young collection
+        assert gone() is None and gc.isenabled() and alive
+    finally:
+        gc.unfreeze()
+        gc.set_threshold(*before)
