@@ -1,0 +1,122 @@
+"""The recorder's CPU without a training run: a recorded run's journal replayed, formatting and loading timed apart.
+
+    python benchmarks/bench_recorder.py runs/NAME [--batch-mb 48 96] [--repeats 2]
+
+`kbs train` keeps every committed episode in ``runs/NAME/journal/done/``; this reads them back
+(`kbs.records.journal.read`), formats them with this checkout's `RunRecorder` (CPU time of this
+process, the collector as the recorder process sets it: `kbs.records.recorder._quiet_collector`),
+then bulk-loads the N-Triples into a new on-disk store in batches of ``--batch-mb`` (as
+`kbs.records.committer` does), timing the process's CPU (Oxigraph's threads and RocksDB's
+compactions included: a few seconds' wait after the last load lets them finish). CPU times are
+far less sensitive to a loaded machine than wall times, and no trainer runs beside: compare
+figures of one invocation with each other, and with the recorder's CPU in `bench_train.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _cpu() -> float:
+    u = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
+    return u.ru_utime + u.ru_stime
+
+
+def _format(run_dir: Path) -> tuple[list[bytes], float, float, int]:
+    from kbs.records.iris import file_time
+    from kbs.records.journal import committed, load_vocabulary, read
+    from kbs.records.quads import RunRecorder
+    from kbs.records.recorder import _quiet_collector
+
+    class NoStore:
+        def has_run(self, run):
+            return False
+
+        def add_run_quads(self, run, data):
+            pass
+
+    files = committed(run_dir)
+    if not files:
+        raise SystemExit(f"{run_dir / 'journal' / 'done'} holds no committed episode")
+    rec = RunRecorder(NoStore(), run_dir.name, load_vocabulary(run_dir), {}, [], "", background=False)
+    rec.start()
+    _quiet_collector()
+    c0 = _cpu()
+    eps = []
+    for p in files:
+        ep = read(p)
+        ep["ended_at"] = file_time(p)
+        eps.append(ep)
+    c1 = _cpu()
+    datas = [rec.format_episode(ep) for ep in eps]
+    c2 = _cpu()
+    return datas, c1 - c0, c2 - c1, len(files)
+
+
+def _load(datas: list[bytes], batch: int, settle: float) -> tuple[float, int, int, float]:
+    import pyoxigraph as ox
+
+    d = tempfile.mkdtemp(prefix="kbs-bench-recorder-")
+    try:
+        st = ox.Store(d)
+        c0 = _cpu()
+        pending: list[bytes] = []
+        size = loads = 0
+        for data in datas:
+            pending.append(data)
+            size += len(data)
+            if size >= batch:
+                st.bulk_load(b"".join(pending), format=ox.RdfFormat.N_TRIPLES, lenient=True)
+                pending, size, loads = [], 0, loads + 1
+        if pending:
+            st.bulk_load(b"".join(pending), format=ox.RdfFormat.N_TRIPLES, lenient=True)
+            loads += 1
+        st.flush()
+        time.sleep(settle)  # RocksDB's compactions, on its own threads
+        cpu = _cpu() - c0
+        n = len(st)
+        del st
+        mb = sum(f.stat().st_size for f in Path(d).rglob("*") if f.is_file()) / 1e6
+        return cpu, loads, n, mb
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=Path, help="a recorded run (runs/NAME) whose journal/done/ holds its episodes")
+    ap.add_argument("--batch-mb", type=float, nargs="+", default=[48.0], help="bulk-load batch sizes to compare")
+    ap.add_argument("--repeats", type=int, default=1, help="loads of each batch size, alternating")
+    ap.add_argument("--settle", type=float, default=5.0, help="seconds left to compactions after the last load")
+    args = ap.parse_args(argv)
+    import os
+
+    datas, read_s, fmt_s, n_eps = _format(args.run_dir)
+    mb = sum(map(len, datas)) / 1e6
+    rows = []
+    for _ in range(max(1, args.repeats)):
+        for b in args.batch_mb:
+            rows.append((b, *_load(datas, int(b * (1 << 20)), args.settle)))
+    load = os.getloadavg()[0]
+    print(f"# bench_recorder: {args.run_dir}, {n_eps} episodes, {mb:,.1f} MB of N-Triples; load average {load:.1f}\n")
+    print("| measurement | CPU |")
+    print("|---|---:|")
+    print(f"| reading the journal files | {read_s:.2f} s |")
+    print(f"| formatting them (this checkout's RunRecorder) | {fmt_s:.2f} s |")
+    for b, cpu, loads, n, store_mb in rows:
+        print(
+            f"| Oxigraph bulk loads, batches of {b:g} MB ({loads} loads, {n:,} quads, {store_mb:,.0f} MB store) | {cpu:.2f} s |"
+        )
+
+
+if __name__ == "__main__":
+    main()
