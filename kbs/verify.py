@@ -182,6 +182,23 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
     ]
     caps = [_CaptureAbox(kb, world, k, s) for k, s in enumerate(states)]
     caps_asked = [c for c in caps if c.prey]
+    asked = [m.onto for ms in moves for m in ms] + [c.onto for c in caps_asked]
+    types: dict[str, set[str]] = {}
+    legality: list = [None] * len(states)
+    if per_predator and steps is not None:
+        # a step's ABox holds every predator's chosen option, but st:AskingPredator has one member per ABox: the
+        # legality of each chosen option is asked first (one moves ABox per predator), then asserted in the step's
+        types = hermit_types(world, tbox, asked)
+        asked = []
+        for k, ms in enumerate(moves):
+            if steps[k] is not None:
+                legal_k, illegal_k = ms[0].read(types)[:2]
+                for i, m in enumerate(ms[1:], 1):
+                    legal_k[i], illegal_k[i] = (x[i] for x in m.read(types)[:2])
+                acts = np.asarray(steps[k][0], dtype=np.int64).reshape(-1)
+                legality[k] = [
+                    True if legal_k[i, a] else False if illegal_k[i, a] else None for i, a in enumerate(acts)
+                ]
     step_aboxes: list = []
     counts_moves = any(c.event in DISTANCE_EVENTS for c in kb.rules.rewards)
     for k, s in enumerate(states):
@@ -202,8 +219,7 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
                         _FreeCellsAbox(kb, world, k, moved, tag=f"-after{j}"),
                         _DistanceAbox(kb, world, k, moved, tag=f"-after{j}"),
                     )
-        step_aboxes.append((_StepAbox(kb, world, k, s, actions), after, free))
-    asked = [m.onto for ms in moves for m in ms] + [c.onto for c in caps_asked]
+        step_aboxes.append((_StepAbox(kb, world, k, s, actions, legality=legality[k]), after, free))
     for sa in step_aboxes:
         if sa is not None:
             asked.append(sa[0].onto)
@@ -211,7 +227,7 @@ def _verify_chunk(kb, states: list[State], steps: list | None = None) -> list[Ve
             # the free cells need only the state ontology's terms: its TBox alone (1.6x faster); the moves, none
             asked.extend((fc.onto, state_tbox) for fc, _d in sa[2].values())
             asked.extend((d.onto, []) for _fc, d in sa[2].values())
-    types = hermit_types(world, tbox, asked)
+    types = {**types, **hermit_types(world, tbox, asked)} if asked else types
     distances: list[dict] = [{} for _ in states]
     for k, sa in enumerate(step_aboxes):
         for key, (fc, dab) in sa[2].items() if sa is not None else []:
@@ -824,7 +840,7 @@ class _StepAbox(_Abox):
     it", so HermiT says "outside" as it says "inside" and leaves the rest undecided.
     """
 
-    def __init__(self, kb, world, k: int, s: State, actions):
+    def __init__(self, kb, world, k: int, s: State, actions, legality: list | None = None):
         import types as pytypes
 
         import owlready2
@@ -869,6 +885,8 @@ class _StepAbox(_Abox):
                 into[t] = into.get(t, 0) + 1
                 if len(games) == 1:
                     p_inGame[o] = [games[0]]
+                if legality is not None and legality[i] is not None:  # HermiT's own answer, asked per predator
+                    o.is_a.append(W_[PU + ("LegalOption" if legality[i] else "IllegalOption")])
                 self.options.append(o)
             if nbhood:
                 self.close_neighbours(cell, aims)
@@ -1244,11 +1262,6 @@ def compare(
     engs = {n: (e if isinstance(e, Engine) else Engine(name=n, answers=e)) for n, e in (engines or {}).items()}
     answer_engines = {n: e.answers for n, e in engs.items() if e.answers is not None}
     step_engines = {n: e.transition for n, e in engs.items() if e.transition is not None}
-    # a legality rule over st:AskingPredator: a step's ABox holds every predator's chosen option, and the
-    # asking predator is one per ABox, so HermiT is not asked about the steps
-    unasked_steps = bool(step_engines) and _legality_reads(rules)[1]
-    if unasked_steps:
-        step_engines = {}
     joint = [s.actions if s.actions is not None else joint_actions(rules, s, seed=k) for k, s in enumerate(states)]
     if verdicts is not None:  # the joint actions HermiT was asked about
         joint = [v.step.actions if v.step is not None else a for v, a in zip(verdicts, joint)]
@@ -1397,11 +1410,6 @@ def compare(
             not_checked.append(
                 f"reward components {', '.join(unpaid)}: the event has no pu:occursAs class and is no distance event"
             )
-    elif unasked_steps:
-        not_checked.append(
-            "conflict outcomes and reward components: a legality rule reads st:AskingPredator, whose member is "
-            "the one predator asked about, and a step's options are every predator's at once"
-        )
     else:
         not_checked.append(
             "conflict outcomes and reward components: no engine of the game's step to compare HermiT with "

@@ -179,7 +179,9 @@ def test_a_legality_rule_over_the_asking_predator(other_kb, jit):
     report = other_kb.verify(states, engines={"the game core": VERIFY})
     assert report.ok, report.disagreements[:5]
     assert report.verdicts[0].illegal[0, RIGHT] and report.verdicts[0].legal[2, DOWN]
-    assert any("st:AskingPredator" in n for n in report.not_checked)
+    # the steps too: each chosen option's legality asked per predator first, then asserted in the step's ABox
+    assert report.not_checked == [] and report.checked[-3].startswith("conflict outcomes")
+    assert all(v.step is not None for v in report.verdicts)
 
 
 # ------------------------------------------------------------------------------------- a capture condition
