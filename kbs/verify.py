@@ -10,7 +10,8 @@ cell has exactly the neighbours listed (``hasNeighbour only {n1, ..., nK}`` over
 Where a cell class counts neighbours (``st:hasNeighbour min 2 ...``) the cells it is asked of are closed
 the same way (each has exactly its K distinct neighbours, an off-grid cell none, and a cell holding only
 predators holds no prey), and where a legality rule reads ``st:AskingPredator`` each predator's options
-are asked in an ABox of their own, that predator typed ``st:AskingPredator`` and the others not.
+are asked in an ABox of their own, that predator typed ``st:AskingPredator`` and the others not (the step's
+ABox then gets each chosen option's legality from them: a first HermiT run, then the step's).
 Then HermiT classifies every option (pu:LegalOption, or the rule classes of pu:IllegalOption),
 every cell (st:ConflictFreeCell) and every prey (pu:CapturedPrey). Each state is asked as two
 small ontologies (its moves and cells; its captures), and the ontologies of several states go to
