@@ -29,8 +29,10 @@ import numpy as np
 from .rules import CellClass, Rules
 
 __all__ = [
+    "CHECKED_CELLS",
     "GridTables",
     "cell_class_at",
+    "check_move_distances",
     "grid_tables",
     "move_distance",
     "move_distance_table",
@@ -182,6 +184,61 @@ def moves_distance_table(moves, H: int, W: int) -> np.ndarray:
         table.setflags(write=False)
         _TABLES[key] = table
     return table
+
+
+#: the largest grid (cells) whose distance table `check_move_distances` holds against a search on the grid itself
+CHECKED_CELLS = 400
+_CHECKED: dict[tuple, str | None] = {}
+
+
+def check_move_distances(rules: Rules, H: int, W: int) -> None:
+    """Raise ValueError if the displacement table of :func:`move_distance_table` is not the fewest moves on the
+    H x W grid itself for some pair of cells (a move set that needs a detour along the boundary, e.g. knight moves
+    alone): the game's distance rewards, guidance and explanations would then count wrong. A breadth-first
+    search from every cell at once on the grid (grids up to :data:`CHECKED_CELLS` cells; cached per moves and
+    shape: 0.1 s for 20 x 20); the four unit moves, diagonals and jumps added to them all pass."""
+    H, W = int(H), int(W)
+    moves = moves_of(rules)
+    key = (moves, H, W)
+    if key not in _CHECKED:
+        _CHECKED[key] = _distance_mismatch(moves, H, W) if H * W <= CHECKED_CELLS else None
+    why = _CHECKED[key]
+    if why:
+        raise ValueError(why)
+
+
+def _distance_mismatch(moves, H: int, W: int) -> str | None:
+    HW = H * W
+    table = moves_distance_table(moves, H, W)
+    tgt = _targets(H, W, np.asarray(moves, dtype=np.int64).reshape(-1, 2))  # (HW, M), HW = off the grid
+    dist = np.full((HW, HW), -1, dtype=np.int64)  # [source, cell]
+    frontier = np.eye(HW, dtype=bool)
+    dist[frontier] = 0
+    step = 0
+    while frontier.any():
+        step += 1
+        nxt = np.zeros((HW, HW + 1), dtype=bool)
+        for m in range(tgt.shape[1]):
+            nxt[:, tgt[:, m]] |= frontier  # each source's frontier cells moved by move m
+        nxt = nxt[:, :HW] & (dist < 0)
+        dist[nxt] = step
+        frontier = nxt
+    r, c = np.divmod(np.arange(HW), W)
+    want = table[(H - 1 + r[None, :] - r[:, None]), (W - 1 + c[None, :] - c[:, None])]  # [source, cell]
+    got = np.where(dist < 0, H + W, dist)
+    bad = np.argwhere(want != got)
+    if not len(bad):
+        return None
+    a, b = (int(x) for x in bad[0])
+    a_rc, b_rc = divmod(a, W), divmod(b, W)
+    on_grid = "no way" if dist[a, b] < 0 else f"{int(dist[a, b])} moves"
+    by_table = "no way" if want[a, b] >= H + W else f"{int(want[a, b])} moves"
+    return (
+        f"the action ontology's moves {list(moves)} need detours along the boundary of a {H}x{W} grid: from "
+        f"{a_rc} to {b_rc}: {on_grid} on the grid, {by_table} by displacement alone ({len(bad)} pairs of "
+        "cells differ), so distances (the distance rewards, guidance, explanations) would be wrong; add the four "
+        "unit moves (up, down, left, right) to the action ontology, or use a grid on which these moves agree"
+    )
 
 
 def move_distance(rules: Rules, shape, a, b) -> int:

@@ -75,7 +75,7 @@ import warnings
 
 import numpy as np
 
-from kbs.grid import cell_class_at, grid_tables, move_distance_table, occupancy_counts
+from kbs.grid import cell_class_at, check_move_distances, grid_tables, move_distance_table, occupancy_counts
 from kbs.rules import CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER, OUTCOMES, REWARD_EVENTS, Rules
 
 from ._rules import grid_shape, resolve_rules
@@ -156,6 +156,7 @@ class PursuitCore:
                 )
         self._build_tables()
         self.prey_neighbours = bool(prey_neighbours)
+        check_move_distances(rules, H, W)  # the one distance table is the true fewest moves on this grid
         self._dist_table = (
             move_distance_table(rules, H, W)
             if self.prey_neighbours or any(c.event in ("distance", "blocking_distance") for c in rules.rewards)

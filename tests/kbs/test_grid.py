@@ -102,3 +102,32 @@ def test_one_action_target_and_neighbour_table_for_the_core_and_the_inquiry(rule
     core.set_state([(3, 2), (0, 0)], [(0, 6)])
     assert not core.action_mask[0, 0, 3] and core.action_mask[0, 1, 3]
     assert np.array_equal(inquiry.legal_action_mask(r, (H, W), core.predators, core.prey), core.action_mask)
+
+
+KNIGHT = ((-2, -1), (2, 1), (1, -2), (-1, 2))  # four knight moves in place of up, down, left, right
+
+
+def test_a_move_set_that_needs_detours_along_the_boundary_is_refused_with_a_pair_of_cells(rules):
+    from kbs.grid import check_move_distances
+
+    knight = _with_moves(rules, KNIGHT + ((2, -1), (-2, 1), (1, 2), (-1, -2)))
+    with pytest.raises(ValueError) as e:
+        check_move_distances(knight, 5, 5)
+    msg = str(e.value)
+    # a corner's diagonal neighbour: 2 knight moves by displacement (through (-1, 2), off the grid), 4 on it
+    assert "need detours along the boundary of a 5x5 grid" in msg
+    assert "from (0, 0) to (1, 1): 4 moves on the grid, 2 moves by displacement alone" in msg
+    assert "add the four unit moves" in msg
+    # the shipped moves, diagonals added to them and a 2-cell jump agree with the grid itself, on odd shapes too
+    for moves in [(), ((1, 1), (1, -1), (-1, 1), (-1, -1)), ((2, 0),)]:
+        plus = _with_moves(rules, tuple(map(tuple, rules.action_delta[~rules.is_stay])) + moves)
+        for shape in [(5, 7), (1, 6), (7, 2)]:
+            check_move_distances(plus, *shape)
+
+
+def test_the_game_core_refuses_moves_whose_distances_it_would_count_wrong(rules):
+    from rl.core import PursuitCore
+
+    knight = _with_moves(rules, KNIGHT)
+    with pytest.raises(ValueError, match=r"2x5 grid: from \(0, 0\) to \(1, 3\): no way on the grid, 2 moves by"):
+        PursuitCore(knight, grid_size=(2, 5), n_predators=1, n_prey=1, prey_mode="F")
