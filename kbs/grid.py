@@ -14,10 +14,11 @@ table answers that for every displacement on an H x W grid, found by breadth-fir
 moves, so no caller assumes a metric. It is the distance on the *empty* grid: other pieces are not
 obstacles (they move), and a path may leave the grid's bounding box of the two cells but not the
 grid's own size (displacements beyond ``(H-1, W-1)`` do not exist on it). That is exact when a shortest path
-never has to step outside the grid, as with any move set holding the four unit moves (the shipped ones, diagonals,
-jumps added to them); a move set without them (knight moves alone, say) can need a detour near the boundary
-that this table does not see. ``kbs.verify`` counts moves on the grid itself (HermiT's breadth-first search
-over the cells), so ``--verify`` holds the distance rewards against the true count.
+never has to step outside the grid, as with the shipped moves, diagonals or jumps added to them; a move set
+without the unit moves (knight moves alone, say) can need a detour near the boundary that this table does not
+see: :func:`check_move_distances` finds that by a search on the grid itself, and the game core refuses such
+moves with a pair of cells that shows it. ``kbs.verify`` counts moves on the grid itself too (HermiT's
+breadth-first search over the cells), so ``--verify`` holds the distance rewards against the true count.
 """
 
 from __future__ import annotations
