@@ -552,16 +552,21 @@ def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:
                 )
 
 
+def _named_classes(world, prop_iri: str, individual) -> list:
+    """The named classes `individual` names by the annotation property `prop_iri` (pu:occursAs, pu:favours)."""
+    import owlready2
+
+    prop = world[prop_iri]
+    return [c for c in (prop[individual] if prop is not None else []) if isinstance(c, owlready2.ThingClass)]
+
+
 def _favoured(ctx, world, resolution, actions):
     """The compiled option class a new conflict resolution favours (its one pu:favours): the contenders it lets
     move, at random when more of them choose one cell than it holds; the other contenders stay."""
-    import owlready2
 
     from .rules import OUTCOMES
 
-    prop = world[PU + "favours"]
-    classes = [c for c in (prop[resolution] if prop is not None else []) if isinstance(c, owlready2.ThingClass)]
-    f, l = ctx.where(resolution)
+    classes, (f, l) = _named_classes(world, PU + "favours", resolution), ctx.where(resolution)
     if len(classes) != 1:
         raise MissingTermError(
             f"the game resolves conflicts by {resolution.name}, which is neither of the built-in resolutions "
@@ -591,11 +596,8 @@ def _favoured(ctx, world, resolution, actions):
 
 def _option_event(ctx, world, event, component, actions):
     """The compiled option class a new reward event occurs as (its one pu:occursAs)."""
-    import owlready2
 
-    occurs = world[PU + "occursAs"]
-    classes = [c for c in (occurs[event] if occurs is not None else []) if isinstance(c, owlready2.ThingClass)]
-    f, l = ctx.where(event)
+    classes, (f, l) = _named_classes(world, PU + "occursAs", event), ctx.where(event)
     if len(classes) != 1:
         raise MissingTermError(
             f"reward component {component.name} is paid on {event.name}, which is not one of the built-in events "
