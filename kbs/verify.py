@@ -472,6 +472,19 @@ def _legality_reads(rules) -> tuple[bool, bool]:
     return _reads(rules, [r.cell for r in rules.illegality_rules])
 
 
+def _ontology_deltas(world, rules) -> dict[int, tuple[int, int]]:
+    """Action index -> (rowDelta, colDelta) as the ontology files state them (not the compiled table, which may
+    be stale), for the actions that state exactly one of each."""
+    out = {}
+    for a_idx, iri in enumerate(rules.action_iris):
+        act = world[iri]
+        if act is not None:
+            dr, dc = world[ACT + "rowDelta"][act], world[ACT + "colDelta"][act]
+            if len(dr) == 1 and len(dc) == 1:
+                out[a_idx] = (int(dr[0]), int(dc[0]))
+    return out
+
+
 class _MovesAbox(_Abox):
     """Every grid cell of state k, the agents, one pu:Option per predator and action; the neighbour relation
     of the options' target cells only when a legality rule's class counts neighbours. When one reads the
@@ -485,13 +498,7 @@ class _MovesAbox(_Abox):
         p_ofAgent, p_ofAction = W_[PU + "ofAgent"], W_[PU + "ofAction"]
         p_from, p_target = W_[PU + "fromCell"], W_[PU + "targetCell"]
         self.actions = actions = [W_[iri] for iri in rules.action_iris]
-        # displacements as the ontology states them (not the compiled table, which may be stale)
-        self.deltas = {}
-        for a_idx, act in enumerate(actions):
-            if act is not None:
-                dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]
-                if len(dr) == 1 and len(dc) == 1:
-                    self.deltas[a_idx] = (int(dr[0]), int(dc[0]))
+        self.deltas = _ontology_deltas(W_, rules)
         self.state = s
         with self.onto:
             H, Wd = s.shape
@@ -720,14 +727,7 @@ class _DistanceAbox(_Abox):
         W_ = self.world
         self.state = s
         H, Wd = s.shape
-        moves = []
-        for iri in self.rules.action_iris:
-            act = W_[iri]
-            if act is None:
-                continue
-            dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]
-            if len(dr) == 1 and len(dc) == 1 and (int(dr[0]), int(dc[0])) != (0, 0):
-                moves.append((int(dr[0]), int(dc[0])))
+        moves = [d for d in _ontology_deltas(W_, self.rules).values() if d != (0, 0)]
         with self.onto:
             self.cells = cell = {(r, c): owlready2.Thing(_cell_name(k, r, c)) for r in range(H) for c in range(Wd)}
             one_move_from: Any = pytypes.new_class("oneMoveFrom", (owlready2.ObjectProperty,))
@@ -859,10 +859,9 @@ class _StepAbox(_Abox):
         self.actions_asked = np.asarray(actions, dtype=np.int64).reshape(-1)
         P = len(s.predators)
         targets = np.zeros((P, 2), dtype=np.int64)
+        deltas = _ontology_deltas(W_, rules)
         for i, a in enumerate(self.actions_asked):
-            act = acts[int(a)]
-            dr, dc = W_[ACT + "rowDelta"][act], W_[ACT + "colDelta"][act]  # as the ontology states them
-            targets[i] = s.predators[i] + (int(dr[0]), int(dc[0]))
+            targets[i] = s.predators[i] + deltas[int(a)]
         self.targets = targets
         wanted = {(int(r), int(c)) for r, c in s.predators} | {(int(r), int(c)) for r, c in targets}
         H, Wd = s.shape

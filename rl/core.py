@@ -677,6 +677,7 @@ class PursuitCore:
         cap = self.rules.max_predators_per_cell
         same = new[:, :, None] == new[:, None, :]
         n_loops = P if P > 1 and same.sum() > B * P else 0  # no two predators aim at one cell: done
+        favoured = self._favoured(before) if n_loops and self._favours is not None else None
         for i in range(n_loops):
             if i:
                 same = new[:, :, None] == new[:, None, :]
@@ -693,7 +694,6 @@ class PursuitCore:
                 if not cancel.any():
                     break
             else:  # a new resolution: the contenders it does not favour stay; the favoured win in a random order
-                favoured = self._favoured(before)
                 cancel = over & ~favoured
                 fav_over = over & favoured
                 if fav_over.any():  # stayers (-1) are ahead of every mover; the cancelled (2) of none

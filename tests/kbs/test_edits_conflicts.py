@@ -13,6 +13,7 @@ from kbs.verify import State
 from rl.core import VERIFY, PursuitCore
 from tests.kbs.conftest import protege_edit
 from tests.kbs.test_edits import _individual
+from tests.kbs.test_edits_events import _option_class
 
 UP, DOWN, LEFT, RIGHT, STAY = range(5)
 ENGINES = {"the game core": VERIFY}
@@ -24,13 +25,6 @@ def _resolution(world, ns, name, favoured):
     world[PU + "favours"][res] = [favoured]
     world[PU + "resolvesConflictsBy"][ns["pu"].paperGame] = [res]
     return res
-
-
-def _option_class(world, ns, name, definition):
-    with ns["pu"]:
-        cls = type(name, (world[PU + "Option"],), {})
-        cls.equivalent_to.append(definition)
-    return cls
 
 
 def edit_vertical_right_of_way(world, ns):
