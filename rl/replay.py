@@ -90,6 +90,44 @@ from .segtree import SumTree
 
 __all__ = ["MultiAgentReplay"]
 
+#: Sample, update priorities and add through the compiled loops of :mod:`rl.replay_jit` (one call per
+#: batch, per update and per add, for every run of a :class:`ReplayGroup` at once) instead of a few
+#: dozen numpy calls each: the same float64 operations and casts in the same order and the same
+#: random draws, so the same results bit for bit (tests/rl/test_replay.py runs both). False: numpy.
+USE_JIT = True
+_MEMBER0 = np.zeros(1, np.int64)  # a single replay is member 0 of its own arrays
+_NO_TREE = np.zeros(0, np.float64)  # rl.replay_jit.store_rows of a uniform replay: no tree, no priorities
+_NO_PRIO = (_NO_TREE, _NO_TREE, 0.0, np.zeros((0, 0), np.int64), np.zeros((0, 0), np.float64))
+
+
+def _sample_rows(trees, members, heights, tree0: SumTree, u, prow, stores, betas):
+    """rl.replay_jit.sample_rows of the m = len(members) runs of ``trees``/``stores`` (their storage as
+    ``(rings, slots, ...)``) with draws ``u`` (m, P, b) and exponents ``betas`` (m,): the batches'
+    fields stacked ``(m * P, b, ...)``, the indices (m, P, b) and the importance weights (m, P, b)."""
+    from .replay_jit import sample_rows
+
+    m, P, b = u.shape
+    outs = tuple(np.empty((m * P, b) + a.shape[2:], a.dtype) for a in stores)
+    index = np.empty((m, P, b), np.int64)
+    weight = np.empty((m, P, b), np.float32)
+    sample_rows(
+        trees, members, heights, tree0._depth, tree0._TP, tree0._base, tree0._L, u, prow, *stores, *outs,
+        betas, index, np.empty((m, P, b), np.float64), weight,
+    )  # fmt: skip
+    return outs, index, weight
+
+
+def _update_rows(trees, members, his, tree0: SumTree, index, td, settings, guided, prow, max_prio, tree_max, new_hi):
+    """rl.replay_jit.update_rows (the priority updates of runs ``members``, in order): the first member
+    whose TD errors are not all finite (nothing of it written), or -1."""
+    from .replay_jit import update_rows
+
+    return update_rows(
+        trees, members, his, tree0._depth, tree0._TP, tree0._base, tree0._L, index, td, settings, guided, prow,
+        max_prio, tree_max, new_hi, np.empty(index.shape[1:], np.float64),
+    )  # fmt: skip
+
+
 KINDS = ("uniform", "per", "aper")
 APER_VARIANTS = ("boost", "rank")
 
@@ -183,6 +221,7 @@ class MultiAgentReplay:
         self._guided = np.zeros((S, C), bool)
         # flat row of predator p's slot i is _row0[p] + i (its own ring, or the pool)
         self._row0 = (np.zeros(P, np.int64) if self.shared else np.arange(P, dtype=np.int64) * C)[:, None]
+        self._prow = np.zeros(P, np.int64) if self.shared else np.arange(P, dtype=np.int64)  # ring of predator p
         self._ptr = 0
         self._size = 0
         self._tree = None if kind == "uniform" else SumTree(C, n_trees=P)
@@ -368,6 +407,9 @@ class MultiAgentReplay:
         if m == 0:
             return
         C = self._C
+        if USE_JIT and not self.shared and not self._rank and m <= C:
+            self._store_jit(obs, action, reward, next_obs, discount, next_mask, guided)
+            return
         if self.shared:  # (m, P, ...) -> pooled rows (m*P, ...)
             data = [
                 x.reshape((m * self.n_agents,) + x.shape[2:])
@@ -407,6 +449,24 @@ class MultiAgentReplay:
             # slots in range and values finite > 0 by construction: the unchecked path
             self._tree.update(np.broadcast_to(pos, prio.shape), prio, validate=False)
 
+    def _store_jit(self, obs, action, reward, next_obs, discount, next_mask, guided):
+        """:meth:`_store` of m <= capacity rows without sharing, in one compiled loop (rl.replay_jit)."""
+        from .replay_jit import store_rows
+
+        m, P, c = obs.shape[0], self.n_agents, np.ascontiguousarray
+        rows = (c(obs), c(action), c(reward), c(next_obs), c(discount), c(next_mask), c(guided))
+        tree = self._tree
+        if tree is None:  # no tree to write (an empty one, never touched)
+            store_rows(self._ptr, *rows, *self._arrays(), _NO_TREE, -1, 0, 1, 0, 1, *_NO_PRIO)
+        else:
+            boost = self.guidance_boost if self.kind == "aper" else 0.0
+            tree._hi = store_rows(
+                self._ptr, *rows, *self._arrays(), tree._flat, tree._hi, tree._depth, tree._TP, tree._base, tree._L,
+                self._max_prio, tree._max, boost, np.empty((P, m), np.int64), np.empty((P, m), np.float64),
+            )  # fmt: skip
+        self._ptr = (self._ptr + m) % self._C
+        self._size = min(self._size + m, self._C)
+
     # ------------------------------------------------------------------ sample
     def sample(self, batch_size: int, beta: float | None = None) -> dict:
         """Sample ``batch_size`` transitions for every predator (i.i.d., with replacement).
@@ -426,6 +486,19 @@ class MultiAgentReplay:
         else:
             b = self.beta if beta is None else float(beta)
             tree = self._tree
+            if USE_JIT:  # the descents and the gathers in one compiled loop
+                u = self._rng.random((P, batch_size))
+                if (tree._flat[tree._roots] <= 0.0).any():
+                    raise ValueError("cannot search an empty sum tree (total is 0)")
+                outs, index, weight = _sample_rows(
+                    tree._flat[None], _MEMBER0, np.array([tree._height]), tree, u[None], self._prow, self._arrays(),
+                    np.array([b]),
+                )  # fmt: skip
+                self._sample_calls += 1
+                out = dict(zip(_FIELDS, outs))
+                out["index"] = index[0]
+                out["weight"] = weight[0]
+                return out
             total = tree._flat[tree._roots][:, None]
             index, prio = tree.find_prefixsum_idx(self._rng.random((P, batch_size)) * total, return_values=True)
             # w_i / max_j w_j = (N P(i))^-b / (N min_j P(j))^-b = (min_j p_j / p_i)^b
@@ -477,11 +550,27 @@ class MultiAgentReplay:
             return
         if not index.shape[1]:
             return
+        if USE_JIT and not self._rank:
+            tree = self._tree
+            hi = np.empty(1, np.int64)
+            bad = _update_rows(
+                tree._flat[None], _MEMBER0, np.array([tree._hi]), tree, index[None], td[None],
+                self._settings, self._guided, self._prow, self._max_prio[None], tree._max[None], hi,
+            )  # fmt: skip
+            if bad >= 0:
+                raise ValueError("td_abs must be finite")
+            tree._hi = int(hi[0])
+            return
         prio = self._priorities(td)
         if self._rank:
             self._rank_update(index, np.abs(td))
             return
         self._tree.update(index, self._boosted(index, prio), validate=False)  # index and values checked above
+
+    @property
+    def _settings(self) -> np.ndarray:
+        """(3, 1): eps, omega and the guided transitions' boost (0: none) of rl.replay_jit.update_rows."""
+        return np.array([[self.eps], [self.omega], [self.guidance_boost if self.kind == "aper" else 0.0]])
 
     def _priorities(self, td: np.ndarray) -> np.ndarray:
         """``(|td| + eps)**omega`` of (P, k) TD errors, which must be finite; raises the running maximum
@@ -652,7 +741,7 @@ class MultiAgentReplay:
         self._ptr, self._size = int(state["ptr"]), n
         self._sample_calls = int(state["sample_calls"])
         self._progress = state["progress"]
-        self._max_prio = np.array(state["max_prio"], np.float64)
+        self._max_prio[:] = state["max_prio"]  # in place: a ReplayGroup holds a view of it
         self._rng.bit_generator.state = copy.deepcopy(state["rng"])
         if self._tree is not None:
             self._tree.set_leaves(state["priorities"], max_value=state["tree_max"])
@@ -675,70 +764,6 @@ class MultiAgentReplay:
             + (f", aper_variant={self.aper_variant!r}" if self._rank else "")
             + ")"
         )
-
-
-_GROUP_KERNEL: dict = {}
-
-
-def _group_sample_kernel():
-    """The compiled sampling of several runs' replays (:meth:`ReplayGroup.sample`), built on first use
-    (numba's on-disk cache keeps later processes fast): each prefix's descent is the walk of
-    :mod:`rl.segtree`'s compiled ``find``, step for step (written out here: a compiled function that
-    calls another one built at run time is compiled again in every process), then its transition is
-    copied out of the group's storage."""
-    if not _GROUP_KERNEL:
-        import numba
-
-        @numba.njit(cache=True, nogil=True)
-        def sample_rows(
-            trees, members, heights, depth, TP, base, L, pre, stores, outs, index, prio
-        ):  # pragma: no cover
-            obs, action, reward, next_obs, discount, next_mask, guided = stores
-            o_obs, o_action, o_reward, o_next_obs, o_discount, o_next_mask, o_guided = outs
-            m, P, b = pre.shape
-            for r in range(m):
-                s = members[r]
-                h = heights[r]
-                check_over = h < depth
-                flat = trees[s]
-                for p in range(P):
-                    start = (TP + p) << (depth - h)
-                    row = r * P + p
-                    for j in range(b):
-                        # SumTree._find's compiled walk (rl.segtree, find): the same float64 steps
-                        nd = start
-                        x = pre[r, p, j]
-                        over = check_over and x >= flat[nd]
-                        for _ in range(h):
-                            nd = nd << 1
-                            lv = flat[nd]
-                            if x >= lv:
-                                x = x - lv
-                                nd = nd | 1
-                        v = flat[nd]
-                        if v <= 0.0 or over:
-                            nd = start
-                            x = pre[r, p, j]
-                            for _ in range(h):
-                                nd = nd << 1
-                                lv = flat[nd]
-                                if flat[nd + 1] > 0.0 and (x >= lv or lv <= 0.0):
-                                    x = x - lv
-                                    nd = nd + 1
-                            v = flat[nd]
-                        leaf = (nd - base) & (L - 1)
-                        index[r, p, j] = leaf
-                        prio[r, p, j] = v
-                        o_obs[row, j] = obs[s, p, leaf]
-                        o_action[row, j] = action[s, p, leaf]
-                        o_reward[row, j] = reward[s, p, leaf]
-                        o_next_obs[row, j] = next_obs[s, p, leaf]
-                        o_discount[row, j] = discount[s, p, leaf]
-                        o_next_mask[row, j] = next_mask[s, p, leaf]
-                        o_guided[row, j] = guided[s, p, leaf]
-
-        _GROUP_KERNEL["sample_rows"] = sample_rows
-    return _GROUP_KERNEL["sample_rows"]
 
 
 class ReplayGroup:
@@ -773,6 +798,15 @@ class ReplayGroup:
                 self._trees[k] = tree._flat
             tree._flat = self._trees[k]
             tree._pairs = tree._flat.reshape(-1, 2)
+        # the running maxima too (written in place by every method), and each member's settings
+        self._max_prio = np.array([r._max_prio for r in replays], np.float64)
+        self._tree_max = np.array([r._tree._max for r in replays], np.float64)
+        for k, r in enumerate(replays):
+            r._max_prio, r._tree._max = self._max_prio[k], self._tree_max[k]
+        self._settings = np.concatenate([r._settings for r in replays], axis=1)
+        P = r0.n_agents
+        self._prow = np.arange(P, dtype=np.int64)
+        self._rings = tuple(a.reshape((S * P,) + a.shape[2:]) for a in self._stores)  # (runs * P, slots, ...)
 
     @staticmethod
     def fits(replay, like) -> bool:
@@ -791,56 +825,75 @@ class ReplayGroup:
         batch_size = int(batch_size)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not USE_JIT:
+            return [self.replays[i].sample(batch_size) for i in members]
         r0 = self.replays[0]
         P, m, tree0 = r0.n_agents, len(members), r0._tree
-        pre = np.empty((m, P, batch_size), np.float64)
+        mem = np.asarray(members, np.int64)
+        # a member that cannot be sampled raises where its own sample would, after the draws before it
+        bad = self._trees[mem, tree0._TP : tree0._TP + P].min(axis=1, initial=np.inf) <= 0.0
+        stop = int(bad.argmax()) if bad.any() else m
+        u = np.empty((m, P, batch_size), np.float64)
         heights = np.empty(m, np.int64)
-        for r, i in enumerate(members):
-            rep = self.replays[i]
-            if rep._size == 0:
+        for r in range(stop):
+            rep = self.replays[members[r]]
+            rep._rng.random(out=u[r])  # the draws of its sample, in order
+            heights[r] = rep._tree._height
+        if stop < m:
+            if self.replays[members[stop]]._size == 0:
                 raise ValueError("cannot sample from an empty replay buffer")
-            tree = rep._tree
-            total = tree._flat[tree._roots]
-            if (total <= 0.0).any():
-                raise ValueError("cannot search an empty sum tree (total is 0)")
-            np.multiply(rep._rng.random((P, batch_size)), total[:, None], out=pre[r])  # as sample's draws
-            heights[r] = tree._height
-        rows = m * P
-        outs = tuple(np.empty((rows, batch_size) + a.shape[3:], a.dtype) for a in self._stores)
-        index = np.empty((m, P, batch_size), np.int64)
-        prio = np.empty((m, P, batch_size), np.float64)
-        _group_sample_kernel()(
-            self._trees,
-            np.asarray(members, np.int64),
-            heights,
-            tree0._depth,
-            tree0._TP,
-            tree0._base,
-            tree0._L,
-            pre,
-            self._stores,
-            outs,
-            index,
-            prio,
-        )
-        batches = []
+            raise ValueError("cannot search an empty sum tree (total is 0)")
+        betas = np.empty(m, np.float64)
         for r, i in enumerate(members):
             rep = self.replays[i]
-            b = rep.beta
-            pr = prio[r]
-            # as MultiAgentReplay.sample: w_i / max_j w_j = (min_j p_j / p_i)^b
-            weight = ((pr.min(axis=1, keepdims=True) / pr) ** b).astype(np.float32)
+            betas[r] = rep.beta
             rep._sample_calls += 1
-            rows_r = slice(r * P, (r + 1) * P)
-            batch = dict(zip(_FIELDS, (o[rows_r] for o in outs)))
+        outs, index, weight = _sample_rows(self._trees, mem, heights, tree0, u, self._prow, self._rings, betas)
+        batches = []
+        for r in range(m):
+            rows = slice(r * P, (r + 1) * P)
+            batch = dict(zip(_FIELDS, (o[rows] for o in outs)))
             batch["index"] = index[r]
-            batch["weight"] = weight
+            batch["weight"] = weight[r]
             batches.append(batch)
         return batches
 
     def update_priorities(self, members: list[int], indices: list, td_abs: list) -> None:
         """``self.replays[i].update_priorities(index, td)`` for each i of ``members`` with the
         indices of this group's :meth:`sample` (so not checked again)."""
+        shape = np.shape(indices[0]) if len(indices) else ()
+        if not (
+            USE_JIT
+            and len(shape) == 2
+            and shape[1]
+            and len(members) == len(indices) == len(td_abs)
+            and all(np.shape(x) == shape for x in indices)
+            and all(np.shape(t) == shape for t in td_abs)
+        ):  # (what the group's samples give, else one at a time: the errors where each would raise)
+            self._update_each(members, indices, td_abs)
+            return
+        index, td = np.stack(indices), np.stack(td_abs)
+        if td.dtype != np.float32:
+            td = td.astype(np.float64, copy=False)
+        for k in members:  # the running maxima must still be the group's (see __init__)
+            rep = self.replays[k]
+            if rep._max_prio.base is not self._max_prio or rep._tree._max.base is not self._tree_max:
+                self._max_prio[k], self._tree_max[k] = rep._max_prio, rep._tree._max
+                rep._max_prio, rep._tree._max = self._max_prio[k], self._tree_max[k]
+        trees = [self.replays[i]._tree for i in members]
+        his = np.array([t._hi for t in trees], np.int64)
+        new_hi = his.copy()
+        bad = _update_rows(
+            self._trees, np.asarray(members, np.int64), his, trees[0], index.astype(np.int64, copy=False), td,
+            self._settings, self._rings[-1], self._prow, self._max_prio, self._tree_max, new_hi,
+        )  # fmt: skip
+        for t, hi in zip(trees, new_hi.tolist()):
+            t._hi = hi
+        if bad >= 0:
+            raise ValueError("td_abs must be finite")
+
+    def _update_each(self, members: list[int], indices: list, td_abs: list) -> None:
+        """:meth:`update_priorities` one member at a time, in numpy."""
         for i, index, td in zip(members, indices, td_abs):
             rep = self.replays[i]
             td = np.asarray(td, np.float64)

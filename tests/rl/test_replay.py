@@ -731,3 +731,128 @@ def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
         assert a._rng.bit_generator.state == m._rng.bit_generator.state and a.beta == m.beta
         sa, sm = a.state_dict(), m.state_dict()
         assert all(np.array_equal(sa["data"][f], sm["data"][f]) for f in sa["data"])
+
+
+# ---------------------------------------------------------------- compiled paths (rl.replay_jit)
+def _same_state(a, b):
+    """Two replays hold the same thing bit for bit: storage, trees, maxima, streams, counters."""
+    assert (a._ptr, a._size, a._sample_calls) == (b._ptr, b._size, b._sample_calls)
+    for x, y in zip(a._arrays(), b._arrays()):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+    assert np.array_equal(a._max_prio, b._max_prio)
+    assert a._rng.bit_generator.state == b._rng.bit_generator.state
+    if a._tree is not None:
+        ta, tb = a._tree, b._tree
+        assert np.array_equal(ta._flat.view(np.int64), tb._flat.view(np.int64)) and ta._hi == tb._hi
+        assert np.array_equal(ta._max, tb._max)
+
+
+def _same_batch(x, y, where):
+    assert set(x) == set(y), where
+    for k in y:
+        assert x[k].dtype == y[k].dtype and x[k].shape == y[k].shape, (where, k)
+        assert np.array_equal(x[k], y[k]), (where, k)
+
+
+@pytest.mark.parametrize(
+    "kind, shared, n_step, capacity, omega",
+    [
+        ("per", False, 1, 37, 0.5),
+        ("aper", False, 1, 37, 0.7),
+        ("aper", False, 3, 50, 2.0),
+        ("per", True, 1, 13, 1.0),
+        ("aper", True, 2, 13, 0.5),
+        ("uniform", False, 1, 37, 0.5),
+        ("uniform", False, 3, 20, 0.5),
+    ],
+)
+def test_compiled_paths_match_numpy(monkeypatch, kind, shared, n_step, capacity, omega):
+    """rl.replay.USE_JIT (adds, samples and priority updates in rl.replay_jit's loops) against the numpy
+    path: the same batches, weights, trees, maxima and random streams bit for bit, on a capacity that
+    is not a power of two, a buffer filling up then wrapping around (a multi-row add too), batch sizes
+    1, 7, 64, fixed betas that numpy computes specially (0.5, 2, -1), the omegas it does (0.5, 2) and
+    others, guided transitions, grid subsets and episode ends."""
+    import rl.replay as R
+
+    make = lambda: MultiAgentReplay(  # noqa: E731
+        P, capacity, D, A, kind=kind, omega=omega, n_step=n_step, shared=shared, beta_steps=30, seed=5
+    )
+    reps = {True: make(), False: make()}
+    data = np.random.default_rng(11)
+    for step in range(45):
+        B = 5 if step == 20 else int(data.integers(1, 4))
+        args = _step(data, B, t=step, done=data.random(B) < 0.1, guided=data.random((B, P)) < 0.3)
+        args["episode_end"] = data.random(B) < 0.15
+        if n_step > 1:
+            args["grids"] = np.sort(data.choice(6, B, replace=False))
+        batch = int(data.choice([1, 7, 64]))
+        beta = [None, None, 0.5, 2.0, -1.0, 0.65][step % 6]
+        td = data.exponential(size=(P, batch)) * (data.random((P, batch)) < 0.9)
+        td = td.astype(np.float32) if step % 2 else td  # as the agents give them, or float64
+        got = {}
+        for jit, rb in reps.items():
+            monkeypatch.setattr(R, "USE_JIT", jit)
+            rb.add(**args)
+            if len(rb):
+                got[jit] = rb.sample(batch, beta=beta)
+                rb.update_priorities(got[jit]["index"], td)
+        if got:
+            _same_batch(got[True], got[False], step)
+        _same_state(reps[True], reps[False])
+    assert reps[True]._size == capacity * (P if shared else 1)  # it filled up and wrapped
+
+
+def test_compiled_update_rejects_non_finite_td_like_numpy(monkeypatch):
+    """A NaN or inf TD error raises before anything of that replay (or group member) is written; the
+    members before it in the call are updated, as they are one at a time in numpy."""
+    import rl.replay as R
+
+    def make(seed):
+        rb = _filled("aper", capacity=30, n=20, seed=seed, guidance_boost=3.0)
+        return rb
+
+    for bad in (np.nan, np.inf):
+        pairs = {jit: [make(s) for s in range(3)] for jit in (True, False)}
+        group = R.ReplayGroup(pairs[True])
+        td = [np.full((P, 4), 0.5) for _ in range(3)]
+        td[1][2, 3] = bad
+        monkeypatch.setattr(R, "USE_JIT", True)
+        got = group.sample([0, 1, 2], 4)
+        with pytest.raises(ValueError, match="finite"):
+            group.update_priorities([0, 1, 2], [b["index"] for b in got], td)
+        monkeypatch.setattr(R, "USE_JIT", False)
+        for k, rb in enumerate(pairs[False]):
+            want = rb.sample(4)
+            _same_batch(got[k], want, k)
+            if k == 1:
+                with pytest.raises(ValueError, match="finite"):
+                    rb.update_priorities(want["index"], td[k])
+                break
+            rb.update_priorities(want["index"], td[k])
+        for k in range(2):
+            _same_state(pairs[True][k], pairs[False][k])
+        assert np.array_equal(pairs[True][2].priorities, pairs[False][2].priorities)
+        with pytest.raises(ValueError, match="finite"):
+            monkeypatch.setattr(R, "USE_JIT", True)
+            pairs[True][0].update_priorities(got[0]["index"], td[1])
+        _same_state(pairs[True][0], pairs[False][0])
+
+
+def test_compiled_power_is_numpys():
+    """rl.replay_jit's x ** y (priorities and importance weights) is numpy's ``array ** y`` bit for bit,
+    the exponents numpy computes specially (0.5, 2, -1: about one value in a thousand differs from
+    pow's) and others."""
+    import numba
+
+    from rl.replay_jit import _pow
+
+    @numba.njit
+    def power(x, y, out):  # pragma: no cover - compiled
+        for i in range(x.size):
+            out[i] = _pow(x[i], y)
+
+    x = np.random.default_rng(2).random(200_000) * 5
+    for y in (0.5, 2.0, -1.0, 1.0, 0.0, 0.4, 0.7, 1.3):
+        out = np.empty_like(x)
+        power(x, y, out)
+        assert np.array_equal(out.view(np.int64), (x**y).view(np.int64)), y
