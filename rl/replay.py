@@ -117,6 +117,13 @@ def _sample_rows(trees, members, heights, tree0: SumTree, u, prow, stores, betas
     return outs, index, weight
 
 
+def _first_empty(trees, members, tree0: SumTree) -> int:
+    """The first of ``members`` with a tree whose total is 0 (it cannot be sampled), or -1."""
+    from .replay_jit import first_empty
+
+    return first_empty(trees, members, tree0._TP, tree0._T)
+
+
 def _update_rows(trees, members, his, tree0: SumTree, index, td, settings, guided, prow, max_prio, tree_max, new_hi):
     """rl.replay_jit.update_rows (the priority updates of runs ``members``, in order): the first member
     whose TD errors are not all finite (nothing of it written), or -1."""
@@ -554,7 +561,7 @@ class MultiAgentReplay:
             tree = self._tree
             hi = np.empty(1, np.int64)
             bad = _update_rows(
-                tree._flat[None], _MEMBER0, np.array([tree._hi]), tree, index[None], td[None],
+                tree._flat[None], _MEMBER0, np.array([tree._hi]), tree, index.astype(np.int64, copy=False)[None], td[None],
                 self._settings, self._guided, self._prow, self._max_prio[None], tree._max[None], hi,
             )  # fmt: skip
             if bad >= 0:
@@ -830,29 +837,27 @@ class ReplayGroup:
         r0 = self.replays[0]
         P, m, tree0 = r0.n_agents, len(members), r0._tree
         mem = np.asarray(members, np.int64)
-        # a member that cannot be sampled raises where its own sample would, after the draws before it
-        bad = self._trees[mem, tree0._TP : tree0._TP + P].min(axis=1, initial=np.inf) <= 0.0
-        stop = int(bad.argmax()) if bad.any() else m
         u = np.empty((m, P, batch_size), np.float64)
         heights = np.empty(m, np.int64)
-        for r in range(stop):
-            rep = self.replays[members[r]]
-            rep._rng.random(out=u[r])  # the draws of its sample, in order
-            heights[r] = rep._tree._height
-        if stop < m:
+        betas = np.empty(m, np.float64)
+        stop = _first_empty(self._trees, mem, tree0)
+        if stop >= 0:  # a member that cannot be sampled raises where its own sample would: after the draws before it
+            for r in range(stop):
+                self.replays[members[r]]._rng.random(out=u[r])
             if self.replays[members[stop]]._size == 0:
                 raise ValueError("cannot sample from an empty replay buffer")
             raise ValueError("cannot search an empty sum tree (total is 0)")
-        betas = np.empty(m, np.float64)
         for r, i in enumerate(members):
             rep = self.replays[i]
+            rep._rng.random(out=u[r])  # the draws of its sample, in order
+            heights[r] = rep._tree._height
             betas[r] = rep.beta
             rep._sample_calls += 1
         outs, index, weight = _sample_rows(self._trees, mem, heights, tree0, u, self._prow, self._rings, betas)
+        outs = [o.reshape((m, P) + o.shape[1:]) for o in outs]
         batches = []
         for r in range(m):
-            rows = slice(r * P, (r + 1) * P)
-            batch = dict(zip(_FIELDS, (o[rows] for o in outs)))
+            batch = dict(zip(_FIELDS, (o[r] for o in outs)))
             batch["index"] = index[r]
             batch["weight"] = weight[r]
             batches.append(batch)

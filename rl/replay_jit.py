@@ -114,6 +114,16 @@ def _write_tree(flat, slots, vals, base, L, TP, depth, h):  # pragma: no cover -
 
 
 @_jit
+def first_empty(trees, members, TP, P):  # pragma: no cover - compiled
+    # the first r whose run members[r] has a tree of total 0 (all leaves 0), or -1
+    for r in range(members.shape[0]):
+        for p in range(P):
+            if trees[members[r], TP + p] <= 0.0:
+                return r
+    return -1
+
+
+@_jit
 def sample_rows(
     trees,
     members,
@@ -144,9 +154,9 @@ def sample_rows(
     weight,
 ):  # pragma: no cover - compiled
     # u (m, P, b): each member's uniform draws. Member r (run members[r]): predator p's prefixes are
-    # u * its tree's total (MultiAgentReplay.sample), each descended to a leaf (index, prio), its
-    # transition copied to output row r * P + p; its importance weights are
-    # float32((min over the predator's batch / prio) ** betas[r]) (w_i / max_j w_j)
+    # u * its tree's total (MultiAgentReplay.sample), each descended to a leaf (index, prio); its
+    # importance weights are float32((min over the predator's batch / prio) ** betas[r]) (w_i /
+    # max_j w_j); then the transitions are copied to output rows r * P + p
     m, P, b = u.shape
     D = obs.shape[2]
     A = next_mask.shape[2]
@@ -160,8 +170,6 @@ def sample_rows(
         for p in range(P):
             total = flat[TP + p]
             start = (TP + p) << (depth - h)
-            row = r * P + p
-            q = s * P + prow[p]
             # the b walks side by side, a level at a time: their loads are independent, so the
             # memory latency of one walk's next node overlaps the others' (each walk's float64
             # steps are _descend's, in its order)
@@ -188,17 +196,32 @@ def sample_rows(
                 prio[r, p, j] = v
                 if v < lo:
                     lo = v
+            for j in range(b):
+                weight[r, p, j] = _pow(lo / prio[r, p, j], betas[r])
+    # then the rows, a field at a time: long runs of independent loads (cache misses mostly, the
+    # stores being large and the batch random) that overlap better than a row's fields one by one
+    for r in range(m):
+        for p in range(P):
+            row = r * P + p
+            q = members[r] * P + prow[p]
+            for j in range(b):
+                leaf = index[r, p, j]
                 for d in range(D):
                     o_obs[row, j, d] = obs[q, leaf, d]
+            for j in range(b):
+                leaf = index[r, p, j]
+                for d in range(D):
                     o_next_obs[row, j, d] = next_obs[q, leaf, d]
+            for j in range(b):
+                leaf = index[r, p, j]
                 for a in range(A):
                     o_next_mask[row, j, a] = next_mask[q, leaf, a]
+            for j in range(b):
+                leaf = index[r, p, j]
                 o_action[row, j] = action[q, leaf]
                 o_reward[row, j] = reward[q, leaf]
                 o_discount[row, j] = discount[q, leaf]
                 o_guided[row, j] = guided[q, leaf]
-            for j in range(b):
-                weight[r, p, j] = _pow(lo / prio[r, p, j], betas[r])
 
 
 @_jit

@@ -795,7 +795,8 @@ def test_compiled_paths_match_numpy(monkeypatch, kind, shared, n_step, capacity,
             rb.add(**args)
             if len(rb):
                 got[jit] = rb.sample(batch, beta=beta)
-                rb.update_priorities(got[jit]["index"], td)
+                index = got[jit]["index"]
+                rb.update_priorities(index.astype(np.uint32) if step % 3 == 0 else index, td)  # any integers
         if got:
             _same_batch(got[True], got[False], step)
         _same_state(reps[True], reps[False])
@@ -856,3 +857,23 @@ def test_compiled_power_is_numpys():
         out = np.empty_like(x)
         power(x, y, out)
         assert np.array_equal(out.view(np.int64), (x**y).view(np.int64)), y
+
+
+def test_replay_group_sample_of_an_empty_member_raises_after_the_draws_before_it():
+    """A member that cannot be sampled raises in ReplayGroup.sample as its own sample would; the members
+    before it in the call have drawn their batch's numbers (as they do one at a time) but counted no
+    call, and the members after it have drawn nothing."""
+    from rl.replay import ReplayGroup
+
+    reps = [_filled("per", capacity=20, n=5, seed=s) for s in range(3)]
+    empty = MultiAgentReplay(P, 20, D, A, kind="per", seed=9)
+    group = ReplayGroup([reps[0], empty, reps[1], reps[2]])
+    states = [r._rng.bit_generator.state for r in reps]
+    with pytest.raises(ValueError, match="empty replay buffer"):
+        group.sample([2, 0, 1, 3], 6)
+    ref = np.random.default_rng()
+    for r, st, drew in zip(reps, states, (True, True, False)):
+        ref.bit_generator.state = st
+        if drew:
+            ref.random((P, 6))
+        assert r._rng.bit_generator.state == ref.bit_generator.state and r._sample_calls == 0
