@@ -814,6 +814,7 @@ class ReplayGroup:
         P = r0.n_agents
         self._prow = np.arange(P, dtype=np.int64)
         self._rings = tuple(a.reshape((S * P,) + a.shape[2:]) for a in self._stores)  # (runs * P, slots, ...)
+        self._last: tuple | None = None  # the last sample's members, indices (m, P, b) and their rows
 
     @staticmethod
     def fits(replay, like) -> bool:
@@ -861,6 +862,7 @@ class ReplayGroup:
             batch["index"] = index[r]
             batch["weight"] = weight[r]
             batches.append(batch)
+        self._last = (list(members), index, [b["index"] for b in batches])  # (update_priorities takes them back)
         return batches
 
     def update_priorities(self, members: list[int], indices: list, td_abs: list) -> None:
@@ -877,7 +879,13 @@ class ReplayGroup:
         ):  # (what the group's samples give, else one at a time: the errors where each would raise)
             self._update_each(members, indices, td_abs)
             return
-        index, td = np.stack(indices), np.stack(td_abs)
+        m, (P, b) = len(members), shape
+        last = self._last
+        if last is not None and last[0] == members and all(x is y for x, y in zip(indices, last[2])):
+            index = last[1]  # this group's last batches' indices, as they are
+        else:
+            index = np.concatenate(indices).reshape(m, P, b)
+        td = np.concatenate(td_abs).reshape(m, P, b)
         if td.dtype != np.float32:
             td = td.astype(np.float64, copy=False)
         for k in members:  # the running maxima must still be the group's (see __init__)

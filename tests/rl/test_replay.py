@@ -678,11 +678,14 @@ def test_aper_rank_training_run_resumes_identically(tmp_path, monkeypatch):
     assert metrics("cut") == metrics("full")
 
 
-def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
+@pytest.mark.parametrize("alone_jit", [True, False], ids=["alone-compiled", "alone-numpy"])
+def test_replay_group_samples_and_updates_each_member_as_it_would_alone(monkeypatch, alone_jit):
     """rl.replay.ReplayGroup (several runs' replays sampled and updated in one call each, as
-    rl.train.train_together does) against the same replays sampling and updating on their own: every
-    batch, priority, tree and random stream the same bit for bit; PER and aPER (boosted guided
-    transitions), a ring that wraps around, members that skip rounds, and one that starts non-empty."""
+    rl.train.train_together does) against the same replays sampling and updating on their own (in the
+    compiled loops or in numpy): every batch, priority, tree and random stream the same bit for bit;
+    PER and aPER (boosted guided transitions), a ring that wraps around, members that skip rounds, and
+    one that starts non-empty."""
+    import rl.replay as R
     from rl.replay import ReplayGroup
 
     P, D, A, C = 3, 5, 4, 40
@@ -696,6 +699,7 @@ def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
     data = np.random.default_rng(7)
 
     def add(reps, step):
+        monkeypatch.setattr(R, "USE_JIT", alone_jit if reps is alone else True)
         g = np.random.default_rng(step)  # the same transitions for both sets
         for r in reps:
             B = 2
@@ -717,7 +721,9 @@ def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
         add(alone, step)
         add(mine, step)
         members = [i for i in range(len(kinds)) if data.random() < 0.8] or [0]
+        monkeypatch.setattr(R, "USE_JIT", True)
         got = group.sample(members, 16)
+        monkeypatch.setattr(R, "USE_JIT", alone_jit)
         tds = [data.random((P, 16)).astype(np.float32) * 3 for _ in members]
         for i, b, td in zip(members, got, tds):
             want = alone[i].sample(16)
@@ -725,7 +731,9 @@ def test_replay_group_samples_and_updates_each_member_as_it_would_alone():
             for k in want:
                 assert b[k].dtype == want[k].dtype and np.array_equal(b[k], want[k]), (step, i, k)
             alone[i].update_priorities(want["index"], td)
-        group.update_priorities(members, [b["index"] for b in got], tds)
+        # the batches' own index arrays, or copies (the group takes its own back without stacking them)
+        monkeypatch.setattr(R, "USE_JIT", True)
+        group.update_priorities(members, [b["index"] if step % 2 else b["index"].copy() for b in got], tds)
     for a, m in zip(alone, mine):
         assert np.array_equal(a.priorities, m.priorities) and np.array_equal(a.max_priority, m.max_priority)
         assert a._rng.bit_generator.state == m._rng.bit_generator.state and a.beta == m.beta
