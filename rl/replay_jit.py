@@ -48,7 +48,10 @@ def _height(hi, depth):  # pragma: no cover - compiled
 def _pow(x, y):  # pragma: no cover - compiled
     # numpy's float64 ``array ** y`` for a scalar y: its loops compute y = -1, 0.5 and 2 as a
     # reciprocal, a square root and a square (which can differ from pow in the last bit), any other
-    # y with the C library's pow, which is the pow numba calls
+    # y with the C library's pow, which is the pow numba calls (and which is exactly 1 at x = 1, the
+    # weight of a batch's smallest priority, so not called there)
+    if x == 1.0:
+        return 1.0
     if y == 0.5:
         return math.sqrt(x)
     if y == 2.0:

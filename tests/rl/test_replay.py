@@ -861,7 +861,8 @@ def test_compiled_power_is_numpys():
             out[i] = _pow(x[i], y)
 
     x = np.random.default_rng(2).random(200_000) * 5
-    for y in (0.5, 2.0, -1.0, 1.0, 0.0, 0.4, 0.7, 1.3):
+    x[::7] = 1.0
+    for y in (0.5, 2.0, -1.0, 1.0, 0.0, 0.4, 0.7, 1.3, np.nan, np.inf, -np.inf):
         out = np.empty_like(x)
         power(x, y, out)
         assert np.array_equal(out.view(np.int64), (x**y).view(np.int64)), y
