@@ -70,6 +70,7 @@ def default_lr(optimizer: str) -> float:
         raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {sorted(DEFAULT_LR)}") from None
 
 
+_SMOOTH_L1, _MSE = torch._C._nn.smooth_l1_loss, torch._C._nn.mse_loss
 _SMOOTH_L1_BACKWARD = torch.ops.aten.smooth_l1_loss_backward.default
 _MSE_BACKWARD = torch.ops.aten.mse_loss_backward.default
 _TINY, _HALF = np.float32(np.finfo(np.float32).tiny), np.float32(0.5)
@@ -123,14 +124,15 @@ def _fused_adam_steps(steps: list) -> None:
 
 def _np(x, dtype, name, shape=None) -> np.ndarray:
     """The batch field as a C-contiguous numpy array of ``dtype`` (checked ``shape``)."""
-    if x is None:
+    if type(x) is np.ndarray and x.dtype == dtype and x.flags.c_contiguous:
+        a = x  # as the replay gives them (asarray and ascontiguousarray would return x itself)
+    elif x is None:
         raise KeyError(f"the batch has no {name!r}")
-    a = np.asarray(x)
-    if a.dtype != dtype:
-        a = a.astype(dtype)
+    else:
+        a = np.ascontiguousarray(np.asarray(x).astype(dtype, copy=False))
     if shape is not None and a.shape != shape:
         raise ValueError(f"batch[{name!r}] has shape {a.shape}, expected {shape}")
-    return np.ascontiguousarray(a)
+    return a
 
 
 def _masked_argmax(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -225,7 +227,6 @@ class IndependentDQN:
         self._target_version = next(_VERSIONS)  # renewed whenever the target network changes (update_together)
         self.optimizer = self._make_optimizer()
         self.updates = 0
-        self._loss_fn = F.smooth_l1_loss if loss == "huber" else F.mse_loss
         self._mean_grads: dict = {}
 
     @property
@@ -363,10 +364,11 @@ class IndependentDQN:
             "next_mask": _np(batch.get("next_mask"), np.bool_, "next_mask", (P, b, A)),
             "weight": None if batch.get("weight") is None else _np(batch["weight"], np.float32, "weight", (P, b)),
         }
-        if out["action"].size:
-            lo, hi = int(out["action"].min()), int(out["action"].max())
-            if lo < 0 or hi >= A:
-                raise ValueError(f"batch['action'] must be in [0, {A}), got [{lo}, {hi}]")
+        action = out["action"]
+        # one reduction: as unsigned, a negative action is larger than any A
+        if action.size and int(action.view(np.uint64).max()) >= A:
+            lo, hi = int(action.min()), int(action.max())
+            raise ValueError(f"batch['action'] must be in [0, {A}), got [{lo}, {hi}]")
         return out
 
     def _stack_key(self):
@@ -386,13 +388,13 @@ class IndependentDQN:
             getattr(self.online, "layout", None),
         )
 
-    def _finish(self, q, td, per_agent) -> dict:
-        """After the optimizer step (:func:`_step_together`): count, sync; this agent's outputs from its
-        rows of the update's Q-values, absolute TD errors and per-predator losses (no gradient)."""
+    def _finish(self, loss: float, td: np.ndarray, q_mean: float) -> dict:
+        """After the optimizer step (:func:`_step_together`): count, sync; this agent's outputs (its
+        mean loss, its rows of the absolute TD errors, its mean Q)."""
         self.updates += 1
         if self.updates % self.target_update == 0:
             self.sync_target()
-        return {"loss": float(per_agent.mean()), "td_abs": td.numpy(), "q_mean": float(q.mean())}
+        return {"loss": loss, "td_abs": td, "q_mean": q_mean}
 
     def _mean_grad(self, P: int, b: int) -> torch.Tensor:
         """``ones(P, b) / b``: the gradient MeanBackward passes on (cached per shape; never written)."""
@@ -402,7 +404,11 @@ class IndependentDQN:
         return g
 
     def _loss_fwd(self, q, target):
-        return self._loss_fn(q, target, reduction="none")
+        """``F.smooth_l1_loss`` / ``F.mse_loss`` (reduction none) of tensors of the same shape: the
+        kernel those call, without their Python wrapper (its shape check and broadcast)."""
+        if self.loss_name == "huber":
+            return _SMOOTH_L1(q, target, 0, 1.0)  # reduction none, beta 1
+        return _MSE(q, target, 0)
 
     def _loss_bwd(self, grad, q, target):
         """The backward kernel autograd runs for :meth:`_loss_fwd` (reduction none)."""
@@ -628,9 +634,11 @@ def update_together(agents: list, batches: list[dict]) -> list[dict]:
     attention network's hand-written backward, which agrees to float tolerance): the shape/range
     checks and the mask bookkeeping run in numpy on the batch (a numpy op on a few hundred entries
     costs ~1 us, a torch op ~5-10 us), masking is skipped when every action is legal, the loss
-    head's backward is done by hand, per-predator clipping is skipped when a cheap bound shows no
-    predator's norm reaches ``grad_clip``, and Adam steps through ``torch._fused_adam_`` directly
-    (:meth:`IndependentDQN._step`).
+    head's backward is done by hand, and so is the MLP's (:meth:`rl.networks.StackedMLP.backward_with`:
+    the kernels of autograd's formulas without its graph and engine, which cost ~0.15 ms of a 1 ms
+    step), the agents' mean losses and Q-values are one reduction each for all of them,
+    per-predator clipping is skipped when a cheap bound shows no predator's norm reaches
+    ``grad_clip``, and Adam steps through ``torch._fused_adam_`` directly (:meth:`IndependentDQN._step`).
     """
     if len(agents) != len(batches):
         raise ValueError(f"{len(agents)} agents but {len(batches)} batches")
@@ -715,12 +723,14 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     weight = None if fields[0]["weight"] is None else torch.from_numpy(cat("weight"))
     R, b = obs_np.shape[0], obs_np.shape[1]  # R = S * P stacked predators
     obs, action = torch.from_numpy(obs_np), torch.from_numpy(action_np)
-    all_legal = bool(mask_np.all())
+    all_legal = np.count_nonzero(mask_np) == mask_np.size  # (counting is the cheapest reduction of a bool array)
     if not all_legal:
         illegal = torch.from_numpy(~mask_np)
         any_legal_np = mask_np.any(axis=-1)
-        any_legal = None if any_legal_np.all() else torch.from_numpy(any_legal_np)
-    manual = hasattr(a0.online, "backward_numpy")  # the attention network: its backward is hand-written
+        any_legal = None if np.count_nonzero(any_legal_np) == any_legal_np.size else torch.from_numpy(any_legal_np)
+    # (asked of the class: nn.Module's attribute lookup of a missing name costs microseconds)
+    manual = hasattr(type(a0.online), "backward_numpy")  # the attention network: its backward is hand-written
+    by_hand = not manual and hasattr(type(a0.online), "backward_with")  # the MLP: its backward written out in torch
     if one:
         on_params = tg_params = None
     else:
@@ -743,7 +753,11 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         q_all, next_q, online_next = q_stacked[:R], q_stacked[R : 2 * R], q_stacked[2 * R :]
     else:
         with torch.no_grad():
-            if one:
+            if by_hand:  # (the shapes were checked with the batch)
+                net = a0.target if one else a0.online
+                next_q = net.forward_with(None if one else tg_params, next_obs)
+                online_next = a0.online.forward_with(on_params, next_obs) if a0.double else None
+            elif one:
                 next_q = a0._forward(a0.target, next_obs)
                 online_next = a0._forward(a0.online, next_obs) if a0.double else None
             else:
@@ -763,9 +777,13 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
 
     # The loss head's backward is done by hand with the very kernels autograd would call
     # (the graph is sum -> mean -> * weight -> smooth_l1/mse -> gather): autograd then starts at
-    # the network's output, which saves six graph nodes per step and gives the same gradients.
-    # (the attention network's q_all and its backward's cache came from the stacked forward above)
-    if not manual and one:
+    # the network's output, which saves six graph nodes per step and gives the same gradients; the
+    # MLP's backward is written out too (StackedMLP.backward_with, the kernels of autograd's formulas),
+    # so its update records no graph at all. (The attention network's q_all and its backward's cache
+    # came from the stacked forward above.)
+    if by_hand:
+        q_all, inputs = a0.online.forward_keep(on_params, obs)  # (R, b, A), and what its backward needs
+    elif not manual and one:
         q_all = a0._forward(a0.online, obs)  # (P, b, A), records the graph of the network
     elif not manual:
         for t in on_params.values():
@@ -774,15 +792,22 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     with torch.no_grad():
         idx = action.unsqueeze(-1)
         q = q_all.gather(-1, idx).squeeze(-1)  # (R, b)
-        per_sample = a0._loss_fwd(q, target)
+        per_sample = a0._loss_fwd(q, target)  # (R, b)
         g_out = a0._mean_grad(R, b)  # d(sum_p mean_b)/d(per-sample loss): 1/b, as MeanBackward
         if weight is not None:
             per_sample = per_sample * weight
             g_out = g_out * weight  # MulBackward: grad * weight
         per_agent = per_sample.mean(dim=1)  # (R,): each predator's own loss
         g_q = a0._loss_bwd(g_out, q, target)
-        g_all = q_all.new_zeros(q_all.shape).scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
-    if manual and one:  # the gradients written straight into the flat gradient buffer
+        g_all = torch.zeros(q_all.shape, dtype=q_all.dtype)
+        g_all.scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
+    if by_hand and one:  # the gradients written straight into the flat gradient buffer
+        a0._link_grads(zero=False)  # (every entry is written)
+        a0.online.backward_with(None, inputs, g_all, out={n: p.grad for n, p in a0._named_params})
+        a0._flat.grad.add_(0.0)  # autograd accumulates into the zeroed buffer: 0 + g (so -0 becomes +0)
+    elif by_hand:
+        grads = a0.online.backward_with(on_params, inputs, g_all)
+    elif manual and one:  # the gradients written straight into the flat gradient buffer
         a0._link_grads()
         a0.online.backward_numpy(cache, g_all.numpy(), w=w, out=a0._grad_arrays())
     elif manual:
@@ -793,10 +818,6 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     else:
         q_all.backward(g_all)
         grads = {n: t.grad for n, t in on_params.items()}
-    if not (manual or one):
-        # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
-        # order, each (P, ...) block row-major): row k of one (S, K) tensor, copied in with one op
-        flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
         if manual and not one:
@@ -804,15 +825,19 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
             for name, p in a._named_params:
                 p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer
         elif not one:
-            a._link_grads()
-            a._flat.grad.copy_(flat_grads[k])
+            # agent k's rows of every parameter's gradient, in the order of its flat buffer (its
+            # parameters' order, each (P, ...) block row-major), concatenated straight into it
+            a._link_grads(zero=False)  # (every entry is written)
+            torch.cat([grads[name][rows].reshape(-1) for name, _ in a0._named_params], out=a._flat.grad)
     _step_together(agents)
-    with torch.no_grad():
-        td = (target - q).abs_()  # elementwise: each agent's rows as its own
-    return [
-        a._finish(q[k * P : (k + 1) * P], td[k * P : (k + 1) * P], per_agent[k * P : (k + 1) * P])
-        for k, a in enumerate(agents)
-    ]
+    # the outputs of all agents at once: |y - Q| elementwise in numpy (the same float32 subtraction);
+    # each agent's mean loss and mean Q as one reduction per row of the (S, ...) stack, which reduces
+    # each row as the reduction of that agent's slice alone would (the same inner reduction, of the
+    # same length), and one conversion to Python floats
+    td = np.abs(target.numpy() - q.numpy())
+    losses = per_agent.reshape(S, P).mean(dim=1).tolist()
+    q_means = q.reshape(S, P * b).mean(dim=1).tolist()
+    return [a._finish(losses[k], td[k * P : (k + 1) * P], q_means[k]) for k, a in enumerate(agents)]
 
 
 def _step_together(agents: list) -> None:

@@ -100,18 +100,59 @@ class StackedMLP(nn.Module):
         """:meth:`forward` with other weights of the same names and per-agent shapes, stacked over any
         number of agents (``None``: this module's own): e.g. several seeds' networks concatenated."""
         last = self.n_layers - 1
+        params = self._parameters if params is None else params  # (not getattr: nn.Module's is slow)
         for l, (wn, bn) in enumerate(self._layers):
-            w, bias = (getattr(self, wn), getattr(self, bn)) if params is None else (params[wn], params[bn])
-            x = torch.baddbmm(bias, x, w)
+            x = torch.baddbmm(params[bn], x, params[wn])
             if l < last:
                 x = torch.relu(x)
         return x
+
+    def forward_keep(self, params: dict | None, x: torch.Tensor) -> tuple[torch.Tensor, list]:
+        """:meth:`forward_with` without autograd, also returning what :meth:`backward_with` needs
+        (every layer's input): the training forward of :func:`rl.agents.update_together`, whose
+        backward is written out (autograd's graph and engine cost more than the products themselves
+        on networks this small). The same kernels on the same tensors, so the same Q-values."""
+        inputs = []
+        last = self.n_layers - 1
+        params = self._parameters if params is None else params
+        with torch.no_grad():
+            for l, (wn, bn) in enumerate(self._layers):
+                inputs.append(x)
+                x = torch.baddbmm(params[bn], x, params[wn])
+                if l < last:
+                    x = torch.relu(x)
+        return x, inputs
+
+    def backward_with(self, params: dict | None, inputs: list, g: torch.Tensor, out: dict | None = None) -> dict:
+        """The gradient of ``sum(Q * g)`` w.r.t. every parameter, by name, for the Q-values of
+        ``forward_keep(params, x)`` (``inputs`` its second value): what autograd computes, with the
+        kernels its backward formulas call, so bit for bit the same: ``baddbmm``'s input and weight
+        gradients are ``bmm`` with the other factor transposed, its bias gradient the sum over rows
+        (autograd's reduction of a broadcast input), ``relu``'s ``threshold_backward`` on its output.
+        ``out``: tensors by name (the parameters' shapes, contiguous) to write the gradients into,
+        e.g. views of a flat gradient buffer (the returned dict then holds them)."""
+        o = (out or {}).get
+        params = self._parameters if params is None else params
+        grads: dict = {}
+        with torch.no_grad():
+            for l in reversed(range(self.n_layers)):
+                wn, bn = self._layers[l]
+                x = inputs[l]
+                grads[bn] = torch.sum(g, 1, keepdim=True, out=o(bn))
+                grads[wn] = torch.bmm(x.transpose(1, 2), g, out=o(wn))
+                if l:
+                    g = _THRESHOLD_BACKWARD(g.bmm(params[wn].transpose(1, 2)), x, 0)
+        return grads
 
     def q_and_attention(self, x):
         return self.forward(x), None
 
     def extra_repr(self):
         return f"n_agents={self.n_agents}, in_dim={self.in_dim}, hidden={self.hidden}, n_actions={self.n_actions}"
+
+
+_THRESHOLD_BACKWARD = torch.ops.aten.threshold_backward.default
+"""relu's backward kernel (autograd's ReluBackward: the gradient where the output is positive)."""
 
 
 _NUMPY_ROWS = 1 << 16
@@ -747,7 +788,8 @@ def flatten_parameters(module: nn.Module, n_agents: int):
     write through). Returns ``(flat, agent_of, link_grads)``: ``flat`` is a leaf
     ``nn.Parameter`` (K,) whose ``.grad`` (K,) receives the gradients of backward passes;
     ``agent_of`` (K,) int64 is the agent each entry belongs to; call ``link_grads()`` before a
-    backward pass (it zeroes ``flat.grad`` and re-attaches any gradient view something reset).
+    backward pass (it zeroes ``flat.grad`` and re-attaches any gradient view something reset;
+    ``link_grads(zero=False)`` only re-attaches, for a gradient about to be written whole).
     """
     params = list(module.parameters())
     P = int(n_agents)
@@ -770,8 +812,9 @@ def flatten_parameters(module: nn.Module, n_agents: int):
             agent_of[o : o + n] = torch.arange(P).repeat_interleave(n // P)
             o += n
 
-    def link_grads():
-        flat.grad.zero_()
+    def link_grads(zero: bool = True):
+        if zero:
+            flat.grad.zero_()
         for p, g in zip(params, grad_views):
             if p.grad is not g:
                 p.grad = g

@@ -121,6 +121,39 @@ def test_stacked_mlp_shapes_and_per_agent_sequential():
         net(torch.rand(2, N, D))
 
 
+@pytest.mark.parametrize("hidden", [(13, 17), (64, 64), (6,)])
+def test_stacked_mlp_backward_with_is_autograd_bit_for_bit(hidden):
+    """forward_keep / backward_with (the DQN update's MLP pass without autograd) give autograd's
+    Q-values and gradients exactly, on odd sizes, with the module's weights, other weights (stacked
+    over more agents), and written into given tensors; dead ReLUs and zero rows included."""
+    P, N, D, A = 3, 37, 11, 5
+    net = StackedMLP(P, D, A, hidden=hidden, seed=2)
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(P, N, D, generator=g) - 0.5
+    g_q = torch.randn(P, N, A, generator=g) * (torch.rand(P, N, 1, generator=g) < 0.7)  # some rows no gradient
+    q_ref = net(x)
+    want = dict(zip([n for n, _ in net.named_parameters()], torch.autograd.grad(q_ref, list(net.parameters()), g_q)))
+    q, inputs = net.forward_keep(None, x)
+    assert torch.equal(q, q_ref.detach()) and not q.requires_grad
+    got = net.backward_with(None, inputs, g_q)
+    assert got.keys() == want.keys() and all(torch.equal(got[n], want[n]) for n in want)
+    out = {n: torch.full_like(t, float("nan")) for n, t in want.items()}
+    got = net.backward_with(None, inputs, g_q, out=out)
+    assert all(got[n] is out[n] and torch.equal(out[n], want[n]) for n in want)
+    # other weights, of twice the agents (two networks stacked): as autograd on those leaves
+    other = {
+        n: torch.cat([t.detach(), t.detach().flip(0) * 0.5]).requires_grad_(True) for n, t in net.named_parameters()
+    }
+    x2 = torch.cat([x, x.flip(1)])
+    g2 = torch.cat([g_q, g_q.flip(1)])
+    q2_ref = net.forward_with(other, x2)
+    want2 = torch.autograd.grad(q2_ref, list(other.values()), g2)
+    q2, inputs2 = net.forward_keep(other, x2)
+    assert torch.equal(q2, q2_ref.detach())
+    got2 = net.backward_with(other, inputs2, g2)
+    assert all(torch.equal(got2[n], w) for n, w in zip(other, want2))
+
+
 def test_init_is_deterministic_from_the_seed():
     a, b, c = StackedMLP(3, 9, 5, seed=7), StackedMLP(3, 9, 5, seed=7), StackedMLP(3, 9, 5, seed=8)
     assert all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in a.state_dict())
