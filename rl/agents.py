@@ -385,7 +385,7 @@ class IndependentDQN:
             self.n_layers,
             self.double,
             self.loss_name,
-            getattr(self.online, "layout", None),
+            self.online.__dict__.get("layout"),  # (the attention network's; nn.Module's getattr is slow)
         )
 
     def _finish(self, loss: float, td: np.ndarray, q_mean: float) -> dict:
@@ -642,6 +642,8 @@ def update_together(agents: list, batches: list[dict]) -> list[dict]:
     """
     if len(agents) != len(batches):
         raise ValueError(f"{len(agents)} agents but {len(batches)} batches")
+    if len(agents) == 1 and isinstance(agents[0], IndependentDQN):  # one agent (IndependentDQN.update)
+        return _update_stack(agents, [agents[0]._checked(batches[0])])
     out: list = [None] * len(agents)
     fields: list = [None] * len(agents)
     groups: dict = {}
@@ -722,12 +724,11 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     reward, next_obs, discount = (torch.from_numpy(cat(k)) for k in ("reward", "next_obs", "discount"))
     weight = None if fields[0]["weight"] is None else torch.from_numpy(cat("weight"))
     R, b = obs_np.shape[0], obs_np.shape[1]  # R = S * P stacked predators
-    obs, action = torch.from_numpy(obs_np), torch.from_numpy(action_np)
+    obs = torch.from_numpy(obs_np)
     all_legal = np.count_nonzero(mask_np) == mask_np.size  # (counting is the cheapest reduction of a bool array)
     if not all_legal:
-        illegal = torch.from_numpy(~mask_np)
         any_legal_np = mask_np.any(axis=-1)
-        any_legal = None if np.count_nonzero(any_legal_np) == any_legal_np.size else torch.from_numpy(any_legal_np)
+        every_row = np.count_nonzero(any_legal_np) == any_legal_np.size  # every next state has a legal action
     # (asked of the class: nn.Module's attribute lookup of a missing name costs microseconds)
     manual = hasattr(type(a0.online), "backward_numpy")  # the attention network: its backward is hand-written
     by_hand = not manual and hasattr(type(a0.online), "backward_with")  # the MLP: its backward written out in torch
@@ -766,13 +767,17 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     with torch.no_grad():
         if a0.double:
             if not all_legal:
-                online_next = online_next.masked_fill(illegal, float("-inf"))
+                online_next = online_next.masked_fill(torch.from_numpy(~mask_np), float("-inf"))
             best = online_next.argmax(dim=-1, keepdim=True)
             next_v = next_q.gather(-1, best).squeeze(-1)
-        else:
-            next_v = (next_q if all_legal else next_q.masked_fill(illegal, float("-inf"))).amax(dim=-1)
-        if not all_legal and any_legal is not None:  # where(True, v, 0) is v: skipped when all rows have one
-            next_v = torch.where(any_legal, next_v, torch.zeros(()))
+            if not (all_legal or every_row):  # where(True, v, 0) is v: skipped when all rows have one
+                next_v = torch.where(torch.from_numpy(any_legal_np), next_v, torch.zeros(()))
+        else:  # the max over legal actions in numpy (a max is exact: the same value whoever takes it)
+            nq = next_q.numpy()
+            v = _row_max(nq if all_legal else np.where(mask_np, nq, np.float32(-np.inf)))
+            if not (all_legal or every_row):
+                v = np.where(any_legal_np, v, np.float32(0.0))
+            next_v = torch.from_numpy(v)
         target = torch.addcmul(reward, discount, next_v)
 
     # The loss head's backward is done by hand with the very kernels autograd would call
@@ -790,17 +795,22 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
             t.requires_grad_(True)
         q_all = a0.online.forward_with(on_params, obs)
     with torch.no_grad():
-        idx = action.unsqueeze(-1)
-        q = q_all.gather(-1, idx).squeeze(-1)  # (R, b)
+        # Q of the actions taken, and below the gradient of Q that has it at those actions, 0 elsewhere
+        # (gather and its backward, a scatter_add into zeros), by indexing numpy arrays: exact copies
+        taken = _taken_index(R, b, a0.n_actions, action_np)  # flat indices into (R, b, A)
+        q_np = q_all.detach().numpy().reshape(-1)[taken].reshape(R, b)
+        q = torch.from_numpy(q_np)  # (R, b)
         per_sample = a0._loss_fwd(q, target)  # (R, b)
         g_out = a0._mean_grad(R, b)  # d(sum_p mean_b)/d(per-sample loss): 1/b, as MeanBackward
-        if weight is not None:
-            per_sample = per_sample * weight
-            g_out = g_out * weight  # MulBackward: grad * weight
+        if weight is not None:  # (elementwise float32 products: numpy's are torch's, and cheaper)
+            w_np = weight.numpy()
+            per_sample = torch.from_numpy(per_sample.numpy() * w_np)
+            g_out = torch.from_numpy(g_out.numpy() * w_np)  # MulBackward: grad * weight
         per_agent = per_sample.mean(dim=1)  # (R,): each predator's own loss
         g_q = a0._loss_bwd(g_out, q, target)
-        g_all = torch.zeros(q_all.shape, dtype=q_all.dtype)
-        g_all.scatter_add_(-1, idx, g_q.unsqueeze(-1))  # as GatherBackward
+        g_np = np.zeros(q_all.shape, q_np.dtype)
+        g_np.reshape(-1)[taken] = g_q.numpy().reshape(-1) + np.float32(0.0)  # scatter_add's 0 + g (-0 to +0)
+        g_all = torch.from_numpy(g_np)
     if by_hand and one:  # the gradients written straight into the flat gradient buffer
         a0._link_grads(zero=False)  # (every entry is written)
         a0.online.backward_with(None, inputs, g_all, out={n: p.grad for n, p in a0._named_params})
@@ -818,6 +828,10 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
     else:
         q_all.backward(g_all)
         grads = {n: t.grad for n, t in on_params.items()}
+    if not (manual or one):
+        # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
+        # order, each (P, ...) block row-major): row k of one (S, K) tensor, copied in with one op
+        flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
         if manual and not one:
@@ -825,19 +839,42 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
             for name, p in a._named_params:
                 p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer
         elif not one:
-            # agent k's rows of every parameter's gradient, in the order of its flat buffer (its
-            # parameters' order, each (P, ...) block row-major), concatenated straight into it
             a._link_grads(zero=False)  # (every entry is written)
-            torch.cat([grads[name][rows].reshape(-1) for name, _ in a0._named_params], out=a._flat.grad)
+            a._flat.grad.copy_(flat_grads[k])
     _step_together(agents)
     # the outputs of all agents at once: |y - Q| elementwise in numpy (the same float32 subtraction);
     # each agent's mean loss and mean Q as one reduction per row of the (S, ...) stack, which reduces
     # each row as the reduction of that agent's slice alone would (the same inner reduction, of the
     # same length), and one conversion to Python floats
-    td = np.abs(target.numpy() - q.numpy())
+    td = np.abs(target.numpy() - q_np)
     losses = per_agent.reshape(S, P).mean(dim=1).tolist()
     q_means = q.reshape(S, P * b).mean(dim=1).tolist()
     return [a._finish(losses[k], td[k * P : (k + 1) * P], q_means[k]) for k, a in enumerate(agents)]
+
+
+def _row_max(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=-1)``; over a few actions as elementwise maxima of the columns (numpy's reduction
+    over a short last axis costs several times that)."""
+    A = a.shape[-1]
+    if A > 8 or A < 2:
+        return a.max(axis=-1)
+    v = np.maximum(a[..., 0], a[..., 1])
+    for i in range(2, A):
+        np.maximum(v, a[..., i], out=v)
+    return v
+
+
+_ROW_OFFSETS: dict = {}
+
+
+def _taken_index(R: int, b: int, A: int, action: np.ndarray) -> np.ndarray:
+    """The flat indices into a C-contiguous (R, b, A) array of each row's ``action`` (R, b)."""
+    offsets = _ROW_OFFSETS.get((R * b, A))
+    if offsets is None:  # row i starts at i * A (a few shapes live at once)
+        if len(_ROW_OFFSETS) > 16:
+            _ROW_OFFSETS.clear()
+        offsets = _ROW_OFFSETS[(R * b, A)] = np.arange(0, R * b * A, A, dtype=np.int64)
+    return offsets + action.reshape(-1)
 
 
 def _step_together(agents: list) -> None:
