@@ -808,9 +808,8 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
             g_out = torch.from_numpy(g_out.numpy() * w_np)  # MulBackward: grad * weight
         per_agent = per_sample.mean(dim=1)  # (R,): each predator's own loss
         g_q = a0._loss_bwd(g_out, q, target)
-        g_np = np.zeros(q_all.shape, q_np.dtype)
-        g_np.reshape(-1)[taken] = g_q.numpy().reshape(-1) + np.float32(0.0)  # scatter_add's 0 + g (-0 to +0)
-        g_all = torch.from_numpy(g_np)
+        g_all = torch.zeros(q_all.shape, dtype=q_all.dtype)  # (torch's allocation, as the backward's input was)
+        g_all.numpy().reshape(-1)[taken] = g_q.numpy().reshape(-1) + np.float32(0.0)  # scatter_add's 0 + g
     if by_hand and one:  # the gradients written straight into the flat gradient buffer
         a0._link_grads(zero=False)  # (every entry is written)
         a0.online.backward_with(None, inputs, g_all, out={n: p.grad for n, p in a0._named_params})
