@@ -829,8 +829,9 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         grads = {n: t.grad for n, t in on_params.items()}
     if not (manual or one):
         # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
-        # order, each (P, ...) block row-major): row k of one (S, K) tensor, copied in with one op
-        flat_grads = torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1)
+        # order, each (P, ...) block row-major): row k of one (S, K) tensor, whose rows are the agents'
+        # gradient buffers, written with one op
+        torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1, out=_shared_grads(agents))
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
         if manual and not one:
@@ -838,8 +839,7 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
             for name, p in a._named_params:
                 p.grad.numpy()[...] = grads[name][rows]  # p.grad is a view of the flat gradient buffer
         elif not one:
-            a._link_grads(zero=False)  # (every entry is written)
-            a._flat.grad.copy_(flat_grads[k])
+            a._link_grads(zero=False)  # (the parameters' .grad views of the shared rows)
     _step_together(agents)
     # the outputs of all agents at once: |y - Q| elementwise in numpy (the same float32 subtraction);
     # each agent's mean loss and mean Q as one reduction per row of the (S, ...) stack, which reduces
@@ -861,6 +861,27 @@ def _row_max(a: np.ndarray) -> np.ndarray:
     for i in range(2, A):
         np.maximum(v, a[..., i], out=v)
     return v
+
+
+_SHARED_GRADS: dict = {}
+
+
+def _shared_grads(agents: list) -> torch.Tensor:
+    """An (S, K) buffer whose row k is agent k's flat gradient buffer (``agents[k]._flat.grad``, put
+    in on the first stacked update of this group, its current contents copied): the stacked update
+    then writes every agent's gradient with one op. Kept per group of agents."""
+    key = tuple(id(a) for a in agents)
+    buf = _SHARED_GRADS.get(key)
+    if buf is None or buf.shape[1] != agents[0]._flat.numel():
+        if len(_SHARED_GRADS) > 16:  # a few groups live at once; agents that are gone leave theirs behind
+            _SHARED_GRADS.clear()
+        buf = _SHARED_GRADS[key] = torch.zeros(len(agents), agents[0]._flat.numel(), dtype=agents[0]._flat.dtype)
+    for k, a in enumerate(agents):
+        if a._flat.grad is None or a._flat.grad.data_ptr() != buf[k].data_ptr():
+            if a._flat.grad is not None:
+                buf[k].copy_(a._flat.grad)
+            a._flat.grad = buf[k]
+    return buf
 
 
 _ROW_OFFSETS: dict = {}

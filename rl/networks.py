@@ -104,7 +104,7 @@ class StackedMLP(nn.Module):
         for l, (wn, bn) in enumerate(self._layers):
             x = torch.baddbmm(params[bn], x, params[wn])
             if l < last:
-                x = torch.relu(x)
+                x = x.relu_()  # (in place: the same values, one allocation fewer)
         return x
 
     def forward_keep(self, params: dict | None, x: torch.Tensor) -> tuple[torch.Tensor, list]:
@@ -120,7 +120,7 @@ class StackedMLP(nn.Module):
                 inputs.append(x)
                 x = torch.baddbmm(params[bn], x, params[wn])
                 if l < last:
-                    x = torch.relu(x)
+                    x = x.relu_()  # (in place: the same values, one allocation fewer)
         return x, inputs
 
     def backward_with(self, params: dict | None, inputs: list, g: torch.Tensor, out: dict | None = None) -> dict:
@@ -789,7 +789,9 @@ def flatten_parameters(module: nn.Module, n_agents: int):
     ``nn.Parameter`` (K,) whose ``.grad`` (K,) receives the gradients of backward passes;
     ``agent_of`` (K,) int64 is the agent each entry belongs to; call ``link_grads()`` before a
     backward pass (it zeroes ``flat.grad`` and re-attaches any gradient view something reset;
-    ``link_grads(zero=False)`` only re-attaches, for a gradient about to be written whole).
+    ``link_grads(zero=False)`` only re-attaches, for a gradient about to be written whole). ``flat.grad``
+    may be replaced by another contiguous (K,) tensor (e.g. a row of a buffer shared with other
+    networks): ``link_grads`` then attaches views of that.
     """
     params = list(module.parameters())
     P = int(n_agents)
@@ -800,7 +802,6 @@ def flatten_parameters(module: nn.Module, n_agents: int):
     flat = nn.Parameter(torch.empty(K, dtype=params[0].dtype))
     flat.grad = torch.zeros_like(flat)
     agent_of = torch.empty(K, dtype=torch.int64)
-    grad_views = []
     o = 0
     with torch.no_grad():
         for p in params:
@@ -808,14 +809,25 @@ def flatten_parameters(module: nn.Module, n_agents: int):
             v = flat.data[o : o + n].view(p.shape)
             v.copy_(p.data)
             p.data = v
-            grad_views.append(flat.grad[o : o + n].view(p.shape))
             agent_of[o : o + n] = torch.arange(P).repeat_interleave(n // P)
             o += n
 
+    def views_of(grad):
+        out, o = [], 0
+        for p in params:
+            out.append(grad[o : o + p.numel()].view(p.shape))
+            o += p.numel()
+        return out
+
+    linked = [flat.grad, views_of(flat.grad)]  # the gradient buffer and its views
+
     def link_grads(zero: bool = True):
+        grad = flat.grad
+        if grad is not linked[0]:  # another (K,) buffer was put in (rl.agents' stacked updates share one)
+            linked[:] = grad, views_of(grad)
         if zero:
-            flat.grad.zero_()
-        for p, g in zip(params, grad_views):
+            grad.zero_()
+        for p, g in zip(params, linked[1]):
             if p.grad is not g:
                 p.grad = g
 

@@ -249,3 +249,11 @@ def test_flatten_parameters_views_and_gradients():
     assert float(net.weight0.detach().abs().sum()) == 0.0  # parameters are views of the buffer
     net.load_state_dict(before)  # loading writes through
     assert torch.equal(flat[:60], before["weight0"].reshape(-1))
+    # another gradient buffer put in (a row of one shared by several networks): link attaches views of it
+    shared = torch.zeros(2, flat.numel())
+    flat.grad = shared[1]
+    link()
+    net(torch.rand(3, 6, 4)).sum().backward()
+    assert shared[1].abs().sum() > 0 and not shared[0].any()
+    assert all(p.grad.data_ptr() >= shared[1].data_ptr() for p in net.parameters())
+    assert torch.equal(torch.cat([p.grad.reshape(-1) for p in net.parameters()]), shared[1])
