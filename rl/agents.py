@@ -340,11 +340,13 @@ class IndependentDQN:
         ``{"loss": float (mean over predators), "td_abs": (P, b) float32 |y - Q|, "q_mean": float}``.
         The target networks are synced every ``target_update`` calls.
 
-        Speed (the computation is the same, bit for bit): the shape/range checks and the mask
-        bookkeeping run in numpy on the batch (a numpy op on a few hundred entries costs ~1 us, a
-        torch op ~5-10 us), masking is skipped when every action is legal, per-predator clipping
-        is skipped when a cheap bound shows no predator's norm reaches ``grad_clip``, and Adam
-        steps through ``torch._fused_adam_`` directly (:meth:`_step`).
+        Speed (the computation is the same, bit for bit): the shape/range checks, the mask
+        bookkeeping and the exact elementwise steps of the loss head (indexing, maxima, products)
+        run in numpy on the batch (a numpy op on a few hundred entries costs ~1 us, a torch op
+        ~5-10 us), masking is skipped when every action is legal, the MLP's backward is written out
+        with autograd's kernels (:meth:`rl.networks.StackedMLP.backward_with`), per-predator
+        clipping is skipped when a cheap bound shows no predator's norm reaches ``grad_clip``, and
+        Adam steps through ``torch._fused_adam_`` directly (:meth:`_step`).
         """
         return update_together([self], [batch])[0]
 
