@@ -85,6 +85,18 @@ from ._rules import grid_shape, resolve_rules
 USE_JIT = True
 
 _DEFAULT = object()
+_KERNELS: dict = {}
+
+
+def _kernel(name: str):
+    """A compiled loop of rl.core_jit (imported on first use: numba loads only for a core that steps)."""
+    if not _KERNELS:
+        from .core_jit import kernels
+
+        _KERNELS.update(kernels())
+    return _KERNELS[name]
+
+
 _EVENTS = tuple(REWARD_EVENTS.values())  # the built-in kinds; a new event is one of rules.option_events
 _OPTION_KEYS = ("predators", "prey")
 
@@ -195,6 +207,7 @@ class PursuitCore:
         self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
+        self._rc = np.stack([rows, cols], axis=1)  # (HW, 2) int64: each flat cell's (row, col)
         # illegality rules grouped by the cell predicate they test: predicate -> (A,) bool
         illegal = {}
         for rule in rules.illegality_rules:
@@ -204,6 +217,20 @@ class PursuitCore:
         self._classes = {c: rules.cell_class(c, "an illegality rule") for c in illegal}
         self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
         self._illegal_cells = [c for c, _, _ in self._illegal_rules]
+        # the illegality rules for the compiled mask (rl.core_jit.legal_mask), when every class they name is
+        # local: per rule its class's table over (predators, live prey), whether off-grid cells are of it, and
+        # the actions it applies to; None: the numpy path
+        self._mask_rules = None
+        if all(self._classes[c].local for c in self._illegal_cells):
+            C = max([1] + [self._classes[c].table.shape[0] - 1 for c in self._illegal_cells])
+            R = len(self._illegal_rules)
+            self._mask_rules = (
+                np.array([self._classes[c].upto(C) for c in self._illegal_cells], dtype=np.bool_).reshape(
+                    R, C + 1, C + 1
+                ),
+                np.array([self._classes[c].off_grid for c in self._illegal_cells], dtype=np.bool_).reshape(R),
+                np.array([a for _, a, _ in self._illegal_rules], dtype=np.bool_).reshape(R, self.A),
+            )
         # does legality alone already keep every move on the grid?
         self._legal_in_grid = any(self._classes[c].off_grid and every for c, _, every in self._illegal_rules)
         self._cap_block = tuple(rules.capture_blocking)
@@ -236,6 +263,7 @@ class PursuitCore:
         # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
         self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
+        self._no_active = np.zeros(0, dtype=bool)  # rl.core_jit.move_prey's "every grid is active"
         self._option_events = dict(rules.option_events)  # new reward events: event name -> OptionClass
         #: [(component, (1, P) float32 row of its value)] in the rules' order
         self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
@@ -268,12 +296,12 @@ class PursuitCore:
     @property
     def predators(self) -> np.ndarray:
         """(B, P, 2) int64 (row, col) of every predator (a fresh array)."""
-        return np.stack(np.divmod(self._pred, self.W), axis=-1)
+        return self._rc[self._pred]
 
     @property
     def prey(self) -> np.ndarray:
         """(B, Q, 2) int64 (row, col) of every prey (captured prey: last cell)."""
-        return np.stack(np.divmod(self._prey, self.W), axis=-1)
+        return self._rc[self._prey]
 
     @property
     def action_mask(self) -> np.ndarray:
@@ -345,13 +373,17 @@ class PursuitCore:
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
         tgt = self._act_target[self._pred]  # (B, P, A) flat targets
-        preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
-        legal = None
-        for cell, applies, all_actions in self._illegal_rules:
-            blocked = preds[cell] if all_actions else preds[cell] & applies
-            legal = ~blocked if legal is None else legal & ~blocked
-        if legal is None:
-            legal = np.ones(tgt.shape, dtype=bool)
+        if USE_JIT and self._mask_rules is not None:
+            legal = np.empty(tgt.shape, dtype=bool)
+            _kernel("legal_mask")(tgt, self._pred, self._prey, self.prey_alive, self.OFF, *self._mask_rules, legal)
+        else:
+            preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
+            legal = None
+            for cell, applies, all_actions in self._illegal_rules:
+                blocked = preds[cell] if all_actions else preds[cell] & applies
+                legal = ~blocked if legal is None else legal & ~blocked
+            if legal is None:
+                legal = np.ones(tgt.shape, dtype=bool)
         self._mask = legal
         # boundaries cannot be crossed, whatever the illegality rules say
         self._ok = legal if self._legal_in_grid else legal & (tgt != self.OFF)
@@ -428,13 +460,11 @@ class PursuitCore:
         (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
         n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
         if USE_JIT:
-            from .core_jit import kernels
-
             out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
             # the capture rule's classes: the loop looks up the local ones' union; the others are evaluated
             # on the grid here and handed in (empty when every class is local)
             given = self._no_given if self._cap_local else self._prey_blocked(pred, prey, alive).astype(np.bool_)
-            kernels()["neighbour_fields"](
+            _kernel("neighbour_fields")(
                 pred,
                 prey,
                 alive,
@@ -712,15 +742,21 @@ class PursuitCore:
         # (3) capture
         captured = None
         if Q:
-            nb = self._nb[self._prey]  # (B, Q, K)
-            preds = self._predicates(nb, self._boff2, self._cap_block)
-            blocked = None
-            for name in self._cap_block:
-                blocked = preds[name] if blocked is None else blocked | preds[name]
-            if blocked is None:
-                blocked = np.zeros(nb.shape, dtype=bool)
-            captured = blocked.all(-1)
-            captured &= self.prey_alive
+            if USE_JIT and self._cap_local:
+                captured = np.empty((B, Q), dtype=bool)
+                _kernel("captured_prey")(
+                    new, self._prey, self.prey_alive, self._nb, self.OFF, self._cap_off, self._cap_table, captured
+                )
+            else:
+                nb = self._nb[self._prey]  # (B, Q, K)
+                preds = self._predicates(nb, self._boff2, self._cap_block)
+                blocked = None
+                for name in self._cap_block:
+                    blocked = preds[name] if blocked is None else blocked | preds[name]
+                if blocked is None:
+                    blocked = np.zeros(nb.shape, dtype=bool)
+                captured = blocked.all(-1)
+                captured &= self.prey_alive
             if any_done:
                 captured &= active[:, None]
             if captured.any():
@@ -860,10 +896,8 @@ class PursuitCore:
         other predator holds (0 on such a cell; the distance to the prey, at least 1, if every such cell of every
         live prey is held by others; 0 when no prey is left)."""
         if self.Q and USE_JIT:
-            from .core_jit import kernels
-
             d = np.empty(self._pred.shape, dtype=np.float64)
-            kernels()["nearest_free"](
+            _kernel("nearest_free")(
                 self._pred, self._prey, self.prey_alive, self._nb, self.OFF, self._dist_table, self.H, self.W, d
             )
         elif self.Q:
@@ -886,6 +920,27 @@ class PursuitCore:
         boff = self._boff1
         may_stay = bool(self.prey_mode.may_stay)
         b = self._barange
+        if USE_JIT:
+            move = _kernel("move_prey")
+            occ = self._occ_prey if occ_prey is not None else self._occ_pred  # (not read without prey_occ)
+            act = self._no_active if active is None else active
+            for q in range(self.Q):
+                keys = self.rng.random((B, K + 1))  # the same draws, in the same order, as the numpy path
+                move(
+                    self._prey,
+                    self.prey_alive,
+                    q,
+                    self._nbx,
+                    self._nbx_off,
+                    self._occ_pred,
+                    occ,
+                    occ_prey is not None,
+                    may_stay,
+                    keys,
+                    act,
+                    self._DUMP,
+                )
+            return
         for q in range(self.Q):
             cur = self._prey[:, q]
             nbx = self._nbx[cur]  # (B, K+1); last: own cell

@@ -1,15 +1,20 @@
-"""Compiled (numba) twins of two per-step computations of :class:`rl.core.PursuitCore`.
+"""Compiled (numba) twins of per-step computations of :class:`rl.core.PursuitCore`.
 
 Each step the core computes, for every predator and every neighbour cell of every prey, whether
 the cell already blocks the capture and how many moves away the nearest cell the predator could
 still fill is: the ``prey_neighbours`` observation fields and the ``blocking_distance`` reward.
 In numpy that is some forty array operations on arrays of a dozen entries (``(n, P, Q, K)``), whose
-per-call cost is most of a small batch's step; here it is one loop.
+per-call cost is most of a small batch's step; here it is one loop. So are the step's other loops
+over a few cells: the legal-action mask (``legal_mask``), the capture check (``captured_prey``) and
+the prey's moves (``move_prey``, from the random keys the core drew, in the same order), each for the
+rules whose cell classes are all local (one cell's predator and prey counts: every shipped rule;
+``kbs.rules.CellClass.local``); other classes keep the numpy path.
 
 The meaning stays in ``rl/core.py``: these kernels take the core's own tables (neighbour cells,
 the move-distance table, which cell predicates block a capture) and do the same integer lookups
 and the same float64 divisions and float32 casts as ``PursuitCore._prey_blocked``,
-``_free_cells`` and ``_prey_neighbour_fields``, in the same order (first neighbour on ties), so
+``_free_cells``, ``_prey_neighbour_fields``, ``_compute_mask``, the capture of ``step`` and
+``_move_prey``, in the same order (first neighbour on ties), so
 the results are the same bit for bit (``tests/rl/test_rl_core.py`` runs both paths on random
 states of odd shapes). ``rl.core.USE_JIT = False`` keeps the numpy path.
 """
@@ -119,6 +124,110 @@ def nearest_free(pred, prey, alive, nb, off_cell, dist, H, W, out):  # pragma: n
             out[b, p] = best
 
 
+@_jit
+def _occupants(pred, prey, alive, b, cell):  # pragma: no cover
+    # how many predators and live prey of grid b stand on the flat cell
+    n_pred = 0
+    for j in range(pred.shape[1]):
+        if pred[b, j] == cell:
+            n_pred += 1
+    n_prey = 0
+    for r in range(prey.shape[1]):
+        if alive[b, r] and prey[b, r] == cell:
+            n_prey += 1
+    return n_pred, n_prey
+
+
+@_jit
+def legal_mask(tgt, pred, prey, alive, off_cell, tables, offs, applies, out):  # pragma: no cover
+    # out (n, P, A) bool: PursuitCore._compute_mask's legal actions. Action a of predator p is illegal
+    # when some rule r applies to it (applies[r, a]) and its target cell tgt[b, p, a] is of the rule's
+    # cell class: off the grid and offs[r], or on the grid and tables[r] at the cell's (predators, live
+    # prey) counts, clipped at the table's last index (kbs.rules.CellClass.upto)
+    n, P, A = tgt.shape
+    R = tables.shape[0]
+    C = tables.shape[1] - 1
+    for b in range(n):
+        for p in range(P):
+            for a in range(A):
+                cell = tgt[b, p, a]
+                ok = True
+                if cell == off_cell:
+                    for r in range(R):
+                        if applies[r, a] and offs[r]:
+                            ok = False
+                            break
+                else:
+                    n_pred, n_prey = _occupants(pred, prey, alive, b, cell)
+                    for r in range(R):
+                        if applies[r, a] and tables[r, min(n_pred, C), min(n_prey, C)]:
+                            ok = False
+                            break
+                out[b, p, a] = ok
+
+
+@_jit
+def captured_prey(pred, prey, alive, nb, off_cell, off_blocks, grid_blocks, out):  # pragma: no cover
+    # out (n, Q) bool: the live prey every neighbour cell of which blocks the capture (off the grid and
+    # off_blocks, or on the grid and grid_blocks at its counts, as in neighbour_fields): step's capture
+    n, Q = prey.shape
+    K = nb.shape[1]
+    C = grid_blocks.shape[0] - 1
+    for b in range(n):
+        for q in range(Q):
+            every = bool(alive[b, q])
+            for k in range(K):
+                if not every:
+                    break
+                cell = nb[prey[b, q], k]
+                if cell == off_cell:
+                    every = off_blocks
+                else:
+                    n_pred, n_prey = _occupants(pred, prey, alive, b, cell)
+                    every = grid_blocks[min(n_pred, C), min(n_prey, C)]
+            out[b, q] = every
+
+
+@_jit
+def move_prey(
+    prey, alive, q, nbx, nbx_off, occ_pred, occ_prey, prey_occ, may_stay, keys, active, dump
+):  # pragma: no cover
+    # PursuitCore._move_prey for prey q of every grid, in place: its K neighbour cells and its own
+    # (nbx, last) are blocked by a predator (occ_pred), another live prey (occ_prey, when prey_occ), the
+    # grid's edge (nbx_off) or, for its own cell, not may_stay; the unblocked cell of the largest key
+    # (first on ties) is taken, if any, by a live prey of an active grid (active empty: every grid)
+    n = prey.shape[0]
+    K1 = nbx.shape[1]
+    for b in range(n):
+        cur = prey[b, q]
+        best = -np.inf
+        arg = 0
+        for k in range(K1):
+            cell = nbx[cur, k]
+            if k == K1 - 1:
+                blocked = not may_stay
+            else:
+                blocked = occ_pred[b, cell] or nbx_off[cur, k] or (prey_occ and occ_prey[b, cell])
+            v = -1.0 if blocked else keys[b, k]
+            if v > best:
+                best = v
+                arg = k
+        new = cur
+        if best >= 0 and alive[b, q] and (active.shape[0] == 0 or active[b]):
+            new = nbx[cur, arg]
+        if prey_occ:
+            live = alive[b, q]
+            occ_prey[b, cur if live else dump] = False
+            occ_prey[b, new if live else dump] = True
+        prey[b, q] = new
+
+
 def kernels() -> dict:
-    """``neighbour_fields`` and ``nearest_free`` (compiled on first call, cached on disk by numba)."""
-    return {"neighbour_fields": neighbour_fields, "nearest_free": nearest_free}
+    """The compiled loops by name (compiled on first call, cached on disk by numba)."""
+    return {
+        "neighbour_fields": neighbour_fields,
+        "nearest_free": nearest_free,
+        "legal_mask": legal_mask,
+        "captured_prey": captured_prey,
+        "move_prey": move_prey,
+    }

@@ -511,3 +511,56 @@ def test_compiled_neighbour_fields_and_blocking_distance_equal_numpy_bit_for_bit
         assert d1 is None or d1.tobytes() == d2.tobytes()
         captures += int(info["captured"].sum())
     assert captures  # some prey were captured on the way (their fields are zeros)
+
+
+@pytest.mark.parametrize("shape", ODD_SHAPES)
+@pytest.mark.parametrize("variant", ["shipped", "occupied", "prey_too", "no_stay"])
+def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant, monkeypatch):
+    """rl.core_jit's legal mask, capture and prey moves against the numpy path along random games (mode R,
+    auto-reset, 64 grids, 4 predators and 3 prey, so prey block prey and die): the same masks, captures,
+    cells and random draws, for the shipped rules and for others (a rule against occupied cells, prey that
+    block a capture, prey that may not stay)."""
+    import rl.core as core_module
+    from kbs.rules import CELL_CONFLICT, CELL_OFF_GRID, CELL_PREY
+
+    moves = ~np.asarray(rules.is_stay)
+    occupied = IllegalityRule("OccupiedBlockedOption", "urn:test#Occupied", "occupied", CELL_OCCUPIED, moves)
+    r = {
+        "shipped": rules,
+        "occupied": dataclasses.replace(
+            rules,
+            illegality_rules=rules.illegality_rules + (occupied,),
+            capture_blocking=(CELL_OCCUPIED, CELL_OFF_GRID),
+        ),
+        "prey_too": dataclasses.replace(rules, capture_blocking=(CELL_PREY, CELL_CONFLICT, CELL_OFF_GRID)),
+        "no_stay": rules,
+    }[variant]
+    mode = "R"
+    if variant == "no_stay":
+        r = dataclasses.replace(
+            r, prey_modes={**r.prey_modes, "R": dataclasses.replace(r.prey_modes["R"], may_stay=False)}
+        )
+    P, Q = (4, 3) if shape[0] * shape[1] > 8 else (2, 2)
+    twins = [core(r, shape, P=P, Q=Q, mode=mode, B=64, seed=5, auto_reset=True) for _ in "ab"]
+    masks = []
+    for flag, c in zip((True, False), twins):
+        monkeypatch.setattr(core_module, "USE_JIT", flag)
+        masks.append(c.reset()[1]["action_mask"])
+    assert np.array_equal(*masks)
+    rng = np.random.default_rng(7)
+    captures = moved = 0
+    for _ in range(60):
+        a = rng.integers(0, twins[0].A, (64, P))
+        got = []
+        for flag, c in zip((True, False), twins):
+            monkeypatch.setattr(core_module, "USE_JIT", flag)
+            before = c.prey
+            obs, rew, term, trunc, info = c.step(a)
+            got.append(
+                (obs, rew, info["action_mask"], info["captured"], c.predators, c.prey, c.prey_alive, c.rng.random())
+            )
+        for x, y in zip(*got):
+            assert np.array_equal(x, y)
+        captures += int(info["captured"].sum())
+        moved += int((before != c.prey).any(-1).sum())
+    assert captures and moved  # prey were captured and moved on the way
