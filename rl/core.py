@@ -208,6 +208,11 @@ class PursuitCore:
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
         self._rc = np.stack([rows, cols], axis=1)  # (HW, 2) int64: each flat cell's (row, col)
+        # a displacement (drow, dcol) between two cells as one index into the flattened (2H-1, 2W-1) move-distance
+        # table (kbs.grid.move_distance_table): code[b] - code[a] + (H-1)(2W-1) + W-1
+        self._dcode = rows * (2 * W - 1) + cols
+        self._dcode0 = (H - 1) * (2 * W - 1) + W - 1
+        self._moves_flat = move_distance_table(rules, H, W).reshape(-1)
         # illegality rules grouped by the cell predicate they test: predicate -> (A,) bool
         illegal = {}
         for rule in rules.illegality_rules:
@@ -307,6 +312,14 @@ class PursuitCore:
     def action_mask(self) -> np.ndarray:
         """(B, P, A) bool: the legal actions of the next decision."""
         return self._mask.copy()
+
+    def prey_within(self, near: int = 1) -> np.ndarray:
+        """(B,) bool: some predator is at most ``near`` of the action ontology's moves (on the empty grid,
+        kbs.grid.move_distance_table) from a live prey (rl.train counts the training steps where the agents
+        see a prey this near: the paper's third measure of the adaptable interface)."""
+        code = self._dcode
+        d = self._moves_flat[code[self._prey][:, None, :] - code[self._pred][:, :, None] + self._dcode0]  # (B, P, Q)
+        return ((d <= near) & self.prey_alive[:, None, :]).any(axis=(1, 2))
 
     def positions(self) -> dict:
         """Copies of the state: {"predators": (B,P,2), "prey": (B,Q,2), "prey_alive": (B,Q), "t": (B,)}."""

@@ -204,6 +204,7 @@ class Steering:
         self.rules = rules
         self.H, self.W = int(shape[0]), int(shape[1])
         self.table = move_distance_table(rules, self.H, self.W)
+        self._rows = self.table.tolist()  # the same table as Python floats: targets() looks up a dozen entries
         self.delta = np.asarray(rules.action_delta, dtype=np.int64)  # (A, 2)
 
     def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -215,24 +216,39 @@ class Steering:
         return self.table[r, c]
 
     def targets(self, predators: np.ndarray, cells: Sequence[Cells]) -> tuple[np.ndarray, np.ndarray]:
+        """Each predator's target cell (B, P, 2) int64 and whether it has one (B, P) bool (the class docstring).
+        A few predators and cells a grid: Python numbers, not numpy arrays of a dozen entries."""
         predators = np.asarray(predators)
         B, P, _ = predators.shape
-        target = np.zeros((B, P, 2), dtype=np.int64)
-        has = np.zeros((B, P), dtype=bool)
-        for b in range(B):
+        if not any(cells[b] for b in range(B)):
+            return np.zeros((B, P, 2), dtype=np.int64), np.zeros((B, P), dtype=bool)
+        H, W, rows = self.H, self.W, self._rows
+        target = [[[0, 0]] * P for _ in range(B)]
+        has = [[False] * P for _ in range(B)]
+        for b, here in enumerate(predators.tolist()):
             if not cells[b]:
                 continue
-            g = np.asarray(cells[b], dtype=np.int64).reshape(-1, 2)
-            d = self.distance(predators[b][:, None, :], g[None])  # (P, G)
-            free = d.copy()
+            g = np.asarray(cells[b], dtype=np.int64).reshape(-1, 2).tolist()
+            # moves from each predator to each cell: distance(), displacements clipped to the table
+            d = [
+                [rows[min(max(r - pr + H - 1, 0), 2 * H - 2)][min(max(c - pc + W - 1, 0), 2 * W - 2)] for r, c in g]
+                for pr, pc in here
+            ]
+            free_p, free_k = list(range(P)), list(range(len(g)))
             for _ in range(min(P, len(g))):
-                p, k = np.unravel_index(np.argmin(free), free.shape)  # nearest pair first; ties in index order
-                target[b, p], has[b, p] = g[k], True
-                free[p, :] = np.inf
-                free[:, k] = np.inf
-            for p in np.flatnonzero(~has[b]).tolist():
-                target[b, p], has[b, p] = g[int(np.argmin(d[p]))], True
-        return target, has
+                best, bp, bk = np.inf, free_p[0], free_k[0]
+                for p in free_p:  # nearest pair first; ties in index order (row-major, as np.argmin)
+                    dp = d[p]
+                    for k in free_k:
+                        if dp[k] < best:
+                            best, bp, bk = dp[k], p, k
+                target[b][bp], has[b][bp] = g[bk], True
+                free_p.remove(bp)
+                free_k.remove(bk)
+            for p in free_p:  # left over: its own nearest cell (the first on ties)
+                dp = d[p]
+                target[b][p], has[b][p] = g[dp.index(min(dp))], True
+        return np.array(target, dtype=np.int64).reshape(B, P, 2), np.array(has, dtype=bool).reshape(B, P)
 
     def toward(self, predators: np.ndarray, cells: Sequence[Cells], mask: np.ndarray, targets=None) -> np.ndarray:
         """``targets``: this step's ``targets(predators, cells)`` when the caller has them already."""

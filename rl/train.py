@@ -414,6 +414,7 @@ class Trainer:
         self.recorder = None
         self._near, self._epoch_t0 = 0, time.perf_counter()  # this epoch's training steps near a prey, its start
         self.recording: dict = {}  # what recording cost (seconds in the loop, in the recorder, at close)
+        self._guidance_rows: list[str] = []  # guidance.jsonl lines not yet written (_log_guidance)
         if resume:
             self._resume()
         else:
@@ -549,12 +550,15 @@ class Trainer:
         )
 
     def _guidance_log_size(self) -> int:
+        self._write_guidance()
         p = self.dir / "guidance.jsonl"
         return p.stat().st_size if p.exists() else 0
 
     def _log_guidance(self, episode: int, t: np.ndarray, cells: list, active: np.ndarray) -> None:
-        """Append the step's salient cells (guided runs): runs/NAME/guidance.jsonl, replayable; with
-        who marked each cell ("by") and the clicks that took effect at this step ("marks")."""
+        """Log the step's salient cells (guided runs) for runs/NAME/guidance.jsonl, replayable; with
+        who marked each cell ("by") and the clicks that took effect at this step ("marks"). The lines of an
+        episode are appended when it ends (:meth:`_write_guidance`: one file append an episode, not one a
+        step); a run killed within an episode plays it again from its checkpoint, which cuts the log there."""
         prov = getattr(self.guidance, "last_provenance", None)
         rows = []
         for b in range(len(cells)):
@@ -566,9 +570,15 @@ class Trainer:
                 if clicks:
                     row["marks"] = clicks
                 rows.append(json.dumps(row))
+        self._guidance_rows += rows
+
+    def _write_guidance(self) -> None:
+        """Append the logged lines not yet in runs/NAME/guidance.jsonl."""
+        rows = self._guidance_rows
         if rows:
             with open(self.dir / "guidance.jsonl", "a") as f:
                 f.write("\n".join(rows) + "\n")
+            rows.clear()
 
     def _guide_marks(self, mine: list, b: int) -> tuple[dict, list]:
         """Who marked each salient cell of grid b's steps (the run store's prov:Agent individuals and
@@ -635,17 +645,22 @@ class Trainer:
         )
         return np.concatenate([obs, extra], axis=-1)
 
-    def _ask(self, episode, env):
-        """The guide's salient cells of the grids' current state (logged), and who marked them."""
+    def _ask(self, episode, env, predators=None):
+        """The guide's salient cells of the grids' current state (logged), and who marked them; ``predators``:
+        ``env.predators`` when the caller has them already."""
         active = ~env.done
         if not active.any():
             return [[] for _ in range(env.B)], None
-        cells = self.guidance.salient(episode, int(env.t[active][0]), env.predators, env.prey, env.prey_alive)
+        if predators is None:
+            predators = env.predators
+        cells = self.guidance.salient(episode, int(env.t[active][0]), predators, env.prey, env.prey_alive)
         self._log_guidance(episode, env.t, cells, active)
         return cells, getattr(self.guidance, "last_provenance", None)
 
     def _store(self, obs, actions, rew, next_obs, term, trunc, next_mask, active, guided=None):
         grids = np.flatnonzero(active)  # which grid each row is: n-step windows are per grid
+        if len(grids) == len(active):  # every grid: views, not copies (the arrays are this step's own)
+            active = slice(None)
         if self.joint:
             A = self.train_env.A
             joint = np.zeros(actions.shape[0], dtype=np.int64)
@@ -730,41 +745,45 @@ class Trainer:
         self._episodes_begun += B
         # the guide marks the cells of each state once: before the first step, then after every step (the
         # next state's cells belong to the stored transition's next observation and shaping potential)
-        cells, prov = self._ask(episode, env) if self.guided else (None, None)
-        x = self._observe(obs, env.predators, cells)
+        # the state's predator cells (env.predators) are read once a state, by everything below that needs them
+        pred = env.predators
+        cells, prov = self._ask(episode, env, pred) if self.guided else (None, None)
+        tgt = None  # each predator's salient cell of the state, once it is known (Steering.targets)
+        x = self._observe(obs, pred, cells)
         while not env.done.all():
             active = ~env.done
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
             guided = None
-            near = _prey_near(env.predators, env.prey, env.prey_alive, rules=self.kb.rules, shape=self.cfg.shape)
-            self._near += int((near & active).sum())
+            self._near += int((env.prey_within(1) & active).sum())  # as _prey_near, on the core's own cells
             if not self.guided:
                 actions, q, att, drawn = yield from self._act(x, mask, eps, self.rngs["act"])
             else:
                 greedy, q, att, _ = yield from self._act(x, mask, 0.0, self.rngs["act"])  # exploration below
-                pred = env.predators
-                tgt = self.steering.targets(pred, cells)  # each predator's salient cell: steering, flags, shaping
+                if tgt is None:  # each predator's salient cell: steering, flags, shaping
+                    tgt = self.steering.targets(pred, cells)
                 actions = self._steer(greedy, mask, eps, pred, cells, tgt)
                 drawn = self._drawn
             next_obs, rew, term, trunc, info = env.step(actions)
             next_mask = info["action_mask"]
+            next_pred = env.predators
             if self._guide_hook is not None:
                 self._guide_hook("step", self, actions=actions, rewards=rew)
             learn_rew = rew
-            next_cells, next_prov = cells, prov
+            next_cells, next_prov, next_tgt = cells, prov, None
             if self.guided:
                 # guided: the step got the predator closer to its salient cell and is not what its greedy
                 # policy chose: information the agent did not already act on (what aPER raises)
-                guided = self.steering.closer(pred, env.predators, cells, tgt) & (actions != greedy)
-                next_cells, next_prov = self._ask(episode, env)
+                guided = self.steering.closer(pred, next_pred, cells, tgt) & (actions != greedy)
+                next_cells, next_prov = self._ask(episode, env, next_pred)
                 if cfg.shaping:  # potential-based: gamma * phi(s') - phi(s), phi(terminal) = 0
+                    next_tgt = self.steering.targets(next_pred, next_cells)  # also the next step's targets
                     phi = self.steering.potential(pred, cells, cfg.shaping_scale, tgt)
                     phi_next = np.where(
-                        term[:, None], 0.0, self.steering.potential(env.predators, next_cells, cfg.shaping_scale)
+                        term[:, None], 0.0, self.steering.potential(next_pred, next_cells, cfg.shaping_scale, next_tgt)
                     )
                     learn_rew = rew + np.where(active[:, None], cfg.gamma * phi_next - phi, 0.0).astype(rew.dtype)
-            next_x = self._observe(next_obs, env.predators, next_cells)
+            next_x = self._observe(next_obs, next_pred, next_cells)
             if before is not None:
                 trace.append(self._after(before, env, actions, q, att, rew, info, active, cells, drawn))
                 trace[-1]["provenance"] = prov if self.guided else None
@@ -777,7 +796,8 @@ class Trainer:
             if out is not None:
                 losses.append(out["loss"])
                 qs.append(out["q_mean"])
-            x, mask, cells, prov = next_x, next_mask, next_cells, next_prov
+            x, mask, cells, prov, pred, tgt = next_x, next_mask, next_cells, next_prov, next_pred, next_tgt
+        self._write_guidance()
         rows = []
         for b in range(B):
             rows.append(
@@ -965,6 +985,7 @@ class Trainer:
         finally:
             if bar:
                 bar.close()
+            self._write_guidance()
             if hasattr(self.guidance, "close"):
                 self.guidance.close()
             self.writer.close()

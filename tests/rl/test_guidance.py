@@ -185,6 +185,54 @@ def test_steering_spreads_predators_over_the_cells_in_move_distance(rules):
     assert (st.potential(pred, [[]]) == 0).all()
 
 
+def _with_diagonals(rules):
+    import dataclasses
+
+    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
+    return dataclasses.replace(rules, action_delta=king, is_stay=(king == 0).all(axis=1))
+
+
+def _targets_reference(st, predators, cells):
+    """Steering.targets as one numpy argmin over the (P, G) distances at a time: the plain statement of the rule."""
+    B, P, _ = predators.shape
+    target, has = np.zeros((B, P, 2), dtype=np.int64), np.zeros((B, P), dtype=bool)
+    for b in range(B):
+        if not cells[b]:
+            continue
+        g = np.asarray(cells[b], dtype=np.int64).reshape(-1, 2)
+        d = st.distance(predators[b][:, None, :], g[None])
+        free = d.copy()
+        for _ in range(min(P, len(g))):
+            p, k = np.unravel_index(np.argmin(free), free.shape)
+            target[b, p], has[b, p] = g[k], True
+            free[p, :], free[:, k] = np.inf, np.inf
+        for p in np.flatnonzero(~has[b]):
+            target[b, p], has[b, p] = g[int(np.argmin(d[p]))], True
+    return target, has
+
+
+@pytest.mark.parametrize("shape", [(5, 8), (3, 3), (1, 6)])
+def test_steering_targets_equal_the_argmin_statement_with_ties(rules, shape):
+    """Random predators and cells on small grids (many ties, repeated cells, cells beyond the edge, grids
+    without cells), with the shipped moves and with diagonals: the same targets as the numpy argmin."""
+    from rl.guidance import Steering
+
+    H, W = shape
+    rng = np.random.default_rng(3)
+    for r in (rules, _with_diagonals(rules)):
+        st = Steering(r, shape)
+        for _ in range(300):
+            B, P = int(rng.integers(1, 4)), int(rng.integers(1, 6))
+            pred = np.stack([rng.integers(0, H, (B, P)), rng.integers(0, W, (B, P))], -1)
+            cells = [
+                [(int(rng.integers(-1, H + 1)), int(rng.integers(-1, W + 1))) for _ in range(rng.integers(0, 6))]
+                for _ in range(B)
+            ]
+            got, want = st.targets(pred, cells), _targets_reference(st, pred, cells)
+            assert got[0].dtype == want[0].dtype and got[1].dtype == want[1].dtype
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
 def test_salient_fields_nearest_first_and_padded():
     from rl.tokens import salient_fields
 

@@ -564,3 +564,23 @@ def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant,
         captures += int(info["captured"].sum())
         moved += int((before != c.prey).any(-1).sum())
     assert captures and moved  # prey were captured and moved on the way
+
+
+@pytest.mark.parametrize("moves", ["shipped", "diagonals"])
+def test_prey_within_is_the_trainers_prey_near(rules, moves):
+    """PursuitCore.prey_within (what the trainer counts as train_prey_near) against rl.train._prey_near on the
+    core's positions along random games, with the shipped moves and with diagonal ones (a diagonal prey is
+    one move away)."""
+    from rl.train import _prey_near
+
+    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
+    r = rules if moves == "shipped" else dataclasses.replace(rules, action_delta=king, is_stay=(king == 0).all(axis=1))
+    c = core(r, (5, 8), P=3, Q=2, mode="R", B=32, seed=2, auto_reset=True)
+    c.reset()
+    seen = set()
+    for _ in random_run(c, 40, seed=4):
+        for near in (1, 2):
+            got = c.prey_within(near)
+            assert got.tolist() == _prey_near(c.predators, c.prey, c.prey_alive, near, r, c.shape).tolist()
+            seen.update(got.tolist())
+    assert seen == {True, False}
