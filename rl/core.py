@@ -272,6 +272,10 @@ class PursuitCore:
         self._option_events = dict(rules.option_events)  # new reward events: event name -> OptionClass
         #: [(component, (1, P) float32 row of its value)] in the rules' order
         self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
+        # what step counts for an event that happened nowhere: False when every value is finite (the component is
+        # then 0 everywhere, +0.0 as the product gives); with an infinite value, no shortcut (0 * inf is nan)
+        finite = all(np.isfinite(row).all() for _, row in self._reward_rows)
+        self._none = False if finite else np.zeros((B, P), dtype=np.float32)
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) float32 of one predator's observation: own cell and alive in [0, 1], offsets in [-1, 1]."""
@@ -430,6 +434,12 @@ class PursuitCore:
 
     def _observe(self, pred, prey, alive):
         n = pred.shape[0]
+        if USE_JIT:
+            out = np.empty((n, self.P, self.obs_dim), dtype=np.float32)
+            _kernel("observe")(pred, prey, alive, self._rc_norm, out)
+            if self.prey_neighbours and self.Q:
+                self._prey_neighbour_fields(pred, prey, alive, out[:, :, self._nb_col0 :])
+            return out
         x = np.concatenate(
             [self._rc_norm[pred].reshape(n, -1), self._rc_norm[prey].reshape(n, -1), alive.astype(np.float32)], axis=1
         )
@@ -467,13 +477,15 @@ class PursuitCore:
         blocked &= alive[:, :, None]
         return blocked.astype(np.float32)
 
-    def _prey_neighbour_fields(self, pred, prey, alive):
+    def _prey_neighbour_fields(self, pred, prey, alive, out=None):
         """(n, P, Q * (K + 2)) float32: per prey, its K neighbour cells' blocked flags, then the (row, col) offset
         from the predator to the nearest of them it could still fill (on the grid, held by no other predator;
-        (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
+        (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey. The compiled loop
+        writes them into ``out`` when given (the observation's columns)."""
         n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
         if USE_JIT:
-            out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
+            if out is None:
+                out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
             # the capture rule's classes: the loop looks up the local ones' union; the others are evaluated
             # on the grid here and handed in (empty when every class is local)
             given = self._no_given if self._cap_local else self._prey_blocked(pred, prey, alive).astype(np.bool_)
@@ -717,6 +729,7 @@ class PursuitCore:
         moving = new != cur
         # (2) conflicts: more than max_predators_per_cell predators end in one cell
         conflict = np.zeros((B, P), dtype=bool)
+        any_conflict = False
         cap = self.rules.max_predators_per_cell
         same = new[:, :, None] == new[:, None, :]
         n_loops = P if P > 1 and same.sum() > B * P else 0  # no two predators aim at one cell: done
@@ -746,6 +759,7 @@ class PursuitCore:
                 if not cancel.any():
                     break
             conflict |= cancel
+            any_conflict = True
             moving &= ~cancel
             new = np.where(cancel, cur, new)
         self._pred = new
@@ -754,6 +768,7 @@ class PursuitCore:
 
         # (3) capture
         captured = None
+        any_captured = False
         if Q:
             if USE_JIT and self._cap_local:
                 captured = np.empty((B, Q), dtype=bool)
@@ -772,7 +787,8 @@ class PursuitCore:
                 captured &= self.prey_alive
             if any_done:
                 captured &= active[:, None]
-            if captured.any():
+            any_captured = bool(captured.any())
+            if any_captured:
                 self.prey_alive &= ~captured
                 if self._need_prey_occ:
                     self._occ_prey.reshape(-1)[self._boff1 + np.where(captured, self._prey, self._DUMP)] = False
@@ -782,27 +798,30 @@ class PursuitCore:
         else:
             captured = np.zeros((B, 0), dtype=bool)
 
-        # rewards: every component (in the rules' order) is its value times the count of its event
+        # rewards: every component (in the rules' order) is its value times the count of its event (False: the
+        # event happened nowhere, so, every value being finite, the component is 0: zeros, not a product)
         parts = {}
-        counts = {}
+        counts: dict = {}
         for comp, row in self._reward_rows:
             event = comp.event
             if event not in counts:
                 if event == "step":
                     counts[event] = active[:, None] if any_done else None  # None: every grid
                 elif event == "capture":
-                    counts[event] = captured.sum(1, dtype=np.float32)[:, None]
+                    counts[event] = captured.sum(1, dtype=np.float32)[:, None] if any_captured else self._none
                 elif event == "distance":
                     counts[event] = self._distance_counts(active if any_done else None)
                 elif event == "blocking_distance":
                     counts[event] = self._blocking_distance_counts(active if any_done else None)
                 elif event == "conflict":
-                    counts[event] = conflict
+                    counts[event] = conflict if any_conflict else self._none
                 else:  # a new event: once per predator whose chosen option is in its class
                     counts[event] = self._option_counts(self._option_events[event], before, conflict, active)
             cnt = counts[event]
             if cnt is None:
                 parts[comp.name] = row.repeat(B, 0)
+            elif cnt is False:
+                parts[comp.name] = np.zeros((B, P), dtype=np.float32)
             else:
                 v = np.multiply(cnt, row, dtype=np.float32)
                 v += 0.0  # no -0.0 where the event did not happen
@@ -918,9 +937,9 @@ class PursuitCore:
         else:
             d = np.full(self._pred.shape, np.inf)
         fallback = ~np.isfinite(d)
-        if fallback.any():
+        if fallback.any():  # _distance_counts is finite (0 when no prey is left)
             d = np.where(fallback, self._distance_counts(None), d)
-        cnt = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+        cnt = d.astype(np.float32)
         if active is not None:
             cnt *= active[:, None]
         return cnt

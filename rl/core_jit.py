@@ -14,7 +14,7 @@ The meaning stays in ``rl/core.py``: these kernels take the core's own tables (n
 the move-distance table, which cell predicates block a capture) and do the same integer lookups
 and the same float64 divisions and float32 casts as ``PursuitCore._prey_blocked``,
 ``_free_cells``, ``_prey_neighbour_fields``, ``_compute_mask``, the capture of ``step`` and
-``_move_prey``, in the same order (first neighbour on ties), so
+``_move_prey`` and ``_observe``, in the same order (first neighbour on ties), so
 the results are the same bit for bit (``tests/rl/test_rl_core.py`` runs both paths on random
 states of odd shapes). ``rl.core.USE_JIT = False`` keeps the numpy path.
 """
@@ -222,6 +222,36 @@ def move_prey(
         prey[b, q] = new
 
 
+@_jit
+def observe(pred, prey, alive, rc_norm, out):  # pragma: no cover
+    # out (n, P, D) float32, columns up to 2 + 3Q + 2(P-1): PursuitCore._observe's fields before the prey
+    # neighbours. The numpy path's product with the 0/+-1 map has at most two nonzero terms per entry, so
+    # it is the one float32 subtraction here, bit for bit (the difference of two float32 is rounded once)
+    n, P = pred.shape
+    Q = prey.shape[1]
+    for b in range(n):
+        for p in range(P):
+            me = pred[b, p]
+            out[b, p, 0] = rc_norm[me, 0]
+            out[b, p, 1] = rc_norm[me, 1]
+            for q in range(Q):
+                i = 2 + 3 * q
+                if alive[b, q]:
+                    out[b, p, i] = rc_norm[prey[b, q], 0] - rc_norm[me, 0]
+                    out[b, p, i + 1] = rc_norm[prey[b, q], 1] - rc_norm[me, 1]
+                    out[b, p, i + 2] = 1.0
+                else:  # a captured prey's fields are 0
+                    out[b, p, i] = 0.0
+                    out[b, p, i + 1] = 0.0
+                    out[b, p, i + 2] = 0.0
+            i = 2 + 3 * Q
+            for j in range(P):
+                if j != p:
+                    out[b, p, i] = rc_norm[pred[b, j], 0] - rc_norm[me, 0]
+                    out[b, p, i + 1] = rc_norm[pred[b, j], 1] - rc_norm[me, 1]
+                    i += 2
+
+
 def kernels() -> dict:
     """The compiled loops by name (compiled on first call, cached on disk by numba)."""
     return {
@@ -230,4 +260,5 @@ def kernels() -> dict:
         "legal_mask": legal_mask,
         "captured_prey": captured_prey,
         "move_prey": move_prey,
+        "observe": observe,
     }

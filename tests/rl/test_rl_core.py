@@ -584,3 +584,18 @@ def test_prey_within_is_the_trainers_prey_near(rules, moves):
             assert got.tolist() == _prey_near(c.predators, c.prey, c.prey_alive, near, r, c.shape).tolist()
             seen.update(got.tolist())
     assert seen == {True, False}
+
+
+@pytest.mark.parametrize("value", [10.0, -1.0, np.inf])
+def test_a_reward_whose_event_happened_nowhere_is_its_value_times_zero(rules, value):
+    """The step skips the product for an event that happened nowhere (no capture, no conflict): the component is
+    then +0.0 everywhere, as the product plus 0.0 is; with an infinite value it is the product's nan."""
+    comps = tuple(dataclasses.replace(c, value=value) for c in rules.rewards)
+    c = core(dataclasses.replace(rules, rewards=comps), (5, 8), P=2, Q=1, B=3)
+    c.set_state(predators=[(0, 0), (4, 0)], prey=[(2, 5)])
+    with np.errstate(invalid="ignore"):  # 0 * inf
+        _, _, _, _, info = c.step(np.array([[act(rules, "right"), act(rules, "right")]] * 3))
+        want = np.multiply(np.zeros((3, 2), np.float32), np.float32(value), dtype=np.float32) + np.float32(0.0)
+    for comp in ("capture_reward", "conflict_penalty"):
+        got = info["reward_parts"][comp]
+        assert got.shape == (3, 2) and got.dtype == np.float32 and got.tobytes() == want.tobytes()
