@@ -695,9 +695,11 @@ class PursuitCore:
             if actions.dtype.kind != "f" or not np.array_equal(actions, np.round(actions)):
                 raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
             actions = actions.astype(np.int64)
-        # one check for both ends: a negative action wraps to a huge unsigned value
-        if actions.astype(np.uint64).max() >= self.A:
-            raise ValueError(f"actions must be in [0, {self.A}), got values in [{actions.min()}, {actions.max()}]")
+        out_of_range = f"actions must be in [0, {self.A}), got values in [{{}}, {{}}]"
+        # one check for both ends: a negative action wraps to a huge unsigned value (with the compiled loop
+        # and no hold: there)
+        if (hold is not None or not USE_JIT) and actions.astype(np.uint64).max() >= self.A:
+            raise ValueError(out_of_range.format(actions.min(), actions.max()))
         if hold is not None:
             hold = np.asarray(hold, dtype=bool)
             if hold.shape != (B, P):
@@ -712,30 +714,51 @@ class PursuitCore:
 
         # (1) predators move: illegal (or off-grid) actions are carried out as stay ("no move": the
         # predator keeps its cell); so are held predators' (`hold`)
-        flat_idx = self._pa_base + actions
-        legal = self._mask.reshape(-1)[flat_idx]
-        ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
-        if any_done:
-            ok = ok & active[:, None]
-        if hold is not None:
-            ok = ok & ~hold
-            legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
         cur = self._pred
-        chosen_tgt = self._tgt.reshape(-1)[flat_idx]
+        if USE_JIT and hold is None:  # the compiled loop: the same gathers, and whether two end in one cell
+            legal = np.empty((B, P), dtype=bool)
+            chosen_tgt = np.empty((B, P), dtype=np.int64)
+            new = np.empty((B, P), dtype=np.int64)
+            shared = _kernel("chosen_moves")(
+                actions if actions.dtype == np.int64 else actions.astype(np.int64),
+                self.A,
+                self._mask,
+                self._ok,
+                self._tgt,
+                cur,
+                active if any_done else self._no_active,
+                legal,
+                chosen_tgt,
+                new,
+            )
+            if shared < 0:
+                raise ValueError(out_of_range.format(actions.min(), actions.max()))
+            same = None
+        else:
+            flat_idx = self._pa_base + actions
+            legal = self._mask.reshape(-1)[flat_idx]
+            ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
+            if any_done:
+                ok = ok & active[:, None]
+            if hold is not None:
+                ok = ok & ~hold
+                legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
+            chosen_tgt = self._tgt.reshape(-1)[flat_idx]
+            new = np.where(ok, chosen_tgt, cur)
+            same = new[:, :, None] == new[:, None, :]
+            shared = P > 1 and same.sum() > B * P
         before = None
         if self._option_events or self._favours is not None:  # what option classes read: the state it was chosen in
             before = self._option_state(actions, legal, chosen_tgt)
-        new = np.where(ok, chosen_tgt, cur)
-        moving = new != cur
         # (2) conflicts: more than max_predators_per_cell predators end in one cell
         conflict = np.zeros((B, P), dtype=bool)
         any_conflict = False
         cap = self.rules.max_predators_per_cell
-        same = new[:, :, None] == new[:, None, :]
-        n_loops = P if P > 1 and same.sum() > B * P else 0  # no two predators aim at one cell: done
+        n_loops = P if shared else 0  # no two predators aim at one cell: done
         favoured = self._favoured(before) if n_loops and self._favours is not None else None
+        moving = new != cur if n_loops else None
         for i in range(n_loops):
-            if i:
+            if i or same is None:
                 same = new[:, :, None] == new[:, None, :]
             over = same.sum(-1) > cap
             over &= moving
@@ -763,8 +786,11 @@ class PursuitCore:
             moving &= ~cancel
             new = np.where(cancel, cur, new)
         self._pred = new
-        self._occ_pred.fill(False)
-        self._occ_pred.reshape(-1)[self._boff1 + new] = True
+        if USE_JIT:
+            _kernel("occupy")(self._occ_pred, new)
+        else:
+            self._occ_pred.fill(False)
+            self._occ_pred.reshape(-1)[self._boff1 + new] = True
 
         # (3) capture
         captured = None
@@ -833,18 +859,30 @@ class PursuitCore:
             rewards = np.zeros((B, P), dtype=np.float32)
 
         # episode ends
-        if any_done:
-            self.t += active
+        if USE_JIT:
+            terminated, truncated, ended = (np.empty(B, dtype=bool) for _ in range(3))
+            any_ended = _kernel("episode_ends")(
+                self.t,
+                active if any_done else self._no_active,
+                self.prey_alive,
+                self.max_steps or 0,
+                terminated,
+                truncated,
+                ended,
+            )
         else:
-            self.t += 1
-        terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
-        if self.max_steps:
-            truncated = (self.t >= self.max_steps) & ~terminated
-        else:
-            truncated = np.zeros(B, dtype=bool)
-        ended = terminated | truncated
+            if any_done:
+                self.t += active
+            else:
+                self.t += 1
+            terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
+            if self.max_steps:
+                truncated = (self.t >= self.max_steps) & ~terminated
+            else:
+                truncated = np.zeros(B, dtype=bool)
+            ended = terminated | truncated
+            any_ended = bool(ended.any())
         info = {"reward_parts": parts, "captured": captured, "illegal": ~legal, "conflict": conflict}
-        any_ended = bool(ended.any())
         if self.auto_reset and any_ended:
             rows = np.flatnonzero(ended)
             final = np.zeros((B, P, self.obs_dim), dtype=np.float32)
@@ -929,9 +967,14 @@ class PursuitCore:
         live prey is held by others; 0 when no prey is left)."""
         if self.Q and USE_JIT:
             d = np.empty(self._pred.shape, dtype=np.float64)
-            _kernel("nearest_free")(
+            finite = _kernel("nearest_free")(
                 self._pred, self._prey, self.prey_alive, self._nb, self.OFF, self._dist_table, self.H, self.W, d
             )
+            if finite:  # the common case, without the checks below
+                cnt = d.astype(np.float32)
+                if active is not None:
+                    cnt *= active[:, None]
+                return cnt
         elif self.Q:
             d = self._free_cells(self._pred, self._prey, self.prey_alive)[0].min((-1, -2))
         else:

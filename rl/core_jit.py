@@ -112,8 +112,10 @@ def neighbour_fields(
 
 @_jit
 def nearest_free(pred, prey, alive, nb, off_cell, dist, H, W, out):  # pragma: no cover
-    # out (n, P) float64: the min over prey and neighbours of PursuitCore._free_cells' distances
+    # out (n, P) float64: the min over prey and neighbours of PursuitCore._free_cells' distances;
+    # returns whether every one is finite
     n, P = pred.shape
+    finite = True
     for b in range(n):
         for p in range(P):
             best = np.inf
@@ -122,6 +124,62 @@ def nearest_free(pred, prey, alive, nb, off_cell, dist, H, W, out):  # pragma: n
                 if d < best:
                     best = d
             out[b, p] = best
+            finite = finite and best < np.inf
+    return finite
+
+
+@_jit
+def chosen_moves(actions, n_actions, mask, ok, tgt, cur, active, legal, chosen, new):  # pragma: no cover
+    # step's (1): -1 if an action is outside [0, n_actions) (nothing written); else legal (n, P) the
+    # chosen action's legality (mask), chosen its target cell (tgt), new the cell each predator moves
+    # to (the target where ok, and the grid is active (active empty: every grid); else its cell cur),
+    # and returns 1 if two predators of a grid end in one cell (a conflict may follow), else 0
+    n, P = actions.shape
+    for b in range(n):
+        for p in range(P):
+            if actions[b, p] < 0 or actions[b, p] >= n_actions:
+                return -1
+    shared = 0
+    for b in range(n):
+        go_b = active.shape[0] == 0 or active[b]
+        for p in range(P):
+            a = actions[b, p]
+            legal[b, p] = mask[b, p, a]
+            chosen[b, p] = tgt[b, p, a]
+            new[b, p] = chosen[b, p] if ok[b, p, a] and go_b else cur[b, p]
+            for j in range(p):
+                if new[b, j] == new[b, p]:
+                    shared = 1
+    return shared
+
+
+@_jit
+def occupy(occ, cells):  # pragma: no cover
+    # occ (n, width) bool: True at each grid's cells (n, m), False elsewhere
+    occ[:] = False
+    for b in range(cells.shape[0]):
+        for i in range(cells.shape[1]):
+            occ[b, cells[b, i]] = True
+
+
+@_jit
+def episode_ends(t, active, alive, max_steps, terminated, truncated, ended):  # pragma: no cover
+    # step's episode ends: t += 1 in the active grids (active empty: every grid); terminated when no prey
+    # is alive, truncated at max_steps (0: no limit) unless terminated; returns whether any grid ended
+    any_ended = False
+    for b in range(t.shape[0]):
+        if active.shape[0] == 0 or active[b]:
+            t[b] += 1
+        term = True
+        for q in range(alive.shape[1]):
+            if alive[b, q]:
+                term = False
+        trunc = max_steps > 0 and t[b] >= max_steps and not term
+        terminated[b] = term
+        truncated[b] = trunc
+        ended[b] = term or trunc
+        any_ended = any_ended or term or trunc
+    return any_ended
 
 
 @_jit
@@ -261,4 +319,7 @@ def kernels() -> dict:
         "captured_prey": captured_prey,
         "move_prey": move_prey,
         "observe": observe,
+        "chosen_moves": chosen_moves,
+        "occupy": occupy,
+        "episode_ends": episode_ends,
     }

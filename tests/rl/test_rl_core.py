@@ -514,12 +514,13 @@ def test_compiled_neighbour_fields_and_blocking_distance_equal_numpy_bit_for_bit
 
 
 @pytest.mark.parametrize("shape", ODD_SHAPES)
-@pytest.mark.parametrize("variant", ["shipped", "occupied", "prey_too", "no_stay"])
-def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant, monkeypatch):
-    """rl.core_jit's legal mask, capture and prey moves against the numpy path along random games (mode R,
-    auto-reset, 64 grids, 4 predators and 3 prey, so prey block prey and die): the same masks, captures,
-    cells and random draws, for the shipped rules and for others (a rule against occupied cells, prey that
-    block a capture, prey that may not stay)."""
+@pytest.mark.parametrize("variant", ["shipped", "occupied", "prey_too", "no_stay", "random_winner", "frozen"])
+def test_compiled_step_equals_numpy(rules, shape, variant, monkeypatch):
+    """rl.core_jit's loops of a step (the chosen moves, the occupancy, the legal mask, the capture, the prey's
+    moves, the episode ends) against the numpy path along random games (mode R, 64 grids, 4 predators and 3
+    prey, so prey block prey and die): the same results, cells, counters and random draws, for the shipped
+    rules and for others (a rule against occupied cells, prey that block a capture, prey that may not stay,
+    RandomWinner conflicts), with auto-reset and without it ("frozen": ended grids stay, a step limit of 9)."""
     import rl.core as core_module
     from kbs.rules import CELL_CONFLICT, CELL_OFF_GRID, CELL_PREY
 
@@ -534,6 +535,8 @@ def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant,
         ),
         "prey_too": dataclasses.replace(rules, capture_blocking=(CELL_PREY, CELL_CONFLICT, CELL_OFF_GRID)),
         "no_stay": rules,
+        "random_winner": dataclasses.replace(rules, conflict_resolution=CONFLICT_RANDOM_WINNER),
+        "frozen": rules,
     }[variant]
     mode = "R"
     if variant == "no_stay":
@@ -541,14 +544,17 @@ def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant,
             r, prey_modes={**r.prey_modes, "R": dataclasses.replace(r.prey_modes["R"], may_stay=False)}
         )
     P, Q = (4, 3) if shape[0] * shape[1] > 8 else (2, 2)
-    twins = [core(r, shape, P=P, Q=Q, mode=mode, B=64, seed=5, auto_reset=True) for _ in "ab"]
+    kw = dict(auto_reset=False, max_steps=9) if variant == "frozen" else dict(auto_reset=True)
+    twins = [core(r, shape, P=P, Q=Q, mode=mode, B=64, seed=5, **kw) for _ in "ab"]
     masks = []
     for flag, c in zip((True, False), twins):
         monkeypatch.setattr(core_module, "USE_JIT", flag)
         masks.append(c.reset()[1]["action_mask"])
+        if variant == "frozen":  # the grids reach the step limit one after another
+            c.set_state(c.predators, c.prey, c.prey_alive, t=np.arange(64) % 9)
     assert np.array_equal(*masks)
     rng = np.random.default_rng(7)
-    captures = moved = 0
+    captures = moved = conflicts = 0
     for _ in range(60):
         a = rng.integers(0, twins[0].A, (64, P))
         got = []
@@ -556,14 +562,28 @@ def test_compiled_mask_capture_and_prey_moves_equal_numpy(rules, shape, variant,
             monkeypatch.setattr(core_module, "USE_JIT", flag)
             before = c.prey
             obs, rew, term, trunc, info = c.step(a)
+            parts = [info["reward_parts"][k] for k in sorted(info["reward_parts"])]
             got.append(
-                (obs, rew, info["action_mask"], info["captured"], c.predators, c.prey, c.prey_alive, c.rng.random())
+                [obs, rew, term, trunc, info["action_mask"], info["captured"], info["illegal"], info["conflict"]]
+                + parts
+                + [c.predators, c.prey, c.prey_alive, c.t, c.done, c._occ_pred, np.float64(c.rng.random())]
             )
         for x, y in zip(*got):
-            assert np.array_equal(x, y)
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
         captures += int(info["captured"].sum())
         moved += int((before != c.prey).any(-1).sum())
-    assert captures and moved  # prey were captured and moved on the way
+        conflicts += int(info["conflict"].sum())
+    assert moved and conflicts  # prey moved and predators met on the way
+    assert captures or variant == "frozen"  # and prey were captured (in 9 steps, perhaps not)
+    if variant == "frozen":
+        assert twins[0].done.all()  # every grid ended (at the step limit at the latest) and stayed
+    for flag, c in zip((True, False), twins):  # an action out of range is refused by both, before anything moves
+        monkeypatch.setattr(core_module, "USE_JIT", flag)
+        cells = c.predators
+        for bad in (c.A, -1):
+            with pytest.raises(ValueError, match=rf"actions must be in \[0, {c.A}\)"):
+                c.step(np.full((64, P), bad))
+        assert np.array_equal(cells, c.predators)
 
 
 @pytest.mark.parametrize("moves", ["shipped", "diagonals"])
