@@ -321,6 +321,12 @@ class PursuitCore:
         """(B,) bool: some predator is at most ``near`` of the action ontology's moves (on the empty grid,
         kbs.grid.move_distance_table) from a live prey (rl.train counts the training steps where the agents
         see a prey this near: the paper's third measure of the adaptable interface)."""
+        if USE_JIT:
+            out = np.empty(self.B, dtype=bool)
+            _kernel("prey_within")(
+                self._pred, self._prey, self.prey_alive, self._dcode, self._dcode0, self._moves_flat, near, out
+            )
+            return out
         code = self._dcode
         d = self._moves_flat[code[self._prey][:, None, :] - code[self._pred][:, :, None] + self._dcode0]  # (B, P, Q)
         return ((d <= near) & self.prey_alive[:, None, :]).any(axis=(1, 2))

@@ -310,6 +310,21 @@ def observe(pred, prey, alive, rc_norm, out):  # pragma: no cover
                     i += 2
 
 
+@_jit
+def prey_within(pred, prey, alive, code, code0, flat, near, out):  # pragma: no cover
+    # out (n,) bool: PursuitCore.prey_within: some predator at most `near` moves (flat: the flattened
+    # move-distance table, indexed by code[prey] - code[predator] + code0) from a live prey
+    n, P = pred.shape
+    for b in range(n):
+        hit = False
+        for q in range(prey.shape[1]):
+            if alive[b, q]:
+                for p in range(P):
+                    if flat[code[prey[b, q]] - code[pred[b, p]] + code0] <= near:
+                        hit = True
+        out[b] = hit
+
+
 def kernels() -> dict:
     """The compiled loops by name (compiled on first call, cached on disk by numba)."""
     return {
@@ -322,4 +337,5 @@ def kernels() -> dict:
         "chosen_moves": chosen_moves,
         "occupy": occupy,
         "episode_ends": episode_ends,
+        "prey_within": prey_within,
     }

@@ -748,7 +748,7 @@ class Trainer:
         # the state's predator cells (env.predators) are read once a state, by everything below that needs them
         pred = env.predators
         cells, prov = self._ask(episode, env, pred) if self.guided else (None, None)
-        tgt = None  # each predator's salient cell of the state, once it is known (Steering.targets)
+        tgt = phi = None  # each predator's salient cell of the state and its potential, once known (Steering)
         x = self._observe(obs, pred, cells)
         while not env.done.all():
             active = ~env.done
@@ -770,7 +770,7 @@ class Trainer:
             if self._guide_hook is not None:
                 self._guide_hook("step", self, actions=actions, rewards=rew)
             learn_rew = rew
-            next_cells, next_prov, next_tgt = cells, prov, None
+            next_cells, next_prov, next_tgt, next_phi = cells, prov, None, None
             if self.guided:
                 # guided: the step got the predator closer to its salient cell and is not what its greedy
                 # policy chose: information the agent did not already act on (what aPER raises)
@@ -778,10 +778,10 @@ class Trainer:
                 next_cells, next_prov = self._ask(episode, env, next_pred)
                 if cfg.shaping:  # potential-based: gamma * phi(s') - phi(s), phi(terminal) = 0
                     next_tgt = self.steering.targets(next_pred, next_cells)  # also the next step's targets
-                    phi = self.steering.potential(pred, cells, cfg.shaping_scale, tgt)
-                    phi_next = np.where(
-                        term[:, None], 0.0, self.steering.potential(next_pred, next_cells, cfg.shaping_scale, next_tgt)
-                    )
+                    if phi is None:
+                        phi = self.steering.potential(pred, cells, cfg.shaping_scale, tgt)
+                    next_phi = self.steering.potential(next_pred, next_cells, cfg.shaping_scale, next_tgt)
+                    phi_next = np.where(term[:, None], 0.0, next_phi)
                     learn_rew = rew + np.where(active[:, None], cfg.gamma * phi_next - phi, 0.0).astype(rew.dtype)
             next_x = self._observe(next_obs, next_pred, next_cells)
             if before is not None:
@@ -796,7 +796,15 @@ class Trainer:
             if out is not None:
                 losses.append(out["loss"])
                 qs.append(out["q_mean"])
-            x, mask, cells, prov, pred, tgt = next_x, next_mask, next_cells, next_prov, next_pred, next_tgt
+            x, mask, cells, prov, pred, tgt, phi = (
+                next_x,
+                next_mask,
+                next_cells,
+                next_prov,
+                next_pred,
+                next_tgt,
+                next_phi,
+            )
         self._write_guidance()
         rows = []
         for b in range(B):

@@ -586,19 +586,45 @@ def test_compiled_step_equals_numpy(rules, shape, variant, monkeypatch):
         assert np.array_equal(cells, c.predators)
 
 
+def _with_diagonals(rules):
+    """The shipped rules with the four diagonal moves added (each illegal where the unit moves are)."""
+    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
+    old = list(rules.action_names)
+    names = tuple(old[:4]) + ("up_left", "up_right", "down_left", "down_right") + tuple(old[4:])
+    like = list(range(4)) + [0, 0, 0, 0] + list(range(4, len(old)))  # each new action is ruled like "up"
+
+    def per_action(seq):
+        return tuple(seq[i] for i in like)
+
+    illegal = tuple(dataclasses.replace(x, applies_to=np.asarray(x.applies_to)[like]) for x in rules.illegality_rules)
+    return dataclasses.replace(
+        rules,
+        action_names=names,
+        action_iris=tuple(f"urn:test#{n}" for n in names),
+        action_classes=per_action(rules.action_classes),
+        action_delta=king,
+        is_stay=(king == 0).all(axis=1),
+        illegality_rules=illegal,
+    )
+
+
+@pytest.mark.parametrize("jit", [True, False])
 @pytest.mark.parametrize("moves", ["shipped", "diagonals"])
-def test_prey_within_is_the_trainers_prey_near(rules, moves):
-    """PursuitCore.prey_within (what the trainer counts as train_prey_near) against rl.train._prey_near on the
-    core's positions along random games, with the shipped moves and with diagonal ones (a diagonal prey is
-    one move away)."""
+def test_prey_within_is_the_trainers_prey_near(rules, moves, jit, monkeypatch):
+    """PursuitCore.prey_within (what the trainer counts as train_prey_near; compiled and numpy) against
+    rl.train._prey_near on the core's positions along random games, with the shipped moves and with diagonal
+    ones (a diagonal prey is one move away), then with one prey captured (it is not near)."""
+    import rl.core as core_module
     from rl.train import _prey_near
 
-    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
-    r = rules if moves == "shipped" else dataclasses.replace(rules, action_delta=king, is_stay=(king == 0).all(axis=1))
+    monkeypatch.setattr(core_module, "USE_JIT", jit)
+    r = rules if moves == "shipped" else _with_diagonals(rules)
     c = core(r, (5, 8), P=3, Q=2, mode="R", B=32, seed=2, auto_reset=True)
     c.reset()
     seen = set()
-    for _ in random_run(c, 40, seed=4):
+    for i, _ in enumerate(random_run(c, 40, seed=4)):
+        if i == 20:
+            c.set_state(c.predators, c.prey, prey_alive=[True, False])
         for near in (1, 2):
             got = c.prey_within(near)
             assert got.tolist() == _prey_near(c.predators, c.prey, c.prey_alive, near, r, c.shape).tolist()
