@@ -395,11 +395,14 @@ class PursuitCore:
 
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
-        tgt = self._act_target[self._pred]  # (B, P, A) flat targets
         if USE_JIT and self._mask_rules is not None:
+            tgt = np.empty((self.B, self.P, self.A), dtype=np.int64)  # (B, P, A) flat targets
             legal = np.empty(tgt.shape, dtype=bool)
-            _kernel("legal_mask")(tgt, self._pred, self._prey, self.prey_alive, self.OFF, *self._mask_rules, legal)
+            _kernel("legal_mask")(
+                self._act_target, self._pred, self._prey, self.prey_alive, self.OFF, *self._mask_rules, tgt, legal
+            )
         else:
+            tgt = self._act_target[self._pred]  # (B, P, A) flat targets
             preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
             legal = None
             for cell, applies, all_actions in self._illegal_rules:
@@ -802,9 +805,10 @@ class PursuitCore:
         captured = None
         any_captured = False
         if Q:
+            some = None  # whether any prey is captured, when the compiled loop says
             if USE_JIT and self._cap_local:
                 captured = np.empty((B, Q), dtype=bool)
-                _kernel("captured_prey")(
+                some = _kernel("captured_prey")(
                     new, self._prey, self.prey_alive, self._nb, self.OFF, self._cap_off, self._cap_table, captured
                 )
             else:
@@ -819,7 +823,8 @@ class PursuitCore:
                 captured &= self.prey_alive
             if any_done:
                 captured &= active[:, None]
-            any_captured = bool(captured.any())
+                some = None
+            any_captured = bool(captured.any()) if some is None else some
             if any_captured:
                 self.prey_alive &= ~captured
                 if self._need_prey_occ:

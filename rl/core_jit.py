@@ -197,18 +197,20 @@ def _occupants(pred, prey, alive, b, cell):  # pragma: no cover
 
 
 @_jit
-def legal_mask(tgt, pred, prey, alive, off_cell, tables, offs, applies, out):  # pragma: no cover
-    # out (n, P, A) bool: PursuitCore._compute_mask's legal actions. Action a of predator p is illegal
-    # when some rule r applies to it (applies[r, a]) and its target cell tgt[b, p, a] is of the rule's
-    # cell class: off the grid and offs[r], or on the grid and tables[r] at the cell's (predators, live
-    # prey) counts, clipped at the table's last index (kbs.rules.CellClass.upto)
+def legal_mask(act_target, pred, prey, alive, off_cell, tables, offs, applies, tgt, out):  # pragma: no cover
+    # tgt (n, P, A) int64: each action's target cell (act_target at the predator's cell); out (n, P, A)
+    # bool: PursuitCore._compute_mask's legal actions. Action a of predator p is illegal when some rule r
+    # applies to it (applies[r, a]) and its target cell is of the rule's cell class: off the grid and
+    # offs[r], or on the grid and tables[r] at the cell's (predators, live prey) counts, clipped at the
+    # table's last index (kbs.rules.CellClass.upto)
     n, P, A = tgt.shape
     R = tables.shape[0]
     C = tables.shape[1] - 1
     for b in range(n):
         for p in range(P):
             for a in range(A):
-                cell = tgt[b, p, a]
+                cell = act_target[pred[b, p], a]
+                tgt[b, p, a] = cell
                 ok = True
                 if cell == off_cell:
                     for r in range(R):
@@ -227,10 +229,12 @@ def legal_mask(tgt, pred, prey, alive, off_cell, tables, offs, applies, out):  #
 @_jit
 def captured_prey(pred, prey, alive, nb, off_cell, off_blocks, grid_blocks, out):  # pragma: no cover
     # out (n, Q) bool: the live prey every neighbour cell of which blocks the capture (off the grid and
-    # off_blocks, or on the grid and grid_blocks at its counts, as in neighbour_fields): step's capture
+    # off_blocks, or on the grid and grid_blocks at its counts, as in neighbour_fields): step's capture;
+    # returns whether any prey is captured
     n, Q = prey.shape
     K = nb.shape[1]
     C = grid_blocks.shape[0] - 1
+    some = False
     for b in range(n):
         for q in range(Q):
             every = bool(alive[b, q])
@@ -244,6 +248,8 @@ def captured_prey(pred, prey, alive, nb, off_cell, off_blocks, grid_blocks, out)
                     n_pred, n_prey = _occupants(pred, prey, alive, b, cell)
                     every = grid_blocks[min(n_pred, C), min(n_prey, C)]
             out[b, q] = every
+            some = some or every
+    return some
 
 
 @_jit

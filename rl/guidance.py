@@ -205,15 +205,19 @@ class Steering:
         self.H, self.W = int(shape[0]), int(shape[1])
         self.table = move_distance_table(rules, self.H, self.W)
         self._rows = self.table.tolist()  # the same table as Python floats: targets() looks up a dozen entries
+        self._origin = np.array([self.H - 1, self.W - 1])  # the table's index of displacement (0, 0)
+        self._last = np.array([2 * self.H - 2, 2 * self.W - 2])
         self.delta = np.asarray(rules.action_delta, dtype=np.int64)  # (A, 2)
 
     def distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Fewest moves from cells ``a`` to cells ``b`` (broadcast, (..., 2) each) on the empty grid."""
-        d = np.asarray(b) - np.asarray(a)
-        # a move off the grid: clipped (it is illegal anyway); minimum/maximum, as np.clip costs ~10x more here
-        r = np.minimum(np.maximum(d[..., 0] + (self.H - 1), 0), 2 * self.H - 2)
-        c = np.minimum(np.maximum(d[..., 1] + (self.W - 1), 0), 2 * self.W - 2)
-        return self.table[r, c]
+        d = np.subtract(b, a)
+        # the table's index, a move off the grid clipped (it is illegal anyway): in place on both columns at once,
+        # with minimum/maximum, as np.clip costs ~10x more here
+        d += self._origin
+        np.maximum(d, 0, out=d)
+        np.minimum(d, self._last, out=d)
+        return self.table[d[..., 0], d[..., 1]]
 
     def targets(self, predators: np.ndarray, cells: Sequence[Cells]) -> tuple[np.ndarray, np.ndarray]:
         """Each predator's target cell (B, P, 2) int64 and whether it has one (B, P) bool (the class docstring).
