@@ -85,6 +85,18 @@ from ._rules import grid_shape, resolve_rules
 USE_JIT = True
 
 _DEFAULT = object()
+_KERNELS: dict = {}
+
+
+def _kernel(name: str):
+    """A compiled loop of rl.core_jit (imported on first use: numba loads only for a core that steps)."""
+    if not _KERNELS:
+        from .core_jit import kernels
+
+        _KERNELS.update(kernels())
+    return _KERNELS[name]
+
+
 _EVENTS = tuple(REWARD_EVENTS.values())  # the built-in kinds; a new event is one of rules.option_events
 _OPTION_KEYS = ("predators", "prey")
 
@@ -195,6 +207,12 @@ class PursuitCore:
         self._nbx = np.concatenate([self._nb, np.arange(HW)[:, None]], axis=1)  # (HW, K+1): + own cell
         sr, sc = max(H - 1, 1), max(W - 1, 1)
         self._rc_norm = np.stack([rows / sr, cols / sc], axis=1).astype(np.float32)  # (HW, 2)
+        self._rc = np.stack([rows, cols], axis=1)  # (HW, 2) int64: each flat cell's (row, col)
+        # a displacement (drow, dcol) between two cells as one index into the flattened (2H-1, 2W-1) move-distance
+        # table (kbs.grid.move_distance_table): code[b] - code[a] + (H-1)(2W-1) + W-1
+        self._dcode = rows * (2 * W - 1) + cols
+        self._dcode0 = (H - 1) * (2 * W - 1) + W - 1
+        self._moves_flat = move_distance_table(rules, H, W).reshape(-1)
         # illegality rules grouped by the cell predicate they test: predicate -> (A,) bool
         illegal = {}
         for rule in rules.illegality_rules:
@@ -204,6 +222,20 @@ class PursuitCore:
         self._classes = {c: rules.cell_class(c, "an illegality rule") for c in illegal}
         self._illegal_rules = [(c, a, bool(a.all())) for c, a in illegal.items() if a.any()]
         self._illegal_cells = [c for c, _, _ in self._illegal_rules]
+        # the illegality rules for the compiled mask (rl.core_jit.legal_mask), when every class they name is
+        # local: per rule its class's table over (predators, live prey), whether off-grid cells are of it, and
+        # the actions it applies to; None: the numpy path
+        self._mask_rules = None
+        if all(self._classes[c].local for c in self._illegal_cells):
+            C = max([1] + [self._classes[c].table.shape[0] - 1 for c in self._illegal_cells])
+            R = len(self._illegal_rules)
+            self._mask_rules = (
+                np.array([self._classes[c].upto(C) for c in self._illegal_cells], dtype=np.bool_).reshape(
+                    R, C + 1, C + 1
+                ),
+                np.array([self._classes[c].off_grid for c in self._illegal_cells], dtype=np.bool_).reshape(R),
+                np.array([a for _, a, _ in self._illegal_rules], dtype=np.bool_).reshape(R, self.A),
+            )
         # does legality alone already keep every move on the grid?
         self._legal_in_grid = any(self._classes[c].off_grid and every for c, _, every in self._illegal_rules)
         self._cap_block = tuple(rules.capture_blocking)
@@ -236,9 +268,14 @@ class PursuitCore:
         # prey moves choose among K neighbours + staying; per cell, which neighbours are off the grid
         self._nbx_off = np.concatenate([self._nb == HW, np.zeros((HW, 1), dtype=bool)], axis=1)
         self._barange = np.arange(B)
+        self._no_active = np.zeros(0, dtype=bool)  # rl.core_jit.move_prey's "every grid is active"
         self._option_events = dict(rules.option_events)  # new reward events: event name -> OptionClass
         #: [(component, (1, P) float32 row of its value)] in the rules' order
         self._reward_rows = [(c, np.full((1, P), c.value, dtype=np.float32)) for c in rules.rewards]
+        # what step counts for an event that happened nowhere: False when every value is finite (the component is
+        # then 0 everywhere, +0.0 as the product gives); with an infinite value, no shortcut (0 * inf is nan)
+        finite = all(np.isfinite(row).all() for _, row in self._reward_rows)
+        self._none = False if finite else np.zeros((B, P), dtype=np.float32)
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) float32 of one predator's observation: own cell and alive in [0, 1], offsets in [-1, 1]."""
@@ -268,17 +305,31 @@ class PursuitCore:
     @property
     def predators(self) -> np.ndarray:
         """(B, P, 2) int64 (row, col) of every predator (a fresh array)."""
-        return np.stack(np.divmod(self._pred, self.W), axis=-1)
+        return self._rc[self._pred]
 
     @property
     def prey(self) -> np.ndarray:
         """(B, Q, 2) int64 (row, col) of every prey (captured prey: last cell)."""
-        return np.stack(np.divmod(self._prey, self.W), axis=-1)
+        return self._rc[self._prey]
 
     @property
     def action_mask(self) -> np.ndarray:
         """(B, P, A) bool: the legal actions of the next decision."""
         return self._mask.copy()
+
+    def prey_within(self, near: int = 1) -> np.ndarray:
+        """(B,) bool: some predator is at most ``near`` of the action ontology's moves (on the empty grid,
+        kbs.grid.move_distance_table) from a live prey (rl.train counts the training steps where the agents
+        see a prey this near: the paper's third measure of the adaptable interface)."""
+        if USE_JIT:
+            out = np.empty(self.B, dtype=bool)
+            _kernel("prey_within")(
+                self._pred, self._prey, self.prey_alive, self._dcode, self._dcode0, self._moves_flat, near, out
+            )
+            return out
+        code = self._dcode
+        d = self._moves_flat[code[self._prey][:, None, :] - code[self._pred][:, :, None] + self._dcode0]  # (B, P, Q)
+        return ((d <= near) & self.prey_alive[:, None, :]).any(axis=(1, 2))
 
     def positions(self) -> dict:
         """Copies of the state: {"predators": (B,P,2), "prey": (B,Q,2), "prey_alive": (B,Q), "t": (B,)}."""
@@ -344,14 +395,21 @@ class PursuitCore:
 
     def _compute_mask(self):
         """Legal actions from the current occupancy: sets self._mask, self._ok (legal and in-grid), self._tgt."""
-        tgt = self._act_target[self._pred]  # (B, P, A) flat targets
-        preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
-        legal = None
-        for cell, applies, all_actions in self._illegal_rules:
-            blocked = preds[cell] if all_actions else preds[cell] & applies
-            legal = ~blocked if legal is None else legal & ~blocked
-        if legal is None:
-            legal = np.ones(tgt.shape, dtype=bool)
+        if USE_JIT and self._mask_rules is not None:
+            tgt = np.empty((self.B, self.P, self.A), dtype=np.int64)  # (B, P, A) flat targets
+            legal = np.empty(tgt.shape, dtype=bool)
+            _kernel("legal_mask")(
+                self._act_target, self._pred, self._prey, self.prey_alive, self.OFF, *self._mask_rules, tgt, legal
+            )
+        else:
+            tgt = self._act_target[self._pred]  # (B, P, A) flat targets
+            preds = self._predicates(tgt, self._boff2, self._illegal_cells, asking=self._pred[:, :, None])
+            legal = None
+            for cell, applies, all_actions in self._illegal_rules:
+                blocked = preds[cell] if all_actions else preds[cell] & applies
+                legal = ~blocked if legal is None else legal & ~blocked
+            if legal is None:
+                legal = np.ones(tgt.shape, dtype=bool)
         self._mask = legal
         # boundaries cannot be crossed, whatever the illegality rules say
         self._ok = legal if self._legal_in_grid else legal & (tgt != self.OFF)
@@ -385,6 +443,12 @@ class PursuitCore:
 
     def _observe(self, pred, prey, alive):
         n = pred.shape[0]
+        if USE_JIT:
+            out = np.empty((n, self.P, self.obs_dim), dtype=np.float32)
+            _kernel("observe")(pred, prey, alive, self._rc_norm, out)
+            if self.prey_neighbours and self.Q:
+                self._prey_neighbour_fields(pred, prey, alive, out[:, :, self._nb_col0 :])
+            return out
         x = np.concatenate(
             [self._rc_norm[pred].reshape(n, -1), self._rc_norm[prey].reshape(n, -1), alive.astype(np.float32)], axis=1
         )
@@ -422,19 +486,19 @@ class PursuitCore:
         blocked &= alive[:, :, None]
         return blocked.astype(np.float32)
 
-    def _prey_neighbour_fields(self, pred, prey, alive):
+    def _prey_neighbour_fields(self, pred, prey, alive, out=None):
         """(n, P, Q * (K + 2)) float32: per prey, its K neighbour cells' blocked flags, then the (row, col) offset
         from the predator to the nearest of them it could still fill (on the grid, held by no other predator;
-        (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey."""
+        (0, 0) on one; the prey's own offset when none is left); all 0 for a captured prey. The compiled loop
+        writes them into ``out`` when given (the observation's columns)."""
         n, P, Q, K = pred.shape[0], self.P, self.Q, self.K
         if USE_JIT:
-            from .core_jit import kernels
-
-            out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
+            if out is None:
+                out = np.empty((n, P, Q * (K + 2)), dtype=np.float32)
             # the capture rule's classes: the loop looks up the local ones' union; the others are evaluated
             # on the grid here and handed in (empty when every class is local)
             given = self._no_given if self._cap_local else self._prey_blocked(pred, prey, alive).astype(np.bool_)
-            kernels()["neighbour_fields"](
+            _kernel("neighbour_fields")(
                 pred,
                 prey,
                 alive,
@@ -640,9 +704,11 @@ class PursuitCore:
             if actions.dtype.kind != "f" or not np.array_equal(actions, np.round(actions)):
                 raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
             actions = actions.astype(np.int64)
-        # one check for both ends: a negative action wraps to a huge unsigned value
-        if actions.astype(np.uint64).max() >= self.A:
-            raise ValueError(f"actions must be in [0, {self.A}), got values in [{actions.min()}, {actions.max()}]")
+        out_of_range = f"actions must be in [0, {self.A}), got values in [{{}}, {{}}]"
+        # one check for both ends: a negative action wraps to a huge unsigned value (with the compiled loop
+        # and no hold: there)
+        if (hold is not None or not USE_JIT) and actions.astype(np.uint64).max() >= self.A:
+            raise ValueError(out_of_range.format(actions.min(), actions.max()))
         if hold is not None:
             hold = np.asarray(hold, dtype=bool)
             if hold.shape != (B, P):
@@ -657,29 +723,51 @@ class PursuitCore:
 
         # (1) predators move: illegal (or off-grid) actions are carried out as stay ("no move": the
         # predator keeps its cell); so are held predators' (`hold`)
-        flat_idx = self._pa_base + actions
-        legal = self._mask.reshape(-1)[flat_idx]
-        ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
-        if any_done:
-            ok = ok & active[:, None]
-        if hold is not None:
-            ok = ok & ~hold
-            legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
         cur = self._pred
-        chosen_tgt = self._tgt.reshape(-1)[flat_idx]
+        if USE_JIT and hold is None:  # the compiled loop: the same gathers, and whether two end in one cell
+            legal = np.empty((B, P), dtype=bool)
+            chosen_tgt = np.empty((B, P), dtype=np.int64)
+            new = np.empty((B, P), dtype=np.int64)
+            shared = _kernel("chosen_moves")(
+                actions if actions.dtype == np.int64 else actions.astype(np.int64),
+                self.A,
+                self._mask,
+                self._ok,
+                self._tgt,
+                cur,
+                active if any_done else self._no_active,
+                legal,
+                chosen_tgt,
+                new,
+            )
+            if shared < 0:
+                raise ValueError(out_of_range.format(actions.min(), actions.max()))
+            same = None
+        else:
+            flat_idx = self._pa_base + actions
+            legal = self._mask.reshape(-1)[flat_idx]
+            ok = legal if self._ok is self._mask else self._ok.reshape(-1)[flat_idx]
+            if any_done:
+                ok = ok & active[:, None]
+            if hold is not None:
+                ok = ok & ~hold
+                legal = legal | hold  # held, not illegal: info["illegal"] stays False for them
+            chosen_tgt = self._tgt.reshape(-1)[flat_idx]
+            new = np.where(ok, chosen_tgt, cur)
+            same = new[:, :, None] == new[:, None, :]
+            shared = P > 1 and same.sum() > B * P
         before = None
         if self._option_events or self._favours is not None:  # what option classes read: the state it was chosen in
             before = self._option_state(actions, legal, chosen_tgt)
-        new = np.where(ok, chosen_tgt, cur)
-        moving = new != cur
         # (2) conflicts: more than max_predators_per_cell predators end in one cell
         conflict = np.zeros((B, P), dtype=bool)
+        any_conflict = False
         cap = self.rules.max_predators_per_cell
-        same = new[:, :, None] == new[:, None, :]
-        n_loops = P if P > 1 and same.sum() > B * P else 0  # no two predators aim at one cell: done
+        n_loops = P if shared else 0  # no two predators aim at one cell: done
         favoured = self._favoured(before) if n_loops and self._favours is not None else None
+        moving = new != cur if n_loops else None
         for i in range(n_loops):
-            if i:
+            if i or same is None:
                 same = new[:, :, None] == new[:, None, :]
             over = same.sum(-1) > cap
             over &= moving
@@ -703,27 +791,41 @@ class PursuitCore:
                 if not cancel.any():
                     break
             conflict |= cancel
+            any_conflict = True
             moving &= ~cancel
             new = np.where(cancel, cur, new)
         self._pred = new
-        self._occ_pred.fill(False)
-        self._occ_pred.reshape(-1)[self._boff1 + new] = True
+        if USE_JIT:
+            _kernel("occupy")(self._occ_pred, new)
+        else:
+            self._occ_pred.fill(False)
+            self._occ_pred.reshape(-1)[self._boff1 + new] = True
 
         # (3) capture
         captured = None
+        any_captured = False
         if Q:
-            nb = self._nb[self._prey]  # (B, Q, K)
-            preds = self._predicates(nb, self._boff2, self._cap_block)
-            blocked = None
-            for name in self._cap_block:
-                blocked = preds[name] if blocked is None else blocked | preds[name]
-            if blocked is None:
-                blocked = np.zeros(nb.shape, dtype=bool)
-            captured = blocked.all(-1)
-            captured &= self.prey_alive
+            some = None  # whether any prey is captured, when the compiled loop says
+            if USE_JIT and self._cap_local:
+                captured = np.empty((B, Q), dtype=bool)
+                some = _kernel("captured_prey")(
+                    new, self._prey, self.prey_alive, self._nb, self.OFF, self._cap_off, self._cap_table, captured
+                )
+            else:
+                nb = self._nb[self._prey]  # (B, Q, K)
+                preds = self._predicates(nb, self._boff2, self._cap_block)
+                blocked = None
+                for name in self._cap_block:
+                    blocked = preds[name] if blocked is None else blocked | preds[name]
+                if blocked is None:
+                    blocked = np.zeros(nb.shape, dtype=bool)
+                captured = blocked.all(-1)
+                captured &= self.prey_alive
             if any_done:
                 captured &= active[:, None]
-            if captured.any():
+                some = None
+            any_captured = bool(captured.any()) if some is None else some
+            if any_captured:
                 self.prey_alive &= ~captured
                 if self._need_prey_occ:
                     self._occ_prey.reshape(-1)[self._boff1 + np.where(captured, self._prey, self._DUMP)] = False
@@ -733,27 +835,30 @@ class PursuitCore:
         else:
             captured = np.zeros((B, 0), dtype=bool)
 
-        # rewards: every component (in the rules' order) is its value times the count of its event
+        # rewards: every component (in the rules' order) is its value times the count of its event (False: the
+        # event happened nowhere, so, every value being finite, the component is 0: zeros, not a product)
         parts = {}
-        counts = {}
+        counts: dict = {}
         for comp, row in self._reward_rows:
             event = comp.event
             if event not in counts:
                 if event == "step":
                     counts[event] = active[:, None] if any_done else None  # None: every grid
                 elif event == "capture":
-                    counts[event] = captured.sum(1, dtype=np.float32)[:, None]
+                    counts[event] = captured.sum(1, dtype=np.float32)[:, None] if any_captured else self._none
                 elif event == "distance":
                     counts[event] = self._distance_counts(active if any_done else None)
                 elif event == "blocking_distance":
                     counts[event] = self._blocking_distance_counts(active if any_done else None)
                 elif event == "conflict":
-                    counts[event] = conflict
+                    counts[event] = conflict if any_conflict else self._none
                 else:  # a new event: once per predator whose chosen option is in its class
                     counts[event] = self._option_counts(self._option_events[event], before, conflict, active)
             cnt = counts[event]
             if cnt is None:
                 parts[comp.name] = row.repeat(B, 0)
+            elif cnt is False:
+                parts[comp.name] = np.zeros((B, P), dtype=np.float32)
             else:
                 v = np.multiply(cnt, row, dtype=np.float32)
                 v += 0.0  # no -0.0 where the event did not happen
@@ -765,18 +870,30 @@ class PursuitCore:
             rewards = np.zeros((B, P), dtype=np.float32)
 
         # episode ends
-        if any_done:
-            self.t += active
+        if USE_JIT:
+            terminated, truncated, ended = (np.empty(B, dtype=bool) for _ in range(3))
+            any_ended = _kernel("episode_ends")(
+                self.t,
+                active if any_done else self._no_active,
+                self.prey_alive,
+                self.max_steps or 0,
+                terminated,
+                truncated,
+                ended,
+            )
         else:
-            self.t += 1
-        terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
-        if self.max_steps:
-            truncated = (self.t >= self.max_steps) & ~terminated
-        else:
-            truncated = np.zeros(B, dtype=bool)
-        ended = terminated | truncated
+            if any_done:
+                self.t += active
+            else:
+                self.t += 1
+            terminated = ~self.prey_alive.any(1) if Q else np.ones(B, dtype=bool)
+            if self.max_steps:
+                truncated = (self.t >= self.max_steps) & ~terminated
+            else:
+                truncated = np.zeros(B, dtype=bool)
+            ended = terminated | truncated
+            any_ended = bool(ended.any())
         info = {"reward_parts": parts, "captured": captured, "illegal": ~legal, "conflict": conflict}
-        any_ended = bool(ended.any())
         if self.auto_reset and any_ended:
             rows = np.flatnonzero(ended)
             final = np.zeros((B, P, self.obs_dim), dtype=np.float32)
@@ -860,20 +977,23 @@ class PursuitCore:
         other predator holds (0 on such a cell; the distance to the prey, at least 1, if every such cell of every
         live prey is held by others; 0 when no prey is left)."""
         if self.Q and USE_JIT:
-            from .core_jit import kernels
-
             d = np.empty(self._pred.shape, dtype=np.float64)
-            kernels()["nearest_free"](
+            finite = _kernel("nearest_free")(
                 self._pred, self._prey, self.prey_alive, self._nb, self.OFF, self._dist_table, self.H, self.W, d
             )
+            if finite:  # the common case, without the checks below
+                cnt = d.astype(np.float32)
+                if active is not None:
+                    cnt *= active[:, None]
+                return cnt
         elif self.Q:
             d = self._free_cells(self._pred, self._prey, self.prey_alive)[0].min((-1, -2))
         else:
             d = np.full(self._pred.shape, np.inf)
         fallback = ~np.isfinite(d)
-        if fallback.any():
+        if fallback.any():  # _distance_counts is finite (0 when no prey is left)
             d = np.where(fallback, self._distance_counts(None), d)
-        cnt = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+        cnt = d.astype(np.float32)
         if active is not None:
             cnt *= active[:, None]
         return cnt
@@ -886,6 +1006,27 @@ class PursuitCore:
         boff = self._boff1
         may_stay = bool(self.prey_mode.may_stay)
         b = self._barange
+        if USE_JIT:
+            move = _kernel("move_prey")
+            occ = self._occ_prey if occ_prey is not None else self._occ_pred  # (not read without prey_occ)
+            act = self._no_active if active is None else active
+            for q in range(self.Q):
+                keys = self.rng.random((B, K + 1))  # the same draws, in the same order, as the numpy path
+                move(
+                    self._prey,
+                    self.prey_alive,
+                    q,
+                    self._nbx,
+                    self._nbx_off,
+                    self._occ_pred,
+                    occ,
+                    occ_prey is not None,
+                    may_stay,
+                    keys,
+                    act,
+                    self._DUMP,
+                )
+            return
         for q in range(self.Q):
             cur = self._prey[:, q]
             nbx = self._nbx[cur]  # (B, K+1); last: own cell

@@ -511,3 +511,137 @@ def test_compiled_neighbour_fields_and_blocking_distance_equal_numpy_bit_for_bit
         assert d1 is None or d1.tobytes() == d2.tobytes()
         captures += int(info["captured"].sum())
     assert captures  # some prey were captured on the way (their fields are zeros)
+
+
+@pytest.mark.parametrize("shape", ODD_SHAPES)
+@pytest.mark.parametrize("variant", ["shipped", "occupied", "prey_too", "no_stay", "random_winner", "frozen"])
+def test_compiled_step_equals_numpy(rules, shape, variant, monkeypatch):
+    """rl.core_jit's loops of a step (the chosen moves, the occupancy, the legal mask, the capture, the prey's
+    moves, the episode ends) against the numpy path along random games (mode R, 64 grids, 4 predators and 3
+    prey, so prey block prey and die): the same results, cells, counters and random draws, for the shipped
+    rules and for others (a rule against occupied cells, prey that block a capture, prey that may not stay,
+    RandomWinner conflicts), with auto-reset and without it ("frozen": ended grids stay, a step limit of 9)."""
+    import rl.core as core_module
+    from kbs.rules import CELL_CONFLICT, CELL_OFF_GRID, CELL_PREY
+
+    moves = ~np.asarray(rules.is_stay)
+    occupied = IllegalityRule("OccupiedBlockedOption", "urn:test#Occupied", "occupied", CELL_OCCUPIED, moves)
+    r = {
+        "shipped": rules,
+        "occupied": dataclasses.replace(
+            rules,
+            illegality_rules=rules.illegality_rules + (occupied,),
+            capture_blocking=(CELL_OCCUPIED, CELL_OFF_GRID),
+        ),
+        "prey_too": dataclasses.replace(rules, capture_blocking=(CELL_PREY, CELL_CONFLICT, CELL_OFF_GRID)),
+        "no_stay": rules,
+        "random_winner": dataclasses.replace(rules, conflict_resolution=CONFLICT_RANDOM_WINNER),
+        "frozen": rules,
+    }[variant]
+    mode = "R"
+    if variant == "no_stay":
+        r = dataclasses.replace(
+            r, prey_modes={**r.prey_modes, "R": dataclasses.replace(r.prey_modes["R"], may_stay=False)}
+        )
+    P, Q = (4, 3) if shape[0] * shape[1] > 8 else (2, 2)
+    kw = dict(auto_reset=False, max_steps=9) if variant == "frozen" else dict(auto_reset=True)
+    twins = [core(r, shape, P=P, Q=Q, mode=mode, B=64, seed=5, **kw) for _ in "ab"]
+    masks = []
+    for flag, c in zip((True, False), twins):
+        monkeypatch.setattr(core_module, "USE_JIT", flag)
+        masks.append(c.reset()[1]["action_mask"])
+        if variant == "frozen":  # the grids reach the step limit one after another
+            c.set_state(c.predators, c.prey, c.prey_alive, t=np.arange(64) % 9)
+    assert np.array_equal(*masks)
+    rng = np.random.default_rng(7)
+    captures = moved = conflicts = 0
+    for _ in range(60):
+        a = rng.integers(0, twins[0].A, (64, P))
+        got = []
+        for flag, c in zip((True, False), twins):
+            monkeypatch.setattr(core_module, "USE_JIT", flag)
+            before = c.prey
+            obs, rew, term, trunc, info = c.step(a)
+            parts = [info["reward_parts"][k] for k in sorted(info["reward_parts"])]
+            got.append(
+                [obs, rew, term, trunc, info["action_mask"], info["captured"], info["illegal"], info["conflict"]]
+                + parts
+                + [c.predators, c.prey, c.prey_alive, c.t, c.done, c._occ_pred, np.float64(c.rng.random())]
+            )
+        for x, y in zip(*got):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+        captures += int(info["captured"].sum())
+        moved += int((before != c.prey).any(-1).sum())
+        conflicts += int(info["conflict"].sum())
+    assert moved and conflicts  # prey moved and predators met on the way
+    assert captures or variant == "frozen"  # and prey were captured (in 9 steps, perhaps not)
+    if variant == "frozen":
+        assert twins[0].done.all()  # every grid ended (at the step limit at the latest) and stayed
+    for flag, c in zip((True, False), twins):  # an action out of range is refused by both, before anything moves
+        monkeypatch.setattr(core_module, "USE_JIT", flag)
+        cells = c.predators
+        for bad in (c.A, -1):
+            with pytest.raises(ValueError, match=rf"actions must be in \[0, {c.A}\)"):
+                c.step(np.full((64, P), bad))
+        assert np.array_equal(cells, c.predators)
+
+
+def _with_diagonals(rules):
+    """The shipped rules with the four diagonal moves added (each illegal where the unit moves are)."""
+    king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
+    old = list(rules.action_names)
+    names = tuple(old[:4]) + ("up_left", "up_right", "down_left", "down_right") + tuple(old[4:])
+    like = list(range(4)) + [0, 0, 0, 0] + list(range(4, len(old)))  # each new action is ruled like "up"
+
+    def per_action(seq):
+        return tuple(seq[i] for i in like)
+
+    illegal = tuple(dataclasses.replace(x, applies_to=np.asarray(x.applies_to)[like]) for x in rules.illegality_rules)
+    return dataclasses.replace(
+        rules,
+        action_names=names,
+        action_iris=tuple(f"urn:test#{n}" for n in names),
+        action_classes=per_action(rules.action_classes),
+        action_delta=king,
+        is_stay=(king == 0).all(axis=1),
+        illegality_rules=illegal,
+    )
+
+
+@pytest.mark.parametrize("jit", [True, False])
+@pytest.mark.parametrize("moves", ["shipped", "diagonals"])
+def test_prey_within_is_the_trainers_prey_near(rules, moves, jit, monkeypatch):
+    """PursuitCore.prey_within (what the trainer counts as train_prey_near; compiled and numpy) against
+    rl.train._prey_near on the core's positions along random games, with the shipped moves and with diagonal
+    ones (a diagonal prey is one move away), then with one prey captured (it is not near)."""
+    import rl.core as core_module
+    from rl.train import _prey_near
+
+    monkeypatch.setattr(core_module, "USE_JIT", jit)
+    r = rules if moves == "shipped" else _with_diagonals(rules)
+    c = core(r, (5, 8), P=3, Q=2, mode="R", B=32, seed=2, auto_reset=True)
+    c.reset()
+    seen = set()
+    for i, _ in enumerate(random_run(c, 40, seed=4)):
+        if i == 20:
+            c.set_state(c.predators, c.prey, prey_alive=[True, False])
+        for near in (1, 2):
+            got = c.prey_within(near)
+            assert got.tolist() == _prey_near(c.predators, c.prey, c.prey_alive, near, r, c.shape).tolist()
+            seen.update(got.tolist())
+    assert seen == {True, False}
+
+
+@pytest.mark.parametrize("value", [10.0, -1.0, np.inf])
+def test_a_reward_whose_event_happened_nowhere_is_its_value_times_zero(rules, value):
+    """The step skips the product for an event that happened nowhere (no capture, no conflict): the component is
+    then +0.0 everywhere, as the product plus 0.0 is; with an infinite value it is the product's nan."""
+    comps = tuple(dataclasses.replace(c, value=value) for c in rules.rewards)
+    c = core(dataclasses.replace(rules, rewards=comps), (5, 8), P=2, Q=1, B=3)
+    c.set_state(predators=[(0, 0), (4, 0)], prey=[(2, 5)])
+    with np.errstate(invalid="ignore"):  # 0 * inf
+        _, _, _, _, info = c.step(np.array([[act(rules, "right"), act(rules, "right")]] * 3))
+        want = np.multiply(np.zeros((3, 2), np.float32), np.float32(value), dtype=np.float32) + np.float32(0.0)
+    for comp in ("capture_reward", "conflict_penalty"):
+        got = info["reward_parts"][comp]
+        assert got.shape == (3, 2) and got.dtype == np.float32 and got.tobytes() == want.tobytes()
