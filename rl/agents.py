@@ -654,11 +654,24 @@ def update_together(agents: list, batches: list[dict]) -> list[dict]:
             out[i] = a.update(b)
             continue
         f = fields[i] = a._checked(b)
-        groups.setdefault((a._stack_key(), f["obs"].shape[1], f["weight"] is None), []).append(i)
+        key = (a._stack_key(), f["obs"].shape[1], f["weight"] is None)
+        groups.setdefault(key if _stacks_exactly(a.n_agents, f["obs"].shape[1]) else (key, i), []).append(i)
     for idx in groups.values():
         for i, r in zip(idx, _update_stack([agents[i] for i in idx], [fields[i] for i in idx])):
             out[i] = r
     return out
+
+
+def _stacks_exactly(n_agents: int, rows: int) -> bool:
+    """Whether agents of ``n_agents`` predators with batches of ``rows`` rows can share stacked products
+    and keep their numbers bit for bit. Stacked, agent k's blocks start at ``k * n_agents * rows * d``
+    floats of each (agents * n_agents, rows, d) operand; alone, at 0, on a 64-byte boundary. MKL's
+    batched products sum a block of several rows in an order that depends on its alignment, so the
+    blocks must start on 64-byte boundaries as well: ``n_agents * rows`` a multiple of 16 (the paper's
+    3 x 64). One row (acting in one environment) is a vector-matrix product, summed in the same order
+    at any alignment (checked by tests/rl/test_agents.py, and by every bench_seeds run). Other agents
+    update one by one: the same numbers, without the stacking's speed."""
+    return rows == 1 or (n_agents * rows) % _ALIGN_FLOATS == 0
 
 
 def q_values_together(agents: list, observations: list) -> list:
@@ -675,7 +688,11 @@ def q_values_together(agents: list, observations: list) -> list:
         if len(agents) == 1 or not isinstance(a, IndependentDQN) or a._numpy_forward:
             out[i] = a.q_values(obs)
             continue
-        groups.setdefault((a._stack_key(), np.shape(obs)), []).append(i)
+        shape = np.shape(obs)
+        key = (a._stack_key(), shape)  # (a malformed shape is refused below, with the group's shape check)
+        groups.setdefault(
+            key if _stacks_exactly(a.n_agents, shape[0] if len(shape) == 3 else 1) else (key, i), []
+        ).append(i)
     for idx in groups.values():
         if len(idx) == 1:
             out[idx[0]] = agents[idx[0]].q_values(observations[idx[0]])
@@ -833,7 +850,11 @@ def _update_stack(agents: list, fields: list[dict]) -> list[dict]:
         # agent k's rows of every parameter's gradient, in the order of its flat buffer (its parameters'
         # order, each (P, ...) block row-major): row k of one (S, K) tensor, whose rows are the agents'
         # gradient buffers, written with one op
-        torch.cat([grads[name].reshape(S, -1) for name, _ in a0._named_params], dim=1, out=_shared_grads(agents))
+        buf = _shared_grads(agents)
+        pieces = [grads[name].reshape(S, -1) for name, _ in a0._named_params]
+        if buf.shape[1] > a0._flat.numel():  # each row padded to 64 bytes: the pad's zeros complete it
+            pieces.append(_zeros(S, buf.shape[1] - a0._flat.numel(), buf.dtype))
+        torch.cat(pieces, dim=1, out=buf)
     for k, a in enumerate(agents):
         rows = slice(k * P, (k + 1) * P)
         if manual and not one:
@@ -869,21 +890,45 @@ _SHARED_GRADS: dict = {}
 
 
 def _shared_grads(agents: list) -> torch.Tensor:
-    """An (S, K) buffer whose row k is agent k's flat gradient buffer (``agents[k]._flat.grad``, put
-    in on the first stacked update of this group, its current contents copied): the stacked update
-    then writes every agent's gradient with one op. Kept per group of agents."""
+    """An (S, K') buffer whose row k begins with agent k's flat gradient buffer (``agents[k]._flat.grad``
+    is ``buf[k, :K]``, put in on the first stacked update of this group, its current contents copied):
+    the stacked update then writes every agent's gradient with one op. Kept per group of agents.
+
+    Each row is padded to a multiple of 64 bytes (K' >= K), so every agent's gradient starts on a
+    64-byte boundary, as a buffer of its own does (torch's CPU allocator aligns to 64 bytes): the
+    kernels that read it (clipping's ``mv``, Adam's fused step) take the same paths as when the agent
+    updates alone. Unpadded, row k began at k * K * 4 bytes, and MKL's matrix-vector product summed a
+    misaligned gradient in another order: the clipped gradients differed in their last bits
+    (2 of the default experiment's 40 runs diverged from their runs alone, in epoch 10)."""
     key = tuple(id(a) for a in agents)
+    K = agents[0]._flat.numel()
+    width = -(-K // _ALIGN_FLOATS) * _ALIGN_FLOATS
     buf = _SHARED_GRADS.get(key)
-    if buf is None or buf.shape[1] != agents[0]._flat.numel():
+    if buf is None or buf.shape[1] != width:
         if len(_SHARED_GRADS) > 16:  # a few groups live at once; agents that are gone leave theirs behind
             _SHARED_GRADS.clear()
-        buf = _SHARED_GRADS[key] = torch.zeros(len(agents), agents[0]._flat.numel(), dtype=agents[0]._flat.dtype)
+        buf = _SHARED_GRADS[key] = torch.zeros(len(agents), width, dtype=agents[0]._flat.dtype)
     for k, a in enumerate(agents):
-        if a._flat.grad is None or a._flat.grad.data_ptr() != buf[k].data_ptr():
+        row = buf[k, :K]
+        if a._flat.grad is None or a._flat.grad.data_ptr() != row.data_ptr():
             if a._flat.grad is not None:
-                buf[k].copy_(a._flat.grad)
-            a._flat.grad = buf[k]
+                row.copy_(a._flat.grad)
+            a._flat.grad = row
     return buf
+
+
+_ALIGN_FLOATS = 16  # 64 bytes of float32: torch's CPU allocation alignment (c10 gAlignment)
+_ZEROS: dict = {}
+
+
+def _zeros(rows: int, cols: int, dtype) -> torch.Tensor:
+    """A cached (rows, cols) tensor of zeros (never written)."""
+    z = _ZEROS.get((rows, cols, dtype))
+    if z is None:
+        if len(_ZEROS) > 16:
+            _ZEROS.clear()
+        z = _ZEROS[(rows, cols, dtype)] = torch.zeros(rows, cols, dtype=dtype)
+    return z
 
 
 _ROW_OFFSETS: dict = {}

@@ -119,7 +119,9 @@ def _prey_observations(d: Path, near: int, last_epoch: int | None, train: set[in
         pred, prey, alive = st["predators"], st["prey"], st["prey_alive"]  # (T,P,2) (T,Q,2) (T,Q)
         if not len(pred):
             continue
-        dist = move_distances(rules, shape, pred[:, :, None, :] - prey[:, None, :, :])  # (T, P, Q)
+        dist = move_distances(
+            rules, shape, prey[:, None, :, :] - pred[:, :, None, :]
+        )  # (T, P, Q): the predators' moves to the prey
         dist = np.where(alive[:, None, :], dist, 1 << 30)
         n = int((dist.min(axis=(1, 2)) <= near).sum())
         total += n

@@ -34,7 +34,6 @@ import torch
 
 import kbs
 from kbs.errors import DamagedRunError, RefusedError
-from kbs.grid import move_distances
 from kbs.paths import child_dir
 
 from .config import ConfigError, TrainConfig, check_memory, load_toml, to_toml
@@ -304,14 +303,6 @@ def _epsilon(cfg: TrainConfig, step: int) -> float:
         return cfg.eps_end
     frac = min(1.0, step / cfg.eps_steps)
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
-
-
-def _prey_near(predators, prey, prey_alive, near: int = 1, rules=None, shape=None) -> np.ndarray:
-    """(B,) bool: some predator is within ``near`` of the action ontology's moves (kbs.grid; Manhattan without
-    ``rules``) of a live prey: the agents observe the prey (the paper's third measure of the adaptable
-    interface; rl.report)."""
-    d = move_distances(rules, shape, predators[:, :, None, :] - prey[:, None, :, :])  # (B, P, Q)
-    return (np.where(prey_alive[:, None, :], d, 1 << 30).min(axis=(1, 2))) <= near
 
 
 def _training_steps(cfg: TrainConfig, max_steps: int) -> int:
@@ -755,7 +746,9 @@ class Trainer:
             eps = _epsilon(cfg, self.global_step)
             before = self._before(env, mask) if self.recorder else None
             guided = None
-            self._near += int((env.prey_within(1) & active).sum())  # as _prey_near, on the core's own cells
+            self._near += int(
+                (env.prey_within(1) & active).sum()
+            )  # some predator one move from a live prey (PursuitCore.prey_within)
             if not self.guided:
                 actions, q, att, drawn = yield from self._act(x, mask, eps, self.rngs["act"])
             else:

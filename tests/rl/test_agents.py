@@ -592,6 +592,8 @@ def test_the_attention_update_trains_as_autograd_does_within_float_tolerance():
     [
         dict(),
         dict(double=True, grad_clip=0.05, lr=1e-2),
+        dict(grad_clip=0.05, lr=1e-2, batch=37),  # 3 x 37 rows: blocks off 64-byte boundaries, updated one by one
+        dict(grad_clip=0.05, lr=1e-2, batch=48),
         dict(loss="mse", optimizer="rmsprop"),
         dict(network="attention"),
     ],
@@ -599,16 +601,20 @@ def test_the_attention_update_trains_as_autograd_does_within_float_tolerance():
 def test_updates_stacked_over_agents_are_bit_identical_to_each_agent_alone(kw):
     """rl.agents.update_together (several seeds' agents in one stacked update) against each agent's own
     update: the same losses, TD errors, parameters and target syncs, bit for bit, over 30 steps with
-    rows that have illegal next actions; a joint-policy agent in the same call updates on its own."""
+    rows that have illegal next actions; a joint-policy agent in the same call updates on its own.
+    Clipping on (grad_clip 0.05) reads each agent's gradient from its row of the shared buffer: a row
+    not on a 64-byte boundary gave other clipped gradients (rl.agents._shared_grads)."""
     from rl.agents import update_together
 
+    kw = dict(kw)
+    b = kw.pop("batch", 32)
     P, D = 3, 9
     alone = [IndependentDQN(P, D, A, seed=s, target_update=7, **kw) for s in range(4)]
     stacked = [IndependentDQN(P, D, A, seed=s, target_update=7, **kw) for s in range(4)]
     joint, joint_ref = JointDQN(P, D, A, seed=9), JointDQN(P, D, A, seed=9)
     rngs = [np.random.default_rng(s) for s in range(4)]
     for step in range(30):
-        batches = [make_batch(r, P, 32, D, reward_scale=5.0) for r in rngs]
+        batches = [make_batch(r, P, b, D, reward_scale=5.0) for r in rngs]
         if step % 3 == 0:
             batches[1]["next_mask"][:, :4] = False
         jb = make_batch(rngs[0], P, 8, D, same_index=True)
@@ -654,3 +660,19 @@ def test_attention_update_uses_the_current_target_network(double):
         for out, w in zip(outs, want):
             np.testing.assert_allclose(out["td_abs"], w, rtol=1e-4, atol=1e-4)
     assert all(a.updates == 9 for a in agents)
+
+
+@pytest.mark.parametrize("B", [1, 2, 3, 16, 37, 64])
+def test_acting_stacked_over_agents_is_bit_identical_to_each_agent_alone(B):
+    """rl.agents.q_values_together against each agent's own q_values, bit for bit, for observation
+    batches of B rows: stacked when each agent's blocks start on 64-byte boundaries (or B = 1), one by
+    one otherwise (3 x 2 rows stacked gave agents 1-3 other Q-values in their last bits)."""
+    from rl.agents import q_values_together
+
+    P, D = 3, 9
+    agents = [IndependentDQN(P, D, A, seed=s) for s in range(4)]
+    rng = np.random.default_rng(B)
+    for _ in range(3):
+        obs = [rng.standard_normal((B, P, D)).astype(np.float32) for _ in agents]
+        for a, o, (q, _) in zip(agents, obs, q_values_together(agents, obs)):
+            np.testing.assert_array_equal(q, a.q_values(o)[0])

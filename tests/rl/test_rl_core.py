@@ -608,28 +608,54 @@ def _with_diagonals(rules):
     )
 
 
+def _with_jump(rules):
+    """The shipped rules with a move two cells down (ruled like "down"): a move set that is not symmetric
+    (two cells down is one move, two cells up two)."""
+    old = list(rules.action_names)
+    names = tuple(old[:4]) + ("jump_down",) + tuple(old[4:])
+    like = list(range(4)) + [1] + list(range(4, len(old)))
+    delta = np.concatenate([rules.action_delta[:4], [(2, 0)], rules.action_delta[4:]]).astype(np.int64)
+    illegal = tuple(dataclasses.replace(x, applies_to=np.asarray(x.applies_to)[like]) for x in rules.illegality_rules)
+    return dataclasses.replace(
+        rules,
+        action_names=names,
+        action_iris=tuple(f"urn:test#{n}" for n in names),
+        action_classes=tuple(rules.action_classes[i] for i in like),
+        action_delta=delta,
+        is_stay=(delta == 0).all(axis=1),
+        illegality_rules=illegal,
+    )
+
+
 @pytest.mark.parametrize("jit", [True, False])
-@pytest.mark.parametrize("moves", ["shipped", "diagonals"])
-def test_prey_within_is_the_trainers_prey_near(rules, moves, jit, monkeypatch):
-    """PursuitCore.prey_within (what the trainer counts as train_prey_near; compiled and numpy) against
-    rl.train._prey_near on the core's positions along random games, with the shipped moves and with diagonal
-    ones (a diagonal prey is one move away), then with one prey captured (it is not near)."""
+@pytest.mark.parametrize("moves", ["shipped", "diagonals", "jump"])
+def test_prey_within_counts_the_predators_moves_to_the_prey(rules, moves, jit, monkeypatch):
+    """PursuitCore.prey_within (what the trainer counts as train_prey_near; compiled and numpy) against the
+    move-distance table (kbs.grid.move_distances) of each predator's displacement to each live prey, along
+    random games, with the shipped moves, diagonal ones (a diagonal prey is one move away) and a jump two
+    cells down (not symmetric: the predator's moves to the prey count, as in the shaping and the distance
+    rewards), then with one prey captured (it is not near)."""
     import rl.core as core_module
-    from rl.train import _prey_near
+    from kbs.grid import move_distances
 
     monkeypatch.setattr(core_module, "USE_JIT", jit)
-    r = rules if moves == "shipped" else _with_diagonals(rules)
+    r = {"shipped": lambda x: x, "diagonals": _with_diagonals, "jump": _with_jump}[moves](rules)
     c = core(r, (5, 8), P=3, Q=2, mode="R", B=32, seed=2, auto_reset=True)
     c.reset()
     seen = set()
     for i, _ in enumerate(random_run(c, 40, seed=4)):
         if i == 20:
             c.set_state(c.predators, c.prey, prey_alive=[True, False])
+        d = move_distances(r, c.shape, c.prey[:, None, :, :] - c.predators[:, :, None, :])  # (B, P, Q)
         for near in (1, 2):
             got = c.prey_within(near)
-            assert got.tolist() == _prey_near(c.predators, c.prey, c.prey_alive, near, r, c.shape).tolist()
+            assert got.tolist() == ((d <= near) & c.prey_alive[:, None, :]).any(axis=(1, 2)).tolist()
             seen.update(got.tolist())
     assert seen == {True, False}
+    if moves == "jump":  # a predator two cells above the prey is one jump away; two cells below, two moves
+        one = core(r, (5, 8), P=1, Q=1, B=2)
+        one.set_state(predators=[[(0, 3)], [(4, 3)]], prey=[[(2, 3)], [(2, 3)]])
+        assert one.prey_within(1).tolist() == [True, False]
 
 
 @pytest.mark.parametrize("value", [10.0, -1.0, np.inf])

@@ -107,7 +107,7 @@ def test_salient_cells_are_ordered_by_the_ontologys_moves(rules):
     the trainer's "observes the prey" count all use kbs.grid's move distances."""
     import dataclasses
 
-    from rl.train import _prey_near
+    from tests.rl.test_rl_core import _with_diagonals, core
 
     king = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1), (0, 0)], dtype=np.int64)
     diag = dataclasses.replace(rules, action_delta=king, is_stay=(king == 0).all(axis=1))
@@ -120,9 +120,10 @@ def test_salient_cells_are_ordered_by_the_ontologys_moves(rules):
     np.testing.assert_allclose(got, [3 / 4, 3 / 5, 1.0])
     np.testing.assert_allclose(salient_fields(pred, cells, (5, 6), 1, rules=rules).reshape(3), [0.0, 4 / 5, 1.0])
     # a prey diagonally beside a predator: one move away with diagonal moves, two without
-    prey, alive = np.array([[[1, 1]]]), np.array([[True]])
-    assert _prey_near(pred, prey, alive, rules=diag, shape=(5, 6)).tolist() == [True]
-    assert _prey_near(pred, prey, alive, rules=rules, shape=(5, 6)).tolist() == [False]
+    for moves, near in ((_with_diagonals(rules), True), (rules, False)):
+        game = core(moves, (5, 6), P=1, Q=1, B=1)
+        game.set_state(predators=[(0, 0)], prey=[(1, 1)])
+        assert game.prey_within(1).tolist() == [near]
 
 
 def test_salient_fields_ties_by_row_then_column():
