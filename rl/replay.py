@@ -783,8 +783,8 @@ class ReplayGroup:
     own random stream, beta schedule, running maximum priority and tree (height, running max): a
     member's batches and priorities are the same, bit for bit, as its own :meth:`MultiAgentReplay.sample`
     and :meth:`MultiAgentReplay.update_priorities` calls in the same order (``tests/rl/test_replay.py``).
-    Groups hold proportional PER / aPER replays of equal shapes and priority settings without sharing
-    (:meth:`fits`); others sample on their own."""
+    Groups hold proportional PER / aPER replays of equal shapes without sharing (:meth:`fits`; each member's
+    own priority settings are read at every update); others sample on their own."""
 
     def __init__(self, replays: list):
         if not replays or not all(self.fits(r, replays[0]) for r in replays):
@@ -810,7 +810,6 @@ class ReplayGroup:
         self._tree_max = np.array([r._tree._max for r in replays], np.float64)
         for k, r in enumerate(replays):
             r._max_prio, r._tree._max = self._max_prio[k], self._tree_max[k]
-        self._settings = np.concatenate([r._settings for r in replays], axis=1)
         P = r0.n_agents
         self._prow = np.arange(P, dtype=np.int64)
         self._rings = tuple(a.reshape((S * P,) + a.shape[2:]) for a in self._stores)  # (runs * P, slots, ...)
@@ -835,6 +834,7 @@ class ReplayGroup:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if not USE_JIT:
             return [self.replays[i].sample(batch_size) for i in members]
+        self._check_members(members)
         r0 = self.replays[0]
         P, m, tree0 = r0.n_agents, len(members), r0._tree
         mem = np.asarray(members, np.int64)
@@ -862,7 +862,11 @@ class ReplayGroup:
             batch["index"] = index[r]
             batch["weight"] = weight[r]
             batches.append(batch)
-        self._last = (list(members), index, [b["index"] for b in batches])  # (update_priorities takes them back)
+        self._last = (
+            tuple(map(int, members)),
+            index,
+            [b["index"] for b in batches],
+        )  # (update_priorities takes them back)
         return batches
 
     def update_priorities(self, members: list[int], indices: list, td_abs: list) -> None:
@@ -880,11 +884,18 @@ class ReplayGroup:
             self._update_each(members, indices, td_abs)
             return
         m, (P, b) = len(members), shape
+        self._check_members(members)
+        if P != self.replays[0].n_agents:
+            raise ValueError(f"indices must have shape ({self.replays[0].n_agents}, batch), got {shape}")
         last = self._last
-        if last is not None and last[0] == members and all(x is y for x, y in zip(indices, last[2])):
+        if last is not None and last[0] == tuple(map(int, members)) and all(x is y for x, y in zip(indices, last[2])):
             index = last[1]  # this group's last batches' indices, as they are
-        else:
+        else:  # (indices from elsewhere: checked, since the compiled loop writes where they point)
             index = np.concatenate(indices).reshape(m, P, b)
+            if index.size and (index.min() < 0 or index.max() >= self.replays[0]._C):
+                raise ValueError(
+                    f"indices must be slots in [0, {self.replays[0]._C}), got {index.min()}..{index.max()}"
+                )
         td = np.concatenate(td_abs).reshape(m, P, b)
         if td.dtype != np.float32:
             td = td.astype(np.float64, copy=False)
@@ -896,14 +907,21 @@ class ReplayGroup:
         trees = [self.replays[i]._tree for i in members]
         his = np.array([t._hi for t in trees], np.int64)
         new_hi = his.copy()
+        settings = np.concatenate([r._settings for r in self.replays], axis=1)  # (read now: eps, omega, boost)
         bad = _update_rows(
             self._trees, np.asarray(members, np.int64), his, trees[0], index.astype(np.int64, copy=False), td,
-            self._settings, self._rings[-1], self._prow, self._max_prio, self._tree_max, new_hi,
+            settings, self._rings[-1], self._prow, self._max_prio, self._tree_max, new_hi,
         )  # fmt: skip
         for t, hi in zip(trees, new_hi.tolist()):
             t._hi = hi
         if bad >= 0:
             raise ValueError("td_abs must be finite")
+
+    def _check_members(self, members) -> None:
+        """Refuse member numbers that are not this group's (the compiled loops index with them unchecked)."""
+        n = len(self.replays)
+        if any(not 0 <= int(i) < n for i in members):
+            raise IndexError(f"replay group members must be in [0, {n}), got {list(map(int, members))}")
 
     def _update_each(self, members: list[int], indices: list, td_abs: list) -> None:
         """:meth:`update_priorities` one member at a time, in numpy."""

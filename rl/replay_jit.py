@@ -46,10 +46,14 @@ def _height(hi, depth):  # pragma: no cover - compiled
 
 @_jit
 def _pow(x, y):  # pragma: no cover - compiled
-    # numpy's float64 ``array ** y`` for a scalar y: its loops compute y = -1, 0.5 and 2 as a
-    # reciprocal, a square root and a square (which can differ from pow in the last bit), any other
-    # y with the C library's pow, which is the pow numba calls (and which is exactly 1 at x = 1, the
-    # weight of a batch's smallest priority, so not called there)
+    # what rl.replay's numpy path computes as ``array ** y`` with y a Python float: the operator's
+    # scalar fast path takes y = -1, 0.5 and 2 as a reciprocal, a square root and a square (which can
+    # differ from pow in the last bit; np.power(x, 0.5) would not), any other y numpy's power loop,
+    # which on this project's CPUs (AVX2) is the C library's pow, the pow numba calls (exactly 1 at
+    # x = 1, the weight of a batch's smallest priority, so not called there). On a CPU where numpy
+    # dispatches power to another implementation (AVX-512's SVML) the numpy path may differ in the
+    # last bit; the compiled path is the one training uses, alone or stacked, so runs still agree.
+    # Keep the numpy path's ``**`` with a Python float: tests/rl/test_replay.py holds the two equal.
     if x == 1.0:
         return 1.0
     if y == 0.5:

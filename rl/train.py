@@ -486,6 +486,10 @@ class Trainer:
             if self.cfg.init_from:
                 self._transfer(self.cfg.init_from)
             self.writer.rewrite([], [])
+            g = self.dir / "guidance.jsonl"
+            if g.exists():  # every step is played again: what the killed start logged would count twice
+                with open(g, "r+b") as f:
+                    f.truncate(0)
             self._open_recorder()
             return
         try:

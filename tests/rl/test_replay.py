@@ -886,3 +886,27 @@ def test_replay_group_sample_of_an_empty_member_raises_after_the_draws_before_it
         if drew:
             ref.random((P, 6))
         assert r._rng.bit_generator.state == ref.bit_generator.state and r._sample_calls == 0
+
+
+def test_replay_group_refuses_members_and_slots_that_are_not_its_own():
+    """The group's compiled loops index with member numbers and slots unchecked, so the group checks them
+    first: a member outside the group, indices of another predator count or outside the capacity are
+    refused before anything is written; member numbers given as an array work as a list does."""
+    from rl.replay import ReplayGroup
+
+    reps = [_filled("per", capacity=20, n=8, seed=s) for s in range(2)]
+    group = ReplayGroup(reps)
+    with pytest.raises(IndexError, match=r"members must be in \[0, 2\)"):
+        group.sample([0, 2], 4)
+    batches = group.sample(np.array([1, 0]), 4)
+    td = [np.ones((P, 4), np.float32), np.ones((P, 4), np.float32)]
+    trees = group._trees.copy()
+    with pytest.raises(IndexError):
+        group.update_priorities([1, 5], [b["index"] for b in batches], td)
+    with pytest.raises(ValueError, match=r"slots in \[0, 20\)"):
+        group.update_priorities([1, 0], [b["index"] + 20 for b in batches], td)
+    with pytest.raises(ValueError, match="indices must have shape"):
+        group.update_priorities([1, 0], [b["index"][:1] for b in batches], [t[:1] for t in td])
+    assert np.array_equal(group._trees, trees)  # nothing written
+    group.update_priorities(np.array([1, 0]), [b["index"] for b in batches], td)
+    assert not np.array_equal(group._trees, trees)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -133,6 +134,26 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     res = kbs_train("--resume", "killed", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert metrics(tmp_path / "killed") == metrics(tmp_path / "full")
+
+
+def test_resume_without_a_checkpoint_logs_each_guidance_mark_once(tmp_path):
+    """A guided run killed before its first checkpoint is played again from its first step on resume: the
+    guidance it had logged is dropped, so guidance.jsonl is the uninterrupted run's (rl.report counts
+    its marks; before, the killed start's lines stayed and were counted twice)."""
+    args = ["--runs-dir", str(tmp_path), "--guidance", "oracle", "--replay", "aper", "--no-record", *FAST]
+    full = kbs_train("--name", "full", *args, cwd=tmp_path)
+    assert full.returncode == 0, full.stderr
+    want = (tmp_path / "full" / "guidance.jsonl").read_bytes()
+    assert want.count(b"\n") > 1
+    d = tmp_path / "killed"
+    shutil.copytree(tmp_path / "full", d)  # what a run killed just before its first checkpoint leaves,
+    (d / "checkpoint.pt").unlink()  # with its config and the guidance it logged
+    for f in ("metrics.jsonl", "episodes.jsonl", "model.pt", "summary.json"):
+        (d / f).unlink()
+    res = kbs_train("--resume", "killed", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert "no checkpoint yet" in res.stdout + res.stderr
+    assert (d / "guidance.jsonl").read_bytes() == want
 
 
 def test_killing_trainer_and_recorder_together_loses_no_finished_episode(tmp_path):
