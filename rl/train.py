@@ -553,9 +553,12 @@ class Trainer:
         """Log the step's salient cells (guided runs) for runs/NAME/guidance.jsonl, replayable; with
         who marked each cell ("by") and the clicks that took effect at this step ("marks"). The lines of an
         episode are appended when it ends (:meth:`_write_guidance`: one file append an episode, not one a
-        step); a run killed within an episode plays it again from its checkpoint, which cuts the log there."""
+        step); a run killed within an episode plays it again from its checkpoint, which cuts the log there.
+        A step with a person's clicks is written at once: what a person did is on disk when the page shows
+        it taken (and a live reader of the log, the page's tests among them, sees it)."""
         prov = getattr(self.guidance, "last_provenance", None)
         rows = []
+        clicked = False
         for b in range(len(cells)):
             by, clicks = prov[b] if prov else ([], [])
             if active[b] and (cells[b] or clicks):
@@ -564,8 +567,11 @@ class Trainer:
                     row["by"] = list(by)
                 if clicks:
                     row["marks"] = clicks
+                    clicked = True
                 rows.append(json.dumps(row))
         self._guidance_rows += rows
+        if clicked:
+            self._write_guidance()
 
     def _write_guidance(self) -> None:
         """Append the logged lines not yet in runs/NAME/guidance.jsonl."""
