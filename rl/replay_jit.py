@@ -69,7 +69,11 @@ def _pow(x, y):  # pragma: no cover - compiled
 def _descend(flat, start, x, h, check_over):  # pragma: no cover - compiled
     # SumTree._find's compiled walk (rl.segtree, find) of one prefix from its tree's start node:
     # right when the prefix reaches the left child's sum, minus it; a walk that ends on a zero leaf
-    # (round-off, a prefix >= the total) is redone by the walk that never enters a zero subtree
+    # (round-off, a prefix >= the total) is redone by the walk that never enters a zero subtree.
+    # Written out twice on purpose: rl.segtree builds its kernels inside a function (numba imported
+    # on first use), and a kernel built there that calls this one misses numba's disk cache and is
+    # compiled again in every process (0.17 s a process, measured); tests/rl/test_replay.py holds
+    # the two walks to the same leaves bit for bit
     nd = start
     p = x
     over = check_over and p >= flat[nd]
