@@ -67,13 +67,12 @@ def _pow(x, y):  # pragma: no cover - compiled
 
 @_jit
 def _descend(flat, start, x, h, check_over):  # pragma: no cover - compiled
-    # SumTree._find's compiled walk (rl.segtree, find) of one prefix from its tree's start node:
+    # the compiled walk of one prefix from its tree's start node (SumTree._find's, rl.segtree):
     # right when the prefix reaches the left child's sum, minus it; a walk that ends on a zero leaf
-    # (round-off, a prefix >= the total) is redone by the walk that never enters a zero subtree.
-    # Written out twice on purpose: rl.segtree builds its kernels inside a function (numba imported
-    # on first use), and a kernel built there that calls this one misses numba's disk cache and is
-    # compiled again in every process (0.17 s a process, measured); tests/rl/test_replay.py holds
-    # the two walks to the same leaves bit for bit
+    # (round-off, a prefix >= the total) is redone by the walk that never enters a zero subtree
+    # (SumTree._safe_descent). The one walk: rl.segtree's descents are find_prefixes, below (a kernel
+    # built inside rl.segtree's function that called this one would miss numba's disk cache and be
+    # compiled again in every process, so it lives here, at module level)
     nd = start
     p = x
     over = check_over and p >= flat[nd]
@@ -95,6 +94,16 @@ def _descend(flat, start, x, h, check_over):  # pragma: no cover - compiled
                 nd = nd + 1
         v = flat[nd]
     return nd, v
+
+
+@_jit
+def find_prefixes(flat, start, pre, levels, check_over, node_out, vals_out):  # pragma: no cover - compiled
+    # rl.segtree.SumTree's descents: prefix i walked down from node start[i] (levels levels), its
+    # leaf node and value written out
+    for i in range(start.shape[0]):
+        nd, v = _descend(flat, start[i], pre[i], levels, check_over)
+        node_out[i] = nd
+        vals_out[i] = v
 
 
 @_jit

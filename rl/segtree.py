@@ -58,35 +58,6 @@ def _kernels() -> dict:
         jit = numba.njit(cache=True, nogil=True)
 
         @jit
-        def find(flat, start, pre, levels, check_over, node_out, vals_out):  # pragma: no cover - compiled
-            # each prefix's walk down from its tree's start node: right when the prefix reaches the
-            # left child's sum, minus it; a walk that ends on a zero leaf (round-off, a prefix >= the
-            # total) is redone by the walk that never enters a zero subtree (SumTree._safe_descent)
-            for i in range(start.shape[0]):
-                nd = start[i]
-                p = pre[i]
-                over = check_over and p >= flat[nd]
-                for _ in range(levels):
-                    nd = nd << 1
-                    lv = flat[nd]
-                    if p >= lv:
-                        p = p - lv
-                        nd = nd | 1
-                v = flat[nd]
-                if v <= 0.0 or over:
-                    nd = start[i]
-                    p = pre[i]
-                    for _ in range(levels):
-                        nd = nd << 1
-                        lv = flat[nd]
-                        if flat[nd + 1] > 0.0 and (p >= lv or lv <= 0.0):
-                            p = p - lv
-                            nd = nd + 1
-                    v = flat[nd]
-                node_out[i] = nd
-                vals_out[i] = v
-
-        @jit
         def refresh(flat, nodes, levels):  # pragma: no cover - compiled
             # each written leaf's path up, every node rewritten from its children; a node on several
             # paths is rewritten last on the walk of the last of its leaves, after all below it
@@ -130,7 +101,9 @@ def _kernels() -> dict:
                     for j in range(depth - levels):
                         flat[roots[t] << j] = v
 
-        _KERNELS.update(find=find, refresh=refresh, stacked_max=stacked_max, stacked_write=stacked_write)
+        from .replay_jit import find_prefixes  # the one compiled prefix walk (module level: numba caches it)
+
+        _KERNELS.update(find=find_prefixes, refresh=refresh, stacked_max=stacked_max, stacked_write=stacked_write)
     return _KERNELS
 
 
