@@ -70,7 +70,10 @@ def default_lr(optimizer: str) -> float:
         raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {sorted(DEFAULT_LR)}") from None
 
 
-_SMOOTH_L1, _MSE = torch._C._nn.smooth_l1_loss, torch._C._nn.mse_loss
+# the loss kernels F.smooth_l1_loss / F.mse_loss call and autograd's formulas for them, as the
+# dispatcher's public aten operators (no Python wrapper: its shape checks and broadcasts cost more
+# than the kernels on a batch of 64)
+_SMOOTH_L1, _MSE = torch.ops.aten.smooth_l1_loss.default, torch.ops.aten.mse_loss.default
 _SMOOTH_L1_BACKWARD = torch.ops.aten.smooth_l1_loss_backward.default
 _MSE_BACKWARD = torch.ops.aten.mse_loss_backward.default
 _TINY, _HALF = np.float32(np.finfo(np.float32).tiny), np.float32(0.5)

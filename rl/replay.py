@@ -848,6 +848,7 @@ class ReplayGroup:
             if self.replays[members[stop]]._size == 0:
                 raise ValueError("cannot sample from an empty replay buffer")
             raise ValueError("cannot search an empty sum tree (total is 0)")
+        self._check_links(members)
         for r, i in enumerate(members):
             rep = self.replays[i]
             rep._rng.random(out=u[r])  # the draws of its sample, in order
@@ -896,6 +897,7 @@ class ReplayGroup:
                 raise ValueError(
                     f"indices must be slots in [0, {self.replays[0]._C}), got {index.min()}..{index.max()}"
                 )
+        self._check_links(members)
         td = np.concatenate(td_abs).reshape(m, P, b)
         if td.dtype != np.float32:
             td = td.astype(np.float64, copy=False)
@@ -916,6 +918,18 @@ class ReplayGroup:
             t._hi = hi
         if bad >= 0:
             raise ValueError("td_abs must be finite")
+
+    def _check_links(self, members) -> None:
+        """Refuse to go on when a member's storage or sum tree is no longer its row of the group's (an
+        array rebound after it joined, not written in place): the compiled loops read the group's rows,
+        the member's own methods its arrays, and the two would part silently."""
+        for k in members:
+            rep = self.replays[k]
+            if rep._tree._flat.base is not self._trees or rep._obs.base is not self._stores[0]:
+                raise RuntimeError(
+                    f"replay group member {int(k)}: its storage or sum tree was replaced after it joined the group "
+                    "(MultiAgentReplay writes them in place; a group cannot follow a new array)"
+                )
 
     def _check_members(self, members) -> None:
         """Refuse member numbers that are not this group's (the compiled loops index with them unchecked)."""

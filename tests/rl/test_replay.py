@@ -910,3 +910,24 @@ def test_replay_group_refuses_members_and_slots_that_are_not_its_own():
     assert np.array_equal(group._trees, trees)  # nothing written
     group.update_priorities(np.array([1, 0]), [b["index"] for b in batches], td)
     assert not np.array_equal(group._trees, trees)
+
+
+def test_replay_group_refuses_a_member_whose_storage_or_tree_was_replaced():
+    """A member's arrays and tree are its rows of the group's (written in place by every method): one
+    rebound after joining would have the compiled loops read the group's old rows while the member writes
+    its new array, so sampling and priority updates refuse to go on, naming the member."""
+    from rl.replay import ReplayGroup
+
+    reps = [_filled("per", capacity=20, n=8, seed=s) for s in range(2)]
+    group = ReplayGroup(reps)
+    batches = group.sample([0, 1], 4)
+    td = [np.ones((P, 4), np.float32), np.ones((P, 4), np.float32)]
+    reps[1]._tree._flat = reps[1]._tree._flat.copy()
+    with pytest.raises(RuntimeError, match="member 1: its storage or sum tree was replaced"):
+        group.sample([0, 1], 4)
+    with pytest.raises(RuntimeError, match="member 1"):
+        group.update_priorities([0, 1], [b["index"] for b in batches], td)
+    group.sample([0], 4)  # the other member goes on
+    reps[0]._obs = reps[0]._obs.copy()
+    with pytest.raises(RuntimeError, match="member 0"):
+        group.sample([0], 4)
