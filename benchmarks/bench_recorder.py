@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -31,9 +33,9 @@ def _cpu() -> float:
     return u.ru_utime + u.ru_stime
 
 
-def _format(run_dir: Path) -> tuple[list[bytes], float, float, int]:
+def _format(run_dir: Path) -> tuple[list[bytes], float, float, int, int]:
     from kbs.records.iris import file_time
-    from kbs.records.journal import committed, load_vocabulary, read
+    from kbs.records.journal import committed, load_vocabulary, read, stack_steps
     from kbs.records.quads import RunRecorder
     from kbs.records.recorder import _quiet_collector
 
@@ -59,7 +61,11 @@ def _format(run_dir: Path) -> tuple[list[bytes], float, float, int]:
     c1 = _cpu()
     datas = [rec.format_episode(ep) for ep in eps]
     c2 = _cpu()
-    return datas, c1 - c0, c2 - c1, len(files)
+    decisions = 0
+    for ep in eps:
+        st = stack_steps(ep["steps"])
+        decisions += int(np.asarray(st["action"]).size)  # (T, P): one decision a predator and step
+    return datas, c1 - c0, c2 - c1, len(files), decisions
 
 
 def _load(datas: list[bytes], batch: int, settle: float) -> tuple[float, int, int, float]:
@@ -97,10 +103,15 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-mb", type=float, nargs="+", default=[48.0], help="bulk-load batch sizes to compare")
     ap.add_argument("--repeats", type=int, default=1, help="loads of each batch size, alternating")
     ap.add_argument("--settle", type=float, default=5.0, help="seconds left to compactions after the last load")
+    ap.add_argument(
+        "--trainer-cpu",
+        type=float,
+        help="the training process's CPU seconds for this run (bench_train.py prints it): adds the 10%% budget's rows",
+    )
     args = ap.parse_args(argv)
     import os
 
-    datas, read_s, fmt_s, n_eps = _format(args.run_dir)
+    datas, read_s, fmt_s, n_eps, decisions = _format(args.run_dir)
     mb = sum(map(len, datas)) / 1e6
     rows = []
     for _ in range(max(1, args.repeats)):
@@ -116,6 +127,21 @@ def main(argv=None) -> None:
         print(
             f"| Oxigraph bulk loads, batches of {b:g} MB ({loads} loads, {n:,} quads, {store_mb:,.0f} MB store) | {cpu:.2f} s |"
         )
+    load_s = min(r[1] for r in rows)
+    n_quads = rows[0][3]
+    per_quad = load_s / max(1, n_quads)
+    print(f"| Oxigraph's CPU a quad (the cheapest batch size above) | {per_quad * 1e6:.2f} us |")
+    print(f"| decisions; quads a decision | {decisions:,}; {n_quads / max(1, decisions):.1f} |")
+    if args.trainer_cpu:
+        # the budget: the recorder's CPU at most a tenth of the trainer's. Formatting and loading
+        # scale with the quads written (reading the journal does not): what is left of the budget after
+        # reading, at their cost a quad, is how many quads a decision could take
+        budget = 0.1 * args.trainer_cpu
+        spent = read_s + fmt_s + load_s
+        fits = max(0.0, budget - read_s) / ((fmt_s + load_s) / max(1, n_quads)) / max(1, decisions)
+        print(f"| 10% of the trainer's {args.trainer_cpu:.1f} s | {budget:.2f} s |")
+        print(f"| reading + formatting + loading, against it | {spent:.2f} s = {spent / budget:.0%} of it |")
+        print(f"| quads a decision that would fit it (formatting and loading as many fewer) | {fits:.1f} |")
 
 
 if __name__ == "__main__":
