@@ -27,7 +27,9 @@ def add_parser(sub) -> None:
     p = rsub.add_parser("check", help="store vs episodes.jsonl vs checkpoint vs journal; exit 0 agree, 5 damaged")
     p.add_argument("name")
     p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--store", metavar="URL", help="the endpoint the run records to (default: its own)")
+    p.add_argument(
+        "--store", type=_endpoint_url, metavar="URL", help="the endpoint the run records to (default: its own)"
+    )
     p = rsub.add_parser("rebuild", help="write the run's store anew from its journal, swapped in by a rename")
     p.add_argument("name")
     p.add_argument("--runs-dir", default="runs")
@@ -37,7 +39,9 @@ def add_parser(sub) -> None:
     p = rsub.add_parser("push", help="commit the pending journal to the run's store or endpoint")
     p.add_argument("name")
     p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--store", metavar="URL", help="the endpoint to push to (default: the run's own)")
+    p.add_argument(
+        "--store", type=_endpoint_url, metavar="URL", help="the endpoint to push to (default: the run's own)"
+    )
     runs.set_defaults(func=runs_command)
 
 
@@ -110,6 +114,19 @@ examples: kbs query -f examples/queries/asr_per_epoch.rq
           kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
 
 
+def _endpoint_url(text: str) -> str:
+    """argparse type of --store: an http(s):// SPARQL endpoint, never a path (a path would be opened
+    for writing, or a store created there)."""
+    from .stores import is_url
+
+    if not is_url(text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an http(s):// endpoint URL (e.g. http://localhost:7878); "
+            "for recorded runs on disk use --runs-dir DIR (and --run NAME)"
+        )
+    return text
+
+
 def _seconds(text: str) -> float:
     """argparse type of --timeout: a positive, finite number of seconds."""
     try:
@@ -122,28 +139,35 @@ def _seconds(text: str) -> float:
 
 
 def query_command(args) -> int:
-    """`kbs query`. With --timeout the work runs in a worker thread under a watchdog: past the
-    limit the command reports the timeout and, run as a program, ends the process (`os._exit(3)`)
-    so that no native work (Oxigraph evaluation, a hanging SERVICE) keeps it alive."""
+    """`kbs query`. The work runs in a worker thread, so that Ctrl-C reaches the command while
+    Oxigraph evaluates (native code, which holds the main thread until it returns): the command then
+    exits 130. With --timeout a watchdog also bounds it: past the limit the command reports the
+    timeout. Either way, run as a program, it ends the process (`os._exit`) so that no native work
+    (an evaluation, a hanging SERVICE) keeps it alive."""
     import os
     import threading
+    import time
 
-    from kbs.errors import EXIT_TIMEOUT
+    from kbs.errors import EXIT_INTERRUPTED, EXIT_TIMEOUT
 
-    if args.timeout is None:
-        code, out, err = _query_work(args)
+    box: dict = {}
+
+    def work():
+        try:
+            box["r"] = _query_work(args)
+        except BaseException as e:  # noqa: BLE001 - re-raised below
+            box["e"] = e
+
+    th = threading.Thread(target=work, name="kbs-query-command", daemon=True)
+    th.start()
+    # the store's own deadline fires first; the watchdog's 0.25 s more is the backstop
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout + 0.25
+    try:
+        while th.is_alive() and (deadline is None or time.monotonic() < deadline):
+            th.join(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
+    except KeyboardInterrupt:
+        code, out, err = EXIT_INTERRUPTED, "", "interrupted: the query was abandoned"
     else:
-        box: dict = {}
-
-        def work():
-            try:
-                box["r"] = _query_work(args)
-            except BaseException as e:  # noqa: BLE001 - re-raised below
-                box["e"] = e
-
-        th = threading.Thread(target=work, name="kbs-query-command", daemon=True)
-        th.start()
-        th.join(args.timeout + 0.25)  # the store's own deadline fires first; this is the backstop
         if th.is_alive():
             code, out, err = EXIT_TIMEOUT, "", f"error: the query did not finish within {args.timeout:g} s (--timeout)"
         elif "e" in box:
@@ -154,7 +178,7 @@ def query_command(args) -> int:
         sys.stdout.write(out)
     if err:
         print(err, file=sys.stderr)
-    if code == EXIT_TIMEOUT and getattr(args, "hard_exit", _running_as_program()):
+    if code in (EXIT_TIMEOUT, EXIT_INTERRUPTED) and th.is_alive() and getattr(args, "hard_exit", _running_as_program()):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)  # the abandoned work may be native code that would keep the process alive
@@ -225,7 +249,12 @@ def _query_parser(prog: str) -> argparse.ArgumentParser:
         "--run", action="append", metavar="NAME", help="a run to query (repeat for several; default: every run)"
     )
     qry.add_argument("--runs-dir", default="runs", help="directory of the recorded runs (default: runs)")
-    qry.add_argument("--store", metavar="URL", help="an external SPARQL 1.1 endpoint instead of the runs directory")
+    qry.add_argument(
+        "--store",
+        type=_endpoint_url,
+        metavar="URL",
+        help="an external SPARQL 1.1 endpoint (http(s)://) instead of the runs directory",
+    )
     qry.add_argument(
         "--format",
         choices=("table", "csv", "tsv", "json"),

@@ -245,6 +245,53 @@ def test_timeout_bounds_a_values_bomb_and_a_hanging_service(fixture_run, tmp_pat
         hang.close()
 
 
+def test_ctrl_c_ends_a_query_that_has_no_timeout(fixture_run, tmp_path):  # noqa: F811
+    """Without --timeout, Ctrl-C still ends a query in the middle of Oxigraph's evaluation (native
+    code holding the thread that runs it): exit 130 at once, not when the evaluation returns."""
+    import signal
+
+    runs_dir, _ = fixture_run
+    rows = " ".join(f"({i})" for i in range(60_000))  # 3.6e9 solutions: minutes of evaluation
+    (tmp_path / "bomb.rq").write_text(
+        f"SELECT (COUNT(*) AS ?n) {{ VALUES (?x) {{ {rows} }} VALUES (?y) {{ {rows} }} }}"
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-m", "kbs", "query", "-f", str(tmp_path / "bomb.rq"), "--runs-dir", str(runs_dir)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        time.sleep(4)  # (the interpreter's start and the runs' opening: the evaluation is under way)
+        assert p.poll() is None, p.communicate()
+        p.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = p.communicate(timeout=20)
+        assert time.monotonic() - t0 < 5
+        assert p.returncode == 130, err
+        assert "interrupted" in err and "Traceback" not in err
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_store_option_takes_only_an_endpoint_url(fixture_run, tmp_path, capsys):  # noqa: F811
+    """`--store` names an http(s):// endpoint; anything else (a host:port, a file: URL, a run directory)
+    is refused with what to use instead, and nothing is created or opened for writing."""
+    runs_dir, _ = fixture_run
+    run_dir = runs_dir / FIXTURE_RUN
+    before = {f.name: f.stat().st_mtime_ns for f in (run_dir / "store").iterdir()}
+    for target in ("localhost:7878", "file:///etc/passwd", "not a url", str(tmp_path / "new"), str(run_dir)):
+        assert main(["query", "--store", target, "ASK { ?s ?p ?o }"]) == EXIT_USAGE
+        err = capsys.readouterr().err
+        assert "not an http(s):// endpoint URL" in err and "--runs-dir" in err, err
+        assert main(["runs", "push", FIXTURE_RUN, "--runs-dir", str(runs_dir), "--store", target]) == EXIT_USAGE
+        capsys.readouterr()
+    assert not (tmp_path / "new").exists() and not (REPO / "localhost:7878").exists()
+    assert {f.name: f.stat().st_mtime_ns for f in (run_dir / "store").iterdir()} == before
+
+
 def test_bad_timeouts_are_refused(fixture_run, capsys):  # noqa: F811
     runs_dir, _ = fixture_run
     for t in ("-1", "0", "nan", "inf", "-inf", "soon"):
