@@ -118,6 +118,11 @@ class Result:
         return {"head": {"vars": list(self.variables)}, "results": {"bindings": bindings}}
 
     def serialize(self, fmt: str = "table") -> str:
+        """The answer as text: "table" (for people), or a SPARQL 1.1 results format (csv, tsv, json) as
+        Oxigraph writes it, byte for byte (`_oxigraph_serialize`); a graph (CONSTRUCT, DESCRIBE) is
+        N-Triples whatever ``fmt`` says. Each distinct term is written once by Oxigraph's own
+        serializer and the rows are assembled from those cells: ~0.2 s for 80k rows, where the
+        results' whole trip through Oxigraph's JSON parser and writer took ~2 s."""
         import pyoxigraph as ox
 
         if self.kind == "graph":
@@ -128,18 +133,57 @@ class Result:
             return format_table(self.variables, self.rows)
         if fmt not in ("json", "csv", "tsv"):
             raise ValueError(f"unknown results format {fmt!r} (table, csv, tsv, json)")
+        if self.kind == "ask":
+            return self._oxigraph_serialize(fmt) if fmt == "json" else ("true" if self.boolean else "false")
+        cell = _CellWriter(fmt)
+        vs = self.variables
+        if fmt == "json":
+            keys = [json.dumps(v) + ":" for v in vs]
+            rows = ["{" + ",".join(k + cell(t) for k, t in zip(keys, r) if t is not None) + "}" for r in self.rows]
+            head = '{"head":{"vars":[' + ",".join(json.dumps(v) for v in vs) + ']},"results":{"bindings":['
+            return head + ",".join(rows) + "]}}"
+        sep, end = (",", "\r\n") if fmt == "csv" else ("\t", "\n")
+        head = sep.join(vs if fmt == "csv" else ["?" + v for v in vs]) + end
+        return head + "".join(sep.join("" if t is None else cell(t) for t in r) + end for r in self.rows)
+
+    def _oxigraph_serialize(self, fmt: str) -> str:
+        """csv, tsv or json written by Oxigraph from the whole answer (through its JSON results parser):
+        what `serialize` gives, the slow way; `_CellWriter` writes each term through it."""
+        import pyoxigraph as ox
+
         data = json.dumps(self.to_json()).encode()
-        if fmt == "json" or self.kind == "ask" and fmt != "json":
-            if self.kind == "ask" and fmt != "json":
-                return "true" if self.boolean else "false"
-            return (
-                ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(
-                    format=ox.QueryResultsFormat.JSON
-                )
-                or b""
-            ).decode()
-        f = ox.QueryResultsFormat.CSV if fmt == "csv" else ox.QueryResultsFormat.TSV
-        return (ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(format=f) or b"").decode()
+        f = {"csv": ox.QueryResultsFormat.CSV, "tsv": ox.QueryResultsFormat.TSV, "json": ox.QueryResultsFormat.JSON}
+        return (
+            ox.parse_query_results(data, format=ox.QueryResultsFormat.JSON).serialize(format=f[fmt]) or b""
+        ).decode()
+
+
+class _CellWriter:
+    """A term as one cell of a csv, tsv or json answer, as Oxigraph writes it: each distinct term is
+    serialized once, as a one-row answer of its own, and its cell cut out of that (the header and the
+    row's end are fixed text)."""
+
+    def __init__(self, fmt: str):
+        self.fmt = fmt
+        self.cache: dict = {}
+
+    def __call__(self, term) -> str:
+        text = self.cache.get(term)
+        if text is None:
+            text = self.cache[term] = self._write(term)
+        return text
+
+    def _write(self, term) -> str:
+        one = Result("select", ["v"], [(term,)])._oxigraph_serialize(self.fmt)
+        frame = {
+            "csv": ("v\r\n", "\r\n"),
+            "tsv": ("?v\n", "\n"),
+            "json": ('{"head":{"vars":["v"]},"results":{"bindings":[{"v":', "}]}}"),
+        }
+        head, tail = frame[self.fmt]
+        if not (one.startswith(head) and one.endswith(tail)):
+            raise RuntimeError(f"Oxigraph's {self.fmt} writer framed a one-row answer unexpectedly: {one[:200]!r}")
+        return one[len(head) : len(one) - len(tail)]
 
 
 def term_json(t) -> dict:

@@ -270,6 +270,46 @@ def test_cli_formats(fixture_run, capsys):  # noqa: F811
     assert json.loads(out)["boolean"] is True
 
 
+def test_results_formats_are_oxigraphs_own_bytes(fixture_run):  # noqa: F811
+    """csv, tsv and json answers are assembled cell by cell from Oxigraph's writer (each distinct term
+    once): byte for byte what Oxigraph writes for the whole answer, on every example query over the
+    fixture run and on terms its quoting and escaping must handle (commas, quotes, newlines, tabs,
+    languages, datatypes, blank nodes, unbound cells, no rows, no variables)."""
+    import pyoxigraph as ox
+
+    from kbs.records.sparql import Result
+
+    runs_dir, _ = fixture_run
+    runs = open_runs(runs_dir)
+    try:
+        answers = [runs.query(f.read_text(), runs=[FIXTURE_RUN]) for f in sorted(QUERIES.glob("*.rq"))]
+    finally:
+        runs.close()
+    assert sum(len(a.rows) for a in answers) > 100
+    lit, iri, xsd = ox.Literal, ox.NamedNode, "http://www.w3.org/2001/XMLSchema#"
+    odd = [
+        iri("http://example.org/a,b"),
+        ox.BlankNode("b1"),
+        lit('with "quotes", a comma\na newline\r\ta tab'),
+        lit("chat", language="fr"),
+        lit("1", datatype=iri(xsd + "integer")),
+        lit("1.5e3", datatype=iri(xsd + "double")),
+        lit("-0.0", datatype=iri(xsd + "decimal")),
+        lit("true", datatype=iri(xsd + "boolean")),
+        lit("x", datatype=iri("http://example.org/dt")),
+        lit("é ☃ \\ back"),
+        lit(""),
+        None,
+    ]
+    answers.append(
+        Result("select", ["a", "b", "c"], [tuple(odd[(i + j) % len(odd)] for j in range(3)) for i in range(len(odd))])
+    )
+    answers += [Result("select", ["a"], []), Result("select", [], [()]), Result("ask", boolean=False)]
+    for a in answers:
+        for fmt in ("csv", "tsv", "json"):
+            assert a.serialize(fmt) == a._oxigraph_serialize(fmt), (fmt, a.variables, a.rows[:3])
+
+
 def test_cli_syntax_error_points_at_line_and_column(fixture_run, capsys):  # noqa: F811
     runs_dir, _ = fixture_run
     q = "SELECT ?d\nWHERE { ?d a run:Decision .\n  FILTER(?d = ) }"
