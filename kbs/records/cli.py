@@ -14,6 +14,7 @@ from kbs.errors import (
     KbsError,
 )
 
+from .directory import MAX_UNION_QUADS
 from .runs import _run_dir, _span, check_run, format_check, list_runs, push_run, rebuild_run
 
 
@@ -104,12 +105,14 @@ QUERY_EPILOG = """prefixes predeclared: act: st: pu: run: prov: rdf: rdfs: xsd: 
 each run is a named graph (https://w3id.org/kbs/run/NAME) and the default graph is the union of
 the selected runs. Several embedded runs: a query without aggregates or solution modifiers runs
 on each run's store and the rows are concatenated; any other is evaluated over an in-memory
-union of the selected runs (exact; costs a copy of them).
+union of the selected runs (exact; costs a copy of them, ~10 s a million quads: refused past
+--max-union-quads, exit 7).
 nothing reaches the network unless asked: SERVICE needs --allow-service, LOAD --allow-update
 --allow-service. --timeout S bounds all of it (checks, opening the runs, evaluating); a query
 text is at most 1 MB. An update is atomic: a run's store holds all of it or none of it.
-exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 6 refused (an update without
---allow-update, SERVICE/LOAD without --allow-service), 7 query too large, 1 other errors.
+exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 5 damaged store (see kbs runs check),
+6 refused (an update without --allow-update, SERVICE/LOAD without --allow-service), 7 query
+text or union too large, 8 endpoint unreachable, 130 interrupted, 1 other errors.
 examples: kbs query -f examples/queries/asr_per_epoch.rq
           kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
 
@@ -125,6 +128,17 @@ def _endpoint_url(text: str) -> str:
             "for recorded runs on disk use --runs-dir DIR (and --run NAME)"
         )
     return text
+
+
+def _quads(text: str) -> int:
+    """argparse type of --max-union-quads: a positive whole number."""
+    try:
+        value = int(text.replace("_", "").replace(",", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number of quads: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {text!r}")
+    return value
 
 
 def _seconds(text: str) -> float:
@@ -210,7 +224,11 @@ def _query_work(args) -> tuple[int, str, str]:
         return 2, "", f"error: {args.file} is not UTF-8 text: {e.reason} at byte {e.start}"
     allow_service = bool(getattr(args, "allow_service", False))
     try:
-        store = open_store(args.store) if args.store else open_runs(args.runs_dir)
+        store = (
+            open_store(args.store)
+            if args.store
+            else open_runs(args.runs_dir, max_union_quads=getattr(args, "max_union_quads", MAX_UNION_QUADS))
+        )
         if not args.store and not store.runs():
             return 2, "", f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)"
         try:
@@ -263,6 +281,13 @@ def _query_parser(prog: str) -> argparse.ArgumentParser:
     )
     qry.add_argument(
         "--timeout", type=_seconds, metavar="S", help="give up after S seconds, all of it included (exit 3)"
+    )
+    qry.add_argument(
+        "--max-union-quads",
+        type=_quads,
+        default=MAX_UNION_QUADS,
+        metavar="N",
+        help=f"at most N quads copied into memory for a query over several runs (default {MAX_UNION_QUADS:,}; exit 7 above)",
     )
     qry.add_argument("--allow-update", action="store_true", help="allow SPARQL Update (queries are read-only)")
     qry.add_argument(

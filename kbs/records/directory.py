@@ -6,6 +6,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from kbs.errors import ResourceLimitError
+
 from .base import RunStore
 from .errors import StoreLockedError, UnknownRunError
 from .guard import check_timeout
@@ -13,12 +15,21 @@ from .journal import JOURNAL_DIR as PENDING_DIR  # runs/NAME/journal/
 from .local import STORE_DIR, SWAP_MARKER, LocalRunStore, _pending
 from .sparql import Result, _execute, _with_deadline, check_sparql, is_per_run
 
+MAX_UNION_QUADS = 3_000_000
+"""The most quads a query over several runs copies into one in-memory dataset (`RunsDirectory.query`,
+``kbs query --max-union-quads``): copying costs ~10 s and ~400 MB a million quads (Oxigraph decodes
+every term of a run's store to dump it), so a paper run of 1.2M quads takes ~13 s; an experiment's 40
+runs would take minutes and tens of GB. Above it the query is refused (exit 7), saying what to do."""
+
 
 class RunsDirectory(RunStore):
     """Every run under a ``runs/`` directory, each a named graph; stores opened read-only, lazily."""
 
-    def __init__(self, runs_dir: str | os.PathLike = "runs", *, recover: bool = True):
+    def __init__(
+        self, runs_dir: str | os.PathLike = "runs", *, recover: bool = True, max_union_quads: int = MAX_UNION_QUADS
+    ):
         self.runs_dir = Path(runs_dir)
+        self.max_union_quads = int(max_union_quads)
         self._open: dict[str, LocalRunStore] = {}
         self._recover = recover
 
@@ -58,7 +69,7 @@ class RunsDirectory(RunStore):
 
     def _query(self, sparql, runs, merge, allow_service) -> Result:
         check_sparql(sparql, allow_service=allow_service)
-        names = list(runs) if runs else self.runs()
+        names = list(dict.fromkeys(runs)) if runs else self.runs()  # (a run named twice is one run)
         known = self.runs()
         for n in names:
             if n not in known:
@@ -72,6 +83,7 @@ class RunsDirectory(RunStore):
         if merge or not is_per_run(sparql):
             import pyoxigraph as ox
 
+            self._check_union(names)
             mem = ox.Store()
             for n in names:
                 self.store_of(n).load_into(mem)
@@ -93,6 +105,21 @@ class RunsDirectory(RunStore):
                 out.triples.extend(p.triples)
         out.note = f"evaluated run by run over {len(names)} runs"
         return out
+
+    def _check_union(self, names: list[str]) -> None:
+        """Refuse a union of more than `max_union_quads` quads (counting stops once past it)."""
+        total = 0
+        for k, n in enumerate(names):
+            total += len(self.store_of(n)._st)
+            if total > self.max_union_quads:
+                more = f", and {len(names) - k - 1} more run(s) not counted" if k + 1 < len(names) else ""
+                raise ResourceLimitError(
+                    f"this query needs the {len(names)} selected runs copied into one in-memory dataset (it "
+                    f"aggregates, sorts, limits or removes duplicates across them): {', '.join(names[: k + 1])} hold "
+                    f"{total:,} quads{more}, above the limit of {self.max_union_quads:,} (--max-union-quads; ~10 s "
+                    "and ~400 MB a million quads). Query fewer runs (--run NAME), or one run at a time, or push the "
+                    "runs to a SPARQL endpoint (kbs runs push NAME --store URL) and query it (--store URL)"
+                )
 
     def update(
         self,
@@ -130,5 +157,5 @@ def _has_runs(p: Path) -> bool:
     return p.is_dir() and any((c / STORE_DIR).is_dir() for c in p.iterdir() if c.is_dir())
 
 
-def open_runs(runs_dir: str | os.PathLike = "runs") -> RunsDirectory:
-    return RunsDirectory(runs_dir)
+def open_runs(runs_dir: str | os.PathLike = "runs", *, max_union_quads: int = MAX_UNION_QUADS) -> RunsDirectory:
+    return RunsDirectory(runs_dir, max_union_quads=max_union_quads)

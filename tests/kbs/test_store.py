@@ -101,6 +101,40 @@ def test_runs_are_named_graphs_and_their_union(two_runs):
         st.close()
 
 
+def test_a_union_past_its_quad_limit_is_refused_with_what_to_do(two_runs, capsys):
+    """A query over several runs that needs their union in memory is refused past --max-union-quads
+    (exit 7, naming the runs counted and the ways out) before anything is copied; per-run queries and
+    one run are not limited; a run named twice is one run."""
+    from kbs.cli import main
+    from kbs.errors import EXIT_RESOURCES, ResourceLimitError
+
+    runs_dir, a, b = two_runs
+    agg = "SELECT (COUNT(*) AS ?n) { ?d a run:Decision }"
+    sizes = {}
+    for name in ("a", "b"):
+        st = LocalRunStore(runs_dir / name, read_only=True)
+        sizes[name] = st.count()
+        st.close()
+    st = open_runs(runs_dir, max_union_quads=sizes["a"] + sizes["b"])  # exactly enough
+    try:
+        assert st.query(agg).values() == [(n_decisions(a) + n_decisions(b),)]
+    finally:
+        st.close()
+    st = open_runs(runs_dir, max_union_quads=sizes["a"] + sizes["b"] - 1)
+    try:
+        with pytest.raises(ResourceLimitError, match=r"--max-union-quads.*--run NAME.*kbs runs push"):
+            st.query(agg)
+        assert st.query(agg, runs=["b", "b"]).values() == [(n_decisions(b),)]  # one run: no union
+        per = st.query("SELECT ?d { ?d a run:Decision }")
+        assert "run by run" in per.note and len(per) == n_decisions(a) + n_decisions(b)
+    finally:
+        st.close()
+    rc = main(["query", agg, "--runs-dir", str(runs_dir), "--max-union-quads", str(sizes["a"])])
+    err = capsys.readouterr().err
+    assert rc == EXIT_RESOURCES and "hold" in err and "quads" in err and "Traceback" not in err, err
+    assert main(["query", agg, "--runs-dir", str(runs_dir), "--max-union-quads", "0"]) == 2
+
+
 def test_per_run_detection():
     assert is_per_run("SELECT ?d { ?d a run:Decision }")
     assert is_per_run('SELECT ?d { ?d rdfs:label "ORDER BY" } # LIMIT 3')
