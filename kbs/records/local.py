@@ -47,7 +47,9 @@ _DAMAGED_FILE = re.compile(r"([^\s:]+?(?:\.sst|\.log|MANIFEST-\d+|CURRENT|OPTION
 def check_store_files(path: str | os.PathLike) -> None:
     """Refuse a store directory RocksDB would misread or rewrite: CURRENT missing, empty or cut
     short, or naming a MANIFEST that is not there (opening it for writing would write a new
-    MANIFEST, and the store's data would be lost for good)."""
+    MANIFEST, and the store's data would be lost for good), or a table file the MANIFEST lists
+    missing or of another size (`kbs.records.manifest`: RocksDB would notice only when a query
+    reads it)."""
     path = Path(path)
     run_dir = path.parent
     current = path / "CURRENT"
@@ -61,6 +63,14 @@ def check_store_files(path: str | os.PathLike) -> None:
     if not manifest.is_file() or manifest.stat().st_size == 0:
         raise DamagedStoreError(
             f"{manifest} (named by {current}) is {'empty' if manifest.is_file() else 'missing'}\n  {what_to_do(run_dir)}"
+        )
+    from .manifest import missing_table_files
+
+    bad = missing_table_files(path, manifest)  # (RocksDB itself opens a store without looking at them)
+    if bad:
+        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        raise DamagedStoreError(
+            f"the run store {path} lacks table files its {manifest.name} lists: {shown}\n  {what_to_do(run_dir)}"
         )
 
 
