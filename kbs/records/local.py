@@ -420,12 +420,18 @@ class LocalRunStore(RunStore):
         self._check(run)
         if self.read_only:
             raise ReadOnlyError(f"{self.path} is open read-only")
-        for n, _, replace in episodes:
+        # An episode may come twice in one batch: a resumed run's journal leftover and its replay from the
+        # checkpoint. The deletes all run before the one load, so only its last recording is loaded (with
+        # both, their end times would stand side by side), replacing whatever an earlier batch stored.
+        last: dict[int, tuple[bytes, bool]] = {}
+        for n, data, replace in episodes:
+            last[n] = (data, replace or n in last)
+        for n, (_, replace) in last.items():
             if replace:
                 self.update(_delete_episode_update(run, n, in_graph=self.legacy))
         self._view_store = None
         self._st.bulk_load(
-            b"".join(d for _, d, _ in episodes), format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True
+            b"".join(d for d, _ in last.values()), format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True
         )
 
     def query(self, sparql, runs=None, timeout=None, merge=False, allow_service=False) -> Result:

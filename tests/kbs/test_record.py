@@ -248,6 +248,29 @@ def test_start_is_idempotent_and_episodes_are_replaced_on_resume(kb, tmp_path):
     st.close()
 
 
+def test_an_episode_twice_in_one_bulk_batch_is_stored_once(kb, tmp_path):
+    """A resumed run commits its journal's leftover of an episode and the episode replayed from the
+    checkpoint, often in one bulk batch: only the last recording is stored (one end time, its own
+    decisions), whether or not an earlier batch had stored the episode already."""
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=5)
+    again = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=99)[2]
+    st = open_store(tmp_path / "r")
+    rec = RunRecorder(st, "r", kb.rules, {"seed": 5}, kb.files, kb.rules.ontology_hash, background=False)
+    rec.start()
+    first, second = (
+        rec.format_episode({**e, "ended_at": t})
+        for e, t in ((eps[2], "2026-01-01T00:00:00Z"), (again, "2026-01-02T00:00:00Z"))
+    )
+    for batch in ([(3, first, False), (3, second, True)], [(3, first, True), (3, second, True)]):
+        st.add_episodes_bulk("r", [(1, rec.format_episode(eps[0]), True)] + batch)
+        q = lambda s: st.query(s).values()  # noqa: E731
+        assert q("SELECT ?t { ?e run:episodeNumber 3 ; prov:endedAtTime ?t }") == [("2026-01-02T00:00:00Z",)]
+        assert q("SELECT ?score { ?e run:episodeNumber 3 ; run:score ?score }") == [(again["score"],)]
+        assert q("SELECT (COUNT(*) AS ?n) { ?s run:inEpisode ?e . ?e run:episodeNumber 3 }") == [(len(again["steps"]),)]
+        assert q("SELECT (COUNT(*) AS ?n) { ?e a run:Episode }") == [(2,)]
+    st.close()
+
+
 def test_bad_records_are_refused(kb):
     rec = RunRecorder(None, "x", kb.rules, {}, [], "")
     ep = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=1)[0]
