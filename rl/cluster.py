@@ -94,6 +94,28 @@ def _absolute(cfg):
     return dataclasses.replace(cfg, runs_dir=str(Path(cfg.runs_dir).resolve()))
 
 
+PROBE_TIMEOUT_S = 5.0
+
+
+def _probe(address: str) -> None:
+    """Refuse at once an address where nothing listens: ``ray.init`` retries a refused HOST:PORT for
+    many minutes (Ctrl-C not heard meanwhile). ``auto`` (Ray finds its own cluster) is not probed;
+    ``ray://HOST:PORT`` and ``HOST:PORT`` are, with one TCP connect of at most PROBE_TIMEOUT_S."""
+    import socket
+
+    target = address[len("ray://") :] if address.startswith("ray://") else address
+    host, sep, port = target.rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=PROBE_TIMEOUT_S).close()
+    except OSError as e:
+        raise ClusterUnavailableError(
+            f"--address {address}: no Ray cluster reached (nothing answers at {host}:{port}: {e.strerror or e}); "
+            'start one with `ray start --head` (README: "On a Ray cluster")'
+        ) from None
+
+
 @contextlib.contextmanager
 def session(options: RayOptions | None, workers: int) -> Iterator[RayPool | None]:
     """A RayPool for these options (None without them): a local Ray of ``workers`` CPUs started and,
@@ -113,6 +135,7 @@ def session(options: RayOptions | None, workers: int) -> Iterator[RayPool | None
                 configure_logging=False,
             )
         else:
+            _probe(options.address)
             try:
                 ray.init(address=options.address, include_dashboard=False, configure_logging=False)
             except ConnectionError as e:

@@ -11,6 +11,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -90,6 +91,18 @@ def test_ray_options_refuse_bad_input(tmp_path):
     out = kbs_experiment("--runs-dir", str(tmp_path), "--ray", "--address", "auto", *TINY, cwd=tmp_path)
     assert out.returncode == 8 and "no Ray cluster reached" in out.stderr and "Traceback" not in out.stderr
     assert not any(tmp_path.iterdir())  # nothing made before the cluster answered
+    # an address where nothing listens: refused at once (ray.init would retry it for many minutes)
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        closed = sock.getsockname()[1]
+    for address in (f"127.0.0.1:{closed}", f"ray://127.0.0.1:{closed}"):
+        t0 = time.monotonic()
+        out = kbs_experiment("--runs-dir", str(tmp_path), "--ray", "--address", address, *TINY, cwd=tmp_path)
+        assert out.returncode == 8 and f"nothing answers at 127.0.0.1:{closed}" in out.stderr, out.stderr
+        assert time.monotonic() - t0 < 60 and "Traceback" not in out.stderr
+    assert not any(tmp_path.iterdir())
     out = kbs_experiment("--help", cwd=tmp_path)
     assert "--ray" in out.stdout and "--address ADDR" in out.stdout
 
