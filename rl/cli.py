@@ -47,6 +47,10 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         tyro.cli(TrainConfig, args=["--help"], prog="kbs train")
         return 0
     try:
+        _refuse_preset_flag(rest)
+        _check_seeds(known.seeds)
+        if known.seeds and _has_flag(rest, "--seed"):
+            raise ConfigError("give --seed N (one run) or --seeds N ... (one run each), not both")
         if known.resume is not None:
             cfg = resume_config(known.resume, known.runs_dir or "runs")
             extra = [a for a in rest if a not in ("--no-progress", "--progress")]
@@ -74,6 +78,37 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         return exit_code_of(e)
     print("\n\n".join(format_summary(run) for run in runs))
     return 0
+
+
+def _refuse_preset_flag(args: list[str]) -> None:
+    """``--preset NAME`` would only relabel the run (the config's ``preset`` key records where it came
+    from): refused, naming the flag that starts from a preset."""
+    from rl.config import ConfigError
+
+    for k, a in enumerate(args):
+        if a == "--preset" or a.startswith("--preset="):
+            name = a.partition("=")[2] or (args[k + 1] if k + 1 < len(args) else "NAME")
+            raise ConfigError(
+                f"--preset only labels a run; to start from the {name} preset use --config {name} "
+                "(its keys, then the command line's)"
+            )
+
+
+def _has_flag(args: list[str], flag: str) -> bool:
+    return any(a == flag or a.startswith(flag + "=") for a in args)
+
+
+def _check_seeds(seeds: list[int] | None) -> None:
+    """--seeds: whole numbers >= 0, each once (one run a seed)."""
+    from rl.config import ConfigError
+
+    if not seeds:
+        return
+    bad = [s for s in seeds if s < 0]
+    if bad:
+        raise ConfigError(f"--seeds must be whole numbers >= 0, got {' '.join(map(str, bad))}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds lists a seed twice: {' '.join(map(str, seeds))}")
 
 
 def _train_seeds(cfg, seeds: list[int]):
@@ -179,11 +214,17 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
         print(EXPERIMENT_USAGE)
         return 0
     try:
+        _refuse_preset_flag(rest)
+        if _has_flag(rest, "--seed"):
+            raise ConfigError(
+                "kbs experiment trains one run a seed: give them as --seeds N ... (--seed is kbs train's)"
+            )
         base = load_toml(known.config or "paper")  # the paper preset unless --config names another
         if known.runs_dir:
             base.runs_dir = known.runs_dir
         if rest:
             base = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs experiment")
+        _check_seeds(known.seeds)
         if known.workers is not None and known.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {known.workers}")
         workers = known.workers or os.cpu_count() or 1

@@ -54,8 +54,10 @@ class TrainConfig:
     """Directory that holds one sub-directory per run."""
     ontologies: str = ""
     """Directory of the .owl files (empty: ./ontologies)."""
-    preset: str = "paper"
-    """Name of the preset this configuration started from (recorded with the run)."""
+    preset: str = "defaults"
+    """Name of the preset this configuration started from, recorded with the run and in its default
+    name: "defaults" for these (Table II to the letter), "paper" or "strong" from their TOML files. A
+    label only: start from a preset with ``--config NAME``."""
     threads: int = 1
     """Torch threads of this run (intra-op; inter-op too where torch still allows it), set before any work.
     1 by default: on a 2-core machine torch's default (one thread a core) oversubscribes the cores as soon as
@@ -216,6 +218,13 @@ class TrainConfig:
         check_name(self.run_name(), "run name")
         H, W = self.shape
         problems = []
+        where = Path(self.runs_dir)
+        while not where.exists() and where != where.parent:  # the nearest part of runs_dir that exists
+            where = where.parent
+        if where.exists() and not where.is_dir():
+            problems.append(f"runs_dir {self.runs_dir} cannot be a directory: {where} is a file")
+        if not 0 <= self.seed < 2**63:
+            problems.append(f"seed must be a whole number in 0..2**63-1, got {self.seed}")
         for key, hint in _HINTS.items():
             if hint is float and not math.isfinite(getattr(self, key)):
                 problems.append(f"{key} must be a finite number, got {getattr(self, key)}")

@@ -76,6 +76,11 @@ def model_path(cfg: TrainConfig) -> Path:
     p = Path(source)
     if source.endswith(".pt") and p.is_file():
         return p
+    if source.endswith(".pt"):  # the path of a model file, not a run's name
+        raise ConfigError(
+            f"--init-from {source}: no such model file (give the path of a model.pt file, or the name of a "
+            f"finished run in {cfg.runs_dir})"
+        )
     d = child_dir(cfg.runs_dir, source, "--init-from run name")
     if not (d / "model.pt").is_file():
         raise ConfigError(

@@ -112,6 +112,23 @@ def test_resume_init_from_and_experiment_names_are_checked_too(place, capsys, tm
     assert entries(tmp_path) == before
 
 
+def test_init_from_a_missing_model_file_and_bad_seeds_say_so(place, capsys, tmp_path):
+    """A .pt path that is not there is a missing file, not a refused run name; a negative seed, --seed
+    beside --seeds, and --seed to kbs experiment (one run a seed) are refused, leaving nothing."""
+    before = entries(tmp_path)
+    for source in (str(tmp_path / "nonexistent.pt"), "nonexistent.pt", "sub/model.pt"):
+        code, err = run_cli(capsys, "train", "--name", "new", "--init-from", source, "--runs-dir", "runs", *TINY_NR)
+        assert code == EXIT_USAGE and f"--init-from {source}: no such model file" in err, err
+    for argv, text in (
+        (["train", "--seed", "-1"], "seed must be a whole number in 0..2**63-1, got -1"),
+        (["train", "--seed", "1", "--seeds", "2", "3"], "not both"),
+        (["experiment", "--seed", "1"], "give them as --seeds N"),
+    ):
+        code, err = run_cli(capsys, *argv, "--name", "new", "--runs-dir", "runs", *TINY_NR)
+        assert code == EXIT_USAGE and text in err, (argv, err)
+    assert entries(tmp_path) == before
+
+
 # ------------------------------------------------------------------ 2. --resume NAME --runs-dir DIR
 def test_resume_with_runs_dir_continues_the_run_in_that_dir_from_any_cwd(tmp_path):
     start, other = tmp_path / "start", tmp_path / "elsewhere"
@@ -189,6 +206,19 @@ def test_config_bounds_and_bad_config_files_leave_no_run_directory(place, capsys
         (["--lr", "nan"], EXIT_USAGE, "lr must be a finite number"),
         (["--gamma", "nan"], EXIT_USAGE, "gamma must be a finite number"),
         (["--threads", "0"], EXIT_USAGE, "threads must be at least 1"),
+        (["--seeds", "-1"], EXIT_USAGE, "--seeds must be whole numbers >= 0, got -1"),
+        (["--seeds", "0", "0"], EXIT_USAGE, "--seeds lists a seed twice: 0 0"),
+        (
+            ["--preset", "strong"],
+            EXIT_USAGE,
+            "--preset only labels a run; to start from the strong preset use --config strong",
+        ),
+        (
+            ["--runs-dir", "config.toml"],
+            EXIT_USAGE,
+            "cannot be a directory: config.toml is a file",
+        ),
+        (["--runs-dir", "config.toml/sub"], EXIT_USAGE, "cannot be a directory: config.toml is a file"),
         (["--config", str(bad)], EXIT_USAGE, "set twice, in [agent] and in [task]"),
         (["--config", str(place / "runs")], EXIT_USAGE, "is a directory"),
         (["--config", "/bin/sh"], EXIT_USAGE, "binary file"),
