@@ -4,8 +4,9 @@
                 [--format text|markdown|json|html] [--summary highlights --k 5] [--verify] [-o FILE]
 
 The default run is the most recent one in the runs directory (the output says which). Exit
-codes: 0 ok, 2 bad input (unknown run, episode, step, agent or format), 1 a store that cannot
-be read, 3 HermiT disagrees with the record (--verify).
+codes (kbs's table): 0 ok, 1 HermiT disagrees with the record (--verify, as `kbs ontology check
+--verify`), 2 bad input (unknown run, episode, step, agent or format; an output file that cannot be
+written), 5 a damaged store (`kbs runs check`), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ EPILOG = """examples:
   kbs explain --episode 12 --step 3 --agent predator_1
   kbs explain --episode 12 --summary highlights --k 5 --format html -o ep12.html
   kbs explain --episode 12 --step 3 --verify       ask HermiT whether the recorded legal actions hold
-exit codes: 0 ok, 2 bad input, 1 unreadable store, 3 HermiT disagrees with the record"""
+exit codes: 0 ok, 1 HermiT disagrees with the record (--verify), 2 bad input, 5 damaged store, 130 interrupted"""
 
 
 def build_parser(prog: str = "kbs explain") -> argparse.ArgumentParser:
@@ -111,11 +112,14 @@ def _run(args) -> int:
         if not ex.steps:
             raise ExplainError("no step to verify")
         ex.verification = verify_step(ex, ex.steps[0].t)
-        code = 0 if ex.verification.agrees else 3
+        code = 0 if ex.verification.agrees else 1  # (kbs's table: 3 is a time limit)
     text = plugin.render(ex, args.format)
     if args.output:
-        with open(args.output, "w", encoding="utf-8") as f:
-            f.write(text)
+        try:
+            with open(args.output, "w", encoding="utf-8") as f:
+                f.write(text)
+        except OSError as e:
+            raise ExplainError(f"cannot write -o {args.output}: {e.strerror or e}") from None
         print(
             f"wrote {args.output} ({args.format}; run {ex.run.name}, episode {ex.episode.number}, "
             f"{len(ex.steps)} step{'s' if len(ex.steps) != 1 else ''})",

@@ -182,6 +182,17 @@ def ontology_path(args) -> int:
     return 0
 
 
+def _states(text: str) -> int:
+    """argparse type of --verify N: a whole number of states, 0 or more."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number of states: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more states, not {text!r}")
+    return n
+
+
 def _ontology_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="check and inspect the ontologies")
     onto = p.add_subparsers(dest="sub", required=True)
@@ -193,7 +204,7 @@ def _ontology_parser(prog: str) -> argparse.ArgumentParser:
     )
     chk.add_argument(
         "--verify",
-        type=int,
+        type=_states,
         default=0,
         metavar="N",
         help="also ask HermiT about N random states and compare with the compiled game: legal actions, "

@@ -240,7 +240,7 @@ def _hermit_says(background: list, subset: list[Axiom], target: str | None) -> b
         g.serialize(path, format="xml")
         world = owlready2.World()
         try:
-            world.get_ontology(path.as_uri()).load()
+            world.get_ontology(path.resolve().as_uri()).load()
             try:
                 with world.get_ontology("http://kbs.invalid/inferences#"):
                     owlready2.sync_reasoner_hermit(world, infer_property_values=False, debug=0)

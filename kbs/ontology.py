@@ -173,7 +173,9 @@ def _rdf_graph_header(path: Path, data: bytes, syntax: str) -> OntologyFile:
     name = SYNTAX_NAMES[syntax]
     g = rdflib.Graph()
     try:
-        g.parse(data=data.decode("utf-8"), format="turtle" if syntax == "turtle" else "nt", publicID=path.as_uri())
+        g.parse(
+            data=data.decode("utf-8"), format="turtle" if syntax == "turtle" else "nt", publicID=path.resolve().as_uri()
+        )  # (as_uri needs an absolute path)
     except Exception as e:  # rdflib's parser errors: BadSyntax, ParserError, ...
         text = str(e)
         m = re.search(r"line (\d+)", text)

@@ -117,7 +117,7 @@ def _train_seeds(cfg, seeds: list[int]):
     import dataclasses
 
     from rl.config import ConfigError
-    from rl.train import Trainer, preflight, run_dir, train_together
+    from rl.train import Trainer, preflight, resume_command, run_dir, train_together
 
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds lists a seed twice: {' '.join(map(str, seeds))}")
@@ -128,7 +128,7 @@ def _train_seeds(cfg, seeds: list[int]):
         if (run_dir(c) / "checkpoint.pt").exists() or (run_dir(c) / "metrics.jsonl").exists():
             raise ConfigError(
                 f"run {c.run_name()!r} already exists in {run_dir(c).parent}: continue it with "
-                f"`kbs train --resume {c.run_name()}` or choose another --name"
+                f"`{resume_command(c)}` or choose another --name"
             )
     return train_together([Trainer(c) for c in cfgs])
 

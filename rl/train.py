@@ -70,6 +70,12 @@ def set_threads(n: int) -> None:
         pass
 
 
+def resume_command(cfg: TrainConfig) -> str:
+    """The command that continues this run, as a user would type it (its runs directory included)."""
+    where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {cfg.runs_dir}"
+    return f"kbs train --resume {cfg.run_name()}{where}"
+
+
 def model_path(cfg: TrainConfig) -> Path:
     """The model `init_from` names: runs_dir/NAME/model.pt of a run NAME, or the path of a .pt file."""
     source = cfg.init_from
@@ -423,7 +429,7 @@ class Trainer:
         if (self.dir / "checkpoint.pt").exists() or (self.dir / "metrics.jsonl").exists():
             raise ConfigError(
                 f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
-                f"continue it with `kbs train --resume {self.cfg.run_name()}` or choose another --name"
+                f"continue it with `{resume_command(self.cfg)}` or choose another --name"
             )
         if self.cfg.init_from:  # before anything is written: a bad source leaves no half-made run
             self._transfer(self.cfg.init_from)

@@ -338,6 +338,11 @@ def test_cli_filters_and_formats(real_run, capsys, tmp_path):
     )
     data = json.loads(capsys.readouterr().out)
     assert data["summary"] == "highlights" and [s["rank"] for s in data["steps"]] == [1, 2, 3]
+    # an output file that cannot be written is bad input (exit 2), named, with nothing else printed
+    bad = tmp_path / "no" / "such" / "dir" / "x.txt"
+    assert main(["--episode", "2", "--runs-dir", str(runs_dir), "-o", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot write -o {bad}: No such file or directory") and "Errno" not in err
 
 
 def test_cli_errors_exit_2(real_run, capsys):

@@ -46,3 +46,8 @@ def test_ontology_path():
     assert out.returncode == 0 and out.stdout.strip() == "left ⊑ HorizontalMove ⊑ Move ⊑ Action"
     bad = kbs_cli("ontology", "path", "jump", str(ONTOLOGIES))
     assert bad.returncode == EXIT_USAGE and "not an action" in bad.stderr
+
+
+def test_ontology_check_refuses_a_negative_verify_count():
+    out = kbs_cli("ontology", "check", "--verify", "-1")
+    assert out.returncode == EXIT_USAGE and "must be 0 or more states" in out.stderr and "ok" not in out.stdout

@@ -169,11 +169,16 @@ def test_turtle_or_ntriples_saved_as_owl_loads_to_the_same_game(onto_copy, rules
     _same_game(kb.rules, rules)
 
 
-def test_a_turtle_file_with_its_own_suffix_is_loaded(onto_copy, rules):
+@pytest.mark.parametrize("relative", [False, True])
+def test_a_turtle_file_with_its_own_suffix_is_loaded(onto_copy, rules, relative, monkeypatch):
+    """... from a directory named by its absolute path or by one relative to the working directory
+    (a file URI needs an absolute path: the relative one once failed)."""
     f = onto_copy / "action.owl"
     (onto_copy / "action.ttl").write_bytes(_resave(f, "turtle"))
     f.unlink()
-    kb = kbs.load(onto_copy, cache=False)
+    if relative:
+        monkeypatch.chdir(onto_copy.parent)
+    kb = kbs.load(onto_copy.name if relative else onto_copy, cache=False)
     assert any(p.name == "action.ttl" for p in kb.files)
     _same_game(kb.rules, rules)
 

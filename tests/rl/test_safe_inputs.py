@@ -286,3 +286,13 @@ def test_train_and_experiment_runs_set_torch_threads(tmp_path):
     _run_one(TrainConfig(name="e1", runs_dir=str(tmp_path), threads=1, **small))  # an experiment worker's body
     assert torch.get_num_threads() == 1
     assert TrainConfig().threads == 1
+
+
+def test_the_resume_hint_names_the_runs_directory():
+    """The 'already exists' refusal's command continues the run as typed, from any runs directory."""
+    from rl.config import TrainConfig
+    from rl.train import resume_command
+
+    assert resume_command(TrainConfig(name="a")) == "kbs train --resume a"
+    assert resume_command(TrainConfig(name="a", runs_dir="./runs/")) == "kbs train --resume a"
+    assert resume_command(TrainConfig(name="a", runs_dir="/tmp/x")) == "kbs train --resume a --runs-dir /tmp/x"
