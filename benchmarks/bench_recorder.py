@@ -34,8 +34,7 @@ def _cpu() -> float:
 
 
 def _format(run_dir: Path) -> tuple[list[bytes], float, float, int, int]:
-    from kbs.records.iris import file_time
-    from kbs.records.journal import committed, load_vocabulary, read, stack_steps
+    from kbs.records.journal import committed, ended_at, load_vocabulary, read, stack_steps
     from kbs.records.quads import RunRecorder
     from kbs.records.recorder import _quiet_collector
 
@@ -56,7 +55,7 @@ def _format(run_dir: Path) -> tuple[list[bytes], float, float, int, int]:
     eps = []
     for p in files:
         ep = read(p)
-        ep["ended_at"] = file_time(p)
+        ep["ended_at"] = ended_at(ep, p)
         eps.append(ep)
     c1 = _cpu()
     datas = [rec.format_episode(ep) for ep in eps]

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from .iris import _now
+
 _STEP_ARRAYS = {
     "t": np.int64,
     "predators": np.int64,
@@ -128,7 +130,19 @@ BAD_DIR = "bad"  # unreadable files, moved aside by `kbs runs check`
 _NAME = re.compile(r"(\d+)-e(\d+)\.ep$")
 
 
-_META = ("epoch", "episode", "kind", "shape", "success", "score", "steps_taken", "entity_types", "guides", "marks")
+_META = (
+    "epoch",
+    "episode",
+    "kind",
+    "shape",
+    "success",
+    "score",
+    "steps_taken",
+    "entity_types",
+    "guides",
+    "marks",
+    "ended_at",  # when the episode ended (xsd:dateTime text): its prov:endedAtTime, kept through copies and rebuilds
+)
 
 
 def journal_dir(run_dir: str | os.PathLike) -> Path:
@@ -254,6 +268,7 @@ def encode(ep: dict[str, Any]) -> dict[str, np.ndarray]:
     meta: dict[str, Any] = {k: ep.get(k) for k in _META}
     meta["shape"] = [int(x) for x in meta["shape"]]
     meta["success"], meta["score"] = bool(meta["success"]), float(meta["score"])
+    meta["ended_at"] = str(meta["ended_at"] or _now())  # (a file without it: its modification time, `ended_at`)
     meta["steps_taken"], meta["episode"], meta["epoch"] = (
         int(meta["steps_taken"]),
         int(meta["episode"]),
@@ -315,6 +330,14 @@ def unpack(data: bytes) -> dict[str, np.ndarray]:
         size = int(np.prod(shape)) * dtype.itemsize
         out[k] = np.frombuffer(body[off : off + size], dtype=dtype).reshape(shape)
     return out
+
+
+def ended_at(ep: dict[str, Any], path: str | os.PathLike) -> str:
+    """The episode's end time: the one its journal file holds, or (files written before it held one)
+    the file's modification time, which a copy or a restore may have changed."""
+    from .iris import file_time
+
+    return ep.get("ended_at") or file_time(path)
 
 
 def read(path: str | os.PathLike) -> dict[str, Any]:

@@ -8,7 +8,8 @@ from typing import Any
 
 from kbs.errors import KbsError
 
-from .iris import _now, file_time
+from .iris import _now
+from .journal import ended_at
 from .quads import RunRecorder, vocabulary
 
 
@@ -81,7 +82,7 @@ def _recorder_main(
             elif kind == "episode":
                 try:
                     ep = read(msg[1])
-                    ep["ended_at"] = file_time(msg[1])
+                    ep["ended_at"] = ended_at(ep, msg[1])
                 except (ValueError, OSError):
                     continue  # an unreadable journal file stays where it is: `kbs runs check` sets it aside
                 rec.record_episode(ep, journal_file=msg[1])

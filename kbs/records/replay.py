@@ -6,7 +6,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from .iris import file_time
+from .journal import ended_at
 from .quads import RunRecorder
 
 
@@ -34,7 +34,7 @@ def replay_journal(store, name: str, run_dir: str | os.PathLike, files: Sequence
     for p in files:
         try:
             ep = read(p)
-            ep["ended_at"] = file_time(p)  # the episode ended when its file was written
+            ep["ended_at"] = ended_at(ep, p)
             data = rec.format_episode(ep)
         except (ValueError, OSError) as e:
             bad.append((p, e))

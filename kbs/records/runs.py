@@ -373,7 +373,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
 
     from . import journal as J
     from .errors import StoreError
-    from .iris import _dt_lit, file_time
+    from .iris import _dt_lit
     from .local import STORE_DIR, STORE_MARKER, LocalRunStore
     from .quads import RunRecorder
 
@@ -392,7 +392,8 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
     usable, bad = {}, []
     for ep_no, p in _recorded_by_journal(files).items():
         try:
-            usable[ep_no] = {**J.read(p), "ended_at": file_time(p)}
+            ep = J.read(p)
+            usable[ep_no] = {**ep, "ended_at": J.ended_at(ep, p)}
         except (ValueError, OSError) as e:
             bad.append((p, e))
     old_eps: set[int] = set()

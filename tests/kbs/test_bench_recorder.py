@@ -41,9 +41,12 @@ def test_the_bench_loads_what_the_recorder_formats(kb, tmp_path, capsys):
     for ep in eps:
         mem.load(rec.format_episode({**ep, "ended_at": "2024-01-01T00:00:00.000Z"}), format=ox.RdfFormat.N_TRIPLES)
     bench = _bench()
-    datas, _, _, n = bench._format(run_dir)
+    datas, _, _, n, decisions = bench._format(run_dir)
     assert n == 3 and len(datas) == 3
+    assert decisions == sum(len(ep["steps"]) * len(ep["steps"][0]["action"]) for ep in eps)
     cpu, loads, quads, _ = bench._load(datas, batch=len(datas[0]) + 1, settle=0.0)
     assert loads == 2 and quads == len(mem) and cpu >= 0
-    bench.main([str(run_dir), "--batch-mb", "1", "--settle", "0"])
-    assert "3 episodes" in capsys.readouterr().out
+    bench.main([str(run_dir), "--batch-mb", "1", "--settle", "0", "--trainer-cpu", "10"])
+    out = capsys.readouterr().out
+    assert "3 episodes" in out and f"| decisions; quads a decision | {decisions:,};" in out
+    assert "| 10% of the trainer's 10.0 s | 1.00 s |" in out and "quads a decision that would fit it" in out

@@ -129,12 +129,14 @@ def test_rebuild_writes_the_same_graph_and_keeps_the_old_store(trained, tmp_path
     old = {str(t) for t in st.query(q).triples}
     st.close()
     (d / "store" / "CURRENT").unlink()
+    for f in (d / "journal").rglob("*.ep"):  # a copy or a restore that did not keep the files' times
+        os.utime(f, (1_000_000_000, 1_000_000_000))
     out = rebuild_run(d)
     assert out["episodes"] == list(range(1, 13)) and out["kept"].is_dir() and not out["lost"]
     st = LocalRunStore(d, read_only=True)
     new = {str(t) for t in st.query(q).triples}
     st.close()
-    assert new == old  # episode end times come from the journal files, the start time from run.json
+    assert new == old  # episode end times are held in the journal files, the start time in run.json
     assert not (d / ".rebuild").exists()
 
 
