@@ -342,13 +342,24 @@ def _local_syntax_check(sparql: str, sh: Shape) -> None:
 
 
 def _execute(store, sparql: str, **kw) -> Result:
-    """store.query(...) materialized; Oxigraph's SyntaxError and OSError as our errors."""
+    """store.query(...) materialized; Oxigraph's SyntaxError and OSError as our errors.
+
+    The error is raised once the answer's iterator is gone: pyoxigraph's solutions belong to the
+    thread that made them, and one kept alive by the error's traceback, then dropped on another
+    thread (the command's), printed a stray RuntimeError after the error message."""
     try:
-        return _materialize(store.query(sparql, prefixes=PREFIXES, **kw))
+        r = store.query(sparql, prefixes=PREFIXES, **kw)
     except SyntaxError as e:
         raise syntax_error(e, sparql) from None
     except OSError as e:
-        raise StoreError(f"the query failed: {e}") from None
+        failed = str(e)
+    else:
+        try:
+            return _materialize(r)
+        except OSError as e:
+            failed = str(e)
+        del r  # (here, on this thread; the OSError and its traceback are gone with the except block)
+    raise StoreError(f"the query failed: {failed}")
 
 
 def _materialize(r) -> Result:

@@ -276,6 +276,20 @@ def test_ctrl_c_ends_a_query_that_has_no_timeout(fixture_run, tmp_path):  # noqa
             p.kill()
 
 
+def test_a_service_that_refuses_the_connection_is_one_error_line(fixture_run):  # noqa: F811
+    """An allowed SERVICE whose endpoint is down: the error, and no stray line from the answer's
+    iterator dropped on another thread (with and without --timeout, which run the query on others)."""
+    runs_dir, _ = fixture_run
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    q = f"SELECT * {{ SERVICE <http://127.0.0.1:{port}/sparql> {{ ?s ?p ?o }} }}"
+    for extra in ([], ["--timeout", "20"]):
+        p, _ = kbs_query(q, "--runs-dir", str(runs_dir), "--run", FIXTURE_RUN, "--allow-service", *extra)
+        assert p.returncode == 1 and p.stderr.startswith("error: the query failed:"), p.stderr
+        assert "RuntimeError" not in p.stderr and "Traceback" not in p.stderr and len(p.stderr.splitlines()) == 1
+
+
 def test_store_option_takes_only_an_endpoint_url(fixture_run, tmp_path, capsys):  # noqa: F811
     """`--store` names an http(s):// endpoint; anything else (a host:port, a file: URL, a run directory)
     is refused with what to use instead, and nothing is created or opened for writing."""
