@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -51,6 +52,11 @@ def runs_command(args) -> int:
 
     try:
         if args.runs_sub == "list":
+            where = Path(args.runs_dir)
+            if not where.is_dir():
+                what = "is a file, not a directory" if where.exists() else "does not exist"
+                print(f"error: the runs directory {where} {what} (--runs-dir)", file=sys.stderr)
+                return 2
             rows = list_runs(args.runs_dir)
             if not rows:
                 print(f"no runs in {args.runs_dir}")
@@ -115,6 +121,9 @@ exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 5 damaged store (see kb
 text or union too large, 8 endpoint unreachable, 130 interrupted, 1 other errors.
 examples: kbs query -f examples/queries/asr_per_epoch.rq
           kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
+
+
+_STRIP_COMMENTS = re.compile(r"#[^\n]*")  # (for the emptiness check only)
 
 
 def _endpoint_url(text: str) -> str:
@@ -223,6 +232,12 @@ def _query_work(args) -> tuple[int, str, str]:
     except UnicodeDecodeError as e:
         return 2, "", f"error: {args.file} is not UTF-8 text: {e.reason} at byte {e.start}"
     allow_service = bool(getattr(args, "allow_service", False))
+    if not text.strip() or not _STRIP_COMMENTS.sub("", text).strip():
+        return (
+            2,
+            "",
+            f"error: the query{' in ' + args.file if args.file else ''} is empty (nothing but white space and comments)",
+        )
     try:
         store = (
             open_store(args.store)
@@ -230,6 +245,16 @@ def _query_work(args) -> tuple[int, str, str]:
             else open_runs(args.runs_dir, max_union_quads=getattr(args, "max_union_quads", MAX_UNION_QUADS))
         )
         if not args.store and not store.runs():
+            here = Path(args.runs_dir)
+            if (here / "store").is_dir():  # a run's own directory, not the directory of runs
+                return (
+                    2,
+                    "",
+                    (
+                        f"error: {here} is a run, not a directory of runs: "
+                        f"--runs-dir {here.resolve().parent} --run {here.resolve().name}"
+                    ),
+                )
             return 2, "", f"error: no recorded runs in {args.runs_dir} (each run is a directory with a store/)"
         try:
             from .sparql import check_sparql

@@ -310,6 +310,19 @@ def test_results_formats_are_oxigraphs_own_bytes(fixture_run):  # noqa: F811
             assert a.serialize(fmt) == a._oxigraph_serialize(fmt), (fmt, a.variables, a.rows[:3])
 
 
+def test_cli_names_an_empty_query_a_run_given_as_runs_dir_and_a_missing_runs_dir(fixture_run, capsys, tmp_path):  # noqa: F811
+    runs_dir, _ = fixture_run
+    for text in ("", "  \n", "# only a comment\n"):
+        rc, _, err = cli(capsys, text, "--runs-dir", str(runs_dir))
+        assert rc == 2 and "the query is empty" in err, err
+    rc, _, err = cli(capsys, "ASK {}", "--runs-dir", str(runs_dir / FIXTURE_RUN))
+    assert rc == 2 and f"is a run, not a directory of runs: --runs-dir {runs_dir.resolve()} --run {FIXTURE_RUN}" in err
+    (tmp_path / "a-file").write_text("x")
+    for where, what in ((tmp_path / "none", "does not exist"), (tmp_path / "a-file", "is a file")):
+        assert main(["runs", "list", "--runs-dir", str(where)]) == 2
+        assert what in capsys.readouterr().err
+
+
 def test_cli_syntax_error_points_at_line_and_column(fixture_run, capsys):  # noqa: F811
     runs_dir, _ = fixture_run
     q = "SELECT ?d\nWHERE { ?d a run:Decision .\n  FILTER(?d = ) }"
