@@ -260,9 +260,16 @@ def load_ontologies(run_dir: Path | None, config: dict, recorded_files: list[dic
 
 
 def episode_numbers(store, run: str) -> list[int]:
-    iri = _run_iri(run)
+    iri = _recorded_iri(store, run)
     rows = _q(store, run, f"SELECT ?n WHERE {{ ?e run:inRun <{iri}> ; run:episodeNumber ?n }}")
     return sorted(int(v[0]) for v in rows)
+
+
+def _recorded_iri(store, run: str) -> str:
+    """The IRI the run was recorded under: that of the name its store holds (a run directory renamed or
+    copied under another name keeps its IRIs), or of ``run`` for a store that is not a runs directory."""
+    of = getattr(store, "store_of", None)
+    return _run_iri(of(run).name if of is not None else run)
 
 
 def _run_iri(name: str) -> str:
@@ -303,7 +310,7 @@ def load_episode(
 
 
 def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, chosen_as) -> Explanation:
-    run_iri = _run_iri(run)
+    run_iri = _recorded_iri(store, run)
     config, files = _run_info(store, run, run_iri)
     ep_rows = _q(
         store,

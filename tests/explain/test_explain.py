@@ -345,6 +345,19 @@ def test_cli_filters_and_formats(real_run, capsys, tmp_path):
     assert err.startswith(f"error: cannot write -o {bad}: No such file or directory") and "Errno" not in err
 
 
+def test_a_run_copied_under_another_name_is_explained(real_run, capsys, tmp_path):
+    """A run directory renamed or copied keeps the IRIs it was recorded under (its store's own name)."""
+    import shutil
+
+    from explain.cli import main
+
+    runs_dir, _ = real_run
+    shutil.copytree(runs_dir / "real", tmp_path / "runs" / "copied")
+    assert main(["--episode", "2", "--runs-dir", str(tmp_path / "runs"), "--run", "copied", "--step", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "run copied" in out and "predator_1 stood on" in out
+
+
 def test_cli_errors_exit_2(real_run, capsys):
     from explain.cli import main
 
