@@ -117,8 +117,8 @@ class RunsDirectory(RunStore):
                     f"this query needs the {len(names)} selected runs copied into one in-memory dataset (it "
                     f"aggregates, sorts, limits or removes duplicates across them): {', '.join(names[: k + 1])} hold "
                     f"{total:,} quads{more}, above the limit of {self.max_union_quads:,} (--max-union-quads; ~10 s "
-                    "and ~400 MB a million quads). Query fewer runs (--run NAME), or one run at a time, or push the "
-                    "runs to a SPARQL endpoint (kbs runs push NAME --store URL) and query it (--store URL)"
+                    "and ~400 MB a million quads). Query fewer runs (--run NAME), or one run at a time, or load the "
+                    "runs into a SPARQL endpoint (kbs.records.export writes N-Quads) and query it (--store URL)"
                 )
 
     def update(

@@ -122,7 +122,7 @@ def test_a_union_past_its_quad_limit_is_refused_with_what_to_do(two_runs, capsys
         st.close()
     st = open_runs(runs_dir, max_union_quads=sizes["a"] + sizes["b"] - 1)
     try:
-        with pytest.raises(ResourceLimitError, match=r"--max-union-quads.*--run NAME.*kbs runs push"):
+        with pytest.raises(ResourceLimitError, match=r"--max-union-quads.*--run NAME.*kbs.records.export"):
             st.query(agg)
         assert st.query(agg, runs=["b", "b"]).values() == [(n_decisions(b),)]  # one run: no union
         per = st.query("SELECT ?d { ?d a run:Decision }")
