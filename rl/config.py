@@ -425,6 +425,10 @@ def _coerce(key: str, value, source: str):
     return value
 
 
+TABLES = ("run", "task", "protocol", "agent", "augmentation", "output")
+"""The TOML tables a config may group its keys in (the sections of TrainConfig; any key in any of them)."""
+
+
 def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> TrainConfig:
     """A config from a flat mapping (a TOML file's tables are flattened), unknown and repeated keys refused."""
     flat: dict = {}
@@ -432,6 +436,13 @@ def from_mapping(data: dict, source: str, base: TrainConfig | None = None) -> Tr
     for k, v in data.items():
         items = v.items() if isinstance(v, dict) else [(k, v)]  # [task], [agent] ... tables only group keys
         table = f"[{k}]" if isinstance(v, dict) else "the top level"
+        if isinstance(v, dict) and k not in TABLES:
+            close = difflib.get_close_matches(k, TABLES, n=1)
+            raise ConfigError(
+                f"{source}: unknown table [{k}]"
+                + (f" (did you mean [{close[0]}]?)" if close else "")
+                + f"; the tables that group keys are {', '.join(f'[{t}]' for t in TABLES)}, or none"
+            )
         for key, value in items:
             if key in flat:
                 raise ConfigError(

@@ -232,7 +232,11 @@ def test_config_bounds_and_bad_config_files_leave_no_run_directory(place, capsys
             assert (code, text in err) == (want, True), (command, argv, err)
             assert err.startswith("error: ")
     assert entries(tmp_path) == before
-    for text, what in (("lr = inf\n", "finite"), ("lr = 0.1\n[agent]\nlr = 0.2\n", "the top level and in [agent]")):
+    for text, what in (
+        ("lr = inf\n", "finite"),
+        ("lr = 0.1\n[agent]\nlr = 0.2\n", "the top level and in [agent]"),
+        ("[tsak]\ngrid_size = 5\n", "unknown table [tsak] (did you mean [task]?)"),
+    ):
         bad.write_text(text)
         code, err = run_cli(capsys, "train", "--config", str(bad), "--runs-dir", "runs")
         assert code == EXIT_USAGE and what in err, err
