@@ -228,6 +228,11 @@ def load_ontologies(run_dir: Path | None, config: dict, recorded_files: list[dic
 
     d = _ontology_dir(run_dir, config, ontologies)
     where_from = d if d is not None else default_ontology_dir()
+    if ontologies and not Path(ontologies).is_dir():  # asked for: an error, not a quiet fallback
+        from .errors import ExplainError
+
+        what = "is not a directory" if Path(ontologies).exists() else "does not exist"
+        raise ExplainError(f"--ontologies {ontologies} {what}: give a directory of ontology files")
     rows = []
     for r in recorded_files:
         p = Path(where_from) / r["file"]
@@ -236,6 +241,8 @@ def load_ontologies(run_dir: Path | None, config: dict, recorded_files: list[dic
         try:
             kb = kbs.load(where_from)
         except KbsError as e:
+            if ontologies:  # the directory the user named: its error is the answer (exit 4)
+                raise
             return (
                 None,
                 OntologyView(None),

@@ -345,6 +345,26 @@ def test_cli_filters_and_formats(real_run, capsys, tmp_path):
     assert err.startswith(f"error: cannot write -o {bad}: No such file or directory") and "Errno" not in err
 
 
+def test_an_ontologies_directory_asked_for_must_load(real_run, capsys, tmp_path):
+    """--ontologies names the files to label with: one that is missing or broken is an error (2, or the
+    ontology's own 4 naming the file), not an explanation quietly without labels."""
+    import shutil
+
+    from explain.cli import main
+    from tests.conftest import ONTOLOGIES
+
+    runs_dir, _ = real_run
+    args = ["--episode", "2", "--runs-dir", str(runs_dir), "--step", "1"]
+    assert main([*args, "--ontologies", str(tmp_path / "none")]) == 2
+    assert "--ontologies" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    shutil.copytree(ONTOLOGIES, broken)
+    (broken / "action.owl").write_text("<rdf:RDF")
+    assert main([*args, "--ontologies", str(broken)]) == 4
+    assert "action.owl" in capsys.readouterr().err
+    assert main([*args, "--ontologies", str(ONTOLOGIES)]) == 0
+
+
 def test_a_run_copied_under_another_name_is_explained(real_run, capsys, tmp_path):
     """A run directory renamed or copied keeps the IRIs it was recorded under (its store's own name)."""
     import shutil
@@ -482,7 +502,7 @@ def test_no_nan_in_json(real_ex):
 
 
 # ---------------------------------------------------------------------------------------- ontologies
-def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path):
+def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path, monkeypatch):
     import shutil
 
     from tests.conftest import ONTOLOGIES
@@ -500,8 +520,15 @@ def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path):
     assert "differ from the run's (pursuit.owl changed since it was recorded)" in ex2.run.ontology_note
     labels = {r.rule.label for s in ex2.steps for d in s.decisions for o in d.options for r in o.reasons}
     assert "Edge-blocked option" in labels and "Boundary-blocked option" not in labels
-    # no ontologies at all: still an explanation, from the names in the record
-    ex3 = explain.load_episode(run_dir, 1, steps=[0], ontologies=tmp_path / "nowhere")
+    # no ontologies at all (none kept with the run, none where it loaded them, none by default): still an
+    # explanation, from the names in the record
+    bare = tmp_path / "runs" / "bare"
+    shutil.copytree(run_dir, bare)
+    shutil.rmtree(bare / "ontologies", ignore_errors=True)
+    (bare / "ontology.json").unlink(missing_ok=True)
+    monkeypatch.setenv("KBS_ONTOLOGIES", str(tmp_path / "nowhere"))
+    monkeypatch.chdir(tmp_path)
+    ex3 = explain.load_episode(bare, 1, steps=[0])
     d = ex3.steps[0].decisions[0]
     assert d.chosen.path == [d.chosen.name] and "could not be loaded" in ex3.run.ontology_note
     assert all(r.rule.name.endswith("BlockedOption") and r.holds for o in d.options for r in o.reasons)
