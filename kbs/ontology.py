@@ -23,6 +23,7 @@ from .errors import (
     OntologyImportError,
     OntologySyntaxError,
     ReasonerUnavailableError,
+    WrongValueError,
 )
 
 RDF_NS = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
@@ -165,6 +166,47 @@ def _xml_error(path: Path, data: bytes, e: ET.ParseError) -> OntologySyntaxError
     return OntologySyntaxError(f"malformed XML: {msg}", file=str(path), line=line, column=col + 1, hint=hint)
 
 
+_XSD_NS = "http://www.w3.org/2001/XMLSchema#"
+_LEXICAL = {  # the lexical forms XML Schema allows (surrounding white space is collapsed)
+    "integer": r"[+-]?\d+",
+    "int": r"[+-]?\d+",
+    "long": r"[+-]?\d+",
+    "short": r"[+-]?\d+",
+    "positiveInteger": r"\+?0*[1-9]\d*",
+    "nonNegativeInteger": r"\+?\d+|-0+",
+    "negativeInteger": r"-0*[1-9]\d*",
+    "nonPositiveInteger": r"-\d+|\+?0+",
+    "decimal": r"[+-]?(\d+(\.\d*)?|\.\d+)",
+    "double": r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|[+-]?INF|NaN",
+    "float": r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|[+-]?INF|NaN",
+    "boolean": r"true|false|1|0",
+}
+_TYPED_LITERAL = re.compile(
+    rb"<([\w.-]+:)?([\w.-]+)\b[^<>]*?rdf:datatype=\"" + re.escape(_XSD_NS.encode()) + rb"(\w+)\"[^<>]*>([^<]*)</"
+)
+
+
+def _check_typed_literals(path: Path, data: bytes) -> None:
+    """Refuse an RDF/XML numeric or boolean literal whose text is not of its datatype (``stepLimit``
+    "a hundred" as xsd:positiveInteger), naming the file, line, property and datatype: owlready2's
+    parser would print its own traceback and report only a line and column of "???"."""
+    for m in _TYPED_LITERAL.finditer(data):
+        kind = m.group(3).decode()
+        pattern = _LEXICAL.get(kind)
+        text = m.group(4).decode("utf-8", "replace").strip()
+        if pattern is None or re.fullmatch(pattern, text):
+            continue
+        line = data.count(b"\n", 0, m.start()) + 1
+        prop = m.group(2).decode()
+        raise WrongValueError(
+            f"{prop} is {text!r}, which is not an xsd:{kind}",
+            file=str(path),
+            line=line,
+            term=prop,
+            hint=f"give {prop} an xsd:{kind} value (in Protégé: the literal's value and datatype)",
+        )
+
+
 def _rdf_graph_header(path: Path, data: bytes, syntax: str) -> OntologyFile:
     """Read a Turtle or N-Triples file with rdflib: its ontology IRI and imports, and N-Triples for owlready2."""
     import rdflib
@@ -224,6 +266,7 @@ def read_header(path: Path) -> OntologyFile:
         root = ET.fromstring(data)
     except ET.ParseError as e:
         raise _xml_error(path, data, e) from None
+    _check_typed_literals(path, data)
     if root.tag == f"{{{OWL_NS}}}Ontology":  # OWL/XML: owlready2 reads it
         iri = (root.get("ontologyIRI") or "").rstrip("#")
         if not iri:

@@ -90,6 +90,24 @@ def test_no_actions(onto_copy):
         kbs.load(onto_copy, cache=False)
 
 
+@pytest.mark.parametrize(
+    "lexical, kind", [("a hundred", "positiveInteger"), ("0", "positiveInteger"), ("1.5", "integer"), ("ten", "double")]
+)
+def test_a_literal_that_is_not_of_its_datatype_is_named_with_its_line(onto_copy, capfd, lexical, kind):
+    """A numeric literal whose text is not of its own datatype (stepLimit "a hundred" as an
+    xsd:positiveInteger): the file, line, property and datatype, before owlready2's parser (which printed
+    its own traceback and 'line 396 of ???')."""
+    f = onto_copy / "pursuit.owl"
+    old = 'datatype="http://www.w3.org/2001/XMLSchema#positiveInteger">100<'
+    line = f.read_text()[: f.read_text().index(old)].count("\n") + 1
+    _replace(f, old, f'datatype="http://www.w3.org/2001/XMLSchema#{kind}">{lexical}<')
+    with pytest.raises(WrongValueError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert e.value.message == f"stepLimit is {lexical!r}, which is not an xsd:{kind}"
+    assert e.value.line == line and e.value.file.endswith("pursuit.owl") and e.value.term == "stepLimit"
+    assert "Traceback" not in capfd.readouterr().err
+
+
 def test_value_of_wrong_type(onto_copy):
     _replace(
         onto_copy / "pursuit.owl",
