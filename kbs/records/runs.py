@@ -114,6 +114,10 @@ def _run_dir(name: str, runs_dir: str | os.PathLike) -> Path:
     if not d.is_dir():
         there = sorted(p.name for p in Path(runs_dir).iterdir() if p.is_dir()) if Path(runs_dir).is_dir() else []
         raise UsageError(f"no run named {name!r} in {runs_dir}; the runs there are: {', '.join(there) or 'none'}")
+    if (d / "CURRENT").is_file() and any(d.glob("MANIFEST-*")):  # a run's RocksDB store, not a run
+        raise UsageError(
+            f"{d} is a run's store, not a run: --runs-dir {d.resolve().parent.parent} {d.resolve().parent.name}"
+        )
     return d
 
 
@@ -233,9 +237,17 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
     detail = f"{len(eps)} episode(s) finished"
     if n_ck is not None and len(eps) > n_ck:
         detail += f"; {len(eps) - n_ck} after the checkpoint (played again by --resume)"
-    if n_ck is not None and len(eps) < n_ck:
-        detail += f"; fewer than the checkpoint's {n_ck} (`--resume` rewrites it from the checkpoint)"
-    rows.append(("episodes.jsonl", "ok", detail))
+    finished = (d / "summary.json").is_file()
+    if n_ck is not None and len(eps) < n_ck and finished:  # no --resume will write it again
+        damaged(
+            "episodes.jsonl",
+            f"{len(eps)} of the finished run's {n_ck} episodes: the file was cut short or edited",
+            "every episode is still in the run's store (kbs query); restore episodes.jsonl from a copy",
+        )
+    else:
+        if n_ck is not None and len(eps) < n_ck:
+            detail += f"; fewer than the checkpoint's {n_ck} (`--resume` rewrites it from the checkpoint)"
+        rows.append(("episodes.jsonl", "ok", detail))
     expected = set(range(1, (n_ck if n_ck is not None else len(eps)) + 1))
     # the journal
     moved = []
@@ -258,6 +270,22 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
             f"{d / 'journal' / J.VOCABULARY_FILE} is missing or unreadable: pending episodes cannot be formatted",
         )
     done = J.committed(d)
+    # the committed files a rebuild would read (each episode's latest): read, as it would
+    bad_done = []
+    for ep_no, p in _recorded_by_journal(done).items():
+        try:
+            J.read(p)
+        except (ValueError, OSError) as e:
+            bad_done.append((ep_no, p, e))
+    if bad_done:
+        ep_no, p, e = bad_done[0]
+        more = f" (and {len(bad_done) - 1} more)" if len(bad_done) > 1 else ""
+        damaged(
+            "journal",
+            f"{p} is unreadable ({e}){more}: the store may hold episode {ep_no}, but `kbs runs rebuild` "
+            f"could not recover {'it' if len(bad_done) == 1 else 'them'} from the journal",
+            "keep the store (do not rebuild it) until the run's journal files are restored from a backup",
+        )
     pending_eps = set(_recorded_by_journal(readable))
     journal_eps = set(_recorded_by_journal(done + readable))
     rows.append(

@@ -140,6 +140,32 @@ def test_rebuild_writes_the_same_graph_and_keeps_the_old_store(trained, tmp_path
     assert not (d / ".rebuild").exists()
 
 
+def test_a_cut_committed_journal_file_is_named_by_check(trained, tmp_path):
+    """A committed journal file is the store's backup for `kbs runs rebuild`: one cut short is damage
+    check names (exit 5), though every query still answers from the store."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    d = copy_run(trained, runs, "cut")
+    victim = sorted((d / "journal" / "done").glob("*.ep"))[3]
+    victim.write_bytes(victim.read_bytes()[:100])
+    c = kbs("runs", "check", "cut", "--runs-dir", str(runs), cwd=tmp_path)
+    assert c.returncode == 5 and "DAMAGED" in c.stdout and victim.name in c.stdout, c.stdout
+    assert "could not recover it" in c.stdout and "all agree" not in c.stdout
+    q = kbs("query", "--runs-dir", str(runs), "--run", "cut", "--format", "csv", COUNT, cwd=tmp_path)
+    assert q.returncode == 0 and q.stdout.split()[-1] == "12", q.stdout + q.stderr
+    # a run's store named as a run
+    c = kbs("runs", "check", "store", "--runs-dir", str(d), cwd=tmp_path)
+    assert c.returncode == 2 and "is a run's store, not a run" in c.stderr, c.stdout + c.stderr
+    # a finished run's episodes.jsonl cut mid-line: no --resume will write it again
+    d2 = copy_run(trained, runs, "short")
+    eps = d2 / "episodes.jsonl"
+    eps.write_bytes(eps.read_bytes()[: len(eps.read_bytes()) // 2])
+    c = kbs("runs", "check", "short", "--runs-dir", str(runs), cwd=tmp_path)
+    assert c.returncode == 5 and "episodes.jsonl" in c.stdout and "of the finished run's 12 episodes" in c.stdout, (
+        c.stdout
+    )
+
+
 def test_a_garbage_journal_file_is_named_then_quarantined_by_check(trained, tmp_path):
     runs = tmp_path / "runs"
     runs.mkdir()
