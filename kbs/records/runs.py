@@ -278,11 +278,11 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
         except (ValueError, OSError) as e:
             bad_done.append((ep_no, p, e))
     if bad_done:
-        ep_no, p, e = bad_done[0]
+        ep_no, p, why = bad_done[0]
         more = f" (and {len(bad_done) - 1} more)" if len(bad_done) > 1 else ""
         damaged(
             "journal",
-            f"{p} is unreadable ({e}){more}: the store may hold episode {ep_no}, but `kbs runs rebuild` "
+            f"{p} is unreadable ({why}){more}: the store may hold episode {ep_no}, but `kbs runs rebuild` "
             f"could not recover {'it' if len(bad_done) == 1 else 'them'} from the journal",
             "keep the store (do not rebuild it) until the run's journal files are restored from a backup",
         )
