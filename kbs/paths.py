@@ -22,11 +22,15 @@ class PathEscapeError(RefusedError, ValueError):
     """A name or link that would put a directory outside its parent (``..``, ``a/b``, ``/abs``, a symlink out)."""
 
 
+def _article(word: str) -> str:
+    return "an" if word[:1].lower() in "aeiou" else "a"
+
+
 def check_name(name, what: str = "run name") -> str:
     """`name` if it is a plain directory name; else BadNameError or PathEscapeError saying why and what to do."""
     if not isinstance(name, str):
-        raise BadNameError(f"bad {what} {name!r}: a {what} is a string")
-    hint = f"a {what} is one directory name, like exp1 or paper-R-s0"
+        raise BadNameError(f"bad {what} {name!r}: {_article(what)} {what} is a string")
+    hint = f"{_article(what)} {what} is one directory name, like exp1 or paper-R-s0"
     if name in (".", "..") or "/" in name or "\\" in name or os.sep in name or (os.altsep and os.altsep in name):
         raise PathEscapeError(
             f"refused {what} {name!r}: it would name a directory outside its parent (no '.', '..', '/' or '\\'); {hint}"

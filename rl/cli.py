@@ -21,8 +21,10 @@ TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--seed
                         their gradient steps stacked; each run's numbers are those it trains alone
   --runs-dir DIR        the directory of runs (default: runs); a run's name is one directory name in it
 
-exit codes: 0 ok, 2 bad argument or config, 5 damaged run or checkpoint, 6 refused (a name or link
-outside --runs-dir, a model or checkpoint file that is not weights-only), 7 too big for this machine
+exit codes: 0 ok, 2 bad argument or config, 4 the ontologies are malformed, inconsistent or miss a
+term, 5 damaged run or checkpoint, 6 refused (a name or link outside --runs-dir, a model or
+checkpoint file that is not weights-only), 7 too big for this machine, 8 something outside kbs is
+down (Java for HermiT, a --store endpoint), 130 interrupted (a killed run resumes: --resume NAME)
 """
 
 
@@ -150,6 +152,13 @@ adaptable interface's sample-efficiency measures) and writes RUNS_DIR/NAME/resul
 results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides every run
 (`kbs train --help` lists them).
 
+  --config FILE|PRESET  the runs' config: a TOML file or a preset's name (default: paper)
+  --name NAME           the experiment's directory under RUNS_DIR (default: experiment; with
+                        --ablation: ablation); one directory name
+  --seeds N ...         the seeds, one run each per method and mode (default 0-9; --ablation 0-4)
+  --modes F R           the prey modes (F: the prey stands still, R: it escapes at random)
+  --methods M ...       baseline, adaptable or both (default both)
+  --runs-dir DIR        the directory of runs (default: runs)
   --workers N           processes training at once (default: one a core)
   --together N          runs a process trains at once, their gradient steps stacked into one
                         (default 10; each run's numbers are those it trains alone; 1: one by one)
@@ -170,7 +179,11 @@ results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides ev
   --ablation            instead: each part of the augmentation alone and the other baselines
                         (rl/experiment.py ABLATION) vs the baseline; default name "ablation",
                         seeds 0-4, the config's prey mode; ablation.md, ablation.json, ablation.png
-  --variants V ...      the ablation's variants (default: all of them)"""
+  --variants V ...      the ablation's variants (default: all of them)
+
+exit codes: 0 ok, 2 bad argument or config, 4 ontologies, 5 a damaged run, 6 refused (a name outside
+--runs-dir), 7 too big for this machine, 8 no Ray cluster at --address, 130 interrupted (running
+the same command again continues)"""
 
 
 def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:

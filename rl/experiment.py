@@ -576,6 +576,15 @@ def _prepare(cfgs: list[TrainConfig], base: TrainConfig, workers: int, log, ray:
     return kb, workers, progress
 
 
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def _duration(seconds: float) -> str:
+    """A projected time as people say it: "40 s", "12 min"."""
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
+
+
 def run_experiment(
     base: TrainConfig,
     name: str,
@@ -612,7 +621,7 @@ def run_experiment(
     results, timing = _train_all(cfgs, root, False, workers, log, progress, together, ray, headline)
     rows = aggregate(results, methods, modes)
     tests = compare_rows(rows, "adaptable", "baseline")
-    title = f"kbs experiment {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
+    title = f"kbs experiment {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
     text = format_results(rows, title, tests)
     thr = report.THRESHOLD if threshold is None else threshold
     measures = {c.name: report.run_measures(root / c.name, thr) for c in cfgs}
@@ -660,7 +669,7 @@ def run_experiment(
         text += (
             f"\nTime: {timing['runs_trained']} runs trained here, {timing['mean_run_s']:.0f} s a run on average with "
             f"{workers} at once; the default experiment (40 runs) would take about "
-            f"{timing['projected_default_s'] / 60:.0f} min at this budget.\n"
+            f"{_duration(timing['projected_default_s'])} at this budget.\n"
         )
     (root / "results.md").write_text(text)
     (root / "results.json").write_text(
@@ -713,7 +722,8 @@ def _at_once(workers: int, together: int, n: int) -> str:
     if len(groups) == n:
         return f"{workers} at once"
     return (
-        f"{len(groups)} groups of up to {max(map(len, groups))} trained together, {min(workers, len(groups))} at once"
+        f"{_plural(len(groups), 'group')} of up to {max(map(len, groups))} trained together, "
+        f"{min(workers, len(groups))} at once"
     )
 
 
@@ -769,7 +779,7 @@ def run_ablation(
         if not any(r["variant"] == v for r in rows):
             skipped[v] = "failed: " + next(e for k, e in failed.items() if k.startswith(f"{v}-"))
     tests = [t for v in ran if v != "baseline" for t in compare_rows(rows, v, "baseline", group="variant")]
-    title = f"kbs experiment --ablation {name}: preset {base.preset}, {base.epochs} epochs x {base.episodes_per_epoch} episodes"
+    title = f"kbs experiment --ablation {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
     text = format_ablation(rows, tests, skipped, title)
     png = report.plot_ablation(rows, root / "ablation.png")
     (root / "ablation.md").write_text(text)

@@ -25,22 +25,22 @@ def add_parser(sub) -> None:
     runs = sub.add_parser("runs", help="list, check, rebuild and push recorded runs (kbs runs --help)")
     rsub = runs.add_subparsers(dest="runs_sub", required=True)
     p = rsub.add_parser("list", help="the runs of a runs directory, with what each holds")
-    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--runs-dir", default="runs", help="the directory of runs (default: runs)")
     p = rsub.add_parser("check", help="store vs episodes.jsonl vs checkpoint vs journal; exit 0 agree, 5 damaged")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("name", help="the run's name: one directory in --runs-dir")
+    p.add_argument("--runs-dir", default="runs", help="the directory of runs (default: runs)")
     p.add_argument(
         "--store", type=_endpoint_url, metavar="URL", help="the endpoint the run records to (default: its own)"
     )
     p = rsub.add_parser("rebuild", help="write the run's store anew from its journal, swapped in by a rename")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("name", help="the run's name: one directory in --runs-dir")
+    p.add_argument("--runs-dir", default="runs", help="the directory of runs (default: runs)")
     p.add_argument(
         "--force", action="store_true", help="rebuild even if the old store holds episodes the journal lacks"
     )
     p = rsub.add_parser("push", help="commit the pending journal to the run's store or endpoint")
-    p.add_argument("name")
-    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("name", help="the run's name: one directory in --runs-dir")
+    p.add_argument("--runs-dir", default="runs", help="the directory of runs (default: runs)")
     p.add_argument(
         "--store", type=_endpoint_url, metavar="URL", help="the endpoint to push to (default: the run's own)"
     )

@@ -164,3 +164,13 @@ def test_an_experiment_trained_in_groups_equals_one_trained_run_by_run(tmp_path)
         for m in ("ASR", "ASST", "ASE", "steps_to_capture"):
             assert a[m]["per_seed"] == b[m]["per_seed"], m
         assert a["asr_curves"] == b["asr_curves"]
+
+
+def test_counts_and_durations_read_as_people_say_them():
+    from kbs.paths import PathEscapeError, check_name
+    from rl.experiment import _duration, _plural
+
+    assert (_plural(1, "epoch"), _plural(10, "epoch"), _plural(1, "group")) == ("1 epoch", "10 epochs", "1 group")
+    assert (_duration(40), _duration(89.4), _duration(600)) == ("40 s", "89 s", "10 min")
+    with pytest.raises(PathEscapeError, match="an experiment name is one directory name"):
+        check_name("a/../b", "experiment name")
