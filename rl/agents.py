@@ -587,7 +587,8 @@ class IndependentDQN:
     def _mlp_transfer_error(self, src_dim):
         return (
             f"cannot transfer an MLP trained on observations of width {src_dim} to width {self.obs_dim}: "
-            f"the MLP's input layer depends on the number of predators and prey; "
+            f"the MLP's input layer depends on the number of predators and prey, on prey_neighbours (the prey's "
+            f"neighbour cells as inputs) and on salient_inputs; train both with the same, or "
             f"use network='attention', whose weights fit any task"
         )
 

@@ -276,6 +276,8 @@ def _query_work(args) -> tuple[int, str, str]:
     out = res.serialize(args.format)
     out = out if out.endswith("\n") or not out else out + "\n"
     note = f"({res.note})" if res.note and args.format == "table" else ""
+    if res.kind == "graph" and args.format != "table":
+        note = f"(a CONSTRUCT or DESCRIBE answer is a graph, written as N-Triples: --format {args.format} is for SELECT and ASK)"
     return 0, out, note
 
 

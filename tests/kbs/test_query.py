@@ -268,6 +268,9 @@ def test_cli_formats(fixture_run, capsys):  # noqa: F811
     assert rc == 0 and out.splitlines()[0].split() == ["?run", "?where", "?captures"] and "rows)" in out
     rc, out, _ = cli(capsys, "ASK { ?d a run:Decision }", "--runs-dir", str(runs_dir), "--format", "json")
     assert json.loads(out)["boolean"] is True
+    q = "CONSTRUCT { ?e run:episodeNumber ?n } WHERE { ?e run:episodeNumber ?n } LIMIT 2"
+    rc, out, err = cli(capsys, q, "--runs-dir", str(runs_dir), "--format", "csv")
+    assert rc == 0 and out.count(" .\n") == 2 and "written as N-Triples: --format csv is for SELECT and ASK" in err
 
 
 def test_results_formats_are_oxigraphs_own_bytes(fixture_run):  # noqa: F811
