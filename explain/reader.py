@@ -88,6 +88,13 @@ def resolve_run(runs_dir: str | os.PathLike = "runs", name: str | None = None) -
                     f"run {name!r} in {d}/ has no recorded store (was it trained with --no-record?); "
                     f"the recorded runs there are: {', '.join(known) or 'none'}"
                 )
+            inner = list_runs(d / name)
+            if inner:  # an experiment: a directory of runs itself
+                raise NoRunsError(
+                    f"{d / name} is a directory of runs (an experiment), not a run: "
+                    f"--runs-dir {d / name} --run NAME, one of {', '.join(inner[:6])}"
+                    + (", ..." if len(inner) > 6 else "")
+                )
             raise UnknownRunError(name, known, str(d))
         return d / name, ""
     if not known:

@@ -376,6 +376,12 @@ def test_a_run_copied_under_another_name_is_explained(real_run, capsys, tmp_path
     assert main(["--episode", "2", "--runs-dir", str(tmp_path / "runs"), "--run", "copied", "--step", "1"]) == 0
     out = capsys.readouterr().out
     assert "run copied" in out and "predator_1 stood on" in out
+    # an experiment's directory named as a run: the --runs-dir and run names to use
+    shutil.copytree(runs_dir / "real", tmp_path / "runs" / "exp1" / "baseline-R-s0")
+    assert main(["--episode", "2", "--runs-dir", str(tmp_path / "runs"), "--run", "exp1"]) == 2
+    err = capsys.readouterr().err
+    assert f"is a directory of runs (an experiment), not a run: --runs-dir {tmp_path / 'runs' / 'exp1'}" in err
+    assert "baseline-R-s0" in err
 
 
 def test_cli_errors_exit_2(real_run, capsys):
