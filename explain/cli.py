@@ -5,8 +5,9 @@
 
 The default run is the most recent one in the runs directory (the output says which). Exit
 codes (kbs's table): 0 ok, 1 HermiT disagrees with the record (--verify, as `kbs ontology check
---verify`), 2 bad input (unknown run, episode, step, agent or format; an output file that cannot be
-written), 5 a damaged store (`kbs runs check`), 130 interrupted.
+--verify`) or another error, 2 bad input (unknown run, episode, step, agent or format; an output file
+that cannot be written), 4 an --ontologies directory that does not load, 5 a damaged store (`kbs runs
+check`), 8 no Java for --verify's HermiT, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ EPILOG = """examples:
   kbs explain --episode 12 --step 3 --agent predator_1
   kbs explain --episode 12 --summary highlights --k 5 --format html -o ep12.html
   kbs explain --episode 12 --step 3 --verify       ask HermiT whether the recorded legal actions hold
-exit codes: 0 ok, 1 HermiT disagrees with the record (--verify), 2 bad input, 5 damaged store, 130 interrupted"""
+exit codes: 0 ok, 1 HermiT disagrees with the record (--verify) or another error, 2 bad input,
+4 --ontologies do not load, 5 damaged store, 8 no Java for --verify, 130 interrupted"""
 
 
 def build_parser(prog: str = "kbs explain") -> argparse.ArgumentParser:

@@ -181,30 +181,46 @@ _LEXICAL = {  # the lexical forms XML Schema allows (surrounding white space is 
     "float": r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|[+-]?INF|NaN",
     "boolean": r"true|false|1|0",
 }
-_TYPED_LITERAL = re.compile(
-    rb"<([\w.-]+:)?([\w.-]+)\b[^<>]*?rdf:datatype=\"" + re.escape(_XSD_NS.encode()) + rb"(\w+)\"[^<>]*>([^<]*)</"
-)
 
 
-def _check_typed_literals(path: Path, data: bytes) -> None:
+def _check_typed_literals(path: Path, root, data: bytes) -> None:
     """Refuse an RDF/XML numeric or boolean literal whose text is not of its datatype (``stepLimit``
     "a hundred" as xsd:positiveInteger), naming the file, line, property and datatype: owlready2's
-    parser would print its own traceback and report only a line and column of "???"."""
-    for m in _TYPED_LITERAL.finditer(data):
-        kind = m.group(3).decode()
-        pattern = _LEXICAL.get(kind)
-        text = m.group(4).decode("utf-8", "replace").strip()
-        if pattern is None or re.fullmatch(pattern, text):
-            continue
-        line = data.count(b"\n", 0, m.start()) + 1
-        prop = m.group(2).decode()
-        raise WrongValueError(
-            f"{prop} is {text!r}, which is not an xsd:{kind}",
-            file=str(path),
-            line=line,
-            term=prop,
-            hint=f"give {prop} an xsd:{kind} value (in Protégé: the literal's value and datatype)",
-        )
+    parser would print its own traceback and report only a line and column of "???". Read from the
+    parsed tree (comments and processing instructions skipped, character references and the DTD's
+    entities such as ``&xsd;`` expanded, ``rdf:parseType="Literal"`` content left alone)."""
+    datatype, parse_type = f"{{{RDF_NS}}}datatype", f"{{{RDF_NS}}}parseType"
+
+    def walk(el):
+        if el.get(parse_type) == "Literal":
+            return
+        kind = el.get(datatype, "")
+        if kind.startswith(_XSD_NS) and len(el) == 0:
+            kind = kind[len(_XSD_NS) :]
+            pattern = _LEXICAL.get(kind)
+            text = (el.text or "").strip()
+            if pattern is not None and not re.fullmatch(pattern, text):
+                prop = el.tag.rpartition("}")[2]
+                raise WrongValueError(
+                    f"{prop} is {text!r}, which is not an xsd:{kind}",
+                    file=str(path),
+                    line=_line_of_element(data, prop, text),
+                    term=prop,
+                    hint=f"give {prop} an xsd:{kind} value (in Protégé: the literal's value and datatype)",
+                )
+        for child in el:
+            walk(child)
+
+    walk(root)
+
+
+def _line_of_element(data: bytes, local_name: str, text: str) -> int | None:
+    """The line of the first ``<prefix:local_name ...>text<`` in the file, if it is written that plainly."""
+    m = re.search(
+        rb"<(?:[\w.-]+:)?" + re.escape(local_name.encode()) + rb"\b[^<>]*>\s*" + re.escape(text.encode()) + rb"\s*<",
+        data,
+    )
+    return data.count(b"\n", 0, m.start()) + 1 if m else None
 
 
 def _rdf_graph_header(path: Path, data: bytes, syntax: str) -> OntologyFile:
@@ -266,7 +282,7 @@ def read_header(path: Path) -> OntologyFile:
         root = ET.fromstring(data)
     except ET.ParseError as e:
         raise _xml_error(path, data, e) from None
-    _check_typed_literals(path, data)
+    _check_typed_literals(path, root, data)
     if root.tag == f"{{{OWL_NS}}}Ontology":  # OWL/XML: owlready2 reads it
         iri = (root.get("ontologyIRI") or "").rstrip("#")
         if not iri:

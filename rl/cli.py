@@ -89,7 +89,9 @@ def _refuse_preset_flag(args: list[str]) -> None:
 
     for k, a in enumerate(args):
         if a == "--preset" or a.startswith("--preset="):
-            name = a.partition("=")[2] or (args[k + 1] if k + 1 < len(args) else "NAME")
+            name = a.partition("=")[2] or (
+                args[k + 1] if k + 1 < len(args) and not args[k + 1].startswith("-") else "NAME"
+            )
             raise ConfigError(
                 f"--preset only labels a run; to start from the {name} preset use --config {name} "
                 "(its keys, then the command line's)"

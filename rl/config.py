@@ -219,10 +219,13 @@ class TrainConfig:
         H, W = self.shape
         problems = []
         where = Path(self.runs_dir)
-        while not where.exists() and where != where.parent:  # the nearest part of runs_dir that exists
-            where = where.parent
-        if where.exists() and not where.is_dir():
-            problems.append(f"runs_dir {self.runs_dir} cannot be a directory: {where} is a file")
+        try:
+            while not where.exists() and where != where.parent:  # the nearest part of runs_dir that exists
+                where = where.parent
+            if where.exists() and not where.is_dir():
+                problems.append(f"runs_dir {self.runs_dir} cannot be a directory: {where} is a file")
+        except OSError as e:  # (a directory on the way that may not be searched)
+            problems.append(f"runs_dir {self.runs_dir} cannot be used: {e.strerror or e}")
         if not 0 <= self.seed < 2**63:
             problems.append(f"seed must be a whole number in 0..2**63-1, got {self.seed}")
         for key, hint in _HINTS.items():

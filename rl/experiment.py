@@ -243,8 +243,11 @@ def _same_config(cfg: TrainConfig, d: Path) -> None:
     if not (d / "config.toml").exists():
         return
     mine, theirs = dataclasses.asdict(cfg), dataclasses.asdict(load_toml(d / "config.toml"))
-    # runs_dir says where, not what: the same experiment may be reached by another path
-    diff = sorted(k for k in mine if k not in ("progress", "tensorboard", "runs_dir") and mine[k] != theirs.get(k))
+    # runs_dir says where, not what: the same experiment may be reached by another path; preset is a label
+    # (a run started before it defaulted to "defaults" says "paper" for the same keys)
+    diff = sorted(
+        k for k in mine if k not in ("progress", "tensorboard", "runs_dir", "preset") and mine[k] != theirs.get(k)
+    )
     if diff:
         what = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} now" for k in diff[:4])
         raise ConfigError(f"{d} was started with another configuration ({what}); give the experiment another --name")

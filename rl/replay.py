@@ -925,7 +925,9 @@ class ReplayGroup:
         the member's own methods its arrays, and the two would part silently."""
         for k in members:
             rep = self.replays[k]
-            if rep._tree._flat.base is not self._trees or rep._obs.base is not self._stores[0]:
+            if rep._tree._flat.base is not self._trees or any(
+                a.base is not store for a, store in zip(rep._arrays(), self._stores)
+            ):
                 raise RuntimeError(
                     f"replay group member {int(k)}: its storage or sum tree was replaced after it joined the group "
                     "(MultiAgentReplay writes them in place; a group cannot follow a new array)"

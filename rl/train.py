@@ -72,8 +72,10 @@ def set_threads(n: int) -> None:
 
 def resume_command(cfg: TrainConfig) -> str:
     """The command that continues this run, as a user would type it (its runs directory included)."""
-    where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {cfg.runs_dir}"
-    return f"kbs train --resume {cfg.run_name()}{where}"
+    import shlex
+
+    where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {shlex.quote(str(cfg.runs_dir))}"
+    return f"kbs train --resume {shlex.quote(cfg.run_name())}{where}"
 
 
 def model_path(cfg: TrainConfig) -> Path:
@@ -82,7 +84,7 @@ def model_path(cfg: TrainConfig) -> Path:
     p = Path(source)
     if source.endswith(".pt") and p.is_file():
         return p
-    if source.endswith(".pt"):  # the path of a model file, not a run's name
+    if source.endswith(".pt") and not (Path(cfg.runs_dir) / source / "model.pt").is_file():  # a model's path
         raise ConfigError(
             f"--init-from {source}: no such model file (give the path of a model.pt file, or the name of a "
             f"finished run in {cfg.runs_dir})"

@@ -189,7 +189,12 @@ def query_command(args) -> int:
         while th.is_alive() and (deadline is None or time.monotonic() < deadline):
             th.join(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
     except KeyboardInterrupt:
-        code, out, err = EXIT_INTERRUPTED, "", "interrupted: the query was abandoned"
+        what = (
+            "the update was interrupted: a run it had reached may hold it"
+            if args.allow_update
+            else "the query was abandoned"
+        )
+        code, out, err = EXIT_INTERRUPTED, "", f"interrupted: {what}"
     else:
         if th.is_alive():
             code, out, err = EXIT_TIMEOUT, "", f"error: the query did not finish within {args.timeout:g} s (--timeout)"

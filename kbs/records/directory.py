@@ -83,7 +83,7 @@ class RunsDirectory(RunStore):
         if merge or not is_per_run(sparql):
             import pyoxigraph as ox
 
-            self._check_union(names)
+            self._check_union(names, merge)
             mem = ox.Store()
             for n in names:
                 self.store_of(n).load_into(mem)
@@ -106,7 +106,7 @@ class RunsDirectory(RunStore):
         out.note = f"evaluated run by run over {len(names)} runs"
         return out
 
-    def _check_union(self, names: list[str]) -> None:
+    def _check_union(self, names: list[str], merge: bool = False) -> None:
         """Refuse a union of more than `max_union_quads` quads (counting stops once past it)."""
         total = 0
         for k, n in enumerate(names):
@@ -114,8 +114,9 @@ class RunsDirectory(RunStore):
             if total > self.max_union_quads:
                 more = f", and {len(names) - k - 1} more run(s) not counted" if k + 1 < len(names) else ""
                 raise ResourceLimitError(
-                    f"this query needs the {len(names)} selected runs copied into one in-memory dataset (it "
-                    f"aggregates, sorts, limits or removes duplicates across them): {', '.join(names[: k + 1])} hold "
+                    f"this query needs the {len(names)} selected runs copied into one in-memory dataset "
+                    f"({'merge=True' if merge else 'it aggregates, sorts, limits or removes duplicates across them'}): "
+                    f"{', '.join(names[: k + 1])} hold "
                     f"{total:,} quads{more}, above the limit of {self.max_union_quads:,} (--max-union-quads; ~10 s "
                     "and ~400 MB a million quads). Query fewer runs (--run NAME), or one run at a time, or load the "
                     "runs into a SPARQL endpoint (kbs.records.export writes N-Quads) and query it (--store URL)"
@@ -133,7 +134,7 @@ class RunsDirectory(RunStore):
 
         def run():
             check_sparql(sparql, allow_service=allow_service, update=True)
-            names = list(runs) if runs else self.runs()
+            names = list(dict.fromkeys(runs)) if runs else self.runs()  # (a run named twice is updated once)
             for n in names:
                 st = self.store_of(n)
                 if st.read_only:

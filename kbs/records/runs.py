@@ -270,9 +270,11 @@ def check_run(run_dir: str | os.PathLike, *, store: str | None = None, quarantin
             f"{d / 'journal' / J.VOCABULARY_FILE} is missing or unreadable: pending episodes cannot be formatted",
         )
     done = J.committed(d)
-    # the committed files a rebuild would read (each episode's latest): read, as it would
+    # the committed files a rebuild would read (each episode's latest file, pending ones included): read, as it would
     bad_done = []
-    for ep_no, p in _recorded_by_journal(done).items():
+    for ep_no, p in _recorded_by_journal(done + readable).items():
+        if p in readable:
+            continue  # (read above)
         try:
             J.read(p)
         except (ValueError, OSError) as e:

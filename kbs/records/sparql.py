@@ -138,9 +138,13 @@ class Result:
         cell = _CellWriter(fmt)
         vs = self.variables
         if fmt == "json":
-            keys = [json.dumps(v) + ":" for v in vs]
+            keys = [json.dumps(v, ensure_ascii=False) + ":" for v in vs]  # (Oxigraph writes UTF-8)
             rows = ["{" + ",".join(k + cell(t) for k, t in zip(keys, r) if t is not None) + "}" for r in self.rows]
-            head = '{"head":{"vars":[' + ",".join(json.dumps(v) for v in vs) + ']},"results":{"bindings":['
+            head = (
+                '{"head":{"vars":['
+                + ",".join(json.dumps(v, ensure_ascii=False) for v in vs)
+                + ']},"results":{"bindings":['
+            )
             return head + ",".join(rows) + "]}}"
         sep, end = (",", "\r\n") if fmt == "csv" else ("\t", "\n")
         head = sep.join(vs if fmt == "csv" else ["?" + v for v in vs]) + end

@@ -79,7 +79,7 @@ from .local import STORE_DIR, LocalRunStore, _pending
 
 # ---------------------------------------------------------------------------------------- opening
 def is_url(target) -> bool:
-    return isinstance(target, str) and re.match(r"https?://", target) is not None
+    return isinstance(target, str) and re.match(r"https?://\S", target, re.I) is not None
 
 
 def open_store(

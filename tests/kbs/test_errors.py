@@ -144,3 +144,32 @@ def test_warm_cache_does_not_need_java(onto_copy, monkeypatch, tmp_path):
     kbs.load(onto_copy)
     monkeypatch.setenv("KBS_JAVA", "/nonexistent/java")
     assert kbs.load(onto_copy).from_cache
+
+
+def test_the_literal_check_reads_the_xml_as_a_parser_does():
+    """Comments, processing instructions and rdf:parseType="Literal" content are not literals; character
+    references and the DTD's entities (Protégé's &xsd;) are expanded before the check."""
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    from kbs.ontology import _check_typed_literals
+
+    head = (
+        '<?xml version="1.0"?>\n<!DOCTYPE rdf:RDF [ <!ENTITY xsd "http://www.w3.org/2001/XMLSchema#" > ]>\n'
+        '<rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#" xmlns:pu="https://w3id.org/kbs/pursuit#">\n'
+        '<rdf:Description rdf:about="https://w3id.org/kbs/pursuit#g">\n'
+    )
+    tail = "</rdf:Description>\n</rdf:RDF>\n"
+
+    def check(body):
+        data = (head + body + tail).encode()
+        _check_typed_literals(Path("x.owl"), ET.fromstring(data), data)
+
+    check('<!-- <pu:stepLimit rdf:datatype="&xsd;integer">TODO</pu:stepLimit> -->\n')
+    check('<?note <pu:stepLimit rdf:datatype="&xsd;boolean">yes</pu:stepLimit> ?>\n')
+    check('<pu:stepLimit rdf:datatype="&xsd;positiveInteger">&#49;00</pu:stepLimit>\n')
+    check('<pu:note rdf:parseType="Literal"><pu:x rdf:datatype="&xsd;integer">many</pu:x></pu:note>\n')
+    check('<pu:stepLimit rdf:datatype="http://www.w3.org/2001/XMLSchema#double">\n  1.5e3\n</pu:stepLimit>\n')
+    with pytest.raises(WrongValueError) as e:
+        check('<pu:a>1</pu:a>\n<pu:stepLimit rdf:datatype="&xsd;positiveInteger">ten</pu:stepLimit>\n')
+    assert e.value.message == "stepLimit is 'ten', which is not an xsd:positiveInteger" and e.value.line == 6

@@ -308,6 +308,7 @@ def test_results_formats_are_oxigraphs_own_bytes(fixture_run):  # noqa: F811
         Result("select", ["a", "b", "c"], [tuple(odd[(i + j) % len(odd)] for j in range(3)) for i in range(len(odd))])
     )
     answers += [Result("select", ["a"], []), Result("select", [], [()]), Result("ask", boolean=False)]
+    answers.append(Result("select", ["é", "o"], [(odd[4], odd[1])]))  # (Oxigraph writes UTF-8, not \u escapes)
     for a in answers:
         for fmt in ("csv", "tsv", "json"):
             assert a.serialize(fmt) == a._oxigraph_serialize(fmt), (fmt, a.variables, a.rows[:3])

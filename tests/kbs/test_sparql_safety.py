@@ -263,7 +263,7 @@ def test_ctrl_c_ends_a_query_that_has_no_timeout(fixture_run, tmp_path):  # noqa
         cwd=REPO,
     )
     try:
-        time.sleep(4)  # (the interpreter's start and the runs' opening: the evaluation is under way)
+        time.sleep(6)  # (the interpreter's start and the runs' opening: the evaluation is under way)
         assert p.poll() is None, p.communicate()
         p.send_signal(signal.SIGINT)
         t0 = time.monotonic()

@@ -928,6 +928,6 @@ def test_replay_group_refuses_a_member_whose_storage_or_tree_was_replaced():
     with pytest.raises(RuntimeError, match="member 1"):
         group.update_priorities([0, 1], [b["index"] for b in batches], td)
     group.sample([0], 4)  # the other member goes on
-    reps[0]._obs = reps[0]._obs.copy()
+    reps[0]._reward = reps[0]._reward.copy()
     with pytest.raises(RuntimeError, match="member 0"):
         group.sample([0], 4)

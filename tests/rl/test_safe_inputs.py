@@ -6,6 +6,7 @@ console script runs); the runs that train go through a subprocess like the other
 
 import os
 import pickle
+import shutil
 import signal
 from pathlib import Path
 
@@ -119,6 +120,11 @@ def test_init_from_a_missing_model_file_and_bad_seeds_say_so(place, capsys, tmp_
     for source in (str(tmp_path / "nonexistent.pt"), "nonexistent.pt", "sub/model.pt"):
         code, err = run_cli(capsys, "train", "--name", "new", "--init-from", source, "--runs-dir", "runs", *TINY_NR)
         assert code == EXIT_USAGE and f"--init-from {source}: no such model file" in err, err
+    # a run whose name ends in .pt, with no model yet: the run's name is what is looked up
+    (place / "runs" / "best.pt").mkdir()
+    code, err = run_cli(capsys, "train", "--name", "new", "--init-from", "best.pt", "--runs-dir", "runs", *TINY_NR)
+    assert code == EXIT_USAGE and "no such model file" in err
+    shutil.rmtree(place / "runs" / "best.pt")
     for argv, text in (
         (["train", "--seed", "-1"], "seed must be a whole number in 0..2**63-1, got -1"),
         (["train", "--seed", "1", "--seeds", "2", "3"], "not both"),
