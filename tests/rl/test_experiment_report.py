@@ -174,3 +174,18 @@ def test_counts_and_durations_read_as_people_say_them():
     assert (_duration(40), _duration(89.4), _duration(600)) == ("40 s", "89 s", "10 min")
     with pytest.raises(PathEscapeError, match="an experiment name is one directory name"):
         check_name("a/../b", "experiment name")
+
+
+def test_a_run_started_under_another_preset_label_continues(tmp_path):
+    """preset only labels a config: a run whose config.toml says "paper" for the same keys (started
+    before configs without a preset file were labelled "defaults") is the same run; another key is not."""
+    import dataclasses
+
+    from rl.config import ConfigError, TrainConfig, to_toml
+    from rl.experiment import _same_config
+
+    cfg = TrainConfig(epochs=1)
+    (tmp_path / "config.toml").write_text(to_toml(dataclasses.replace(cfg, preset="paper")))
+    _same_config(cfg, tmp_path)
+    with pytest.raises(ConfigError, match="epochs: 1 there, 2 now"):
+        _same_config(dataclasses.replace(cfg, epochs=2), tmp_path)
