@@ -35,7 +35,6 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
 
     from kbs.paths import check_name
     from rl.config import ConfigError, TrainConfig, load_toml
-    from rl.train import format_summary, resume_config, train
 
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --seed is a config key, not --seeds
     pre.add_argument("--config")
@@ -54,6 +53,8 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         if known.seeds and _has_flag(rest, "--seed"):
             raise ConfigError("give --seed N (one run) or --seeds N ... (one run each), not both")
         if known.resume is not None:
+            from rl.train import resume_config
+
             cfg = resume_config(known.resume, known.runs_dir or "runs")
             extra = [a for a in rest if a not in ("--no-progress", "--progress")]
             if known.name is not None:
@@ -69,6 +70,10 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
             if known.name is not None:  # given, even empty: it must be a directory name
                 base.name = check_name(known.name, "run name")
             cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
+            if not known.seeds:
+                _refuse_existing(cfg)  # (before rl.train's imports: torch, the kernels, the ontologies)
+        from rl.train import format_summary, train
+
         if known.seeds:
             if known.resume is not None:
                 raise ConfigError("--seeds starts new runs; continue each with `kbs train --resume NAME`")
@@ -80,6 +85,22 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         return exit_code_of(e)
     print("\n\n".join(format_summary(run) for run in runs))
     return 0
+
+
+def _refuse_existing(cfg) -> None:
+    """A new run under the name of one that trained already is refused, saying how to continue it."""
+    from kbs.paths import child_dir
+    from rl.config import ConfigError
+
+    d = child_dir(cfg.runs_dir, cfg.run_name(), "run name")
+    if (d / "checkpoint.pt").exists() or (d / "metrics.jsonl").exists():
+        import shlex
+
+        where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {shlex.quote(str(cfg.runs_dir))}"
+        raise ConfigError(
+            f"run {cfg.run_name()!r} already exists in {d.parent}: continue it with "
+            f"`kbs train --resume {shlex.quote(cfg.run_name())}{where}` or choose another --name"
+        )
 
 
 def _refuse_preset_flag(args: list[str]) -> None:

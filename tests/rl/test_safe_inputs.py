@@ -306,3 +306,21 @@ def test_the_resume_hint_names_the_runs_directory():
     assert resume_command(TrainConfig(name="a")) == "kbs train --resume a"
     assert resume_command(TrainConfig(name="a", runs_dir="./runs/")) == "kbs train --resume a"
     assert resume_command(TrainConfig(name="a", runs_dir="/tmp/x")) == "kbs train --resume a --runs-dir /tmp/x"
+
+
+def test_a_run_that_exists_is_refused_before_training_imports(tmp_path):
+    """`kbs train` under the name of a run that trained already says how to continue it before it
+    imports torch, the kernels and the ontologies (3 s): the refusal is at once."""
+    import subprocess
+    import sys
+
+    (tmp_path / "runs" / "old").mkdir(parents=True)
+    (tmp_path / "runs" / "old" / "metrics.jsonl").write_text("{}\n")
+    code = (
+        "import sys; from kbs.cli import main; "
+        f"rc = main(['train', '--name', 'old', '--runs-dir', {str(tmp_path / 'runs')!r}]); "
+        "print(rc, 'torch' in sys.modules, 'rl.train' in sys.modules)"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.stdout.split() == [str(EXIT_USAGE), "False", "False"], p.stdout + p.stderr
+    assert f"continue it with `kbs train --resume old --runs-dir {tmp_path / 'runs'}`" in p.stderr
