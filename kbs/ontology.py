@@ -166,7 +166,7 @@ def _xml_error(path: Path, data: bytes, e: ET.ParseError) -> OntologySyntaxError
     return OntologySyntaxError(f"malformed XML: {msg}", file=str(path), line=line, column=col + 1, hint=hint)
 
 
-_XSD_NS = "http://www.w3.org/2001/XMLSchema#"
+XSD_NS = "http://www.w3.org/2001/XMLSchema#"
 _LEXICAL = {  # the lexical forms XML Schema allows (surrounding white space is collapsed)
     "integer": r"[+-]?\d+",
     "int": r"[+-]?\d+",
@@ -195,8 +195,8 @@ def _check_typed_literals(path: Path, root, data: bytes) -> None:
         if el.get(parse_type) == "Literal":
             return
         kind = el.get(datatype, "")
-        if kind.startswith(_XSD_NS) and len(el) == 0:
-            kind = kind[len(_XSD_NS) :]
+        if kind.startswith(XSD_NS) and len(el) == 0:
+            kind = kind[len(XSD_NS) :]
             pattern = _LEXICAL.get(kind)
             text = (el.text or "").strip()
             if pattern is not None and not re.fullmatch(pattern, text):

@@ -34,7 +34,7 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
     import tyro
 
     from kbs.paths import check_name
-    from rl.config import ConfigError, TrainConfig, load_toml
+    from rl.config import ConfigError, TrainConfig, load_toml, refuse_existing_run
 
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --seed is a config key, not --seeds
     pre.add_argument("--config")
@@ -71,7 +71,7 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
                 base.name = check_name(known.name, "run name")
             cfg = tyro.cli(TrainConfig, default=base, args=rest, prog="kbs train")
             if not known.seeds:
-                _refuse_existing(cfg)  # (before rl.train's imports: torch, the kernels, the ontologies)
+                refuse_existing_run(cfg)  # (before rl.train's imports: torch, the kernels, the ontologies)
         from rl.train import format_summary, train
 
         if known.seeds:
@@ -85,22 +85,6 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         return exit_code_of(e)
     print("\n\n".join(format_summary(run) for run in runs))
     return 0
-
-
-def _refuse_existing(cfg) -> None:
-    """A new run under the name of one that trained already is refused, saying how to continue it."""
-    from kbs.paths import child_dir
-    from rl.config import ConfigError
-
-    d = child_dir(cfg.runs_dir, cfg.run_name(), "run name")
-    if (d / "checkpoint.pt").exists() or (d / "metrics.jsonl").exists():
-        import shlex
-
-        where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {shlex.quote(str(cfg.runs_dir))}"
-        raise ConfigError(
-            f"run {cfg.run_name()!r} already exists in {d.parent}: continue it with "
-            f"`kbs train --resume {shlex.quote(cfg.run_name())}{where}` or choose another --name"
-        )
 
 
 def _refuse_preset_flag(args: list[str]) -> None:
@@ -138,23 +122,18 @@ def _check_seeds(seeds: list[int] | None) -> None:
 
 def _train_seeds(cfg, seeds: list[int]):
     """One run per seed (named NAME-sSEED, or each its derived name), trained at once in this process:
-    their gradient steps stacked (rl.train.train_together), each run's numbers those it trains alone."""
+    their gradient steps stacked (rl.train.train_together), each run's numbers those it trains alone.
+    The seeds were checked (`_check_seeds`)."""
     import dataclasses
 
-    from rl.config import ConfigError
-    from rl.train import Trainer, preflight, resume_command, run_dir, train_together
+    from rl.config import refuse_existing_run
+    from rl.train import Trainer, preflight, train_together
 
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--seeds lists a seed twice: {' '.join(map(str, seeds))}")
     cfgs = [dataclasses.replace(cfg, seed=s, name=f"{cfg.name}-s{s}" if cfg.name else "") for s in seeds]
     kb = None
     for c in cfgs:  # every run is checked before any is created
         kb = preflight(c, kb)
-        if (run_dir(c) / "checkpoint.pt").exists() or (run_dir(c) / "metrics.jsonl").exists():
-            raise ConfigError(
-                f"run {c.run_name()!r} already exists in {run_dir(c).parent}: continue it with "
-                f"`{resume_command(c)}` or choose another --name"
-            )
+        refuse_existing_run(c)
     return train_together([Trainer(c) for c in cfgs])
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Literal
 
 from kbs.errors import ResourceLimitError, UsageError
-from kbs.paths import check_name
+from kbs.paths import check_name, child_dir
 
 
 class ConfigError(UsageError):
@@ -426,6 +426,25 @@ def _coerce(key: str, value, source: str):
         name = getattr(hint, "__name__", str(hint))
         raise ConfigError(f"{source}: {key} = {value!r} has the wrong type: expected {name}")
     return value
+
+
+def resume_command(cfg: TrainConfig) -> str:
+    """The command that continues this run, as a user would type it (its runs directory included)."""
+    import shlex
+
+    where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {shlex.quote(str(cfg.runs_dir))}"
+    return f"kbs train --resume {shlex.quote(cfg.run_name())}{where}"
+
+
+def refuse_existing_run(cfg: TrainConfig) -> None:
+    """A new run under the name of one that trained already (a checkpoint or metrics there) is refused,
+    saying how to continue it. Here, not in rl.train, so the command line can ask before torch loads."""
+    d = child_dir(cfg.runs_dir, cfg.run_name(), "run name")
+    if (d / "checkpoint.pt").exists() or (d / "metrics.jsonl").exists():
+        raise ConfigError(
+            f"run {cfg.run_name()!r} already exists in {d.parent}: continue it with "
+            f"`{resume_command(cfg)}` or choose another --name"
+        )
 
 
 TABLES = ("run", "task", "protocol", "agent", "augmentation", "output")

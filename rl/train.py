@@ -36,7 +36,7 @@ import kbs
 from kbs.errors import DamagedRunError, RefusedError
 from kbs.paths import child_dir
 
-from .config import ConfigError, TrainConfig, check_memory, load_toml, to_toml
+from .config import ConfigError, TrainConfig, check_memory, load_toml, refuse_existing_run, to_toml
 from .core import PursuitCore
 
 PAPER_TABLE_III = {
@@ -68,14 +68,6 @@ def set_threads(n: int) -> None:
         torch.set_num_interop_threads(int(n))
     except RuntimeError:
         pass
-
-
-def resume_command(cfg: TrainConfig) -> str:
-    """The command that continues this run, as a user would type it (its runs directory included)."""
-    import shlex
-
-    where = "" if os.path.normpath(cfg.runs_dir) == "runs" else f" --runs-dir {shlex.quote(str(cfg.runs_dir))}"
-    return f"kbs train --resume {shlex.quote(cfg.run_name())}{where}"
 
 
 def model_path(cfg: TrainConfig) -> Path:
@@ -428,11 +420,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
-        if (self.dir / "checkpoint.pt").exists() or (self.dir / "metrics.jsonl").exists():
-            raise ConfigError(
-                f"run {self.cfg.run_name()!r} already exists in {self.dir.parent}: "
-                f"continue it with `{resume_command(self.cfg)}` or choose another --name"
-            )
+        refuse_existing_run(self.cfg)
         if self.cfg.init_from:  # before anything is written: a bad source leaves no half-made run
             self._transfer(self.cfg.init_from)
         self.dir.mkdir(parents=True, exist_ok=True)

@@ -237,7 +237,7 @@ def _query_work(args) -> tuple[int, str, str]:
     except UnicodeDecodeError as e:
         return 2, "", f"error: {args.file} is not UTF-8 text: {e.reason} at byte {e.start}"
     allow_service = bool(getattr(args, "allow_service", False))
-    if not text.strip() or not _STRIP_COMMENTS.sub("", text).strip():
+    if not _STRIP_COMMENTS.sub("", text).strip():
         return (
             2,
             "",

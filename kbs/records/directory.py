@@ -110,7 +110,7 @@ class RunsDirectory(RunStore):
         """Refuse a union of more than `max_union_quads` quads (counting stops once past it)."""
         total = 0
         for k, n in enumerate(names):
-            total += len(self.store_of(n)._st)
+            total += self.store_of(n).count()
             if total > self.max_union_quads:
                 more = f", and {len(names) - k - 1} more run(s) not counted" if k + 1 < len(names) else ""
                 raise ResourceLimitError(

@@ -300,8 +300,7 @@ def test_train_and_experiment_runs_set_torch_threads(tmp_path):
 
 def test_the_resume_hint_names_the_runs_directory():
     """The 'already exists' refusal's command continues the run as typed, from any runs directory."""
-    from rl.config import TrainConfig
-    from rl.train import resume_command
+    from rl.config import TrainConfig, resume_command
 
     assert resume_command(TrainConfig(name="a")) == "kbs train --resume a"
     assert resume_command(TrainConfig(name="a", runs_dir="./runs/")) == "kbs train --resume a"
