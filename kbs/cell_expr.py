@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import vocab
 from .errors import WrongValueError
 from .ontology import ACT, PU, ST
 from .rules import OUTCOMES, CellClass, OptionClass
@@ -139,7 +140,7 @@ class _Compiler:
     # ---------------------------------------------------------------- the kinds of occupant a class names
     def _kinds(self, value) -> frozenset:
         o = self.o
-        if value is None or value is o.Thing or getattr(value, "iri", "") == "http://www.w3.org/2002/07/owl#Thing":
+        if value is None or value is o.Thing or getattr(value, "iri", "") == vocab.OWL_IRI + "Thing":
             return _TYPES
         if isinstance(value, o.ThingClass):
             if value.iri in _KINDS:
@@ -179,7 +180,7 @@ class _Compiler:
         ones = np.ones(ctx.shape, dtype=bool)
         if isinstance(e, o.ThingClass) or e is o.Thing:
             iri = getattr(e, "iri", "")
-            if e is o.Thing or iri == "http://www.w3.org/2002/07/owl#Thing" or e is self.cell:
+            if e is o.Thing or iri == vocab.OWL_IRI + "Thing" or e is self.cell:
                 return True, ones, f"st:{_local(iri)}" if e is self.cell else "owl:Thing"
             if e is self.grid:
                 return False, ones, "st:GridCell"

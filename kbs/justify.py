@@ -30,12 +30,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import vocab
+
 __all__ = ["Axiom", "Justification", "justify"]
 
-_OWL = "http://www.w3.org/2002/07/owl#"
-_RDF = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
-_RDFS = "http://www.w3.org/2000/01/rdf-schema#"
-_XSD = "http://www.w3.org/2001/XMLSchema#"
+_OWL, _RDF, _RDFS, _XSD = vocab.OWL_IRI, vocab.RDF_IRI, vocab.RDFS_IRI, vocab.XSD_IRI
 _DECLARATIONS = {
     _OWL + n for n in ("Class", "ObjectProperty", "DatatypeProperty", "AnnotationProperty", "NamedIndividual")
 }

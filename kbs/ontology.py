@@ -26,8 +26,7 @@ from .errors import (
     WrongValueError,
 )
 
-RDF_NS = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
-OWL_NS = "http://www.w3.org/2002/07/owl#"
+RDF_NS, OWL_NS, XSD_NS = vocab.RDF_IRI, vocab.OWL_IRI, vocab.XSD_IRI
 
 # our namespaces, from the generated closed vocabulary (plain strings: no rdflib import)
 ACT, ST, PU = vocab.ACT_IRI, vocab.ST_IRI, vocab.PU_IRI
@@ -166,7 +165,6 @@ def _xml_error(path: Path, data: bytes, e: ET.ParseError) -> OntologySyntaxError
     return OntologySyntaxError(f"malformed XML: {msg}", file=str(path), line=line, column=col + 1, hint=hint)
 
 
-XSD_NS = "http://www.w3.org/2001/XMLSchema#"
 _LEXICAL = {  # the lexical forms XML Schema allows (surrounding white space is collapsed)
     "integer": r"[+-]?\d+",
     "int": r"[+-]?\d+",

@@ -13,6 +13,12 @@ ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 40 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 51 terms
 RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 74 terms
+# the W3C namespaces, fixed by their standards (one place for them: kbs.ontology, kbs.records, ...)
+RDF_IRI = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
+RDFS_IRI = "http://www.w3.org/2000/01/rdf-schema#"
+OWL_IRI = "http://www.w3.org/2002/07/owl#"
+XSD_IRI = "http://www.w3.org/2001/XMLSchema#"
+PROV_IRI = "http://www.w3.org/ns/prov#"
 
 TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "ACT": (
@@ -237,4 +243,4 @@ def __getattr__(name: str) -> Any:  # ACT, ST, PU, RUN: rdflib ClosedNamespaces,
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ['ACT_IRI', 'ST_IRI', 'PU_IRI', 'RUN_IRI', 'TERMS', 'term']
+__all__ = ['ACT_IRI', 'ST_IRI', 'PU_IRI', 'RUN_IRI', 'RDF_IRI', 'RDFS_IRI', 'OWL_IRI', 'XSD_IRI', 'PROV_IRI', 'TERMS', 'term']

@@ -18,6 +18,13 @@ NAMESPACES = {  # python name -> (namespace IRI, file)
     "PU": ("https://w3id.org/kbs/pursuit#", "pursuit.owl"),
     "RUN": ("https://w3id.org/kbs/run#", "run.owl"),
 }
+STANDARD_NAMESPACES = {  # python name -> namespace IRI: the W3C vocabularies we read and write, fixed by their standards
+    "RDF": "http://www.w3.org/1999/02/22-rdf-syntax-ns#",
+    "RDFS": "http://www.w3.org/2000/01/rdf-schema#",
+    "OWL": "http://www.w3.org/2002/07/owl#",
+    "XSD": "http://www.w3.org/2001/XMLSchema#",
+    "PROV": "http://www.w3.org/ns/prov#",
+}
 TARGET = Path(__file__).resolve().parent / "vocab.py"
 
 
@@ -62,6 +69,9 @@ def render(onto_dir: Path) -> str:
             body.append(f'            "{t}",')
         body.append("        ),")
         body.append("    ),")
+    out.append("# the W3C namespaces, fixed by their standards (one place for them: kbs.ontology, kbs.records, ...)")
+    for name, ns in STANDARD_NAMESPACES.items():
+        out.append(f'{name}_IRI = "{ns}"')
     out.append("")
     out.append("TERMS: dict[str, tuple[str, tuple[str, ...]]] = {")
     out.extend(body)
@@ -88,7 +98,7 @@ def render(onto_dir: Path) -> str:
     out.append('    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")')
     out.append("")
     out.append("")
-    all_names = [f"{n}_IRI" for n in names] + ["TERMS", "term"]  # ACT, ...: module __getattr__
+    all_names = [f"{n}_IRI" for n in [*names, *STANDARD_NAMESPACES]] + ["TERMS", "term"]  # ACT, ...: module __getattr__
     out.append("__all__ = [" + ", ".join(repr(n) for n in all_names) + "]")
     return "\n".join(out) + "\n"
 

@@ -16,14 +16,10 @@ import numpy as np
 from kbs import vocab
 
 # Our namespaces from the closed vocabularies (kbs.vocab, generated from the ontologies; plain
-# strings, no rdflib import); the W3C ones are fixed by their standards.
+# strings, no rdflib import), and the W3C ones beside them.
 ACT, PU, ST, RUN = vocab.ACT_IRI, vocab.PU_IRI, vocab.ST_IRI, vocab.RUN_IRI
 RUN_DATA = "https://w3id.org/kbs/run/"  # the runs themselves: https://w3id.org/kbs/run/NAME
-PROV = "http://www.w3.org/ns/prov#"
-RDF = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
-RDFS = "http://www.w3.org/2000/01/rdf-schema#"
-XSD = "http://www.w3.org/2001/XMLSchema#"
-OWL = "http://www.w3.org/2002/07/owl#"
+PROV, RDF, RDFS, XSD, OWL = vocab.PROV_IRI, vocab.RDF_IRI, vocab.RDFS_IRI, vocab.XSD_IRI, vocab.OWL_IRI
 RDF_TYPE = f"<{RDF}type>"
 RDFS_LABEL = f"<{RDFS}label>"
 _INT = f"^^<{XSD}integer>"

@@ -403,7 +403,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
 
     from . import journal as J
     from .errors import StoreError
-    from .iris import _dt_lit
+    from .iris import PROV, _dt_lit
     from .local import STORE_DIR, STORE_MARKER, LocalRunStore
     from .quads import RunRecorder
 
@@ -466,7 +466,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
             end = d / "summary.json" if (d / "summary.json").is_file() else d / "model.pt"
             stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(end.stat().st_mtime)) + "Z"
         if stamp:
-            st.set_run_end(name, f"<{rec.run}> <http://www.w3.org/ns/prov#endedAtTime> {_dt_lit(stamp)} .\n".encode())
+            st.set_run_end(name, f"<{rec.run}> <{PROV}endedAtTime> {_dt_lit(stamp)} .\n".encode())
         st.flush()
     finally:
         st.close()

@@ -201,17 +201,14 @@ def term_json(t) -> dict:
         d = {"type": "literal", "value": t.value}
         if t.language:
             d["xml:lang"] = t.language
-        elif t.datatype.value != "http://www.w3.org/2001/XMLSchema#string":
+        elif t.datatype.value != XSD + "string":
             d["datatype"] = t.datatype.value
         return d
     return {"type": "literal", "value": str(t)}
 
 
-_XSD = "http://www.w3.org/2001/XMLSchema#"
-
-
 _INTS = {
-    _XSD + x
+    XSD + x
     for x in (
         "integer",
         "int",
@@ -238,10 +235,10 @@ def python_value(t):
         try:
             if dt in _INTS:
                 return int(t.value)
-            if dt in (_XSD + "double", _XSD + "float", _XSD + "decimal"):
+            if dt in (XSD + "double", XSD + "float", XSD + "decimal"):
                 v = t.value
                 return float({"INF": "inf", "-INF": "-inf", "NaN": "nan"}.get(v, v))
-            if dt == _XSD + "boolean":
+            if dt == XSD + "boolean":
                 return t.value in ("true", "1")
         except ValueError:
             pass
