@@ -13,6 +13,7 @@ EXIT_DAMAGED = 5  # a run directory, store, journal or checkpoint is damaged
 EXIT_REFUSED = 6  # refused for safety: a path outside its directory, an untrusted file, network access not asked for
 EXIT_RESOURCES = 7  # a limit of this machine (memory, disk, size) would be exceeded
 EXIT_UNAVAILABLE = 8  # something outside kbs is missing or down (Java, an endpoint)
+EXIT_BUSY = 9  # another process is using it: a run being trained, a store open for writing
 EXIT_INTERRUPTED = 130  # Ctrl-C
 
 EXIT_CODES = {
@@ -25,6 +26,7 @@ EXIT_CODES = {
     EXIT_REFUSED: "refused for safety (path escape, untrusted file, network not allowed)",
     EXIT_RESOURCES: "machine limit (memory, disk, size) would be exceeded",
     EXIT_UNAVAILABLE: "an outside dependency is missing or down (Java, endpoint)",
+    EXIT_BUSY: "in use by another process (a run being trained, a store being written)",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C)",
 }
 
@@ -57,6 +59,12 @@ class ResourceLimitError(KbsError):
     """A setting would exceed a limit of this machine (memory, disk, size)."""
 
     exit_code = EXIT_RESOURCES
+
+
+class BusyError(KbsError):
+    """Another process is using it (a run being trained, a store open for writing): wait, or stop that one."""
+
+    exit_code = EXIT_BUSY
 
 
 def exit_code_of(error: BaseException) -> int:

@@ -707,12 +707,17 @@ def _evaluate(args) -> dict:
 def _train_all(cfgs, root: Path, guarded: bool, workers: int, log, progress: bool, together: int, ray, headline: str):
     """Train (or continue) the runs, here or as Ray tasks: ``(results, timing)``. A cluster that does not
     answer fails before any directory is made."""
+    from kbs.records.runlock import lock_run
+
     with cluster.session(ray, workers) as pool:
         root.mkdir(parents=True, exist_ok=True)
+        # one experiment of a name at a time (exit 9); its runs are each locked by their trainer too
+        lock = lock_run(root, "running", kind="experiment", then="running the same command again continues it")
         workers = pool.slots if pool is not None else workers
         log(f"{headline}, {_at_once(workers, together, len(cfgs))}{_on(pool)}")
         t0 = time.perf_counter()
-        results = _execute(cfgs, guarded, workers, log, progress, together, pool)
+        with lock:
+            results = _execute(cfgs, guarded, workers, log, progress, together, pool)
         return results, {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
 
 

@@ -28,6 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -38,6 +39,9 @@ from kbs.paths import child_dir
 
 from .config import ConfigError, TrainConfig, check_memory, load_toml, refuse_existing_run, to_toml
 from .core import PursuitCore
+
+if TYPE_CHECKING:
+    from kbs.records.runlock import RunLock
 
 PAPER_TABLE_III = {
     "MADRL (baseline)": {"ASR": 0.179, "ASST": -321.77, "ASE": -1043.84},
@@ -408,6 +412,7 @@ class Trainer:
         self.global_step = 0
         self.start_epoch = 0
         self.recorder = None
+        self._lock: RunLock | None = None  # runs/NAME/train.lock, held from before the first write to the end
         self._near, self._epoch_t0 = 0, time.perf_counter()  # this epoch's training steps near a prey, its start
         self.recording: dict = {}  # what recording cost (seconds in the loop, in the recorder, at close)
         self._guidance_rows: list[str] = []  # guidance.jsonl lines not yet written (_log_guidance)
@@ -423,7 +428,11 @@ class Trainer:
         refuse_existing_run(self.cfg)
         if self.cfg.init_from:  # before anything is written: a bad source leaves no half-made run
             self._transfer(self.cfg.init_from)
+        from kbs.records.runlock import lock_run  # kbs.records only when a run starts
+
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._lock = lock_run(self.dir)  # one writer a run: a second `kbs train` of it is refused (exit 9)
+        refuse_existing_run(self.cfg)  # again, holding the lock: one that started beside us may have finished
         (self.dir / "config.toml").write_text(to_toml(self.cfg))
         # the run keeps its own copy of the ontologies: explanations of it stay right after later edits
         (self.dir / "ontologies").mkdir(exist_ok=True)
@@ -475,6 +484,9 @@ class Trainer:
         ck = self.dir / "checkpoint.pt"
         if not ck.exists() and not (self.dir / "config.toml").exists():
             raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
+        from kbs.records.runlock import lock_run
+
+        self._lock = lock_run(self.dir)  # before anything is read: the checkpoint may be being written
         from kbs.records.runs import check_resumable
 
         # Before anything is written: the checkpoint through torch's weights-only loader (a pickle is
@@ -952,6 +964,13 @@ class Trainer:
         return self._drive(self._run())
 
     def _run(self):
+        try:
+            return (yield from self._epochs())
+        finally:  # however the run ends (finished, interrupted, failed), another process may take it now
+            if self._lock is not None:
+                self._lock.release()
+
+    def _epochs(self):
         cfg = self.cfg
         bar = None
         done_eps = self.start_epoch * cfg.episodes_per_epoch

@@ -4,6 +4,7 @@ One concept per module, bottom to top (no module imports one above it):
 
     iris       the run namespace, run and file IRIs, RDF literals
     errors     StoreError, RecordError and their kinds, each with its exit code
+    runlock    one writer a run: the lock its trainer (or a rebuild) holds, runs/NAME/train.lock
     guard      what a SPARQL text may do, decided before anything runs it
     journal    the compact episode journal the trainer writes (runs/NAME/journal/)
     sparql     query forms, results (table, CSV, TSV, JSON), deadlines

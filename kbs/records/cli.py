@@ -18,11 +18,22 @@ from kbs.errors import (
 from .directory import MAX_UNION_QUADS
 from .runs import _run_dir, _span, check_run, format_check, list_runs, push_run, rebuild_run
 
-
 # ---------------------------------------------------------------------------------------- command line
+RUNS_EPILOG = """a run is written by one process at a time: while `kbs train` or `kbs experiment` trains it (or
+a rebuild or push writes it), `runs list` shows it as training and rebuild and push are refused.
+exit codes: 0 ok, 2 unknown run or bad argument, 5 damaged (check: what disagrees), 6 refused
+(rebuild: the old store holds episodes the journal lacks; --force), 8 endpoint unreachable, 9 another
+process is writing the run, 1 other errors."""
+
+
 def add_parser(sub) -> None:
     """The `kbs runs` subcommands, on the `kbs` parser's subparsers."""
-    runs = sub.add_parser("runs", help="list, check, rebuild and push recorded runs (kbs runs --help)")
+    runs = sub.add_parser(
+        "runs",
+        help="list, check, rebuild and push recorded runs (kbs runs --help)",
+        epilog=RUNS_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     rsub = runs.add_subparsers(dest="runs_sub", required=True)
     p = rsub.add_parser("list", help="the runs of a runs directory, with what each holds")
     p.add_argument("--runs-dir", default="runs", help="the directory of runs (default: runs)")
@@ -118,7 +129,8 @@ nothing reaches the network unless asked: SERVICE needs --allow-service, LOAD --
 text is at most 1 MB. An update is atomic: a run's store holds all of it or none of it.
 exit codes: 0 ok, 2 bad query or unknown run, 3 timeout, 5 damaged store (see kbs runs check),
 6 refused (an update without --allow-update, SERVICE/LOAD without --allow-service), 7 query
-text or union too large, 8 endpoint unreachable, 130 interrupted, 1 other errors.
+text or union too large, 8 endpoint unreachable, 9 an update to a store a run is recording to,
+130 interrupted, 1 other errors.
 examples: kbs query -f examples/queries/asr_per_epoch.rq
           kbs query --run demo 'SELECT (COUNT(*) AS ?n) { ?d a run:Decision }'"""
 

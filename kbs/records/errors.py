@@ -1,5 +1,6 @@
 """The records layer's errors, each with its exit code from kbs.errors (a damaged store 5, an unknown
-run or bad query 2, a timeout 3, a refused SERVICE/LOAD/update 6, an endpoint down 8).
+run or bad query 2, a timeout 3, a refused SERVICE/LOAD/update 6, an endpoint down 8, a store another
+process is writing 9).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from kbs.errors import (
     EXIT_TIMEOUT,
     EXIT_UNAVAILABLE,
     EXIT_USAGE,
+    BusyError,
     DamagedRunError,
     KbsError,
     RefusedError,
@@ -35,8 +37,8 @@ class DamagedStoreError(StoreError, DamagedRunError):
     """A run's store, or its journal, is damaged (exit 5): the message names the file and what to do."""
 
 
-class StoreLockedError(StoreError):
-    """The store is open for writing by another process (a run still recording)."""
+class StoreLockedError(StoreError, BusyError):
+    """The store is open for writing by another process (a run still recording; exit 9)."""
 
 
 class EndpointUnavailableError(StoreError):

@@ -39,7 +39,7 @@ import time
 import zipfile
 from pathlib import Path
 
-from kbs.errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, KbsError, UsageError
+from kbs.errors import EXIT_DAMAGED, EXIT_OK, EXIT_UNAVAILABLE, DamagedRunError, RefusedError, UsageError
 from kbs.ontology import ontology_files_in
 
 
@@ -176,7 +176,7 @@ def _recorded_by_journal(files) -> dict[int, Path]:
     return out
 
 
-def _store_locked(store_dir: Path) -> bool:
+def store_locked(store_dir: Path) -> bool:
     """Whether a process holds the store open for writing (RocksDB's fcntl lock on LOCK)."""
     import fcntl
 
@@ -398,20 +398,27 @@ def _provenance(d: Path) -> dict:
 
 
 def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -> dict:
-    """Write the run's store anew from its journal and swap it in (see the module doc)."""
+    """Write the run's store anew from its journal and swap it in (see the module doc). Refused
+    (RunBusyError, exit 9) while another process trains or rebuilds the run."""
+    from .runlock import lock_run
+
+    with lock_run(run_dir, "rebuilding"):
+        return _rebuild_run(Path(run_dir), force=force, log=log)
+
+
+def _rebuild_run(d: Path, *, force: bool, log) -> dict:
     import shutil
 
     from . import journal as J
-    from .errors import StoreError
+    from .errors import StoreError, StoreLockedError
     from .iris import PROV, _dt_lit
     from .local import STORE_DIR, STORE_MARKER, LocalRunStore
     from .quads import RunRecorder
 
-    d = Path(run_dir)
     name = d.name
     old = d / STORE_DIR
-    if old.is_dir() and _store_locked(old):
-        raise KbsError(f"the run store {old} is open for writing (a run still recording?): stop it first")
+    if old.is_dir() and store_locked(old):
+        raise StoreLockedError(f"the run store {old} is open for writing (a run still recording?): stop it first")
     vocab = J.load_vocabulary(d)
     files = J.committed(d) + J.pending(d)
     if vocab is None:
@@ -436,7 +443,7 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
             pass
     lost = old_eps - set(usable)
     if lost and not force:
-        raise KbsError(
+        raise RefusedError(
             f"the store {old} still opens and holds episodes {_span(lost)} that the journal has no file for: "
             "a rebuild would lose them (pass --force to rebuild anyway)"
         )
@@ -485,7 +492,15 @@ def rebuild_run(run_dir: str | os.PathLike, *, force: bool = False, log=print) -
 
 # ---------------------------------------------------------------------------------------- push
 def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
-    """Commit the run's pending journal to its store or endpoint; returns how many episodes."""
+    """Commit the run's pending journal to its store or endpoint; returns how many episodes. Refused
+    (RunBusyError, exit 9) while another process trains or rebuilds the run: its recorder commits."""
+    from .runlock import lock_run
+
+    with lock_run(run_dir, "pushing"):
+        return _push_run(Path(run_dir), store=store)
+
+
+def _push_run(d: Path, *, store: str | None) -> int:
     from . import journal as J
     from .endpoint import SparqlEndpointStore
     from .local import LocalRunStore
@@ -493,7 +508,6 @@ def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
     from .replay import replay_journal
     from .stores import is_url, open_store
 
-    d = Path(run_dir)
     url = _store_url(d, store)
     if not is_url(url):
         st = open_store(d, recover=False)  # created if the run never had one (its recorder died first)
@@ -519,6 +533,7 @@ def push_run(run_dir: str | os.PathLike, *, store: str | None = None) -> int:
 # ---------------------------------------------------------------------------------------- list
 def list_runs(runs_dir: str | os.PathLike) -> list[tuple]:
     from . import journal as J
+    from .runlock import holder
 
     d = Path(runs_dir)
     out: list[tuple] = []
@@ -531,8 +546,11 @@ def list_runs(runs_dir: str | os.PathLike) -> list[tuple]:
         eps = len(_jsonl_rows(p / "episodes.jsonl"))
         url = _store_url(p, None)
         store = url if url else ("store/" if (p / "store").is_dir() else "-")
+        busy = holder(p)
         state = (
-            "finished"
+            busy.get("what", "training")
+            if busy is not None
+            else "finished"
             if (p / "model.pt").is_file()
             else ("checkpointed" if (p / "checkpoint.pt").is_file() else "started")
         )

@@ -101,3 +101,20 @@ def test_experiment_refuses_bad_input(tmp_path):
     assert out.returncode == 2 and "--workers" in out.stderr
     out = kbs_experiment("--help", cwd=tmp_path)
     assert out.returncode == 0 and "methods side by side" in out.stdout and "paper preset" in out.stdout
+
+
+def test_one_experiment_of_a_name_at_a_time(tmp_path):
+    """While an experiment runs (its directory's lock held, here by this process), the same experiment
+    started again is refused at once (exit 9) before it trains or writes a run."""
+    from kbs.records.runlock import lock_run
+
+    (tmp_path / "e").mkdir()
+    with lock_run(tmp_path / "e", "running", kind="experiment"):
+        out = kbs_experiment(
+            "--runs-dir", str(tmp_path), "--name", "e", "--seeds", "0", "--modes", "R", "--methods", "baseline",
+            *TINY, cwd=tmp_path,
+        )  # fmt: skip
+    assert out.returncode == 9, out.stderr
+    assert "experiment 'e'" in out.stderr and "being written by another process" in out.stderr
+    assert "running the same command again continues it" in out.stderr and "Traceback" not in out.stderr
+    assert [p.name for p in (tmp_path / "e").iterdir()] == ["train.lock"]

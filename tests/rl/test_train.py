@@ -136,6 +136,41 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     assert metrics(tmp_path / "killed") == metrics(tmp_path / "full")
 
 
+def test_a_run_being_trained_has_one_writer(tmp_path):
+    """While a `kbs train` trains a run, a `--resume` of it, a rebuild and a push are refused (exit 9),
+    naming the process, and write nothing: before the run lock, the second trainer appended its own
+    epochs to the first one's metrics.jsonl (epochs 1 2 3 2 3). `kbs runs list` shows the run as training;
+    once the trainer is killed (-9) the kernel has dropped the lock."""
+    from kbs.records.cli import runs_main
+    from kbs.records.runlock import holder, lock_run
+
+    args = ["--name", "busy", "--runs-dir", str(tmp_path), *FAST, "--epochs", "5000", "--record"]  # killed below
+    proc = start_train(args, tmp_path)
+    try:
+        m = tmp_path / "busy" / "metrics.jsonl"
+        wait_for_lines(proc, m, 1)
+        res = kbs_train("--resume", "busy", "--runs-dir", str(tmp_path), "--no-progress", cwd=tmp_path)
+        assert res.returncode == 9, res.stderr
+        assert "being written by another process" in res.stderr and f"pid {proc.pid}" in res.stderr
+        assert "Traceback" not in res.stderr and "resuming" not in res.stdout
+        for sub in ("rebuild", "push"):
+            assert runs_main([sub, "busy", "--runs-dir", str(tmp_path)]) == 9 and proc.poll() is None
+        listed = subprocess.run(
+            [sys.executable, "-m", "kbs", "runs", "list", "--runs-dir", str(tmp_path)],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert listed.returncode == 0 and "training" in listed.stdout, listed.stdout
+        assert proc.poll() is None  # the first trainer went on undisturbed
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    epochs = [r["epoch"] for r in metrics(tmp_path / "busy")]
+    assert epochs == list(range(1, len(epochs) + 1))  # one writer: no epoch twice
+    assert holder(tmp_path / "busy") is None  # the kernel dropped it with the process (a resume after kill -9:
+    with lock_run(tmp_path / "busy"):  # test_resume_after_kill_matches_an_uninterrupted_run)
+        pass
+
+
 def test_resume_without_a_checkpoint_logs_each_guidance_mark_once(tmp_path):
     """A guided run killed before its first checkpoint is played again from its first step on resume: the
     guidance it had logged is dropped, so guidance.jsonl is the uninterrupted run's (rl.report counts
