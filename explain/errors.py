@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from kbs.errors import UsageError
 from kbs.records import errors as records_errors
 
@@ -19,9 +21,17 @@ UnknownRunError = records_errors.UnknownRunError
 
 
 class EpisodeOutOfRange(ExplainError):
-    def __init__(self, episode: int, run: str, numbers: list[int]):
+    def __init__(self, episode: int, run: str, numbers: list[int], pending: Sequence[int] = (), journal: str = ""):
+        """``pending``: the episodes still in the run's journal (``journal``: its directory, and how they
+        get to the store), not yet in its store: a run killed a moment ago, its recorder still committing."""
         self.episode, self.run, self.numbers = episode, run, list(numbers)
-        if not numbers:
+        if episode in pending or (pending and not numbers):
+            msg = (
+                f"episode {episode} of run {run!r} is not in its store yet: "
+                + (f"it is in the journal, {journal}" if episode in pending else f"{len(pending)} episode"
+                   f"{'s' if len(pending) != 1 else ''} are in the journal, {journal}")
+            )  # fmt: skip
+        elif not numbers:
             msg = f"run {run!r} has no recorded episodes (was it trained with --no-record?)"
         else:
             lo, hi = min(numbers), max(numbers)

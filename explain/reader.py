@@ -162,6 +162,22 @@ def _open_with_retry(runs, name: str, attempts: int = 4) -> None:
             time.sleep(0.2 * (i + 1))
 
 
+def _pending(run_dir: Path | None) -> tuple[list[int], str]:
+    """The episodes a run's journal holds that its store does not yet, and where they are / what commits
+    them: a run killed a moment ago (its recorder still committing) or whose recorder stopped."""
+    if run_dir is None:
+        return [], ""
+    from kbs.records import journal
+    from kbs.records.runs import store_locked
+
+    eps = sorted({journal.episode_of(p) for p in journal.pending(run_dir)})
+    if store_locked(run_dir / "store"):
+        todo = "its recorder is committing it: try again in a moment"
+    else:
+        todo = f"`kbs runs push {run_dir.name} --runs-dir {run_dir.parent}` commits it"
+    return eps, f"{run_dir / 'journal'} ({todo})"
+
+
 # ---------------------------------------------------------------------------------------- queries
 def _q(store, run: str, text: str):
     return store.query(text, runs=[run]).values()
@@ -339,7 +355,7 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
     )
     numbers = episode_numbers(store, run)
     if not ep_rows:
-        raise EpisodeOutOfRange(n_ep, run, numbers)
+        raise EpisodeOutOfRange(n_ep, run, numbers, *_pending(run_dir))
     e_iri, kind, epoch, success, score, taken, H, W = ep_rows[0]
     if H is None or W is None:
         g = config.get("grid_size") or 0

@@ -319,7 +319,8 @@ def check_sparql(sparql: str, *, allow_service: bool = False, update: bool = Fal
         )
     if sh.form == "update" and not update:
         raise ReadOnlyError(
-            "this is a SPARQL Update, and queries are read-only (use update(), or `kbs query --allow-update`)"
+            "this is a SPARQL Update, and queries are read-only; refused unless asked: `kbs query --allow-update` "
+            "(update(...) in Python)"
         )
     return sh
 

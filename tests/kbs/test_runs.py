@@ -315,6 +315,19 @@ def test_a_recorder_killed_alone_does_not_stop_training_and_push_commits_the_bac
     assert "Traceback" not in err and "kbs runs push rk" in err, err
     summary = json.loads((d / "summary.json").read_text())
     assert summary["recording"]["backlog"] == len(J.pending(d)) > 0
+    # explain, while another process writes the store (as a recorder still committing after its trainer
+    # was killed): not "trained with --no-record?" but where the episode is and what to do
+    import pyoxigraph as ox
+
+    last = max(J.episode_of(f) for f in J.pending(d))
+    writer = ox.Store(str(d / "store"))
+    try:
+        ex = kbs("explain", "--runs-dir", str(runs), "--run", "rk", "--episode", str(last), cwd=tmp_path)
+    finally:
+        del writer
+    assert ex.returncode == 2 and "Traceback" not in ex.stderr, ex.stderr
+    assert f"episode {last} of run 'rk' is not in its store yet: it is in the journal" in ex.stderr
+    assert "its recorder is committing it" in ex.stderr
     p = kbs("runs", "push", "rk", "--runs-dir", str(runs), cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     st = open_store(d, read_only=True)
