@@ -397,6 +397,28 @@ def check_memory(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4, to
     return n
 
 
+def check_disk(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4) -> int:
+    """Refuse (DiskFullError, exit 7) a run whose checkpoints the disk under runs_dir has no room for:
+    at the end of an epoch the new checkpoint is written beside the last one, each about the size of
+    the filled replay and the networks (`memory_estimate`). The store and journal grow by ~150 KB an
+    episode (paper preset) and are checked as they are written (`kbs.records.local`). The bytes needed."""
+    from kbs.diskspace import check_free_space
+
+    est = memory_estimate(cfg, n_actions, n_neighbours)
+    # a checkpoint holds the filled part of the replay: at most every transition the run will play
+    played = cfg.epochs * cfg.train_episodes * cfg.parallel_envs * (cfg.max_steps or 100)  # (the stepLimit)
+    filled = min(1.0, played / max(1, cfg.replay_size))
+    checkpoint = int((est["replay"] + est["priority tree"] // 2) * filled) + est["networks"] * 4 // 7
+    need = 2 * checkpoint
+    check_free_space(
+        cfg.runs_dir,
+        need,
+        f"this run's checkpoints (two side by side, replay_size {cfg.replay_size:,})",
+        "nothing was written",
+    )
+    return need
+
+
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
 _HINTS = typing.get_type_hints(TrainConfig)
 

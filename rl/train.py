@@ -37,7 +37,16 @@ import kbs
 from kbs.errors import DamagedRunError, RefusedError
 from kbs.paths import child_dir
 
-from .config import ConfigError, TrainConfig, check_memory, load_toml, refuse_existing_run, to_toml
+from .config import (
+    ConfigError,
+    TrainConfig,
+    check_disk,
+    check_memory,
+    load_toml,
+    refuse_existing_run,
+    resume_command,
+    to_toml,
+)
 from .core import PursuitCore
 
 if TYPE_CHECKING:
@@ -113,6 +122,7 @@ def preflight(cfg: TrainConfig, kb=None):
             "it is meant for small n (at most 4096 joint actions)"
         )
     check_memory(cfg, rules.n_actions, len(rules.neighbour_offsets))
+    check_disk(cfg, rules.n_actions, len(rules.neighbour_offsets))
     if cfg.init_from:
         model_path(cfg)
     return kb
@@ -183,10 +193,21 @@ def _set_rng_states(rngs: dict[str, np.random.Generator], states: dict) -> None:
         g.bit_generator.state = states[k]
 
 
-def _atomic_save(obj, path: Path) -> None:
+def _atomic_save(obj, path: Path, what: str = "", intact: str = "") -> None:
+    """Write `obj` to `path` through a temporary file renamed over it: a kill during the save leaves the
+    previous file intact. A save the disk has no room for leaves no half-written temporary behind and
+    raises DiskFullError (``what``/``intact`` word it), not torch's zip writer's 'unexpected pos'."""
+    from kbs.diskspace import DiskFullError, disk_full_message, is_disk_full
+
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(_to_safe(obj), tmp)  # weights-only: see _to_safe
-    os.replace(tmp, path)  # a kill during the save leaves the previous checkpoint intact
+    try:
+        torch.save(_to_safe(obj), tmp)  # weights-only: see _to_safe
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        tmp.unlink(missing_ok=True)
+        if is_disk_full(e, path):
+            raise DiskFullError(disk_full_message(path.parent, what or path.name, intact)) from None
+        raise
 
 
 def _json_line(row: dict) -> str:
@@ -542,6 +563,12 @@ class Trainer:
         self.log(f"initialised from {path} ({src['n_predators']} predators, grid {src['shape']})")
 
     def _checkpoint(self, epoch: int):
+        from kbs.diskspace import check_free_space
+
+        ck = self.dir / "checkpoint.pt"
+        last = ck.stat().st_size if ck.exists() else 0  # the replay grows until it is full: room for a quarter more
+        what, intact = f"the checkpoint of epoch {epoch + 1}", self._intact(epoch)
+        check_free_space(self.dir, last + last // 4, what, intact)
         _atomic_save(
             {
                 "epoch": epoch,
@@ -554,8 +581,15 @@ class Trainer:
                 "episodes": self.episode_rows,
                 "guidance_log_bytes": self._guidance_log_size(),
             },
-            self.dir / "checkpoint.pt",
+            ck,
+            what,
+            intact,
         )
+
+    def _intact(self, epoch: int) -> str:
+        """What a run stopped in `epoch` (0-based) still has, and how to go on."""
+        done = f"epoch {epoch}'s checkpoint is intact" if epoch > 0 else "it has no checkpoint yet"
+        return f"the run stopped in epoch {epoch + 1} ({done}): then `{resume_command(self.cfg)}`"
 
     def _guidance_log_size(self) -> int:
         self._write_guidance()
@@ -964,8 +998,14 @@ class Trainer:
         return self._drive(self._run())
 
     def _run(self):
+        from kbs.diskspace import DiskFullError, disk_full_message, is_disk_full
+
         try:
             return (yield from self._epochs())
+        except OSError as e:  # a metrics, episode, journal or guidance file the disk had no room for
+            if not is_disk_full(e, self.dir):
+                raise
+            raise DiskFullError(disk_full_message(self.dir, "the run's files", self._intact(self._epoch))) from None
         finally:  # however the run ends (finished, interrupted, failed), another process may take it now
             if self._lock is not None:
                 self._lock.release()

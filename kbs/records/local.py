@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from kbs.diskspace import check_free_space
+
 from .base import RunStore
 from .errors import (
     DamagedStoreError,
@@ -426,13 +428,16 @@ class LocalRunStore(RunStore):
         last: dict[int, tuple[bytes, bool]] = {}
         for n, data, replace in episodes:
             last[n] = (data, replace or n in last)
+        data = b"".join(d for d, _ in last.values())
+        # Refused before it starts (the episodes stay in the journal, as the caller says), rather than
+        # RocksDB stalling on ENOSPC: the new table files take about the N-Triples' size (a paper run: 153 MB
+        # for 1.2M quads), and as much again while RocksDB compacts them beside the old ones.
+        check_free_space(self.path, 2 * len(data), f"committing {len(last)} episode(s) to the run store")
         for n, (_, replace) in last.items():
             if replace:
                 self.update(_delete_episode_update(run, n, in_graph=self.legacy))
         self._view_store = None
-        self._st.bulk_load(
-            b"".join(d for d, _ in last.values()), format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True
-        )
+        self._st.bulk_load(data, format=ox.RdfFormat.N_TRIPLES, to_graph=self._target, lenient=True)
 
     def query(self, sparql, runs=None, timeout=None, merge=False, allow_service=False) -> Result:
         timeout = check_timeout(timeout)

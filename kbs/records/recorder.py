@@ -262,7 +262,10 @@ class RecorderProcess:
         reason = None
         try:
             ended = _now()
-            self.journal.save_run({**(load_run(self.journal.dir.parent) or {}), "ended": ended})
+            try:
+                self.journal.save_run({**(load_run(self.journal.dir.parent) or {}), "ended": ended})
+            except OSError:  # (a full disk) the run's end time is still told to the recorder, which then ends
+                pass
             if self._proc.is_alive() and not self._down:
                 self._conn.send(("close", ended))
             while self._proc.is_alive() or self._conn.poll(0):
@@ -289,7 +292,7 @@ class RecorderProcess:
             why = reason or (f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}")
             where = f" --store {self.target}" if self.target.startswith(("http://", "https://")) else ""
             self.problem = (
-                f"recording stopped ({why}); training finished and its metrics and model are intact; "
+                f"recording stopped ({why}); training went on without it; "
                 f"{self.backlog} episode(s) not recorded are kept in {self.journal.dir}; "
                 f"commit them later with `kbs runs push {self.name} --runs-dir {self.journal.dir.parent.parent}{where}`"
             )

@@ -577,3 +577,30 @@ def test_the_recorder_process_collects_garbage_seldom_and_still_collects_cycles(
     finally:
         gc.unfreeze()
         gc.set_threshold(*before)
+
+
+def test_the_recorder_process_closes_when_the_run_file_cannot_be_written(kb, tmp_path):
+    """At close the trainer writes the run's end time to journal/run.json, then tells the recorder to
+    finish. When that write failed (a full disk; here run.json is a directory), the recorder was never
+    told: close waited a minute for it and killed it (an experiment's group of 10: ten minutes, seemingly
+    hung), and its backlog stayed uncommitted. Now it is told anyway and commits everything."""
+    from kbs.records.journal import RUN_FILE
+    from kbs.records.recorder import RecorderProcess
+
+    d = tmp_path / "r"
+    episodes = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3)
+    rp = RecorderProcess(
+        d, "r", kb.rules, FIXTURE_CONFIG, [str(f) for f in kb.files], kb.rules.ontology_hash, run_dir=d, create=True
+    )
+    rp.start()
+    for ep in episodes:
+        rp.record_episode(ep)
+    run_file = rp.journal.dir / RUN_FILE
+    run_file.unlink()
+    run_file.mkdir()
+    t0 = time.monotonic()
+    assert rp.close() == len(episodes)
+    assert rp.problem is None and rp.backlog == 0 and time.monotonic() - t0 < 50
+    st = open_store(d, read_only=True)
+    assert st.episode_numbers("r") == [e["episode"] for e in episodes]
+    st.close()

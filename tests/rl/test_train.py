@@ -407,3 +407,74 @@ def test_kbs_train_seeds_writes_one_run_per_seed_each_as_trained_alone(tmp_path)
     assert not (tmp_path / "t-s5").exists()  # checked before any run is made
     twice = kbs_train("--name", "u", "--runs-dir", str(tmp_path), "--seeds", "1", "1", *FAST, cwd=tmp_path)
     assert twice.returncode == 2 and "lists a seed twice" in twice.stderr
+
+
+def test_a_full_disk_stops_the_run_with_its_last_checkpoint_intact(tmp_path, monkeypatch):
+    """The disk fills during epoch 2 (the margin kept free raised past what this filesystem really has
+    free): the run stops with DiskFullError (exit 7) naming the checkpoint it had no room for, epoch 1's
+    checkpoint intact and no half-written temporary beside it (before: torch's 'unexpected pos 2124800
+    vs 2124729' traceback, checkpoint.pt.tmp left behind); once there is room it resumes and ends as
+    one never stopped, every episode recorded."""
+    from kbs import diskspace
+    from kbs.diskspace import DiskFullError, free_bytes
+    from kbs.records.runs import check_run
+    from rl.train import Trainer, resume_config
+
+    cfg = _tiny_config(tmp_path, name="full", record=True)
+    real_checkpoint = Trainer._checkpoint
+
+    def checkpoint(self, epoch):
+        if epoch == 1:
+            monkeypatch.setattr(diskspace, "MARGIN", free_bytes(tmp_path) + 2**30)
+        return real_checkpoint(self, epoch)
+
+    monkeypatch.setattr(Trainer, "_checkpoint", checkpoint)
+    with pytest.raises(DiskFullError) as e:
+        Trainer(cfg, log=lambda *a: None).run()
+    monkeypatch.undo()
+    msg = str(e.value)
+    assert e.value.exit_code == 7
+    assert "not enough for the checkpoint of epoch 2" in msg and "epoch 1's checkpoint is intact" in msg
+    assert f"kbs train --resume full --runs-dir {tmp_path}" in msg
+    d = tmp_path / "full"
+    assert not list(d.glob("*.tmp"))
+    Trainer(resume_config("full", str(tmp_path)), resume=True, log=lambda *a: None).run()
+    alone = Trainer(_tiny_config(tmp_path, name="alone"), log=lambda *a: None).run()
+    assert metrics(d) == metrics(alone.dir)
+    assert check_run(d)["code"] == 0
+
+
+def test_a_checkpoint_the_disk_cannot_hold_leaves_no_temporary(tmp_path, monkeypatch):
+    """A save that fails for want of space (a real ENOSPC: the temporary is /dev/full) leaves the last
+    checkpoint as it was and nothing beside it; any other failure is raised as it is."""
+    from kbs import diskspace
+    from kbs.diskspace import DiskFullError, free_bytes
+    from rl.train import _atomic_save
+
+    ck = tmp_path / "checkpoint.pt"
+    _atomic_save({"epoch": 1}, ck)
+    before = ck.read_bytes()
+    tmp = tmp_path / "checkpoint.pt.tmp"
+    tmp.symlink_to("/dev/full")
+    with pytest.raises(RuntimeError):  # torch's zip writer: no errno to tell, and this disk has room
+        _atomic_save({"epoch": 2}, ck)
+    assert not tmp.exists() and not tmp.is_symlink() and ck.read_bytes() == before
+    tmp.symlink_to("/dev/full")
+    monkeypatch.setattr(diskspace, "MARGIN", free_bytes(tmp_path) + 2**30)
+    with pytest.raises(DiskFullError, match="the checkpoint of epoch 2 could not be written; epoch 1's"):
+        _atomic_save({"epoch": 2}, ck, "the checkpoint of epoch 2", "epoch 1's checkpoint is intact")
+    assert not tmp.is_symlink() and ck.read_bytes() == before
+
+
+def test_a_run_the_disk_has_no_room_for_is_refused_before_it_starts(tmp_path, monkeypatch):
+    from kbs import diskspace
+    from kbs.diskspace import DiskFullError, free_bytes
+    from rl.train import preflight
+
+    monkeypatch.setattr(diskspace, "MARGIN", free_bytes(tmp_path) + 2**30)
+    with pytest.raises(
+        DiskFullError,
+        match=r"this run's checkpoints \(two side by side, replay_size 5,000\) \(about .* MiB, .*\); nothing was",
+    ):
+        preflight(_tiny_config(tmp_path, name="none"))
+    assert not (tmp_path / "none").exists()
