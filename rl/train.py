@@ -1084,6 +1084,8 @@ class Trainer:
                 "config": dataclasses.asdict(cfg),
             },
             self.dir / "model.pt",
+            "the trained model",
+            f"every epoch is trained and checkpointed: then `{resume_command(cfg)}` writes it",
         )
         return Run(self.dir, cfg, self.epochs, summary)
 
