@@ -24,8 +24,8 @@ TRAIN_USAGE = """usage: kbs train [--config FILE|PRESET] [--resume NAME] [--seed
 exit codes: 0 ok, 2 bad argument or config, 4 the ontologies are malformed, inconsistent or miss a
 term, 5 damaged run or checkpoint, 6 refused (a name or link outside --runs-dir, a model or
 checkpoint file that is not weights-only), 7 too big for this machine, 8 something outside kbs is
-down (Java for HermiT, a --store endpoint), 9 another process is training the run, 130 interrupted
-(a killed run resumes: --resume NAME)
+down (Java for HermiT, a --store endpoint), 9 another process is training the run (or holds
+--guide-port), 130 interrupted (a killed run resumes: --resume NAME)
 """
 
 
@@ -186,7 +186,7 @@ results.json, report.md, asr.png and steps.png. Any `kbs train` key overrides ev
 
 exit codes: 0 ok, 2 bad argument or config, 4 ontologies, 5 a damaged run, 6 refused (a name outside
 --runs-dir), 7 too big for this machine, 8 no Ray cluster at --address, 9 another process is
-training one of its runs, 130 interrupted (running the same command again continues)"""
+training one of its runs (or holds --guide-port), 130 interrupted (running the same command again continues)"""
 
 
 def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:

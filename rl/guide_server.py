@@ -22,6 +22,7 @@ the connection and the training go on. Static files are package data (``rl/guide
 from __future__ import annotations
 
 import asyncio
+import errno
 import hmac
 import ipaddress
 import itertools
@@ -36,6 +37,8 @@ from importlib import resources
 from typing import Any
 
 from aiohttp import WSMsgType, web
+
+from kbs.errors import BusyError, KbsError, UsageError
 
 MAX_MESSAGE = 4096  #: bytes a page message may have
 MIN_INTERVAL = 0.04  #: seconds between two snapshots sent to one page (25 a second at most)
@@ -167,6 +170,21 @@ def warn_if_exposed(host: str, file=None) -> bool:
     return text is not None
 
 
+def _listen_error(host: str, port: int, e: OSError) -> KbsError:
+    """Why the page cannot listen on host:port, as a kbs error (no traceback; exit 9 or 2): a port in use
+    by another process, or an address that is not one of this machine's (or no address at all)."""
+    where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    if e.errno == errno.EADDRINUSE:
+        return BusyError(
+            f"the guidance page cannot listen on {where}: the port is in use by another process; "
+            "give another --guide-port, or 0 (the default) for a free one"
+        )
+    return UsageError(
+        f"the guidance page cannot listen on {where} ({e.strerror or e}): --guide-host must be an "
+        "address of this machine (the default, empty, is 127.0.0.1)"
+    )
+
+
 class GuideServer:
     """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens."""
 
@@ -222,6 +240,8 @@ class GuideServer:
         self._thread = threading.Thread(target=self._serve, name="kbs-guide-server", daemon=True)
         self._thread.start()
         self._ready.wait(30)
+        if isinstance(self._error, OSError):  # the port taken, a host that is not this machine's: say which
+            raise _listen_error(self.host, self.port, self._error) from None
         if self._error is not None:
             raise self._error
         if not self._ready.is_set():

@@ -802,3 +802,36 @@ def test_kbs_experiment_guidance_web_one_page_names_the_run_being_trained(browse
     assert {r for r, _ in seen} == {"adaptable-R-s0", "adaptable-R-s1"}
     assert {pace for _, pace in seen} == {10}, "the person's pace holds across the experiment's runs"
     assert "warning" not in err
+
+
+def test_a_guide_port_in_use_or_a_host_not_of_this_machine_is_an_error_not_a_traceback(tmp_path):
+    """`--guide-port` another program listens on: exit 9 (in use by another process) with one line naming
+    the address and what to do, before the run's directory is made; an address that is not this machine's
+    (192.0.2.1: TEST-NET, never assigned) is a bad argument (exit 2)."""
+    import socket
+    import subprocess
+    import sys
+
+    from kbs.errors import BusyError, UsageError
+    from rl.guide_server import GuideServer
+
+    other = socket.socket()
+    other.bind(("127.0.0.1", 0))
+    other.listen()
+    port = other.getsockname()[1]
+    try:
+        with pytest.raises(BusyError, match=f"cannot listen on 127.0.0.1:{port}: the port is in use"):
+            GuideServer((5, 5), ["predator_0"], port=port).start()
+        argv = [sys.executable, "-m", "kbs", "train", "--guidance", "web", "--guide-port", str(port)]
+        argv += ["--name", "busy", "--runs-dir", str(tmp_path), "--grid-size", "5", "--epochs", "1"]
+        argv += ["--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "5", "--no-progress"]
+        argv += ["--no-tensorboard", "--no-record"]
+        out = subprocess.run(argv, capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    finally:
+        other.close()
+    assert out.returncode == 9, out.stderr
+    assert "Traceback" not in out.stderr
+    assert out.stderr.startswith(f"error: the guidance page cannot listen on 127.0.0.1:{port}: the port is in use")
+    assert "--guide-port" in out.stderr and not (tmp_path / "busy").exists()
+    with pytest.raises(UsageError, match="cannot listen on 192.0.2.1:0 .*--guide-host must be an address of this"):
+        GuideServer((5, 5), ["predator_0"], host="192.0.2.1").start()
