@@ -572,7 +572,8 @@ def _prepare(cfgs: list[TrainConfig], base: TrainConfig, workers: int, log, ray:
         if workers > 1:
             log("guidance web: the runs train one after another (one person, one page)")
             workers = 1
-        log(f"guidance page: {shared_page(base.shape, base.n_predators, base.guide_host, base.guide_port).url}")
+        logs = [run_dir(c) / "guidance.jsonl" for c in cfgs]  # a resumed experiment's people are numbered on
+        log(f"guidance page: {shared_page(base.shape, base.n_predators, base.guide_host, base.guide_port, logs).url}")
     progress = base.progress
     for c in cfgs:
         c.progress = False  # the experiment's one bar instead

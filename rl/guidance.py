@@ -302,13 +302,31 @@ def closer(
 _SHARED: dict = {}  # the one page of `kbs experiment --guidance web`, shared by its runs
 
 
-def shared_page(shape, n_predators: int, host: str = "", port: int = 0):
-    """Start (once) the guidance page every WebGuidance of this process then uses (kbs experiment)."""
+def next_person(logs) -> int:
+    """The number of the next ``person-N`` for runs with these guidance logs (paths; missing ones are
+    skipped): one after the highest any of them names. A person is one page connection, and a run
+    killed and resumed (or an experiment run again) serves a new page whose first tab would otherwise
+    be ``person-1`` again: the record would take two sessions' people for one."""
+    import re
+
+    top = 0
+    for p in logs:
+        try:
+            text = Path(p).read_text(errors="replace")
+        except OSError:
+            continue
+        top = max([top, *(int(n) for n in re.findall(r'"person-(\d+)"', text))])
+    return top + 1
+
+
+def shared_page(shape, n_predators: int, host: str = "", port: int = 0, logs=()):
+    """Start (once) the guidance page every WebGuidance of this process then uses (kbs experiment);
+    ``logs``: the guidance logs of the runs it will serve (`next_person`)."""
     srv = _SHARED.get("server")
     if srv is None:
         src = WebGuidance(None, shape)
         src._n_predators = int(n_predators)
-        srv = _SHARED["server"] = src.start(host, port)
+        srv = _SHARED["server"] = src.start(host, port, first_person=next_person(logs))
     return srv
 
 
@@ -365,16 +383,24 @@ class WebGuidance:
             for who in list(shared._conns):
                 self._handle(("join", who, time.time()))
         elif self.server is None:
-            self.start(cfg.guide_host, cfg.guide_port)
+            # numbered after the people of the run's log (read before a resume cuts it: none is numbered again)
+            self.start(cfg.guide_host, cfg.guide_port, first_person=next_person([trainer.dir / "guidance.jsonl"]))
             trainer.log(f"guidance page: {self.server.url}")
             sys.stdout.flush()
 
-    def start(self, host: str = "", port: int = 0):
+    def start(self, host: str = "", port: int = 0, first_person: int = 1):
         from .guide_server import GuideServer, warn_if_exposed
 
         warn_if_exposed(host)
         agents = [f"predator_{i}" for i in range(self._n_predators or 0)]
-        self.server = GuideServer(self.shape, agents, host=host or "127.0.0.1", port=port, options=self._options)
+        self.server = GuideServer(
+            self.shape,
+            agents,
+            host=host or "127.0.0.1",
+            port=port,
+            options=self._options,
+            first_person=first_person,
+        )
         self.server.start()
         return self.server
 

@@ -186,7 +186,8 @@ def _listen_error(host: str, port: int, e: OSError) -> KbsError:
 
 
 class GuideServer:
-    """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens."""
+    """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens.
+    ``first_person``: the number of the first connection's ``person-N``."""
 
     def __init__(
         self,
@@ -197,6 +198,7 @@ class GuideServer:
         port: int = 0,
         token: str | None = None,
         options=None,
+        first_person: int = 1,
     ):
         self.shape = (int(shape[0]), int(shape[1]))
         self.agents = list(agents)
@@ -207,7 +209,9 @@ class GuideServer:
         self._latest: dict | None = None
         self._conns: dict[str, _Conn] = {}
         self.watchers = 0  #: page connections open now (read by the training loop)
-        self._ids = itertools.count(1)
+        # person-N of each connection; a resumed run's page counts on after the people its log names
+        # (rl.guidance.next_person), so a new tab is not taken for one of an earlier session
+        self._ids = itertools.count(max(1, int(first_person)))
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake_pending = False
         self._thread: threading.Thread | None = None

@@ -835,3 +835,30 @@ def test_a_guide_port_in_use_or_a_host_not_of_this_machine_is_an_error_not_a_tra
     assert "--guide-port" in out.stderr and not (tmp_path / "busy").exists()
     with pytest.raises(UsageError, match="cannot listen on 192.0.2.1:0 .*--guide-host must be an address of this"):
         GuideServer((5, 5), ["predator_0"], host="192.0.2.1").start()
+
+
+def test_a_resumed_runs_page_numbers_its_people_after_those_of_the_log(browser, tmp_path):
+    """A run killed and resumed serves a new page: its first tab is not `person-1` again (the run's
+    record would take two sessions' people for one prov:Person), but the next number after the people
+    its guidance log names; so is the shared page of an experiment run again."""
+    from rl.guidance import next_person
+    from rl.train import Trainer
+
+    cfg = _cfg(tmp_path, "again", epochs=2)
+    first = Trainer(cfg, log=lambda *a: None)  # the first session: its run directory, then killed
+    first.guidance.close()
+    first._lock.release()
+    log = first.dir / "guidance.jsonl"
+    marks = [{"cell": [0, 0], "agent": "person-3", "kind": "on"}]
+    log.write_text(
+        json.dumps({"episode": 1, "t": 0, "grid": 0, "cells": [[0, 0]], "by": ["person-3"], "marks": marks}) + "\n"
+    )
+    assert next_person([log, tmp_path / "none.jsonl"]) == 4 and next_person([]) == 1
+    again = Trainer(cfg, resume=True, log=lambda *a: None)
+    try:
+        browser.get(again.guidance.server.url)
+        _wait(lambda: "connected as person-4" in browser.find_element("id", "status").text, what="person-4")
+    finally:
+        browser.get("about:blank")
+        again.guidance.close()
+        again._lock.release()
