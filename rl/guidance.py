@@ -115,12 +115,20 @@ class ScriptedOracle:
         return out
 
 
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 class ReplayedGuidance:
-    """The cells of a guidance log (JSON lines ``{"episode", "t", "cells"}``; "grid" is informational), replayed."""
+    """The cells of a guidance log (JSON lines ``{"episode", "t", "cells"}``; "grid" is informational), replayed.
+
+    ``shape``: the replaying run's grid; a cell outside it (a log of another grid size) is refused, as is
+    a line that is not a record (numbers that are not whole, "by" that is not a list of names): it would
+    steer predators toward a cell that is not there and be recorded as marked."""
 
     name = "replay"
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, shape=None):
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"no guidance log at {self.path} (a guided run writes runs/NAME/guidance.jsonl)")
@@ -128,24 +136,41 @@ class ReplayedGuidance:
         self._prov: dict[tuple[int, int], tuple[list[str], list[dict]]] = {}
         import hashlib
 
-        self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
-        self.agent = f"replay-{self.sha256[:12]}"
+        digest = hashlib.sha256()
         made_by: list[str] = []
-        for i, line in enumerate(self.path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                key = (int(row["episode"]), int(row["t"]))
-                self._cells[key] = [(int(r), int(c)) for r, c in row["cells"]]
-                by = [str(x) for x in row.get("by", ())]
-                self._prov[key] = (by, list(row.get("marks", ())))
+        with open(self.path, "rb") as f:  # line by line: one pass, and not the whole file in memory twice
+            for i, raw in enumerate(f, 1):
+                digest.update(raw)
+                try:
+                    line = raw.decode("utf-8")
+                    if not line.strip():
+                        continue
+                    row = json.loads(line)
+                    key = (row["episode"], row["t"])
+                    cells = [tuple(x) for x in row["cells"]]
+                    by, marks = row.get("by", []), row.get("marks", [])
+                    if not (all(map(_whole, key)) and all(len(x) == 2 and all(map(_whole, x)) for x in cells)):
+                        raise ValueError("episode, t and each cell's row and col must be whole numbers")
+                    if not (isinstance(by, list) and all(isinstance(x, str) for x in by) and isinstance(marks, list)):
+                        raise ValueError('"by" must be a list of names and "marks" a list')
+                except (ValueError, KeyError, TypeError) as e:
+                    raise ValueError(
+                        f"{self.path}, line {i}: not a guidance record ({e}); expected "
+                        '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
+                    ) from None
+                off = [
+                    list(x) for x in cells if shape is not None and not (0 <= x[0] < shape[0] and 0 <= x[1] < shape[1])
+                ]
+                if off:
+                    raise ValueError(
+                        f"{self.path}, line {i}: cell {off[0]} is outside this run's {shape[0]}x{shape[1]} grid "
+                        "(a log of a run on another grid: replay it with that run's --grid-size and --grid-width)"
+                    )
+                self._cells[key] = cells
+                self._prov[key] = (by, marks)
                 made_by += [x for x in by if x not in made_by]
-            except (ValueError, KeyError, TypeError) as e:
-                raise ValueError(
-                    f"{self.path}, line {i}: not a guidance record ({e}); expected "
-                    '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
-                ) from None
+        self.sha256 = digest.hexdigest()
+        self.agent = f"replay-{self.sha256[:12]}"
 
         self.agents = {
             self.agent: {
@@ -179,7 +204,7 @@ def make_source(
     if name == "replay":
         if not arg:
             raise ValueError("guidance 'replay:PATH' needs the path of a guidance log")
-        return ReplayedGuidance(arg)
+        return ReplayedGuidance(arg, shape)
     if name == "web":
         return WebGuidance(rules, shape)
     raise ValueError(f"unknown guidance source {spec!r}: none, oracle, replay:PATH or web")

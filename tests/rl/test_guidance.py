@@ -52,6 +52,38 @@ def test_make_source_and_bad_specs(rules, tmp_path):
         ReplayedGuidance(bad)
 
 
+def test_a_log_of_another_grid_or_not_a_log_is_refused_naming_the_file_and_line(rules, tmp_path):
+    """A replayed cell off the run's grid (a 10x10 run's log replayed on 5x5) would steer predators
+    toward a cell that is not there, be recorded as marked, and break `kbs explain` of the episode:
+    refused, as are lines that are not records (bytes that are not UTF-8, numbers that are not whole,
+    "by" that is not a list of names, which was taken letter by letter for the guides)."""
+    ok = '{"episode": 1, "t": 0, "grid": 0, "cells": [[4, 5]], "by": ["person-1"]}\n'
+    cases = {
+        "other_grid": (
+            ok + '{"episode": 1, "t": 1, "cells": [[8, 9]]}\n',
+            "line 2: cell \\[8, 9\\] is outside this run's 5x6 grid",
+        ),
+        "negative": ('{"episode": 1, "t": 1, "cells": [[-1, 2]]}\n', "line 1: cell \\[-1, 2\\] is outside"),
+        "binary": (ok + "\udcff\udcfe garbage\n", "line 2: not a guidance record \\('utf-8' codec"),
+        "float": ('{"episode": 1.7, "t": 0, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
+        "bool": ('{"episode": 1, "t": true, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
+        "by_text": ('{"episode": 1, "t": 0, "cells": [[1, 2]], "by": "person-1"}\n', 'line 1: .*"by" must be a list'),
+    }
+    for name, (text, match) in cases.items():
+        f = tmp_path / f"{name}.jsonl"
+        f.write_bytes(text.encode("utf-8", "surrogateescape"))
+        with pytest.raises(ValueError, match=f"{f}, {match}"):
+            make_source(f"replay:{f}", rules, (5, 6))
+    good = tmp_path / "good.jsonl"
+    good.write_text(ok)
+    src = make_source(f"replay:{good}", rules, (5, 6))  # (4, 5) is on the 5x6 grid
+    assert src.salient(1, 0, np.zeros((1, 3, 2), int), None, None) == [[(4, 5)]]
+    assert src.agents[src.agent]["on_behalf_of"] == ["person-1"]
+    import hashlib
+
+    assert src.sha256 == hashlib.sha256(good.read_bytes()).hexdigest()
+
+
 TINY = [
     "--grid-size",
     "5",
