@@ -287,6 +287,10 @@ class TrainConfig:
             or (g[0] != "replay" and g[2])
         ):
             problems.append(f"guidance must be none, oracle, replay:PATH or web, got {self.guidance!r}")
+        elif g[0] == "replay" and not os.path.isabs(g[2]):
+            # the log the run replays, for good: its config.toml says where, and `--resume NAME --runs-dir DIR`
+            # continues it from any directory (a relative path would name another file there, or none)
+            self.guidance = "replay:" + os.path.abspath(g[2])
         if not 0 <= self.guide_port <= 65535:
             problems.append(f"guide_port must be in 0..65535, got {self.guide_port}")
         if not 0.0 <= self.guidance_rate <= 1.0:

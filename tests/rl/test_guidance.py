@@ -144,6 +144,39 @@ def test_a_guided_run_replays_exactly_from_its_guidance_log(tmp_path):
     assert [r["train_score"] for r in c] != [r["train_score"] for r in a]
 
 
+def test_a_replay_run_given_a_relative_log_resumes_from_any_directory(tmp_path, monkeypatch):
+    """`--guidance replay:runs/X/guidance.jsonl` (the README's form) was saved as given, relative to the
+    directory the run started from: `kbs train --resume NAME --runs-dir DIR` from elsewhere found no log
+    there (or another file of that name). The run's config.toml holds the log's absolute path."""
+    a = _train(tmp_path, "src", "--replay", "aper", "--guidance", "oracle", "--guidance-rate", "0.7")
+    from rl.config import TrainConfig, load_toml
+    from rl.train import Trainer
+
+    monkeypatch.chdir(tmp_path)
+    import tyro
+
+    # the same run as src's, started here with the log's relative path, and killed before its checkpoint
+    args = [*TINY, "--name", "rel", "--runs-dir", str(tmp_path), "--replay", "aper"]
+    cfg = tyro.cli(TrainConfig, args=[*args, "--guidance", "replay:src/guidance.jsonl"])
+    tr = Trainer(cfg, log=lambda *a: None)
+    tr._lock.release()
+    saved = load_toml(tmp_path / "rel" / "config.toml").guidance
+    assert saved == f"replay:{tmp_path / 'src' / 'guidance.jsonl'}"
+    out = subprocess.run(
+        [sys.executable, "-m", "kbs", "train", "--resume", "rel", "--runs-dir", str(tmp_path), "--no-progress"],
+        cwd="/",
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    b = [json.loads(x) for x in (tmp_path / "rel" / "metrics.jsonl").read_text().splitlines()]
+    drop = {"steps_per_s", "seconds"}
+    assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [
+        {k: v for k, v in r.items() if k not in drop} for r in b
+    ]
+
+
 def test_guided_training_steers_exploration_and_flags_guided_transitions(tmp_path):
     """With epsilon 1 every predator explores: each one that can get closer to a salient cell does,
     and its transition is stored as guided."""
