@@ -389,6 +389,7 @@ class WebGuidance:
         self._opt_cache: tuple | None = None
         self._steps, self._t0, self._sps = 0, time.perf_counter(), 0.0
         self._last_step_time = 0.0
+        self._episode, self._shown_ended = None, False  # the episode asked about, and whether its first grid ended
 
     # ------------------------------------------------------------------ lifecycle
     def attach(self, trainer) -> None:
@@ -564,6 +565,14 @@ class WebGuidance:
             self._drain()
             if srv.watching:
                 self._wait(episode, t, predators[0], prey[0], prey_alive[0])
+        if episode != self._episode:  # a new episode: its first grid (the one shown) plays
+            self._episode, self._shown_ended = episode, False
+        if self._shown_ended:
+            # the shown grid's episode ended while the others play on: its cells and clicks would not be
+            # logged (rl.train logs the grids still playing), so this step's clicks and once-marks wait for
+            # the next episode's first step, where they take effect (and are logged)
+            self.last_provenance = [([], []) for _ in range(B)]
+            return [[] for _ in range(B)]
         cells, by = self._cells() if srv is not None else ([], [])
         self.once = []
         clicks, self.clicks = self.clicks, []
@@ -601,6 +610,7 @@ class WebGuidance:
     def hook(self, kind: str, trainer, **kw) -> None:
         """What the training loop tells the page: a step's actions, a test phase, an epoch's end."""
         if kind == "step":
+            self._shown_ended = bool(np.asarray(kw["done"])[0])  # (several grids: the others may play on)
             if self.server is None or not self.server.watching:
                 return
             names = self.rules.action_names

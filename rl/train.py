@@ -784,7 +784,7 @@ class Trainer:
             next_mask = info["action_mask"]
             next_pred = env.predators
             if self._guide_hook is not None:
-                self._guide_hook("step", self, actions=actions, rewards=rew)
+                self._guide_hook("step", self, actions=actions, rewards=rew, done=env.done)
             learn_rew = rew
             next_cells, next_prov, next_tgt, next_phi = cells, prov, None, None
             if self.guided:

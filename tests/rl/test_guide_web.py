@@ -862,3 +862,43 @@ def test_a_resumed_runs_page_numbers_its_people_after_those_of_the_log(browser, 
         browser.get("about:blank")
         again.guidance.close()
         again._lock.release()
+
+
+def test_a_click_while_the_shown_grid_has_ended_and_others_play_on_is_kept_not_lost(browser, tmp_path):
+    """Several grids (--parallel-envs): the page shows the first; when its episode ends before the
+    others', a click then was consumed at the next step of the others and dropped unlogged (rl.train
+    logs only the grids still playing), while its mark went on taking effect in the next episode. Now the
+    click waits for the next episode's first step and is logged there. (Seed 4 on 3x3: grid 0 captures
+    at step 1 of episode 1, grid 1 plays on.)"""
+    from selenium.webdriver.support.ui import Select
+
+    run = Training(_cfg(tmp_path, "ended", grid_size=3, max_steps=30, parallel_envs=2, seed=4, episodes_per_epoch=3))
+    browser.get(run.url)
+    _connected(browser)
+    Select(browser.find_element("id", "ask")).select_by_value("1")  # every step waits for the page
+    run.start()
+    env, clicked = run.trainer.train_env, None
+    while run.thread.is_alive():
+        s = _last(browser)
+        if not s or not s["asked"]:
+            time.sleep(0.02)
+            continue
+        ended = bool(env.done[0]) and not bool(env.done[1])
+        if ended and clicked is None and s["episode"] == 1:
+            held = {tuple(p) for p in s["predators"].values()} | {tuple(p) for p in s["prey"].values()}
+            clicked = next((r, c) for r in range(3) for c in range(3) if (r, c) not in held)
+            acks = browser.execute_script("return window.kbsGuide.acks")
+            _cell(browser, *clicked).click()
+            _wait(lambda a=acks: browser.execute_script("return window.kbsGuide.acks") > a, what="the click's ack")
+        if clicked is not None:
+            browser.get("about:blank")  # the rest at full speed
+            break
+        seq = s["seq"]
+        browser.find_element("id", "step").click()
+        _wait(lambda q=seq: _last(browser)["seq"] != q or not run.thread.is_alive(), what="the next step")
+    run.join()
+    assert clicked is not None, "grid 0's episode did not end before grid 1's"
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    marks = [(r["episode"], r["t"], m) for r in rows for m in r.get("marks", [])]
+    assert [(e, t, m["cell"], m["agent"], m["kind"]) for e, t, m in marks] == [(3, 0, list(clicked), "person-1", "on")]
+    assert marks[0][2]["shown"]["episode"] == 1
