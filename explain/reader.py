@@ -392,7 +392,10 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
         bad = [s for s in want if s not in set(all_steps)]
         if bad:
             raise StepOutOfRange(bad, n_ep, all_steps)
-    decs, salient, captures, agents = _episode_records(store, run, e_iri, None if steps is None else want)
+    # the salient cells are in a predator's input only with salient_tokens (a run recorded before the key
+    # existed: as then, in it); else they steered its exploration, unseen: "saw" must not list them
+    seen = bool(config.get("salient_tokens", True)) and config.get("agent") != "joint"
+    decs, salient, captures, agents = _episode_records(store, run, e_iri, None if steps is None else want, seen)
 
     pred_names = sorted({d["name"]: i for s in decs.values() for i, d in s.items()}.items(), key=lambda kv: kv[1])
     epi.predators = [n for n, _ in pred_names]
@@ -473,9 +476,10 @@ def _one(props: dict, key: str, default=None):
     return v[0] if v else default
 
 
-def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
+def _episode_records(store, run: str, e_iri: str, steps: list[int] | None, salient_seen: bool = True):
     """(decisions {t: {agent index: dict}}, salient cells {t: [cell]}, captures {t: [Capture]},
-    the run's agents {"predator": [names by index], "prey": [...]})."""
+    the run's agents {"predator": [names by index], "prey": [...]}); ``salient_seen``: the salient
+    cells were in the predators' input (salient_tokens), so they are among what each observed."""
     by = _episode_triples(store, run, e_iri, steps)
 
     def cell_of(iri):
@@ -642,7 +646,7 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None):
                         "w": w.get(("OtherPredatorLocation", pred_iri[j])),
                     }
                 )
-            for k, g in enumerate(salient.get(t, [])):
+            for k, g in enumerate(salient.get(t, []) if salient_seen else ()):
                 obs.append(
                     {
                         "iri": f"{d['iri']}/salient{k}",

@@ -13,6 +13,7 @@ import explain
 from explain import plugin
 from explain.errors import EpisodeOutOfRange, StepOutOfRange, UnknownAgentError, UnknownFormatError, UnknownRunError
 from kbs import inquiry
+from tests.explain.conftest import kbs_cmd
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -610,3 +611,20 @@ def test_distances_count_the_ontologys_moves_with_diagonal_moves(tmp_path):
                     assert g.distance_before == max(abs(g.cell[0] - me[0]), abs(g.cell[1] - me[1]))
                     guided += 1
     assert seen and differs and guided
+
+
+@pytest.mark.parametrize("tokens", [False, True])
+def test_a_predator_saw_the_salient_cells_only_when_they_were_in_its_input(tmp_path, tokens):
+    """Guided training's salient cells steer exploration; they enter a predator's input only with
+    salient_tokens (default off). `kbs explain` listed them under what each predator saw (a
+    st:SalientCellLocation) either way; now only when seen, while "guidance:" names them always."""
+    args = ["train", "--runs-dir", str(tmp_path), "--name", "g", "--guidance", "oracle", "--replay", "aper"]
+    args += ["--grid-size", "5", "--epochs", "1", "--episodes-per-epoch", "2", "--train-episodes", "1"]
+    args += ["--max-steps", "6", "--no-progress", "--no-tensorboard", "--seed", "2"]
+    args += ["--salient-tokens"] if tokens else []
+    p = kbs_cmd(*args, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = kbs_cmd("explain", "--runs-dir", str(tmp_path), "--run", "g", "--episode", "1", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "guidance: moved toward the salient cell" in out.stdout or "guidance: salient cell" in out.stdout
+    assert ("(st:SalientCellLocation) at" in out.stdout) == tokens
