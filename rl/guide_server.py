@@ -13,9 +13,10 @@ The training loop and the server share two things and never wait on each other:
 Security (issue 11): the server binds 127.0.0.1 unless a host is given; every request, the
 WebSocket handshake included, needs ``?token=`` (``secrets.token_urlsafe(24)``, 192 bits,
 compared with `hmac.compare_digest`): missing or wrong -> 401. The ``Host`` header must name the
-bound address or ``localhost`` (DNS rebinding) -> 403 otherwise; the WebSocket ``Origin`` must be
-the page's own -> 403. Messages over ``MAX_MESSAGE`` bytes, malformed JSON, unknown types or
-fields, cells outside the grid and floods (a token bucket per connection) get an ``error`` reply;
+bound address or ``localhost`` (DNS rebinding; bound to every interface, any IP address:
+`GuideServer.host_ok`) -> 403 otherwise; the WebSocket ``Origin`` must be the page's own
+(``http://`` and that ``Host``) -> 403. Messages over ``MAX_MESSAGE`` bytes, malformed JSON, unknown
+types or fields, cells outside the grid and floods (a token bucket per connection) get an ``error`` reply;
 the connection and the training go on. Static files are package data (``rl/guide_page/``).
 """
 
@@ -309,13 +310,33 @@ class GuideServer:
             names |= {f"127.0.0.1:{self.port}", f"[::1]:{self.port}"}
         return names
 
+    def host_ok(self, header: str) -> bool:
+        """A request's ``Host`` is this server's: the bound address or localhost; bound to every
+        interface (``--guide-host 0.0.0.0`` or ``::``), any IP address with our port, since a browser
+        elsewhere names whichever of this machine's addresses it reached (a DNS-rebinding page's
+        requests name its own host name, never an IP address)."""
+        if header in self._allowed_hosts():
+            return True
+        try:
+            wildcard = ipaddress.ip_address(self.host).is_unspecified
+        except ValueError:
+            return False
+        name, sep, port = header.rpartition(":")
+        if not (wildcard and sep and port == str(self.port)):
+            return False
+        try:
+            ipaddress.ip_address(name[1:-1] if name.startswith("[") and name.endswith("]") else name)
+        except ValueError:
+            return False
+        return True
+
     def _token_ok(self, request) -> bool:
         given = request.query.get("token", "")
         return hmac.compare_digest(given.encode(), self.token.encode())
 
     @web.middleware
     async def _guard(self, request, handler):
-        if request.headers.get("Host", "") not in self._allowed_hosts():
+        if not self.host_ok(request.headers.get("Host", "")):
             return web.Response(status=403, text="forbidden: the Host header is not this server's address\n")
         if not self._token_ok(request):
             return web.Response(status=401, text="unauthorized: a valid ?token= is required\n")
@@ -350,8 +371,8 @@ class GuideServer:
         return web.json_response(self._latest or {})
 
     async def _ws(self, request):
-        origin = request.headers.get("Origin", "")
-        if origin.removeprefix("http://") not in self._allowed_hosts():
+        origin = request.headers.get("Origin", "")  # the page's own: the origin of the address it was asked by
+        if origin != f"http://{request.headers.get('Host', '')}":
             return web.Response(status=403, text="forbidden: the WebSocket Origin is not this page's\n")
         ws = web.WebSocketResponse(max_msg_size=1 << 16, heartbeat=20)
         await ws.prepare(request)

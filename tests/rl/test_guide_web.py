@@ -902,3 +902,23 @@ def test_a_click_while_the_shown_grid_has_ended_and_others_play_on_is_kept_not_l
     marks = [(r["episode"], r["t"], m) for r in rows for m in r.get("marks", [])]
     assert [(e, t, m["cell"], m["agent"], m["kind"]) for e, t, m in marks] == [(3, 0, list(clicked), "person-1", "on")]
     assert marks[0][2]["shown"]["episode"] == 1
+
+
+def test_bound_to_every_interface_the_page_answers_at_any_of_this_machines_addresses():
+    """`--guide-host 0.0.0.0` (or `::`) is for a browser elsewhere, which names the address it reached
+    (192.168.1.5:PORT); the Host check took only "0.0.0.0:PORT" and localhost, so every such request
+    (127.0.0.1 too) got 403. Any IP address with our port is this server's then (DNS rebinding names a
+    host name, still refused); a server bound to one address keeps to it. (Not started: tests never
+    listen beyond 127.0.0.1.)"""
+    from rl.guide_server import GuideServer
+
+    for wild in ("0.0.0.0", "::"):
+        srv = GuideServer((5, 5), ["predator_0"], host=wild, port=8765)
+        for ok in ("192.168.1.5:8765", "127.0.0.1:8765", "[fd00::2]:8765", "localhost:8765"):
+            assert srv.host_ok(ok), (wild, ok)
+        for bad in ("evil.example:8765", "192.168.1.5:9999", "192.168.1.5", "[fd00::2]", "", "1.2.3.4.5:8765"):
+            assert not srv.host_ok(bad), (wild, bad)
+    one = GuideServer((5, 5), ["predator_0"], host="192.168.1.5", port=8765)
+    assert one.host_ok("192.168.1.5:8765") and not one.host_ok("10.0.0.7:8765")
+    loop = GuideServer((5, 5), ["predator_0"], port=8765)
+    assert loop.host_ok("127.0.0.1:8765") and loop.host_ok("[::1]:8765") and not loop.host_ok("192.168.1.5:8765")
