@@ -400,14 +400,17 @@ def _with_deadline(fn, timeout: float | None, what: str):
 
 def _delete_episode_update(run: str, episode: int, in_graph: bool = True) -> str:
     """Delete what a recording of this episode left: the episode, its steps, their decisions and
-    captures, and the decisions' attended entities (shared individuals stay: other episodes use them).
-    `in_graph=False`: the run is the store's default graph (an embedded run store)."""
+    captures, the decisions' attended entities and the steps' guidance marks (shared individuals stay:
+    other episodes use them; so do the guides). A mark left behind would lend its cell and guide to the
+    new recording's mark of the same IRI (``e5/t0/mark0``). `in_graph=False`: the run is the store's
+    default graph (an embedded run store)."""
     g = run_iri(run)
     e = f"{g}/e{int(episode)}"
     body = (
         f"{{ BIND(<{e}> AS ?s) ?s ?p ?o }} UNION {{ ?s run:inEpisode <{e}> . ?s ?p ?o }} UNION "
         f"{{ ?t run:inEpisode <{e}> . ?s run:inStep ?t . ?s ?p ?o }} UNION "
-        f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }}"
+        f"{{ ?t run:inEpisode <{e}> . ?d run:inStep ?t . ?d run:observes ?s . ?s ?p ?o }} UNION "
+        f"{{ ?t run:inEpisode <{e}> . ?t run:guidanceMark ?s . ?s ?p ?o }}"
     )
     if not in_graph:
         return f"DELETE {{ ?s ?p ?o }} WHERE {{ {body} }}"

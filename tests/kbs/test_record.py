@@ -248,6 +248,36 @@ def test_start_is_idempotent_and_episodes_are_replaced_on_resume(kb, tmp_path):
     st.close()
 
 
+def test_a_replaced_episode_keeps_no_guidance_mark_of_its_first_recording(kb, tmp_path):
+    """A web-guided run killed after an episode was recorded replays it on resume: person-1 had
+    marked (1, 2) at step 0, the new session's person-2 marks (3, 3). The replaced episode kept the
+    first mark's triples, and its IRI (e3/t0/mark0) is the new mark's: the store said (1, 2) and (3, 3),
+    each marked by person-1 and by person-2. Now only the new recording's mark is there."""
+    eps = generate_episodes(kb.rules, n_epochs=1, episodes_per_epoch=3, seed=5)
+    person = lambda n: {f"person-{n}": {"kind": "person", "label": f"a person ({n})"}}  # noqa: E731
+    first = {**eps[2], "guides": person(1), "marks": [[0, 1, 2, "person-1", 80.0]]}
+    again = {**eps[2], "guides": person(2), "marks": [[0, 3, 3, "person-2", None]]}
+    q = """SELECT ?r ?c ?id ?lat { ?s run:guidanceMark ?m ; run:stepIndex 0 ; run:inEpisode/run:episodeNumber 3 .
+        ?m run:atCell ?cell ; prov:wasAttributedTo ?g . ?cell st:row ?r ; st:col ?c . ?g run:guideId ?id
+        OPTIONAL { ?m run:latencyMs ?lat } }"""
+    for bulk in (False, True):
+        st = open_store(tmp_path / str(bulk) / "r")
+        rec = RunRecorder(st, "r", kb.rules, {"seed": 5}, kb.files, kb.rules.ontology_hash, background=False)
+        rec.start()
+        for e in [*eps[:2], first]:
+            rec.record_episode(e)
+        if bulk:  # the recorder process's way: a later batch replaces it
+            st.add_episodes_bulk("r", [(3, rec.format_episode(again), True)])
+        else:
+            rec2 = RunRecorder(st, "r", kb.rules, {"seed": 5}, kb.files, kb.rules.ontology_hash)
+            rec2.start()
+            rec2.record_episode(again)
+            rec2.close()
+        assert st.query(q).values() == [(3, 3, "person-2", None)], bulk
+        rec.close()
+        st.close()
+
+
 def test_an_episode_twice_in_one_bulk_batch_is_stored_once(kb, tmp_path):
     """A resumed run commits its journal's leftover of an episode and the episode replayed from the
     checkpoint, often in one bulk batch: only the last recording is stored (one end time, its own
