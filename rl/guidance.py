@@ -130,6 +130,11 @@ class ReplayedGuidance:
 
     def __init__(self, path: str | Path, shape=None):
         self.path = Path(path)
+        if self.path.is_dir():  # a run's directory, most likely: its log is inside
+            raise FileNotFoundError(
+                f"{self.path} is a directory, not a guidance log (a guided run writes runs/NAME/guidance.jsonl: "
+                f"replay:{self.path / 'guidance.jsonl'})"
+            )
         if not self.path.is_file():
             raise FileNotFoundError(f"no guidance log at {self.path} (a guided run writes runs/NAME/guidance.jsonl)")
         self._cells: dict[tuple[int, int], Cells] = {}

@@ -46,6 +46,10 @@ def test_make_source_and_bad_specs(rules, tmp_path):
         make_source("oracel", rules, (5, 5))
     with pytest.raises(FileNotFoundError, match="guidance log"):
         make_source(f"replay:{tmp_path / 'nope.jsonl'}", rules, (5, 5))
+    with pytest.raises(
+        FileNotFoundError, match=f"{tmp_path} is a directory, not a guidance log .*replay:{tmp_path}/guidance"
+    ):
+        make_source(f"replay:{tmp_path}", rules, (5, 5))  # a run's directory instead of its log
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"episode": 1, "t": 0, "cells": [[1, 2]]}\n{"episode": "x"}\n')
     with pytest.raises(ValueError, match="line 2"):
