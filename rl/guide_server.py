@@ -17,7 +17,8 @@ bound address or ``localhost`` (DNS rebinding; bound to every interface, any IP 
 `GuideServer.host_ok`) -> 403 otherwise; the WebSocket ``Origin`` must be the page's own
 (``http://`` and that ``Host``) -> 403. Messages over ``MAX_MESSAGE`` bytes, malformed JSON, unknown
 types or fields, cells outside the grid and floods (a token bucket per connection) get an ``error`` reply;
-the connection and the training go on. Static files are package data (``rl/guide_page/``).
+the connection and the training go on (a message over 64 KiB, aiohttp's ``max_msg_size``, closes its
+connection with 1009). Static files are package data (``rl/guide_page/``).
 """
 
 from __future__ import annotations
