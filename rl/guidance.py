@@ -139,6 +139,7 @@ class ReplayedGuidance:
             raise FileNotFoundError(f"no guidance log at {self.path} (a guided run writes runs/NAME/guidance.jsonl)")
         self._cells: dict[tuple[int, int], Cells] = {}
         self._prov: dict[tuple[int, int], tuple[list[str], list[dict]]] = {}
+        self._line: dict[tuple[int, int], int] = {}  # the line of each step, for an error naming both
         import hashlib
 
         digest = hashlib.sha256()
@@ -171,6 +172,12 @@ class ReplayedGuidance:
                         f"{self.path}, line {i}: cell {off[0]} is outside this run's {shape[0]}x{shape[1]} grid "
                         "(a log of a run on another grid: replay it with that run's --grid-size and --grid-width)"
                     )
+                if key in self._line:  # two logs joined, or one appended to twice: which to replay is not known
+                    raise ValueError(
+                        f"{self.path}, line {i}: episode {key[0]} step {key[1]} again (first at line "
+                        f"{self._line[key]}): a guidance log has one line a step"
+                    )
+                self._line[key] = i
                 self._cells[key] = cells
                 self._prov[key] = (by, marks)
                 made_by += [x for x in by if x not in made_by]

@@ -71,6 +71,10 @@ def test_a_log_of_another_grid_or_not_a_log_is_refused_naming_the_file_and_line(
         "binary": (ok + "\udcff\udcfe garbage\n", "line 2: not a guidance record \\('utf-8' codec"),
         "float": ('{"episode": 1.7, "t": 0, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
         "bool": ('{"episode": 1, "t": true, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
+        "twice": (
+            ok + '{"episode": 1, "t": 1, "cells": []}\n' + ok,
+            "line 3: episode 1 step 0 again \\(first at line 1\\)",
+        ),
         "by_text": ('{"episode": 1, "t": 0, "cells": [[1, 2]], "by": "person-1"}\n', 'line 1: .*"by" must be a list'),
     }
     for name, (text, match) in cases.items():
