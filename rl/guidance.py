@@ -115,37 +115,74 @@ class ScriptedOracle:
         return out
 
 
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 class ReplayedGuidance:
-    """The cells of a guidance log (JSON lines ``{"episode", "t", "cells"}``; "grid" is informational), replayed."""
+    """The cells of a guidance log (JSON lines ``{"episode", "t", "cells"}``; "grid" is informational), replayed.
+
+    ``shape``: the replaying run's grid; a cell outside it (a log of another grid size) is refused, as is
+    a line that is not a record (numbers that are not whole, "by" that is not a list of names): it would
+    steer predators toward a cell that is not there and be recorded as marked."""
 
     name = "replay"
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, shape=None):
         self.path = Path(path)
+        if self.path.is_dir():  # a run's directory, most likely: its log is inside
+            raise FileNotFoundError(
+                f"{self.path} is a directory, not a guidance log (a guided run writes runs/NAME/guidance.jsonl: "
+                f"replay:{self.path / 'guidance.jsonl'})"
+            )
         if not self.path.is_file():
             raise FileNotFoundError(f"no guidance log at {self.path} (a guided run writes runs/NAME/guidance.jsonl)")
         self._cells: dict[tuple[int, int], Cells] = {}
         self._prov: dict[tuple[int, int], tuple[list[str], list[dict]]] = {}
+        self._line: dict[tuple[int, int], int] = {}  # the line of each step, for an error naming both
         import hashlib
 
-        self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
-        self.agent = f"replay-{self.sha256[:12]}"
+        digest = hashlib.sha256()
         made_by: list[str] = []
-        for i, line in enumerate(self.path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                key = (int(row["episode"]), int(row["t"]))
-                self._cells[key] = [(int(r), int(c)) for r, c in row["cells"]]
-                by = [str(x) for x in row.get("by", ())]
-                self._prov[key] = (by, list(row.get("marks", ())))
+        with open(self.path, "rb") as f:  # line by line: one pass, and not the whole file in memory twice
+            for i, raw in enumerate(f, 1):
+                digest.update(raw)
+                try:
+                    line = raw.decode("utf-8")
+                    if not line.strip():
+                        continue
+                    row = json.loads(line)
+                    key = (row["episode"], row["t"])
+                    cells = [tuple(x) for x in row["cells"]]
+                    by, marks = row.get("by", []), row.get("marks", [])
+                    if not (all(map(_whole, key)) and all(len(x) == 2 and all(map(_whole, x)) for x in cells)):
+                        raise ValueError("episode, t and each cell's row and col must be whole numbers")
+                    if not (isinstance(by, list) and all(isinstance(x, str) for x in by) and isinstance(marks, list)):
+                        raise ValueError('"by" must be a list of names and "marks" a list')
+                except (ValueError, KeyError, TypeError) as e:
+                    raise ValueError(
+                        f"{self.path}, line {i}: not a guidance record ({e}); expected "
+                        '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
+                    ) from None
+                off = [
+                    list(x) for x in cells if shape is not None and not (0 <= x[0] < shape[0] and 0 <= x[1] < shape[1])
+                ]
+                if off:
+                    raise ValueError(
+                        f"{self.path}, line {i}: cell {off[0]} is outside this run's {shape[0]}x{shape[1]} grid "
+                        "(a log of a run on another grid: replay it with that run's --grid-size and --grid-width)"
+                    )
+                if key in self._line:  # two logs joined, or one appended to twice: which to replay is not known
+                    raise ValueError(
+                        f"{self.path}, line {i}: episode {key[0]} step {key[1]} again (first at line "
+                        f"{self._line[key]}): a guidance log has one line a step"
+                    )
+                self._line[key] = i
+                self._cells[key] = cells
+                self._prov[key] = (by, marks)
                 made_by += [x for x in by if x not in made_by]
-            except (ValueError, KeyError, TypeError) as e:
-                raise ValueError(
-                    f"{self.path}, line {i}: not a guidance record ({e}); expected "
-                    '{"episode": N, "t": T, "grid": G, "cells": [[row, col], ...]}'
-                ) from None
+        self.sha256 = digest.hexdigest()
+        self.agent = f"replay-{self.sha256[:12]}"
 
         self.agents = {
             self.agent: {
@@ -179,7 +216,7 @@ def make_source(
     if name == "replay":
         if not arg:
             raise ValueError("guidance 'replay:PATH' needs the path of a guidance log")
-        return ReplayedGuidance(arg)
+        return ReplayedGuidance(arg, shape)
     if name == "web":
         return WebGuidance(rules, shape)
     raise ValueError(f"unknown guidance source {spec!r}: none, oracle, replay:PATH or web")
@@ -302,13 +339,31 @@ def closer(
 _SHARED: dict = {}  # the one page of `kbs experiment --guidance web`, shared by its runs
 
 
-def shared_page(shape, n_predators: int, host: str = "", port: int = 0):
-    """Start (once) the guidance page every WebGuidance of this process then uses (kbs experiment)."""
+def next_person(logs) -> int:
+    """The number of the next ``person-N`` for runs with these guidance logs (paths; missing ones are
+    skipped): one after the highest any of them names. A person is one page connection, and a run
+    killed and resumed (or an experiment run again) serves a new page whose first tab would otherwise
+    be ``person-1`` again: the record would take two sessions' people for one."""
+    import re
+
+    top = 0
+    for p in logs:
+        try:
+            text = Path(p).read_text(errors="replace")
+        except OSError:
+            continue
+        top = max([top, *(int(n) for n in re.findall(r'"person-(\d+)"', text))])
+    return top + 1
+
+
+def shared_page(shape, n_predators: int, host: str = "", port: int = 0, logs=()):
+    """Start (once) the guidance page every WebGuidance of this process then uses (kbs experiment);
+    ``logs``: the guidance logs of the runs it will serve (`next_person`)."""
     srv = _SHARED.get("server")
     if srv is None:
         src = WebGuidance(None, shape)
         src._n_predators = int(n_predators)
-        srv = _SHARED["server"] = src.start(host, port)
+        srv = _SHARED["server"] = src.start(host, port, first_person=next_person(logs))
     return srv
 
 
@@ -346,6 +401,7 @@ class WebGuidance:
         self._opt_cache: tuple | None = None
         self._steps, self._t0, self._sps = 0, time.perf_counter(), 0.0
         self._last_step_time = 0.0
+        self._episode, self._shown_ended = None, False  # the episode asked about, and whether its first grid ended
 
     # ------------------------------------------------------------------ lifecycle
     def attach(self, trainer) -> None:
@@ -365,16 +421,24 @@ class WebGuidance:
             for who in list(shared._conns):
                 self._handle(("join", who, time.time()))
         elif self.server is None:
-            self.start(cfg.guide_host, cfg.guide_port)
+            # numbered after the people of the run's log (read before a resume cuts it: none is numbered again)
+            self.start(cfg.guide_host, cfg.guide_port, first_person=next_person([trainer.dir / "guidance.jsonl"]))
             trainer.log(f"guidance page: {self.server.url}")
             sys.stdout.flush()
 
-    def start(self, host: str = "", port: int = 0):
+    def start(self, host: str = "", port: int = 0, first_person: int = 1):
         from .guide_server import GuideServer, warn_if_exposed
 
         warn_if_exposed(host)
         agents = [f"predator_{i}" for i in range(self._n_predators or 0)]
-        self.server = GuideServer(self.shape, agents, host=host or "127.0.0.1", port=port, options=self._options)
+        self.server = GuideServer(
+            self.shape,
+            agents,
+            host=host or "127.0.0.1",
+            port=port,
+            options=self._options,
+            first_person=first_person,
+        )
         self.server.start()
         return self.server
 
@@ -513,6 +577,14 @@ class WebGuidance:
             self._drain()
             if srv.watching:
                 self._wait(episode, t, predators[0], prey[0], prey_alive[0])
+        if episode != self._episode:  # a new episode: its first grid (the one shown) plays
+            self._episode, self._shown_ended = episode, False
+        if self._shown_ended:
+            # the shown grid's episode ended while the others play on: its cells and clicks would not be
+            # logged (rl.train logs the grids still playing), so this step's clicks and once-marks wait for
+            # the next episode's first step, where they take effect (and are logged)
+            self.last_provenance = [([], []) for _ in range(B)]
+            return [[] for _ in range(B)]
         cells, by = self._cells() if srv is not None else ([], [])
         self.once = []
         clicks, self.clicks = self.clicks, []
@@ -550,6 +622,7 @@ class WebGuidance:
     def hook(self, kind: str, trainer, **kw) -> None:
         """What the training loop tells the page: a step's actions, a test phase, an epoch's end."""
         if kind == "step":
+            self._shown_ended = bool(np.asarray(kw["done"])[0])  # (several grids: the others may play on)
             if self.server is None or not self.server.watching:
                 return
             names = self.rules.action_names

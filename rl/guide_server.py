@@ -13,15 +13,18 @@ The training loop and the server share two things and never wait on each other:
 Security (issue 11): the server binds 127.0.0.1 unless a host is given; every request, the
 WebSocket handshake included, needs ``?token=`` (``secrets.token_urlsafe(24)``, 192 bits,
 compared with `hmac.compare_digest`): missing or wrong -> 401. The ``Host`` header must name the
-bound address or ``localhost`` (DNS rebinding) -> 403 otherwise; the WebSocket ``Origin`` must be
-the page's own -> 403. Messages over ``MAX_MESSAGE`` bytes, malformed JSON, unknown types or
-fields, cells outside the grid and floods (a token bucket per connection) get an ``error`` reply;
-the connection and the training go on. Static files are package data (``rl/guide_page/``).
+bound address or ``localhost`` (DNS rebinding; bound to every interface, any IP address:
+`GuideServer.host_ok`) -> 403 otherwise; the WebSocket ``Origin`` must be the page's own
+(``http://`` and that ``Host``) -> 403. Messages over ``MAX_MESSAGE`` bytes, malformed JSON, unknown
+types or fields, cells outside the grid and floods (a token bucket per connection) get an ``error`` reply;
+the connection and the training go on (a message over 64 KiB, aiohttp's ``max_msg_size``, closes its
+connection with 1009). Static files are package data (``rl/guide_page/``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
 import hmac
 import ipaddress
 import itertools
@@ -36,6 +39,8 @@ from importlib import resources
 from typing import Any
 
 from aiohttp import WSMsgType, web
+
+from kbs.errors import BusyError, KbsError, UsageError
 
 MAX_MESSAGE = 4096  #: bytes a page message may have
 MIN_INTERVAL = 0.04  #: seconds between two snapshots sent to one page (25 a second at most)
@@ -167,8 +172,24 @@ def warn_if_exposed(host: str, file=None) -> bool:
     return text is not None
 
 
+def _listen_error(host: str, port: int, e: OSError) -> KbsError:
+    """Why the page cannot listen on host:port, as a kbs error (no traceback; exit 9 or 2): a port in use
+    by another process, or an address that is not one of this machine's (or no address at all)."""
+    where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    if e.errno == errno.EADDRINUSE:
+        return BusyError(
+            f"the guidance page cannot listen on {where}: the port is in use by another process; "
+            "give another --guide-port, or 0 (the default) for a free one"
+        )
+    return UsageError(
+        f"the guidance page cannot listen on {where} ({e.strerror or e}): --guide-host must be an "
+        "address of this machine (the default, empty, is 127.0.0.1)"
+    )
+
+
 class GuideServer:
-    """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens."""
+    """The page and its WebSocket; see the module docstring. ``start()`` returns once it listens.
+    ``first_person``: the number of the first connection's ``person-N``."""
 
     def __init__(
         self,
@@ -179,6 +200,7 @@ class GuideServer:
         port: int = 0,
         token: str | None = None,
         options=None,
+        first_person: int = 1,
     ):
         self.shape = (int(shape[0]), int(shape[1]))
         self.agents = list(agents)
@@ -189,7 +211,9 @@ class GuideServer:
         self._latest: dict | None = None
         self._conns: dict[str, _Conn] = {}
         self.watchers = 0  #: page connections open now (read by the training loop)
-        self._ids = itertools.count(1)
+        # person-N of each connection; a resumed run's page counts on after the people its log names
+        # (rl.guidance.next_person), so a new tab is not taken for one of an earlier session
+        self._ids = itertools.count(max(1, int(first_person)))
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake_pending = False
         self._thread: threading.Thread | None = None
@@ -222,6 +246,8 @@ class GuideServer:
         self._thread = threading.Thread(target=self._serve, name="kbs-guide-server", daemon=True)
         self._thread.start()
         self._ready.wait(30)
+        if isinstance(self._error, OSError):  # the port taken, a host that is not this machine's: say which
+            raise _listen_error(self.host, self.port, self._error) from None
         if self._error is not None:
             raise self._error
         if not self._ready.is_set():
@@ -285,13 +311,33 @@ class GuideServer:
             names |= {f"127.0.0.1:{self.port}", f"[::1]:{self.port}"}
         return names
 
+    def host_ok(self, header: str) -> bool:
+        """A request's ``Host`` is this server's: the bound address or localhost; bound to every
+        interface (``--guide-host 0.0.0.0`` or ``::``), any IP address with our port, since a browser
+        elsewhere names whichever of this machine's addresses it reached (a DNS-rebinding page's
+        requests name its own host name, never an IP address)."""
+        if header in self._allowed_hosts():
+            return True
+        try:
+            wildcard = ipaddress.ip_address(self.host).is_unspecified
+        except ValueError:
+            return False
+        name, sep, port = header.rpartition(":")
+        if not (wildcard and sep and port == str(self.port)):
+            return False
+        try:
+            ipaddress.ip_address(name[1:-1] if name.startswith("[") and name.endswith("]") else name)
+        except ValueError:
+            return False
+        return True
+
     def _token_ok(self, request) -> bool:
         given = request.query.get("token", "")
         return hmac.compare_digest(given.encode(), self.token.encode())
 
     @web.middleware
     async def _guard(self, request, handler):
-        if request.headers.get("Host", "") not in self._allowed_hosts():
+        if not self.host_ok(request.headers.get("Host", "")):
             return web.Response(status=403, text="forbidden: the Host header is not this server's address\n")
         if not self._token_ok(request):
             return web.Response(status=401, text="unauthorized: a valid ?token= is required\n")
@@ -326,8 +372,8 @@ class GuideServer:
         return web.json_response(self._latest or {})
 
     async def _ws(self, request):
-        origin = request.headers.get("Origin", "")
-        if origin.removeprefix("http://") not in self._allowed_hosts():
+        origin = request.headers.get("Origin", "")  # the page's own: the origin of the address it was asked by
+        if origin != f"http://{request.headers.get('Host', '')}":
             return web.Response(status=403, text="forbidden: the WebSocket Origin is not this page's\n")
         ws = web.WebSocketResponse(max_msg_size=1 << 16, heartbeat=20)
         await ws.prepare(request)

@@ -46,10 +46,50 @@ def test_make_source_and_bad_specs(rules, tmp_path):
         make_source("oracel", rules, (5, 5))
     with pytest.raises(FileNotFoundError, match="guidance log"):
         make_source(f"replay:{tmp_path / 'nope.jsonl'}", rules, (5, 5))
+    with pytest.raises(
+        FileNotFoundError, match=f"{tmp_path} is a directory, not a guidance log .*replay:{tmp_path}/guidance"
+    ):
+        make_source(f"replay:{tmp_path}", rules, (5, 5))  # a run's directory instead of its log
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"episode": 1, "t": 0, "cells": [[1, 2]]}\n{"episode": "x"}\n')
     with pytest.raises(ValueError, match="line 2"):
         ReplayedGuidance(bad)
+
+
+def test_a_log_of_another_grid_or_not_a_log_is_refused_naming_the_file_and_line(rules, tmp_path):
+    """A replayed cell off the run's grid (a 10x10 run's log replayed on 5x5) would steer predators
+    toward a cell that is not there, be recorded as marked, and break `kbs explain` of the episode:
+    refused, as are lines that are not records (bytes that are not UTF-8, numbers that are not whole,
+    "by" that is not a list of names, which was taken letter by letter for the guides)."""
+    ok = '{"episode": 1, "t": 0, "grid": 0, "cells": [[4, 5]], "by": ["person-1"]}\n'
+    cases = {
+        "other_grid": (
+            ok + '{"episode": 1, "t": 1, "cells": [[8, 9]]}\n',
+            "line 2: cell \\[8, 9\\] is outside this run's 5x6 grid",
+        ),
+        "negative": ('{"episode": 1, "t": 1, "cells": [[-1, 2]]}\n', "line 1: cell \\[-1, 2\\] is outside"),
+        "binary": (ok + "\udcff\udcfe garbage\n", "line 2: not a guidance record \\('utf-8' codec"),
+        "float": ('{"episode": 1.7, "t": 0, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
+        "bool": ('{"episode": 1, "t": true, "cells": [[1, 2]]}\n', "line 1: .*whole numbers"),
+        "twice": (
+            ok + '{"episode": 1, "t": 1, "cells": []}\n' + ok,
+            "line 3: episode 1 step 0 again \\(first at line 1\\)",
+        ),
+        "by_text": ('{"episode": 1, "t": 0, "cells": [[1, 2]], "by": "person-1"}\n', 'line 1: .*"by" must be a list'),
+    }
+    for name, (text, match) in cases.items():
+        f = tmp_path / f"{name}.jsonl"
+        f.write_bytes(text.encode("utf-8", "surrogateescape"))
+        with pytest.raises(ValueError, match=f"{f}, {match}"):
+            make_source(f"replay:{f}", rules, (5, 6))
+    good = tmp_path / "good.jsonl"
+    good.write_text(ok)
+    src = make_source(f"replay:{good}", rules, (5, 6))  # (4, 5) is on the 5x6 grid
+    assert src.salient(1, 0, np.zeros((1, 3, 2), int), None, None) == [[(4, 5)]]
+    assert src.agents[src.agent]["on_behalf_of"] == ["person-1"]
+    import hashlib
+
+    assert src.sha256 == hashlib.sha256(good.read_bytes()).hexdigest()
 
 
 TINY = [
@@ -110,6 +150,39 @@ def test_a_guided_run_replays_exactly_from_its_guidance_log(tmp_path):
     assert (tmp_path / "replayed" / "guidance.jsonl").read_text().splitlines() == log
     c = _train(tmp_path, "unguided", "--replay", "aper")
     assert [r["train_score"] for r in c] != [r["train_score"] for r in a]
+
+
+def test_a_replay_run_given_a_relative_log_resumes_from_any_directory(tmp_path, monkeypatch):
+    """`--guidance replay:runs/X/guidance.jsonl` (the README's form) was saved as given, relative to the
+    directory the run started from: `kbs train --resume NAME --runs-dir DIR` from elsewhere found no log
+    there (or another file of that name). The run's config.toml holds the log's absolute path."""
+    a = _train(tmp_path, "src", "--replay", "aper", "--guidance", "oracle", "--guidance-rate", "0.7")
+    from rl.config import TrainConfig, load_toml
+    from rl.train import Trainer
+
+    monkeypatch.chdir(tmp_path)
+    import tyro
+
+    # the same run as src's, started here with the log's relative path, and killed before its checkpoint
+    args = [*TINY, "--name", "rel", "--runs-dir", str(tmp_path), "--replay", "aper"]
+    cfg = tyro.cli(TrainConfig, args=[*args, "--guidance", "replay:src/guidance.jsonl"])
+    tr = Trainer(cfg, log=lambda *a: None)
+    tr._lock.release()
+    saved = load_toml(tmp_path / "rel" / "config.toml").guidance
+    assert saved == f"replay:{tmp_path / 'src' / 'guidance.jsonl'}"
+    out = subprocess.run(
+        [sys.executable, "-m", "kbs", "train", "--resume", "rel", "--runs-dir", str(tmp_path), "--no-progress"],
+        cwd="/",
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    b = [json.loads(x) for x in (tmp_path / "rel" / "metrics.jsonl").read_text().splitlines()]
+    drop = {"steps_per_s", "seconds"}
+    assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [
+        {k: v for k, v in r.items() if k not in drop} for r in b
+    ]
 
 
 def test_guided_training_steers_exploration_and_flags_guided_transitions(tmp_path):

@@ -802,3 +802,123 @@ def test_kbs_experiment_guidance_web_one_page_names_the_run_being_trained(browse
     assert {r for r, _ in seen} == {"adaptable-R-s0", "adaptable-R-s1"}
     assert {pace for _, pace in seen} == {10}, "the person's pace holds across the experiment's runs"
     assert "warning" not in err
+
+
+def test_a_guide_port_in_use_or_a_host_not_of_this_machine_is_an_error_not_a_traceback(tmp_path):
+    """`--guide-port` another program listens on: exit 9 (in use by another process) with one line naming
+    the address and what to do, before the run's directory is made; an address that is not this machine's
+    (192.0.2.1: TEST-NET, never assigned) is a bad argument (exit 2)."""
+    import socket
+    import subprocess
+    import sys
+
+    from kbs.errors import BusyError, UsageError
+    from rl.guide_server import GuideServer
+
+    other = socket.socket()
+    other.bind(("127.0.0.1", 0))
+    other.listen()
+    port = other.getsockname()[1]
+    try:
+        with pytest.raises(BusyError, match=f"cannot listen on 127.0.0.1:{port}: the port is in use"):
+            GuideServer((5, 5), ["predator_0"], port=port).start()
+        argv = [sys.executable, "-m", "kbs", "train", "--guidance", "web", "--guide-port", str(port)]
+        argv += ["--name", "busy", "--runs-dir", str(tmp_path), "--grid-size", "5", "--epochs", "1"]
+        argv += ["--episodes-per-epoch", "2", "--train-episodes", "1", "--max-steps", "5", "--no-progress"]
+        argv += ["--no-tensorboard", "--no-record"]
+        out = subprocess.run(argv, capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    finally:
+        other.close()
+    assert out.returncode == 9, out.stderr
+    assert "Traceback" not in out.stderr
+    assert out.stderr.startswith(f"error: the guidance page cannot listen on 127.0.0.1:{port}: the port is in use")
+    assert "--guide-port" in out.stderr and not (tmp_path / "busy").exists()
+    with pytest.raises(UsageError, match="cannot listen on 192.0.2.1:0 .*--guide-host must be an address of this"):
+        GuideServer((5, 5), ["predator_0"], host="192.0.2.1").start()
+
+
+def test_a_resumed_runs_page_numbers_its_people_after_those_of_the_log(browser, tmp_path):
+    """A run killed and resumed serves a new page: its first tab is not `person-1` again (the run's
+    record would take two sessions' people for one prov:Person), but the next number after the people
+    its guidance log names; so is the shared page of an experiment run again."""
+    from rl.guidance import next_person
+    from rl.train import Trainer
+
+    cfg = _cfg(tmp_path, "again", epochs=2)
+    first = Trainer(cfg, log=lambda *a: None)  # the first session: its run directory, then killed
+    first.guidance.close()
+    first._lock.release()
+    log = first.dir / "guidance.jsonl"
+    marks = [{"cell": [0, 0], "agent": "person-3", "kind": "on"}]
+    log.write_text(
+        json.dumps({"episode": 1, "t": 0, "grid": 0, "cells": [[0, 0]], "by": ["person-3"], "marks": marks}) + "\n"
+    )
+    assert next_person([log, tmp_path / "none.jsonl"]) == 4 and next_person([]) == 1
+    again = Trainer(cfg, resume=True, log=lambda *a: None)
+    try:
+        browser.get(again.guidance.server.url)
+        _wait(lambda: "connected as person-4" in browser.find_element("id", "status").text, what="person-4")
+    finally:
+        browser.get("about:blank")
+        again.guidance.close()
+        again._lock.release()
+
+
+def test_a_click_while_the_shown_grid_has_ended_and_others_play_on_is_kept_not_lost(browser, tmp_path):
+    """Several grids (--parallel-envs): the page shows the first; when its episode ends before the
+    others', a click then was consumed at the next step of the others and dropped unlogged (rl.train
+    logs only the grids still playing), while its mark went on taking effect in the next episode. Now the
+    click waits for the next episode's first step and is logged there. (Seed 4 on 3x3: grid 0 captures
+    at step 1 of episode 1, grid 1 plays on.)"""
+    from selenium.webdriver.support.ui import Select
+
+    run = Training(_cfg(tmp_path, "ended", grid_size=3, max_steps=30, parallel_envs=2, seed=4, episodes_per_epoch=3))
+    browser.get(run.url)
+    _connected(browser)
+    Select(browser.find_element("id", "ask")).select_by_value("1")  # every step waits for the page
+    run.start()
+    env, clicked = run.trainer.train_env, None
+    while run.thread.is_alive():
+        s = _last(browser)
+        if not s or not s["asked"]:
+            time.sleep(0.02)
+            continue
+        ended = bool(env.done[0]) and not bool(env.done[1])
+        if ended and clicked is None and s["episode"] == 1:
+            held = {tuple(p) for p in s["predators"].values()} | {tuple(p) for p in s["prey"].values()}
+            clicked = next((r, c) for r in range(3) for c in range(3) if (r, c) not in held)
+            acks = browser.execute_script("return window.kbsGuide.acks")
+            _cell(browser, *clicked).click()
+            _wait(lambda a=acks: browser.execute_script("return window.kbsGuide.acks") > a, what="the click's ack")
+        if clicked is not None:
+            browser.get("about:blank")  # the rest at full speed
+            break
+        seq = s["seq"]
+        browser.find_element("id", "step").click()
+        _wait(lambda q=seq: _last(browser)["seq"] != q or not run.thread.is_alive(), what="the next step")
+    run.join()
+    assert clicked is not None, "grid 0's episode did not end before grid 1's"
+    rows = _rows(run.trainer.dir / "guidance.jsonl")
+    marks = [(r["episode"], r["t"], m) for r in rows for m in r.get("marks", [])]
+    assert [(e, t, m["cell"], m["agent"], m["kind"]) for e, t, m in marks] == [(3, 0, list(clicked), "person-1", "on")]
+    assert marks[0][2]["shown"]["episode"] == 1
+
+
+def test_bound_to_every_interface_the_page_answers_at_any_of_this_machines_addresses():
+    """`--guide-host 0.0.0.0` (or `::`) is for a browser elsewhere, which names the address it reached
+    (192.168.1.5:PORT); the Host check took only "0.0.0.0:PORT" and localhost, so every such request
+    (127.0.0.1 too) got 403. Any IP address with our port is this server's then (DNS rebinding names a
+    host name, still refused); a server bound to one address keeps to it. (Not started: tests never
+    listen beyond 127.0.0.1.)"""
+    from rl.guide_server import GuideServer
+
+    for wild in ("0.0.0.0", "::"):
+        srv = GuideServer((5, 5), ["predator_0"], host=wild, port=8765)
+        for ok in ("192.168.1.5:8765", "127.0.0.1:8765", "[fd00::2]:8765", "localhost:8765"):
+            assert srv.host_ok(ok), (wild, ok)
+        for bad in ("evil.example:8765", "192.168.1.5:9999", "192.168.1.5", "[fd00::2]", "", "1.2.3.4.5:8765"):
+            assert not srv.host_ok(bad), (wild, bad)
+    one = GuideServer((5, 5), ["predator_0"], host="192.168.1.5", port=8765)
+    assert one.host_ok("192.168.1.5:8765") and not one.host_ok("10.0.0.7:8765")
+    loop = GuideServer((5, 5), ["predator_0"], port=8765)
+    assert loop.host_ok("127.0.0.1:8765") and loop.host_ok("[::1]:8765") and not loop.host_ok("192.168.1.5:8765")
