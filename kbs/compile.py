@@ -337,13 +337,31 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         parts: list = []
         for eq in rc.equivalent_to:
             parts.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
-        applies_cls, cell_cls = Action, None
+        # every part is read or refused: a part passed over would silently change the rule (`ofAction value
+        # up` read as no ofAction part made the rule block every action, stay included)
+        applies = np.ones(len(action_individuals), dtype=bool)
+        cell_cls = None
         for p in parts:
-            if isinstance(p, owlready2.Restriction) and p.type == owlready2.SOME:
-                if p.property is ofAction:
-                    applies_cls = p.value
-                elif p.property is targetCell:
-                    cell_cls = p.value
+            on = p.property if isinstance(p, owlready2.Restriction) else None
+            if p is Option:
+                continue
+            if on is ofAction and p.type == owlready2.SOME and isinstance(p.value, owlready2.ThingClass):
+                applies &= [p.value in a.INDIRECT_is_a for a in action_individuals]
+            elif on is ofAction and p.type == owlready2.VALUE and any(p.value is a for a in action_individuals):
+                applies &= [p.value is a for a in action_individuals]
+            elif on is targetCell and p.type == owlready2.SOME and cell_cls is None:
+                cell_cls = p.value
+            else:
+                raise WrongValueError(
+                    f"legality rule {rc.name} has the part {p}, which a rule cannot hold: a rule is "
+                    "Option and [ofAction some <an action class> or ofAction value <an action>] and "
+                    "targetCell some <one cell class>",
+                    file=f,
+                    line=l,
+                    term=rc.name,
+                    hint="rewrite the rule in that shape in Protégé; for a combination of cell classes define one "
+                    "named cell class in state.owl equivalent to it, for other options make another rule",
+                )
         if Option not in parts or cell_cls is None:
             raise WrongValueError(
                 f"legality rule {rc.name} is not of the form Option and [ofAction some C] and targetCell some D",
@@ -362,7 +380,6 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             )
         cell_name = cell_cls.name
         cell_names.append(cell_name)
-        applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
     # ---- conflicts

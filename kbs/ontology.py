@@ -346,17 +346,21 @@ def load_order(headers: list[OntologyFile]) -> list[OntologyFile]:
 
 
 def line_of(path: Path, term_or_iri: str) -> int | None:
-    """The first line of `path` that defines (rdf:about) or mentions the term, for error messages."""
+    """The first line of `path` that defines (rdf:about) or mentions the term, for error messages.
+
+    An element that holds the term's axioms comes before a bare mention of it (``<rdf:Description
+    rdf:about="#ConflictBlockedOption"/>`` in pu:IllegalOption's union, above the rule's own definition)."""
     local = re.split(r"[#/]", term_or_iri)[-1]
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
     except OSError:
         return None
     about = [f'rdf:about="{term_or_iri}"', f'rdf:about="#{local}"', f'#{local}"']
-    for pat in about:
-        for i, line in enumerate(lines, 1):
-            if "rdf:about" in line and pat in line:
-                return i
+    for defining in (True, False):
+        for pat in about:
+            for i, line in enumerate(lines, 1):
+                if "rdf:about" in line and pat in line and (not defining or not line.rstrip().endswith("/>")):
+                    return i
     for i, line in enumerate(lines, 1):
         if local and local in line:
             return i

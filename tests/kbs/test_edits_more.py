@@ -186,3 +186,56 @@ def test_a_legality_rule_over_a_primitive_cell_class_is_refused_by_name(tmp_path
     with pytest.raises(KbsError) as e:
         kbs.load(protege_edit(tmp_path / "o", edit), cache=False)
     assert "SwampCell" in str(e.value) and "OffGridCell" in str(e.value)
+
+
+def _conflict_rule_parts(world, *parts):
+    """pu:ConflictBlockedOption redefined as Option and the given parts (the targetCell part kept unless given)."""
+    rule, option, target = world[PU + "ConflictBlockedOption"], world[PU + "Option"], world[PU + "targetCell"]
+    cell = target.some(world[ST + "ConflictCell"])
+    rule.equivalent_to = [
+        owlready2.And([option, *parts, *([] if any(getattr(p, "property", None) is target for p in parts) else [cell])])
+    ]
+
+
+def test_a_legality_rule_for_one_action_by_value_blocks_only_that_action(tmp_path):
+    """`ofAction value up` (Protégé: ofAction value up): the rule blocks `up` only. It was read as no ofAction
+    part at all, a rule over every action: stay onto the predator's own cell was illegal too."""
+
+    def edit(world, ns):
+        _conflict_rule_parts(world, world[PU + "ofAction"].value(world[ACT + "up"]))
+
+    rules = kbs.load(protege_edit(tmp_path / "o", edit), cache=False).rules
+    rule = next(r for r in rules.illegality_rules if r.name == "ConflictBlockedOption")
+    assert rule.applies_to.tolist() == [True, False, False, False, False]
+    core = _core(rules, [(2, 2), (1, 2), (2, 3)], [(4, 5)])
+    legal = core.action_mask[0, 0]
+    assert not legal[UP] and legal[RIGHT] and legal[STAY]
+
+
+@pytest.mark.parametrize(
+    "part",
+    [
+        lambda w: w[PU + "ofAction"].only(w[ACT + "Move"]),  # only: not a rule's part
+        lambda w: w[PU + "ofAction"].some(w[ACT + "Move"] & owlready2.Not(w[ACT + "VerticalMove"])),  # anonymous
+        lambda w: owlready2.Not(w[PU + "ofAction"].some(w[ACT + "Stay"])),
+        lambda w: w[PU + "ChosenOption"],
+        lambda w: w[PU + "targetCell"].some(w[ST + "GridCell"]),  # a second targetCell beside ConflictCell
+    ],
+    ids=["ofAction-only", "anonymous-action-class", "not", "named-class", "two-targetCell"],
+)
+def test_a_legality_rule_part_the_compiler_cannot_read_is_refused_not_passed_over(tmp_path, part):
+    def edit(world, ns):
+        target = world[PU + "targetCell"]
+        p = part(world)
+        extra = [target.some(world[ST + "ConflictCell"])] if getattr(p, "property", None) is target else []
+        _conflict_rule_parts(world, *extra, p)
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert err.term == "ConflictBlockedOption" and err.file == str(d / "pursuit.owl")
+    assert "which a rule cannot hold" in str(err) and "ofAction value <an action>" in str(err)
+    # the line of the rule's own definition, not of its mention in pu:IllegalOption's union
+    assert 'rdf:about="#ConflictBlockedOption"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
+    assert not (d / "pursuit.owl").read_text().splitlines()[err.line - 1].rstrip().endswith("/>")
