@@ -28,7 +28,8 @@ from .rules import (
 
 #: Bump when the compiled form changes, so stale caches are not reused.
 #: 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator); Rules.conflict_favours
-COMPILER_VERSION = "5"
+#: 6: a legality rule's `ofAction value a` (was read as a rule over every action: a cache of it is wrong)
+COMPILER_VERSION = "6"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
