@@ -28,7 +28,8 @@ from .rules import (
 
 #: Bump when the compiled form changes, so stale caches are not reused.
 #: 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator); Rules.conflict_favours
-#: 6: a legality rule's `ofAction value a` (was read as a rule over every action: a cache of it is wrong)
+#: 6: a legality rule's `ofAction value a` (was read as a rule over every action: a cache of it is wrong); a
+#:    duplicated modeCode and a reward component outside the game are refused (were cached as compiled)
 COMPILER_VERSION = "6"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
@@ -442,6 +443,16 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     modes = {}
     for m in ctx.values(game, PU + "supportsPreyMode"):
         code = ctx.one(m, PU + "modeCode", str, "an xsd:string", '"F"')
+        if code in modes:  # one would silently replace the other under the letter a config names
+            f, l = ctx.where(m)
+            other = world[modes[code].iri].name
+            raise WrongValueError(
+                f"prey modes {other} and {m.name} share the modeCode {code!r}; a config's prey_mode names one mode",
+                file=f,
+                line=l,
+                term=f"{m.name}.modeCode",
+                hint=f"give {m.name} a modeCode of its own (in Protégé: its data property assertion)",
+            )
         modes[code] = PreyMode(
             code=code,
             iri=m.iri,
@@ -477,6 +488,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             option_events[event] = _option_event(ctx, world, ev[0], rc, action_individuals)
         rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=event))
     rewards.sort(key=lambda r: r.name)
+    paid = {r.iri for r in rewards}
+    for rc in ctx.term(PU + "RewardComponent", "the class", "pursuit.owl").instances(world=world):
+        if rc.iri not in paid:  # a component added in Protégé but not to the game: never paid, so refused
+            f, l = ctx.where(rc)
+            raise MissingTermError(
+                f"reward component {rc.name} is not one of {game.name}'s (pu:hasRewardComponent): the game "
+                "would never pay it",
+                file=f,
+                line=l,
+                term=rc.name,
+                hint=f"add the assertion `hasRewardComponent {rc.name}` to {game.name} (in Protégé: its object "
+                f"property assertions), or delete {rc.name} to pay nothing",
+            )
 
     # ---- vocabulary tables for explanations
     class_parents, labels, comments, iris = {}, {}, {}, {}

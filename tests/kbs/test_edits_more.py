@@ -239,3 +239,34 @@ def test_a_legality_rule_part_the_compiler_cannot_read_is_refused_not_passed_ove
     # the line of the rule's own definition, not of its mention in pu:IllegalOption's union
     assert 'rdf:about="#ConflictBlockedOption"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
     assert not (d / "pursuit.owl").read_text().splitlines()[err.line - 1].rstrip().endswith("/>")
+
+
+def test_two_prey_modes_with_one_code_are_refused_not_one_replacing_the_other(tmp_path):
+    """A copy of randomEscapePrey made a lazy prey (escapes false) keeping modeCode R: `prey_mode = "R"` played the
+    lazy one, and `kbs ontology check` listed R as it."""
+
+    def edit(world, ns):
+        edit_restless_prey(world, ns)
+        world[PU + "modeCode"][ns["pu"].restlessPrey] = ["R"]
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "randomEscapePrey and restlessPrey share the modeCode 'R'" in str(err)
+    assert err.term == "restlessPrey.modeCode" and err.file == str(d / "pursuit.owl")
+    assert 'rdf:about="#restlessPrey"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
+
+
+def test_a_reward_component_not_added_to_the_game_is_refused_not_ignored(tmp_path):
+    def edit(world, ns):
+        edit_idle_cost(world, ns)
+        world[PU + "hasRewardComponent"][ns["pu"].paperGame].remove(ns["pu"].idle_cost)
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "reward component idle_cost is not one of paperGame's (pu:hasRewardComponent)" in str(err)
+    assert err.term == "idle_cost" and "hasRewardComponent idle_cost" in err.hint
+    assert 'rdf:about="#idle_cost"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
