@@ -440,7 +440,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         raise WrongValueError(
             f"{game.name}.stepLimit is {step_limit}; it must be positive", file=gfile, line=gline, term="stepLimit"
         )
-    modes = {}
+    modes: dict[str, PreyMode] = {}
     for m in ctx.values(game, PU + "supportsPreyMode"):
         code = ctx.one(m, PU + "modeCode", str, "an xsd:string", '"F"')
         if code in modes:  # one would silently replace the other under the letter a config names
