@@ -276,15 +276,26 @@ def load_ontologies(run_dir: Path | None, config: dict, recorded_files: list[dic
                 ),
             )
     changed = [r["file"] for r in rows if not r["matches"]]
+    recorded = {r["file"] for r in rows}
+    # a file beside the run's own is loaded with them and changes the game as an edit of one would (a new action)
+    added = sorted(p.name for p in kb.files if rows and p.name not in recorded)
     recorded_hash = config.get("_ontology_hash", "")
     if not rows and not recorded_hash:
         note = f"ontologies: {where_from} (the run recorded no ontology files)"
-    elif not changed and (not recorded_hash or recorded_hash == kb.rules.ontology_hash or rows):
+    elif not changed and not added and (not recorded_hash or recorded_hash == kb.rules.ontology_hash or rows):
         note = f"ontologies: the run's own ({', '.join(r['file'] for r in rows)} in {where_from}, SHA-256 as recorded)"
     else:
+        what = ", ".join(
+            (
+                [f"{', '.join(changed) or 'the content hash'} changed since it was recorded"]
+                if changed or not added
+                else []
+            )
+            + ([f"{', '.join(added)} not the run's"] if added else [])
+        )
         note = (
-            f"ontologies: {where_from} differ from the run's ({', '.join(changed) or 'the content hash'} "
-            f"changed since it was recorded); labels and paths come from the current files"
+            f"ontologies: {where_from} differ from the run's ({what}); labels, paths and distances come from "
+            "the current files"
         )
     return kb, OntologyView(kb.rules), rows, note
 

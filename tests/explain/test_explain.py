@@ -508,6 +508,23 @@ def test_no_nan_in_json(real_ex):
 
 
 # ---------------------------------------------------------------------------------------- ontologies
+DIAGONAL_OWL = """<?xml version="1.0"?>
+<rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#" xmlns:owl="http://www.w3.org/2002/07/owl#"
+         xmlns:rdfs="http://www.w3.org/2000/01/rdf-schema#" xmlns:act="https://w3id.org/kbs/action#">
+<owl:Ontology rdf:about="https://w3id.org/kbs/diagonal">
+  <owl:imports rdf:resource="https://w3id.org/kbs/action"/>
+</owl:Ontology>
+<owl:NamedIndividual rdf:about="https://w3id.org/kbs/action#upright">
+  <rdf:type rdf:resource="https://w3id.org/kbs/action#DiagonalMove"/>
+  <act:actionIndex rdf:datatype="http://www.w3.org/2001/XMLSchema#integer">5</act:actionIndex>
+  <act:rowDelta rdf:datatype="http://www.w3.org/2001/XMLSchema#integer">-1</act:rowDelta>
+  <act:colDelta rdf:datatype="http://www.w3.org/2001/XMLSchema#integer">1</act:colDelta>
+  <rdfs:label xml:lang="en">upright</rdfs:label>
+</owl:NamedIndividual>
+</rdf:RDF>
+"""
+
+
 def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path, monkeypatch):
     import shutil
 
@@ -526,6 +543,12 @@ def test_changed_or_missing_ontologies_are_said(synthetic_run, tmp_path, monkeyp
     assert "differ from the run's (pursuit.owl changed since it was recorded)" in ex2.run.ontology_note
     labels = {r.rule.label for s in ex2.steps for d in s.decisions for o in d.options for r in o.reasons}
     assert "Edge-blocked option" in labels and "Boundary-blocked option" not in labels
+    # the run's files unchanged, and one more beside them (a diagonal move): another game, not the run's own
+    more = tmp_path / "more"
+    shutil.copytree(ONTOLOGIES, more)
+    (more / "diagonal.owl").write_text(DIAGONAL_OWL)
+    ex4 = explain.load_episode(run_dir, 1, steps=[0], ontologies=more)
+    assert "differ from the run's (diagonal.owl not the run's)" in ex4.run.ontology_note
     # no ontologies at all (none kept with the run, none where it loaded them, none by default): still an
     # explanation, from the names in the record
     bare = tmp_path / "runs" / "bare"
