@@ -8,6 +8,7 @@ its line and column rather than as a parser stack trace.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import re
 import shutil
@@ -181,6 +182,9 @@ _LEXICAL = {  # the lexical forms XML Schema allows (surrounding white space is 
 }
 
 
+_REAL = ("decimal", "double", "float")  # the kinds whose lexical forms may name a value beyond any float
+
+
 def _check_typed_literals(path: Path, root, data: bytes) -> None:
     """Refuse an RDF/XML numeric or boolean literal whose text is not of its datatype (``stepLimit``
     "a hundred" as xsd:positiveInteger), naming the file, line, property and datatype: owlready2's
@@ -206,6 +210,17 @@ def _check_typed_literals(path: Path, root, data: bytes) -> None:
                     term=prop,
                     hint=f"give {prop} an xsd:{kind} value (in Protégé: the literal's value and datatype)",
                 )
+            if kind in _REAL and not math.isfinite(float(text)):
+                # lexically an xsd:double, but no reward or limit: owlready2 fails on NaN with a traceback and
+                # writes INF as "inf", which HermiT refuses as malformed (seen as Java failing, exit 8)
+                prop = el.tag.rpartition("}")[2]
+                raise WrongValueError(
+                    f"{prop} is {text!r}, which is not a finite number",
+                    file=str(path),
+                    line=_line_of_element(data, prop, text),
+                    term=prop,
+                    hint=f"give {prop} a finite value (in Protégé: the literal's value)",
+                )
         for child in el:
             walk(child)
 
@@ -218,6 +233,12 @@ def _line_of_element(data: bytes, local_name: str, text: str) -> int | None:
         rb"<(?:[\w.-]+:)?" + re.escape(local_name.encode()) + rb"\b[^<>]*>\s*" + re.escape(text.encode()) + rb"\s*<",
         data,
     )
+    return data.count(b"\n", 0, m.start()) + 1 if m else None
+
+
+def _line_of_value(data: bytes, text: str) -> int | None:
+    """The line of the first ``"text"`` in the file (a Turtle or N-Triples literal)."""
+    m = re.search(rb'"' + re.escape(text.encode()) + rb'"', data, re.IGNORECASE)
     return data.count(b"\n", 0, m.start()) + 1 if m else None
 
 
@@ -251,6 +272,22 @@ def _rdf_graph_header(path: Path, data: bytes, syntax: str) -> OntologyFile:
             file=str(path),
             hint="every file must declare its one ontology IRI (Protégé does this on save)",
         )
+    for _s, p, o in g:  # as _check_typed_literals does for RDF/XML
+        kind = str(getattr(o, "datatype", None) or "")[len(XSD_NS) :]
+        if isinstance(o, rdflib.Literal) and kind in _REAL:
+            try:
+                finite = math.isfinite(float(str(o)))  # rdflib writes NaN as 'nan'
+            except ValueError:
+                continue  # not a number at all: owlready2 and HermiT say so
+            if not finite:
+                prop = str(p).rpartition("#")[2]
+                raise WrongValueError(
+                    f"{prop} is {str(o)!r}, which is not a finite number",
+                    file=str(path),
+                    line=_line_of_value(data, str(o)),
+                    term=prop,
+                    hint=f"give {prop} a finite value (in Protégé: the literal's value)",
+                )
     iri = ontos[0]
     imports = sorted(str(o).rstrip("#") for o in g.objects(rdflib.URIRef(iri), OWL.imports))
     nt = g.serialize(format="nt", encoding="utf-8")

@@ -108,6 +108,33 @@ def test_a_literal_that_is_not_of_its_datatype_is_named_with_its_line(onto_copy,
     assert "Traceback" not in capfd.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "lexical, kind", [("NaN", "double"), ("INF", "double"), ("-INF", "float"), ("1e400", "double")]
+)
+@pytest.mark.parametrize("syntax", ["rdfxml", "turtle"])
+def test_a_reward_that_is_not_a_finite_number_is_named_with_its_line(onto_copy, capfd, lexical, kind, syntax):
+    """capture_reward "NaN"^^xsd:double (lexically a double): owlready2's parser failed with a traceback
+    (TypeError, exit 1); "INF" reached HermiT as "inf", which it refused as malformed (reported as Java failing, exit
+    8); "1e400" would have paid an infinite reward. Now the file, line and property, before HermiT runs."""
+    f = onto_copy / "pursuit.owl"
+    old = 'datatype="http://www.w3.org/2001/XMLSchema#decimal">10.0<'
+    _replace(f, old, f'datatype="http://www.w3.org/2001/XMLSchema#{kind}">{lexical}<')
+    if syntax == "turtle":
+        import rdflib
+
+        t = onto_copy / "pursuit.ttl"
+        t.write_bytes(rdflib.Graph().parse(f, format="xml").serialize(format="turtle", encoding="utf-8"))
+        f.unlink()
+        f = t
+    odd = re.compile(r'[>"]([+-]?inf|nan|1e400)[<"]', re.IGNORECASE)  # rdflib writes NaN and 1e400 as nan, inf
+    line = next(i for i, text in enumerate(f.read_text().splitlines(), 1) if odd.search(text))
+    with pytest.raises(WrongValueError) as e:
+        kbs.load(onto_copy, cache=False)
+    assert e.value.message.startswith("rewardValue is ") and e.value.message.endswith("which is not a finite number")
+    assert e.value.line == line and e.value.file == str(f) and e.value.term == "rewardValue"
+    assert "Traceback" not in capfd.readouterr().err
+
+
 def test_value_of_wrong_type(onto_copy):
     _replace(
         onto_copy / "pursuit.owl",
