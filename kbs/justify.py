@@ -161,10 +161,14 @@ def _line(lines: list[str], subject: str | None, words: list[str]) -> int | None
     start = 0
     if subject:
         local = subject.rsplit("#", 1)[-1].rsplit("/", 1)[-1]
-        for i, text in enumerate(lines):
-            if "rdf:about" in text and (f'"{subject}"' in text or f'#{local}"' in text):
-                start = i
-                break
+        about = [
+            i
+            for i, text in enumerate(lines)
+            if "rdf:about" in text and (f'"{subject}"' in text or f'#{local}"' in text)
+        ]
+        # the element holding the subject's axioms, not a bare mention of it before (a rule's
+        # <rdf:Description rdf:about="#ConflictBlockedOption"/> in pu:IllegalOption's union)
+        start = next((i for i in about if not lines[i].rstrip().endswith("/>")), about[0] if about else 0)
     words = [w for w in words if w]
     for want in (words, words[:1]):
         for i in range(start, min(len(lines), start + 400)):

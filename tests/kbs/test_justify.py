@@ -75,3 +75,19 @@ def test_nothing_to_explain_is_said_so(tmp_path):
         assert "nothing to explain" in str(e)
     else:
         raise AssertionError("a consistent ontology has no justification")
+
+
+def test_an_axiom_is_placed_at_its_subjects_own_element_not_at_a_mention_before_it():
+    """pu:ConflictBlockedOption's definition was placed at pursuit.owl:170, inside pu:IllegalOption's union (whose
+    <rdf:Description rdf:about="#ConflictBlockedOption"/> comes first), in every 'why' that named it."""
+    from kbs.justify import _axioms
+    from tests.conftest import ONTOLOGIES
+
+    pursuit = ONTOLOGIES / "pursuit.owl"
+    lines = pursuit.read_text().splitlines()
+    _, axioms = _axioms([pursuit])
+    for rule in ("BoundaryBlockedOption", "ConflictBlockedOption"):
+        ax = next(a for a in axioms if a.text.startswith(f"pu:{rule} owl:equivalentClass"))
+        opens = next(i for i, t in enumerate(lines, 1) if f'<owl:Class rdf:about="#{rule}">' in t)
+        assert opens <= ax.line and "equivalentClass" in lines[ax.line - 1], (rule, ax.line, opens)
+        assert all("</owl:Class>" != t for t in lines[opens : ax.line - 1])  # within the rule's own element
