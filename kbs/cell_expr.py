@@ -39,7 +39,7 @@ import numpy as np
 from . import vocab
 from .errors import WrongValueError
 from .ontology import ACT, PU, ST
-from .rules import OUTCOMES, CellClass, OptionClass
+from .rules import CELL_CONFLICT_FREE, CELL_PREDICATES, OUTCOMES, CellClass, OptionClass
 
 __all__ = ["BUILDING_BLOCKS", "OPTION_BLOCKS", "compile_cell_classes", "compile_option_class"]
 
@@ -418,8 +418,18 @@ def compile_cell_classes(world, where, names) -> dict[str, CellClass]:
     for name in names:
         cls = world[ST + name]
         if cls is None:
+            state = next((str(f) for o, f in getattr(world, "_kbs_files", {}).items() if ST.startswith(o + "#")), None)
+            if name in CELL_PREDICATES or name == CELL_CONFLICT_FREE:  # not a rule's: the game's own (a rename)
+                raise WrongValueError(
+                    f"the state ontology does not define st:{name}, which the game reads by its name (as it does "
+                    f"{', '.join('st:' + n for n in (*CELL_PREDICATES, CELL_CONFLICT_FREE) if n != name)})",
+                    file=state,
+                    term=name,
+                    hint=f"restore st:{name} in state.owl (renamed? its label may change, not its IRI)",
+                )
             raise WrongValueError(
                 f"a rule names the cell class st:{name}, which the state ontology does not define",
+                file=state,
                 term=name,
                 hint="define it in state.owl from " + BUILDING_BLOCKS,
             )

@@ -198,3 +198,19 @@ def test_an_explanation_says_what_a_new_cell_class_means(tmp_path):
     # the same cell with a predator on it as well is no GuardedPreyCell: the explanation says it does not hold
     step.predators["predator_1"] = (1, 2)
     assert not _reason(OntologyView(rules), rule.iri, (1, 2), (0, 1), (4, 5), step, "predator_0").holds
+
+
+def test_renaming_a_cell_class_the_game_reads_by_name_is_refused_naming_it(tmp_path):
+    """st:ConflictCell renamed in Protégé (Refactor > Rename entity: every use follows) was refused as 'a rule names
+    the cell class st:ConflictCell', with no file, though no rule named it any more: the game reads it by name."""
+
+    def edit(world, ns):
+        world[ST + "ConflictCell"].name = "PredatorCell"
+
+    d = protege_edit(tmp_path / "o", edit)
+    assert "#ConflictCell" not in "".join(f.read_text() for f in d.glob("*.owl"))
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "does not define st:ConflictCell, which the game reads by its name" in str(err)
+    assert err.file == str(d / "state.owl") and err.term == "ConflictCell" and "renamed?" in err.hint
