@@ -200,12 +200,14 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     idxs = [r[0] for r in rows]
     if len(set(idxs)) != len(idxs):
         dup = sorted({i for i in idxs if idxs.count(i) > 1})
-        names = [r[1].name for r in rows if r[0] in dup]
-        file, line = ctx.where(rows[0][1])
+        shared = [r[1] for r in rows if r[0] in dup]
+        names = [a.name for a in shared]
+        file, line = ctx.where(shared[-1])  # one of the actions that share it (was: the file only)
         raise WrongValueError(
             f"actions {names} share actionIndex {dup}; indices must be distinct",
             file=file,
-            term=names[0],
+            line=line,
+            term=f"{names[-1]}.actionIndex",
             hint="give every action its own actionIndex 0, 1, 2, ...",
         )
     if idxs != list(range(len(idxs))):

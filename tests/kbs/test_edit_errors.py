@@ -36,6 +36,21 @@ def test_deleting_down_leaves_an_action_index_gap_that_is_refused_not_renumbered
     assert "left 1, right 2, stay 3" in err.hint  # what to do
 
 
+def test_two_actions_of_one_action_index_are_named_with_a_line(tmp_path):
+    """right given up's actionIndex 0: the message named the file only."""
+    from kbs.ontology import ACT
+
+    def edit(world, ns):
+        world[ACT + "actionIndex"][world[ACT + "right"]] = [0]
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(WrongValueError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "actions ['up', 'right'] share actionIndex [0]" in str(err) and err.term == "right.actionIndex"
+    assert err.file == str(d / "action.owl") and err.line in _line(d / "action.owl", r'rdf:about="#right"')
+
+
 def test_actions_numbered_after_a_deletion_load(tmp_path):
     from kbs.ontology import ACT
 
