@@ -13,7 +13,7 @@ import numpy as np
 
 from .cell_expr import OPTION_BLOCKS, compile_cell_classes, compile_option_class
 from .errors import MissingTermError, WrongValueError
-from .ontology import ACT, PU, ST, file_of, line_of
+from .ontology import ACT, INFERENCES, PU, ST, file_of, line_of
 from .rules import (
     CELL_CONFLICT_FREE,
     CELL_PREDICATES,
@@ -386,6 +386,8 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         cell_names.append(cell_name)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
+    _check_rules_in_union(ctx, world, IllegalOption, rule_classes)
+
     # ---- conflicts
     res = ctx.values(game, PU + "resolvesConflictsBy")
     if len(res) != 1:
@@ -549,6 +551,34 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         cell_classes=cell_classes,
         option_events=option_events,
     )
+
+
+def _check_rules_in_union(ctx, world, illegal, members) -> None:
+    """A class written as a new rule, `X SubClassOf IllegalOption` in the files, but left out of IllegalOption's union
+    is refused: the game applies the union's members only (HermiT then files X under one of them, and `--verify` finds
+    a state where only X holds inconsistent). A class defined from IllegalOption or a rule (a reward event's
+    `IllegalOption and ...`) is not a rule; nor is one HermiT alone puts below IllegalOption."""
+    import owlready2
+
+    told = [o for o in world.ontologies.values() if o.base_iri != INFERENCES]
+    for c in world.classes():
+        if c is illegal or c in members:
+            continue
+        if not any(o._has_obj_triple_spo(c.storid, owlready2.rdfs_subclassof, illegal.storid) for o in told):
+            continue
+        parts = [p for eq in c.equivalent_to for p in (eq.Classes if isinstance(eq, owlready2.And) else [eq])]
+        if any(isinstance(p, owlready2.ThingClass) and illegal in p.ancestors() for p in parts):
+            continue
+        f, l = ctx.where(c)
+        raise WrongValueError(
+            f"{c.name} is a subclass of pu:IllegalOption but not one of the rules of its union "
+            f"({', '.join(m.name for m in members)}): the game would not apply it",
+            file=f,
+            line=l,
+            term=c.name,
+            hint=f"add {c.name} to IllegalOption's definition (in Protégé: its equivalent class, "
+            f"`{' or '.join(m.name for m in members)} or {c.name}`), or remove its superclass IllegalOption",
+        )
 
 
 def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import vocab
+from .ontology import INFERENCES
 
 __all__ = ["Axiom", "Justification", "justify"]
 
@@ -245,7 +246,7 @@ def _hermit_says(background: list, subset: list[Axiom], target: str | None) -> b
         try:
             world.get_ontology(path.resolve().as_uri()).load()
             try:
-                with world.get_ontology("http://kbs.invalid/inferences#"):
+                with world.get_ontology(INFERENCES):
                     owlready2.sync_reasoner_hermit(world, infer_property_values=False, debug=0)
             except owlready2.OwlReadyInconsistentOntologyError:
                 return True

@@ -32,6 +32,9 @@ RDF_NS, OWL_NS, XSD_NS = vocab.RDF_IRI, vocab.OWL_IRI, vocab.XSD_IRI
 # our namespaces, from the generated closed vocabulary (plain strings: no rdflib import)
 ACT, ST, PU = vocab.ACT_IRI, vocab.ST_IRI, vocab.PU_IRI
 
+#: The ontology HermiT's inferences are written into (`reason`): what is not in it was told by the files.
+INFERENCES = "http://kbs.invalid/inferences#"
+
 
 def default_ontology_dir() -> Path:
     """$KBS_ONTOLOGIES, else ./ontologies if it exists, else the ontologies shipped beside the package."""
@@ -482,7 +485,7 @@ def reason(world) -> None:
 
     java_executable()
     try:
-        with world.get_ontology("http://kbs.invalid/inferences#"):
+        with world.get_ontology(INFERENCES):
             owlready2.sync_reasoner_hermit(world, infer_property_values=False, debug=0)
     except owlready2.OwlReadyInconsistentOntologyError:
         raise InconsistentOntologyError(

@@ -270,3 +270,22 @@ def test_a_reward_component_not_added_to_the_game_is_refused_not_ignored(tmp_pat
     assert "reward component idle_cost is not one of paperGame's (pu:hasRewardComponent)" in str(err)
     assert err.term == "idle_cost" and "hasRewardComponent idle_cost" in err.hint
     assert 'rdf:about="#idle_cost"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
+
+
+def test_a_rule_made_a_subclass_of_illegal_option_but_left_out_of_its_union_is_refused(tmp_path):
+    """PreyBlockedOption ⊑ IllegalOption (Option and targetCell some PreyCell), not added to IllegalOption's union:
+    `kbs ontology check` said ok and the game played without the rule (HermiT filed it under ConflictBlockedOption;
+    --verify then called the states inconsistent)."""
+
+    def edit(world, ns):
+        with ns["pu"]:
+            rule = type("PreyBlockedOption", (world[PU + "IllegalOption"],), {})
+            rule.equivalent_to.append(world[PU + "Option"] & world[PU + "targetCell"].some(world[ST + "PreyCell"]))
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "PreyBlockedOption is a subclass of pu:IllegalOption but not one of the rules of its union" in str(err)
+    assert err.term == "PreyBlockedOption" and "ConflictBlockedOption or PreyBlockedOption" in err.hint
+    assert 'rdf:about="#PreyBlockedOption"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
