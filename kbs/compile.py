@@ -29,7 +29,8 @@ from .rules import (
 #: Bump when the compiled form changes, so stale caches are not reused.
 #: 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator); Rules.conflict_favours
 #: 6: a legality rule's `ofAction value a` (was read as a rule over every action: a cache of it is wrong); a
-#:    duplicated modeCode and a reward component outside the game are refused (were cached as compiled)
+#:    duplicated modeCode, a reward component outside the game and a rule outside IllegalOption's union are refused
+#:    (were cached as compiled)
 COMPILER_VERSION = "6"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
