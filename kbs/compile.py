@@ -387,7 +387,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         cell_names.append(cell_name)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
 
-    _check_rules_in_union(ctx, world, IllegalOption, rule_classes)
+    _check_rules_in_union(ctx, world, IllegalOption, rule_classes, "the game would not apply it")
 
     # ---- conflicts
     res = ctx.values(game, PU + "resolvesConflictsBy")
@@ -428,6 +428,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
                 term="CaptureBlockingCell",
                 hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+    _check_rules_in_union(ctx, world, CBC, blocking, "the capture rule would not read it")
     cell_names.extend(blocking_names)
     # a union is a set: the compiler's own order, not the RDF list's (the OWL API's serializer, and so
     # Protégé's File > Save, may write the members in another order; tests/kbs/test_owlapi.py)
@@ -554,31 +555,31 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     )
 
 
-def _check_rules_in_union(ctx, world, illegal, members) -> None:
-    """A class written as a new rule, `X SubClassOf IllegalOption` in the files, but left out of IllegalOption's union
-    is refused: the game applies the union's members only (HermiT then files X under one of them, and `--verify` finds
-    a state where only X holds inconsistent). A class defined from IllegalOption or a rule (a reward event's
-    `IllegalOption and ...`) is not a rule; nor is one HermiT alone puts below IllegalOption."""
+def _check_rules_in_union(ctx, world, union, members, what: str) -> None:
+    """A class written as a new member, `X SubClassOf IllegalOption` (or CaptureBlockingCell) in the files, but left
+    out of the union that defines it is refused: the compiler reads the union's members only (HermiT then files X
+    under one of them, and `--verify` finds a state where only X holds inconsistent). A class defined from the union
+    or a member (a reward event's `IllegalOption and ...`) is not a new member; nor is one HermiT alone puts below."""
     import owlready2
 
     told = [o for o in world.ontologies.values() if o.base_iri != INFERENCES]
     for c in world.classes():
-        if c is illegal or c in members:
+        if c is union or c in members:
             continue
-        if not any(o._has_obj_triple_spo(c.storid, owlready2.rdfs_subclassof, illegal.storid) for o in told):
+        if not any(o._has_obj_triple_spo(c.storid, owlready2.rdfs_subclassof, union.storid) for o in told):
             continue
         parts = [p for eq in c.equivalent_to for p in (eq.Classes if isinstance(eq, owlready2.And) else [eq])]
-        if any(isinstance(p, owlready2.ThingClass) and illegal in p.ancestors() for p in parts):
+        if any(p is union or p in members for p in parts):  # (a class HermiT found equal to a member is one)
             continue
         f, l = ctx.where(c)
         raise WrongValueError(
-            f"{c.name} is a subclass of pu:IllegalOption but not one of the rules of its union "
-            f"({', '.join(m.name for m in members)}): the game would not apply it",
+            f"{c.name} is a subclass of pu:{union.name} but not one of the members of its union "
+            f"({', '.join(m.name for m in members)}): {what}",
             file=f,
             line=l,
             term=c.name,
-            hint=f"add {c.name} to IllegalOption's definition (in Protégé: its equivalent class, "
-            f"`{' or '.join(m.name for m in members)} or {c.name}`), or remove its superclass IllegalOption",
+            hint=f"add {c.name} to {union.name}'s definition (in Protégé: its equivalent class, "
+            f"`{' or '.join(m.name for m in members)} or {c.name}`), or remove its superclass {union.name}",
         )
 
 

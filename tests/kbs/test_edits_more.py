@@ -286,6 +286,22 @@ def test_a_rule_made_a_subclass_of_illegal_option_but_left_out_of_its_union_is_r
     with pytest.raises(KbsError) as e:
         kbs.load(d, cache=False)
     err = e.value
-    assert "PreyBlockedOption is a subclass of pu:IllegalOption but not one of the rules of its union" in str(err)
+    assert "PreyBlockedOption is a subclass of pu:IllegalOption but not one of the members of its union" in str(err)
     assert err.term == "PreyBlockedOption" and "ConflictBlockedOption or PreyBlockedOption" in err.hint
     assert 'rdf:about="#PreyBlockedOption"' in (d / "pursuit.owl").read_text().splitlines()[err.line - 1]
+
+
+def test_a_cell_class_made_a_subclass_of_capture_blocking_cell_but_left_out_of_its_union_is_refused(tmp_path):
+    def edit(world, ns):
+        with ns["st"]:
+            herd = type("HerdCell", (world[ST + "GridCell"],), {})
+            herd.equivalent_to.append(world[ST + "GridCell"] & world[ST + "occupiedBy"].some(world[ST + "Prey"]))
+        herd.is_a.append(world[PU + "CaptureBlockingCell"])
+
+    d = protege_edit(tmp_path / "o", edit)
+    with pytest.raises(KbsError) as e:
+        kbs.load(d, cache=False)
+    err = e.value
+    assert "HerdCell is a subclass of pu:CaptureBlockingCell but not one of the members of its union" in str(err)
+    assert "the capture rule would not read it" in str(err) and err.term == "HerdCell"
+    assert "OffGridCell or ConflictCell or HerdCell" in err.hint and err.file == str(d / "state.owl")
