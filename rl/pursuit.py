@@ -182,7 +182,7 @@ class PursuitParallelEnv(ParallelEnv):
             i = index.get(agent)
             if i is None:
                 raise ValueError(f"unknown agent {agent!r}; live agents: {self.agents}")
-            acts[i] = a
+            acts[i] = _action(agent, a, self.core.A)
             given[i] = True
         hold = None if self._stay is not None or given.all() else ~given
         obs, rew, term, trunc, info = self.core.step(acts[None], hold=None if hold is None else hold[None])
@@ -236,6 +236,17 @@ class PursuitParallelEnv(ParallelEnv):
 
     def close(self):
         pass
+
+
+def _action(agent: str, a, n: int) -> int:
+    """`a` as an action index of Discrete(n): an int or numpy integer (or a 0-d or one-element array of one, as a
+    policy's output may be), refused otherwise naming the agent (2.5 was played as 2, a list failed in numpy)."""
+    arr = np.asarray(a)
+    if arr.size == 1 and arr.ndim <= 1 and arr.dtype.kind in "iu":
+        v = int(arr.reshape(()))
+        if 0 <= v < n:
+            return v
+    raise ValueError(f"the action of {agent} must be an int in [0, {n}) (Discrete({n})), got {a!r}")
 
 
 def raw_env(**kwargs) -> PursuitParallelEnv:

@@ -127,3 +127,16 @@ def test_rgb_render_and_gif(make, rules, tmp_path):
     assert total == pytest.approx(len(frames) * 125, abs=10 * len(frames))
     with pytest.raises(ValueError):
         write_gif([], tmp_path / "x.gif")
+
+
+def test_an_action_that_is_not_an_index_of_the_action_space_is_refused_naming_the_agent(make):
+    """2.5 was played as 2 (left); 7 was refused as 'actions must be in [0, 5), got values in [4, 7]' (the
+    others' stays included, no agent named). A numpy integer, or a one-element array of one, is an action."""
+    env = make(grid_size=5)
+    env.reset(seed=0)
+    for bad in (2.5, 7, -1, None, True, "2", [1, 2]):
+        with pytest.raises(ValueError, match=r"the action of predator_1 must be an int in \[0, 5\)"):
+            env.step({"predator_0": 4, "predator_1": bad})
+    before = env.positions()["predator_0"]
+    env.step({"predator_0": np.array([3]), "predator_1": np.int64(4), "predator_2": np.array(4)})
+    assert env.positions()["predator_0"] in (before, (before[0], before[1] + 1))
