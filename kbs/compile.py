@@ -13,7 +13,7 @@ import numpy as np
 
 from .cell_expr import OPTION_BLOCKS, compile_cell_classes, compile_option_class
 from .errors import MissingTermError, WrongValueError
-from .ontology import ACT, PU, ST, file_of, line_of
+from .ontology import ACT, INFERENCES, PU, ST, file_of, line_of
 from .rules import (
     CELL_CONFLICT_FREE,
     CELL_PREDICATES,
@@ -28,7 +28,10 @@ from .rules import (
 
 #: Bump when the compiled form changes, so stale caches are not reused.
 #: 5: CellClass.neighbours and the asking axis (st:hasNeighbour, st:AskingPredator); Rules.conflict_favours
-COMPILER_VERSION = "5"
+#: 6: a legality rule's `ofAction value a` (was read as a rule over every action: a cache of it is wrong); a
+#:    duplicated modeCode, a reward component outside the game and a rule outside IllegalOption's union are refused
+#:    (were cached as compiled)
+COMPILER_VERSION = "6"
 
 CONFLICT_RESOLUTIONS = {CONFLICT_ALL_STAY, CONFLICT_RANDOM_WINNER}
 
@@ -198,12 +201,14 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
     idxs = [r[0] for r in rows]
     if len(set(idxs)) != len(idxs):
         dup = sorted({i for i in idxs if idxs.count(i) > 1})
-        names = [r[1].name for r in rows if r[0] in dup]
-        file, line = ctx.where(rows[0][1])
+        shared = [r[1] for r in rows if r[0] in dup]
+        names = [a.name for a in shared]
+        file, line = ctx.where(shared[-1])  # one of the actions that share it (was: the file only)
         raise WrongValueError(
             f"actions {names} share actionIndex {dup}; indices must be distinct",
             file=file,
-            term=names[0],
+            line=line,
+            term=f"{names[-1]}.actionIndex",
             hint="give every action its own actionIndex 0, 1, 2, ...",
         )
     if idxs != list(range(len(idxs))):
@@ -337,13 +342,31 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         parts: list = []
         for eq in rc.equivalent_to:
             parts.extend(eq.Classes if isinstance(eq, owlready2.And) else [eq])
-        applies_cls, cell_cls = Action, None
+        # every part is read or refused: a part passed over would silently change the rule (`ofAction value
+        # up` read as no ofAction part made the rule block every action, stay included)
+        applies = np.ones(len(action_individuals), dtype=bool)
+        cell_cls = None
         for p in parts:
-            if isinstance(p, owlready2.Restriction) and p.type == owlready2.SOME:
-                if p.property is ofAction:
-                    applies_cls = p.value
-                elif p.property is targetCell:
-                    cell_cls = p.value
+            on = p.property if isinstance(p, owlready2.Restriction) else None
+            if p is Option:
+                continue
+            if on is ofAction and p.type == owlready2.SOME and isinstance(p.value, owlready2.ThingClass):
+                applies &= [p.value in a.INDIRECT_is_a for a in action_individuals]
+            elif on is ofAction and p.type == owlready2.VALUE and any(p.value is a for a in action_individuals):
+                applies &= [p.value is a for a in action_individuals]
+            elif on is targetCell and p.type == owlready2.SOME and cell_cls is None:
+                cell_cls = p.value
+            else:
+                raise WrongValueError(
+                    f"legality rule {rc.name} has the part {p}, which a rule cannot hold: a rule is "
+                    "Option and [ofAction some <an action class> or ofAction value <an action>] and "
+                    "targetCell some <one cell class>",
+                    file=f,
+                    line=l,
+                    term=rc.name,
+                    hint="rewrite the rule in that shape in Protégé; for a combination of cell classes define one "
+                    "named cell class in state.owl equivalent to it, for other options make another rule",
+                )
         if Option not in parts or cell_cls is None:
             raise WrongValueError(
                 f"legality rule {rc.name} is not of the form Option and [ofAction some C] and targetCell some D",
@@ -362,8 +385,9 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             )
         cell_name = cell_cls.name
         cell_names.append(cell_name)
-        applies = np.array([applies_cls in a.INDIRECT_is_a for a in action_individuals], dtype=bool)
         rules.append(IllegalityRule(name=rc.name, iri=rc.iri, label=label_of(rc), cell=cell_name, applies_to=applies))
+
+    _check_rules_in_union(ctx, world, IllegalOption, rule_classes, "the game would not apply it")
 
     # ---- conflicts
     res = ctx.values(game, PU + "resolvesConflictsBy")
@@ -404,6 +428,7 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
                 term="CaptureBlockingCell",
                 hint="define a cell class in state.owl (equivalent to that expression) and use its name",
             )
+    _check_rules_in_union(ctx, world, CBC, blocking, "the capture rule would not read it")
     cell_names.extend(blocking_names)
     # a union is a set: the compiler's own order, not the RDF list's (the OWL API's serializer, and so
     # Protégé's File > Save, may write the members in another order; tests/kbs/test_owlapi.py)
@@ -421,9 +446,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         raise WrongValueError(
             f"{game.name}.stepLimit is {step_limit}; it must be positive", file=gfile, line=gline, term="stepLimit"
         )
-    modes = {}
+    modes: dict[str, PreyMode] = {}
     for m in ctx.values(game, PU + "supportsPreyMode"):
         code = ctx.one(m, PU + "modeCode", str, "an xsd:string", '"F"')
+        if code in modes:  # one would silently replace the other under the letter a config names
+            f, l = ctx.where(m)
+            other = world[modes[code].iri].name
+            raise WrongValueError(
+                f"prey modes {other} and {m.name} share the modeCode {code!r}; a config's prey_mode names one mode",
+                file=f,
+                line=l,
+                term=f"{m.name}.modeCode",
+                hint=f"give {m.name} a modeCode of its own (in Protégé: its data property assertion)",
+            )
         modes[code] = PreyMode(
             code=code,
             iri=m.iri,
@@ -459,6 +494,19 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
             option_events[event] = _option_event(ctx, world, ev[0], rc, action_individuals)
         rewards.append(RewardComponent(name=rc.name, iri=rc.iri, label=label_of(rc), value=float(v), event=event))
     rewards.sort(key=lambda r: r.name)
+    paid = {r.iri for r in rewards}
+    for rc in ctx.term(PU + "RewardComponent", "the class", "pursuit.owl").instances(world=world):
+        if rc.iri not in paid:  # a component added in Protégé but not to the game: never paid, so refused
+            f, l = ctx.where(rc)
+            raise MissingTermError(
+                f"reward component {rc.name} is not one of {game.name}'s (pu:hasRewardComponent): the game "
+                "would never pay it",
+                file=f,
+                line=l,
+                term=rc.name,
+                hint=f"add the assertion `hasRewardComponent {rc.name}` to {game.name} (in Protégé: its object "
+                f"property assertions), or delete {rc.name} to pay nothing",
+            )
 
     # ---- vocabulary tables for explanations
     class_parents, labels, comments, iris = {}, {}, {}, {}
@@ -505,6 +553,34 @@ def compile_world(world, *, ontology_hash: str = "", files: tuple[str, ...] = ()
         cell_classes=cell_classes,
         option_events=option_events,
     )
+
+
+def _check_rules_in_union(ctx, world, union, members, what: str) -> None:
+    """A class written as a new member, `X SubClassOf IllegalOption` (or CaptureBlockingCell) in the files, but left
+    out of the union that defines it is refused: the compiler reads the union's members only (HermiT then files X
+    under one of them, and `--verify` finds a state where only X holds inconsistent). A class defined from the union
+    or a member (a reward event's `IllegalOption and ...`) is not a new member; nor is one HermiT alone puts below."""
+    import owlready2
+
+    told = [o for o in world.ontologies.values() if o.base_iri != INFERENCES]
+    for c in world.classes():
+        if c is union or c in members:
+            continue
+        if not any(o._has_obj_triple_spo(c.storid, owlready2.rdfs_subclassof, union.storid) for o in told):
+            continue
+        parts = [p for eq in c.equivalent_to for p in (eq.Classes if isinstance(eq, owlready2.And) else [eq])]
+        if any(p is union or p in members for p in parts):  # (a class HermiT found equal to a member is one)
+            continue
+        f, l = ctx.where(c)
+        raise WrongValueError(
+            f"{c.name} is a subclass of pu:{union.name} but not one of the members of its union "
+            f"({', '.join(m.name for m in members)}): {what}",
+            file=f,
+            line=l,
+            term=c.name,
+            hint=f"add {c.name} to {union.name}'s definition (in Protégé: its equivalent class, "
+            f"`{' or '.join(m.name for m in members)} or {c.name}`), or remove its superclass {union.name}",
+        )
 
 
 def _check_capacity(ctx, world, free, max_pred: int, prey_share: bool) -> None:
