@@ -280,6 +280,17 @@ def _dispatch(argv: list[str]) -> int:
         return exit_code_of(e)
     except KeyboardInterrupt:
         return exit_code_of(KeyboardInterrupt())
+    except OSError as e:  # a full disk under any command (a cache, a temporary file): one line, exit 7
+        import errno
+
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        from .diskspace import DiskFullError
+
+        where = f" writing {e.filename}" if e.filename else ""
+        err = DiskFullError(f"the disk is full ({e.strerror}{where}): free some space and run `kbs {name}` again")
+        print(f"error: {err}", file=sys.stderr)
+        return exit_code_of(err)
 
 
 if __name__ == "__main__":

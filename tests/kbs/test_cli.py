@@ -51,3 +51,16 @@ def test_ontology_path():
 def test_ontology_check_refuses_a_negative_verify_count():
     out = kbs_cli("ontology", "check", "--verify", "-1")
     assert out.returncode == EXIT_USAGE and "must be 0 or more states" in out.stderr and "ok" not in out.stdout
+
+
+def test_a_full_disk_under_any_command_is_one_error_line_not_a_traceback(tmp_path):
+    """Any command whose write meets ENOSPC (here its output goes to /dev/full, a real ENOSPC) exits 7
+    with one line; before, a traceback (a full disk under `kbs ontology check --verify` showed one)."""
+    (tmp_path / "r" / "store").mkdir(parents=True)
+    with open("/dev/full", "w") as full:
+        out = subprocess.run(
+            [sys.executable, "-m", "kbs", "runs", "list", "--runs-dir", str(tmp_path)],
+            stdout=full, stderr=subprocess.PIPE, text=True, timeout=120,
+        )  # fmt: skip
+    assert out.returncode == 7, out.stderr
+    assert out.stderr.startswith("error: the disk is full (No space left on device") and "Traceback" not in out.stderr
