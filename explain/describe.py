@@ -62,16 +62,27 @@ def step_title(s: StepExplanation) -> str:
 def step_state(s: StepExplanation) -> str:
     preds = ", ".join(f"{n} {cell(c)}" for n, c in s.predators.items())
     prey = ", ".join(f"{n} {cell(c)}" for n, c in s.prey.items()) or "none alive"
-    sal = ", ".join(cell(c) + marked(s.marked_by.get(tuple(c))) for c in s.salient) if s.salient else "none"
+    sal = ", ".join(cell(c) + marked(s.marked_by.get(tuple(c)), s) for c in s.salient) if s.salient else "none"
     return f"predators {preds}; prey {prey}; salient cells {sal}"
 
 
-def marked(by) -> str:
-    """ " marked by person-1 (412 ms after the step was shown)" for a recorded mark; "" for none."""
+def marked(by, step: StepExplanation | None = None) -> str:
+    """ " marked by person-1 (412 ms after this step was shown)" for a recorded mark; "" for none. A click
+    takes effect at the next step the trainer asks for guidance, which at full speed can be later than
+    the step the person saw (run:shownStep): then that step is named ("clicked 412 ms after step 3 was
+    shown", "... step 97 of episode 11 ...")."""
     if not by or not by[0]:
         return ""
-    who, latency = by
-    return f" marked by {who}" + (f" ({latency:.0f} ms after the step was shown)" if latency is not None else "")
+    who, latency, shown = (*by, None)[:3]
+    if latency is None:
+        return f" marked by {who}"
+    if shown is None or step is None:
+        return f" marked by {who} ({latency:.0f} ms after the step shown on the page)"
+    episode, t = shown
+    if t == step.t and episode == step.episode:
+        return f" marked by {who} ({latency:.0f} ms after this step was shown)"
+    where = f"step {t}" + (f" of episode {episode}" if episode != step.episode else "")
+    return f" marked by {who} (clicked {latency:.0f} ms after {where} was shown)"
 
 
 def captures(s: StepExplanation) -> str:

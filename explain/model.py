@@ -114,7 +114,9 @@ class Guidance:
     distance_after: int
     toward: bool  #: the predator's move brought it closer
     by: str = ""  #: who marked it (the run:Guide's id: person-N, oracle, replay-SHA), if recorded
-    latency_ms: float | None = None  #: from the step shown on the page to the click, for a click at this step
+    latency_ms: float | None = (
+        None  #: from the step shown on the page to the click (run:shownStep), for a click at this step
+    )
 
 
 @dataclass
@@ -178,10 +180,12 @@ class Verification:
 @dataclass
 class StepExplanation:
     t: int
+    episode: int | None = None  #: the episode's number (the step's own: e12/t3 is step 3 of episode 12)
     predators: dict[str, Cell] = field(default_factory=dict)  #: every predator's cell before the step
     prey: dict[str, Cell] = field(default_factory=dict)  #: every live prey's cell before the step
     salient: list[Cell] = field(default_factory=list)
-    marked_by: dict = field(default_factory=dict)  #: salient cell -> (guide id, latency ms or None)
+    #: salient cell -> (guide id, latency ms or None, (episode, t) the page showed at the click, or None)
+    marked_by: dict = field(default_factory=dict)
     decisions: list[DecisionExplanation] = field(default_factory=list)
     captures: list[Capture] = field(default_factory=list)
     importance: float | None = None  #: the largest importance of its decisions

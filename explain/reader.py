@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -176,6 +177,9 @@ def _pending(run_dir: Path | None) -> tuple[list[int], str]:
     else:
         todo = f"`kbs runs push {run_dir.name} --runs-dir {run_dir.parent}` commits it"
     return eps, f"{run_dir / 'journal'} ({todo})"
+
+
+_SHOWN_STEP = re.compile(r"/e(\d+)/t(\d+)$")  # a run:shownStep's IRI: .../e12/t3
 
 
 # ---------------------------------------------------------------------------------------- queries
@@ -427,6 +431,7 @@ def _load(store, run, run_dir, src_text, n_ep, steps, agent, ontologies, kb, cho
             prey_names.add(cap.prey)
         step = StepExplanation(
             t=t,
+            episode=n_ep,
             predators=preds,
             prey=dict(sorted(prey.items())),
             salient=salient.get(t, []),
@@ -530,9 +535,11 @@ def _episode_records(store, run: str, e_iri: str, steps: list[int] | None, salie
             if cell is not None and g is not None:
                 gp = by.get(g, {})
                 lat = _one(mp, R + "latencyMs")
+                seen = _SHOWN_STEP.search(str(_one(mp, R + "shownStep") or ""))
                 marked_by[t][cell] = (
                     str(_one(gp, R + "guideId") or local_name(g)),
                     None if lat is None else float(lat),
+                    (int(seen.group(1)), int(seen.group(2))) if seen else None,  # the step the page showed
                 )
     for x, p in by.items():
         types = p.get(RDF_TYPE, ())
@@ -906,7 +913,7 @@ def _decision(view: OntologyView, shape, step: StepExplanation, i: int, d: dict)
     # guidance: the salient cells of the step
     for g in step.salient:
         before, after = _moves_between(view, shape, cell, g), _moves_between(view, shape, d["to"], g)
-        who, latency = step.marked_by.get(tuple(g), ("", None))
+        who, latency, _ = step.marked_by.get(tuple(g), ("", None, None))
         de.guidance.append(
             Guidance(
                 cell=tuple(g),

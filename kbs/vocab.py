@@ -12,7 +12,7 @@ from typing import Any
 ACT_IRI = "https://w3id.org/kbs/action#"  # action.owl: 14 terms
 ST_IRI = "https://w3id.org/kbs/state#"  # state.owl: 40 terms
 PU_IRI = "https://w3id.org/kbs/pursuit#"  # pursuit.owl: 51 terms
-RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 74 terms
+RUN_IRI = "https://w3id.org/kbs/run#"  # run.owl: 75 terms
 # the W3C namespaces, fixed by their standards (one place for them: kbs.ontology, kbs.records, ...)
 RDF_IRI = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
 RDFS_IRI = "http://www.w3.org/2000/01/rdf-schema#"
@@ -214,6 +214,7 @@ TERMS: dict[str, tuple[str, tuple[str, ...]]] = {
             "settingKey",
             "settingValue",
             "sha256",
+            "shownStep",
             "stepIndex",
             "stepsTaken",
             "success",

@@ -630,8 +630,8 @@ class Trainer:
 
     def _guide_marks(self, mine: list, b: int) -> tuple[dict, list]:
         """Who marked each salient cell of grid b's steps (the run store's prov:Agent individuals and
-        run:GuidanceMark rows [t, row, col, agent, latency_ms or None]); a replay marks on behalf of
-        the log's agents."""
+        run:GuidanceMark rows [t, row, col, agent, latency_ms or None, [episode, t] shown on the page
+        when the person clicked, or None]); a replay marks on behalf of the log's agents."""
         marks: list = []
         replay_agent = getattr(self.guidance, "agent", None)
         for st in mine:
@@ -640,10 +640,13 @@ class Trainer:
                 continue
             by, clicks = prov[b]
             t = int(st["t"][b])
-            late = {(tuple(c["cell"]), c["agent"]): c.get("latency_ms") for c in clicks if c["kind"] != "off"}
+            late = {(tuple(c["cell"]), c["agent"]): c for c in clicks if c["kind"] != "off"}
             for k, (r, c) in enumerate(st["guidance"][b]):
                 who = replay_agent or (by[k] if k < len(by) else self.guidance.name)
-                marks.append([t, int(r), int(c), who, late.get(((r, c), who))])
+                click = late.get(((r, c), who)) or {}
+                shown = click.get("shown") or {}
+                seen = [shown["episode"], shown["t"]] if {"episode", "t"} <= set(shown) else None
+                marks.append([t, int(r), int(c), who, click.get("latency_ms"), seen])
         return dict(getattr(self.guidance, "agents", {}) or {}), marks
 
     def _fixed_start(self):

@@ -153,8 +153,9 @@ def guidance_provenance(base: str, run: str, n_ep: int, guides, marks, declared:
     (``<base>guide/ID``, a run:Guide and prov:Agent: a prov:Person per page connection, the oracle
     or a run:GuidanceReplay, a prov:SoftwareAgent acting on behalf of the log's guides) and one
     run:GuidanceMark per salient cell and step (``e12/t3/mark0``: run:atCell, prov:wasAttributedTo,
-    run:latencyMs for a click that took effect at that step). ``guides`` {id: {"kind", "label",
-    "file"?, "on_behalf_of"?}}; ``marks`` [[t, row, col, guide id, latency_ms or None], ...]."""
+    run:latencyMs for a click that took effect at that step, and run:shownStep the step the page showed
+    when the person clicked). ``guides`` {id: {"kind", "label", "file"?, "on_behalf_of"?}}; ``marks``
+    [[t, row, col, guide id, latency_ms or None, [shown episode, shown t] or None (optional)], ...]."""
     if not marks:
         return ""
     out: list[str] = []
@@ -183,7 +184,7 @@ def guidance_provenance(base: str, run: str, n_ep: int, guides, marks, declared:
         return iri
 
     k_of: dict[int, int] = {}
-    for t, r, c, gid, latency in marks:
+    for t, r, c, gid, latency, *shown in marks:
         t = int(t)
         k = k_of.get(t, 0)
         k_of[t] = k + 1
@@ -195,6 +196,8 @@ def guidance_provenance(base: str, run: str, n_ep: int, guides, marks, declared:
         )
         if latency is not None:
             out.append(f"{M} <{RUN}latencyMs> {lit_double(float(latency))} .\n")
+        if shown and shown[0] is not None:
+            out.append(f"{M} <{RUN}shownStep> <{base}e{int(shown[0][0])}/t{int(shown[0][1])}> .\n")
     return "".join(out)
 
 

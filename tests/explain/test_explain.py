@@ -651,3 +651,21 @@ def test_a_predator_saw_the_salient_cells_only_when_they_were_in_its_input(tmp_p
     assert out.returncode == 0, out.stderr[-3000:]
     assert "guidance: moved toward the salient cell" in out.stdout or "guidance: salient cell" in out.stdout
     assert ("(st:SalientCellLocation) at" in out.stdout) == tokens
+
+
+def test_a_mark_names_the_step_the_person_saw_when_it_took_effect_later():
+    """A click takes effect at the next step the trainer asks for guidance; at full speed that is often
+    later than the step the page showed (run:shownStep). The latency is counted from the step shown, so
+    the explanation names that step unless it is this one (before: always 'after the step was shown')."""
+    from explain.describe import marked
+    from explain.model import StepExplanation
+
+    here = StepExplanation(t=7, episode=12)
+    assert marked(("person-1", 412.0, (12, 7)), here) == " marked by person-1 (412 ms after this step was shown)"
+    assert marked(("person-1", 412.0, (12, 3)), here) == " marked by person-1 (clicked 412 ms after step 3 was shown)"
+    assert marked(("person-2", 80.4, (11, 97)), here) == (
+        " marked by person-2 (clicked 80 ms after step 97 of episode 11 was shown)"
+    )
+    assert marked(("person-1", 412.0, None), here) == " marked by person-1 (412 ms after the step shown on the page)"
+    assert marked(("oracle", None, None), here) == " marked by oracle"
+    assert marked(("person-1", 5.0), here) == " marked by person-1 (5 ms after the step shown on the page)"

@@ -207,15 +207,16 @@ def test_the_page_shows_the_live_grid_a_click_is_recorded_and_guides_pause_resum
     from kbs.records import open_store
 
     store = open_store(run.trainer.dir, read_only=True)
-    q = f"""SELECT ?t ?r ?c ?id ?lat WHERE {{
+    q = f"""SELECT ?t ?r ?c ?id ?lat ?seen WHERE {{
         ?s run:guidanceMark ?m ; run:stepIndex ?t ; run:inEpisode/run:episodeNumber 1 .
         ?m run:atCell ?cell ; prov:wasAttributedTo ?g . ?cell <https://w3id.org/kbs/state#row> ?r ;
         <https://w3id.org/kbs/state#col> ?c . ?g a prov:Person, prov:Agent ; run:guideId ?id .
-        OPTIONAL {{ ?m run:latencyMs ?lat }} FILTER(?t = {t_paused}) }}"""
+        OPTIONAL {{ ?m run:latencyMs ?lat }} OPTIONAL {{ ?m run:shownStep ?seen }} FILTER(?t = {t_paused}) }}"""
     got = store.query(q).values()
     assert len(got) == 1
-    t, r, c, gid, lat = got[0]
+    t, r, c, gid, lat, seen = got[0]
     assert (int(t), int(r), int(c), str(gid)) == (t_paused, *target, "person-1")
+    assert str(seen).endswith(f"/web/e1/t{t_paused}")  # the step the page showed at the click: this one
     assert float(lat) == pytest.approx(click["latency_ms"])
     # examples/queries/person_guided_steps.rq: the steps a person guided and what the predators did next
     from pathlib import Path
@@ -251,6 +252,7 @@ def test_the_page_shows_the_live_grid_a_click_is_recorded_and_guides_pause_resum
     )
     assert out.returncode == 0, out.stderr
     assert f"salient cells ({target[0]}, {target[1]}) marked by person-1 (" in out.stdout
+    assert "ms after this step was shown)" in out.stdout
     assert "marked by person-1" in out.stdout.split("guidance:", 1)[1]
 
 
