@@ -172,6 +172,10 @@ def _pending(run_dir: Path | None) -> tuple[list[int], str]:
     from kbs.records.runs import store_locked
 
     eps = sorted({journal.episode_of(p) for p in journal.pending(run_dir)})
+    if not eps:
+        return [], ""
+    # (episodes pending: this process did not recover the journal, so it holds the store read-only and
+    # the POSIX lock probe below cannot drop a lock of its own)
     if store_locked(run_dir / "store"):
         todo = "its recorder is committing it: try again in a moment"
     else:

@@ -38,7 +38,7 @@ import numpy as np
 
 from . import vocab
 from .errors import WrongValueError
-from .ontology import ACT, PU, ST
+from .ontology import ACT, PU, ST, file_of
 from .rules import CELL_CONFLICT_FREE, CELL_PREDICATES, OUTCOMES, CellClass, OptionClass
 
 __all__ = ["BUILDING_BLOCKS", "OPTION_BLOCKS", "compile_cell_classes", "compile_option_class"]
@@ -418,7 +418,8 @@ def compile_cell_classes(world, where, names) -> dict[str, CellClass]:
     for name in names:
         cls = world[ST + name]
         if cls is None:
-            state = next((str(f) for o, f in getattr(world, "_kbs_files", {}).items() if ST.startswith(o + "#")), None)
+            found = file_of(world, ST + name)
+            state = str(found) if found is not None else None
             if name in CELL_PREDICATES or name == CELL_CONFLICT_FREE:  # not a rule's: the game's own (a rename)
                 raise WrongValueError(
                     f"the state ontology does not define st:{name}, which the game reads by its name (as it does "

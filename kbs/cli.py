@@ -281,14 +281,12 @@ def _dispatch(argv: list[str]) -> int:
     except KeyboardInterrupt:
         return exit_code_of(KeyboardInterrupt())
     except OSError as e:  # a full disk under any command (a cache, a temporary file): one line, exit 7
-        import errno
+        from .diskspace import DiskFullError, is_enospc
 
-        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+        if not is_enospc(e):
             raise
-        from .diskspace import DiskFullError
-
         where = f" writing {e.filename}" if e.filename else ""
-        err = DiskFullError(f"the disk is full ({e.strerror}{where}): free some space and run `kbs {name}` again")
+        err = DiskFullError(f"the disk is full ({e.strerror}{where}): free some space, then run the command again")
         print(f"error: {err}", file=sys.stderr)
         return exit_code_of(err)
 

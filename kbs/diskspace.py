@@ -67,11 +67,17 @@ def disk_full_message(
     )
 
 
+def is_enospc(e: BaseException) -> bool:
+    """An OSError that says the disk (or the user's quota) is full."""
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 def is_disk_full(e: BaseException, path: str | os.PathLike) -> bool:
-    """Whether a failed write failed for want of space: ENOSPC/EDQUOT, or a library's own error
-    (torch's zip writer, RocksDB) while the filesystem holding `path` has less than MARGIN free."""
-    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return True
+    """Whether a failed write failed for want of space: ENOSPC/EDQUOT; or, for an error that carries no
+    errno (torch's zip writer's RuntimeError, RocksDB's), the filesystem holding `path` has less than
+    MARGIN free. An OSError with another errno (EACCES, ENOENT, ...) is never a full disk."""
+    if isinstance(e, OSError) and e.errno is not None:
+        return is_enospc(e)
     try:
         return free_bytes(path) < MARGIN
     except OSError:

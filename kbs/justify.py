@@ -161,15 +161,9 @@ def _line(lines: list[str], subject: str | None, words: list[str]) -> int | None
     ``words`` (the predicate's and the object's local names), else the first naming the first word."""
     start = 0
     if subject:
-        local = subject.rsplit("#", 1)[-1].rsplit("/", 1)[-1]
-        about = [
-            i
-            for i, text in enumerate(lines)
-            if "rdf:about" in text and (f'"{subject}"' in text or f'#{local}"' in text)
-        ]
-        # the element holding the subject's axioms, not a bare mention of it before (a rule's
-        # <rdf:Description rdf:about="#ConflictBlockedOption"/> in pu:IllegalOption's union)
-        start = next((i for i in about if not lines[i].rstrip().endswith("/>")), about[0] if about else 0)
+        from .ontology import defining_element
+
+        start = defining_element(lines, subject) or 0  # the element holding the subject's axioms
     words = [w for w in words if w]
     for want in (words, words[:1]):
         for i in range(start, min(len(lines), start + 400)):

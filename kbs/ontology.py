@@ -385,6 +385,16 @@ def load_order(headers: list[OntologyFile]) -> list[OntologyFile]:
     return order
 
 
+def defining_element(lines: list[str], iri: str) -> int | None:
+    """The 0-based index of the line whose rdf:about element defines `iri` (full IRI or ``#local``):
+    one that holds the term's axioms before a bare mention of it (``<rdf:Description
+    rdf:about="#ConflictBlockedOption"/>`` in pu:IllegalOption's union, above the rule's own
+    definition); None if no element is about it."""
+    local = re.split(r"[#/]", iri)[-1]
+    about = [i for i, text in enumerate(lines) if "rdf:about" in text and (f'"{iri}"' in text or f'#{local}"' in text)]
+    return next((i for i in about if not lines[i].rstrip().endswith("/>")), about[0] if about else None)
+
+
 def line_of(path: Path, term_or_iri: str) -> int | None:
     """The first line of `path` that defines (rdf:about) or mentions the term, for error messages.
 
@@ -395,12 +405,9 @@ def line_of(path: Path, term_or_iri: str) -> int | None:
         lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
     except OSError:
         return None
-    about = [f'rdf:about="{term_or_iri}"', f'rdf:about="#{local}"', f'#{local}"']
-    for defining in (True, False):
-        for pat in about:
-            for i, line in enumerate(lines, 1):
-                if "rdf:about" in line and pat in line and (not defining or not line.rstrip().endswith("/>")):
-                    return i
+    found = defining_element(lines, term_or_iri)
+    if found is not None:
+        return found + 1
     for i, line in enumerate(lines, 1):
         if local and local in line:
             return i

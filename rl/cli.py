@@ -135,7 +135,15 @@ def _train_seeds(cfg, seeds: list[int]):
     for c in cfgs:  # every run is checked before any is created
         kb = preflight(c, kb)
         refuse_existing_run(c)
-    return train_together([Trainer(c) for c in cfgs])
+    trainers: list = []
+    try:
+        for c in cfgs:
+            trainers.append(Trainer(c))
+    except BaseException:  # one failed to start: those built let go of their runs' locks and recorders
+        for t in trainers:
+            t.close()
+        raise
+    return train_together(trainers)
 
 
 EXPERIMENT_USAGE = """usage: kbs experiment [--config FILE|PRESET] [--name NAME] [--seeds N ...] [--modes F R]

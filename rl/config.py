@@ -401,19 +401,25 @@ def check_memory(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4, to
     return n
 
 
-def check_disk(cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4) -> int:
+def check_disk(
+    cfg: TrainConfig, n_actions: int = 5, n_neighbours: int = 4, step_limit: int = 100, run_dir: Path | None = None
+) -> int:
     """Refuse (DiskFullError, exit 7) a run whose checkpoints the disk under runs_dir has no room for:
     at the end of an epoch the new checkpoint is written beside the last one, each about the size of
-    the filled replay and the networks (`memory_estimate`). The store and journal grow by ~150 KB an
+    the filled replay and the networks (`memory_estimate`); a resumed run's last checkpoint is already
+    there, a finished run (its summary.json) writes none. The store and journal grow by ~150 KB an
     episode (paper preset) and are checked as they are written (`kbs.records.local`). The bytes needed."""
     from kbs.diskspace import check_free_space
 
+    if run_dir is not None and (run_dir / "summary.json").exists():
+        return 0
     est = memory_estimate(cfg, n_actions, n_neighbours)
     # a checkpoint holds the filled part of the replay: at most every transition the run will play
-    played = cfg.epochs * cfg.train_episodes * cfg.parallel_envs * (cfg.max_steps or 100)  # (the stepLimit)
+    played = cfg.epochs * cfg.train_episodes * cfg.parallel_envs * (cfg.max_steps or step_limit)
     filled = min(1.0, played / max(1, cfg.replay_size))
     checkpoint = int((est["replay"] + est["priority tree"] // 2) * filled) + est["networks"] * 4 // 7
-    need = 2 * checkpoint
+    ck = run_dir / "checkpoint.pt" if run_dir is not None else None
+    need = 2 * checkpoint - (ck.stat().st_size if ck is not None and ck.exists() else 0)
     check_free_space(
         cfg.runs_dir,
         need,

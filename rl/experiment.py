@@ -182,6 +182,8 @@ def _run_many(cfgs: list[TrainConfig], guarded: bool = False) -> list[dict]:
 
     def failed(cfg, e):
         if not guarded:
+            for t in trainers:  # the group's runs already built let go of their locks and recorders
+                t.close()
             raise e
         return {"run": cfg.name, "seed": cfg.seed, "mode": cfg.prey_mode, "error": f"{type(e).__name__}: {e}"}
 
@@ -622,75 +624,78 @@ def run_experiment(
         f"experiment {name}: {len(cfgs)} runs ({', '.join(methods)} x modes {' '.join(modes)} x seeds "
         f"{' '.join(map(str, seeds))}) in {root}/"
     )
-    results, timing = _train_all(cfgs, root, False, workers, log, progress, together, ray, headline)
-    rows = aggregate(results, methods, modes)
-    tests = compare_rows(rows, "adaptable", "baseline")
-    title = f"kbs experiment {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
-    text = format_results(rows, title, tests)
-    thr = report.THRESHOLD if threshold is None else threshold
-    measures = {c.name: report.run_measures(root / c.name, thr) for c in cfgs}
-    iface = report.interface_rows(measures, methods, modes)
-    text += "\n" + report.format_interface(iface, thr)
-    bounds = _upper_bounds(kb, base, modes)
-    png = plot(rows, root / "asr.png", bounds)
-    steps_png = report.plot_curves(
-        rows, "steps_curves", root / "steps.png", "steps to capture (successful test episodes)"
-    )
-    out = {"table": rows, "tests": tests, "interface": iface, "upper_bound": bounds, "timing": timing}
-    images = [("test ASR per epoch", png), ("steps to capture per epoch", steps_png)]
-    if convergence:
-        cap = conv.CAP if cap is None else cap
-        n_ep = conv.EPISODES if convergence_episodes is None else convergence_episodes
-        f_runs = [root / c.name for c in cfgs if c.prey_mode == "F"]
-        # a run's test is kept from the last time when its model and the test's settings are the same
-        cached = root / "convergence.json"
-        before = json.loads(cached.read_text()) if cached.exists() else {}
-        same = before.get("cap") == cap and before.get("episodes") == n_ep
-        kept = {r["run"]: r for r in before.get("runs", []) if same}
-        todo = [d for d in f_runs if kept.get(d.name, {}).get("model_mtime_ns") != (d / "model.pt").stat().st_mtime_ns]
-        log(
-            f"convergence test: {len(f_runs)} mode-F runs ({len(todo)} to test), {n_ep} episodes per start, "
-            f"cap {cap:,} steps"
+    results, timing, lock = _train_all(cfgs, root, False, workers, log, progress, together, ray, headline)
+    with lock:  # held to the end: the results written, no second experiment of this name meanwhile
+        rows = aggregate(results, methods, modes)
+        tests = compare_rows(rows, "adaptable", "baseline")
+        title = f"kbs experiment {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
+        text = format_results(rows, title, tests)
+        thr = report.THRESHOLD if threshold is None else threshold
+        measures = {c.name: report.run_measures(root / c.name, thr) for c in cfgs}
+        iface = report.interface_rows(measures, methods, modes)
+        text += "\n" + report.format_interface(iface, thr)
+        bounds = _upper_bounds(kb, base, modes)
+        png = plot(rows, root / "asr.png", bounds)
+        steps_png = report.plot_curves(
+            rows, "steps_curves", root / "steps.png", "steps to capture (successful test episodes)"
         )
-        args = [(d, n_ep, cap) for d in todo]
-        if workers > 1 and len(args) > 1:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
-                fresh = list(ex.map(_evaluate, args))
-        else:
-            fresh = [_evaluate(a) for a in args]
-        kept.update({r["run"]: r for r in fresh})
-        per_run = [kept[d.name] for d in f_runs]
-        summary = conv.summarize(per_run, methods)
-        (root / "convergence.json").write_text(
-            json.dumps({"cap": cap, "episodes": n_ep, "summary": summary, "runs": per_run}, indent=1)
+        out = {"table": rows, "tests": tests, "interface": iface, "upper_bound": bounds, "timing": timing}
+        images = [("test ASR per epoch", png), ("steps to capture per epoch", steps_png)]
+        if convergence:
+            cap = conv.CAP if cap is None else cap
+            n_ep = conv.EPISODES if convergence_episodes is None else convergence_episodes
+            f_runs = [root / c.name for c in cfgs if c.prey_mode == "F"]
+            # a run's test is kept from the last time when its model and the test's settings are the same
+            cached = root / "convergence.json"
+            before = json.loads(cached.read_text()) if cached.exists() else {}
+            same = before.get("cap") == cap and before.get("episodes") == n_ep
+            kept = {r["run"]: r for r in before.get("runs", []) if same}
+            todo = [
+                d for d in f_runs if kept.get(d.name, {}).get("model_mtime_ns") != (d / "model.pt").stat().st_mtime_ns
+            ]
+            log(
+                f"convergence test: {len(f_runs)} mode-F runs ({len(todo)} to test), {n_ep} episodes per start, "
+                f"cap {cap:,} steps"
+            )
+            args = [(d, n_ep, cap) for d in todo]
+            if workers > 1 and len(args) > 1:
+                with ProcessPoolExecutor(max_workers=workers) as ex:
+                    fresh = list(ex.map(_evaluate, args))
+            else:
+                fresh = [_evaluate(a) for a in args]
+            kept.update({r["run"]: r for r in fresh})
+            per_run = [kept[d.name] for d in f_runs]
+            summary = conv.summarize(per_run, methods)
+            (root / "convergence.json").write_text(
+                json.dumps({"cap": cap, "episodes": n_ep, "summary": summary, "runs": per_run}, indent=1)
+            )
+            ctext = format_convergence(summary, cap, n_ep)
+            text += "\n" + ctext
+            cpng = report.plot_convergence(summary, root / "convergence.png", cap)
+            images.append(("Fig 6: steps to capture, no step limit", cpng))
+            out["convergence"] = summary
+        if timing.get("runs_trained"):
+            text += (
+                f"\nTime: {timing['runs_trained']} runs trained here, {timing['mean_run_s']:.0f} s a run on average with "
+                f"{workers} at once; the default experiment (40 runs) would take about "
+                f"{_duration(timing['projected_default_s'])} at this budget.\n"
+            )
+        (root / "results.md").write_text(text)
+        (root / "results.json").write_text(
+            json.dumps(
+                {
+                    "runs": results,
+                    "table": rows,
+                    "tests": tests,
+                    "interface": iface,
+                    "upper_bound": bounds,
+                    "timing": timing,
+                },
+                indent=1,
+            )
         )
-        ctext = format_convergence(summary, cap, n_ep)
-        text += "\n" + ctext
-        cpng = report.plot_convergence(summary, root / "convergence.png", cap)
-        images.append(("Fig 6: steps to capture, no step limit", cpng))
-        out["convergence"] = summary
-    if timing.get("runs_trained"):
-        text += (
-            f"\nTime: {timing['runs_trained']} runs trained here, {timing['mean_run_s']:.0f} s a run on average with "
-            f"{workers} at once; the default experiment (40 runs) would take about "
-            f"{_duration(timing['projected_default_s'])} at this budget.\n"
-        )
-    (root / "results.md").write_text(text)
-    (root / "results.json").write_text(
-        json.dumps(
-            {
-                "runs": results,
-                "table": rows,
-                "tests": tests,
-                "interface": iface,
-                "upper_bound": bounds,
-                "timing": timing,
-            },
-            indent=1,
-        )
-    )
-    report.write_report(root, title, [text], images)
-    return {**out, "text": text, "plot": png, "dir": root, "images": [p for _, p in images if p]}
+        report.write_report(root, title, [text], images)
+        return {**out, "text": text, "plot": png, "dir": root, "images": [p for _, p in images if p]}
 
 
 def _evaluate(args) -> dict:
@@ -706,7 +711,8 @@ def _evaluate(args) -> dict:
 
 
 def _train_all(cfgs, root: Path, guarded: bool, workers: int, log, progress: bool, together: int, ray, headline: str):
-    """Train (or continue) the runs, here or as Ray tasks: ``(results, timing)``. A cluster that does not
+    """Train (or continue) the runs, here or as Ray tasks: ``(results, timing, lock)``, the experiment
+    directory's lock still held (the caller writes the results holding it). A cluster that does not
     answer fails before any directory is made."""
     from kbs.records.runlock import lock_run
 
@@ -717,9 +723,12 @@ def _train_all(cfgs, root: Path, guarded: bool, workers: int, log, progress: boo
         workers = pool.slots if pool is not None else workers
         log(f"{headline}, {_at_once(workers, together, len(cfgs))}{_on(pool)}")
         t0 = time.perf_counter()
-        with lock:
+        try:
             results = _execute(cfgs, guarded, workers, log, progress, together, pool)
-        return results, {**_timing(results, workers), "wall_s": time.perf_counter() - t0}
+        except BaseException:
+            lock.release()
+            raise
+        return results, {**_timing(results, workers), "wall_s": time.perf_counter() - t0}, lock
 
 
 def _on(pool: cluster.RayPool | None) -> str:
@@ -780,30 +789,31 @@ def run_ablation(
         f"ablation {name}: {len(cfgs)} runs ({len(variants) - len(skipped)} variants x modes {' '.join(modes)} "
         f"x seeds {' '.join(map(str, seeds))}) in {root}/"
     )
-    results, timing = _train_all(cfgs, root, True, workers, log, progress, together, ray, headline)
-    ran = [v for v in variants if v not in skipped]
-    rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]
-    failed = {r["run"]: r["error"] for r in results if "error" in r}
-    for v in ran:
-        if not any(r["variant"] == v for r in rows):
-            skipped[v] = "failed: " + next(e for k, e in failed.items() if k.startswith(f"{v}-"))
-    tests = [t for v in ran if v != "baseline" for t in compare_rows(rows, v, "baseline", group="variant")]
-    title = f"kbs experiment --ablation {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
-    text = format_ablation(rows, tests, skipped, title)
-    png = report.plot_ablation(rows, root / "ablation.png")
-    (root / "ablation.md").write_text(text)
-    (root / "ablation.json").write_text(
-        json.dumps(
-            {
-                "runs": results,
-                "table": rows,
-                "tests": tests,
-                "skipped": skipped,
-                "variants": {v: ABLATION[v] for v in variants},
-                "timing": timing,
-            },
-            indent=1,
+    results, timing, lock = _train_all(cfgs, root, True, workers, log, progress, together, ray, headline)
+    with lock:  # held to the end: the results written, no second experiment of this name meanwhile
+        ran = [v for v in variants if v not in skipped]
+        rows = [r for r in aggregate(results, ran, modes, group="variant") if r["seeds"]]
+        failed = {r["run"]: r["error"] for r in results if "error" in r}
+        for v in ran:
+            if not any(r["variant"] == v for r in rows):
+                skipped[v] = "failed: " + next(e for k, e in failed.items() if k.startswith(f"{v}-"))
+        tests = [t for v in ran if v != "baseline" for t in compare_rows(rows, v, "baseline", group="variant")]
+        title = f"kbs experiment --ablation {name}: preset {base.preset}, {_plural(base.epochs, 'epoch')} x {_plural(base.episodes_per_epoch, 'episode')}"
+        text = format_ablation(rows, tests, skipped, title)
+        png = report.plot_ablation(rows, root / "ablation.png")
+        (root / "ablation.md").write_text(text)
+        (root / "ablation.json").write_text(
+            json.dumps(
+                {
+                    "runs": results,
+                    "table": rows,
+                    "tests": tests,
+                    "skipped": skipped,
+                    "variants": {v: ABLATION[v] for v in variants},
+                    "timing": timing,
+                },
+                indent=1,
+            )
         )
-    )
-    report.write_report(root, title, [text], [("ASR per variant", png)])
-    return {"table": rows, "tests": tests, "skipped": skipped, "text": text, "plot": png, "dir": root}
+        report.write_report(root, title, [text], [("ASR per variant", png)])
+        return {"table": rows, "tests": tests, "skipped": skipped, "text": text, "plot": png, "dir": root}

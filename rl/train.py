@@ -17,6 +17,7 @@ steps to capture and the mean of each named reward component.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -122,7 +123,7 @@ def preflight(cfg: TrainConfig, kb=None):
             "it is meant for small n (at most 4096 joint actions)"
         )
     check_memory(cfg, rules.n_actions, len(rules.neighbour_offsets))
-    check_disk(cfg, rules.n_actions, len(rules.neighbour_offsets))
+    check_disk(cfg, rules.n_actions, len(rules.neighbour_offsets), rules.step_limit, run_dir(cfg))
     if cfg.init_from:
         model_path(cfg)
     return kb
@@ -204,9 +205,13 @@ def _atomic_save(obj, path: Path, what: str = "", intact: str = "") -> None:
         torch.save(_to_safe(obj), tmp)  # weights-only: see _to_safe
         os.replace(tmp, path)
     except (OSError, RuntimeError) as e:
+        full = is_disk_full(e, path)  # before the temporary goes: its bytes are what filled the disk
         tmp.unlink(missing_ok=True)
-        if is_disk_full(e, path):
+        if full:
             raise DiskFullError(disk_full_message(path.parent, what or path.name, intact)) from None
+        raise
+    except BaseException:  # Ctrl-C during the save
+        tmp.unlink(missing_ok=True)
         raise
 
 
@@ -433,16 +438,22 @@ class Trainer:
         self.global_step = 0
         self.start_epoch = 0
         self.recorder = None
+        self._recorder_closed = False
         self._lock: RunLock | None = None  # runs/NAME/train.lock, held from before the first write to the end
         self._near, self._epoch_t0 = 0, time.perf_counter()  # this epoch's training steps near a prey, its start
         self.recording: dict = {}  # what recording cost (seconds in the loop, in the recorder, at close)
         self._guidance_rows: list[str] = []  # guidance.jsonl lines not yet written (_log_guidance)
-        if resume:
-            self._resume()
-        else:
-            self._create()
+        try:
+            if resume:
+                self._resume()
+            else:
+                self._create()
+        except BaseException:  # refused or failed after the lock, the recorder or the page were taken
+            self.close()
+            raise
         self._episodes_begun = len(self.episode_rows)  # episodes are numbered 1.. across the run
         self._epoch = self.start_epoch
+        self._checkpointed = self.start_epoch  # the epochs the run's checkpoint.pt holds
 
     # ------------------------------------------------------------------ run directory
     def _create(self):
@@ -505,15 +516,17 @@ class Trainer:
         ck = self.dir / "checkpoint.pt"
         if not ck.exists() and not (self.dir / "config.toml").exists():
             raise ConfigError(f"no run {self.cfg.run_name()!r} in {self.dir.parent} to resume")
-        from kbs.records.runlock import lock_run
-
-        self._lock = lock_run(self.dir)  # before anything is read: the checkpoint may be being written
         from kbs.records.runs import check_resumable
 
         # Before anything is written: the checkpoint through torch's weights-only loader (a pickle is
         # refused, a truncated file is damaged), then the journal and the store.
         state = load_safe(ck, "checkpoint") if ck.exists() else None
         check_resumable(self.dir, store=self.cfg.store, record=self.cfg.record, checkpoint=False)
+        from kbs.records.runlock import lock_run
+
+        # before the first write (a refused checkpoint above leaves the directory as it was); the checkpoint
+        # read above is whole either way, as it is only ever replaced by a rename
+        self._lock = lock_run(self.dir)
         self.writer = _Writer(self.dir, self.cfg.tensorboard)
         if state is None:
             self.log(f"run {self.cfg.run_name()} has no checkpoint yet: starting it from the beginning")
@@ -566,9 +579,12 @@ class Trainer:
         from kbs.diskspace import check_free_space
 
         ck = self.dir / "checkpoint.pt"
-        last = ck.stat().st_size if ck.exists() else 0  # the replay grows until it is full: room for a quarter more
+        last = ck.stat().st_size if ck.exists() else 0
+        # it holds the filled part of the replay, which grows by about an epoch's transitions until it is
+        # full: the checkpoint after epoch k is up to (k + 1) / k times the last one
+        grown = last * (epoch + 1) // max(1, epoch)
         what, intact = f"the checkpoint of epoch {epoch + 1}", self._intact(epoch)
-        check_free_space(self.dir, last + last // 4, what, intact)
+        check_free_space(self.dir, grown, what, intact)
         _atomic_save(
             {
                 "epoch": epoch,
@@ -585,11 +601,14 @@ class Trainer:
             what,
             intact,
         )
+        self._checkpointed = epoch + 1
 
     def _intact(self, epoch: int) -> str:
         """What a run stopped in `epoch` (0-based) still has, and how to go on."""
-        done = f"epoch {epoch}'s checkpoint is intact" if epoch > 0 else "it has no checkpoint yet"
-        return f"the run stopped in epoch {epoch + 1} ({done}): then `{resume_command(self.cfg)}`"
+        k = self._checkpointed
+        done = f"epoch {k}'s checkpoint is intact" if k else "it has no checkpoint yet"
+        when = f"in epoch {epoch + 1}" if epoch + 1 > k else f"after epoch {k}"
+        return f"the run stopped {when} ({done}): then `{resume_command(self.cfg)}`"
 
     def _guidance_log_size(self) -> int:
         self._write_guidance()
@@ -779,6 +798,8 @@ class Trainer:
                     req = steps.send(gradient_step(agent, self.replay, req.batch_size))
         except StopIteration as stop:
             return stop.value
+        finally:  # an error or Ctrl-C in the update: the generator's clean-up (files, recorder, lock) runs now
+            steps.close()
 
     def train_episode(self) -> list[dict]:
         """One training episode (of each of the parallel grids): its rows."""
@@ -1059,21 +1080,14 @@ class Trainer:
         finally:
             if bar:
                 bar.close()
-            self._write_guidance()
-            if hasattr(self.guidance, "close"):
-                self.guidance.close()
-            self.writer.close()
-            if self.recorder:
-                t0 = time.perf_counter()
-                self.recorder.close()  # a recorder that stopped does not raise: its backlog stays in the journal
-                self.recording = {
-                    "send_s": self.recorder.send_seconds,
-                    "wait_at_close_s": time.perf_counter() - t0,
-                    **self.recorder.stats,
-                }
-                if self.recorder.problem:
-                    self.recording.update(backlog=self.recorder.backlog, problem=self.recorder.problem)
-                    print(f"warning: {self.recorder.problem}", file=sys.stderr, flush=True)
+            # each part closed even if one before it fails (a guidance log the disk has no room for):
+            # the recorder last, after the files it may be told about
+            with contextlib.ExitStack() as parts:
+                parts.callback(self._close_recorder)
+                parts.callback(self.writer.close)
+                if hasattr(self.guidance, "close"):
+                    parts.callback(self.guidance.close)
+                self._write_guidance()
         summary = self._summary()
         if self.recording:
             summary["recording"] = self.recording
@@ -1091,6 +1105,40 @@ class Trainer:
             f"every epoch is trained and checkpointed: then `{resume_command(cfg)}` writes it",
         )
         return Run(self.dir, cfg, self.epochs, summary)
+
+    def _close_recorder(self) -> None:
+        """Wait for the recorder's last commits (a recorder that stopped does not raise: its backlog stays
+        in the journal) and keep what recording cost; a no-op once done or without one."""
+        if self.recorder is None or self._recorder_closed:
+            return
+        self._recorder_closed = True
+        t0 = time.perf_counter()
+        self.recorder.close()
+        self.recording = {
+            "send_s": self.recorder.send_seconds,
+            "wait_at_close_s": time.perf_counter() - t0,
+            **self.recorder.stats,
+        }
+        if self.recorder.problem:
+            self.recording.update(backlog=self.recorder.backlog, problem=self.recorder.problem)
+            print(f"warning: {self.recorder.problem}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Let go of what this trainer holds when it will not run (or run on): its recorder (which
+        commits what was journaled), its files, its guidance page and the run's lock. `run` lets go of
+        them itself, however it ends; this is for a trainer built and then dropped (a group whose
+        next run failed to start). Safe to call more than once."""
+        try:
+            for close in (self._close_recorder, getattr(getattr(self, "writer", None), "close", None)):
+                if close is not None:
+                    with contextlib.suppress(Exception):
+                        close()
+            if hasattr(self.guidance, "close"):
+                with contextlib.suppress(Exception):
+                    self.guidance.close()
+        finally:
+            if self._lock is not None:
+                self._lock.release()
 
     def _last_asr(self) -> str:
         return f"{self.epochs[-1]['ASR']:.0%}" if self.epochs else "-"
@@ -1205,7 +1253,9 @@ def train_together(trainers: list[Trainer]) -> list[Run]:
                     advance(i, out)
     finally:
         for g in steps:
-            g.close()  # a trainer stopped midway runs its clean-up (files, recorder, guidance page)
+            g.close()  # a trainer stopped midway runs its clean-up (files, recorder, guidance page, lock)
+        for t in trainers:
+            t.close()  # one whose generator never started (its clean-up above did not run); else a no-op
     return runs
 
 

@@ -264,7 +264,9 @@ class RecorderProcess:
             ended = _now()
             try:
                 self.journal.save_run({**(load_run(self.journal.dir.parent) or {}), "ended": ended})
-            except OSError:  # (a full disk) the run's end time is still told to the recorder, which then ends
+            except OSError:
+                # (a full disk, most likely) run.json keeps the end time only for a later rebuild; the
+                # recorder still gets it with "close" below and puts it in the store, so it must be told
                 pass
             if self._proc.is_alive() and not self._down:
                 self._conn.send(("close", ended))

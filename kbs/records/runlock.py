@@ -126,7 +126,10 @@ def lock_run(run_dir: str | os.PathLike, what: str = "training", *, kind: str = 
     except BaseException:
         os.close(fd)
         raise
-    info = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time(), "what": what}
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, json.dumps(info).encode(), 0)
+    try:  # who holds it, for a refusal to name (a full disk: left as it was, the lock still held)
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time(), "what": what}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+    except OSError:
+        pass
     return RunLock(d, fd)

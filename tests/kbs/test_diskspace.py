@@ -39,6 +39,9 @@ def test_which_failures_are_a_full_disk(tmp_path, monkeypatch):
     assert not is_disk_full(RuntimeError("unexpected pos 832 vs 726"), tmp_path)
     monkeypatch.setattr(diskspace, "MARGIN", free_bytes(tmp_path) + 2**30)
     assert is_disk_full(RuntimeError("unexpected pos 832 vs 726"), tmp_path)  # torch's, on a full disk
+    # an error that says what it is stays that, even on a nearly full disk
+    assert not is_disk_full(OSError(errno.EACCES, "Permission denied"), tmp_path)
+    assert not is_disk_full(FileNotFoundError(errno.ENOENT, "No such file"), tmp_path)
 
 
 def test_a_bulk_load_the_store_has_no_room_for_leaves_it_as_it_was(fixture_run, tmp_path, monkeypatch):  # noqa: F811

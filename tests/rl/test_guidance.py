@@ -167,7 +167,7 @@ def test_a_replay_run_given_a_relative_log_resumes_from_any_directory(tmp_path, 
     args = [*TINY, "--name", "rel", "--runs-dir", str(tmp_path), "--replay", "aper"]
     cfg = tyro.cli(TrainConfig, args=[*args, "--guidance", "replay:src/guidance.jsonl"])
     tr = Trainer(cfg, log=lambda *a: None)
-    tr._lock.release()
+    tr.close()
     saved = load_toml(tmp_path / "rel" / "config.toml").guidance
     assert saved == f"replay:{tmp_path / 'src' / 'guidance.jsonl'}"
     out = subprocess.run(

@@ -848,8 +848,7 @@ def test_a_resumed_runs_page_numbers_its_people_after_those_of_the_log(browser, 
 
     cfg = _cfg(tmp_path, "again", epochs=2)
     first = Trainer(cfg, log=lambda *a: None)  # the first session: its run directory, then killed
-    first.guidance.close()
-    first._lock.release()
+    first.close()  # its page, its files, the run's lock
     log = first.dir / "guidance.jsonl"
     marks = [{"cell": [0, 0], "agent": "person-3", "kind": "on"}]
     log.write_text(
@@ -862,8 +861,7 @@ def test_a_resumed_runs_page_numbers_its_people_after_those_of_the_log(browser, 
         _wait(lambda: "connected as person-4" in browser.find_element("id", "status").text, what="person-4")
     finally:
         browser.get("about:blank")
-        again.guidance.close()
-        again._lock.release()
+        again.close()
 
 
 def test_a_click_while_the_shown_grid_has_ended_and_others_play_on_is_kept_not_lost(browser, tmp_path):

@@ -47,7 +47,7 @@ def test_pettingzoo_agent_left_out_makes_no_move_without_stay(no_stay):
         assert infos["predator_1"]["action_mask"].all()
         assert not infos["predator_1"]["illegal"] and not infos["predator_1"]["conflict"]
         assert infos["predator_1"]["reward_parts"]["step_cost"] == -1.0
-    with pytest.raises(ValueError, match=r"actions must be in \[0, 4\)"):
+    with pytest.raises(ValueError, match=r"must be an int in \[0, 4\)"):
         env.step({"predator_0": 4})
 
 

@@ -478,3 +478,31 @@ def test_a_run_the_disk_has_no_room_for_is_refused_before_it_starts(tmp_path, mo
     ):
         preflight(_tiny_config(tmp_path, name="none"))
     assert not (tmp_path / "none").exists()
+
+
+def test_trainers_that_never_run_let_go_of_their_runs(tmp_path):
+    """A trainer built and dropped (a group whose next run failed to start, a Python user's) or one that
+    failed to start lets go of the run's lock and recorder: the run can be trained again at once in the
+    same process, not only once the garbage collector has run."""
+    import gc
+
+    from kbs.records.runlock import RunBusyError, holder
+    from rl.train import Trainer, train_together
+
+    gc.disable()  # (what would otherwise release a dropped trainer's lock sooner or later)
+    try:
+        a = Trainer(_tiny_config(tmp_path, name="a", record=True), log=lambda *x: None)
+        with pytest.raises(RunBusyError):  # a second trainer of the run, refused: it holds nothing after
+            Trainer(_tiny_config(tmp_path, name="a"), resume=True, log=lambda *x: None)
+        assert holder(tmp_path / "a")["pid"] == os.getpid()
+        a.close()
+        assert holder(tmp_path / "a") is None and a.recorder._proc is None
+        # a group: the second trainer's first step fails; the first, never started, lets go too
+        b = Trainer(_tiny_config(tmp_path, name="b"), log=lambda *x: None)
+        c = Trainer(_tiny_config(tmp_path, name="c"), log=lambda *x: None)
+        c.train_env = None  # its first episode fails at once
+        with pytest.raises(AttributeError):
+            train_together([c, b])
+        assert holder(tmp_path / "b") is None and holder(tmp_path / "c") is None
+    finally:
+        gc.enable()
