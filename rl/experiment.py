@@ -30,7 +30,7 @@ What it writes to ``RUNS_DIR/NAME/``:
   (two-sided p-values, each of the four measures over seeds); the adaptable interface's three
   measures (`rl.report`: environment steps and guidance marks until the test ASR first reaches
   10%, and the training steps with a predator beside the prey).
-- ``asr.png`` (test ASR per epoch, mean with a 95% band over seeds; in mode F the capture upper
+- ``asr.png`` (test ASR per epoch, mean with a 95% band over seeds clipped to 0-100%; in mode F the capture upper
   bound: the fraction of prey cells where a prey that stands still can be captured at all by the
   predators, `rl.policies.capture_upper_bound`; in mode R no bound is drawn), ``steps.png`` (steps
   to capture per epoch, the same way).
@@ -538,7 +538,7 @@ def plot(rows: list[dict], path: Path, bounds=None) -> Path | None:
     """Test ASR per epoch per method and mode: mean with a 95% band over seeds (and the capture bound in mode F)."""
     from .report import plot_curves
 
-    return plot_curves(rows, "asr_curves", path, "test ASR (%), 95% band over seeds", 100.0, bounds)
+    return plot_curves(rows, "asr_curves", path, "test ASR (%), 95% band over seeds", 100.0, bounds, (0.0, 1.0))
 
 
 def _upper_bounds(kb, cfg: TrainConfig, modes) -> dict:

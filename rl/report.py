@@ -228,41 +228,63 @@ def _plt():
     return plt
 
 
-def _band(ax, curves: np.ndarray, label: str, scale: float = 1.0):
-    """Mean over seeds (rows) with a 95% t band; NaN entries (no value that epoch) left out per epoch."""
+def _band(ax, curves: np.ndarray, label: str, scale: float = 1.0, limits=(None, None)) -> bool:
+    """Mean over seeds (rows) with a 95% t band; NaN entries (no value that epoch) left out per epoch.
+
+    The band is clipped to `limits` (lowest, highest possible value, before `scale`): a t interval over
+    few seeds reaches far past them (two seeds' ASR of 0 and 25% give 12.5% +- 159%), and a test ASR above
+    100% is no value the run could have had. Returns whether any epoch had a mean to draw."""
     from .stats import mean_ci
 
     x = np.arange(1, curves.shape[1] + 1)
     cis = [mean_ci(curves[:, j]) for j in range(curves.shape[1])]
-    m = np.array([np.nan if c["mean"] is None else c["mean"] for c in cis]) * scale
-    lo = np.array([np.nan if c["lo"] is None else c["lo"] for c in cis]) * scale
-    hi = np.array([np.nan if c["hi"] is None else c["hi"] for c in cis]) * scale
-    (line,) = ax.plot(x, m, marker="o", ms=3, label=label)
-    ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color())
+    m = np.array([np.nan if c["mean"] is None else c["mean"] for c in cis])
+    lo = np.array([np.nan if c["lo"] is None else c["lo"] for c in cis])
+    hi = np.array([np.nan if c["hi"] is None else c["hi"] for c in cis])
+    lo, hi = (np.clip(b, limits[0], limits[1]) if limits != (None, None) else b for b in (lo, hi))
+    (line,) = ax.plot(x, m * scale, marker="o", ms=3, label=label)
+    ax.fill_between(x, lo * scale, hi * scale, alpha=0.2, color=line.get_color())
+    return bool(np.isfinite(m).any())
 
 
-def plot_curves(rows: list[dict], key: str, path: Path, ylabel: str, scale: float = 1.0, bounds=None) -> Path | None:
-    """One panel per mode: `key` (a (seeds, epochs) array in each row) per method, mean with a 95% band over seeds;
-    `bounds` {mode: y} draws a dashed line (the capture upper bound)."""
+def _curves_panel(ax, rows: list[dict], key: str, mode: str, scale: float, bounds, limits) -> None:
+    """One mode's panel of `plot_curves`."""
+    from matplotlib.ticker import MaxNLocator
+
+    epochs, drawn = 0, False
+    for r in rows:
+        curves = np.array(r[key], dtype=float)
+        if r["mode"] == mode and curves.size:
+            drawn |= _band(ax, curves, f"{r['method']} ({r['seeds']} seeds)", scale, limits)
+            epochs = max(epochs, curves.shape[1])
+    if bounds and bounds.get(mode) is not None:
+        ax.axhline(bounds[mode] * scale, ls="--", color="grey", lw=1, label="capture upper bound")
+    if epochs:
+        # every epoch trained, in every panel alike, even where none has a value (no successful test
+        # episode: without data matplotlib's x axis is -0.05..0.05, ticks labelled as fractions of an epoch)
+        ax.set_xlim(0.5, epochs + 0.5)
+    if not drawn:
+        ax.text(0.5, 0.5, "no epoch has a value", transform=ax.transAxes, ha="center", color="grey")
+    ax.set_title(f"prey mode {mode}")
+    ax.set_xlabel("epoch")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+
+
+def plot_curves(
+    rows: list[dict], key: str, path: Path, ylabel: str, scale: float = 1.0, bounds=None, limits=(0.0, None)
+) -> Path | None:
+    """One panel per mode: `key` (a (seeds, epochs) array in each row) per method, mean with a 95% band over seeds,
+    clipped to `limits` (the values possible, before `scale`; default: not below 0); `bounds` {mode: y} draws a
+    dashed line (the capture upper bound)."""
     plt = _plt()
     if plt is None:
         return None
-    from matplotlib.ticker import MaxNLocator
-
     modes = list(dict.fromkeys(r["mode"] for r in rows))
     fig, axes = plt.subplots(1, len(modes), figsize=(4.4 * len(modes), 3.5), dpi=120, squeeze=False, sharey=True)
     for ax, mode in zip(axes[0], modes):
-        for r in rows:
-            curves = np.array(r[key], dtype=float)
-            if r["mode"] == mode and curves.size:
-                _band(ax, curves, f"{r['method']} ({r['seeds']} seeds)", scale)
-        if bounds and bounds.get(mode) is not None:
-            ax.axhline(bounds[mode] * scale, ls="--", color="grey", lw=1, label="capture upper bound")
-        ax.set_title(f"prey mode {mode}")
-        ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=7)
+        _curves_panel(ax, rows, key, mode, scale, bounds, limits)
     # once every panel holds its data: the shared top then fits the highest band of any panel
     axes[0][0].set_ylim(bottom=0)
     axes[0][0].set_ylabel(ylabel)
@@ -304,6 +326,15 @@ def plot_convergence(summary: dict, path: Path, cap: int) -> Path | None:
     return path
 
 
+def _yerr(ci: dict, lowest: float, highest: float, scale: float = 1.0):
+    """An error bar's [[below], [above]] the mean: `ci`'s t interval clipped to the values possible (an ASR
+    in 0..1: over two seeds the interval of 0 and 25% is -146% .. 171%); None without an interval."""
+    if ci["half"] is None:
+        return None
+    m = ci["mean"]
+    return [[scale * (m - max(ci["lo"], lowest))], [scale * (min(ci["hi"], highest) - m)]]
+
+
 def plot_ablation(rows: list[dict], path: Path) -> Path | None:
     """ASR per variant (mean over seeds, 95% t interval), one group per mode."""
     plt = _plt()
@@ -315,8 +346,14 @@ def plot_ablation(rows: list[dict], path: Path) -> Path | None:
         mine = [r for r in rows if r["mode"] == mode and r.get("ASR", {}).get("mean") is not None]
         for i, r in enumerate(mine):
             ci = r["ASR"]
-            err = None if ci["half"] is None else [[100 * ci["half"]], [100 * ci["half"]]]
-            ax.bar(i, 100 * ci["mean"], 0.7, yerr=err, capsize=3, color="tab:grey" if i == 0 else "tab:blue")
+            ax.bar(
+                i,
+                100 * ci["mean"],
+                0.7,
+                yerr=_yerr(ci, 0.0, 1.0, 100.0),
+                capsize=3,
+                color="tab:grey" if i == 0 else "tab:blue",
+            )
         ax.set_xticks(range(len(mine)), [r["variant"] for r in mine], rotation=40, ha="right", fontsize=8)
         ax.set_title(f"ablation, prey mode {mode}")
         ax.set_ylabel("test ASR (%)")

@@ -189,3 +189,39 @@ def test_a_run_started_under_another_preset_label_continues(tmp_path):
     _same_config(cfg, tmp_path)
     with pytest.raises(ConfigError, match="epochs: 1 there, 2 now"):
         _same_config(dataclasses.replace(cfg, epochs=2), tmp_path)
+
+
+def test_curve_panels_clip_the_band_and_keep_the_epochs_without_values():
+    """asr.png: two seeds' t band of a test ASR of 0 and 25% reached 12.5% +- 159%, drawn up to 171%;
+    steps.png with no successful test episode had an x axis of -0.045..0.045 'epochs'."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rl.report import _curves_panel
+
+    nan = float("nan")
+    rows = [
+        {"mode": "R", "method": "baseline", "seeds": 2, "asr": [[0.0, 0.0, 0.0], [0.0, 0.25, 0.0]]},
+        {"mode": "R", "method": "adaptable", "seeds": 2, "asr": [[nan, nan, nan], [nan, nan, nan]]},
+    ]
+    fig, (ax, empty) = plt.subplots(1, 2)
+    _curves_panel(ax, rows, "asr", "R", 100.0, None, (0.0, 1.0))
+    band = ax.collections[0].get_paths()[0].vertices[:, 1]
+    assert band.max() == pytest.approx(100.0) and band.min() == 0.0  # the t interval itself: -146% .. 171%
+    assert ax.get_xlim() == (0.5, 3.5) and not ax.texts
+    _curves_panel(empty, rows[1:], "asr", "R", 1.0, None, (0.0, None))
+    assert empty.get_xlim() == (0.5, 3.5)  # every epoch, though none has a value
+    assert [int(t) for t in empty.get_xticks() if 1 <= t <= 3] == [1, 2, 3]
+    assert empty.texts[0].get_text() == "no epoch has a value"
+    plt.close(fig)
+
+
+def test_ablation_error_bars_stay_within_0_and_100_percent():
+    from rl.report import _yerr
+    from rl.stats import mean_ci
+
+    ci = mean_ci([0.0, 0.25])  # the t interval: 12.5% +- 159%
+    assert _yerr(ci, 0.0, 1.0, 100.0) == [[pytest.approx(12.5)], [pytest.approx(87.5)]]
+    assert _yerr(mean_ci([0.5]), 0.0, 1.0) is None
