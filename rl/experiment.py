@@ -460,8 +460,10 @@ def format_results(rows: list[dict], title: str, tests: list[dict] | None = None
         out += [
             "",
             "Two-sided tests over the per-seed values: Welch's unequal-variance t test (scipy.stats.ttest_ind, "
-            "equal_var=False) and the Mann-Whitney U test (scipy.stats.mannwhitneyu); '-' where a test is undefined "
-            "(fewer than two seeds with a value, or no variance in either group).",
+            "equal_var=False) and the Mann-Whitney U test (scipy.stats.mannwhitneyu); '-' where a test is undefined: "
+            "Welch's with fewer than two seeds with a value in a group or no variance in both, Mann-Whitney's only "
+            "with no value in a group (its p is 1 where every value is equal, and with one seed against one: its "
+            "smallest p then).",
         ]
     return "\n".join(out) + "\n"
 

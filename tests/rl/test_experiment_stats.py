@@ -73,3 +73,18 @@ def test_bootstrap_ratio_is_deterministic_and_brackets_the_ratio():
     assert same["ratio"] == same["lo"] == same["hi"] == 2.0
     assert bootstrap_ratio([10.0], [5.0])["lo"] is None
     assert bootstrap_ratio([1.0], [0.0])["ratio"] is None
+
+
+def test_the_tables_note_says_when_each_test_prints_a_dash():
+    """One seed a method: Welch's p is '-' and Mann-Whitney's 1; the note said both were '-' with fewer than two
+    seeds (so the 1 read as a test that found nothing)."""
+    from rl.experiment import aggregate, compare_rows, format_results
+
+    def run(method, ase):
+        s = {"ASR": 0.0, "ASST": None, "ASE": ase, "steps_to_capture": None, "train_steps": 10}
+        return {"run": f"{method}-R-s0", "seed": 0, "mode": "R", "summary": s, "asr": [0.0], "steps_per_epoch": [None]}
+
+    rows = aggregate([run("baseline", -92.8), run("adaptable", -93.2)], ["baseline", "adaptable"], ["R"])
+    text = format_results(rows, "t", compare_rows(rows, "adaptable", "baseline"))
+    assert "| R | ASE | -92.8 (n=1) | -93.2 (n=1) | - | 1 |" in text
+    assert "Mann-Whitney's only with no value in a group" in text and "one seed against one" in text
