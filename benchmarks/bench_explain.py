@@ -41,6 +41,26 @@ def dir_size(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
 
 
+def explained_step(runs_dir: Path, run_name: str, episode: int, kbs: list[str]) -> int:
+    """The step `--step` explains: 50 (as measured so far), or the episode's last step when it is shorter
+    (a capture before step 50, a run with a smaller --max-steps: `kbs explain` refuses a step not in it)."""
+    _, p = run(
+        [
+            *kbs,
+            "query",
+            "--runs-dir",
+            str(runs_dir),
+            "--run",
+            run_name,
+            "--format",
+            "csv",
+            f"SELECT (MAX(?t) AS ?last) {{ ?e run:episodeNumber {episode} . ?s run:inEpisode ?e ; run:stepIndex ?t }}",
+        ]
+    )
+    lines = p.stdout.strip().splitlines()
+    return min(50, int(lines[1])) if len(lines) > 1 and lines[1].strip().isdigit() else 50
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs-dir", help="use the runs in DIR instead of training a fresh run")
@@ -97,14 +117,15 @@ def main(argv=None) -> int:
         )
         lines = p.stdout.strip().splitlines()
         episodes, steps = lines[1].split(",") if len(lines) > 1 else ("?", "?")
+        step = explained_step(runs_dir, args.run, args.episode, kbs)
         cases = [
             ("kbs explain --episode N (text, every step)", ["--episode", str(args.episode)]),
             ("... --format html", ["--episode", str(args.episode), "--format", "html"]),
             ("... --format json", ["--episode", str(args.episode), "--format", "json"]),
             ("... --summary highlights --k 5", ["--episode", str(args.episode), "--summary", "highlights", "--k", "5"]),
             (
-                "... --step 50 --agent predator_1",
-                ["--episode", str(args.episode), "--step", "50", "--agent", "predator_1"],
+                f"... --step {step} --agent predator_1",
+                ["--episode", str(args.episode), "--step", str(step), "--agent", "predator_1"],
             ),
         ]
         rows = []
