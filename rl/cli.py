@@ -208,7 +208,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
     pre.add_argument("--name")
     pre.add_argument("--seeds", type=int, nargs="+")
     pre.add_argument("--modes", nargs="+", default=None)
-    pre.add_argument("--methods", nargs="+", default=list(METHODS))
+    pre.add_argument("--methods", nargs="+", default=None)
     pre.add_argument("--workers", type=int, default=None)
     pre.add_argument("--together", type=int, default=None)
     pre.add_argument("--runs-dir", dest="runs_dir")
@@ -265,6 +265,28 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
             raise ConfigError(f"--threshold must be in (0, 1], got {known.threshold}")
         if known.ablation and known.convergence:
             raise ConfigError("--ablation and --convergence are separate experiments: run them one at a time")
+        # a flag of the other kind of experiment would be ignored, the runs not what was asked (as --address
+        # without --ray above)
+        ignored = (
+            ("--variants", known.variants, not known.ablation, "is the ablation's: add --ablation"),
+            (
+                "--convergence-episodes",
+                known.conv_episodes,
+                not known.convergence,
+                "is the convergence test's: add --convergence",
+            ),
+            ("--cap", known.cap, not known.convergence, "is the convergence test's: add --convergence"),
+            ("--methods", known.methods, known.ablation, "is not the ablation's: its variants are --variants"),
+            (
+                "--threshold",
+                known.threshold,
+                known.ablation,
+                "is not the ablation's: it has no sample efficiency",
+            ),
+        )
+        for flag, value, idle, why in ignored:
+            if value is not None and idle:
+                raise ConfigError(f"{flag} {why} (it would be ignored here)")
         if known.ablation:
             out = run_ablation(
                 base,
@@ -282,7 +304,7 @@ def experiment_command(argv: list[str], prog: str = "kbs experiment") -> int:
                 "experiment" if known.name is None else known.name,
                 known.seeds or DEFAULT_SEEDS,
                 known.modes or DEFAULT_MODES,
-                known.methods,
+                known.methods or list(METHODS),
                 workers=workers,
                 convergence=known.convergence,
                 convergence_episodes=known.conv_episodes,

@@ -103,6 +103,21 @@ def test_experiment_refuses_bad_input(tmp_path):
     assert out.returncode == 0 and "methods side by side" in out.stdout and "paper preset" in out.stdout
 
 
+def test_experiment_refuses_a_flag_of_the_other_kind_of_experiment(tmp_path):
+    """--variants without --ablation, --cap or --convergence-episodes without --convergence, --methods or
+    --threshold with --ablation were ignored: the runs were not the ones asked for, and nothing said so."""
+    for flags, says in (
+        (["--variants", "uer"], "--variants is the ablation's: add --ablation"),
+        (["--cap", "5"], "--cap is the convergence test's: add --convergence"),
+        (["--convergence-episodes", "3"], "--convergence-episodes is the convergence test's"),
+        (["--ablation", "--methods", "baseline"], "--methods is not the ablation's"),
+        (["--ablation", "--threshold", "0.2"], "--threshold is not the ablation's"),
+    ):
+        out = kbs_experiment("--runs-dir", str(tmp_path), "--seeds", "0", *flags, *TINY, cwd=tmp_path)
+        assert out.returncode == 2 and says in out.stderr and "it would be ignored here" in out.stderr, flags
+    assert not list(tmp_path.iterdir())  # refused before any run started
+
+
 def test_one_experiment_of_a_name_at_a_time(tmp_path):
     """While an experiment runs (its directory's lock held, here by this process), the same experiment
     started again is refused at once (exit 9) before it trains or writes a run."""
