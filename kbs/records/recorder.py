@@ -24,10 +24,17 @@ def _recorder_main(
     the recorder's committer thread bulk-loads the backlog. If the parent dies, what it had
     journaled is still committed here (or, if this process dies too, on the next open)."""
     import queue
+    import signal
     import threading
 
     from .journal import read
     from .stores import open_store
+
+    # Ctrl-C in a terminal reaches every process of the foreground group, this one too: it stopped here
+    # mid-episode (the trainer then warned "recording stopped (KeyboardInterrupt: ); training went on
+    # without it" and left the backlog uncommitted). The trainer's interrupt closes this recorder, which
+    # then commits what was journaled, as when the trainer is killed.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     try:  # recording must never slow the training: this process (and the store's threads, which
         os.nice(10)  # inherit it) gets the CPU the trainer leaves idle
