@@ -30,11 +30,7 @@ def _recorder_main(
     from .journal import read
     from .stores import open_store
 
-    # Ctrl-C in a terminal reaches every process of the foreground group, this one too: it stopped here
-    # mid-episode (the trainer then warned "recording stopped (KeyboardInterrupt: ); training went on
-    # without it" and left the backlog uncommitted). The trainer's interrupt closes this recorder, which
-    # then commits what was journaled, as when the trainer is killed.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as `_start_deaf_to_ctrl_c` (started from another thread)
 
     try:  # recording must never slow the training: this process (and the store's threads, which
         os.nice(10)  # inherit it) gets the CPU the trainer leaves idle
@@ -136,6 +132,29 @@ def _quiet_collector() -> None:
     gc.set_threshold(GC_THRESHOLD0, g1, g2)
 
 
+def _start_deaf_to_ctrl_c(proc) -> None:
+    """Start the recorder process with SIGINT ignored from its first instruction.
+
+    Ctrl-C in a terminal reaches every process of the foreground group, the recorder too: it stopped
+    mid-episode, or mid-import while it started (the trainer then warned "recording stopped
+    (KeyboardInterrupt: ); training went on without it" and left the backlog uncommitted). The trainer's
+    interrupt closes the recorder, which then commits what was journaled, as when the trainer is killed.
+    An ignored signal stays ignored across the spawn's exec, and Python then installs no handler of its
+    own; a signal's handler is set only from the main thread (elsewhere `_recorder_main` ignores it itself,
+    once it runs)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL if before is None else before)  # None: not set from Python
+
+
 def _tell_failed(conn, e: BaseException) -> None:
     """Send the parent why recording stopped (it reads it at close); never raises."""
     try:
@@ -211,7 +230,7 @@ class RecorderProcess:
                 started,
             ),
         )
-        self._proc.start()
+        _start_deaf_to_ctrl_c(self._proc)
         child.close()
         self._down = False
         self.problem: str | None = None  # why recording stopped (set by close or when the child dies)

@@ -639,7 +639,7 @@ def test_the_recorder_process_closes_when_the_run_file_cannot_be_written(kb, tmp
 def test_ctrl_c_reaching_the_recorder_process_does_not_stop_it(kb, tmp_path):
     """A terminal's Ctrl-C is sent to the whole foreground group: the recorder process died of it, and the
     interrupted `kbs train` warned 'recording stopped (KeyboardInterrupt: ); training went on without it',
-    its backlog left uncommitted. It now ignores SIGINT: the trainer's own interrupt closes it."""
+    its backlog left uncommitted. It now ignores SIGINT from its start: the trainer's own interrupt closes it."""
     from kbs.records.recorder import RecorderProcess
 
     d = tmp_path / "r"
@@ -647,9 +647,10 @@ def test_ctrl_c_reaching_the_recorder_process_does_not_stop_it(kb, tmp_path):
     rp = RecorderProcess(
         d, "r", kb.rules, FIXTURE_CONFIG, [str(f) for f in kb.files], kb.rules.ontology_hash, run_dir=d, create=True
     )
+    os.kill(rp._proc.pid, signal.SIGINT)  # while it starts (importing kbs, opening the store)
     rp.start()
     rp.record_episode(episodes[0])
-    time.sleep(3)  # the child has started and waits for the next episode
+    time.sleep(3)  # it has started and waits for the next episode
     os.kill(rp._proc.pid, signal.SIGINT)
     for ep in episodes[1:]:
         rp.record_episode(ep)
