@@ -62,6 +62,8 @@ def _fmt(vals, pct):
     if not vals:
         return "-"
     m, s = float(np.mean(vals)), float(np.std(vals))
+    if len(vals) == 1:  # one seed has no spread to give: "± 0.0%" read as seeds that all agreed
+        return f"{m:.1%} (n=1)" if pct else f"{m:.1f} (n=1)"
     return f"{m:.1%} ± {s:.1%}" if pct else f"{m:.1f} ± {s:.1f}"
 
 

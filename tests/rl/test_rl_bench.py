@@ -49,3 +49,14 @@ def test_bench_env_names_the_newest_pursuit(monkeypatch):
         name.startswith(f"pursuit_v{max(versions)} ") and peer.__name__ == f"pettingzoo.sisl.pursuit_v{max(versions)}"
     )
     assert hasattr(peer, "parallel_env")
+
+
+def test_bench_learning_gives_no_spread_for_one_seed(monkeypatch):
+    """`--seeds 1` printed 'ASR 11.5% ± 0.0%', as if seeds had agreed; one seed is now '11.5% (n=1)'."""
+    path = BENCH.with_name("bench_learning.py")
+    spec = importlib.util.spec_from_file_location("bench_learning", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_learning", mod)
+    spec.loader.exec_module(mod)
+    assert mod._fmt([0.115], True) == "11.5% (n=1)" and mod._fmt([60.0], False) == "60.0 (n=1)"
+    assert mod._fmt([0.1, 0.3], True) == "20.0% ± 10.0%" and mod._fmt([None], True) == "-"
