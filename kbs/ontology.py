@@ -205,25 +205,24 @@ def _check_typed_literals(path: Path, root, data: bytes) -> None:
             pattern = _LEXICAL.get(kind)
             text = (el.text or "").strip()
             if pattern is not None and not re.fullmatch(pattern, text):
-                prop = el.tag.rpartition("}")[2]
-                raise WrongValueError(
-                    f"{prop} is {text!r}, which is not an xsd:{kind}",
-                    file=str(path),
-                    line=_line_of_element(data, prop, text),
-                    term=prop,
-                    hint=f"give {prop} an xsd:{kind} value (in Protégé: the literal's value and datatype)",
+                wrong, want = (
+                    f"not an xsd:{kind}",
+                    f"an xsd:{kind} value (in Protégé: the literal's value and datatype)",
                 )
-            if kind in _REAL and not math.isfinite(float(text)):
+            elif kind in _REAL and not math.isfinite(float(text)):
                 # lexically an xsd:double, but no reward or limit: owlready2 fails on NaN with a traceback and
                 # writes INF as "inf", which HermiT refuses as malformed (seen as Java failing, exit 8)
-                prop = el.tag.rpartition("}")[2]
-                raise WrongValueError(
-                    f"{prop} is {text!r}, which is not a finite number",
-                    file=str(path),
-                    line=_line_of_element(data, prop, text),
-                    term=prop,
-                    hint=f"give {prop} a finite value (in Protégé: the literal's value)",
-                )
+                wrong, want = "not a finite number", "a finite value (in Protégé: the literal's value)"
+            else:
+                return  # a well-formed literal (a leaf: nothing below it to walk)
+            prop = el.tag.rpartition("}")[2]
+            raise WrongValueError(
+                f"{prop} is {text!r}, which is {wrong}",
+                file=str(path),
+                line=_line_of_element(data, prop, text),
+                term=prop,
+                hint=f"give {prop} {want}",
+            )
         for child in el:
             walk(child)
 
