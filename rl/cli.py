@@ -48,6 +48,7 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
         print(TRAIN_USAGE)
         tyro.cli(TrainConfig, args=["--help"], prog="kbs train")
         return 0
+    cfg = None
     try:
         _refuse_preset_flag(rest)
         _check_seeds(known.seeds)
@@ -84,6 +85,15 @@ def train_command(argv: list[str], prog: str = "kbs train") -> int:
     except KbsError as e:
         print(f"error: {e}", file=sys.stderr)
         return exit_code_of(e)
+    except KeyboardInterrupt:  # (exit 130) how to go on, for each run that has a directory to go on from
+        from rl.config import resume_command
+        from rl.train import run_dir
+
+        started = [] if cfg is None else _seed_configs(cfg, known.seeds) if known.seeds else [cfg]
+        todo = [resume_command(c) for c in started if (run_dir(c) / "config.toml").exists()]
+        if todo:
+            print(f"interrupted: continue with `{'`, `'.join(todo)}`", file=sys.stderr)
+        return exit_code_of(KeyboardInterrupt())
     print("\n\n".join(format_summary(run) for run in runs))
     return 0
 
@@ -121,16 +131,22 @@ def _check_seeds(seeds: list[int] | None) -> None:
         raise ConfigError(f"--seeds lists a seed twice: {' '.join(map(str, seeds))}")
 
 
+def _seed_configs(cfg, seeds: list[int]) -> list:
+    """One config per seed: NAME-sSEED with --name, else each its derived name."""
+    import dataclasses
+
+    return [dataclasses.replace(cfg, seed=s, name=f"{cfg.name}-s{s}" if cfg.name else "") for s in seeds]
+
+
 def _train_seeds(cfg, seeds: list[int]):
     """One run per seed (named NAME-sSEED, or each its derived name), trained at once in this process:
     their gradient steps stacked (rl.train.train_together), each run's numbers those it trains alone.
     The seeds were checked (`_check_seeds`)."""
-    import dataclasses
 
     from rl.config import refuse_existing_run
     from rl.train import Trainer, preflight, train_together
 
-    cfgs = [dataclasses.replace(cfg, seed=s, name=f"{cfg.name}-s{s}" if cfg.name else "") for s in seeds]
+    cfgs = _seed_configs(cfg, seeds)
     kb = None
     for c in cfgs:  # every run is checked before any is created
         kb = preflight(c, kb)

@@ -506,3 +506,16 @@ def test_trainers_that_never_run_let_go_of_their_runs(tmp_path):
         assert holder(tmp_path / "b") is None and holder(tmp_path / "c") is None
     finally:
         gc.enable()
+
+
+def test_ctrl_c_says_how_to_go_on(tmp_path):
+    """Ctrl-C ends `kbs train` with 130 and the command that continues the run (it exited silently)."""
+    proc = start_train(
+        ["--name", "int", "--runs-dir", str(tmp_path), *FAST, "--epochs", "5000"], tmp_path, stderr=subprocess.PIPE
+    )
+    wait_for_lines(proc, tmp_path / "int" / "metrics.jsonl", 1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert f"interrupted: continue with `kbs train --resume int --runs-dir {tmp_path}`" in err.decode()
+    assert b"Traceback" not in err
