@@ -1080,13 +1080,7 @@ class Trainer:
         finally:
             if bar:
                 bar.close()
-            # each part closed even if one before it fails (a guidance log the disk has no room for):
-            # the recorder last, after the files it may be told about
-            with contextlib.ExitStack() as parts:
-                parts.callback(self._close_recorder)
-                parts.callback(self.writer.close)
-                if hasattr(self.guidance, "close"):
-                    parts.callback(self.guidance.close)
+            with self._parts():  # closed even if the guidance log's last rows find the disk full
                 self._write_guidance()
         summary = self._summary()
         if self.recording:
@@ -1129,16 +1123,23 @@ class Trainer:
         them itself, however it ends; this is for a trainer built and then dropped (a group whose
         next run failed to start). Safe to call more than once."""
         try:
-            for close in (self._close_recorder, getattr(getattr(self, "writer", None), "close", None)):
-                if close is not None:
-                    with contextlib.suppress(Exception):
-                        close()
-            if hasattr(self.guidance, "close"):
-                with contextlib.suppress(Exception):
-                    self.guidance.close()
+            with contextlib.suppress(Exception), self._parts():
+                pass
         finally:
             if self._lock is not None:
                 self._lock.release()
+
+    def _parts(self) -> contextlib.ExitStack:
+        """What a trainer closes when it ends, each even if one before it fails: its guidance page, its
+        files, and last its recorder (which commits what the journal holds)."""
+        parts = contextlib.ExitStack()
+        parts.callback(self._close_recorder)
+        writer = getattr(self, "writer", None)  # (a trainer whose start failed may have none)
+        if writer is not None:
+            parts.callback(writer.close)
+        if hasattr(self.guidance, "close"):
+            parts.callback(self.guidance.close)
+        return parts
 
     def _last_asr(self) -> str:
         return f"{self.epochs[-1]['ASR']:.0%}" if self.epochs else "-"
